@@ -1,0 +1,589 @@
+//! Environment specs: the factored state layout of an environment (METHOD.md section 1).
+//!
+//! A spec is a TOML file under `schemas/envs/`. It names the observation and action
+//! dimensions, the action box, the entities (exactly one agent) with their observation slices,
+//! which of each entity's dims the world model predicts, their slices of the simulator state
+//! (`qpos`/`qvel`) when a simulator model exists, the goal layout and the reward. Loading a
+//! spec validates it; every error names the file and the offending key.
+//!
+//! Slices are half-open `[start, end]` index pairs. Entity `obs`, `qpos` and `qvel` slices
+//! are absolute indices into the observation / simulator state; `predicted` is relative to the
+//! entity's own observation slice (`[0, 3]` = the entity's first three dims).
+
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use std::path::{Path, PathBuf};
+
+/// The specs shipped in `schemas/envs/`, embedded so the program knows them by name.
+const BUILTIN: &[(&str, &str)] = &[
+    ("push2", include_str!("../envs/push2.toml")),
+    ("picklift4", include_str!("../envs/picklift4.toml")),
+    ("kitchen", include_str!("../envs/kitchen.toml")),
+];
+
+/// A half-open index range `[start, end)`, written `[start, end]` in TOML.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(from = "[usize; 2]", into = "[usize; 2]")]
+pub struct Slice {
+    pub start: usize,
+    pub end: usize,
+}
+
+impl From<[usize; 2]> for Slice {
+    fn from([start, end]: [usize; 2]) -> Self {
+        Slice { start, end }
+    }
+}
+impl From<Slice> for [usize; 2] {
+    fn from(s: Slice) -> Self {
+        [s.start, s.end]
+    }
+}
+
+impl Slice {
+    pub fn len(&self) -> usize {
+        self.end.saturating_sub(self.start)
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    pub fn range(&self) -> std::ops::Range<usize> {
+        self.start..self.end
+    }
+    fn overlaps(&self, other: &Slice) -> bool {
+        self.start < other.end && other.start < self.end
+    }
+}
+
+impl std::fmt::Display for Slice {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "[{}, {}]", self.start, self.end)
+    }
+}
+
+/// One factor of the state: the agent (robot) or an object.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Entity {
+    /// Unique name, used as the `entity` value in the influence and swap-plan tables.
+    pub name: String,
+    /// True for the one entity the actions drive directly; it is never swapped.
+    #[serde(default)]
+    pub agent: bool,
+    /// Absolute slice of the observation vector.
+    pub obs: Slice,
+    /// Slices of the entity's own observation dims that the world model predicts (relative to
+    /// `obs.start`).
+    pub predicted: Vec<Slice>,
+    /// Absolute slice of the simulator's `qpos`, when the env has a simulator model.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub qpos: Option<Slice>,
+    /// Absolute slice of the simulator's `qvel`, when the env has a simulator model.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub qvel: Option<Slice>,
+}
+
+impl Entity {
+    /// Absolute observation indices of the predicted dims, in order.
+    pub fn predicted_indices(&self) -> Vec<usize> {
+        self.predicted
+            .iter()
+            .flat_map(|s| s.range().map(|i| self.obs.start + i))
+            .collect()
+    }
+}
+
+/// Simulator state dimensions (MuJoCo `nq`, `nv`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Simulator {
+    /// Name of the scene the collector builds (see the collection stage).
+    pub scene: String,
+    pub nq: usize,
+    pub nv: usize,
+}
+
+/// Goal layout: the achieved goal is the concatenation of these observation slices; the
+/// desired goal has the same layout.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Goal {
+    pub achieved: Vec<Slice>,
+}
+
+/// The sparse goal reward of METHOD.md section 1: `0` when every goal part (3 dims each) of the
+/// achieved goal is within `threshold` (Euclidean) of the desired goal, else `-1`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Reward {
+    pub threshold: f64,
+    /// Dimensions of one goal part (3 for a cube position).
+    #[serde(default = "default_part_dim")]
+    pub part_dim: usize,
+}
+
+fn default_part_dim() -> usize {
+    3
+}
+
+/// Per-env CAI settings (METHOD.md section 3, step 7-8).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Influence {
+    /// Threshold theta on the smoothed CAI.
+    pub threshold: f64,
+    /// Moving-average width w.
+    pub smoothing_width: usize,
+}
+
+/// Reference world-model settings (METHOD.md section 2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelDefaults {
+    pub hidden: Vec<usize>,
+    pub lr: f64,
+    pub batch_size: usize,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grad_clip: Option<f64>,
+}
+
+/// A validated environment spec. Construct with [`EnvSpec::load`], [`EnvSpec::builtin`] or
+/// [`EnvSpec::from_toml`]; all of them validate.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EnvSpec {
+    pub name: String,
+    #[serde(default)]
+    pub description: String,
+    pub obs_dim: usize,
+    /// Observation dim of raw datasets when it is larger than `obs_dim`: ingest keeps the first
+    /// `obs_dim` dims (D4RL kitchen: 60 raw, 30 kept).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source_obs_dim: Option<usize>,
+    pub action_dim: usize,
+    pub action_low: Vec<f64>,
+    pub action_high: Vec<f64>,
+    /// Steps per episode of the env's own tasks (collection); datasets may differ.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub episode_length: Option<usize>,
+    pub entities: Vec<Entity>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub simulator: Option<Simulator>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub goal: Option<Goal>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reward: Option<Reward>,
+    pub influence: Influence,
+    pub model: ModelDefaults,
+}
+
+/// A spec that failed to load: which file, which key, what was expected.
+#[derive(Debug, thiserror::Error)]
+pub enum SpecError {
+    #[error("cannot read env spec {path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("env spec {origin} is not valid TOML for a spec: {message}")]
+    Parse { origin: String, message: String },
+    #[error("env spec {origin}: key `{key}`: {message}")]
+    Invalid {
+        origin: String,
+        key: String,
+        message: String,
+    },
+    #[error(
+        "unknown env spec `{0}`: pass a path to a spec TOML file or one of the built-in names: {names}",
+        names = builtin_names().join(", ")
+    )]
+    Unknown(String),
+}
+
+/// Names of the specs embedded in the program.
+pub fn builtin_names() -> Vec<&'static str> {
+    BUILTIN.iter().map(|(n, _)| *n).collect()
+}
+
+impl EnvSpec {
+    /// A spec shipped in `schemas/envs/`, by name (`push2`, `picklift4`, `kitchen`).
+    pub fn builtin(name: &str) -> Result<EnvSpec, SpecError> {
+        let (_, text) = BUILTIN
+            .iter()
+            .find(|(n, _)| *n == name)
+            .ok_or_else(|| SpecError::Unknown(name.to_string()))?;
+        EnvSpec::from_toml(text, &format!("schemas/envs/{name}.toml (built in)"))
+    }
+
+    /// Loads a spec from a path to a TOML file, or by built-in name when no such file exists
+    /// and the argument has no path separator or extension.
+    pub fn load(path_or_name: &str) -> Result<EnvSpec, SpecError> {
+        let path = Path::new(path_or_name);
+        if path.exists() {
+            let text = std::fs::read_to_string(path).map_err(|source| SpecError::Io {
+                path: path.to_path_buf(),
+                source,
+            })?;
+            return EnvSpec::from_toml(&text, &path.display().to_string());
+        }
+        if !path_or_name.contains('/') && !path_or_name.ends_with(".toml") {
+            return EnvSpec::builtin(path_or_name);
+        }
+        Err(SpecError::Io {
+            path: path.to_path_buf(),
+            source: std::io::Error::new(std::io::ErrorKind::NotFound, "no such file"),
+        })
+    }
+
+    /// Parses and validates a spec; `origin` names it in errors (usually the file path).
+    pub fn from_toml(text: &str, origin: &str) -> Result<EnvSpec, SpecError> {
+        let spec: EnvSpec = toml::from_str(text).map_err(|e| SpecError::Parse {
+            origin: origin.to_string(),
+            message: e.to_string(),
+        })?;
+        spec.validate(origin)?;
+        Ok(spec)
+    }
+
+    /// Checks every invariant the pipeline relies on. Called by all constructors.
+    pub fn validate(&self, origin: &str) -> Result<(), SpecError> {
+        let bad = |key: String, message: String| SpecError::Invalid {
+            origin: origin.to_string(),
+            key,
+            message,
+        };
+        if self.name.is_empty() {
+            return Err(bad("name".into(), "must not be empty".into()));
+        }
+        if self.obs_dim == 0 {
+            return Err(bad("obs_dim".into(), "must be at least 1".into()));
+        }
+        if let Some(src) = self.source_obs_dim
+            && src < self.obs_dim
+        {
+            return Err(bad(
+                "source_obs_dim".into(),
+                format!("is {src}, smaller than obs_dim {}", self.obs_dim),
+            ));
+        }
+        if self.action_dim == 0 {
+            return Err(bad("action_dim".into(), "must be at least 1".into()));
+        }
+        for (key, bounds) in [("action_low", &self.action_low), ("action_high", &self.action_high)] {
+            if bounds.len() != self.action_dim {
+                return Err(bad(
+                    key.into(),
+                    format!("has {} values, expected action_dim = {}", bounds.len(), self.action_dim),
+                ));
+            }
+            if let Some(i) = bounds.iter().position(|v| !v.is_finite()) {
+                return Err(bad(format!("{key}[{i}]"), "must be a finite number".into()));
+            }
+        }
+        for i in 0..self.action_dim {
+            if self.action_low[i] >= self.action_high[i] {
+                return Err(bad(
+                    format!("action_low[{i}]"),
+                    format!(
+                        "is {}, expected less than action_high[{i}] = {}",
+                        self.action_low[i], self.action_high[i]
+                    ),
+                ));
+            }
+        }
+        if self.entities.is_empty() {
+            return Err(bad("entities".into(), "must list at least one entity".into()));
+        }
+        let agents: Vec<&str> =
+            self.entities.iter().filter(|e| e.agent).map(|e| e.name.as_str()).collect();
+        if agents.len() != 1 {
+            return Err(bad(
+                "entities".into(),
+                format!(
+                    "exactly one entity must have agent = true, found {} ({})",
+                    agents.len(),
+                    agents.join(", ")
+                ),
+            ));
+        }
+        for (i, e) in self.entities.iter().enumerate() {
+            let key = |field: &str| format!("entities[{i}] ({}).{field}", e.name);
+            if e.name.is_empty() {
+                return Err(bad(format!("entities[{i}].name"), "must not be empty".into()));
+            }
+            if let Some(j) = self.entities[..i].iter().position(|o| o.name == e.name) {
+                return Err(bad(key("name"), format!("duplicates entities[{j}].name")));
+            }
+            check_slice(&e.obs, self.obs_dim, "obs_dim").map_err(|m| bad(key("obs"), m))?;
+            if e.predicted.is_empty() {
+                return Err(bad(key("predicted"), "must list at least one slice".into()));
+            }
+            for (k, p) in e.predicted.iter().enumerate() {
+                check_slice(p, e.obs.len(), "the entity's obs length")
+                    .map_err(|m| bad(format!("{}[{k}]", key("predicted")), m))?;
+            }
+            for (field, slice, dim, dim_name) in [
+                ("qpos", &e.qpos, self.simulator.as_ref().map(|s| s.nq), "simulator.nq"),
+                ("qvel", &e.qvel, self.simulator.as_ref().map(|s| s.nv), "simulator.nv"),
+            ] {
+                match (slice, dim) {
+                    (Some(s), Some(n)) => {
+                        check_slice(s, n, dim_name)
+                            .map_err(|m| bad(key(field), m))?
+                    }
+                    (Some(_), None) => {
+                        return Err(bad(
+                            key(field),
+                            "is set but the spec has no [simulator] table".into(),
+                        ));
+                    }
+                    (None, Some(_)) => {
+                        return Err(bad(
+                            key(field),
+                            "is missing: with a [simulator] table every entity needs qpos and qvel slices"
+                                .into(),
+                        ));
+                    }
+                    (None, None) => {}
+                }
+            }
+        }
+        // No two entities may share observation or simulator-state dims.
+        for i in 0..self.entities.len() {
+            for j in 0..i {
+                let (a, b) = (&self.entities[i], &self.entities[j]);
+                let pairs = [
+                    ("obs", Some(a.obs), Some(b.obs)),
+                    ("qpos", a.qpos, b.qpos),
+                    ("qvel", a.qvel, b.qvel),
+                ];
+                for (field, sa, sb) in pairs {
+                    if let (Some(sa), Some(sb)) = (sa, sb)
+                        && !sa.is_empty()
+                        && !sb.is_empty()
+                        && sa.overlaps(&sb)
+                    {
+                        return Err(bad(
+                            format!("entities[{i}] ({}).{field}", a.name),
+                            format!("{sa} overlaps entities[{j}] ({}).{field} {sb}", b.name),
+                        ));
+                    }
+                }
+            }
+        }
+        if let Some(goal) = &self.goal {
+            if goal.achieved.is_empty() {
+                return Err(bad("goal.achieved".into(), "must list at least one slice".into()));
+            }
+            for (k, s) in goal.achieved.iter().enumerate() {
+                check_slice(s, self.obs_dim, "obs_dim")
+                    .map_err(|m| bad(format!("goal.achieved[{k}]"), m))?;
+            }
+        }
+        if let Some(reward) = &self.reward {
+            let Some(_) = &self.goal else {
+                return Err(bad("reward".into(), "needs a [goal] table to compute distances".into()));
+            };
+            if !(reward.threshold.is_finite() && reward.threshold > 0.0) {
+                return Err(bad("reward.threshold".into(), "must be a positive number".into()));
+            }
+            let gdim = self.goal_dim();
+            if reward.part_dim == 0 || gdim % reward.part_dim != 0 {
+                return Err(bad(
+                    "reward.part_dim".into(),
+                    format!("is {}, expected a divisor of the goal dim {gdim}", reward.part_dim),
+                ));
+            }
+        }
+        if !(self.influence.threshold.is_finite() && self.influence.threshold >= 0.0) {
+            return Err(bad("influence.threshold".into(), "must be a non-negative number".into()));
+        }
+        if self.influence.smoothing_width == 0 {
+            return Err(bad("influence.smoothing_width".into(), "must be at least 1".into()));
+        }
+        if self.model.hidden.is_empty() || self.model.hidden.contains(&0) {
+            return Err(bad("model.hidden".into(), "must list positive layer widths".into()));
+        }
+        if !(self.model.lr > 0.0) || self.model.batch_size == 0 {
+            return Err(bad("model".into(), "lr and batch_size must be positive".into()));
+        }
+        Ok(())
+    }
+
+    /// The agent entity (validation guarantees exactly one).
+    pub fn agent(&self) -> &Entity {
+        self.entities.iter().find(|e| e.agent).expect("validated spec has an agent")
+    }
+
+    /// Object entities, in spec order.
+    pub fn objects(&self) -> impl Iterator<Item = &Entity> {
+        self.entities.iter().filter(|e| !e.agent)
+    }
+
+    pub fn entity(&self, name: &str) -> Option<&Entity> {
+        self.entities.iter().find(|e| e.name == name)
+    }
+
+    /// Dimension of the achieved / desired goal (0 without a goal).
+    pub fn goal_dim(&self) -> usize {
+        self.goal.as_ref().map_or(0, |g| g.achieved.iter().map(Slice::len).sum())
+    }
+
+    /// The achieved goal of one observation: its goal slices, concatenated.
+    pub fn achieved_goal(&self, obs: &[f32]) -> Vec<f32> {
+        let mut out = Vec::with_capacity(self.goal_dim());
+        if let Some(g) = &self.goal {
+            for s in &g.achieved {
+                out.extend_from_slice(&obs[s.range()]);
+            }
+        }
+        out
+    }
+
+    /// The sparse reward: 0 when every goal part is within the threshold, else -1. `None` when
+    /// the spec defines no reward (the dataset's rewards are kept then).
+    pub fn reward(&self, achieved: &[f32], desired: &[f32]) -> Option<f32> {
+        let r = self.reward.as_ref()?;
+        let all_close = achieved.chunks(r.part_dim).zip(desired.chunks(r.part_dim)).all(|(a, d)| {
+            let d2: f64 = a.iter().zip(d).map(|(x, y)| (*x as f64 - *y as f64).powi(2)).sum();
+            d2.sqrt() <= r.threshold
+        });
+        Some(if all_close { 0.0 } else { -1.0 })
+    }
+
+    /// SHA-256 of the spec's canonical JSON form: comments and formatting of the TOML file do
+    /// not change it, any value does. Tables record it so a mismatch is detected.
+    pub fn content_hash(&self) -> String {
+        let canonical = serde_json::to_vec(self).expect("spec serializes");
+        hex::encode(Sha256::digest(&canonical))
+    }
+}
+
+fn check_slice(s: &Slice, dim: usize, dim_name: &str) -> Result<(), String> {
+    if s.start >= s.end {
+        return Err(format!("{s} is empty or reversed, expected [start, end] with start < end"));
+    }
+    if s.end > dim {
+        return Err(format!("{s} exceeds {dim_name} = {dim}"));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn builtin_specs_load_and_match_method_layouts() {
+        let push = EnvSpec::builtin("push2").unwrap();
+        assert_eq!(push.obs_dim, 34);
+        assert_eq!(push.action_dim, 4);
+        assert_eq!(push.agent().name, "agent");
+        assert_eq!(push.agent().obs, Slice { start: 0, end: 10 });
+        assert_eq!(push.agent().predicted_indices(), vec![0, 1, 2, 3, 4]);
+        let cube1 = push.entity("cube1").unwrap();
+        assert_eq!(cube1.obs, Slice { start: 22, end: 34 });
+        assert_eq!(cube1.predicted_indices(), vec![22, 23, 24]);
+        assert_eq!(push.goal_dim(), 6);
+        let pick = EnvSpec::builtin("picklift4").unwrap();
+        assert_eq!(pick.obs_dim, 58);
+        assert_eq!(pick.objects().count(), 4);
+        let kitchen = EnvSpec::builtin("kitchen").unwrap();
+        assert_eq!(kitchen.obs_dim, 30);
+        assert_eq!(kitchen.source_obs_dim, Some(60));
+        assert_eq!(kitchen.action_dim, 9);
+        assert_eq!(kitchen.entities.len(), 10);
+        assert_eq!(kitchen.entity("kettle").unwrap().obs, Slice { start: 23, end: 30 });
+        // Entities tile the observation exactly in all three specs.
+        for spec in [&push, &pick, &kitchen] {
+            let covered: usize = spec.entities.iter().map(|e| e.obs.len()).sum();
+            assert_eq!(covered, spec.obs_dim, "{}", spec.name);
+        }
+    }
+
+    #[test]
+    fn content_hash_ignores_formatting_but_not_values() {
+        let text = include_str!("../envs/push2.toml");
+        let a = EnvSpec::from_toml(text, "a").unwrap();
+        let b = EnvSpec::from_toml(&format!("# a comment\n{text}\n\n"), "b").unwrap();
+        assert_eq!(a.content_hash(), b.content_hash());
+        let c = EnvSpec::from_toml(&text.replace("threshold = 0.05", "threshold = 0.06"), "c").unwrap();
+        assert_ne!(a.content_hash(), c.content_hash());
+    }
+
+    fn invalid(edit: impl Fn(&str) -> String) -> String {
+        let text = edit(include_str!("../envs/push2.toml"));
+        EnvSpec::from_toml(&text, "push2-edited.toml").unwrap_err().to_string()
+    }
+
+    #[test]
+    fn out_of_range_slice_names_the_key() {
+        let msg = invalid(|t| t.replace("obs = [22, 34]", "obs = [22, 35]"));
+        assert!(msg.contains("push2-edited.toml"), "{msg}");
+        assert!(msg.contains("entities[2] (cube1).obs"), "{msg}");
+        assert!(msg.contains("exceeds obs_dim = 34"), "{msg}");
+    }
+
+    #[test]
+    fn overlapping_entities_are_rejected() {
+        let msg = invalid(|t| t.replace("obs = [22, 34]", "obs = [20, 34]"));
+        assert!(msg.contains("entities[2] (cube1).obs"), "{msg}");
+        assert!(msg.contains("overlaps entities[1] (cube0).obs"), "{msg}");
+    }
+
+    #[test]
+    fn exactly_one_agent() {
+        let msg = invalid(|t| t.replacen("agent = true", "agent = false", 1));
+        assert!(msg.contains("exactly one entity must have agent = true, found 0"), "{msg}");
+        let msg = invalid(|t| t.replace("name = \"cube0\"", "name = \"cube0\"\nagent = true"));
+        assert!(msg.contains("found 2 (agent, cube0)"), "{msg}");
+    }
+
+    #[test]
+    fn predicted_dims_stay_inside_the_entity() {
+        let msg = invalid(|t| t.replacen("predicted = [[0, 3]]", "predicted = [[0, 13]]", 1));
+        assert!(msg.contains("entities[1] (cube0).predicted[0]"), "{msg}");
+        assert!(msg.contains("exceeds the entity's obs length = 12"), "{msg}");
+    }
+
+    #[test]
+    fn simulator_slices_are_checked() {
+        let msg = invalid(|t| t.replace("qpos = [9, 16]", "qpos = [9, 17]"));
+        assert!(msg.contains("entities[2] (cube1).qpos"), "{msg}");
+        assert!(msg.contains("exceeds simulator.nq = 16"), "{msg}");
+        let msg = invalid(|t| t.replace("qvel = [8, 14]", "qvel = [7, 14]"));
+        assert!(msg.contains("overlaps entities[1] (cube0).qvel"), "{msg}");
+    }
+
+    #[test]
+    fn action_bounds_must_match_action_dim() {
+        let msg = invalid(|t| t.replace("action_low = [-1.0, -1.0, -1.0, -1.0]", "action_low = [-1.0]"));
+        assert!(msg.contains("key `action_low`: has 1 values, expected action_dim = 4"), "{msg}");
+    }
+
+    #[test]
+    fn unknown_keys_and_bad_toml_are_reported() {
+        let msg = invalid(|t| t.replace("obs_dim = 34", "obs_dims = 34"));
+        assert!(msg.contains("push2-edited.toml"), "{msg}");
+        assert!(msg.contains("obs_dims"), "{msg}");
+        let msg = EnvSpec::builtin("nope").unwrap_err().to_string();
+        assert!(msg.contains("push2, picklift4, kitchen"), "{msg}");
+    }
+
+    #[test]
+    fn reward_is_sparse_distance() {
+        let push = EnvSpec::builtin("push2").unwrap();
+        let goal = [0.0, 0.0, 0.0, 1.0, 1.0, 1.0];
+        assert_eq!(push.reward(&[0.03, 0.0, 0.0, 1.0, 1.0, 1.04], &goal), Some(0.0));
+        assert_eq!(push.reward(&[0.06, 0.0, 0.0, 1.0, 1.0, 1.0], &goal), Some(-1.0));
+        assert_eq!(EnvSpec::builtin("kitchen").unwrap().reward(&[], &[]), None);
+    }
+
+    #[test]
+    fn achieved_goal_concatenates_cube_positions() {
+        let push = EnvSpec::builtin("push2").unwrap();
+        let obs: Vec<f32> = (0..34).map(|i| i as f32).collect();
+        assert_eq!(push.achieved_goal(&obs), vec![10.0, 11.0, 12.0, 22.0, 23.0, 24.0]);
+    }
+}

@@ -15,7 +15,15 @@ fn main() {
     }
     let mut dirs: Vec<PathBuf> = Vec::new();
     if let Ok(libtorch) = std::env::var("LIBTORCH") {
-        dirs.push(PathBuf::from(libtorch).join("lib"));
+        let lib = PathBuf::from(libtorch).join("lib");
+        // CUDA mode (full torch wheel): nothing references libtorch_cuda's symbols directly, so
+        // the linker's default --as-needed would drop it and tch would see no GPU.
+        if lib.join("libtorch_cuda.so").exists() {
+            println!("cargo:rustc-link-arg=-Wl,--no-as-needed");
+            println!("cargo:rustc-link-arg=-ltorch_cuda");
+            println!("cargo:rustc-link-arg=-Wl,--as-needed");
+        }
+        dirs.push(lib);
     }
     if let Ok(mujoco) = std::env::var("MUJOCO_DYNAMIC_LINK_DIR") {
         dirs.push(PathBuf::from(mujoco));

@@ -1,1 +1,12 @@
+//! The stages of the CAIAC pipeline. Each stage is a function of its input tables and its
+//! config, writing Parquet tables with a manifest (see [`table`]).
+//!
+//! - [`ingest`]: raw datasets (D4RL HDF5, Minari, NumPy `.npz`) into the transitions table.
+//! - [`episodes`]: in-memory episodes and their Arrow form.
+//! - [`table`]: atomic, manifest-carrying table directories.
+//! - [`native`]: checks that libtorch and libmujoco load.
 
+pub mod episodes;
+pub mod ingest;
+pub mod native;
+pub mod table;

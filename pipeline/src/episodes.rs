@@ -1,0 +1,126 @@
+//! In-memory episodes and their conversion to transitions-table record batches.
+//!
+//! Readers of raw formats and the simulator collector produce [`Episode`]s: flat row-major
+//! buffers, one row per transition. [`episodes_to_batch`] turns a run of them into one Arrow
+//! batch of the canonical transitions schema without per-row work.
+
+use arrow::array::{ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, RecordBatch, UInt32Array, UInt64Array};
+use arrow::datatypes::{DataType, Field, SchemaRef};
+use caiac_schemas::TransitionsLayout;
+use std::sync::Arc;
+
+/// One episode of `len` transitions; vectors are row-major (`len x dim`).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Episode {
+    pub episode: u64,
+    pub obs: Vec<f32>,
+    pub action: Vec<f32>,
+    pub next_obs: Vec<f32>,
+    pub reward: Vec<f32>,
+    pub terminated: Vec<bool>,
+    pub truncated: Vec<bool>,
+    /// Goal columns: empty when the env has no goal.
+    pub achieved_goal: Vec<f32>,
+    pub next_achieved_goal: Vec<f32>,
+    pub desired_goal: Vec<f32>,
+    /// Simulator state: empty when not recorded.
+    pub qpos: Vec<f64>,
+    pub qvel: Vec<f64>,
+    pub next_qpos: Vec<f64>,
+    pub next_qvel: Vec<f64>,
+}
+
+impl Episode {
+    pub fn len(&self) -> usize {
+        self.reward.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.reward.is_empty()
+    }
+
+    /// Checks every buffer's length against the layout. A mismatch is a bug in the producer,
+    /// not bad input (readers validate input before building episodes).
+    pub fn check_layout(&self, layout: &TransitionsLayout) -> Result<(), String> {
+        let n = self.len();
+        let g = layout.goal_dim.unwrap_or(0);
+        let (nq, nv) = layout.sim.unwrap_or((0, 0));
+        let checks: [(&str, usize, usize); 13] = [
+            ("obs", self.obs.len(), n * layout.obs_dim),
+            ("action", self.action.len(), n * layout.action_dim),
+            ("next_obs", self.next_obs.len(), n * layout.obs_dim),
+            ("reward", self.reward.len(), n),
+            ("terminated", self.terminated.len(), n),
+            ("truncated", self.truncated.len(), n),
+            ("achieved_goal", self.achieved_goal.len(), n * g),
+            ("next_achieved_goal", self.next_achieved_goal.len(), n * g),
+            ("desired_goal", self.desired_goal.len(), n * g),
+            ("qpos", self.qpos.len(), n * nq),
+            ("qvel", self.qvel.len(), n * nv),
+            ("next_qpos", self.next_qpos.len(), n * nq),
+            ("next_qvel", self.next_qvel.len(), n * nv),
+        ];
+        for (name, got, want) in checks {
+            if got != want {
+                return Err(format!("episode {}: `{name}` has {got} values, expected {want}", self.episode));
+            }
+        }
+        Ok(())
+    }
+}
+
+fn f32_list(values: Vec<f32>, dim: usize) -> ArrayRef {
+    let item = Arc::new(Field::new("item", DataType::Float32, false));
+    Arc::new(FixedSizeListArray::new(item, dim as i32, Arc::new(Float32Array::from(values)), None))
+}
+
+fn f64_list(values: Vec<f64>, dim: usize) -> ArrayRef {
+    let item = Arc::new(Field::new("item", DataType::Float64, false));
+    Arc::new(FixedSizeListArray::new(item, dim as i32, Arc::new(Float64Array::from(values)), None))
+}
+
+/// Concatenates episodes into one batch of `schema` (which must be `layout`'s schema).
+pub fn episodes_to_batch(layout: &TransitionsLayout, schema: &SchemaRef, episodes: &[Episode]) -> Result<RecordBatch, String> {
+    for e in episodes {
+        e.check_layout(layout)?;
+    }
+    let rows: usize = episodes.iter().map(Episode::len).sum();
+    let cat_f32 = |f: fn(&Episode) -> &Vec<f32>| -> Vec<f32> {
+        let mut v = Vec::with_capacity(rows);
+        for e in episodes {
+            v.extend_from_slice(f(e));
+        }
+        v
+    };
+    let cat_f64 = |f: fn(&Episode) -> &Vec<f64>| -> Vec<f64> {
+        let mut v = Vec::new();
+        for e in episodes {
+            v.extend_from_slice(f(e));
+        }
+        v
+    };
+    let cat_bool = |f: fn(&Episode) -> &Vec<bool>| -> BooleanArray {
+        BooleanArray::from(episodes.iter().flat_map(|e| f(e).iter().copied()).collect::<Vec<bool>>())
+    };
+    let mut columns: Vec<ArrayRef> = vec![
+        Arc::new(UInt64Array::from_iter_values(episodes.iter().flat_map(|e| std::iter::repeat_n(e.episode, e.len())))),
+        Arc::new(UInt32Array::from_iter_values(episodes.iter().flat_map(|e| 0..e.len() as u32))),
+        f32_list(cat_f32(|e| &e.obs), layout.obs_dim),
+        f32_list(cat_f32(|e| &e.action), layout.action_dim),
+        f32_list(cat_f32(|e| &e.next_obs), layout.obs_dim),
+        Arc::new(Float32Array::from(cat_f32(|e| &e.reward))),
+        Arc::new(cat_bool(|e| &e.terminated)),
+        Arc::new(cat_bool(|e| &e.truncated)),
+    ];
+    if let Some(g) = layout.goal_dim {
+        columns.push(f32_list(cat_f32(|e| &e.achieved_goal), g));
+        columns.push(f32_list(cat_f32(|e| &e.next_achieved_goal), g));
+        columns.push(f32_list(cat_f32(|e| &e.desired_goal), g));
+    }
+    if let Some((nq, nv)) = layout.sim {
+        columns.push(f64_list(cat_f64(|e| &e.qpos), nq));
+        columns.push(f64_list(cat_f64(|e| &e.qvel), nv));
+        columns.push(f64_list(cat_f64(|e| &e.next_qpos), nq));
+        columns.push(f64_list(cat_f64(|e| &e.next_qvel), nv));
+    }
+    RecordBatch::try_new(schema.clone(), columns).map_err(|e| format!("internal error building a transitions batch: {e}"))
+}

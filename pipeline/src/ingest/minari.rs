@@ -1,0 +1,211 @@
+//! Minari dataset directories.
+//!
+//! Layout: `DIR/data/main_data.hdf5` with one group `episode_{i}` per episode, each holding
+//! `observations` (T+1 rows: a dataset, or for dict observation spaces a group with datasets
+//! `observation`, `achieved_goal`, `desired_goal`), `actions` (T), `rewards` (T),
+//! `terminations` (T) and `truncations` (T) (booleans, stored by h5py as int8 enums).
+//! `DIR/metadata.json`, when present, gives `dataset_id` and `total_episodes` (checked).
+//!
+//! The episode id is `i` from the group name. For goal envs without stored achieved goals,
+//! they are computed from the observations with the env spec's goal layout.
+
+use super::hdf5util::{self, F32Array};
+use super::{ColumnKeys, InputError, Locator, ReadResult, check_finite, keep_obs_dims, source_obs_dim};
+use crate::episodes::Episode;
+use caiac_schemas::{EnvSpec, TransitionsLayout};
+use hdf5_reader::group::Group;
+use std::path::Path;
+
+const KEYS: ColumnKeys = ColumnKeys {
+    obs: "observations",
+    action: "actions",
+    next_obs: "observations",
+    reward: "rewards",
+    achieved_goal: "observations/achieved_goal",
+    desired_goal: "observations/desired_goal",
+};
+
+pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError> {
+    let (dir, h5) = if path.is_dir() { (path.to_path_buf(), path.join("data").join("main_data.hdf5")) } else {
+        (path.parent().and_then(|p| p.parent()).map(Path::to_path_buf).unwrap_or_default(), path.to_path_buf())
+    };
+    if !h5.exists() {
+        return Err(InputError {
+            file: h5,
+            key: None,
+            episode: None,
+            message: "is missing: a Minari dataset directory holds data/main_data.hdf5".into(),
+        });
+    }
+    // metadata.json is optional; when present it must parse and agree with the file.
+    let meta_path = dir.join("metadata.json");
+    let metadata: Option<serde_json::Value> = if meta_path.exists() {
+        let text = std::fs::read_to_string(&meta_path)
+            .map_err(|e| InputError { file: meta_path.clone(), key: None, episode: None, message: e.to_string() })?;
+        Some(serde_json::from_str(&text).map_err(|e| InputError {
+            file: meta_path.clone(),
+            key: None,
+            episode: None,
+            message: format!("is not valid JSON: {e}"),
+        })?)
+    } else {
+        None
+    };
+
+    let loc = Locator { file: h5.clone() };
+    let file = hdf5util::open(&loc)?;
+    let root = file.root_group().map_err(|e| loc.file_err(format!("cannot read the root group: {e}")))?;
+    let (mut names, _) = hdf5util::members(&root, &loc, "/")?;
+    names.retain(|n| n.starts_with("episode_"));
+    let mut ids: Vec<(u64, String)> = Vec::new();
+    for name in names {
+        let id = name["episode_".len()..]
+            .parse::<u64>()
+            .map_err(|_| loc.err(&name, "is not named episode_{integer}"))?;
+        ids.push((id, name));
+    }
+    ids.sort();
+    if ids.is_empty() {
+        return Err(loc.file_err("has no episode_{i} groups; is this a Minari main_data.hdf5?"));
+    }
+    if let Some(total) = metadata.as_ref().and_then(|m| m.get("total_episodes")).and_then(|v| v.as_u64())
+        && total != ids.len() as u64
+    {
+        return Err(InputError {
+            file: meta_path.clone(),
+            key: Some("total_episodes".into()),
+            episode: None,
+            message: format!("says {total} but {} has {} episode groups", h5.display(), ids.len()),
+        });
+    }
+
+    let layout = TransitionsLayout::for_spec(spec, false);
+    let mut episodes = Vec::new();
+    for (id, name) in &ids {
+        let group = root.group(name).map_err(|e| loc.err(name, format!("cannot open: {e}")))?;
+        episodes.push(read_episode(&group, name, *id, spec, &layout, &loc)?);
+    }
+    let dataset_id = metadata
+        .as_ref()
+        .and_then(|m| m.get("dataset_id"))
+        .and_then(|v| v.as_str())
+        .map(str::to_string)
+        .unwrap_or_else(|| dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default());
+    Ok(ReadResult { source: format!("ingest:minari:{dataset_id}"), episodes })
+}
+
+/// Reads one episode group. Structural problems (missing key, wrong width) are returned as
+/// `Err`; problems of this episode's values or lengths as `Ok(Err(..))`, so they can be dropped.
+fn read_episode(
+    group: &Group,
+    name: &str,
+    id: u64,
+    spec: &EnvSpec,
+    layout: &TransitionsLayout,
+    loc: &Locator,
+) -> Result<Result<Episode, InputError>, InputError> {
+    let (sub_groups, datasets) = hdf5util::members(group, loc, name)?;
+    let key = |k: &str| format!("{name}/{k}");
+    let dataset = |k: &str| -> Result<F32Array, InputError> {
+        if !datasets.iter().any(|d| d == k) {
+            return Err(loc.episode_err(&key(k), id, format!("is missing; an episode group has observations, actions, rewards, terminations, truncations (found: {})", datasets.join(", "))));
+        }
+        let ds = group.dataset(k).map_err(|e| loc.err(&key(k), format!("cannot open: {e}")))?;
+        hdf5util::read_f32(&ds, loc, &key(k))
+    };
+
+    // Observations: a plain dataset or a dict group.
+    let src_dim = source_obs_dim(spec);
+    let (obs, ag, dg) = if sub_groups.iter().any(|g| g == "observations") {
+        let og = group.group("observations").map_err(|e| loc.err(&key("observations"), format!("cannot open: {e}")))?;
+        let (_, od) = hdf5util::members(&og, loc, &key("observations"))?;
+        let sub = |k: &str| -> Result<Option<F32Array>, InputError> {
+            if !od.iter().any(|d| d == k) {
+                return Ok(None);
+            }
+            let full = key(&format!("observations/{k}"));
+            let ds = og.dataset(k).map_err(|e| loc.err(&full, format!("cannot open: {e}")))?;
+            Ok(Some(hdf5util::read_f32(&ds, loc, &full)?))
+        };
+        let obs = sub("observation")?
+            .ok_or_else(|| loc.episode_err(&key("observations/observation"), id, "is missing from the dict observations"))?;
+        (obs, sub("achieved_goal")?, sub("desired_goal")?)
+    } else {
+        (dataset("observations")?, None, None)
+    };
+    let (n_obs, d) = obs.rows_cols(loc, &key("observations"), Some(id))?;
+    if d != src_dim {
+        return Err(loc.episode_err(&key("observations"), id, format!("has shape {:?}, expected [T+1, {src_dim}] for env spec `{}`", obs.shape, spec.name)));
+    }
+    let actions = dataset("actions")?;
+    let (t, da) = actions.rows_cols(loc, &key("actions"), Some(id))?;
+    if da != spec.action_dim {
+        return Err(loc.episode_err(&key("actions"), id, format!("has shape {:?}, expected [T, {}] for env spec `{}`", actions.shape, spec.action_dim, spec.name)));
+    }
+    let rewards = dataset("rewards")?;
+    let term = {
+        let a = dataset("terminations")?;
+        a.values.iter().map(|&v| v != 0.0).collect::<Vec<bool>>()
+    };
+    let trunc = {
+        let a = dataset("truncations")?;
+        a.values.iter().map(|&v| v != 0.0).collect::<Vec<bool>>()
+    };
+    // Lengths within the episode must agree: T+1 observations for T actions.
+    let mut lengths = vec![("observations", n_obs, t + 1), ("rewards", rewards.values.len(), t), ("terminations", term.len(), t), ("truncations", trunc.len(), t)];
+    let g = layout.goal_dim.unwrap_or(0);
+    if layout.goal_dim.is_some() {
+        let Some(dg) = &dg else {
+            return Err(loc.episode_err(&key("observations/desired_goal"), id, format!("is missing: env spec `{}` has goals, so observations must be a dict with desired_goal", spec.name)));
+        };
+        let (_, gd) = dg.rows_cols(loc, &key("observations/desired_goal"), Some(id))?;
+        if gd != g {
+            return Err(loc.episode_err(&key("observations/desired_goal"), id, format!("has shape {:?}, expected [T+1, {g}]", dg.shape)));
+        }
+        lengths.push(("observations/desired_goal", dg.shape[0], t + 1));
+        if let Some(ag) = &ag {
+            let (_, gd) = ag.rows_cols(loc, &key("observations/achieved_goal"), Some(id))?;
+            if gd != g {
+                return Err(loc.episode_err(&key("observations/achieved_goal"), id, format!("has shape {:?}, expected [T+1, {g}]", ag.shape)));
+            }
+            lengths.push(("observations/achieved_goal", ag.shape[0], t + 1));
+        }
+    }
+    for (k, got, want) in lengths {
+        if got != want {
+            return Ok(Err(loc.episode_err(
+                &key(k),
+                id,
+                format!("has {got} rows, expected {want} (actions has T = {t} rows; observations need T+1); the episode is ragged"),
+            )));
+        }
+    }
+
+    let od = spec.obs_dim;
+    let obs_kept = keep_obs_dims(&obs.values, src_dim, spec);
+    let mut ep = Episode {
+        episode: id,
+        obs: obs_kept[..t * od].to_vec(),
+        next_obs: obs_kept[od..(t + 1) * od].to_vec(),
+        action: actions.values,
+        reward: rewards.values,
+        terminated: term,
+        truncated: trunc,
+        ..Default::default()
+    };
+    if g > 0 {
+        let dg = dg.expect("checked above").values;
+        ep.desired_goal = dg[..t * g].to_vec();
+        match ag {
+            Some(ag) => {
+                ep.achieved_goal = ag.values[..t * g].to_vec();
+                ep.next_achieved_goal = ag.values[g..(t + 1) * g].to_vec();
+            }
+            None => {
+                ep.achieved_goal = ep.obs.chunks_exact(od).flat_map(|o| spec.achieved_goal(o)).collect();
+                ep.next_achieved_goal = ep.next_obs.chunks_exact(od).flat_map(|o| spec.achieved_goal(o)).collect();
+            }
+        }
+    }
+    Ok(check_finite(&ep, layout, loc, &KEYS).map(|_| ep))
+}

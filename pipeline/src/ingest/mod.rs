@@ -1,0 +1,300 @@
+//! Ingest: raw datasets into the canonical transitions table.
+//!
+//! Three input formats, one reader module each:
+//! - [`d4rl`]: a D4RL-style HDF5 file (`observations`, `actions`, `rewards`, `terminals`,
+//!   optional `timeouts` and `next_observations`), episodes split at terminals/timeouts;
+//! - [`minari`]: a Minari dataset directory (`data/main_data.hdf5` with `episode_{i}` groups);
+//! - [`npz`]: a NumPy archive in the CAIAC Fetch layout (`o`, `ag`, `g`, `u`).
+//!
+//! Each reader turns the file into [`Episode`]s after checking structure (keys present, dims
+//! matching the env spec). Structural problems are fatal. Problems confined to one episode
+//! (non-finite values, ragged lengths) are fatal too unless `drop_invalid_episodes` is set; then
+//! the episode is dropped and counted in the manifest's `stats`. Errors name the file, the key,
+//! the episode and what was expected. The table is written atomically: after an error nothing
+//! of the new table exists.
+
+pub mod d4rl;
+mod hdf5util;
+pub mod minari;
+pub mod npz;
+
+use crate::episodes::{Episode, episodes_to_batch};
+use crate::table::{Manifest, TableError, TableOptions, TableWriter};
+use caiac_schemas::{EnvSpec, TransitionsLayout};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// The raw formats ingest reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Format {
+    D4rl,
+    Minari,
+    Npz,
+}
+
+impl Format {
+    /// Guesses the format from the path: a directory is Minari, `.npz` is NumPy, `.hdf5`/`.h5`
+    /// is D4RL (a Minari `main_data.hdf5` inside a `data/` directory is Minari).
+    pub fn detect(path: &Path) -> Result<Format, String> {
+        if path.is_dir() {
+            return Ok(Format::Minari);
+        }
+        let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+        match ext.as_str() {
+            "npz" => Ok(Format::Npz),
+            "hdf5" | "h5" if path.file_name().is_some_and(|n| n == "main_data.hdf5") => Ok(Format::Minari),
+            "hdf5" | "h5" => Ok(Format::D4rl),
+            _ => Err(format!(
+                "{}: cannot tell the format from the name; pass --format d4rl, minari or npz",
+                path.display()
+            )),
+        }
+    }
+}
+
+impl std::str::FromStr for Format {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "d4rl" => Ok(Format::D4rl),
+            "minari" => Ok(Format::Minari),
+            "npz" => Ok(Format::Npz),
+            _ => Err(format!("unknown format `{s}`: expected d4rl, minari or npz")),
+        }
+    }
+}
+
+/// What to ingest and how.
+#[derive(Debug, Clone)]
+pub struct IngestConfig {
+    pub input: PathBuf,
+    /// `None`: detect from the path.
+    pub format: Option<Format>,
+    pub out: PathBuf,
+    /// Drop (and count) episodes with non-finite values or ragged lengths instead of failing.
+    pub drop_invalid_episodes: bool,
+    pub table: TableOptions,
+}
+
+/// A problem in the input, located as precisely as the format allows.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InputError {
+    pub file: PathBuf,
+    /// The dataset / array / metadata key.
+    pub key: Option<String>,
+    pub episode: Option<u64>,
+    pub message: String,
+}
+
+impl std::fmt::Display for InputError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}", self.file.display())?;
+        if let Some(k) = &self.key {
+            write!(f, ": key `{k}`")?;
+        }
+        if let Some(e) = self.episode {
+            write!(f, ", episode {e}")?;
+        }
+        write!(f, ": {}", self.message)
+    }
+}
+
+impl std::error::Error for InputError {}
+
+/// Why ingest failed.
+#[derive(Debug, thiserror::Error)]
+pub enum IngestError {
+    /// Bad input: the message says where and what was expected.
+    #[error("{0}")]
+    Input(InputError),
+    #[error("{0}")]
+    Table(#[from] TableError),
+}
+
+impl From<InputError> for IngestError {
+    fn from(e: InputError) -> Self {
+        IngestError::Input(e)
+    }
+}
+
+/// Builds [`InputError`]s for one file.
+#[derive(Debug, Clone)]
+pub(crate) struct Locator {
+    pub file: PathBuf,
+}
+
+impl Locator {
+    pub fn err(&self, key: &str, message: impl Into<String>) -> InputError {
+        InputError { file: self.file.clone(), key: Some(key.to_string()), episode: None, message: message.into() }
+    }
+    pub fn episode_err(&self, key: &str, episode: u64, message: impl Into<String>) -> InputError {
+        InputError { file: self.file.clone(), key: Some(key.to_string()), episode: Some(episode), message: message.into() }
+    }
+    pub fn file_err(&self, message: impl Into<String>) -> InputError {
+        InputError { file: self.file.clone(), key: None, episode: None, message: message.into() }
+    }
+}
+
+/// A reader's output: episodes that passed the structural checks, each either built or
+/// rejected with the problem found in it.
+pub(crate) struct ReadResult {
+    pub source: String,
+    pub episodes: Vec<Result<Episode, InputError>>,
+}
+
+/// Checks an episode's values: every float finite. Returns the first problem found, naming
+/// the column, step and dim.
+pub(crate) fn check_finite(ep: &Episode, layout: &TransitionsLayout, loc: &Locator, keys: &ColumnKeys) -> Result<(), InputError> {
+    let g = layout.goal_dim.unwrap_or(0);
+    let cols: [(&str, &[f32], usize); 6] = [
+        (keys.obs, &ep.obs, layout.obs_dim),
+        (keys.action, &ep.action, layout.action_dim),
+        (keys.next_obs, &ep.next_obs, layout.obs_dim),
+        (keys.reward, &ep.reward, 1),
+        (keys.achieved_goal, &ep.achieved_goal, g),
+        (keys.desired_goal, &ep.desired_goal, g),
+    ];
+    for (key, values, dim) in cols {
+        if dim == 0 {
+            continue;
+        }
+        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+            return Err(loc.episode_err(
+                key,
+                ep.episode,
+                format!(
+                    "value {} at step {} dim {}; expected finite numbers (pass --drop-invalid-episodes to drop such episodes)",
+                    values[i],
+                    i / dim,
+                    i % dim
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// The input's own key names for the columns, used in error messages.
+pub(crate) struct ColumnKeys {
+    pub obs: &'static str,
+    pub action: &'static str,
+    pub next_obs: &'static str,
+    pub reward: &'static str,
+    pub achieved_goal: &'static str,
+    pub desired_goal: &'static str,
+}
+
+/// The observation dim raw files must have for this spec.
+pub(crate) fn source_obs_dim(spec: &EnvSpec) -> usize {
+    spec.source_obs_dim.unwrap_or(spec.obs_dim)
+}
+
+/// Keeps the first `spec.obs_dim` of each `src_dim`-wide row.
+pub(crate) fn keep_obs_dims(values: &[f32], src_dim: usize, spec: &EnvSpec) -> Vec<f32> {
+    if src_dim == spec.obs_dim {
+        return values.to_vec();
+    }
+    values.chunks_exact(src_dim).flat_map(|row| row[..spec.obs_dim].iter().copied()).collect()
+}
+
+/// Summary of one ingest run.
+#[derive(Debug, Clone, Serialize)]
+pub struct IngestSummary {
+    pub format: Format,
+    pub episodes: u64,
+    pub rows: u64,
+    pub dropped_episodes: u64,
+    pub files: usize,
+    pub out: PathBuf,
+}
+
+/// Runs ingest: reads `config.input`, validates it against `spec`, writes the transitions
+/// table at `config.out`.
+pub fn run(spec: &EnvSpec, config: &IngestConfig) -> Result<(Manifest, IngestSummary), IngestError> {
+    let format = match config.format {
+        Some(f) => f,
+        None => Format::detect(&config.input)
+            .map_err(|m| InputError { file: config.input.clone(), key: None, episode: None, message: m })?,
+    };
+    if !config.input.exists() {
+        return Err(InputError {
+            file: config.input.clone(),
+            key: None,
+            episode: None,
+            message: "no such file or directory".into(),
+        }
+        .into());
+    }
+    let read = match format {
+        Format::D4rl => d4rl::read(&config.input, spec)?,
+        Format::Minari => minari::read(&config.input, spec)?,
+        Format::Npz => npz::read(&config.input, spec)?,
+    };
+    let layout = TransitionsLayout::for_spec(spec, false);
+    let schema = layout.schema_with_metadata(spec, &read.source);
+
+    // Decide on every episode before writing anything, so a fatal problem leaves no output.
+    let mut kept = Vec::new();
+    let mut dropped = Vec::new();
+    for ep in read.episodes {
+        match ep {
+            Ok(e) if e.is_empty() => dropped.push(serde_json::json!({"episode": e.episode, "reason": "no transitions"})),
+            Ok(e) => kept.push(e),
+            Err(problem) if config.drop_invalid_episodes => {
+                dropped.push(serde_json::json!({"episode": problem.episode, "reason": problem.to_string()}))
+            }
+            Err(problem) => return Err(problem.into()),
+        }
+    }
+    if kept.is_empty() {
+        return Err(InputError {
+            file: config.input.clone(),
+            key: None,
+            episode: None,
+            message: format!("no valid episode to write ({} dropped)", dropped.len()),
+        }
+        .into());
+    }
+
+    let mut writer = TableWriter::create(&config.out, "transitions", schema.clone(), config.table)?;
+    let mut chunk: Vec<Episode> = Vec::new();
+    let mut chunk_rows = 0usize;
+    for e in kept {
+        chunk_rows += e.len();
+        chunk.push(e);
+        if chunk_rows >= config.table.rows_per_group {
+            let batch = episodes_to_batch(&layout, &schema, &chunk).map_err(|m| InputError {
+                file: config.input.clone(),
+                key: None,
+                episode: None,
+                message: m,
+            })?;
+            writer.write_episodes(&batch)?;
+            chunk.clear();
+            chunk_rows = 0;
+        }
+    }
+    if !chunk.is_empty() {
+        let batch = episodes_to_batch(&layout, &schema, &chunk)
+            .map_err(|m| InputError { file: config.input.clone(), key: None, episode: None, message: m })?;
+        writer.write_episodes(&batch)?;
+    }
+    writer.set_stat("format", serde_json::json!(format));
+    writer.set_stat("input", serde_json::json!(config.input.display().to_string()));
+    writer.set_stat("dropped_episodes", serde_json::json!(dropped.len()));
+    if !dropped.is_empty() {
+        dropped.truncate(100);
+        writer.set_stat("dropped", serde_json::Value::Array(dropped.clone()));
+    }
+    let manifest = writer.finish()?;
+    let summary = IngestSummary {
+        format,
+        episodes: manifest.episodes,
+        rows: manifest.rows,
+        dropped_episodes: manifest.stats["dropped_episodes"].as_u64().unwrap_or(0),
+        files: manifest.files.len(),
+        out: config.out.clone(),
+    };
+    Ok((manifest, summary))
+}

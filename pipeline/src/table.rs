@@ -1,0 +1,451 @@
+//! Table directories: the on-disk form of every table the pipeline writes.
+//!
+//! A table is a directory of Parquet files plus a `manifest.json`:
+//! - files are named `part-00000.parquet`, `part-00001.parquet`, ... in write order, so the
+//!   same input gives the same names;
+//! - an episode never spans files, and row groups end on episode boundaries (several episodes
+//!   per group), so a reader can split work by file or row group without cutting an episode;
+//! - compression is zstd; the table's `caiac.*` schema metadata is also written as Parquet
+//!   key-value metadata;
+//! - the manifest lists each file with its row count, episode range and SHA-256, and the
+//!   table's totals.
+//!
+//! Writes are atomic: everything goes into a hidden sibling `.NAME.tmp` directory, the
+//! manifest is written last, and the directory is renamed into place. A crash leaves the
+//! previous table (or nothing) at the final path; the next writer removes the leftovers.
+
+use arrow::array::{Array, RecordBatch, UInt64Array};
+use arrow::datatypes::SchemaRef;
+use parquet::arrow::ArrowWriter;
+use parquet::basic::{Compression, ZstdLevel};
+use parquet::file::metadata::KeyValue;
+use parquet::file::properties::WriterProperties;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{BufWriter, Read};
+use std::path::{Path, PathBuf};
+
+pub const MANIFEST: &str = "manifest.json";
+
+/// Errors while writing or reading a table directory; each names the path.
+#[derive(Debug, thiserror::Error)]
+pub enum TableError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: {source}")]
+    Parquet {
+        path: PathBuf,
+        #[source]
+        source: parquet::errors::ParquetError,
+    },
+    #[error("{path}: {message}")]
+    Invalid { path: PathBuf, message: String },
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TableError + '_ {
+    move |source| TableError::Io { path: path.to_path_buf(), source }
+}
+fn pq_err(path: &Path) -> impl FnOnce(parquet::errors::ParquetError) -> TableError + '_ {
+    move |source| TableError::Parquet { path: path.to_path_buf(), source }
+}
+
+/// One file of a table, as listed in the manifest.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ManifestFile {
+    pub path: String,
+    pub rows: u64,
+    pub row_groups: u64,
+    /// Number of distinct episodes in the file.
+    pub episodes: u64,
+    pub first_episode: u64,
+    pub last_episode: u64,
+    pub sha256: String,
+}
+
+/// `manifest.json`: what a complete table directory holds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    /// Table kind (`transitions`, `influence`, ...).
+    pub table: String,
+    /// The `caiac.*` metadata of the table's schema (schema version, env spec, source).
+    pub metadata: BTreeMap<String, String>,
+    pub rows: u64,
+    pub episodes: u64,
+    pub files: Vec<ManifestFile>,
+    /// Free-form facts a stage records about its run (e.g. dropped episodes).
+    #[serde(default)]
+    pub stats: BTreeMap<String, serde_json::Value>,
+}
+
+impl Manifest {
+    /// Reads `DIR/manifest.json`. A directory without one is not a complete table.
+    pub fn load(dir: &Path) -> Result<Manifest, TableError> {
+        let path = dir.join(MANIFEST);
+        let text = std::fs::read_to_string(&path).map_err(|source| TableError::Io {
+            path: path.clone(),
+            source: std::io::Error::new(
+                source.kind(),
+                format!("{source}: not a complete table directory (was the stage that writes it run?)"),
+            ),
+        })?;
+        serde_json::from_str(&text)
+            .map_err(|e| TableError::Invalid { path, message: format!("not a valid manifest: {e}") })
+    }
+
+    /// SHA-256 over the file hashes: identifies the table's content.
+    pub fn content_hash(&self) -> String {
+        let mut h = Sha256::new();
+        for f in &self.files {
+            h.update(f.path.as_bytes());
+            h.update(f.sha256.as_bytes());
+        }
+        hex::encode(h.finalize())
+    }
+
+    /// Paths of the table's files, in order.
+    pub fn file_paths(&self, dir: &Path) -> Vec<PathBuf> {
+        self.files.iter().map(|f| dir.join(&f.path)).collect()
+    }
+}
+
+/// Sizing of a table's files and row groups.
+#[derive(Debug, Clone, Copy)]
+pub struct TableOptions {
+    /// Start a new file once the current one holds at least this many rows.
+    pub rows_per_file: usize,
+    /// End a row group once it holds at least this many rows (on an episode boundary).
+    pub rows_per_group: usize,
+}
+
+impl Default for TableOptions {
+    fn default() -> Self {
+        TableOptions { rows_per_file: 1_000_000, rows_per_group: 64 * 1024 }
+    }
+}
+
+struct OpenFile {
+    name: String,
+    writer: ArrowWriter<BufWriter<File>>,
+    rows: u64,
+    episodes: u64,
+    first_episode: u64,
+    last_episode: Option<u64>,
+}
+
+/// Writes one table directory atomically. Feed it batches of whole episodes, in episode order.
+pub struct TableWriter {
+    table: String,
+    final_dir: PathBuf,
+    tmp_dir: PathBuf,
+    schema: SchemaRef,
+    props: WriterProperties,
+    options: TableOptions,
+    open: Option<OpenFile>,
+    files: Vec<ManifestFile>,
+    stats: BTreeMap<String, serde_json::Value>,
+}
+
+fn sibling(dir: &Path, suffix: &str) -> PathBuf {
+    let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "table".into());
+    dir.with_file_name(format!(".{name}.{suffix}"))
+}
+
+impl TableWriter {
+    /// Starts writing the table `table` at `dir`. Nothing appears at `dir` until
+    /// [`TableWriter::finish`]; leftovers of an interrupted earlier write are removed.
+    pub fn create(dir: &Path, table: &str, schema: SchemaRef, options: TableOptions) -> Result<Self, TableError> {
+        if let Some(parent) = dir.parent().filter(|p| !p.as_os_str().is_empty()) {
+            std::fs::create_dir_all(parent).map_err(io_err(parent))?;
+        }
+        let tmp_dir = sibling(dir, "tmp");
+        for stale in [&tmp_dir, &sibling(dir, "old")] {
+            if stale.exists() {
+                std::fs::remove_dir_all(stale).map_err(io_err(stale))?;
+            }
+        }
+        std::fs::create_dir_all(&tmp_dir).map_err(io_err(&tmp_dir))?;
+        let kv: Vec<KeyValue> = {
+            let mut m: Vec<_> = schema.metadata().iter().collect();
+            m.sort();
+            m.into_iter().map(|(k, v)| KeyValue::new(k.clone(), v.clone())).collect()
+        };
+        let props = WriterProperties::builder()
+            .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("valid zstd level")))
+            // Row groups are ended by us on episode boundaries; this is only a backstop.
+            .set_max_row_group_row_count(Some(usize::MAX / 2))
+            .set_key_value_metadata(Some(kv))
+            .set_created_by(format!("caiac {}", env!("CARGO_PKG_VERSION")))
+            .build();
+        Ok(TableWriter {
+            table: table.to_string(),
+            final_dir: dir.to_path_buf(),
+            tmp_dir,
+            schema,
+            props,
+            options,
+            open: None,
+            files: Vec::new(),
+            stats: BTreeMap::new(),
+        })
+    }
+
+    pub fn schema(&self) -> &SchemaRef {
+        &self.schema
+    }
+
+    /// Records a fact about the run in the manifest's `stats`.
+    pub fn set_stat(&mut self, key: &str, value: serde_json::Value) {
+        self.stats.insert(key.to_string(), value);
+    }
+
+    /// Writes a batch that holds whole episodes (none continues in the next batch), sorted by
+    /// episode. The batch's schema must be the table's.
+    pub fn write_episodes(&mut self, batch: &RecordBatch) -> Result<(), TableError> {
+        if batch.num_rows() == 0 {
+            return Ok(());
+        }
+        if batch.schema().fields() != self.schema.fields() {
+            return Err(TableError::Invalid {
+                path: self.final_dir.clone(),
+                message: format!(
+                    "internal error: batch schema {:?} differs from the table schema {:?}",
+                    batch.schema(),
+                    self.schema
+                ),
+            });
+        }
+        let episodes = batch
+            .column_by_name("episode")
+            .and_then(|c| c.as_any().downcast_ref::<UInt64Array>())
+            .ok_or_else(|| TableError::Invalid {
+                path: self.final_dir.clone(),
+                message: "internal error: table batches need a non-null u64 `episode` column".into(),
+            })?
+            .clone();
+        if self.open.as_ref().is_some_and(|f| f.rows >= self.options.rows_per_file as u64) {
+            self.close_file()?;
+        }
+        if self.open.is_none() {
+            let name = format!("part-{:05}.parquet", self.files.len());
+            let path = self.tmp_dir.join(&name);
+            let file = File::create(&path).map_err(io_err(&path))?;
+            let writer = ArrowWriter::try_new(BufWriter::new(file), self.schema.clone(), Some(self.props.clone()))
+                .map_err(pq_err(&path))?;
+            self.open = Some(OpenFile { name, writer, rows: 0, episodes: 0, first_episode: episodes.value(0), last_episode: None });
+        }
+        let rows_per_group = self.options.rows_per_group;
+        let open = self.open.as_mut().expect("file is open");
+        let path = self.tmp_dir.join(&open.name);
+        for e in episodes.values().iter() {
+            if open.last_episode != Some(*e) {
+                open.episodes += 1;
+                open.last_episode = Some(*e);
+            }
+        }
+        open.writer.write(batch).map_err(pq_err(&path))?;
+        open.rows += batch.num_rows() as u64;
+        if open.writer.in_progress_rows() >= rows_per_group {
+            open.writer.flush().map_err(pq_err(&path))?;
+        }
+        Ok(())
+    }
+
+    fn close_file(&mut self) -> Result<(), TableError> {
+        let Some(open) = self.open.take() else { return Ok(()) };
+        let path = self.tmp_dir.join(&open.name);
+        let meta = open.writer.close().map_err(pq_err(&path))?;
+        let sha256 = sha256_file(&path)?;
+        self.files.push(ManifestFile {
+            path: open.name,
+            rows: open.rows,
+            row_groups: meta.num_row_groups() as u64,
+            episodes: open.episodes,
+            first_episode: open.first_episode,
+            last_episode: open.last_episode.unwrap_or(open.first_episode),
+            sha256,
+        });
+        Ok(())
+    }
+
+    /// Closes the last file, writes the manifest and moves the table into place, replacing a
+    /// previous table at the same path.
+    pub fn finish(mut self) -> Result<Manifest, TableError> {
+        self.close_file()?;
+        let manifest = Manifest {
+            table: self.table.clone(),
+            metadata: self.schema.metadata().iter().map(|(k, v)| (k.clone(), v.clone())).collect(),
+            rows: self.files.iter().map(|f| f.rows).sum(),
+            episodes: self.files.iter().map(|f| f.episodes).sum(),
+            files: std::mem::take(&mut self.files),
+            stats: std::mem::take(&mut self.stats),
+        };
+        let mpath = self.tmp_dir.join(MANIFEST);
+        let text = serde_json::to_string_pretty(&manifest).expect("manifest serializes");
+        std::fs::write(&mpath, text + "\n").map_err(io_err(&mpath))?;
+        if self.final_dir.exists() {
+            let old = sibling(&self.final_dir, "old");
+            std::fs::rename(&self.final_dir, &old).map_err(io_err(&self.final_dir))?;
+            std::fs::rename(&self.tmp_dir, &self.final_dir).map_err(io_err(&self.final_dir))?;
+            std::fs::remove_dir_all(&old).map_err(io_err(&old))?;
+        } else {
+            std::fs::rename(&self.tmp_dir, &self.final_dir).map_err(io_err(&self.final_dir))?;
+        }
+        Ok(manifest)
+    }
+
+    /// Drops everything written so far; the final path is left untouched.
+    pub fn abort(mut self) {
+        self.open = None;
+        let _ = std::fs::remove_dir_all(&self.tmp_dir);
+    }
+}
+
+impl Drop for TableWriter {
+    fn drop(&mut self) {
+        // A writer dropped without `finish` (an error unwound past it) leaves no partial table.
+        if self.tmp_dir.exists() {
+            self.open = None;
+            let _ = std::fs::remove_dir_all(&self.tmp_dir);
+        }
+    }
+}
+
+/// SHA-256 of a file's bytes, hex-encoded.
+pub fn sha256_file(path: &Path) -> Result<String, TableError> {
+    let mut f = File::open(path).map_err(io_err(path))?;
+    let mut h = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = f.read(&mut buf).map_err(io_err(path))?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+    }
+    Ok(hex::encode(h.finalize()))
+}
+
+/// Reads a whole table into memory, checking the manifest's files exist and match their row
+/// counts. For tests and small tables; stages stream files one by one.
+pub fn read_table(dir: &Path) -> Result<(Manifest, Vec<RecordBatch>), TableError> {
+    let manifest = Manifest::load(dir)?;
+    let mut batches = Vec::new();
+    for f in &manifest.files {
+        let path = dir.join(&f.path);
+        let file = File::open(&path).map_err(io_err(&path))?;
+        let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+            .map_err(pq_err(&path))?
+            .build()
+            .map_err(pq_err(&path))?;
+        let mut rows = 0u64;
+        for batch in reader {
+            let batch = batch.map_err(|e| TableError::Invalid { path: path.clone(), message: e.to_string() })?;
+            rows += batch.num_rows() as u64;
+            batches.push(batch);
+        }
+        if rows != f.rows {
+            return Err(TableError::Invalid {
+                path,
+                message: format!("holds {rows} rows, the manifest says {}", f.rows),
+            });
+        }
+    }
+    Ok((manifest, batches))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use arrow::array::{Float32Array, UInt64Array};
+    use arrow::datatypes::{DataType, Field, Schema};
+    use std::sync::Arc;
+
+    fn schema() -> SchemaRef {
+        Arc::new(
+            Schema::new(vec![Field::new("episode", DataType::UInt64, false), Field::new("x", DataType::Float32, false)])
+                .with_metadata([("caiac.table".to_string(), "test".to_string())].into()),
+        )
+    }
+
+    fn episode_batch(schema: &SchemaRef, episode: u64, len: usize) -> RecordBatch {
+        RecordBatch::try_new(
+            schema.clone(),
+            vec![
+                Arc::new(UInt64Array::from(vec![episode; len])),
+                Arc::new(Float32Array::from_iter_values((0..len).map(|i| i as f32))),
+            ],
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn files_split_on_episode_boundaries_and_manifest_counts() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("t");
+        let s = schema();
+        let mut w = TableWriter::create(&out, "test", s.clone(), TableOptions { rows_per_file: 25, rows_per_group: 10 }).unwrap();
+        for e in 0..7 {
+            w.write_episodes(&episode_batch(&s, e, 10)).unwrap();
+        }
+        let m = w.finish().unwrap();
+        assert_eq!(m.rows, 70);
+        assert_eq!(m.episodes, 7);
+        let names: Vec<&str> = m.files.iter().map(|f| f.path.as_str()).collect();
+        assert_eq!(names, ["part-00000.parquet", "part-00001.parquet", "part-00002.parquet"]);
+        assert_eq!((m.files[0].first_episode, m.files[0].last_episode, m.files[0].rows), (0, 2, 30));
+        assert_eq!(m.files[0].row_groups, 3);
+        assert_eq!(m.metadata["caiac.table"], "test");
+        let (m2, batches) = read_table(&out).unwrap();
+        assert_eq!(m2, m);
+        assert_eq!(batches.iter().map(|b| b.num_rows()).sum::<usize>(), 70);
+        assert!(!sibling(&out, "tmp").exists());
+    }
+
+    #[test]
+    fn dropped_writer_leaves_previous_table_intact() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("t");
+        let s = schema();
+        let mut w = TableWriter::create(&out, "test", s.clone(), TableOptions::default()).unwrap();
+        w.write_episodes(&episode_batch(&s, 0, 5)).unwrap();
+        let first = w.finish().unwrap();
+        let mut w = TableWriter::create(&out, "test", s.clone(), TableOptions::default()).unwrap();
+        w.write_episodes(&episode_batch(&s, 0, 9)).unwrap();
+        drop(w); // as if an error unwound
+        assert_eq!(Manifest::load(&out).unwrap(), first);
+        assert!(!sibling(&out, "tmp").exists());
+        // A rerun replaces the table completely.
+        let mut w = TableWriter::create(&out, "test", s.clone(), TableOptions::default()).unwrap();
+        w.write_episodes(&episode_batch(&s, 3, 9)).unwrap();
+        let m = w.finish().unwrap();
+        assert_eq!(m.rows, 9);
+        assert_eq!(read_table(&out).unwrap().0.files[0].first_episode, 3);
+    }
+
+    #[test]
+    fn same_input_gives_identical_files() {
+        let dir = tempfile::tempdir().unwrap();
+        let s = schema();
+        let mut hashes = Vec::new();
+        for name in ["a", "b"] {
+            let mut w = TableWriter::create(&dir.path().join(name), "test", s.clone(), TableOptions::default()).unwrap();
+            w.write_episodes(&episode_batch(&s, 1, 100)).unwrap();
+            hashes.push(w.finish().unwrap().content_hash());
+        }
+        assert_eq!(hashes[0], hashes[1]);
+    }
+
+    #[test]
+    fn missing_manifest_says_what_to_do() {
+        let dir = tempfile::tempdir().unwrap();
+        let msg = Manifest::load(dir.path()).unwrap_err().to_string();
+        assert!(msg.contains("manifest.json"), "{msg}");
+        assert!(msg.contains("not a complete table directory"), "{msg}");
+    }
+}

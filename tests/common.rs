@@ -1,1 +1,60 @@
+//! Helpers shared by the integration tests: the Python test environment made by
+//! `scripts/setup.sh`, generated fixtures, and running the `caiac` command in-process.
 
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+/// The checkout's root directory.
+pub fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("tests/ has a parent").to_path_buf()
+}
+
+/// The venv's Python, with a clear message when the setup has not run.
+pub fn python() -> PathBuf {
+    let py = root().join(".native/venv/bin/python");
+    assert!(
+        py.exists(),
+        "{} is missing: run scripts/setup.sh (the README's test command runs it for you)",
+        py.display()
+    );
+    py
+}
+
+/// Runs a Python script of the tests with arguments; panics with its output when it fails.
+pub fn run_python(script: &Path, args: &[&str]) -> String {
+    let out = Command::new(python()).arg(script).args(args).output().expect("python starts");
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "{} {:?} failed:\n{text}", script.display(), args);
+    text
+}
+
+/// Fixtures generated once per test process by `tests/fixtures/make_fixtures.py`.
+pub fn fixtures() -> &'static Path {
+    static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = tempfile::Builder::new().prefix("caiac-fixtures-").tempdir().expect("tempdir");
+        run_python(&root().join("tests/fixtures/make_fixtures.py"), &[dir.path().to_str().unwrap()]);
+        dir
+    })
+    .path()
+}
+
+/// `expected.json` of the fixtures: (episodes, rows) per fixture name.
+pub fn expected(name: &str) -> (u64, u64) {
+    let text = std::fs::read_to_string(fixtures().join("expected.json")).unwrap();
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    (v[name]["episodes"].as_u64().unwrap(), v[name]["rows"].as_u64().unwrap())
+}
+
+/// Runs `caiac ARGS...` in-process; returns the exit code.
+pub fn caiac(args: &[&str]) -> i32 {
+    caiac::run(std::iter::once("caiac").chain(args.iter().copied()))
+}
+
+/// True when `dir`'s parent holds no hidden `.NAME.tmp` / `.NAME.old` leftovers of a write.
+pub fn no_leftovers(dir: &Path) -> bool {
+    let name = dir.file_name().unwrap().to_string_lossy();
+    let parent = dir.parent().unwrap();
+    !parent.join(format!(".{name}.tmp")).exists() && !parent.join(format!(".{name}.old")).exists()
+}

@@ -14,9 +14,10 @@ const LONG_ABOUT: &str = "Causal Action Influence Aware Counterfactual data augm
 
 Stages, each Parquet in and Parquet out:
   ingest        raw datasets (D4RL HDF5, Minari, NumPy .npz) -> transitions table   [available]
-  collect       MuJoCo data collection -> transitions table with simulator state   [planned]
+  collect       MuJoCo data collection -> transitions table with simulator state   [available]
+  oracle        exact influence ground truth from the simulator -> oracle table   [available]
   train-model   Gaussian world model (tch)                                          [planned]
-  oracle, score simulator ground truth and CAI per entity -> influence table     [planned]
+  score         CAI per entity -> influence table                                   [planned]
   augment       SQL swap plan and counterfactual shards                             [planned]
   validate      feasibility of counterfactuals in MuJoCo, report                    [planned]
 
@@ -34,6 +35,11 @@ pub struct Cli {
 pub enum Command {
     /// Ingest a raw dataset into a canonical transitions table validated against an env spec.
     Ingest(IngestArgs),
+    /// Collect episodes in the MuJoCo scene with scripted experts and a random policy.
+    Collect(CollectArgs),
+    /// Exact influence ground truth: per sampled state, the spread of each entity's next
+    /// state across many actions.
+    Oracle(OracleArgs),
     /// Validate an env spec and print its layout and content hash.
     Spec {
         /// Built-in name (push2, picklift4, kitchen) or path to a spec TOML file.
@@ -66,6 +72,64 @@ pub struct IngestArgs {
     /// End a row group after this many rows (on an episode boundary).
     #[arg(long, default_value_t = TableOptions::default().rows_per_group)]
     pub rows_per_group: usize,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct CollectArgs {
+    /// Env spec with a [simulator] table (push2, picklift4, or a path).
+    #[arg(long)]
+    pub env: String,
+    #[arg(long)]
+    pub episodes: u64,
+    /// Fraction of episodes run by the scripted expert; the rest are uniform random.
+    #[arg(long, default_value_t = 0.3)]
+    pub expert_fraction: f64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Initial cube placement: uniform, line (all cubes share one x), independent.
+    /// Default: uniform for push, line for picklift.
+    #[arg(long)]
+    pub init: Option<String>,
+    /// Output table directory (replaced atomically when it exists).
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, default_value_t = TableOptions::default().rows_per_file)]
+    pub rows_per_file: usize,
+    #[arg(long, default_value_t = TableOptions::default().rows_per_group)]
+    pub rows_per_group: usize,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct OracleArgs {
+    /// Env spec the data was collected with.
+    #[arg(long)]
+    pub env: String,
+    /// Collected transitions table directory.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Number of transitions to sample.
+    #[arg(long, default_value_t = 2000)]
+    pub sample: usize,
+    /// Uniform actions applied per sampled state.
+    #[arg(long, default_value_t = 32)]
+    pub actions: usize,
+    /// Spread (observation units) above which an entity counts as influenced.
+    #[arg(long, default_value_t = 1e-4)]
+    pub epsilon: f64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+fn parse_init(s: &str) -> Result<caiac_pipeline::sim::InitMode, Failure> {
+    use caiac_pipeline::sim::InitMode;
+    match s {
+        "uniform" => Ok(InitMode::Uniform),
+        "line" => Ok(InitMode::Line),
+        "independent" => Ok(InitMode::Independent),
+        other => Err(Failure::bad_input(format!("--init is `{other}`, expected uniform, line or independent"))),
+    }
 }
 
 /// A failure with its exit code.
@@ -139,6 +203,52 @@ fn execute(cli: Cli) -> Result<(), Failure> {
                 summary.files,
                 if summary.files == 1 { "" } else { "s" }
             );
+            Ok(())
+        }
+        Command::Collect(a) => {
+            use caiac_pipeline::collect::{self, CollectConfig, CollectError};
+            let spec = load_spec(&a.env)?;
+            let config = CollectConfig {
+                episodes: a.episodes,
+                expert_fraction: a.expert_fraction,
+                seed: a.seed,
+                init: a.init.as_deref().map(parse_init).transpose()?,
+                out: a.out,
+                table: TableOptions { rows_per_file: a.rows_per_file.max(1), rows_per_group: a.rows_per_group.max(1) },
+                progress: true,
+            };
+            let (_, s) = collect::run(&spec, &config).map_err(|e| match e {
+                CollectError::Config(m) => Failure::bad_input(m),
+                other => Failure::failed(other.to_string()),
+            })?;
+            println!(
+                "collected {} episodes, {} transitions into {} in {:.1} s ({:.0} env steps/s); expert {}/{} successful, random {}/{}",
+                s.episodes,
+                s.transitions,
+                config.out.display(),
+                s.seconds,
+                s.env_steps_per_second,
+                s.expert_successes,
+                s.expert_episodes,
+                s.random_successes,
+                s.episodes - s.expert_episodes
+            );
+            Ok(())
+        }
+        Command::Oracle(a) => {
+            use caiac_pipeline::oracle::{self, OracleConfig, OracleError};
+            let spec = load_spec(&a.env)?;
+            let config = OracleConfig { data: a.data, sample: a.sample, actions: a.actions, epsilon: a.epsilon, seed: a.seed, out: a.out };
+            let m = oracle::run(&spec, &config).map_err(|e| match e {
+                OracleError::Config(m) => Failure::bad_input(m),
+                OracleError::Table(t) => Failure::bad_input(t.to_string()),
+            })?;
+            let fractions: Vec<String> = m
+                .stats
+                .iter()
+                .filter_map(|(k, v)| k.strip_prefix("influenced_fraction.").map(|e| format!("{e} {:.2}", v.as_f64().unwrap_or(0.0))))
+                .collect();
+            println!("oracle: {} rows into {}; influenced fraction: {}", m.rows, config.out.display(), fractions.join(", "));
             Ok(())
         }
         Command::Spec { spec } => {

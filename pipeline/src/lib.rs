@@ -2,11 +2,16 @@
 //! config, writing Parquet tables with a manifest (see [`table`]).
 //!
 //! - [`ingest`]: raw datasets (D4RL HDF5, Minari, NumPy `.npz`) into the transitions table.
+//! - [`collect`]: our MuJoCo scene ([`sim`]) with scripted experts into the transitions table.
+//! - [`oracle`]: exact influence ground truth from the simulator.
 //! - [`episodes`]: in-memory episodes and their Arrow form.
 //! - [`table`]: atomic, manifest-carrying table directories.
 //! - [`native`]: checks that libtorch and libmujoco load.
 
+pub mod collect;
 pub mod episodes;
 pub mod ingest;
 pub mod native;
+pub mod oracle;
+pub mod sim;
 pub mod table;

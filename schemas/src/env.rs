@@ -99,6 +99,8 @@ impl Entity {
 pub struct Simulator {
     /// Name of the scene the collector builds (see the collection stage).
     pub scene: String,
+    /// Task the collector runs in that scene (`push`, `picklift`).
+    pub task: String,
     pub nq: usize,
     pub nv: usize,
 }

@@ -1,0 +1,252 @@
+//! Collect: run scripted experts and a uniform random policy in our MuJoCo scene and write
+//! the transitions table, with simulator state (`qpos`, `qvel`, `next_qpos`, `next_qvel`).
+//!
+//! Episode `i` is fully determined by `(seed, i)`: its initial state, its policy (expert or
+//! random) and any policy randomness come from [`Rng::for_episode`]. Episodes run in parallel
+//! with rayon (one shared model, one `MjData` per worker) in chunks, and are written in episode
+//! order, so the table is identical whatever the thread count.
+//!
+//! Expert episodes are spread evenly: episode `i` is an expert episode when
+//! `floor((i+1) F) > floor(i F)` for expert fraction `F`, so exactly `floor(N F)` of `N`
+//! episodes are expert ones (paper: push 30%, pick&lift 50%).
+
+use crate::episodes::{Episode, episodes_to_batch};
+use crate::sim::{self, FetchEnv, InitMode, PickLiftExpert, Policy, PushExpert, RandomPolicy, Rng, TaskKind, TaskSpec};
+use crate::table::{Manifest, TableError, TableOptions, TableWriter};
+use caiac_schemas::{EnvSpec, TransitionsLayout};
+use rayon::prelude::*;
+use serde::Serialize;
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// What to collect.
+#[derive(Debug, Clone)]
+pub struct CollectConfig {
+    pub episodes: u64,
+    /// Fraction of expert episodes in [0, 1]; the rest use the uniform random policy.
+    pub expert_fraction: f64,
+    pub seed: u64,
+    /// Initial-state distribution; `None`: the task's default (push: uniform, pick&lift: line).
+    pub init: Option<InitMode>,
+    pub out: PathBuf,
+    pub table: TableOptions,
+    /// Show a progress bar on stderr (hidden when stderr is not a terminal).
+    pub progress: bool,
+}
+
+/// Why collection failed.
+#[derive(Debug, thiserror::Error)]
+pub enum CollectError {
+    #[error("{0}")]
+    Config(String),
+    #[error("simulator: {0}")]
+    Sim(String),
+    #[error("{0}")]
+    Table(#[from] TableError),
+}
+
+/// Facts about a collection run (also stored in the manifest's stats).
+#[derive(Debug, Clone, Serialize)]
+pub struct CollectSummary {
+    pub episodes: u64,
+    pub transitions: u64,
+    pub expert_episodes: u64,
+    pub expert_successes: u64,
+    pub random_successes: u64,
+    pub seconds: f64,
+    pub env_steps_per_second: f64,
+}
+
+/// The simulator task an env spec describes.
+pub fn task_for_spec(spec: &EnvSpec) -> Result<TaskSpec, CollectError> {
+    let sim = spec.simulator.as_ref().ok_or_else(|| {
+        CollectError::Config(format!("env spec `{}` has no [simulator] table: it cannot be collected in MuJoCo", spec.name))
+    })?;
+    if sim.scene != "fetch_cubes" {
+        return Err(CollectError::Config(format!(
+            "env spec `{}`: key `simulator.scene` is `{}`, the only scene available is `fetch_cubes`",
+            spec.name, sim.scene
+        )));
+    }
+    let n_cubes = spec.objects().count();
+    let base = match sim.task.as_str() {
+        "push" => TaskSpec::push(),
+        "picklift" => TaskSpec::picklift(),
+        other => {
+            return Err(CollectError::Config(format!(
+                "env spec `{}`: key `simulator.task` is `{other}`, expected `push` or `picklift`",
+                spec.name
+            )));
+        }
+    };
+    let mut task = base.with_cubes(n_cubes);
+    if let Some(len) = spec.episode_length {
+        task.max_steps = len;
+    }
+    if sim.nq != 2 + 7 * n_cubes || sim.nv != 2 + 6 * n_cubes || spec.obs_dim != sim::obs_dim(n_cubes) {
+        return Err(CollectError::Config(format!(
+            "env spec `{}`: simulator.nq/nv/obs_dim ({}, {}, {}) do not match the fetch_cubes scene with {n_cubes} cubes ({}, {}, {})",
+            spec.name,
+            sim.nq,
+            sim.nv,
+            spec.obs_dim,
+            2 + 7 * n_cubes,
+            2 + 6 * n_cubes,
+            sim::obs_dim(n_cubes)
+        )));
+    }
+    Ok(task)
+}
+
+/// Whether episode `i` uses the expert, for expert fraction `f`.
+pub fn is_expert_episode(i: u64, f: f64) -> bool {
+    ((i + 1) as f64 * f).floor() > (i as f64 * f).floor()
+}
+
+/// One collected episode and whether it ended in success.
+struct Collected {
+    episode: Episode,
+    expert: bool,
+    success: bool,
+}
+
+fn collect_episode(env: &mut FetchEnv<'_>, spec: &EnvSpec, cfg: &CollectConfig, init: InitMode, i: u64) -> Collected {
+    let expert = is_expert_episode(i, cfg.expert_fraction);
+    let mut policy: Box<dyn Policy> = match (expert, env.task().kind) {
+        (false, _) => Box::new(RandomPolicy),
+        (true, TaskKind::Push) => Box::new(PushExpert::default()),
+        (true, TaskKind::PickLift) => Box::new(PickLiftExpert::default()),
+    };
+    let mut rng = Rng::for_episode(cfg.seed, i);
+    let mut policy_rng = rng.fork();
+    let (mut obs, goal) = env.reset(&mut rng, init);
+    policy.reset();
+    let steps = env.task().max_steps;
+    let mut ep = Episode { episode: i, ..Default::default() };
+    let mut state = env.state();
+    for t in 0..steps {
+        let action = policy.act(&obs, &goal, &mut policy_rng);
+        let next_obs = env.step(action);
+        let next_state = env.state();
+        ep.achieved_goal.extend(spec.achieved_goal(&obs));
+        ep.next_achieved_goal.extend(spec.achieved_goal(&next_obs));
+        ep.desired_goal.extend_from_slice(&goal);
+        ep.reward.push(env.reward());
+        ep.terminated.push(false);
+        ep.truncated.push(t + 1 == steps);
+        ep.obs.extend_from_slice(&obs);
+        // The env clips actions to the box; record what was applied.
+        ep.action.extend(action.iter().map(|a| if a.is_nan() { 0.0 } else { a.clamp(-1.0, 1.0) }));
+        ep.next_obs.extend_from_slice(&next_obs);
+        ep.qpos.extend_from_slice(&state.qpos);
+        ep.qvel.extend_from_slice(&state.qvel);
+        ep.next_qpos.extend_from_slice(&next_state.qpos);
+        ep.next_qvel.extend_from_slice(&next_state.qvel);
+        obs = next_obs;
+        state = next_state;
+    }
+    Collected { episode: ep, expert, success: env.is_success() }
+}
+
+/// Runs collection for `spec` and writes the transitions table at `cfg.out`.
+pub fn run(spec: &EnvSpec, cfg: &CollectConfig) -> Result<(Manifest, CollectSummary), CollectError> {
+    if !(0.0..=1.0).contains(&cfg.expert_fraction) {
+        return Err(CollectError::Config(format!("--expert-fraction is {}, expected a number in [0, 1]", cfg.expert_fraction)));
+    }
+    if cfg.episodes == 0 {
+        return Err(CollectError::Config("--episodes must be at least 1".into()));
+    }
+    let task = task_for_spec(spec)?;
+    let init = cfg.init.unwrap_or(match task.kind {
+        TaskKind::Push => InitMode::Uniform,
+        TaskKind::PickLift => InitMode::Line,
+    });
+    let model = sim::load_model(task.n_cubes).map_err(|e| CollectError::Sim(e.to_string()))?;
+    // Fail early (not inside a worker) if the scene does not fit the task.
+    FetchEnv::new(&model, task).map_err(|e| CollectError::Sim(e.to_string()))?;
+
+    let layout = TransitionsLayout::for_spec(spec, true);
+    let source = format!("collect:{}:seed={}:episodes={}:expert_fraction={}:init={init:?}", spec.name, cfg.seed, cfg.episodes, cfg.expert_fraction);
+    let schema = layout.schema_with_metadata(spec, &source);
+    let mut writer = TableWriter::create(&cfg.out, "transitions", schema.clone(), cfg.table)?;
+
+    let bar = if cfg.progress { indicatif::ProgressBar::new(cfg.episodes) } else { indicatif::ProgressBar::hidden() };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("collect {bar:30} {pos}/{len} episodes  {per_sec}  eta {eta}")
+            .expect("valid template"),
+    );
+    let started = Instant::now();
+    // Episodes per chunk: enough rows for a row group, and work for every thread.
+    let per_chunk = ((cfg.table.rows_per_group / task.max_steps.max(1)).max(1) as u64).max(4 * rayon::current_num_threads() as u64);
+    let (mut expert_episodes, mut expert_successes, mut random_successes) = (0u64, 0u64, 0u64);
+    let mut start = 0u64;
+    while start < cfg.episodes {
+        let end = (start + per_chunk).min(cfg.episodes);
+        let collected: Vec<Collected> = (start..end)
+            .into_par_iter()
+            .map_init(
+                || FetchEnv::new(&model, task).expect("checked above"),
+                |env, i| {
+                    let c = collect_episode(env, spec, cfg, init, i);
+                    bar.inc(1);
+                    c
+                },
+            )
+            .collect();
+        let mut episodes = Vec::with_capacity(collected.len());
+        for c in collected {
+            expert_episodes += c.expert as u64;
+            expert_successes += (c.expert && c.success) as u64;
+            random_successes += (!c.expert && c.success) as u64;
+            episodes.push(c.episode);
+        }
+        let batch = episodes_to_batch(&layout, &schema, &episodes).map_err(CollectError::Sim)?;
+        writer.write_episodes(&batch)?;
+        start = end;
+    }
+    bar.finish_and_clear();
+    let seconds = started.elapsed().as_secs_f64();
+    let transitions = cfg.episodes * task.max_steps as u64;
+    let summary = CollectSummary {
+        episodes: cfg.episodes,
+        transitions,
+        expert_episodes,
+        expert_successes,
+        random_successes,
+        seconds,
+        env_steps_per_second: transitions as f64 / seconds.max(1e-9),
+    };
+    writer.set_stat("expert_episodes", serde_json::json!(expert_episodes));
+    writer.set_stat("expert_successes", serde_json::json!(expert_successes));
+    writer.set_stat("random_successes", serde_json::json!(random_successes));
+    writer.set_stat("init", serde_json::json!(format!("{init:?}")));
+    let manifest = writer.finish()?;
+    Ok((manifest, summary))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn expert_episodes_are_spread_evenly() {
+        let n = (0..100).filter(|&i| is_expert_episode(i, 0.3)).count();
+        assert_eq!(n, 30);
+        assert!((0..10).all(|i| !is_expert_episode(i, 0.0)));
+        assert!((0..10).all(|i| is_expert_episode(i, 1.0)));
+        // No long runs: every window of 10 episodes holds 3 experts.
+        for w in 0..90 {
+            assert_eq!((w..w + 10).filter(|&i| is_expert_episode(i, 0.3)).count(), 3, "window at {w}");
+        }
+    }
+
+    #[test]
+    fn specs_map_to_tasks() {
+        let push = task_for_spec(&EnvSpec::builtin("push2").unwrap()).unwrap();
+        assert_eq!((push.kind, push.n_cubes, push.max_steps), (TaskKind::Push, 2, 100));
+        let pick = task_for_spec(&EnvSpec::builtin("picklift4").unwrap()).unwrap();
+        assert_eq!((pick.kind, pick.n_cubes, pick.max_steps), (TaskKind::PickLift, 4, 50));
+        let err = task_for_spec(&EnvSpec::builtin("kitchen").unwrap()).unwrap_err().to_string();
+        assert!(err.contains("no [simulator] table"), "{err}");
+    }
+}

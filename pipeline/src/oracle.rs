@@ -1,0 +1,256 @@
+//! Oracle: exact ground truth of causal action influence from the simulator.
+//!
+//! For sampled transitions of a collected table, restore the simulator state `s_t` (`qpos`,
+//! `qvel`, and the mocap grip position = the agent's first three observation dims), apply
+//! `K` different actions drawn uniformly from the action box for one env step each, and for
+//! every entity measure the spread of its predicted dims of `s_{t+1}` across the actions:
+//! `spread_j = max over d in D_j of (max_k x_kd - min_k x_kd)`. The action influences entity
+//! `j` in `s_t` when `spread_j > epsilon`. This is METHOD.md section 6's exact ground truth,
+//! stronger than the paper's 7 cm heuristic; CAI scores are measured against it (ROC AUC).
+//!
+//! The simulator is deterministic given state and action (warm-starting disabled), so an
+//! entity the actions cannot reach within one step has spread 0 up to solver round-off;
+//! `epsilon` (default 1e-4 in observation units, i.e. 0.1 mm) sits far above that round-off
+//! and far below any contact-driven motion.
+//!
+//! Output: the oracle table (`episode`, `t`, `entity`, `spread`, `influenced`), one row per
+//! sampled transition and entity, sorted by (episode, t, entity in spec order).
+
+use crate::sim::{self, FetchEnv, Rng, SimState};
+use crate::table::{Manifest, TableError, TableOptions, TableWriter};
+use arrow::array::{ArrayRef, AsArray, BooleanArray, Float32Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
+use arrow::datatypes::{DataType, Field, Float32Type, Float64Type, Int32Type, Schema, UInt32Type, UInt64Type};
+use caiac_schemas::EnvSpec;
+use caiac_schemas::transitions::{self as tcols, table_metadata};
+use parquet::arrow::ProjectionMask;
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use rayon::prelude::*;
+use std::collections::BTreeSet;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+/// What the oracle computes.
+#[derive(Debug, Clone)]
+pub struct OracleConfig {
+    /// Transitions table directory (collected, with simulator state).
+    pub data: PathBuf,
+    /// Number of transitions to sample (all rows when larger than the table).
+    pub sample: usize,
+    /// Number of uniform actions applied per state.
+    pub actions: usize,
+    /// Spread above which an entity counts as influenced.
+    pub epsilon: f64,
+    pub seed: u64,
+    pub out: PathBuf,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum OracleError {
+    #[error("{0}")]
+    Config(String),
+    #[error("{0}")]
+    Table(#[from] TableError),
+}
+
+/// One sampled state.
+struct Sample {
+    episode: u64,
+    t: u32,
+    obs: Vec<f32>,
+    qpos: Vec<f64>,
+    qvel: Vec<f64>,
+}
+
+/// The oracle table's schema.
+pub fn oracle_schema(spec: &EnvSpec, source: &str) -> Arc<Schema> {
+    Arc::new(
+        Schema::new(vec![
+            Field::new("episode", DataType::UInt64, false),
+            Field::new("t", DataType::UInt32, false),
+            Field::new("entity", DataType::Dictionary(Box::new(DataType::Int32), Box::new(DataType::Utf8)), false),
+            Field::new("spread", DataType::Float32, false),
+            Field::new("influenced", DataType::Boolean, false),
+        ])
+        .with_metadata(table_metadata("oracle", spec, source)),
+    )
+}
+
+/// Uniformly samples `m` distinct indices of `0..n` (Floyd's algorithm), sorted.
+pub fn sample_indices(n: usize, m: usize, rng: &mut Rng) -> Vec<usize> {
+    if m >= n {
+        return (0..n).collect();
+    }
+    let mut chosen = BTreeSet::new();
+    for j in n - m..n {
+        let r = rng.below(j as u64 + 1) as usize;
+        if !chosen.insert(r) {
+            chosen.insert(j);
+        }
+    }
+    chosen.into_iter().collect()
+}
+
+fn read_samples(cfg: &OracleConfig, spec: &EnvSpec) -> Result<(Manifest, Vec<Sample>), OracleError> {
+    let manifest = Manifest::load(&cfg.data)?;
+    let total = manifest.rows as usize;
+    let mut rng = Rng::seed_from_u64(cfg.seed);
+    let wanted = sample_indices(total, cfg.sample, &mut rng);
+    let mut samples = Vec::with_capacity(wanted.len());
+    let mut next = 0usize; // index into `wanted`
+    let mut file_start = 0usize;
+    for f in &manifest.files {
+        let file_end = file_start + f.rows as usize;
+        if next < wanted.len() && wanted[next] < file_end {
+            let path = cfg.data.join(&f.path);
+            let pq_err = |e: parquet::errors::ParquetError| TableError::Parquet { path: path.clone(), source: e };
+            let file = std::fs::File::open(&path).map_err(|e| TableError::Io { path: path.clone(), source: e })?;
+            let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq_err)?;
+            let schema = builder.schema().clone();
+            let mut roots = Vec::new();
+            for name in [tcols::EPISODE, tcols::T, tcols::OBS, tcols::QPOS, tcols::QVEL] {
+                roots.push(schema.index_of(name).map_err(|_| {
+                    OracleError::Config(format!(
+                        "{}: column `{name}` is missing; the oracle needs a table collected in the simulator (caiac collect), with qpos/qvel",
+                        path.display()
+                    ))
+                })?);
+            }
+            let mask = ProjectionMask::roots(builder.parquet_schema(), roots);
+            let reader = builder.with_projection(mask).build().map_err(pq_err)?;
+            let mut row = file_start;
+            for batch in reader {
+                let batch = batch.map_err(|e| TableError::Invalid { path: path.clone(), message: e.to_string() })?;
+                let ep = batch.column_by_name(tcols::EPISODE).unwrap().as_primitive::<UInt64Type>();
+                let t = batch.column_by_name(tcols::T).unwrap().as_primitive::<UInt32Type>();
+                let obs = batch.column_by_name(tcols::OBS).unwrap().as_fixed_size_list();
+                let qpos = batch.column_by_name(tcols::QPOS).unwrap().as_fixed_size_list();
+                let qvel = batch.column_by_name(tcols::QVEL).unwrap().as_fixed_size_list();
+                let batch_end = row + batch.num_rows();
+                while next < wanted.len() && wanted[next] < batch_end {
+                    let i = wanted[next] - row;
+                    samples.push(Sample {
+                        episode: ep.value(i),
+                        t: t.value(i),
+                        obs: obs.value(i).as_primitive::<Float32Type>().values().to_vec(),
+                        qpos: qpos.value(i).as_primitive::<Float64Type>().values().to_vec(),
+                        qvel: qvel.value(i).as_primitive::<Float64Type>().values().to_vec(),
+                    });
+                    next += 1;
+                }
+                row = batch_end;
+            }
+        }
+        file_start = file_end;
+    }
+    if manifest.metadata.get(caiac_schemas::metadata::ENV_HASH) != Some(&spec.content_hash()) {
+        return Err(OracleError::Config(format!(
+            "{}: the table was written for env spec `{}` with a different content hash than spec `{}` now has; rerun collect",
+            cfg.data.display(),
+            manifest.metadata.get(caiac_schemas::metadata::ENV_NAME).map(String::as_str).unwrap_or("?"),
+            spec.name
+        )));
+    }
+    Ok((manifest, samples))
+}
+
+/// Spread of every entity's predicted dims across `k` uniform actions from state `s`.
+pub fn entity_spreads(env: &mut FetchEnv<'_>, spec: &EnvSpec, state: &SimState, k: usize, rng: &mut Rng) -> Vec<f64> {
+    let dims: Vec<Vec<usize>> = spec.entities.iter().map(|e| e.predicted_indices()).collect();
+    let mut lo: Vec<Vec<f64>> = dims.iter().map(|d| vec![f64::INFINITY; d.len()]).collect();
+    let mut hi: Vec<Vec<f64>> = dims.iter().map(|d| vec![f64::NEG_INFINITY; d.len()]).collect();
+    for _ in 0..k {
+        let action: [f32; 4] = std::array::from_fn(|a| rng.uniform(spec.action_low[a], spec.action_high[a]) as f32);
+        env.restore(state);
+        let next = env.step(action);
+        for (j, d) in dims.iter().enumerate() {
+            for (n, &idx) in d.iter().enumerate() {
+                let v = next[idx] as f64;
+                lo[j][n] = lo[j][n].min(v);
+                hi[j][n] = hi[j][n].max(v);
+            }
+        }
+    }
+    (0..dims.len())
+        .map(|j| lo[j].iter().zip(&hi[j]).map(|(l, h)| h - l).fold(0.0, f64::max))
+        .collect()
+}
+
+/// Runs the oracle and writes its table at `cfg.out`.
+pub fn run(spec: &EnvSpec, cfg: &OracleConfig) -> Result<Manifest, OracleError> {
+    if cfg.actions < 2 {
+        return Err(OracleError::Config("--actions must be at least 2 to measure a spread".into()));
+    }
+    let task = crate::collect::task_for_spec(spec).map_err(|e| OracleError::Config(e.to_string()))?;
+    if spec.action_dim != 4 {
+        return Err(OracleError::Config(format!("env spec `{}` has action_dim {}, the fetch_cubes scene takes 4", spec.name, spec.action_dim)));
+    }
+    let (_, samples) = read_samples(cfg, spec)?;
+    let model = sim::load_model(task.n_cubes).map_err(|e| OracleError::Config(e.to_string()))?;
+    let spreads: Vec<Vec<f64>> = samples
+        .par_iter()
+        .map_init(
+            || FetchEnv::new(&model, task).expect("scene matches the task"),
+            |env, s| {
+                let state = SimState {
+                    qpos: s.qpos.clone(),
+                    qvel: s.qvel.clone(),
+                    mocap_pos: [s.obs[0] as f64, s.obs[1] as f64, s.obs[2] as f64],
+                };
+                let mut rng = Rng::for_episode(cfg.seed ^ 0x6f72_6163_6c65, (s.episode << 24) | s.t as u64);
+                entity_spreads(env, spec, &state, cfg.actions, &mut rng)
+            },
+        )
+        .collect();
+
+    let n_ent = spec.entities.len();
+    let rows = samples.len() * n_ent;
+    let names = StringArray::from(spec.entities.iter().map(|e| e.name.clone()).collect::<Vec<_>>());
+    let keys = arrow::array::PrimitiveArray::<Int32Type>::from_iter_values((0..rows).map(|r| (r % n_ent) as i32));
+    let entity: ArrayRef = Arc::new(arrow::array::DictionaryArray::<Int32Type>::try_new(keys, Arc::new(names)).expect("valid keys"));
+    let spread: Vec<f32> = spreads.iter().flatten().map(|&s| s as f32).collect();
+    let influenced = BooleanArray::from(spreads.iter().flatten().map(|&s| s > cfg.epsilon).collect::<Vec<_>>());
+    let source = format!(
+        "oracle:data={}:sample={}:actions={}:epsilon={}:seed={}",
+        cfg.data.display(),
+        cfg.sample,
+        cfg.actions,
+        cfg.epsilon,
+        cfg.seed
+    );
+    let schema = oracle_schema(spec, &source);
+    let batch = RecordBatch::try_new(
+        schema.clone(),
+        vec![
+            Arc::new(UInt64Array::from_iter_values(samples.iter().flat_map(|s| std::iter::repeat_n(s.episode, n_ent)))),
+            Arc::new(UInt32Array::from_iter_values(samples.iter().flat_map(|s| std::iter::repeat_n(s.t, n_ent)))),
+            entity,
+            Arc::new(Float32Array::from(spread)),
+            Arc::new(influenced),
+        ],
+    )
+    .map_err(|e| OracleError::Config(format!("internal error: {e}")))?;
+    let mut writer = TableWriter::create(&cfg.out, "oracle", schema, TableOptions::default())?;
+    writer.write_episodes(&batch)?;
+    for (j, e) in spec.entities.iter().enumerate() {
+        let n = spreads.iter().filter(|s| s[j] > cfg.epsilon).count();
+        writer.set_stat(&format!("influenced_fraction.{}", e.name), serde_json::json!(n as f64 / samples.len().max(1) as f64));
+    }
+    writer.set_stat("sampled_transitions", serde_json::json!(samples.len()));
+    Ok(writer.finish()?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sample_indices_are_distinct_sorted_and_seeded() {
+        let a = sample_indices(1000, 50, &mut Rng::seed_from_u64(1));
+        assert_eq!(a.len(), 50);
+        assert!(a.windows(2).all(|w| w[0] < w[1]));
+        assert!(a.iter().all(|&i| i < 1000));
+        assert_eq!(a, sample_indices(1000, 50, &mut Rng::seed_from_u64(1)));
+        assert_ne!(a, sample_indices(1000, 50, &mut Rng::seed_from_u64(2)));
+        assert_eq!(sample_indices(5, 10, &mut Rng::seed_from_u64(1)), vec![0, 1, 2, 3, 4]);
+    }
+}

@@ -1,0 +1,667 @@
+//! The goal-conditioned `fetch_cubes` environment: reset/step/state/restore.
+//!
+//! # Observation layout (`f32`, length `10 + 12N`)
+//!
+//! | index            | content                                                            |
+//! |------------------|--------------------------------------------------------------------|
+//! | `0..3`           | grip position (the mocap body `grip`, world frame, metres)         |
+//! | `3..5`           | finger joint positions (left, right)                               |
+//! | `5..8`           | grip linear velocity `(pos_after - pos_before) / ENV_DT` of the last step |
+//! | `8..10`          | finger joint velocities                                            |
+//! | `10+12i ..+3`    | cube `i` position (world)                                          |
+//! | `10+12i+3 ..+3`  | cube `i` Euler angles, see [`quat_to_euler`]                       |
+//! | `10+12i+6 ..+3`  | cube `i` linear velocity (world frame, free-joint `qvel`)          |
+//! | `10+12i+9 ..+3`  | cube `i` angular velocity (body frame, free-joint `qvel`)          |
+//!
+//! The achieved goal is the concatenation of cube positions (`3N`), the desired goal has the
+//! same layout.
+//!
+//! # Determinism and restore
+//!
+//! Warm-starting is disabled in the MJCF, the finger actuators have no activation state and
+//! the controls are fully overwritten by every [`FetchEnv::step`], so the next physical state
+//! is a deterministic function of `(qpos, qvel, mocap_pos, action)`, which is exactly
+//! [`SimState`]. The grip velocity in the observation is `(mocap_after - mocap_before) /
+//! ENV_DT`; `mocap_before` is part of the state, so **the observation returned by `step` is a
+//! function of (state, action) only**. The grip velocity is *not* part of [`SimState`]: right
+//! after [`FetchEnv::restore`], [`FetchEnv::observation`] reports a zero grip velocity (like
+//! right after a reset). Use restore for replay (`restore(s); step(a)`), not for reproducing
+//! the observation that was current when `s` was captured — store that observation instead.
+//!
+//! # Grasp assist (emulated static friction)
+//!
+//! The gripper is a kinematic mocap body without degrees of freedom (required by the qpos
+//! layout). MuJoCo assigns mocap bodies (and therefore the fingers' tangential motion) zero
+//! velocity, and its friction is velocity-based, so a teleported finger can push but can never
+//! carry an object by friction: a pinched cube stays put while the fingers slide up. To make
+//! pick-and-lift possible, each physics substep (between `mj_step1` and `mj_step2`, i.e. with
+//! the current contacts) the environment applies to every cube that is *pinched* — touching
+//! both finger pads while both fingers are commanded to close further than they are — an
+//! external force in the pad plane (world x/z) that drives the cube's velocity to the grip's
+//! velocity and compensates gravity, plus a damping torque, both capped by a Coulomb-like
+//! limit `mu * (squeeze force of both fingers)`. The force depends on the current state and
+//! action only, so it keeps the determinism property above. It can be switched off with
+//! [`FetchEnv::set_grasp_assist`].
+
+use mujoco_rs::prelude::*;
+
+use super::rng::Rng;
+use super::scene::{
+    CUBE_HALF, CUBE_MASS, ENV_DT, FINGER_HALF, FINGER_KP, FINGER_MAX, N_SUBSTEPS, TABLE_Z,
+    TIMESTEP, WORKSPACE_HALF, cube_body_name, scene_xml,
+};
+
+/// Maximum grip displacement per environment step for a unit action component (metres).
+pub const ACTION_SCALE: f64 = 0.05;
+/// Distance under which a cube counts as being at its goal (metres).
+pub const SUCCESS_THRESHOLD: f64 = 0.05;
+/// Minimum centre distance between cubes (and between goals) when sampling (metres).
+pub const MIN_CUBE_SEPARATION: f64 = 0.07;
+/// Minimum y spacing between neighbouring cubes in [`InitMode::Line`] (metres). Larger than
+/// [`MIN_CUBE_SEPARATION`] so the opened fingers (which open along y) fit between cubes.
+pub const LINE_Y_SPACING: f64 = 0.085;
+/// The five x positions one of which is shared by all cubes in [`InitMode::Line`].
+pub const LINE_X_OPTIONS: [f64; 5] = [-0.1, -0.05, 0.0, 0.05, 0.1];
+/// Margin around the sampling workspace inside which the grip may move (metres).
+pub const GRIP_XY_MARGIN: f64 = 0.05;
+/// Lowest allowed grip height: finger pads stay 3 mm above the table.
+pub const GRIP_Z_MIN: f64 = TABLE_Z + FINGER_HALF[2] + 0.003;
+/// Highest allowed grip height.
+pub const GRIP_Z_MAX: f64 = TABLE_Z + 0.35;
+/// Grip position after every reset.
+pub const GRIP_HOME: [f64; 3] = [0.0, 0.0, TABLE_Z + 0.1];
+/// Agent part of the observation.
+pub const AGENT_OBS_DIM: usize = 10;
+/// Per-cube part of the observation.
+pub const CUBE_OBS_DIM: usize = 12;
+
+/// Friction coefficient used by the grasp assist's force cap.
+const ASSIST_MU: f64 = 1.0;
+/// Velocity-tracking time constant of the grasp assist (s).
+const ASSIST_TAU: f64 = 0.004;
+/// Minimum commanded squeeze (`q - ctrl`, metres) for a contact to count as a pinch.
+const ASSIST_MIN_SQUEEZE: f64 = 0.001;
+/// Standard gravity (matches MuJoCo's default `gravity="0 0 -9.81"`).
+const GRAVITY: f64 = 9.81;
+
+/// Observation dimension for `n_cubes` cubes: `10 + 12N`.
+pub fn obs_dim(n_cubes: usize) -> usize {
+    AGENT_OBS_DIM + CUBE_OBS_DIM * n_cubes
+}
+
+/// Errors raised while building an environment.
+#[derive(Debug)]
+pub enum SimError {
+    /// MuJoCo rejected the generated MJCF.
+    Model(String),
+    /// The model does not have the layout this module relies on.
+    Layout(String),
+}
+
+impl std::fmt::Display for SimError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            SimError::Model(m) => write!(f, "MuJoCo model error: {m}"),
+            SimError::Layout(m) => write!(f, "unexpected model layout: {m}"),
+        }
+    }
+}
+
+impl std::error::Error for SimError {}
+
+/// Compile the `fetch_cubes` scene with `n_cubes` cubes.
+pub fn load_model(n_cubes: usize) -> Result<MjModel, SimError> {
+    MjModel::from_xml_string(&scene_xml(n_cubes)).map_err(|e| SimError::Model(e.to_string()))
+}
+
+/// Which task an environment instance runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TaskKind {
+    /// Push every cube to its goal on the table, fingers held closed.
+    Push,
+    /// Lift the target cube (cube 0) to a goal above the table; other cubes stay in place.
+    PickLift,
+}
+
+/// Task definition: kind, scene size and episode length.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TaskSpec {
+    /// Task kind.
+    pub kind: TaskKind,
+    /// Number of cubes.
+    pub n_cubes: usize,
+    /// Episode length in environment steps.
+    pub max_steps: usize,
+}
+
+impl TaskSpec {
+    /// `push`: 2 cubes, 100 steps.
+    pub fn push() -> Self {
+        Self { kind: TaskKind::Push, n_cubes: 2, max_steps: 100 }
+    }
+
+    /// `picklift`: 4 cubes, 50 steps.
+    pub fn picklift() -> Self {
+        Self { kind: TaskKind::PickLift, n_cubes: 4, max_steps: 50 }
+    }
+
+    /// Same task with a different number of cubes.
+    pub fn with_cubes(mut self, n_cubes: usize) -> Self {
+        self.n_cubes = n_cubes;
+        self
+    }
+
+    /// Whether the finger command of the action is ignored and the fingers are kept closed.
+    pub fn fingers_locked_closed(&self) -> bool {
+        self.kind == TaskKind::Push
+    }
+
+    /// Short name (`push2`, `picklift4`, ...).
+    pub fn name(&self) -> String {
+        match self.kind {
+            TaskKind::Push => format!("push{}", self.n_cubes),
+            TaskKind::PickLift => format!("picklift{}", self.n_cubes),
+        }
+    }
+}
+
+/// How initial cube positions are sampled on reset.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum InitMode {
+    /// Cubes uniform in the workspace (rejection-sampled to keep [`MIN_CUBE_SEPARATION`]).
+    Uniform,
+    /// All cubes share one x drawn from [`LINE_X_OPTIONS`]; their y values are spread over
+    /// the workspace with at least [`LINE_Y_SPACING`] between neighbours, in random order.
+    Line,
+    /// Each cube is placed on its own, uniformly in the workspace, subject only to the
+    /// separation constraint (for cube placement this is the same distribution as `Uniform`;
+    /// the name marks the out-of-`Line` evaluation setting of `picklift`).
+    Independent,
+}
+
+/// Full restorable simulator state (see the module docs for what it determines).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimState {
+    /// Generalized positions (`nq = 2 + 7N`).
+    pub qpos: Vec<f64>,
+    /// Generalized velocities (`nv = 2 + 6N`).
+    pub qvel: Vec<f64>,
+    /// Grip (mocap) position.
+    pub mocap_pos: [f64; 3],
+}
+
+/// Goal-conditioned Fetch-like cube environment over a borrowed, shared [`MjModel`].
+pub struct FetchEnv<'m> {
+    model: &'m MjModel,
+    data: MjData<&'m MjModel>,
+    task: TaskSpec,
+    n_cubes: usize,
+    mocap_id: usize,
+    finger_geoms: [usize; 2],
+    cube_geoms: Vec<usize>,
+    cube_bodies: Vec<usize>,
+    goal: Vec<f64>,
+    grip_vel: [f64; 3],
+    grasp_assist: bool,
+    steps: usize,
+}
+
+impl<'m> FetchEnv<'m> {
+    /// Environment for `task` on `model`, which must come from [`load_model`]`(task.n_cubes)`.
+    pub fn new(model: &'m MjModel, task: TaskSpec) -> Result<Self, SimError> {
+        let n = task.n_cubes;
+        let (nq, nv) = (model.nq() as usize, model.nv() as usize);
+        if nq != 2 + 7 * n || nv != 2 + 6 * n {
+            return Err(SimError::Layout(format!(
+                "nq={nq}, nv={nv}; expected {} and {} for {n} cubes",
+                2 + 7 * n,
+                2 + 6 * n
+            )));
+        }
+        let id = |ty: MjtObjBase, name: &str| {
+            model
+                .name_to_id(ty, name)
+                .ok_or_else(|| SimError::Layout(format!("missing {ty:?} '{name}'")))
+        };
+        let grip = id(MjtObjBase::mjOBJ_BODY, "grip")?;
+        let mocap_id = usize::try_from(model.body_mocapid()[grip])
+            .map_err(|_| SimError::Layout("body 'grip' is not a mocap body".into()))?;
+        let finger_geoms = [
+            id(MjtObjBase::mjOBJ_GEOM, "finger_l")?,
+            id(MjtObjBase::mjOBJ_GEOM, "finger_r")?,
+        ];
+        let qposadr = model.jnt_qposadr();
+        for (k, name) in ["finger_l", "finger_r"].into_iter().enumerate() {
+            let j = id(MjtObjBase::mjOBJ_JOINT, name)?;
+            if qposadr[j] as usize != k {
+                return Err(SimError::Layout(format!("joint {name} at qpos {}", qposadr[j])));
+            }
+        }
+        let mut cube_geoms = Vec::with_capacity(n);
+        let mut cube_bodies = Vec::with_capacity(n);
+        for i in 0..n {
+            let name = cube_body_name(i);
+            let j = id(MjtObjBase::mjOBJ_JOINT, &name)?;
+            if qposadr[j] as usize != 2 + 7 * i {
+                return Err(SimError::Layout(format!("joint {name} at qpos {}", qposadr[j])));
+            }
+            cube_geoms.push(id(MjtObjBase::mjOBJ_GEOM, &name)?);
+            cube_bodies.push(id(MjtObjBase::mjOBJ_BODY, &name)?);
+        }
+        let mut data = MjData::new(model);
+        data.forward();
+        Ok(Self {
+            model,
+            data,
+            task,
+            n_cubes: n,
+            mocap_id,
+            finger_geoms,
+            cube_geoms,
+            cube_bodies,
+            goal: vec![0.0; 3 * n],
+            grip_vel: [0.0; 3],
+            grasp_assist: true,
+            steps: 0,
+        })
+    }
+
+    /// The model this environment simulates.
+    pub fn model(&self) -> &'m MjModel {
+        self.model
+    }
+
+    /// Read-only access to the underlying MuJoCo data.
+    pub fn data(&self) -> &MjData<&'m MjModel> {
+        &self.data
+    }
+
+    /// The task specification.
+    pub fn task(&self) -> &TaskSpec {
+        &self.task
+    }
+
+    /// Number of cubes.
+    pub fn n_cubes(&self) -> usize {
+        self.n_cubes
+    }
+
+    /// Observation dimension `10 + 12N`.
+    pub fn obs_dim(&self) -> usize {
+        obs_dim(self.n_cubes)
+    }
+
+    /// Environment steps since the last reset.
+    pub fn elapsed_steps(&self) -> usize {
+        self.steps
+    }
+
+    /// Enable or disable the grasp assist (see module docs). Enabled by default.
+    pub fn set_grasp_assist(&mut self, enabled: bool) {
+        self.grasp_assist = enabled;
+    }
+
+    /// Reset to a new episode drawn from `rng`; returns `(observation, desired_goal)`.
+    pub fn reset(&mut self, rng: &mut Rng, init: InitMode) -> (Vec<f32>, Vec<f32>) {
+        let cubes = sample_cube_xy(rng, self.n_cubes, init);
+        let goal = match self.task.kind {
+            TaskKind::Push => sample_push_goals(rng, &cubes),
+            TaskKind::PickLift => {
+                let mut g = Vec::with_capacity(3 * self.n_cubes);
+                for (i, c) in cubes.iter().enumerate() {
+                    let z = if i == 0 {
+                        TABLE_Z + rng.uniform(0.1, 0.2)
+                    } else {
+                        TABLE_Z + CUBE_HALF
+                    };
+                    g.extend_from_slice(&[c[0], c[1], z]);
+                }
+                g
+            }
+        };
+        self.goal = goal;
+
+        self.data.reset();
+        {
+            let qpos = self.data.qpos_mut();
+            qpos[0] = 0.0;
+            qpos[1] = 0.0;
+            for (i, c) in cubes.iter().enumerate() {
+                let a = 2 + 7 * i;
+                qpos[a..a + 7].copy_from_slice(&[c[0], c[1], TABLE_Z + CUBE_HALF, 1.0, 0.0, 0.0, 0.0]);
+            }
+        }
+        self.data.qvel_mut().fill(0.0);
+        self.data.ctrl_mut().fill(0.0);
+        self.data.mocap_pos_mut()[self.mocap_id] = GRIP_HOME;
+        self.data.forward();
+        self.grip_vel = [0.0; 3];
+        self.steps = 0;
+        (self.observation(), self.desired_goal())
+    }
+
+    /// Apply `action` (clipped to `[-1, 1]`) for one environment step; returns the observation.
+    ///
+    /// `action[0..3]` moves the grip target by up to [`ACTION_SCALE`] per axis (clamped to the
+    /// allowed grip box); the mocap body moves linearly towards it over the substeps.
+    /// `action[3]` is the finger command: `-1` closed, `+1` fully open ([`FINGER_MAX`]),
+    /// ignored (closed) for tasks with [`TaskSpec::fingers_locked_closed`].
+    pub fn step(&mut self, action: [f32; 4]) -> Vec<f32> {
+        let a = action.map(|v| if v.is_nan() { 0.0 } else { f64::from(v).clamp(-1.0, 1.0) });
+        let start = self.data.mocap_pos()[self.mocap_id];
+        let lim = WORKSPACE_HALF + GRIP_XY_MARGIN;
+        let target = [
+            (start[0] + ACTION_SCALE * a[0]).clamp(-lim, lim),
+            (start[1] + ACTION_SCALE * a[1]).clamp(-lim, lim),
+            (start[2] + ACTION_SCALE * a[2]).clamp(GRIP_Z_MIN, GRIP_Z_MAX),
+        ];
+        let finger_cmd = if self.task.fingers_locked_closed() { -1.0 } else { a[3] };
+        let finger_target = 0.5 * (finger_cmd + 1.0) * FINGER_MAX;
+        self.data.ctrl_mut()[0] = finger_target;
+        self.data.ctrl_mut()[1] = finger_target;
+        let grip_vel = std::array::from_fn(|k| (target[k] - start[k]) / ENV_DT);
+
+        for s in 1..=N_SUBSTEPS {
+            let f = s as f64 / N_SUBSTEPS as f64;
+            self.data.mocap_pos_mut()[self.mocap_id] =
+                std::array::from_fn(|k| start[k] + f * (target[k] - start[k]));
+            if self.grasp_assist {
+                self.data.step1();
+                self.apply_grasp_assist(&grip_vel, finger_target);
+                self.data.step2();
+            } else {
+                self.data.step();
+            }
+        }
+        self.grip_vel = grip_vel;
+        self.steps += 1;
+        self.observation()
+    }
+
+    /// Write the grasp-assist external forces for the current substep (see module docs).
+    fn apply_grasp_assist(&mut self, grip_vel: &[f64; 3], finger_target: f64) {
+        let qpos = self.data.qpos();
+        let squeeze = [qpos[0] - finger_target, qpos[1] - finger_target];
+        let squeezing = squeeze.iter().all(|&s| s > ASSIST_MIN_SQUEEZE);
+        let mut pinched = [false; 8];
+        if squeezing {
+            let mut touch = [[false; 2]; 8];
+            for c in self.data.contact() {
+                let (g1, g2) = (c.geom[0] as usize, c.geom[1] as usize);
+                for (f, &fg) in self.finger_geoms.iter().enumerate() {
+                    let other = if g1 == fg {
+                        g2
+                    } else if g2 == fg {
+                        g1
+                    } else {
+                        continue;
+                    };
+                    if let Some(i) = self.cube_geoms.iter().position(|&cg| cg == other) {
+                        touch[i][f] = true;
+                    }
+                }
+            }
+            for i in 0..self.n_cubes {
+                pinched[i] = touch[i][0] && touch[i][1];
+            }
+        }
+        let f_max = ASSIST_MU * FINGER_KP * (squeeze[0].max(0.0) + squeeze[1].max(0.0));
+        let inertia = CUBE_MASS * (2.0 * CUBE_HALF).powi(2) / 6.0;
+        let mut wrenches = [[0.0f64; 6]; 8];
+        for i in 0..self.n_cubes {
+            if !pinched[i] {
+                continue;
+            }
+            let v = &self.data.qvel()[2 + 6 * i..2 + 6 * i + 6];
+            // Force in the pad plane (world x and z); y is handled by the contact normals.
+            let mut fx = CUBE_MASS * (grip_vel[0] - v[0]) / ASSIST_TAU;
+            let mut fz = CUBE_MASS * ((grip_vel[2] - v[2]) / ASSIST_TAU + GRAVITY);
+            let norm = (fx * fx + fz * fz).sqrt();
+            if norm > f_max {
+                fx *= f_max / norm;
+                fz *= f_max / norm;
+            }
+            // Damping torque towards the (non-rotating) grip; body-frame ω rotated to world.
+            let xmat = self.data.xmat()[self.cube_bodies[i]];
+            let w = [
+                xmat[0] * v[3] + xmat[1] * v[4] + xmat[2] * v[5],
+                xmat[3] * v[3] + xmat[4] * v[4] + xmat[5] * v[5],
+                xmat[6] * v[3] + xmat[7] * v[4] + xmat[8] * v[5],
+            ];
+            let t_max = f_max * CUBE_HALF;
+            let mut t = w.map(|wk| -inertia * wk / ASSIST_TAU);
+            let tn = (t[0] * t[0] + t[1] * t[1] + t[2] * t[2]).sqrt();
+            if tn > t_max {
+                t = t.map(|tk| tk * t_max / tn);
+            }
+            wrenches[i] = [fx, 0.0, fz, t[0], t[1], t[2]];
+        }
+        let xfrc = self.data.xfrc_applied_mut();
+        for i in 0..self.n_cubes {
+            xfrc[self.cube_bodies[i]] = wrenches[i];
+        }
+    }
+
+    /// Current observation (see module docs for the layout).
+    pub fn observation(&self) -> Vec<f32> {
+        let mut obs = vec![0.0f32; self.obs_dim()];
+        self.observation_into(&mut obs);
+        obs
+    }
+
+    /// Write the current observation into `out` (length [`FetchEnv::obs_dim`]).
+    pub fn observation_into(&self, out: &mut [f32]) {
+        assert_eq!(out.len(), self.obs_dim(), "observation buffer length");
+        let qpos = self.data.qpos();
+        let qvel = self.data.qvel();
+        let grip = self.data.mocap_pos()[self.mocap_id];
+        let agent = [
+            grip[0], grip[1], grip[2], qpos[0], qpos[1], self.grip_vel[0], self.grip_vel[1],
+            self.grip_vel[2], qvel[0], qvel[1],
+        ];
+        for (o, v) in out[..AGENT_OBS_DIM].iter_mut().zip(agent) {
+            *o = v as f32;
+        }
+        for i in 0..self.n_cubes {
+            let p = &qpos[2 + 7 * i..2 + 7 * i + 7];
+            let v = &qvel[2 + 6 * i..2 + 6 * i + 6];
+            let e = quat_to_euler([p[3], p[4], p[5], p[6]]);
+            let o = &mut out[AGENT_OBS_DIM + CUBE_OBS_DIM * i..AGENT_OBS_DIM + CUBE_OBS_DIM * (i + 1)];
+            let vals = [p[0], p[1], p[2], e[0], e[1], e[2], v[0], v[1], v[2], v[3], v[4], v[5]];
+            for (ok, vk) in o.iter_mut().zip(vals) {
+                *ok = vk as f32;
+            }
+        }
+    }
+
+    /// Concatenated cube positions (`3N`).
+    pub fn achieved_goal(&self) -> Vec<f32> {
+        let qpos = self.data.qpos();
+        (0..self.n_cubes)
+            .flat_map(|i| qpos[2 + 7 * i..2 + 7 * i + 3].iter().map(|&v| v as f32))
+            .collect()
+    }
+
+    /// Desired goal of the current episode (`3N`).
+    pub fn desired_goal(&self) -> Vec<f32> {
+        self.goal.iter().map(|&v| v as f32).collect()
+    }
+
+    /// Whether every cube is within [`SUCCESS_THRESHOLD`] of its goal.
+    pub fn is_success(&self) -> bool {
+        let qpos = self.data.qpos();
+        (0..self.n_cubes).all(|i| {
+            let p = &qpos[2 + 7 * i..2 + 7 * i + 3];
+            let g = &self.goal[3 * i..3 * i + 3];
+            dist3(p, g) < SUCCESS_THRESHOLD
+        })
+    }
+
+    /// Sparse reward of the current state: `0` on success, `-1` otherwise.
+    pub fn reward(&self) -> f32 {
+        if self.is_success() { 0.0 } else { -1.0 }
+    }
+
+    /// Snapshot of the restorable state.
+    pub fn state(&self) -> SimState {
+        SimState {
+            qpos: self.data.qpos().to_vec(),
+            qvel: self.data.qvel().to_vec(),
+            mocap_pos: self.data.mocap_pos()[self.mocap_id],
+        }
+    }
+
+    /// Restore a state captured by [`FetchEnv::state`] (goal and step counter are untouched;
+    /// the reported grip velocity becomes zero until the next step, see module docs).
+    ///
+    /// # Panics
+    /// If the state's vector lengths do not match the model.
+    pub fn restore(&mut self, state: &SimState) {
+        assert_eq!(state.qpos.len(), self.data.qpos().len(), "qpos length");
+        assert_eq!(state.qvel.len(), self.data.qvel().len(), "qvel length");
+        self.data.qpos_mut().copy_from_slice(&state.qpos);
+        self.data.qvel_mut().copy_from_slice(&state.qvel);
+        self.data.mocap_pos_mut()[self.mocap_id] = state.mocap_pos;
+        self.data.xfrc_applied_mut().iter_mut().for_each(|w| *w = [0.0; 6]);
+        self.data.qacc_warmstart_mut().fill(0.0);
+        self.data.forward();
+        self.grip_vel = [0.0; 3];
+    }
+
+    /// Set the desired goal (`3N` values), e.g. when replaying a recorded episode.
+    pub fn set_goal(&mut self, goal: &[f64]) {
+        assert_eq!(goal.len(), 3 * self.n_cubes, "goal length");
+        self.goal.copy_from_slice(goal);
+    }
+
+    /// Desired goal as `f64`.
+    pub fn goal(&self) -> &[f64] {
+        &self.goal
+    }
+}
+
+/// Euclidean distance between two 3-vectors given as slices.
+pub fn dist3(a: &[f64], b: &[f64]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+/// Euler angles `[rx, ry, rz]` of a unit quaternion `[w, x, y, z]` (MuJoCo order).
+///
+/// Same convention and formula as gymnasium-robotics `rotations.quat2euler` (used by the
+/// Fetch environments' object rotation observation): with `R` the rotation matrix,
+/// `cy = sqrt(R22^2 + R12^2)`, and for `cy > 1e-4`:
+/// `rz = -atan2(R01, R00)`, `ry = -atan2(-R02, cy)`, `rx = -atan2(R12, R22)`
+/// (near the singularity `rz = -atan2(-R10, R11)`, `rx = 0`). The identity maps to zeros and a
+/// rotation by `a` about a single world axis maps to `a` on that axis.
+pub fn quat_to_euler(q: [f64; 4]) -> [f64; 3] {
+    let [w, x, y, z] = q;
+    let n = w * w + x * x + y * y + z * z;
+    let s = if n > 0.0 { 2.0 / n } else { 0.0 };
+    let (wx, wy, wz) = (s * w * x, s * w * y, s * w * z);
+    let (xx, xy, xz) = (s * x * x, s * x * y, s * x * z);
+    let (yy, yz, zz) = (s * y * y, s * y * z, s * z * z);
+    let r00 = 1.0 - (yy + zz);
+    let r01 = xy - wz;
+    let r02 = xz + wy;
+    let r10 = xy + wz;
+    let r11 = 1.0 - (xx + zz);
+    let r12 = yz - wx;
+    let r22 = 1.0 - (xx + yy);
+    let cy = (r22 * r22 + r12 * r12).sqrt();
+    if cy > 1e-4 {
+        [-r12.atan2(r22), -(-r02).atan2(cy), -r01.atan2(r00)]
+    } else {
+        [0.0, -(-r02).atan2(cy), -(-r10).atan2(r11)]
+    }
+}
+
+fn far_enough(p: [f64; 2], others: &[[f64; 2]], min_dist: f64) -> bool {
+    others
+        .iter()
+        .all(|o| ((p[0] - o[0]).powi(2) + (p[1] - o[1]).powi(2)).sqrt() >= min_dist)
+}
+
+/// Rejection-sample `n` points in the workspace at least `min_dist` apart and from `avoid`.
+fn sample_separated(rng: &mut Rng, n: usize, min_dist: f64, avoid: &[[f64; 2]]) -> Vec<[f64; 2]> {
+    let h = WORKSPACE_HALF;
+    'restart: loop {
+        let mut pts: Vec<[f64; 2]> = Vec::with_capacity(n);
+        for _ in 0..n {
+            let mut placed = false;
+            for _ in 0..1000 {
+                let p = [rng.uniform(-h, h), rng.uniform(-h, h)];
+                if far_enough(p, &pts, min_dist) && far_enough(p, avoid, min_dist) {
+                    pts.push(p);
+                    placed = true;
+                    break;
+                }
+            }
+            if !placed {
+                continue 'restart;
+            }
+        }
+        return pts;
+    }
+}
+
+/// Initial cube xy positions for `init`.
+pub fn sample_cube_xy(rng: &mut Rng, n: usize, init: InitMode) -> Vec<[f64; 2]> {
+    match init {
+        InitMode::Uniform | InitMode::Independent => {
+            sample_separated(rng, n, MIN_CUBE_SEPARATION, &[])
+        }
+        InitMode::Line => {
+            let x = LINE_X_OPTIONS[rng.below(LINE_X_OPTIONS.len() as u64) as usize];
+            // Sorted uniform offsets within the slack left by the minimum spacing.
+            let span = 2.0 * WORKSPACE_HALF;
+            let slack = (span - LINE_Y_SPACING * (n.saturating_sub(1)) as f64).max(0.0);
+            let mut u: Vec<f64> = (0..n).map(|_| rng.uniform(0.0, slack)).collect();
+            u.sort_by(f64::total_cmp);
+            let mut ys: Vec<f64> = u
+                .iter()
+                .enumerate()
+                .map(|(k, &uk)| -WORKSPACE_HALF + uk + LINE_Y_SPACING * k as f64)
+                .collect();
+            rng.shuffle(&mut ys);
+            ys.into_iter().map(|y| [x, y]).collect()
+        }
+    }
+}
+
+/// Push goals on the table surface: uniform in the workspace, at least
+/// [`MIN_CUBE_SEPARATION`] from each other and from every *other* cube's initial position
+/// (so no goal is occupied by another cube at the start), and at least
+/// `1.2 * SUCCESS_THRESHOLD` from the cube's own start (so no cube starts solved).
+pub fn sample_push_goals(rng: &mut Rng, cubes: &[[f64; 2]]) -> Vec<f64> {
+    let h = WORKSPACE_HALF;
+    'restart: loop {
+        let mut goals: Vec<[f64; 2]> = Vec::with_capacity(cubes.len());
+        for (i, c) in cubes.iter().enumerate() {
+            let mut placed = false;
+            for _ in 0..1000 {
+                let g = [rng.uniform(-h, h), rng.uniform(-h, h)];
+                let others_ok = cubes
+                    .iter()
+                    .enumerate()
+                    .all(|(j, o)| j == i || far_enough(g, &[*o], MIN_CUBE_SEPARATION));
+                if others_ok
+                    && far_enough(g, &goals, MIN_CUBE_SEPARATION)
+                    && far_enough(g, &[*c], 1.2 * SUCCESS_THRESHOLD)
+                {
+                    goals.push(g);
+                    placed = true;
+                    break;
+                }
+            }
+            if !placed {
+                continue 'restart;
+            }
+        }
+        return goals.iter().flat_map(|g| [g[0], g[1], TABLE_Z + CUBE_HALF]).collect();
+    }
+}
+
+/// Physics steps per environment step (re-exported for throughput accounting).
+pub const PHYSICS_STEPS_PER_ENV_STEP: usize = N_SUBSTEPS;
+/// Physics timestep (re-exported).
+pub const PHYSICS_DT: f64 = TIMESTEP;

@@ -1,0 +1,152 @@
+//! MJCF generation for the `fetch_cubes` scene.
+//!
+//! The scene is a table whose top surface is at [`TABLE_Z`], `N` free 5 cm cubes and a
+//! Fetch-like parallel gripper. The gripper is a kinematic mocap body `grip` carrying two
+//! finger bodies (`finger_l`, `finger_r`), each on a slide joint along the world y axis and
+//! driven by a position actuator.
+//!
+//! # Layout guarantees
+//!
+//! Bodies are declared in the order `grip` (with its two fingers), `cube0`, `cube1`, ...,
+//! so the generalized coordinates are laid out as:
+//!
+//! | range                      | content                                   |
+//! |----------------------------|-------------------------------------------|
+//! | `qpos[0..2]`               | finger slide joints (left, right), metres |
+//! | `qpos[2+7i .. 2+7i+7]`     | cube `i` free joint: pos (3), quat wxyz (4) |
+//! | `qvel[0..2]`               | finger slide velocities                   |
+//! | `qvel[2+6i .. 2+6i+6]`     | cube `i`: linear vel (world), angular vel (body frame) |
+//!
+//! so `nq = 2 + 7N` and `nv = 2 + 6N` (checked by the environment at construction).
+//!
+//! Finger coordinate `q` is the distance of the finger's inner face from the gripper's
+//! centre plane (`y = grip.y`): `q = 0` is fully closed, [`FINGER_MAX`] fully open.
+
+use std::fmt::Write as _;
+
+/// Height (world z, metres) of the table's top surface.
+pub const TABLE_Z: f64 = 0.4;
+/// Half the edge length of every cube (metres).
+pub const CUBE_HALF: f64 = 0.025;
+/// Mass of every cube (kg).
+pub const CUBE_MASS: f64 = 0.1;
+/// Half-extent of the sampling workspace for cubes and goals, around the table centre (0, 0).
+pub const WORKSPACE_HALF: f64 = 0.15;
+/// Physics timestep (s).
+pub const TIMESTEP: f64 = 0.002;
+/// Physics steps per environment step.
+pub const N_SUBSTEPS: usize = 20;
+/// Duration of one environment step (s).
+pub const ENV_DT: f64 = TIMESTEP * N_SUBSTEPS as f64;
+/// Fully open finger coordinate (metres between a finger's inner face and the centre plane).
+pub const FINGER_MAX: f64 = 0.04;
+/// Finger pad half-sizes (x, y, z) in metres. The y half-size is the half-thickness.
+pub const FINGER_HALF: [f64; 3] = [0.015, 0.005, 0.02];
+/// Position-actuator stiffness of each finger (N/m).
+pub const FINGER_KP: f64 = 300.0;
+
+/// Parameters of a generated scene.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SceneConfig {
+    /// Number of cubes in the scene (the tasks use 2 or 4; 1..=8 are accepted).
+    pub n_cubes: usize,
+}
+
+impl SceneConfig {
+    /// Scene with `n_cubes` cubes.
+    pub fn new(n_cubes: usize) -> Self {
+        Self { n_cubes }
+    }
+
+    /// Number of position coordinates `nq = 2 + 7N`.
+    pub fn nq(&self) -> usize {
+        2 + 7 * self.n_cubes
+    }
+
+    /// Number of velocity coordinates `nv = 2 + 6N`.
+    pub fn nv(&self) -> usize {
+        2 + 6 * self.n_cubes
+    }
+
+    /// The MJCF document for this configuration (see [`scene_xml`]).
+    pub fn xml(&self) -> String {
+        scene_xml(self.n_cubes)
+    }
+}
+
+/// Body name of cube `i`.
+pub fn cube_body_name(i: usize) -> String {
+    format!("cube{i}")
+}
+
+/// Generate the MJCF XML of the `fetch_cubes` scene with `n_cubes` cubes.
+///
+/// Cubes are created at placeholder positions; the environment sets their poses on reset.
+///
+/// # Panics
+/// If `n_cubes` is 0 or larger than 8.
+pub fn scene_xml(n_cubes: usize) -> String {
+    assert!((1..=8).contains(&n_cubes), "n_cubes must be in 1..=8, got {n_cubes}");
+    let [fx, fy, fz] = FINGER_HALF;
+    let table_half_z = TABLE_Z / 2.0;
+    let mut xml = String::with_capacity(4096);
+    // `write!` into a String cannot fail; results are ignored deliberately via `let _`.
+    let _ = write!(
+        xml,
+        r#"<mujoco model="fetch_cubes_{n_cubes}">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{TIMESTEP}" integrator="implicitfast" cone="pyramidal" iterations="50" ls_iterations="20">
+    <flag warmstart="disable"/>
+  </option>
+  <size memory="4M"/>
+  <default>
+    <geom solref="0.01 1" solimp="0.95 0.99 0.001"/>
+  </default>
+  <worldbody>
+    <light pos="0 0 2" dir="0 0 -1"/>
+    <geom name="floor" type="plane" size="2 2 0.1" rgba="0.8 0.8 0.8 1" contype="0" conaffinity="0"/>
+    <geom name="table" type="box" pos="0 0 {table_half_z}" size="0.5 0.5 {table_half_z}" friction="1 0.005 0.0001" rgba="0.6 0.45 0.3 1"/>
+    <body name="grip" mocap="true" pos="0 0 {grip_z}">
+      <geom name="palm" type="box" size="0.02 0.06 0.005" pos="0 0 {palm_z}" contype="0" conaffinity="0" rgba="0.3 0.3 0.3 0.5"/>
+      <body name="finger_l">
+        <joint name="finger_l" type="slide" axis="0 1 0" range="0 {FINGER_MAX}" damping="8" armature="0.001"/>
+        <geom name="finger_l" type="box" size="{fx} {fy} {fz}" pos="0 {fy} 0" mass="0.05" condim="1" priority="1" rgba="0.2 0.2 0.8 1"/>
+      </body>
+      <body name="finger_r">
+        <joint name="finger_r" type="slide" axis="0 -1 0" range="0 {FINGER_MAX}" damping="8" armature="0.001"/>
+        <geom name="finger_r" type="box" size="{fx} {fy} {fz}" pos="0 -{fy} 0" mass="0.05" condim="1" priority="1" rgba="0.2 0.2 0.8 1"/>
+      </body>
+    </body>
+"#,
+        grip_z = TABLE_Z + 0.1,
+        palm_z = fz + 0.01,
+    );
+    for i in 0..n_cubes {
+        let x = -0.3 + 0.08 * i as f64;
+        let _ = write!(
+            xml,
+            r#"    <body name="{name}" pos="{x} 0.3 {z}">
+      <freejoint name="{name}"/>
+      <geom name="{name}" type="box" size="{CUBE_HALF} {CUBE_HALF} {CUBE_HALF}" mass="{CUBE_MASS}" friction="1 0.005 0.0001" rgba="{rgba}"/>
+    </body>
+"#,
+            name = cube_body_name(i),
+            z = TABLE_Z + CUBE_HALF,
+            rgba = if i == 0 { "0.9 0.1 0.1 1" } else { "0.1 0.7 0.2 1" },
+        );
+    }
+    let _ = write!(
+        xml,
+        r#"  </worldbody>
+  <contact>
+    <exclude body1="finger_l" body2="finger_r"/>
+  </contact>
+  <actuator>
+    <position name="finger_l" joint="finger_l" kp="{FINGER_KP}" ctrlrange="0 {FINGER_MAX}"/>
+    <position name="finger_r" joint="finger_r" kp="{FINGER_KP}" ctrlrange="0 {FINGER_MAX}"/>
+  </actuator>
+</mujoco>
+"#
+    );
+    xml
+}

@@ -40,6 +40,9 @@ pub enum Command {
     /// Exact influence ground truth: per sampled state, the spread of each entity's next
     /// state across many actions.
     Oracle(OracleArgs),
+    /// Benchmarks that print throughput figures (build with --release for real numbers).
+    #[command(subcommand)]
+    Bench(BenchCommand),
     /// Validate an env spec and print its layout and content hash.
     Spec {
         /// Built-in name (push2, picklift4, kitchen) or path to a spec TOML file.
@@ -97,6 +100,22 @@ pub struct CollectArgs {
     pub rows_per_file: usize,
     #[arg(long, default_value_t = TableOptions::default().rows_per_group)]
     pub rows_per_group: usize,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum BenchCommand {
+    /// Collection throughput: env steps/s and transitions/s written, into a temporary table.
+    Collect {
+        #[arg(long, default_value = "push2")]
+        env: String,
+        #[arg(long, default_value_t = 200)]
+        episodes: u64,
+        #[arg(long, default_value_t = 0.3)]
+        expert_fraction: f64,
+        /// Worker threads (default: all cores).
+        #[arg(long)]
+        threads: Option<usize>,
+    },
 }
 
 #[derive(clap::Args, Debug)]
@@ -249,6 +268,41 @@ fn execute(cli: Cli) -> Result<(), Failure> {
                 .filter_map(|(k, v)| k.strip_prefix("influenced_fraction.").map(|e| format!("{e} {:.2}", v.as_f64().unwrap_or(0.0))))
                 .collect();
             println!("oracle: {} rows into {}; influenced fraction: {}", m.rows, config.out.display(), fractions.join(", "));
+            Ok(())
+        }
+        Command::Bench(BenchCommand::Collect { env, episodes, expert_fraction, threads }) => {
+            use caiac_pipeline::collect::{self, CollectConfig};
+            let spec = load_spec(&env)?;
+            let dir = std::env::temp_dir().join(format!("caiac-bench-collect-{}", std::process::id()));
+            let config = CollectConfig {
+                episodes,
+                expert_fraction,
+                seed: 0,
+                init: None,
+                out: dir.join("transitions"),
+                table: TableOptions::default(),
+                progress: false,
+            };
+            let mut pool = rayon::ThreadPoolBuilder::new();
+            if let Some(t) = threads {
+                pool = pool.num_threads(t);
+            }
+            let pool = pool.build().map_err(|e| Failure::failed(e.to_string()))?;
+            let threads = pool.current_num_threads();
+            let started = std::time::Instant::now();
+            let result = pool.install(|| collect::run(&spec, &config));
+            let wall = started.elapsed().as_secs_f64();
+            let _ = std::fs::remove_dir_all(&dir);
+            let (m, s) = result.map_err(|e| Failure::failed(e.to_string()))?;
+            let per_2m = 2_000_000.0 / (s.transitions as f64 / wall) / 60.0;
+            println!(
+                "bench collect {env}: {} episodes, {} transitions, {threads} threads, {wall:.2} s wall: {:.0} env steps/s ({:.0} transitions/s written); 2M transitions would take {per_2m:.1} min ({} files)",
+                s.episodes,
+                s.transitions,
+                s.env_steps_per_second,
+                s.transitions as f64 / wall,
+                m.files.len()
+            );
             Ok(())
         }
         Command::Spec { spec } => {

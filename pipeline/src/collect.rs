@@ -83,12 +83,13 @@ pub fn task_for_spec(spec: &EnvSpec) -> Result<TaskSpec, CollectError> {
     if let Some(len) = spec.episode_length {
         task.max_steps = len;
     }
-    if sim.nq != 2 + 7 * n_cubes || sim.nv != 2 + 6 * n_cubes || spec.obs_dim != sim::obs_dim(n_cubes) {
+    if sim.nq != 2 + 7 * n_cubes || sim.nv != 2 + 6 * n_cubes || sim.nmocap != 1 || spec.obs_dim != sim::obs_dim(n_cubes) {
         return Err(CollectError::Config(format!(
-            "env spec `{}`: simulator.nq/nv/obs_dim ({}, {}, {}) do not match the fetch_cubes scene with {n_cubes} cubes ({}, {}, {})",
+            "env spec `{}`: simulator.nq/nv/nmocap/obs_dim ({}, {}, {}, {}) do not match the fetch_cubes scene with {n_cubes} cubes ({}, {}, 1, {})",
             spec.name,
             sim.nq,
             sim.nv,
+            sim.nmocap,
             spec.obs_dim,
             2 + 7 * n_cubes,
             2 + 6 * n_cubes,
@@ -142,6 +143,8 @@ fn collect_episode(env: &mut FetchEnv<'_>, spec: &EnvSpec, cfg: &CollectConfig, 
         ep.qvel.extend_from_slice(&state.qvel);
         ep.next_qpos.extend_from_slice(&next_state.qpos);
         ep.next_qvel.extend_from_slice(&next_state.qvel);
+        ep.mocap_pos.extend_from_slice(&state.mocap_pos);
+        ep.next_mocap_pos.extend_from_slice(&next_state.mocap_pos);
         obs = next_obs;
         state = next_state;
     }
@@ -176,8 +179,11 @@ pub fn run(spec: &EnvSpec, cfg: &CollectConfig) -> Result<(Manifest, CollectSumm
             .expect("valid template"),
     );
     let started = Instant::now();
-    // Episodes per chunk: enough rows for a row group, and work for every thread.
-    let per_chunk = ((cfg.table.rows_per_group / task.max_steps.max(1)).max(1) as u64).max(4 * rayon::current_num_threads() as u64);
+    // Episodes are simulated in parallel chunks of a fixed size and written in batches of
+    // whole episodes that fill one row group each. Neither size depends on the thread
+    // count, so neither do the files.
+    let per_group = cfg.table.rows_per_group.div_ceil(task.max_steps.max(1)).max(1);
+    let per_chunk = (per_group as u64).max(256);
     let (mut expert_episodes, mut expert_successes, mut random_successes) = (0u64, 0u64, 0u64);
     let mut start = 0u64;
     while start < cfg.episodes {
@@ -200,8 +206,10 @@ pub fn run(spec: &EnvSpec, cfg: &CollectConfig) -> Result<(Manifest, CollectSumm
             random_successes += (!c.expert && c.success) as u64;
             episodes.push(c.episode);
         }
-        let batch = episodes_to_batch(&layout, &schema, &episodes).map_err(CollectError::Sim)?;
-        writer.write_episodes(&batch)?;
+        for group in episodes.chunks(per_group) {
+            let batch = episodes_to_batch(&layout, &schema, group).map_err(CollectError::Sim)?;
+            writer.write_episodes(&batch)?;
+        }
         start = end;
     }
     bar.finish_and_clear();

@@ -28,6 +28,9 @@ pub struct Episode {
     pub qvel: Vec<f64>,
     pub next_qpos: Vec<f64>,
     pub next_qvel: Vec<f64>,
+    /// Mocap body positions (3 per body): empty when not recorded.
+    pub mocap_pos: Vec<f64>,
+    pub next_mocap_pos: Vec<f64>,
 }
 
 impl Episode {
@@ -43,8 +46,9 @@ impl Episode {
     pub fn check_layout(&self, layout: &TransitionsLayout) -> Result<(), String> {
         let n = self.len();
         let g = layout.goal_dim.unwrap_or(0);
-        let (nq, nv) = layout.sim.unwrap_or((0, 0));
-        let checks: [(&str, usize, usize); 13] = [
+        let sim = layout.sim.unwrap_or(caiac_schemas::transitions::SimDims { nq: 0, nv: 0, nmocap: 0 });
+        let (nq, nv, nm) = (sim.nq, sim.nv, 3 * sim.nmocap);
+        let checks: [(&str, usize, usize); 15] = [
             ("obs", self.obs.len(), n * layout.obs_dim),
             ("action", self.action.len(), n * layout.action_dim),
             ("next_obs", self.next_obs.len(), n * layout.obs_dim),
@@ -58,6 +62,8 @@ impl Episode {
             ("qvel", self.qvel.len(), n * nv),
             ("next_qpos", self.next_qpos.len(), n * nq),
             ("next_qvel", self.next_qvel.len(), n * nv),
+            ("mocap_pos", self.mocap_pos.len(), n * nm),
+            ("next_mocap_pos", self.next_mocap_pos.len(), n * nm),
         ];
         for (name, got, want) in checks {
             if got != want {
@@ -116,11 +122,15 @@ pub fn episodes_to_batch(layout: &TransitionsLayout, schema: &SchemaRef, episode
         columns.push(f32_list(cat_f32(|e| &e.next_achieved_goal), g));
         columns.push(f32_list(cat_f32(|e| &e.desired_goal), g));
     }
-    if let Some((nq, nv)) = layout.sim {
-        columns.push(f64_list(cat_f64(|e| &e.qpos), nq));
-        columns.push(f64_list(cat_f64(|e| &e.qvel), nv));
-        columns.push(f64_list(cat_f64(|e| &e.next_qpos), nq));
-        columns.push(f64_list(cat_f64(|e| &e.next_qvel), nv));
+    if let Some(sim) = layout.sim {
+        columns.push(f64_list(cat_f64(|e| &e.qpos), sim.nq));
+        columns.push(f64_list(cat_f64(|e| &e.qvel), sim.nv));
+        columns.push(f64_list(cat_f64(|e| &e.next_qpos), sim.nq));
+        columns.push(f64_list(cat_f64(|e| &e.next_qvel), sim.nv));
+        if sim.nmocap > 0 {
+            columns.push(f64_list(cat_f64(|e| &e.mocap_pos), 3 * sim.nmocap));
+            columns.push(f64_list(cat_f64(|e| &e.next_mocap_pos), 3 * sim.nmocap));
+        }
     }
     RecordBatch::try_new(schema.clone(), columns).map_err(|e| format!("internal error building a transitions batch: {e}"))
 }

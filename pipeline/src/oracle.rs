@@ -1,7 +1,7 @@
 //! Oracle: exact ground truth of causal action influence from the simulator.
 //!
 //! For sampled transitions of a collected table, restore the simulator state `s_t` (`qpos`,
-//! `qvel`, and the mocap grip position = the agent's first three observation dims), apply
+//! `qvel` and the mocap grip position `mocap_pos`), apply
 //! `K` different actions drawn uniformly from the action box for one env step each, and for
 //! every entity measure the spread of its predicted dims of `s_{t+1}` across the actions:
 //! `spread_j = max over d in D_j of (max_k x_kd - min_k x_kd)`. The action influences entity
@@ -19,7 +19,7 @@
 use crate::sim::{self, FetchEnv, Rng, SimState};
 use crate::table::{Manifest, TableError, TableOptions, TableWriter};
 use arrow::array::{ArrayRef, AsArray, BooleanArray, Float32Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
-use arrow::datatypes::{DataType, Field, Float32Type, Float64Type, Int32Type, Schema, UInt32Type, UInt64Type};
+use arrow::datatypes::{DataType, Field, Float64Type, Int32Type, Schema, UInt32Type, UInt64Type};
 use caiac_schemas::EnvSpec;
 use caiac_schemas::transitions::{self as tcols, table_metadata};
 use parquet::arrow::ProjectionMask;
@@ -56,9 +56,9 @@ pub enum OracleError {
 struct Sample {
     episode: u64,
     t: u32,
-    obs: Vec<f32>,
     qpos: Vec<f64>,
     qvel: Vec<f64>,
+    mocap: Vec<f64>,
 }
 
 /// The oracle table's schema.
@@ -107,10 +107,10 @@ fn read_samples(cfg: &OracleConfig, spec: &EnvSpec) -> Result<(Manifest, Vec<Sam
             let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq_err)?;
             let schema = builder.schema().clone();
             let mut roots = Vec::new();
-            for name in [tcols::EPISODE, tcols::T, tcols::OBS, tcols::QPOS, tcols::QVEL] {
+            for name in [tcols::EPISODE, tcols::T, tcols::QPOS, tcols::QVEL, tcols::MOCAP_POS] {
                 roots.push(schema.index_of(name).map_err(|_| {
                     OracleError::Config(format!(
-                        "{}: column `{name}` is missing; the oracle needs a table collected in the simulator (caiac collect), with qpos/qvel",
+                        "{}: column `{name}` is missing; the oracle needs a table collected in the simulator (caiac collect), with qpos/qvel/mocap_pos",
                         path.display()
                     ))
                 })?);
@@ -122,18 +122,18 @@ fn read_samples(cfg: &OracleConfig, spec: &EnvSpec) -> Result<(Manifest, Vec<Sam
                 let batch = batch.map_err(|e| TableError::Invalid { path: path.clone(), message: e.to_string() })?;
                 let ep = batch.column_by_name(tcols::EPISODE).unwrap().as_primitive::<UInt64Type>();
                 let t = batch.column_by_name(tcols::T).unwrap().as_primitive::<UInt32Type>();
-                let obs = batch.column_by_name(tcols::OBS).unwrap().as_fixed_size_list();
                 let qpos = batch.column_by_name(tcols::QPOS).unwrap().as_fixed_size_list();
                 let qvel = batch.column_by_name(tcols::QVEL).unwrap().as_fixed_size_list();
+                let mocap = batch.column_by_name(tcols::MOCAP_POS).unwrap().as_fixed_size_list();
                 let batch_end = row + batch.num_rows();
                 while next < wanted.len() && wanted[next] < batch_end {
                     let i = wanted[next] - row;
                     samples.push(Sample {
                         episode: ep.value(i),
                         t: t.value(i),
-                        obs: obs.value(i).as_primitive::<Float32Type>().values().to_vec(),
                         qpos: qpos.value(i).as_primitive::<Float64Type>().values().to_vec(),
                         qvel: qvel.value(i).as_primitive::<Float64Type>().values().to_vec(),
+                        mocap: mocap.value(i).as_primitive::<Float64Type>().values().to_vec(),
                     });
                     next += 1;
                 }
@@ -194,7 +194,7 @@ pub fn run(spec: &EnvSpec, cfg: &OracleConfig) -> Result<Manifest, OracleError> 
                 let state = SimState {
                     qpos: s.qpos.clone(),
                     qvel: s.qvel.clone(),
-                    mocap_pos: [s.obs[0] as f64, s.obs[1] as f64, s.obs[2] as f64],
+                    mocap_pos: [s.mocap[0], s.mocap[1], s.mocap[2]],
                 };
                 let mut rng = Rng::for_episode(cfg.seed ^ 0x6f72_6163_6c65, (s.episode << 24) | s.t as u64);
                 entity_spreads(env, spec, &state, cfg.actions, &mut rng)

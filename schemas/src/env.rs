@@ -103,6 +103,9 @@ pub struct Simulator {
     pub task: String,
     pub nq: usize,
     pub nv: usize,
+    /// Number of mocap bodies; their positions are part of the restorable state.
+    #[serde(default)]
+    pub nmocap: usize,
 }
 
 /// Goal layout: the achieved goal is the concatenation of these observation slices; the

@@ -17,6 +17,7 @@
 //! | `desired_goal` | FixedSizeList<f32>[goal_dim] | goal of the episode at `t` (goal envs only) |
 //! | `qpos`, `next_qpos` | FixedSizeList<f64>[nq] | simulator positions before / after (optional) |
 //! | `qvel`, `next_qvel` | FixedSizeList<f64>[nv] | simulator velocities before / after (optional) |
+//! | `mocap_pos`, `next_mocap_pos` | FixedSizeList<f64>[3 nmocap] | mocap body positions before / after (with the simulator columns, when the scene has mocap bodies) |
 //!
 //! Goal columns are present exactly when the env spec has a `[goal]` table. Simulator columns
 //! are present when the data was collected in our simulator (or an ingest source carries them).
@@ -41,6 +42,16 @@ pub const QPOS: &str = "qpos";
 pub const QVEL: &str = "qvel";
 pub const NEXT_QPOS: &str = "next_qpos";
 pub const NEXT_QVEL: &str = "next_qvel";
+pub const MOCAP_POS: &str = "mocap_pos";
+pub const NEXT_MOCAP_POS: &str = "next_mocap_pos";
+
+/// Simulator-state dimensions of a transitions table.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SimDims {
+    pub nq: usize,
+    pub nv: usize,
+    pub nmocap: usize,
+}
 
 /// The dimensions that fix a transitions schema.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -49,8 +60,8 @@ pub struct TransitionsLayout {
     pub action_dim: usize,
     /// `Some(dim)` when the table has goal columns.
     pub goal_dim: Option<usize>,
-    /// `Some((nq, nv))` when the table has simulator-state columns.
-    pub sim: Option<(usize, usize)>,
+    /// `Some(..)` when the table has simulator-state columns.
+    pub sim: Option<SimDims>,
 }
 
 impl TransitionsLayout {
@@ -60,7 +71,11 @@ impl TransitionsLayout {
             obs_dim: spec.obs_dim,
             action_dim: spec.action_dim,
             goal_dim: spec.goal.as_ref().map(|_| spec.goal_dim()),
-            sim: if with_sim_state { spec.simulator.as_ref().map(|s| (s.nq, s.nv)) } else { None },
+            sim: if with_sim_state {
+                spec.simulator.as_ref().map(|s| SimDims { nq: s.nq, nv: s.nv, nmocap: s.nmocap })
+            } else {
+                None
+            },
         }
     }
 
@@ -81,11 +96,15 @@ impl TransitionsLayout {
                 fields.push(vector_field(name, DataType::Float32, g));
             }
         }
-        if let Some((nq, nv)) = self.sim {
+        if let Some(SimDims { nq, nv, nmocap }) = self.sim {
             fields.push(vector_field(QPOS, DataType::Float64, nq));
             fields.push(vector_field(QVEL, DataType::Float64, nv));
             fields.push(vector_field(NEXT_QPOS, DataType::Float64, nq));
             fields.push(vector_field(NEXT_QVEL, DataType::Float64, nv));
+            if nmocap > 0 {
+                fields.push(vector_field(MOCAP_POS, DataType::Float64, 3 * nmocap));
+                fields.push(vector_field(NEXT_MOCAP_POS, DataType::Float64, 3 * nmocap));
+            }
         }
         Schema::new(fields)
     }
@@ -113,7 +132,9 @@ impl TransitionsLayout {
             action_dim: need(ACTION, dim(ACTION, DataType::Float32)?)?,
             goal_dim: dim(ACHIEVED_GOAL, DataType::Float32)?,
             sim: match (dim(QPOS, DataType::Float64)?, dim(QVEL, DataType::Float64)?) {
-                (Some(q), Some(v)) => Some((q, v)),
+                (Some(nq), Some(nv)) => {
+                    Some(SimDims { nq, nv, nmocap: dim(MOCAP_POS, DataType::Float64)?.unwrap_or(0) / 3 })
+                }
                 _ => None,
             },
         };
@@ -171,11 +192,11 @@ mod tests {
             [
                 "episode", "t", "obs", "action", "next_obs", "reward", "terminated", "truncated",
                 "achieved_goal", "next_achieved_goal", "desired_goal", "qpos", "qvel", "next_qpos",
-                "next_qvel"
+                "next_qvel", "mocap_pos", "next_mocap_pos"
             ]
         );
         assert_eq!(TransitionsLayout::from_schema(&schema).unwrap(), layout);
-        assert_eq!(layout.sim, Some((16, 14)));
+        assert_eq!(layout.sim, Some(SimDims { nq: 16, nv: 14, nmocap: 1 }));
         assert_eq!(layout.goal_dim, Some(6));
     }
 

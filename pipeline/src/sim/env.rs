@@ -33,7 +33,9 @@
 //! The gripper is a kinematic mocap body without degrees of freedom (required by the qpos
 //! layout). MuJoCo assigns mocap bodies (and therefore the fingers' tangential motion) zero
 //! velocity, and its friction is velocity-based, so a teleported finger can push but can never
-//! carry an object by friction: a pinched cube stays put while the fingers slide up. To make
+//! carry an object by friction: a pinched cube stays put while the fingers slide up (worse,
+//! their friction actively holds it still). The finger pads are therefore frictionless
+//! (`condim="1"`, normal forces only: pushing and squeezing are fully physical), and, to make
 //! pick-and-lift possible, each physics substep (between `mj_step1` and `mj_step2`, i.e. with
 //! the current contacts) the environment applies to every cube that is *pinched* — touching
 //! both finger pads while both fingers are commanded to close further than they are — an
@@ -47,8 +49,8 @@ use mujoco_rs::prelude::*;
 
 use super::rng::Rng;
 use super::scene::{
-    CUBE_HALF, CUBE_MASS, ENV_DT, FINGER_HALF, FINGER_KP, FINGER_MAX, N_SUBSTEPS, TABLE_Z,
-    TIMESTEP, WORKSPACE_HALF, cube_body_name, scene_xml,
+    CUBE_HALF, CUBE_MASS, ENV_DT, FINGER_HALF, FINGER_KP, FINGER_MAX, MAX_CUBES, N_SUBSTEPS,
+    TABLE_Z, WORKSPACE_HALF, cube_body_name, scene_xml,
 };
 
 /// Maximum grip displacement per environment step for a unit action component (metres).
@@ -137,12 +139,20 @@ pub struct TaskSpec {
 impl TaskSpec {
     /// `push`: 2 cubes, 100 steps.
     pub fn push() -> Self {
-        Self { kind: TaskKind::Push, n_cubes: 2, max_steps: 100 }
+        Self {
+            kind: TaskKind::Push,
+            n_cubes: 2,
+            max_steps: 100,
+        }
     }
 
     /// `picklift`: 4 cubes, 50 steps.
     pub fn picklift() -> Self {
-        Self { kind: TaskKind::PickLift, n_cubes: 4, max_steps: 50 }
+        Self {
+            kind: TaskKind::PickLift,
+            n_cubes: 4,
+            max_steps: 50,
+        }
     }
 
     /// Same task with a different number of cubes.
@@ -210,6 +220,11 @@ impl<'m> FetchEnv<'m> {
     /// Environment for `task` on `model`, which must come from [`load_model`]`(task.n_cubes)`.
     pub fn new(model: &'m MjModel, task: TaskSpec) -> Result<Self, SimError> {
         let n = task.n_cubes;
+        if !(1..=MAX_CUBES).contains(&n) {
+            return Err(SimError::Layout(format!(
+                "n_cubes={n} outside 1..={MAX_CUBES}"
+            )));
+        }
         let (nq, nv) = (model.nq() as usize, model.nv() as usize);
         if nq != 2 + 7 * n || nv != 2 + 6 * n {
             return Err(SimError::Layout(format!(
@@ -234,7 +249,10 @@ impl<'m> FetchEnv<'m> {
         for (k, name) in ["finger_l", "finger_r"].into_iter().enumerate() {
             let j = id(MjtObjBase::mjOBJ_JOINT, name)?;
             if qposadr[j] as usize != k {
-                return Err(SimError::Layout(format!("joint {name} at qpos {}", qposadr[j])));
+                return Err(SimError::Layout(format!(
+                    "joint {name} at qpos {}",
+                    qposadr[j]
+                )));
             }
         }
         let mut cube_geoms = Vec::with_capacity(n);
@@ -243,7 +261,10 @@ impl<'m> FetchEnv<'m> {
             let name = cube_body_name(i);
             let j = id(MjtObjBase::mjOBJ_JOINT, &name)?;
             if qposadr[j] as usize != 2 + 7 * i {
-                return Err(SimError::Layout(format!("joint {name} at qpos {}", qposadr[j])));
+                return Err(SimError::Layout(format!(
+                    "joint {name} at qpos {}",
+                    qposadr[j]
+                )));
             }
             cube_geoms.push(id(MjtObjBase::mjOBJ_GEOM, &name)?);
             cube_bodies.push(id(MjtObjBase::mjOBJ_BODY, &name)?);
@@ -328,7 +349,15 @@ impl<'m> FetchEnv<'m> {
             qpos[1] = 0.0;
             for (i, c) in cubes.iter().enumerate() {
                 let a = 2 + 7 * i;
-                qpos[a..a + 7].copy_from_slice(&[c[0], c[1], TABLE_Z + CUBE_HALF, 1.0, 0.0, 0.0, 0.0]);
+                qpos[a..a + 7].copy_from_slice(&[
+                    c[0],
+                    c[1],
+                    TABLE_Z + CUBE_HALF,
+                    1.0,
+                    0.0,
+                    0.0,
+                    0.0,
+                ]);
             }
         }
         self.data.qvel_mut().fill(0.0);
@@ -347,7 +376,13 @@ impl<'m> FetchEnv<'m> {
     /// `action[3]` is the finger command: `-1` closed, `+1` fully open ([`FINGER_MAX`]),
     /// ignored (closed) for tasks with [`TaskSpec::fingers_locked_closed`].
     pub fn step(&mut self, action: [f32; 4]) -> Vec<f32> {
-        let a = action.map(|v| if v.is_nan() { 0.0 } else { f64::from(v).clamp(-1.0, 1.0) });
+        let a = action.map(|v| {
+            if v.is_nan() {
+                0.0
+            } else {
+                f64::from(v).clamp(-1.0, 1.0)
+            }
+        });
         let start = self.data.mocap_pos()[self.mocap_id];
         let lim = WORKSPACE_HALF + GRIP_XY_MARGIN;
         let target = [
@@ -355,7 +390,11 @@ impl<'m> FetchEnv<'m> {
             (start[1] + ACTION_SCALE * a[1]).clamp(-lim, lim),
             (start[2] + ACTION_SCALE * a[2]).clamp(GRIP_Z_MIN, GRIP_Z_MAX),
         ];
-        let finger_cmd = if self.task.fingers_locked_closed() { -1.0 } else { a[3] };
+        let finger_cmd = if self.task.fingers_locked_closed() {
+            -1.0
+        } else {
+            a[3]
+        };
         let finger_target = 0.5 * (finger_cmd + 1.0) * FINGER_MAX;
         self.data.ctrl_mut()[0] = finger_target;
         self.data.ctrl_mut()[1] = finger_target;
@@ -383,9 +422,9 @@ impl<'m> FetchEnv<'m> {
         let qpos = self.data.qpos();
         let squeeze = [qpos[0] - finger_target, qpos[1] - finger_target];
         let squeezing = squeeze.iter().all(|&s| s > ASSIST_MIN_SQUEEZE);
-        let mut pinched = [false; 8];
+        let mut pinched = [false; MAX_CUBES];
         if squeezing {
-            let mut touch = [[false; 2]; 8];
+            let mut touch = [[false; 2]; MAX_CUBES];
             for c in self.data.contact() {
                 let (g1, g2) = (c.geom[0] as usize, c.geom[1] as usize);
                 for (f, &fg) in self.finger_geoms.iter().enumerate() {
@@ -407,7 +446,7 @@ impl<'m> FetchEnv<'m> {
         }
         let f_max = ASSIST_MU * FINGER_KP * (squeeze[0].max(0.0) + squeeze[1].max(0.0));
         let inertia = CUBE_MASS * (2.0 * CUBE_HALF).powi(2) / 6.0;
-        let mut wrenches = [[0.0f64; 6]; 8];
+        let mut wrenches = [[0.0f64; 6]; MAX_CUBES];
         for i in 0..self.n_cubes {
             if !pinched[i] {
                 continue;
@@ -456,8 +495,16 @@ impl<'m> FetchEnv<'m> {
         let qvel = self.data.qvel();
         let grip = self.data.mocap_pos()[self.mocap_id];
         let agent = [
-            grip[0], grip[1], grip[2], qpos[0], qpos[1], self.grip_vel[0], self.grip_vel[1],
-            self.grip_vel[2], qvel[0], qvel[1],
+            grip[0],
+            grip[1],
+            grip[2],
+            qpos[0],
+            qpos[1],
+            self.grip_vel[0],
+            self.grip_vel[1],
+            self.grip_vel[2],
+            qvel[0],
+            qvel[1],
         ];
         for (o, v) in out[..AGENT_OBS_DIM].iter_mut().zip(agent) {
             *o = v as f32;
@@ -466,8 +513,11 @@ impl<'m> FetchEnv<'m> {
             let p = &qpos[2 + 7 * i..2 + 7 * i + 7];
             let v = &qvel[2 + 6 * i..2 + 6 * i + 6];
             let e = quat_to_euler([p[3], p[4], p[5], p[6]]);
-            let o = &mut out[AGENT_OBS_DIM + CUBE_OBS_DIM * i..AGENT_OBS_DIM + CUBE_OBS_DIM * (i + 1)];
-            let vals = [p[0], p[1], p[2], e[0], e[1], e[2], v[0], v[1], v[2], v[3], v[4], v[5]];
+            let o =
+                &mut out[AGENT_OBS_DIM + CUBE_OBS_DIM * i..AGENT_OBS_DIM + CUBE_OBS_DIM * (i + 1)];
+            let vals = [
+                p[0], p[1], p[2], e[0], e[1], e[2], v[0], v[1], v[2], v[3], v[4], v[5],
+            ];
             for (ok, vk) in o.iter_mut().zip(vals) {
                 *ok = vk as f32;
             }
@@ -522,7 +572,10 @@ impl<'m> FetchEnv<'m> {
         self.data.qpos_mut().copy_from_slice(&state.qpos);
         self.data.qvel_mut().copy_from_slice(&state.qvel);
         self.data.mocap_pos_mut()[self.mocap_id] = state.mocap_pos;
-        self.data.xfrc_applied_mut().iter_mut().for_each(|w| *w = [0.0; 6]);
+        self.data
+            .xfrc_applied_mut()
+            .iter_mut()
+            .for_each(|w| *w = [0.0; 6]);
         self.data.qacc_warmstart_mut().fill(0.0);
         self.data.forward();
         self.grip_vel = [0.0; 3];
@@ -657,11 +710,9 @@ pub fn sample_push_goals(rng: &mut Rng, cubes: &[[f64; 2]]) -> Vec<f64> {
                 continue 'restart;
             }
         }
-        return goals.iter().flat_map(|g| [g[0], g[1], TABLE_Z + CUBE_HALF]).collect();
+        return goals
+            .iter()
+            .flat_map(|g| [g[0], g[1], TABLE_Z + CUBE_HALF])
+            .collect();
     }
 }
-
-/// Physics steps per environment step (re-exported for throughput accounting).
-pub const PHYSICS_STEPS_PER_ENV_STEP: usize = N_SUBSTEPS;
-/// Physics timestep (re-exported).
-pub const PHYSICS_DT: f64 = TIMESTEP;

@@ -100,11 +100,24 @@ pub struct PushExpert {
 
 impl Default for PushExpert {
     fn default() -> Self {
-        Self { done_tol: 0.015, noise_std: 0.0, phase: PushPhase::Approach, current: None }
+        Self {
+            done_tol: 0.015,
+            noise_std: 0.0,
+            phase: PushPhase::Approach,
+            current: None,
+        }
     }
 }
 
 impl PushExpert {
+    /// Push expert with Gaussian action noise of standard deviation `noise_std`.
+    pub fn with_noise(noise_std: f64) -> Self {
+        Self {
+            noise_std,
+            ..Self::default()
+        }
+    }
+
     fn core(&mut self, obs: &[f32], goal: &[f32]) -> [f32; 4] {
         let o = ObsView(obs);
         let grip = o.grip();
@@ -129,7 +142,11 @@ impl PushExpert {
         let g = goal_of(goal, i);
         let dist = xy_dist(cube, g);
         let d = [(g[0] - cube[0]) / dist, (g[1] - cube[1]) / dist];
-        let behind = [cube[0] - d[0] * PUSH_OFFSET, cube[1] - d[1] * PUSH_OFFSET, PUSH_Z];
+        let behind = [
+            cube[0] - d[0] * PUSH_OFFSET,
+            cube[1] - d[1] * PUSH_OFFSET,
+            PUSH_Z,
+        ];
 
         // Geometry of the grip relative to the cube and push direction.
         let rel = [cube[0] - grip[0], cube[1] - grip[1]];
@@ -137,7 +154,7 @@ impl PushExpert {
         let lateral = (rel[0] * d[1] - rel[1] * d[0]).abs();
 
         if self.phase == PushPhase::Push
-            && (lateral > 0.012 || along < 0.5 * PUSH_OFFSET || along > PUSH_OFFSET + 0.03)
+            && (lateral > 0.012 || !(0.5 * PUSH_OFFSET..=PUSH_OFFSET + 0.03).contains(&along))
         {
             self.phase = PushPhase::Approach;
         }
@@ -253,11 +270,23 @@ pub struct PickLiftExpert {
 
 impl Default for PickLiftExpert {
     fn default() -> Self {
-        Self { noise_std: 0.0, close_steps: 3, phase: PickPhase::Above }
+        Self {
+            noise_std: 0.0,
+            close_steps: 3,
+            phase: PickPhase::Above,
+        }
     }
 }
 
 impl PickLiftExpert {
+    /// Pick-and-lift expert with Gaussian action noise of standard deviation `noise_std`.
+    pub fn with_noise(noise_std: f64) -> Self {
+        Self {
+            noise_std,
+            ..Self::default()
+        }
+    }
+
     fn core(&mut self, obs: &[f32], goal: &[f32]) -> [f32; 4] {
         let o = ObsView(obs);
         let grip = o.grip();
@@ -270,7 +299,10 @@ impl PickLiftExpert {
             match self.phase {
                 PickPhase::Above => {
                     let fingers_open = o.fingers().iter().all(|&q| q > PICK_OPEN_Q - 0.004);
-                    if xy_dist(grip, hover) < 0.004 && (grip[2] - hover[2]).abs() < 0.01 && fingers_open {
+                    if xy_dist(grip, hover) < 0.004
+                        && (grip[2] - hover[2]).abs() < 0.01
+                        && fingers_open
+                    {
                         self.phase = PickPhase::Descend;
                         continue;
                     }

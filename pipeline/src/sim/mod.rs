@@ -3,7 +3,8 @@
 //! episode runner.
 //!
 //! Typical use:
-//! ```no_run
+//! ```ignore
+//! // (path is `caiac_pipeline::sim` in the scratch crate; `crate::sim` once moved)
 //! use caiac_pipeline::sim::{load_model, FetchEnv, TaskSpec, InitMode, PushExpert, run_episode};
 //! let model = load_model(2).unwrap();
 //! let mut env = FetchEnv::new(&model, TaskSpec::push()).unwrap();
@@ -23,8 +24,7 @@ pub mod scene;
 mod tests;
 
 pub use env::{
-    FetchEnv, InitMode, SimError, SimState, TaskKind, TaskSpec, load_model, obs_dim,
-    quat_to_euler,
+    FetchEnv, InitMode, SimError, SimState, TaskKind, TaskSpec, load_model, obs_dim, quat_to_euler,
 };
 pub use expert::{ObsView, PickLiftExpert, Policy, PushExpert, RandomPolicy};
 pub use rng::{Rng, episode_seed};

@@ -51,9 +51,19 @@ pub fn run_episode<P: Policy + ?Sized>(
         let next_obs = env.step(action);
         let reward = env.reward();
         return_ += reward;
-        let t = Transition { obs, action, next_obs, achieved_goal: env.achieved_goal(), reward };
+        let t = Transition {
+            obs,
+            action,
+            next_obs,
+            achieved_goal: env.achieved_goal(),
+            reward,
+        };
         on_step(&t);
         obs = t.next_obs;
     }
-    EpisodeSummary { steps: max_steps, success: env.is_success(), return_ }
+    EpisodeSummary {
+        steps: max_steps,
+        success: env.is_success(),
+        return_,
+    }
 }

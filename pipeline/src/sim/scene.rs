@@ -21,6 +21,10 @@
 //!
 //! Finger coordinate `q` is the distance of the finger's inner face from the gripper's
 //! centre plane (`y = grip.y`): `q = 0` is fully closed, [`FINGER_MAX`] fully open.
+//!
+//! The finger pads are frictionless (`condim="1"`, `priority="1"`); tangential grip forces on a
+//! pinched cube come from the environment's grasp assist (see `env` module docs) because a
+//! mocap body has no velocity for MuJoCo's friction to act on.
 
 use std::fmt::Write as _;
 
@@ -45,10 +49,13 @@ pub const FINGER_HALF: [f64; 3] = [0.015, 0.005, 0.02];
 /// Position-actuator stiffness of each finger (N/m).
 pub const FINGER_KP: f64 = 300.0;
 
+/// Largest supported number of cubes.
+pub const MAX_CUBES: usize = 8;
+
 /// Parameters of a generated scene.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct SceneConfig {
-    /// Number of cubes in the scene (the tasks use 2 or 4; 1..=8 are accepted).
+    /// Number of cubes in the scene (the tasks use 2 or 4; `1..=MAX_CUBES` are accepted).
     pub n_cubes: usize,
 }
 
@@ -84,9 +91,12 @@ pub fn cube_body_name(i: usize) -> String {
 /// Cubes are created at placeholder positions; the environment sets their poses on reset.
 ///
 /// # Panics
-/// If `n_cubes` is 0 or larger than 8.
+/// If `n_cubes` is 0 or larger than [`MAX_CUBES`].
 pub fn scene_xml(n_cubes: usize) -> String {
-    assert!((1..=8).contains(&n_cubes), "n_cubes must be in 1..=8, got {n_cubes}");
+    assert!(
+        (1..=MAX_CUBES).contains(&n_cubes),
+        "n_cubes must be in 1..={MAX_CUBES}, got {n_cubes}"
+    );
     let [fx, fy, fz] = FINGER_HALF;
     let table_half_z = TABLE_Z / 2.0;
     let mut xml = String::with_capacity(4096);
@@ -132,7 +142,11 @@ pub fn scene_xml(n_cubes: usize) -> String {
 "#,
             name = cube_body_name(i),
             z = TABLE_Z + CUBE_HALF,
-            rgba = if i == 0 { "0.9 0.1 0.1 1" } else { "0.1 0.7 0.2 1" },
+            rgba = if i == 0 {
+                "0.9 0.1 0.1 1"
+            } else {
+                "0.1 0.7 0.2 1"
+            },
         );
     }
     let _ = write!(

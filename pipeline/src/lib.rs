@@ -8,9 +8,11 @@
 //! - [`table`]: atomic, manifest-carrying table directories.
 //! - [`native`]: checks that libtorch and libmujoco load.
 
+pub mod cai;
 pub mod collect;
 pub mod episodes;
 pub mod ingest;
+pub mod model;
 pub mod native;
 pub mod oracle;
 pub mod sim;

@@ -1,0 +1,494 @@
+//! The Gaussian world model used to estimate causal action influence (METHOD.md section 2).
+//!
+//! `p(s'_D | s, a) = N(mu(s, a), diag v(s, a))` over the predicted dims `D` of every entity
+//! (entities in spec order, each entity's dims in order), predicting *absolute* next values.
+//!
+//! - Input `[s, a]`, standardized with mean and standard deviation computed from the
+//!   training data and saved with the model.
+//! - ReLU MLP (push/pick&lift 3 x 256, kitchen 5 x 256: the spec's `model.hidden`).
+//! - Two linear heads: mean, and variance `v = clamp(softplus(z + c) + 1e-8, 1e-8, 200)` with
+//!   `c = ln(e^(1 - 1e-8) - 1)`, so the initial variance is about 1.
+//! - Orthogonal init of every linear weight (heads included), zero biases.
+//! - Loss: Gaussian NLL summed over dims, mean over the batch.
+//! - Adam (0.9, 0.999); validation split by episode; the best-validation checkpoint is kept.
+//!
+//! A model directory holds `model.safetensors` (weights) and `card.json` ([`ModelCard`]:
+//! spec and data hashes, hyperparameters, input statistics, validation NLL per entity).
+
+use crate::table::{Manifest, TableError, read_table};
+use arrow::array::{AsArray, RecordBatch};
+use arrow::datatypes::{Float32Type, UInt64Type};
+use caiac_schemas::EnvSpec;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use std::path::{Path, PathBuf};
+use tch::nn::{self, Module, OptimizerConfig};
+use tch::{Device, Kind, Tensor};
+
+pub const WEIGHTS: &str = "model.safetensors";
+pub const CARD: &str = "card.json";
+
+/// `c = ln(e^(1 - 1e-8) - 1)`: softplus(c) + 1e-8 = 1, the initial variance.
+pub fn variance_offset() -> f64 {
+    ((1.0f64 - 1e-8).exp() - 1.0).ln()
+}
+pub const VAR_MIN: f64 = 1e-8;
+pub const VAR_MAX: f64 = 200.0;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    #[error("{0}")]
+    Config(String),
+    #[error("{0}")]
+    Table(#[from] TableError),
+    #[error("libtorch: {0}")]
+    Torch(#[from] tch::TchError),
+    #[error("{path}: {message}")]
+    Io { path: PathBuf, message: String },
+}
+
+/// Training hyperparameters (defaults from the env spec's `[model]` table).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct TrainConfig {
+    pub hidden: Vec<usize>,
+    pub lr: f64,
+    pub batch_size: usize,
+    pub steps: usize,
+    /// Fraction of episodes held out for validation.
+    pub val_fraction: f64,
+    /// Validate (and maybe checkpoint) every this many steps.
+    pub eval_every: usize,
+    pub grad_clip: Option<f64>,
+    pub seed: u64,
+}
+
+impl TrainConfig {
+    /// The spec's reference settings with a given number of steps.
+    pub fn for_spec(spec: &EnvSpec, steps: usize) -> Self {
+        TrainConfig {
+            hidden: spec.model.hidden.clone(),
+            lr: spec.model.lr,
+            batch_size: spec.model.batch_size,
+            steps,
+            val_fraction: 0.1,
+            eval_every: 500,
+            grad_clip: spec.model.grad_clip,
+            seed: 0,
+        }
+    }
+}
+
+/// Everything needed to rebuild and trust a trained model.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct ModelCard {
+    pub env: String,
+    pub env_hash: String,
+    /// [`Manifest::content_hash`] of the training table.
+    pub data_hash: String,
+    pub data: String,
+    pub train: TrainConfig,
+    pub obs_dim: usize,
+    pub action_dim: usize,
+    /// Absolute observation indices the model predicts, in output order.
+    pub predicted: Vec<usize>,
+    /// Per entity (spec order): its name and its range in the output vector.
+    pub entities: Vec<(String, usize, usize)>,
+    pub input_mean: Vec<f32>,
+    pub input_std: Vec<f32>,
+    pub train_rows: usize,
+    pub val_rows: usize,
+    pub best_step: usize,
+    pub val_nll: f64,
+    pub val_nll_per_entity: Vec<(String, f64)>,
+    pub seconds: f64,
+    /// SHA-256 of `model.safetensors`.
+    pub weights_sha256: String,
+}
+
+impl ModelCard {
+    /// SHA-256 of the card's JSON: identifies the trained model in downstream tables.
+    pub fn hash(&self) -> String {
+        hex::encode(Sha256::digest(serde_json::to_vec(self).expect("card serializes")))
+    }
+}
+
+/// The network: hidden ReLU layers and the two heads.
+pub struct WorldModel {
+    pub vs: nn::VarStore,
+    pub hidden: Vec<nn::Linear>,
+    pub mean_head: nn::Linear,
+    pub var_head: nn::Linear,
+    pub input_mean: Tensor,
+    pub input_std: Tensor,
+    pub obs_dim: usize,
+    pub action_dim: usize,
+}
+
+fn linear(p: nn::Path, i: usize, o: usize) -> nn::Linear {
+    let cfg = nn::LinearConfig { ws_init: nn::Init::Orthogonal { gain: 1.0 }, bs_init: Some(nn::Init::Const(0.0)), bias: true };
+    nn::linear(p, i as i64, o as i64, cfg)
+}
+
+impl WorldModel {
+    /// A freshly initialized network.
+    pub fn new(obs_dim: usize, action_dim: usize, out_dim: usize, hidden: &[usize], mean: &[f32], std: &[f32], device: Device) -> Self {
+        let vs = nn::VarStore::new(device);
+        let root = vs.root();
+        let mut layers = Vec::new();
+        let mut width = obs_dim + action_dim;
+        for (i, &h) in hidden.iter().enumerate() {
+            layers.push(linear(&root / format!("hidden{i}"), width, h));
+            width = h;
+        }
+        let mean_head = linear(&root / "mean", width, out_dim);
+        let var_head = linear(&root / "var", width, out_dim);
+        WorldModel {
+            vs,
+            hidden: layers,
+            mean_head,
+            var_head,
+            input_mean: Tensor::from_slice(mean).to_device(device),
+            input_std: Tensor::from_slice(std).to_device(device),
+            obs_dim,
+            action_dim,
+        }
+    }
+
+    /// Standardizes raw `[s, a]` rows.
+    pub fn standardize(&self, x: &Tensor) -> Tensor {
+        (x - &self.input_mean) / &self.input_std
+    }
+
+    /// Heads on the last hidden activation: (mean, variance).
+    pub fn heads(&self, h: &Tensor) -> (Tensor, Tensor) {
+        let mu = self.mean_head.forward(h);
+        let v = (self.var_head.forward(h) + variance_offset()).softplus() + VAR_MIN;
+        (mu, v.clamp(VAR_MIN, VAR_MAX))
+    }
+
+    /// Forward pass on standardized inputs: (mean, variance), each `rows x out_dim`.
+    pub fn forward_std(&self, x: &Tensor) -> (Tensor, Tensor) {
+        let mut h = x.shallow_clone();
+        for l in &self.hidden {
+            h = l.forward(&h).relu();
+        }
+        self.heads(&h)
+    }
+
+    /// Hidden layers after the first, on the first layer's pre-activation.
+    pub fn from_first_preactivation(&self, pre: &Tensor) -> (Tensor, Tensor) {
+        let mut h = pre.relu();
+        for l in &self.hidden[1..] {
+            h = l.forward(&h).relu();
+        }
+        self.heads(&h)
+    }
+}
+
+/// Gaussian NLL summed over dims, per row: `sum_d 1/2 [(y - mu)^2 / v + ln v + ln 2pi]`.
+pub fn gaussian_nll_rows(mu: &Tensor, v: &Tensor, y: &Tensor) -> Tensor {
+    let ln2pi = (2.0 * std::f64::consts::PI).ln();
+    (((y - mu).square() / v + v.log() + ln2pi) * 0.5).sum_dim_intlist(-1, false, Kind::Float)
+}
+
+/// The rows of a transitions table as model inputs and targets.
+pub struct TrainingData {
+    /// `[s, a]` rows, row-major, `rows x (obs_dim + action_dim)`.
+    pub x: Vec<f32>,
+    /// Predicted dims of `s'`, `rows x out_dim`.
+    pub y: Vec<f32>,
+    pub episode: Vec<u64>,
+    pub rows: usize,
+}
+
+/// Absolute observation indices the model predicts and each entity's output range.
+pub fn output_layout(spec: &EnvSpec) -> (Vec<usize>, Vec<(String, usize, usize)>) {
+    let mut predicted = Vec::new();
+    let mut ranges = Vec::new();
+    for e in &spec.entities {
+        let start = predicted.len();
+        predicted.extend(e.predicted_indices());
+        ranges.push((e.name.clone(), start, predicted.len()));
+    }
+    (predicted, ranges)
+}
+
+/// Turns transitions batches into model inputs `[s, a]` and targets `s'[predicted]`.
+pub fn training_data(spec: &EnvSpec, batches: &[RecordBatch]) -> TrainingData {
+    let (predicted, _) = output_layout(spec);
+    let (o, a) = (spec.obs_dim, spec.action_dim);
+    let mut data = TrainingData { x: Vec::new(), y: Vec::new(), episode: Vec::new(), rows: 0 };
+    for b in batches {
+        let obs = b.column_by_name("obs").unwrap().as_fixed_size_list().values().as_primitive::<Float32Type>().clone();
+        let act = b.column_by_name("action").unwrap().as_fixed_size_list().values().as_primitive::<Float32Type>().clone();
+        let next = b.column_by_name("next_obs").unwrap().as_fixed_size_list().values().as_primitive::<Float32Type>().clone();
+        let ep = b.column_by_name("episode").unwrap().as_primitive::<UInt64Type>();
+        for r in 0..b.num_rows() {
+            data.x.extend_from_slice(&obs.values()[r * o..(r + 1) * o]);
+            data.x.extend_from_slice(&act.values()[r * a..(r + 1) * a]);
+            let nx = &next.values()[r * o..(r + 1) * o];
+            data.y.extend(predicted.iter().map(|&i| nx[i]));
+            data.episode.push(ep.value(r));
+        }
+        data.rows += b.num_rows();
+    }
+    data
+}
+
+/// Whether an episode is held out for validation: a seeded hash of its id, so the split is
+/// by episode and stable under reordering.
+pub fn is_validation_episode(episode: u64, fraction: f64, seed: u64) -> bool {
+    let h = crate::sim::episode_seed(seed ^ 0x76616c, episode);
+    (h >> 11) as f64 / (1u64 << 53) as f64 <= fraction
+}
+
+fn tensor2d(v: &[f32], cols: usize, device: Device) -> Tensor {
+    Tensor::from_slice(v).view([(v.len() / cols) as i64, cols as i64]).to_device(device)
+}
+
+/// Result of [`train`].
+pub struct Trained {
+    pub model: WorldModel,
+    pub card: ModelCard,
+}
+
+/// Trains the world model on a transitions table and writes `model_dir` atomically.
+pub fn train(spec: &EnvSpec, data_dir: &Path, model_dir: &Path, cfg: &TrainConfig, device: Device, progress: bool) -> Result<Trained, ModelError> {
+    if cfg.steps == 0 || cfg.batch_size == 0 || cfg.hidden.is_empty() || cfg.eval_every == 0 {
+        return Err(ModelError::Config("steps, batch size, eval interval and hidden layers must be positive".into()));
+    }
+    if !(0.0..1.0).contains(&cfg.val_fraction) || cfg.val_fraction == 0.0 {
+        return Err(ModelError::Config(format!("validation fraction is {}, expected a number in (0, 1)", cfg.val_fraction)));
+    }
+    let started = std::time::Instant::now();
+    let (manifest, batches) = read_table(data_dir)?;
+    check_table_spec(&manifest, spec, data_dir)?;
+    let data = training_data(spec, &batches);
+    drop(batches);
+    let (predicted, ranges) = output_layout(spec);
+    let in_dim = spec.obs_dim + spec.action_dim;
+    let out_dim = predicted.len();
+
+    // Split by episode.
+    let (mut xt, mut yt, mut xv, mut yv) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for r in 0..data.rows {
+        let (x, y) = (&data.x[r * in_dim..(r + 1) * in_dim], &data.y[r * out_dim..(r + 1) * out_dim]);
+        if is_validation_episode(data.episode[r], cfg.val_fraction, cfg.seed) {
+            xv.extend_from_slice(x);
+            yv.extend_from_slice(y);
+        } else {
+            xt.extend_from_slice(x);
+            yt.extend_from_slice(y);
+        }
+    }
+    let (n_train, n_val) = (xt.len() / in_dim, xv.len() / in_dim);
+    if n_train == 0 || n_val == 0 {
+        return Err(ModelError::Config(format!(
+            "{}: {} training and {} validation rows after the split by episode; need both (more episodes or another --val-fraction)",
+            data_dir.display(),
+            n_train,
+            n_val
+        )));
+    }
+    // Input statistics from the training rows.
+    let mut mean = vec![0f64; in_dim];
+    let mut sq = vec![0f64; in_dim];
+    for row in xt.chunks_exact(in_dim) {
+        for (i, &v) in row.iter().enumerate() {
+            mean[i] += v as f64;
+            sq[i] += (v as f64) * (v as f64);
+        }
+    }
+    let n = n_train as f64;
+    let input_mean: Vec<f32> = mean.iter().map(|m| (m / n) as f32).collect();
+    let input_std: Vec<f32> = (0..in_dim)
+        .map(|i| {
+            let var = (sq[i] / n - (mean[i] / n).powi(2)).max(0.0);
+            // Constant inputs (e.g. closed fingers in push) are left unscaled.
+            if var.sqrt() < 1e-6 { 1.0 } else { var.sqrt() as f32 }
+        })
+        .collect();
+
+    tch::manual_seed(cfg.seed as i64);
+    let model = WorldModel::new(spec.obs_dim, spec.action_dim, out_dim, &cfg.hidden, &input_mean, &input_std, device);
+    let x_train = model.standardize(&tensor2d(&xt, in_dim, device));
+    let y_train = tensor2d(&yt, out_dim, device);
+    let x_val = model.standardize(&tensor2d(&xv, in_dim, device));
+    let y_val = tensor2d(&yv, out_dim, device);
+    let mut opt = nn::Adam { beta1: 0.9, beta2: 0.999, wd: 0.0, eps: 1e-8, amsgrad: false }.build(&model.vs, cfg.lr)?;
+
+    let bar = if progress { indicatif::ProgressBar::new(cfg.steps as u64) } else { indicatif::ProgressBar::hidden() };
+    bar.set_style(indicatif::ProgressStyle::with_template("train {bar:30} {pos}/{len} steps {msg}").expect("template"));
+    let val_loss = |m: &WorldModel| -> (f64, Vec<f64>) {
+        tch::no_grad(|| {
+            let mut total = vec![0f64; ranges.len()];
+            let chunk = 16384i64;
+            let mut start = 0i64;
+            while start < n_val as i64 {
+                let len = chunk.min(n_val as i64 - start);
+                let (mu, v) = m.forward_std(&x_val.narrow(0, start, len));
+                let y = y_val.narrow(0, start, len);
+                for (j, (_, a, b)) in ranges.iter().enumerate() {
+                    let w = (*b - *a) as i64;
+                    let nll = gaussian_nll_rows(&mu.narrow(1, *a as i64, w), &v.narrow(1, *a as i64, w), &y.narrow(1, *a as i64, w));
+                    total[j] += nll.sum(Kind::Double).double_value(&[]);
+                }
+                start += len;
+            }
+            let per: Vec<f64> = total.iter().map(|t| t / n_val as f64).collect();
+            (per.iter().sum(), per)
+        })
+    };
+    let mut best = (f64::INFINITY, Vec::new(), 0usize);
+    let snapshot = |m: &WorldModel| -> Vec<(String, Tensor)> {
+        let mut vars: Vec<(String, Tensor)> = m.vs.variables().into_iter().map(|(k, t)| (k, t.detach().copy())).collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        vars
+    };
+    let mut best_weights: Option<Vec<(String, Tensor)>> = None;
+    let mut train_nll = 0.0;
+    for step in 1..=cfg.steps {
+        let idx = Tensor::randint(n_train as i64, [cfg.batch_size as i64], (Kind::Int64, device));
+        let (mu, v) = model.forward_std(&x_train.index_select(0, &idx));
+        let loss = gaussian_nll_rows(&mu, &v, &y_train.index_select(0, &idx)).mean(Kind::Float);
+        match cfg.grad_clip {
+            Some(c) => opt.backward_step_clip_norm(&loss, c),
+            None => opt.backward_step(&loss),
+        }
+        train_nll = 0.98 * train_nll + 0.02 * loss.double_value(&[]);
+        if step % cfg.eval_every == 0 || step == cfg.steps {
+            let (val, per) = val_loss(&model);
+            if val < best.0 {
+                best = (val, per, step);
+                best_weights = Some(snapshot(&model));
+            }
+            bar.set_message(format!("train NLL {train_nll:.3}  val NLL {val:.3}  best {:.3} @ {}", best.0, best.2));
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    // Keep the best-validation checkpoint.
+    if let Some(saved) = &best_weights {
+        let vars = model.vs.variables();
+        tch::no_grad(|| {
+            for (name, t) in saved {
+                vars[name].shallow_clone().copy_(t);
+            }
+        });
+    }
+
+    // Write the model directory atomically.
+    let tmp = model_dir.with_file_name(format!(".{}.tmp", model_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()));
+    let io = |path: &Path, e: std::io::Error| ModelError::Io { path: path.to_path_buf(), message: e.to_string() };
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
+    }
+    std::fs::create_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
+    let weights = tmp.join(WEIGHTS);
+    model.vs.save(&weights)?;
+    let card = ModelCard {
+        env: spec.name.clone(),
+        env_hash: spec.content_hash(),
+        data_hash: manifest.content_hash(),
+        data: data_dir.display().to_string(),
+        train: cfg.clone(),
+        obs_dim: spec.obs_dim,
+        action_dim: spec.action_dim,
+        predicted,
+        entities: ranges.clone(),
+        input_mean,
+        input_std,
+        train_rows: n_train,
+        val_rows: n_val,
+        best_step: best.2,
+        val_nll: best.0,
+        val_nll_per_entity: ranges.iter().map(|r| r.0.clone()).zip(best.1.iter().copied()).collect(),
+        seconds: started.elapsed().as_secs_f64(),
+        weights_sha256: crate::table::sha256_file(&weights)?,
+    };
+    let card_path = tmp.join(CARD);
+    std::fs::write(&card_path, serde_json::to_string_pretty(&card).expect("card serializes") + "\n").map_err(|e| io(&card_path, e))?;
+    if model_dir.exists() {
+        std::fs::remove_dir_all(model_dir).map_err(|e| io(model_dir, e))?;
+    }
+    if let Some(parent) = model_dir.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).map_err(|e| io(parent, e))?;
+    }
+    std::fs::rename(&tmp, model_dir).map_err(|e| io(model_dir, e))?;
+    Ok(Trained { model, card })
+}
+
+/// Checks that a table was written for this env spec.
+pub fn check_table_spec(manifest: &Manifest, spec: &EnvSpec, dir: &Path) -> Result<(), ModelError> {
+    let hash = manifest.metadata.get(caiac_schemas::metadata::ENV_HASH);
+    if hash != Some(&spec.content_hash()) {
+        return Err(ModelError::Config(format!(
+            "{}: the table was written for env spec `{}` (hash {}), not for `{}` as loaded now; pass the spec it was made with or redo the table",
+            dir.display(),
+            manifest.metadata.get(caiac_schemas::metadata::ENV_NAME).map(String::as_str).unwrap_or("?"),
+            hash.map(String::as_str).unwrap_or("none"),
+            spec.name
+        )));
+    }
+    Ok(())
+}
+
+/// Loads a model directory written by [`train`].
+pub fn load(model_dir: &Path, device: Device) -> Result<(WorldModel, ModelCard), ModelError> {
+    let card_path = model_dir.join(CARD);
+    let text = std::fs::read_to_string(&card_path).map_err(|e| ModelError::Io {
+        path: card_path.clone(),
+        message: format!("{e}; is this a model directory written by `caiac train-model`?"),
+    })?;
+    let card: ModelCard = serde_json::from_str(&text).map_err(|e| ModelError::Io { path: card_path.clone(), message: format!("not a model card: {e}") })?;
+    let out_dim = card.predicted.len();
+    let mut model = WorldModel::new(card.obs_dim, card.action_dim, out_dim, &card.train.hidden, &card.input_mean, &card.input_std, device);
+    model.vs.load(model_dir.join(WEIGHTS))?;
+    Ok((model, card))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn initial_variance_is_about_one() {
+        let c = variance_offset();
+        let v = (1.0 + c.exp()).ln() + 1e-8;
+        assert!((v - 1.0).abs() < 1e-12, "{v}");
+        let m = WorldModel::new(3, 2, 4, &[8, 8], &[0.0; 5], &[1.0; 5], Device::Cpu);
+        let x = Tensor::zeros([2, 5], (Kind::Float, Device::Cpu));
+        let (_, v) = m.forward_std(&x);
+        // Zero input and zero biases: heads output z = 0, so v = softplus(c) + 1e-8 = 1.
+        let got: Vec<f32> = Vec::try_from(&v.flatten(0, -1)).unwrap();
+        assert!(got.iter().all(|&x| (x - 1.0).abs() < 1e-6), "{got:?}");
+    }
+
+    #[test]
+    fn nll_matches_the_closed_form() {
+        let mu = Tensor::from_slice(&[0.0f32, 1.0]).view([1, 2]);
+        let v = Tensor::from_slice(&[1.0f32, 4.0]).view([1, 2]);
+        let y = Tensor::from_slice(&[1.0f32, 3.0]).view([1, 2]);
+        let got = gaussian_nll_rows(&mu, &v, &y).double_value(&[0]);
+        let ln2pi = (2.0 * std::f64::consts::PI).ln();
+        let want = 0.5 * (1.0 + 0.0 + ln2pi) + 0.5 * (4.0 / 4.0 + 4f64.ln() + ln2pi);
+        assert!((got - want).abs() < 1e-5, "{got} vs {want}");
+    }
+
+    #[test]
+    fn validation_split_is_by_episode_and_seeded() {
+        let held: Vec<u64> = (0..1000).filter(|&e| is_validation_episode(e, 0.1, 0)).collect();
+        assert!((70..130).contains(&held.len()), "{}", held.len());
+        assert_eq!(held, (0..1000).filter(|&e| is_validation_episode(e, 0.1, 0)).collect::<Vec<_>>());
+    }
+
+    #[test]
+    fn weights_are_orthogonal_and_biases_zero() {
+        let m = WorldModel::new(6, 2, 3, &[8], &[0.0; 8], &[1.0; 8], Device::Cpu);
+        let w = &m.hidden[0].ws; // 8 x 8
+        let wwt = w.matmul(&w.tr());
+        let eye = Tensor::eye(8, (Kind::Float, Device::Cpu));
+        assert!((wwt - eye).abs().max().double_value(&[]) < 1e-4);
+        assert_eq!(m.hidden[0].bs.as_ref().unwrap().abs().sum(Kind::Float).double_value(&[]), 0.0);
+    }
+}

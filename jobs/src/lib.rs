@@ -16,8 +16,8 @@ Stages, each Parquet in and Parquet out:
   ingest        raw datasets (D4RL HDF5, Minari, NumPy .npz) -> transitions table   [available]
   collect       MuJoCo data collection -> transitions table with simulator state   [available]
   oracle        exact influence ground truth from the simulator -> oracle table   [available]
-  train-model   Gaussian world model (tch)                                          [planned]
-  score         CAI per entity -> influence table                                   [planned]
+  train-model   Gaussian world model (tch) -> model directory                        [available]
+  score         CAI per entity -> influence table                                   [available]
   augment       SQL swap plan and counterfactual shards                             [planned]
   validate      feasibility of counterfactuals in MuJoCo, report                    [planned]
 
@@ -40,6 +40,19 @@ pub enum Command {
     /// Exact influence ground truth: per sampled state, the spread of each entity's next
     /// state across many actions.
     Oracle(OracleArgs),
+    /// Train the Gaussian world model on a transitions table.
+    TrainModel(TrainArgs),
+    /// Score causal action influence per transition and entity into the influence table.
+    Score(ScoreArgs),
+    /// ROC AUC of an influence table's CAI against an oracle table.
+    EvaluateInfluence {
+        #[arg(long)]
+        env: String,
+        #[arg(long)]
+        influence: PathBuf,
+        #[arg(long)]
+        oracle: PathBuf,
+    },
     /// Benchmarks that print throughput figures (build with --release for real numbers).
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -100,6 +113,89 @@ pub struct CollectArgs {
     pub rows_per_file: usize,
     #[arg(long, default_value_t = TableOptions::default().rows_per_group)]
     pub rows_per_group: usize,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct TrainArgs {
+    #[arg(long)]
+    pub env: String,
+    /// Transitions table directory.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Model directory to write (model.safetensors, card.json).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Gradient steps (the reference used 100k).
+    #[arg(long, default_value_t = 20_000)]
+    pub steps: usize,
+    /// Learning rate (default: the spec's model.lr).
+    #[arg(long)]
+    pub lr: Option<f64>,
+    /// Batch size (default: the spec's model.batch_size).
+    #[arg(long)]
+    pub batch_size: Option<usize>,
+    /// Hidden layer widths, comma separated (default: the spec's model.hidden).
+    #[arg(long, value_delimiter = ',')]
+    pub hidden: Option<Vec<usize>>,
+    #[arg(long, default_value_t = 0.1)]
+    pub val_fraction: f64,
+    #[arg(long, default_value_t = 500)]
+    pub eval_every: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// cpu or cuda.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct ScoreArgs {
+    #[arg(long)]
+    pub env: String,
+    /// Model directory written by train-model.
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Transitions table directory.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Influence table directory.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Uniform actions per state (K).
+    #[arg(long, default_value_t = 64)]
+    pub actions: usize,
+    /// States per forward batch.
+    #[arg(long, default_value_t = 256)]
+    pub batch_states: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Score only partition i of n (0-based), e.g. 0/4; other processes can score the rest.
+    #[arg(long)]
+    pub partition: Option<String>,
+    /// f32 or bf16 (hidden layers in bfloat16).
+    #[arg(long, default_value = "f32")]
+    pub precision: String,
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+}
+
+fn parse_device(s: &str) -> Result<tch::Device, Failure> {
+    match s {
+        "cpu" => Ok(tch::Device::Cpu),
+        "cuda" if tch::Cuda::is_available() => Ok(tch::Device::Cuda(0)),
+        "cuda" => Err(Failure::bad_input("--device cuda: libtorch sees no CUDA device (see README, CUDA mode)")),
+        other => Err(Failure::bad_input(format!("--device is `{other}`, expected cpu or cuda"))),
+    }
+}
+
+fn parse_partition(s: &str) -> Result<(usize, usize), Failure> {
+    let bad = || Failure::bad_input(format!("--partition is `{s}`, expected i/n with 0 <= i < n, e.g. 0/4"));
+    let (i, n) = s.split_once('/').ok_or_else(bad)?;
+    let (i, n): (usize, usize) = (i.trim().parse().map_err(|_| bad())?, n.trim().parse().map_err(|_| bad())?);
+    if n == 0 || i >= n {
+        return Err(bad());
+    }
+    Ok((i, n))
 }
 
 #[derive(Subcommand, Debug)]
@@ -268,6 +364,86 @@ fn execute(cli: Cli) -> Result<(), Failure> {
                 .filter_map(|(k, v)| k.strip_prefix("influenced_fraction.").map(|e| format!("{e} {:.2}", v.as_f64().unwrap_or(0.0))))
                 .collect();
             println!("oracle: {} rows into {}; influenced fraction: {}", m.rows, config.out.display(), fractions.join(", "));
+            Ok(())
+        }
+        Command::TrainModel(a) => {
+            use caiac_pipeline::model::{self, ModelError, TrainConfig};
+            let spec = load_spec(&a.env)?;
+            let mut cfg = TrainConfig::for_spec(&spec, a.steps);
+            if let Some(lr) = a.lr {
+                cfg.lr = lr;
+            }
+            if let Some(b) = a.batch_size {
+                cfg.batch_size = b;
+            }
+            if let Some(h) = a.hidden {
+                cfg.hidden = h;
+            }
+            cfg.val_fraction = a.val_fraction;
+            cfg.eval_every = a.eval_every;
+            cfg.seed = a.seed;
+            let device = parse_device(&a.device)?;
+            let t = model::train(&spec, &a.data, &a.out, &cfg, device, true).map_err(|e| match e {
+                ModelError::Config(m) => Failure::bad_input(m),
+                ModelError::Table(t) => Failure::bad_input(t.to_string()),
+                other => Failure::failed(other.to_string()),
+            })?;
+            let per: Vec<String> = t.card.val_nll_per_entity.iter().map(|(n, v)| format!("{n} {v:.3}")).collect();
+            println!(
+                "trained {} steps in {:.1} s on {} rows; best validation NLL {:.3} at step {} ({}); model in {}",
+                cfg.steps,
+                t.card.seconds,
+                t.card.train_rows,
+                t.card.val_nll,
+                t.card.best_step,
+                per.join(", "),
+                a.out.display()
+            );
+            Ok(())
+        }
+        Command::Score(a) => {
+            use caiac_pipeline::score::{self, ScoreConfig, ScoreError};
+            let spec = load_spec(&a.env)?;
+            let cfg = ScoreConfig {
+                model_dir: a.model,
+                data: a.data,
+                out: a.out,
+                actions: a.actions,
+                batch_states: a.batch_states,
+                seed: a.seed,
+                partition: a.partition.as_deref().map(parse_partition).transpose()?,
+                precision: a.precision.parse().map_err(Failure::bad_input)?,
+                device: parse_device(&a.device)?,
+                progress: true,
+            };
+            let (m, s) = score::run(&spec, &cfg).map_err(|e| match e {
+                ScoreError::Config(m) => Failure::bad_input(m),
+                ScoreError::Table(t) => Failure::bad_input(t.to_string()),
+                ScoreError::Model(m) => Failure::bad_input(m.to_string()),
+            })?;
+            println!(
+                "scored {} shards ({} already current), {} transitions in {:.1} s ({:.0} transitions/s); {}",
+                s.shards_scored,
+                s.shards_skipped,
+                s.transitions,
+                s.seconds,
+                s.transitions_per_second,
+                match m {
+                    Some(m) => format!("influence table complete: {} rows in {}", m.rows, cfg.out.display()),
+                    None => "table incomplete until every partition is scored".to_string(),
+                }
+            );
+            Ok(())
+        }
+        Command::EvaluateInfluence { env, influence, oracle } => {
+            let spec = load_spec(&env)?;
+            let e = caiac_pipeline::metrics::evaluate_influence(&influence, &oracle, &spec.agent().name)
+                .map_err(|e| Failure::bad_input(e.to_string()))?;
+            let fmt = |a: Option<f64>| a.map(|x| format!("{x:.4}")).unwrap_or_else(|| "n/a (one class)".into());
+            println!("ROC AUC of CAI vs the simulator oracle over {} object (state, entity) pairs: {}", e.pairs, fmt(e.auc_objects));
+            for (name, auc, n) in &e.per_entity {
+                println!("  {name:<10} {} ({n} pairs)", fmt(*auc));
+            }
             Ok(())
         }
         Command::Bench(BenchCommand::Collect { env, episodes, expert_fraction, threads }) => {

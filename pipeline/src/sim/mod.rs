@@ -3,7 +3,7 @@
 //! episode runner.
 //!
 //! Typical use:
-//! ```ignore
+//! ```no_run
 //! // (path is `caiac_pipeline::sim` in the scratch crate; `crate::sim` once moved)
 //! use caiac_pipeline::sim::{load_model, FetchEnv, TaskSpec, InitMode, PushExpert, run_episode};
 //! let model = load_model(2).unwrap();

@@ -1,0 +1,130 @@
+//! Measures of the pipeline's outputs: ROC AUC of CAI scores against the simulator oracle.
+
+use crate::table::{TableError, read_table};
+use arrow::array::{AsArray, RecordBatch};
+use arrow::datatypes::{Float32Type, Int32Type, UInt32Type, UInt64Type};
+use serde::Serialize;
+use std::collections::HashMap;
+use std::path::Path;
+
+/// Area under the ROC curve of `scores` for binary `labels` (ties count one half), by the
+/// rank-sum formula. `None` when one class is empty.
+pub fn roc_auc(scores: &[f32], labels: &[bool]) -> Option<f64> {
+    let mut idx: Vec<usize> = (0..scores.len()).collect();
+    idx.sort_by(|&a, &b| scores[a].total_cmp(&scores[b]));
+    let (pos, neg) = (labels.iter().filter(|&&l| l).count(), labels.iter().filter(|&&l| !l).count());
+    if pos == 0 || neg == 0 {
+        return None;
+    }
+    // Average ranks over ties.
+    let mut rank_sum_pos = 0f64;
+    let mut i = 0;
+    while i < idx.len() {
+        let mut j = i + 1;
+        while j < idx.len() && scores[idx[j]] == scores[idx[i]] {
+            j += 1;
+        }
+        let avg_rank = (i + j + 1) as f64 / 2.0; // ranks are 1-based
+        rank_sum_pos += idx[i..j].iter().filter(|&&k| labels[k]).count() as f64 * avg_rank;
+        i = j;
+    }
+    Some((rank_sum_pos - (pos * (pos + 1)) as f64 / 2.0) / (pos as f64 * neg as f64))
+}
+
+/// ROC curve points (false positive rate, true positive rate), thresholds descending.
+pub fn roc_curve(scores: &[f32], labels: &[bool]) -> Vec<(f64, f64)> {
+    let mut idx: Vec<usize> = (0..scores.len()).collect();
+    idx.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]));
+    let pos = labels.iter().filter(|&&l| l).count().max(1) as f64;
+    let neg = labels.iter().filter(|&&l| !l).count().max(1) as f64;
+    let (mut tp, mut fp) = (0f64, 0f64);
+    let mut points = vec![(0.0, 0.0)];
+    for (n, &k) in idx.iter().enumerate() {
+        if labels[k] { tp += 1.0 } else { fp += 1.0 }
+        if n + 1 == idx.len() || scores[idx[n + 1]] != scores[k] {
+            points.push((fp / neg, tp / pos));
+        }
+    }
+    points
+}
+
+/// CAI scores joined with oracle labels.
+#[derive(Debug, Clone, Serialize)]
+pub struct InfluenceEvaluation {
+    /// AUC over all object entities' (state, entity) pairs.
+    pub auc_objects: Option<f64>,
+    pub per_entity: Vec<(String, Option<f64>, usize)>,
+    pub pairs: usize,
+    #[serde(skip)]
+    pub scores: Vec<f32>,
+    #[serde(skip)]
+    pub labels: Vec<bool>,
+}
+
+fn entity_names(b: &RecordBatch) -> Vec<String> {
+    let d = b.column_by_name("entity").unwrap().as_dictionary::<Int32Type>();
+    let names = d.values().as_string::<i32>();
+    d.keys().values().iter().map(|&k| names.value(k as usize).to_string()).collect()
+}
+
+/// Joins the influence table with the oracle table on (episode, t, entity) and computes ROC
+/// AUC of the raw CAI against `influenced`, for object entities (the agent is always
+/// influenced, so it has one class only).
+pub fn evaluate_influence(influence: &Path, oracle: &Path, agent: &str) -> Result<InfluenceEvaluation, TableError> {
+    let (_, ob) = read_table(oracle)?;
+    let mut label: HashMap<(u64, u32, String), bool> = HashMap::new();
+    for b in &ob {
+        let ep = b.column_by_name("episode").unwrap().as_primitive::<UInt64Type>();
+        let t = b.column_by_name("t").unwrap().as_primitive::<UInt32Type>();
+        let inf = b.column_by_name("influenced").unwrap().as_boolean();
+        for (r, name) in entity_names(b).into_iter().enumerate() {
+            label.insert((ep.value(r), t.value(r), name), inf.value(r));
+        }
+    }
+    let (_, ib) = read_table(influence)?;
+    let mut per: HashMap<String, (Vec<f32>, Vec<bool>)> = HashMap::new();
+    let (mut scores, mut labels) = (Vec::new(), Vec::new());
+    for b in &ib {
+        let ep = b.column_by_name("episode").unwrap().as_primitive::<UInt64Type>();
+        let t = b.column_by_name("t").unwrap().as_primitive::<UInt32Type>();
+        let cai = b.column_by_name("cai").unwrap().as_primitive::<Float32Type>();
+        for (r, name) in entity_names(b).into_iter().enumerate() {
+            if let Some(&l) = label.get(&(ep.value(r), t.value(r), name.clone())) {
+                let e = per.entry(name.clone()).or_default();
+                e.0.push(cai.value(r));
+                e.1.push(l);
+                if name != agent {
+                    scores.push(cai.value(r));
+                    labels.push(l);
+                }
+            }
+        }
+    }
+    let mut per_entity: Vec<(String, Option<f64>, usize)> = per.iter().map(|(n, (s, l))| (n.clone(), roc_auc(s, l), s.len())).collect();
+    per_entity.sort_by(|a, b| a.0.cmp(&b.0));
+    Ok(InfluenceEvaluation { auc_objects: roc_auc(&scores, &labels), per_entity, pairs: scores.len(), scores, labels })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn auc_of_perfect_random_and_inverted_scores() {
+        let labels = [false, false, true, true];
+        assert_eq!(roc_auc(&[0.1, 0.2, 0.8, 0.9], &labels), Some(1.0));
+        assert_eq!(roc_auc(&[0.9, 0.8, 0.2, 0.1], &labels), Some(0.0));
+        assert_eq!(roc_auc(&[0.5; 4], &labels), Some(0.5));
+        // One positive ranked between the negatives.
+        assert_eq!(roc_auc(&[0.1, 0.3, 0.2, 0.9], &labels), Some(0.75));
+        assert_eq!(roc_auc(&[0.1, 0.2], &[true, true]), None);
+    }
+
+    #[test]
+    fn roc_curve_runs_from_origin_to_one() {
+        let c = roc_curve(&[0.1, 0.4, 0.35, 0.8], &[false, false, true, true]);
+        assert_eq!(c.first(), Some(&(0.0, 0.0)));
+        assert_eq!(c.last(), Some(&(1.0, 1.0)));
+        assert!(c.windows(2).all(|w| w[0].0 <= w[1].0 && w[0].1 <= w[1].1));
+    }
+}

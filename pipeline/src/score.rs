@@ -1,0 +1,499 @@
+//! Score: causal action influence per transition and entity into the influence table.
+//!
+//! For every transition's state `s` (METHOD.md section 3):
+//! 1. draw K actions uniformly from the action box, seeded by `(seed, episode, t)`, so a
+//!    state's score does not depend on how the work is partitioned;
+//! 2. run the world model on `(s, a_k)`. The first layer splits into a state part, computed
+//!    once per state, and an action part: `W1 [s; a] + b = (W_s s + b) + W_a a`;
+//! 3-6. compute `C_j(s)` per entity with the fused estimator in [`crate::cai`], in parallel
+//!    over states;
+//! 7. smooth each entity's scores over time within each episode (width `w` from the spec);
+//! 8. `controlled = smoothed > theta`.
+//!
+//! Partitions: the influence table has one shard per input file (`part-NNNNN.parquet`, same
+//! name as the input file; episodes never span files, so smoothing never needs a neighbour
+//! file). `--partition i/n` scores the i-th of n contiguous ranges of input files, so several
+//! processes can share the work. Each shard is written atomically with a sidecar
+//! `part-NNNNN.json` fingerprint (input file hash, model card hash, K, seed, precision); a
+//! shard whose fingerprint matches is skipped, so reruns resume. The manifest is written by
+//! whichever run finds every shard present and matching: until then the table is incomplete.
+
+use crate::cai;
+use crate::model::{self, ModelCard, ModelError, WorldModel};
+use crate::sim::Rng;
+use crate::table::{MANIFEST, Manifest, ManifestFile, TableError, sha256_file};
+use arrow::array::{ArrayRef, AsArray, BooleanArray, DictionaryArray, Float32Array, Int32Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
+use arrow::datatypes::{DataType, Field, Float32Type, Int32Type, Schema, UInt32Type, UInt64Type};
+use caiac_schemas::EnvSpec;
+use parquet::arrow::ArrowWriter;
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::basic::{Compression, ZstdLevel};
+use parquet::file::metadata::KeyValue;
+use parquet::file::properties::WriterProperties;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use tch::{Device, Kind, Tensor};
+
+/// Numeric precision of the model's hidden layers during scoring.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    F32,
+    /// Hidden layers and heads in bfloat16 (AMX / AVX-512 BF16 on this CPU); the variance
+    /// transform and the KL math stay in f32.
+    Bf16,
+}
+
+impl std::str::FromStr for Precision {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "f32" => Ok(Precision::F32),
+            "bf16" => Ok(Precision::Bf16),
+            _ => Err(format!("unknown precision `{s}`: expected f32 or bf16")),
+        }
+    }
+}
+
+/// What to score.
+#[derive(Debug, Clone)]
+pub struct ScoreConfig {
+    pub model_dir: PathBuf,
+    pub data: PathBuf,
+    pub out: PathBuf,
+    /// Number of uniform actions K (METHOD.md: 64).
+    pub actions: usize,
+    /// States per forward batch (rows = states x K).
+    pub batch_states: usize,
+    pub seed: u64,
+    /// `Some((i, n))`: only the i-th of n partitions (0-based).
+    pub partition: Option<(usize, usize)>,
+    pub precision: Precision,
+    pub device: Device,
+    pub progress: bool,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ScoreError {
+    #[error("{0}")]
+    Config(String),
+    #[error("{0}")]
+    Model(#[from] ModelError),
+    #[error("{0}")]
+    Table(#[from] TableError),
+}
+
+/// The fingerprint a shard is written with; equal fingerprints mean equal shards.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ShardFingerprint {
+    pub input_file: String,
+    pub input_sha256: String,
+    pub model_hash: String,
+    pub actions: usize,
+    pub seed: u64,
+    pub precision: Precision,
+    pub threshold: f64,
+    pub smoothing_width: usize,
+}
+
+/// A shard's sidecar: its fingerprint and what it holds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ShardSidecar {
+    pub fingerprint: ShardFingerprint,
+    pub file: ManifestFile,
+}
+
+/// Summary of a score run.
+#[derive(Debug, Clone, Serialize)]
+pub struct ScoreSummary {
+    pub shards_scored: usize,
+    pub shards_skipped: usize,
+    pub transitions: u64,
+    pub seconds: f64,
+    pub transitions_per_second: f64,
+    /// True when the manifest was written (every shard is present).
+    pub complete: bool,
+}
+
+/// The influence table's schema (long format: one row per transition and entity).
+pub fn influence_schema(spec: &EnvSpec, source: &str, model_hash: &str) -> Arc<Schema> {
+    let mut meta = caiac_schemas::transitions::table_metadata("influence", spec, source);
+    meta.insert("caiac.model.hash".into(), model_hash.into());
+    Arc::new(
+        Schema::new(vec![
+            Field::new("episode", DataType::UInt64, false),
+            Field::new("t", DataType::UInt32, false),
+            Field::new("entity", DataType::Dictionary(Box::new(DataType::Int32), Box::new(DataType::Utf8)), false),
+            Field::new("cai", DataType::Float32, false),
+            Field::new("cai_smoothed", DataType::Float32, false),
+            Field::new("controlled", DataType::Boolean, false),
+        ])
+        .with_metadata(meta),
+    )
+}
+
+/// The model's layers prepared for scoring at a precision.
+pub struct ScoringNet<'a> {
+    model: &'a WorldModel,
+    w_state: Tensor,
+    w_action: Tensor,
+    b1: Tensor,
+    /// Layers after the first and the two heads, in the scoring precision.
+    rest: Vec<(Tensor, Tensor)>,
+    mean_head: (Tensor, Tensor),
+    var_head: (Tensor, Tensor),
+    kind: Kind,
+}
+
+impl<'a> ScoringNet<'a> {
+    pub fn new(model: &'a WorldModel, precision: Precision) -> Self {
+        let kind = match precision {
+            Precision::F32 => Kind::Float,
+            Precision::Bf16 => Kind::BFloat16,
+        };
+        let o = model.obs_dim as i64;
+        let first = &model.hidden[0];
+        let conv = |l: &tch::nn::Linear| (l.ws.detach().to_kind(kind), l.bs.as_ref().expect("bias").detach().to_kind(kind));
+        ScoringNet {
+            model,
+            w_state: first.ws.detach().narrow(1, 0, o),
+            w_action: first.ws.detach().narrow(1, o, model.action_dim as i64),
+            b1: first.bs.as_ref().expect("bias").detach(),
+            rest: model.hidden[1..].iter().map(conv).collect(),
+            mean_head: conv(&model.mean_head),
+            var_head: conv(&model.var_head),
+            kind,
+        }
+    }
+
+    /// Means and variances for `b` states x `k` actions: (`b*k x out`, `b*k x out`), f32.
+    pub fn forward(&self, obs: &Tensor, actions: &Tensor, b: i64, k: i64) -> (Tensor, Tensor) {
+        let o = self.model.obs_dim as i64;
+        let mean = &self.model.input_mean;
+        let std = &self.model.input_std;
+        // state part of the first layer, once per state
+        let s = (obs - mean.narrow(0, 0, o)) / std.narrow(0, 0, o);
+        let h_s = s.matmul(&self.w_state.tr()) + &self.b1; // b x H
+        // action part, once per (state, action)
+        let a = (actions - mean.narrow(0, o, self.model.action_dim as i64)) / std.narrow(0, o, self.model.action_dim as i64);
+        let h_a = a.matmul(&self.w_action.tr()); // b*k x H
+        let hidden = h_s.size()[1];
+        let pre = (h_s.unsqueeze(1) + h_a.view([b, k, hidden])).view([b * k, hidden]);
+        let mut h = pre.relu().to_kind(self.kind);
+        for (w, bias) in &self.rest {
+            h = h.linear(w, Some(bias)).relu();
+        }
+        let mu = h.linear(&self.mean_head.0, Some(&self.mean_head.1)).to_kind(Kind::Float);
+        let z = h.linear(&self.var_head.0, Some(&self.var_head.1)).to_kind(Kind::Float);
+        let v = ((z + model::variance_offset()).softplus() + model::VAR_MIN).clamp(model::VAR_MIN, model::VAR_MAX);
+        (mu, v)
+    }
+}
+
+/// K uniform actions for the state `(episode, t)`, row-major `K x A`.
+pub fn state_actions(spec: &EnvSpec, seed: u64, episode: u64, t: u32, k: usize) -> Vec<f32> {
+    let mut rng = Rng::for_episode(seed ^ 0x6361_6920, (episode << 24) | t as u64);
+    (0..k)
+        .flat_map(|_| (0..spec.action_dim).map(|a| rng.uniform(spec.action_low[a], spec.action_high[a]) as f32).collect::<Vec<_>>())
+        .collect()
+}
+
+/// CAI of every entity for a run of states: returns `states x entities` (row-major).
+pub fn score_states(net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, obs: &[f32], keys: &[(u64, u32)], k: usize, seed: u64, device: Device) -> Vec<f32> {
+    let b = keys.len();
+    let od = spec.obs_dim;
+    let actions: Vec<f32> = keys.iter().flat_map(|&(e, t)| state_actions(spec, seed, e, t, k)).collect();
+    let obs_t = Tensor::from_slice(obs).view([b as i64, od as i64]).to_device(device);
+    let act_t = Tensor::from_slice(&actions).view([(b * k) as i64, spec.action_dim as i64]).to_device(device);
+    let (mu, v) = tch::no_grad(|| net.forward(&obs_t, &act_t, b as i64, k as i64));
+    let out = card.predicted.len();
+    let mu: Vec<f32> = Vec::try_from(&mu.to_device(Device::Cpu).flatten(0, -1)).expect("f32 tensor");
+    let v: Vec<f32> = Vec::try_from(&v.to_device(Device::Cpu).flatten(0, -1)).expect("f32 tensor");
+    let n_ent = card.entities.len();
+    let mut result = vec![0f32; b * n_ent];
+    result.par_chunks_mut(n_ent).enumerate().for_each_init(
+        || (Vec::new(), Vec::new()),
+        |(mu_j, v_j): &mut (Vec<f32>, Vec<f32>), (s, row)| {
+            for (j, (_, lo, hi)) in card.entities.iter().enumerate() {
+                let d = hi - lo;
+                mu_j.clear();
+                v_j.clear();
+                for kk in 0..k {
+                    let base = (s * k + kk) * out;
+                    mu_j.extend_from_slice(&mu[base + lo..base + hi]);
+                    v_j.extend_from_slice(&v[base + lo..base + hi]);
+                }
+                row[j] = cai::cai(mu_j, v_j, k, d) as f32;
+            }
+        },
+    );
+    result
+}
+
+fn pq_err(path: &Path) -> impl FnOnce(parquet::errors::ParquetError) -> TableError + '_ {
+    move |source| TableError::Parquet { path: path.to_path_buf(), source }
+}
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TableError + '_ {
+    move |source| TableError::Io { path: path.to_path_buf(), source }
+}
+
+/// Scores one input file into influence batches (one batch per group of whole episodes).
+fn score_file(path: &Path, net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, cfg: &ScoreConfig, schema: &Arc<Schema>) -> Result<Vec<RecordBatch>, ScoreError> {
+    let file = std::fs::File::open(path).map_err(io_err(path))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq_err(path))?;
+    let roots: Vec<usize> = ["episode", "t", "obs"]
+        .iter()
+        .map(|c| builder.schema().index_of(c).map_err(|_| ScoreError::Config(format!("{}: column `{c}` is missing; expected a transitions table", path.display()))))
+        .collect::<Result<_, _>>()?;
+    let mask = parquet::arrow::ProjectionMask::roots(builder.parquet_schema(), roots);
+    let reader = builder.with_projection(mask).build().map_err(pq_err(path))?;
+    let (mut keys, mut obs): (Vec<(u64, u32)>, Vec<f32>) = (Vec::new(), Vec::new());
+    for batch in reader {
+        let batch = batch.map_err(|e| TableError::Invalid { path: path.to_path_buf(), message: e.to_string() })?;
+        let ep = batch.column(0).as_primitive::<UInt64Type>();
+        let t = batch.column(1).as_primitive::<UInt32Type>();
+        let o = batch.column(2).as_fixed_size_list();
+        if o.value_length() as usize != spec.obs_dim {
+            return Err(ScoreError::Config(format!("{}: column `obs` has {} dims, the model expects {}", path.display(), o.value_length(), spec.obs_dim)));
+        }
+        for r in 0..batch.num_rows() {
+            keys.push((ep.value(r), t.value(r)));
+        }
+        obs.extend_from_slice(o.values().as_primitive::<Float32Type>().values());
+    }
+    // CAI per state, in batches.
+    let n_ent = card.entities.len();
+    let mut scores = Vec::with_capacity(keys.len() * n_ent);
+    for (chunk_keys, chunk_obs) in keys.chunks(cfg.batch_states).zip(obs.chunks(cfg.batch_states * spec.obs_dim)) {
+        scores.extend(score_states(net, card, spec, chunk_obs, chunk_keys, cfg.actions, cfg.seed, cfg.device));
+    }
+    // Smoothing and threshold per episode and entity.
+    let w = spec.influence.smoothing_width;
+    let theta = spec.influence.threshold as f32;
+    let mut smoothed = vec![0f32; scores.len()];
+    let mut start = 0;
+    while start < keys.len() {
+        let mut end = start + 1;
+        while end < keys.len() && keys[end].0 == keys[start].0 {
+            end += 1;
+        }
+        for j in 0..n_ent {
+            let x: Vec<f32> = (start..end).map(|r| scores[r * n_ent + j]).collect();
+            for (i, s) in cai::smooth_episode(&x, w).into_iter().enumerate() {
+                smoothed[(start + i) * n_ent + j] = s;
+            }
+        }
+        start = end;
+    }
+    let names = Arc::new(StringArray::from(card.entities.iter().map(|e| e.0.clone()).collect::<Vec<_>>()));
+    let rows = keys.len() * n_ent;
+    let entity: ArrayRef = Arc::new(DictionaryArray::<Int32Type>::try_new(Int32Array::from_iter_values((0..rows).map(|r| (r % n_ent) as i32)), names).expect("keys in range"));
+    let batch = RecordBatch::try_new(
+        schema.clone(),
+        vec![
+            Arc::new(UInt64Array::from_iter_values(keys.iter().flat_map(|k| std::iter::repeat_n(k.0, n_ent)))),
+            Arc::new(UInt32Array::from_iter_values(keys.iter().flat_map(|k| std::iter::repeat_n(k.1, n_ent)))),
+            entity,
+            Arc::new(Float32Array::from(scores)),
+            Arc::new(Float32Array::from(smoothed.clone())),
+            Arc::new(BooleanArray::from(smoothed.iter().map(|&s| s > theta).collect::<Vec<_>>())),
+        ],
+    )
+    .map_err(|e| ScoreError::Config(format!("internal error: {e}")))?;
+    Ok(vec![batch])
+}
+
+/// Writes one Parquet shard atomically (temporary name, then rename).
+fn write_shard(path: &Path, schema: &Arc<Schema>, batches: &[RecordBatch]) -> Result<ManifestFile, TableError> {
+    let tmp = path.with_file_name(format!(".{}.tmp", path.file_name().unwrap().to_string_lossy()));
+    let kv: Vec<KeyValue> = {
+        let mut m: Vec<_> = schema.metadata().iter().collect();
+        m.sort();
+        m.into_iter().map(|(k, v)| KeyValue::new(k.clone(), v.clone())).collect()
+    };
+    let props = WriterProperties::builder()
+        .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("level")))
+        .set_key_value_metadata(Some(kv))
+        .set_created_by(format!("caiac {}", env!("CARGO_PKG_VERSION")))
+        .build();
+    let file = std::fs::File::create(&tmp).map_err(io_err(&tmp))?;
+    let mut w = ArrowWriter::try_new(std::io::BufWriter::new(file), schema.clone(), Some(props)).map_err(pq_err(&tmp))?;
+    let (mut rows, mut episodes, mut first, mut last) = (0u64, 0u64, None, None);
+    for b in batches {
+        w.write(b).map_err(pq_err(&tmp))?;
+        rows += b.num_rows() as u64;
+        for &e in b.column(0).as_primitive::<UInt64Type>().values().iter() {
+            if last != Some(e) {
+                episodes += 1;
+                first.get_or_insert(e);
+                last = Some(e);
+            }
+        }
+    }
+    let meta = w.close().map_err(pq_err(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(io_err(path))?;
+    Ok(ManifestFile {
+        path: path.file_name().unwrap().to_string_lossy().into_owned(),
+        rows,
+        row_groups: meta.num_row_groups() as u64,
+        episodes,
+        first_episode: first.unwrap_or(0),
+        last_episode: last.unwrap_or(0),
+        sha256: sha256_file(path)?,
+    })
+}
+
+/// The contiguous range of file indices of partition `i` of `n` over `files` files.
+pub fn partition_range(files: usize, i: usize, n: usize) -> std::ops::Range<usize> {
+    (i * files / n)..((i + 1) * files / n)
+}
+
+fn sidecar_path(out: &Path, shard: &str) -> PathBuf {
+    out.join(shard.replace(".parquet", ".json"))
+}
+
+fn read_sidecar(path: &Path) -> Option<ShardSidecar> {
+    serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()
+}
+
+/// Runs scoring (all partitions, or one with `cfg.partition`).
+pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, ScoreSummary), ScoreError> {
+    if cfg.actions < 2 || cfg.batch_states == 0 {
+        return Err(ScoreError::Config("--actions must be at least 2 and the batch size positive".into()));
+    }
+    let started = std::time::Instant::now();
+    let (model, card) = model::load(&cfg.model_dir, cfg.device)?;
+    if card.env_hash != spec.content_hash() {
+        return Err(ScoreError::Config(format!(
+            "{}: the model was trained for env spec `{}` with a different content hash than `{}` has now; retrain it",
+            cfg.model_dir.display(),
+            card.env,
+            spec.name
+        )));
+    }
+    let input = Manifest::load(&cfg.data)?;
+    model::check_table_spec(&input, spec, &cfg.data)?;
+    let model_hash = card.hash();
+    let (part_i, part_n) = cfg.partition.unwrap_or((0, 1));
+    if part_n == 0 || part_i >= part_n {
+        return Err(ScoreError::Config(format!("--partition {part_i}/{part_n}: expected i/n with 0 <= i < n")));
+    }
+    let source = format!("score:data={}:model={}:actions={}:seed={}:precision={:?}", cfg.data.display(), cfg.model_dir.display(), cfg.actions, cfg.seed, cfg.precision);
+    let schema = influence_schema(spec, &source, &model_hash);
+    std::fs::create_dir_all(&cfg.out).map_err(io_err(&cfg.out))?;
+    let net = ScoringNet::new(&model, cfg.precision);
+    let fingerprint = |f: &ManifestFile| ShardFingerprint {
+        input_file: f.path.clone(),
+        input_sha256: f.sha256.clone(),
+        model_hash: model_hash.clone(),
+        actions: cfg.actions,
+        seed: cfg.seed,
+        precision: cfg.precision,
+        threshold: spec.influence.threshold,
+        smoothing_width: spec.influence.smoothing_width,
+    };
+    let range = partition_range(input.files.len(), part_i, part_n);
+    let bar = if cfg.progress { indicatif::ProgressBar::new(input.files[range.clone()].iter().map(|f| f.rows).sum()) } else { indicatif::ProgressBar::hidden() };
+    bar.set_style(indicatif::ProgressStyle::with_template("score {bar:30} {pos}/{len} transitions  {per_sec}  eta {eta}").expect("template"));
+    let (mut scored, mut skipped, mut transitions) = (0, 0, 0u64);
+    for f in &input.files[range] {
+        let shard = cfg.out.join(&f.path);
+        let side = sidecar_path(&cfg.out, &f.path);
+        let fp = fingerprint(f);
+        if let Some(existing) = read_sidecar(&side)
+            && existing.fingerprint == fp
+            && shard.exists()
+        {
+            skipped += 1;
+            bar.inc(f.rows);
+            continue;
+        }
+        let batches = score_file(&cfg.data.join(&f.path), &net, &card, spec, cfg, &schema)?;
+        let file = write_shard(&shard, &schema, &batches)?;
+        let sidecar = ShardSidecar { fingerprint: fp, file };
+        let tmp = side.with_extension("json.tmp");
+        std::fs::write(&tmp, serde_json::to_string_pretty(&sidecar).expect("serializes")).map_err(io_err(&tmp))?;
+        std::fs::rename(&tmp, &side).map_err(io_err(&side))?;
+        scored += 1;
+        transitions += f.rows;
+        bar.inc(f.rows);
+    }
+    bar.finish_and_clear();
+
+    // Write the manifest when every shard of the table is present and current.
+    let mut files = Vec::new();
+    for f in &input.files {
+        match read_sidecar(&sidecar_path(&cfg.out, &f.path)) {
+            Some(s) if s.fingerprint == fingerprint(f) && cfg.out.join(&f.path).exists() => files.push(s.file),
+            _ => break,
+        }
+    }
+    let complete = files.len() == input.files.len();
+    let manifest = if complete {
+        let mut stats = BTreeMap::new();
+        stats.insert("model".to_string(), serde_json::json!(cfg.model_dir.display().to_string()));
+        stats.insert("model_hash".to_string(), serde_json::json!(model_hash));
+        stats.insert("actions".to_string(), serde_json::json!(cfg.actions));
+        stats.insert("precision".to_string(), serde_json::json!(cfg.precision));
+        let m = Manifest {
+            table: "influence".into(),
+            metadata: schema.metadata().iter().map(|(k, v)| (k.clone(), v.clone())).collect(),
+            rows: files.iter().map(|f| f.rows).sum(),
+            episodes: files.iter().map(|f| f.episodes).sum(),
+            files,
+            stats,
+        };
+        let path = cfg.out.join(MANIFEST);
+        let tmp = cfg.out.join(".manifest.json.tmp");
+        std::fs::write(&tmp, serde_json::to_string_pretty(&m).expect("serializes") + "\n").map_err(io_err(&tmp))?;
+        std::fs::rename(&tmp, &path).map_err(io_err(&path))?;
+        Some(m)
+    } else {
+        // An incomplete table has no manifest, even if an older one was there.
+        let _ = std::fs::remove_file(cfg.out.join(MANIFEST));
+        None
+    };
+    let seconds = started.elapsed().as_secs_f64();
+    Ok((
+        manifest,
+        ScoreSummary {
+            shards_scored: scored,
+            shards_skipped: skipped,
+            transitions,
+            seconds,
+            transitions_per_second: transitions as f64 / seconds.max(1e-9),
+            complete,
+        },
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn partitions_cover_all_files_once() {
+        for files in [1, 2, 5, 17] {
+            for n in 1..=6 {
+                let mut covered = Vec::new();
+                for i in 0..n {
+                    covered.extend(partition_range(files, i, n));
+                }
+                assert_eq!(covered, (0..files).collect::<Vec<_>>(), "{files} files, {n} partitions");
+            }
+        }
+    }
+
+    #[test]
+    fn actions_are_seeded_per_state_and_inside_the_box() {
+        let spec = EnvSpec::builtin("push2").unwrap();
+        let a = state_actions(&spec, 1, 3, 7, 64);
+        assert_eq!(a.len(), 64 * 4);
+        assert!(a.iter().all(|x| (-1.0..=1.0).contains(x)));
+        assert_eq!(a, state_actions(&spec, 1, 3, 7, 64));
+        assert_ne!(a, state_actions(&spec, 1, 3, 8, 64));
+    }
+}

@@ -16,6 +16,7 @@ fn config(episodes: u64, fraction: f64, seed: u64, out: &Path) -> CollectConfig 
     CollectConfig {
         episodes,
         expert_fraction: fraction,
+        expert_noise: 0.3,
         seed,
         init: None,
         out: out.to_path_buf(),

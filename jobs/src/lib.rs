@@ -100,6 +100,9 @@ pub struct CollectArgs {
     /// Fraction of episodes run by the scripted expert; the rest are uniform random.
     #[arg(long, default_value_t = 0.3)]
     pub expert_fraction: f64,
+    /// Standard deviation of Gaussian noise on the expert's actions.
+    #[arg(long, default_value_t = 0.3)]
+    pub expert_noise: f64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Initial cube placement: uniform, line (all cubes share one x), independent.
@@ -326,6 +329,7 @@ fn execute(cli: Cli) -> Result<(), Failure> {
             let config = CollectConfig {
                 episodes: a.episodes,
                 expert_fraction: a.expert_fraction,
+                expert_noise: a.expert_noise,
                 seed: a.seed,
                 init: a.init.as_deref().map(parse_init).transpose()?,
                 out: a.out,
@@ -453,6 +457,7 @@ fn execute(cli: Cli) -> Result<(), Failure> {
             let config = CollectConfig {
                 episodes,
                 expert_fraction,
+                expert_noise: 0.3,
                 seed: 0,
                 init: None,
                 out: dir.join("transitions"),

@@ -55,26 +55,65 @@ pub fn logsumexp(x: &[f32]) -> f32 {
     m + x.iter().map(|&v| (v - m).exp()).sum::<f32>().ln()
 }
 
+/// Reusable buffers for [`cai_parts_with`]: per-component `ln v` and `1/v` (`K x D`), the
+/// symmetric `K x K` matrix of `ln z`, and one row of `-KL`. Only `O(K^2)` floats per state.
+#[derive(Debug, Default, Clone)]
+pub struct CaiScratch {
+    ln_v: Vec<f32>,
+    inv_v: Vec<f32>,
+    ln_z: Vec<f32>,
+    neg_kl: Vec<f32>,
+}
+
 /// CAI of one entity in one state: `mu` and `v` are `K x D` row-major (component `k`, dim `d`).
 /// Returns `(C, mean KLvar, mean KLprod)`.
 pub fn cai_parts(mu: &[f32], v: &[f32], k: usize, d: usize) -> (f64, f64, f64) {
+    cai_parts_with(&mut CaiScratch::default(), mu, v, k, d)
+}
+
+/// [`cai_parts`] with caller-provided buffers (no allocation once they have grown).
+pub fn cai_parts_with(sc: &mut CaiScratch, mu: &[f32], v: &[f32], k: usize, d: usize) -> (f64, f64, f64) {
     debug_assert_eq!(mu.len(), k * d);
     debug_assert_eq!(v.len(), k * d);
     let ln_k = (k as f32).ln();
-    let mut neg_kl = vec![0f32; k];
-    let mut ln_z = vec![0f32; k];
+    sc.ln_v.clear();
+    sc.ln_v.extend(v.iter().map(|x| x.ln()));
+    sc.inv_v.clear();
+    sc.inv_v.extend(v.iter().map(|x| 1.0 / x));
+    sc.ln_z.resize(k * k, 0.0);
+    sc.neg_kl.resize(k, 0.0);
+    // 5. ln z_kl, symmetric in (k, l): compute the upper triangle once.
+    for a in 0..k {
+        for b in a..k {
+            let mut s = 0.0f32;
+            for j in 0..d {
+                let sum = v[a * d + j] + v[b * d + j];
+                let diff = mu[a * d + j] - mu[b * d + j];
+                s += sum.ln() + diff * diff / sum;
+            }
+            let z = -0.5 * (d as f32 * LN_2PI + s);
+            sc.ln_z[a * k + b] = z;
+            sc.ln_z[b * k + a] = z;
+        }
+    }
     let (mut sum_hat, mut sum_var, mut sum_prod) = (0f64, 0f64, 0f64);
     for a in 0..k {
-        let (mu_a, v_a) = (&mu[a * d..(a + 1) * d], &v[a * d..(a + 1) * d]);
+        let (mu_a, v_a, lnv_a) = (&mu[a * d..(a + 1) * d], &v[a * d..(a + 1) * d], &sc.ln_v[a * d..(a + 1) * d]);
+        // 3. -KL(N_a || N_b) for every b
         for b in 0..k {
-            let (mu_b, v_b) = (&mu[b * d..(b + 1) * d], &v[b * d..(b + 1) * d]);
-            neg_kl[b] = -kl_diag(mu_a, v_a, mu_b, v_b);
-            ln_z[b] = ln_product_integral(mu_a, v_a, mu_b, v_b);
+            let (mu_b, inv_b, lnv_b) = (&mu[b * d..(b + 1) * d], &sc.inv_v[b * d..(b + 1) * d], &sc.ln_v[b * d..(b + 1) * d]);
+            let mut s = 0.0f32;
+            for j in 0..d {
+                let diff = mu_b[j] - mu_a[j];
+                s += (v_a[j] + diff * diff) * inv_b[j] + lnv_b[j] - lnv_a[j] - 1.0;
+            }
+            sc.neg_kl[b] = -0.5 * s;
         }
         // 4. variational approximation
-        let kl_var = ln_k - logsumexp(&neg_kl);
-        // 5. product approximation, clamped at 0
-        let kl_prod = (ln_k - entropy_diag(v_a) - logsumexp(&ln_z)).max(0.0);
+        let kl_var = ln_k - logsumexp(&sc.neg_kl);
+        // 5. product approximation, clamped at 0; H_a = 1/2 sum_d [1 + ln 2pi + ln v_ad]
+        let h_a = 0.5 * lnv_a.iter().map(|l| 1.0 + LN_2PI + l).sum::<f32>();
+        let kl_prod = (ln_k - h_a - logsumexp(&sc.ln_z[a * k..(a + 1) * k])).max(0.0);
         // 6. average of the two
         sum_hat += 0.5 * (kl_var as f64 + kl_prod as f64);
         sum_var += kl_var as f64;
@@ -182,6 +221,27 @@ mod tests {
         }
         // Bounded by ln K (up to the product approximation's slack).
         assert!(last < (k as f64).ln() + 1.0);
+    }
+
+    #[test]
+    fn fused_kernel_matches_the_pairwise_definitions() {
+        // Random components: compare with kl_diag / ln_product_integral / entropy_diag.
+        let (k, d) = (7, 3);
+        let mut rng = crate::sim::Rng::seed_from_u64(4);
+        let mu: Vec<f32> = (0..k * d).map(|_| rng.uniform(-1.0, 1.0) as f32).collect();
+        let v: Vec<f32> = (0..k * d).map(|_| rng.uniform(0.05, 2.0) as f32).collect();
+        let row = |x: &[f32], i: usize| x[i * d..(i + 1) * d].to_vec();
+        let (mut var, mut prod) = (0f64, 0f64);
+        for a in 0..k {
+            let neg: Vec<f32> = (0..k).map(|b| -kl_diag(&row(&mu, a), &row(&v, a), &row(&mu, b), &row(&v, b))).collect();
+            let z: Vec<f32> = (0..k).map(|b| ln_product_integral(&row(&mu, a), &row(&v, a), &row(&mu, b), &row(&v, b))).collect();
+            var += ((k as f32).ln() - logsumexp(&neg)) as f64;
+            prod += ((k as f32).ln() - entropy_diag(&row(&v, a)) - logsumexp(&z)).max(0.0) as f64;
+        }
+        let (c, v2, p2) = cai_parts(&mu, &v, k, d);
+        assert!((v2 - var / k as f64).abs() < 1e-5, "{v2} vs {}", var / k as f64);
+        assert!((p2 - prod / k as f64).abs() < 1e-5, "{p2} vs {}", prod / k as f64);
+        assert!((c - 0.5 * (var + prod) / k as f64).abs() < 1e-5);
     }
 
     #[test]

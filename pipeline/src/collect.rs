@@ -25,6 +25,10 @@ pub struct CollectConfig {
     pub episodes: u64,
     /// Fraction of expert episodes in [0, 1]; the rest use the uniform random policy.
     pub expert_fraction: f64,
+    /// Standard deviation of Gaussian noise added to the expert's actions. Without noise the
+    /// expert's action is nearly its previous one (visible as the grip velocity in the state),
+    /// so a world model cannot tell the action's effect from the state's.
+    pub expert_noise: f64,
     pub seed: u64,
     /// Initial-state distribution; `None`: the task's default (push: uniform, pick&lift: line).
     pub init: Option<InitMode>,
@@ -115,8 +119,8 @@ fn collect_episode(env: &mut FetchEnv<'_>, spec: &EnvSpec, cfg: &CollectConfig, 
     let expert = is_expert_episode(i, cfg.expert_fraction);
     let mut policy: Box<dyn Policy> = match (expert, env.task().kind) {
         (false, _) => Box::new(RandomPolicy),
-        (true, TaskKind::Push) => Box::new(PushExpert::default()),
-        (true, TaskKind::PickLift) => Box::new(PickLiftExpert::default()),
+        (true, TaskKind::Push) => Box::new(PushExpert::with_noise(cfg.expert_noise)),
+        (true, TaskKind::PickLift) => Box::new(PickLiftExpert::with_noise(cfg.expert_noise)),
     };
     let mut rng = Rng::for_episode(cfg.seed, i);
     let mut policy_rng = rng.fork();
@@ -156,6 +160,9 @@ pub fn run(spec: &EnvSpec, cfg: &CollectConfig) -> Result<(Manifest, CollectSumm
     if !(0.0..=1.0).contains(&cfg.expert_fraction) {
         return Err(CollectError::Config(format!("--expert-fraction is {}, expected a number in [0, 1]", cfg.expert_fraction)));
     }
+    if !(cfg.expert_noise >= 0.0 && cfg.expert_noise.is_finite()) {
+        return Err(CollectError::Config(format!("--expert-noise is {}, expected a non-negative number", cfg.expert_noise)));
+    }
     if cfg.episodes == 0 {
         return Err(CollectError::Config("--episodes must be at least 1".into()));
     }
@@ -169,7 +176,10 @@ pub fn run(spec: &EnvSpec, cfg: &CollectConfig) -> Result<(Manifest, CollectSumm
     FetchEnv::new(&model, task).map_err(|e| CollectError::Sim(e.to_string()))?;
 
     let layout = TransitionsLayout::for_spec(spec, true);
-    let source = format!("collect:{}:seed={}:episodes={}:expert_fraction={}:init={init:?}", spec.name, cfg.seed, cfg.episodes, cfg.expert_fraction);
+    let source = format!(
+        "collect:{}:seed={}:episodes={}:expert_fraction={}:expert_noise={}:init={init:?}",
+        spec.name, cfg.seed, cfg.episodes, cfg.expert_fraction, cfg.expert_noise
+    );
     let schema = layout.schema_with_metadata(spec, &source);
     let mut writer = TableWriter::create(&cfg.out, "transitions", schema.clone(), cfg.table)?;
 

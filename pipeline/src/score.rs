@@ -215,8 +215,8 @@ pub fn score_states(net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, obs: &[f
     let n_ent = card.entities.len();
     let mut result = vec![0f32; b * n_ent];
     result.par_chunks_mut(n_ent).enumerate().for_each_init(
-        || (Vec::new(), Vec::new()),
-        |(mu_j, v_j): &mut (Vec<f32>, Vec<f32>), (s, row)| {
+        || (Vec::new(), Vec::new(), cai::CaiScratch::default()),
+        |(mu_j, v_j, scratch): &mut (Vec<f32>, Vec<f32>, cai::CaiScratch), (s, row)| {
             for (j, (_, lo, hi)) in card.entities.iter().enumerate() {
                 let d = hi - lo;
                 mu_j.clear();
@@ -226,7 +226,7 @@ pub fn score_states(net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, obs: &[f
                     mu_j.extend_from_slice(&mu[base + lo..base + hi]);
                     v_j.extend_from_slice(&v[base + lo..base + hi]);
                 }
-                row[j] = cai::cai(mu_j, v_j, k, d) as f32;
+                row[j] = cai::cai_parts_with(scratch, mu_j, v_j, k, d).0 as f32;
             }
         },
     );
@@ -473,6 +473,97 @@ pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, Score
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A two-entity toy env: entity `agent` (obs 0) and `object` (obs 1), one action.
+    fn toy_spec() -> EnvSpec {
+        EnvSpec::from_toml(
+            r#"
+name = "toy"
+obs_dim = 2
+action_dim = 1
+action_low = [-1.0]
+action_high = [1.0]
+[[entities]]
+name = "agent"
+agent = true
+obs = [0, 1]
+predicted = [[0, 1]]
+[[entities]]
+name = "object"
+obs = [1, 2]
+predicted = [[0, 1]]
+[influence]
+threshold = 0.1
+smoothing_width = 1
+[model]
+hidden = [4]
+lr = 1e-3
+batch_size = 10
+"#,
+            "toy",
+        )
+        .unwrap()
+    }
+
+    /// A hand-set network: mean of `agent` = w * a (via relu(a) - relu(-a)), mean of
+    /// `object` = its own state, independent of the action; all variances 1.
+    fn synthetic_model(w: f32) -> (WorldModel, ModelCard) {
+        let m = WorldModel::new(2, 1, 2, &[4], &[0.0; 3], &[1.0; 3], Device::Cpu);
+        tch::no_grad(|| {
+            let w1 = Tensor::from_slice(&[0.0f32, 0.0, 1.0, 0.0, 0.0, -1.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0]).view([4, 3]);
+            m.hidden[0].ws.shallow_clone().copy_(&w1);
+            let wm = Tensor::from_slice(&[w, -w, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]).view([2, 4]);
+            m.mean_head.ws.shallow_clone().copy_(&wm);
+            let _ = m.var_head.ws.shallow_clone().zero_();
+        });
+        let card = ModelCard {
+            env: "toy".into(),
+            env_hash: String::new(),
+            data_hash: String::new(),
+            data: String::new(),
+            train: crate::model::TrainConfig::for_spec(&toy_spec(), 1),
+            obs_dim: 2,
+            action_dim: 1,
+            predicted: vec![0, 1],
+            entities: vec![("agent".into(), 0, 1), ("object".into(), 1, 2)],
+            input_mean: vec![0.0; 3],
+            input_std: vec![1.0; 3],
+            train_rows: 0,
+            val_rows: 0,
+            best_step: 0,
+            val_nll: 0.0,
+            val_nll_per_entity: vec![],
+            seconds: 0.0,
+            weights_sha256: String::new(),
+        };
+        (m, card)
+    }
+
+    #[test]
+    fn synthetic_model_cai_tracks_the_action_weight() {
+        let spec = toy_spec();
+        let obs = [0.3f32, -0.2, 0.5, 0.7];
+        let keys = [(0u64, 0u32), (0, 1)];
+        let mut last = -1.0f32;
+        for (i, w) in [0.0f32, 0.5, 1.0, 2.0, 4.0].into_iter().enumerate() {
+            let (m, card) = synthetic_model(w);
+            for precision in [Precision::F32, Precision::Bf16] {
+                let net = ScoringNet::new(&m, precision);
+                let c = score_states(&net, &card, &spec, &obs, &keys, 64, 3, Device::Cpu);
+                // The object's prediction ignores the action: no influence, in any precision.
+                assert!(c[1].abs() < 1e-5 && c[3].abs() < 1e-5, "w={w}: object CAI {c:?}");
+                if precision == Precision::F32 {
+                    if i == 0 {
+                        assert!(c[0].abs() < 1e-5, "zero weight gives zero CAI: {c:?}");
+                    } else {
+                        assert!(c[0] > last, "w={w}: CAI {} not above {last}", c[0]);
+                    }
+                    last = c[0];
+                }
+            }
+        }
+        assert!(last > 1.0, "a strong action effect gives a large CAI: {last}");
+    }
 
     #[test]
     fn partitions_cover_all_files_once() {

@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # The README's main command: sets up on first use, builds `caiac` in the `demo` profile and
-# runs the demo into out/demo/.
+# runs the demo into out/demo/ (set CAIAC_DEMO_OUT to write elsewhere).
 #
-# Until the collection, scoring and augmentation stages land, the demo runs what exists:
-# it checks the native libraries, writes a small sample of raw datasets (D4RL kitchen HDF5,
-# a Minari push2 directory, a CAIAC .npz) and ingests each into a transitions table.
+# The demo is the pipeline as far as it exists: collect a small push2 dataset in MuJoCo,
+# compute the simulator's exact influence ground truth, train the world model, score causal
+# action influence, and measure it against the ground truth (ROC AUC). The augmentation and
+# validation stages join it as they land (then it becomes `caiac run jobs/push2-demo.toml`).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 bash "$ROOT/scripts/setup.sh"
@@ -13,12 +14,18 @@ cd "$ROOT"
 echo "[demo] building caiac (profile demo, target dir $CARGO_TARGET_DIR)" >&2
 cargo build --locked --profile demo -p caiac
 CAIAC="$CARGO_TARGET_DIR/demo/caiac"
-OUT="$ROOT/out/demo"
+OUT="${CAIAC_DEMO_OUT:-$ROOT/out/demo}"
 mkdir -p "$OUT"
-"$CAIAC" doctor
-echo "[demo] writing the raw sample into $OUT/raw" >&2
-"$ROOT/.native/venv/bin/python" "$ROOT/tests/fixtures/make_fixtures.py" "$OUT/raw"
-"$CAIAC" ingest --env kitchen --input "$OUT/raw/kitchen_d4rl.hdf5" --out "$OUT/kitchen/transitions"
-"$CAIAC" ingest --env push2 --input "$OUT/raw/push2_minari" --out "$OUT/push2-minari/transitions"
-"$CAIAC" ingest --env push2 --input "$OUT/raw/push2.npz" --out "$OUT/push2-npz/transitions"
-echo "[demo] done: tables under $OUT (each with manifest.json)" >&2
+step() { echo "[demo] $*" >&2; }
+"$CAIAC" doctor >/dev/null
+step "collect: 300 push2 episodes in MuJoCo (30% noisy expert, 70% random)"
+"$CAIAC" collect --env push2 --episodes 300 --expert-fraction 0.3 --seed 1 --out "$OUT/transitions"
+step "oracle: exact influence of the action on each entity, from the simulator"
+"$CAIAC" oracle --env push2 --data "$OUT/transitions" --sample 2000 --out "$OUT/oracle"
+step "train-model: Gaussian world model"
+"$CAIAC" train-model --env push2 --data "$OUT/transitions" --out "$OUT/model" --steps 8000 --lr 1e-3
+step "score: causal action influence per transition and entity"
+"$CAIAC" score --env push2 --model "$OUT/model" --data "$OUT/transitions" --out "$OUT/influence"
+step "evaluate-influence: CAI against the simulator's ground truth"
+"$CAIAC" evaluate-influence --env push2 --influence "$OUT/influence" --oracle "$OUT/oracle"
+step "done: tables under $OUT (transitions, oracle, influence; each with manifest.json) and the model in $OUT/model"

@@ -16,7 +16,7 @@ fn config(episodes: u64, fraction: f64, seed: u64, out: &Path) -> CollectConfig 
     CollectConfig {
         episodes,
         expert_fraction: fraction,
-        expert_noise: 0.3,
+        expert_noise: 0.1,
         seed,
         init: None,
         out: out.to_path_buf(),
@@ -127,7 +127,9 @@ fn experts_succeed_and_random_mostly_fails() {
     let dir = tempfile::tempdir().unwrap();
     for (env, episodes) in [("push2", 30u64), ("picklift4", 30)] {
         let spec = EnvSpec::builtin(env).unwrap();
-        let (_, s) = collect::run(&spec, &config(episodes, 1.0, 21, &dir.path().join(env))).unwrap();
+        let mut cfg = config(episodes, 1.0, 21, &dir.path().join(env));
+        cfg.expert_noise = 0.0; // the scripted expert itself
+        let (_, s) = collect::run(&spec, &cfg).unwrap();
         assert_eq!(s.expert_episodes, episodes);
         assert!(s.expert_successes * 10 >= episodes * 9, "{env}: expert {}/{episodes}", s.expert_successes);
     }

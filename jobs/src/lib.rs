@@ -100,8 +100,9 @@ pub struct CollectArgs {
     /// Fraction of episodes run by the scripted expert; the rest are uniform random.
     #[arg(long, default_value_t = 0.3)]
     pub expert_fraction: f64,
-    /// Standard deviation of Gaussian noise on the expert's actions.
-    #[arg(long, default_value_t = 0.3)]
+    /// Standard deviation of Gaussian noise on the expert's actions (0.1 keeps push
+    /// success at about 95%; larger values decorrelate actions more but fail more).
+    #[arg(long, default_value_t = 0.1)]
     pub expert_noise: f64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -146,6 +147,13 @@ pub struct TrainArgs {
     pub eval_every: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Predict the absolute next value as the state plus a learned change (default), or
+    /// directly (`--absolute-mean`, the reference code's parametrization).
+    #[arg(long)]
+    pub absolute_mean: bool,
+    /// Keep the learning rate constant instead of the default cosine decay to 0.
+    #[arg(long)]
+    pub constant_lr: bool,
     /// cpu or cuda.
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -214,6 +222,18 @@ pub enum BenchCommand {
         /// Worker threads (default: all cores).
         #[arg(long)]
         threads: Option<usize>,
+    },
+    /// CAI scoring throughput (f32 and bf16), FLOPs per transition and the fraction of the
+    /// measured matmul peak.
+    Score {
+        #[arg(long, default_value = "push2")]
+        env: String,
+        #[arg(long, default_value_t = 8192)]
+        states: usize,
+        #[arg(long, default_value_t = 64)]
+        actions: usize,
+        #[arg(long, default_value_t = 256)]
+        batch_states: usize,
     },
 }
 
@@ -386,6 +406,8 @@ fn execute(cli: Cli) -> Result<(), Failure> {
             cfg.val_fraction = a.val_fraction;
             cfg.eval_every = a.eval_every;
             cfg.seed = a.seed;
+            cfg.residual = !a.absolute_mean;
+            cfg.cosine_lr = !a.constant_lr;
             let device = parse_device(&a.device)?;
             let t = model::train(&spec, &a.data, &a.out, &cfg, device, true).map_err(|e| match e {
                 ModelError::Config(m) => Failure::bad_input(m),
@@ -457,7 +479,7 @@ fn execute(cli: Cli) -> Result<(), Failure> {
             let config = CollectConfig {
                 episodes,
                 expert_fraction,
-                expert_noise: 0.3,
+                expert_noise: 0.1,
                 seed: 0,
                 init: None,
                 out: dir.join("transitions"),
@@ -484,6 +506,32 @@ fn execute(cli: Cli) -> Result<(), Failure> {
                 s.transitions as f64 / wall,
                 m.files.len()
             );
+            Ok(())
+        }
+        Command::Bench(BenchCommand::Score { env, states, actions, batch_states }) => {
+            use caiac_pipeline::bench;
+            let spec = load_spec(&env)?;
+            let peak32 = bench::matmul_peak(tch::Kind::Float, 2048, 10);
+            let peak16 = bench::matmul_peak(tch::Kind::BFloat16, 2048, 10);
+            println!("matmul peak (2048^3, libtorch, {} threads): f32 {peak32:.0} GFLOP/s, bf16 {peak16:.0} GFLOP/s", tch::get_num_threads());
+            for (precision, peak) in [(caiac_pipeline::score::Precision::F32, peak32), (caiac_pipeline::score::Precision::Bf16, peak16)] {
+                let b = bench::score_throughput(&spec, precision, states, actions, batch_states);
+                println!(
+                    "bench score {env} {:?}: {:.0} transitions/s ({} states, K={}, batch {}); model {:.2} s, KL {:.2} s; {:.2} MFLOP/transition, model at {:.0} GFLOP/s = {:.0}% of the {:?} matmul peak; 2M transitions would take {:.1} min",
+                    b.precision,
+                    b.transitions_per_second,
+                    b.states,
+                    b.actions,
+                    b.batch_states,
+                    b.model_seconds,
+                    b.kl_seconds,
+                    b.mlp_flops_per_transition / 1e6,
+                    b.mlp_gflops,
+                    100.0 * b.mlp_gflops / peak,
+                    b.precision,
+                    2e6 / b.transitions_per_second / 60.0
+                );
+            }
             Ok(())
         }
         Command::Spec { spec } => {

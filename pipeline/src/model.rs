@@ -60,6 +60,17 @@ pub struct TrainConfig {
     pub eval_every: usize,
     pub grad_clip: Option<f64>,
     pub seed: u64,
+    /// Mean parametrization `mu(s, a) = s_D + head(h)`: still the mean of the absolute next
+    /// value (the NLL and variance are unchanged), but the network learns the change. A
+    /// state-only shift of every component's mean leaves CAI exactly unchanged; it only
+    /// makes "nothing moves" the easy default instead of an identity map the MLP must learn.
+    #[serde(default)]
+    pub residual: bool,
+    /// Cosine decay of the learning rate to 0 over the run (constant when false, as in the
+    /// reference code). Measured here on 200k push2 transitions, 30k steps: validation NLL
+    /// -62.3 constant vs -80.7 with decay (and batch 1000), CAI ROC AUC 0.77 vs 0.86.
+    #[serde(default)]
+    pub cosine_lr: bool,
 }
 
 impl TrainConfig {
@@ -74,6 +85,8 @@ impl TrainConfig {
             eval_every: 500,
             grad_clip: spec.model.grad_clip,
             seed: 0,
+            residual: true,
+            cosine_lr: true,
         }
     }
 }
@@ -122,6 +135,9 @@ pub struct WorldModel {
     pub input_std: Tensor,
     pub obs_dim: usize,
     pub action_dim: usize,
+    /// Observation indices of the outputs (for the residual mean).
+    pub predicted: Tensor,
+    pub residual: bool,
 }
 
 fn linear(p: nn::Path, i: usize, o: usize) -> nn::Linear {
@@ -131,7 +147,8 @@ fn linear(p: nn::Path, i: usize, o: usize) -> nn::Linear {
 
 impl WorldModel {
     /// A freshly initialized network.
-    pub fn new(obs_dim: usize, action_dim: usize, out_dim: usize, hidden: &[usize], mean: &[f32], std: &[f32], device: Device) -> Self {
+    pub fn new(obs_dim: usize, action_dim: usize, predicted: &[usize], residual: bool, hidden: &[usize], mean: &[f32], std: &[f32], device: Device) -> Self {
+        let out_dim = predicted.len();
         let vs = nn::VarStore::new(device);
         let root = vs.root();
         let mut layers = Vec::new();
@@ -151,7 +168,15 @@ impl WorldModel {
             input_std: Tensor::from_slice(std).to_device(device),
             obs_dim,
             action_dim,
+            predicted: Tensor::from_slice(&predicted.iter().map(|&i| i as i64).collect::<Vec<_>>()).to_device(device),
+            residual,
         }
+    }
+
+    /// The raw predicted dims of the state from standardized `[s, a]` rows.
+    fn state_part(&self, x_std: &Tensor) -> Tensor {
+        x_std.index_select(1, &self.predicted) * self.input_std.index_select(0, &self.predicted)
+            + self.input_mean.index_select(0, &self.predicted)
     }
 
     /// Standardizes raw `[s, a]` rows.
@@ -172,17 +197,10 @@ impl WorldModel {
         for l in &self.hidden {
             h = l.forward(&h).relu();
         }
-        self.heads(&h)
+        let (mu, v) = self.heads(&h);
+        if self.residual { (mu + self.state_part(x), v) } else { (mu, v) }
     }
 
-    /// Hidden layers after the first, on the first layer's pre-activation.
-    pub fn from_first_preactivation(&self, pre: &Tensor) -> (Tensor, Tensor) {
-        let mut h = pre.relu();
-        for l in &self.hidden[1..] {
-            h = l.forward(&h).relu();
-        }
-        self.heads(&h)
-    }
 }
 
 /// Gaussian NLL summed over dims, per row: `sum_d 1/2 [(y - mu)^2 / v + ln v + ln 2pi]`.
@@ -310,7 +328,7 @@ pub fn train(spec: &EnvSpec, data_dir: &Path, model_dir: &Path, cfg: &TrainConfi
         .collect();
 
     tch::manual_seed(cfg.seed as i64);
-    let model = WorldModel::new(spec.obs_dim, spec.action_dim, out_dim, &cfg.hidden, &input_mean, &input_std, device);
+    let model = WorldModel::new(spec.obs_dim, spec.action_dim, &predicted, cfg.residual, &cfg.hidden, &input_mean, &input_std, device);
     let x_train = model.standardize(&tensor2d(&xt, in_dim, device));
     let y_train = tensor2d(&yt, out_dim, device);
     let x_val = model.standardize(&tensor2d(&xv, in_dim, device));
@@ -348,6 +366,10 @@ pub fn train(spec: &EnvSpec, data_dir: &Path, model_dir: &Path, cfg: &TrainConfi
     let mut best_weights: Option<Vec<(String, Tensor)>> = None;
     let mut train_nll = 0.0;
     for step in 1..=cfg.steps {
+        if cfg.cosine_lr {
+            let progress = (step - 1) as f64 / cfg.steps as f64;
+            opt.set_lr(cfg.lr * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos()));
+        }
         let idx = Tensor::randint(n_train as i64, [cfg.batch_size as i64], (Kind::Int64, device));
         let (mu, v) = model.forward_std(&x_train.index_select(0, &idx));
         let loss = gaussian_nll_rows(&mu, &v, &y_train.index_select(0, &idx)).mean(Kind::Float);
@@ -441,8 +463,7 @@ pub fn load(model_dir: &Path, device: Device) -> Result<(WorldModel, ModelCard),
         message: format!("{e}; is this a model directory written by `caiac train-model`?"),
     })?;
     let card: ModelCard = serde_json::from_str(&text).map_err(|e| ModelError::Io { path: card_path.clone(), message: format!("not a model card: {e}") })?;
-    let out_dim = card.predicted.len();
-    let mut model = WorldModel::new(card.obs_dim, card.action_dim, out_dim, &card.train.hidden, &card.input_mean, &card.input_std, device);
+    let mut model = WorldModel::new(card.obs_dim, card.action_dim, &card.predicted, card.train.residual, &card.train.hidden, &card.input_mean, &card.input_std, device);
     model.vs.load(model_dir.join(WEIGHTS))?;
     Ok((model, card))
 }
@@ -456,7 +477,7 @@ mod tests {
         let c = variance_offset();
         let v = (1.0 + c.exp()).ln() + 1e-8;
         assert!((v - 1.0).abs() < 1e-12, "{v}");
-        let m = WorldModel::new(3, 2, 4, &[8, 8], &[0.0; 5], &[1.0; 5], Device::Cpu);
+        let m = WorldModel::new(3, 2, &[0, 1, 2, 2], false, &[8, 8], &[0.0; 5], &[1.0; 5], Device::Cpu);
         let x = Tensor::zeros([2, 5], (Kind::Float, Device::Cpu));
         let (_, v) = m.forward_std(&x);
         // Zero input and zero biases: heads output z = 0, so v = softplus(c) + 1e-8 = 1.
@@ -484,7 +505,7 @@ mod tests {
 
     #[test]
     fn weights_are_orthogonal_and_biases_zero() {
-        let m = WorldModel::new(6, 2, 3, &[8], &[0.0; 8], &[1.0; 8], Device::Cpu);
+        let m = WorldModel::new(6, 2, &[0, 1, 2], true, &[8], &[0.0; 8], &[1.0; 8], Device::Cpu);
         let w = &m.hidden[0].ws; // 8 x 8
         let wwt = w.matmul(&w.tr());
         let eye = Tensor::eye(8, (Kind::Float, Device::Cpu));

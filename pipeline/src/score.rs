@@ -186,7 +186,13 @@ impl<'a> ScoringNet<'a> {
         for (w, bias) in &self.rest {
             h = h.linear(w, Some(bias)).relu();
         }
-        let mu = h.linear(&self.mean_head.0, Some(&self.mean_head.1)).to_kind(Kind::Float);
+        let mut mu = h.linear(&self.mean_head.0, Some(&self.mean_head.1)).to_kind(Kind::Float);
+        if self.model.residual {
+            // mu = s_D + head(h): the same state term for all K actions of a state.
+            let s_d = obs.index_select(1, &self.model.predicted);
+            let d = s_d.size()[1];
+            mu = mu + s_d.unsqueeze(1).expand([b, k, d], false).reshape([b * k, d]);
+        }
         let z = h.linear(&self.var_head.0, Some(&self.var_head.1)).to_kind(Kind::Float);
         let v = ((z + model::variance_offset()).softplus() + model::VAR_MIN).clamp(model::VAR_MIN, model::VAR_MAX);
         (mu, v)
@@ -508,7 +514,7 @@ batch_size = 10
     /// A hand-set network: mean of `agent` = w * a (via relu(a) - relu(-a)), mean of
     /// `object` = its own state, independent of the action; all variances 1.
     fn synthetic_model(w: f32) -> (WorldModel, ModelCard) {
-        let m = WorldModel::new(2, 1, 2, &[4], &[0.0; 3], &[1.0; 3], Device::Cpu);
+        let m = WorldModel::new(2, 1, &[0, 1], false, &[4], &[0.0; 3], &[1.0; 3], Device::Cpu);
         tch::no_grad(|| {
             let w1 = Tensor::from_slice(&[0.0f32, 0.0, 1.0, 0.0, 0.0, -1.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0]).view([4, 3]);
             m.hidden[0].ws.shallow_clone().copy_(&w1);

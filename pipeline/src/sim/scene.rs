@@ -30,6 +30,10 @@ use std::fmt::Write as _;
 
 /// Height (world z, metres) of the table's top surface.
 pub const TABLE_Z: f64 = 0.4;
+/// Half-height of the rim around the table's edge (0.5 m from the centre, far outside the
+/// grip's reach): a cube flung by a fast random push stays on the table instead of falling
+/// into the void below it, which made rare transitions with metre-sized jumps.
+pub const RIM_HALF: f64 = 0.1;
 /// Half the edge length of every cube (metres).
 pub const CUBE_HALF: f64 = 0.025;
 /// Mass of every cube (kg).
@@ -99,6 +103,7 @@ pub fn scene_xml(n_cubes: usize) -> String {
     );
     let [fx, fy, fz] = FINGER_HALF;
     let table_half_z = TABLE_Z / 2.0;
+    let rim_z = TABLE_Z + RIM_HALF;
     let mut xml = String::with_capacity(4096);
     // `write!` into a String cannot fail; results are ignored deliberately via `let _`.
     let _ = write!(
@@ -116,6 +121,10 @@ pub fn scene_xml(n_cubes: usize) -> String {
     <light pos="0 0 2" dir="0 0 -1"/>
     <geom name="floor" type="plane" size="2 2 0.1" rgba="0.8 0.8 0.8 1" contype="0" conaffinity="0"/>
     <geom name="table" type="box" pos="0 0 {table_half_z}" size="0.5 0.5 {table_half_z}" friction="1 0.005 0.0001" rgba="0.6 0.45 0.3 1"/>
+    <geom name="rim_px" type="box" pos="0.52 0 {rim_z}" size="0.02 0.54 {RIM_HALF}" rgba="0.6 0.45 0.3 0.2"/>
+    <geom name="rim_nx" type="box" pos="-0.52 0 {rim_z}" size="0.02 0.54 {RIM_HALF}" rgba="0.6 0.45 0.3 0.2"/>
+    <geom name="rim_py" type="box" pos="0 0.52 {rim_z}" size="0.5 0.02 {RIM_HALF}" rgba="0.6 0.45 0.3 0.2"/>
+    <geom name="rim_ny" type="box" pos="0 -0.52 {rim_z}" size="0.5 0.02 {RIM_HALF}" rgba="0.6 0.45 0.3 0.2"/>
     <body name="grip" mocap="true" pos="0 0 {grip_z}">
       <geom name="palm" type="box" size="0.02 0.06 0.005" pos="0 0 {palm_z}" contype="0" conaffinity="0" rgba="0.3 0.3 0.3 0.5"/>
       <body name="finger_l">

@@ -1,0 +1,114 @@
+//! Benchmarks behind `caiac bench`: figures printed for the notes, never asserted in tests.
+
+use crate::model::WorldModel;
+use crate::score::{Precision, ScoringNet, score_states};
+use crate::sim::Rng;
+use caiac_schemas::EnvSpec;
+use serde::Serialize;
+use std::time::Instant;
+use tch::{Device, Kind, Tensor};
+
+/// Throughput of CAI scoring and where the time goes.
+#[derive(Debug, Clone, Serialize)]
+pub struct ScoreBench {
+    pub precision: Precision,
+    pub states: usize,
+    pub actions: usize,
+    pub batch_states: usize,
+    pub seconds: f64,
+    pub transitions_per_second: f64,
+    /// Model FLOPs per scored transition (K forward passes with the split first layer).
+    pub mlp_flops_per_transition: f64,
+    pub mlp_gflops: f64,
+    /// Seconds of the whole run spent in the model (forward passes) vs the KL estimator.
+    pub model_seconds: f64,
+    pub kl_seconds: f64,
+}
+
+/// FLOPs of scoring one state with K actions: the state part of the first layer once, the
+/// action part and the other layers and heads K times (multiply-adds count 2).
+pub fn mlp_flops(obs_dim: usize, action_dim: usize, hidden: &[usize], out: usize, k: usize) -> f64 {
+    let h0 = hidden[0] as f64;
+    let mut per_action = 2.0 * action_dim as f64 * h0;
+    for w in hidden.windows(2) {
+        per_action += 2.0 * w[0] as f64 * w[1] as f64;
+    }
+    per_action += 2.0 * 2.0 * *hidden.last().unwrap() as f64 * out as f64;
+    2.0 * obs_dim as f64 * h0 + k as f64 * per_action
+}
+
+/// Scores `states` random states of `spec` with a freshly initialized model of the spec's
+/// architecture (throughput does not depend on the weights).
+pub fn score_throughput(spec: &EnvSpec, precision: Precision, states: usize, k: usize, batch_states: usize) -> ScoreBench {
+    let (predicted, ranges) = crate::model::output_layout(spec);
+    let in_dim = spec.obs_dim + spec.action_dim;
+    let model = WorldModel::new(spec.obs_dim, spec.action_dim, &predicted, true, &spec.model.hidden, &vec![0.0; in_dim], &vec![1.0; in_dim], Device::Cpu);
+    let card = crate::model::ModelCard {
+        env: spec.name.clone(),
+        env_hash: spec.content_hash(),
+        data_hash: String::new(),
+        data: String::new(),
+        train: crate::model::TrainConfig::for_spec(spec, 0),
+        obs_dim: spec.obs_dim,
+        action_dim: spec.action_dim,
+        predicted: predicted.clone(),
+        entities: ranges,
+        input_mean: vec![0.0; in_dim],
+        input_std: vec![1.0; in_dim],
+        train_rows: 0,
+        val_rows: 0,
+        best_step: 0,
+        val_nll: 0.0,
+        val_nll_per_entity: vec![],
+        seconds: 0.0,
+        weights_sha256: String::new(),
+    };
+    let net = ScoringNet::new(&model, precision);
+    let mut rng = Rng::seed_from_u64(1);
+    let obs: Vec<f32> = (0..batch_states * spec.obs_dim).map(|_| rng.uniform(-0.5, 0.5) as f32).collect();
+    let keys: Vec<(u64, u32)> = (0..batch_states as u32).map(|t| (0, t)).collect();
+    // warm-up
+    score_states(&net, &card, spec, &obs, &keys, k, 0, Device::Cpu);
+    let batches = states.div_ceil(batch_states);
+    let started = Instant::now();
+    let mut model_s = 0.0;
+    for _ in 0..batches {
+        let t0 = Instant::now();
+        let a: Vec<f32> = keys.iter().flat_map(|&(e, t)| crate::score::state_actions(spec, 0, e, t, k)).collect();
+        let o = Tensor::from_slice(&obs).view([batch_states as i64, spec.obs_dim as i64]);
+        let at = Tensor::from_slice(&a).view([(batch_states * k) as i64, spec.action_dim as i64]);
+        let (mu, _) = tch::no_grad(|| net.forward(&o, &at, batch_states as i64, k as i64));
+        let _ = mu.sum(Kind::Float).double_value(&[]);
+        model_s += t0.elapsed().as_secs_f64();
+        score_states(&net, &card, spec, &obs, &keys, k, 0, Device::Cpu);
+    }
+    let total = started.elapsed().as_secs_f64();
+    // `total` ran every model pass twice (once timed alone); subtract one to get the run.
+    let seconds = total - model_s;
+    let n = (batches * batch_states) as f64;
+    let flops = mlp_flops(spec.obs_dim, spec.action_dim, &spec.model.hidden, predicted.len(), k);
+    ScoreBench {
+        precision,
+        states: batches * batch_states,
+        actions: k,
+        batch_states,
+        seconds,
+        transitions_per_second: n / seconds,
+        mlp_flops_per_transition: flops,
+        mlp_gflops: flops * n / model_s / 1e9,
+        model_seconds: model_s,
+        kl_seconds: (seconds - model_s).max(0.0),
+    }
+}
+
+/// Measured matmul throughput (GFLOP/s) of libtorch on this machine for `n x n` matrices.
+pub fn matmul_peak(kind: Kind, n: i64, reps: usize) -> f64 {
+    let a = Tensor::randn([n, n], (Kind::Float, Device::Cpu)).to_kind(kind);
+    let b = Tensor::randn([n, n], (Kind::Float, Device::Cpu)).to_kind(kind);
+    let _ = a.matmul(&b);
+    let started = Instant::now();
+    for _ in 0..reps {
+        let _ = a.matmul(&b);
+    }
+    2.0 * (n as f64).powi(3) * reps as f64 / started.elapsed().as_secs_f64() / 1e9
+}

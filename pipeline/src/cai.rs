@@ -55,12 +55,17 @@ pub fn logsumexp(x: &[f32]) -> f32 {
     m + x.iter().map(|&v| (v - m).exp()).sum::<f32>().ln()
 }
 
-/// Reusable buffers for [`cai_parts_with`]: per-component `ln v` and `1/v` (`K x D`), the
-/// symmetric `K x K` matrix of `ln z`, and one row of `-KL`. Only `O(K^2)` floats per state.
+/// Reusable buffers for [`cai_parts_with`]: the components transposed to dim-major order
+/// (`D x K`: mean, variance, `1/v`, `ln v`), one row of `ln z` products and quadratic terms,
+/// the symmetric `K x K` matrix of `ln z`, and one row of `-KL`. Only `O(K^2)` floats per state.
 #[derive(Debug, Default, Clone)]
 pub struct CaiScratch {
-    ln_v: Vec<f32>,
-    inv_v: Vec<f32>,
+    mu_t: Vec<f32>,
+    v_t: Vec<f32>,
+    inv_t: Vec<f32>,
+    ln_v_t: Vec<f32>,
+    prod: Vec<f64>,
+    quad: Vec<f32>,
     ln_z: Vec<f32>,
     neg_kl: Vec<f32>,
 }
@@ -72,48 +77,76 @@ pub fn cai_parts(mu: &[f32], v: &[f32], k: usize, d: usize) -> (f64, f64, f64) {
 }
 
 /// [`cai_parts`] with caller-provided buffers (no allocation once they have grown).
+///
+/// Inner loops run over the K components of a row with dims outermost, on dim-major copies,
+/// so the compiler vectorizes them; `sum_d ln(v_kd + v_ld)` is taken as one `ln` of the f64
+/// product over dims (variances lie in [1e-8, 200], so the product of up to dozens of dims
+/// stays in f64 range) instead of one `ln` per dim.
 pub fn cai_parts_with(sc: &mut CaiScratch, mu: &[f32], v: &[f32], k: usize, d: usize) -> (f64, f64, f64) {
     debug_assert_eq!(mu.len(), k * d);
     debug_assert_eq!(v.len(), k * d);
     let ln_k = (k as f32).ln();
-    sc.ln_v.clear();
-    sc.ln_v.extend(v.iter().map(|x| x.ln()));
-    sc.inv_v.clear();
-    sc.inv_v.extend(v.iter().map(|x| 1.0 / x));
+    let transpose = |src: &[f32], dst: &mut Vec<f32>, f: &dyn Fn(f32) -> f32| {
+        dst.clear();
+        dst.resize(k * d, 0.0);
+        for c in 0..k {
+            for j in 0..d {
+                dst[j * k + c] = f(src[c * d + j]);
+            }
+        }
+    };
+    transpose(mu, &mut sc.mu_t, &|x| x);
+    transpose(v, &mut sc.v_t, &|x| x);
+    transpose(v, &mut sc.inv_t, &|x| 1.0 / x);
+    transpose(v, &mut sc.ln_v_t, &|x| x.ln());
     sc.ln_z.resize(k * k, 0.0);
     sc.neg_kl.resize(k, 0.0);
-    // 5. ln z_kl, symmetric in (k, l): compute the upper triangle once.
+    sc.prod.resize(k, 1.0);
+    sc.quad.resize(k, 0.0);
+    let d_ln2pi = d as f32 * LN_2PI;
+    // 5. ln z_ab = -1/2 [D ln 2pi + sum_d ln(v_ad + v_bd) + sum_d (mu_ad - mu_bd)^2 / (v_ad + v_bd)],
+    //    symmetric in (a, b): fill the upper triangle row by row and mirror it.
     for a in 0..k {
-        for b in a..k {
-            let mut s = 0.0f32;
-            for j in 0..d {
-                let sum = v[a * d + j] + v[b * d + j];
-                let diff = mu[a * d + j] - mu[b * d + j];
-                s += sum.ln() + diff * diff / sum;
+        let (prod, quad) = (&mut sc.prod[a..k], &mut sc.quad[a..k]);
+        prod.fill(1.0);
+        quad.fill(0.0);
+        for j in 0..d {
+            let (mu_a, v_a) = (sc.mu_t[j * k + a], sc.v_t[j * k + a]);
+            let (mu_row, v_row) = (&sc.mu_t[j * k + a..(j + 1) * k], &sc.v_t[j * k + a..(j + 1) * k]);
+            for ((p, q), (&mb, &vb)) in prod.iter_mut().zip(quad.iter_mut()).zip(mu_row.iter().zip(v_row)) {
+                let sum = v_a + vb;
+                let diff = mu_a - mb;
+                *p *= sum as f64;
+                *q += diff * diff / sum;
             }
-            let z = -0.5 * (d as f32 * LN_2PI + s);
+        }
+        for (i, b) in (a..k).enumerate() {
+            let z = -0.5 * (d_ln2pi + sc.prod[a + i].ln() as f32 + sc.quad[a + i]);
             sc.ln_z[a * k + b] = z;
             sc.ln_z[b * k + a] = z;
         }
     }
     let (mut sum_hat, mut sum_var, mut sum_prod) = (0f64, 0f64, 0f64);
     for a in 0..k {
-        let (mu_a, v_a, lnv_a) = (&mu[a * d..(a + 1) * d], &v[a * d..(a + 1) * d], &sc.ln_v[a * d..(a + 1) * d]);
-        // 3. -KL(N_a || N_b) for every b
-        for b in 0..k {
-            let (mu_b, inv_b, lnv_b) = (&mu[b * d..(b + 1) * d], &sc.inv_v[b * d..(b + 1) * d], &sc.ln_v[b * d..(b + 1) * d]);
-            let mut s = 0.0f32;
-            for j in 0..d {
-                let diff = mu_b[j] - mu_a[j];
-                s += (v_a[j] + diff * diff) * inv_b[j] + lnv_b[j] - lnv_a[j] - 1.0;
+        // 3. -KL(N_a || N_b) = -1/2 sum_d [(v_ad + (mu_bd - mu_ad)^2) / v_bd + ln v_bd - ln v_ad - 1]
+        sc.neg_kl.fill(0.0);
+        let mut h_a = 0.0f32;
+        for j in 0..d {
+            let (mu_a, v_a, lnv_a) = (sc.mu_t[j * k + a], sc.v_t[j * k + a], sc.ln_v_t[j * k + a]);
+            h_a += 1.0 + LN_2PI + lnv_a;
+            let rows = (&sc.mu_t[j * k..(j + 1) * k], &sc.inv_t[j * k..(j + 1) * k], &sc.ln_v_t[j * k..(j + 1) * k]);
+            for (acc, ((&mb, &ib), &lb)) in sc.neg_kl.iter_mut().zip(rows.0.iter().zip(rows.1).zip(rows.2)) {
+                let diff = mb - mu_a;
+                *acc += (v_a + diff * diff) * ib + lb - lnv_a - 1.0;
             }
-            sc.neg_kl[b] = -0.5 * s;
+        }
+        for x in sc.neg_kl.iter_mut() {
+            *x *= -0.5;
         }
         // 4. variational approximation
         let kl_var = ln_k - logsumexp(&sc.neg_kl);
         // 5. product approximation, clamped at 0; H_a = 1/2 sum_d [1 + ln 2pi + ln v_ad]
-        let h_a = 0.5 * lnv_a.iter().map(|l| 1.0 + LN_2PI + l).sum::<f32>();
-        let kl_prod = (ln_k - h_a - logsumexp(&sc.ln_z[a * k..(a + 1) * k])).max(0.0);
+        let kl_prod = (ln_k - 0.5 * h_a - logsumexp(&sc.ln_z[a * k..(a + 1) * k])).max(0.0);
         // 6. average of the two
         sum_hat += 0.5 * (kl_var as f64 + kl_prod as f64);
         sum_var += kl_var as f64;

@@ -40,29 +40,10 @@ pub fn mlp_flops(obs_dim: usize, action_dim: usize, hidden: &[usize], out: usize
 /// Scores `states` random states of `spec` with a freshly initialized model of the spec's
 /// architecture (throughput does not depend on the weights).
 pub fn score_throughput(spec: &EnvSpec, precision: Precision, states: usize, k: usize, batch_states: usize) -> ScoreBench {
-    let (predicted, ranges) = crate::model::output_layout(spec);
+    let (predicted, _) = crate::model::output_layout(spec);
     let in_dim = spec.obs_dim + spec.action_dim;
     let model = WorldModel::new(spec.obs_dim, spec.action_dim, &predicted, true, &spec.model.hidden, &vec![0.0; in_dim], &vec![1.0; in_dim], Device::Cpu);
-    let card = crate::model::ModelCard {
-        env: spec.name.clone(),
-        env_hash: spec.content_hash(),
-        data_hash: String::new(),
-        data: String::new(),
-        train: crate::model::TrainConfig::for_spec(spec, 0),
-        obs_dim: spec.obs_dim,
-        action_dim: spec.action_dim,
-        predicted: predicted.clone(),
-        entities: ranges,
-        input_mean: vec![0.0; in_dim],
-        input_std: vec![1.0; in_dim],
-        train_rows: 0,
-        val_rows: 0,
-        best_step: 0,
-        val_nll: 0.0,
-        val_nll_per_entity: vec![],
-        seconds: 0.0,
-        weights_sha256: String::new(),
-    };
+    let card = crate::model::ModelCard::untrained(spec);
     let net = ScoringNet::new(&model, precision);
     let mut rng = Rng::seed_from_u64(1);
     let obs: Vec<f32> = (0..batch_states * spec.obs_dim).map(|_| rng.uniform(-0.5, 0.5) as f32).collect();

@@ -119,6 +119,33 @@ pub struct ModelCard {
 }
 
 impl ModelCard {
+    /// The card of an untrained model of `spec`'s architecture with identity input
+    /// statistics (for benchmarks and hand-built test models).
+    pub fn untrained(spec: &EnvSpec) -> Self {
+        let (predicted, entities) = output_layout(spec);
+        let in_dim = spec.obs_dim + spec.action_dim;
+        ModelCard {
+            env: spec.name.clone(),
+            env_hash: spec.content_hash(),
+            data_hash: String::new(),
+            data: String::new(),
+            train: TrainConfig::for_spec(spec, 0),
+            obs_dim: spec.obs_dim,
+            action_dim: spec.action_dim,
+            predicted,
+            entities,
+            input_mean: vec![0.0; in_dim],
+            input_std: vec![1.0; in_dim],
+            train_rows: 0,
+            val_rows: 0,
+            best_step: 0,
+            val_nll: 0.0,
+            val_nll_per_entity: vec![],
+            seconds: 0.0,
+            weights_sha256: String::new(),
+        }
+    }
+
     /// SHA-256 of the card's JSON: identifies the trained model in downstream tables.
     pub fn hash(&self) -> String {
         hex::encode(Sha256::digest(serde_json::to_vec(self).expect("card serializes")))

@@ -27,9 +27,6 @@ use arrow::datatypes::{DataType, Field, Float32Type, Int32Type, Schema, UInt32Ty
 use caiac_schemas::EnvSpec;
 use parquet::arrow::ArrowWriter;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
-use parquet::basic::{Compression, ZstdLevel};
-use parquet::file::metadata::KeyValue;
-use parquet::file::properties::WriterProperties;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -315,16 +312,7 @@ fn score_file(path: &Path, net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, c
 /// Writes one Parquet shard atomically (temporary name, then rename).
 fn write_shard(path: &Path, schema: &Arc<Schema>, batches: &[RecordBatch]) -> Result<ManifestFile, TableError> {
     let tmp = path.with_file_name(format!(".{}.tmp", path.file_name().unwrap().to_string_lossy()));
-    let kv: Vec<KeyValue> = {
-        let mut m: Vec<_> = schema.metadata().iter().collect();
-        m.sort();
-        m.into_iter().map(|(k, v)| KeyValue::new(k.clone(), v.clone())).collect()
-    };
-    let props = WriterProperties::builder()
-        .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("level")))
-        .set_key_value_metadata(Some(kv))
-        .set_created_by(format!("caiac {}", env!("CARGO_PKG_VERSION")))
-        .build();
+    let props = crate::table::writer_properties(schema);
     let file = std::fs::File::create(&tmp).map_err(io_err(&tmp))?;
     let mut w = ArrowWriter::try_new(std::io::BufWriter::new(file), schema.clone(), Some(props)).map_err(pq_err(&tmp))?;
     let (mut rows, mut episodes, mut first, mut last) = (0u64, 0u64, None, None);
@@ -522,26 +510,7 @@ batch_size = 10
             m.mean_head.ws.shallow_clone().copy_(&wm);
             let _ = m.var_head.ws.shallow_clone().zero_();
         });
-        let card = ModelCard {
-            env: "toy".into(),
-            env_hash: String::new(),
-            data_hash: String::new(),
-            data: String::new(),
-            train: crate::model::TrainConfig::for_spec(&toy_spec(), 1),
-            obs_dim: 2,
-            action_dim: 1,
-            predicted: vec![0, 1],
-            entities: vec![("agent".into(), 0, 1), ("object".into(), 1, 2)],
-            input_mean: vec![0.0; 3],
-            input_std: vec![1.0; 3],
-            train_rows: 0,
-            val_rows: 0,
-            best_step: 0,
-            val_nll: 0.0,
-            val_nll_per_entity: vec![],
-            seconds: 0.0,
-            weights_sha256: String::new(),
-        };
+        let card = ModelCard::untrained(&toy_spec());
         (m, card)
     }
 

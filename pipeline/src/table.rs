@@ -170,18 +170,7 @@ impl TableWriter {
             }
         }
         std::fs::create_dir_all(&tmp_dir).map_err(io_err(&tmp_dir))?;
-        let kv: Vec<KeyValue> = {
-            let mut m: Vec<_> = schema.metadata().iter().collect();
-            m.sort();
-            m.into_iter().map(|(k, v)| KeyValue::new(k.clone(), v.clone())).collect()
-        };
-        let props = WriterProperties::builder()
-            .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("valid zstd level")))
-            // Row groups are ended by us on episode boundaries; this is only a backstop.
-            .set_max_row_group_row_count(Some(usize::MAX / 2))
-            .set_key_value_metadata(Some(kv))
-            .set_created_by(format!("caiac {}", env!("CARGO_PKG_VERSION")))
-            .build();
+        let props = writer_properties(&schema);
         Ok(TableWriter {
             table: table.to_string(),
             final_dir: dir.to_path_buf(),
@@ -314,6 +303,20 @@ impl Drop for TableWriter {
             let _ = std::fs::remove_dir_all(&self.tmp_dir);
         }
     }
+}
+
+/// Parquet writer settings of every table file: zstd, the schema's `caiac.*` metadata as
+/// key-value metadata (sorted, so files are byte-identical for identical input), and row
+/// groups ended by the writer on episode boundaries (the row-count limit is only a backstop).
+pub fn writer_properties(schema: &SchemaRef) -> WriterProperties {
+    let mut kv: Vec<_> = schema.metadata().iter().collect();
+    kv.sort();
+    WriterProperties::builder()
+        .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("valid zstd level")))
+        .set_max_row_group_row_count(Some(usize::MAX / 2))
+        .set_key_value_metadata(Some(kv.into_iter().map(|(k, v)| KeyValue::new(k.clone(), v.clone())).collect()))
+        .set_created_by(format!("caiac {}", env!("CARGO_PKG_VERSION")))
+        .build()
 }
 
 /// SHA-256 of a file's bytes, hex-encoded.

@@ -46,29 +46,13 @@ pub fn entropy_diag(v: &[f32]) -> f32 {
     0.5 * v.iter().map(|&x| 1.0 + LN_2PI + x.ln()).sum::<f32>()
 }
 
-/// `e^x` for `x <= 0`, branch-free so loops over it vectorize: `x = n ln 2 + r` with
-/// `|r| <= ln 2 / 2`, `e^r` by a degree-6 Taylor polynomial (relative error below 2e-7), and
-/// `2^n` built in the exponent bits. Inputs below -87 (where `e^x` leaves the normal f32
-/// range) give `e^-87` instead of a denormal; a log-sum-exp term that small does not count.
-#[inline(always)]
-fn exp_nonpositive(x: f32) -> f32 {
-    const LOG2E: f32 = std::f32::consts::LOG2_E;
-    const LN2_HI: f32 = 0.693_359_4;
-    const LN2_LO: f32 = -2.121_944_4e-4;
-    let x = x.max(-87.0);
-    let n = (x * LOG2E).round();
-    let r = (x - n * LN2_HI) - n * LN2_LO;
-    let p = 1.0 + r * (1.0 + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
-    p * f32::from_bits(((n as i32 + 127) as u32) << 23)
-}
-
-/// `ln sum_i exp(x_i)`, stable: the maximum is factored out, so every exponent is <= 0.
+/// `ln sum_i exp(x_i)`, stable.
 pub fn logsumexp(x: &[f32]) -> f32 {
     let m = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     if m == f32::NEG_INFINITY {
         return m;
     }
-    m + x.iter().map(|&v| exp_nonpositive(v - m)).sum::<f32>().ln()
+    m + x.iter().map(|&v| (v - m).exp()).sum::<f32>().ln()
 }
 
 /// Reusable buffers for [`cai_parts_with`]: the components transposed to dim-major order
@@ -291,19 +275,6 @@ mod tests {
         assert!((v2 - var / k as f64).abs() < 1e-5, "{v2} vs {}", var / k as f64);
         assert!((p2 - prod / k as f64).abs() < 1e-5, "{p2} vs {}", prod / k as f64);
         assert!((c - 0.5 * (var + prod) / k as f64).abs() < 1e-5);
-    }
-
-    #[test]
-    fn fast_exp_matches_std_exp() {
-        let mut worst = 0f64;
-        for i in 0..=87_000 {
-            let x = -(i as f32) / 1000.0;
-            let (got, want) = (exp_nonpositive(x) as f64, (x as f64).exp());
-            worst = worst.max(((got - want) / want).abs());
-        }
-        assert!(worst < 5e-7, "worst relative error {worst}");
-        assert!(exp_nonpositive(-1000.0) > 0.0 && exp_nonpositive(-1000.0) < 1e-37);
-        assert_eq!(exp_nonpositive(0.0), 1.0);
     }
 
     #[test]

@@ -183,7 +183,8 @@ pub struct ScoreArgs {
     /// Score only partition i of n (0-based), e.g. 0/4; other processes can score the rest.
     #[arg(long)]
     pub partition: Option<String>,
-    /// f32 or bf16 (hidden layers in bfloat16).
+    /// f32 or bf16. bf16 is faster but, measured, ruins CAI for well-trained models
+    /// (ROC AUC 0.87 -> 0.18 on push2): use f32 for results.
     #[arg(long, default_value = "f32")]
     pub precision: String,
     #[arg(long, default_value = "cpu")]

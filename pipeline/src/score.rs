@@ -40,7 +40,11 @@ use tch::{Device, Kind, Tensor};
 pub enum Precision {
     F32,
     /// Hidden layers and heads in bfloat16 (AMX / AVX-512 BF16 on this CPU); the variance
-    /// transform and the KL math stay in f32.
+    /// transform and the KL math stay in f32. Measured: 1.6x the f32 throughput, but bf16's
+    /// 8-bit mantissa adds noise that differs between the K actions and is far larger than a
+    /// well-trained model's predicted spread for objects at rest, so CAI loses its meaning
+    /// (push2, 2M transitions: ROC AUC 0.866 in f32, 0.177 in bf16; keeping the heads in f32
+    /// did not help). Use f32 for results; bf16 is kept for throughput measurements.
     Bf16,
 }
 

@@ -53,6 +53,18 @@ pub enum Command {
         #[arg(long)]
         oracle: PathBuf,
     },
+    /// Run SQL over a job directory: every subdirectory holding a table (transitions,
+    /// oracle, influence, ...) is registered under its name.
+    Sql {
+        /// Job directory.
+        #[arg(long)]
+        dir: PathBuf,
+        /// Write the result to a .csv or .parquet file instead of printing it.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// The query, e.g. "SELECT entity, avg(cai) FROM influence GROUP BY entity".
+        query: String,
+    },
     /// Benchmarks that print throughput figures (build with --release for real numbers).
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -189,6 +201,35 @@ pub struct ScoreArgs {
     pub precision: String,
     #[arg(long, default_value = "cpu")]
     pub device: String,
+}
+
+/// Writes a query result to `.csv` or `.parquet`, under a temporary name first.
+fn write_result(path: &std::path::Path, batches: &[arrow::array::RecordBatch]) -> Result<(), Failure> {
+    let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("");
+    let tmp = path.with_extension(format!("{ext}.tmp"));
+    let file = std::fs::File::create(&tmp).map_err(|e| Failure::failed(format!("{}: {e}", tmp.display())))?;
+    let fail = |e: String| Failure::failed(format!("{}: {e}", path.display()));
+    match ext {
+        "csv" => {
+            let mut w = arrow::csv::Writer::new(file);
+            for b in batches {
+                w.write(b).map_err(|e| fail(e.to_string()))?;
+            }
+        }
+        "parquet" => {
+            let schema = batches.first().map(|b| b.schema()).ok_or_else(|| fail("the query returned no batches".into()))?;
+            let mut w = parquet::arrow::ArrowWriter::try_new(file, schema, None).map_err(|e| fail(e.to_string()))?;
+            for b in batches {
+                w.write(b).map_err(|e| fail(e.to_string()))?;
+            }
+            w.close().map_err(|e| fail(e.to_string()))?;
+        }
+        other => {
+            let _ = std::fs::remove_file(&tmp);
+            return Err(Failure::bad_input(format!("--out {}: extension `{other}`, expected .csv or .parquet", path.display())));
+        }
+    }
+    std::fs::rename(&tmp, path).map_err(|e| fail(e.to_string()))
 }
 
 fn parse_device(s: &str) -> Result<tch::Device, Failure> {
@@ -470,6 +511,17 @@ fn execute(cli: Cli) -> Result<(), Failure> {
             println!("ROC AUC of CAI vs the simulator oracle over {} object (state, entity) pairs: {}", e.pairs, fmt(e.auc_objects));
             for (name, auc, n) in &e.per_entity {
                 println!("  {name:<10} {} ({n} pairs)", fmt(*auc));
+            }
+            Ok(())
+        }
+        Command::Sql { dir, out, query } => {
+            let batches = caiac_pipeline::sql::query(&dir, &query).map_err(|e| Failure::bad_input(e.to_string()))?;
+            match out {
+                None => {
+                    let table = arrow::util::pretty::pretty_format_batches(&batches).map_err(|e| Failure::failed(e.to_string()))?;
+                    println!("{table}");
+                }
+                Some(path) => write_result(&path, &batches)?,
             }
             Ok(())
         }

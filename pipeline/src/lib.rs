@@ -19,6 +19,7 @@ pub mod native;
 pub mod oracle;
 pub mod score;
 pub mod sim;
+pub mod sql;
 pub mod table;
 
 /// Keeps large activation buffers on the heap instead of mapping and unmapping them for every

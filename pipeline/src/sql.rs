@@ -1,0 +1,63 @@
+//! SQL over a job directory's tables with DataFusion (`caiac sql`).
+//!
+//! Every subdirectory of the job directory that holds a complete table (a `manifest.json`)
+//! is registered under its directory name: `transitions`, `oracle`, `influence`, and later
+//! `swap_plan` and `counterfactuals`. Only `part-*.parquet` files are read, so temporary
+//! files of an unfinished write and shard sidecars are never seen.
+
+use arrow::array::RecordBatch;
+use datafusion::prelude::{ParquetReadOptions, SessionContext};
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, thiserror::Error)]
+pub enum SqlError {
+    #[error("{path}: {message}")]
+    Dir { path: PathBuf, message: String },
+    #[error("{0}")]
+    DataFusion(#[from] datafusion::error::DataFusionError),
+}
+
+/// The tables of a job directory: (name, directory), sorted by name.
+pub fn job_tables(dir: &Path) -> Result<Vec<(String, PathBuf)>, SqlError> {
+    let entries = std::fs::read_dir(dir).map_err(|e| SqlError::Dir { path: dir.to_path_buf(), message: format!("{e}; pass the job directory that holds the tables") })?;
+    let mut tables = Vec::new();
+    for entry in entries.flatten() {
+        let path = entry.path();
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if path.is_dir() && !name.starts_with('.') && path.join(crate::table::MANIFEST).exists() {
+            tables.push((name, path));
+        }
+    }
+    tables.sort();
+    if tables.is_empty() {
+        return Err(SqlError::Dir {
+            path: dir.to_path_buf(),
+            message: "holds no complete table (a subdirectory with manifest.json); run a stage into it first".into(),
+        });
+    }
+    Ok(tables)
+}
+
+/// A DataFusion session with every table of `dir` registered by name.
+pub async fn session(dir: &Path) -> Result<SessionContext, SqlError> {
+    let ctx = SessionContext::new();
+    for (name, path) in job_tables(dir)? {
+        let options = ParquetReadOptions::default().file_extension(".parquet");
+        let url = format!("{}/", path.canonicalize().unwrap_or(path.clone()).display());
+        ctx.register_parquet(&name, &url, options).await?;
+    }
+    Ok(ctx)
+}
+
+/// Runs one SQL query against a job directory and collects the result.
+pub fn query(dir: &Path, sql: &str) -> Result<Vec<RecordBatch>, SqlError> {
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .build()
+        .map_err(|e| SqlError::Dir { path: dir.to_path_buf(), message: format!("cannot start the query runtime: {e}") })?;
+    runtime.block_on(async {
+        let ctx = session(dir).await?;
+        let df = ctx.sql(sql).await?;
+        Ok(df.collect().await?)
+    })
+}

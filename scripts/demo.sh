@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The README's main command: sets up on first use, builds `caiac` in the `demo` profile and
+# The README's main command: sets up on first use, builds `caiac` and
 # runs the demo into out/demo/ (set CAIAC_DEMO_OUT to write elsewhere).
 #
 # The demo is the pipeline as far as it exists: collect a small push2 dataset in MuJoCo,
@@ -11,9 +11,12 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 bash "$ROOT/scripts/setup.sh"
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/caiac/target}"
 cd "$ROOT"
-echo "[demo] building caiac (profile demo, target dir $CARGO_TARGET_DIR)" >&2
-cargo build --locked --profile demo -p caiac
-CAIAC="$CARGO_TARGET_DIR/demo/caiac"
+# The dev profile shares its build with the test command and already optimizes the pipeline
+# crate (the numeric work is there, in libtorch and in libmujoco); a separate optimized
+# profile cost a newcomer ~20 min of cold build for datafusion alone.
+echo "[demo] building caiac (dev profile, target dir $CARGO_TARGET_DIR)" >&2
+cargo build --locked -p caiac
+CAIAC="$CARGO_TARGET_DIR/debug/caiac"
 OUT="${CAIAC_DEMO_OUT:-$ROOT/out/demo}"
 mkdir -p "$OUT"
 step() { echo "[demo] $*" >&2; }

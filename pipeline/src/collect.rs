@@ -11,7 +11,7 @@
 //! episodes are expert ones (paper: push 30%, pick&lift 50%).
 
 use crate::episodes::{Episode, episodes_to_batch};
-use crate::sim::{self, FetchEnv, InitMode, PickLiftExpert, Policy, PushExpert, RandomPolicy, Rng, TaskKind, TaskSpec};
+use crate::sim::{self, FetchEnv, InitMode, PickLiftExpert, Policy, PushExpert, RandomPolicy, TaskKind, TaskSpec};
 use crate::table::{Manifest, TableError, TableOptions, TableWriter};
 use caiac_schemas::{EnvSpec, TransitionsLayout};
 use rayon::prelude::*;
@@ -122,37 +122,29 @@ fn collect_episode(env: &mut FetchEnv<'_>, spec: &EnvSpec, cfg: &CollectConfig, 
         (true, TaskKind::Push) => Box::new(PushExpert::with_noise(cfg.expert_noise)),
         (true, TaskKind::PickLift) => Box::new(PickLiftExpert::with_noise(cfg.expert_noise)),
     };
-    let mut rng = Rng::for_episode(cfg.seed, i);
-    let mut policy_rng = rng.fork();
-    let (mut obs, goal) = env.reset(&mut rng, init);
-    policy.reset();
     let steps = env.task().max_steps;
     let mut ep = Episode { episode: i, ..Default::default() };
-    let mut state = env.state();
-    for t in 0..steps {
-        let action = policy.act(&obs, &goal, &mut policy_rng);
-        let next_obs = env.step(action);
-        let next_state = env.state();
-        ep.achieved_goal.extend(spec.achieved_goal(&obs));
-        ep.next_achieved_goal.extend(spec.achieved_goal(&next_obs));
-        ep.desired_goal.extend_from_slice(&goal);
-        ep.reward.push(env.reward());
+    let summary = sim::run_episode(env, policy.as_mut(), init, cfg.seed, i, |tr| {
+        ep.achieved_goal.extend(spec.achieved_goal(&tr.obs));
+        ep.next_achieved_goal.extend(spec.achieved_goal(&tr.next_obs));
+        ep.reward.push(tr.reward);
         ep.terminated.push(false);
-        ep.truncated.push(t + 1 == steps);
-        ep.obs.extend_from_slice(&obs);
+        ep.truncated.push(ep.reward.len() == steps);
+        ep.obs.extend_from_slice(&tr.obs);
         // The env clips actions to the box; record what was applied.
-        ep.action.extend(action.iter().map(|a| if a.is_nan() { 0.0 } else { a.clamp(-1.0, 1.0) }));
-        ep.next_obs.extend_from_slice(&next_obs);
-        ep.qpos.extend_from_slice(&state.qpos);
-        ep.qvel.extend_from_slice(&state.qvel);
-        ep.next_qpos.extend_from_slice(&next_state.qpos);
-        ep.next_qvel.extend_from_slice(&next_state.qvel);
-        ep.mocap_pos.extend_from_slice(&state.mocap_pos);
-        ep.next_mocap_pos.extend_from_slice(&next_state.mocap_pos);
-        obs = next_obs;
-        state = next_state;
+        ep.action.extend(sim::clip_action(tr.action));
+        ep.next_obs.extend_from_slice(&tr.next_obs);
+        ep.qpos.extend_from_slice(&tr.state.qpos);
+        ep.qvel.extend_from_slice(&tr.state.qvel);
+        ep.next_qpos.extend_from_slice(&tr.next_state.qpos);
+        ep.next_qvel.extend_from_slice(&tr.next_state.qvel);
+        ep.mocap_pos.extend_from_slice(&tr.state.mocap_pos);
+        ep.next_mocap_pos.extend_from_slice(&tr.next_state.mocap_pos);
+    });
+    for _ in 0..steps {
+        ep.desired_goal.extend_from_slice(&summary.desired_goal);
     }
-    Collected { episode: ep, expert, success: env.is_success() }
+    Collected { episode: ep, expert, success: summary.success }
 }
 
 /// Runs collection for `spec` and writes the transitions table at `cfg.out`.

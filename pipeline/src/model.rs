@@ -35,6 +35,11 @@ pub fn variance_offset() -> f64 {
 pub const VAR_MIN: f64 = 1e-8;
 pub const VAR_MAX: f64 = 200.0;
 
+/// The variance head's transform: `v = clamp(softplus(z + c) + 1e-8, 1e-8, 200)`.
+pub fn variance(z: &Tensor) -> Tensor {
+    ((z + variance_offset()).softplus() + VAR_MIN).clamp(VAR_MIN, VAR_MAX)
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum ModelError {
     #[error("{0}")]
@@ -213,9 +218,7 @@ impl WorldModel {
 
     /// Heads on the last hidden activation: (mean, variance).
     pub fn heads(&self, h: &Tensor) -> (Tensor, Tensor) {
-        let mu = self.mean_head.forward(h);
-        let v = (self.var_head.forward(h) + variance_offset()).softplus() + VAR_MIN;
-        (mu, v.clamp(VAR_MIN, VAR_MAX))
+        (self.mean_head.forward(h), variance(&self.var_head.forward(h)))
     }
 
     /// Forward pass on standardized inputs: (mean, variance), each `rows x out_dim`.

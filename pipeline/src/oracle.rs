@@ -17,7 +17,7 @@
 //! sampled transition and entity, sorted by (episode, t, entity in spec order).
 
 use crate::sim::{self, FetchEnv, Rng, SimState};
-use crate::table::{Manifest, TableError, TableOptions, TableWriter};
+use crate::table::{Manifest, TableError, TableOptions, TableWriter, io_err, pq_err};
 use arrow::array::{ArrayRef, AsArray, BooleanArray, Float32Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
 use arrow::datatypes::{DataType, Field, Float64Type, Int32Type, Schema, UInt32Type, UInt64Type};
 use caiac_schemas::EnvSpec;
@@ -102,9 +102,8 @@ fn read_samples(cfg: &OracleConfig, spec: &EnvSpec) -> Result<(Manifest, Vec<Sam
         let file_end = file_start + f.rows as usize;
         if next < wanted.len() && wanted[next] < file_end {
             let path = cfg.data.join(&f.path);
-            let pq_err = |e: parquet::errors::ParquetError| TableError::Parquet { path: path.clone(), source: e };
-            let file = std::fs::File::open(&path).map_err(|e| TableError::Io { path: path.clone(), source: e })?;
-            let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq_err)?;
+            let file = std::fs::File::open(&path).map_err(io_err(&path))?;
+            let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq_err(&path))?;
             let schema = builder.schema().clone();
             let mut roots = Vec::new();
             for name in [tcols::EPISODE, tcols::T, tcols::QPOS, tcols::QVEL, tcols::MOCAP_POS] {
@@ -116,7 +115,7 @@ fn read_samples(cfg: &OracleConfig, spec: &EnvSpec) -> Result<(Manifest, Vec<Sam
                 })?);
             }
             let mask = ProjectionMask::roots(builder.parquet_schema(), roots);
-            let reader = builder.with_projection(mask).build().map_err(pq_err)?;
+            let reader = builder.with_projection(mask).build().map_err(pq_err(&path))?;
             let mut row = file_start;
             for batch in reader {
                 let batch = batch.map_err(|e| TableError::Invalid { path: path.clone(), message: e.to_string() })?;
@@ -154,8 +153,8 @@ fn read_samples(cfg: &OracleConfig, spec: &EnvSpec) -> Result<(Manifest, Vec<Sam
 }
 
 /// Spread of every entity's predicted dims across `k` uniform actions from state `s`.
-pub fn entity_spreads(env: &mut FetchEnv<'_>, spec: &EnvSpec, state: &SimState, k: usize, rng: &mut Rng) -> Vec<f64> {
-    let dims: Vec<Vec<usize>> = spec.entities.iter().map(|e| e.predicted_indices()).collect();
+/// `dims[j]` are entity `j`'s predicted observation indices.
+pub fn entity_spreads(env: &mut FetchEnv<'_>, spec: &EnvSpec, dims: &[Vec<usize>], state: &SimState, k: usize, rng: &mut Rng) -> Vec<f64> {
     let mut lo: Vec<Vec<f64>> = dims.iter().map(|d| vec![f64::INFINITY; d.len()]).collect();
     let mut hi: Vec<Vec<f64>> = dims.iter().map(|d| vec![f64::NEG_INFINITY; d.len()]).collect();
     for _ in 0..k {
@@ -186,6 +185,7 @@ pub fn run(spec: &EnvSpec, cfg: &OracleConfig) -> Result<Manifest, OracleError> 
     }
     let (_, samples) = read_samples(cfg, spec)?;
     let model = sim::load_model(task.n_cubes).map_err(|e| OracleError::Config(e.to_string()))?;
+    let dims: Vec<Vec<usize>> = spec.entities.iter().map(|e| e.predicted_indices()).collect();
     let spreads: Vec<Vec<f64>> = samples
         .par_iter()
         .map_init(
@@ -197,7 +197,7 @@ pub fn run(spec: &EnvSpec, cfg: &OracleConfig) -> Result<Manifest, OracleError> 
                     mocap_pos: [s.mocap[0], s.mocap[1], s.mocap[2]],
                 };
                 let mut rng = Rng::for_episode(cfg.seed ^ 0x6f72_6163_6c65, (s.episode << 24) | s.t as u64);
-                entity_spreads(env, spec, &state, cfg.actions, &mut rng)
+                entity_spreads(env, spec, &dims, &state, cfg.actions, &mut rng)
             },
         )
         .collect();

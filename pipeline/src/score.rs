@@ -21,7 +21,7 @@
 use crate::cai;
 use crate::model::{self, ModelCard, ModelError, WorldModel};
 use crate::sim::Rng;
-use crate::table::{MANIFEST, Manifest, ManifestFile, TableError, sha256_file};
+use crate::table::{MANIFEST, Manifest, ManifestFile, TableError, io_err, pq_err, sha256_file};
 use arrow::array::{ArrayRef, AsArray, BooleanArray, DictionaryArray, Float32Array, Int32Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
 use arrow::datatypes::{DataType, Field, Float32Type, Int32Type, Schema, UInt32Type, UInt64Type};
 use caiac_schemas::EnvSpec;
@@ -195,7 +195,7 @@ impl<'a> ScoringNet<'a> {
             mu = mu + s_d.unsqueeze(1).expand([b, k, d], false).reshape([b * k, d]);
         }
         let z = h.linear(&self.var_head.0, Some(&self.var_head.1)).to_kind(Kind::Float);
-        let v = ((z + model::variance_offset()).softplus() + model::VAR_MIN).clamp(model::VAR_MIN, model::VAR_MAX);
+        let v = model::variance(&z);
         (mu, v)
     }
 }
@@ -240,12 +240,6 @@ pub fn score_states(net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, obs: &[f
     result
 }
 
-fn pq_err(path: &Path) -> impl FnOnce(parquet::errors::ParquetError) -> TableError + '_ {
-    move |source| TableError::Parquet { path: path.to_path_buf(), source }
-}
-fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TableError + '_ {
-    move |source| TableError::Io { path: path.to_path_buf(), source }
-}
 
 /// Scores one input file into influence batches (one batch per group of whole episodes).
 fn score_file(path: &Path, net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, cfg: &ScoreConfig, schema: &Arc<Schema>) -> Result<Vec<RecordBatch>, ScoreError> {

@@ -48,10 +48,12 @@ pub enum TableError {
     Invalid { path: PathBuf, message: String },
 }
 
-fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TableError + '_ {
+/// Maps an I/O error to a [`TableError`] naming `path`.
+pub(crate) fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TableError + '_ {
     move |source| TableError::Io { path: path.to_path_buf(), source }
 }
-fn pq_err(path: &Path) -> impl FnOnce(parquet::errors::ParquetError) -> TableError + '_ {
+/// Maps a Parquet error to a [`TableError`] naming `path`.
+pub(crate) fn pq_err(path: &Path) -> impl FnOnce(parquet::errors::ParquetError) -> TableError + '_ {
     move |source| TableError::Parquet { path: path.to_path_buf(), source }
 }
 

@@ -258,25 +258,18 @@ pub fn run(spec: &EnvSpec, config: &IngestConfig) -> Result<(Manifest, IngestSum
     }
 
     let mut writer = TableWriter::create(&config.out, "transitions", schema.clone(), config.table)?;
-    let mut chunk: Vec<Episode> = Vec::new();
-    let mut chunk_rows = 0usize;
-    for e in kept {
-        chunk_rows += e.len();
-        chunk.push(e);
-        if chunk_rows >= config.table.rows_per_group {
-            let batch = episodes_to_batch(&layout, &schema, &chunk).map_err(|m| InputError {
-                file: config.input.clone(),
-                key: None,
-                episode: None,
-                message: m,
-            })?;
-            writer.write_episodes(&batch)?;
-            chunk.clear();
-            chunk_rows = 0;
+    // Batches of whole episodes, each just reaching a row group's size.
+    let mut groups: Vec<&[Episode]> = Vec::new();
+    let (mut start, mut rows) = (0, 0);
+    for (i, e) in kept.iter().enumerate() {
+        rows += e.len();
+        if rows >= config.table.rows_per_group || i + 1 == kept.len() {
+            groups.push(&kept[start..=i]);
+            (start, rows) = (i + 1, 0);
         }
     }
-    if !chunk.is_empty() {
-        let batch = episodes_to_batch(&layout, &schema, &chunk)
+    for group in groups {
+        let batch = episodes_to_batch(&layout, &schema, group)
             .map_err(|m| InputError { file: config.input.clone(), key: None, episode: None, message: m })?;
         writer.write_episodes(&batch)?;
     }

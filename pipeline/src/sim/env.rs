@@ -376,13 +376,7 @@ impl<'m> FetchEnv<'m> {
     /// `action[3]` is the finger command: `-1` closed, `+1` fully open ([`FINGER_MAX`]),
     /// ignored (closed) for tasks with [`TaskSpec::fingers_locked_closed`].
     pub fn step(&mut self, action: [f32; 4]) -> Vec<f32> {
-        let a = action.map(|v| {
-            if v.is_nan() {
-                0.0
-            } else {
-                f64::from(v).clamp(-1.0, 1.0)
-            }
-        });
+        let a = clip_action(action).map(f64::from);
         let start = self.data.mocap_pos()[self.mocap_id];
         let lim = WORKSPACE_HALF + GRIP_XY_MARGIN;
         let target = [
@@ -591,6 +585,11 @@ impl<'m> FetchEnv<'m> {
     pub fn goal(&self) -> &[f64] {
         &self.goal
     }
+}
+
+/// The action [`FetchEnv::step`] applies: each component clipped to `[-1, 1]`, NaN as 0.
+pub fn clip_action(action: [f32; 4]) -> [f32; 4] {
+    action.map(|v| if v.is_nan() { 0.0 } else { v.clamp(-1.0, 1.0) })
 }
 
 /// Euclidean distance between two 3-vectors given as slices.

@@ -24,7 +24,7 @@ pub mod scene;
 mod tests;
 
 pub use env::{
-    FetchEnv, InitMode, SimError, SimState, TaskKind, TaskSpec, load_model, obs_dim, quat_to_euler,
+    FetchEnv, InitMode, SimError, SimState, TaskKind, TaskSpec, clip_action, load_model, obs_dim, quat_to_euler,
 };
 pub use expert::{ObsView, PickLiftExpert, Policy, PushExpert, RandomPolicy};
 pub use rng::{Rng, episode_seed};

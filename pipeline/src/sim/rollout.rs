@@ -1,6 +1,6 @@
 //! Seeded episode runner shared by data generation, evaluation and benchmarks.
 
-use super::env::{FetchEnv, InitMode};
+use super::env::{FetchEnv, InitMode, SimState};
 use super::expert::Policy;
 use super::rng::Rng;
 
@@ -13,6 +13,8 @@ pub struct EpisodeSummary {
     pub success: bool,
     /// Sum of per-step rewards.
     pub return_: f32,
+    /// The episode's desired goal.
+    pub desired_goal: Vec<f32>,
 }
 
 /// One recorded transition.
@@ -28,6 +30,9 @@ pub struct Transition {
     pub achieved_goal: Vec<f32>,
     /// Reward after the action.
     pub reward: f32,
+    /// Simulator state before and after the action.
+    pub state: SimState,
+    pub next_state: SimState,
 }
 
 /// Run one full episode whose randomness (initial state, policy noise) is derived from
@@ -46,24 +51,30 @@ pub fn run_episode<P: Policy + ?Sized>(
     policy.reset();
     let mut return_ = 0.0;
     let max_steps = env.task().max_steps;
+    let mut state = env.state();
     for _ in 0..max_steps {
         let action = policy.act(&obs, &goal, &mut policy_rng);
         let next_obs = env.step(action);
         let reward = env.reward();
         return_ += reward;
+        let next_state = env.state();
         let t = Transition {
             obs,
             action,
             next_obs,
             achieved_goal: env.achieved_goal(),
             reward,
+            state,
+            next_state,
         };
         on_step(&t);
         obs = t.next_obs;
+        state = t.next_state;
     }
     EpisodeSummary {
         steps: max_steps,
         success: env.is_success(),
         return_,
+        desired_goal: goal,
     }
 }

@@ -18,7 +18,8 @@ Stages, each Parquet in and Parquet out:
   oracle        exact influence ground truth from the simulator -> oracle table   [available]
   train-model   Gaussian world model (tch) -> model directory                        [available]
   score         CAI per entity -> influence table                                   [available]
-  augment       SQL swap plan and counterfactual shards                             [planned]
+  calibrate     CAI threshold theta from the oracle                                 [available]
+  augment       SQL swap plan and counterfactual shards                             [available]
   validate      feasibility of counterfactuals in MuJoCo, report                    [planned]
 
 Env specs (schemas/envs/) are built in by name: push2, picklift4, kitchen; a path to a spec
@@ -44,6 +45,24 @@ pub enum Command {
     TrainModel(TrainArgs),
     /// Score causal action influence per transition and entity into the influence table.
     Score(ScoreArgs),
+    /// Pick the CAI threshold theta that best separates the oracle's influenced states
+    /// (Youden's J on the model's CAI); pass it to `score --threshold`.
+    Calibrate {
+        #[arg(long)]
+        env: String,
+        #[arg(long)]
+        model: PathBuf,
+        #[arg(long)]
+        data: PathBuf,
+        #[arg(long)]
+        oracle: PathBuf,
+        #[arg(long, default_value_t = 64)]
+        actions: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Swap plan in SQL and counterfactual windows (METHOD.md section 4).
+    Augment(AugmentArgs),
     /// ROC AUC of an influence table's CAI against an oracle table.
     EvaluateInfluence {
         #[arg(long)]
@@ -201,6 +220,48 @@ pub struct ScoreArgs {
     pub precision: String,
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// CAI threshold theta for `controlled`; default: the env spec's (see `caiac calibrate`).
+    #[arg(long)]
+    pub threshold: Option<f64>,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct AugmentArgs {
+    #[arg(long)]
+    pub env: String,
+    /// Transitions table directory.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Influence table directory scored from it.
+    #[arg(long)]
+    pub influence: PathBuf,
+    /// Output directory; `swap_plan/` and `counterfactuals/` are written in it.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Window length kappa.
+    #[arg(long, default_value_t = 1)]
+    pub window: u32,
+    /// Base windows start every R steps (default: the window length).
+    #[arg(long)]
+    pub stride: Option<u32>,
+    /// Counterfactual copies per base window.
+    #[arg(long, default_value_t = 1)]
+    pub copies: u32,
+    /// Probability of swapping each uncontrollable entity.
+    #[arg(long, default_value_t = 1.0)]
+    pub swap_prob: f64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Re-threshold `cai_smoothed` at this theta instead of using the table's `controlled`.
+    #[arg(long)]
+    pub threshold: Option<f64>,
+    /// Memory for the SQL plan's sorts and windows before they spill to disk, in MiB.
+    #[arg(long, default_value_t = 1024)]
+    pub memory_mib: usize,
+    #[arg(long, default_value_t = TableOptions::default().rows_per_file)]
+    pub rows_per_file: usize,
+    #[arg(long, default_value_t = TableOptions::default().rows_per_group)]
+    pub rows_per_group: usize,
 }
 
 /// Writes a query result to `.csv` or `.parquet`, under a temporary name first.
@@ -483,6 +544,7 @@ fn execute(cli: Cli) -> Result<(), Failure> {
                 precision: a.precision.parse().map_err(Failure::bad_input)?,
                 device: parse_device(&a.device)?,
                 progress: true,
+                threshold: a.threshold,
             };
             let (m, s) = score::run(&spec, &cfg).map_err(|e| match e {
                 ScoreError::Config(m) => Failure::bad_input(m),
@@ -501,6 +563,56 @@ fn execute(cli: Cli) -> Result<(), Failure> {
                     None => "table incomplete until every partition is scored".to_string(),
                 }
             );
+            Ok(())
+        }
+        Command::Calibrate { env, model, data, oracle, actions, seed } => {
+            use caiac_pipeline::calibrate::{CalibrateError, calibrate};
+            let spec = load_spec(&env)?;
+            let c = calibrate(&spec, &model, &data, &oracle, actions, seed, tch::Device::Cpu).map_err(|e| match e {
+                CalibrateError::Model(m) => Failure::bad_input(m.to_string()),
+                CalibrateError::Table(t) => Failure::bad_input(t.to_string()),
+                CalibrateError::Config(m) => Failure::bad_input(m),
+            })?;
+            println!(
+                "threshold {:.6} (true positive rate {:.3}, false positive rate {:.3} over {} object pairs; AUC {}); spec default {}",
+                c.threshold,
+                c.tpr,
+                c.fpr,
+                c.pairs,
+                c.auc.map_or("n/a".into(), |a| format!("{a:.4}")),
+                spec.influence.threshold
+            );
+            Ok(())
+        }
+        Command::Augment(a) => {
+            use caiac_pipeline::augment::{self, AugmentConfig, AugmentError};
+            let spec = load_spec(&a.env)?;
+            let cfg = AugmentConfig {
+                data: a.data,
+                influence: a.influence,
+                out: a.out,
+                window: a.window,
+                stride: a.stride,
+                copies: a.copies,
+                swap_prob: a.swap_prob,
+                seed: a.seed,
+                threshold: a.threshold,
+                memory_limit: a.memory_mib.max(16) << 20,
+                options: TableOptions { rows_per_file: a.rows_per_file.max(1), rows_per_group: a.rows_per_group.max(1) },
+                progress: true,
+            };
+            let s = augment::run(&spec, &cfg).map_err(|e| match e {
+                AugmentError::Config(m) => Failure::bad_input(m),
+                AugmentError::Table(t) => Failure::bad_input(t.to_string()),
+                other => Failure::failed(other.to_string()),
+            })?;
+            println!(
+                "augment: {} base windows, {} swaps, {} counterfactual windows ({} rows) into {} (plan {:.1} s, materialize {:.1} s)",
+                s.base_windows, s.swaps, s.counterfactual_windows, s.counterfactual_rows, cfg.out.display(), s.plan_seconds, s.materialize_seconds
+            );
+            for e in &s.entities {
+                println!("  {:<10} pool {:>8}  candidates {:>8}  without donor {}", e.entity, e.pool_size, e.candidates, e.without_donor);
+            }
             Ok(())
         }
         Command::EvaluateInfluence { env, influence, oracle } => {

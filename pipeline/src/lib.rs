@@ -8,7 +8,9 @@
 //! - [`table`]: atomic, manifest-carrying table directories.
 //! - [`native`]: checks that libtorch and libmujoco load.
 
+pub mod augment;
 pub mod bench;
+pub mod calibrate;
 pub mod cai;
 pub mod collect;
 pub mod episodes;

@@ -48,6 +48,34 @@ pub fn roc_curve(scores: &[f32], labels: &[bool]) -> Vec<(f64, f64)> {
     points
 }
 
+/// The threshold that maximizes Youden's J = TPR - FPR when `score > threshold` predicts the
+/// label: the midpoint between the two neighbouring distinct scores where J peaks. Returns
+/// `(threshold, tpr, fpr)`, or `None` when one class is empty.
+pub fn youden_threshold(scores: &[f32], labels: &[bool]) -> Option<(f64, f64, f64)> {
+    let pos = labels.iter().filter(|&&l| l).count();
+    let neg = labels.len() - pos;
+    if pos == 0 || neg == 0 {
+        return None;
+    }
+    let mut idx: Vec<usize> = (0..scores.len()).collect();
+    idx.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]));
+    // Start above every score: nothing predicted positive.
+    let mut best = (scores[idx[0]] as f64 + 1.0, 0.0, 0.0, 0.0);
+    let (mut tp, mut fp) = (0usize, 0usize);
+    for (n, &k) in idx.iter().enumerate() {
+        if labels[k] { tp += 1 } else { fp += 1 }
+        let last_of_tie = n + 1 == idx.len() || scores[idx[n + 1]] != scores[k];
+        if last_of_tie {
+            let (tpr, fpr) = (tp as f64 / pos as f64, fp as f64 / neg as f64);
+            if tpr - fpr > best.3 {
+                let below = idx.get(n + 1).map_or(scores[k] as f64 - 1.0, |&b| scores[b] as f64);
+                best = ((scores[k] as f64 + below) / 2.0, tpr, fpr, tpr - fpr);
+            }
+        }
+    }
+    Some((best.0, best.1, best.2))
+}
+
 /// CAI scores joined with oracle labels.
 #[derive(Debug, Clone, Serialize)]
 pub struct InfluenceEvaluation {
@@ -118,6 +146,20 @@ mod tests {
         // One positive ranked between the negatives.
         assert_eq!(roc_auc(&[0.1, 0.3, 0.2, 0.9], &labels), Some(0.75));
         assert_eq!(roc_auc(&[0.1, 0.2], &[true, true]), None);
+    }
+
+    #[test]
+    fn youden_threshold_separates_separable_scores() {
+        let labels = [false, false, true, true];
+        let (theta, tpr, fpr) = youden_threshold(&[0.1, 0.2, 0.8, 0.9], &labels).unwrap();
+        assert!((theta - 0.5).abs() < 1e-6, "{theta}");
+        assert_eq!((tpr, fpr), (1.0, 0.0));
+        // Overlapping classes: the best cut keeps both positives above it and one negative.
+        let (theta, tpr, fpr) = youden_threshold(&[0.1, 0.7, 0.6, 0.9, 0.05], &[false, false, true, true, false]).unwrap();
+        assert!(theta > 0.1 && theta < 0.6, "{theta}");
+        assert_eq!(tpr, 1.0);
+        assert!((fpr - 1.0 / 3.0).abs() < 1e-9);
+        assert!(youden_threshold(&[0.1], &[true]).is_none());
     }
 
     #[test]

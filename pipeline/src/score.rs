@@ -75,6 +75,17 @@ pub struct ScoreConfig {
     pub precision: Precision,
     pub device: Device,
     pub progress: bool,
+    /// CAI threshold theta; `None` takes the env spec's `[influence] threshold`. The spec's
+    /// value is the paper's; a model's CAI scale differs, so jobs calibrate it against the
+    /// oracle (see [`crate::calibrate`]).
+    pub threshold: Option<f64>,
+}
+
+impl ScoreConfig {
+    /// The threshold in effect.
+    pub fn threshold(&self, spec: &EnvSpec) -> f64 {
+        self.threshold.unwrap_or(spec.influence.threshold)
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -273,7 +284,7 @@ fn score_file(path: &Path, net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, c
     }
     // Smoothing and threshold per episode and entity.
     let w = spec.influence.smoothing_width;
-    let theta = spec.influence.threshold as f32;
+    let theta = cfg.threshold(spec) as f32;
     let mut smoothed = vec![0f32; scores.len()];
     let mut start = 0;
     while start < keys.len() {
@@ -373,7 +384,7 @@ pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, Score
     if part_n == 0 || part_i >= part_n {
         return Err(ScoreError::Config(format!("--partition {part_i}/{part_n}: expected i/n with 0 <= i < n")));
     }
-    let source = format!("score:data={}:model={}:actions={}:seed={}:precision={:?}", cfg.data.display(), cfg.model_dir.display(), cfg.actions, cfg.seed, cfg.precision);
+    let source = format!("score:data={}:model={}:actions={}:seed={}:precision={:?}:threshold={}", cfg.data.display(), cfg.model_dir.display(), cfg.actions, cfg.seed, cfg.precision, cfg.threshold(spec));
     let schema = influence_schema(spec, &source, &model_hash);
     std::fs::create_dir_all(&cfg.out).map_err(io_err(&cfg.out))?;
     let net = ScoringNet::new(&model, cfg.precision);
@@ -384,7 +395,7 @@ pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, Score
         actions: cfg.actions,
         seed: cfg.seed,
         precision: cfg.precision,
-        threshold: spec.influence.threshold,
+        threshold: cfg.threshold(spec),
         smoothing_width: spec.influence.smoothing_width,
     };
     let range = partition_range(input.files.len(), part_i, part_n);

@@ -38,13 +38,28 @@ pub fn job_tables(dir: &Path) -> Result<Vec<(String, PathBuf)>, SqlError> {
     Ok(tables)
 }
 
+/// Registers the table directory `path` as `name`: its `part-*.parquet` files.
+pub async fn register(ctx: &SessionContext, name: &str, path: &Path) -> Result<(), datafusion::error::DataFusionError> {
+    let options = ParquetReadOptions::default().file_extension(".parquet");
+    let url = format!("{}/", path.canonicalize().unwrap_or(path.to_path_buf()).display());
+    ctx.register_parquet(name, &url, options).await
+}
+
+/// A session whose sorts, joins and window functions may use at most `memory_limit` bytes
+/// before they spill to the OS temporary directory: memory stays bounded whatever the
+/// table size.
+pub fn bounded_session(memory_limit: usize) -> Result<SessionContext, datafusion::error::DataFusionError> {
+    use datafusion::execution::runtime_env::RuntimeEnvBuilder;
+    let runtime = RuntimeEnvBuilder::new().with_memory_limit(memory_limit, 1.0).build_arc()?;
+    let config = datafusion::prelude::SessionConfig::new().with_target_partitions(2);
+    Ok(SessionContext::new_with_config_rt(config, runtime))
+}
+
 /// A DataFusion session with every table of `dir` registered by name.
 pub async fn session(dir: &Path) -> Result<SessionContext, SqlError> {
     let ctx = SessionContext::new();
     for (name, path) in job_tables(dir)? {
-        let options = ParquetReadOptions::default().file_extension(".parquet");
-        let url = format!("{}/", path.canonicalize().unwrap_or(path.clone()).display());
-        ctx.register_parquet(&name, &url, options).await?;
+        register(&ctx, &name, &path).await?;
     }
     Ok(ctx)
 }

@@ -364,6 +364,37 @@ pub fn read_table(dir: &Path) -> Result<(Manifest, Vec<RecordBatch>), TableError
     Ok((manifest, batches))
 }
 
+/// Reads one table file into a single batch, only the named columns (all when `None`), in the
+/// file's column order. A missing column is an error naming the file and the column.
+pub fn read_file(path: &Path, columns: Option<&[&str]>) -> Result<RecordBatch, TableError> {
+    use parquet::arrow::ProjectionMask;
+    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+    let file = File::open(path).map_err(io_err(path))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq_err(path))?;
+    let schema = builder.schema().clone();
+    let builder = match columns {
+        None => builder,
+        Some(cols) => {
+            let mut roots = Vec::with_capacity(cols.len());
+            for c in cols {
+                roots.push(schema.index_of(c).map_err(|_| TableError::Invalid {
+                    path: path.to_path_buf(),
+                    message: format!("column `{c}` is missing"),
+                })?);
+            }
+            let mask = ProjectionMask::roots(builder.parquet_schema(), roots);
+            builder.with_projection(mask)
+        }
+    };
+    let reader = builder.with_batch_size(64 * 1024).build().map_err(pq_err(path))?;
+    let out_schema = arrow::array::RecordBatchReader::schema(&reader);
+    let batches = reader
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| TableError::Invalid { path: path.to_path_buf(), message: e.to_string() })?;
+    arrow::compute::concat_batches(&out_schema, &batches)
+        .map_err(|e| TableError::Invalid { path: path.to_path_buf(), message: e.to_string() })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

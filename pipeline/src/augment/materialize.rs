@@ -1,0 +1,453 @@
+//! Materializing counterfactual windows from the swap plan (METHOD.md section 4), with Arrow
+//! `take` and slice copies on the typed value buffers.
+//!
+//! Memory stays bounded by the shard size, not the dataset size, in two passes over the files:
+//! 1. **Donor gather**: each donor file is read once; the rows every swap needs from it are
+//!    taken (`take`) and spilled, split by the base file whose counterfactuals need them.
+//! 2. **Splice**: each base file is read once; its counterfactual windows' rows are taken from
+//!    it, each swapped entity's slices of the state columns are overwritten with the spilled
+//!    donor rows, goals and rewards are recomputed, and the shard is written.
+//!
+//! What is held in memory at once: one input file, its spilled donor rows, one output shard and
+//! the swap plan itself (about 30 bytes per swapped entity and window).
+
+use super::AugmentError;
+use crate::table::{Manifest, TableError, TableOptions, TableWriter, read_file};
+use arrow::array::{
+    Array, ArrayRef, AsArray, FixedSizeListArray, Float32Array, Float64Array, ListBuilder, RecordBatch, StringBuilder, UInt16Array, UInt32Array, UInt32Builder, UInt64Array, UInt64Builder,
+};
+use arrow::compute::take;
+use arrow::datatypes::{DataType, Field, Float32Type, Float64Type, Schema, SchemaRef, UInt16Type, UInt32Type, UInt64Type};
+use caiac_schemas::EnvSpec;
+use caiac_schemas::env::Slice;
+use caiac_schemas::transitions as tcols;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+/// One row of the swap plan: entity `entity` (index into the spec's object entities) of base
+/// window (episode, t) in copy `copy` comes from the donor window (donor_episode, donor_t).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Swap {
+    pub episode: u64,
+    pub t: u32,
+    pub copy: u32,
+    pub entity: u16,
+    pub donor_episode: u64,
+    pub donor_t: u32,
+}
+
+/// A counterfactual window: consecutive plan rows with the same (episode, t, copy).
+#[derive(Debug, Clone)]
+struct Window {
+    episode: u64,
+    t: u32,
+    copy: u32,
+    swaps: std::ops::Range<usize>,
+}
+
+fn windows_of(plan: &[Swap]) -> Vec<Window> {
+    let mut out: Vec<Window> = Vec::new();
+    for (i, s) in plan.iter().enumerate() {
+        match out.last_mut() {
+            Some(w) if (w.episode, w.t, w.copy) == (s.episode, s.t, s.copy) => w.swaps.end = i + 1,
+            _ => out.push(Window { episode: s.episode, t: s.t, copy: s.copy, swaps: i..i + 1 }),
+        }
+    }
+    out
+}
+
+/// The state columns whose entity slices are swapped, with the spec slice that applies.
+fn state_columns(spec: &EnvSpec, has_sim: bool) -> Result<Vec<(&'static str, Vec<Slice>)>, AugmentError> {
+    let objects: Vec<_> = spec.objects().collect();
+    let obs: Vec<Slice> = objects.iter().map(|e| e.obs).collect();
+    let mut cols = vec![(tcols::OBS, obs.clone()), (tcols::NEXT_OBS, obs)];
+    if has_sim {
+        let get = |f: fn(&caiac_schemas::env::Entity) -> Option<Slice>, what: &str| -> Result<Vec<Slice>, AugmentError> {
+            objects
+                .iter()
+                .map(|e| {
+                    f(e).ok_or_else(|| {
+                        AugmentError::Config(format!(
+                            "env spec `{}`: entity `{}` has no `{what}` slice, but the transitions table has simulator state; add the slice to the spec so swapped states can be restored in the simulator",
+                            spec.name, e.name
+                        ))
+                    })
+                })
+                .collect()
+        };
+        let qpos = get(|e| e.qpos, "qpos")?;
+        let qvel = get(|e| e.qvel, "qvel")?;
+        cols.push((tcols::QPOS, qpos.clone()));
+        cols.push((tcols::NEXT_QPOS, qpos));
+        cols.push((tcols::QVEL, qvel.clone()));
+        cols.push((tcols::NEXT_QVEL, qvel));
+    }
+    Ok(cols)
+}
+
+/// Row of (episode, t) in a file's batch: episodes are contiguous and `t` counts from 0.
+struct RowIndex {
+    first_row: HashMap<u64, usize>,
+}
+
+impl RowIndex {
+    fn new(batch: &RecordBatch) -> RowIndex {
+        let ep = batch.column_by_name(tcols::EPISODE).expect("episode column").as_primitive::<UInt64Type>();
+        let mut first_row = HashMap::new();
+        for (r, e) in ep.values().iter().enumerate() {
+            first_row.entry(*e).or_insert(r);
+        }
+        RowIndex { first_row }
+    }
+
+    fn row(&self, batch: &RecordBatch, path: &Path, episode: u64, t: u32) -> Result<u32, AugmentError> {
+        let ts = batch.column_by_name(tcols::T).expect("t column").as_primitive::<UInt32Type>();
+        let eps = batch.column_by_name(tcols::EPISODE).expect("episode column").as_primitive::<UInt64Type>();
+        let r = self.first_row.get(&episode).map(|f| f + t as usize);
+        match r {
+            Some(r) if r < ts.len() && ts.value(r) == t && eps.value(r) == episode => Ok(r as u32),
+            _ => Err(AugmentError::Table(TableError::Invalid {
+                path: path.to_path_buf(),
+                message: format!("episode {episode} has no step t = {t} at the expected row (episodes must be contiguous with t = 0, 1, ...); the swap plan does not match this transitions table, rerun augment"),
+            })),
+        }
+    }
+}
+
+/// The file of the table that holds `episode` (files hold increasing episode ranges).
+fn file_of(manifest: &Manifest, episode: u64) -> Option<usize> {
+    let i = manifest.files.partition_point(|f| f.last_episode < episode);
+    (i < manifest.files.len() && manifest.files[i].first_episode <= episode).then_some(i)
+}
+
+/// What the materialization wrote.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct MaterializeStats {
+    pub windows: u64,
+    pub rows: u64,
+    pub swapped_entity_windows: u64,
+}
+
+/// The counterfactual table's schema: the transitions columns, then the window's provenance.
+pub fn counterfactual_schema(transitions: &Schema, metadata: HashMap<String, String>) -> SchemaRef {
+    let mut fields: Vec<Field> = transitions.fields().iter().map(|f| f.as_ref().clone()).collect();
+    fields.push(Field::new("window", DataType::UInt64, false));
+    fields.push(Field::new("step", DataType::UInt32, false));
+    fields.push(Field::new("copy", DataType::UInt32, false));
+    fields.push(Field::new("swapped_entities", DataType::List(Arc::new(Field::new("item", DataType::Utf8, true))), false));
+    fields.push(Field::new("donor_episode", DataType::List(Arc::new(Field::new("item", DataType::UInt64, true))), false));
+    fields.push(Field::new("donor_t", DataType::List(Arc::new(Field::new("item", DataType::UInt32, true))), false));
+    Arc::new(Schema::new(fields).with_metadata(metadata))
+}
+
+/// Builds the counterfactual table at `out` from the swap plan (sorted by episode, t, copy,
+/// entity). `spill` is a scratch directory, removed afterwards.
+#[allow(clippy::too_many_arguments)]
+pub fn materialize(
+    spec: &EnvSpec,
+    data: &Path,
+    manifest: &Manifest,
+    plan: &[Swap],
+    window: u32,
+    out: &Path,
+    spill: &Path,
+    schema: SchemaRef,
+    options: TableOptions,
+    progress: bool,
+) -> Result<MaterializeStats, AugmentError> {
+    let k = window as usize;
+    let windows = windows_of(plan);
+    let first_path = data.join(&manifest.files[0].path);
+    let has_sim = schema.field_with_name(tcols::QPOS).is_ok();
+    let has_goal = schema.field_with_name(tcols::ACHIEVED_GOAL).is_ok();
+    let columns = state_columns(spec, has_sim)?;
+    let objects: Vec<String> = spec.objects().map(|e| e.name.clone()).collect();
+    let locate = |episode: u64| {
+        file_of(manifest, episode).ok_or_else(|| {
+            AugmentError::Config(format!("{}: the swap plan names episode {episode}, which the transitions table does not hold; rerun augment", data.display()))
+        })
+    };
+    // Windows of each base file: a contiguous range, since both are sorted by episode.
+    let mut base_ranges = vec![0..0; manifest.files.len()];
+    for (w, win) in windows.iter().enumerate() {
+        let b = locate(win.episode)?;
+        if base_ranges[b].is_empty() {
+            base_ranges[b] = w..w + 1;
+        } else {
+            base_ranges[b].end = w + 1;
+        }
+    }
+    if spill.exists() {
+        std::fs::remove_dir_all(spill).map_err(crate::table::io_err(spill))?;
+    }
+    std::fs::create_dir_all(spill).map_err(crate::table::io_err(spill))?;
+    let bar = |len: u64, what: &str| {
+        let b = if progress { indicatif::ProgressBar::new(len) } else { indicatif::ProgressBar::hidden() };
+        b.set_style(indicatif::ProgressStyle::with_template(&format!("{what} {{bar:30}} {{pos}}/{{len}} files  eta {{eta}}")).expect("template"));
+        b
+    };
+
+    // Pass 1: donor gather. Requests per donor file: (output row, entity, donor episode, donor t).
+    let mut requests: Vec<Vec<(u64, u16, u64, u32)>> = vec![Vec::new(); manifest.files.len()];
+    for (w, win) in windows.iter().enumerate() {
+        for s in &plan[win.swaps.clone()] {
+            let d = locate(s.donor_episode)?;
+            for step in 0..k {
+                requests[d].push(((w * k + step) as u64, s.entity, s.donor_episode, s.donor_t + step as u32));
+            }
+        }
+    }
+    let gather_cols: Vec<&str> = [tcols::EPISODE, tcols::T].into_iter().chain(columns.iter().map(|(c, _)| *c)).collect();
+    let spill_schema = {
+        let probe = read_file(&first_path, Some(&gather_cols))?;
+        let mut fields = vec![Field::new("out_row", DataType::UInt64, false), Field::new("entity", DataType::UInt16, false)];
+        fields.extend(probe.schema().fields().iter().skip(2).map(|f| f.as_ref().clone()));
+        Arc::new(Schema::new(fields))
+    };
+    let pb = bar(manifest.files.len() as u64, "augment: gather donors");
+    for (d, reqs) in requests.iter().enumerate() {
+        pb.inc(1);
+        if reqs.is_empty() {
+            continue;
+        }
+        let path = data.join(&manifest.files[d].path);
+        let batch = read_file(&path, Some(&gather_cols))?;
+        let index = RowIndex::new(&batch);
+        let rows: Vec<u32> = reqs.iter().map(|&(_, _, e, t)| index.row(&batch, &path, e, t)).collect::<Result<_, _>>()?;
+        let rows = UInt32Array::from(rows);
+        let mut cols: Vec<ArrayRef> = vec![
+            Arc::new(UInt64Array::from_iter_values(reqs.iter().map(|r| r.0))),
+            Arc::new(UInt16Array::from_iter_values(reqs.iter().map(|r| r.1))),
+        ];
+        for c in 2..batch.num_columns() {
+            cols.push(take(batch.column(c), &rows, None).map_err(arrow_err(&path))?);
+        }
+        let gathered = RecordBatch::try_new(spill_schema.clone(), cols).map_err(arrow_err(&path))?;
+        // Split by base file (requests are in output-row order) and spill.
+        let mut start = 0;
+        while start < reqs.len() {
+            let b = locate(windows[reqs[start].0 as usize / k].episode)?;
+            let end_row = (base_ranges[b].end * k) as u64;
+            let end = start + reqs[start..].partition_point(|r| r.0 < end_row);
+            write_spill(&spill.join(format!("b{b:05}-d{d:05}.parquet")), &gathered.slice(start, end - start))?;
+            start = end;
+        }
+    }
+    pb.finish_and_clear();
+    drop(requests);
+
+    // Pass 2: splice per base file.
+    let mut writer = TableWriter::create(out, "counterfactuals", schema.clone(), options)?;
+    let mut stats = MaterializeStats::default();
+    let spill_files = list_spill(spill)?;
+    let pb = bar(manifest.files.len() as u64, "augment: counterfactuals");
+    for (b, range) in base_ranges.iter().enumerate() {
+        pb.inc(1);
+        if range.is_empty() {
+            continue;
+        }
+        let path = data.join(&manifest.files[b].path);
+        let base = read_file(&path, None)?;
+        let index = RowIndex::new(&base);
+        let mut rows = Vec::with_capacity(range.len() * k);
+        for win in &windows[range.clone()] {
+            for step in 0..k {
+                rows.push(index.row(&base, &path, win.episode, win.t + step as u32)?);
+            }
+        }
+        let rows = UInt32Array::from(rows);
+        let taken: Vec<ArrayRef> = base.columns().iter().map(|c| take(c, &rows, None)).collect::<Result<_, _>>().map_err(arrow_err(&path))?;
+        let mut cf = RecordBatch::try_new(base.schema(), taken).map_err(arrow_err(&path))?;
+        let row0 = (range.start * k) as u64;
+        // Overwrite the swapped entities' slices with the donors' rows.
+        let mut state: Vec<StateColumn> = columns.iter().map(|(name, slices)| StateColumn::from_batch(&cf, name, slices.clone())).collect();
+        for sp in spill_files.iter().filter(|(bb, _)| *bb == b).map(|(_, p)| p) {
+            let donors = read_file(sp, None)?;
+            let out_rows = donors.column(0).as_primitive::<UInt64Type>();
+            let ents = donors.column(1).as_primitive::<UInt16Type>();
+            for col in state.iter_mut() {
+                let src = donors.column_by_name(col.name).expect("spill files hold every state column");
+                col.splice_from(src, out_rows, ents, row0);
+            }
+        }
+        for col in state {
+            cf = col.replace_in(cf);
+        }
+        if has_goal {
+            cf = recompute_goals(spec, cf).map_err(arrow_err(&path))?;
+        }
+        // Provenance columns.
+        let wins = &windows[range.clone()];
+        let n = wins.len() * k;
+        let mut window_ids = UInt64Builder::with_capacity(n);
+        let mut steps = UInt32Builder::with_capacity(n);
+        let mut copies = UInt32Builder::with_capacity(n);
+        let mut names = ListBuilder::new(StringBuilder::new());
+        let mut donor_eps = ListBuilder::new(UInt64Builder::new());
+        let mut donor_ts = ListBuilder::new(UInt32Builder::new());
+        for (i, win) in wins.iter().enumerate() {
+            for step in 0..k {
+                window_ids.append_value((range.start + i) as u64);
+                steps.append_value(step as u32);
+                copies.append_value(win.copy);
+                for s in &plan[win.swaps.clone()] {
+                    names.values().append_value(&objects[s.entity as usize]);
+                    donor_eps.values().append_value(s.donor_episode);
+                    donor_ts.values().append_value(s.donor_t + step as u32);
+                }
+                names.append(true);
+                donor_eps.append(true);
+                donor_ts.append(true);
+            }
+            stats.swapped_entity_windows += win.swaps.len() as u64;
+        }
+        let mut cols = cf.columns().to_vec();
+        cols.push(Arc::new(window_ids.finish()));
+        cols.push(Arc::new(steps.finish()));
+        cols.push(Arc::new(copies.finish()));
+        cols.push(Arc::new(names.finish()));
+        cols.push(Arc::new(donor_eps.finish()));
+        cols.push(Arc::new(donor_ts.finish()));
+        let out_batch = RecordBatch::try_new(schema.clone(), cols).map_err(arrow_err(&path))?;
+        stats.windows += wins.len() as u64;
+        stats.rows += n as u64;
+        writer.write_episodes(&out_batch)?;
+    }
+    pb.finish_and_clear();
+    writer.set_stat("windows", stats.windows.into());
+    writer.set_stat("swapped_entity_windows", stats.swapped_entity_windows.into());
+    writer.finish()?;
+    std::fs::remove_dir_all(spill).map_err(crate::table::io_err(spill))?;
+    Ok(stats)
+}
+
+fn arrow_err(path: &Path) -> impl Fn(arrow::error::ArrowError) -> AugmentError + '_ {
+    move |e| AugmentError::Table(TableError::Invalid { path: path.to_path_buf(), message: e.to_string() })
+}
+
+fn write_spill(path: &Path, batch: &RecordBatch) -> Result<(), AugmentError> {
+    let tmp = path.with_extension("parquet.tmp");
+    let file = std::fs::File::create(&tmp).map_err(crate::table::io_err(&tmp))?;
+    let props = parquet::file::properties::WriterProperties::builder().set_compression(parquet::basic::Compression::UNCOMPRESSED).build();
+    let mut w = parquet::arrow::ArrowWriter::try_new(file, batch.schema(), Some(props)).map_err(crate::table::pq_err(&tmp))?;
+    w.write(batch).map_err(crate::table::pq_err(&tmp))?;
+    w.close().map_err(crate::table::pq_err(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(crate::table::io_err(path))?;
+    Ok(())
+}
+
+/// Spill files as (base file, path), sorted by name.
+fn list_spill(dir: &Path) -> Result<Vec<(usize, PathBuf)>, AugmentError> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).map_err(crate::table::io_err(dir))?.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        if let Some(b) = name.strip_prefix('b').and_then(|r| r.split('-').next()).and_then(|b| b.parse().ok())
+            && name.ends_with(".parquet")
+        {
+            out.push((b, e.path()));
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
+/// A fixed-size-list state column's values, copied out so entity slices can be overwritten.
+enum Values {
+    F32(Vec<f32>),
+    F64(Vec<f64>),
+}
+
+struct StateColumn {
+    name: &'static str,
+    dim: usize,
+    slices: Vec<Slice>,
+    values: Values,
+}
+
+impl StateColumn {
+    fn from_batch(batch: &RecordBatch, name: &'static str, slices: Vec<Slice>) -> StateColumn {
+        let list = batch.column_by_name(name).expect("state column").as_fixed_size_list();
+        let dim = list.value_length() as usize;
+        let (start, end) = (list.offset() * dim, (list.offset() + list.len()) * dim);
+        let values = match list.value_type() {
+            DataType::Float32 => Values::F32(list.values().as_primitive::<Float32Type>().values()[start..end].to_vec()),
+            _ => Values::F64(list.values().as_primitive::<Float64Type>().values()[start..end].to_vec()),
+        };
+        StateColumn { name, dim, slices, values }
+    }
+
+    /// Copies entity `ents[i]`'s slice of donor row `i` into output row `out_rows[i] - row0`.
+    fn splice_from(&mut self, donors: &ArrayRef, out_rows: &UInt64Array, ents: &UInt16Array, row0: u64) {
+        let list = donors.as_fixed_size_list();
+        let off = list.offset() * self.dim;
+        match &mut self.values {
+            Values::F32(v) => {
+                let src = &list.values().as_primitive::<Float32Type>().values()[off..];
+                splice(v, src, self.dim, &self.slices, out_rows, ents, row0)
+            }
+            Values::F64(v) => {
+                let src = &list.values().as_primitive::<Float64Type>().values()[off..];
+                splice(v, src, self.dim, &self.slices, out_rows, ents, row0)
+            }
+        }
+    }
+
+    fn replace_in(self, batch: RecordBatch) -> RecordBatch {
+        let idx = batch.schema().index_of(self.name).expect("state column");
+        let field = match batch.schema().field(idx).data_type() {
+            DataType::FixedSizeList(f, _) => f.clone(),
+            _ => unreachable!("state columns are fixed-size lists"),
+        };
+        let values: ArrayRef = match self.values {
+            Values::F32(v) => Arc::new(Float32Array::from(v)),
+            Values::F64(v) => Arc::new(Float64Array::from(v)),
+        };
+        let list = FixedSizeListArray::new(field, self.dim as i32, values, None);
+        let mut cols = batch.columns().to_vec();
+        cols[idx] = Arc::new(list);
+        RecordBatch::try_new(batch.schema(), cols).expect("same schema")
+    }
+}
+
+fn splice<T: Copy>(dst: &mut [T], src: &[T], dim: usize, slices: &[Slice], out_rows: &UInt64Array, ents: &UInt16Array, row0: u64) {
+    for i in 0..out_rows.len() {
+        let r = (out_rows.value(i) - row0) as usize;
+        let s = slices[ents.value(i) as usize];
+        dst[r * dim + s.start..r * dim + s.end].copy_from_slice(&src[i * dim + s.start..i * dim + s.end]);
+    }
+}
+
+/// Recomputes `achieved_goal` and `next_achieved_goal` from the (counterfactual) states and the
+/// reward from the next achieved goal and the desired goal (METHOD.md section 4).
+fn recompute_goals(spec: &EnvSpec, batch: RecordBatch) -> Result<RecordBatch, arrow::error::ArrowError> {
+    let schema = batch.schema();
+    let g = spec.goal_dim();
+    let goal_of = |col: &str| -> Vec<f32> {
+        let list = batch.column_by_name(col).expect("obs column").as_fixed_size_list();
+        let d = list.value_length() as usize;
+        let vals = &list.values().as_primitive::<Float32Type>().values()[list.offset() * d..];
+        (0..list.len()).flat_map(|r| spec.achieved_goal(&vals[r * d..(r + 1) * d])).collect()
+    };
+    let achieved = goal_of(tcols::OBS);
+    let next_achieved = goal_of(tcols::NEXT_OBS);
+    let desired = batch.column_by_name(tcols::DESIRED_GOAL).expect("desired goal").as_fixed_size_list();
+    let dv = &desired.values().as_primitive::<Float32Type>().values()[desired.offset() * g..];
+    let old_reward = batch.column_by_name(tcols::REWARD).expect("reward").as_primitive::<Float32Type>();
+    let reward: Float32Array = (0..batch.num_rows())
+        .map(|r| spec.reward(&next_achieved[r * g..(r + 1) * g], &dv[r * g..(r + 1) * g]).unwrap_or(old_reward.value(r)))
+        .collect::<Vec<f32>>()
+        .into();
+    let list = |name: &str, v: Vec<f32>| -> ArrayRef {
+        let field = match schema.field_with_name(name).expect("goal column").data_type() {
+            DataType::FixedSizeList(f, _) => f.clone(),
+            _ => unreachable!(),
+        };
+        Arc::new(FixedSizeListArray::new(field, g as i32, Arc::new(Float32Array::from(v)), None))
+    };
+    let mut cols = batch.columns().to_vec();
+    cols[schema.index_of(tcols::ACHIEVED_GOAL)?] = list(tcols::ACHIEVED_GOAL, achieved);
+    cols[schema.index_of(tcols::NEXT_ACHIEVED_GOAL)?] = list(tcols::NEXT_ACHIEVED_GOAL, next_achieved);
+    cols[schema.index_of(tcols::REWARD)?] = Arc::new(reward);
+    RecordBatch::try_new(schema.clone(), cols)
+}

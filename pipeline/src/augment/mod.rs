@@ -1,0 +1,299 @@
+//! Counterfactual augmentation (METHOD.md section 4): `caiac augment`.
+//!
+//! Two tables come out, in the output (job) directory:
+//! - `swap_plan`: one row per (base window, copy, swapped entity) with its donor window, the
+//!   provenance of every counterfactual. Computed in SQL by DataFusion ([`plan`]).
+//! - `counterfactuals`: the materialized windows, in the transitions schema plus provenance
+//!   columns ([`materialize`]).
+//!
+//! Both are written atomically; a rerun recomputes both from the same inputs and seed and gives
+//! identical files.
+
+pub mod materialize;
+pub mod plan;
+
+use crate::table::{Manifest, TableError, TableOptions, TableWriter, io_err};
+use arrow::array::{ArrayRef, AsArray, DictionaryArray, RecordBatch, StringArray, UInt32Array, UInt64Array};
+use arrow::compute::cast;
+use arrow::datatypes::{DataType, Field, Int32Type, Int64Type, Schema, SchemaRef, UInt32Type, UInt64Type};
+use caiac_schemas::EnvSpec;
+use caiac_schemas::metadata::ENV_HASH;
+use materialize::Swap;
+use plan::PlanParams;
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+/// What to augment and how (the flags of `caiac augment`).
+#[derive(Debug, Clone)]
+pub struct AugmentConfig {
+    /// Transitions table.
+    pub data: PathBuf,
+    /// Influence table scored from it.
+    pub influence: PathBuf,
+    /// Output directory: `swap_plan/` and `counterfactuals/` are written in it.
+    pub out: PathBuf,
+    /// Window length kappa (METHOD.md: 1 for Fetch tasks, 10 for kitchen skills).
+    pub window: u32,
+    /// Base windows start every `stride` steps; `None`: every `window` steps.
+    pub stride: Option<u32>,
+    /// Counterfactual copies per base window.
+    pub copies: u32,
+    /// Probability of swapping each uncontrollable entity (kitchen reference: 0.8).
+    pub swap_prob: f64,
+    pub seed: u64,
+    /// `Some(theta)`: re-threshold `cai_smoothed`; `None`: the influence table's `controlled`.
+    pub threshold: Option<f64>,
+    /// Memory DataFusion may use for the plan's sorts and windows before spilling to disk.
+    pub memory_limit: usize,
+    pub options: TableOptions,
+    pub progress: bool,
+}
+
+impl AugmentConfig {
+    /// Checks the parameters, with messages naming the flag.
+    pub fn validate(&self) -> Result<(), AugmentError> {
+        let bad = |m: &str| Err(AugmentError::Config(m.to_string()));
+        if self.window == 0 {
+            return bad("--window must be at least 1");
+        }
+        if self.stride == Some(0) {
+            return bad("--stride must be at least 1");
+        }
+        if self.copies == 0 || self.copies > 1000 {
+            return bad("--copies must be between 1 and 1000");
+        }
+        if !(0.0..=1.0).contains(&self.swap_prob) {
+            return bad("--swap-prob must be between 0 and 1");
+        }
+        if self.threshold.is_some_and(|t| !t.is_finite()) {
+            return bad("--threshold must be a finite number");
+        }
+        Ok(())
+    }
+
+    fn params(&self, spec: &EnvSpec) -> PlanParams {
+        PlanParams {
+            window: self.window,
+            stride: self.stride.unwrap_or(self.window),
+            copies: self.copies,
+            swap_prob: self.swap_prob,
+            seed: self.seed,
+            threshold: self.threshold,
+            objects: spec.objects().map(|e| e.name.clone()).collect(),
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum AugmentError {
+    #[error("{0}")]
+    Config(String),
+    #[error("{0}")]
+    Table(#[from] TableError),
+    #[error("swap plan query: {0}")]
+    Sql(#[from] datafusion::error::DataFusionError),
+    #[error("swap plan result: {0}")]
+    Arrow(#[from] arrow::error::ArrowError),
+}
+
+/// Per-entity counts of the plan.
+#[derive(Debug, Clone, Serialize)]
+pub struct EntityCounts {
+    pub entity: String,
+    /// Windows where the entity is uncontrollable (its donor pool).
+    pub pool_size: u64,
+    /// (base window, copy) pairs where it was uncontrollable and kept for swapping.
+    pub candidates: u64,
+    /// Candidates left unswapped because no other qualifying window exists.
+    pub without_donor: u64,
+}
+
+/// What a run produced.
+#[derive(Debug, Clone, Serialize)]
+pub struct AugmentSummary {
+    pub base_windows: u64,
+    pub entities: Vec<EntityCounts>,
+    pub swaps: u64,
+    pub counterfactual_windows: u64,
+    pub counterfactual_rows: u64,
+    pub plan_seconds: f64,
+    pub materialize_seconds: f64,
+}
+
+pub const SWAP_PLAN: &str = "swap_plan";
+pub const COUNTERFACTUALS: &str = "counterfactuals";
+
+/// The swap-plan table's schema.
+pub fn swap_plan_schema(metadata: std::collections::HashMap<String, String>) -> SchemaRef {
+    Arc::new(
+        Schema::new(vec![
+            Field::new("episode", DataType::UInt64, false),
+            Field::new("t", DataType::UInt32, false),
+            Field::new("copy", DataType::UInt32, false),
+            Field::new("entity", DataType::Dictionary(Box::new(DataType::Int32), Box::new(DataType::Utf8)), false),
+            Field::new("donor_episode", DataType::UInt64, false),
+            Field::new("donor_t", DataType::UInt32, false),
+        ])
+        .with_metadata(metadata),
+    )
+}
+
+/// Runs the swap-plan query and materializes the counterfactuals.
+pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, AugmentError> {
+    cfg.validate()?;
+    let data = Manifest::load(&cfg.data)?;
+    let influence = Manifest::load(&cfg.influence)?;
+    for (m, dir, what) in [(&data, &cfg.data, "transitions"), (&influence, &cfg.influence, "influence")] {
+        if m.metadata.get(ENV_HASH) != Some(&spec.content_hash()) {
+            return Err(AugmentError::Config(format!(
+                "{}: this {what} table was written for env spec `{}`, not the current `{}` (content hashes differ); rerun the stage that wrote it",
+                dir.display(),
+                m.metadata.get(caiac_schemas::metadata::ENV_NAME).map_or("?", |s| s.as_str()),
+                spec.name
+            )));
+        }
+    }
+    if data.files.is_empty() {
+        return Err(AugmentError::Config(format!("{}: the transitions table holds no rows", cfg.data.display())));
+    }
+    if influence.rows != data.rows * spec.entities.len() as u64 {
+        return Err(AugmentError::Config(format!(
+            "{}: {} rows, expected {} ({} transitions x {} entities of {}); score this transitions table again",
+            cfg.influence.display(),
+            influence.rows,
+            data.rows * spec.entities.len() as u64,
+            data.rows,
+            spec.entities.len(),
+            cfg.data.display()
+        )));
+    }
+    let params = cfg.params(spec);
+    let started = std::time::Instant::now();
+    let (plan, counts, base_windows) = query_plan(cfg, &params)?;
+    let plan_seconds = started.elapsed().as_secs_f64();
+
+    // Metadata shared by both tables: the parameters and the inputs' content hashes.
+    let mut meta = caiac_schemas::transitions::table_metadata(SWAP_PLAN, spec, &format!("augment:data={}:influence={}", cfg.data.display(), cfg.influence.display()));
+    meta.insert("caiac.augment.window".into(), params.window.to_string());
+    meta.insert("caiac.augment.stride".into(), params.stride.to_string());
+    meta.insert("caiac.augment.copies".into(), params.copies.to_string());
+    meta.insert("caiac.augment.swap_prob".into(), params.swap_prob.to_string());
+    meta.insert("caiac.augment.seed".into(), params.seed.to_string());
+    meta.insert("caiac.augment.threshold".into(), params.threshold.map_or("controlled".into(), |t| t.to_string()));
+    meta.insert("caiac.augment.data_hash".into(), data.content_hash());
+    meta.insert("caiac.augment.influence_hash".into(), influence.content_hash());
+    std::fs::create_dir_all(&cfg.out).map_err(io_err(&cfg.out))?;
+    write_plan(&cfg.out.join(SWAP_PLAN), meta.clone(), &plan, &params.objects, &counts, cfg.options)?;
+
+    let started = std::time::Instant::now();
+    let first = crate::table::read_file(&cfg.data.join(&data.files[0].path), None)?;
+    meta.insert(caiac_schemas::metadata::TABLE.into(), COUNTERFACTUALS.into());
+    let schema = materialize::counterfactual_schema(&first.schema(), meta);
+    drop(first);
+    let spill = cfg.out.join(".counterfactuals.spill");
+    let stats = materialize::materialize(spec, &cfg.data, &data, &plan, params.window, &cfg.out.join(COUNTERFACTUALS), &spill, schema, cfg.options, cfg.progress)?;
+    Ok(AugmentSummary {
+        base_windows,
+        entities: counts,
+        swaps: plan.len() as u64,
+        counterfactual_windows: stats.windows,
+        counterfactual_rows: stats.rows,
+        plan_seconds,
+        materialize_seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// Runs the plan queries in DataFusion: the plan rows, per-entity counts, base windows.
+fn query_plan(cfg: &AugmentConfig, params: &PlanParams) -> Result<(Vec<Swap>, Vec<EntityCounts>, u64), AugmentError> {
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .build()
+        .map_err(|e| AugmentError::Config(format!("cannot start the query runtime: {e}")))?;
+    runtime.block_on(async {
+        let ctx = crate::sql::bounded_session(cfg.memory_limit)?;
+        crate::sql::register(&ctx, "transitions", &cfg.data).await?;
+        crate::sql::register(&ctx, "influence", &cfg.influence).await?;
+        let batches = ctx.sql(&plan::swap_plan_sql(params)).await?.collect().await?;
+        let mut swaps = Vec::new();
+        for b in &batches {
+            let col = |i: usize, ty: &DataType| cast(b.column(i), ty);
+            let ep = col(0, &DataType::UInt64)?;
+            let t = col(1, &DataType::UInt32)?;
+            let copy = col(2, &DataType::UInt32)?;
+            let dep = col(4, &DataType::UInt64)?;
+            let dt = col(5, &DataType::UInt32)?;
+            let ent = col(6, &DataType::Int64)?;
+            let (ep, t, copy, dep, dt, ent) = (
+                ep.as_primitive::<UInt64Type>(),
+                t.as_primitive::<UInt32Type>(),
+                copy.as_primitive::<UInt32Type>(),
+                dep.as_primitive::<UInt64Type>(),
+                dt.as_primitive::<UInt32Type>(),
+                ent.as_primitive::<Int64Type>(),
+            );
+            for r in 0..b.num_rows() {
+                swaps.push(Swap { episode: ep.value(r), t: t.value(r), copy: copy.value(r), entity: ent.value(r) as u16, donor_episode: dep.value(r), donor_t: dt.value(r) });
+            }
+        }
+        let mut counts: BTreeMap<String, EntityCounts> = params
+            .objects
+            .iter()
+            .map(|n| (n.clone(), EntityCounts { entity: n.clone(), pool_size: 0, candidates: 0, without_donor: 0 }))
+            .collect();
+        let mut base_windows = 0;
+        for b in ctx.sql(&plan::pool_sql(params)).await?.collect().await? {
+            let names = cast(b.column(0), &DataType::Utf8)?;
+            let pool = cast(b.column(1), &DataType::UInt64)?;
+            let base = cast(b.column(2), &DataType::UInt64)?;
+            for r in 0..b.num_rows() {
+                let c = counts.get_mut(names.as_string::<i32>().value(r)).expect("entity from the plan");
+                c.pool_size = pool.as_primitive::<UInt64Type>().value(r);
+                base_windows = base.as_primitive::<UInt64Type>().value(r);
+            }
+        }
+        for b in ctx.sql(&plan::counts_sql(params)).await?.collect().await? {
+            let names = cast(b.column(0), &DataType::Utf8)?;
+            let cand = cast(b.column(1), &DataType::UInt64)?;
+            let none = cast(b.column(2), &DataType::UInt64)?;
+            for r in 0..b.num_rows() {
+                let c = counts.get_mut(names.as_string::<i32>().value(r)).expect("entity from the plan");
+                c.candidates = cand.as_primitive::<UInt64Type>().value(r);
+                c.without_donor = none.as_primitive::<UInt64Type>().value(r);
+            }
+        }
+        let counts = params.objects.iter().map(|n| counts.remove(n).expect("every object counted")).collect();
+        Ok((swaps, counts, base_windows))
+    })
+}
+
+/// Writes the swap plan table, in chunks that end on episode boundaries.
+fn write_plan(dir: &Path, meta: std::collections::HashMap<String, String>, plan: &[Swap], objects: &[String], counts: &[EntityCounts], options: TableOptions) -> Result<(), AugmentError> {
+    let schema = swap_plan_schema(meta);
+    let mut w = TableWriter::create(dir, SWAP_PLAN, schema.clone(), options)?;
+    let names = Arc::new(StringArray::from(objects.to_vec()));
+    let mut start = 0;
+    while start < plan.len() {
+        let mut end = (start + 64 * 1024).min(plan.len());
+        while end < plan.len() && plan[end].episode == plan[end - 1].episode {
+            end += 1;
+        }
+        let rows = &plan[start..end];
+        let keys = arrow::array::Int32Array::from_iter_values(rows.iter().map(|s| s.entity as i32));
+        let cols: Vec<ArrayRef> = vec![
+            Arc::new(UInt64Array::from_iter_values(rows.iter().map(|s| s.episode))),
+            Arc::new(UInt32Array::from_iter_values(rows.iter().map(|s| s.t))),
+            Arc::new(UInt32Array::from_iter_values(rows.iter().map(|s| s.copy))),
+            Arc::new(DictionaryArray::<Int32Type>::try_new(keys, names.clone()).expect("keys index the entity names")),
+            Arc::new(UInt64Array::from_iter_values(rows.iter().map(|s| s.donor_episode))),
+            Arc::new(UInt32Array::from_iter_values(rows.iter().map(|s| s.donor_t))),
+        ];
+        let batch = RecordBatch::try_new(schema.clone(), cols).map_err(|e| AugmentError::Config(format!("internal error building the swap plan: {e}")))?;
+        w.write_episodes(&batch)?;
+        start = end;
+    }
+    w.set_stat("entities", serde_json::to_value(counts).expect("serializes"));
+    w.finish()?;
+    Ok(())
+}

@@ -1,0 +1,240 @@
+//! The swap plan in SQL (METHOD.md section 4), run by DataFusion.
+//!
+//! Only built-in functions, window functions and equi-joins are used, so the same query runs
+//! unchanged on a distributed DataFusion engine (Ballista). The steps, each a CTE named after
+//! the quantity it computes:
+//!
+//! 1. `flags`: `controlled_j(t)` per (episode, t, object entity).
+//! 2. `stepwise`: `U_j(t) = not controlled_j(t) and not controlled_j(t+1)` (with `LEAD`; the
+//!    last transition of an episode has no `t+1` in the table and is not uncontrollable).
+//! 3. `uncontrollable`: `U_j(t:t+K)`, the K-step windows fully inside the episode where every
+//!    step is uncontrollable (a `ROWS` window sum).
+//! 4. `pool`: the donor pool per entity, numbered `slot = 0..pool_size`.
+//! 5. `base`: the base windows, every R steps, fully inside the episode.
+//! 6. `candidates`: base window x copy x entity uncontrollable over the base window, kept with
+//!    probability P (a seeded hash).
+//! 7. `draws`: a donor slot drawn uniformly from the entity's pool *other than the base window
+//!    itself*: `slot = (own_slot + 1 + h mod (pool_size - 1)) mod pool_size`; an entity whose
+//!    pool holds only the base window has no donor (`slot` is NULL) and stays unswapped.
+//! 8. the plan: `draws` equi-joined with `pool` on (entity, slot).
+//!
+//! The seeded hash ([`sql_mix`], mirrored by [`mix`]) uses only `|`, `&`, `-`, `*`, `%` and `>>`
+//! on values below 2^47, so it never relies on integer overflow behaviour: xor is written as
+//! `(a | b) - (a & b)`, and each round multiplies by the MINSTD constant modulo 2^31 - 1.
+
+/// The multiplier and modulus of each mixing round (Park-Miller MINSTD).
+const MUL: i64 = 48271;
+const MODULUS: i64 = 2_147_483_647;
+const MASK31: i64 = 0x7fff_ffff;
+
+/// One mixing round: `((h xor (x mod 2^31)) * 48271) mod (2^31 - 1)`.
+pub fn mix_round(h: i64, x: i64) -> i64 {
+    let x = x & MASK31;
+    (((h | x) - (h & x)) * MUL) % MODULUS
+}
+
+/// The seeded hash of a key tuple, as the SQL computes it: one round per key (a 64-bit key
+/// contributes its low and high 31-bit halves), then two finishing rounds with `h >> 11`.
+pub fn mix(seed: u64, tag: i64, keys: &[u64]) -> i64 {
+    let mut h = mix_round(mix_round((seed & MASK31 as u64) as i64, (seed >> 31) as i64), tag);
+    for &k in keys {
+        h = mix_round(mix_round(h, k as i64 & MASK31), (k >> 31) as i64);
+    }
+    h = mix_round(h, h >> 11);
+    mix_round(h, h >> 11)
+}
+
+/// SQL for the seeded hash of `keys` (column expressions, each a non-negative integer), as a
+/// chain of nested subqueries over `from` so that each round refers to the previous one by
+/// name. Returns a `SELECT *, ... AS {out}` query.
+pub fn sql_mix(from: &str, out: &str, seed: u64, tag: i64, keys: &[&str]) -> String {
+    let round = |h: &str, x: &str| format!("(((({h}) | (({x}) & {MASK31})) - (({h}) & (({x}) & {MASK31}))) * {MUL}) % {MODULUS}");
+    let seed_lo = (seed & MASK31 as u64) as i64;
+    let seed_hi = (seed >> 31) as i64;
+    let h0 = round(&round(&seed_lo.to_string(), &seed_hi.to_string()), &tag.to_string());
+    let mut sql = format!("SELECT *, CAST({h0} AS BIGINT) AS {out}_0 FROM ({from})");
+    let mut n = 0;
+    let step = |sql: String, n: &mut usize, x: &str| {
+        let next = format!("SELECT *, {} AS {out}_{} FROM ({sql})", round(&format!("{out}_{n}"), x), *n + 1);
+        *n += 1;
+        next
+    };
+    for k in keys {
+        let k64 = format!("CAST({k} AS BIGINT)");
+        sql = step(sql, &mut n, &k64);
+        sql = step(sql, &mut n, &format!("({k64} >> 31)"));
+    }
+    for _ in 0..2 {
+        let prev = format!("{out}_{n}");
+        sql = step(sql, &mut n, &format!("({prev} >> 11)"));
+    }
+    format!("SELECT *, {out}_{n} AS {out} FROM ({sql})")
+}
+
+/// Parameters of the swap plan.
+#[derive(Debug, Clone)]
+pub struct PlanParams {
+    /// Window length kappa.
+    pub window: u32,
+    /// Base windows start every `stride` steps.
+    pub stride: u32,
+    /// Counterfactual copies per base window.
+    pub copies: u32,
+    /// Probability of swapping an uncontrollable entity.
+    pub swap_prob: f64,
+    pub seed: u64,
+    /// `Some(theta)`: controlled = `cai_smoothed > theta`; `None`: the influence table's
+    /// `controlled` column.
+    pub threshold: Option<f64>,
+    /// The object entities, in spec order (the agent is never swapped, so never listed).
+    pub objects: Vec<String>,
+}
+
+/// Resolution of the keep probability: `P` is compared as `h mod 10^6 < round(P 10^6)`.
+const KEEP_SCALE: f64 = 1_000_000.0;
+
+/// The CTEs up to `draws` (see the module doc), over tables `transitions` and `influence`.
+pub fn draws_sql(p: &PlanParams) -> String {
+    let k = p.window;
+    let entities = p
+        .objects
+        .iter()
+        .enumerate()
+        .map(|(i, n)| format!("('{}', {i})", n.replace('\'', "''")))
+        .collect::<Vec<_>>()
+        .join(", ");
+    let copies = (0..p.copies).map(|c| format!("({c})")).collect::<Vec<_>>().join(", ");
+    let controlled = match p.threshold {
+        Some(theta) => format!("i.cai_smoothed > {theta:e}"),
+        None => "i.controlled".to_string(),
+    };
+    let keep_hash = sql_mix(
+        "SELECT b.episode, b.t, c.copy, u.entity_id, u.slot AS own_slot, u.pool_size FROM base b \
+         JOIN pool u ON u.episode = b.episode AND u.t = b.t CROSS JOIN copies c",
+        "keep_h",
+        p.seed,
+        1,
+        &["episode", "t", "copy", "entity_id"],
+    );
+    let keep_filter = if p.swap_prob >= 1.0 {
+        "TRUE".to_string()
+    } else {
+        format!("keep_h % {} < {}", KEEP_SCALE as i64, (p.swap_prob * KEEP_SCALE).round() as i64)
+    };
+    let draw_hash = sql_mix("SELECT episode, t, copy, entity_id, own_slot, pool_size FROM candidates", "draw_h", p.seed, 2, &["episode", "t", "copy", "entity_id"]);
+    format!(
+        "WITH
+entities AS (SELECT * FROM (VALUES {entities}) AS e(entity, entity_id)),
+copies AS (SELECT * FROM (VALUES {copies}) AS c(copy)),
+flags AS (
+  SELECT i.episode, i.t, e.entity_id, {controlled} AS controlled
+  FROM influence i JOIN entities e ON CAST(i.entity AS VARCHAR) = e.entity
+),
+stepwise AS (
+  SELECT episode, t, entity_id,
+    CASE WHEN NOT controlled
+          AND NOT COALESCE(LEAD(controlled) OVER (PARTITION BY episode, entity_id ORDER BY t), TRUE)
+         THEN 1 ELSE 0 END AS u
+  FROM flags
+),
+windowed AS (
+  SELECT episode, t, entity_id,
+    SUM(u) OVER (PARTITION BY episode, entity_id ORDER BY t ROWS BETWEEN CURRENT ROW AND {km1} FOLLOWING) AS n_u,
+    COUNT(u) OVER (PARTITION BY episode, entity_id ORDER BY t ROWS BETWEEN CURRENT ROW AND {km1} FOLLOWING) AS n
+  FROM stepwise
+),
+pool AS (
+  SELECT episode, t, entity_id,
+    CAST(ROW_NUMBER() OVER (PARTITION BY entity_id ORDER BY episode, t) AS BIGINT) - 1 AS slot,
+    COUNT(*) OVER (PARTITION BY entity_id) AS pool_size
+  FROM windowed WHERE n_u = {k} AND n = {k}
+),
+base AS (
+  SELECT episode, t FROM (
+    SELECT episode, t, MAX(t) OVER (PARTITION BY episode) AS last_t FROM transitions
+  ) WHERE t % {stride} = 0 AND t + {k} <= last_t + 1
+),
+candidates AS (SELECT episode, t, copy, entity_id, own_slot, pool_size FROM ({keep_hash}) WHERE {keep_filter}),
+draws AS (
+  SELECT episode, t, copy, entity_id,
+    CASE WHEN pool_size > 1 THEN (own_slot + 1 + draw_h % (pool_size - 1)) % pool_size END AS slot
+  FROM ({draw_hash})
+)",
+        km1 = k - 1,
+        stride = p.stride,
+    )
+}
+
+/// The swap plan query: one row per (base window, copy, swapped entity) with its donor
+/// window, ordered by base episode, t, copy and entity.
+pub fn swap_plan_sql(p: &PlanParams) -> String {
+    format!(
+        "{}
+SELECT d.episode, d.t, d.copy, e.entity, u.episode AS donor_episode, u.t AS donor_t, d.entity_id
+FROM draws d
+JOIN pool u ON u.entity_id = d.entity_id AND u.slot = d.slot
+JOIN entities e ON e.entity_id = d.entity_id
+ORDER BY d.episode, d.t, d.copy, d.entity_id",
+        draws_sql(p)
+    )
+}
+
+/// Counts for the job summary: candidates per entity and those without any donor.
+pub fn counts_sql(p: &PlanParams) -> String {
+    format!(
+        "{}
+SELECT e.entity, COUNT(*) AS candidates, SUM(CASE WHEN d.slot IS NULL THEN 1 ELSE 0 END) AS without_donor
+FROM draws d JOIN entities e ON e.entity_id = d.entity_id
+GROUP BY e.entity, e.entity_id ORDER BY e.entity_id",
+        draws_sql(p)
+    )
+}
+
+/// Pool sizes per entity and the number of base windows.
+pub fn pool_sql(p: &PlanParams) -> String {
+    format!(
+        "{}
+SELECT e.entity, COALESCE(MAX(u.pool_size), 0) AS pool_size, (SELECT COUNT(*) FROM base) AS base_windows
+FROM entities e LEFT JOIN pool u ON u.entity_id = e.entity_id
+GROUP BY e.entity, e.entity_id ORDER BY e.entity_id",
+        draws_sql(p)
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn mix_stays_in_range_and_depends_on_every_key() {
+        let base = mix(7, 2, &[10, 3, 0, 1]);
+        assert!((0..MODULUS).contains(&base));
+        for changed in [mix(8, 2, &[10, 3, 0, 1]), mix(7, 1, &[10, 3, 0, 1]), mix(7, 2, &[11, 3, 0, 1]), mix(7, 2, &[10, 4, 0, 1]), mix(7, 2, &[10, 3, 1, 1]), mix(7, 2, &[10, 3, 0, 0]), mix(7, 2, &[10 + (1 << 31), 3, 0, 1])] {
+            assert_ne!(changed, base);
+        }
+    }
+
+    /// Donor draws `h mod n` over consecutive keys are close to uniform and not serially
+    /// correlated (a chi-square bound far above the expected value and a lag-1 check).
+    #[test]
+    fn mix_draws_are_uniform_over_consecutive_keys() {
+        for n in [2i64, 7, 100] {
+            let mut counts = vec![0f64; n as usize];
+            let mut same_as_prev = 0;
+            let mut prev = -1;
+            let draws = 20_000;
+            for t in 0..draws {
+                let d = mix(1, 2, &[(t / 100) as u64, (t % 100) as u64, 0, 1]) % n;
+                counts[d as usize] += 1.0;
+                same_as_prev += (d == prev) as usize;
+                prev = d;
+            }
+            let expected = draws as f64 / n as f64;
+            let chi2: f64 = counts.iter().map(|c| (c - expected).powi(2) / expected).sum();
+            // The chi-square statistic has mean n - 1; 3x plus a margin is far outside chance.
+            assert!(chi2 < 3.0 * (n - 1) as f64 + 20.0, "n={n}: chi2 {chi2}");
+            let lag = same_as_prev as f64 / draws as f64;
+            assert!((lag - 1.0 / n as f64).abs() < 0.03, "n={n}: repeats {lag}");
+        }
+    }
+}

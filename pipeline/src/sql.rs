@@ -64,15 +64,26 @@ pub async fn session(dir: &Path) -> Result<SessionContext, SqlError> {
     Ok(ctx)
 }
 
+/// Runs `future` to completion on a 2-thread runtime whose workers have 64 MiB stacks:
+/// planning the swap plan's nested queries recurses deeper than a default 2 MiB thread
+/// stack allows in unoptimized builds.
+pub fn block_on<F>(future: F) -> std::io::Result<F::Output>
+where
+    F: std::future::Future + Send + 'static,
+    F::Output: Send + 'static,
+{
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).thread_stack_size(64 << 20).build()?;
+    let handle = runtime.spawn(future);
+    runtime.block_on(handle).map_err(std::io::Error::other)
+}
+
 /// Runs one SQL query against a job directory and collects the result.
 pub fn query(dir: &Path, sql: &str) -> Result<Vec<RecordBatch>, SqlError> {
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .build()
-        .map_err(|e| SqlError::Dir { path: dir.to_path_buf(), message: format!("cannot start the query runtime: {e}") })?;
-    runtime.block_on(async {
-        let ctx = session(dir).await?;
-        let df = ctx.sql(sql).await?;
+    let (owned_dir, sql) = (dir.to_path_buf(), sql.to_string());
+    block_on(async move {
+        let ctx = session(&owned_dir).await?;
+        let df = ctx.sql(&sql).await?;
         Ok(df.collect().await?)
     })
+    .map_err(|e| SqlError::Dir { path: dir.to_path_buf(), message: format!("query runtime: {e}") })?
 }

@@ -11,6 +11,8 @@
 
 pub mod materialize;
 pub mod plan;
+#[cfg(test)]
+mod tests;
 
 use crate::table::{Manifest, TableError, TableOptions, TableWriter, io_err};
 use arrow::array::{ArrayRef, AsArray, DictionaryArray, RecordBatch, StringArray, UInt32Array, UInt64Array};
@@ -207,14 +209,12 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
 
 /// Runs the plan queries in DataFusion: the plan rows, per-entity counts, base windows.
 fn query_plan(cfg: &AugmentConfig, params: &PlanParams) -> Result<(Vec<Swap>, Vec<EntityCounts>, u64), AugmentError> {
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .build()
-        .map_err(|e| AugmentError::Config(format!("cannot start the query runtime: {e}")))?;
-    runtime.block_on(async {
-        let ctx = crate::sql::bounded_session(cfg.memory_limit)?;
-        crate::sql::register(&ctx, "transitions", &cfg.data).await?;
-        crate::sql::register(&ctx, "influence", &cfg.influence).await?;
+    let (data, influence, memory_limit, params) = (cfg.data.clone(), cfg.influence.clone(), cfg.memory_limit, params.clone());
+    crate::sql::block_on(async move {
+        let params = &params;
+        let ctx = crate::sql::bounded_session(memory_limit)?;
+        crate::sql::register(&ctx, "transitions", &data).await?;
+        crate::sql::register(&ctx, "influence", &influence).await?;
         let batches = ctx.sql(&plan::swap_plan_sql(params)).await?.collect().await?;
         let mut swaps = Vec::new();
         for b in &batches {
@@ -243,29 +243,20 @@ fn query_plan(cfg: &AugmentConfig, params: &PlanParams) -> Result<(Vec<Swap>, Ve
             .map(|n| (n.clone(), EntityCounts { entity: n.clone(), pool_size: 0, candidates: 0, without_donor: 0 }))
             .collect();
         let mut base_windows = 0;
-        for b in ctx.sql(&plan::pool_sql(params)).await?.collect().await? {
-            let names = cast(b.column(0), &DataType::Utf8)?;
-            let pool = cast(b.column(1), &DataType::UInt64)?;
-            let base = cast(b.column(2), &DataType::UInt64)?;
-            for r in 0..b.num_rows() {
-                let c = counts.get_mut(names.as_string::<i32>().value(r)).expect("entity from the plan");
-                c.pool_size = pool.as_primitive::<UInt64Type>().value(r);
-                base_windows = base.as_primitive::<UInt64Type>().value(r);
-            }
-        }
         for b in ctx.sql(&plan::counts_sql(params)).await?.collect().await? {
             let names = cast(b.column(0), &DataType::Utf8)?;
-            let cand = cast(b.column(1), &DataType::UInt64)?;
-            let none = cast(b.column(2), &DataType::UInt64)?;
+            let cols: Vec<ArrayRef> = (1..5).map(|i| cast(b.column(i), &DataType::UInt64)).collect::<Result<_, _>>()?;
+            let v = |i: usize, r: usize| cols[i].as_primitive::<UInt64Type>().value(r);
             for r in 0..b.num_rows() {
                 let c = counts.get_mut(names.as_string::<i32>().value(r)).expect("entity from the plan");
-                c.candidates = cand.as_primitive::<UInt64Type>().value(r);
-                c.without_donor = none.as_primitive::<UInt64Type>().value(r);
+                (c.pool_size, c.candidates, c.without_donor) = (v(0, r), v(1, r), v(2, r));
+                base_windows = v(3, r);
             }
         }
         let counts = params.objects.iter().map(|n| counts.remove(n).expect("every object counted")).collect();
         Ok((swaps, counts, base_windows))
     })
+    .map_err(|e| AugmentError::Config(format!("the query runtime failed: {e}")))?
 }
 
 /// Writes the swap plan table, in chunks that end on episode boundaries.

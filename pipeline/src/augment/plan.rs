@@ -179,24 +179,24 @@ ORDER BY d.episode, d.t, d.copy, d.entity_id",
     )
 }
 
-/// Counts for the job summary: candidates per entity and those without any donor.
+/// Counts for the job summary, per entity: pool size, candidates, candidates without any
+/// donor; and the number of base windows.
 pub fn counts_sql(p: &PlanParams) -> String {
     format!(
-        "{}
-SELECT e.entity, COUNT(*) AS candidates, SUM(CASE WHEN d.slot IS NULL THEN 1 ELSE 0 END) AS without_donor
-FROM draws d JOIN entities e ON e.entity_id = d.entity_id
-GROUP BY e.entity, e.entity_id ORDER BY e.entity_id",
-        draws_sql(p)
-    )
-}
-
-/// Pool sizes per entity and the number of base windows.
-pub fn pool_sql(p: &PlanParams) -> String {
-    format!(
-        "{}
-SELECT e.entity, COALESCE(MAX(u.pool_size), 0) AS pool_size, (SELECT COUNT(*) FROM base) AS base_windows
-FROM entities e LEFT JOIN pool u ON u.entity_id = e.entity_id
-GROUP BY e.entity, e.entity_id ORDER BY e.entity_id",
+        "{},
+pool_sizes AS (SELECT entity_id, MAX(pool_size) AS pool_size FROM pool GROUP BY entity_id),
+drawn AS (
+  SELECT entity_id, COUNT(*) AS candidates, SUM(CASE WHEN slot IS NULL THEN 1 ELSE 0 END) AS without_donor
+  FROM draws GROUP BY entity_id
+),
+base_count AS (SELECT COUNT(*) AS base_windows FROM base)
+SELECT e.entity, COALESCE(p.pool_size, 0) AS pool_size, COALESCE(d.candidates, 0) AS candidates,
+  COALESCE(d.without_donor, 0) AS without_donor, b.base_windows
+FROM entities e
+LEFT JOIN pool_sizes p ON p.entity_id = e.entity_id
+LEFT JOIN drawn d ON d.entity_id = e.entity_id
+CROSS JOIN base_count b
+ORDER BY e.entity_id",
         draws_sql(p)
     )
 }

@@ -1,0 +1,373 @@
+//! Property tests of the swap plan and the counterfactuals over random small datasets and
+//! influence tables, checked against an independent reference of METHOD.md section 4.
+
+use super::*;
+use crate::episodes::{Episode, episodes_to_batch};
+use crate::table::read_table;
+use arrow::array::{Array, AsArray, BooleanArray, DictionaryArray, Float32Array, Int32Array};
+use arrow::datatypes::{Float32Type, Float64Type};
+use caiac_schemas::TransitionsLayout;
+use proptest::prelude::*;
+use std::collections::{HashMap, HashSet};
+
+/// One random dataset: episode lengths and, per (episode, t, object), `controlled`.
+#[derive(Debug, Clone)]
+struct Case {
+    lengths: Vec<usize>,
+    controlled_prob: f64,
+    data_seed: u64,
+    window: u32,
+    stride: u32,
+    copies: u32,
+    swap_prob: f64,
+    seed: u64,
+}
+
+fn case() -> impl Strategy<Value = Case> {
+    (
+        prop::collection::vec(2usize..14, 2..7),
+        prop_oneof![Just(0.05), Just(0.3), Just(0.6)],
+        any::<u64>(),
+        1u32..4,
+        1u32..4,
+        1u32..3,
+        prop_oneof![Just(1.0), Just(0.5)],
+        any::<u64>(),
+    )
+        .prop_map(|(lengths, controlled_prob, data_seed, window, stride, copies, swap_prob, seed)| Case { lengths, controlled_prob, data_seed, window, stride, copies, swap_prob, seed })
+}
+
+struct Data {
+    _dir: tempfile::TempDir,
+    root: PathBuf,
+    /// Rows by (episode, t): obs, next_obs, qpos, qvel, next_qpos, next_qvel, action, desired.
+    rows: HashMap<(u64, u32), Episode>,
+    controlled: HashMap<(u64, u32, usize), bool>,
+    lengths: HashMap<u64, u32>,
+}
+
+fn write_case(spec: &EnvSpec, c: &Case) -> Data {
+    let mut rng = crate::sim::rng::Rng::seed_from_u64(c.data_seed);
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().to_path_buf();
+    let layout = TransitionsLayout::for_spec(spec, true);
+    let schema = layout.schema_with_metadata(spec, "test");
+    let sim = layout.sim.unwrap();
+    let g = spec.goal_dim();
+    let mut rows = HashMap::new();
+    let mut lengths = HashMap::new();
+    let mut w = TableWriter::create(&root.join("transitions"), "transitions", schema.clone(), TableOptions { rows_per_file: 20, rows_per_group: 10 }).unwrap();
+    for (i, &len) in c.lengths.iter().enumerate() {
+        let episode = 3 * i as u64 + 1; // ids need not be contiguous
+        let mut f32s = |n: usize| (0..n).map(|_| rng.uniform(-1.0, 1.0) as f32).collect::<Vec<_>>();
+        let mut ep = Episode {
+            episode,
+            obs: f32s(len * spec.obs_dim),
+            action: f32s(len * spec.action_dim),
+            next_obs: f32s(len * spec.obs_dim),
+            reward: f32s(len),
+            terminated: vec![false; len],
+            truncated: (0..len).map(|t| t + 1 == len).collect(),
+            achieved_goal: f32s(len * g),
+            next_achieved_goal: f32s(len * g),
+            desired_goal: f32s(len * g),
+            ..Default::default()
+        };
+        let mut f64s = |n: usize| (0..n).map(|_| rng.uniform(-1.0, 1.0)).collect::<Vec<_>>();
+        ep.qpos = f64s(len * sim.nq);
+        ep.qvel = f64s(len * sim.nv);
+        ep.next_qpos = f64s(len * sim.nq);
+        ep.next_qvel = f64s(len * sim.nv);
+        ep.mocap_pos = f64s(len * 3 * sim.nmocap);
+        ep.next_mocap_pos = f64s(len * 3 * sim.nmocap);
+        for t in 0..len {
+            rows.insert((episode, t as u32), row_of(&ep, t, spec, &layout));
+        }
+        lengths.insert(episode, len as u32);
+        w.write_episodes(&episodes_to_batch(&layout, &schema, &[ep]).unwrap()).unwrap();
+    }
+    w.finish().unwrap();
+    // Influence: every entity every step; the agent always controlled.
+    let ischema = crate::score::influence_schema(spec, "test", "model");
+    let names = Arc::new(StringArray::from(spec.entities.iter().map(|e| e.name.clone()).collect::<Vec<_>>()));
+    let mut controlled = HashMap::new();
+    let mut w = TableWriter::create(&root.join("influence"), "influence", ischema.clone(), TableOptions { rows_per_file: 60, rows_per_group: 30 }).unwrap();
+    let mut episodes: Vec<_> = lengths.iter().map(|(e, l)| (*e, *l)).collect();
+    episodes.sort();
+    for (episode, len) in episodes {
+        let (mut ep, mut ts, mut keys, mut flags) = (vec![], vec![], vec![], vec![]);
+        for t in 0..len {
+            for (j, e) in spec.entities.iter().enumerate() {
+                let c = e.agent || rng.next_f64() < c.controlled_prob;
+                if !e.agent {
+                    controlled.insert((episode, t, j - 1), c);
+                }
+                ep.push(episode);
+                ts.push(t);
+                keys.push(j as i32);
+                flags.push(c);
+            }
+        }
+        let cai = Float32Array::from_iter_values(flags.iter().map(|&c| if c { 1.0 } else { 0.0 }));
+        let cols: Vec<ArrayRef> = vec![
+            Arc::new(UInt64Array::from(ep)),
+            Arc::new(UInt32Array::from(ts)),
+            Arc::new(DictionaryArray::<Int32Type>::try_new(Int32Array::from(keys), names.clone()).unwrap()),
+            Arc::new(cai.clone()),
+            Arc::new(cai),
+            Arc::new(BooleanArray::from(flags)),
+        ];
+        w.write_episodes(&RecordBatch::try_new(ischema.clone(), cols).unwrap()).unwrap();
+    }
+    w.finish().unwrap();
+    Data { _dir: dir, root, rows, controlled, lengths }
+}
+
+/// One row of an episode, as a one-row `Episode`.
+fn row_of(ep: &Episode, t: usize, spec: &EnvSpec, layout: &TransitionsLayout) -> Episode {
+    let sim = layout.sim.unwrap();
+    let g = spec.goal_dim();
+    let f = |v: &Vec<f32>, d: usize| v[t * d..(t + 1) * d].to_vec();
+    let d = |v: &Vec<f64>, n: usize| v[t * n..(t + 1) * n].to_vec();
+    Episode {
+        episode: ep.episode,
+        obs: f(&ep.obs, spec.obs_dim),
+        action: f(&ep.action, spec.action_dim),
+        next_obs: f(&ep.next_obs, spec.obs_dim),
+        reward: vec![ep.reward[t]],
+        desired_goal: f(&ep.desired_goal, g),
+        qpos: d(&ep.qpos, sim.nq),
+        qvel: d(&ep.qvel, sim.nv),
+        next_qpos: d(&ep.next_qpos, sim.nq),
+        next_qvel: d(&ep.next_qvel, sim.nv),
+        mocap_pos: d(&ep.mocap_pos, 3),
+        ..Default::default()
+    }
+}
+
+fn config(data: &Data, c: &Case, seed: u64, out: &str) -> AugmentConfig {
+    AugmentConfig {
+        data: data.root.join("transitions"),
+        influence: data.root.join("influence"),
+        out: data.root.join(out),
+        window: c.window,
+        stride: Some(c.stride),
+        copies: c.copies,
+        swap_prob: c.swap_prob,
+        seed,
+        threshold: None,
+        memory_limit: 64 << 20,
+        options: TableOptions { rows_per_file: 30, rows_per_group: 15 },
+        progress: false,
+    }
+}
+
+/// Reference `U_j(t:t+K)` straight from METHOD.md section 4.
+fn uncontrollable_window(d: &Data, episode: u64, t: u32, j: usize, k: u32) -> bool {
+    let len = d.lengths[&episode];
+    t + k <= len && (t..t + k).all(|tau| tau + 1 < len && !d.controlled[&(episode, tau, j)] && !d.controlled[&(episode, tau + 1, j)])
+}
+
+fn fsl_f32(b: &RecordBatch, name: &str, r: usize) -> Vec<f32> {
+    b.column_by_name(name).unwrap().as_fixed_size_list().value(r).as_primitive::<Float32Type>().values().to_vec()
+}
+fn fsl_f64(b: &RecordBatch, name: &str, r: usize) -> Vec<f64> {
+    b.column_by_name(name).unwrap().as_fixed_size_list().value(r).as_primitive::<Float64Type>().values().to_vec()
+}
+
+fn check(spec: &EnvSpec, d: &Data, c: &Case) -> Result<(), TestCaseError> {
+    let cfg = config(d, c, c.seed, "job");
+    let summary = run(spec, &cfg).unwrap();
+    let objects: Vec<&caiac_schemas::env::Entity> = spec.objects().collect();
+    let agent = spec.agent();
+    let (_, plan) = read_table(&cfg.out.join(SWAP_PLAN)).unwrap();
+    let (cf_manifest, cfs) = read_table(&cfg.out.join(COUNTERFACTUALS)).unwrap();
+    prop_assert_eq!(cf_manifest.rows, summary.counterfactual_rows);
+    prop_assert_eq!(summary.counterfactual_rows, summary.counterfactual_windows * c.window as u64);
+
+    // The plan against the reference: every entry qualifies, and (P = 1) every qualifying
+    // (base window, copy, entity) with another qualifying window is planned.
+    let mut planned = HashSet::new();
+    let mut donors_seen = HashSet::new();
+    for b in &plan {
+        let ep = b.column(0).as_primitive::<UInt64Type>();
+        let t = b.column(1).as_primitive::<UInt32Type>();
+        let copy = b.column(2).as_primitive::<UInt32Type>();
+        let ent = b.column(3).as_dictionary::<Int32Type>();
+        let names = ent.values().as_string::<i32>();
+        let dep = b.column(4).as_primitive::<UInt64Type>();
+        let dt = b.column(5).as_primitive::<UInt32Type>();
+        for r in 0..b.num_rows() {
+            let name = names.value(ent.keys().value(r) as usize);
+            prop_assert_ne!(name, agent.name.as_str(), "the agent is never swapped");
+            let j = objects.iter().position(|o| o.name == name).unwrap();
+            prop_assert_eq!(t.value(r) % c.stride, 0, "base windows start every stride steps");
+            prop_assert!(uncontrollable_window(d, ep.value(r), t.value(r), j, c.window), "entity {} is uncontrollable over the base window", name);
+            prop_assert!(uncontrollable_window(d, dep.value(r), dt.value(r), j, c.window), "entity {} is uncontrollable over the donor window", name);
+            prop_assert!((dep.value(r), dt.value(r)) != (ep.value(r), t.value(r)), "the donor is another window");
+            planned.insert((ep.value(r), t.value(r), copy.value(r), j));
+            donors_seen.insert((dep.value(r), dt.value(r), j));
+        }
+    }
+    if c.swap_prob >= 1.0 {
+        for (&e, &len) in &d.lengths {
+            for t in (0..len).step_by(c.stride as usize) {
+                for j in 0..objects.len() {
+                    let pool: usize = d.lengths.iter().map(|(&e2, &l2)| (0..l2).filter(|&t2| uncontrollable_window(d, e2, t2, j, c.window)).count()).sum();
+                    let qualifies = uncontrollable_window(d, e, t, j, c.window) && pool > 1;
+                    for copy in 0..c.copies {
+                        prop_assert_eq!(planned.contains(&(e, t, copy, j)), qualifies, "episode {} t {} copy {} entity {}", e, t, copy, j);
+                    }
+                }
+            }
+        }
+    }
+
+    // Every counterfactual row against the base and donor rows.
+    for b in &cfs {
+        let ep = b.column_by_name("episode").unwrap().as_primitive::<UInt64Type>();
+        let t = b.column_by_name("t").unwrap().as_primitive::<UInt32Type>();
+        let step = b.column_by_name("step").unwrap().as_primitive::<UInt32Type>();
+        let swapped = b.column_by_name("swapped_entities").unwrap().as_list::<i32>();
+        let dep = b.column_by_name("donor_episode").unwrap().as_list::<i32>();
+        let dt = b.column_by_name("donor_t").unwrap().as_list::<i32>();
+        for r in 0..b.num_rows() {
+            let (e, tt, s) = (ep.value(r), t.value(r), step.value(r));
+            prop_assert!(tt - s + c.window <= d.lengths[&e], "the window stays inside its episode");
+            let base = &d.rows[&(e, tt)];
+            prop_assert_eq!(fsl_f32(b, "action", r), base.action.clone(), "actions are the base's");
+            prop_assert_eq!(fsl_f32(b, "desired_goal", r), base.desired_goal.clone());
+            prop_assert_eq!(fsl_f64(b, "mocap_pos", r), base.mocap_pos.clone());
+            let names = swapped.value(r);
+            let names = names.as_string::<i32>();
+            let deps = dep.value(r);
+            let dts = dt.value(r);
+            let (obs, next_obs) = (fsl_f32(b, "obs", r), fsl_f32(b, "next_obs", r));
+            let (qpos, qvel) = (fsl_f64(b, "qpos", r), fsl_f64(b, "qvel", r));
+            let (nqpos, nqvel) = (fsl_f64(b, "next_qpos", r), fsl_f64(b, "next_qvel", r));
+            for ent in &spec.entities {
+                let donor = (0..names.len()).find(|&i| names.value(i) == ent.name);
+                let src = match donor {
+                    Some(i) => {
+                        let (de, dtt) = (deps.as_primitive::<UInt64Type>().value(i), dts.as_primitive::<UInt32Type>().value(i));
+                        prop_assert!(donors_seen.contains(&(de, dtt - s, objects.iter().position(|o| o.name == ent.name).unwrap())), "donor recorded in the plan");
+                        &d.rows[&(de, dtt)]
+                    }
+                    None => base,
+                };
+                let (o, qp, qv) = (ent.obs.range(), ent.qpos.unwrap().range(), ent.qvel.unwrap().range());
+                prop_assert_eq!(&obs[o.clone()], &src.obs[o.clone()], "obs of {}", ent.name);
+                prop_assert_eq!(&next_obs[o.clone()], &src.next_obs[o.clone()], "next_obs of {}", ent.name);
+                prop_assert_eq!(&qpos[qp.clone()], &src.qpos[qp.clone()]);
+                prop_assert_eq!(&nqpos[qp.clone()], &src.next_qpos[qp.clone()]);
+                prop_assert_eq!(&qvel[qv.clone()], &src.qvel[qv.clone()]);
+                prop_assert_eq!(&nqvel[qv.clone()], &src.next_qvel[qv.clone()]);
+            }
+            // Goals and rewards follow the env spec's functions on the counterfactual states.
+            let achieved = spec.achieved_goal(&obs);
+            let next_achieved = spec.achieved_goal(&next_obs);
+            prop_assert_eq!(fsl_f32(b, "achieved_goal", r), achieved);
+            prop_assert_eq!(fsl_f32(b, "next_achieved_goal", r), next_achieved.clone());
+            let reward = b.column_by_name("reward").unwrap().as_primitive::<Float32Type>().value(r);
+            prop_assert_eq!(Some(reward), spec.reward(&next_achieved, &base.desired_goal));
+        }
+    }
+
+    // Same seed: identical tables; another seed: other donors (when there is a choice).
+    let again = config(d, c, c.seed, "again");
+    run(spec, &again).unwrap();
+    for t in [SWAP_PLAN, COUNTERFACTUALS] {
+        prop_assert_eq!(Manifest::load(&cfg.out.join(t)).unwrap().content_hash(), Manifest::load(&again.out.join(t)).unwrap().content_hash());
+    }
+    if summary.swaps >= 20 && summary.entities.iter().all(|e| e.pool_size >= 5) {
+        let other = config(d, c, c.seed ^ 0x5eed, "other");
+        run(spec, &other).unwrap();
+        let donors = |dir: &Path| {
+            let (_, b) = read_table(&dir.join(SWAP_PLAN)).unwrap();
+            b.iter().flat_map(|b| b.column(4).as_primitive::<UInt64Type>().values().to_vec()).collect::<Vec<_>>()
+        };
+        prop_assert_ne!(donors(&cfg.out), donors(&other.out), "a different seed draws different donors");
+    }
+    Ok(())
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 8, ..ProptestConfig::default() })]
+    #[test]
+    fn counterfactuals_follow_the_swap_plan_and_method(c in case()) {
+        let spec = EnvSpec::builtin("push2").unwrap();
+        let d = write_case(&spec, &c);
+        check(&spec, &d, &c)?;
+    }
+}
+
+#[test]
+fn a_lone_qualifying_window_has_no_donor_and_is_counted() {
+    // One episode; cube0 uncontrollable only at steps 0-1, cube1 never.
+    let spec = EnvSpec::builtin("push2").unwrap();
+    let c = Case { lengths: vec![6], controlled_prob: 1.0, data_seed: 1, window: 1, stride: 1, copies: 1, swap_prob: 1.0, seed: 0 };
+    let d = write_case(&spec, &c);
+    // Rewrite the influence table: everything controlled except cube0 at t = 0, 1.
+    let ischema = crate::score::influence_schema(&spec, "test", "model");
+    let names = Arc::new(StringArray::from(vec!["agent", "cube0", "cube1"]));
+    let (mut ts, mut keys, mut flags) = (vec![], vec![], vec![]);
+    for t in 0..6u32 {
+        for j in 0..3 {
+            ts.push(t);
+            keys.push(j);
+            flags.push(!(j == 1 && t <= 1));
+        }
+    }
+    let cai = Float32Array::from_iter_values(flags.iter().map(|&c| c as u8 as f32));
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(UInt64Array::from(vec![1u64; 18])),
+        Arc::new(UInt32Array::from(ts)),
+        Arc::new(DictionaryArray::<Int32Type>::try_new(Int32Array::from(keys), names).unwrap()),
+        Arc::new(cai.clone()),
+        Arc::new(cai),
+        Arc::new(BooleanArray::from(flags)),
+    ];
+    let mut w = TableWriter::create(&d.root.join("influence"), "influence", ischema.clone(), TableOptions::default()).unwrap();
+    w.write_episodes(&RecordBatch::try_new(ischema, cols).unwrap()).unwrap();
+    w.finish().unwrap();
+    let s = run(&spec, &config(&d, &c, 0, "job")).unwrap();
+    // U_cube0(0) holds (steps 0 and 1 uncontrolled); U_cube0(1) does not (step 2 controlled).
+    assert_eq!(s.entities[0].pool_size, 1);
+    assert_eq!(s.entities[0].candidates, 1);
+    assert_eq!(s.entities[0].without_donor, 1);
+    assert_eq!(s.entities[1].pool_size, 0);
+    assert_eq!((s.swaps, s.counterfactual_windows), (0, 0));
+    assert!(d.root.join("job/counterfactuals/manifest.json").exists());
+}
+
+#[test]
+fn sql_hash_matches_its_rust_mirror() {
+    let sql = plan::sql_mix("SELECT * FROM (VALUES (5, 7, 1, 0), (4294967296, 0, 2, 1)) AS v(episode, t, copy, entity_id)", "h", 42, 2, &["episode", "t", "copy", "entity_id"]);
+    let batches = crate::sql::block_on(async move { datafusion::prelude::SessionContext::new().sql(&format!("SELECT h FROM ({sql})")).await.unwrap().collect().await.unwrap() }).unwrap();
+    let h = cast(batches[0].column(0), &DataType::Int64).unwrap();
+    let h = h.as_primitive::<Int64Type>();
+    assert_eq!(h.value(0), plan::mix(42, 2, &[5, 7, 1, 0]));
+    assert_eq!(h.value(1), plan::mix(42, 2, &[4294967296, 0, 2, 1]));
+}
+
+#[test]
+fn bad_parameters_name_the_flag() {
+    let spec = EnvSpec::builtin("push2").unwrap();
+    let c = Case { lengths: vec![4], controlled_prob: 0.5, data_seed: 1, window: 1, stride: 1, copies: 1, swap_prob: 1.0, seed: 0 };
+    let d = write_case(&spec, &c);
+    for (edit, flag) in [
+        (Box::new(|c: &mut AugmentConfig| c.window = 0) as Box<dyn Fn(&mut AugmentConfig)>, "--window"),
+        (Box::new(|c: &mut AugmentConfig| c.swap_prob = 1.5), "--swap-prob"),
+        (Box::new(|c: &mut AugmentConfig| c.copies = 0), "--copies"),
+    ] {
+        let mut cfg = config(&d, &c, 0, "job");
+        edit(&mut cfg);
+        let msg = run(&spec, &cfg).unwrap_err().to_string();
+        assert!(msg.contains(flag), "{msg}");
+        assert!(!d.root.join("job").exists(), "nothing written on bad input");
+    }
+    let mut cfg = config(&d, &c, 0, "job");
+    cfg.influence = d.root.join("transitions");
+    let msg = run(&spec, &cfg).unwrap_err().to_string();
+    assert!(msg.contains("expected") && msg.contains("transitions"), "{msg}");
+}

@@ -3,6 +3,8 @@
 //!
 //! Exit codes: 0 success, 2 bad input or configuration, 1 any other failure.
 
+pub mod job;
+
 use caiac_pipeline::ingest::{self, Format, IngestConfig, IngestError};
 use caiac_pipeline::table::TableOptions;
 use caiac_schemas::EnvSpec;
@@ -20,7 +22,9 @@ Stages, each Parquet in and Parquet out:
   score         CAI per entity -> influence table                                   [available]
   calibrate     CAI threshold theta from the oracle                                 [available]
   augment       SQL swap plan and counterfactual shards                             [available]
-  validate      feasibility of counterfactuals in MuJoCo, report                    [planned]
+  validate      feasibility of counterfactuals in MuJoCo                            [available]
+  report        summary.json, index.md and plots of a job directory                 [available]
+  run           a job file (jobs/*.toml): every stage, resumable                    [available]
 
 Env specs (schemas/envs/) are built in by name: push2, picklift4, kitchen; a path to a spec
 TOML file works everywhere a name does.";
@@ -63,6 +67,41 @@ pub enum Command {
     },
     /// Swap plan in SQL and counterfactual windows (METHOD.md section 4).
     Augment(AugmentArgs),
+    /// Feasibility of counterfactual windows in MuJoCo against real windows and random swaps.
+    Validate {
+        #[arg(long)]
+        env: String,
+        /// Job directory holding `transitions` and `counterfactuals`; writes `validation`.
+        #[arg(long)]
+        dir: PathBuf,
+        /// Windows per method.
+        #[arg(long, default_value_t = 200)]
+        sample: usize,
+        #[arg(long, default_value_t = 50)]
+        rollouts: usize,
+        #[arg(long, default_value_t = 0.05)]
+        action_noise: f64,
+        #[arg(long, default_value_t = 1e-6)]
+        ridge: f64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Write `report/` (summary.json, index.md, SVG plots) for a job directory.
+    Report {
+        #[arg(long)]
+        env: String,
+        #[arg(long)]
+        dir: PathBuf,
+    },
+    /// Run a job file: collect -> train-model -> oracle -> calibrate -> score -> augment ->
+    /// validate -> report, skipping stages whose inputs and outputs are unchanged.
+    Run {
+        /// The job file, e.g. jobs/push2-demo.toml.
+        job: PathBuf,
+        /// Redo these stages even when current (repeatable).
+        #[arg(long)]
+        force: Vec<String>,
+    },
     /// ROC AUC of an influence table's CAI against an oracle table.
     EvaluateInfluence {
         #[arg(long)]
@@ -413,6 +452,26 @@ where
     }
 }
 
+/// The one-screen summary at the end of `caiac run`.
+fn print_job_summary(job: &job::JobFile, runs: &[job::StageRun], seconds: f64) {
+    println!("job `{}` finished in {:.1} s; directory {}", job.name, seconds, job.dir.display());
+    for r in runs {
+        println!("  {:<12} {}", r.stage, if r.skipped { "up to date".to_string() } else { format!("{:.1} s", r.seconds) });
+    }
+    let summary = std::fs::read_to_string(job.dir.join("report/summary.json")).ok().and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
+    if let Some(s) = summary {
+        println!("  influence ROC AUC {} at theta {}", s["influence"]["auc_objects"], s["influence"]["threshold"]);
+        println!("  counterfactual rows {}, swaps {}", s["augment"]["counterfactual_rows"], s["augment"]["swaps"]);
+        for m in s["validation"]["methods"].as_array().into_iter().flatten() {
+            println!("  {:<12} median log-lik {:.1}, above real 5%: {:.2}", m["method"].as_str().unwrap_or("?"), m["median"].as_f64().unwrap_or(f64::NAN), m["above_real_q05"].as_f64().unwrap_or(f64::NAN));
+        }
+        for v in s["support"]["values"].as_array().into_iter().flatten() {
+            println!("  support ({}) {:.3}", v["data"].as_str().unwrap_or("?"), v["support"].as_f64().unwrap_or(f64::NAN));
+        }
+        println!("  report: {}", job.dir.join("report/index.md").display());
+    }
+}
+
 fn load_spec(name: &str) -> Result<EnvSpec, Failure> {
     EnvSpec::load(name).map_err(|e| Failure::bad_input(e.to_string()))
 }
@@ -613,6 +672,34 @@ fn execute(cli: Cli) -> Result<(), Failure> {
             for e in &s.entities {
                 println!("  {:<10} pool {:>8}  candidates {:>8}  without donor {}", e.entity, e.pool_size, e.candidates, e.without_donor);
             }
+            Ok(())
+        }
+        Command::Validate { env, dir, sample, rollouts, action_noise, ridge, seed } => {
+            use caiac_pipeline::validate::{self, ValidateConfig, ValidateError};
+            let spec = load_spec(&env)?;
+            let cfg = ValidateConfig { data: dir.join("transitions"), counterfactuals: dir.join("counterfactuals"), out: dir.join("validation"), sample, rollouts, action_noise, ridge, seed };
+            let s = validate::run(&spec, &cfg).map_err(|e| match e {
+                ValidateError::Config(m) => Failure::bad_input(m),
+                ValidateError::Table(t) => Failure::bad_input(t.to_string()),
+            })?;
+            println!("validated windows of length {} in {:.1} s; log-likelihood of the final state:", s.window, s.seconds);
+            for m in &s.methods {
+                println!("  {:<12} median {:>10.1}  5% {:>10.1}  95% {:>10.1}  above real 5%: {:.2} ({} windows)", m.method, m.median, m.q05, m.q95, m.above_real_q05, m.windows);
+            }
+            Ok(())
+        }
+        Command::Report { env, dir } => {
+            let spec = load_spec(&env)?;
+            let cfg = caiac_pipeline::report::ReportConfig { job_dir: dir.clone(), job_name: dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(), support_sample: 1000, seed: 0 };
+            caiac_pipeline::report::run(&spec, &cfg).map_err(|e| Failure::failed(e.to_string()))?;
+            println!("report written to {}", dir.join("report").display());
+            Ok(())
+        }
+        Command::Run { job, force } => {
+            let started = std::time::Instant::now();
+            let runs = job::run(&job, &force).map_err(|(code, message)| Failure { code, message })?;
+            let (loaded, _) = job::JobFile::load(&job).map_err(Failure::bad_input)?;
+            print_job_summary(&loaded, &runs, started.elapsed().as_secs_f64());
             Ok(())
         }
         Command::EvaluateInfluence { env, influence, oracle } => {

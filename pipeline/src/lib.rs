@@ -22,7 +22,9 @@ pub mod oracle;
 pub mod score;
 pub mod sim;
 pub mod sql;
+pub mod report;
 pub mod table;
+pub mod validate;
 
 /// Keeps large activation buffers on the heap instead of mapping and unmapping them for every
 /// forward pass: glibc mmaps allocations above its threshold (128 KiB by default, adapting

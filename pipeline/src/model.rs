@@ -152,8 +152,14 @@ impl ModelCard {
     }
 
     /// SHA-256 of the card's JSON: identifies the trained model in downstream tables.
+    /// SHA-256 of the card's content without its wall-clock `seconds`, so that retraining with
+    /// the same data and settings (bit-identical weights on CPU) gives the same hash.
     pub fn hash(&self) -> String {
-        hex::encode(Sha256::digest(serde_json::to_vec(self).expect("card serializes")))
+        let mut v = serde_json::to_value(self).expect("card serializes");
+        if let Some(m) = v.as_object_mut() {
+            m.remove("seconds");
+        }
+        hex::encode(Sha256::digest(serde_json::to_vec(&v).expect("card serializes")))
     }
 }
 

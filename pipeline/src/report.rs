@@ -1,0 +1,335 @@
+//! The job report (METHOD.md section 6): `JOB/report/` with `summary.json` (every figure),
+//! `index.md`, and SVG plots drawn with plotters.
+//!
+//! - Influence: ROC AUC of CAI against the simulator oracle, and the ROC curve.
+//! - CAI over one episode per entity with the threshold line (like the paper's figure).
+//! - Feasibility: log-likelihood distributions per validation method.
+//! - Support: each object's state in 2 bins (its x position below or above the real data's
+//!   median x), support = distinct joint bins seen / 2^N_objects, for a sample of real rows and
+//!   a sample of real + counterfactual rows.
+//!
+//! Plots are SVG rather than PNG: plotters' bitmap backend needs a font rasterizer and fonts,
+//! which this project does not ship; SVG text needs neither.
+
+use crate::metrics::{evaluate_influence, roc_curve};
+use crate::oracle::sample_indices;
+use crate::sim::Rng;
+use crate::table::{Manifest, TableError, read_file};
+use arrow::array::AsArray;
+use arrow::datatypes::{Float32Type, Float64Type, Int32Type, UInt64Type};
+use caiac_schemas::EnvSpec;
+use plotters::prelude::*;
+use serde_json::{Value, json};
+use std::collections::HashSet;
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, Clone)]
+pub struct ReportConfig {
+    pub job_dir: PathBuf,
+    pub job_name: String,
+    /// Rows per support sample.
+    pub support_sample: usize,
+    pub seed: u64,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ReportError {
+    #[error("{0}")]
+    Table(#[from] TableError),
+    #[error("{0}")]
+    Other(String),
+}
+
+fn other(e: impl std::fmt::Display) -> ReportError {
+    ReportError::Other(e.to_string())
+}
+
+/// Support of a set of rows' object states: distinct joint bins / 2^N.
+pub fn support(x_positions: &[Vec<f32>], medians: &[f32]) -> f64 {
+    let bins: HashSet<Vec<bool>> = x_positions.iter().map(|row| row.iter().zip(medians).map(|(x, m)| x > m).collect()).collect();
+    bins.len() as f64 / 2f64.powi(medians.len() as i32)
+}
+
+/// Each object's x position (first obs dim of the entity) of sampled rows of a table.
+fn sample_x(dir: &Path, spec: &EnvSpec, m: usize, rng: &mut Rng) -> Result<Vec<Vec<f32>>, ReportError> {
+    let manifest = Manifest::load(dir)?;
+    let wanted = sample_indices(manifest.rows as usize, m, rng);
+    let starts: Vec<usize> = spec.objects().map(|e| e.obs.start).collect();
+    let (mut out, mut row0, mut next) = (Vec::new(), 0usize, 0usize);
+    for (f, path) in manifest.files.iter().zip(manifest.file_paths(dir)) {
+        let end = row0 + f.rows as usize;
+        if next < wanted.len() && wanted[next] < end {
+            let b = read_file(&path, Some(&["obs"]))?;
+            let o = b.column(0).as_fixed_size_list();
+            while next < wanted.len() && wanted[next] < end {
+                let row = o.value(wanted[next] - row0);
+                let v = row.as_primitive::<Float32Type>().values();
+                out.push(starts.iter().map(|&s| v[s]).collect());
+                next += 1;
+            }
+        }
+        row0 = end;
+    }
+    Ok(out)
+}
+
+fn median(v: &mut [f32]) -> f32 {
+    v.sort_by(f32::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Writes `report/` in the job directory (atomically: a temporary directory, then renamed).
+pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
+    let dir = &cfg.job_dir;
+    let out = dir.join("report");
+    let tmp = dir.join(".report.tmp");
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(other)?;
+    }
+    std::fs::create_dir_all(&tmp).map_err(other)?;
+    let mut summary = json!({ "job": cfg.job_name, "env": spec.name });
+    let mut md = format!("# CAIAC report: {}\n\nEnv spec `{}`. Every figure is also in `summary.json`.\n\n", cfg.job_name, spec.name);
+
+    // Influence detection.
+    let theta = std::fs::read_to_string(dir.join("calibration.json")).ok().and_then(|t| serde_json::from_str::<Value>(&t).ok());
+    let theta_value = theta.as_ref().and_then(|v| v["threshold"].as_f64()).unwrap_or(spec.influence.threshold);
+    if dir.join("oracle/manifest.json").exists() && dir.join("influence/manifest.json").exists() {
+        let e = evaluate_influence(&dir.join("influence"), &dir.join("oracle"), &spec.agent().name)?;
+        let curve = roc_curve(&e.scores, &e.labels);
+        summary["influence"] = json!({ "auc_objects": e.auc_objects, "per_entity": e.per_entity, "pairs": e.pairs, "threshold": theta_value, "calibration": theta });
+        md += &format!(
+            "## Influence detection\n\nROC AUC of CAI against the simulator oracle over {} object (state, entity) pairs: **{}**. Threshold theta = {:.4}.\n\n![ROC curve](roc.svg)\n\n",
+            e.pairs,
+            e.auc_objects.map_or("n/a".into(), |a| format!("{a:.3}")),
+            theta_value
+        );
+        plot_roc(&tmp.join("roc.svg"), &curve)?;
+        let (episode, series) = episode_cai(&dir.join("influence"), spec)?;
+        plot_episode(&tmp.join("cai_episode.svg"), episode, &series, theta_value)?;
+        md += &format!("CAI over episode {episode} per entity, with the threshold:\n\n![CAI over one episode](cai_episode.svg)\n\n");
+    }
+
+    // Augmentation.
+    if let Ok(m) = Manifest::load(&dir.join("counterfactuals")) {
+        let plan = Manifest::load(&dir.join("swap_plan")).ok();
+        summary["augment"] = json!({
+            "counterfactual_rows": m.rows,
+            "windows": m.stats.get("windows"),
+            "swaps": plan.as_ref().map(|p| p.rows),
+            "entities": plan.as_ref().and_then(|p| p.stats.get("entities").cloned()),
+        });
+        md += &format!("## Augmentation\n\n{} counterfactual rows in {} windows; {} swaps.\n\n", m.rows, m.stats.get("windows").cloned().unwrap_or(Value::Null), plan.map_or(0, |p| p.rows));
+    }
+
+    // Feasibility.
+    if let Ok(m) = Manifest::load(&dir.join("validation")) {
+        let methods = m.stats.get("methods").cloned().unwrap_or(Value::Null);
+        summary["validation"] = json!({ "methods": methods });
+        md += "## Feasibility in the simulator\n\n| method | windows | median log-lik | 5% | 95% | above real 5% |\n|---|---|---|---|---|---|\n";
+        for mth in methods.as_array().into_iter().flatten() {
+            md += &format!(
+                "| {} | {} | {:.1} | {:.1} | {:.1} | {:.2} |\n",
+                mth["method"].as_str().unwrap_or("?"),
+                mth["windows"],
+                mth["median"].as_f64().unwrap_or(f64::NAN),
+                mth["q05"].as_f64().unwrap_or(f64::NAN),
+                mth["q95"].as_f64().unwrap_or(f64::NAN),
+                mth["above_real_q05"].as_f64().unwrap_or(f64::NAN)
+            );
+        }
+        let logliks = read_logliks(&dir.join("validation"))?;
+        plot_logliks(&tmp.join("loglik.svg"), &logliks)?;
+        md += "\n![log-likelihood per method](loglik.svg)\n\n";
+    }
+
+    // Support.
+    if dir.join("transitions/manifest.json").exists() {
+        let mut rng = Rng::seed_from_u64(cfg.seed);
+        let real = sample_x(&dir.join("transitions"), spec, cfg.support_sample, &mut rng)?;
+        let n_obj = spec.objects().count();
+        let medians: Vec<f32> = (0..n_obj).map(|j| median(&mut real.iter().map(|r| r[j]).collect::<Vec<_>>())).collect();
+        let real_support = support(&real, &medians);
+        let mut bars = vec![("real".to_string(), real_support)];
+        if let Ok(cf) = Manifest::load(&dir.join("counterfactuals")) {
+            let real_m = Manifest::load(&dir.join("transitions"))?;
+            let total = (real_m.rows + cf.rows) as f64;
+            let n_cf = ((cfg.support_sample as f64) * cf.rows as f64 / total).round() as usize;
+            let mut mixed = sample_x(&dir.join("transitions"), spec, cfg.support_sample - n_cf, &mut rng)?;
+            if n_cf > 0 {
+                mixed.extend(sample_x(&dir.join("counterfactuals"), spec, n_cf, &mut rng)?);
+            }
+            bars.push(("real + counterfactual".to_string(), support(&mixed, &medians)));
+        }
+        summary["support"] = json!({ "sample": cfg.support_sample, "bins": 1u64 << n_obj, "values": bars.iter().map(|(n, v)| json!({"data": n, "support": v})).collect::<Vec<_>>() });
+        md += &format!("## Support\n\nEach object's x position in 2 bins (split at the real data's median), {} joint bins, samples of {} rows:\n\n", 1u64 << n_obj, cfg.support_sample);
+        for (n, v) in &bars {
+            md += &format!("- {n}: {v:.3}\n");
+        }
+        plot_bars(&tmp.join("support.svg"), &bars)?;
+        md += "\n![support](support.svg)\n";
+    }
+
+    std::fs::write(tmp.join("summary.json"), serde_json::to_string_pretty(&summary).expect("serializes") + "\n").map_err(other)?;
+    std::fs::write(tmp.join("index.md"), md).map_err(other)?;
+    if out.exists() {
+        std::fs::remove_dir_all(&out).map_err(other)?;
+    }
+    std::fs::rename(&tmp, &out).map_err(other)?;
+    Ok(summary)
+}
+
+/// The smoothed CAI of each entity over the episode (of the first file) with the most
+/// controlled object steps.
+fn episode_cai(influence: &Path, spec: &EnvSpec) -> Result<(u64, Vec<(String, Vec<f32>)>), ReportError> {
+    let m = Manifest::load(influence)?;
+    let b = read_file(&m.file_paths(influence)[0], Some(&["episode", "entity", "cai_smoothed", "controlled"]))?;
+    let ep = b.column(0).as_primitive::<UInt64Type>();
+    let ent = b.column(1).as_dictionary::<Int32Type>();
+    let names = ent.values().as_string::<i32>();
+    let cai = b.column(2).as_primitive::<Float32Type>();
+    let ctl = b.column(3).as_boolean();
+    let agent = &spec.agent().name;
+    let mut best: (u64, usize) = (ep.value(0), 0);
+    let mut count = std::collections::HashMap::new();
+    for r in 0..b.num_rows() {
+        if ctl.value(r) && names.value(ent.keys().value(r) as usize) != agent {
+            let c = count.entry(ep.value(r)).or_insert(0usize);
+            *c += 1;
+            if *c > best.1 {
+                best = (ep.value(r), *c);
+            }
+        }
+    }
+    let series = spec
+        .entities
+        .iter()
+        .map(|e| {
+            let v = (0..b.num_rows()).filter(|&r| ep.value(r) == best.0 && names.value(ent.keys().value(r) as usize) == e.name).map(|r| cai.value(r)).collect();
+            (e.name.clone(), v)
+        })
+        .collect();
+    Ok((best.0, series))
+}
+
+fn read_logliks(dir: &Path) -> Result<Vec<(String, Vec<f64>)>, ReportError> {
+    let m = Manifest::load(dir)?;
+    let mut out: Vec<(String, Vec<f64>)> = crate::validate::METHODS.iter().map(|n| (n.to_string(), Vec::new())).collect();
+    for path in m.file_paths(dir) {
+        let b = read_file(&path, Some(&["method", "loglik"]))?;
+        let mth = b.column(0).as_dictionary::<Int32Type>();
+        let names = mth.values().as_string::<i32>();
+        let l = b.column(1).as_primitive::<Float64Type>();
+        for r in 0..b.num_rows() {
+            let name = names.value(mth.keys().value(r) as usize);
+            if let Some(e) = out.iter_mut().find(|(n, _)| n == name) {
+                e.1.push(l.value(r));
+            }
+        }
+    }
+    Ok(out)
+}
+
+const COLORS: [RGBColor; 5] = [RGBColor(31, 119, 180), RGBColor(255, 127, 14), RGBColor(44, 160, 44), RGBColor(214, 39, 40), RGBColor(148, 103, 189)];
+
+fn plot_roc(path: &Path, curve: &[(f64, f64)]) -> Result<(), ReportError> {
+    let root = SVGBackend::new(path, (480, 420)).into_drawing_area();
+    root.fill(&WHITE).map_err(other)?;
+    let mut chart = ChartBuilder::on(&root).caption("ROC of CAI vs the oracle", ("sans-serif", 18)).margin(10).x_label_area_size(35).y_label_area_size(45).build_cartesian_2d(0f64..1f64, 0f64..1f64).map_err(other)?;
+    chart.configure_mesh().x_desc("false positive rate").y_desc("true positive rate").draw().map_err(other)?;
+    chart.draw_series(LineSeries::new(curve.iter().copied(), &COLORS[0])).map_err(other)?;
+    chart.draw_series(LineSeries::new([(0.0, 0.0), (1.0, 1.0)], &RGBColor(180, 180, 180))).map_err(other)?;
+    root.present().map_err(other)
+}
+
+fn plot_episode(path: &Path, episode: u64, series: &[(String, Vec<f32>)], theta: f64) -> Result<(), ReportError> {
+    let len = series.iter().map(|(_, v)| v.len()).max().unwrap_or(1).max(1);
+    let ymax = series.iter().flat_map(|(_, v)| v.iter()).fold(theta as f32 * 2.0, |a, &b| a.max(b)) as f64 * 1.05;
+    let root = SVGBackend::new(path, (640, 360)).into_drawing_area();
+    root.fill(&WHITE).map_err(other)?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(format!("smoothed CAI, episode {episode}"), ("sans-serif", 18))
+        .margin(10)
+        .x_label_area_size(35)
+        .y_label_area_size(45)
+        .build_cartesian_2d(0f64..len as f64, 0f64..ymax)
+        .map_err(other)?;
+    chart.configure_mesh().x_desc("t").y_desc("CAI").draw().map_err(other)?;
+    for (i, (name, v)) in series.iter().enumerate() {
+        let color = COLORS[i % COLORS.len()];
+        chart
+            .draw_series(LineSeries::new(v.iter().enumerate().map(|(t, &c)| (t as f64, c as f64)), &color))
+            .map_err(other)?
+            .label(name.clone())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], color));
+    }
+    chart
+        .draw_series(LineSeries::new([(0.0, theta), (len as f64, theta)], &BLACK))
+        .map_err(other)?
+        .label(format!("theta = {theta:.3}"))
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], BLACK));
+    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(other)?;
+    root.present().map_err(other)
+}
+
+/// Histogram densities (as lines over 30 bins) of each method's log-likelihoods, clipped to
+/// the 2nd-98th percentile range of all values.
+fn plot_logliks(path: &Path, logliks: &[(String, Vec<f64>)]) -> Result<(), ReportError> {
+    let all: Vec<f64> = logliks.iter().flat_map(|(_, v)| v.iter().copied()).filter(|v| v.is_finite()).collect();
+    if all.is_empty() {
+        return Ok(());
+    }
+    let (lo, hi) = (crate::validate::quantile(&all, 0.02), crate::validate::quantile(&all, 0.98).max(crate::validate::quantile(&all, 0.02) + 1e-9));
+    let bins = 30;
+    let width = (hi - lo) / bins as f64;
+    let dens: Vec<Vec<f64>> = logliks
+        .iter()
+        .map(|(_, v)| {
+            let mut c = vec![0f64; bins];
+            for &x in v.iter().filter(|x| x.is_finite()) {
+                let b = (((x.clamp(lo, hi) - lo) / width) as usize).min(bins - 1);
+                c[b] += 1.0;
+            }
+            c.iter().map(|n| n / (v.len().max(1) as f64 * width)).collect()
+        })
+        .collect();
+    let ymax = dens.iter().flatten().fold(1e-12f64, |a, &b| a.max(b)) * 1.1;
+    let root = SVGBackend::new(path, (640, 360)).into_drawing_area();
+    root.fill(&WHITE).map_err(other)?;
+    let mut chart = ChartBuilder::on(&root).caption("log-likelihood of the window's final state", ("sans-serif", 18)).margin(10).x_label_area_size(35).y_label_area_size(55).build_cartesian_2d(lo..hi, 0f64..ymax).map_err(other)?;
+    chart.configure_mesh().x_desc("log-likelihood (values outside 2-98% clipped)").y_desc("density").draw().map_err(other)?;
+    for (i, ((name, _), d)) in logliks.iter().zip(&dens).enumerate() {
+        let color = COLORS[i % COLORS.len()];
+        chart
+            .draw_series(LineSeries::new(d.iter().enumerate().map(|(b, &y)| (lo + (b as f64 + 0.5) * width, y)), &color))
+            .map_err(other)?
+            .label(name.clone())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], color));
+    }
+    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(other)?;
+    root.present().map_err(other)
+}
+
+fn plot_bars(path: &Path, bars: &[(String, f64)]) -> Result<(), ReportError> {
+    let root = SVGBackend::new(path, (480, 360)).into_drawing_area();
+    root.fill(&WHITE).map_err(other)?;
+    let mut chart = ChartBuilder::on(&root).caption("support (distinct joint bins / 2^N)", ("sans-serif", 18)).margin(10).x_label_area_size(35).y_label_area_size(45).build_cartesian_2d(0f64..bars.len() as f64, 0f64..1.05f64).map_err(other)?;
+    chart.configure_mesh().disable_x_mesh().x_labels(0).y_desc("support").draw().map_err(other)?;
+    for (i, (name, v)) in bars.iter().enumerate() {
+        let color = COLORS[i % COLORS.len()];
+        chart.draw_series([Rectangle::new([(i as f64 + 0.15, 0.0), (i as f64 + 0.85, *v)], color.filled())]).map_err(other)?;
+        chart.draw_series([Text::new(format!("{name}: {v:.2}"), (i as f64 + 0.15, (*v + 0.02).min(1.0)), ("sans-serif", 14))]).map_err(other)?;
+    }
+    root.present().map_err(other)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn support_counts_joint_bins() {
+        let m = [0.0, 0.0];
+        assert_eq!(support(&[vec![-1.0, -1.0], vec![-2.0, -0.5]], &m), 0.25);
+        assert_eq!(support(&[vec![-1.0, -1.0], vec![1.0, 1.0], vec![1.0, -1.0], vec![-1.0, 1.0]], &m), 1.0);
+    }
+}

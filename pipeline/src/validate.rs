@@ -1,0 +1,384 @@
+//! Feasibility of counterfactuals in the simulator (METHOD.md section 5): `caiac validate`.
+//!
+//! Three methods, N windows each, all of the counterfactuals' window length K:
+//! - `caiac`: sampled counterfactual windows;
+//! - `real`: their base windows, unswapped (the reference);
+//! - `random_swap`: the same base windows with the same entities swapped, but each donor drawn
+//!   uniformly from all windows of the dataset, ignoring influence (the foil).
+//!
+//! Per window: reset the simulator to the window's start state (qpos/qvel with the swapped
+//! entities' slices, the base's mocap), apply the window's actions with seeded Gaussian action
+//! noise, `rollouts` times; fit a Gaussian to the final predicted dims (every entity's
+//! `predicted` slices) with covariance `S + ridge I`; score the window's recorded final state.
+
+use crate::oracle::sample_indices;
+use crate::sim::{self, FetchEnv, Rng, SimState};
+use crate::table::{Manifest, TableError, TableOptions, TableWriter, io_err, read_file};
+use arrow::array::{Array, ArrayRef, AsArray, DictionaryArray, Float64Array, Int32Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
+use arrow::datatypes::{DataType, Field, Float32Type, Float64Type, Int32Type, Schema, UInt32Type, UInt64Type};
+use caiac_schemas::EnvSpec;
+use caiac_schemas::transitions as tcols;
+use rayon::prelude::*;
+use serde::Serialize;
+use std::collections::{HashMap, HashSet};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+#[derive(Debug, Clone)]
+pub struct ValidateConfig {
+    pub data: PathBuf,
+    pub counterfactuals: PathBuf,
+    /// The validation table's directory.
+    pub out: PathBuf,
+    /// Windows per method.
+    pub sample: usize,
+    /// Noisy rollouts per window (METHOD.md: 50).
+    pub rollouts: usize,
+    /// Standard deviation of the Gaussian noise added to each action component.
+    pub action_noise: f64,
+    /// Added to the fitted covariance's diagonal.
+    pub ridge: f64,
+    pub seed: u64,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ValidateError {
+    #[error("{0}")]
+    Config(String),
+    #[error("{0}")]
+    Table(#[from] TableError),
+}
+
+pub const METHODS: [&str; 3] = ["real", "caiac", "random_swap"];
+
+/// Distribution of one method's log-likelihoods.
+#[derive(Debug, Clone, Serialize)]
+pub struct MethodSummary {
+    pub method: String,
+    pub windows: usize,
+    pub median: f64,
+    pub q05: f64,
+    pub q25: f64,
+    pub q75: f64,
+    pub q95: f64,
+    /// Fraction of windows above the 5th percentile of the real windows' log-likelihood.
+    pub above_real_q05: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ValidateSummary {
+    pub window: u32,
+    pub methods: Vec<MethodSummary>,
+    pub seconds: f64,
+}
+
+/// A window to simulate: start state, actions, recorded final predicted dims.
+#[derive(Debug, Clone)]
+struct SimWindow {
+    method: usize,
+    window: u64,
+    episode: u64,
+    t: u32,
+    start: SimState,
+    actions: Vec<[f32; 4]>,
+    target: Vec<f64>,
+}
+
+/// The columns of a row the validation needs.
+#[derive(Debug, Clone)]
+struct Row {
+    qpos: Vec<f64>,
+    qvel: Vec<f64>,
+    mocap: [f64; 3],
+    action: [f32; 4],
+    next_obs: Vec<f32>,
+}
+
+fn row_at(b: &RecordBatch, r: usize) -> Row {
+    let f64s = |name: &str| b.column_by_name(name).unwrap().as_fixed_size_list().value(r).as_primitive::<Float64Type>().values().to_vec();
+    let a = b.column_by_name(tcols::ACTION).unwrap().as_fixed_size_list().value(r);
+    let a = a.as_primitive::<Float32Type>().values();
+    let m = f64s(tcols::MOCAP_POS);
+    Row {
+        qpos: f64s(tcols::QPOS),
+        qvel: f64s(tcols::QVEL),
+        mocap: [m[0], m[1], m[2]],
+        action: [a[0], a[1], a[2], a[3]],
+        next_obs: b.column_by_name(tcols::NEXT_OBS).unwrap().as_fixed_size_list().value(r).as_primitive::<Float32Type>().values().to_vec(),
+    }
+}
+
+const ROW_COLUMNS: [&str; 7] = [tcols::EPISODE, tcols::T, tcols::QPOS, tcols::QVEL, tcols::MOCAP_POS, tcols::ACTION, tcols::NEXT_OBS];
+
+/// Streams the transitions table once and keeps the rows with the wanted keys.
+fn fetch_rows(dir: &Path, manifest: &Manifest, wanted: &HashSet<(u64, u32)>) -> Result<HashMap<(u64, u32), Row>, ValidateError> {
+    let mut out = HashMap::with_capacity(wanted.len());
+    for path in manifest.file_paths(dir) {
+        let b = read_file(&path, Some(&ROW_COLUMNS)).map_err(|e| ValidateError::Config(format!("{e}; validation needs simulator state (a table from caiac collect)")))?;
+        let ep = b.column(0).as_primitive::<UInt64Type>();
+        let t = b.column(1).as_primitive::<UInt32Type>();
+        for r in 0..b.num_rows() {
+            let key = (ep.value(r), t.value(r));
+            if wanted.contains(&key) {
+                out.insert(key, row_at(&b, r));
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Runs the validation and writes the validation table.
+pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, ValidateError> {
+    let started = std::time::Instant::now();
+    if cfg.sample == 0 || cfg.rollouts < 2 {
+        return Err(ValidateError::Config("--sample must be positive and --rollouts at least 2".into()));
+    }
+    let task = crate::collect::task_for_spec(spec).map_err(|e| ValidateError::Config(e.to_string()))?;
+    let cf_manifest = Manifest::load(&cfg.counterfactuals)?;
+    let k: u32 = cf_manifest
+        .metadata
+        .get("caiac.augment.window")
+        .and_then(|v| v.parse().ok())
+        .ok_or_else(|| ValidateError::Config(format!("{}: no `caiac.augment.window` metadata; expected a counterfactuals table from caiac augment", cfg.counterfactuals.display())))?;
+    let n_windows = cf_manifest.stats.get("windows").and_then(|v| v.as_u64()).unwrap_or(0) as usize;
+    if n_windows == 0 {
+        return Err(ValidateError::Config(format!("{}: holds no counterfactual windows; nothing to validate (check the influence threshold)", cfg.counterfactuals.display())));
+    }
+    let data = Manifest::load(&cfg.data)?;
+    let objects: Vec<&caiac_schemas::env::Entity> = spec.objects().collect();
+    let dims: Vec<usize> = spec.entities.iter().flat_map(|e| e.predicted_indices()).collect();
+    let mut rng = Rng::seed_from_u64(cfg.seed);
+    let chosen: HashSet<u64> = sample_indices(n_windows, cfg.sample, &mut rng).into_iter().map(|w| w as u64).collect();
+
+    // Counterfactual windows: their rows, in step order.
+    let mut cf_rows: HashMap<u64, Vec<(u32, u64, u32, Row, Vec<String>)>> = HashMap::new();
+    for path in cf_manifest.file_paths(&cfg.counterfactuals) {
+        let cols: Vec<&str> = ROW_COLUMNS.iter().copied().chain(["window", "step", "swapped_entities"]).collect();
+        let b = read_file(&path, Some(&cols))?;
+        let win = b.column_by_name("window").unwrap().as_primitive::<UInt64Type>();
+        let step = b.column_by_name("step").unwrap().as_primitive::<UInt32Type>();
+        let ep = b.column_by_name(tcols::EPISODE).unwrap().as_primitive::<UInt64Type>();
+        let t = b.column_by_name(tcols::T).unwrap().as_primitive::<UInt32Type>();
+        let swapped = b.column_by_name("swapped_entities").unwrap().as_list::<i32>();
+        for r in 0..b.num_rows() {
+            if chosen.contains(&win.value(r)) {
+                let names = swapped.value(r);
+                let names = names.as_string::<i32>();
+                let names = (0..names.len()).map(|i| names.value(i).to_string()).collect();
+                cf_rows.entry(win.value(r)).or_default().push((step.value(r), ep.value(r), t.value(r), row_at(&b, r), names));
+            }
+        }
+    }
+    // Episode lengths, for the random-swap donors.
+    let mut lengths: Vec<(u64, u32)> = Vec::new();
+    for path in data.file_paths(&cfg.data) {
+        let b = read_file(&path, Some(&[tcols::EPISODE, tcols::T]))?;
+        let ep = b.column(0).as_primitive::<UInt64Type>();
+        let t = b.column(1).as_primitive::<UInt32Type>();
+        for r in 0..b.num_rows() {
+            match lengths.last_mut() {
+                Some((e, n)) if *e == ep.value(r) => *n = (*n).max(t.value(r) + 1),
+                _ => lengths.push((ep.value(r), t.value(r) + 1)),
+            }
+        }
+    }
+    let eligible: Vec<(u64, u32)> = lengths.iter().filter(|(_, n)| *n >= k).flat_map(|&(e, n)| (0..=n - k).map(move |t| (e, t))).collect();
+
+    // Base windows and random donors: which transitions rows are needed.
+    let mut ids: Vec<u64> = cf_rows.keys().copied().collect();
+    ids.sort();
+    let mut wanted = HashSet::new();
+    let mut plans = Vec::new(); // (window id, base (e, t), swapped entity names, random donors)
+    for &w in &ids {
+        let rows = cf_rows.get_mut(&w).expect("id from the map");
+        rows.sort_by_key(|r| r.0);
+        let (base_e, base_t) = (rows[0].1, rows[0].2);
+        let names = rows[0].4.clone();
+        let mut r = Rng::for_episode(cfg.seed ^ 0x7261_6e64, w);
+        let donors: Vec<(u64, u32)> = names.iter().map(|_| eligible[r.below(eligible.len() as u64) as usize]).collect();
+        for s in 0..k {
+            wanted.insert((base_e, base_t + s));
+            for d in &donors {
+                wanted.insert((d.0, d.1 + s));
+            }
+        }
+        plans.push((w, (base_e, base_t), names, donors));
+    }
+    let rows = fetch_rows(&cfg.data, &data, &wanted)?;
+    let get = |e: u64, t: u32| {
+        rows.get(&(e, t)).ok_or_else(|| ValidateError::Config(format!("{}: episode {e} step {t} is missing; the counterfactuals were not made from this transitions table", cfg.data.display())))
+    };
+    let target_of = |next_obs: &[f32]| dims.iter().map(|&i| next_obs[i] as f64).collect::<Vec<f64>>();
+    let mut windows = Vec::new();
+    for (w, (be, bt), names, donors) in &plans {
+        let cf = &cf_rows[w];
+        let base: Vec<&Row> = (0..k).map(|s| get(*be, bt + s)).collect::<Result<_, _>>()?;
+        let actions: Vec<[f32; 4]> = base.iter().map(|r| r.action).collect();
+        let first = &cf[0].3;
+        let last = &cf[cf.len() - 1].3;
+        windows.push(SimWindow { method: 1, window: *w, episode: *be, t: *bt, start: SimState { qpos: first.qpos.clone(), qvel: first.qvel.clone(), mocap_pos: first.mocap }, actions: actions.clone(), target: target_of(&last.next_obs) });
+        windows.push(SimWindow { method: 0, window: *w, episode: *be, t: *bt, start: SimState { qpos: base[0].qpos.clone(), qvel: base[0].qvel.clone(), mocap_pos: base[0].mocap }, actions: actions.clone(), target: target_of(&base[k as usize - 1].next_obs) });
+        // The random swap: the same entities, donors ignoring influence.
+        let (mut qpos, mut qvel) = (base[0].qpos.clone(), base[0].qvel.clone());
+        let mut final_obs = base[k as usize - 1].next_obs.clone();
+        for (name, d) in names.iter().zip(donors) {
+            let ent = objects.iter().find(|o| &o.name == name).ok_or_else(|| ValidateError::Config(format!("entity `{name}` of the counterfactuals is not an object of env spec `{}`", spec.name)))?;
+            let (d0, dl) = (get(d.0, d.1)?, get(d.0, d.1 + k - 1)?);
+            let (qp, qv, o) = (ent.qpos.expect("validated by augment").range(), ent.qvel.expect("validated by augment").range(), ent.obs.range());
+            qpos[qp.clone()].copy_from_slice(&d0.qpos[qp]);
+            qvel[qv.clone()].copy_from_slice(&d0.qvel[qv]);
+            final_obs[o.clone()].copy_from_slice(&dl.next_obs[o]);
+        }
+        windows.push(SimWindow { method: 2, window: *w, episode: *be, t: *bt, start: SimState { qpos, qvel, mocap_pos: base[0].mocap }, actions, target: target_of(&final_obs) });
+    }
+
+    // Simulate, in parallel over windows.
+    let model = sim::load_model(task.n_cubes).map_err(|e| ValidateError::Config(e.to_string()))?;
+    let logliks: Vec<f64> = windows
+        .par_iter()
+        .map_init(
+            || FetchEnv::new(&model, task).expect("scene matches the task"),
+            |env, w| {
+                let mut rng = Rng::for_episode(cfg.seed ^ 0x7661_6c69, (w.window << 2) | w.method as u64);
+                let finals: Vec<Vec<f64>> = (0..cfg.rollouts)
+                    .map(|_| {
+                        env.restore(&w.start);
+                        let mut obs = Vec::new();
+                        for a in &w.actions {
+                            let noisy = a.map(|x| x + (cfg.action_noise * rng.normal()) as f32);
+                            obs = env.step(noisy);
+                        }
+                        dims.iter().map(|&i| obs[i] as f64).collect()
+                    })
+                    .collect();
+                gaussian_loglik(&finals, &w.target, cfg.ridge)
+            },
+        )
+        .collect();
+
+    // The validation table.
+    let schema = Arc::new(
+        Schema::new(vec![
+            Field::new("episode", DataType::UInt64, false),
+            Field::new("t", DataType::UInt32, false),
+            Field::new("method", DataType::Dictionary(Box::new(DataType::Int32), Box::new(DataType::Utf8)), false),
+            Field::new("window", DataType::UInt64, false),
+            Field::new("loglik", DataType::Float64, false),
+        ])
+        .with_metadata(caiac_schemas::transitions::table_metadata("validation", spec, &format!("validate:counterfactuals={}:sample={}:rollouts={}:noise={}:seed={}", cfg.counterfactuals.display(), cfg.sample, cfg.rollouts, cfg.action_noise, cfg.seed))),
+    );
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(UInt64Array::from_iter_values(windows.iter().map(|w| w.episode))),
+        Arc::new(UInt32Array::from_iter_values(windows.iter().map(|w| w.t))),
+        Arc::new(DictionaryArray::<Int32Type>::try_new(Int32Array::from_iter_values(windows.iter().map(|w| w.method as i32)), Arc::new(StringArray::from(METHODS.to_vec()))).expect("keys index the methods")),
+        Arc::new(UInt64Array::from_iter_values(windows.iter().map(|w| w.window))),
+        Arc::new(Float64Array::from(logliks.clone())),
+    ];
+    let batch = RecordBatch::try_new(schema.clone(), cols).map_err(|e| ValidateError::Config(format!("internal error: {e}")))?;
+    std::fs::create_dir_all(cfg.out.parent().unwrap_or(Path::new("."))).map_err(io_err(&cfg.out))?;
+    let mut writer = TableWriter::create(&cfg.out, "validation", schema, TableOptions::default())?;
+    writer.write_episodes(&batch)?;
+    let per_method: Vec<Vec<f64>> = (0..3).map(|m| windows.iter().zip(&logliks).filter(|(w, _)| w.method == m).map(|(_, l)| *l).collect()).collect();
+    let real_q05 = quantile(&per_method[0], 0.05);
+    let methods: Vec<MethodSummary> = METHODS
+        .iter()
+        .zip(&per_method)
+        .map(|(name, v)| MethodSummary {
+            method: name.to_string(),
+            windows: v.len(),
+            median: quantile(v, 0.5),
+            q05: quantile(v, 0.05),
+            q25: quantile(v, 0.25),
+            q75: quantile(v, 0.75),
+            q95: quantile(v, 0.95),
+            above_real_q05: v.iter().filter(|&&l| l > real_q05).count() as f64 / v.len().max(1) as f64,
+        })
+        .collect();
+    writer.set_stat("methods", serde_json::to_value(&methods).expect("serializes"));
+    writer.finish()?;
+    Ok(ValidateSummary { window: k, methods, seconds: started.elapsed().as_secs_f64() })
+}
+
+/// Quantile by linear interpolation between order statistics (NaN for no values).
+pub fn quantile(values: &[f64], q: f64) -> f64 {
+    if values.is_empty() {
+        return f64::NAN;
+    }
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    let pos = q * (v.len() - 1) as f64;
+    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
+    v[lo] + (v[hi] - v[lo]) * (pos - lo as f64)
+}
+
+/// Log-density of `x` under the maximum-likelihood Gaussian of `samples` with `ridge` added to
+/// the covariance's diagonal (Cholesky factorization).
+pub fn gaussian_loglik(samples: &[Vec<f64>], x: &[f64], ridge: f64) -> f64 {
+    let d = x.len();
+    let n = samples.len() as f64;
+    let mean: Vec<f64> = (0..d).map(|i| samples.iter().map(|s| s[i]).sum::<f64>() / n).collect();
+    let mut cov = vec![0f64; d * d];
+    for s in samples {
+        for i in 0..d {
+            for j in 0..=i {
+                cov[i * d + j] += (s[i] - mean[i]) * (s[j] - mean[j]) / n;
+            }
+        }
+    }
+    for i in 0..d {
+        cov[i * d + i] += ridge;
+    }
+    // Cholesky: cov = L L^T (lower triangle).
+    let mut l = vec![0f64; d * d];
+    for i in 0..d {
+        for j in 0..=i {
+            let mut sum = cov[i * d + j];
+            for m in 0..j {
+                sum -= l[i * d + m] * l[j * d + m];
+            }
+            if i == j {
+                l[i * d + i] = sum.max(f64::MIN_POSITIVE).sqrt();
+            } else {
+                l[i * d + j] = sum / l[j * d + j];
+            }
+        }
+    }
+    // Solve L z = x - mean; log p = -0.5 |z|^2 - sum ln L_ii - d/2 ln(2 pi).
+    let mut z = vec![0f64; d];
+    for i in 0..d {
+        let mut sum = x[i] - mean[i];
+        for m in 0..i {
+            sum -= l[i * d + m] * z[m];
+        }
+        z[i] = sum / l[i * d + i];
+    }
+    let log_det_half: f64 = (0..d).map(|i| l[i * d + i].ln()).sum();
+    -0.5 * z.iter().map(|v| v * v).sum::<f64>() - log_det_half - 0.5 * d as f64 * (2.0 * std::f64::consts::PI).ln()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gaussian_loglik_matches_the_closed_form() {
+        // Samples of a 2-D standard normal's corners: mean 0, covariance I (ML estimate).
+        let s = vec![vec![1.0, 1.0], vec![-1.0, -1.0], vec![1.0, -1.0], vec![-1.0, 1.0]];
+        let l = gaussian_loglik(&s, &[0.0, 0.0], 0.0);
+        assert!((l + (2.0 * std::f64::consts::PI).ln()).abs() < 1e-12, "{l}");
+        let l1 = gaussian_loglik(&s, &[1.0, 0.0], 0.0);
+        assert!((l - l1 - 0.5).abs() < 1e-12);
+        // Degenerate samples stay finite thanks to the ridge.
+        let flat = vec![vec![0.5, 0.5]; 10];
+        assert!(gaussian_loglik(&flat, &[0.5, 0.6], 1e-6).is_finite());
+    }
+
+    #[test]
+    fn quantiles_interpolate() {
+        let v = [3.0, 1.0, 2.0, 4.0, 5.0];
+        assert_eq!(quantile(&v, 0.5), 3.0);
+        assert_eq!(quantile(&v, 0.0), 1.0);
+        assert_eq!(quantile(&v, 0.25), 2.0);
+        assert!(quantile(&[], 0.5).is_nan());
+    }
+}

@@ -17,20 +17,7 @@ cd "$ROOT"
 echo "[demo] building caiac (dev profile, target dir $CARGO_TARGET_DIR)" >&2
 cargo build --locked -p caiac
 CAIAC="$CARGO_TARGET_DIR/debug/caiac"
-OUT="${CAIAC_DEMO_OUT:-$ROOT/out/demo}"
-mkdir -p "$OUT"
-step() { echo "[demo] $*" >&2; }
 "$CAIAC" doctor >/dev/null
-# Expert noise 0.3 (default 0.1): at this small scale the world model only separates the
-# action's effect from the state's when expert actions vary enough from step to step.
-step "collect: 1000 push2 episodes in MuJoCo (30% noisy expert, 70% random)"
-"$CAIAC" collect --env push2 --episodes 1000 --expert-fraction 0.3 --expert-noise 0.3 --seed 1 --out "$OUT/transitions"
-step "oracle: exact influence of the action on each entity, from the simulator"
-"$CAIAC" oracle --env push2 --data "$OUT/transitions" --sample 2000 --out "$OUT/oracle"
-step "train-model: Gaussian world model"
-"$CAIAC" train-model --env push2 --data "$OUT/transitions" --out "$OUT/model" --steps 15000 --batch-size 1000 --lr 1e-3
-step "score: causal action influence per transition and entity"
-"$CAIAC" score --env push2 --model "$OUT/model" --data "$OUT/transitions" --out "$OUT/influence"
-step "evaluate-influence: CAI against the simulator's ground truth"
-"$CAIAC" evaluate-influence --env push2 --influence "$OUT/influence" --oracle "$OUT/oracle"
-step "done: tables under $OUT (transitions, oracle, influence; each with manifest.json) and the model in $OUT/model"
+JOB="${CAIAC_DEMO_JOB:-$ROOT/jobs/push2-demo.toml}"
+echo "[demo] caiac run $JOB" >&2
+exec "$CAIAC" run "$JOB" "$@"

@@ -1,0 +1,162 @@
+//! `caiac run` end to end on a tiny push2 job: every stage's table, resuming after the process
+//! is killed at stage boundaries and mid-stage gives the same outputs as an uninterrupted run
+//! with no partial or duplicate files, `--force` redoes one stage, and bad job files are
+//! refused with the key named.
+
+use caiac_integration_tests::*;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+/// The demo job scaled down to seconds.
+fn tiny_job(dir: &Path) -> String {
+    let demo = std::fs::read_to_string(root().join("jobs/push2-demo.toml")).unwrap();
+    let mut out = String::new();
+    for line in demo.lines() {
+        let line = match line.split(" = ").next().unwrap_or("") {
+            "name" => "name = \"tiny\"".to_string(),
+            "dir" => format!("dir = \"{}\"", dir.display()),
+            "episodes" => "episodes = 60".into(),
+            "steps" => "steps = 600".into(),
+            "eval_every" => "eval_every = 200".into(),
+            "actions" if out.contains("[score]") => "actions = 16".into(),
+            "sample" if out.contains("[validate]") => "sample = 40".into(),
+            "sample" => "sample = 400".into(),
+            "rollouts" => "rollouts = 20".into(),
+            _ => line.to_string(),
+        };
+        out.push_str(&line);
+        out.push('\n');
+    }
+    out
+}
+
+fn write_job(dir: &Path, name: &str, text: &str) -> PathBuf {
+    let path = dir.join(name);
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// Content hashes of every output of a job directory.
+fn outputs(dir: &Path) -> Vec<(String, String)> {
+    let mut out = Vec::new();
+    for t in ["transitions", "oracle", "influence", "swap_plan", "counterfactuals", "validation"] {
+        out.push((t.to_string(), caiac_pipeline::table::Manifest::load(&dir.join(t)).unwrap().content_hash()));
+    }
+    for f in ["model/model.safetensors", "calibration.json", "report/summary.json"] {
+        out.push((f.to_string(), caiac_pipeline::table::sha256_file(&dir.join(f)).unwrap()));
+    }
+    out
+}
+
+/// No temporary files or directories anywhere, and table directories hold exactly their
+/// manifest's files (plus the influence table's shard sidecars).
+fn assert_clean(dir: &Path) {
+    for entry in std::fs::read_dir(dir).unwrap().flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        assert!(!name.ends_with(".tmp") && !name.ends_with(".spill") && !name.ends_with(".old"), "leftover {name}");
+        let path = entry.path();
+        if path.join("manifest.json").exists() {
+            let m = caiac_pipeline::table::Manifest::load(&path).unwrap();
+            for f in std::fs::read_dir(&path).unwrap().flatten() {
+                let n = f.file_name().to_string_lossy().into_owned();
+                let listed = m.files.iter().any(|x| x.path == n) || n == "manifest.json" || (name == "influence" && m.files.iter().any(|x| x.path.replace(".parquet", ".json") == n));
+                assert!(listed, "{}: unexpected file {n}", path.display());
+            }
+        }
+    }
+}
+
+/// Child mode: run the job named by `CAIAC_TEST_JOB` (the parent kills this process).
+#[test]
+fn child_runs_job_when_asked() {
+    if let Ok(job) = std::env::var("CAIAC_TEST_JOB") {
+        std::process::exit(caiac(&["run", &job]));
+    }
+}
+
+fn spawn_child(job: &Path) -> std::process::Child {
+    Command::new(std::env::current_exe().unwrap())
+        .args(["--exact", "child_runs_job_when_asked", "--nocapture", "--test-threads", "1"])
+        .env("CAIAC_TEST_JOB", job)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
+#[test]
+fn killed_jobs_resume_to_the_uninterrupted_outputs() {
+    let tmp = tempfile::Builder::new().prefix("caiac-jobs-").tempdir().unwrap();
+    // Uninterrupted reference run.
+    let reference_dir = tmp.path().join("reference");
+    let reference_job = write_job(tmp.path(), "reference.toml", &tiny_job(&reference_dir));
+    let started = Instant::now();
+    assert_eq!(caiac(&["run", reference_job.to_str().unwrap()]), 0);
+    let full = started.elapsed();
+    let reference = outputs(&reference_dir);
+    assert_clean(&reference_dir);
+    // A rerun skips every stage and changes nothing.
+    assert_eq!(caiac(&["run", reference_job.to_str().unwrap()]), 0);
+    assert_eq!(outputs(&reference_dir), reference);
+
+    // Kill at stage boundaries (when a stage's state file appears) and at fractions of the
+    // run's duration (mid-stage), then resume.
+    let kill_points: Vec<(&str, Option<&str>, f64)> = vec![
+        ("after-collect", Some("collect"), 0.0),
+        ("after-score", Some("score"), 0.0),
+        ("mid-early", None, 0.2),
+        ("mid-late", None, 0.6),
+    ];
+    // Tables record their inputs' paths as provenance, so every run uses the same directory.
+    for (name, boundary, fraction) in kill_points {
+        let (dir, job) = (reference_dir.clone(), reference_job.clone());
+        std::fs::remove_dir_all(&dir).unwrap();
+        let mut child = spawn_child(&job);
+        let deadline = Instant::now() + full.mul_f64(3.0) + Duration::from_secs(30);
+        match boundary {
+            Some(stage) => {
+                let state = dir.join(".stages").join(format!("{stage}.json"));
+                while !state.exists() && Instant::now() < deadline {
+                    std::thread::sleep(Duration::from_millis(5));
+                }
+            }
+            None => std::thread::sleep(full.mul_f64(fraction)),
+        }
+        let _ = child.kill();
+        let _ = child.wait();
+        assert_eq!(caiac(&["run", job.to_str().unwrap()]), 0, "{name}: the rerun finishes");
+        let got = outputs(&dir);
+        assert_eq!(got, reference, "{name}: outputs equal the uninterrupted run's");
+        assert_clean(&dir);
+    }
+
+    // --force redoes one stage; its output is identical, so later stages stay current.
+    let before = std::fs::read_to_string(reference_dir.join(".stages/validate.json")).unwrap();
+    assert_eq!(caiac(&["run", reference_job.to_str().unwrap(), "--force", "augment"]), 0);
+    assert_eq!(outputs(&reference_dir), reference);
+    assert_eq!(std::fs::read_to_string(reference_dir.join(".stages/validate.json")).unwrap(), before, "validate was not redone");
+    assert_eq!(caiac(&["run", reference_job.to_str().unwrap(), "--force", "nonsense"]), 2);
+}
+
+#[test]
+fn bad_job_files_name_the_key() {
+    let tmp = tempfile::tempdir().unwrap();
+    let good = tiny_job(&tmp.path().join("job"));
+    let cases = [
+        (good.replace("[augment]\n", "[augment]\nwindw = 3\n"), "windw"),
+        (good.replace("threshold = \"oracle\"", "threshold = \"median\""), "score.threshold"),
+        (good.replace("episodes = 60", "episodes = 0"), "collect.episodes"),
+        (good.replace("env = \"push2\"", "env = \"nope\""), "env"),
+        (good.replace("swap_prob = 1.0", "swap_prob = 2.0"), "augment"),
+        (good.replace("[collect]\n", "[colect]\n"), "colect"),
+    ];
+    for (text, key) in cases {
+        let path = write_job(tmp.path(), "bad.toml", &text);
+        let out = Command::new(std::env::current_exe().unwrap()).args(["--exact", "child_runs_job_when_asked", "--nocapture"]).env("CAIAC_TEST_JOB", &path).output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{key}: {stderr}");
+        assert!(stderr.contains(key) && stderr.contains("bad.toml"), "{key}: {stderr}");
+        assert!(!tmp.path().join("job").exists(), "{key}: nothing written for a bad job file");
+    }
+}

@@ -365,6 +365,21 @@ pub enum BenchCommand {
         #[arg(long)]
         threads: Option<usize>,
     },
+    /// Augmentation throughput (swap plan + materialization) and peak memory on a synthetic
+    /// push2-layout table of `episodes` x 100 transitions.
+    Augment {
+        #[arg(long, default_value = "push2")]
+        env: String,
+        #[arg(long, default_value_t = 20000)]
+        episodes: u64,
+        #[arg(long, default_value_t = 1)]
+        window: u32,
+        #[arg(long, default_value_t = 1)]
+        copies: u32,
+        /// Keep the inputs and outputs here instead of a temporary directory.
+        #[arg(long)]
+        dir: Option<PathBuf>,
+    },
     /// CAI scoring throughput (f32 and bf16), FLOPs per transition and the fraction of the
     /// measured matmul peak.
     Score {
@@ -758,6 +773,50 @@ fn execute(cli: Cli) -> Result<(), Failure> {
                 s.transitions as f64 / wall,
                 m.files.len()
             );
+            Ok(())
+        }
+        Command::Bench(BenchCommand::Augment { env, episodes, window, copies, dir }) => {
+            use caiac_pipeline::{augment, bench};
+            let spec = load_spec(&env)?;
+            let keep = dir.is_some();
+            let dir = dir.unwrap_or_else(|| std::env::temp_dir().join(format!("caiac-bench-augment-{}", std::process::id())));
+            let started = std::time::Instant::now();
+            if !dir.join("influence/manifest.json").exists() {
+                bench::synthetic_augment_inputs(&spec, &dir, episodes, 100, 0).map_err(|e| Failure::failed(e.to_string()))?;
+            }
+            let generated = started.elapsed().as_secs_f64();
+            let rss_before = bench::peak_rss_mib();
+            let cfg = augment::AugmentConfig {
+                data: dir.join("transitions"),
+                influence: dir.join("influence"),
+                out: dir.join("out"),
+                window,
+                stride: None,
+                copies,
+                swap_prob: 1.0,
+                seed: 0,
+                threshold: None,
+                memory_limit: 1 << 30,
+                options: TableOptions::default(),
+                progress: false,
+            };
+            let started = std::time::Instant::now();
+            let s = augment::run(&spec, &cfg).map_err(|e| Failure::failed(e.to_string()))?;
+            let wall = started.elapsed().as_secs_f64();
+            println!(
+                "bench augment {env}: {} base transitions (generated in {generated:.1} s), window {window}, copies {copies}: {} swaps, {} counterfactual rows in {wall:.1} s (plan {:.1} s, materialize {:.1} s) = {:.0} rows/s; peak RSS {:.0} MiB (before augment {:.0} MiB)",
+                episodes * 100,
+                s.swaps,
+                s.counterfactual_rows,
+                s.plan_seconds,
+                s.materialize_seconds,
+                s.counterfactual_rows as f64 / wall,
+                bench::peak_rss_mib(),
+                rss_before
+            );
+            if !keep {
+                let _ = std::fs::remove_dir_all(&dir);
+            }
             Ok(())
         }
         Command::Bench(BenchCommand::Score { env, states, actions, batch_states }) => {

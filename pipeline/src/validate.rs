@@ -3,8 +3,11 @@
 //! Three methods, N windows each, all of the counterfactuals' window length K:
 //! - `caiac`: sampled counterfactual windows;
 //! - `real`: their base windows, unswapped (the reference);
-//! - `random_swap`: the same base windows with the same entities swapped, but each donor drawn
-//!   uniformly from all windows of the dataset, ignoring influence (the foil).
+//! - `random_swap`: the foil, a swap that ignores influence: per CAIAC window, a base window
+//!   drawn uniformly from all windows of the dataset, the same number of object entities drawn
+//!   uniformly from the spec's objects, and each donor drawn uniformly from all windows. (With
+//!   the CAIAC windows' own bases the foil would mostly swap the same at-rest cubes as CAIAC:
+//!   those bases were chosen because their cubes are uncontrollable.)
 //!
 //! Per window: reset the simulator to the window's start state (qpos/qvel with the swapped
 //! entities' slices, the base's mocap), apply the window's actions with seeded Gaussian action
@@ -188,21 +191,27 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
     let mut ids: Vec<u64> = cf_rows.keys().copied().collect();
     ids.sort();
     let mut wanted = HashSet::new();
-    let mut plans = Vec::new(); // (window id, base (e, t), swapped entity names, random donors)
+    let mut plans = Vec::new(); // (window id, CAIAC base, foil base, foil entities, foil donors)
+    let object_names: Vec<String> = objects.iter().map(|o| o.name.clone()).collect();
     for &w in &ids {
         let rows = cf_rows.get_mut(&w).expect("id from the map");
         rows.sort_by_key(|r| r.0);
         let (base_e, base_t) = (rows[0].1, rows[0].2);
-        let names = rows[0].4.clone();
+        let n_swapped = rows[0].4.len();
         let mut r = Rng::for_episode(cfg.seed ^ 0x7261_6e64, w);
+        let foil_base = eligible[r.below(eligible.len() as u64) as usize];
+        let mut names = object_names.clone();
+        r.shuffle(&mut names);
+        names.truncate(n_swapped);
         let donors: Vec<(u64, u32)> = names.iter().map(|_| eligible[r.below(eligible.len() as u64) as usize]).collect();
         for s in 0..k {
             wanted.insert((base_e, base_t + s));
+            wanted.insert((foil_base.0, foil_base.1 + s));
             for d in &donors {
                 wanted.insert((d.0, d.1 + s));
             }
         }
-        plans.push((w, (base_e, base_t), names, donors));
+        plans.push((w, (base_e, base_t), foil_base, names, donors));
     }
     let rows = fetch_rows(&cfg.data, &data, &wanted)?;
     let get = |e: u64, t: u32| {
@@ -210,7 +219,7 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
     };
     let target_of = |next_obs: &[f32]| dims.iter().map(|&i| next_obs[i] as f64).collect::<Vec<f64>>();
     let mut windows = Vec::new();
-    for (w, (be, bt), names, donors) in &plans {
+    for (w, (be, bt), (fe, ft), names, donors) in &plans {
         let cf = &cf_rows[w];
         let base: Vec<&Row> = (0..k).map(|s| get(*be, bt + s)).collect::<Result<_, _>>()?;
         let actions: Vec<[f32; 4]> = base.iter().map(|r| r.action).collect();
@@ -218,9 +227,10 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
         let last = &cf[cf.len() - 1].3;
         windows.push(SimWindow { method: 1, window: *w, episode: *be, t: *bt, start: SimState { qpos: first.qpos.clone(), qvel: first.qvel.clone(), mocap_pos: first.mocap }, actions: actions.clone(), target: target_of(&last.next_obs) });
         windows.push(SimWindow { method: 0, window: *w, episode: *be, t: *bt, start: SimState { qpos: base[0].qpos.clone(), qvel: base[0].qvel.clone(), mocap_pos: base[0].mocap }, actions: actions.clone(), target: target_of(&base[k as usize - 1].next_obs) });
-        // The random swap: the same entities, donors ignoring influence.
-        let (mut qpos, mut qvel) = (base[0].qpos.clone(), base[0].qvel.clone());
-        let mut final_obs = base[k as usize - 1].next_obs.clone();
+        // The random swap: base, entities and donors all ignoring influence.
+        let foil: Vec<&Row> = (0..k).map(|s| get(*fe, ft + s)).collect::<Result<_, _>>()?;
+        let (mut qpos, mut qvel) = (foil[0].qpos.clone(), foil[0].qvel.clone());
+        let mut final_obs = foil[k as usize - 1].next_obs.clone();
         for (name, d) in names.iter().zip(donors) {
             let ent = objects.iter().find(|o| &o.name == name).ok_or_else(|| ValidateError::Config(format!("entity `{name}` of the counterfactuals is not an object of env spec `{}`", spec.name)))?;
             let (d0, dl) = (get(d.0, d.1)?, get(d.0, d.1 + k - 1)?);
@@ -229,7 +239,8 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
             qvel[qv.clone()].copy_from_slice(&d0.qvel[qv]);
             final_obs[o.clone()].copy_from_slice(&dl.next_obs[o]);
         }
-        windows.push(SimWindow { method: 2, window: *w, episode: *be, t: *bt, start: SimState { qpos, qvel, mocap_pos: base[0].mocap }, actions, target: target_of(&final_obs) });
+        let foil_actions = foil.iter().map(|r| r.action).collect();
+        windows.push(SimWindow { method: 2, window: *w, episode: *fe, t: *ft, start: SimState { qpos, qvel, mocap_pos: foil[0].mocap }, actions: foil_actions, target: target_of(&final_obs) });
     }
 
     // Simulate, in parallel over windows.

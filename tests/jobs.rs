@@ -160,3 +160,91 @@ fn bad_job_files_name_the_key() {
         assert!(!tmp.path().join("job").exists(), "{key}: nothing written for a bad job file");
     }
 }
+
+/// Rows of a transitions table by (episode, t): obs and next_obs.
+fn obs_by_key(dir: &Path) -> std::collections::HashMap<(u64, u32), (Vec<f32>, Vec<f32>)> {
+    use arrow::array::AsArray;
+    use arrow::datatypes::{Float32Type, UInt32Type, UInt64Type};
+    let (_, batches) = caiac_pipeline::table::read_table(dir).unwrap();
+    let mut out = std::collections::HashMap::new();
+    for b in &batches {
+        let ep = b.column_by_name("episode").unwrap().as_primitive::<UInt64Type>();
+        let t = b.column_by_name("t").unwrap().as_primitive::<UInt32Type>();
+        let obs = b.column_by_name("obs").unwrap().as_fixed_size_list();
+        let next = b.column_by_name("next_obs").unwrap().as_fixed_size_list();
+        for r in 0..b.num_rows() {
+            let v = |l: &arrow::array::FixedSizeListArray| l.value(r).as_primitive::<Float32Type>().values().to_vec();
+            out.insert((ep.value(r), t.value(r)), (v(obs), v(next)));
+        }
+    }
+    out
+}
+
+/// On collected push2 data, every counterfactual row keeps the base's agent and takes each
+/// swapped cube from its donor row; and, for picklift4 collected with the cubes in a line,
+/// the counterfactuals grow the support of the joint cube positions.
+#[test]
+fn counterfactuals_of_collected_data_and_support_growth() {
+    use arrow::array::{Array, AsArray};
+    use arrow::datatypes::{Float32Type, UInt32Type, UInt64Type};
+    let tmp = tempfile::Builder::new().prefix("caiac-jobs-cf-").tempdir().unwrap();
+    let dir = tmp.path().join("push2");
+    let job = write_job(tmp.path(), "push2.toml", &tiny_job(&dir));
+    assert_eq!(caiac(&["run", job.to_str().unwrap()]), 0);
+    let spec = caiac_schemas::EnvSpec::builtin("push2").unwrap();
+    let base = obs_by_key(&dir.join("transitions"));
+    let (m, cfs) = caiac_pipeline::table::read_table(&dir.join("counterfactuals")).unwrap();
+    assert!(m.rows > 100, "the tiny job makes counterfactuals ({} rows)", m.rows);
+    for b in &cfs {
+        let ep = b.column_by_name("episode").unwrap().as_primitive::<UInt64Type>();
+        let t = b.column_by_name("t").unwrap().as_primitive::<UInt32Type>();
+        let obs = b.column_by_name("obs").unwrap().as_fixed_size_list();
+        let swapped = b.column_by_name("swapped_entities").unwrap().as_list::<i32>();
+        let dep = b.column_by_name("donor_episode").unwrap().as_list::<i32>();
+        let dt = b.column_by_name("donor_t").unwrap().as_list::<i32>();
+        for r in 0..b.num_rows() {
+            let o = obs.value(r);
+            let o = o.as_primitive::<Float32Type>().values();
+            let (base_obs, _) = &base[&(ep.value(r), t.value(r))];
+            let agent = spec.agent().obs.range();
+            assert_eq!(&o[agent.clone()], &base_obs[agent], "agent slice is the base's");
+            let names = swapped.value(r);
+            let names = names.as_string::<i32>();
+            assert!(!names.is_empty());
+            for i in 0..names.len() {
+                let ent = spec.entity(names.value(i)).unwrap();
+                let key = (dep.value(r).as_primitive::<UInt64Type>().value(i), dt.value(r).as_primitive::<UInt32Type>().value(i));
+                let range = ent.obs.range();
+                assert_eq!(&o[range.clone()], &base[&key].0[range], "{} comes from donor {key:?}", ent.name);
+            }
+        }
+    }
+    // The swap plan is queryable with the other tables.
+    let rows = caiac_pipeline::sql::query(&dir, "SELECT count(*) AS n FROM swap_plan p JOIN influence i ON i.episode = p.donor_episode AND i.t = p.donor_t AND i.entity = p.entity WHERE i.controlled").unwrap();
+    let n = arrow::compute::cast(rows[0].column(0), &arrow::datatypes::DataType::Int64).unwrap();
+    assert_eq!(n.as_primitive::<arrow::datatypes::Int64Type>().value(0), 0, "no donor step is controlled");
+
+    // picklift4 in a line: support grows.
+    let pl = std::fs::read_to_string(root().join("jobs/picklift4.toml")).unwrap();
+    let pl_dir = tmp.path().join("picklift4");
+    let small: String = pl
+        .lines()
+        .map(|l| match l.split(" = ").next().unwrap_or("") {
+            "dir" => format!("dir = \"{}\"", pl_dir.display()),
+            "episodes" => "episodes = 100".into(),
+            "steps" => "steps = 600".into(),
+            "eval_every" => "eval_every = 200".into(),
+            "sample" => "sample = 400".into(),
+            "rollouts" => "rollouts = 10".into(),
+            _ => l.to_string(),
+        })
+        .collect::<Vec<_>>()
+        .join("\n");
+    let job = write_job(tmp.path(), "picklift4.toml", &small);
+    assert_eq!(caiac(&["run", job.to_str().unwrap()]), 0);
+    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(pl_dir.join("report/summary.json")).unwrap()).unwrap();
+    let values = summary["support"]["values"].as_array().unwrap();
+    let (real, mixed) = (values[0]["support"].as_f64().unwrap(), values[1]["support"].as_f64().unwrap());
+    assert!(real < 0.5, "cubes collected in a line cover few joint bins: {real}");
+    assert!(mixed > real + 0.2, "counterfactuals grow the support: {real} -> {mixed}");
+}

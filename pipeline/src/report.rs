@@ -4,9 +4,12 @@
 //! - Influence: ROC AUC of CAI against the simulator oracle, and the ROC curve.
 //! - CAI over one episode per entity with the threshold line (like the paper's figure).
 //! - Feasibility: log-likelihood distributions per validation method.
-//! - Support: each object's state in 2 bins (its x position below or above the real data's
-//!   median x), support = distinct joint bins seen / 2^N_objects, for a sample of real rows and
-//!   a sample of real + counterfactual rows.
+//! - Support: each object's state in 2 bins (its x position below or above one boundary),
+//!   support = distinct joint bins seen / 2^N_objects, for a sample of real rows and a sample of
+//!   real + counterfactual rows. The boundary is the middle of the widest gap between the real
+//!   sample's pooled object x positions within their interquartile range: near the median for
+//!   continuous positions, and between two of the discrete start positions for `line` data, so
+//!   a cube nudged by a millimetre does not change bin.
 //!
 //! Plots are SVG rather than PNG: plotters' bitmap backend needs a font rasterizer and fonts,
 //! which this project does not ship; SVG text needs neither.
@@ -45,9 +48,9 @@ fn other(e: impl std::fmt::Display) -> ReportError {
 }
 
 /// Support of a set of rows' object states: distinct joint bins / 2^N.
-pub fn support(x_positions: &[Vec<f32>], medians: &[f32]) -> f64 {
-    let bins: HashSet<Vec<bool>> = x_positions.iter().map(|row| row.iter().zip(medians).map(|(x, m)| x > m).collect()).collect();
-    bins.len() as f64 / 2f64.powi(medians.len() as i32)
+pub fn support(x_positions: &[Vec<f32>], boundaries: &[f32]) -> f64 {
+    let bins: HashSet<Vec<bool>> = x_positions.iter().map(|row| row.iter().zip(boundaries).map(|(x, m)| x > m).collect()).collect();
+    bins.len() as f64 / 2f64.powi(boundaries.len() as i32)
 }
 
 /// Each object's x position (first obs dim of the entity) of sampled rows of a table.
@@ -73,9 +76,23 @@ fn sample_x(dir: &Path, spec: &EnvSpec, m: usize, rng: &mut Rng) -> Result<Vec<V
     Ok(out)
 }
 
-fn median(v: &mut [f32]) -> f32 {
+/// The bin boundary: the middle of the widest gap between sorted values within their
+/// interquartile range.
+pub fn split_point(values: &[f32]) -> f32 {
+    let mut v = values.to_vec();
     v.sort_by(f32::total_cmp);
-    v[v.len() / 2]
+    if v.len() < 2 {
+        return v.first().copied().unwrap_or(0.0);
+    }
+    let (lo, hi) = (v.len() / 4, (3 * v.len() / 4).max(v.len() / 4 + 1).min(v.len() - 1));
+    let mut best = (0f32, (v[lo] + v[hi]) / 2.0);
+    for i in lo..hi {
+        let gap = v[i + 1] - v[i];
+        if gap > best.0 {
+            best = (gap, (v[i] + v[i + 1]) / 2.0);
+        }
+    }
+    best.1
 }
 
 /// Writes `report/` in the job directory (atomically: a temporary directory, then renamed).
@@ -147,8 +164,9 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
         let mut rng = Rng::seed_from_u64(cfg.seed);
         let real = sample_x(&dir.join("transitions"), spec, cfg.support_sample, &mut rng)?;
         let n_obj = spec.objects().count();
-        let medians: Vec<f32> = (0..n_obj).map(|j| median(&mut real.iter().map(|r| r[j]).collect::<Vec<_>>())).collect();
-        let real_support = support(&real, &medians);
+        let boundary = split_point(&real.iter().flatten().copied().collect::<Vec<_>>());
+        let boundaries = vec![boundary; n_obj];
+        let real_support = support(&real, &boundaries);
         let mut bars = vec![("real".to_string(), real_support)];
         if let Ok(cf) = Manifest::load(&dir.join("counterfactuals")) {
             let real_m = Manifest::load(&dir.join("transitions"))?;
@@ -158,10 +176,10 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
             if n_cf > 0 {
                 mixed.extend(sample_x(&dir.join("counterfactuals"), spec, n_cf, &mut rng)?);
             }
-            bars.push(("real + counterfactual".to_string(), support(&mixed, &medians)));
+            bars.push(("real + counterfactual".to_string(), support(&mixed, &boundaries)));
         }
-        summary["support"] = json!({ "sample": cfg.support_sample, "bins": 1u64 << n_obj, "values": bars.iter().map(|(n, v)| json!({"data": n, "support": v})).collect::<Vec<_>>() });
-        md += &format!("## Support\n\nEach object's x position in 2 bins (split at the real data's median), {} joint bins, samples of {} rows:\n\n", 1u64 << n_obj, cfg.support_sample);
+        summary["support"] = json!({ "sample": cfg.support_sample, "bins": 1u64 << n_obj, "x_boundary": boundary, "values": bars.iter().map(|(n, v)| json!({"data": n, "support": v})).collect::<Vec<_>>() });
+        md += &format!("## Support\n\nEach object's x position in 2 bins (split at x = {boundary:.3}), {} joint bins, samples of {} rows:\n\n", 1u64 << n_obj, cfg.support_sample);
         for (n, v) in &bars {
             md += &format!("- {n}: {v:.3}\n");
         }
@@ -325,6 +343,14 @@ fn plot_bars(path: &Path, bars: &[(String, f64)]) -> Result<(), ReportError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn split_point_falls_in_the_widest_central_gap() {
+        // Discrete positions with millimetre nudges: the boundary lies between two options.
+        let v: Vec<f32> = [-0.1f32, -0.05, 0.0, 0.05, 0.1].iter().flat_map(|&x| (0..20).map(move |i| x + 0.0001 * i as f32)).collect();
+        let b = split_point(&v);
+        assert!([-0.025f32, 0.025].iter().any(|m| (b - m).abs() < 0.003), "{b}");
+    }
 
     #[test]
     fn support_counts_joint_bins() {

@@ -364,6 +364,13 @@ pub fn read_table(dir: &Path) -> Result<(Manifest, Vec<RecordBatch>), TableError
     Ok((manifest, batches))
 }
 
+/// The Arrow schema of one table file, from its Parquet footer (no data is read).
+pub fn file_schema(path: &Path) -> Result<SchemaRef, TableError> {
+    let file = File::open(path).map_err(io_err(path))?;
+    let builder = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq_err(path))?;
+    Ok(builder.schema().clone())
+}
+
 /// Reads one table file into a single batch, only the named columns (all when `None`), in the
 /// file's column order. A missing column is an error naming the file and the column.
 pub fn read_file(path: &Path, columns: Option<&[&str]>) -> Result<RecordBatch, TableError> {

@@ -199,10 +199,12 @@ pub fn materialize(
         }
     }
     let gather_cols: Vec<&str> = [tcols::EPISODE, tcols::T].into_iter().chain(columns.iter().map(|(c, _)| *c)).collect();
+    // The spill rows: output row, entity, then the state columns in the file's column order
+    // (the order a projected read returns them in).
     let spill_schema = {
-        let probe = read_file(&first_path, Some(&gather_cols))?;
+        let file = crate::table::file_schema(&first_path)?;
         let mut fields = vec![Field::new("out_row", DataType::UInt64, false), Field::new("entity", DataType::UInt16, false)];
-        fields.extend(probe.schema().fields().iter().skip(2).map(|f| f.as_ref().clone()));
+        fields.extend(file.fields().iter().filter(|f| gather_cols[2..].contains(&f.name().as_str())).map(|f| f.as_ref().clone()));
         Arc::new(Schema::new(fields))
     };
     let pb = bar(manifest.files.len() as u64, "augment: gather donors");

@@ -190,10 +190,9 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
     write_plan(&cfg.out.join(SWAP_PLAN), meta.clone(), &plan, &params.objects, &counts, cfg.options)?;
 
     let started = std::time::Instant::now();
-    let first = crate::table::read_file(&cfg.data.join(&data.files[0].path), None)?;
+    let input_schema = crate::table::file_schema(&cfg.data.join(&data.files[0].path))?;
     meta.insert(caiac_schemas::metadata::TABLE.into(), COUNTERFACTUALS.into());
-    let schema = materialize::counterfactual_schema(&first.schema(), meta);
-    drop(first);
+    let schema = materialize::counterfactual_schema(&input_schema, meta);
     let spill = cfg.out.join(".counterfactuals.spill");
     let stats = materialize::materialize(spec, &cfg.data, &data, &plan, params.window, &cfg.out.join(COUNTERFACTUALS), &spill, schema, cfg.options, cfg.progress)?;
     Ok(AugmentSummary {

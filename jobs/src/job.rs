@@ -274,7 +274,7 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<Vec<StageRun>, (i32, Str
         }
         eprintln!("[{name}] running");
         let started = std::time::Instant::now();
-        body()?;
+        body().map_err(|(code, m)| (code, format!("stage {name}: {m}")))?;
         let seconds = started.elapsed().as_secs_f64();
         let outputs = outputs.iter().map(|o| (o.to_string(), output_hash(&p(o)).unwrap_or_default())).collect();
         let state = StageState { fingerprint, outputs, seconds };
@@ -303,7 +303,10 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<Vec<StageRun>, (i32, Str
             table: TableOptions { rows_per_file: c.rows_per_file.max(1), rows_per_group: TableOptions::default().rows_per_group },
             progress: true,
         };
-        collect::run(&spec, &cfg).map(|_| ()).map_err(fail)
+        collect::run(&spec, &cfg).map(|_| ()).map_err(|e| match e {
+            collect::CollectError::Config(m) => bad(m),
+            other => fail(other),
+        })
     })?;
 
     let t = &job.train;
@@ -317,13 +320,19 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<Vec<StageRun>, (i32, Str
         }
         cfg.eval_every = t.eval_every;
         cfg.seed = t.seed;
-        model::train(&spec, &p("transitions"), &p("model"), &cfg, tch::Device::Cpu, true).map(|_| ()).map_err(fail)
+        model::train(&spec, &p("transitions"), &p("model"), &cfg, tch::Device::Cpu, true).map(|_| ()).map_err(|e| match e {
+            model::ModelError::Config(m) => bad(m),
+            other => fail(other),
+        })
     })?;
 
     let o = &job.oracle;
     stage("oracle", vec![json(o), h("transitions")], &["oracle"], &mut || {
         let cfg = OracleConfig { data: p("transitions"), sample: o.sample, actions: o.actions, epsilon: o.epsilon, seed: o.seed, out: p("oracle") };
-        oracle::run(&spec, &cfg).map(|_| ()).map_err(fail)
+        oracle::run(&spec, &cfg).map(|_| ()).map_err(|e| match e {
+            oracle::OracleError::Config(m) => bad(m),
+            other => fail(other),
+        })
     })?;
 
     let s = &job.score;
@@ -354,7 +363,10 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<Vec<StageRun>, (i32, Str
             progress: true,
             threshold: Some(theta),
         };
-        score::run(&spec, &cfg).map(|_| ()).map_err(fail)
+        score::run(&spec, &cfg).map(|_| ()).map_err(|e| match e {
+            score::ScoreError::Config(m) => bad(m),
+            other => fail(other),
+        })
     })?;
 
     let a = &job.augment;
@@ -373,13 +385,19 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<Vec<StageRun>, (i32, Str
             options: TableOptions::default(),
             progress: true,
         };
-        augment::run(&spec, &cfg).map(|_| ()).map_err(fail)
+        augment::run(&spec, &cfg).map(|_| ()).map_err(|e| match e {
+            augment::AugmentError::Config(m) => bad(m),
+            other => fail(other),
+        })
     })?;
 
     let v = &job.validate;
     stage("validate", vec![json(v), h("transitions"), h("counterfactuals")], &["validation"], &mut || {
         let cfg = ValidateConfig { data: p("transitions"), counterfactuals: p("counterfactuals"), out: p("validation"), sample: v.sample, rollouts: v.rollouts, action_noise: v.action_noise, ridge: v.ridge, seed: v.seed };
-        validate::run(&spec, &cfg).map(|_| ()).map_err(fail)
+        validate::run(&spec, &cfg).map(|_| ()).map_err(|e| match e {
+            validate::ValidateError::Config(m) => bad(m),
+            other => fail(other),
+        })
     })?;
 
     let inputs: Vec<String> = ["transitions", "oracle", "influence", "counterfactuals", "validation", "calibration.json"].iter().map(|n| h(n)).collect();

@@ -267,6 +267,14 @@ impl TableWriter {
     /// Closes the last file, writes the manifest and moves the table into place, replacing a
     /// previous table at the same path.
     pub fn finish(mut self) -> Result<Manifest, TableError> {
+        if self.open.is_none() && self.files.is_empty() {
+            // An empty table still gets one file: it carries the schema for readers (SQL).
+            let name = "part-00000.parquet".to_string();
+            let path = self.tmp_dir.join(&name);
+            let file = File::create(&path).map_err(io_err(&path))?;
+            let writer = ArrowWriter::try_new(BufWriter::new(file), self.schema.clone(), Some(self.props.clone())).map_err(pq_err(&path))?;
+            self.open = Some(OpenFile { name, writer, rows: 0, episodes: 0, first_episode: 0, last_episode: None });
+        }
         self.close_file()?;
         let manifest = Manifest {
             table: self.table.clone(),

@@ -245,6 +245,8 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
 
     // Simulate, in parallel over windows.
     let model = sim::load_model(task.n_cubes).map_err(|e| ValidateError::Config(e.to_string()))?;
+    let bar = indicatif::ProgressBar::new(windows.len() as u64);
+    bar.set_style(indicatif::ProgressStyle::with_template("validate {bar:30} {pos}/{len} windows  {per_sec}  eta {eta}").expect("template"));
     let logliks: Vec<f64> = windows
         .par_iter()
         .map_init(
@@ -262,10 +264,12 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
                         dims.iter().map(|&i| obs[i] as f64).collect()
                     })
                     .collect();
+                bar.inc(1);
                 gaussian_loglik(&finals, &w.target, cfg.ridge)
             },
         )
         .collect();
+    bar.finish_and_clear();
 
     // The validation table.
     let schema = Arc::new(

@@ -157,7 +157,7 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
             )));
         }
     }
-    if data.files.is_empty() {
+    if data.rows == 0 {
         return Err(AugmentError::Config(format!("{}: the transitions table holds no rows", cfg.data.display())));
     }
     if influence.rows != data.rows * spec.entities.len() as u64 {

@@ -338,6 +338,9 @@ fn a_lone_qualifying_window_has_no_donor_and_is_counted() {
     assert_eq!(s.entities[1].pool_size, 0);
     assert_eq!((s.swaps, s.counterfactual_windows), (0, 0));
     assert!(d.root.join("job/counterfactuals/manifest.json").exists());
+    // The empty table still has a schema for SQL.
+    let b = crate::sql::query(&d.root.join("job"), "SELECT count(*) AS n, count(DISTINCT swapped_entities) AS s FROM counterfactuals").unwrap();
+    assert_eq!(cast(b[0].column(0), &DataType::Int64).unwrap().as_primitive::<Int64Type>().value(0), 0);
 }
 
 #[test]

@@ -379,6 +379,9 @@ pub enum BenchCommand {
         /// Keep the inputs and outputs here instead of a temporary directory.
         #[arg(long)]
         dir: Option<PathBuf>,
+        /// Rows per file of the synthetic input and of the output (memory scales with it).
+        #[arg(long, default_value_t = TableOptions::default().rows_per_file)]
+        rows_per_file: usize,
     },
     /// CAI scoring throughput (f32 and bf16), FLOPs per transition and the fraction of the
     /// measured matmul peak.
@@ -775,14 +778,14 @@ fn execute(cli: Cli) -> Result<(), Failure> {
             );
             Ok(())
         }
-        Command::Bench(BenchCommand::Augment { env, episodes, window, copies, dir }) => {
+        Command::Bench(BenchCommand::Augment { env, episodes, window, copies, dir, rows_per_file }) => {
             use caiac_pipeline::{augment, bench};
             let spec = load_spec(&env)?;
             let keep = dir.is_some();
             let dir = dir.unwrap_or_else(|| std::env::temp_dir().join(format!("caiac-bench-augment-{}", std::process::id())));
             let started = std::time::Instant::now();
             if !dir.join("influence/manifest.json").exists() {
-                bench::synthetic_augment_inputs(&spec, &dir, episodes, 100, 0).map_err(|e| Failure::failed(e.to_string()))?;
+                bench::synthetic_augment_inputs(&spec, &dir, episodes, 100, 0, TableOptions { rows_per_file, ..TableOptions::default() }).map_err(|e| Failure::failed(e.to_string()))?;
             }
             let generated = started.elapsed().as_secs_f64();
             let rss_before = bench::peak_rss_mib();
@@ -797,14 +800,14 @@ fn execute(cli: Cli) -> Result<(), Failure> {
                 seed: 0,
                 threshold: None,
                 memory_limit: 1 << 30,
-                options: TableOptions::default(),
+                options: TableOptions { rows_per_file, ..TableOptions::default() },
                 progress: false,
             };
             let started = std::time::Instant::now();
             let s = augment::run(&spec, &cfg).map_err(|e| Failure::failed(e.to_string()))?;
             let wall = started.elapsed().as_secs_f64();
             println!(
-                "bench augment {env}: {} base transitions (generated in {generated:.1} s), window {window}, copies {copies}: {} swaps, {} counterfactual rows in {wall:.1} s (plan {:.1} s, materialize {:.1} s) = {:.0} rows/s; peak RSS {:.0} MiB (before augment {:.0} MiB)",
+                "bench augment {env}: {} base transitions in files of {rows_per_file} rows (generated in {generated:.1} s), window {window}, copies {copies}: {} swaps, {} counterfactual rows in {wall:.1} s (plan {:.1} s, materialize {:.1} s) = {:.0} rows/s; peak RSS {:.0} MiB (before augment {:.0} MiB)",
                 episodes * 100,
                 s.swaps,
                 s.counterfactual_rows,
@@ -813,6 +816,11 @@ fn execute(cli: Cli) -> Result<(), Failure> {
                 s.counterfactual_rows as f64 / wall,
                 bench::peak_rss_mib(),
                 rss_before
+            );
+            let m = &s.materialize;
+            println!(
+                "  materialize: read {:.1} s, take {:.1} s, spill {:.1} s, splice {:.1} s, write {:.1} s",
+                m.read_seconds, m.take_seconds, m.spill_seconds, m.splice_seconds, m.write_seconds
             );
             if !keep {
                 let _ = std::fs::remove_dir_all(&dir);

@@ -106,7 +106,7 @@ pub fn peak_rss_mib() -> f64 {
 /// columns) and a matching influence table for the augmentation benchmark: each object is
 /// controlled during one random contact interval of 5-30 steps per episode and uncontrolled
 /// elsewhere, so windows of any length up to ~episode length qualify.
-pub fn synthetic_augment_inputs(spec: &EnvSpec, dir: &std::path::Path, episodes: u64, len: usize, seed: u64) -> Result<(), crate::table::TableError> {
+pub fn synthetic_augment_inputs(spec: &EnvSpec, dir: &std::path::Path, episodes: u64, len: usize, seed: u64, options: crate::table::TableOptions) -> Result<(), crate::table::TableError> {
     use crate::episodes::{Episode, episodes_to_batch};
     use crate::table::{TableOptions, TableWriter};
     use arrow::array::{ArrayRef, BooleanArray, DictionaryArray, Float32Array, Int32Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
@@ -117,9 +117,9 @@ pub fn synthetic_augment_inputs(spec: &EnvSpec, dir: &std::path::Path, episodes:
     let sim = layout.sim.expect("the benchmark needs a spec with a simulator");
     let g = spec.goal_dim();
     let mut rng = Rng::seed_from_u64(seed);
-    let mut tw = TableWriter::create(&dir.join("transitions"), "transitions", schema.clone(), TableOptions::default())?;
+    let mut tw = TableWriter::create(&dir.join("transitions"), "transitions", schema.clone(), options)?;
     let ischema = crate::score::influence_schema(spec, "bench:synthetic", "synthetic");
-    let mut iw = TableWriter::create(&dir.join("influence"), "influence", ischema.clone(), TableOptions::default())?;
+    let mut iw = TableWriter::create(&dir.join("influence"), "influence", ischema.clone(), TableOptions { rows_per_file: options.rows_per_file * spec.entities.len(), ..options })?;
     let names = Arc::new(StringArray::from(spec.entities.iter().map(|e| e.name.clone()).collect::<Vec<_>>()));
     let n_ent = spec.entities.len();
     let chunk = 100u64;

@@ -127,6 +127,13 @@ pub struct MaterializeStats {
     pub windows: u64,
     pub rows: u64,
     pub swapped_entity_windows: u64,
+    /// Seconds per phase: reading input files, `take`, writing and reading spill files,
+    /// splicing and goal recomputation, writing the output table.
+    pub read_seconds: f64,
+    pub take_seconds: f64,
+    pub spill_seconds: f64,
+    pub splice_seconds: f64,
+    pub write_seconds: f64,
 }
 
 /// The counterfactual table's schema: the transitions columns, then the window's provenance.
@@ -188,6 +195,7 @@ pub fn materialize(
         b
     };
 
+    let mut timing = MaterializeStats::default();
     // Pass 1: donor gather. Requests per donor file: (output row, entity, donor episode, donor t).
     let mut requests: Vec<Vec<(u64, u16, u64, u32)>> = vec![Vec::new(); manifest.files.len()];
     for (w, win) in windows.iter().enumerate() {
@@ -199,12 +207,19 @@ pub fn materialize(
         }
     }
     let gather_cols: Vec<&str> = [tcols::EPISODE, tcols::T].into_iter().chain(columns.iter().map(|(c, _)| *c)).collect();
-    // The spill rows: output row, entity, then the state columns in the file's column order
-    // (the order a projected read returns them in).
+    // The spill rows: output row, entity, then per state column only the swapped entity's
+    // slice (padded to the widest object slice of that column), not the whole row.
+    let file_schema = crate::table::file_schema(&first_path)?;
+    let widths: Vec<usize> = columns.iter().map(|(_, slices)| slices.iter().map(Slice::len).max().unwrap_or(0)).collect();
     let spill_schema = {
-        let file = crate::table::file_schema(&first_path)?;
         let mut fields = vec![Field::new("out_row", DataType::UInt64, false), Field::new("entity", DataType::UInt16, false)];
-        fields.extend(file.fields().iter().filter(|f| gather_cols[2..].contains(&f.name().as_str())).map(|f| f.as_ref().clone()));
+        for ((name, _), w) in columns.iter().zip(&widths) {
+            let inner = match file_schema.field_with_name(name).map(|f| f.data_type().clone()) {
+                Ok(DataType::FixedSizeList(item, _)) => item.data_type().clone(),
+                _ => return Err(AugmentError::Config(format!("{}: column `{name}` is missing or not a vector", first_path.display()))),
+            };
+            fields.push(caiac_schemas::transitions::vector_field(name, inner, *w));
+        }
         Arc::new(Schema::new(fields))
     };
     let pb = bar(manifest.files.len() as u64, "augment: gather donors");
@@ -214,18 +229,21 @@ pub fn materialize(
             continue;
         }
         let path = data.join(&manifest.files[d].path);
+        let clock = std::time::Instant::now();
         let batch = read_file(&path, Some(&gather_cols))?;
+        timing.read_seconds += clock.elapsed().as_secs_f64();
+        let clock = std::time::Instant::now();
         let index = RowIndex::new(&batch);
         let rows: Vec<u32> = reqs.iter().map(|&(_, _, e, t)| index.row(&batch, &path, e, t)).collect::<Result<_, _>>()?;
-        let rows = UInt32Array::from(rows);
-        let mut cols: Vec<ArrayRef> = vec![
-            Arc::new(UInt64Array::from_iter_values(reqs.iter().map(|r| r.0))),
-            Arc::new(UInt16Array::from_iter_values(reqs.iter().map(|r| r.1))),
-        ];
-        for c in 2..batch.num_columns() {
-            cols.push(take(batch.column(c), &rows, None).map_err(arrow_err(&path))?);
+        let ents: Vec<u16> = reqs.iter().map(|r| r.1).collect();
+        let mut cols: Vec<ArrayRef> = vec![Arc::new(UInt64Array::from_iter_values(reqs.iter().map(|r| r.0))), Arc::new(UInt16Array::from(ents.clone()))];
+        for (((name, slices), w), field) in columns.iter().zip(&widths).zip(spill_schema.fields().iter().skip(2)) {
+            let list = batch.column_by_name(name).expect("projected state column").as_fixed_size_list();
+            cols.push(gather_slices(list, &rows, &ents, slices, *w, field));
         }
         let gathered = RecordBatch::try_new(spill_schema.clone(), cols).map_err(arrow_err(&path))?;
+        timing.take_seconds += clock.elapsed().as_secs_f64();
+        let clock = std::time::Instant::now();
         // Split by base file (requests are in output-row order) and spill.
         let mut start = 0;
         while start < reqs.len() {
@@ -235,13 +253,14 @@ pub fn materialize(
             write_spill(&spill.join(format!("b{b:05}-d{d:05}.parquet")), &gathered.slice(start, end - start))?;
             start = end;
         }
+        timing.spill_seconds += clock.elapsed().as_secs_f64();
     }
     pb.finish_and_clear();
     drop(requests);
 
     // Pass 2: splice per base file.
     let mut writer = TableWriter::create(out, "counterfactuals", schema.clone(), options)?;
-    let mut stats = MaterializeStats::default();
+    let mut stats = timing;
     let spill_files = list_spill(spill)?;
     let pb = bar(manifest.files.len() as u64, "augment: counterfactuals");
     for (b, range) in base_ranges.iter().enumerate() {
@@ -250,7 +269,10 @@ pub fn materialize(
             continue;
         }
         let path = data.join(&manifest.files[b].path);
+        let clock = std::time::Instant::now();
         let base = read_file(&path, None)?;
+        stats.read_seconds += clock.elapsed().as_secs_f64();
+        let clock = std::time::Instant::now();
         let index = RowIndex::new(&base);
         let mut rows = Vec::with_capacity(range.len() * k);
         for win in &windows[range.clone()] {
@@ -261,18 +283,25 @@ pub fn materialize(
         let rows = UInt32Array::from(rows);
         let taken: Vec<ArrayRef> = base.columns().iter().map(|c| take(c, &rows, None)).collect::<Result<_, _>>().map_err(arrow_err(&path))?;
         let mut cf = RecordBatch::try_new(base.schema(), taken).map_err(arrow_err(&path))?;
+        drop(base);
+        stats.take_seconds += clock.elapsed().as_secs_f64();
         let row0 = (range.start * k) as u64;
         // Overwrite the swapped entities' slices with the donors' rows.
         let mut state: Vec<StateColumn> = columns.iter().map(|(name, slices)| StateColumn::from_batch(&cf, name, slices.clone())).collect();
         for sp in spill_files.iter().filter(|(bb, _)| *bb == b).map(|(_, p)| p) {
+            let clock = std::time::Instant::now();
             let donors = read_file(sp, None)?;
+            stats.spill_seconds += clock.elapsed().as_secs_f64();
+            let clock = std::time::Instant::now();
             let out_rows = donors.column(0).as_primitive::<UInt64Type>();
             let ents = donors.column(1).as_primitive::<UInt16Type>();
             for col in state.iter_mut() {
                 let src = donors.column_by_name(col.name).expect("spill files hold every state column");
                 col.splice_from(src, out_rows, ents, row0);
             }
+            stats.splice_seconds += clock.elapsed().as_secs_f64();
         }
+        let clock = std::time::Instant::now();
         for col in state {
             cf = col.replace_in(cf);
         }
@@ -314,7 +343,21 @@ pub fn materialize(
         let out_batch = RecordBatch::try_new(schema.clone(), cols).map_err(arrow_err(&path))?;
         stats.windows += wins.len() as u64;
         stats.rows += n as u64;
-        writer.write_episodes(&out_batch)?;
+        stats.splice_seconds += clock.elapsed().as_secs_f64();
+        let clock = std::time::Instant::now();
+        // Write in slices of about a row group, cut at episode boundaries, so the Parquet
+        // writer never buffers more than one row group of the shard.
+        let episodes = out_batch.column(0).as_primitive::<UInt64Type>().values().clone();
+        let mut start = 0;
+        while start < n {
+            let mut end = (start + options.rows_per_group).min(n);
+            while end < n && episodes[end] == episodes[end - 1] {
+                end += 1;
+            }
+            writer.write_episodes(&out_batch.slice(start, end - start))?;
+            start = end;
+        }
+        stats.write_seconds += clock.elapsed().as_secs_f64();
     }
     pb.finish_and_clear();
     writer.set_stat("windows", stats.windows.into());
@@ -379,18 +422,20 @@ impl StateColumn {
         StateColumn { name, dim, slices, values }
     }
 
-    /// Copies entity `ents[i]`'s slice of donor row `i` into output row `out_rows[i] - row0`.
+    /// Copies spilled row `i` (entity `ents[i]`'s slice, at offset 0) into that entity's slice
+    /// of output row `out_rows[i] - row0`.
     fn splice_from(&mut self, donors: &ArrayRef, out_rows: &UInt64Array, ents: &UInt16Array, row0: u64) {
         let list = donors.as_fixed_size_list();
-        let off = list.offset() * self.dim;
+        let w = list.value_length() as usize;
+        let off = list.offset() * w;
         match &mut self.values {
             Values::F32(v) => {
                 let src = &list.values().as_primitive::<Float32Type>().values()[off..];
-                splice(v, src, self.dim, &self.slices, out_rows, ents, row0)
+                splice(v, src, self.dim, w, &self.slices, out_rows, ents, row0)
             }
             Values::F64(v) => {
                 let src = &list.values().as_primitive::<Float64Type>().values()[off..];
-                splice(v, src, self.dim, &self.slices, out_rows, ents, row0)
+                splice(v, src, self.dim, w, &self.slices, out_rows, ents, row0)
             }
         }
     }
@@ -412,12 +457,37 @@ impl StateColumn {
     }
 }
 
-fn splice<T: Copy>(dst: &mut [T], src: &[T], dim: usize, slices: &[Slice], out_rows: &UInt64Array, ents: &UInt16Array, row0: u64) {
+#[allow(clippy::too_many_arguments)]
+fn splice<T: Copy>(dst: &mut [T], src: &[T], dim: usize, width: usize, slices: &[Slice], out_rows: &UInt64Array, ents: &UInt16Array, row0: u64) {
     for i in 0..out_rows.len() {
         let r = (out_rows.value(i) - row0) as usize;
         let s = slices[ents.value(i) as usize];
-        dst[r * dim + s.start..r * dim + s.end].copy_from_slice(&src[i * dim + s.start..i * dim + s.end]);
+        dst[r * dim + s.start..r * dim + s.end].copy_from_slice(&src[i * width..i * width + s.len()]);
     }
+}
+
+/// Entity `ents[i]`'s slice of row `rows[i]` of `list`, at offset 0 of a `width`-wide row.
+fn gather_slices(list: &FixedSizeListArray, rows: &[u32], ents: &[u16], slices: &[Slice], width: usize, field: &Field) -> ArrayRef {
+    fn go<T: Copy + Default>(src: &[T], dim: usize, rows: &[u32], ents: &[u16], slices: &[Slice], width: usize) -> Vec<T> {
+        let mut out = vec![T::default(); rows.len() * width];
+        for (i, (&r, &e)) in rows.iter().zip(ents).enumerate() {
+            let s = slices[e as usize];
+            let r = r as usize;
+            out[i * width..i * width + s.len()].copy_from_slice(&src[r * dim + s.start..r * dim + s.end]);
+        }
+        out
+    }
+    let dim = list.value_length() as usize;
+    let off = list.offset() * dim;
+    let item = match field.data_type() {
+        DataType::FixedSizeList(item, _) => item.clone(),
+        _ => unreachable!("spill state columns are fixed-size lists"),
+    };
+    let values: ArrayRef = match list.value_type() {
+        DataType::Float32 => Arc::new(Float32Array::from(go(&list.values().as_primitive::<Float32Type>().values()[off..], dim, rows, ents, slices, width))),
+        _ => Arc::new(Float64Array::from(go(&list.values().as_primitive::<Float64Type>().values()[off..], dim, rows, ents, slices, width))),
+    };
+    Arc::new(FixedSizeListArray::new(item, width as i32, values, None))
 }
 
 /// Recomputes `achieved_goal` and `next_achieved_goal` from the (counterfactual) states and the

@@ -122,6 +122,8 @@ pub struct AugmentSummary {
     pub counterfactual_rows: u64,
     pub plan_seconds: f64,
     pub materialize_seconds: f64,
+    /// Where the materialization's time went.
+    pub materialize: materialize::MaterializeStats,
 }
 
 pub const SWAP_PLAN: &str = "swap_plan";
@@ -203,6 +205,7 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
         counterfactual_rows: stats.rows,
         plan_seconds,
         materialize_seconds: started.elapsed().as_secs_f64(),
+        materialize: stats,
     })
 }
 

@@ -137,6 +137,9 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
         return Err(ValidateError::Config("--sample must be positive and --rollouts at least 2".into()));
     }
     let task = crate::collect::task_for_spec(spec).map_err(|e| ValidateError::Config(e.to_string()))?;
+    if spec.action_dim != 4 {
+        return Err(ValidateError::Config(format!("env spec `{}` has action_dim {}, the fetch_cubes scene takes 4", spec.name, spec.action_dim)));
+    }
     let cf_manifest = Manifest::load(&cfg.counterfactuals)?;
     let k: u32 = cf_manifest
         .metadata

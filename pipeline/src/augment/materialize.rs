@@ -196,14 +196,14 @@ pub fn materialize(
     };
 
     let mut timing = MaterializeStats::default();
-    // Pass 1: donor gather. Requests per donor file: (output row, entity, donor episode, donor t).
-    let mut requests: Vec<Vec<(u64, u16, u64, u32)>> = vec![Vec::new(); manifest.files.len()];
+    // Pass 1: donor gather. Per donor file, the plan rows whose donor it holds (4 bytes each);
+    // their per-step requests are expanded one donor file at a time.
+    let mut by_donor: Vec<Vec<u32>> = vec![Vec::new(); manifest.files.len()];
+    let mut window_of = vec![0u32; plan.len()];
     for (w, win) in windows.iter().enumerate() {
-        for s in &plan[win.swaps.clone()] {
-            let d = locate(s.donor_episode)?;
-            for step in 0..k {
-                requests[d].push(((w * k + step) as u64, s.entity, s.donor_episode, s.donor_t + step as u32));
-            }
+        for i in win.swaps.clone() {
+            window_of[i] = w as u32;
+            by_donor[locate(plan[i].donor_episode)?].push(i as u32);
         }
     }
     let gather_cols: Vec<&str> = [tcols::EPISODE, tcols::T].into_iter().chain(columns.iter().map(|(c, _)| *c)).collect();
@@ -223,11 +223,19 @@ pub fn materialize(
         Arc::new(Schema::new(fields))
     };
     let pb = bar(manifest.files.len() as u64, "augment: gather donors");
-    for (d, reqs) in requests.iter().enumerate() {
+    for (d, swaps) in by_donor.iter().enumerate() {
         pb.inc(1);
-        if reqs.is_empty() {
+        if swaps.is_empty() {
             continue;
         }
+        // (output row, entity, donor episode, donor t) per step, in output-row order.
+        let reqs: Vec<(u64, u16, u64, u32)> = swaps
+            .iter()
+            .flat_map(|&i| {
+                let (s, w) = (&plan[i as usize], window_of[i as usize] as usize);
+                (0..k).map(move |step| ((w * k + step) as u64, s.entity, s.donor_episode, s.donor_t + step as u32))
+            })
+            .collect();
         let path = data.join(&manifest.files[d].path);
         let clock = std::time::Instant::now();
         let batch = read_file(&path, Some(&gather_cols))?;
@@ -256,7 +264,8 @@ pub fn materialize(
         timing.spill_seconds += clock.elapsed().as_secs_f64();
     }
     pb.finish_and_clear();
-    drop(requests);
+    drop(by_donor);
+    drop(window_of);
 
     // Pass 2: splice per base file.
     let mut writer = TableWriter::create(out, "counterfactuals", schema.clone(), options)?;

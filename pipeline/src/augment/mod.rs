@@ -217,9 +217,13 @@ fn query_plan(cfg: &AugmentConfig, params: &PlanParams) -> Result<(Vec<Swap>, Ve
         let ctx = crate::sql::bounded_session(memory_limit)?;
         crate::sql::register(&ctx, "transitions", &data).await?;
         crate::sql::register(&ctx, "influence", &influence).await?;
-        let batches = ctx.sql(&plan::swap_plan_sql(params)).await?.collect().await?;
+        // Streamed: each result batch is turned into compact plan rows (32 bytes each) and
+        // dropped, so DataFusion's result batches are never all held at once.
+        use futures::StreamExt;
+        let mut stream = ctx.sql(&plan::swap_plan_sql(params)).await?.execute_stream().await?;
         let mut swaps = Vec::new();
-        for b in &batches {
+        while let Some(b) = stream.next().await {
+            let b = b?;
             let col = |i: usize, ty: &DataType| cast(b.column(i), ty);
             let ep = col(0, &DataType::UInt64)?;
             let t = col(1, &DataType::UInt32)?;

@@ -8,6 +8,12 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
+/// Serializes the tests of this file that train in-process. libtorch's CPU kernels run on
+/// OpenMP teams whose size depends on how many other teams are busy, and the float summation
+/// order follows the team size: two trainings at once in one process are not bit-identical to
+/// the same trainings alone (one job per process, as `caiac run` does, is).
+static IN_PROCESS: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 /// The demo job scaled down to seconds.
 fn tiny_job(dir: &Path) -> String {
     let demo = std::fs::read_to_string(root().join("jobs/push2-demo.toml")).unwrap();
@@ -87,6 +93,7 @@ fn spawn_child(job: &Path) -> std::process::Child {
 
 #[test]
 fn killed_jobs_resume_to_the_uninterrupted_outputs() {
+    let _alone = IN_PROCESS.lock().unwrap_or_else(|e| e.into_inner());
     let tmp = tempfile::Builder::new().prefix("caiac-jobs-").tempdir().unwrap();
     // Uninterrupted reference run.
     let reference_dir = tmp.path().join("reference");
@@ -185,6 +192,7 @@ fn obs_by_key(dir: &Path) -> std::collections::HashMap<(u64, u32), (Vec<f32>, Ve
 /// the counterfactuals grow the support of the joint cube positions.
 #[test]
 fn counterfactuals_of_collected_data_and_support_growth() {
+    let _alone = IN_PROCESS.lock().unwrap_or_else(|e| e.into_inner());
     use arrow::array::{Array, AsArray};
     use arrow::datatypes::{Float32Type, UInt32Type, UInt64Type};
     let tmp = tempfile::Builder::new().prefix("caiac-jobs-cf-").tempdir().unwrap();

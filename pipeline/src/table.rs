@@ -196,7 +196,9 @@ impl TableWriter {
     }
 
     /// Writes a batch that holds whole episodes (none continues in the next batch), sorted by
-    /// episode. The batch's schema must be the table's.
+    /// episode. The batch's schema must be the table's. A batch larger than a row group is
+    /// written in slices of about `rows_per_group` rows cut at episode boundaries, so row
+    /// groups and files keep their sizes and the writer buffers one row group at most.
     pub fn write_episodes(&mut self, batch: &RecordBatch) -> Result<(), TableError> {
         if batch.num_rows() == 0 {
             return Ok(());
@@ -219,6 +221,21 @@ impl TableWriter {
                 message: "internal error: table batches need a non-null u64 `episode` column".into(),
             })?
             .clone();
+        let (n, group) = (batch.num_rows(), self.options.rows_per_group.max(1));
+        let mut start = 0;
+        while start < n {
+            let mut end = (start + group).min(n);
+            while end < n && episodes.value(end) == episodes.value(end - 1) {
+                end += 1;
+            }
+            self.write_slice(&batch.slice(start, end - start), &episodes.slice(start, end - start))?;
+            start = end;
+        }
+        Ok(())
+    }
+
+    /// Writes whole episodes that fit about one row group.
+    fn write_slice(&mut self, batch: &RecordBatch, episodes: &UInt64Array) -> Result<(), TableError> {
         if self.open.as_ref().is_some_and(|f| f.rows >= self.options.rows_per_file as u64) {
             self.close_file()?;
         }

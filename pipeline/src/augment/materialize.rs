@@ -1,15 +1,16 @@
 //! Materializing counterfactual windows from the swap plan (METHOD.md section 4), with Arrow
 //! `take` and slice copies on the typed value buffers.
 //!
-//! Memory stays bounded by the shard size, not the dataset size, in two passes over the files:
-//! 1. **Donor gather**: each donor file is read once; the rows every swap needs from it are
-//!    taken (`take`) and spilled, split by the base file whose counterfactuals need them.
+//! The transition data stream through two passes over the files:
+//! 1. **Donor gather**: each donor file is read once; the swapped entities' slices of the state
+//!    columns that every swap needs from it are gathered and spilled, split by the base file
+//!    whose counterfactuals need them.
 //! 2. **Splice**: each base file is read once; its counterfactual windows' rows are taken from
 //!    it, each swapped entity's slices of the state columns are overwritten with the spilled
-//!    donor rows, goals and rewards are recomputed, and the shard is written.
+//!    donor slices, goals and rewards are recomputed, and the shard is written.
 //!
-//! What is held in memory at once: one input file, its spilled donor rows, one output shard and
-//! the swap plan itself (about 30 bytes per swapped entity and window).
+//! What is held in memory at once: one input file, its spilled donor slices, one output shard
+//! and the swap plan itself (about 40 bytes per swapped entity and window).
 
 use super::AugmentError;
 use crate::table::{Manifest, TableError, TableOptions, TableWriter, read_file};
@@ -87,26 +88,29 @@ fn state_columns(spec: &EnvSpec, has_sim: bool) -> Result<Vec<(&'static str, Vec
 }
 
 /// Row of (episode, t) in a file's batch: episodes are contiguous and `t` counts from 0.
-struct RowIndex {
+struct RowIndex<'a> {
     first_row: HashMap<u64, usize>,
+    episodes: &'a [u64],
+    ts: &'a [u32],
+    path: &'a Path,
 }
 
-impl RowIndex {
-    fn new(batch: &RecordBatch) -> RowIndex {
-        let ep = batch.column_by_name(tcols::EPISODE).expect("episode column").as_primitive::<UInt64Type>();
+impl<'a> RowIndex<'a> {
+    fn new(batch: &'a RecordBatch, path: &'a Path) -> RowIndex<'a> {
+        let episodes = batch.column_by_name(tcols::EPISODE).expect("episode column").as_primitive::<UInt64Type>().values();
+        let ts = batch.column_by_name(tcols::T).expect("t column").as_primitive::<UInt32Type>().values();
         let mut first_row = HashMap::new();
-        for (r, e) in ep.values().iter().enumerate() {
+        for (r, e) in episodes.iter().enumerate() {
             first_row.entry(*e).or_insert(r);
         }
-        RowIndex { first_row }
+        RowIndex { first_row, episodes, ts, path }
     }
 
-    fn row(&self, batch: &RecordBatch, path: &Path, episode: u64, t: u32) -> Result<u32, AugmentError> {
-        let ts = batch.column_by_name(tcols::T).expect("t column").as_primitive::<UInt32Type>();
-        let eps = batch.column_by_name(tcols::EPISODE).expect("episode column").as_primitive::<UInt64Type>();
+    fn row(&self, episode: u64, t: u32) -> Result<u32, AugmentError> {
+        let (ts, eps, path) = (self.ts, self.episodes, self.path);
         let r = self.first_row.get(&episode).map(|f| f + t as usize);
         match r {
-            Some(r) if r < ts.len() && ts.value(r) == t && eps.value(r) == episode => Ok(r as u32),
+            Some(r) if r < ts.len() && ts[r] == t && eps[r] == episode => Ok(r as u32),
             _ => Err(AugmentError::Table(TableError::Invalid {
                 path: path.to_path_buf(),
                 message: format!("episode {episode} has no step t = {t} at the expected row (episodes must be contiguous with t = 0, 1, ...); the swap plan does not match this transitions table, rerun augment"),
@@ -222,6 +226,7 @@ pub fn materialize(
         }
         Arc::new(Schema::new(fields))
     };
+    let mut spill_files: Vec<Vec<PathBuf>> = vec![Vec::new(); manifest.files.len()];
     let pb = bar(manifest.files.len() as u64, "augment: gather donors");
     for (d, swaps) in by_donor.iter().enumerate() {
         pb.inc(1);
@@ -241,8 +246,8 @@ pub fn materialize(
         let batch = read_file(&path, Some(&gather_cols))?;
         timing.read_seconds += clock.elapsed().as_secs_f64();
         let clock = std::time::Instant::now();
-        let index = RowIndex::new(&batch);
-        let rows: Vec<u32> = reqs.iter().map(|&(_, _, e, t)| index.row(&batch, &path, e, t)).collect::<Result<_, _>>()?;
+        let index = RowIndex::new(&batch, &path);
+        let rows: Vec<u32> = reqs.iter().map(|&(_, _, e, t)| index.row(e, t)).collect::<Result<_, _>>()?;
         let ents: Vec<u16> = reqs.iter().map(|r| r.1).collect();
         let mut cols: Vec<ArrayRef> = vec![Arc::new(UInt64Array::from_iter_values(reqs.iter().map(|r| r.0))), Arc::new(UInt16Array::from(ents.clone()))];
         for (((name, slices), w), field) in columns.iter().zip(&widths).zip(spill_schema.fields().iter().skip(2)) {
@@ -258,7 +263,9 @@ pub fn materialize(
             let b = locate(windows[reqs[start].0 as usize / k].episode)?;
             let end_row = (base_ranges[b].end * k) as u64;
             let end = start + reqs[start..].partition_point(|r| r.0 < end_row);
-            write_spill(&spill.join(format!("b{b:05}-d{d:05}.parquet")), &gathered.slice(start, end - start))?;
+            let path = spill.join(format!("b{b:05}-d{d:05}.parquet"));
+            write_spill(&path, &gathered.slice(start, end - start))?;
+            spill_files[b].push(path);
             start = end;
         }
         timing.spill_seconds += clock.elapsed().as_secs_f64();
@@ -270,7 +277,6 @@ pub fn materialize(
     // Pass 2: splice per base file.
     let mut writer = TableWriter::create(out, "counterfactuals", schema.clone(), options)?;
     let mut stats = timing;
-    let spill_files = list_spill(spill)?;
     let pb = bar(manifest.files.len() as u64, "augment: counterfactuals");
     for (b, range) in base_ranges.iter().enumerate() {
         pb.inc(1);
@@ -282,22 +288,19 @@ pub fn materialize(
         let base = read_file(&path, None)?;
         stats.read_seconds += clock.elapsed().as_secs_f64();
         let clock = std::time::Instant::now();
-        let index = RowIndex::new(&base);
+        let index = RowIndex::new(&base, &path);
         let mut rows = Vec::with_capacity(range.len() * k);
         for win in &windows[range.clone()] {
             for step in 0..k {
-                rows.push(index.row(&base, &path, win.episode, win.t + step as u32)?);
+                rows.push(index.row(win.episode, win.t + step as u32)?);
             }
         }
-        let rows = UInt32Array::from(rows);
-        let taken: Vec<ArrayRef> = base.columns().iter().map(|c| take(c, &rows, None)).collect::<Result<_, _>>().map_err(arrow_err(&path))?;
-        let mut cf = RecordBatch::try_new(base.schema(), taken).map_err(arrow_err(&path))?;
-        drop(base);
+        // The state columns are copied once, straight from the base rows, into buffers whose
+        // entity slices the donors then overwrite; the other columns are taken.
+        let mut state: Vec<StateColumn> = columns.iter().map(|(name, slices)| StateColumn::gather(&base, name, slices.clone(), &rows)).collect();
         stats.take_seconds += clock.elapsed().as_secs_f64();
         let row0 = (range.start * k) as u64;
-        // Overwrite the swapped entities' slices with the donors' rows.
-        let mut state: Vec<StateColumn> = columns.iter().map(|(name, slices)| StateColumn::from_batch(&cf, name, slices.clone())).collect();
-        for sp in spill_files.iter().filter(|(bb, _)| *bb == b).map(|(_, p)| p) {
+        for sp in &spill_files[b] {
             let clock = std::time::Instant::now();
             let donors = read_file(sp, None)?;
             stats.spill_seconds += clock.elapsed().as_secs_f64();
@@ -311,9 +314,18 @@ pub fn materialize(
             stats.splice_seconds += clock.elapsed().as_secs_f64();
         }
         let clock = std::time::Instant::now();
-        for col in state {
-            cf = col.replace_in(cf);
+        let rows = UInt32Array::from(rows);
+        let mut taken: Vec<ArrayRef> = Vec::with_capacity(base.num_columns());
+        for (field, column) in base.schema().fields().iter().zip(base.columns()) {
+            taken.push(match state.iter().position(|c| c.name == field.name()) {
+                Some(i) => state.swap_remove(i).into_array(field),
+                None => take(column, &rows, None).map_err(arrow_err(&path))?,
+            });
         }
+        let mut cf = RecordBatch::try_new(base.schema(), taken).map_err(arrow_err(&path))?;
+        drop(base);
+        stats.take_seconds += clock.elapsed().as_secs_f64();
+        let clock = std::time::Instant::now();
         if has_goal {
             cf = recompute_goals(spec, cf).map_err(arrow_err(&path))?;
         }
@@ -354,18 +366,7 @@ pub fn materialize(
         stats.rows += n as u64;
         stats.splice_seconds += clock.elapsed().as_secs_f64();
         let clock = std::time::Instant::now();
-        // Write in slices of about a row group, cut at episode boundaries, so the Parquet
-        // writer never buffers more than one row group of the shard.
-        let episodes = out_batch.column(0).as_primitive::<UInt64Type>().values().clone();
-        let mut start = 0;
-        while start < n {
-            let mut end = (start + options.rows_per_group).min(n);
-            while end < n && episodes[end] == episodes[end - 1] {
-                end += 1;
-            }
-            writer.write_episodes(&out_batch.slice(start, end - start))?;
-            start = end;
-        }
+        writer.write_episodes(&out_batch)?;
         stats.write_seconds += clock.elapsed().as_secs_f64();
     }
     pb.finish_and_clear();
@@ -391,21 +392,6 @@ fn write_spill(path: &Path, batch: &RecordBatch) -> Result<(), AugmentError> {
     Ok(())
 }
 
-/// Spill files as (base file, path), sorted by name.
-fn list_spill(dir: &Path) -> Result<Vec<(usize, PathBuf)>, AugmentError> {
-    let mut out = Vec::new();
-    for e in std::fs::read_dir(dir).map_err(crate::table::io_err(dir))?.flatten() {
-        let name = e.file_name().to_string_lossy().into_owned();
-        if let Some(b) = name.strip_prefix('b').and_then(|r| r.split('-').next()).and_then(|b| b.parse().ok())
-            && name.ends_with(".parquet")
-        {
-            out.push((b, e.path()));
-        }
-    }
-    out.sort();
-    Ok(out)
-}
-
 /// A fixed-size-list state column's values, copied out so entity slices can be overwritten.
 enum Values {
     F32(Vec<f32>),
@@ -420,13 +406,21 @@ struct StateColumn {
 }
 
 impl StateColumn {
-    fn from_batch(batch: &RecordBatch, name: &'static str, slices: Vec<Slice>) -> StateColumn {
+    /// The full rows `rows` of column `name` of `batch`.
+    fn gather(batch: &RecordBatch, name: &'static str, slices: Vec<Slice>, rows: &[u32]) -> StateColumn {
+        fn go<T: Copy>(src: &[T], dim: usize, rows: &[u32]) -> Vec<T> {
+            let mut out = Vec::with_capacity(rows.len() * dim);
+            for &r in rows {
+                out.extend_from_slice(&src[r as usize * dim..(r as usize + 1) * dim]);
+            }
+            out
+        }
         let list = batch.column_by_name(name).expect("state column").as_fixed_size_list();
         let dim = list.value_length() as usize;
-        let (start, end) = (list.offset() * dim, (list.offset() + list.len()) * dim);
+        let off = list.offset() * dim;
         let values = match list.value_type() {
-            DataType::Float32 => Values::F32(list.values().as_primitive::<Float32Type>().values()[start..end].to_vec()),
-            _ => Values::F64(list.values().as_primitive::<Float64Type>().values()[start..end].to_vec()),
+            DataType::Float32 => Values::F32(go(&list.values().as_primitive::<Float32Type>().values()[off..], dim, rows)),
+            _ => Values::F64(go(&list.values().as_primitive::<Float64Type>().values()[off..], dim, rows)),
         };
         StateColumn { name, dim, slices, values }
     }
@@ -449,9 +443,9 @@ impl StateColumn {
         }
     }
 
-    fn replace_in(self, batch: RecordBatch) -> RecordBatch {
-        let idx = batch.schema().index_of(self.name).expect("state column");
-        let field = match batch.schema().field(idx).data_type() {
+    /// The column as a fixed-size-list array of `field`'s type.
+    fn into_array(self, field: &Field) -> ArrayRef {
+        let item = match field.data_type() {
             DataType::FixedSizeList(f, _) => f.clone(),
             _ => unreachable!("state columns are fixed-size lists"),
         };
@@ -459,10 +453,7 @@ impl StateColumn {
             Values::F32(v) => Arc::new(Float32Array::from(v)),
             Values::F64(v) => Arc::new(Float64Array::from(v)),
         };
-        let list = FixedSizeListArray::new(field, self.dim as i32, values, None);
-        let mut cols = batch.columns().to_vec();
-        cols[idx] = Arc::new(list);
-        RecordBatch::try_new(batch.schema(), cols).expect("same schema")
+        Arc::new(FixedSizeListArray::new(item, self.dim as i32, values, None))
     }
 }
 

@@ -239,8 +239,9 @@ fn fail(m: impl std::fmt::Display) -> (i32, String) {
     (1, m.to_string())
 }
 
-/// Runs a job; `force` names stages to redo even when current.
-pub fn run(job_path: &Path, force: &[String]) -> Result<Vec<StageRun>, (i32, String)> {
+/// Runs a job; `force` names stages to redo even when current. Returns the loaded job file and
+/// what each stage did.
+pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>), (i32, String)> {
     let (job, spec) = JobFile::load(job_path).map_err(bad)?;
     for f in force {
         if !STAGES.contains(&f.as_str()) {
@@ -252,7 +253,6 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<Vec<StageRun>, (i32, Str
     std::fs::create_dir_all(&stages_dir).map_err(|e| fail(format!("{}: {e}", stages_dir.display())))?;
     let p = |name: &str| dir.join(name);
     let h = |name: &str| output_hash(&p(name)).unwrap_or_default();
-    let json = |v: &dyn erased::Ser| v.to_json();
     let code_version = env!("CARGO_PKG_VERSION").to_string();
     let env_hash = spec.content_hash();
     let mut runs = Vec::new();
@@ -405,7 +405,7 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<Vec<StageRun>, (i32, Str
         let cfg = ReportConfig { job_dir: dir.clone(), job_name: job.name.clone(), support_sample: 1000, seed: 0 };
         report::run(&spec, &cfg).map(|_| ()).map_err(fail)
     })?;
-    Ok(runs)
+    Ok((job, runs))
 }
 
 fn write_atomic(path: &Path, text: &str) -> StageResult {
@@ -421,13 +421,6 @@ fn read_threshold(path: &Path) -> Result<f64, (i32, String)> {
 }
 
 /// Canonical JSON of a stage config, for fingerprints.
-mod erased {
-    pub trait Ser {
-        fn to_json(&self) -> String;
-    }
-    impl<T: serde::Serialize> Ser for T {
-        fn to_json(&self) -> String {
-            serde_json::to_string(self).expect("stage configs serialize")
-        }
-    }
+fn json<T: Serialize>(config: &T) -> String {
+    serde_json::to_string(config).expect("stage configs serialize")
 }

@@ -715,8 +715,7 @@ fn execute(cli: Cli) -> Result<(), Failure> {
         }
         Command::Run { job, force } => {
             let started = std::time::Instant::now();
-            let runs = job::run(&job, &force).map_err(|(code, message)| Failure { code, message })?;
-            let (loaded, _) = job::JobFile::load(&job).map_err(Failure::bad_input)?;
+            let (loaded, runs) = job::run(&job, &force).map_err(|(code, message)| Failure { code, message })?;
             print_job_summary(&loaded, &runs, started.elapsed().as_secs_f64());
             Ok(())
         }

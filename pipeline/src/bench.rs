@@ -107,74 +107,39 @@ pub fn peak_rss_mib() -> f64 {
 /// controlled during one random contact interval of 5-30 steps per episode and uncontrolled
 /// elsewhere, so windows of any length up to ~episode length qualify.
 pub fn synthetic_augment_inputs(spec: &EnvSpec, dir: &std::path::Path, episodes: u64, len: usize, seed: u64, options: crate::table::TableOptions) -> Result<(), crate::table::TableError> {
-    use crate::episodes::{Episode, episodes_to_batch};
-    use crate::table::{TableOptions, TableWriter};
-    use arrow::array::{ArrayRef, BooleanArray, DictionaryArray, Float32Array, Int32Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
+    use crate::episodes::{episodes_to_batch, random_episode};
+    use crate::table::{TableError, TableOptions, TableWriter};
     use caiac_schemas::TransitionsLayout;
-    use std::sync::Arc;
     let layout = TransitionsLayout::for_spec(spec, true);
     let schema = layout.schema_with_metadata(spec, "bench:synthetic");
-    let sim = layout.sim.expect("the benchmark needs a spec with a simulator");
-    let g = spec.goal_dim();
     let mut rng = Rng::seed_from_u64(seed);
     let mut tw = TableWriter::create(&dir.join("transitions"), "transitions", schema.clone(), options)?;
     let ischema = crate::score::influence_schema(spec, "bench:synthetic", "synthetic");
     let mut iw = TableWriter::create(&dir.join("influence"), "influence", ischema.clone(), TableOptions { rows_per_file: options.rows_per_file * spec.entities.len(), ..options })?;
-    let names = Arc::new(StringArray::from(spec.entities.iter().map(|e| e.name.clone()).collect::<Vec<_>>()));
-    let n_ent = spec.entities.len();
+    let names: Vec<String> = spec.entities.iter().map(|e| e.name.clone()).collect();
+    let invalid = |message: String| TableError::Invalid { path: dir.to_path_buf(), message };
     let chunk = 100u64;
     for start in (0..episodes).step_by(chunk as usize) {
         let mut eps = Vec::new();
-        let (mut ie, mut it, mut ik, mut ic) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let (mut keys, mut controlled) = (Vec::new(), Vec::new());
         for e in start..(start + chunk).min(episodes) {
-            let mut f32s = |n: usize| (0..n).map(|_| rng.uniform(-0.5, 0.5) as f32).collect::<Vec<_>>();
-            let mut ep = Episode {
-                episode: e,
-                obs: f32s(len * spec.obs_dim),
-                action: f32s(len * spec.action_dim),
-                next_obs: f32s(len * spec.obs_dim),
-                reward: vec![-1.0; len],
-                terminated: vec![false; len],
-                truncated: (0..len).map(|t| t + 1 == len).collect(),
-                achieved_goal: f32s(len * g),
-                next_achieved_goal: f32s(len * g),
-                desired_goal: f32s(len * g),
-                ..Default::default()
-            };
-            let mut f64s = |n: usize| (0..n).map(|_| rng.uniform(-0.5, 0.5)).collect::<Vec<_>>();
-            ep.qpos = f64s(len * sim.nq);
-            ep.qvel = f64s(len * sim.nv);
-            ep.next_qpos = f64s(len * sim.nq);
-            ep.next_qvel = f64s(len * sim.nv);
-            ep.mocap_pos = f64s(len * 3 * sim.nmocap);
-            ep.next_mocap_pos = f64s(len * 3 * sim.nmocap);
-            eps.push(ep);
-            let contact: Vec<(usize, usize)> = (0..n_ent)
+            eps.push(random_episode(&layout, e, len, &mut rng));
+            let contact: Vec<(usize, usize)> = (0..names.len())
                 .map(|_| {
                     let a = rng.below(len as u64) as usize;
                     (a, a + 5 + rng.below(26) as usize)
                 })
                 .collect();
             for t in 0..len {
+                keys.push((e, t as u32));
                 for (j, ent) in spec.entities.iter().enumerate() {
-                    ie.push(e);
-                    it.push(t as u32);
-                    ik.push(j as i32);
-                    ic.push(ent.agent || (contact[j].0..contact[j].1).contains(&t));
+                    controlled.push(ent.agent || (contact[j].0..contact[j].1).contains(&t));
                 }
             }
         }
-        tw.write_episodes(&episodes_to_batch(&layout, &schema, &eps).map_err(|m| crate::table::TableError::Invalid { path: dir.to_path_buf(), message: m })?)?;
-        let cai = Float32Array::from_iter_values(ic.iter().map(|&c| if c { 1.0 } else { 0.0 }));
-        let cols: Vec<ArrayRef> = vec![
-            Arc::new(UInt64Array::from(ie)),
-            Arc::new(UInt32Array::from(it)),
-            Arc::new(DictionaryArray::<arrow::datatypes::Int32Type>::try_new(Int32Array::from(ik), names.clone()).expect("valid keys")),
-            Arc::new(cai.clone()),
-            Arc::new(cai),
-            Arc::new(BooleanArray::from(ic)),
-        ];
-        iw.write_episodes(&RecordBatch::try_new(ischema.clone(), cols).expect("influence schema"))?;
+        tw.write_episodes(&episodes_to_batch(&layout, &schema, &eps).map_err(invalid)?)?;
+        let cai: Vec<f32> = controlled.iter().map(|&c| if c { 1.0 } else { 0.0 }).collect();
+        iw.write_episodes(&crate::score::influence_batch(&ischema, &names, &keys, cai.clone(), cai, controlled).map_err(|e| invalid(e.to_string()))?)?;
     }
     tw.finish()?;
     iw.finish()?;

@@ -84,6 +84,37 @@ fn f64_list(values: Vec<f64>, dim: usize) -> ArrayRef {
     Arc::new(FixedSizeListArray::new(item, dim as i32, Arc::new(Float64Array::from(values)), None))
 }
 
+/// An episode of `len` transitions whose every value is uniform in [-1, 1] (rewards -1, truncated
+/// at the end), with simulator columns when `layout` has them: inputs for benchmarks and
+/// property tests, where only the layout matters.
+pub fn random_episode(layout: &TransitionsLayout, episode: u64, len: usize, rng: &mut crate::sim::Rng) -> Episode {
+    let mut f32s = |n: usize| (0..n).map(|_| rng.uniform(-1.0, 1.0) as f32).collect::<Vec<_>>();
+    let g = layout.goal_dim.unwrap_or(0);
+    let mut ep = Episode {
+        episode,
+        obs: f32s(len * layout.obs_dim),
+        action: f32s(len * layout.action_dim),
+        next_obs: f32s(len * layout.obs_dim),
+        reward: vec![-1.0; len],
+        terminated: vec![false; len],
+        truncated: (0..len).map(|t| t + 1 == len).collect(),
+        achieved_goal: f32s(len * g),
+        next_achieved_goal: f32s(len * g),
+        desired_goal: f32s(len * g),
+        ..Default::default()
+    };
+    if let Some(sim) = layout.sim {
+        let mut f64s = |n: usize| (0..n).map(|_| rng.uniform(-1.0, 1.0)).collect::<Vec<_>>();
+        ep.qpos = f64s(len * sim.nq);
+        ep.qvel = f64s(len * sim.nv);
+        ep.next_qpos = f64s(len * sim.nq);
+        ep.next_qvel = f64s(len * sim.nv);
+        ep.mocap_pos = f64s(len * 3 * sim.nmocap);
+        ep.next_mocap_pos = f64s(len * 3 * sim.nmocap);
+    }
+    ep
+}
+
 /// Concatenates episodes into one batch of `schema` (which must be `layout`'s schema).
 pub fn episodes_to_batch(layout: &TransitionsLayout, schema: &SchemaRef, episodes: &[Episode]) -> Result<RecordBatch, String> {
     for e in episodes {

@@ -151,8 +151,7 @@ impl ModelCard {
         }
     }
 
-    /// SHA-256 of the card's JSON: identifies the trained model in downstream tables.
-    /// SHA-256 of the card's content without its wall-clock `seconds`, so that retraining with
+    /// Identifies the trained model in downstream tables: SHA-256 of the card's content without its wall-clock `seconds`, so that retraining with
     /// the same data and settings (bit-identical weights on CPU) gives the same hash.
     pub fn hash(&self) -> String {
         let mut v = serde_json::to_value(self).expect("card serializes");

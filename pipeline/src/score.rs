@@ -147,6 +147,26 @@ pub fn influence_schema(spec: &EnvSpec, source: &str, model_hash: &str) -> Arc<S
     )
 }
 
+/// One influence batch for `keys.len()` states: row `s * entities + j` is state `keys[s]` and
+/// entity `j` (spec order); `cai`, `smoothed` and `controlled` are laid out the same way.
+pub fn influence_batch(schema: &Arc<Schema>, entities: &[String], keys: &[(u64, u32)], cai: Vec<f32>, smoothed: Vec<f32>, controlled: Vec<bool>) -> Result<RecordBatch, arrow::error::ArrowError> {
+    let n_ent = entities.len();
+    let rows = keys.len() * n_ent;
+    let names = Arc::new(StringArray::from(entities.to_vec()));
+    let entity: ArrayRef = Arc::new(DictionaryArray::<Int32Type>::try_new(Int32Array::from_iter_values((0..rows).map(|r| (r % n_ent) as i32)), names)?);
+    RecordBatch::try_new(
+        schema.clone(),
+        vec![
+            Arc::new(UInt64Array::from_iter_values(keys.iter().flat_map(|k| std::iter::repeat_n(k.0, n_ent)))),
+            Arc::new(UInt32Array::from_iter_values(keys.iter().flat_map(|k| std::iter::repeat_n(k.1, n_ent)))),
+            entity,
+            Arc::new(Float32Array::from(cai)),
+            Arc::new(Float32Array::from(smoothed)),
+            Arc::new(BooleanArray::from(controlled)),
+        ],
+    )
+}
+
 /// The model's layers prepared for scoring at a precision.
 pub struct ScoringNet<'a> {
     model: &'a WorldModel,
@@ -300,20 +320,9 @@ fn score_file(path: &Path, net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, c
         }
         start = end;
     }
-    let names = Arc::new(StringArray::from(card.entities.iter().map(|e| e.0.clone()).collect::<Vec<_>>()));
-    let rows = keys.len() * n_ent;
-    let entity: ArrayRef = Arc::new(DictionaryArray::<Int32Type>::try_new(Int32Array::from_iter_values((0..rows).map(|r| (r % n_ent) as i32)), names).expect("keys in range"));
-    let batch = RecordBatch::try_new(
-        schema.clone(),
-        vec![
-            Arc::new(UInt64Array::from_iter_values(keys.iter().flat_map(|k| std::iter::repeat_n(k.0, n_ent)))),
-            Arc::new(UInt32Array::from_iter_values(keys.iter().flat_map(|k| std::iter::repeat_n(k.1, n_ent)))),
-            entity,
-            Arc::new(Float32Array::from(scores)),
-            Arc::new(Float32Array::from(smoothed.clone())),
-            Arc::new(BooleanArray::from(smoothed.iter().map(|&s| s > theta).collect::<Vec<_>>())),
-        ],
-    )
+    let names: Vec<String> = card.entities.iter().map(|e| e.0.clone()).collect();
+    let controlled = smoothed.iter().map(|&s| s > theta).collect();
+    let batch = influence_batch(schema, &names, &keys, scores, smoothed, controlled)
     .map_err(|e| ScoreError::Config(format!("internal error: {e}")))?;
     Ok(vec![batch])
 }

@@ -19,7 +19,6 @@ use arrow::array::{ArrayRef, AsArray, DictionaryArray, RecordBatch, StringArray,
 use arrow::compute::cast;
 use arrow::datatypes::{DataType, Field, Int32Type, Int64Type, Schema, SchemaRef, UInt32Type, UInt64Type};
 use caiac_schemas::EnvSpec;
-use caiac_schemas::metadata::ENV_HASH;
 use materialize::Swap;
 use plan::PlanParams;
 use serde::Serialize;
@@ -149,15 +148,8 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
     cfg.validate()?;
     let data = Manifest::load(&cfg.data)?;
     let influence = Manifest::load(&cfg.influence)?;
-    for (m, dir, what) in [(&data, &cfg.data, "transitions"), (&influence, &cfg.influence, "influence")] {
-        if m.metadata.get(ENV_HASH) != Some(&spec.content_hash()) {
-            return Err(AugmentError::Config(format!(
-                "{}: this {what} table was written for env spec `{}`, not the current `{}` (content hashes differ); rerun the stage that wrote it",
-                dir.display(),
-                m.metadata.get(caiac_schemas::metadata::ENV_NAME).map_or("?", |s| s.as_str()),
-                spec.name
-            )));
-        }
+    for (m, dir) in [(&data, &cfg.data), (&influence, &cfg.influence)] {
+        crate::model::check_table_spec(m, spec, dir).map_err(|e| AugmentError::Config(e.to_string()))?;
     }
     if data.rows == 0 {
         return Err(AugmentError::Config(format!("{}: the transitions table holds no rows", cfg.data.display())));

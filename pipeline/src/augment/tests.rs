@@ -2,9 +2,9 @@
 //! influence tables, checked against an independent reference of METHOD.md section 4.
 
 use super::*;
-use crate::episodes::{Episode, episodes_to_batch};
+use crate::episodes::{Episode, episodes_to_batch, random_episode};
 use crate::table::read_table;
-use arrow::array::{Array, AsArray, BooleanArray, DictionaryArray, Float32Array, Int32Array};
+use arrow::array::{Array, AsArray};
 use arrow::datatypes::{Float32Type, Float64Type};
 use caiac_schemas::TransitionsLayout;
 use proptest::prelude::*;
@@ -52,34 +52,12 @@ fn write_case(spec: &EnvSpec, c: &Case) -> Data {
     let root = dir.path().to_path_buf();
     let layout = TransitionsLayout::for_spec(spec, true);
     let schema = layout.schema_with_metadata(spec, "test");
-    let sim = layout.sim.unwrap();
-    let g = spec.goal_dim();
     let mut rows = HashMap::new();
     let mut lengths = HashMap::new();
     let mut w = TableWriter::create(&root.join("transitions"), "transitions", schema.clone(), TableOptions { rows_per_file: 20, rows_per_group: 10 }).unwrap();
     for (i, &len) in c.lengths.iter().enumerate() {
         let episode = 3 * i as u64 + 1; // ids need not be contiguous
-        let mut f32s = |n: usize| (0..n).map(|_| rng.uniform(-1.0, 1.0) as f32).collect::<Vec<_>>();
-        let mut ep = Episode {
-            episode,
-            obs: f32s(len * spec.obs_dim),
-            action: f32s(len * spec.action_dim),
-            next_obs: f32s(len * spec.obs_dim),
-            reward: f32s(len),
-            terminated: vec![false; len],
-            truncated: (0..len).map(|t| t + 1 == len).collect(),
-            achieved_goal: f32s(len * g),
-            next_achieved_goal: f32s(len * g),
-            desired_goal: f32s(len * g),
-            ..Default::default()
-        };
-        let mut f64s = |n: usize| (0..n).map(|_| rng.uniform(-1.0, 1.0)).collect::<Vec<_>>();
-        ep.qpos = f64s(len * sim.nq);
-        ep.qvel = f64s(len * sim.nv);
-        ep.next_qpos = f64s(len * sim.nq);
-        ep.next_qvel = f64s(len * sim.nv);
-        ep.mocap_pos = f64s(len * 3 * sim.nmocap);
-        ep.next_mocap_pos = f64s(len * 3 * sim.nmocap);
+        let ep = random_episode(&layout, episode, len, &mut rng);
         for t in 0..len {
             rows.insert((episode, t as u32), row_of(&ep, t, spec, &layout));
         }
@@ -89,35 +67,25 @@ fn write_case(spec: &EnvSpec, c: &Case) -> Data {
     w.finish().unwrap();
     // Influence: every entity every step; the agent always controlled.
     let ischema = crate::score::influence_schema(spec, "test", "model");
-    let names = Arc::new(StringArray::from(spec.entities.iter().map(|e| e.name.clone()).collect::<Vec<_>>()));
+    let names: Vec<String> = spec.entities.iter().map(|e| e.name.clone()).collect();
     let mut controlled = HashMap::new();
     let mut w = TableWriter::create(&root.join("influence"), "influence", ischema.clone(), TableOptions { rows_per_file: 60, rows_per_group: 30 }).unwrap();
     let mut episodes: Vec<_> = lengths.iter().map(|(e, l)| (*e, *l)).collect();
     episodes.sort();
     for (episode, len) in episodes {
-        let (mut ep, mut ts, mut keys, mut flags) = (vec![], vec![], vec![], vec![]);
+        let (mut keys, mut flags) = (vec![], vec![]);
         for t in 0..len {
+            keys.push((episode, t));
             for (j, e) in spec.entities.iter().enumerate() {
                 let c = e.agent || rng.next_f64() < c.controlled_prob;
                 if !e.agent {
                     controlled.insert((episode, t, j - 1), c);
                 }
-                ep.push(episode);
-                ts.push(t);
-                keys.push(j as i32);
                 flags.push(c);
             }
         }
-        let cai = Float32Array::from_iter_values(flags.iter().map(|&c| if c { 1.0 } else { 0.0 }));
-        let cols: Vec<ArrayRef> = vec![
-            Arc::new(UInt64Array::from(ep)),
-            Arc::new(UInt32Array::from(ts)),
-            Arc::new(DictionaryArray::<Int32Type>::try_new(Int32Array::from(keys), names.clone()).unwrap()),
-            Arc::new(cai.clone()),
-            Arc::new(cai),
-            Arc::new(BooleanArray::from(flags)),
-        ];
-        w.write_episodes(&RecordBatch::try_new(ischema.clone(), cols).unwrap()).unwrap();
+        let cai: Vec<f32> = flags.iter().map(|&c| if c { 1.0 } else { 0.0 }).collect();
+        w.write_episodes(&crate::score::influence_batch(&ischema, &names, &keys, cai.clone(), cai, flags).unwrap()).unwrap();
     }
     w.finish().unwrap();
     Data { _dir: dir, root, rows, controlled, lengths }
@@ -309,26 +277,13 @@ fn a_lone_qualifying_window_has_no_donor_and_is_counted() {
     let d = write_case(&spec, &c);
     // Rewrite the influence table: everything controlled except cube0 at t = 0, 1.
     let ischema = crate::score::influence_schema(&spec, "test", "model");
-    let names = Arc::new(StringArray::from(vec!["agent", "cube0", "cube1"]));
-    let (mut ts, mut keys, mut flags) = (vec![], vec![], vec![]);
-    for t in 0..6u32 {
-        for j in 0..3 {
-            ts.push(t);
-            keys.push(j);
-            flags.push(!(j == 1 && t <= 1));
-        }
-    }
-    let cai = Float32Array::from_iter_values(flags.iter().map(|&c| c as u8 as f32));
-    let cols: Vec<ArrayRef> = vec![
-        Arc::new(UInt64Array::from(vec![1u64; 18])),
-        Arc::new(UInt32Array::from(ts)),
-        Arc::new(DictionaryArray::<Int32Type>::try_new(Int32Array::from(keys), names).unwrap()),
-        Arc::new(cai.clone()),
-        Arc::new(cai),
-        Arc::new(BooleanArray::from(flags)),
-    ];
+    let names: Vec<String> = ["agent", "cube0", "cube1"].map(String::from).to_vec();
+    let keys: Vec<(u64, u32)> = (0..6u32).map(|t| (1, t)).collect();
+    let flags: Vec<bool> = (0..18).map(|r| !(r % 3 == 1 && r / 3 <= 1)).collect();
+    let cai: Vec<f32> = flags.iter().map(|&c| c as u8 as f32).collect();
+    let batch = crate::score::influence_batch(&ischema, &names, &keys, cai.clone(), cai, flags).unwrap();
     let mut w = TableWriter::create(&d.root.join("influence"), "influence", ischema.clone(), TableOptions::default()).unwrap();
-    w.write_episodes(&RecordBatch::try_new(ischema, cols).unwrap()).unwrap();
+    w.write_episodes(&batch).unwrap();
     w.finish().unwrap();
     let s = run(&spec, &config(&d, &c, 0, "job")).unwrap();
     // U_cube0(0) holds (steps 0 and 1 uncontrolled); U_cube0(1) does not (step 2 controlled).

@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
-# The README's main command: sets up on first use, builds `caiac` and
-# runs the demo into out/demo/ (set CAIAC_DEMO_OUT to write elsewhere).
+# The README's main command: sets up on first use, builds `caiac` and runs
+# `caiac run jobs/push2-demo.toml` into out/push2-demo/ (CAIAC_DEMO_JOB names another job
+# file; extra arguments, e.g. `--force score`, go to `caiac run`).
 #
-# The demo is the pipeline as far as it exists: collect a small push2 dataset in MuJoCo,
-# compute the simulator's exact influence ground truth, train the world model, score causal
-# action influence, and measure it against the ground truth (ROC AUC). The augmentation and
-# validation stages join it as they land (then it becomes `caiac run jobs/push2-demo.toml`).
+# The job collects a small push2 dataset in MuJoCo, trains the world model, computes the
+# simulator's exact influence ground truth, calibrates the CAI threshold against it, scores
+# causal action influence, builds the swap plan and counterfactuals, validates a sample in the
+# simulator and writes out/push2-demo/report/. A rerun skips stages that are up to date.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 bash "$ROOT/scripts/setup.sh"

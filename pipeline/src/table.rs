@@ -335,11 +335,27 @@ impl Drop for TableWriter {
 /// Parquet writer settings of every table file: zstd, the schema's `caiac.*` metadata as
 /// key-value metadata (sorted, so files are byte-identical for identical input), and row
 /// groups ended by the writer on episode boundaries (the row-count limit is only a backstop).
+///
+/// Floating-point columns (states, actions, goals, scores) are written without a dictionary
+/// and with the BYTE_STREAM_SPLIT encoding: their values are nearly all distinct, so a
+/// dictionary is built, hashed and then abandoned for every column chunk, while splitting the
+/// bytes of each value into streams lets zstd find the shared exponent bytes. Measured with
+/// `caiac bench augment`; see the README.
 pub fn writer_properties(schema: &SchemaRef) -> WriterProperties {
     let mut kv: Vec<_> = schema.metadata().iter().collect();
     kv.sort();
-    WriterProperties::builder()
-        .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("valid zstd level")))
+    let mut builder = WriterProperties::builder();
+    if let Ok(parquet_schema) = parquet::arrow::ArrowSchemaConverter::new().convert(schema) {
+        for column in parquet_schema.columns() {
+            if matches!(column.physical_type(), parquet::basic::Type::FLOAT | parquet::basic::Type::DOUBLE) {
+                builder = builder
+                    .set_column_dictionary_enabled(column.path().clone(), false)
+                    .set_column_encoding(column.path().clone(), parquet::basic::Encoding::BYTE_STREAM_SPLIT);
+            }
+        }
+    }
+    builder
+        .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).expect("valid zstd level")))
         .set_max_row_group_row_count(Some(usize::MAX / 2))
         .set_key_value_metadata(Some(kv.into_iter().map(|(k, v)| KeyValue::new(k.clone(), v.clone())).collect()))
         .set_created_by(format!("caiac {}", env!("CARGO_PKG_VERSION")))

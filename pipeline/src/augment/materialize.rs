@@ -1,23 +1,28 @@
 //! Materializing counterfactual windows from the swap plan (METHOD.md section 4), with Arrow
 //! `take` and slice copies on the typed value buffers.
 //!
-//! The transition data stream through two passes over the files:
-//! 1. **Donor gather**: each donor file is read once; the swapped entities' slices of the state
-//!    columns that every swap needs from it are gathered and spilled, split by the base file
-//!    whose counterfactuals need them.
+//! The swap plan is read back from its table, and the transition data stream through two
+//! passes over the files:
+//! 0. **Index**: the plan is read in order, its windows numbered (window `w` is output rows
+//!    `w*k .. (w+1)*k`) and its swaps bucketed by donor file into spilled request files.
+//! 1. **Donor gather** (donor files in parallel): each donor file is read once; the swapped
+//!    entities' slices of the state columns that its requests need are gathered and spilled,
+//!    split by the base file whose counterfactuals need them.
 //! 2. **Splice**: each base file is read once; its counterfactual windows' rows are taken from
 //!    it, each swapped entity's slices of the state columns are overwritten with the spilled
-//!    donor slices, goals and rewards are recomputed, and the shard is written.
+//!    donor slices, goals and rewards are recomputed, and a writer thread encodes the shard
+//!    while the next base file is spliced.
 //!
-//! What is held in memory at once: one input file, its spilled donor slices, one output shard
-//! and the swap plan itself (about 40 bytes per swapped entity and window).
+//! What is held in memory at once does not grow with the dataset: one plan file, one input
+//! file per worker with its spilled donor slices, and two output shards. Spill files are Arrow
+//! IPC (no encoding cost).
 
 use super::AugmentError;
 use crate::table::{Manifest, TableError, TableOptions, TableWriter, read_file};
 use arrow::array::{
     Array, ArrayRef, AsArray, FixedSizeListArray, Float32Array, Float64Array, ListBuilder, RecordBatch, StringBuilder, UInt16Array, UInt32Array, UInt32Builder, UInt64Array, UInt64Builder,
 };
-use arrow::compute::take;
+use arrow::compute::{cast, take};
 use arrow::datatypes::{DataType, Field, Float32Type, Float64Type, Schema, SchemaRef, UInt16Type, UInt32Type, UInt64Type};
 use caiac_schemas::EnvSpec;
 use caiac_schemas::env::Slice;
@@ -138,6 +143,20 @@ pub struct MaterializeStats {
     pub spill_seconds: f64,
     pub splice_seconds: f64,
     pub write_seconds: f64,
+    /// Seconds spent reading the swap plan back and bucketing its swaps by donor file.
+    pub index_seconds: f64,
+}
+
+impl MaterializeStats {
+    /// Adds another worker's phase times (so the phases sum CPU time across workers).
+    fn add_seconds(&mut self, o: &MaterializeStats) {
+        self.read_seconds += o.read_seconds;
+        self.take_seconds += o.take_seconds;
+        self.spill_seconds += o.spill_seconds;
+        self.splice_seconds += o.splice_seconds;
+        self.write_seconds += o.write_seconds;
+        self.index_seconds += o.index_seconds;
+    }
 }
 
 /// The counterfactual table's schema: the transitions columns, then the window's provenance.
@@ -152,14 +171,114 @@ pub fn counterfactual_schema(transitions: &Schema, metadata: HashMap<String, Str
     Arc::new(Schema::new(fields).with_metadata(metadata))
 }
 
-/// Builds the counterfactual table at `out` from the swap plan (sorted by episode, t, copy,
-/// entity). `spill` is a scratch directory, removed afterwards.
+/// Reads the swap plan table back in plan order, one base file's rows at a time, so that only
+/// one plan file is held in memory.
+struct PlanCursor<'a> {
+    dir: &'a Path,
+    manifest: &'a Manifest,
+    objects: &'a [String],
+    next_file: usize,
+    rows: Vec<Swap>,
+    pos: usize,
+}
+
+impl<'a> PlanCursor<'a> {
+    fn new(dir: &'a Path, manifest: &'a Manifest, objects: &'a [String]) -> Self {
+        PlanCursor { dir, manifest, objects, next_file: 0, rows: Vec::new(), pos: 0 }
+    }
+
+    /// The plan rows of episodes up to and including `last_episode` not returned yet.
+    fn take_through(&mut self, last_episode: u64) -> Result<Vec<Swap>, AugmentError> {
+        let mut out = Vec::new();
+        loop {
+            if self.pos == self.rows.len() {
+                if self.next_file == self.manifest.files.len() {
+                    return Ok(out);
+                }
+                let path = self.dir.join(&self.manifest.files[self.next_file].path);
+                self.next_file += 1;
+                self.rows = read_plan_file(&path, self.objects)?;
+                self.pos = 0;
+                continue;
+            }
+            let n = self.rows[self.pos..].partition_point(|s| s.episode <= last_episode);
+            out.extend_from_slice(&self.rows[self.pos..self.pos + n]);
+            self.pos += n;
+            if self.pos < self.rows.len() {
+                return Ok(out);
+            }
+        }
+    }
+}
+
+/// One file of the swap plan table as plan rows.
+fn read_plan_file(path: &Path, objects: &[String]) -> Result<Vec<Swap>, AugmentError> {
+    let b = read_file(path, Some(&["episode", "t", "copy", "entity", "donor_episode", "donor_t"]))?;
+    let invalid = |m: String| AugmentError::Table(TableError::Invalid { path: path.to_path_buf(), message: m });
+    let entity = cast(b.column(3), &DataType::Utf8).map_err(|e| invalid(format!("column `entity`: {e}")))?;
+    let names = entity.as_string::<i32>();
+    let ids: HashMap<&str, u16> = objects.iter().enumerate().map(|(i, n)| (n.as_str(), i as u16)).collect();
+    let (ep, t, copy, dep, dt) = (
+        b.column(0).as_primitive::<UInt64Type>(),
+        b.column(1).as_primitive::<UInt32Type>(),
+        b.column(2).as_primitive::<UInt32Type>(),
+        b.column(4).as_primitive::<UInt64Type>(),
+        b.column(5).as_primitive::<UInt32Type>(),
+    );
+    (0..b.num_rows())
+        .map(|r| {
+            let entity = *ids.get(names.value(r)).ok_or_else(|| invalid(format!("row {r}: entity `{}` is not an object of the env spec; rerun augment", names.value(r))))?;
+            Ok(Swap { episode: ep.value(r), t: t.value(r), copy: copy.value(r), entity, donor_episode: dep.value(r), donor_t: dt.value(r) })
+        })
+        .collect()
+}
+
+/// Donor requests buffered in memory before they are spilled, across all donor files.
+const BUCKET_LIMIT: usize = 1 << 20;
+
+/// One swap as the donor gather needs it: which window, entity and donor window.
+#[derive(Clone, Copy)]
+struct DonorRequest {
+    window: u64,
+    entity: u16,
+    donor_episode: u64,
+    donor_t: u32,
+}
+
+fn request_schema() -> SchemaRef {
+    Arc::new(Schema::new(vec![
+        Field::new("window", DataType::UInt64, false),
+        Field::new("entity", DataType::UInt16, false),
+        Field::new("donor_episode", DataType::UInt64, false),
+        Field::new("donor_t", DataType::UInt32, false),
+    ]))
+}
+
+fn requests_batch(reqs: &[DonorRequest]) -> RecordBatch {
+    RecordBatch::try_new(
+        request_schema(),
+        vec![
+            Arc::new(UInt64Array::from_iter_values(reqs.iter().map(|r| r.window))),
+            Arc::new(UInt16Array::from_iter_values(reqs.iter().map(|r| r.entity))),
+            Arc::new(UInt64Array::from_iter_values(reqs.iter().map(|r| r.donor_episode))),
+            Arc::new(UInt32Array::from_iter_values(reqs.iter().map(|r| r.donor_t))),
+        ],
+    )
+    .expect("request columns match the schema")
+}
+
+/// Builds the counterfactual table at `out` from the swap plan table at `plan_dir` (sorted by
+/// episode, t, copy, entity). `spill` is a scratch directory, removed afterwards.
+///
+/// Memory is bounded by the file sizes, not the dataset: one plan file, one input file per
+/// worker with its donor requests (at most [`BUCKET_LIMIT`] buffered), and one output shard in
+/// flight to the writer thread.
 #[allow(clippy::too_many_arguments)]
 pub fn materialize(
     spec: &EnvSpec,
     data: &Path,
     manifest: &Manifest,
-    plan: &[Swap],
+    plan_dir: &Path,
     window: u32,
     out: &Path,
     spill: &Path,
@@ -168,7 +287,7 @@ pub fn materialize(
     progress: bool,
 ) -> Result<MaterializeStats, AugmentError> {
     let k = window as usize;
-    let windows = windows_of(plan);
+    let plan_manifest = Manifest::load(plan_dir)?;
     let first_path = data.join(&manifest.files[0].path);
     let has_sim = schema.field_with_name(tcols::QPOS).is_ok();
     let has_goal = schema.field_with_name(tcols::ACHIEVED_GOAL).is_ok();
@@ -179,16 +298,6 @@ pub fn materialize(
             AugmentError::Config(format!("{}: the swap plan names episode {episode}, which the transitions table does not hold; rerun augment", data.display()))
         })
     };
-    // Windows of each base file: a contiguous range, since both are sorted by episode.
-    let mut base_ranges = vec![0..0; manifest.files.len()];
-    for (w, win) in windows.iter().enumerate() {
-        let b = locate(win.episode)?;
-        if base_ranges[b].is_empty() {
-            base_ranges[b] = w..w + 1;
-        } else {
-            base_ranges[b].end = w + 1;
-        }
-    }
     if spill.exists() {
         std::fs::remove_dir_all(spill).map_err(crate::table::io_err(spill))?;
     }
@@ -198,18 +307,60 @@ pub fn materialize(
         b.set_style(indicatif::ProgressStyle::with_template(&format!("{what} {{bar:30}} {{pos}}/{{len}} files  eta {{eta}}")).expect("template"));
         b
     };
+    let n_files = manifest.files.len();
+    let mut stats = MaterializeStats::default();
 
-    let mut timing = MaterializeStats::default();
-    // Pass 1: donor gather. Per donor file, the plan rows whose donor it holds (4 bytes each);
-    // their per-step requests are expanded one donor file at a time.
-    let mut by_donor: Vec<Vec<u32>> = vec![Vec::new(); manifest.files.len()];
-    let mut window_of = vec![0u32; plan.len()];
-    for (w, win) in windows.iter().enumerate() {
-        for i in win.swaps.clone() {
-            window_of[i] = w as u32;
-            by_donor[locate(plan[i].donor_episode)?].push(i as u32);
+    // Pass 0: number the windows in plan order (window ids are the output rows / k), note
+    // each base file's window range, and bucket the swaps by donor file, spilling the buckets
+    // whenever BUCKET_LIMIT requests are buffered.
+    let clock = std::time::Instant::now();
+    let mut window_start = vec![0u64; n_files + 1];
+    let mut buckets: Vec<Vec<DonorRequest>> = vec![Vec::new(); n_files];
+    let mut bucket_files: Vec<Vec<PathBuf>> = vec![Vec::new(); n_files];
+    let mut buffered = 0usize;
+    let flush = |buckets: &mut Vec<Vec<DonorRequest>>, bucket_files: &mut Vec<Vec<PathBuf>>| -> Result<(), AugmentError> {
+        for (d, reqs) in buckets.iter_mut().enumerate() {
+            if !reqs.is_empty() {
+                let path = spill.join(format!("requests-d{d:05}-{:05}.arrow", bucket_files[d].len()));
+                write_spill(&path, &requests_batch(reqs))?;
+                bucket_files[d].push(path);
+                reqs.clear();
+            }
+        }
+        Ok(())
+    };
+    let mut cursor = PlanCursor::new(plan_dir, &plan_manifest, &objects);
+    let mut next_window = 0u64;
+    for (b, file) in manifest.files.iter().enumerate() {
+        window_start[b] = next_window;
+        let rows = cursor.take_through(file.last_episode)?;
+        if let Some(s) = rows.first().filter(|s| s.episode < file.first_episode) {
+            locate(s.episode)?;
+        }
+        for w in windows_of(&rows) {
+            for s in &rows[w.swaps.clone()] {
+                buckets[locate(s.donor_episode)?].push(DonorRequest { window: next_window, entity: s.entity, donor_episode: s.donor_episode, donor_t: s.donor_t });
+                buffered += 1;
+            }
+            next_window += 1;
+        }
+        if buffered >= BUCKET_LIMIT {
+            flush(&mut buckets, &mut bucket_files)?;
+            buffered = 0;
         }
     }
+    window_start[n_files] = next_window;
+    if let Some(s) = cursor.take_through(u64::MAX)?.first() {
+        locate(s.episode)?;
+    }
+    flush(&mut buckets, &mut bucket_files)?;
+    drop(buckets);
+    stats.index_seconds += clock.elapsed().as_secs_f64();
+    let base_of_window = |w: u64| window_start.partition_point(|&s| s <= w) - 1;
+
+    // Pass 1: donor gather, donor files in parallel. Each donor file is read once (state
+    // columns only); the swapped entities' slices of every requested step are gathered and
+    // spilled, split by the base file whose counterfactuals need them.
     let gather_cols: Vec<&str> = [tcols::EPISODE, tcols::T].into_iter().chain(columns.iter().map(|(c, _)| *c)).collect();
     // The spill rows: output row, entity, then per state column only the swapped entity's
     // slice (padded to the widest object slice of that column), not the whole row.
@@ -226,153 +377,203 @@ pub fn materialize(
         }
         Arc::new(Schema::new(fields))
     };
-    let mut spill_files: Vec<Vec<PathBuf>> = vec![Vec::new(); manifest.files.len()];
-    let pb = bar(manifest.files.len() as u64, "augment: gather donors");
-    for (d, swaps) in by_donor.iter().enumerate() {
-        pb.inc(1);
-        if swaps.is_empty() {
-            continue;
-        }
-        // (output row, entity, donor episode, donor t) per step, in output-row order.
-        let reqs: Vec<(u64, u16, u64, u32)> = swaps
-            .iter()
-            .flat_map(|&i| {
-                let (s, w) = (&plan[i as usize], window_of[i as usize] as usize);
-                (0..k).map(move |step| ((w * k + step) as u64, s.entity, s.donor_episode, s.donor_t + step as u32))
-            })
-            .collect();
-        let path = data.join(&manifest.files[d].path);
-        let clock = std::time::Instant::now();
-        let batch = read_file(&path, Some(&gather_cols))?;
-        timing.read_seconds += clock.elapsed().as_secs_f64();
-        let clock = std::time::Instant::now();
-        let index = RowIndex::new(&batch, &path);
-        let rows: Vec<u32> = reqs.iter().map(|&(_, _, e, t)| index.row(e, t)).collect::<Result<_, _>>()?;
-        let ents: Vec<u16> = reqs.iter().map(|r| r.1).collect();
-        let mut cols: Vec<ArrayRef> = vec![Arc::new(UInt64Array::from_iter_values(reqs.iter().map(|r| r.0))), Arc::new(UInt16Array::from(ents.clone()))];
-        for (((name, slices), w), field) in columns.iter().zip(&widths).zip(spill_schema.fields().iter().skip(2)) {
-            let list = batch.column_by_name(name).expect("projected state column").as_fixed_size_list();
-            cols.push(gather_slices(list, &rows, &ents, slices, *w, field));
-        }
-        let gathered = RecordBatch::try_new(spill_schema.clone(), cols).map_err(arrow_err(&path))?;
-        timing.take_seconds += clock.elapsed().as_secs_f64();
-        let clock = std::time::Instant::now();
-        // Split by base file (requests are in output-row order) and spill.
-        let mut start = 0;
-        while start < reqs.len() {
-            let b = locate(windows[reqs[start].0 as usize / k].episode)?;
-            let end_row = (base_ranges[b].end * k) as u64;
-            let end = start + reqs[start..].partition_point(|r| r.0 < end_row);
-            let path = spill.join(format!("b{b:05}-d{d:05}.parquet"));
-            write_spill(&path, &gathered.slice(start, end - start))?;
-            spill_files[b].push(path);
-            start = end;
-        }
-        timing.spill_seconds += clock.elapsed().as_secs_f64();
-    }
-    pb.finish_and_clear();
-    drop(by_donor);
-    drop(window_of);
-
-    // Pass 2: splice per base file.
-    let mut writer = TableWriter::create(out, "counterfactuals", schema.clone(), options)?;
-    let mut stats = timing;
-    let pb = bar(manifest.files.len() as u64, "augment: counterfactuals");
-    for (b, range) in base_ranges.iter().enumerate() {
-        pb.inc(1);
-        if range.is_empty() {
-            continue;
-        }
-        let path = data.join(&manifest.files[b].path);
-        let clock = std::time::Instant::now();
-        let base = read_file(&path, None)?;
-        stats.read_seconds += clock.elapsed().as_secs_f64();
-        let clock = std::time::Instant::now();
-        let index = RowIndex::new(&base, &path);
-        let mut rows = Vec::with_capacity(range.len() * k);
-        for win in &windows[range.clone()] {
-            for step in 0..k {
-                rows.push(index.row(win.episode, win.t + step as u32)?);
-            }
-        }
-        // The state columns are copied once, straight from the base rows, into buffers whose
-        // entity slices the donors then overwrite; the other columns are taken.
-        let mut state: Vec<StateColumn> = columns.iter().map(|(name, slices)| StateColumn::gather(&base, name, slices.clone(), &rows)).collect();
-        stats.take_seconds += clock.elapsed().as_secs_f64();
-        let row0 = (range.start * k) as u64;
-        for sp in &spill_files[b] {
-            let clock = std::time::Instant::now();
-            let donors = read_file(sp, None)?;
-            stats.spill_seconds += clock.elapsed().as_secs_f64();
-            let clock = std::time::Instant::now();
-            let out_rows = donors.column(0).as_primitive::<UInt64Type>();
-            let ents = donors.column(1).as_primitive::<UInt16Type>();
-            for col in state.iter_mut() {
-                let src = donors.column_by_name(col.name).expect("spill files hold every state column");
-                col.splice_from(src, out_rows, ents, row0);
-            }
-            stats.splice_seconds += clock.elapsed().as_secs_f64();
-        }
-        let clock = std::time::Instant::now();
-        let rows = UInt32Array::from(rows);
-        let mut taken: Vec<ArrayRef> = Vec::with_capacity(base.num_columns());
-        for (field, column) in base.schema().fields().iter().zip(base.columns()) {
-            taken.push(match state.iter().position(|c| c.name == field.name()) {
-                Some(i) => state.swap_remove(i).into_array(field),
-                None => take(column, &rows, None).map_err(arrow_err(&path))?,
-            });
-        }
-        let mut cf = RecordBatch::try_new(base.schema(), taken).map_err(arrow_err(&path))?;
-        drop(base);
-        stats.take_seconds += clock.elapsed().as_secs_f64();
-        let clock = std::time::Instant::now();
-        if has_goal {
-            cf = recompute_goals(spec, cf).map_err(arrow_err(&path))?;
-        }
-        // Provenance columns.
-        let wins = &windows[range.clone()];
-        let n = wins.len() * k;
-        let mut window_ids = UInt64Builder::with_capacity(n);
-        let mut steps = UInt32Builder::with_capacity(n);
-        let mut copies = UInt32Builder::with_capacity(n);
-        let mut names = ListBuilder::new(StringBuilder::new());
-        let mut donor_eps = ListBuilder::new(UInt64Builder::new());
-        let mut donor_ts = ListBuilder::new(UInt32Builder::new());
-        for (i, win) in wins.iter().enumerate() {
-            for step in 0..k {
-                window_ids.append_value((range.start + i) as u64);
-                steps.append_value(step as u32);
-                copies.append_value(win.copy);
-                for s in &plan[win.swaps.clone()] {
-                    names.values().append_value(&objects[s.entity as usize]);
-                    donor_eps.values().append_value(s.donor_episode);
-                    donor_ts.values().append_value(s.donor_t + step as u32);
+    let pb = bar(n_files as u64, "augment: gather donors");
+    let gathered: Vec<(Vec<(usize, PathBuf)>, MaterializeStats)> = {
+        use rayon::prelude::*;
+        bucket_files
+            .par_iter()
+            .enumerate()
+            .map(|(d, requests)| -> Result<_, AugmentError> {
+                pb.inc(1);
+                let mut timing = MaterializeStats::default();
+                let mut spilled = Vec::new();
+                if requests.is_empty() {
+                    return Ok((spilled, timing));
                 }
-                names.append(true);
-                donor_eps.append(true);
-                donor_ts.append(true);
-            }
-            stats.swapped_entity_windows += win.swaps.len() as u64;
-        }
-        let mut cols = cf.columns().to_vec();
-        cols.push(Arc::new(window_ids.finish()));
-        cols.push(Arc::new(steps.finish()));
-        cols.push(Arc::new(copies.finish()));
-        cols.push(Arc::new(names.finish()));
-        cols.push(Arc::new(donor_eps.finish()));
-        cols.push(Arc::new(donor_ts.finish()));
-        let out_batch = RecordBatch::try_new(schema.clone(), cols).map_err(arrow_err(&path))?;
-        stats.windows += wins.len() as u64;
-        stats.rows += n as u64;
-        stats.splice_seconds += clock.elapsed().as_secs_f64();
-        let clock = std::time::Instant::now();
-        writer.write_episodes(&out_batch)?;
-        stats.write_seconds += clock.elapsed().as_secs_f64();
-    }
+                let path = data.join(&manifest.files[d].path);
+                let clock = std::time::Instant::now();
+                let batch = read_file(&path, Some(&gather_cols))?;
+                timing.read_seconds += clock.elapsed().as_secs_f64();
+                let index = RowIndex::new(&batch, &path);
+                for (c, request_file) in requests.iter().enumerate() {
+                    let clock = std::time::Instant::now();
+                    let reqs = read_spill(request_file)?;
+                    timing.spill_seconds += clock.elapsed().as_secs_f64();
+                    let clock = std::time::Instant::now();
+                    let (wins, ents, deps, dts) = (
+                        reqs.column(0).as_primitive::<UInt64Type>().values(),
+                        reqs.column(1).as_primitive::<UInt16Type>().values(),
+                        reqs.column(2).as_primitive::<UInt64Type>().values(),
+                        reqs.column(3).as_primitive::<UInt32Type>().values(),
+                    );
+                    // One row per (swap, step), in output-row order.
+                    let n = reqs.num_rows() * k;
+                    let (mut out_rows, mut rows, mut row_ents) = (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
+                    for i in 0..reqs.num_rows() {
+                        for step in 0..k {
+                            out_rows.push(wins[i] * k as u64 + step as u64);
+                            rows.push(index.row(deps[i], dts[i] + step as u32)?);
+                            row_ents.push(ents[i]);
+                        }
+                    }
+                    let mut cols: Vec<ArrayRef> = vec![Arc::new(UInt64Array::from(out_rows.clone())), Arc::new(UInt16Array::from(row_ents.clone()))];
+                    for (((name, slices), w), field) in columns.iter().zip(&widths).zip(spill_schema.fields().iter().skip(2)) {
+                        let list = batch.column_by_name(name).expect("projected state column").as_fixed_size_list();
+                        cols.push(gather_slices(list, &rows, &row_ents, slices, *w, field));
+                    }
+                    let gathered = RecordBatch::try_new(spill_schema.clone(), cols).map_err(arrow_err(&path))?;
+                    timing.take_seconds += clock.elapsed().as_secs_f64();
+                    let clock = std::time::Instant::now();
+                    let mut start = 0;
+                    while start < n {
+                        let b = base_of_window(out_rows[start] / k as u64);
+                        let end_row = window_start[b + 1] * k as u64;
+                        let end = start + out_rows[start..].partition_point(|&r| r < end_row);
+                        let path = spill.join(format!("b{b:05}-d{d:05}-{c:05}.arrow"));
+                        write_spill(&path, &gathered.slice(start, end - start))?;
+                        spilled.push((b, path));
+                        start = end;
+                    }
+                    timing.spill_seconds += clock.elapsed().as_secs_f64();
+                }
+                Ok((spilled, timing))
+            })
+            .collect::<Result<_, _>>()?
+    };
     pb.finish_and_clear();
+    let mut spill_files: Vec<Vec<PathBuf>> = vec![Vec::new(); n_files];
+    for (spilled, timing) in gathered {
+        stats.add_seconds(&timing);
+        for (b, path) in spilled {
+            spill_files[b].push(path);
+        }
+    }
+
+    // Pass 2: splice per base file, in order; a writer thread encodes and writes the previous
+    // shard while the next is spliced.
+    let writer = TableWriter::create(out, "counterfactuals", schema.clone(), options)?;
+    let pb = bar(n_files as u64, "augment: counterfactuals");
+    let mut cursor = PlanCursor::new(plan_dir, &plan_manifest, &objects);
+    let ((mut writer, write_seconds), finished) = std::thread::scope(|scope| -> Result<((TableWriter, f64), Result<(), AugmentError>), AugmentError> {
+        let (tx, rx) = std::sync::mpsc::sync_channel::<RecordBatch>(1);
+        let writing = scope.spawn(move || -> Result<(TableWriter, f64), TableError> {
+            let mut writer = writer;
+            let mut seconds = 0.0;
+            for batch in rx {
+                let clock = std::time::Instant::now();
+                writer.write_episodes(&batch)?;
+                seconds += clock.elapsed().as_secs_f64();
+            }
+            Ok((writer, seconds))
+        });
+        let mut splice_all = || -> Result<(), AugmentError> {
+            for (b, file) in manifest.files.iter().enumerate() {
+                pb.inc(1);
+                let plan = cursor.take_through(file.last_episode)?;
+                let windows = windows_of(&plan);
+                if windows.is_empty() {
+                    continue;
+                }
+                let path = data.join(&file.path);
+                let clock = std::time::Instant::now();
+                let base = read_file(&path, None)?;
+                stats.read_seconds += clock.elapsed().as_secs_f64();
+                let clock = std::time::Instant::now();
+                let index = RowIndex::new(&base, &path);
+                let mut rows = Vec::with_capacity(windows.len() * k);
+                for win in &windows {
+                    for step in 0..k {
+                        rows.push(index.row(win.episode, win.t + step as u32)?);
+                    }
+                }
+                // The state columns are copied once, straight from the base rows, into buffers
+                // whose entity slices the donors then overwrite; the other columns are taken.
+                let mut state: Vec<StateColumn> = columns.iter().map(|(name, slices)| StateColumn::gather(&base, name, slices.clone(), &rows)).collect();
+                stats.take_seconds += clock.elapsed().as_secs_f64();
+                let row0 = window_start[b] * k as u64;
+                for sp in &spill_files[b] {
+                    let clock = std::time::Instant::now();
+                    let donors = read_spill(sp)?;
+                    stats.spill_seconds += clock.elapsed().as_secs_f64();
+                    let clock = std::time::Instant::now();
+                    let out_rows = donors.column(0).as_primitive::<UInt64Type>();
+                    let ents = donors.column(1).as_primitive::<UInt16Type>();
+                    for col in state.iter_mut() {
+                        let src = donors.column_by_name(col.name).expect("spill files hold every state column");
+                        col.splice_from(src, out_rows, ents, row0);
+                    }
+                    stats.splice_seconds += clock.elapsed().as_secs_f64();
+                }
+                let clock = std::time::Instant::now();
+                let rows = UInt32Array::from(rows);
+                let mut taken: Vec<ArrayRef> = Vec::with_capacity(base.num_columns());
+                for (field, column) in base.schema().fields().iter().zip(base.columns()) {
+                    taken.push(match state.iter().position(|c| c.name == field.name()) {
+                        Some(i) => state.swap_remove(i).into_array(field),
+                        None => take(column, &rows, None).map_err(arrow_err(&path))?,
+                    });
+                }
+                let mut cf = RecordBatch::try_new(base.schema(), taken).map_err(arrow_err(&path))?;
+                drop(base);
+                stats.take_seconds += clock.elapsed().as_secs_f64();
+                let clock = std::time::Instant::now();
+                if has_goal {
+                    cf = recompute_goals(spec, cf).map_err(arrow_err(&path))?;
+                }
+                // Provenance columns.
+                let n = windows.len() * k;
+                let mut window_ids = UInt64Builder::with_capacity(n);
+                let mut steps = UInt32Builder::with_capacity(n);
+                let mut copies = UInt32Builder::with_capacity(n);
+                let mut names = ListBuilder::new(StringBuilder::new());
+                let mut donor_eps = ListBuilder::new(UInt64Builder::new());
+                let mut donor_ts = ListBuilder::new(UInt32Builder::new());
+                for (i, win) in windows.iter().enumerate() {
+                    for step in 0..k {
+                        window_ids.append_value(window_start[b] + i as u64);
+                        steps.append_value(step as u32);
+                        copies.append_value(win.copy);
+                        for s in &plan[win.swaps.clone()] {
+                            names.values().append_value(&objects[s.entity as usize]);
+                            donor_eps.values().append_value(s.donor_episode);
+                            donor_ts.values().append_value(s.donor_t + step as u32);
+                        }
+                        names.append(true);
+                        donor_eps.append(true);
+                        donor_ts.append(true);
+                    }
+                    stats.swapped_entity_windows += win.swaps.len() as u64;
+                }
+                let mut cols = cf.columns().to_vec();
+                cols.push(Arc::new(window_ids.finish()));
+                cols.push(Arc::new(steps.finish()));
+                cols.push(Arc::new(copies.finish()));
+                cols.push(Arc::new(names.finish()));
+                cols.push(Arc::new(donor_eps.finish()));
+                cols.push(Arc::new(donor_ts.finish()));
+                let out_batch = RecordBatch::try_new(schema.clone(), cols).map_err(arrow_err(&path))?;
+                stats.windows += windows.len() as u64;
+                stats.rows += n as u64;
+                stats.splice_seconds += clock.elapsed().as_secs_f64();
+                if tx.send(out_batch).is_err() {
+                    // The writer stopped on an error; it is reported below.
+                    break;
+                }
+            }
+            Ok(())
+        };
+        let spliced = splice_all();
+        drop(tx);
+        let written = writing.join().expect("the writer thread does not panic")?;
+        Ok((written, spliced))
+    })?;
+    finished?;
+    pb.finish_and_clear();
+    let clock = std::time::Instant::now();
     writer.set_stat("windows", stats.windows.into());
     writer.set_stat("swapped_entity_windows", stats.swapped_entity_windows.into());
     writer.finish()?;
+    stats.write_seconds = write_seconds + clock.elapsed().as_secs_f64();
     std::fs::remove_dir_all(spill).map_err(crate::table::io_err(spill))?;
     Ok(stats)
 }
@@ -381,15 +582,27 @@ fn arrow_err(path: &Path) -> impl Fn(arrow::error::ArrowError) -> AugmentError +
     move |e| AugmentError::Table(TableError::Invalid { path: path.to_path_buf(), message: e.to_string() })
 }
 
+/// Spill files are Arrow IPC: the gathered buffers as they are, no Parquet encoding.
 fn write_spill(path: &Path, batch: &RecordBatch) -> Result<(), AugmentError> {
-    let tmp = path.with_extension("parquet.tmp");
-    let file = std::fs::File::create(&tmp).map_err(crate::table::io_err(&tmp))?;
-    let props = parquet::file::properties::WriterProperties::builder().set_compression(parquet::basic::Compression::UNCOMPRESSED).build();
-    let mut w = parquet::arrow::ArrowWriter::try_new(file, batch.schema(), Some(props)).map_err(crate::table::pq_err(&tmp))?;
-    w.write(batch).map_err(crate::table::pq_err(&tmp))?;
-    w.close().map_err(crate::table::pq_err(&tmp))?;
+    let tmp = path.with_extension("arrow.tmp");
+    let file = std::io::BufWriter::new(std::fs::File::create(&tmp).map_err(crate::table::io_err(&tmp))?);
+    let invalid = |e: arrow::error::ArrowError| AugmentError::Table(TableError::Invalid { path: tmp.clone(), message: format!("writing the spill file: {e}") });
+    let mut w = arrow_ipc::writer::FileWriter::try_new(file, &batch.schema()).map_err(invalid)?;
+    w.write(batch).map_err(invalid)?;
+    w.finish().map_err(invalid)?;
+    drop(w);
     std::fs::rename(&tmp, path).map_err(crate::table::io_err(path))?;
     Ok(())
+}
+
+/// Reads a spill file back (one batch).
+fn read_spill(path: &Path) -> Result<RecordBatch, AugmentError> {
+    let file = std::io::BufReader::new(std::fs::File::open(path).map_err(crate::table::io_err(path))?);
+    let invalid = |e: arrow::error::ArrowError| AugmentError::Table(TableError::Invalid { path: path.to_path_buf(), message: format!("reading the spill file: {e}; rerun augment") });
+    let reader = arrow_ipc::reader::FileReader::try_new(file, None).map_err(invalid)?;
+    let schema = reader.schema();
+    let batches: Vec<RecordBatch> = reader.collect::<Result<_, _>>().map_err(invalid)?;
+    arrow::compute::concat_batches(&schema, &batches).map_err(invalid)
 }
 
 /// A fixed-size-list state column's values, copied out so entity slices can be overwritten.

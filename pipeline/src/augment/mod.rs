@@ -15,11 +15,10 @@ pub mod plan;
 mod tests;
 
 use crate::table::{Manifest, TableError, TableOptions, TableWriter, io_err};
-use arrow::array::{ArrayRef, AsArray, DictionaryArray, RecordBatch, StringArray, UInt32Array, UInt64Array};
+use arrow::array::{ArrayRef, AsArray, DictionaryArray, RecordBatch, StringArray};
 use arrow::compute::cast;
-use arrow::datatypes::{DataType, Field, Int32Type, Int64Type, Schema, SchemaRef, UInt32Type, UInt64Type};
+use arrow::datatypes::{DataType, Field, Int32Type, Schema, SchemaRef, UInt64Type};
 use caiac_schemas::EnvSpec;
-use materialize::Swap;
 use plan::PlanParams;
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -166,9 +165,6 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
         )));
     }
     let params = cfg.params(spec);
-    let started = std::time::Instant::now();
-    let (plan, counts, base_windows) = query_plan(cfg, &params)?;
-    let plan_seconds = started.elapsed().as_secs_f64();
 
     // Metadata shared by both tables: the parameters and the inputs' content hashes.
     let mut meta = caiac_schemas::transitions::table_metadata(SWAP_PLAN, spec, &format!("augment:data={}:influence={}", cfg.data.display(), cfg.influence.display()));
@@ -181,18 +177,21 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
     meta.insert("caiac.augment.data_hash".into(), data.content_hash());
     meta.insert("caiac.augment.influence_hash".into(), influence.content_hash());
     std::fs::create_dir_all(&cfg.out).map_err(io_err(&cfg.out))?;
-    write_plan(&cfg.out.join(SWAP_PLAN), meta.clone(), &plan, &params.objects, &counts, cfg.options)?;
+    let plan_dir = cfg.out.join(SWAP_PLAN);
+    let started = std::time::Instant::now();
+    let (swaps, entities, base_windows) = query_plan(cfg, &params, &plan_dir, meta.clone())?;
+    let plan_seconds = started.elapsed().as_secs_f64();
 
     let started = std::time::Instant::now();
     let input_schema = crate::table::file_schema(&cfg.data.join(&data.files[0].path))?;
     meta.insert(caiac_schemas::metadata::TABLE.into(), COUNTERFACTUALS.into());
     let schema = materialize::counterfactual_schema(&input_schema, meta);
     let spill = cfg.out.join(".counterfactuals.spill");
-    let stats = materialize::materialize(spec, &cfg.data, &data, &plan, params.window, &cfg.out.join(COUNTERFACTUALS), &spill, schema, cfg.options, cfg.progress)?;
+    let stats = materialize::materialize(spec, &cfg.data, &data, &plan_dir, params.window, &cfg.out.join(COUNTERFACTUALS), &spill, schema, cfg.options, cfg.progress)?;
     Ok(AugmentSummary {
         base_windows,
-        entities: counts,
-        swaps: plan.len() as u64,
+        entities,
+        swaps,
         counterfactual_windows: stats.windows,
         counterfactual_rows: stats.rows,
         plan_seconds,
@@ -201,39 +200,55 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
     })
 }
 
-/// Runs the plan queries in DataFusion: the plan rows, per-entity counts, base windows.
-fn query_plan(cfg: &AugmentConfig, params: &PlanParams) -> Result<(Vec<Swap>, Vec<EntityCounts>, u64), AugmentError> {
-    let (data, influence, memory_limit, params) = (cfg.data.clone(), cfg.influence.clone(), cfg.memory_limit, params.clone());
+/// Runs the plan queries in DataFusion and streams the plan rows into the swap plan table at
+/// `dir` (with the per-entity counts in its manifest stats); returns the number of swaps, the
+/// per-entity counts and the number of base windows.
+fn query_plan(cfg: &AugmentConfig, params: &PlanParams, dir: &Path, meta: std::collections::HashMap<String, String>) -> Result<(u64, Vec<EntityCounts>, u64), AugmentError> {
+    let (data, influence, memory_limit, params, dir, options) = (cfg.data.clone(), cfg.influence.clone(), cfg.memory_limit, params.clone(), dir.to_path_buf(), cfg.options);
     crate::sql::block_on(async move {
         let params = &params;
         let ctx = crate::sql::bounded_session(memory_limit)?;
         crate::sql::register(&ctx, "transitions", &data).await?;
         crate::sql::register(&ctx, "influence", &influence).await?;
-        // Streamed: each result batch is turned into compact plan rows (32 bytes each) and
-        // dropped, so DataFusion's result batches are never all held at once.
+        // Streamed: each result batch goes to the table writer and is dropped, so DataFusion's
+        // result batches are never all held at once. The last episode of a batch waits for the
+        // next batch, so that an episode never spans two files.
         use futures::StreamExt;
+        let schema = swap_plan_schema(meta);
+        let mut writer = TableWriter::create(&dir, SWAP_PLAN, schema.clone(), options)?;
+        let names = Arc::new(StringArray::from(params.objects.clone()));
         let mut stream = ctx.sql(&plan::swap_plan_sql(params)).await?.execute_stream().await?;
-        let mut swaps = Vec::new();
+        let mut pending: Option<RecordBatch> = None;
+        let mut swaps = 0u64;
         while let Some(b) = stream.next().await {
             let b = b?;
-            let col = |i: usize, ty: &DataType| cast(b.column(i), ty);
-            let ep = col(0, &DataType::UInt64)?;
-            let t = col(1, &DataType::UInt32)?;
-            let copy = col(2, &DataType::UInt32)?;
-            let dep = col(4, &DataType::UInt64)?;
-            let dt = col(5, &DataType::UInt32)?;
-            let ent = col(6, &DataType::Int64)?;
-            let (ep, t, copy, dep, dt, ent) = (
-                ep.as_primitive::<UInt64Type>(),
-                t.as_primitive::<UInt32Type>(),
-                copy.as_primitive::<UInt32Type>(),
-                dep.as_primitive::<UInt64Type>(),
-                dt.as_primitive::<UInt32Type>(),
-                ent.as_primitive::<Int64Type>(),
-            );
-            for r in 0..b.num_rows() {
-                swaps.push(Swap { episode: ep.value(r), t: t.value(r), copy: copy.value(r), entity: ent.value(r) as u16, donor_episode: dep.value(r), donor_t: dt.value(r) });
+            if b.num_rows() == 0 {
+                continue;
             }
+            swaps += b.num_rows() as u64;
+            let col = |i: usize, ty: &DataType| cast(b.column(i), ty);
+            let keys = cast(b.column(6), &DataType::Int32)?;
+            let cols: Vec<ArrayRef> = vec![
+                col(0, &DataType::UInt64)?,
+                col(1, &DataType::UInt32)?,
+                col(2, &DataType::UInt32)?,
+                Arc::new(DictionaryArray::<Int32Type>::try_new(keys.as_primitive::<Int32Type>().clone(), names.clone())?),
+                col(4, &DataType::UInt64)?,
+                col(5, &DataType::UInt32)?,
+            ];
+            let batch = RecordBatch::try_new(schema.clone(), cols)?;
+            let batch = match pending.take() {
+                Some(p) => arrow::compute::concat_batches(&schema, [&p, &batch])?,
+                None => batch,
+            };
+            let episodes = batch.column(0).as_primitive::<UInt64Type>().values();
+            let last = episodes[episodes.len() - 1];
+            let cut = episodes.partition_point(|&e| e < last);
+            writer.write_episodes(&batch.slice(0, cut))?;
+            pending = Some(batch.slice(cut, batch.num_rows() - cut));
+        }
+        if let Some(p) = pending {
+            writer.write_episodes(&p)?;
         }
         let mut counts: BTreeMap<String, EntityCounts> = params
             .objects
@@ -251,38 +266,10 @@ fn query_plan(cfg: &AugmentConfig, params: &PlanParams) -> Result<(Vec<Swap>, Ve
                 base_windows = v(3, r);
             }
         }
-        let counts = params.objects.iter().map(|n| counts.remove(n).expect("every object counted")).collect();
+        let counts: Vec<EntityCounts> = params.objects.iter().map(|n| counts.remove(n).expect("every object counted")).collect();
+        writer.set_stat("entities", serde_json::to_value(&counts).expect("serializes"));
+        writer.finish()?;
         Ok((swaps, counts, base_windows))
     })
     .map_err(|e| AugmentError::Config(format!("the query runtime failed: {e}")))?
-}
-
-/// Writes the swap plan table, in chunks that end on episode boundaries.
-fn write_plan(dir: &Path, meta: std::collections::HashMap<String, String>, plan: &[Swap], objects: &[String], counts: &[EntityCounts], options: TableOptions) -> Result<(), AugmentError> {
-    let schema = swap_plan_schema(meta);
-    let mut w = TableWriter::create(dir, SWAP_PLAN, schema.clone(), options)?;
-    let names = Arc::new(StringArray::from(objects.to_vec()));
-    let mut start = 0;
-    while start < plan.len() {
-        let mut end = (start + 64 * 1024).min(plan.len());
-        while end < plan.len() && plan[end].episode == plan[end - 1].episode {
-            end += 1;
-        }
-        let rows = &plan[start..end];
-        let keys = arrow::array::Int32Array::from_iter_values(rows.iter().map(|s| s.entity as i32));
-        let cols: Vec<ArrayRef> = vec![
-            Arc::new(UInt64Array::from_iter_values(rows.iter().map(|s| s.episode))),
-            Arc::new(UInt32Array::from_iter_values(rows.iter().map(|s| s.t))),
-            Arc::new(UInt32Array::from_iter_values(rows.iter().map(|s| s.copy))),
-            Arc::new(DictionaryArray::<Int32Type>::try_new(keys, names.clone()).expect("keys index the entity names")),
-            Arc::new(UInt64Array::from_iter_values(rows.iter().map(|s| s.donor_episode))),
-            Arc::new(UInt32Array::from_iter_values(rows.iter().map(|s| s.donor_t))),
-        ];
-        let batch = RecordBatch::try_new(schema.clone(), cols).map_err(|e| AugmentError::Config(format!("internal error building the swap plan: {e}")))?;
-        w.write_episodes(&batch)?;
-        start = end;
-    }
-    w.set_stat("entities", serde_json::to_value(counts).expect("serializes"));
-    w.finish()?;
-    Ok(())
 }

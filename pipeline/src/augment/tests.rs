@@ -5,7 +5,7 @@ use super::*;
 use crate::episodes::{Episode, episodes_to_batch, random_episode};
 use crate::table::read_table;
 use arrow::array::{Array, AsArray};
-use arrow::datatypes::{Float32Type, Float64Type};
+use arrow::datatypes::{Float32Type, Float64Type, Int64Type, UInt32Type};
 use caiac_schemas::TransitionsLayout;
 use proptest::prelude::*;
 use std::collections::{HashMap, HashSet};

@@ -478,7 +478,7 @@ fn print_job_summary(job: &job::JobFile, runs: &[job::StageRun], seconds: f64) {
     }
     let summary = std::fs::read_to_string(job.dir.join("report/summary.json")).ok().and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
     if let Some(s) = summary {
-        println!("  influence ROC AUC {} at theta {}", s["influence"]["auc_objects"], s["influence"]["threshold"]);
+        println!("  influence ROC AUC {} (vs the paper's 7 cm ground truth {}) at theta {}", s["influence"]["auc_objects"], s["influence"]["auc_proximity"], s["influence"]["threshold"]);
         println!("  counterfactual rows {}, swaps {}", s["augment"]["counterfactual_rows"], s["augment"]["swaps"]);
         for m in s["validation"]["methods"].as_array().into_iter().flatten() {
             println!("  {:<12} median log-lik {:.1}, above real 5%: {:.2}", m["method"].as_str().unwrap_or("?"), m["median"].as_f64().unwrap_or(f64::NAN), m["above_real_q05"].as_f64().unwrap_or(f64::NAN));
@@ -725,6 +725,7 @@ fn execute(cli: Cli) -> Result<(), Failure> {
                 .map_err(|e| Failure::bad_input(e.to_string()))?;
             let fmt = |a: Option<f64>| a.map(|x| format!("{x:.4}")).unwrap_or_else(|| "n/a (one class)".into());
             println!("ROC AUC of CAI vs the simulator oracle over {} object (state, entity) pairs: {}", e.pairs, fmt(e.auc_objects));
+            println!("ROC AUC vs the paper's ground truth (gripper within {} m of the object): {}", caiac_pipeline::metrics::PROXIMITY, fmt(e.auc_proximity));
             for (name, auc, n) in &e.per_entity {
                 println!("  {name:<10} {} ({n} pairs)", fmt(*auc));
             }

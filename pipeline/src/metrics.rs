@@ -81,6 +81,9 @@ pub fn youden_threshold(scores: &[f32], labels: &[bool]) -> Option<(f64, f64, f6
 pub struct InfluenceEvaluation {
     /// AUC over all object entities' (state, entity) pairs.
     pub auc_objects: Option<f64>,
+    /// AUC of the same scores against the paper's ground truth, "the gripper within
+    /// [`PROXIMITY`] m of the object" (`None` for oracle tables without `distance`).
+    pub auc_proximity: Option<f64>,
     pub per_entity: Vec<(String, Option<f64>, usize)>,
     pub pairs: usize,
     #[serde(skip)]
@@ -95,42 +98,49 @@ fn entity_names(b: &RecordBatch) -> Vec<String> {
     d.keys().values().iter().map(|&k| names.value(k as usize).to_string()).collect()
 }
 
+/// The paper's proximity ground truth on push: the gripper within 7 cm of the object.
+pub const PROXIMITY: f32 = 0.07;
+
 /// Joins the influence table with the oracle table on (episode, t, entity) and computes ROC
 /// AUC of the raw CAI against `influenced`, for object entities (the agent is always
 /// influenced, so it has one class only).
 pub fn evaluate_influence(influence: &Path, oracle: &Path, agent: &str) -> Result<InfluenceEvaluation, TableError> {
     let (_, ob) = read_table(oracle)?;
-    let mut label: HashMap<(u64, u32, String), bool> = HashMap::new();
+    let mut label: HashMap<(u64, u32, String), (bool, Option<bool>)> = HashMap::new();
     for b in &ob {
         let ep = b.column_by_name("episode").unwrap().as_primitive::<UInt64Type>();
         let t = b.column_by_name("t").unwrap().as_primitive::<UInt32Type>();
         let inf = b.column_by_name("influenced").unwrap().as_boolean();
+        let near = b.column_by_name("distance").map(|d| d.as_primitive::<Float32Type>());
         for (r, name) in entity_names(b).into_iter().enumerate() {
-            label.insert((ep.value(r), t.value(r), name), inf.value(r));
+            label.insert((ep.value(r), t.value(r), name), (inf.value(r), near.map(|d| d.value(r) < PROXIMITY)));
         }
     }
     let (_, ib) = read_table(influence)?;
     let mut per: HashMap<String, (Vec<f32>, Vec<bool>)> = HashMap::new();
-    let (mut scores, mut labels) = (Vec::new(), Vec::new());
+    let (mut scores, mut labels, mut near) = (Vec::new(), Vec::new(), Vec::new());
     for b in &ib {
         let ep = b.column_by_name("episode").unwrap().as_primitive::<UInt64Type>();
         let t = b.column_by_name("t").unwrap().as_primitive::<UInt32Type>();
         let cai = b.column_by_name("cai").unwrap().as_primitive::<Float32Type>();
         for (r, name) in entity_names(b).into_iter().enumerate() {
-            if let Some(&l) = label.get(&(ep.value(r), t.value(r), name.clone())) {
+            if let Some(&(l, close)) = label.get(&(ep.value(r), t.value(r), name.clone())) {
                 let e = per.entry(name.clone()).or_default();
                 e.0.push(cai.value(r));
                 e.1.push(l);
                 if name != agent {
                     scores.push(cai.value(r));
                     labels.push(l);
+                    near.push(close);
                 }
             }
         }
     }
     let mut per_entity: Vec<(String, Option<f64>, usize)> = per.iter().map(|(n, (s, l))| (n.clone(), roc_auc(s, l), s.len())).collect();
     per_entity.sort_by(|a, b| a.0.cmp(&b.0));
-    Ok(InfluenceEvaluation { auc_objects: roc_auc(&scores, &labels), per_entity, pairs: scores.len(), scores, labels })
+    let near: Option<Vec<bool>> = near.into_iter().collect();
+    let auc_proximity = near.and_then(|n| roc_auc(&scores, &n));
+    Ok(InfluenceEvaluation { auc_objects: roc_auc(&scores, &labels), auc_proximity, per_entity, pairs: scores.len(), scores, labels })
 }
 
 #[cfg(test)]

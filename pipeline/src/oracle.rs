@@ -13,8 +13,12 @@
 //! `epsilon` (default 1e-4 in observation units, i.e. 0.1 mm) sits far above that round-off
 //! and far below any contact-driven motion.
 //!
-//! Output: the oracle table (`episode`, `t`, `entity`, `spread`, `influenced`), one row per
-//! sampled transition and entity, sorted by (episode, t, entity in spec order).
+//! Output: the oracle table (`episode`, `t`, `entity`, `spread`, `influenced`, `distance`), one
+//! row per sampled transition and entity, sorted by (episode, t, entity in spec order).
+//! `distance` is the distance in `s_t` between the agent's and the entity's positions (the
+//! first three observation dims of each entity's slice: grip and cube positions in the Fetch
+//! layouts): the paper's own ground truth was "gripper within 7 cm of the object" (METHOD.md
+//! section 6), so reports give the AUC against that too, for comparison with the paper.
 
 use crate::sim::{self, FetchEnv, Rng, SimState};
 use crate::table::{Manifest, TableError, TableOptions, TableWriter, io_err, pq_err};
@@ -70,6 +74,7 @@ pub fn oracle_schema(spec: &EnvSpec, source: &str) -> Arc<Schema> {
             Field::new("entity", DataType::Dictionary(Box::new(DataType::Int32), Box::new(DataType::Utf8)), false),
             Field::new("spread", DataType::Float32, false),
             Field::new("influenced", DataType::Boolean, false),
+            Field::new("distance", DataType::Float32, false),
         ])
         .with_metadata(table_metadata("oracle", spec, source)),
     )
@@ -174,6 +179,14 @@ pub fn entity_spreads(env: &mut FetchEnv<'_>, spec: &EnvSpec, dims: &[Vec<usize>
         .collect()
 }
 
+/// Per entity, the distance between the agent's position and the entity's position in `obs`
+/// (the first three dims of each entity's observation slice; 0 for the agent itself).
+pub fn agent_distances(spec: &EnvSpec, obs: &[f32]) -> Vec<f32> {
+    let pos = |e: &caiac_schemas::env::Entity| &obs[e.obs.start..e.obs.start + 3.min(e.obs.len())];
+    let agent = pos(spec.agent());
+    spec.entities.iter().map(|e| pos(e).iter().zip(agent).map(|(a, b)| (a - b) * (a - b)).sum::<f32>().sqrt()).collect()
+}
+
 /// Runs the oracle and writes its table at `cfg.out`.
 pub fn run(spec: &EnvSpec, cfg: &OracleConfig) -> Result<Manifest, OracleError> {
     if cfg.actions < 2 {
@@ -186,7 +199,7 @@ pub fn run(spec: &EnvSpec, cfg: &OracleConfig) -> Result<Manifest, OracleError> 
     let (_, samples) = read_samples(cfg, spec)?;
     let model = sim::load_model(task.n_cubes).map_err(|e| OracleError::Config(e.to_string()))?;
     let dims: Vec<Vec<usize>> = spec.entities.iter().map(|e| e.predicted_indices()).collect();
-    let spreads: Vec<Vec<f64>> = samples
+    let spreads: Vec<(Vec<f64>, Vec<f32>)> = samples
         .par_iter()
         .map_init(
             || FetchEnv::new(&model, task).expect("scene matches the task"),
@@ -197,10 +210,14 @@ pub fn run(spec: &EnvSpec, cfg: &OracleConfig) -> Result<Manifest, OracleError> 
                     mocap_pos: [s.mocap[0], s.mocap[1], s.mocap[2]],
                 };
                 let mut rng = Rng::for_episode(cfg.seed ^ 0x6f72_6163_6c65, (s.episode << 24) | s.t as u64);
-                entity_spreads(env, spec, &dims, &state, cfg.actions, &mut rng)
+                env.restore(&state);
+                let distances = agent_distances(spec, &env.observation());
+                (entity_spreads(env, spec, &dims, &state, cfg.actions, &mut rng), distances)
             },
         )
         .collect();
+    let distances: Vec<f32> = spreads.iter().flat_map(|(_, d)| d.iter().copied()).collect();
+    let spreads: Vec<Vec<f64>> = spreads.into_iter().map(|(s, _)| s).collect();
 
     let n_ent = spec.entities.len();
     let rows = samples.len() * n_ent;
@@ -226,6 +243,7 @@ pub fn run(spec: &EnvSpec, cfg: &OracleConfig) -> Result<Manifest, OracleError> 
             entity,
             Arc::new(Float32Array::from(spread)),
             Arc::new(influenced),
+            Arc::new(Float32Array::from(distances)),
         ],
     )
     .map_err(|e| OracleError::Config(format!("internal error: {e}")))?;
@@ -252,5 +270,19 @@ mod tests {
         assert_eq!(a, sample_indices(1000, 50, &mut Rng::seed_from_u64(1)));
         assert_ne!(a, sample_indices(1000, 50, &mut Rng::seed_from_u64(2)));
         assert_eq!(sample_indices(5, 10, &mut Rng::seed_from_u64(1)), vec![0, 1, 2, 3, 4]);
+    }
+
+    #[test]
+    fn agent_distances_use_the_first_three_dims_of_each_slice() {
+        let spec = EnvSpec::builtin("push2").unwrap();
+        let mut obs = vec![0.0f32; spec.obs_dim];
+        obs[..3].copy_from_slice(&[1.0, 2.0, 3.0]); // grip position
+        let cube0 = spec.entities[1].obs.start;
+        obs[cube0..cube0 + 3].copy_from_slice(&[1.0, 2.0, 3.5]);
+        obs[cube0 + 3] = 9.0; // euler angles do not count
+        let cube1 = spec.entities[2].obs.start;
+        obs[cube1..cube1 + 3].copy_from_slice(&[4.0, 6.0, 3.0]);
+        let d = agent_distances(&spec, &obs);
+        assert_eq!(d, vec![0.0, 0.5, 5.0]);
     }
 }

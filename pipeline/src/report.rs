@@ -113,11 +113,13 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
     if dir.join("oracle/manifest.json").exists() && dir.join("influence/manifest.json").exists() {
         let e = evaluate_influence(&dir.join("influence"), &dir.join("oracle"), &spec.agent().name)?;
         let curve = roc_curve(&e.scores, &e.labels);
-        summary["influence"] = json!({ "auc_objects": e.auc_objects, "per_entity": e.per_entity, "pairs": e.pairs, "threshold": theta_value, "calibration": theta });
+        summary["influence"] = json!({ "auc_objects": e.auc_objects, "auc_proximity": e.auc_proximity, "per_entity": e.per_entity, "pairs": e.pairs, "threshold": theta_value, "calibration": theta });
         md += &format!(
-            "## Influence detection\n\nROC AUC of CAI against the simulator oracle over {} object (state, entity) pairs: **{}**. Threshold theta = {:.4}.\n\n![ROC curve](roc.svg)\n\n",
+            "## Influence detection\n\nROC AUC of CAI against the simulator oracle over {} object (state, entity) pairs: **{}**. Against the paper's ground truth (gripper within {} m of the object; the paper reports about 0.9): {}. Threshold theta = {:.4}.\n\n![ROC curve](roc.svg)\n\n",
             e.pairs,
             e.auc_objects.map_or("n/a".into(), |a| format!("{a:.3}")),
+            crate::metrics::PROXIMITY,
+            e.auc_proximity.map_or("n/a".into(), |a| format!("{a:.3}")),
             theta_value
         );
         plot_roc(&tmp.join("roc.svg"), &curve)?;

@@ -807,11 +807,12 @@ fn execute(cli: Cli) -> Result<(), Failure> {
             let s = augment::run(&spec, &cfg).map_err(|e| Failure::failed(e.to_string()))?;
             let wall = started.elapsed().as_secs_f64();
             println!(
-                "bench augment {env}: {} base transitions in files of {rows_per_file} rows (generated in {generated:.1} s), window {window}, copies {copies}: {} swaps, {} counterfactual rows in {wall:.1} s (plan {:.1} s, materialize {:.1} s) = {:.0} rows/s; peak RSS {:.0} MiB (before augment {:.0} MiB)",
+                "bench augment {env}: {} base transitions in files of {rows_per_file} rows (generated in {generated:.1} s), window {window}, copies {copies}: {} swaps, {} counterfactual rows in {wall:.1} s (plan {:.1} s of which counts {:.1} s, materialize {:.1} s) = {:.0} rows/s; peak RSS {:.0} MiB (before augment {:.0} MiB)",
                 episodes * 100,
                 s.swaps,
                 s.counterfactual_rows,
                 s.plan_seconds,
+                s.counts_seconds,
                 s.materialize_seconds,
                 s.counterfactual_rows as f64 / wall,
                 bench::peak_rss_mib(),
@@ -819,8 +820,8 @@ fn execute(cli: Cli) -> Result<(), Failure> {
             );
             let m = &s.materialize;
             println!(
-                "  materialize: read {:.1} s, take {:.1} s, spill {:.1} s, splice {:.1} s, write {:.1} s",
-                m.read_seconds, m.take_seconds, m.spill_seconds, m.splice_seconds, m.write_seconds
+                "  materialize (CPU seconds per phase; the writer thread and the parallel donor gather overlap): index {:.1} s, read {:.1} s, take {:.1} s, spill {:.1} s, splice {:.1} s, write {:.1} s",
+                m.index_seconds, m.read_seconds, m.take_seconds, m.spill_seconds, m.splice_seconds, m.write_seconds
             );
             if !keep {
                 let _ = std::fs::remove_dir_all(&dir);

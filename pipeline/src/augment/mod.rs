@@ -21,7 +21,6 @@ use arrow::datatypes::{DataType, Field, Int32Type, Schema, SchemaRef, UInt64Type
 use caiac_schemas::EnvSpec;
 use plan::PlanParams;
 use serde::Serialize;
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -119,6 +118,8 @@ pub struct AugmentSummary {
     pub counterfactual_windows: u64,
     pub counterfactual_rows: u64,
     pub plan_seconds: f64,
+    /// Of `plan_seconds`: the per-entity counts query (a second pass over the same CTEs).
+    pub counts_seconds: f64,
     pub materialize_seconds: f64,
     /// Where the materialization's time went.
     pub materialize: materialize::MaterializeStats,
@@ -179,7 +180,7 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
     std::fs::create_dir_all(&cfg.out).map_err(io_err(&cfg.out))?;
     let plan_dir = cfg.out.join(SWAP_PLAN);
     let started = std::time::Instant::now();
-    let (swaps, entities, base_windows) = query_plan(cfg, &params, &plan_dir, meta.clone())?;
+    let (swaps, entities, base_windows, counts_seconds) = query_plan(cfg, &params, &plan_dir, meta.clone())?;
     let plan_seconds = started.elapsed().as_secs_f64();
 
     let started = std::time::Instant::now();
@@ -195,6 +196,7 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
         counterfactual_windows: stats.windows,
         counterfactual_rows: stats.rows,
         plan_seconds,
+        counts_seconds,
         materialize_seconds: started.elapsed().as_secs_f64(),
         materialize: stats,
     })
@@ -203,7 +205,7 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
 /// Runs the plan queries in DataFusion and streams the plan rows into the swap plan table at
 /// `dir` (with the per-entity counts in its manifest stats); returns the number of swaps, the
 /// per-entity counts and the number of base windows.
-fn query_plan(cfg: &AugmentConfig, params: &PlanParams, dir: &Path, meta: std::collections::HashMap<String, String>) -> Result<(u64, Vec<EntityCounts>, u64), AugmentError> {
+fn query_plan(cfg: &AugmentConfig, params: &PlanParams, dir: &Path, meta: std::collections::HashMap<String, String>) -> Result<(u64, Vec<EntityCounts>, u64, f64), AugmentError> {
     let (data, influence, memory_limit, params, dir, options) = (cfg.data.clone(), cfg.influence.clone(), cfg.memory_limit, params.clone(), dir.to_path_buf(), cfg.options);
     crate::sql::block_on(async move {
         let params = &params;
@@ -220,8 +222,24 @@ fn query_plan(cfg: &AugmentConfig, params: &PlanParams, dir: &Path, meta: std::c
         let mut stream = ctx.sql(&plan::swap_plan_sql(params)).await?.execute_stream().await?;
         let mut pending: Option<RecordBatch> = None;
         let mut swaps = 0u64;
+        let mut counts: Vec<EntityCounts> = params.objects.iter().map(|n| EntityCounts { entity: n.clone(), pool_size: 0, candidates: 0, without_donor: 0 }).collect();
         while let Some(b) = stream.next().await {
             let b = b?;
+            if b.num_rows() == 0 {
+                continue;
+            }
+            // Count every candidate, then keep those with a donor.
+            let ids = cast(b.column(6), &DataType::Int64)?;
+            let pool = cast(b.column(7), &DataType::Int64)?;
+            let (ids, pool) = (ids.as_primitive::<arrow::datatypes::Int64Type>(), pool.as_primitive::<arrow::datatypes::Int64Type>());
+            let has_donor = arrow::compute::is_not_null(b.column(4))?;
+            for r in 0..b.num_rows() {
+                let c = &mut counts[ids.value(r) as usize];
+                c.candidates += 1;
+                c.without_donor += u64::from(!has_donor.value(r));
+                c.pool_size = c.pool_size.max(pool.value(r) as u64);
+            }
+            let b = arrow::compute::filter_record_batch(&b, &has_donor)?;
             if b.num_rows() == 0 {
                 continue;
             }
@@ -250,26 +268,27 @@ fn query_plan(cfg: &AugmentConfig, params: &PlanParams, dir: &Path, meta: std::c
         if let Some(p) = pending {
             writer.write_episodes(&p)?;
         }
-        let mut counts: BTreeMap<String, EntityCounts> = params
-            .objects
-            .iter()
-            .map(|n| (n.clone(), EntityCounts { entity: n.clone(), pool_size: 0, candidates: 0, without_donor: 0 }))
-            .collect();
+        let counting = std::time::Instant::now();
         let mut base_windows = 0;
-        for b in ctx.sql(&plan::counts_sql(params)).await?.collect().await? {
-            let names = cast(b.column(0), &DataType::Utf8)?;
-            let cols: Vec<ArrayRef> = (1..5).map(|i| cast(b.column(i), &DataType::UInt64)).collect::<Result<_, _>>()?;
-            let v = |i: usize, r: usize| cols[i].as_primitive::<UInt64Type>().value(r);
-            for r in 0..b.num_rows() {
-                let c = counts.get_mut(names.as_string::<i32>().value(r)).expect("entity from the plan");
-                (c.pool_size, c.candidates, c.without_donor) = (v(0, r), v(1, r), v(2, r));
-                base_windows = v(3, r);
+        for b in ctx.sql(&plan::base_count_sql(params)).await?.collect().await? {
+            let n = cast(b.column(0), &DataType::UInt64)?;
+            base_windows += n.as_primitive::<UInt64Type>().values().iter().sum::<u64>();
+        }
+        // An entity without candidates never reaches the plan stream: its pool size (possibly
+        // non-zero with a stride above 1) takes the full counts query.
+        if counts.iter().any(|c| c.candidates == 0) {
+            for b in ctx.sql(&plan::counts_sql(params)).await?.collect().await? {
+                let names = cast(b.column(0), &DataType::Utf8)?;
+                let pool = cast(b.column(1), &DataType::UInt64)?;
+                for r in 0..b.num_rows() {
+                    let c = counts.iter_mut().find(|c| c.entity == names.as_string::<i32>().value(r)).expect("entity from the plan");
+                    c.pool_size = pool.as_primitive::<UInt64Type>().value(r);
+                }
             }
         }
-        let counts: Vec<EntityCounts> = params.objects.iter().map(|n| counts.remove(n).expect("every object counted")).collect();
         writer.set_stat("entities", serde_json::to_value(&counts).expect("serializes"));
         writer.finish()?;
-        Ok((swaps, counts, base_windows))
+        Ok((swaps, counts, base_windows, counting.elapsed().as_secs_f64()))
     })
     .map_err(|e| AugmentError::Config(format!("the query runtime failed: {e}")))?
 }

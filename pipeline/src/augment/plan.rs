@@ -156,7 +156,7 @@ base AS (
 ),
 candidates AS (SELECT episode, t, copy, entity_id, own_slot, pool_size FROM ({keep_hash}) WHERE {keep_filter}),
 draws AS (
-  SELECT episode, t, copy, entity_id,
+  SELECT episode, t, copy, entity_id, pool_size,
     CASE WHEN pool_size > 1 THEN (own_slot + 1 + draw_h % (pool_size - 1)) % pool_size END AS slot
   FROM ({draw_hash})
 )",
@@ -165,22 +165,37 @@ draws AS (
     )
 }
 
-/// The swap plan query: one row per (base window, copy, swapped entity) with its donor
-/// window, ordered by base episode, t, copy and entity.
+/// The swap plan query: one row per (base window, copy, candidate entity) with its donor
+/// window, ordered by base episode, t, copy and entity. A candidate without any donor has a
+/// NULL donor (a LEFT JOIN), so the caller counts candidates, candidates without a donor and
+/// pool sizes (`pool_size`) while streaming, without a second pass over the CTEs.
 pub fn swap_plan_sql(p: &PlanParams) -> String {
     format!(
         "{}
-SELECT d.episode, d.t, d.copy, e.entity, u.episode AS donor_episode, u.t AS donor_t, d.entity_id
+SELECT d.episode, d.t, d.copy, e.entity, u.episode AS donor_episode, u.t AS donor_t, d.entity_id, d.pool_size
 FROM draws d
-JOIN pool u ON u.entity_id = d.entity_id AND u.slot = d.slot
+LEFT JOIN pool u ON u.entity_id = d.entity_id AND u.slot = d.slot
 JOIN entities e ON e.entity_id = d.entity_id
 ORDER BY d.episode, d.t, d.copy, d.entity_id",
         draws_sql(p)
     )
 }
 
+/// The number of base windows (every R steps, fully inside the episode), from the
+/// transitions table alone.
+pub fn base_count_sql(p: &PlanParams) -> String {
+    format!(
+        "SELECT COUNT(*) AS base_windows FROM (
+  SELECT t, MAX(t) OVER (PARTITION BY episode) AS last_t FROM transitions
+) WHERE t % {stride} = 0 AND t + {k} <= last_t + 1",
+        stride = p.stride,
+        k = p.window
+    )
+}
+
 /// Counts for the job summary, per entity: pool size, candidates, candidates without any
-/// donor; and the number of base windows.
+/// donor; and the number of base windows. A second pass over the CTEs: only needed for the
+/// pool size of an entity that has no candidate at all (its pool then never reaches the plan).
 pub fn counts_sql(p: &PlanParams) -> String {
     format!(
         "{},

@@ -177,6 +177,19 @@ fn check(spec: &EnvSpec, d: &Data, c: &Case) -> Result<(), TestCaseError> {
             donors_seen.insert((dep.value(r), dt.value(r), j));
         }
     }
+    // The summary's counts against the reference: pool sizes always; with P = 1 also the
+    // candidates (every qualifying base window, copy and entity) and those without a donor.
+    let base_windows: u64 = d.lengths.values().map(|&len| (0..len).step_by(c.stride as usize).filter(|&t| t + c.window <= len).count() as u64).sum();
+    prop_assert_eq!(summary.base_windows, base_windows);
+    for (j, counts) in summary.entities.iter().enumerate() {
+        let pool: u64 = d.lengths.iter().map(|(&e, &l)| (0..l).filter(|&t| uncontrollable_window(d, e, t, j, c.window)).count() as u64).sum();
+        prop_assert_eq!(counts.pool_size, pool, "pool size of {}", &counts.entity);
+        if c.swap_prob >= 1.0 {
+            let own: u64 = d.lengths.iter().map(|(&e, &l)| (0..l).step_by(c.stride as usize).filter(|&t| uncontrollable_window(d, e, t, j, c.window)).count() as u64).sum();
+            prop_assert_eq!(counts.candidates, own * c.copies as u64, "candidates of {}", &counts.entity);
+            prop_assert_eq!(counts.without_donor, if pool == 1 { own * c.copies as u64 } else { 0 }, "without donor of {}", &counts.entity);
+        }
+    }
     if c.swap_prob >= 1.0 {
         for (&e, &len) in &d.lengths {
             for t in (0..len).step_by(c.stride as usize) {

@@ -382,6 +382,9 @@ pub enum BenchCommand {
         /// Rows per file of the synthetic input and of the output (memory scales with it).
         #[arg(long, default_value_t = TableOptions::default().rows_per_file)]
         rows_per_file: usize,
+        /// Memory the swap plan's SQL may use before spilling (as `caiac augment --memory-mib`).
+        #[arg(long, default_value_t = 1024)]
+        memory_mib: usize,
     },
     /// CAI scoring throughput (f32 and bf16), FLOPs per transition and the fraction of the
     /// measured matmul peak.
@@ -778,7 +781,7 @@ fn execute(cli: Cli) -> Result<(), Failure> {
             );
             Ok(())
         }
-        Command::Bench(BenchCommand::Augment { env, episodes, window, copies, dir, rows_per_file }) => {
+        Command::Bench(BenchCommand::Augment { env, episodes, window, copies, dir, rows_per_file, memory_mib }) => {
             use caiac_pipeline::{augment, bench};
             let spec = load_spec(&env)?;
             let keep = dir.is_some();
@@ -799,7 +802,7 @@ fn execute(cli: Cli) -> Result<(), Failure> {
                 swap_prob: 1.0,
                 seed: 0,
                 threshold: None,
-                memory_limit: 1 << 30,
+                memory_limit: memory_mib.max(16) << 20,
                 options: TableOptions { rows_per_file, ..TableOptions::default() },
                 progress: false,
             };

@@ -678,6 +678,7 @@ fn execute(cli: Cli) -> Result<(), Failure> {
                 seed: a.seed,
                 threshold: a.threshold,
                 memory_limit: a.memory_mib.max(16) << 20,
+                plan_block_candidates: caiac_pipeline::augment::DEFAULT_PLAN_BLOCK,
                 options: TableOptions { rows_per_file: a.rows_per_file.max(1), rows_per_group: a.rows_per_group.max(1) },
                 progress: true,
             };
@@ -786,6 +787,16 @@ fn execute(cli: Cli) -> Result<(), Failure> {
             let spec = load_spec(&env)?;
             let keep = dir.is_some();
             let dir = dir.unwrap_or_else(|| std::env::temp_dir().join(format!("caiac-bench-augment-{}", std::process::id())));
+            // A temporary directory is removed whatever happens (a failed run can leave gigabytes).
+            struct RemoveOnDrop(Option<PathBuf>);
+            impl Drop for RemoveOnDrop {
+                fn drop(&mut self) {
+                    if let Some(d) = &self.0 {
+                        let _ = std::fs::remove_dir_all(d);
+                    }
+                }
+            }
+            let _cleanup = RemoveOnDrop((!keep).then(|| dir.clone()));
             let started = std::time::Instant::now();
             if !dir.join("influence/manifest.json").exists() {
                 bench::synthetic_augment_inputs(&spec, &dir, episodes, 100, 0, TableOptions { rows_per_file, ..TableOptions::default() }).map_err(|e| Failure::failed(e.to_string()))?;
@@ -803,6 +814,7 @@ fn execute(cli: Cli) -> Result<(), Failure> {
                 seed: 0,
                 threshold: None,
                 memory_limit: memory_mib.max(16) << 20,
+                plan_block_candidates: caiac_pipeline::augment::DEFAULT_PLAN_BLOCK,
                 options: TableOptions { rows_per_file, ..TableOptions::default() },
                 progress: false,
             };
@@ -826,9 +838,6 @@ fn execute(cli: Cli) -> Result<(), Failure> {
                 "  materialize (CPU seconds per phase; the writer thread and the parallel donor gather overlap): index {:.1} s, read {:.1} s, take {:.1} s, spill {:.1} s, splice {:.1} s, write {:.1} s",
                 m.index_seconds, m.read_seconds, m.take_seconds, m.spill_seconds, m.splice_seconds, m.write_seconds
             );
-            if !keep {
-                let _ = std::fs::remove_dir_all(&dir);
-            }
             Ok(())
         }
         Command::Bench(BenchCommand::Score { env, states, actions, batch_states }) => {

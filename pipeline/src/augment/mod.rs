@@ -46,6 +46,10 @@ pub struct AugmentConfig {
     pub threshold: Option<f64>,
     /// Memory DataFusion may use for the plan's sorts and windows before spilling to disk.
     pub memory_limit: usize,
+    /// Most candidate rows (base windows x copies x objects, an upper bound) one plan query
+    /// sorts. Larger plans run one query per block of base files, against a donor pool
+    /// computed once and spilled as a table ([`DEFAULT_PLAN_BLOCK`] by default).
+    pub plan_block_candidates: u64,
     pub options: TableOptions,
     pub progress: bool,
 }
@@ -126,6 +130,11 @@ pub struct AugmentSummary {
 }
 
 pub const SWAP_PLAN: &str = "swap_plan";
+
+/// Default [`AugmentConfig::plan_block_candidates`]: 2M push transitions with one copy are one
+/// block; with `--copies 10` (40M candidates) the single query's sort could not merge in a
+/// 3 GiB pool.
+pub const DEFAULT_PLAN_BLOCK: u64 = 8_000_000;
 pub const COUNTERFACTUALS: &str = "counterfactuals";
 
 /// The swap-plan table's schema.
@@ -180,7 +189,7 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
     std::fs::create_dir_all(&cfg.out).map_err(io_err(&cfg.out))?;
     let plan_dir = cfg.out.join(SWAP_PLAN);
     let started = std::time::Instant::now();
-    let (swaps, entities, base_windows, counts_seconds) = query_plan(cfg, &params, &plan_dir, meta.clone())?;
+    let (swaps, entities, base_windows, counts_seconds) = query_plan(cfg, &params, &data, &plan_dir, meta.clone())?;
     let plan_seconds = started.elapsed().as_secs_f64();
 
     let started = std::time::Instant::now();
@@ -205,8 +214,19 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
 /// Runs the plan queries in DataFusion and streams the plan rows into the swap plan table at
 /// `dir` (with the per-entity counts in its manifest stats); returns the number of swaps, the
 /// per-entity counts and the number of base windows.
-fn query_plan(cfg: &AugmentConfig, params: &PlanParams, dir: &Path, meta: std::collections::HashMap<String, String>) -> Result<(u64, Vec<EntityCounts>, u64, f64), AugmentError> {
+fn query_plan(cfg: &AugmentConfig, params: &PlanParams, manifest: &Manifest, dir: &Path, meta: std::collections::HashMap<String, String>) -> Result<(u64, Vec<EntityCounts>, u64, f64), AugmentError> {
     let (data, influence, memory_limit, params, dir, options) = (cfg.data.clone(), cfg.influence.clone(), cfg.memory_limit, params.clone(), dir.to_path_buf(), cfg.options);
+    // Blocks of consecutive base files whose candidates stay under the block size.
+    let per_row = (params.copies as u64 * params.objects.len() as u64).div_ceil(params.stride as u64).max(1);
+    let mut blocks: Vec<(u64, u64, u64)> = Vec::new(); // (first episode, last episode, candidates)
+    for f in &manifest.files {
+        let n = f.rows * per_row;
+        match blocks.last_mut() {
+            Some(b) if b.2 + n <= cfg.plan_block_candidates.max(1) => (b.1, b.2) = (f.last_episode, b.2 + n),
+            _ => blocks.push((f.first_episode, f.last_episode, n)),
+        }
+    }
+    let pool_dir = cfg.out.join(".swap_plan.pool");
     crate::sql::block_on(async move {
         let params = &params;
         let ctx = crate::sql::bounded_session(memory_limit)?;
@@ -219,10 +239,26 @@ fn query_plan(cfg: &AugmentConfig, params: &PlanParams, dir: &Path, meta: std::c
         let schema = swap_plan_schema(meta);
         let mut writer = TableWriter::create(&dir, SWAP_PLAN, schema.clone(), options)?;
         let names = Arc::new(StringArray::from(params.objects.clone()));
-        let mut stream = ctx.sql(&plan::swap_plan_sql(params)).await?.execute_stream().await?;
+        // One block: the whole plan in one query. Several: the pool is written once, then each
+        // block's query reads it; blocks ascend by episode, so the plan stays sorted.
+        let whole = blocks.len() <= 1;
+        let queries: Vec<plan::Block> = if whole {
+            vec![plan::Block::default()]
+        } else {
+            if pool_dir.exists() {
+                std::fs::remove_dir_all(&pool_dir).map_err(io_err(&pool_dir))?;
+            }
+            std::fs::create_dir_all(&pool_dir).map_err(io_err(&pool_dir))?;
+            let file = pool_dir.join("part-00000.parquet");
+            ctx.sql(&plan::pool_sql(params)).await?.write_parquet(file.to_str().expect("utf-8 path"), datafusion::dataframe::DataFrameWriteOptions::new().with_single_file_output(true), None).await?;
+            crate::sql::register(&ctx, "donor_pool", &pool_dir).await?;
+            blocks.iter().map(|&(lo, hi, _)| plan::Block { pool_table: Some("donor_pool".into()), episodes: Some((lo, hi)) }).collect()
+        };
         let mut pending: Option<RecordBatch> = None;
         let mut swaps = 0u64;
         let mut counts: Vec<EntityCounts> = params.objects.iter().map(|n| EntityCounts { entity: n.clone(), pool_size: 0, candidates: 0, without_donor: 0 }).collect();
+        for block in &queries {
+        let mut stream = ctx.sql(&plan::swap_plan_sql(params, block)).await?.execute_stream().await?;
         while let Some(b) = stream.next().await {
             let b = b?;
             if b.num_rows() == 0 {
@@ -264,6 +300,10 @@ fn query_plan(cfg: &AugmentConfig, params: &PlanParams, dir: &Path, meta: std::c
             let cut = episodes.partition_point(|&e| e < last);
             writer.write_episodes(&batch.slice(0, cut))?;
             pending = Some(batch.slice(cut, batch.num_rows() - cut));
+        }
+        }
+        if !whole {
+            std::fs::remove_dir_all(&pool_dir).map_err(io_err(&pool_dir))?;
         }
         if let Some(p) = pending {
             writer.write_episodes(&p)?;

@@ -93,8 +93,20 @@ pub struct PlanParams {
 /// Resolution of the keep probability: `P` is compared as `h mod 10^6 < round(P 10^6)`.
 const KEEP_SCALE: f64 = 1_000_000.0;
 
+/// Which part of the plan one query computes. A large plan runs as several queries, one per
+/// block of base episodes, so that each query's final sort stays small; the donor pool is then
+/// computed once and read from a table (`pool_table`) by every block.
+#[derive(Debug, Clone, Default)]
+pub struct Block {
+    /// Read the pool (`episode`, `t`, `entity_id`, `slot`, `pool_size`) from this table
+    /// instead of computing it.
+    pub pool_table: Option<String>,
+    /// Only base windows of episodes in this inclusive range.
+    pub episodes: Option<(u64, u64)>,
+}
+
 /// The CTEs up to `draws` (see the module doc), over tables `transitions` and `influence`.
-pub fn draws_sql(p: &PlanParams) -> String {
+pub fn draws_sql(p: &PlanParams, block: &Block) -> String {
     let k = p.window;
     let entities = p
         .objects
@@ -143,15 +155,10 @@ windowed AS (
     COUNT(u) OVER (PARTITION BY episode, entity_id ORDER BY t ROWS BETWEEN CURRENT ROW AND {km1} FOLLOWING) AS n
   FROM stepwise
 ),
-pool AS (
-  SELECT episode, t, entity_id,
-    CAST(ROW_NUMBER() OVER (PARTITION BY entity_id ORDER BY episode, t) AS BIGINT) - 1 AS slot,
-    COUNT(*) OVER (PARTITION BY entity_id) AS pool_size
-  FROM windowed WHERE n_u = {k} AND n = {k}
-),
+{pool},
 base AS (
   SELECT episode, t FROM (
-    SELECT episode, t, MAX(t) OVER (PARTITION BY episode) AS last_t FROM transitions
+    SELECT episode, t, MAX(t) OVER (PARTITION BY episode) AS last_t FROM transitions{in_block}
   ) WHERE t % {stride} = 0 AND t + {k} <= last_t + 1
 ),
 candidates AS (SELECT episode, t, copy, entity_id, own_slot, pool_size FROM ({keep_hash}) WHERE {keep_filter}),
@@ -162,14 +169,37 @@ draws AS (
 )",
         km1 = k - 1,
         stride = p.stride,
+        pool = pool_cte(p, block),
+        in_block = block.episodes.map_or(String::new(), |(lo, hi)| format!(" WHERE episode BETWEEN {lo} AND {hi}")),
     )
+}
+
+/// The `pool` CTE: computed from `windowed`, or read from the block's pool table.
+fn pool_cte(p: &PlanParams, block: &Block) -> String {
+    match &block.pool_table {
+        Some(table) => format!("pool AS (SELECT episode, t, entity_id, slot, pool_size FROM {table})"),
+        None => format!(
+            "pool AS (
+  SELECT episode, t, entity_id,
+    CAST(ROW_NUMBER() OVER (PARTITION BY entity_id ORDER BY episode, t) AS BIGINT) - 1 AS slot,
+    COUNT(*) OVER (PARTITION BY entity_id) AS pool_size
+  FROM windowed WHERE n_u = {k} AND n = {k}
+)",
+            k = p.window
+        ),
+    }
+}
+
+/// The donor pool alone, to be written once as the pool table of a blocked plan.
+pub fn pool_sql(p: &PlanParams) -> String {
+    format!("{}\nSELECT episode, t, entity_id, slot, pool_size FROM pool", draws_sql(p, &Block::default()))
 }
 
 /// The swap plan query: one row per (base window, copy, candidate entity) with its donor
 /// window, ordered by base episode, t, copy and entity. A candidate without any donor has a
 /// NULL donor (a LEFT JOIN), so the caller counts candidates, candidates without a donor and
 /// pool sizes (`pool_size`) while streaming, without a second pass over the CTEs.
-pub fn swap_plan_sql(p: &PlanParams) -> String {
+pub fn swap_plan_sql(p: &PlanParams, block: &Block) -> String {
     format!(
         "{}
 SELECT d.episode, d.t, d.copy, e.entity, u.episode AS donor_episode, u.t AS donor_t, d.entity_id, d.pool_size
@@ -177,7 +207,7 @@ FROM draws d
 LEFT JOIN pool u ON u.entity_id = d.entity_id AND u.slot = d.slot
 JOIN entities e ON e.entity_id = d.entity_id
 ORDER BY d.episode, d.t, d.copy, d.entity_id",
-        draws_sql(p)
+        draws_sql(p, block)
     )
 }
 
@@ -212,7 +242,7 @@ LEFT JOIN pool_sizes p ON p.entity_id = e.entity_id
 LEFT JOIN drawn d ON d.entity_id = e.entity_id
 CROSS JOIN base_count b
 ORDER BY e.entity_id",
-        draws_sql(p)
+        draws_sql(p, &Block::default())
     )
 }
 

@@ -125,6 +125,7 @@ fn config(data: &Data, c: &Case, seed: u64, out: &str) -> AugmentConfig {
         seed,
         threshold: None,
         memory_limit: 64 << 20,
+        plan_block_candidates: if c.seed % 2 == 0 { 40 } else { DEFAULT_PLAN_BLOCK },
         options: TableOptions { rows_per_file: 30, rows_per_group: 15 },
         progress: false,
     }
@@ -260,6 +261,34 @@ fn check(spec: &EnvSpec, d: &Data, c: &Case) -> Result<(), TestCaseError> {
     for t in [SWAP_PLAN, COUNTERFACTUALS] {
         prop_assert_eq!(Manifest::load(&cfg.out.join(t)).unwrap().content_hash(), Manifest::load(&again.out.join(t)).unwrap().content_hash());
     }
+    // The blocked plan (one query per block of base files, against a spilled pool) gives the
+    // same plan rows and counts as the single query.
+    let mut blocked = config(d, c, c.seed, "blocked");
+    blocked.plan_block_candidates = if cfg.plan_block_candidates == DEFAULT_PLAN_BLOCK { 40 } else { DEFAULT_PLAN_BLOCK };
+    let blocked_summary = run(spec, &blocked).unwrap();
+    let plan_rows = |dir: &Path| {
+        let (_, batches) = read_table(&dir.join(SWAP_PLAN)).unwrap();
+        let mut rows = Vec::new();
+        for b in &batches {
+            let ent = b.column(3).as_dictionary::<Int32Type>();
+            let names = ent.values().as_string::<i32>();
+            for r in 0..b.num_rows() {
+                rows.push((
+                    b.column(0).as_primitive::<UInt64Type>().value(r),
+                    b.column(1).as_primitive::<UInt32Type>().value(r),
+                    b.column(2).as_primitive::<UInt32Type>().value(r),
+                    names.value(ent.keys().value(r) as usize).to_string(),
+                    b.column(4).as_primitive::<UInt64Type>().value(r),
+                    b.column(5).as_primitive::<UInt32Type>().value(r),
+                ));
+            }
+        }
+        rows
+    };
+    prop_assert_eq!(plan_rows(&cfg.out), plan_rows(&blocked.out), "blocked and single-query plans agree");
+    prop_assert_eq!(serde_json::to_value(&summary.entities).unwrap(), serde_json::to_value(&blocked_summary.entities).unwrap());
+    prop_assert_eq!(summary.base_windows, blocked_summary.base_windows);
+    prop_assert!(!blocked.out.join(".swap_plan.pool").exists(), "the spilled pool is removed");
     if summary.swaps >= 20 && summary.entities.iter().all(|e| e.pool_size >= 5) {
         let other = config(d, c, c.seed ^ 0x5eed, "other");
         run(spec, &other).unwrap();

@@ -479,9 +479,17 @@ pub fn materialize(
                 let base = read_file(&path, None)?;
                 stats.read_seconds += clock.elapsed().as_secs_f64();
                 let clock = std::time::Instant::now();
+                let spilled: Vec<RecordBatch> = spill_files[b].iter().map(|sp| read_spill(sp)).collect::<Result<_, _>>()?;
+                stats.spill_seconds += clock.elapsed().as_secs_f64();
                 let index = RowIndex::new(&base, &path);
-                let mut rows = Vec::with_capacity(windows.len() * k);
-                for win in &windows {
+                // Output batches of about two row groups, so that memory does not grow with
+                // copies x file size.
+                let per_chunk = ((2 * options.rows_per_group) / k).max(1);
+                for (chunk_no, chunk) in windows.chunks(per_chunk).enumerate() {
+                let first_window = window_start[b] + (chunk_no * per_chunk) as u64;
+                let clock = std::time::Instant::now();
+                let mut rows = Vec::with_capacity(chunk.len() * k);
+                for win in chunk {
                     for step in 0..k {
                         rows.push(index.row(win.episode, win.t + step as u32)?);
                     }
@@ -490,12 +498,17 @@ pub fn materialize(
                 // whose entity slices the donors then overwrite; the other columns are taken.
                 let mut state: Vec<StateColumn> = columns.iter().map(|(name, slices)| StateColumn::gather(&base, name, slices.clone(), &rows)).collect();
                 stats.take_seconds += clock.elapsed().as_secs_f64();
-                let row0 = window_start[b] * k as u64;
-                for sp in &spill_files[b] {
+                let row0 = first_window * k as u64;
+                let row_end = row0 + rows.len() as u64;
+                for all in &spilled {
                     let clock = std::time::Instant::now();
-                    let donors = read_spill(sp)?;
-                    stats.spill_seconds += clock.elapsed().as_secs_f64();
-                    let clock = std::time::Instant::now();
+                    // Spilled rows are in output-row order: this chunk's are one range.
+                    let out = all.column(0).as_primitive::<UInt64Type>().values();
+                    let (lo, hi) = (out.partition_point(|&r| r < row0), out.partition_point(|&r| r < row_end));
+                    if lo == hi {
+                        continue;
+                    }
+                    let donors = all.slice(lo, hi - lo);
                     let out_rows = donors.column(0).as_primitive::<UInt64Type>();
                     let ents = donors.column(1).as_primitive::<UInt16Type>();
                     for col in state.iter_mut() {
@@ -514,23 +527,22 @@ pub fn materialize(
                     });
                 }
                 let mut cf = RecordBatch::try_new(base.schema(), taken).map_err(arrow_err(&path))?;
-                drop(base);
                 stats.take_seconds += clock.elapsed().as_secs_f64();
                 let clock = std::time::Instant::now();
                 if has_goal {
                     cf = recompute_goals(spec, cf).map_err(arrow_err(&path))?;
                 }
                 // Provenance columns.
-                let n = windows.len() * k;
+                let n = chunk.len() * k;
                 let mut window_ids = UInt64Builder::with_capacity(n);
                 let mut steps = UInt32Builder::with_capacity(n);
                 let mut copies = UInt32Builder::with_capacity(n);
                 let mut names = ListBuilder::new(StringBuilder::new());
                 let mut donor_eps = ListBuilder::new(UInt64Builder::new());
                 let mut donor_ts = ListBuilder::new(UInt32Builder::new());
-                for (i, win) in windows.iter().enumerate() {
+                for (i, win) in chunk.iter().enumerate() {
                     for step in 0..k {
-                        window_ids.append_value(window_start[b] + i as u64);
+                        window_ids.append_value(first_window + i as u64);
                         steps.append_value(step as u32);
                         copies.append_value(win.copy);
                         for s in &plan[win.swaps.clone()] {
@@ -552,12 +564,13 @@ pub fn materialize(
                 cols.push(Arc::new(donor_eps.finish()));
                 cols.push(Arc::new(donor_ts.finish()));
                 let out_batch = RecordBatch::try_new(schema.clone(), cols).map_err(arrow_err(&path))?;
-                stats.windows += windows.len() as u64;
+                stats.windows += chunk.len() as u64;
                 stats.rows += n as u64;
                 stats.splice_seconds += clock.elapsed().as_secs_f64();
                 if tx.send(out_batch).is_err() {
                     // The writer stopped on an error; it is reported below.
-                    break;
+                    return Ok(());
+                }
                 }
             }
             Ok(())

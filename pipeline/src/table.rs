@@ -195,8 +195,9 @@ impl TableWriter {
         self.stats.insert(key.to_string(), value);
     }
 
-    /// Writes a batch that holds whole episodes (none continues in the next batch), sorted by
-    /// episode. The batch's schema must be the table's. A batch larger than a row group is
+    /// Writes a batch sorted by episode, continuing the previous batch's last episode or
+    /// starting later ones. The batch's schema must be the table's. An episode never spans two
+    /// files: a file is only closed where an episode ends. A batch larger than a row group is
     /// written in slices of about `rows_per_group` rows cut at episode boundaries, so row
     /// groups and files keep their sizes and the writer buffers one row group at most.
     pub fn write_episodes(&mut self, batch: &RecordBatch) -> Result<(), TableError> {
@@ -234,9 +235,10 @@ impl TableWriter {
         Ok(())
     }
 
-    /// Writes whole episodes that fit about one row group.
+    /// Writes whole episodes that fit about one row group (the first may continue the open
+    /// file's last episode, which then keeps the file open).
     fn write_slice(&mut self, batch: &RecordBatch, episodes: &UInt64Array) -> Result<(), TableError> {
-        if self.open.as_ref().is_some_and(|f| f.rows >= self.options.rows_per_file as u64) {
+        if self.open.as_ref().is_some_and(|f| f.rows >= self.options.rows_per_file as u64 && f.last_episode != Some(episodes.value(0))) {
             self.close_file()?;
         }
         if self.open.is_none() {
@@ -332,7 +334,8 @@ impl Drop for TableWriter {
     }
 }
 
-/// Parquet writer settings of every table file: zstd, the schema's `caiac.*` metadata as
+/// Parquet writer settings of every table file: zstd level 1 (level 3 took 3.1 s instead of
+/// 2.0 s to write 480k counterfactual rows in `caiac bench augment`), the schema's `caiac.*` metadata as
 /// key-value metadata (sorted, so files are byte-identical for identical input), and row
 /// groups ended by the writer on episode boundaries (the row-count limit is only a backstop).
 ///
@@ -489,6 +492,23 @@ mod tests {
         assert_eq!(m2, m);
         assert_eq!(batches.iter().map(|b| b.num_rows()).sum::<usize>(), 70);
         assert!(!sibling(&out, "tmp").exists());
+    }
+
+    #[test]
+    fn an_episode_continued_across_batches_stays_in_one_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("t");
+        let s = schema();
+        let mut w = TableWriter::create(&out, "test", s.clone(), TableOptions { rows_per_file: 10, rows_per_group: 10 }).unwrap();
+        // Episode 0 arrives in three batches, past the file size; episode 1 starts a new file.
+        for len in [10, 10, 5] {
+            w.write_episodes(&episode_batch(&s, 0, len)).unwrap();
+        }
+        w.write_episodes(&episode_batch(&s, 1, 10)).unwrap();
+        let m = w.finish().unwrap();
+        assert_eq!(m.episodes, 2);
+        let files: Vec<(u64, u64, u64)> = m.files.iter().map(|f| (f.first_episode, f.last_episode, f.rows)).collect();
+        assert_eq!(files, [(0, 0, 25), (1, 1, 10)]);
     }
 
     #[test]

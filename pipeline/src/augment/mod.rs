@@ -122,7 +122,8 @@ pub struct AugmentSummary {
     pub counterfactual_windows: u64,
     pub counterfactual_rows: u64,
     pub plan_seconds: f64,
-    /// Of `plan_seconds`: the per-entity counts query (a second pass over the same CTEs).
+    /// Of `plan_seconds`: counting base windows, plus the full counts query when an entity
+    /// has no candidate (see [`plan::counts_sql`]).
     pub counts_seconds: f64,
     pub materialize_seconds: f64,
     /// Where the materialization's time went.
@@ -233,8 +234,8 @@ fn query_plan(cfg: &AugmentConfig, params: &PlanParams, manifest: &Manifest, dir
         crate::sql::register(&ctx, "transitions", &data).await?;
         crate::sql::register(&ctx, "influence", &influence).await?;
         // Streamed: each result batch goes to the table writer and is dropped, so DataFusion's
-        // result batches are never all held at once. The last episode of a batch waits for the
-        // next batch, so that an episode never spans two files.
+        // result batches are never all held at once (the writer keeps an episode that continues
+        // across batches in one file).
         use futures::StreamExt;
         let schema = swap_plan_schema(meta);
         let mut writer = TableWriter::create(&dir, SWAP_PLAN, schema.clone(), options)?;
@@ -254,59 +255,46 @@ fn query_plan(cfg: &AugmentConfig, params: &PlanParams, manifest: &Manifest, dir
             crate::sql::register(&ctx, "donor_pool", &pool_dir).await?;
             blocks.iter().map(|&(lo, hi, _)| plan::Block { pool_table: Some("donor_pool".into()), episodes: Some((lo, hi)) }).collect()
         };
-        let mut pending: Option<RecordBatch> = None;
         let mut swaps = 0u64;
         let mut counts: Vec<EntityCounts> = params.objects.iter().map(|n| EntityCounts { entity: n.clone(), pool_size: 0, candidates: 0, without_donor: 0 }).collect();
         for block in &queries {
-        let mut stream = ctx.sql(&plan::swap_plan_sql(params, block)).await?.execute_stream().await?;
-        while let Some(b) = stream.next().await {
-            let b = b?;
-            if b.num_rows() == 0 {
-                continue;
+            let mut stream = ctx.sql(&plan::swap_plan_sql(params, block)).await?.execute_stream().await?;
+            while let Some(b) = stream.next().await {
+                let b = b?;
+                if b.num_rows() == 0 {
+                    continue;
+                }
+                // Count every candidate, then keep those with a donor.
+                let keys = cast(b.column(6), &DataType::Int32)?;
+                let pool = cast(b.column(7), &DataType::UInt64)?;
+                let (ids, pool) = (keys.as_primitive::<Int32Type>(), pool.as_primitive::<UInt64Type>());
+                let has_donor = arrow::compute::is_not_null(b.column(4))?;
+                for r in 0..b.num_rows() {
+                    let c = &mut counts[ids.value(r) as usize];
+                    c.candidates += 1;
+                    c.without_donor += u64::from(!has_donor.value(r));
+                    c.pool_size = c.pool_size.max(pool.value(r));
+                }
+                let b = arrow::compute::filter_record_batch(&b, &has_donor)?;
+                if b.num_rows() == 0 {
+                    continue;
+                }
+                swaps += b.num_rows() as u64;
+                let keys = arrow::compute::filter(&keys, &has_donor)?;
+                let col = |i: usize, ty: &DataType| cast(b.column(i), ty);
+                let cols: Vec<ArrayRef> = vec![
+                    col(0, &DataType::UInt64)?,
+                    col(1, &DataType::UInt32)?,
+                    col(2, &DataType::UInt32)?,
+                    Arc::new(DictionaryArray::<Int32Type>::try_new(keys.as_primitive::<Int32Type>().clone(), names.clone())?),
+                    col(4, &DataType::UInt64)?,
+                    col(5, &DataType::UInt32)?,
+                ];
+                writer.write_episodes(&RecordBatch::try_new(schema.clone(), cols)?)?;
             }
-            // Count every candidate, then keep those with a donor.
-            let ids = cast(b.column(6), &DataType::Int64)?;
-            let pool = cast(b.column(7), &DataType::Int64)?;
-            let (ids, pool) = (ids.as_primitive::<arrow::datatypes::Int64Type>(), pool.as_primitive::<arrow::datatypes::Int64Type>());
-            let has_donor = arrow::compute::is_not_null(b.column(4))?;
-            for r in 0..b.num_rows() {
-                let c = &mut counts[ids.value(r) as usize];
-                c.candidates += 1;
-                c.without_donor += u64::from(!has_donor.value(r));
-                c.pool_size = c.pool_size.max(pool.value(r) as u64);
-            }
-            let b = arrow::compute::filter_record_batch(&b, &has_donor)?;
-            if b.num_rows() == 0 {
-                continue;
-            }
-            swaps += b.num_rows() as u64;
-            let col = |i: usize, ty: &DataType| cast(b.column(i), ty);
-            let keys = cast(b.column(6), &DataType::Int32)?;
-            let cols: Vec<ArrayRef> = vec![
-                col(0, &DataType::UInt64)?,
-                col(1, &DataType::UInt32)?,
-                col(2, &DataType::UInt32)?,
-                Arc::new(DictionaryArray::<Int32Type>::try_new(keys.as_primitive::<Int32Type>().clone(), names.clone())?),
-                col(4, &DataType::UInt64)?,
-                col(5, &DataType::UInt32)?,
-            ];
-            let batch = RecordBatch::try_new(schema.clone(), cols)?;
-            let batch = match pending.take() {
-                Some(p) => arrow::compute::concat_batches(&schema, [&p, &batch])?,
-                None => batch,
-            };
-            let episodes = batch.column(0).as_primitive::<UInt64Type>().values();
-            let last = episodes[episodes.len() - 1];
-            let cut = episodes.partition_point(|&e| e < last);
-            writer.write_episodes(&batch.slice(0, cut))?;
-            pending = Some(batch.slice(cut, batch.num_rows() - cut));
-        }
         }
         if !whole {
             std::fs::remove_dir_all(&pool_dir).map_err(io_err(&pool_dir))?;
-        }
-        if let Some(p) = pending {
-            writer.write_episodes(&p)?;
         }
         let counting = std::time::Instant::now();
         let mut base_windows = 0;

@@ -199,7 +199,7 @@ pub fn run(spec: &EnvSpec, cfg: &OracleConfig) -> Result<Manifest, OracleError> 
     let (_, samples) = read_samples(cfg, spec)?;
     let model = sim::load_model(task.n_cubes).map_err(|e| OracleError::Config(e.to_string()))?;
     let dims: Vec<Vec<usize>> = spec.entities.iter().map(|e| e.predicted_indices()).collect();
-    let spreads: Vec<(Vec<f64>, Vec<f32>)> = samples
+    let (spreads, distances): (Vec<Vec<f64>>, Vec<Vec<f32>>) = samples
         .par_iter()
         .map_init(
             || FetchEnv::new(&model, task).expect("scene matches the task"),
@@ -215,9 +215,7 @@ pub fn run(spec: &EnvSpec, cfg: &OracleConfig) -> Result<Manifest, OracleError> 
                 (entity_spreads(env, spec, &dims, &state, cfg.actions, &mut rng), distances)
             },
         )
-        .collect();
-    let distances: Vec<f32> = spreads.iter().flat_map(|(_, d)| d.iter().copied()).collect();
-    let spreads: Vec<Vec<f64>> = spreads.into_iter().map(|(s, _)| s).collect();
+        .unzip();
 
     let n_ent = spec.entities.len();
     let rows = samples.len() * n_ent;
@@ -243,7 +241,7 @@ pub fn run(spec: &EnvSpec, cfg: &OracleConfig) -> Result<Manifest, OracleError> 
             entity,
             Arc::new(Float32Array::from(spread)),
             Arc::new(influenced),
-            Arc::new(Float32Array::from(distances)),
+            Arc::new(Float32Array::from_iter_values(distances.into_iter().flatten())),
         ],
     )
     .map_err(|e| OracleError::Config(format!("internal error: {e}")))?;

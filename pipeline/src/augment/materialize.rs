@@ -14,8 +14,9 @@
 //!    while the next base file is spliced.
 //!
 //! What is held in memory at once does not grow with the dataset: one plan file, one input
-//! file per worker with its spilled donor slices, and two output shards. Spill files are Arrow
-//! IPC (no encoding cost).
+//! file per worker with its spilled donor slices, and up to three output chunks of about two
+//! row groups (one being spliced, one queued, one being written). Spill files are Arrow IPC
+//! (no encoding cost).
 
 use super::AugmentError;
 use crate::table::{Manifest, TableError, TableOptions, TableWriter, read_file};
@@ -270,9 +271,8 @@ fn requests_batch(reqs: &[DonorRequest]) -> RecordBatch {
 /// Builds the counterfactual table at `out` from the swap plan table at `plan_dir` (sorted by
 /// episode, t, copy, entity). `spill` is a scratch directory, removed afterwards.
 ///
-/// Memory is bounded by the file sizes, not the dataset: one plan file, one input file per
-/// worker with its donor requests (at most [`BUCKET_LIMIT`] buffered), and one output shard in
-/// flight to the writer thread.
+/// Memory is bounded by the file sizes, not the dataset (see the module doc); at most
+/// [`BUCKET_LIMIT`] donor requests are buffered before they are spilled.
 #[allow(clippy::too_many_arguments)]
 pub fn materialize(
     spec: &EnvSpec,
@@ -416,11 +416,15 @@ pub fn materialize(
                             row_ents.push(ents[i]);
                         }
                     }
-                    let mut cols: Vec<ArrayRef> = vec![Arc::new(UInt64Array::from(out_rows.clone())), Arc::new(UInt16Array::from(row_ents.clone()))];
+                    // Arrow arrays share their buffers: the columns below and the slices read
+                    // from them are the same memory.
+                    let (out_rows, row_ents) = (UInt64Array::from(out_rows), UInt16Array::from(row_ents));
+                    let mut cols: Vec<ArrayRef> = vec![Arc::new(out_rows.clone()), Arc::new(row_ents.clone())];
                     for (((name, slices), w), field) in columns.iter().zip(&widths).zip(spill_schema.fields().iter().skip(2)) {
                         let list = batch.column_by_name(name).expect("projected state column").as_fixed_size_list();
-                        cols.push(gather_slices(list, &rows, &row_ents, slices, *w, field));
+                        cols.push(gather_slices(list, &rows, row_ents.values(), slices, *w, field));
                     }
+                    let out_rows = out_rows.values();
                     let gathered = RecordBatch::try_new(spill_schema.clone(), cols).map_err(arrow_err(&path))?;
                     timing.take_seconds += clock.elapsed().as_secs_f64();
                     let clock = std::time::Instant::now();
@@ -449,8 +453,8 @@ pub fn materialize(
         }
     }
 
-    // Pass 2: splice per base file, in order; a writer thread encodes and writes the previous
-    // shard while the next is spliced.
+    // Pass 2: splice per base file, in order, in chunks; a writer thread encodes and writes the
+    // previous chunk while the next is spliced.
     let writer = TableWriter::create(out, "counterfactuals", schema.clone(), options)?;
     let pb = bar(n_files as u64, "augment: counterfactuals");
     let mut cursor = PlanCursor::new(plan_dir, &plan_manifest, &objects);
@@ -486,91 +490,91 @@ pub fn materialize(
                 // copies x file size.
                 let per_chunk = ((2 * options.rows_per_group) / k).max(1);
                 for (chunk_no, chunk) in windows.chunks(per_chunk).enumerate() {
-                let first_window = window_start[b] + (chunk_no * per_chunk) as u64;
-                let clock = std::time::Instant::now();
-                let mut rows = Vec::with_capacity(chunk.len() * k);
-                for win in chunk {
-                    for step in 0..k {
-                        rows.push(index.row(win.episode, win.t + step as u32)?);
-                    }
-                }
-                // The state columns are copied once, straight from the base rows, into buffers
-                // whose entity slices the donors then overwrite; the other columns are taken.
-                let mut state: Vec<StateColumn> = columns.iter().map(|(name, slices)| StateColumn::gather(&base, name, slices.clone(), &rows)).collect();
-                stats.take_seconds += clock.elapsed().as_secs_f64();
-                let row0 = first_window * k as u64;
-                let row_end = row0 + rows.len() as u64;
-                for all in &spilled {
+                    let first_window = window_start[b] + (chunk_no * per_chunk) as u64;
                     let clock = std::time::Instant::now();
-                    // Spilled rows are in output-row order: this chunk's are one range.
-                    let out = all.column(0).as_primitive::<UInt64Type>().values();
-                    let (lo, hi) = (out.partition_point(|&r| r < row0), out.partition_point(|&r| r < row_end));
-                    if lo == hi {
-                        continue;
-                    }
-                    let donors = all.slice(lo, hi - lo);
-                    let out_rows = donors.column(0).as_primitive::<UInt64Type>();
-                    let ents = donors.column(1).as_primitive::<UInt16Type>();
-                    for col in state.iter_mut() {
-                        let src = donors.column_by_name(col.name).expect("spill files hold every state column");
-                        col.splice_from(src, out_rows, ents, row0);
-                    }
-                    stats.splice_seconds += clock.elapsed().as_secs_f64();
-                }
-                let clock = std::time::Instant::now();
-                let rows = UInt32Array::from(rows);
-                let mut taken: Vec<ArrayRef> = Vec::with_capacity(base.num_columns());
-                for (field, column) in base.schema().fields().iter().zip(base.columns()) {
-                    taken.push(match state.iter().position(|c| c.name == field.name()) {
-                        Some(i) => state.swap_remove(i).into_array(field),
-                        None => take(column, &rows, None).map_err(arrow_err(&path))?,
-                    });
-                }
-                let mut cf = RecordBatch::try_new(base.schema(), taken).map_err(arrow_err(&path))?;
-                stats.take_seconds += clock.elapsed().as_secs_f64();
-                let clock = std::time::Instant::now();
-                if has_goal {
-                    cf = recompute_goals(spec, cf).map_err(arrow_err(&path))?;
-                }
-                // Provenance columns.
-                let n = chunk.len() * k;
-                let mut window_ids = UInt64Builder::with_capacity(n);
-                let mut steps = UInt32Builder::with_capacity(n);
-                let mut copies = UInt32Builder::with_capacity(n);
-                let mut names = ListBuilder::new(StringBuilder::new());
-                let mut donor_eps = ListBuilder::new(UInt64Builder::new());
-                let mut donor_ts = ListBuilder::new(UInt32Builder::new());
-                for (i, win) in chunk.iter().enumerate() {
-                    for step in 0..k {
-                        window_ids.append_value(first_window + i as u64);
-                        steps.append_value(step as u32);
-                        copies.append_value(win.copy);
-                        for s in &plan[win.swaps.clone()] {
-                            names.values().append_value(&objects[s.entity as usize]);
-                            donor_eps.values().append_value(s.donor_episode);
-                            donor_ts.values().append_value(s.donor_t + step as u32);
+                    let mut rows = Vec::with_capacity(chunk.len() * k);
+                    for win in chunk {
+                        for step in 0..k {
+                            rows.push(index.row(win.episode, win.t + step as u32)?);
                         }
-                        names.append(true);
-                        donor_eps.append(true);
-                        donor_ts.append(true);
                     }
-                    stats.swapped_entity_windows += win.swaps.len() as u64;
-                }
-                let mut cols = cf.columns().to_vec();
-                cols.push(Arc::new(window_ids.finish()));
-                cols.push(Arc::new(steps.finish()));
-                cols.push(Arc::new(copies.finish()));
-                cols.push(Arc::new(names.finish()));
-                cols.push(Arc::new(donor_eps.finish()));
-                cols.push(Arc::new(donor_ts.finish()));
-                let out_batch = RecordBatch::try_new(schema.clone(), cols).map_err(arrow_err(&path))?;
-                stats.windows += chunk.len() as u64;
-                stats.rows += n as u64;
-                stats.splice_seconds += clock.elapsed().as_secs_f64();
-                if tx.send(out_batch).is_err() {
-                    // The writer stopped on an error; it is reported below.
-                    return Ok(());
-                }
+                    // The state columns are copied once, straight from the base rows, into buffers
+                    // whose entity slices the donors then overwrite; the other columns are taken.
+                    let mut state: Vec<StateColumn> = columns.iter().map(|(name, slices)| StateColumn::gather(&base, name, slices.clone(), &rows)).collect();
+                    stats.take_seconds += clock.elapsed().as_secs_f64();
+                    let row0 = first_window * k as u64;
+                    let row_end = row0 + rows.len() as u64;
+                    for all in &spilled {
+                        let clock = std::time::Instant::now();
+                        // Spilled rows are in output-row order: this chunk's are one range.
+                        let out = all.column(0).as_primitive::<UInt64Type>().values();
+                        let (lo, hi) = (out.partition_point(|&r| r < row0), out.partition_point(|&r| r < row_end));
+                        if lo == hi {
+                            continue;
+                        }
+                        let donors = all.slice(lo, hi - lo);
+                        let out_rows = donors.column(0).as_primitive::<UInt64Type>();
+                        let ents = donors.column(1).as_primitive::<UInt16Type>();
+                        for col in state.iter_mut() {
+                            let src = donors.column_by_name(col.name).expect("spill files hold every state column");
+                            col.splice_from(src, out_rows, ents, row0);
+                        }
+                        stats.splice_seconds += clock.elapsed().as_secs_f64();
+                    }
+                    let clock = std::time::Instant::now();
+                    let rows = UInt32Array::from(rows);
+                    let mut taken: Vec<ArrayRef> = Vec::with_capacity(base.num_columns());
+                    for (field, column) in base.schema().fields().iter().zip(base.columns()) {
+                        taken.push(match state.iter().position(|c| c.name == field.name()) {
+                            Some(i) => state.swap_remove(i).into_array(field),
+                            None => take(column, &rows, None).map_err(arrow_err(&path))?,
+                        });
+                    }
+                    let mut cf = RecordBatch::try_new(base.schema(), taken).map_err(arrow_err(&path))?;
+                    stats.take_seconds += clock.elapsed().as_secs_f64();
+                    let clock = std::time::Instant::now();
+                    if has_goal {
+                        cf = recompute_goals(spec, cf).map_err(arrow_err(&path))?;
+                    }
+                    // Provenance columns.
+                    let n = chunk.len() * k;
+                    let mut window_ids = UInt64Builder::with_capacity(n);
+                    let mut steps = UInt32Builder::with_capacity(n);
+                    let mut copies = UInt32Builder::with_capacity(n);
+                    let mut names = ListBuilder::new(StringBuilder::new());
+                    let mut donor_eps = ListBuilder::new(UInt64Builder::new());
+                    let mut donor_ts = ListBuilder::new(UInt32Builder::new());
+                    for (i, win) in chunk.iter().enumerate() {
+                        for step in 0..k {
+                            window_ids.append_value(first_window + i as u64);
+                            steps.append_value(step as u32);
+                            copies.append_value(win.copy);
+                            for s in &plan[win.swaps.clone()] {
+                                names.values().append_value(&objects[s.entity as usize]);
+                                donor_eps.values().append_value(s.donor_episode);
+                                donor_ts.values().append_value(s.donor_t + step as u32);
+                            }
+                            names.append(true);
+                            donor_eps.append(true);
+                            donor_ts.append(true);
+                        }
+                        stats.swapped_entity_windows += win.swaps.len() as u64;
+                    }
+                    let mut cols = cf.columns().to_vec();
+                    cols.push(Arc::new(window_ids.finish()));
+                    cols.push(Arc::new(steps.finish()));
+                    cols.push(Arc::new(copies.finish()));
+                    cols.push(Arc::new(names.finish()));
+                    cols.push(Arc::new(donor_eps.finish()));
+                    cols.push(Arc::new(donor_ts.finish()));
+                    let out_batch = RecordBatch::try_new(schema.clone(), cols).map_err(arrow_err(&path))?;
+                    stats.windows += chunk.len() as u64;
+                    stats.rows += n as u64;
+                    stats.splice_seconds += clock.elapsed().as_secs_f64();
+                    if tx.send(out_batch).is_err() {
+                        // The writer stopped on an error; it is reported below.
+                        return Ok(());
+                    }
                 }
             }
             Ok(())

@@ -749,7 +749,8 @@ fn execute(cli: Cli) -> Result<(), Failure> {
         Command::Bench(BenchCommand::Collect { env, episodes, expert_fraction, threads }) => {
             use caiac_pipeline::collect::{self, CollectConfig};
             let spec = load_spec(&env)?;
-            let dir = std::env::temp_dir().join(format!("caiac-bench-collect-{}", std::process::id()));
+            let tmp = tempfile::Builder::new().prefix("caiac-bench-collect-").tempdir().map_err(|e| Failure::failed(format!("a temporary directory: {e}")))?;
+            let dir = tmp.path().to_path_buf();
             let config = CollectConfig {
                 episodes,
                 expert_fraction,
@@ -769,7 +770,6 @@ fn execute(cli: Cli) -> Result<(), Failure> {
             let started = std::time::Instant::now();
             let result = pool.install(|| collect::run(&spec, &config));
             let wall = started.elapsed().as_secs_f64();
-            let _ = std::fs::remove_dir_all(&dir);
             let (m, s) = result.map_err(|e| Failure::failed(e.to_string()))?;
             let per_2m = 2_000_000.0 / (s.transitions as f64 / wall) / 60.0;
             println!(
@@ -785,18 +785,13 @@ fn execute(cli: Cli) -> Result<(), Failure> {
         Command::Bench(BenchCommand::Augment { env, episodes, window, copies, dir, rows_per_file, memory_mib }) => {
             use caiac_pipeline::{augment, bench};
             let spec = load_spec(&env)?;
-            let keep = dir.is_some();
-            let dir = dir.unwrap_or_else(|| std::env::temp_dir().join(format!("caiac-bench-augment-{}", std::process::id())));
-            // A temporary directory is removed whatever happens (a failed run can leave gigabytes).
-            struct RemoveOnDrop(Option<PathBuf>);
-            impl Drop for RemoveOnDrop {
-                fn drop(&mut self) {
-                    if let Some(d) = &self.0 {
-                        let _ = std::fs::remove_dir_all(d);
-                    }
-                }
-            }
-            let _cleanup = RemoveOnDrop((!keep).then(|| dir.clone()));
+            // Without --dir, a temporary directory that is removed whatever happens (a failed run
+            // can leave gigabytes).
+            let tmp = match dir {
+                Some(_) => None,
+                None => Some(tempfile::Builder::new().prefix("caiac-bench-augment-").tempdir().map_err(|e| Failure::failed(format!("a temporary directory: {e}")))?),
+            };
+            let dir = dir.unwrap_or_else(|| tmp.as_ref().expect("temporary directory").path().to_path_buf());
             let started = std::time::Instant::now();
             if !dir.join("influence/manifest.json").exists() {
                 bench::synthetic_augment_inputs(&spec, &dir, episodes, 100, 0, TableOptions { rows_per_file, ..TableOptions::default() }).map_err(|e| Failure::failed(e.to_string()))?;

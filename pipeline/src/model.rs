@@ -151,8 +151,9 @@ impl ModelCard {
         }
     }
 
-    /// Identifies the trained model in downstream tables: SHA-256 of the card's content without its wall-clock `seconds`, so that retraining with
-    /// the same data and settings (bit-identical weights on CPU) gives the same hash.
+    /// Identifies the trained model in downstream tables: SHA-256 of the card's content
+    /// without its wall-clock `seconds`, so that retraining with the same data and settings
+    /// (bit-identical weights on CPU) gives the same hash.
     pub fn hash(&self) -> String {
         let mut v = serde_json::to_value(self).expect("card serializes");
         if let Some(m) = v.as_object_mut() {

@@ -322,8 +322,7 @@ fn score_file(path: &Path, net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, c
     }
     let names: Vec<String> = card.entities.iter().map(|e| e.0.clone()).collect();
     let controlled = smoothed.iter().map(|&s| s > theta).collect();
-    let batch = influence_batch(schema, &names, &keys, scores, smoothed, controlled)
-    .map_err(|e| ScoreError::Config(format!("internal error: {e}")))?;
+    let batch = influence_batch(schema, &names, &keys, scores, smoothed, controlled).map_err(|e| ScoreError::Config(format!("internal error: {e}")))?;
     Ok(vec![batch])
 }
 

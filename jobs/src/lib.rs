@@ -844,7 +844,7 @@ fn execute(cli: Cli) -> Result<(), Failure> {
             for (precision, peak) in [(caiac_pipeline::score::Precision::F32, peak32), (caiac_pipeline::score::Precision::Bf16, peak16)] {
                 let b = bench::score_throughput(&spec, precision, states, actions, batch_states);
                 println!(
-                    "bench score {env} {:?}: {:.0} transitions/s ({} states, K={}, batch {}); model {:.2} s, KL {:.2} s; {:.2} MFLOP/transition, model at {:.0} GFLOP/s = {:.0}% of the {:?} matmul peak; 2M transitions would take {:.1} min",
+                    "bench score {env} {:?}: {:.0} transitions/s ({} states, K={}, batch {}); CPU seconds: model {:.2} s, KL {:.2} s; {:.2} MFLOP/transition, model at {:.0} GFLOP/s = {:.0}% of the {:?} matmul peak; 2M transitions would take {:.1} min (one batch at a time on shared threads instead of one worker per thread: {:.0} transitions/s)",
                     b.precision,
                     b.transitions_per_second,
                     b.states,
@@ -856,7 +856,8 @@ fn execute(cli: Cli) -> Result<(), Failure> {
                     b.mlp_gflops,
                     100.0 * b.mlp_gflops / peak,
                     b.precision,
-                    2e6 / b.transitions_per_second / 60.0
+                    2e6 / b.transitions_per_second / 60.0,
+                    b.shared_threads_transitions_per_second
                 );
             }
             Ok(())

@@ -1,7 +1,7 @@
 //! Benchmarks behind `caiac bench`: figures printed for the notes, never asserted in tests.
 
 use crate::model::WorldModel;
-use crate::score::{Precision, ScoringNet, score_states};
+use crate::score::{Precision, ScoringNet, score_many, score_many_timed, score_states};
 use crate::sim::Rng;
 use caiac_schemas::EnvSpec;
 use serde::Serialize;
@@ -17,10 +17,14 @@ pub struct ScoreBench {
     pub batch_states: usize,
     pub seconds: f64,
     pub transitions_per_second: f64,
+    /// The same states one batch at a time on shared threads (libtorch's, then rayon's).
+    pub shared_threads_transitions_per_second: f64,
     /// Model FLOPs per scored transition (K forward passes with the split first layer).
     pub mlp_flops_per_transition: f64,
+    /// The model's FLOP rate over all workers: per-worker rate times the thread count.
     pub mlp_gflops: f64,
-    /// Seconds of the whole run spent in the model (forward passes) vs the KL estimator.
+    /// CPU seconds (summed over the scoring workers) spent in the model (actions, forward
+    /// passes, copying the outputs out) and in the CAI estimator (steps 3-6).
     pub model_seconds: f64,
     pub kl_seconds: f64,
 }
@@ -46,39 +50,37 @@ pub fn score_throughput(spec: &EnvSpec, precision: Precision, states: usize, k: 
     let card = crate::model::ModelCard::untrained(spec);
     let net = ScoringNet::new(&model, precision);
     let mut rng = Rng::seed_from_u64(1);
-    let obs: Vec<f32> = (0..batch_states * spec.obs_dim).map(|_| rng.uniform(-0.5, 0.5) as f32).collect();
-    let keys: Vec<(u64, u32)> = (0..batch_states as u32).map(|t| (0, t)).collect();
+    let obs: Vec<f32> = (0..states * spec.obs_dim).map(|_| rng.uniform(-0.5, 0.5) as f32).collect();
+    let keys: Vec<(u64, u32)> = (0..states as u64).map(|i| (i / 100, (i % 100) as u32)).collect();
     // warm-up
-    score_states(&net, &card, spec, &obs, &keys, k, 0, Device::Cpu);
-    let batches = states.div_ceil(batch_states);
+    let warm = batch_states.min(states);
+    score_many(&net, &card, spec, &obs[..warm * spec.obs_dim], &keys[..warm], k, 0, batch_states, Device::Cpu);
+    // The path `caiac score` takes, with the time per step summed over its workers.
     let started = Instant::now();
-    let mut model_s = 0.0;
-    for _ in 0..batches {
-        let t0 = Instant::now();
-        let a: Vec<f32> = keys.iter().flat_map(|&(e, t)| crate::score::state_actions(spec, 0, e, t, k)).collect();
-        let o = Tensor::from_slice(&obs).view([batch_states as i64, spec.obs_dim as i64]);
-        let at = Tensor::from_slice(&a).view([(batch_states * k) as i64, spec.action_dim as i64]);
-        let (mu, _) = tch::no_grad(|| net.forward(&o, &at, batch_states as i64, k as i64));
-        let _ = mu.sum(Kind::Float).double_value(&[]);
-        model_s += t0.elapsed().as_secs_f64();
-        score_states(&net, &card, spec, &obs, &keys, k, 0, Device::Cpu);
+    let (_, times) = score_many_timed(&net, &card, spec, &obs, &keys, k, 0, batch_states, Device::Cpu);
+    let seconds = started.elapsed().as_secs_f64();
+    let threads = tch::get_num_threads().max(1) as f64;
+    // For comparison: one batch at a time, its forward passes on libtorch's threads and the
+    // estimator on rayon's (what `score_many` does on CUDA).
+    let started = Instant::now();
+    for (bk, bo) in keys.chunks(batch_states).zip(obs.chunks(batch_states * spec.obs_dim)) {
+        std::hint::black_box(score_states(&net, &card, spec, bo, bk, k, 0, Device::Cpu));
     }
-    let total = started.elapsed().as_secs_f64();
-    // `total` ran every model pass twice (once timed alone); subtract one to get the run.
-    let seconds = total - model_s;
-    let n = (batches * batch_states) as f64;
+    let shared_seconds = started.elapsed().as_secs_f64();
+    let n = states as f64;
     let flops = mlp_flops(spec.obs_dim, spec.action_dim, &spec.model.hidden, predicted.len(), k);
     ScoreBench {
         precision,
-        states: batches * batch_states,
+        states,
         actions: k,
         batch_states,
         seconds,
         transitions_per_second: n / seconds,
+        shared_threads_transitions_per_second: n / shared_seconds,
         mlp_flops_per_transition: flops,
-        mlp_gflops: flops * n / model_s / 1e9,
-        model_seconds: model_s,
-        kl_seconds: (seconds - model_s).max(0.0),
+        mlp_gflops: flops * n / times.model_seconds * threads / 1e9,
+        model_seconds: times.model_seconds,
+        kl_seconds: times.cai_seconds,
     }
 }
 

@@ -56,8 +56,8 @@ pub fn logsumexp(x: &[f32]) -> f32 {
 }
 
 /// Reusable buffers for [`cai_parts_with`]: the components transposed to dim-major order
-/// (`D x K`: mean, variance, `1/v`, `ln v`), one row of `ln z` products and quadratic terms,
-/// the symmetric `K x K` matrix of `ln z`, and one row of `-KL`. Only `O(K^2)` floats per state.
+/// (`D x K`: mean, variance, `1/v`, `ln v`) and one row (`b = 1..K`) each of `-KL(N_a || N_b)`,
+/// `ln z_ab` and the f64 product `prod_d (v_ad + v_bd)`. Only `O(K D)` floats per state.
 #[derive(Debug, Default, Clone)]
 pub struct CaiScratch {
     mu_t: Vec<f32>,
@@ -65,7 +65,6 @@ pub struct CaiScratch {
     inv_t: Vec<f32>,
     ln_v_t: Vec<f32>,
     prod: Vec<f64>,
-    quad: Vec<f32>,
     ln_z: Vec<f32>,
     neg_kl: Vec<f32>,
 }
@@ -78,75 +77,103 @@ pub fn cai_parts(mu: &[f32], v: &[f32], k: usize, d: usize) -> (f64, f64, f64) {
 
 /// [`cai_parts`] with caller-provided buffers (no allocation once they have grown).
 ///
-/// Inner loops run over the K components of a row with dims outermost, on dim-major copies,
-/// so the compiler vectorizes them; `sum_d ln(v_kd + v_ld)` is taken as one `ln` of the f64
+/// One row of pairs `(a, b = 1..K)` at a time: the inner loop runs over the K components with
+/// dims outermost, on dim-major copies, and accumulates the KL and both `ln z` terms in the same
+/// pass, so the compiler vectorizes it. (Filling only the upper triangle of the symmetric `ln z`
+/// and mirroring it does half the product work but scatters a column per row; measured on push2's
+/// 3- and 5-dim entities it was slower.) `sum_d ln(v_kd + v_ld)` is taken as one `ln` of the f64
 /// product over dims (variances lie in [1e-8, 200], so the product of up to dozens of dims
-/// stays in f64 range) instead of one `ln` per dim.
+/// stays in f64 range) instead of one `ln` per dim. The `exp` of the log-sum-exps and the `ln`
+/// of those products are branch-free polynomials ([`exp_nonpositive`], [`ln_f64`]) so that
+/// they vectorize too; reductions keep a fixed lane order ([`LANES`]).
+///
+/// The same code is compiled for AVX-512 and AVX2 and picked at run time when the CPU has
+/// them (the baseline x86-64 target only has SSE2). No step depends on the instruction set
+/// (no fused multiply-adds, fixed summation order), so every path gives bit-identical results.
 pub fn cai_parts_with(sc: &mut CaiScratch, mu: &[f32], v: &[f32], k: usize, d: usize) -> (f64, f64, f64) {
-    debug_assert_eq!(mu.len(), k * d);
-    debug_assert_eq!(v.len(), k * d);
-    let ln_k = (k as f32).ln();
-    let transpose = |src: &[f32], dst: &mut Vec<f32>, f: &dyn Fn(f32) -> f32| {
-        dst.clear();
-        dst.resize(k * d, 0.0);
-        for c in 0..k {
-            for j in 0..d {
-                dst[j * k + c] = f(src[c * d + j]);
-            }
+    assert_eq!(mu.len(), k * d, "mu must be K x D");
+    assert_eq!(v.len(), k * d, "v must be K x D");
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512dq") && std::arch::is_x86_feature_detected!("avx512vl") {
+            // SAFETY: the CPU has the features the function is compiled for (checked above).
+            return unsafe { cai_kernel_avx512(sc, mu, v, k, d) };
         }
-    };
-    transpose(mu, &mut sc.mu_t, &|x| x);
-    transpose(v, &mut sc.v_t, &|x| x);
-    transpose(v, &mut sc.inv_t, &|x| 1.0 / x);
-    transpose(v, &mut sc.ln_v_t, &|x| x.ln());
-    sc.ln_z.resize(k * k, 0.0);
-    sc.neg_kl.resize(k, 0.0);
-    sc.prod.resize(k, 1.0);
-    sc.quad.resize(k, 0.0);
-    let d_ln2pi = d as f32 * LN_2PI;
-    // 5. ln z_ab = -1/2 [D ln 2pi + sum_d ln(v_ad + v_bd) + sum_d (mu_ad - mu_bd)^2 / (v_ad + v_bd)],
-    //    symmetric in (a, b): fill the upper triangle row by row and mirror it.
-    for a in 0..k {
-        let (prod, quad) = (&mut sc.prod[a..k], &mut sc.quad[a..k]);
-        prod.fill(1.0);
-        quad.fill(0.0);
-        for j in 0..d {
-            let (mu_a, v_a) = (sc.mu_t[j * k + a], sc.v_t[j * k + a]);
-            let (mu_row, v_row) = (&sc.mu_t[j * k + a..(j + 1) * k], &sc.v_t[j * k + a..(j + 1) * k]);
-            for ((p, q), (&mb, &vb)) in prod.iter_mut().zip(quad.iter_mut()).zip(mu_row.iter().zip(v_row)) {
-                let sum = v_a + vb;
-                let diff = mu_a - mb;
-                *p *= sum as f64;
-                *q += diff * diff / sum;
-            }
-        }
-        for (i, b) in (a..k).enumerate() {
-            let z = -0.5 * (d_ln2pi + sc.prod[a + i].ln() as f32 + sc.quad[a + i]);
-            sc.ln_z[a * k + b] = z;
-            sc.ln_z[b * k + a] = z;
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: as above.
+            return unsafe { cai_kernel_avx2(sc, mu, v, k, d) };
         }
     }
+    cai_kernel(sc, mu, v, k, d)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512dq,avx512vl,avx2")]
+unsafe fn cai_kernel_avx512(sc: &mut CaiScratch, mu: &[f32], v: &[f32], k: usize, d: usize) -> (f64, f64, f64) {
+    cai_kernel(sc, mu, v, k, d)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn cai_kernel_avx2(sc: &mut CaiScratch, mu: &[f32], v: &[f32], k: usize, d: usize) -> (f64, f64, f64) {
+    cai_kernel(sc, mu, v, k, d)
+}
+
+/// The estimator of steps 3-6, instantiated per instruction set by [`cai_parts_with`].
+#[inline(always)]
+fn cai_kernel(sc: &mut CaiScratch, mu: &[f32], v: &[f32], k: usize, d: usize) -> (f64, f64, f64) {
+    let ln_k = (k as f32).ln();
+    for buf in [&mut sc.mu_t, &mut sc.v_t, &mut sc.inv_t, &mut sc.ln_v_t] {
+        buf.clear();
+        buf.resize(k * d, 0.0);
+    }
+    for c in 0..k {
+        for j in 0..d {
+            let (m, x) = (mu[c * d + j], v[c * d + j]);
+            sc.mu_t[j * k + c] = m;
+            sc.v_t[j * k + c] = x;
+            sc.inv_t[j * k + c] = 1.0 / x;
+            sc.ln_v_t[j * k + c] = x.ln();
+        }
+    }
+    sc.ln_z.resize(k, 0.0);
+    sc.neg_kl.resize(k, 0.0);
+    sc.prod.resize(k, 1.0);
+    let d_ln2pi = d as f32 * LN_2PI;
     let (mut sum_hat, mut sum_var, mut sum_prod) = (0f64, 0f64, 0f64);
+    // One row of pairs (a, b = 1..K) at a time, dims outermost, every term of both
+    // approximations accumulated in the same pass.
     for a in 0..k {
-        // 3. -KL(N_a || N_b) = -1/2 sum_d [(v_ad + (mu_bd - mu_ad)^2) / v_bd + ln v_bd - ln v_ad - 1]
         sc.neg_kl.fill(0.0);
+        sc.ln_z.fill(0.0);
+        sc.prod.fill(1.0);
         let mut h_a = 0.0f32;
         for j in 0..d {
+            let row = j * k..(j + 1) * k;
             let (mu_a, v_a, lnv_a) = (sc.mu_t[j * k + a], sc.v_t[j * k + a], sc.ln_v_t[j * k + a]);
             h_a += 1.0 + LN_2PI + lnv_a;
-            let rows = (&sc.mu_t[j * k..(j + 1) * k], &sc.inv_t[j * k..(j + 1) * k], &sc.ln_v_t[j * k..(j + 1) * k]);
-            for (acc, ((&mb, &ib), &lb)) in sc.neg_kl.iter_mut().zip(rows.0.iter().zip(rows.1).zip(rows.2)) {
-                let diff = mb - mu_a;
-                *acc += (v_a + diff * diff) * ib + lb - lnv_a - 1.0;
+            let (mu_b, v_b, inv_b, lnv_b) = (&sc.mu_t[row.clone()], &sc.v_t[row.clone()], &sc.inv_t[row.clone()], &sc.ln_v_t[row]);
+            let acc = sc.neg_kl.iter_mut().zip(sc.ln_z.iter_mut()).zip(sc.prod.iter_mut());
+            let comp = mu_b.iter().zip(v_b).zip(inv_b).zip(lnv_b);
+            for (((kl, z), p), (((&m, &vb), &ib), &lb)) in acc.zip(comp) {
+                let diff = m - mu_a;
+                let sq = diff * diff;
+                // 3. KL(N_a || N_b) summand: (v_ad + (mu_bd - mu_ad)^2) / v_bd + ln v_bd - ln v_ad - 1
+                *kl += (v_a + sq) * ib + lb - lnv_a - 1.0;
+                // 5. ln z_ab summands: ln(v_ad + v_bd) (as a product) and (mu_ad - mu_bd)^2 / (v_ad + v_bd)
+                let sum = v_a + vb;
+                *p *= sum as f64;
+                *z += sq / sum;
             }
         }
-        for x in sc.neg_kl.iter_mut() {
-            *x *= -0.5;
+        for ((kl, z), &p) in sc.neg_kl.iter_mut().zip(sc.ln_z.iter_mut()).zip(sc.prod.iter()) {
+            *kl *= -0.5;
+            *z = -0.5 * (d_ln2pi + ln_f64(p) + *z);
         }
         // 4. variational approximation
-        let kl_var = ln_k - logsumexp(&sc.neg_kl);
+        let kl_var = ln_k - logsumexp_lanes(&sc.neg_kl);
         // 5. product approximation, clamped at 0; H_a = 1/2 sum_d [1 + ln 2pi + ln v_ad]
-        let kl_prod = (ln_k - 0.5 * h_a - logsumexp(&sc.ln_z[a * k..(a + 1) * k])).max(0.0);
+        let kl_prod = (ln_k - 0.5 * h_a - logsumexp_lanes(&sc.ln_z)).max(0.0);
         // 6. average of the two
         sum_hat += 0.5 * (kl_var as f64 + kl_prod as f64);
         sum_var += kl_var as f64;
@@ -154,6 +181,91 @@ pub fn cai_parts_with(sc: &mut CaiScratch, mu: &[f32], v: &[f32], k: usize, d: u
     }
     let kf = k as f64;
     (sum_hat / kf, sum_var / kf, sum_prod / kf)
+}
+
+/// Lanes of the vectorized reductions: partial maxima and sums are kept per lane and combined
+/// in a fixed order, so the result does not depend on the instruction set.
+pub const LANES: usize = 16;
+
+/// [`logsumexp`] with lane-wise partial results and [`exp_nonpositive`], so that it vectorizes.
+#[inline(always)]
+pub fn logsumexp_lanes(x: &[f32]) -> f32 {
+    let mut m = [f32::NEG_INFINITY; LANES];
+    let chunks = x.chunks_exact(LANES);
+    let rest = chunks.remainder();
+    for c in chunks.clone() {
+        for i in 0..LANES {
+            m[i] = if c[i] > m[i] { c[i] } else { m[i] };
+        }
+    }
+    let mut max = rest.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    for &l in &m {
+        max = max.max(l);
+    }
+    if max == f32::NEG_INFINITY {
+        return max;
+    }
+    let mut s = [0f32; LANES];
+    for c in chunks {
+        for i in 0..LANES {
+            s[i] += exp_nonpositive(c[i] - max);
+        }
+    }
+    let mut total = rest.iter().map(|&r| exp_nonpositive(r - max)).sum::<f32>();
+    for &l in &s {
+        total += l;
+    }
+    max + total.ln()
+}
+
+/// `e^x` for `x <= 0` in f32 (Cephes `expf`: `x = n ln 2 + r`, a degree-6 polynomial for `e^r`,
+/// relative error about 1e-7), without branches so loops over it vectorize. Arguments below
+/// -87 give about 1.6e-38 instead of smaller numbers (they vanish next to the `e^0 = 1` term
+/// that every log-sum-exp here contains).
+#[inline(always)]
+pub fn exp_nonpositive(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    // Round to nearest by the 1.5 * 2^23 trick (no SSE4.1 `round` on the baseline target).
+    const ROUND: f32 = 12_582_912.0;
+    let x = if x < -87.0 { -87.0 } else if x > 0.0 { 0.0 } else { x };
+    let n = (x * LOG2E + ROUND) - ROUND;
+    let r = x - n * LN2_HI - n * LN2_LO;
+    let mut p = 1.987_569_1e-4f32;
+    p = p * r + 1.398_2e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 1.666_666_5e-1;
+    p = p * r + 5.000_000_1e-1;
+    let y = p * r * r + r + 1.0;
+    y * f32::from_bits(((n as i32 + 127) as u32) << 23)
+}
+
+/// `ln x` for a positive, finite, normal f64, returned in f32 (exponent and mantissa split,
+/// Cephes `logf` polynomial on the mantissa in [sqrt(1/2), sqrt(2))), without branches so loops
+/// over it vectorize.
+#[inline(always)]
+pub fn ln_f64(x: f64) -> f32 {
+    const SQRT_HALF_BITS: u64 = 0x3fe6_a09e_667f_3bcd; // sqrt(1/2)
+    let bits = x.to_bits();
+    // Shift the exponent so that the mantissa lands in [sqrt(1/2), sqrt(2)).
+    let shifted = bits.wrapping_sub(SQRT_HALF_BITS);
+    let e = (shifted as i64 >> 52) as f64;
+    let m = f64::from_bits(bits.wrapping_sub(shifted & 0xfff0_0000_0000_0000)) as f32;
+    let f = m - 1.0;
+    let z = f * f;
+    let mut p = 7.037_683_6e-2f32;
+    p = p * f - 1.151_461e-1;
+    p = p * f + 1.167_699_9e-1;
+    p = p * f - 1.242_014_1e-1;
+    p = p * f + 1.424_932_3e-1;
+    p = p * f - 1.666_805_8e-1;
+    p = p * f + 2.000_071_5e-1;
+    p = p * f - 2.499_999_4e-1;
+    p = p * f + 3.333_333e-1;
+    let ln_m = f + (p * f * z - 0.5 * z);
+    (e * std::f64::consts::LN_2) as f32 + ln_m
 }
 
 /// `C_j(s)`: the CAI of one entity in one state (see [`cai_parts`]).
@@ -259,7 +371,7 @@ mod tests {
     #[test]
     fn fused_kernel_matches_the_pairwise_definitions() {
         // Random components: compare with kl_diag / ln_product_integral / entropy_diag.
-        let (k, d) = (7, 3);
+        let (k, d) = (37, 3);
         let mut rng = crate::sim::Rng::seed_from_u64(4);
         let mu: Vec<f32> = (0..k * d).map(|_| rng.uniform(-1.0, 1.0) as f32).collect();
         let v: Vec<f32> = (0..k * d).map(|_| rng.uniform(0.05, 2.0) as f32).collect();
@@ -275,6 +387,67 @@ mod tests {
         assert!((v2 - var / k as f64).abs() < 1e-5, "{v2} vs {}", var / k as f64);
         assert!((p2 - prod / k as f64).abs() < 1e-5, "{p2} vs {}", prod / k as f64);
         assert!((c - 0.5 * (var + prod) / k as f64).abs() < 1e-5);
+    }
+
+    #[test]
+    fn polynomial_exp_and_ln_are_f32_accurate() {
+        let mut x = -90.0f32;
+        while x <= 0.0 {
+            let (got, want) = (exp_nonpositive(x) as f64, (x as f64).exp());
+            if x >= -87.0 {
+                assert!((got - want).abs() <= 3e-7 * want, "exp({x}) = {got}, want {want}");
+            } else {
+                assert!(got < 2e-38, "exp({x}) = {got}");
+            }
+            x += 0.0137;
+        }
+        assert_eq!(exp_nonpositive(0.0), 1.0);
+        // Products of variance sums: from (2e-8)^40 to 400^40, and around 1.
+        let mut rng = crate::sim::Rng::seed_from_u64(9);
+        for _ in 0..20_000 {
+            let p = 10f64.powf(rng.uniform(-300.0, 100.0));
+            let want = p.ln();
+            let got = ln_f64(p) as f64;
+            assert!((got - want).abs() <= 2e-7 * want.abs().max(1.0), "ln({p}) = {got}, want {want}");
+        }
+        for p in [1.0, 0.999_999, 1.000_001, std::f64::consts::SQRT_2, 0.5f64.sqrt(), 2.0, 0.5] {
+            assert!((ln_f64(p) as f64 - p.ln()).abs() < 2e-7, "ln({p})");
+        }
+    }
+
+    #[test]
+    fn lane_logsumexp_matches_the_reference() {
+        let mut rng = crate::sim::Rng::seed_from_u64(3);
+        for n in [1, 5, 16, 17, 64, 100] {
+            let x: Vec<f32> = (0..n).map(|_| rng.uniform(-50.0, 20.0) as f32).collect();
+            let (got, want) = (logsumexp_lanes(&x), logsumexp(&x));
+            assert!((got - want).abs() <= 2e-6 * want.abs().max(1.0), "n={n}: {got} vs {want}");
+        }
+        assert!((logsumexp_lanes(&[1000.0, 1000.0]) - (1000.0 + 2f32.ln())).abs() < 1e-3);
+        assert!((logsumexp_lanes(&[-1000.0, -1000.0]) - (-1000.0 + 2f32.ln())).abs() < 1e-3);
+        assert_eq!(logsumexp_lanes(&[f32::NEG_INFINITY; 3]), f32::NEG_INFINITY);
+    }
+
+    #[test]
+    fn every_instruction_set_gives_the_same_bits() {
+        let (k, d) = (64, 13);
+        let mut rng = crate::sim::Rng::seed_from_u64(5);
+        let mu: Vec<f32> = (0..k * d).map(|_| 0.5 + rng.uniform(-1e-3, 1e-3) as f32).collect();
+        let v: Vec<f32> = (0..k * d).map(|_| 10f64.powf(rng.uniform(-8.0, 0.0)) as f32).collect();
+        let mut sc = CaiScratch::default();
+        let portable = cai_kernel(&mut sc, &mu, &v, k, d);
+        assert_eq!(cai_parts(&mu, &v, k, d), portable);
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: feature checked.
+                assert_eq!(unsafe { cai_kernel_avx2(&mut sc, &mu, &v, k, d) }, portable);
+            }
+            if std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512dq") && std::arch::is_x86_feature_detected!("avx512vl") {
+                // SAFETY: features checked.
+                assert_eq!(unsafe { cai_kernel_avx512(&mut sc, &mu, &v, k, d) }, portable);
+            }
+        }
     }
 
     #[test]

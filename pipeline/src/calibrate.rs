@@ -9,7 +9,7 @@
 //! (Youden's J on the raw CAI of the oracle's sampled states), and scoring uses it.
 
 use crate::model::{self, ModelError};
-use crate::score::{ScoringNet, score_states, Precision};
+use crate::score::{Precision, ScoringNet, score_many};
 use crate::table::{Manifest, TableError, read_file, read_table};
 use arrow::array::{AsArray, Array};
 use arrow::datatypes::{Float32Type, Int32Type, UInt32Type, UInt64Type};
@@ -84,17 +84,15 @@ pub fn calibrate(spec: &EnvSpec, model_dir: &Path, data: &Path, oracle: &Path, a
     let net = ScoringNet::new(&wm, Precision::F32);
     let n_ent = card.entities.len();
     let (mut scores, mut truth) = (Vec::new(), Vec::new());
-    for (ck, co) in keys.chunks(256).zip(obs.chunks(256 * spec.obs_dim)) {
-        let cai = score_states(&net, &card, spec, co, ck, actions, seed, device);
-        for (s, key) in ck.iter().enumerate() {
-            for (name, influenced) in &labels[key] {
-                let Some(j) = card.entities.iter().position(|(n, _, _)| n == name) else { continue };
-                if spec.entity(name).is_some_and(|e| e.agent) {
-                    continue;
-                }
-                scores.push(cai[s * n_ent + j]);
-                truth.push(*influenced);
+    let cai = score_many(&net, &card, spec, &obs, &keys, actions, seed, 256, device);
+    for (s, key) in keys.iter().enumerate() {
+        for (name, influenced) in &labels[key] {
+            let Some(j) = card.entities.iter().position(|(n, _, _)| n == name) else { continue };
+            if spec.entity(name).is_some_and(|e| e.agent) {
+                continue;
             }
+            scores.push(cai[s * n_ent + j]);
+            truth.push(*influenced);
         }
     }
     let (threshold, tpr, fpr) = crate::metrics::youden_threshold(&scores, &truth).ok_or_else(|| {

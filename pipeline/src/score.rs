@@ -5,8 +5,9 @@
 //!    state's score does not depend on how the work is partitioned;
 //! 2. run the world model on `(s, a_k)`. The first layer splits into a state part, computed
 //!    once per state, and an action part: `W1 [s; a] + b = (W_s s + b) + W_a a`;
-//! 3-6. compute `C_j(s)` per entity with the fused estimator in [`crate::cai`], in parallel
-//!    over states;
+//! 3-6. compute `C_j(s)` per entity with the fused estimator in [`crate::cai`]. On the CPU,
+//!    batches of states run in parallel, one worker per core, each doing its batch's forward
+//!    passes and estimator single-threaded ([`score_many`]);
 //! 7. smooth each entity's scores over time within each episode (width `w` from the spec);
 //! 8. `controlled = smoothed > theta`.
 //!
@@ -167,9 +168,16 @@ pub fn influence_batch(schema: &Arc<Schema>, entities: &[String], keys: &[(u64, 
     )
 }
 
-/// The model's layers prepared for scoring at a precision.
-pub struct ScoringNet<'a> {
-    model: &'a WorldModel,
+/// The model's layers prepared for scoring at a precision. Owns (shallow) handles to the
+/// model's tensors, so a copy per worker thread ([`ScoringNet::shallow_clone`]) shares the
+/// weights and can move to that thread.
+pub struct ScoringNet {
+    obs_dim: i64,
+    action_dim: i64,
+    input_mean: Tensor,
+    input_std: Tensor,
+    /// `Some(indices of the predicted dims in obs)` when the mean head predicts the change.
+    residual: Option<Tensor>,
     w_state: Tensor,
     w_action: Tensor,
     b1: Tensor,
@@ -180,8 +188,8 @@ pub struct ScoringNet<'a> {
     kind: Kind,
 }
 
-impl<'a> ScoringNet<'a> {
-    pub fn new(model: &'a WorldModel, precision: Precision) -> Self {
+impl ScoringNet {
+    pub fn new(model: &WorldModel, precision: Precision) -> Self {
         let kind = match precision {
             Precision::F32 => Kind::Float,
             Precision::Bf16 => Kind::BFloat16,
@@ -190,7 +198,11 @@ impl<'a> ScoringNet<'a> {
         let first = &model.hidden[0];
         let conv = |l: &tch::nn::Linear| (l.ws.detach().to_kind(kind), l.bs.as_ref().expect("bias").detach().to_kind(kind));
         ScoringNet {
-            model,
+            obs_dim: o,
+            action_dim: model.action_dim as i64,
+            input_mean: model.input_mean.shallow_clone(),
+            input_std: model.input_std.shallow_clone(),
+            residual: model.residual.then(|| model.predicted.shallow_clone()),
             w_state: first.ws.detach().narrow(1, 0, o),
             w_action: first.ws.detach().narrow(1, o, model.action_dim as i64),
             b1: first.bs.as_ref().expect("bias").detach(),
@@ -201,27 +213,49 @@ impl<'a> ScoringNet<'a> {
         }
     }
 
+    /// Another handle to the same weights (no copy), for another thread.
+    pub fn shallow_clone(&self) -> Self {
+        let pair = |(w, b): &(Tensor, Tensor)| (w.shallow_clone(), b.shallow_clone());
+        ScoringNet {
+            obs_dim: self.obs_dim,
+            action_dim: self.action_dim,
+            input_mean: self.input_mean.shallow_clone(),
+            input_std: self.input_std.shallow_clone(),
+            residual: self.residual.as_ref().map(Tensor::shallow_clone),
+            w_state: self.w_state.shallow_clone(),
+            w_action: self.w_action.shallow_clone(),
+            b1: self.b1.shallow_clone(),
+            rest: self.rest.iter().map(pair).collect(),
+            mean_head: pair(&self.mean_head),
+            var_head: pair(&self.var_head),
+            kind: self.kind,
+        }
+    }
+
     /// Means and variances for `b` states x `k` actions: (`b*k x out`, `b*k x out`), f32.
     pub fn forward(&self, obs: &Tensor, actions: &Tensor, b: i64, k: i64) -> (Tensor, Tensor) {
-        let o = self.model.obs_dim as i64;
-        let mean = &self.model.input_mean;
-        let std = &self.model.input_std;
+        let (o, a_dim) = (self.obs_dim, self.action_dim);
+        let (mean, std) = (&self.input_mean, &self.input_std);
         // state part of the first layer, once per state
         let s = (obs - mean.narrow(0, 0, o)) / std.narrow(0, 0, o);
         let h_s = s.matmul(&self.w_state.tr()) + &self.b1; // b x H
         // action part, once per (state, action)
-        let a = (actions - mean.narrow(0, o, self.model.action_dim as i64)) / std.narrow(0, o, self.model.action_dim as i64);
+        let a = (actions - mean.narrow(0, o, a_dim)) / std.narrow(0, o, a_dim);
         let h_a = a.matmul(&self.w_action.tr()); // b*k x H
         let hidden = h_s.size()[1];
-        let pre = (h_s.unsqueeze(1) + h_a.view([b, k, hidden])).view([b * k, hidden]);
-        let mut h = pre.relu().to_kind(self.kind);
+        // In place: each b*k x H activation is written once, not once per elementwise op.
+        let mut pre = h_a.view([b, k, hidden]);
+        pre += h_s.unsqueeze(1);
+        let _ = pre.relu_();
+        let mut h = pre.view([b * k, hidden]).to_kind(self.kind);
         for (w, bias) in &self.rest {
-            h = h.linear(w, Some(bias)).relu();
+            h = h.linear(w, Some(bias));
+            let _ = h.relu_();
         }
         let mut mu = h.linear(&self.mean_head.0, Some(&self.mean_head.1)).to_kind(Kind::Float);
-        if self.model.residual {
+        if let Some(predicted) = &self.residual {
             // mu = s_D + head(h): the same state term for all K actions of a state.
-            let s_d = obs.index_select(1, &self.model.predicted);
+            let s_d = obs.index_select(1, predicted);
             let d = s_d.size()[1];
             mu = mu + s_d.unsqueeze(1).expand([b, k, d], false).reshape([b * k, d]);
         }
@@ -239,38 +273,148 @@ pub fn state_actions(spec: &EnvSpec, seed: u64, episode: u64, t: u32, k: usize) 
         .collect()
 }
 
-/// CAI of every entity for a run of states: returns `states x entities` (row-major).
+/// CAI of every entity for a run of states, as one batch: returns `states x entities`
+/// (row-major). The estimator runs in parallel over states (rayon); see [`score_many`] for
+/// the CPU path that runs whole batches in parallel instead.
 pub fn score_states(net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, obs: &[f32], keys: &[(u64, u32)], k: usize, seed: u64, device: Device) -> Vec<f32> {
+    let (mu, v) = model_outputs(net, spec, obs, keys, k, seed, device);
+    cai_of_outputs(card, &mu, &v, keys.len(), k)
+}
+
+/// Steps 1-2 for a batch of states: the K seeded actions per state and the model's means and
+/// variances, `(b*k) x out` row-major each, copied to the CPU.
+pub fn model_outputs(net: &ScoringNet, spec: &EnvSpec, obs: &[f32], keys: &[(u64, u32)], k: usize, seed: u64, device: Device) -> (Vec<f32>, Vec<f32>) {
     let b = keys.len();
-    let od = spec.obs_dim;
     let actions: Vec<f32> = keys.iter().flat_map(|&(e, t)| state_actions(spec, seed, e, t, k)).collect();
-    let obs_t = Tensor::from_slice(obs).view([b as i64, od as i64]).to_device(device);
+    let obs_t = Tensor::from_slice(obs).view([b as i64, spec.obs_dim as i64]).to_device(device);
     let act_t = Tensor::from_slice(&actions).view([(b * k) as i64, spec.action_dim as i64]).to_device(device);
     let (mu, v) = tch::no_grad(|| net.forward(&obs_t, &act_t, b as i64, k as i64));
-    let out = card.predicted.len();
     let mu: Vec<f32> = Vec::try_from(&mu.to_device(Device::Cpu).flatten(0, -1)).expect("f32 tensor");
     let v: Vec<f32> = Vec::try_from(&v.to_device(Device::Cpu).flatten(0, -1)).expect("f32 tensor");
+    (mu, v)
+}
+
+/// Steps 3-6 for every state and entity of a batch of model outputs: `mu` and `v` are
+/// `(b*k) x out` row-major (state-major, then action), as [`model_outputs`] returns them.
+/// Returns `b x entities` (row-major); states run in parallel (rayon).
+pub fn cai_of_outputs(card: &ModelCard, mu: &[f32], v: &[f32], b: usize, k: usize) -> Vec<f32> {
     let n_ent = card.entities.len();
     let mut result = vec![0f32; b * n_ent];
-    result.par_chunks_mut(n_ent).enumerate().for_each_init(
-        || (Vec::new(), Vec::new(), cai::CaiScratch::default()),
-        |(mu_j, v_j, scratch): &mut (Vec<f32>, Vec<f32>, cai::CaiScratch), (s, row)| {
-            for (j, (_, lo, hi)) in card.entities.iter().enumerate() {
-                let d = hi - lo;
-                mu_j.clear();
-                v_j.clear();
-                for kk in 0..k {
-                    let base = (s * k + kk) * out;
-                    mu_j.extend_from_slice(&mu[base + lo..base + hi]);
-                    v_j.extend_from_slice(&v[base + lo..base + hi]);
-                }
-                row[j] = cai::cai_parts_with(scratch, mu_j, v_j, k, d).0 as f32;
-            }
-        },
-    );
+    result.par_chunks_mut(n_ent).enumerate().for_each_init(StateScratch::default, |scratch, (s, row)| scratch.cai_of_state(card, mu, v, s, k, row));
     result
 }
 
+/// [`cai_of_outputs`] on the calling thread only.
+pub fn cai_of_outputs_serial(card: &ModelCard, mu: &[f32], v: &[f32], b: usize, k: usize) -> Vec<f32> {
+    let n_ent = card.entities.len();
+    let mut result = vec![0f32; b * n_ent];
+    let mut scratch = StateScratch::default();
+    for (s, row) in result.chunks_mut(n_ent).enumerate() {
+        scratch.cai_of_state(card, mu, v, s, k, row);
+    }
+    result
+}
+
+/// Buffers for one state's per-entity components and the estimator.
+#[derive(Default)]
+struct StateScratch {
+    mu_j: Vec<f32>,
+    v_j: Vec<f32>,
+    cai: cai::CaiScratch,
+}
+
+impl StateScratch {
+    /// `C_j(s)` of every entity `j` of state `s` into `row`.
+    fn cai_of_state(&mut self, card: &ModelCard, mu: &[f32], v: &[f32], s: usize, k: usize, row: &mut [f32]) {
+        let out = card.predicted.len();
+        for (j, (_, lo, hi)) in card.entities.iter().enumerate() {
+            self.mu_j.clear();
+            self.v_j.clear();
+            for kk in 0..k {
+                let base = (s * k + kk) * out;
+                self.mu_j.extend_from_slice(&mu[base + lo..base + hi]);
+                self.v_j.extend_from_slice(&v[base + lo..base + hi]);
+            }
+            row[j] = cai::cai_parts_with(&mut self.cai, &self.mu_j, &self.v_j, k, hi - lo).0 as f32;
+        }
+    }
+}
+
+/// CPU seconds spent in the model (steps 1-2) and in the estimator (steps 3-6), summed over
+/// the worker threads of [`score_many_timed`].
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ScoreTimes {
+    pub model_seconds: f64,
+    pub cai_seconds: f64,
+}
+
+/// CAI of every entity for many states, in batches of `batch_states`: `states x entities`.
+///
+/// On the CPU, batches run in parallel on one worker thread per libtorch thread, each running
+/// its batch's forward passes single-threaded and then its estimator. Measured on push2 (2
+/// cores), this beat running each forward pass on libtorch's threads and the estimator on
+/// rayon's: between the two, libgomp's threads keep spinning (GOMP_SPINCOUNT) and take the
+/// cores from the estimator. On CUDA the batches run one after another (the forward passes on
+/// the GPU, the estimator on rayon). Results do not depend on the number of workers.
+pub fn score_many(net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, obs: &[f32], keys: &[(u64, u32)], k: usize, seed: u64, batch_states: usize, device: Device) -> Vec<f32> {
+    score_many_timed(net, card, spec, obs, keys, k, seed, batch_states, device).0
+}
+
+/// [`score_many`], also returning where the time went.
+pub fn score_many_timed(net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, obs: &[f32], keys: &[(u64, u32)], k: usize, seed: u64, batch_states: usize, device: Device) -> (Vec<f32>, ScoreTimes) {
+    use std::time::Instant;
+    let batch_states = batch_states.max(1);
+    let od = spec.obs_dim;
+    let n_ent = card.entities.len();
+    let batches: Vec<(&[(u64, u32)], &[f32])> = keys.chunks(batch_states).zip(obs.chunks(batch_states * od)).collect();
+    let workers = if device == Device::Cpu { (tch::get_num_threads().max(1) as usize).min(batches.len()) } else { 1 };
+    if workers <= 1 {
+        let mut times = ScoreTimes::default();
+        let mut scores = Vec::with_capacity(keys.len() * n_ent);
+        for (bk, bo) in batches {
+            let t0 = Instant::now();
+            let (mu, v) = model_outputs(net, spec, bo, bk, k, seed, device);
+            let t1 = Instant::now();
+            scores.extend(cai_of_outputs(card, &mu, &v, bk.len(), k));
+            times.model_seconds += (t1 - t0).as_secs_f64();
+            times.cai_seconds += t1.elapsed().as_secs_f64();
+        }
+        return (scores, times);
+    }
+    let threads = tch::get_num_threads();
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let results: Vec<std::sync::Mutex<Vec<f32>>> = batches.iter().map(|_| std::sync::Mutex::new(Vec::new())).collect();
+    let times = std::sync::Mutex::new(ScoreTimes::default());
+    std::thread::scope(|scope| {
+        for _ in 0..workers {
+            let net = net.shallow_clone();
+            let (next, results, times, batches) = (&next, &results, &times, &batches);
+            scope.spawn(move || {
+                // This thread's OpenMP and MKL thread count: one, so its forward passes do not
+                // spawn teams that compete with the other workers.
+                tch::set_num_threads(1);
+                let mut mine = ScoreTimes::default();
+                loop {
+                    let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    let Some(&(bk, bo)) = batches.get(i) else { break };
+                    let t0 = Instant::now();
+                    let (mu, v) = model_outputs(&net, spec, bo, bk, k, seed, device);
+                    let t1 = Instant::now();
+                    *results[i].lock().expect("no worker panicked") = cai_of_outputs_serial(card, &mu, &v, bk.len(), k);
+                    mine.model_seconds += (t1 - t0).as_secs_f64();
+                    mine.cai_seconds += t1.elapsed().as_secs_f64();
+                }
+                let mut all = times.lock().expect("no worker panicked");
+                all.model_seconds += mine.model_seconds;
+                all.cai_seconds += mine.cai_seconds;
+            });
+        }
+    });
+    // MKL's thread count is process-wide: give the caller's thread back its own.
+    tch::set_num_threads(threads);
+    let scores = results.into_iter().flat_map(|r| r.into_inner().expect("no worker panicked")).collect();
+    (scores, times.into_inner().expect("no worker panicked"))
+}
 
 /// Scores one input file into influence batches (one batch per group of whole episodes).
 fn score_file(path: &Path, net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, cfg: &ScoreConfig, schema: &Arc<Schema>) -> Result<Vec<RecordBatch>, ScoreError> {
@@ -298,10 +442,7 @@ fn score_file(path: &Path, net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, c
     }
     // CAI per state, in batches.
     let n_ent = card.entities.len();
-    let mut scores = Vec::with_capacity(keys.len() * n_ent);
-    for (chunk_keys, chunk_obs) in keys.chunks(cfg.batch_states).zip(obs.chunks(cfg.batch_states * spec.obs_dim)) {
-        scores.extend(score_states(net, card, spec, chunk_obs, chunk_keys, cfg.actions, cfg.seed, cfg.device));
-    }
+    let scores = score_many(net, card, spec, &obs, &keys, cfg.actions, cfg.seed, cfg.batch_states, cfg.device);
     // Smoothing and threshold per episode and entity.
     let w = spec.influence.smoothing_width;
     let theta = cfg.threshold(spec) as f32;

@@ -48,7 +48,7 @@ pub struct AugmentConfig {
     pub memory_limit: usize,
     /// Most candidate rows (base windows x copies x objects, an upper bound) one plan query
     /// sorts. Larger plans run one query per block of base files, against a donor pool
-    /// computed once and spilled as a table ([`DEFAULT_PLAN_BLOCK`] by default).
+    /// computed once and spilled as a table ([`plan_block_for`] the memory limit by default).
     pub plan_block_candidates: u64,
     pub options: TableOptions,
     pub progress: bool,
@@ -95,7 +95,7 @@ pub enum AugmentError {
     Config(String),
     #[error("{0}")]
     Table(#[from] TableError),
-    #[error("swap plan query: {0}")]
+    #[error("swap plan query: {0}{hint}", hint = if matches!(.0.find_root(), datafusion::error::DataFusionError::ResourcesExhausted(_)) { "\nThe plan's SQL ran out of its memory limit: raise it (`[augment] memory_mib` in the job file, `--memory-mib` for `caiac augment`)." } else { "" })]
     Sql(#[from] datafusion::error::DataFusionError),
     #[error("swap plan result: {0}")]
     Arrow(#[from] arrow::error::ArrowError),
@@ -132,10 +132,20 @@ pub struct AugmentSummary {
 
 pub const SWAP_PLAN: &str = "swap_plan";
 
-/// Default [`AugmentConfig::plan_block_candidates`]: 2M push transitions with one copy are one
-/// block; with `--copies 10` (40M candidates) the single query's sort could not merge in a
-/// 3 GiB pool.
-pub const DEFAULT_PLAN_BLOCK: u64 = 8_000_000;
+/// Default [`AugmentConfig::plan_block_candidates`] for the default 1 GiB memory limit (see
+/// [`plan_block_for`]).
+pub const DEFAULT_PLAN_BLOCK: u64 = 4_000_000;
+
+/// Candidates one plan query may sort per GiB of `memory_limit`. Measured with 1 GiB on push2
+/// (two objects, kappa 1): 4M candidates (2M transitions) ran as one query; 8M (4M
+/// transitions) failed to merge the final sort. With `--copies 10` (40M candidates) one query
+/// could not merge even in a 3 GiB pool.
+pub const PLAN_BLOCK_PER_GIB: u64 = 4_000_000;
+
+/// The block size for a memory limit: [`PLAN_BLOCK_PER_GIB`] per GiB, at least 100k.
+pub fn plan_block_for(memory_limit: usize) -> u64 {
+    ((memory_limit as f64 / (1u64 << 30) as f64) * PLAN_BLOCK_PER_GIB as f64).max(100_000.0) as u64
+}
 pub const COUNTERFACTUALS: &str = "counterfactuals";
 
 /// The swap-plan table's schema.

@@ -120,9 +120,14 @@ pub fn draws_sql(p: &PlanParams, block: &Block) -> String {
         Some(theta) => format!("i.cai_smoothed > {theta:e}"),
         None => "i.controlled".to_string(),
     };
+    // A block's base windows only look up their own pool rows: the lookup's hash table holds
+    // the block's share of the pool, not all of it.
+    let own_pool = block.episodes.map_or("pool".to_string(), |(lo, hi)| format!("(SELECT * FROM pool WHERE episode BETWEEN {lo} AND {hi})"));
     let keep_hash = sql_mix(
-        "SELECT b.episode, b.t, c.copy, u.entity_id, u.slot AS own_slot, u.pool_size FROM base b \
-         JOIN pool u ON u.episode = b.episode AND u.t = b.t CROSS JOIN copies c",
+        &format!(
+            "SELECT b.episode, b.t, c.copy, u.entity_id, u.slot AS own_slot, u.pool_size FROM base b \
+             JOIN {own_pool} u ON u.episode = b.episode AND u.t = b.t CROSS JOIN copies c"
+        ),
         "keep_h",
         p.seed,
         1,

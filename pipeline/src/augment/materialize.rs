@@ -378,7 +378,11 @@ pub fn materialize(
         Arc::new(Schema::new(fields))
     };
     let pb = bar(n_files as u64, "augment: gather donors");
-    let gathered: Vec<(Vec<(usize, PathBuf)>, MaterializeStats)> = {
+    // One spill file per donor file, one IPC batch per (request chunk, base file) section:
+    // `(base file, batch index)` per section. (A file per section made base files x donor
+    // files x chunks files, 11k for 4M transitions, and creating them dominated the spill time.)
+    type Sections = Option<(PathBuf, Vec<(usize, usize)>)>;
+    let gathered: Vec<(Sections, MaterializeStats)> = {
         use rayon::prelude::*;
         bucket_files
             .par_iter()
@@ -386,16 +390,18 @@ pub fn materialize(
             .map(|(d, requests)| -> Result<_, AugmentError> {
                 pb.inc(1);
                 let mut timing = MaterializeStats::default();
-                let mut spilled = Vec::new();
                 if requests.is_empty() {
-                    return Ok((spilled, timing));
+                    return Ok((None, timing));
                 }
+                let mut sections = Vec::new();
+                let spill_path = spill.join(format!("donors-d{d:05}.arrow"));
+                let mut spill_writer = SpillWriter::create(&spill_path, &spill_schema)?;
                 let path = data.join(&manifest.files[d].path);
                 let clock = std::time::Instant::now();
                 let batch = read_file(&path, Some(&gather_cols))?;
                 timing.read_seconds += clock.elapsed().as_secs_f64();
                 let index = RowIndex::new(&batch, &path);
-                for (c, request_file) in requests.iter().enumerate() {
+                for request_file in requests {
                     let clock = std::time::Instant::now();
                     let reqs = read_spill(request_file)?;
                     timing.spill_seconds += clock.elapsed().as_secs_f64();
@@ -433,23 +439,30 @@ pub fn materialize(
                         let b = base_of_window(out_rows[start] / k as u64);
                         let end_row = window_start[b + 1] * k as u64;
                         let end = start + out_rows[start..].partition_point(|&r| r < end_row);
-                        let path = spill.join(format!("b{b:05}-d{d:05}-{c:05}.arrow"));
-                        write_spill(&path, &gathered.slice(start, end - start))?;
-                        spilled.push((b, path));
+                        sections.push((b, spill_writer.write(&gathered.slice(start, end - start))?));
                         start = end;
                     }
                     timing.spill_seconds += clock.elapsed().as_secs_f64();
                 }
-                Ok((spilled, timing))
+                let clock = std::time::Instant::now();
+                spill_writer.finish()?;
+                timing.spill_seconds += clock.elapsed().as_secs_f64();
+                Ok((Some((spill_path, sections)), timing))
             })
             .collect::<Result<_, _>>()?
     };
     pb.finish_and_clear();
-    let mut spill_files: Vec<Vec<PathBuf>> = vec![Vec::new(); n_files];
-    for (spilled, timing) in gathered {
+    // Per base file: the donor spill files holding its sections, and their batch indices.
+    let mut spill_files: Vec<Vec<(PathBuf, Vec<usize>)>> = vec![Vec::new(); n_files];
+    for (sections, timing) in gathered {
         stats.add_seconds(&timing);
-        for (b, path) in spilled {
-            spill_files[b].push(path);
+        if let Some((path, sections)) = sections {
+            for (b, batch) in sections {
+                match spill_files[b].last_mut() {
+                    Some((p, batches)) if *p == path => batches.push(batch),
+                    _ => spill_files[b].push((path.clone(), vec![batch])),
+                }
+            }
         }
     }
 
@@ -483,7 +496,10 @@ pub fn materialize(
                 let base = read_file(&path, None)?;
                 stats.read_seconds += clock.elapsed().as_secs_f64();
                 let clock = std::time::Instant::now();
-                let spilled: Vec<RecordBatch> = spill_files[b].iter().map(|sp| read_spill(sp)).collect::<Result<_, _>>()?;
+                let mut spilled: Vec<RecordBatch> = Vec::new();
+                for (sp, batches) in &spill_files[b] {
+                    spilled.extend(read_spill_batches(sp, batches)?);
+                }
                 stats.spill_seconds += clock.elapsed().as_secs_f64();
                 let index = RowIndex::new(&base, &path);
                 // Output batches of about two row groups, so that memory does not grow with
@@ -610,6 +626,58 @@ fn write_spill(path: &Path, batch: &RecordBatch) -> Result<(), AugmentError> {
     drop(w);
     std::fs::rename(&tmp, path).map_err(crate::table::io_err(path))?;
     Ok(())
+}
+
+/// A spill file written batch by batch (Arrow IPC file format, so batches can be read back by
+/// index); under a temporary name until [`SpillWriter::finish`].
+struct SpillWriter {
+    path: PathBuf,
+    tmp: PathBuf,
+    writer: arrow_ipc::writer::FileWriter<std::io::BufWriter<std::fs::File>>,
+    batches: usize,
+}
+
+impl SpillWriter {
+    fn create(path: &Path, schema: &SchemaRef) -> Result<SpillWriter, AugmentError> {
+        let tmp = path.with_extension("arrow.tmp");
+        let file = std::io::BufWriter::new(std::fs::File::create(&tmp).map_err(crate::table::io_err(&tmp))?);
+        let writer = arrow_ipc::writer::FileWriter::try_new(file, schema).map_err(|e| spill_write_err(&tmp, e))?;
+        Ok(SpillWriter { path: path.to_path_buf(), tmp, writer, batches: 0 })
+    }
+
+    /// Appends a batch; returns its index in the file.
+    fn write(&mut self, batch: &RecordBatch) -> Result<usize, AugmentError> {
+        self.writer.write(batch).map_err(|e| spill_write_err(&self.tmp, e))?;
+        self.batches += 1;
+        Ok(self.batches - 1)
+    }
+
+    fn finish(mut self) -> Result<(), AugmentError> {
+        self.writer.finish().map_err(|e| spill_write_err(&self.tmp, e))?;
+        drop(self.writer);
+        std::fs::rename(&self.tmp, &self.path).map_err(crate::table::io_err(&self.path))?;
+        Ok(())
+    }
+}
+
+fn spill_write_err(path: &Path, e: arrow::error::ArrowError) -> AugmentError {
+    AugmentError::Table(TableError::Invalid { path: path.to_path_buf(), message: format!("writing the spill file: {e}") })
+}
+
+/// Reads batches `indices` of a spill file.
+fn read_spill_batches(path: &Path, indices: &[usize]) -> Result<Vec<RecordBatch>, AugmentError> {
+    let file = std::io::BufReader::new(std::fs::File::open(path).map_err(crate::table::io_err(path))?);
+    let invalid = |e: arrow::error::ArrowError| AugmentError::Table(TableError::Invalid { path: path.to_path_buf(), message: format!("reading the spill file: {e}; rerun augment") });
+    let mut reader = arrow_ipc::reader::FileReader::try_new(file, None).map_err(invalid)?;
+    let mut out = Vec::with_capacity(indices.len());
+    for &i in indices {
+        reader.set_index(i).map_err(invalid)?;
+        match reader.next() {
+            Some(batch) => out.push(batch.map_err(invalid)?),
+            None => return Err(invalid(arrow::error::ArrowError::IpcError(format!("batch {i} is missing")))),
+        }
+    }
+    Ok(out)
 }
 
 /// Reads a spill file back (one batch).

@@ -699,6 +699,30 @@ batch_size = 10
     }
 
     #[test]
+    fn parallel_workers_give_the_single_batch_scores() {
+        let spec = toy_spec();
+        let (m, card) = synthetic_model(1.5);
+        let net = ScoringNet::new(&m, Precision::F32);
+        let mut rng = Rng::seed_from_u64(11);
+        let n = 37;
+        let obs: Vec<f32> = (0..n * 2).map(|_| rng.uniform(-1.0, 1.0) as f32).collect();
+        let keys: Vec<(u64, u32)> = (0..n as u32).map(|t| (u64::from(t / 10), t % 10)).collect();
+        let one_batch = score_states(&net, &card, &spec, &obs, &keys, 16, 5, Device::Cpu);
+        let threads = tch::get_num_threads();
+        for batch in [1, 4, 36, 37, 100] {
+            // Several workers (batches in parallel) or one, in every batch size: the same scores.
+            let (many, times) = score_many_timed(&net, &card, &spec, &obs, &keys, 16, 5, batch, Device::Cpu);
+            assert_eq!(many.len(), one_batch.len());
+            for (a, b) in many.iter().zip(&one_batch) {
+                assert!((a - b).abs() <= 1e-6 * b.abs().max(1.0), "batch {batch}: {a} vs {b}");
+            }
+            assert!(times.model_seconds > 0.0 && times.cai_seconds > 0.0);
+            // The caller's thread count is restored after the workers ran.
+            assert_eq!(tch::get_num_threads(), threads);
+        }
+    }
+
+    #[test]
     fn partitions_cover_all_files_once() {
         for files in [1, 2, 5, 17] {
             for n in 1..=6 {

@@ -183,8 +183,10 @@ pub struct ScoringNet {
     b1: Tensor,
     /// Layers after the first and the two heads, in the scoring precision.
     rest: Vec<(Tensor, Tensor)>,
-    mean_head: (Tensor, Tensor),
-    var_head: (Tensor, Tensor),
+    /// The mean and variance heads stacked into one layer (one pass over the last hidden
+    /// activations instead of two): rows `0..out` are the mean head, `out..2 out` the variance's.
+    heads: (Tensor, Tensor),
+    out: i64,
     kind: Kind,
 }
 
@@ -207,8 +209,11 @@ impl ScoringNet {
             w_action: first.ws.detach().narrow(1, o, model.action_dim as i64),
             b1: first.bs.as_ref().expect("bias").detach(),
             rest: model.hidden[1..].iter().map(conv).collect(),
-            mean_head: conv(&model.mean_head),
-            var_head: conv(&model.var_head),
+            heads: {
+                let ((wm, bm), (wv, bv)) = (conv(&model.mean_head), conv(&model.var_head));
+                (Tensor::cat(&[wm, wv], 0), Tensor::cat(&[bm, bv], 0))
+            },
+            out: model.mean_head.ws.size()[0],
             kind,
         }
     }
@@ -226,8 +231,8 @@ impl ScoringNet {
             w_action: self.w_action.shallow_clone(),
             b1: self.b1.shallow_clone(),
             rest: self.rest.iter().map(pair).collect(),
-            mean_head: pair(&self.mean_head),
-            var_head: pair(&self.var_head),
+            heads: pair(&self.heads),
+            out: self.out,
             kind: self.kind,
         }
     }
@@ -252,15 +257,15 @@ impl ScoringNet {
             h = h.linear(w, Some(bias));
             let _ = h.relu_();
         }
-        let mut mu = h.linear(&self.mean_head.0, Some(&self.mean_head.1)).to_kind(Kind::Float);
+        let both = h.linear(&self.heads.0, Some(&self.heads.1)).to_kind(Kind::Float);
+        let mut mu = both.narrow(1, 0, self.out);
         if let Some(predicted) = &self.residual {
             // mu = s_D + head(h): the same state term for all K actions of a state.
             let s_d = obs.index_select(1, predicted);
             let d = s_d.size()[1];
             mu = mu + s_d.unsqueeze(1).expand([b, k, d], false).reshape([b * k, d]);
         }
-        let z = h.linear(&self.var_head.0, Some(&self.var_head.1)).to_kind(Kind::Float);
-        let v = model::variance(&z);
+        let v = model::variance(&both.narrow(1, self.out, self.out));
         (mu, v)
     }
 }

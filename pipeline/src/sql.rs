@@ -51,7 +51,12 @@ pub async fn register(ctx: &SessionContext, name: &str, path: &Path) -> Result<(
 pub fn bounded_session(memory_limit: usize) -> Result<SessionContext, datafusion::error::DataFusionError> {
     use datafusion::execution::runtime_env::RuntimeEnvBuilder;
     let runtime = RuntimeEnvBuilder::new().with_memory_limit(memory_limit, 1.0).build_arc()?;
-    let config = datafusion::prelude::SessionConfig::new().with_target_partitions(2);
+    let mut config = datafusion::prelude::SessionConfig::new().with_target_partitions(2);
+    // Hash joins build on their left input as the SQL writes it: the swap plan puts the side
+    // whose size a block bounds on the left. Statistics-driven swapping had made the donor pool
+    // (one row per donor window of the whole dataset) the build side of every block's donor
+    // join, so 8M push transitions exhausted a 1 GiB pool.
+    config.options_mut().optimizer.join_reordering = false;
     Ok(SessionContext::new_with_config_rt(config, runtime))
 }
 

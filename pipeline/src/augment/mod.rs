@@ -134,13 +134,14 @@ pub const SWAP_PLAN: &str = "swap_plan";
 
 /// Default [`AugmentConfig::plan_block_candidates`] for the default 1 GiB memory limit (see
 /// [`plan_block_for`]).
-pub const DEFAULT_PLAN_BLOCK: u64 = 4_000_000;
+pub const DEFAULT_PLAN_BLOCK: u64 = PLAN_BLOCK_PER_GIB;
 
 /// Candidates one plan query may sort per GiB of `memory_limit`. Measured with 1 GiB on push2
-/// (two objects, kappa 1): 4M candidates (2M transitions) ran as one query; 8M (4M
-/// transitions) failed to merge the final sort. With `--copies 10` (40M candidates) one query
-/// could not merge even in a 3 GiB pool.
-pub const PLAN_BLOCK_PER_GIB: u64 = 4_000_000;
+/// (two objects, kappa 1, `caiac bench augment`): as one query, 4M candidates (2M transitions)
+/// ran but 8M failed to merge the final sort, and 40M (`--copies 10`) failed even in 3 GiB.
+/// In blocks of 1M, 2M transitions plan in 6.1-6.5 s at 1.42 GB peak, against 10.4 s and
+/// 2.2 GB as one query (both with the build sides as written, see [`crate::sql::bounded_session`]).
+pub const PLAN_BLOCK_PER_GIB: u64 = 1_000_000;
 
 /// The block size for a memory limit: [`PLAN_BLOCK_PER_GIB`] per GiB, at least 100k.
 pub fn plan_block_for(memory_limit: usize) -> u64 {
@@ -260,10 +261,21 @@ fn query_plan(cfg: &AugmentConfig, params: &PlanParams, manifest: &Manifest, dir
                 std::fs::remove_dir_all(&pool_dir).map_err(io_err(&pool_dir))?;
             }
             std::fs::create_dir_all(&pool_dir).map_err(io_err(&pool_dir))?;
-            let file = pool_dir.join("part-00000.parquet");
-            ctx.sql(&plan::pool_sql(params)).await?.write_parquet(file.to_str().expect("utf-8 path"), datafusion::dataframe::DataFrameWriteOptions::new().with_single_file_output(true), None).await?;
+            // The pool in parts, one per block, numbered on from the previous parts.
+            let mut offsets = vec![0u64; params.objects.len()];
+            for (i, &(lo, hi, _)) in blocks.iter().enumerate() {
+                let file = pool_dir.join(format!("part-{i:05}.parquet"));
+                let sql = plan::pool_part_sql(params, (lo, hi), &offsets);
+                ctx.sql(&sql).await?.write_parquet(file.to_str().expect("utf-8 path"), datafusion::dataframe::DataFrameWriteOptions::new().with_single_file_output(true), None).await?;
+                let ids = crate::table::read_file(&file, Some(&["entity_id"]))?;
+                let ids = cast(ids.column(0), &DataType::UInt64)?;
+                for &id in ids.as_primitive::<UInt64Type>().values() {
+                    offsets[id as usize] += 1;
+                }
+            }
             crate::sql::register(&ctx, "donor_pool", &pool_dir).await?;
-            blocks.iter().map(|&(lo, hi, _)| plan::Block { pool_table: Some("donor_pool".into()), episodes: Some((lo, hi)) }).collect()
+            let pool_sizes: Vec<(usize, u64)> = offsets.iter().copied().enumerate().filter(|&(_, n)| n > 0).collect();
+            blocks.iter().map(|&(lo, hi, _)| plan::Block { pool_table: Some("donor_pool".into()), pool_sizes: pool_sizes.clone(), episodes: Some((lo, hi)) }).collect()
         };
         let mut swaps = 0u64;
         let mut counts: Vec<EntityCounts> = params.objects.iter().map(|n| EntityCounts { entity: n.clone(), pool_size: 0, candidates: 0, without_donor: 0 }).collect();

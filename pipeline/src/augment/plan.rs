@@ -98,9 +98,12 @@ const KEEP_SCALE: f64 = 1_000_000.0;
 /// computed once and read from a table (`pool_table`) by every block.
 #[derive(Debug, Clone, Default)]
 pub struct Block {
-    /// Read the pool (`episode`, `t`, `entity_id`, `slot`, `pool_size`) from this table
-    /// instead of computing it.
+    /// Read the pool (`episode`, `t`, `entity_id`, `slot`) from this table instead of
+    /// computing it, with the pool sizes `pool_sizes`.
     pub pool_table: Option<String>,
+    /// `(entity_id, pool_size)` of every entity with a non-empty pool, when `pool_table` is
+    /// set: the row counts of the pool's parts (see [`pool_part_sql`]).
+    pub pool_sizes: Vec<(usize, u64)>,
     /// Only base windows of episodes in this inclusive range.
     pub episodes: Option<(u64, u64)>,
 }
@@ -125,8 +128,8 @@ pub fn draws_sql(p: &PlanParams, block: &Block) -> String {
     let own_pool = block.episodes.map_or("pool".to_string(), |(lo, hi)| format!("(SELECT * FROM pool WHERE episode BETWEEN {lo} AND {hi})"));
     let keep_hash = sql_mix(
         &format!(
-            "SELECT b.episode, b.t, c.copy, u.entity_id, u.slot AS own_slot, u.pool_size FROM base b \
-             JOIN {own_pool} u ON u.episode = b.episode AND u.t = b.t CROSS JOIN copies c"
+            "SELECT b.episode, b.t, c.copy, u.entity_id, u.slot AS own_slot, u.pool_size FROM copies c \
+             CROSS JOIN (base b JOIN {own_pool} u ON u.episode = b.episode AND u.t = b.t)"
         ),
         "keep_h",
         p.seed,
@@ -145,7 +148,7 @@ entities AS (SELECT * FROM (VALUES {entities}) AS e(entity, entity_id)),
 copies AS (SELECT * FROM (VALUES {copies}) AS c(copy)),
 flags AS (
   SELECT i.episode, i.t, e.entity_id, {controlled} AS controlled
-  FROM influence i JOIN entities e ON CAST(i.entity AS VARCHAR) = e.entity
+  FROM entities e JOIN influence i ON CAST(i.entity AS VARCHAR) = e.entity{flags_in_block}
 ),
 stepwise AS (
   SELECT episode, t, entity_id,
@@ -176,28 +179,69 @@ draws AS (
         stride = p.stride,
         pool = pool_cte(p, block),
         in_block = block.episodes.map_or(String::new(), |(lo, hi)| format!(" WHERE episode BETWEEN {lo} AND {hi}")),
+        // A block that reads its pool from a table only needs the flags to compute a pool part.
+        flags_in_block = match (block.episodes, &block.pool_table) {
+            (Some((lo, hi)), None) => format!("\n  WHERE i.episode BETWEEN {lo} AND {hi}"),
+            _ => String::new(),
+        },
     )
 }
 
 /// The `pool` CTE: computed from `windowed`, or read from the block's pool table.
 fn pool_cte(p: &PlanParams, block: &Block) -> String {
     match &block.pool_table {
-        Some(table) => format!("pool AS (SELECT episode, t, entity_id, slot, pool_size FROM {table})"),
+        Some(table) => {
+            let sizes = if block.pool_sizes.is_empty() {
+                "SELECT * FROM (VALUES (CAST(-1 AS BIGINT), CAST(0 AS BIGINT))) AS s(entity_id, pool_size)".to_string()
+            } else {
+                let rows = block.pool_sizes.iter().map(|(id, n)| format!("({id}, {n})")).collect::<Vec<_>>().join(", ");
+                format!("SELECT * FROM (VALUES {rows}) AS s(entity_id, pool_size)")
+            };
+            format!(
+                "pool AS (
+  SELECT u.episode, u.t, u.entity_id, u.slot, s.pool_size
+  FROM ({sizes}) s JOIN {table} u ON u.entity_id = s.entity_id
+)"
+            )
+        }
         None => format!(
             "pool AS (
-  SELECT episode, t, entity_id,
-    CAST(ROW_NUMBER() OVER (PARTITION BY entity_id ORDER BY episode, t) AS BIGINT) - 1 AS slot,
+  SELECT episode, t, entity_id, {slot} AS slot,
     COUNT(*) OVER (PARTITION BY entity_id) AS pool_size
   FROM windowed WHERE n_u = {k} AND n = {k}
 )",
+            slot = SLOT,
             k = p.window
         ),
     }
 }
 
-/// The donor pool alone, to be written once as the pool table of a blocked plan.
-pub fn pool_sql(p: &PlanParams) -> String {
-    format!("{}\nSELECT episode, t, entity_id, slot, pool_size FROM pool", draws_sql(p, &Block::default()))
+/// A donor window's number in its entity's pool: 0, 1, ... in (episode, t) order.
+const SLOT: &str = "CAST(ROW_NUMBER() OVER (PARTITION BY entity_id ORDER BY episode, t) AS BIGINT) - 1";
+
+/// The donor pool rows (`episode`, `t`, `entity_id`, `slot`) of the base episodes `lo..=hi`
+/// alone, to be written as one part of the pool table of a blocked plan. `offsets[j]` is the
+/// number of entity `j`'s pool windows in earlier episodes, so the slots match the single
+/// query's. Computing the pool block by block keeps each query's sorts at the size of a block:
+/// as one query over 8M push transitions, the sorts' merges exhausted a 1 GiB pool. (The pool
+/// sizes come from the written parts' row counts; `COUNT(*) OVER (PARTITION BY entity_id)`
+/// would buffer each entity's whole pool.)
+pub fn pool_part_sql(p: &PlanParams, (lo, hi): (u64, u64), offsets: &[u64]) -> String {
+    let block = Block { episodes: Some((lo, hi)), ..Block::default() };
+    let draws = draws_sql(p, &block);
+    let head = &draws[..draws.find("\npool AS (").expect("the pool CTE")];
+    let offset = if offsets.iter().all(|&o| o == 0) {
+        String::new()
+    } else {
+        let arms = offsets.iter().enumerate().map(|(j, o)| format!("WHEN {j} THEN {o}")).collect::<Vec<_>>().join(" ");
+        format!(" + CASE entity_id {arms} ELSE 0 END")
+    };
+    format!(
+        "{head}
+pool AS (SELECT episode, t, entity_id, {SLOT}{offset} AS slot FROM windowed WHERE n_u = {k} AND n = {k})
+SELECT episode, t, entity_id, slot FROM pool",
+        k = p.window
+    )
 }
 
 /// The swap plan query: one row per (base window, copy, candidate entity) with its donor
@@ -208,9 +252,9 @@ pub fn swap_plan_sql(p: &PlanParams, block: &Block) -> String {
     format!(
         "{}
 SELECT d.episode, d.t, d.copy, e.entity, u.episode AS donor_episode, u.t AS donor_t, d.entity_id, d.pool_size
-FROM draws d
+FROM entities e
+JOIN draws d ON e.entity_id = d.entity_id
 LEFT JOIN pool u ON u.entity_id = d.entity_id AND u.slot = d.slot
-JOIN entities e ON e.entity_id = d.entity_id
 ORDER BY d.episode, d.t, d.copy, d.entity_id",
         draws_sql(p, block)
     )

@@ -239,7 +239,8 @@ pub fn exp_nonpositive(x: f32) -> f32 {
     p = p * r + 1.666_666_5e-1;
     p = p * r + 5.000_000_1e-1;
     let y = p * r * r + r + 1.0;
-    y * f32::from_bits(((n as i32 + 127) as u32) << 23)
+    // (wrapping: no overflow check, which would keep debug builds from vectorizing this)
+    y * f32::from_bits(((n as i32).wrapping_add(127) as u32) << 23)
 }
 
 /// `ln x` for a positive, finite, normal f64, returned in f32 (exponent and mantissa split,

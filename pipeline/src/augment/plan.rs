@@ -95,7 +95,8 @@ const KEEP_SCALE: f64 = 1_000_000.0;
 
 /// Which part of the plan one query computes. A large plan runs as several queries, one per
 /// block of base episodes, so that each query's final sort stays small; the donor pool is then
-/// computed once and read from a table (`pool_table`) by every block.
+/// written once, part by part ([`pool_part_sql`]), and read from a table (`pool_table`) by
+/// every block.
 #[derive(Debug, Clone, Default)]
 pub struct Block {
     /// Read the pool (`episode`, `t`, `entity_id`, `slot`) from this table instead of
@@ -108,9 +109,9 @@ pub struct Block {
     pub episodes: Option<(u64, u64)>,
 }
 
-/// The CTEs up to `draws` (see the module doc), over tables `transitions` and `influence`.
-pub fn draws_sql(p: &PlanParams, block: &Block) -> String {
-    let k = p.window;
+/// `WITH` and the CTEs of steps 1-3 (`entities`, `copies`, `flags`, `stepwise`, `windowed`),
+/// over table `influence`, restricted to the episodes `lo..=hi` when given.
+fn windowed_ctes(p: &PlanParams, episodes: Option<(u64, u64)>) -> String {
     let entities = p
         .objects
         .iter()
@@ -123,6 +124,47 @@ pub fn draws_sql(p: &PlanParams, block: &Block) -> String {
         Some(theta) => format!("i.cai_smoothed > {theta:e}"),
         None => "i.controlled".to_string(),
     };
+    format!(
+        "WITH
+entities AS (SELECT * FROM (VALUES {entities}) AS e(entity, entity_id)),
+copies AS (SELECT * FROM (VALUES {copies}) AS c(copy)),
+flags AS (
+  SELECT i.episode, i.t, e.entity_id, {controlled} AS controlled
+  FROM entities e JOIN influence i ON CAST(i.entity AS VARCHAR) = e.entity{in_range}
+),
+stepwise AS (
+  SELECT episode, t, entity_id,
+    CASE WHEN NOT controlled
+          AND NOT COALESCE(LEAD(controlled) OVER (PARTITION BY episode, entity_id ORDER BY t), TRUE)
+         THEN 1 ELSE 0 END AS u
+  FROM flags
+),
+windowed AS (
+  SELECT episode, t, entity_id,
+    SUM(u) OVER (PARTITION BY episode, entity_id ORDER BY t ROWS BETWEEN CURRENT ROW AND {km1} FOLLOWING) AS n_u,
+    COUNT(u) OVER (PARTITION BY episode, entity_id ORDER BY t ROWS BETWEEN CURRENT ROW AND {km1} FOLLOWING) AS n
+  FROM stepwise
+)",
+        km1 = p.window - 1,
+        in_range = episodes.map_or(String::new(), |(lo, hi)| format!("\n  WHERE i.episode BETWEEN {lo} AND {hi}")),
+    )
+}
+
+/// Step 5, the base windows (`episode`, `t`) of table `transitions`: every R steps, fully
+/// inside the episode, of the episodes `lo..=hi` when given.
+fn base_windows_sql(p: &PlanParams, episodes: Option<(u64, u64)>) -> String {
+    format!(
+        "SELECT episode, t FROM (
+    SELECT episode, t, MAX(t) OVER (PARTITION BY episode) AS last_t FROM transitions{in_range}
+  ) WHERE t % {stride} = 0 AND t + {k} <= last_t + 1",
+        in_range = episodes.map_or(String::new(), |(lo, hi)| format!(" WHERE episode BETWEEN {lo} AND {hi}")),
+        stride = p.stride,
+        k = p.window
+    )
+}
+
+/// The CTEs up to `draws` (see the module doc), over tables `transitions` and `influence`.
+pub fn draws_sql(p: &PlanParams, block: &Block) -> String {
     // A block's base windows only look up their own pool rows: the lookup's hash table holds
     // the block's share of the pool, not all of it.
     let own_pool = block.episodes.map_or("pool".to_string(), |(lo, hi)| format!("(SELECT * FROM pool WHERE episode BETWEEN {lo} AND {hi})"));
@@ -143,31 +185,10 @@ pub fn draws_sql(p: &PlanParams, block: &Block) -> String {
     };
     let draw_hash = sql_mix("SELECT episode, t, copy, entity_id, own_slot, pool_size FROM candidates", "draw_h", p.seed, 2, &["episode", "t", "copy", "entity_id"]);
     format!(
-        "WITH
-entities AS (SELECT * FROM (VALUES {entities}) AS e(entity, entity_id)),
-copies AS (SELECT * FROM (VALUES {copies}) AS c(copy)),
-flags AS (
-  SELECT i.episode, i.t, e.entity_id, {controlled} AS controlled
-  FROM entities e JOIN influence i ON CAST(i.entity AS VARCHAR) = e.entity{flags_in_block}
-),
-stepwise AS (
-  SELECT episode, t, entity_id,
-    CASE WHEN NOT controlled
-          AND NOT COALESCE(LEAD(controlled) OVER (PARTITION BY episode, entity_id ORDER BY t), TRUE)
-         THEN 1 ELSE 0 END AS u
-  FROM flags
-),
-windowed AS (
-  SELECT episode, t, entity_id,
-    SUM(u) OVER (PARTITION BY episode, entity_id ORDER BY t ROWS BETWEEN CURRENT ROW AND {km1} FOLLOWING) AS n_u,
-    COUNT(u) OVER (PARTITION BY episode, entity_id ORDER BY t ROWS BETWEEN CURRENT ROW AND {km1} FOLLOWING) AS n
-  FROM stepwise
-),
+        "{windowed},
 {pool},
 base AS (
-  SELECT episode, t FROM (
-    SELECT episode, t, MAX(t) OVER (PARTITION BY episode) AS last_t FROM transitions{in_block}
-  ) WHERE t % {stride} = 0 AND t + {k} <= last_t + 1
+  {base}
 ),
 candidates AS (SELECT episode, t, copy, entity_id, own_slot, pool_size FROM ({keep_hash}) WHERE {keep_filter}),
 draws AS (
@@ -175,15 +196,10 @@ draws AS (
     CASE WHEN pool_size > 1 THEN (own_slot + 1 + draw_h % (pool_size - 1)) % pool_size END AS slot
   FROM ({draw_hash})
 )",
-        km1 = k - 1,
-        stride = p.stride,
+        // A block with a pool table reads its pool from there and never uses `windowed`.
+        windowed = windowed_ctes(p, None),
         pool = pool_cte(p, block),
-        in_block = block.episodes.map_or(String::new(), |(lo, hi)| format!(" WHERE episode BETWEEN {lo} AND {hi}")),
-        // A block that reads its pool from a table only needs the flags to compute a pool part.
-        flags_in_block = match (block.episodes, &block.pool_table) {
-            (Some((lo, hi)), None) => format!("\n  WHERE i.episode BETWEEN {lo} AND {hi}"),
-            _ => String::new(),
-        },
+        base = base_windows_sql(p, block.episodes),
     )
 }
 
@@ -226,10 +242,7 @@ const SLOT: &str = "CAST(ROW_NUMBER() OVER (PARTITION BY entity_id ORDER BY epis
 /// as one query over 8M push transitions, the sorts' merges exhausted a 1 GiB pool. (The pool
 /// sizes come from the written parts' row counts; `COUNT(*) OVER (PARTITION BY entity_id)`
 /// would buffer each entity's whole pool.)
-pub fn pool_part_sql(p: &PlanParams, (lo, hi): (u64, u64), offsets: &[u64]) -> String {
-    let block = Block { episodes: Some((lo, hi)), ..Block::default() };
-    let draws = draws_sql(p, &block);
-    let head = &draws[..draws.find("\npool AS (").expect("the pool CTE")];
+pub fn pool_part_sql(p: &PlanParams, episodes: (u64, u64), offsets: &[u64]) -> String {
     let offset = if offsets.iter().all(|&o| o == 0) {
         String::new()
     } else {
@@ -237,9 +250,10 @@ pub fn pool_part_sql(p: &PlanParams, (lo, hi): (u64, u64), offsets: &[u64]) -> S
         format!(" + CASE entity_id {arms} ELSE 0 END")
     };
     format!(
-        "{head}
+        "{},
 pool AS (SELECT episode, t, entity_id, {SLOT}{offset} AS slot FROM windowed WHERE n_u = {k} AND n = {k})
 SELECT episode, t, entity_id, slot FROM pool",
+        windowed_ctes(p, Some(episodes)),
         k = p.window
     )
 }
@@ -263,13 +277,7 @@ ORDER BY d.episode, d.t, d.copy, d.entity_id",
 /// The number of base windows (every R steps, fully inside the episode), from the
 /// transitions table alone.
 pub fn base_count_sql(p: &PlanParams) -> String {
-    format!(
-        "SELECT COUNT(*) AS base_windows FROM (
-  SELECT t, MAX(t) OVER (PARTITION BY episode) AS last_t FROM transitions
-) WHERE t % {stride} = 0 AND t + {k} <= last_t + 1",
-        stride = p.stride,
-        k = p.window
-    )
+    format!("SELECT COUNT(*) AS base_windows FROM ({})", base_windows_sql(p, None))
 }
 
 /// Counts for the job summary, per entity: pool size, candidates, candidates without any

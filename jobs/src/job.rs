@@ -382,7 +382,7 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>)
             seed: a.seed,
             threshold: None,
             memory_limit: a.memory_mib.max(16) << 20,
-            plan_block_candidates: caiac_pipeline::augment::plan_block_for(a.memory_mib.max(16) << 20),
+            plan_block_candidates: None,
             options: TableOptions::default(),
             progress: true,
         };

@@ -678,7 +678,7 @@ fn execute(cli: Cli) -> Result<(), Failure> {
                 seed: a.seed,
                 threshold: a.threshold,
                 memory_limit: a.memory_mib.max(16) << 20,
-                plan_block_candidates: caiac_pipeline::augment::plan_block_for(a.memory_mib.max(16) << 20),
+                plan_block_candidates: None,
                 options: TableOptions { rows_per_file: a.rows_per_file.max(1), rows_per_group: a.rows_per_group.max(1) },
                 progress: true,
             };
@@ -809,7 +809,7 @@ fn execute(cli: Cli) -> Result<(), Failure> {
                 seed: 0,
                 threshold: None,
                 memory_limit: memory_mib.max(16) << 20,
-                plan_block_candidates: caiac_pipeline::augment::plan_block_for(memory_mib.max(16) << 20),
+                plan_block_candidates: None,
                 options: TableOptions { rows_per_file, ..TableOptions::default() },
                 progress: false,
             };

@@ -48,8 +48,8 @@ pub struct AugmentConfig {
     pub memory_limit: usize,
     /// Most candidate rows (base windows x copies x objects, an upper bound) one plan query
     /// sorts. Larger plans run one query per block of base files, against a donor pool
-    /// computed once and spilled as a table ([`plan_block_for`] the memory limit by default).
-    pub plan_block_candidates: u64,
+    /// written as a table. `None`: [`plan_block_for`] the memory limit.
+    pub plan_block_candidates: Option<u64>,
     pub options: TableOptions,
     pub progress: bool,
 }
@@ -89,13 +89,21 @@ impl AugmentConfig {
     }
 }
 
+/// What to do when the plan's SQL ran out of its memory pool.
+fn memory_hint(e: &datafusion::error::DataFusionError) -> &'static str {
+    match e.find_root() {
+        datafusion::error::DataFusionError::ResourcesExhausted(_) => "\nThe plan's SQL ran out of its memory limit: raise it (`[augment] memory_mib` in the job file, `--memory-mib` for `caiac augment`).",
+        _ => "",
+    }
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum AugmentError {
     #[error("{0}")]
     Config(String),
     #[error("{0}")]
     Table(#[from] TableError),
-    #[error("swap plan query: {0}{hint}", hint = if matches!(.0.find_root(), datafusion::error::DataFusionError::ResourcesExhausted(_)) { "\nThe plan's SQL ran out of its memory limit: raise it (`[augment] memory_mib` in the job file, `--memory-mib` for `caiac augment`)." } else { "" })]
+    #[error("swap plan query: {0}{hint}", hint = memory_hint(.0))]
     Sql(#[from] datafusion::error::DataFusionError),
     #[error("swap plan result: {0}")]
     Arrow(#[from] arrow::error::ArrowError),
@@ -131,10 +139,6 @@ pub struct AugmentSummary {
 }
 
 pub const SWAP_PLAN: &str = "swap_plan";
-
-/// Default [`AugmentConfig::plan_block_candidates`] for the default 1 GiB memory limit (see
-/// [`plan_block_for`]).
-pub const DEFAULT_PLAN_BLOCK: u64 = PLAN_BLOCK_PER_GIB;
 
 /// Candidates one plan query may sort per GiB of `memory_limit`. Measured with 1 GiB on push2
 /// (two objects, kappa 1, `caiac bench augment`): as one query, 4M candidates (2M transitions)
@@ -230,11 +234,12 @@ fn query_plan(cfg: &AugmentConfig, params: &PlanParams, manifest: &Manifest, dir
     let (data, influence, memory_limit, params, dir, options) = (cfg.data.clone(), cfg.influence.clone(), cfg.memory_limit, params.clone(), dir.to_path_buf(), cfg.options);
     // Blocks of consecutive base files whose candidates stay under the block size.
     let per_row = (params.copies as u64 * params.objects.len() as u64).div_ceil(params.stride as u64).max(1);
+    let block_size = cfg.plan_block_candidates.unwrap_or_else(|| plan_block_for(cfg.memory_limit)).max(1);
     let mut blocks: Vec<(u64, u64, u64)> = Vec::new(); // (first episode, last episode, candidates)
     for f in &manifest.files {
         let n = f.rows * per_row;
         match blocks.last_mut() {
-            Some(b) if b.2 + n <= cfg.plan_block_candidates.max(1) => (b.1, b.2) = (f.last_episode, b.2 + n),
+            Some(b) if b.2 + n <= block_size => (b.1, b.2) = (f.last_episode, b.2 + n),
             _ => blocks.push((f.first_episode, f.last_episode, n)),
         }
     }
@@ -254,6 +259,8 @@ fn query_plan(cfg: &AugmentConfig, params: &PlanParams, manifest: &Manifest, dir
         // One block: the whole plan in one query. Several: the pool is written once, then each
         // block's query reads it; blocks ascend by episode, so the plan stays sorted.
         let whole = blocks.len() <= 1;
+        // Blocked, the pool sizes are known from the pool's parts.
+        let mut pool_sizes: Option<Vec<(usize, u64)>> = None;
         let queries: Vec<plan::Block> = if whole {
             vec![plan::Block::default()]
         } else {
@@ -274,8 +281,10 @@ fn query_plan(cfg: &AugmentConfig, params: &PlanParams, manifest: &Manifest, dir
                 }
             }
             crate::sql::register(&ctx, "donor_pool", &pool_dir).await?;
-            let pool_sizes: Vec<(usize, u64)> = offsets.iter().copied().enumerate().filter(|&(_, n)| n > 0).collect();
-            blocks.iter().map(|&(lo, hi, _)| plan::Block { pool_table: Some("donor_pool".into()), pool_sizes: pool_sizes.clone(), episodes: Some((lo, hi)) }).collect()
+            let sizes: Vec<(usize, u64)> = offsets.iter().copied().enumerate().filter(|&(_, n)| n > 0).collect();
+            let queries = blocks.iter().map(|&(lo, hi, _)| plan::Block { pool_table: Some("donor_pool".into()), pool_sizes: sizes.clone(), episodes: Some((lo, hi)) }).collect();
+            pool_sizes = Some(sizes);
+            queries
         };
         let mut swaps = 0u64;
         let mut counts: Vec<EntityCounts> = params.objects.iter().map(|n| EntityCounts { entity: n.clone(), pool_size: 0, candidates: 0, without_donor: 0 }).collect();
@@ -325,8 +334,13 @@ fn query_plan(cfg: &AugmentConfig, params: &PlanParams, manifest: &Manifest, dir
             base_windows += n.as_primitive::<UInt64Type>().values().iter().sum::<u64>();
         }
         // An entity without candidates never reaches the plan stream: its pool size (possibly
-        // non-zero with a stride above 1) takes the full counts query.
-        if counts.iter().any(|c| c.candidates == 0) {
+        // non-zero with a stride above 1) comes from the pool's parts when blocked, else from
+        // the full counts query.
+        if let Some(sizes) = &pool_sizes {
+            for &(id, n) in sizes {
+                counts[id].pool_size = n;
+            }
+        } else if counts.iter().any(|c| c.candidates == 0) {
             for b in ctx.sql(&plan::counts_sql(params)).await?.collect().await? {
                 let names = cast(b.column(0), &DataType::Utf8)?;
                 let pool = cast(b.column(1), &DataType::UInt64)?;

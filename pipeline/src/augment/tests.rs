@@ -125,7 +125,7 @@ fn config(data: &Data, c: &Case, seed: u64, out: &str) -> AugmentConfig {
         seed,
         threshold: None,
         memory_limit: 64 << 20,
-        plan_block_candidates: if c.seed % 2 == 0 { 40 } else { DEFAULT_PLAN_BLOCK },
+        plan_block_candidates: if c.seed % 2 == 0 { Some(40) } else { None },
         options: TableOptions { rows_per_file: 30, rows_per_group: 15 },
         progress: false,
     }
@@ -264,7 +264,7 @@ fn check(spec: &EnvSpec, d: &Data, c: &Case) -> Result<(), TestCaseError> {
     // The blocked plan (one query per block of base files, against a spilled pool) gives the
     // same plan rows and counts as the single query.
     let mut blocked = config(d, c, c.seed, "blocked");
-    blocked.plan_block_candidates = if cfg.plan_block_candidates == DEFAULT_PLAN_BLOCK { 40 } else { DEFAULT_PLAN_BLOCK };
+    blocked.plan_block_candidates = if cfg.plan_block_candidates.is_none() { Some(40) } else { None };
     let blocked_summary = run(spec, &blocked).unwrap();
     let plan_rows = |dir: &Path| {
         let (_, batches) = read_table(&dir.join(SWAP_PLAN)).unwrap();

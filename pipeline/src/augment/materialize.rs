@@ -617,15 +617,9 @@ fn arrow_err(path: &Path) -> impl Fn(arrow::error::ArrowError) -> AugmentError +
 
 /// Spill files are Arrow IPC: the gathered buffers as they are, no Parquet encoding.
 fn write_spill(path: &Path, batch: &RecordBatch) -> Result<(), AugmentError> {
-    let tmp = path.with_extension("arrow.tmp");
-    let file = std::io::BufWriter::new(std::fs::File::create(&tmp).map_err(crate::table::io_err(&tmp))?);
-    let invalid = |e: arrow::error::ArrowError| AugmentError::Table(TableError::Invalid { path: tmp.clone(), message: format!("writing the spill file: {e}") });
-    let mut w = arrow_ipc::writer::FileWriter::try_new(file, &batch.schema()).map_err(invalid)?;
-    w.write(batch).map_err(invalid)?;
-    w.finish().map_err(invalid)?;
-    drop(w);
-    std::fs::rename(&tmp, path).map_err(crate::table::io_err(path))?;
-    Ok(())
+    let mut w = SpillWriter::create(path, &batch.schema())?;
+    w.write(batch)?;
+    w.finish()
 }
 
 /// A spill file written batch by batch (Arrow IPC file format, so batches can be read back by

@@ -283,7 +283,7 @@ pub fn state_actions(spec: &EnvSpec, seed: u64, episode: u64, t: u32, k: usize) 
 /// the CPU path that runs whole batches in parallel instead.
 pub fn score_states(net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, obs: &[f32], keys: &[(u64, u32)], k: usize, seed: u64, device: Device) -> Vec<f32> {
     let (mu, v) = model_outputs(net, spec, obs, keys, k, seed, device);
-    cai_of_outputs(card, &mu, &v, keys.len(), k)
+    cai_of_outputs(card, &mu, &v, keys.len(), k, true)
 }
 
 /// Steps 1-2 for a batch of states: the K seeded actions per state and the model's means and
@@ -301,21 +301,17 @@ pub fn model_outputs(net: &ScoringNet, spec: &EnvSpec, obs: &[f32], keys: &[(u64
 
 /// Steps 3-6 for every state and entity of a batch of model outputs: `mu` and `v` are
 /// `(b*k) x out` row-major (state-major, then action), as [`model_outputs`] returns them.
-/// Returns `b x entities` (row-major); states run in parallel (rayon).
-pub fn cai_of_outputs(card: &ModelCard, mu: &[f32], v: &[f32], b: usize, k: usize) -> Vec<f32> {
+/// Returns `b x entities` (row-major); states run in parallel (rayon) when `parallel`, else on
+/// the calling thread.
+pub fn cai_of_outputs(card: &ModelCard, mu: &[f32], v: &[f32], b: usize, k: usize, parallel: bool) -> Vec<f32> {
     let n_ent = card.entities.len();
     let mut result = vec![0f32; b * n_ent];
-    result.par_chunks_mut(n_ent).enumerate().for_each_init(StateScratch::default, |scratch, (s, row)| scratch.cai_of_state(card, mu, v, s, k, row));
-    result
-}
-
-/// [`cai_of_outputs`] on the calling thread only.
-pub fn cai_of_outputs_serial(card: &ModelCard, mu: &[f32], v: &[f32], b: usize, k: usize) -> Vec<f32> {
-    let n_ent = card.entities.len();
-    let mut result = vec![0f32; b * n_ent];
-    let mut scratch = StateScratch::default();
-    for (s, row) in result.chunks_mut(n_ent).enumerate() {
-        scratch.cai_of_state(card, mu, v, s, k, row);
+    let state = |scratch: &mut StateScratch, (s, row): (usize, &mut [f32])| scratch.cai_of_state(card, mu, v, s, k, row);
+    if parallel {
+        result.par_chunks_mut(n_ent).enumerate().for_each_init(StateScratch::default, state);
+    } else {
+        let mut scratch = StateScratch::default();
+        result.chunks_mut(n_ent).enumerate().for_each(|x| state(&mut scratch, x));
     }
     result
 }
@@ -373,16 +369,21 @@ pub fn score_many_timed(net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, obs:
     let n_ent = card.entities.len();
     let batches: Vec<(&[(u64, u32)], &[f32])> = keys.chunks(batch_states).zip(obs.chunks(batch_states * od)).collect();
     let workers = if device == Device::Cpu { (tch::get_num_threads().max(1) as usize).min(batches.len()) } else { 1 };
+    // One batch: steps 1-6, timed; the estimator on rayon (`parallel`) or on this thread.
+    let score_batch = |net: &ScoringNet, (bk, bo): (&[(u64, u32)], &[f32]), parallel: bool, times: &mut ScoreTimes| {
+        let t0 = Instant::now();
+        let (mu, v) = model_outputs(net, spec, bo, bk, k, seed, device);
+        let t1 = Instant::now();
+        let scores = cai_of_outputs(card, &mu, &v, bk.len(), k, parallel);
+        times.model_seconds += (t1 - t0).as_secs_f64();
+        times.cai_seconds += t1.elapsed().as_secs_f64();
+        scores
+    };
     if workers <= 1 {
         let mut times = ScoreTimes::default();
         let mut scores = Vec::with_capacity(keys.len() * n_ent);
-        for (bk, bo) in batches {
-            let t0 = Instant::now();
-            let (mu, v) = model_outputs(net, spec, bo, bk, k, seed, device);
-            let t1 = Instant::now();
-            scores.extend(cai_of_outputs(card, &mu, &v, bk.len(), k));
-            times.model_seconds += (t1 - t0).as_secs_f64();
-            times.cai_seconds += t1.elapsed().as_secs_f64();
+        for batch in batches {
+            scores.extend(score_batch(net, batch, true, &mut times));
         }
         return (scores, times);
     }
@@ -393,7 +394,7 @@ pub fn score_many_timed(net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, obs:
     std::thread::scope(|scope| {
         for _ in 0..workers {
             let net = net.shallow_clone();
-            let (next, results, times, batches) = (&next, &results, &times, &batches);
+            let (next, results, times, batches, score_batch) = (&next, &results, &times, &batches, &score_batch);
             scope.spawn(move || {
                 // This thread's OpenMP and MKL thread count: one, so its forward passes do not
                 // spawn teams that compete with the other workers.
@@ -401,13 +402,8 @@ pub fn score_many_timed(net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, obs:
                 let mut mine = ScoreTimes::default();
                 loop {
                     let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                    let Some(&(bk, bo)) = batches.get(i) else { break };
-                    let t0 = Instant::now();
-                    let (mu, v) = model_outputs(&net, spec, bo, bk, k, seed, device);
-                    let t1 = Instant::now();
-                    *results[i].lock().expect("no worker panicked") = cai_of_outputs_serial(card, &mu, &v, bk.len(), k);
-                    mine.model_seconds += (t1 - t0).as_secs_f64();
-                    mine.cai_seconds += t1.elapsed().as_secs_f64();
+                    let Some(&batch) = batches.get(i) else { break };
+                    *results[i].lock().expect("no worker panicked") = score_batch(&net, batch, false, &mut mine);
                 }
                 let mut all = times.lock().expect("no worker panicked");
                 all.model_seconds += mine.model_seconds;

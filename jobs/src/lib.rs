@@ -199,8 +199,10 @@ pub struct TrainArgs {
     /// Model directory to write (model.safetensors, card.json).
     #[arg(long)]
     pub out: PathBuf,
-    /// Gradient steps (the reference used 100k).
-    #[arg(long, default_value_t = 20_000)]
+    /// Gradient steps (the reference's 100k). On 2M push2 transitions CAI's ROC AUC against
+    /// the exact oracle was 0.866 after 50k steps and 0.973 after 100k; small datasets
+    /// saturate sooner (100k transitions: 0.874 after 30k, 0.877 after 45k).
+    #[arg(long, default_value_t = 100_000)]
     pub steps: usize,
     /// Learning rate (default: the spec's model.lr).
     #[arg(long)]

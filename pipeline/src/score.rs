@@ -46,6 +46,9 @@ pub enum Precision {
     /// well-trained model's predicted spread for objects at rest, so CAI loses its meaning
     /// (push2, 2M transitions: ROC AUC 0.866 in f32, 0.177 in bf16; keeping the heads in f32
     /// did not help). Use f32 for results; bf16 is kept for throughput measurements.
+    /// IEEE f16 (8x finer than bf16) is not offered: this CPU has AVX-512 FP16 but no AMX-FP16,
+    /// and libtorch's f16 matmul peaked at 199 GFLOP/s against f32's 275 (2048^3), with push2
+    /// scoring at 4.7k transitions/s against f32's 4.8k in the same run.
     Bf16,
 }
 

@@ -44,7 +44,8 @@ pub enum Precision {
     /// transform and the KL math stay in f32. Measured: 1.6x the f32 throughput, but bf16's
     /// 8-bit mantissa adds noise that differs between the K actions and is far larger than a
     /// well-trained model's predicted spread for objects at rest, so CAI loses its meaning
-    /// (push2, 2M transitions: ROC AUC 0.866 in f32, 0.177 in bf16; keeping the heads in f32
+    /// (push2, 2M transitions: ROC AUC 0.866 in f32, 0.177 in bf16 with a 50k-step model, 0.973
+    /// and 0.143 with a 100k-step one, whose 2M bf16 took 194 s = 10.3k/s; keeping the heads in f32
     /// did not help). Use f32 for results; bf16 is kept for throughput measurements.
     /// IEEE f16 (8x finer than bf16) is not offered: this CPU has AVX-512 FP16 but no AMX-FP16,
     /// and libtorch's f16 matmul peaked at 199 GFLOP/s against f32's 275 (2048^3), with push2

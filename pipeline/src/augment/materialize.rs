@@ -674,14 +674,9 @@ fn read_spill_batches(path: &Path, indices: &[usize]) -> Result<Vec<RecordBatch>
     Ok(out)
 }
 
-/// Reads a spill file back (one batch).
+/// Reads a spill file written by [`write_spill`] back (its one batch).
 fn read_spill(path: &Path) -> Result<RecordBatch, AugmentError> {
-    let file = std::io::BufReader::new(std::fs::File::open(path).map_err(crate::table::io_err(path))?);
-    let invalid = |e: arrow::error::ArrowError| AugmentError::Table(TableError::Invalid { path: path.to_path_buf(), message: format!("reading the spill file: {e}; rerun augment") });
-    let reader = arrow_ipc::reader::FileReader::try_new(file, None).map_err(invalid)?;
-    let schema = reader.schema();
-    let batches: Vec<RecordBatch> = reader.collect::<Result<_, _>>().map_err(invalid)?;
-    arrow::compute::concat_batches(&schema, &batches).map_err(invalid)
+    Ok(read_spill_batches(path, &[0])?.remove(0))
 }
 
 /// A fixed-size-list state column's values, copied out so entity slices can be overwritten.

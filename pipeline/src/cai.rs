@@ -95,7 +95,7 @@ pub fn cai_parts_with(sc: &mut CaiScratch, mu: &[f32], v: &[f32], k: usize, d: u
     assert_eq!(v.len(), k * d, "v must be K x D");
     #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512dq") && std::arch::is_x86_feature_detected!("avx512vl") {
+        if has_avx512() {
             // SAFETY: the CPU has the features the function is compiled for (checked above).
             return unsafe { cai_kernel_avx512(sc, mu, v, k, d) };
         }
@@ -105,6 +105,12 @@ pub fn cai_parts_with(sc: &mut CaiScratch, mu: &[f32], v: &[f32], k: usize, d: u
         }
     }
     cai_kernel(sc, mu, v, k, d)
+}
+
+/// Whether the CPU has the features [`cai_kernel_avx512`] is compiled for.
+#[cfg(target_arch = "x86_64")]
+fn has_avx512() -> bool {
+    std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512dq") && std::arch::is_x86_feature_detected!("avx512vl")
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -444,7 +450,7 @@ mod tests {
                 // SAFETY: feature checked.
                 assert_eq!(unsafe { cai_kernel_avx2(&mut sc, &mu, &v, k, d) }, portable);
             }
-            if std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512dq") && std::arch::is_x86_feature_detected!("avx512vl") {
+            if has_avx512() {
                 // SAFETY: features checked.
                 assert_eq!(unsafe { cai_kernel_avx512(&mut sc, &mu, &v, k, d) }, portable);
             }

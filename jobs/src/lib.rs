@@ -843,7 +843,7 @@ fn execute(cli: Cli) -> Result<(), Failure> {
             let peak32 = bench::matmul_peak(tch::Kind::Float, 2048, 10);
             let peak16 = bench::matmul_peak(tch::Kind::BFloat16, 2048, 10);
             println!("matmul peak (2048^3, libtorch, {} threads): f32 {peak32:.0} GFLOP/s, bf16 {peak16:.0} GFLOP/s", tch::get_num_threads());
-            for (precision, peak) in [(caiac_pipeline::score::Precision::F32, peak32), (caiac_pipeline::score::Precision::Bf16, peak16)] {
+            for (precision, peak) in [(caiac_pipeline::score::Precision::F32, peak32), (caiac_pipeline::score::Precision::Bf16, peak16), (caiac_pipeline::score::Precision::Bf16x3, peak16)] {
                 let b = bench::score_throughput(&spec, precision, states, actions, batch_states);
                 println!(
                     "bench score {env} {:?}: {:.0} transitions/s ({} states, K={}, batch {}); CPU seconds: model {:.2} s, KL {:.2} s; {:.2} MFLOP/transition, model at {:.0} GFLOP/s = {:.0}% of the {:?} matmul peak; 2M transitions would take {:.1} min (one batch at a time on shared threads instead of one worker per thread: {:.0} transitions/s)",

@@ -56,18 +56,32 @@ pub fn logsumexp(x: &[f32]) -> f32 {
 }
 
 /// Reusable buffers for [`cai_parts_with`]: the components transposed to dim-major order
-/// (`D x K`: mean, variance, `1/v`, `ln v`) and one row (`b = 1..K`) each of `-KL(N_a || N_b)`,
-/// `ln z_ab` and the f64 product `prod_d (v_ad + v_bd)`. Only `O(K D)` floats per state.
+/// (`D x K`: scaled mean, scaled variance, its inverse and log) and one row (`b = 1..K`) each of
+/// `-KL(N_a || N_b)`, `ln z_ab` and the running product of variance sums. Only `O(K D)` floats
+/// per state.
 #[derive(Debug, Default, Clone)]
 pub struct CaiScratch {
     mu_t: Vec<f32>,
     v_t: Vec<f32>,
     inv_t: Vec<f32>,
     ln_v_t: Vec<f32>,
-    prod: Vec<f64>,
+    prod: Vec<f32>,
+    ln_sum: Vec<f32>,
     ln_z: Vec<f32>,
     neg_kl: Vec<f32>,
 }
+
+/// The estimator works on the components scaled by `x -> x * 2^5` (means) and `v -> v * 2^10`
+/// (variances). Powers of two scale exactly, and every quantity it returns is invariant: the
+/// KL and `(mu_a - mu_b)^2 / (v_a + v_b)` are ratios, and the `ln 2^10` per dim that the scaled
+/// `ln z_ab` loses, `H_a` gains. The point is the range of the variance sums: from
+/// `2e-8 * 2^10` to `400 * 2^10`, the product of up to [`PRODUCT_DIMS`] of them stays inside
+/// f32's normal range, so `sum_d ln(v_ad + v_bd)` takes one `ln` per [`PRODUCT_DIMS`] dims.
+const MEAN_SCALE: f32 = 32.0;
+const VAR_SCALE: f32 = 1024.0;
+/// Dims per f32 product of scaled variance sums (see [`MEAN_SCALE`]):
+/// `(2e-8 * 2^10)^6 = 7e-29` and `(400 * 2^10)^6 = 5e33`.
+pub const PRODUCT_DIMS: usize = 6;
 
 /// CAI of one entity in one state: `mu` and `v` are `K x D` row-major (component `k`, dim `d`).
 /// Returns `(C, mean KLvar, mean KLprod)`.
@@ -81,11 +95,10 @@ pub fn cai_parts(mu: &[f32], v: &[f32], k: usize, d: usize) -> (f64, f64, f64) {
 /// dims outermost, on dim-major copies, and accumulates the KL and both `ln z` terms in the same
 /// pass, so the compiler vectorizes it. (Filling only the upper triangle of the symmetric `ln z`
 /// and mirroring it does half the product work but scatters a column per row; measured on push2's
-/// 3- and 5-dim entities it was slower.) `sum_d ln(v_kd + v_ld)` is taken as one `ln` of the f64
-/// product over dims (variances lie in [1e-8, 200], so the product of up to dozens of dims
-/// stays in f64 range) instead of one `ln` per dim. The `exp` of the log-sum-exps and the `ln`
-/// of those products are branch-free polynomials ([`exp_nonpositive`], [`ln_f64`]) so that
-/// they vectorize too; reductions keep a fixed lane order ([`LANES`]).
+/// 3- and 5-dim entities it was slower.) `sum_d ln(v_kd + v_ld)` is taken as one `ln` of the f32
+/// product of [`PRODUCT_DIMS`] scaled sums (see [`MEAN_SCALE`]) instead of one `ln` per dim. The
+/// `exp` of the log-sum-exps and every `ln` are branch-free polynomials ([`exp_nonpositive`],
+/// [`ln_f32`]) so that they vectorize too; reductions keep a fixed lane order ([`LANES`]).
 ///
 /// The same code is compiled for AVX-512 and AVX2 and picked at run time when the CPU has
 /// them (the baseline x86-64 target only has SSE2). No step depends on the instruction set
@@ -135,16 +148,20 @@ fn cai_kernel(sc: &mut CaiScratch, mu: &[f32], v: &[f32], k: usize, d: usize) ->
     }
     for c in 0..k {
         for j in 0..d {
-            let (m, x) = (mu[c * d + j], v[c * d + j]);
-            sc.mu_t[j * k + c] = m;
-            sc.v_t[j * k + c] = x;
-            sc.inv_t[j * k + c] = 1.0 / x;
-            sc.ln_v_t[j * k + c] = x.ln();
+            sc.mu_t[j * k + c] = mu[c * d + j] * MEAN_SCALE;
+            sc.v_t[j * k + c] = v[c * d + j] * VAR_SCALE;
         }
+    }
+    for (inv, &x) in sc.inv_t.iter_mut().zip(&sc.v_t) {
+        *inv = 1.0 / x;
+    }
+    for (l, &x) in sc.ln_v_t.iter_mut().zip(&sc.v_t) {
+        *l = ln_f32(x);
     }
     sc.ln_z.resize(k, 0.0);
     sc.neg_kl.resize(k, 0.0);
     sc.prod.resize(k, 1.0);
+    sc.ln_sum.resize(k, 0.0);
     let d_ln2pi = d as f32 * LN_2PI;
     let (mut sum_hat, mut sum_var, mut sum_prod) = (0f64, 0f64, 0f64);
     // One row of pairs (a, b = 1..K) at a time, dims outermost, every term of both
@@ -153,33 +170,43 @@ fn cai_kernel(sc: &mut CaiScratch, mu: &[f32], v: &[f32], k: usize, d: usize) ->
         sc.neg_kl.fill(0.0);
         sc.ln_z.fill(0.0);
         sc.prod.fill(1.0);
-        let mut h_a = 0.0f32;
+        sc.ln_sum.fill(0.0);
+        let mut ln_v_a = 0.0f32;
         for j in 0..d {
             let row = j * k..(j + 1) * k;
             let (mu_a, v_a, lnv_a) = (sc.mu_t[j * k + a], sc.v_t[j * k + a], sc.ln_v_t[j * k + a]);
-            h_a += 1.0 + LN_2PI + lnv_a;
+            ln_v_a += lnv_a;
             let (mu_b, v_b, inv_b, lnv_b) = (&sc.mu_t[row.clone()], &sc.v_t[row.clone()], &sc.inv_t[row.clone()], &sc.ln_v_t[row]);
             let acc = sc.neg_kl.iter_mut().zip(sc.ln_z.iter_mut()).zip(sc.prod.iter_mut());
             let comp = mu_b.iter().zip(v_b).zip(inv_b).zip(lnv_b);
             for (((kl, z), p), (((&m, &vb), &ib), &lb)) in acc.zip(comp) {
                 let diff = m - mu_a;
                 let sq = diff * diff;
-                // 3. KL(N_a || N_b) summand: (v_ad + (mu_bd - mu_ad)^2) / v_bd + ln v_bd - ln v_ad - 1
-                *kl += (v_a + sq) * ib + lb - lnv_a - 1.0;
+                // 3. KL(N_a || N_b) summand, less the `- ln v_ad - 1` added once per row below:
+                //    (v_ad + (mu_bd - mu_ad)^2) / v_bd + ln v_bd
+                *kl += (v_a + sq) * ib + lb;
                 // 5. ln z_ab summands: ln(v_ad + v_bd) (as a product) and (mu_ad - mu_bd)^2 / (v_ad + v_bd)
                 let sum = v_a + vb;
-                *p *= sum as f64;
+                *p *= sum;
                 *z += sq / sum;
             }
+            if (j + 1) % PRODUCT_DIMS == 0 || j + 1 == d {
+                for (acc, p) in sc.ln_sum.iter_mut().zip(sc.prod.iter_mut()) {
+                    *acc += ln_f32(*p);
+                    *p = 1.0;
+                }
+            }
         }
-        for ((kl, z), &p) in sc.neg_kl.iter_mut().zip(sc.ln_z.iter_mut()).zip(sc.prod.iter()) {
-            *kl *= -0.5;
-            *z = -0.5 * (d_ln2pi + ln_f64(p) + *z);
+        let kl_const = ln_v_a + d as f32;
+        for ((kl, z), &l) in sc.neg_kl.iter_mut().zip(sc.ln_z.iter_mut()).zip(sc.ln_sum.iter()) {
+            *kl = -0.5 * (*kl - kl_const);
+            *z = -0.5 * (d_ln2pi + l + *z);
         }
         // 4. variational approximation
         let kl_var = ln_k - logsumexp_lanes(&sc.neg_kl);
         // 5. product approximation, clamped at 0; H_a = 1/2 sum_d [1 + ln 2pi + ln v_ad]
-        let kl_prod = (ln_k - 0.5 * h_a - logsumexp_lanes(&sc.ln_z)).max(0.0);
+        let h_a = 0.5 * (d as f32 * (1.0 + LN_2PI) + ln_v_a);
+        let kl_prod = (ln_k - h_a - logsumexp_lanes(&sc.ln_z)).max(0.0);
         // 6. average of the two
         sum_hat += 0.5 * (kl_var as f64 + kl_prod as f64);
         sum_var += kl_var as f64;
@@ -236,7 +263,11 @@ pub fn exp_nonpositive(x: f32) -> f32 {
     // Round to nearest by the 1.5 * 2^23 trick (no SSE4.1 `round` on the baseline target).
     const ROUND: f32 = 12_582_912.0;
     let x = if x < -87.0 { -87.0 } else if x > 0.0 { 0.0 } else { x };
-    let n = (x * LOG2E + ROUND) - ROUND;
+    let shifted = x * LOG2E + ROUND;
+    let n = shifted - ROUND;
+    // n as an integer, read from the mantissa of `shifted` (integer ops only: Rust's saturating
+    // `f32 as i32` does not vectorize and made this loop scalar).
+    let n_int = (shifted.to_bits() as i32).wrapping_sub(ROUND.to_bits() as i32);
     let r = x - n * LN2_HI - n * LN2_LO;
     let mut p = 1.987_569_1e-4f32;
     p = p * r + 1.398_2e-3;
@@ -246,20 +277,22 @@ pub fn exp_nonpositive(x: f32) -> f32 {
     p = p * r + 5.000_000_1e-1;
     let y = p * r * r + r + 1.0;
     // (wrapping: no overflow check, which would keep debug builds from vectorizing this)
-    y * f32::from_bits(((n as i32).wrapping_add(127) as u32) << 23)
+    y * f32::from_bits((n_int.wrapping_add(127) as u32) << 23)
 }
 
-/// `ln x` for a positive, finite, normal f64, returned in f32 (exponent and mantissa split,
-/// Cephes `logf` polynomial on the mantissa in [sqrt(1/2), sqrt(2))), without branches so loops
-/// over it vectorize.
+/// `ln x` for a positive, finite, normal f32 (exponent and mantissa split, Cephes `logf`
+/// polynomial on the mantissa in [sqrt(1/2), sqrt(2))), without branches so loops over it
+/// vectorize.
 #[inline(always)]
-pub fn ln_f64(x: f64) -> f32 {
-    const SQRT_HALF_BITS: u64 = 0x3fe6_a09e_667f_3bcd; // sqrt(1/2)
+pub fn ln_f32(x: f32) -> f32 {
+    const SQRT_HALF_BITS: u32 = 0x3f35_04f3; // sqrt(1/2)
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
     let bits = x.to_bits();
     // Shift the exponent so that the mantissa lands in [sqrt(1/2), sqrt(2)).
     let shifted = bits.wrapping_sub(SQRT_HALF_BITS);
-    let e = (shifted as i64 >> 52) as f64;
-    let m = f64::from_bits(bits.wrapping_sub(shifted & 0xfff0_0000_0000_0000)) as f32;
+    let e = ((shifted as i32) >> 23) as f32;
+    let m = f32::from_bits(bits.wrapping_sub(shifted & 0xff80_0000));
     let f = m - 1.0;
     let z = f * f;
     let mut p = 7.037_683_6e-2f32;
@@ -271,8 +304,8 @@ pub fn ln_f64(x: f64) -> f32 {
     p = p * f + 2.000_071_5e-1;
     p = p * f - 2.499_999_4e-1;
     p = p * f + 3.333_333e-1;
-    let ln_m = f + (p * f * z - 0.5 * z);
-    (e * std::f64::consts::LN_2) as f32 + ln_m
+    let ln_m = f + (p * f * z + e * LN2_LO - 0.5 * z);
+    ln_m + e * LN2_HI
 }
 
 /// `C_j(s)`: the CAI of one entity in one state (see [`cai_parts`]).
@@ -377,11 +410,17 @@ mod tests {
 
     #[test]
     fn fused_kernel_matches_the_pairwise_definitions() {
-        // Random components: compare with kl_diag / ln_product_integral / entropy_diag.
-        let (k, d) = (37, 3);
+        // Random components: compare with kl_diag / ln_product_integral / entropy_diag, also at
+        // the variance floor and cap with more dims than one f32 product of sums takes.
+        for (d, v_lo, v_hi, spread) in [(3, 0.05, 2.0, 1.0), (13, 1e-8, 3e-8, 1e-4), (13, 150.0, 200.0, 30.0), (7, 1e-8, 200.0, 1.0)] {
+            fused_kernel_case(37, d, v_lo, v_hi, spread);
+        }
+    }
+
+    fn fused_kernel_case(k: usize, d: usize, v_lo: f64, v_hi: f64, spread: f64) {
         let mut rng = crate::sim::Rng::seed_from_u64(4);
-        let mu: Vec<f32> = (0..k * d).map(|_| rng.uniform(-1.0, 1.0) as f32).collect();
-        let v: Vec<f32> = (0..k * d).map(|_| rng.uniform(0.05, 2.0) as f32).collect();
+        let mu: Vec<f32> = (0..k * d).map(|_| rng.uniform(-spread, spread) as f32).collect();
+        let v: Vec<f32> = (0..k * d).map(|_| rng.uniform(v_lo, v_hi) as f32).collect();
         let row = |x: &[f32], i: usize| x[i * d..(i + 1) * d].to_vec();
         let (mut var, mut prod) = (0f64, 0f64);
         for a in 0..k {
@@ -391,9 +430,10 @@ mod tests {
             prod += ((k as f32).ln() - entropy_diag(&row(&v, a)) - logsumexp(&z)).max(0.0) as f64;
         }
         let (c, v2, p2) = cai_parts(&mu, &v, k, d);
-        assert!((v2 - var / k as f64).abs() < 1e-5, "{v2} vs {}", var / k as f64);
-        assert!((p2 - prod / k as f64).abs() < 1e-5, "{p2} vs {}", prod / k as f64);
-        assert!((c - 0.5 * (var + prod) / k as f64).abs() < 1e-5);
+        let tol = |x: f64| 1e-5 * x.abs().max(1.0);
+        assert!((v2 - var / k as f64).abs() < tol(v2), "d={d} v in [{v_lo}, {v_hi}]: {v2} vs {}", var / k as f64);
+        assert!((p2 - prod / k as f64).abs() < tol(p2), "d={d} v in [{v_lo}, {v_hi}]: {p2} vs {}", prod / k as f64);
+        assert!((c - 0.5 * (var + prod) / k as f64).abs() < tol(c));
     }
 
     #[test]
@@ -409,16 +449,16 @@ mod tests {
             x += 0.0137;
         }
         assert_eq!(exp_nonpositive(0.0), 1.0);
-        // Products of variance sums: from (2e-8)^40 to 400^40, and around 1.
+        // Every normal f32 scale, and around 1.
         let mut rng = crate::sim::Rng::seed_from_u64(9);
         for _ in 0..20_000 {
-            let p = 10f64.powf(rng.uniform(-300.0, 100.0));
-            let want = p.ln();
-            let got = ln_f64(p) as f64;
+            let p = 10f64.powf(rng.uniform(-37.5, 38.3)) as f32;
+            let want = (p as f64).ln();
+            let got = ln_f32(p) as f64;
             assert!((got - want).abs() <= 2e-7 * want.abs().max(1.0), "ln({p}) = {got}, want {want}");
         }
-        for p in [1.0, 0.999_999, 1.000_001, std::f64::consts::SQRT_2, 0.5f64.sqrt(), 2.0, 0.5] {
-            assert!((ln_f64(p) as f64 - p.ln()).abs() < 2e-7, "ln({p})");
+        for p in [1.0f32, 0.999_999, 1.000_001, std::f32::consts::SQRT_2, 0.5f32.sqrt(), 2.0, 0.5, 1e-8, 200.0] {
+            assert!((ln_f32(p) as f64 - (p as f64).ln()).abs() < 2e-7 * (p as f64).ln().abs().max(1.0), "ln({p})");
         }
     }
 

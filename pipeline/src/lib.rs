@@ -16,6 +16,7 @@ pub mod collect;
 pub mod episodes;
 pub mod ingest;
 pub mod metrics;
+pub mod mlp_cpu;
 pub mod model;
 pub mod native;
 pub mod oracle;

@@ -20,6 +20,7 @@
 //! whichever run finds every shard present and matching: until then the table is incomplete.
 
 use crate::cai;
+use crate::mlp_cpu::CpuMlp;
 use crate::model::{self, ModelCard, ModelError, WorldModel};
 use crate::sim::Rng;
 use crate::table::{MANIFEST, Manifest, ManifestFile, TableError, io_err, pq_err, sha256_file};
@@ -35,22 +36,23 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use tch::{Device, Kind, Tensor};
 
-/// Numeric precision of the model's hidden layers during scoring.
+/// Numeric precision of the model's hidden layers during scoring. The first layer, the heads,
+/// the variance transform and the KL math stay in f32 in every precision.
+///
+/// On the CPU the forward pass runs on MKL's GEMMs ([`crate::mlp_cpu`]); on CUDA through
+/// libtorch, where `Bf16` runs the hidden layers and heads in bfloat16 and `Bf16x3` runs f32.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
     F32,
-    /// Hidden layers and heads in bfloat16 (AMX / AVX-512 BF16 on this CPU); the variance
-    /// transform and the KL math stay in f32. Measured: 1.6x the f32 throughput, but bf16's
-    /// 8-bit mantissa adds noise that differs between the K actions and is far larger than a
-    /// well-trained model's predicted spread for objects at rest, so CAI loses its meaning
-    /// (push2, 2M transitions: ROC AUC 0.866 in f32, 0.177 in bf16 with a 50k-step model, 0.973
-    /// and 0.143 with a 100k-step one, whose 2M bf16 took 194 s = 10.3k/s; keeping the heads in f32
-    /// did not help). Use f32 for results; bf16 is kept for throughput measurements.
-    /// IEEE f16 (8x finer than bf16) is not offered: this CPU has AVX-512 FP16 but no AMX-FP16,
-    /// and libtorch's f16 matmul peaked at 199 GFLOP/s against f32's 275 (2048^3), with push2
-    /// scoring at 4.7k transitions/s against f32's 4.8k in the same run.
+    /// Hidden layers' GEMMs on bf16 inputs and weights (AMX on this CPU), accumulating and
+    /// returning f32. bf16's 8-bit mantissa adds noise that differs between the K actions;
+    /// see the README for how far CAI moves.
     Bf16,
+    /// Hidden layers' GEMMs in three bf16 products: each f32 activation and weight split into a
+    /// bf16 high part and a bf16 remainder, `A W = A_hi W_hi + A_lo W_hi + A_hi W_lo` with f32
+    /// accumulation (about 16 mantissa bits instead of f32's 24, at bf16's AMX rate).
+    Bf16x3,
 }
 
 impl std::str::FromStr for Precision {
@@ -59,7 +61,8 @@ impl std::str::FromStr for Precision {
         match s {
             "f32" => Ok(Precision::F32),
             "bf16" => Ok(Precision::Bf16),
-            _ => Err(format!("unknown precision `{s}`: expected f32 or bf16")),
+            "bf16x3" => Ok(Precision::Bf16x3),
+            _ => Err(format!("unknown precision `{s}`: expected f32, bf16 or bf16x3")),
         }
     }
 }
@@ -192,12 +195,14 @@ pub struct ScoringNet {
     heads: (Tensor, Tensor),
     out: i64,
     kind: Kind,
+    /// The same network on MKL's GEMMs, for a model on the CPU (x86-64 libtorch carries MKL).
+    cpu: Option<Arc<CpuMlp>>,
 }
 
 impl ScoringNet {
     pub fn new(model: &WorldModel, precision: Precision) -> Self {
         let kind = match precision {
-            Precision::F32 => Kind::Float,
+            Precision::F32 | Precision::Bf16x3 => Kind::Float,
             Precision::Bf16 => Kind::BFloat16,
         };
         let o = model.obs_dim as i64;
@@ -219,6 +224,7 @@ impl ScoringNet {
             },
             out: model.mean_head.ws.size()[0],
             kind,
+            cpu: (model.input_mean.device() == Device::Cpu).then(|| Arc::new(CpuMlp::new(model, precision))),
         }
     }
 
@@ -238,6 +244,7 @@ impl ScoringNet {
             heads: pair(&self.heads),
             out: self.out,
             kind: self.kind,
+            cpu: self.cpu.clone(),
         }
     }
 
@@ -295,6 +302,9 @@ pub fn score_states(net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, obs: &[f
 pub fn model_outputs(net: &ScoringNet, spec: &EnvSpec, obs: &[f32], keys: &[(u64, u32)], k: usize, seed: u64, device: Device) -> (Vec<f32>, Vec<f32>) {
     let b = keys.len();
     let actions: Vec<f32> = keys.iter().flat_map(|&(e, t)| state_actions(spec, seed, e, t, k)).collect();
+    if let (Some(cpu), Device::Cpu) = (&net.cpu, device) {
+        return cpu.forward(obs, &actions, k);
+    }
     let obs_t = Tensor::from_slice(obs).view([b as i64, spec.obs_dim as i64]).to_device(device);
     let act_t = Tensor::from_slice(&actions).view([(b * k) as i64, spec.action_dim as i64]).to_device(device);
     let (mu, v) = tch::no_grad(|| net.forward(&obs_t, &act_t, b as i64, k as i64));

@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::sync::OnceLock;
+use std::sync::{Mutex, Once, OnceLock};
 
 /// The checkout's root directory.
 pub fn root() -> PathBuf {
@@ -29,15 +29,36 @@ pub fn run_python(script: &Path, args: &[&str]) -> String {
     text
 }
 
+/// A new temporary directory for fixtures shared by the tests of this process, removed when
+/// the process exits. (A `TempDir` kept in a `static` is never dropped: every test run left
+/// its fixtures behind in the system's temporary directory.)
+pub fn process_tempdir(prefix: &str) -> PathBuf {
+    static DIRS: Mutex<Vec<PathBuf>> = Mutex::new(Vec::new());
+    static REGISTER: Once = Once::new();
+    extern "C" fn remove_dirs() {
+        if let Ok(dirs) = DIRS.lock() {
+            for dir in dirs.iter() {
+                let _ = std::fs::remove_dir_all(dir);
+            }
+        }
+    }
+    // SAFETY: registers a plain function to run at exit; it only removes directories.
+    REGISTER.call_once(|| unsafe {
+        libc::atexit(remove_dirs);
+    });
+    let dir = tempfile::Builder::new().prefix(prefix).tempdir().expect("tempdir").keep();
+    DIRS.lock().expect("no test panicked while registering").push(dir.clone());
+    dir
+}
+
 /// Fixtures generated once per test process by `tests/fixtures/make_fixtures.py`.
 pub fn fixtures() -> &'static Path {
-    static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
-        let dir = tempfile::Builder::new().prefix("caiac-fixtures-").tempdir().expect("tempdir");
-        run_python(&root().join("tests/fixtures/make_fixtures.py"), &[dir.path().to_str().unwrap()]);
+        let dir = process_tempdir("caiac-fixtures-");
+        run_python(&root().join("tests/fixtures/make_fixtures.py"), &[dir.to_str().unwrap()]);
         dir
     })
-    .path()
 }
 
 /// `expected.json` of the fixtures: (episodes, rows) per fixture name.

@@ -11,7 +11,6 @@ use std::sync::OnceLock;
 
 /// One collected dataset, oracle and trained model shared by the tests of this file.
 struct Fixture {
-    _dir: tempfile::TempDir,
     root: PathBuf,
 }
 
@@ -27,8 +26,7 @@ impl Fixture {
 fn fixture() -> &'static Fixture {
     static F: OnceLock<Fixture> = OnceLock::new();
     F.get_or_init(|| {
-        let dir = tempfile::Builder::new().prefix("caiac-score-").tempdir().unwrap();
-        let f = Fixture { root: dir.path().to_path_buf(), _dir: dir };
+        let f = Fixture { root: process_tempdir("caiac-score-") };
         let (data, oracle, model) = (f.s("transitions"), f.s("oracle"), f.s("model"));
         // 200 episodes in 4 files of 50 episodes, half of them noisy expert ones (contacts).
         let collect = ["collect", "--env", "push2", "--episodes", "200", "--expert-fraction", "0.5", "--seed", "11", "--out", &data, "--rows-per-file", "5000", "--rows-per-group", "2500"];

@@ -846,7 +846,7 @@ fn execute(cli: Cli) -> Result<(), Failure> {
             for (precision, peak) in [(caiac_pipeline::score::Precision::F32, peak32), (caiac_pipeline::score::Precision::Bf16, peak16), (caiac_pipeline::score::Precision::Bf16x3, peak16)] {
                 let b = bench::score_throughput(&spec, precision, states, actions, batch_states);
                 println!(
-                    "bench score {env} {:?}: {:.0} transitions/s ({} states, K={}, batch {}); CPU seconds: model {:.2} s, KL {:.2} s; {:.2} MFLOP/transition, model at {:.0} GFLOP/s = {:.0}% of the {:?} matmul peak; 2M transitions would take {:.1} min (one batch at a time on shared threads instead of one worker per thread: {:.0} transitions/s)",
+                    "bench score {env} {:?}: {:.0} transitions/s ({} states, K={}, batch {}); CPU seconds: model {:.2} s, KL {:.2} s (the estimator alone on one idle thread: {:.1} us per state); {:.2} MFLOP/transition, model at {:.0} GFLOP/s = {:.0}% of the {:?} matmul peak; 2M transitions would take {:.1} min (one batch at a time on shared threads instead of one worker per thread: {:.0} transitions/s)",
                     b.precision,
                     b.transitions_per_second,
                     b.states,
@@ -854,6 +854,7 @@ fn execute(cli: Cli) -> Result<(), Failure> {
                     b.batch_states,
                     b.model_seconds,
                     b.kl_seconds,
+                    b.estimator_us_per_state,
                     b.mlp_flops_per_transition / 1e6,
                     b.mlp_gflops,
                     100.0 * b.mlp_gflops / peak,

@@ -27,6 +27,9 @@ pub struct ScoreBench {
     /// passes, copying the outputs out) and in the CAI estimator (steps 3-6).
     pub model_seconds: f64,
     pub kl_seconds: f64,
+    /// The estimator alone on one thread, with nothing else running: microseconds per state
+    /// (all entities), best of several passes over one batch's model outputs.
+    pub estimator_us_per_state: f64,
 }
 
 /// FLOPs of scoring one state with K actions: the state part of the first layer once, the
@@ -55,11 +58,22 @@ pub fn score_throughput(spec: &EnvSpec, precision: Precision, states: usize, k: 
     // warm-up
     let warm = batch_states.min(states);
     score_many(&net, &card, spec, &obs[..warm * spec.obs_dim], &keys[..warm], k, 0, batch_states, Device::Cpu);
+    // One batch's model outputs for timing the estimator alone, below.
+    let (mu, v) = crate::score::model_outputs(&net, spec, &obs[..warm * spec.obs_dim], &keys[..warm], k, 0, Device::Cpu);
     // The path `caiac score` takes, with the time per step summed over its workers.
     let started = Instant::now();
     let (_, times) = score_many_timed(&net, &card, spec, &obs, &keys, k, 0, batch_states, Device::Cpu);
     let seconds = started.elapsed().as_secs_f64();
     let threads = tch::get_num_threads().max(1) as f64;
+    // After the timed run (by then the OpenMP threads of the forward pass above have stopped
+    // spinning) and before the shared-threads run below, whose threads would spin again.
+    let estimator_us_per_state = (0..5)
+        .map(|_| {
+            let started = Instant::now();
+            std::hint::black_box(crate::score::cai_of_outputs(&card, &mu, &v, warm, k, false));
+            started.elapsed().as_secs_f64() * 1e6 / warm as f64
+        })
+        .fold(f64::INFINITY, f64::min);
     // For comparison: one batch at a time, its forward passes on libtorch's threads and the
     // estimator on rayon's (what `score_many` does on CUDA).
     let started = Instant::now();
@@ -81,6 +95,7 @@ pub fn score_throughput(spec: &EnvSpec, precision: Precision, states: usize, k: 
         mlp_gflops: flops * n / times.model_seconds * threads / 1e9,
         model_seconds: times.model_seconds,
         kl_seconds: times.cai_seconds,
+        estimator_us_per_state,
     }
 }
 

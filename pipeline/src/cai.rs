@@ -57,7 +57,7 @@ pub fn logsumexp(x: &[f32]) -> f32 {
 
 /// Reusable buffers for [`cai_parts_with`]: the components transposed to dim-major order
 /// (`D x K`: scaled mean, scaled variance, its inverse and log) and one row (`b = 1..K`) each of
-/// `-KL(N_a || N_b)`, `ln z_ab` and the running product of variance sums. Only `O(K D)` floats
+/// `-KL(N_a || N_b)` and `ln z_ab` for [`LANES`] rows `a` (`K x LANES`). Only `O(K D)` floats
 /// per state.
 #[derive(Debug, Default, Clone)]
 pub struct CaiScratch {
@@ -65,8 +65,6 @@ pub struct CaiScratch {
     v_t: Vec<f32>,
     inv_t: Vec<f32>,
     ln_v_t: Vec<f32>,
-    prod: Vec<f32>,
-    ln_sum: Vec<f32>,
     ln_z: Vec<f32>,
     neg_kl: Vec<f32>,
 }
@@ -91,11 +89,9 @@ pub fn cai_parts(mu: &[f32], v: &[f32], k: usize, d: usize) -> (f64, f64, f64) {
 
 /// [`cai_parts`] with caller-provided buffers (no allocation once they have grown).
 ///
-/// One row of pairs `(a, b = 1..K)` at a time: the inner loop runs over the K components with
-/// dims outermost, on dim-major copies, and accumulates the KL and both `ln z` terms in the same
-/// pass, so the compiler vectorizes it. (Filling only the upper triangle of the symmetric `ln z`
-/// and mirroring it does half the product work but scatters a column per row; measured on push2's
-/// 3- and 5-dim entities it was slower.) `sum_d ln(v_kd + v_ld)` is taken as one `ln` of the f32
+/// On dim-major copies of the components, [`LANES`] rows `a` at a time, one per SIMD lane (see
+/// [`cai_kernel`]): every pair's KL and both `ln z` terms are accumulated in registers in one
+/// pass over the dims, so the compiler vectorizes it. `sum_d ln(v_kd + v_ld)` is taken as one `ln` of the f32
 /// product of [`PRODUCT_DIMS`] scaled sums (see [`MEAN_SCALE`]) instead of one `ln` per dim. The
 /// `exp` of the log-sum-exps and every `ln` are branch-free polynomials ([`exp_nonpositive`],
 /// [`ln_f32`]) so that they vectorize too; reductions keep a fixed lane order ([`LANES`]).
@@ -139,17 +135,25 @@ unsafe fn cai_kernel_avx2(sc: &mut CaiScratch, mu: &[f32], v: &[f32], k: usize, 
 }
 
 /// The estimator of steps 3-6, instantiated per instruction set by [`cai_parts_with`].
+///
+/// The rows `a` run in blocks of [`LANES`], one row per SIMD lane: for each `b`, a pass over
+/// the dims accumulates `KL(N_a || N_b)` and `ln z_ab` of the block's rows in registers and
+/// stores them as row `b` of a `K x LANES` buffer; the log-sum-exps over `b` then run down the
+/// buffer's columns, lane by lane, with no horizontal reductions. `K` is padded to a multiple
+/// of [`LANES`] with copies of component 0, whose rows are computed and never summed.
 #[inline(always)]
 fn cai_kernel(sc: &mut CaiScratch, mu: &[f32], v: &[f32], k: usize, d: usize) -> (f64, f64, f64) {
     let ln_k = (k as f32).ln();
+    let kp = k.div_ceil(LANES) * LANES;
     for buf in [&mut sc.mu_t, &mut sc.v_t, &mut sc.inv_t, &mut sc.ln_v_t] {
         buf.clear();
-        buf.resize(k * d, 0.0);
+        buf.resize(kp * d, 0.0);
     }
-    for c in 0..k {
+    for c in 0..kp {
+        let src = if c < k { c } else { 0 };
         for j in 0..d {
-            sc.mu_t[j * k + c] = mu[c * d + j] * MEAN_SCALE;
-            sc.v_t[j * k + c] = v[c * d + j] * VAR_SCALE;
+            sc.mu_t[j * kp + c] = mu[src * d + j] * MEAN_SCALE;
+            sc.v_t[j * kp + c] = v[src * d + j] * VAR_SCALE;
         }
     }
     for (inv, &x) in sc.inv_t.iter_mut().zip(&sc.v_t) {
@@ -158,62 +162,85 @@ fn cai_kernel(sc: &mut CaiScratch, mu: &[f32], v: &[f32], k: usize, d: usize) ->
     for (l, &x) in sc.ln_v_t.iter_mut().zip(&sc.v_t) {
         *l = ln_f32(x);
     }
-    sc.ln_z.resize(k, 0.0);
-    sc.neg_kl.resize(k, 0.0);
-    sc.prod.resize(k, 1.0);
-    sc.ln_sum.resize(k, 0.0);
-    let d_ln2pi = d as f32 * LN_2PI;
+    sc.ln_z.resize(k * LANES, 0.0);
+    sc.neg_kl.resize(k * LANES, 0.0);
+    let d_f = d as f32;
+    let block = |x: &[f32], o: usize| -> [f32; LANES] { x[o..o + LANES].try_into().expect("a block of LANES") };
     let (mut sum_hat, mut sum_var, mut sum_prod) = (0f64, 0f64, 0f64);
-    // One row of pairs (a, b = 1..K) at a time, dims outermost, every term of both
-    // approximations accumulated in the same pass.
-    for a in 0..k {
-        sc.neg_kl.fill(0.0);
-        sc.ln_z.fill(0.0);
-        sc.prod.fill(1.0);
-        sc.ln_sum.fill(0.0);
-        let mut ln_v_a = 0.0f32;
+    for a0 in (0..kp).step_by(LANES) {
+        let mut ln_v_a = [0f32; LANES];
         for j in 0..d {
-            let row = j * k..(j + 1) * k;
-            let (mu_a, v_a, lnv_a) = (sc.mu_t[j * k + a], sc.v_t[j * k + a], sc.ln_v_t[j * k + a]);
-            ln_v_a += lnv_a;
-            let (mu_b, v_b, inv_b, lnv_b) = (&sc.mu_t[row.clone()], &sc.v_t[row.clone()], &sc.inv_t[row.clone()], &sc.ln_v_t[row]);
-            let acc = sc.neg_kl.iter_mut().zip(sc.ln_z.iter_mut()).zip(sc.prod.iter_mut());
-            let comp = mu_b.iter().zip(v_b).zip(inv_b).zip(lnv_b);
-            for (((kl, z), p), (((&m, &vb), &ib), &lb)) in acc.zip(comp) {
-                let diff = m - mu_a;
-                let sq = diff * diff;
-                // 3. KL(N_a || N_b) summand, less the `- ln v_ad - 1` added once per row below:
-                //    (v_ad + (mu_bd - mu_ad)^2) / v_bd + ln v_bd
-                *kl += (v_a + sq) * ib + lb;
-                // 5. ln z_ab summands: ln(v_ad + v_bd) (as a product) and (mu_ad - mu_bd)^2 / (v_ad + v_bd)
-                let sum = v_a + vb;
-                *p *= sum;
-                *z += sq / sum;
+            let l = block(&sc.ln_v_t, j * kp + a0);
+            for i in 0..LANES {
+                ln_v_a[i] += l[i];
             }
-            if (j + 1) % PRODUCT_DIMS == 0 || j + 1 == d {
-                for (acc, p) in sc.ln_sum.iter_mut().zip(sc.prod.iter_mut()) {
-                    *acc += ln_f32(*p);
-                    *p = 1.0;
+        }
+        for b in 0..k {
+            let (mut kl, mut z, mut ln_sum) = ([0f32; LANES], [0f32; LANES], [0f32; LANES]);
+            for g in (0..d).step_by(PRODUCT_DIMS) {
+                let mut prod = [1f32; LANES];
+                for j in g..(g + PRODUCT_DIMS).min(d) {
+                    let o = j * kp;
+                    let (mu_a, v_a) = (block(&sc.mu_t, o + a0), block(&sc.v_t, o + a0));
+                    let (mu_b, v_b, inv_b, lnv_b) = (sc.mu_t[o + b], sc.v_t[o + b], sc.inv_t[o + b], sc.ln_v_t[o + b]);
+                    for i in 0..LANES {
+                        let diff = mu_b - mu_a[i];
+                        let sq = diff * diff;
+                        // 3. KL(N_a || N_b) summand, less the `- ln v_ad - 1` taken once per row:
+                        //    (v_ad + (mu_bd - mu_ad)^2) / v_bd + ln v_bd
+                        kl[i] += (v_a[i] + sq) * inv_b + lnv_b;
+                        // 5. ln z_ab summands: ln(v_ad + v_bd) (as a product) and (mu_ad - mu_bd)^2 / (v_ad + v_bd)
+                        let sum = v_a[i] + v_b;
+                        prod[i] *= sum;
+                        z[i] += sq / sum;
+                    }
+                }
+                for i in 0..LANES {
+                    ln_sum[i] += ln_f32(prod[i]);
                 }
             }
+            let row = b * LANES;
+            for i in 0..LANES {
+                sc.neg_kl[row + i] = -0.5 * (kl[i] - (ln_v_a[i] + d_f));
+                sc.ln_z[row + i] = -0.5 * (d_f * LN_2PI + ln_sum[i] + z[i]);
+            }
         }
-        let kl_const = ln_v_a + d as f32;
-        for ((kl, z), &l) in sc.neg_kl.iter_mut().zip(sc.ln_z.iter_mut()).zip(sc.ln_sum.iter()) {
-            *kl = -0.5 * (*kl - kl_const);
-            *z = -0.5 * (d_ln2pi + l + *z);
+        let lse_kl = logsumexp_columns(&sc.neg_kl);
+        let lse_z = logsumexp_columns(&sc.ln_z);
+        for i in 0..LANES.min(k.saturating_sub(a0)) {
+            // 4. variational approximation
+            let kl_var = ln_k - lse_kl[i];
+            // 5. product approximation, clamped at 0; H_a = 1/2 sum_d [1 + ln 2pi + ln v_ad]
+            let h_a = 0.5 * (d_f * (1.0 + LN_2PI) + ln_v_a[i]);
+            let kl_prod = (ln_k - h_a - lse_z[i]).max(0.0);
+            // 6. average of the two
+            sum_hat += 0.5 * (kl_var as f64 + kl_prod as f64);
+            sum_var += kl_var as f64;
+            sum_prod += kl_prod as f64;
         }
-        // 4. variational approximation
-        let kl_var = ln_k - logsumexp_lanes(&sc.neg_kl);
-        // 5. product approximation, clamped at 0; H_a = 1/2 sum_d [1 + ln 2pi + ln v_ad]
-        let h_a = 0.5 * (d as f32 * (1.0 + LN_2PI) + ln_v_a);
-        let kl_prod = (ln_k - h_a - logsumexp_lanes(&sc.ln_z)).max(0.0);
-        // 6. average of the two
-        sum_hat += 0.5 * (kl_var as f64 + kl_prod as f64);
-        sum_var += kl_var as f64;
-        sum_prod += kl_prod as f64;
     }
     let kf = k as f64;
     (sum_hat / kf, sum_var / kf, sum_prod / kf)
+}
+
+/// Per lane, `ln sum_r exp(x[r][lane])` over the rows of a row-major `rows x LANES` block of
+/// finite values: a pass for the maxima, one for the sums, all lanes at once.
+#[inline(always)]
+fn logsumexp_columns(x: &[f32]) -> [f32; LANES] {
+    let mut m = [f32::NEG_INFINITY; LANES];
+    for r in x.chunks_exact(LANES) {
+        for i in 0..LANES {
+            m[i] = if r[i] > m[i] { r[i] } else { m[i] };
+        }
+    }
+    let mut s = [0f32; LANES];
+    for r in x.chunks_exact(LANES) {
+        for i in 0..LANES {
+            s[i] += exp_nonpositive(r[i] - m[i]);
+        }
+    }
+    // s >= 1: the maximum contributes e^0.
+    std::array::from_fn(|i| m[i] + ln_f32(s[i]))
 }
 
 /// Lanes of the vectorized reductions: partial maxima and sums are kept per lane and combined

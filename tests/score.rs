@@ -1,6 +1,7 @@
 //! World model training and CAI scoring end to end on collected push2 data: the influence
 //! table's structure, smoothing and threshold, its join with the simulator oracle,
-//! partitions scored separately equal a full run, reruns resume, bf16 stays close to f32,
+//! partitions scored separately equal a full run, reruns resume, bf16x3 gives f32's scores and
+//! bf16 keeps their ranking,
 //! and mismatched inputs are refused.
 
 use caiac_integration_tests::*;
@@ -116,23 +117,32 @@ fn bf16_scoring_runs_and_reports_its_distance_from_f32() {
     let f = fixture();
     assert_eq!(score(f, "f32", &[]), 0);
     assert_eq!(score(f, "bf16", &["--precision", "bf16"]), 0);
+    assert_eq!(score(f, "bf16x3", &["--precision", "bf16x3"]), 0);
     let (m, _) = read_table(&f.path("bf16")).unwrap();
     assert_eq!(m.rows, 200 * 100 * 3);
     assert_eq!(m.stats["precision"], "bf16");
     let e32 = evaluate_influence(&f.path("f32"), &f.path("oracle"), "agent").unwrap();
     let e16 = evaluate_influence(&f.path("bf16"), &f.path("oracle"), "agent").unwrap();
+    let e16x3 = evaluate_influence(&f.path("bf16x3"), &f.path("oracle"), "agent").unwrap();
     assert!(e16.scores.iter().all(|s| s.is_finite() && *s >= 0.0));
-    // bf16 noise swamps a well-trained model's small predicted spreads (see Precision::Bf16),
-    // so no closeness is asserted; the shift is printed for the record.
     let mean = |x: &[f32]| x.iter().map(|&v| v as f64).sum::<f64>() / x.len() as f64;
+    let max_diff = |x: &[f32]| x.iter().zip(&e32.scores).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
     eprintln!(
-        "AUC f32 {:?} bf16 {:?}; mean object CAI f32 {:.4} bf16 {:.4}; rank agreement {:?}",
+        "AUC f32 {:?} bf16 {:?} bf16x3 {:?}; mean object CAI f32 {:.4} bf16 {:.4} bf16x3 {:.4}; max |CAI - f32| bf16 {:.2e} bf16x3 {:.2e}",
         e32.auc_objects,
         e16.auc_objects,
+        e16x3.auc_objects,
         mean(&e32.scores),
         mean(&e16.scores),
-        roc_auc(&e16.scores, &e32.scores.iter().map(|&s| s > mean(&e32.scores) as f32).collect::<Vec<_>>())
+        mean(&e16x3.scores),
+        max_diff(&e16.scores),
+        max_diff(&e16x3.scores)
     );
+    // bf16x3 keeps about 16 mantissa bits: the same scores up to rounding.
+    assert!(max_diff(&e16x3.scores) < 1e-3, "bf16x3 moved CAI by {}", max_diff(&e16x3.scores));
+    assert!((e16x3.auc_objects.unwrap() - e32.auc_objects.unwrap()).abs() < 1e-3);
+    // bf16's rounding noise shifts CAI up (see the README) but keeps its ranking.
+    assert!(e16.auc_objects.unwrap() > e32.auc_objects.unwrap() - 0.05, "bf16 AUC {:?} vs f32 {:?}", e16.auc_objects, e32.auc_objects);
 }
 
 #[test]

@@ -255,8 +255,9 @@ pub struct ScoreArgs {
     /// Score only partition i of n (0-based), e.g. 0/4; other processes can score the rest.
     #[arg(long)]
     pub partition: Option<String>,
-    /// f32 or bf16. bf16 is faster but, measured, ruins CAI for well-trained models
-    /// (ROC AUC 0.87 -> 0.18 on push2): use f32 for results.
+    /// f32, bf16x3 or bf16 (the hidden layers' GEMMs; see the README for measured speed and
+    /// AUC). bf16x3 matches f32's AUC; bf16 is fastest but shifts CAI, so calibrate its
+    /// threshold on bf16 scores.
     #[arg(long, default_value = "f32")]
     pub precision: String,
     #[arg(long, default_value = "cpu")]
@@ -388,8 +389,8 @@ pub enum BenchCommand {
         #[arg(long, default_value_t = 1024)]
         memory_mib: usize,
     },
-    /// CAI scoring throughput (f32 and bf16), FLOPs per transition and the fraction of the
-    /// measured matmul peak.
+    /// CAI scoring throughput (f32, bf16, bf16x3), FLOPs per transition, the fraction of the
+    /// measured matmul peak and the estimator's time alone.
     Score {
         #[arg(long, default_value = "push2")]
         env: String,

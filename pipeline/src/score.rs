@@ -41,17 +41,26 @@ use tch::{Device, Kind, Tensor};
 ///
 /// On the CPU the forward pass runs on MKL's GEMMs ([`crate::mlp_cpu`]); on CUDA through
 /// libtorch, where `Bf16` runs the hidden layers and heads in bfloat16 and `Bf16x3` runs f32.
+///
+/// Measured on push2's 2M transitions with the 100k-step model (`caiac score --precision P`,
+/// release, this 2-core machine): f32 200 s (10.0k transitions/s), ROC AUC 0.9727 against the
+/// exact oracle; bf16x3 176 s (11.4k/s), AUC 0.9727, CAI within 7e-4 of f32 (mean 2e-5); bf16
+/// 133 s (15.0k/s), AUC 0.9608, but CAI shifted up by 0.096 on average (mean 0.115 in f32), so
+/// a threshold calibrated on f32 scores does not carry over.
+/// IEEE f16 is not offered: this CPU has AVX-512 FP16 but no AMX-FP16, and libtorch's f16
+/// matmul peaked at 199 GFLOP/s against f32's 275 (2048^3).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
     F32,
     /// Hidden layers' GEMMs on bf16 inputs and weights (AMX on this CPU), accumulating and
-    /// returning f32. bf16's 8-bit mantissa adds noise that differs between the K actions;
-    /// see the README for how far CAI moves.
+    /// returning f32. bf16's 8-bit mantissa adds noise that differs between the K actions and
+    /// reads as influence: the ranking survives, the scale does not.
     Bf16,
     /// Hidden layers' GEMMs in three bf16 products: each f32 activation and weight split into a
     /// bf16 high part and a bf16 remainder, `A W = A_hi W_hi + A_lo W_hi + A_hi W_lo` with f32
-    /// accumulation (about 16 mantissa bits instead of f32's 24, at bf16's AMX rate).
+    /// accumulation (about 16 mantissa bits instead of f32's 24, at bf16's AMX rate). Needs a
+    /// CPU with AMX or AVX-512 BF16 to be faster than f32.
     Bf16x3,
 }
 

@@ -97,11 +97,22 @@ pub struct ScoreStage {
     pub actions: usize,
     pub seed: u64,
     pub threshold: toml::Value,
+    /// `f32` (default), `bf16x3` or `bf16` (see `caiac score --precision`); the oracle
+    /// calibration scores at the same precision. Left out of the stage fingerprint when f32,
+    /// so job directories made before the key existed stay current.
+    #[serde(default = "f32_precision", skip_serializing_if = "is_f32")]
+    pub precision: Precision,
 }
 impl Default for ScoreStage {
     fn default() -> Self {
-        ScoreStage { actions: 64, seed: 0, threshold: toml::Value::String("oracle".into()) }
+        ScoreStage { actions: 64, seed: 0, threshold: toml::Value::String("oracle".into()), precision: Precision::F32 }
     }
+}
+fn f32_precision() -> Precision {
+    Precision::F32
+}
+fn is_f32(p: &Precision) -> bool {
+    *p == Precision::F32
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -339,7 +350,7 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>)
     stage("calibrate", vec![json(s), h("model"), h("oracle"), h("transitions")], &["calibration.json"], &mut || {
         let threshold = match &s.threshold {
             toml::Value::String(m) if m == "oracle" => {
-                let c = calibrate::calibrate(&spec, &p("model"), &p("transitions"), &p("oracle"), s.actions, s.seed, tch::Device::Cpu).map_err(fail)?;
+                let c = calibrate::calibrate(&spec, &p("model"), &p("transitions"), &p("oracle"), s.actions, s.seed, s.precision, tch::Device::Cpu).map_err(fail)?;
                 serde_json::to_value(&c).expect("serializes")
             }
             toml::Value::String(_) => serde_json::json!({ "threshold": spec.influence.threshold, "source": "spec" }),
@@ -358,7 +369,7 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>)
             batch_states: 256,
             seed: s.seed,
             partition: None,
-            precision: Precision::F32,
+            precision: s.precision,
             device: tch::Device::Cpu,
             progress: true,
             threshold: Some(theta),

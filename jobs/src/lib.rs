@@ -64,6 +64,9 @@ pub enum Command {
         actions: usize,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// The precision the threshold is for: f32, bf16x3 or bf16 (as `caiac score`).
+        #[arg(long, default_value = "f32")]
+        precision: String,
     },
     /// Swap plan in SQL and counterfactual windows (METHOD.md section 4).
     Augment(AugmentArgs),
@@ -648,10 +651,11 @@ fn execute(cli: Cli) -> Result<(), Failure> {
             );
             Ok(())
         }
-        Command::Calibrate { env, model, data, oracle, actions, seed } => {
+        Command::Calibrate { env, model, data, oracle, actions, seed, precision } => {
             use caiac_pipeline::calibrate::{CalibrateError, calibrate};
             let spec = load_spec(&env)?;
-            let c = calibrate(&spec, &model, &data, &oracle, actions, seed, tch::Device::Cpu).map_err(|e| match e {
+            let precision: caiac_pipeline::score::Precision = precision.parse().map_err(Failure::bad_input)?;
+            let c = calibrate(&spec, &model, &data, &oracle, actions, seed, precision, tch::Device::Cpu).map_err(|e| match e {
                 CalibrateError::Model(m) => Failure::bad_input(m.to_string()),
                 CalibrateError::Table(t) => Failure::bad_input(t.to_string()),
                 CalibrateError::Config(m) => Failure::bad_input(m),

@@ -44,8 +44,9 @@ pub enum CalibrateError {
 }
 
 /// Scores the oracle's sampled states with the model (K actions, seeded like `caiac score`)
-/// and returns the Youden-optimal threshold over object entities.
-pub fn calibrate(spec: &EnvSpec, model_dir: &Path, data: &Path, oracle: &Path, actions: usize, seed: u64, device: Device) -> Result<Calibration, CalibrateError> {
+/// at `precision` and returns the Youden-optimal threshold over object entities.
+#[allow(clippy::too_many_arguments)]
+pub fn calibrate(spec: &EnvSpec, model_dir: &Path, data: &Path, oracle: &Path, actions: usize, seed: u64, precision: Precision, device: Device) -> Result<Calibration, CalibrateError> {
     let (wm, card) = model::load(model_dir, device)?;
     // Oracle labels per (episode, t) and entity.
     let (_, ob) = read_table(oracle)?;
@@ -81,7 +82,7 @@ pub fn calibrate(spec: &EnvSpec, model_dir: &Path, data: &Path, oracle: &Path, a
     if keys.is_empty() {
         return Err(CalibrateError::Config(format!("{}: none of the oracle's states are in {}; run the oracle on this transitions table", oracle.display(), data.display())));
     }
-    let net = ScoringNet::new(&wm, Precision::F32);
+    let net = ScoringNet::new(&wm, precision);
     let n_ent = card.entities.len();
     let (mut scores, mut truth) = (Vec::new(), Vec::new());
     let cai = score_many(&net, &card, spec, &obs, &keys, actions, seed, 256, device);

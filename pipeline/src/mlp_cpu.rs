@@ -18,6 +18,10 @@
 //!   dimension, which keeps about 16 mantissa bits. The first layer, the heads, the residual
 //!   and the variance transform stay in f32 in every precision.
 //!
+//! Measured with `caiac bench score --env push2`: the f32 model at 82-83% of the f32 matmul
+//! peak instead of 42%; the push2 2M transitions scored in 200 s (f32), 176 s (bf16x3, same
+//! AUC) and 133 s (bf16) instead of 304-316 s (f32 through libtorch).
+//!
 //! Computes exactly the network of [`crate::model::WorldModel`]: `h_1 = relu(W_s s' + b_1 +
 //! W_a a')` on standardized inputs, `h_{i+1} = relu(W_i h_i + b_i)`, `mu = s_D + W_mu h + b_mu`
 //! (residual) and `v = clamp(softplus(W_v h + b_v + c) + 1e-8, 1e-8, 200)`.
@@ -61,11 +65,12 @@ fn gemm_bf16(a: &[u16], w: &[u16], c: &mut [f32], m: usize, n: usize, k: usize) 
     unsafe { cblas_gemm_bf16bf16f32(CBLAS_ROW_MAJOR, CBLAS_NO_TRANS, CBLAS_TRANS, mi, ni, ki, 1.0, a.as_ptr(), ki, w.as_ptr(), ki, 0.0, c.as_mut_ptr(), ni) }
 }
 
-/// f32 to bf16, rounding to nearest even (finite inputs).
+/// f32 to bf16, rounding to nearest even (finite inputs; values beyond bf16's range round to
+/// infinity; wrapping, so a NaN gives some bf16 value instead of an overflow panic).
 #[inline(always)]
 pub fn bf16_bits(x: f32) -> u16 {
     let u = x.to_bits();
-    ((u + 0x7fff + ((u >> 16) & 1)) >> 16) as u16
+    (u.wrapping_add(0x7fff + ((u >> 16) & 1)) >> 16) as u16
 }
 
 /// bf16 to f32 (exact).

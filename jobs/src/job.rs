@@ -99,7 +99,8 @@ pub struct ScoreStage {
     pub threshold: toml::Value,
     /// `f32` (default), `bf16x3` or `bf16` (see `caiac score --precision`); the oracle
     /// calibration scores at the same precision. Left out of the stage fingerprint when f32,
-    /// so job directories made before the key existed stay current.
+    /// so job directories made before the key existed stay current: their influence tables
+    /// keep the previous scorer's f32 output (within 4e-5 of the current one on the demo).
     #[serde(default = "f32_precision", skip_serializing_if = "is_f32")]
     pub precision: Precision,
 }
@@ -435,4 +436,23 @@ fn read_threshold(path: &Path) -> Result<f64, (i32, String)> {
 /// Canonical JSON of a stage config, for fingerprints.
 fn json<T: Serialize>(config: &T) -> String {
     serde_json::to_string(config).expect("stage configs serialize")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn f32_precision_keeps_the_score_fingerprint_of_job_files_without_the_key() {
+        let stage = |text: &str| -> ScoreStage { toml::from_str(text).expect("a valid [score] table") };
+        let base = "actions = 64\nseed = 0\nthreshold = \"oracle\"\n";
+        // The fingerprint a job directory recorded before `precision` existed.
+        let before = r#"{"actions":64,"seed":0,"threshold":"oracle"}"#;
+        assert_eq!(json(&stage(base)), before);
+        assert_eq!(json(&stage(&format!("{base}precision = \"f32\"\n"))), before);
+        let bf16 = stage(&format!("{base}precision = \"bf16\"\n"));
+        assert_eq!(bf16.precision, Precision::Bf16);
+        assert_ne!(json(&bf16), before);
+        assert!(toml::from_str::<ScoreStage>(&format!("{base}precision = \"f16\"\n")).is_err());
+    }
 }

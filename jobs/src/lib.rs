@@ -661,8 +661,9 @@ fn execute(cli: Cli) -> Result<(), Failure> {
                 CalibrateError::Config(m) => Failure::bad_input(m),
             })?;
             println!(
-                "threshold {:.6} (true positive rate {:.3}, false positive rate {:.3} over {} object pairs; AUC {}); spec default {}",
+                "threshold {:.6} for {:?} scores (true positive rate {:.3}, false positive rate {:.3} over {} object pairs; AUC {}); spec default {}",
                 c.threshold,
+                c.precision,
                 c.tpr,
                 c.fpr,
                 c.pairs,
@@ -851,7 +852,7 @@ fn execute(cli: Cli) -> Result<(), Failure> {
             for (precision, peak) in [(caiac_pipeline::score::Precision::F32, peak32), (caiac_pipeline::score::Precision::Bf16, peak16), (caiac_pipeline::score::Precision::Bf16x3, peak16)] {
                 let b = bench::score_throughput(&spec, precision, states, actions, batch_states);
                 println!(
-                    "bench score {env} {:?}: {:.0} transitions/s ({} states, K={}, batch {}); CPU seconds: model {:.2} s, KL {:.2} s (the estimator alone on one idle thread: {:.1} us per state); {:.2} MFLOP/transition, model at {:.0} GFLOP/s = {:.0}% of the {:?} matmul peak; 2M transitions would take {:.1} min (one batch at a time on shared threads instead of one worker per thread: {:.0} transitions/s)",
+                    "bench score {env} {:?}: {:.0} transitions/s ({} states, K={}, batch {}); CPU seconds: model {:.2} s, KL {:.2} s (the estimator alone on one idle thread: {:.1} us per state); {:.2} MFLOP/transition, model at {:.0} GFLOP/s = {:.0}% of the {:?} matmul peak{}; 2M transitions would take {:.1} min (one batch at a time on shared threads instead of one worker per thread: {:.0} transitions/s)",
                     b.precision,
                     b.transitions_per_second,
                     b.states,
@@ -864,6 +865,7 @@ fn execute(cli: Cli) -> Result<(), Failure> {
                     b.mlp_gflops,
                     100.0 * b.mlp_gflops / peak,
                     b.precision,
+                    if b.precision == caiac_pipeline::score::Precision::Bf16x3 { " (counting the model's FLOPs once; bf16x3's hidden-layer GEMMs do three times as many)" } else { "" },
                     2e6 / b.transitions_per_second / 60.0,
                     b.shared_threads_transitions_per_second
                 );

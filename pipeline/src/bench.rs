@@ -74,7 +74,7 @@ pub fn score_throughput(spec: &EnvSpec, precision: Precision, states: usize, k: 
             started.elapsed().as_secs_f64() * 1e6 / warm as f64
         })
         .fold(f64::INFINITY, f64::min);
-    // For comparison: one batch at a time, its forward passes on libtorch's threads and the
+    // For comparison: one batch at a time, its forward passes on MKL's (OpenMP) threads and the
     // estimator on rayon's (what `score_many` does on CUDA).
     let started = Instant::now();
     for (bk, bo) in keys.chunks(batch_states).zip(obs.chunks(batch_states * spec.obs_dim)) {

@@ -13,8 +13,8 @@
 //! 6. `KLhat_k = (KLvar_k + KLprod_k) / 2` and `C_j(s) = (1/K) sum_k KLhat_k`.
 //!
 //! The `l = k` term is part of the mixture. [`cai`] computes all of it in one pass over the
-//! `K x K` pairs, keeping only one row of `K` values at a time (no `K x K x D` temporaries),
-//! with log-sum-exp in f32 and the final average in f64.
+//! `K x K` pairs, keeping only a `K x 16` block of values at a time (no `K x K x D`
+//! temporaries), with log-sum-exp in f32 and the final average in f64.
 //!
 //! [`smooth_episode`] and the threshold (steps 7-8) turn scores into `controlled` flags.
 
@@ -82,7 +82,9 @@ const VAR_SCALE: f32 = 1024.0;
 pub const PRODUCT_DIMS: usize = 6;
 
 /// CAI of one entity in one state: `mu` and `v` are `K x D` row-major (component `k`, dim `d`).
-/// Returns `(C, mean KLvar, mean KLprod)`.
+/// Returns `(C, mean KLvar, mean KLprod)`. Variances must lie in the model's range
+/// `[1e-8, 200]` (see [`MEAN_SCALE`]: outside it the f32 product of variance sums can leave
+/// f32's normal range).
 pub fn cai_parts(mu: &[f32], v: &[f32], k: usize, d: usize) -> (f64, f64, f64) {
     cai_parts_with(&mut CaiScratch::default(), mu, v, k, d)
 }
@@ -102,6 +104,7 @@ pub fn cai_parts(mu: &[f32], v: &[f32], k: usize, d: usize) -> (f64, f64, f64) {
 pub fn cai_parts_with(sc: &mut CaiScratch, mu: &[f32], v: &[f32], k: usize, d: usize) -> (f64, f64, f64) {
     assert_eq!(mu.len(), k * d, "mu must be K x D");
     assert_eq!(v.len(), k * d, "v must be K x D");
+    debug_assert!(v.iter().all(|x| (0.99e-8..=200.0).contains(x)), "variances outside [1e-8, 200]");
     #[cfg(target_arch = "x86_64")]
     {
         if has_avx512() {
@@ -243,40 +246,9 @@ fn logsumexp_columns(x: &[f32]) -> [f32; LANES] {
     std::array::from_fn(|i| m[i] + ln_f32(s[i]))
 }
 
-/// Lanes of the vectorized reductions: partial maxima and sums are kept per lane and combined
-/// in a fixed order, so the result does not depend on the instruction set.
+/// Rows `a` per block of the estimator, one per SIMD lane (16 f32 lanes of AVX-512; AVX2 and
+/// SSE2 run each block as several narrower vectors, in the same order, to the same bits).
 pub const LANES: usize = 16;
-
-/// [`logsumexp`] with lane-wise partial results and [`exp_nonpositive`], so that it vectorizes.
-#[inline(always)]
-pub fn logsumexp_lanes(x: &[f32]) -> f32 {
-    let mut m = [f32::NEG_INFINITY; LANES];
-    let chunks = x.chunks_exact(LANES);
-    let rest = chunks.remainder();
-    for c in chunks.clone() {
-        for i in 0..LANES {
-            m[i] = if c[i] > m[i] { c[i] } else { m[i] };
-        }
-    }
-    let mut max = rest.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    for &l in &m {
-        max = max.max(l);
-    }
-    if max == f32::NEG_INFINITY {
-        return max;
-    }
-    let mut s = [0f32; LANES];
-    for c in chunks {
-        for i in 0..LANES {
-            s[i] += exp_nonpositive(c[i] - max);
-        }
-    }
-    let mut total = rest.iter().map(|&r| exp_nonpositive(r - max)).sum::<f32>();
-    for &l in &s {
-        total += l;
-    }
-    max + total.ln()
-}
 
 /// `e^x` for `x <= 0` in f32 (Cephes `expf`: `x = n ln 2 + r`, a degree-6 polynomial for `e^r`,
 /// relative error about 1e-7), without branches so loops over it vectorize. Arguments below
@@ -490,21 +462,14 @@ mod tests {
     }
 
     #[test]
-    fn lane_logsumexp_matches_the_reference() {
-        let mut rng = crate::sim::Rng::seed_from_u64(3);
-        for n in [1, 5, 16, 17, 64, 100] {
-            let x: Vec<f32> = (0..n).map(|_| rng.uniform(-50.0, 20.0) as f32).collect();
-            let (got, want) = (logsumexp_lanes(&x), logsumexp(&x));
-            assert!((got - want).abs() <= 2e-6 * want.abs().max(1.0), "n={n}: {got} vs {want}");
+    fn every_instruction_set_gives_the_same_bits() {
+        // K = 64 (no padding) and K = 37 (a padded last block of rows)
+        for k in [64, 37] {
+            same_bits_on_every_instruction_set(k, 13);
         }
-        assert!((logsumexp_lanes(&[1000.0, 1000.0]) - (1000.0 + 2f32.ln())).abs() < 1e-3);
-        assert!((logsumexp_lanes(&[-1000.0, -1000.0]) - (-1000.0 + 2f32.ln())).abs() < 1e-3);
-        assert_eq!(logsumexp_lanes(&[f32::NEG_INFINITY; 3]), f32::NEG_INFINITY);
     }
 
-    #[test]
-    fn every_instruction_set_gives_the_same_bits() {
-        let (k, d) = (64, 13);
+    fn same_bits_on_every_instruction_set(k: usize, d: usize) {
         let mut rng = crate::sim::Rng::seed_from_u64(5);
         let mu: Vec<f32> = (0..k * d).map(|_| 0.5 + rng.uniform(-1e-3, 1e-3) as f32).collect();
         let v: Vec<f32> = (0..k * d).map(|_| 10f64.powf(rng.uniform(-8.0, 0.0)) as f32).collect();

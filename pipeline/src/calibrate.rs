@@ -31,6 +31,8 @@ pub struct Calibration {
     pub pairs: usize,
     /// ROC AUC of the raw CAI on the same pairs.
     pub auc: Option<f64>,
+    /// The scoring precision the threshold is for (bf16 shifts CAI; see `Precision`).
+    pub precision: Precision,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -99,5 +101,5 @@ pub fn calibrate(spec: &EnvSpec, model_dir: &Path, data: &Path, oracle: &Path, a
     let (threshold, tpr, fpr) = crate::metrics::youden_threshold(&scores, &truth).ok_or_else(|| {
         CalibrateError::Config(format!("{}: the oracle sample has only one class of object labels; sample more states", oracle.display()))
     })?;
-    Ok(Calibration { threshold, tpr, fpr, pairs: scores.len(), auc: crate::metrics::roc_auc(&scores, &truth) })
+    Ok(Calibration { threshold, tpr, fpr, pairs: scores.len(), auc: crate::metrics::roc_auc(&scores, &truth), precision })
 }

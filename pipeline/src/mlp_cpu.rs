@@ -7,7 +7,7 @@
 //! libtorch's CPU bf16 matmul rounds its *outputs* to bf16, which is what made bf16 CAI
 //! meaningless. This module instead
 //! - runs the rows in tiles of [`TILE_STATES`] states, so a tile's activations stay in L2;
-//! - reuses one set of buffers per thread (no allocation, no page faults per batch);
+//! - reuses one set of activation buffers per thread (no allocation, no page faults per tile);
 //! - fuses the first layer's action part (`W_a a`, A multiply-adds per unit), its state part
 //!   (once per state), bias and ReLU into one pass, and bias + ReLU into one pass after each
 //!   GEMM;
@@ -18,9 +18,10 @@
 //!   dimension, which keeps about 16 mantissa bits. The first layer, the heads, the residual
 //!   and the variance transform stay in f32 in every precision.
 //!
-//! Measured with `caiac bench score --env push2`: the f32 model at 82-83% of the f32 matmul
-//! peak instead of 42%; the push2 2M transitions scored in 200 s (f32), 176 s (bf16x3, same
-//! AUC) and 133 s (bf16) instead of 304-316 s (f32 through libtorch).
+//! Measured: with `caiac bench score --env push2`, the f32 model at 82-83% of the f32 matmul
+//! peak instead of 42%; with `caiac score --precision P`, push2's 2M transitions in 200 s
+//! (f32), 176 s (bf16x3, same AUC) and 133 s (bf16) instead of 304-316 s (f32 through
+//! libtorch).
 //!
 //! Computes exactly the network of [`crate::model::WorldModel`]: `h_1 = relu(W_s s' + b_1 +
 //! W_a a')` on standardized inputs, `h_{i+1} = relu(W_i h_i + b_i)`, `mu = s_D + W_mu h + b_mu`
@@ -49,7 +50,7 @@ const CBLAS_TRANS: c_int = 112;
 /// of a linear layer's weight).
 fn gemm_f32(a: &[f32], w: &[f32], c: &mut [f32], m: usize, n: usize, k: usize) {
     assert!(a.len() >= m * k && w.len() >= n * k && c.len() >= m * n);
-    let (mi, ni, ki) = (m as c_int, n as c_int, k as c_int);
+    let (mi, ni, ki) = dims(m, n, k);
     let (one, zero) = (1f32, 0f32);
     // Row-major c^T = w a^T in column-major terms: sgemm('T', 'N', n, m, k, w, a).
     // SAFETY: the slices hold the dimensions passed (asserted above); MKL reads a and w and
@@ -60,9 +61,15 @@ fn gemm_f32(a: &[f32], w: &[f32], c: &mut [f32], m: usize, n: usize, k: usize) {
 /// [`gemm_f32`] with bf16 `a` and `w` (f32 accumulation and output).
 fn gemm_bf16(a: &[u16], w: &[u16], c: &mut [f32], m: usize, n: usize, k: usize) {
     assert!(a.len() >= m * k && w.len() >= n * k && c.len() >= m * n);
-    let (mi, ni, ki) = (m as c_int, n as c_int, k as c_int);
+    let (mi, ni, ki) = dims(m, n, k);
     // SAFETY: as in gemm_f32.
     unsafe { cblas_gemm_bf16bf16f32(CBLAS_ROW_MAJOR, CBLAS_NO_TRANS, CBLAS_TRANS, mi, ni, ki, 1.0, a.as_ptr(), ki, w.as_ptr(), ki, 0.0, c.as_mut_ptr(), ni) }
+}
+
+/// GEMM dimensions as BLAS integers (32-bit: a tile is far smaller).
+fn dims(m: usize, n: usize, k: usize) -> (c_int, c_int, c_int) {
+    let int = |x: usize| c_int::try_from(x).expect("GEMM dimension fits a 32-bit BLAS integer");
+    (int(m), int(n), int(k))
 }
 
 /// f32 to bf16, rounding to nearest even (finite inputs; values beyond bf16's range round to

@@ -36,11 +36,13 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use tch::{Device, Kind, Tensor};
 
-/// Numeric precision of the model's hidden layers during scoring. The first layer, the heads,
-/// the variance transform and the KL math stay in f32 in every precision.
+/// Numeric precision of the model's hidden layers during scoring. The KL math is f32 in every
+/// precision.
 ///
-/// On the CPU the forward pass runs on MKL's GEMMs ([`crate::mlp_cpu`]); on CUDA through
-/// libtorch, where `Bf16` runs the hidden layers and heads in bfloat16 and `Bf16x3` runs f32.
+/// On the CPU the forward pass runs on MKL's GEMMs ([`crate::mlp_cpu`]), where the first
+/// layer, the heads and the variance transform stay f32 in every precision. On CUDA it runs
+/// through libtorch, where `Bf16` runs the hidden layers and heads in bfloat16; `Bf16x3` is
+/// CPU-only (refused on CUDA).
 ///
 /// Measured on push2's 2M transitions with the 100k-step model (`caiac score --precision P`,
 /// release, this 2-core machine): f32 200 s (10.0k transitions/s), ROC AUC 0.9727 against the
@@ -376,10 +378,12 @@ pub struct ScoreTimes {
 ///
 /// On the CPU, batches run in parallel on one worker thread per libtorch thread, each running
 /// its batch's forward passes single-threaded and then its estimator. Measured on push2 (2
-/// cores), this beat running each forward pass on libtorch's threads and the estimator on
+/// cores), this beat running each forward pass on MKL's (OpenMP) threads and the estimator on
 /// rayon's: between the two, libgomp's threads keep spinning (GOMP_SPINCOUNT) and take the
 /// cores from the estimator. On CUDA the batches run one after another (the forward passes on
-/// the GPU, the estimator on rayon). Results do not depend on the number of workers.
+/// the GPU, the estimator on rayon). Results do not depend on the number of workers, up to
+/// the rounding differences of MKL's GEMM kernels for different row counts (measured: within
+/// 1e-6).
 pub fn score_many(net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, obs: &[f32], keys: &[(u64, u32)], k: usize, seed: u64, batch_states: usize, device: Device) -> Vec<f32> {
     score_many_timed(net, card, spec, obs, keys, k, seed, batch_states, device).0
 }
@@ -434,7 +438,8 @@ pub fn score_many_timed(net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, obs:
             });
         }
     });
-    // MKL's thread count is process-wide: give the caller's thread back its own.
+    // Workers set their own (thread-local) counts; reset this thread's too, in case libtorch's
+    // process-wide OpenMP default changed with them.
     tch::set_num_threads(threads);
     let scores = results.into_iter().flat_map(|r| r.into_inner().expect("no worker panicked")).collect();
     (scores, times.into_inner().expect("no worker panicked"))
@@ -539,6 +544,9 @@ fn read_sidecar(path: &Path) -> Option<ShardSidecar> {
 pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, ScoreSummary), ScoreError> {
     if cfg.actions < 2 || cfg.batch_states == 0 {
         return Err(ScoreError::Config("--actions must be at least 2 and the batch size positive".into()));
+    }
+    if cfg.precision == Precision::Bf16x3 && cfg.device != Device::Cpu {
+        return Err(ScoreError::Config("--precision bf16x3 runs on the CPU's bf16 GEMMs; on CUDA use f32 or bf16".into()));
     }
     let started = std::time::Instant::now();
     let (model, card) = model::load(&cfg.model_dir, cfg.device)?;

@@ -101,16 +101,13 @@ pub struct ScoreStage {
     /// calibration scores at the same precision. Left out of the stage fingerprint when f32,
     /// so job directories made before the key existed stay current: their influence tables
     /// keep the previous scorer's f32 output (within 4e-5 of the current one on the demo).
-    #[serde(default = "f32_precision", skip_serializing_if = "is_f32")]
+    #[serde(default, skip_serializing_if = "is_f32")]
     pub precision: Precision,
 }
 impl Default for ScoreStage {
     fn default() -> Self {
         ScoreStage { actions: 64, seed: 0, threshold: toml::Value::String("oracle".into()), precision: Precision::F32 }
     }
-}
-fn f32_precision() -> Precision {
-    Precision::F32
 }
 fn is_f32(p: &Precision) -> bool {
     *p == Precision::F32

@@ -19,6 +19,10 @@
 //! [`smooth_episode`] and the threshold (steps 7-8) turn scores into `controlled` flags.
 
 const LN_2PI: f32 = 1.837_877_1; // ln(2 pi)
+/// ln 2 split for the `exp` and `ln` polynomials (Cephes): `LN2_HI` has few mantissa bits,
+/// so `n * LN2_HI` is exact for the integer exponents `n` they see.
+const LN2_HI: f32 = 0.693_359_4;
+const LN2_LO: f32 = -2.121_944_4e-4;
 
 /// `KL(N_k || N_l)` for diagonal Gaussians given as (mean, variance) slices.
 pub fn kl_diag(mu_k: &[f32], v_k: &[f32], mu_l: &[f32], v_l: &[f32]) -> f32 {
@@ -257,8 +261,6 @@ pub const LANES: usize = 16;
 #[inline(always)]
 pub fn exp_nonpositive(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
-    const LN2_HI: f32 = 0.693_359_4;
-    const LN2_LO: f32 = -2.121_944_4e-4;
     // Round to nearest by the 1.5 * 2^23 trick (no SSE4.1 `round` on the baseline target).
     const ROUND: f32 = 12_582_912.0;
     let x = if x < -87.0 { -87.0 } else if x > 0.0 { 0.0 } else { x };
@@ -285,8 +287,6 @@ pub fn exp_nonpositive(x: f32) -> f32 {
 #[inline(always)]
 pub fn ln_f32(x: f32) -> f32 {
     const SQRT_HALF_BITS: u32 = 0x3f35_04f3; // sqrt(1/2)
-    const LN2_HI: f32 = 0.693_359_4;
-    const LN2_LO: f32 = -2.121_944_4e-4;
     let bits = x.to_bits();
     // Shift the exponent so that the mantissa lands in [sqrt(1/2), sqrt(2)).
     let shifted = bits.wrapping_sub(SQRT_HALF_BITS);

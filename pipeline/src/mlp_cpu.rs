@@ -86,8 +86,8 @@ pub fn bf16_value(h: u16) -> f32 {
     f32::from_bits((h as u32) << 16)
 }
 
-/// One hidden layer after the first: weights `n x k` row-major in f32 and, for the bf16
-/// precisions, as the GEMM's bf16 operand.
+/// One hidden layer after the first: weights `n x k` row-major in f32 (f32 precision) or as
+/// the GEMM's bf16 operand (the bf16 precisions).
 struct Layer {
     w: Vec<f32>,
     /// Bf16: `w_hi` (`n x k`); Bf16x3: `[w_hi | w_hi | w_lo]` per row (`n x 3k`).
@@ -172,6 +172,8 @@ impl CpuMlp {
                         v
                     }
                 };
+                // The f32 weights only where the GEMM reads them.
+                let w = if precision == Precision::F32 { w } else { Vec::new() };
                 Layer { w, w16, b: to_vec(l.bs.as_ref().expect("bias")), n, k }
             })
             .collect();

@@ -51,9 +51,10 @@ use tch::{Device, Kind, Tensor};
 /// a threshold calibrated on f32 scores does not carry over.
 /// IEEE f16 is not offered: this CPU has AVX-512 FP16 but no AMX-FP16, and libtorch's f16
 /// matmul peaked at 199 GFLOP/s against f32's 275 (2048^3).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
+    #[default]
     F32,
     /// Hidden layers' GEMMs on bf16 inputs and weights (AMX on this CPU), accumulating and
     /// returning f32. bf16's 8-bit mantissa adds noise that differs between the K actions and
@@ -186,10 +187,31 @@ pub fn influence_batch(schema: &Arc<Schema>, entities: &[String], keys: &[(u64, 
     )
 }
 
-/// The model's layers prepared for scoring at a precision. Owns (shallow) handles to the
-/// model's tensors, so a copy per worker thread ([`ScoringNet::shallow_clone`]) shares the
-/// weights and can move to that thread.
-pub struct ScoringNet {
+/// The model prepared for scoring at a precision: on the CPU, its weights copied for MKL's
+/// GEMMs ([`CpuMlp`]); elsewhere (CUDA), libtorch's ops on (shallow) handles to the model's
+/// tensors. A copy per worker thread ([`ScoringNet::shallow_clone`]) shares the weights and
+/// can move to that thread.
+pub enum ScoringNet {
+    Cpu(Arc<CpuMlp>),
+    Torch(TorchNet),
+}
+
+impl ScoringNet {
+    pub fn new(model: &WorldModel, precision: Precision) -> Self {
+        if model.input_mean.device() == Device::Cpu { ScoringNet::Cpu(Arc::new(CpuMlp::new(model, precision))) } else { ScoringNet::Torch(TorchNet::new(model, precision)) }
+    }
+
+    /// Another handle to the same weights (no copy), for another thread.
+    pub fn shallow_clone(&self) -> Self {
+        match self {
+            ScoringNet::Cpu(net) => ScoringNet::Cpu(Arc::clone(net)),
+            ScoringNet::Torch(net) => ScoringNet::Torch(net.shallow_clone()),
+        }
+    }
+}
+
+/// The scoring network on libtorch's ops (the CUDA path).
+pub struct TorchNet {
     obs_dim: i64,
     action_dim: i64,
     input_mean: Tensor,
@@ -206,12 +228,10 @@ pub struct ScoringNet {
     heads: (Tensor, Tensor),
     out: i64,
     kind: Kind,
-    /// The same network on MKL's GEMMs, for a model on the CPU (x86-64 libtorch carries MKL).
-    cpu: Option<Arc<CpuMlp>>,
 }
 
-impl ScoringNet {
-    pub fn new(model: &WorldModel, precision: Precision) -> Self {
+impl TorchNet {
+    fn new(model: &WorldModel, precision: Precision) -> Self {
         let kind = match precision {
             Precision::F32 | Precision::Bf16x3 => Kind::Float,
             Precision::Bf16 => Kind::BFloat16,
@@ -219,7 +239,7 @@ impl ScoringNet {
         let o = model.obs_dim as i64;
         let first = &model.hidden[0];
         let conv = |l: &tch::nn::Linear| (l.ws.detach().to_kind(kind), l.bs.as_ref().expect("bias").detach().to_kind(kind));
-        ScoringNet {
+        TorchNet {
             obs_dim: o,
             action_dim: model.action_dim as i64,
             input_mean: model.input_mean.shallow_clone(),
@@ -235,14 +255,12 @@ impl ScoringNet {
             },
             out: model.mean_head.ws.size()[0],
             kind,
-            cpu: (model.input_mean.device() == Device::Cpu).then(|| Arc::new(CpuMlp::new(model, precision))),
         }
     }
 
-    /// Another handle to the same weights (no copy), for another thread.
-    pub fn shallow_clone(&self) -> Self {
+    fn shallow_clone(&self) -> Self {
         let pair = |(w, b): &(Tensor, Tensor)| (w.shallow_clone(), b.shallow_clone());
-        ScoringNet {
+        TorchNet {
             obs_dim: self.obs_dim,
             action_dim: self.action_dim,
             input_mean: self.input_mean.shallow_clone(),
@@ -255,12 +273,11 @@ impl ScoringNet {
             heads: pair(&self.heads),
             out: self.out,
             kind: self.kind,
-            cpu: self.cpu.clone(),
         }
     }
 
     /// Means and variances for `b` states x `k` actions: (`b*k x out`, `b*k x out`), f32.
-    pub fn forward(&self, obs: &Tensor, actions: &Tensor, b: i64, k: i64) -> (Tensor, Tensor) {
+    fn forward(&self, obs: &Tensor, actions: &Tensor, b: i64, k: i64) -> (Tensor, Tensor) {
         let (o, a_dim) = (self.obs_dim, self.action_dim);
         let (mean, std) = (&self.input_mean, &self.input_std);
         // state part of the first layer, once per state
@@ -313,9 +330,10 @@ pub fn score_states(net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, obs: &[f
 pub fn model_outputs(net: &ScoringNet, spec: &EnvSpec, obs: &[f32], keys: &[(u64, u32)], k: usize, seed: u64, device: Device) -> (Vec<f32>, Vec<f32>) {
     let b = keys.len();
     let actions: Vec<f32> = keys.iter().flat_map(|&(e, t)| state_actions(spec, seed, e, t, k)).collect();
-    if let (Some(cpu), Device::Cpu) = (&net.cpu, device) {
-        return cpu.forward(obs, &actions, k);
-    }
+    let net = match net {
+        ScoringNet::Cpu(cpu) => return cpu.forward(obs, &actions, k),
+        ScoringNet::Torch(net) => net,
+    };
     let obs_t = Tensor::from_slice(obs).view([b as i64, spec.obs_dim as i64]).to_device(device);
     let act_t = Tensor::from_slice(&actions).view([(b * k) as i64, spec.action_dim as i64]).to_device(device);
     let (mu, v) = tch::no_grad(|| net.forward(&obs_t, &act_t, b as i64, k as i64));

@@ -229,6 +229,11 @@ pub struct TrainArgs {
     /// Keep the learning rate constant instead of the default cosine decay to 0.
     #[arg(long)]
     pub constant_lr: bool,
+    /// Train the mean head on raw targets (metres) instead of the default target
+    /// standardization (the head learns the change in units of its standard deviation over the
+    /// training rows; see the README for the measured effect on CAI's AUC)
+    #[arg(long)]
+    pub raw_targets: bool,
     /// cpu or cuda.
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -597,6 +602,7 @@ fn execute(cli: Cli) -> Result<(), Failure> {
             cfg.seed = a.seed;
             cfg.residual = !a.absolute_mean;
             cfg.cosine_lr = !a.constant_lr;
+            cfg.standardize_targets = !a.raw_targets;
             let device = parse_device(&a.device)?;
             let t = model::train(&spec, &a.data, &a.out, &cfg, device, true).map_err(|e| match e {
                 ModelError::Config(m) => Failure::bad_input(m),

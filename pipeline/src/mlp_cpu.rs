@@ -177,9 +177,11 @@ impl CpuMlp {
                 Layer { w, w16, b: to_vec(l.bs.as_ref().expect("bias")), n, k }
             })
             .collect();
-        let mut heads_w = to_vec(&model.mean_head.ws);
+        // The mean head with its target standardization folded in.
+        let (mean_w, mean_b) = model.mean_head_weights();
+        let mut heads_w = to_vec(&mean_w);
         heads_w.extend(to_vec(&model.var_head.ws));
-        let mut heads_b = to_vec(model.mean_head.bs.as_ref().expect("bias"));
+        let mut heads_b = to_vec(&mean_b);
         heads_b.extend(to_vec(model.var_head.bs.as_ref().expect("bias")));
         let residual = model.residual.then(|| Vec::<i64>::try_from(&model.predicted.to_device(tch::Device::Cpu)).expect("indices").into_iter().map(|i| i as usize).collect());
         CpuMlp {
@@ -329,7 +331,9 @@ mod tests {
         let mut rng = crate::sim::Rng::seed_from_u64(7);
         let mean: Vec<f32> = (0..o + a).map(|_| rng.uniform(-0.5, 0.5) as f32).collect();
         let std: Vec<f32> = (0..o + a).map(|_| rng.uniform(0.5, 2.0) as f32).collect();
-        let m = WorldModel::new(o, a, &[0, 1, 2, 5, 6], true, &[64, 48, 32], &mean, &std, Device::Cpu);
+        // A target standardization of the mean head too, so the test sees it folded in.
+        let m = WorldModel::new(o, a, &[0, 1, 2, 5, 6], true, &[64, 48, 32], &mean, &std, Device::Cpu)
+            .with_output_scale(&[0.1, -0.2, 0.0, 0.3, 0.05], &[0.01, 2.0, 0.5, 1e-3, 1.0]);
         // Non-zero biases, so the test sees them.
         tch::no_grad(|| {
             for l in m.hidden.iter().chain([&m.mean_head, &m.var_head]) {

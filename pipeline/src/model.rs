@@ -76,6 +76,16 @@ pub struct TrainConfig {
     /// -62.3 constant vs -80.7 with decay (and batch 1000), CAI ROC AUC 0.77 vs 0.86.
     #[serde(default)]
     pub cosine_lr: bool,
+    /// Target standardization of the mean head: `mu = [s_D +] m + sigma * head(h)`, with
+    /// `m`, `sigma` the mean and standard deviation over the training rows of what the head
+    /// learns (the change `s'_D - s_D` with `residual`, else `s'_D`), saved in the card. The
+    /// function class is the same (a rescaled linear head); what changes is the resolution
+    /// of Adam's steps: with raw targets a resting cube's change (0, to within 0.1 mm) had
+    /// to come out of weights trained for metre-scale outputs, and the leftover jitter
+    /// across actions read as influence. The variance head stays in raw units (its floor,
+    /// cap and offset are METHOD.md's).
+    #[serde(default)]
+    pub standardize_targets: bool,
 }
 
 impl TrainConfig {
@@ -92,6 +102,7 @@ impl TrainConfig {
             seed: 0,
             residual: true,
             cosine_lr: true,
+            standardize_targets: true,
         }
     }
 }
@@ -113,6 +124,12 @@ pub struct ModelCard {
     pub entities: Vec<(String, usize, usize)>,
     pub input_mean: Vec<f32>,
     pub input_std: Vec<f32>,
+    /// Target standardization of the mean head (see [`TrainConfig::standardize_targets`]),
+    /// one per output; empty (identity) for models trained without it.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub output_mean: Vec<f32>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub output_std: Vec<f32>,
     pub train_rows: usize,
     pub val_rows: usize,
     pub best_step: usize,
@@ -141,6 +158,8 @@ impl ModelCard {
             entities,
             input_mean: vec![0.0; in_dim],
             input_std: vec![1.0; in_dim],
+            output_mean: vec![],
+            output_std: vec![],
             train_rows: 0,
             val_rows: 0,
             best_step: 0,
@@ -171,6 +190,10 @@ pub struct WorldModel {
     pub var_head: nn::Linear,
     pub input_mean: Tensor,
     pub input_std: Tensor,
+    /// Target standardization of the mean head: `mu = [s_D +] output_mean + output_std * head`
+    /// (0 and 1 unless set by [`WorldModel::with_output_scale`]).
+    pub output_mean: Tensor,
+    pub output_std: Tensor,
     pub obs_dim: usize,
     pub action_dim: usize,
     /// Observation indices of the outputs (for the residual mean).
@@ -204,6 +227,8 @@ impl WorldModel {
             var_head,
             input_mean: Tensor::from_slice(mean).to_device(device),
             input_std: Tensor::from_slice(std).to_device(device),
+            output_mean: Tensor::zeros([out_dim as i64], (Kind::Float, device)),
+            output_std: Tensor::ones([out_dim as i64], (Kind::Float, device)),
             obs_dim,
             action_dim,
             predicted: Tensor::from_slice(&predicted.iter().map(|&i| i as i64).collect::<Vec<_>>()).to_device(device),
@@ -222,9 +247,29 @@ impl WorldModel {
         (x - &self.input_mean) / &self.input_std
     }
 
+    /// Sets the target standardization of the mean head (empty slices: identity).
+    pub fn with_output_scale(mut self, mean: &[f32], std: &[f32]) -> Self {
+        let device = self.input_mean.device();
+        if !mean.is_empty() {
+            self.output_mean = Tensor::from_slice(mean).to_device(device);
+            self.output_std = Tensor::from_slice(std).to_device(device);
+        }
+        self
+    }
+
+    /// The mean head with its target standardization folded in: `(diag(sigma) W, sigma b + m)`,
+    /// the plain linear map from the last hidden activation to the (residual) mean. Scorers
+    /// that run their own forward pass use these.
+    pub fn mean_head_weights(&self) -> (Tensor, Tensor) {
+        tch::no_grad(|| {
+            let (w, b) = (self.mean_head.ws.detach(), self.mean_head.bs.as_ref().expect("bias").detach());
+            (&w * self.output_std.unsqueeze(1), &b * &self.output_std + &self.output_mean)
+        })
+    }
+
     /// Heads on the last hidden activation: (mean, variance).
     pub fn heads(&self, h: &Tensor) -> (Tensor, Tensor) {
-        (self.mean_head.forward(h), variance(&self.var_head.forward(h)))
+        (self.mean_head.forward(h) * &self.output_std + &self.output_mean, variance(&self.var_head.forward(h)))
     }
 
     /// Forward pass on standardized inputs: (mean, variance), each `rows x out_dim`.
@@ -287,6 +332,30 @@ pub fn training_data(spec: &EnvSpec, batches: &[RecordBatch]) -> TrainingData {
         data.rows += b.num_rows();
     }
     data
+}
+
+/// Per output dim, the mean and standard deviation over the rows of the mean head's target:
+/// `y - x[predicted]` with `residual`, else `y`. A dim whose target is constant (below 1e-8,
+/// e.g. fingers that never move) keeps scale 1.
+pub fn target_statistics(x: &[f32], y: &[f32], in_dim: usize, predicted: &[usize], residual: bool) -> (Vec<f32>, Vec<f32>) {
+    let out_dim = predicted.len();
+    let (mut sum, mut sq) = (vec![0f64; out_dim], vec![0f64; out_dim]);
+    for (xr, yr) in x.chunks_exact(in_dim).zip(y.chunks_exact(out_dim)) {
+        for d in 0..out_dim {
+            let t = yr[d] as f64 - if residual { xr[predicted[d]] as f64 } else { 0.0 };
+            sum[d] += t;
+            sq[d] += t * t;
+        }
+    }
+    let n = (y.len() / out_dim.max(1)).max(1) as f64;
+    let mean: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
+    let std = (0..out_dim)
+        .map(|d| {
+            let sd = (sq[d] / n - (sum[d] / n).powi(2)).max(0.0).sqrt();
+            if sd < 1e-8 { 1.0 } else { sd as f32 }
+        })
+        .collect();
+    (mean, std)
 }
 
 /// Whether an episode is held out for validation: a seeded hash of its id, so the split is
@@ -363,8 +432,11 @@ pub fn train(spec: &EnvSpec, data_dir: &Path, model_dir: &Path, cfg: &TrainConfi
         })
         .collect();
 
+    // Target statistics of what the mean head learns (the change with `residual`).
+    let (output_mean, output_std) = if cfg.standardize_targets { target_statistics(&xt, &yt, in_dim, &predicted, cfg.residual) } else { (vec![], vec![]) };
+
     tch::manual_seed(cfg.seed as i64);
-    let model = WorldModel::new(spec.obs_dim, spec.action_dim, &predicted, cfg.residual, &cfg.hidden, &input_mean, &input_std, device);
+    let model = WorldModel::new(spec.obs_dim, spec.action_dim, &predicted, cfg.residual, &cfg.hidden, &input_mean, &input_std, device).with_output_scale(&output_mean, &output_std);
     let x_train = model.standardize(&tensor2d(&xt, in_dim, device));
     let y_train = tensor2d(&yt, out_dim, device);
     let x_val = model.standardize(&tensor2d(&xv, in_dim, device));
@@ -456,6 +528,8 @@ pub fn train(spec: &EnvSpec, data_dir: &Path, model_dir: &Path, cfg: &TrainConfi
         entities: ranges.clone(),
         input_mean,
         input_std,
+        output_mean,
+        output_std,
         train_rows: n_train,
         val_rows: n_val,
         best_step: best.2,
@@ -499,7 +573,14 @@ pub fn load(model_dir: &Path, device: Device) -> Result<(WorldModel, ModelCard),
         message: format!("{e}; is this a model directory written by `caiac train-model`?"),
     })?;
     let card: ModelCard = serde_json::from_str(&text).map_err(|e| ModelError::Io { path: card_path.clone(), message: format!("not a model card: {e}") })?;
-    let mut model = WorldModel::new(card.obs_dim, card.action_dim, &card.predicted, card.train.residual, &card.train.hidden, &card.input_mean, &card.input_std, device);
+    if card.output_mean.len() != card.output_std.len() || !(card.output_mean.is_empty() || card.output_mean.len() == card.predicted.len()) {
+        return Err(ModelError::Io {
+            path: card_path,
+            message: format!("output_mean and output_std have {} and {} entries, expected {} (one per predicted dim) or none", card.output_mean.len(), card.output_std.len(), card.predicted.len()),
+        });
+    }
+    let mut model = WorldModel::new(card.obs_dim, card.action_dim, &card.predicted, card.train.residual, &card.train.hidden, &card.input_mean, &card.input_std, device)
+        .with_output_scale(&card.output_mean, &card.output_std);
     model.vs.load(model_dir.join(WEIGHTS))?;
     Ok((model, card))
 }
@@ -530,6 +611,36 @@ mod tests {
         let ln2pi = (2.0 * std::f64::consts::PI).ln();
         let want = 0.5 * (1.0 + 0.0 + ln2pi) + 0.5 * (4.0 / 4.0 + 4f64.ln() + ln2pi);
         assert!((got - want).abs() < 1e-5, "{got} vs {want}");
+    }
+
+    #[test]
+    fn target_statistics_are_those_of_the_change() {
+        // Two rows of [s0, s1, a]; outputs predict s0 and s1. Changes: s0 +1 and +3, s1 0 and 0.
+        let x = [1.0f32, 5.0, 0.0, 2.0, 5.0, 0.0];
+        let y = [2.0f32, 5.0, 5.0, 5.0];
+        let (m, sd) = target_statistics(&x, &y, 3, &[0, 1], true);
+        assert_eq!(m, vec![2.0, 0.0]);
+        // Constant change: scale 1, not 0.
+        assert_eq!(sd, vec![1.0, 1.0]);
+        let (m, sd) = target_statistics(&x, &y, 3, &[0, 1], false);
+        assert_eq!(m, vec![3.5, 5.0]);
+        assert!((sd[0] - 1.5).abs() < 1e-6 && sd[1] == 1.0, "{sd:?}");
+    }
+
+    #[test]
+    fn output_scale_maps_the_mean_head_and_folds_into_its_weights() {
+        let m = WorldModel::new(3, 1, &[0, 2], true, &[8], &[0.0; 4], &[1.0; 4], Device::Cpu).with_output_scale(&[0.5, -1.0], &[0.01, 3.0]);
+        let x = Tensor::from_slice(&[0.3f32, -0.7, 1.1, 0.4, -0.2, 0.9, 0.1, -1.0]).view([2, 4]);
+        let (mu, _) = m.forward_std(&x);
+        let h = m.hidden[0].forward(&x).relu();
+        let raw = m.mean_head.forward(&h);
+        let scale = Tensor::from_slice(&[0.01f32, 3.0]);
+        let shift = Tensor::from_slice(&[0.5f32, -1.0]);
+        let want = &raw * &scale + &shift + m.state_part(&x);
+        assert!((&mu - &want).abs().max().double_value(&[]) < 1e-6);
+        let (w, b) = m.mean_head_weights();
+        let folded = h.matmul(&w.tr()) + b + m.state_part(&x);
+        assert!((&mu - &folded).abs().max().double_value(&[]) < 1e-5);
     }
 
     #[test]

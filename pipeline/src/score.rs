@@ -250,7 +250,9 @@ impl TorchNet {
             b1: first.bs.as_ref().expect("bias").detach(),
             rest: model.hidden[1..].iter().map(conv).collect(),
             heads: {
-                let ((wm, bm), (wv, bv)) = (conv(&model.mean_head), conv(&model.var_head));
+                // The mean head with its target standardization folded in.
+                let (wm, bm) = model.mean_head_weights();
+                let ((wm, bm), (wv, bv)) = ((wm.to_kind(kind), bm.to_kind(kind)), conv(&model.var_head));
                 (Tensor::cat(&[wm, wv], 0), Tensor::cat(&[bm, bv], 0))
             },
             out: model.mean_head.ws.size()[0],

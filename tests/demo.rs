@@ -19,7 +19,7 @@ fn demo_counterfactuals_are_closer_to_real_windows_than_random_swaps() {
     assert_eq!(caiac(&["run", job.to_str().unwrap()]), 0);
     let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("report/summary.json")).unwrap()).unwrap();
     let auc = s["influence"]["auc_objects"].as_f64().unwrap();
-    assert!(auc > 0.85, "CAI detects influence at demo scale: AUC {auc} against the exact oracle");
+    assert!(auc >= 0.9, "CAI detects influence at demo scale: AUC {auc} against the exact oracle (0.971 measured)");
     let proximity = s["influence"]["auc_proximity"].as_f64().unwrap();
     assert!(proximity > 0.9, "AUC {proximity} against the paper's ground truth (gripper within 7 cm; the paper reports about 0.9)");
     let method = |name: &str| s["validation"]["methods"].as_array().unwrap().iter().find(|m| m["method"] == name).unwrap().clone();

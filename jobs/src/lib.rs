@@ -202,9 +202,9 @@ pub struct TrainArgs {
     /// Model directory to write (model.safetensors, card.json).
     #[arg(long)]
     pub out: PathBuf,
-    /// Gradient steps (the reference's 100k). On 2M push2 transitions CAI's ROC AUC against
-    /// the exact oracle was 0.866 after 50k steps and 0.973 after 100k; small datasets
-    /// saturate sooner (100k transitions: 0.874 after 30k, 0.877 after 45k).
+    /// Gradient steps (the reference's 100k). CAI's ROC AUC against the exact oracle, with the
+    /// default target standardization: 0.985 after 100k steps on 2M push2 transitions; 0.971
+    /// after 15k and 0.980 after 30k on 100k transitions (the demo).
     #[arg(long, default_value_t = 100_000)]
     pub steps: usize,
     /// Learning rate (default: the spec's model.lr).

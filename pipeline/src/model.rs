@@ -334,28 +334,35 @@ pub fn training_data(spec: &EnvSpec, batches: &[RecordBatch]) -> TrainingData {
     data
 }
 
+/// Per column `d` of `rows` rows, the mean and standard deviation of `value(row, d)` (in f64);
+/// a column whose standard deviation is below `floor` gets scale 1 (left unscaled).
+fn mean_std(rows: usize, dims: usize, floor: f64, value: impl Fn(usize, usize) -> f64) -> (Vec<f32>, Vec<f32>) {
+    let (mut sum, mut sq) = (vec![0f64; dims], vec![0f64; dims]);
+    for r in 0..rows {
+        for d in 0..dims {
+            let v = value(r, d);
+            sum[d] += v;
+            sq[d] += v * v;
+        }
+    }
+    let n = rows.max(1) as f64;
+    let mean = sum.iter().map(|s| (s / n) as f32).collect();
+    let std = (0..dims)
+        .map(|d| {
+            let sd = (sq[d] / n - (sum[d] / n).powi(2)).max(0.0).sqrt();
+            if sd < floor { 1.0 } else { sd as f32 }
+        })
+        .collect();
+    (mean, std)
+}
+
 /// Per output dim, the mean and standard deviation over the rows of the mean head's target:
 /// `y - x[predicted]` with `residual`, else `y`. A dim whose target is constant (below 1e-8,
 /// e.g. fingers that never move) keeps scale 1.
 pub fn target_statistics(x: &[f32], y: &[f32], in_dim: usize, predicted: &[usize], residual: bool) -> (Vec<f32>, Vec<f32>) {
     let out_dim = predicted.len();
-    let (mut sum, mut sq) = (vec![0f64; out_dim], vec![0f64; out_dim]);
-    for (xr, yr) in x.chunks_exact(in_dim).zip(y.chunks_exact(out_dim)) {
-        for d in 0..out_dim {
-            let t = yr[d] as f64 - if residual { xr[predicted[d]] as f64 } else { 0.0 };
-            sum[d] += t;
-            sq[d] += t * t;
-        }
-    }
-    let n = (y.len() / out_dim.max(1)).max(1) as f64;
-    let mean: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
-    let std = (0..out_dim)
-        .map(|d| {
-            let sd = (sq[d] / n - (sum[d] / n).powi(2)).max(0.0).sqrt();
-            if sd < 1e-8 { 1.0 } else { sd as f32 }
-        })
-        .collect();
-    (mean, std)
+    let rows = y.len() / out_dim.max(1);
+    mean_std(rows, out_dim, 1e-8, |r, d| y[r * out_dim + d] as f64 - if residual { x[r * in_dim + predicted[d]] as f64 } else { 0.0 })
 }
 
 /// Whether an episode is held out for validation: a seeded hash of its id, so the split is
@@ -413,24 +420,9 @@ pub fn train(spec: &EnvSpec, data_dir: &Path, model_dir: &Path, cfg: &TrainConfi
             n_val
         )));
     }
-    // Input statistics from the training rows.
-    let mut mean = vec![0f64; in_dim];
-    let mut sq = vec![0f64; in_dim];
-    for row in xt.chunks_exact(in_dim) {
-        for (i, &v) in row.iter().enumerate() {
-            mean[i] += v as f64;
-            sq[i] += (v as f64) * (v as f64);
-        }
-    }
-    let n = n_train as f64;
-    let input_mean: Vec<f32> = mean.iter().map(|m| (m / n) as f32).collect();
-    let input_std: Vec<f32> = (0..in_dim)
-        .map(|i| {
-            let var = (sq[i] / n - (mean[i] / n).powi(2)).max(0.0);
-            // Constant inputs (e.g. closed fingers in push) are left unscaled.
-            if var.sqrt() < 1e-6 { 1.0 } else { var.sqrt() as f32 }
-        })
-        .collect();
+    // Input statistics from the training rows. Constant inputs (e.g. closed fingers in push)
+    // are left unscaled.
+    let (input_mean, input_std) = mean_std(n_train, in_dim, 1e-6, |r, i| xt[r * in_dim + i] as f64);
 
     // Target statistics of what the mean head learns (the change with `residual`).
     let (output_mean, output_std) = if cfg.standardize_targets { target_statistics(&xt, &yt, in_dim, &predicted, cfg.residual) } else { (vec![], vec![]) };

@@ -17,6 +17,8 @@
 use arrow::array::{Array, RecordBatch, UInt64Array};
 use arrow::datatypes::SchemaRef;
 use parquet::arrow::ArrowWriter;
+use parquet::arrow::arrow_writer::{ArrowColumnChunk, ArrowColumnWriter, ArrowRowGroupWriterFactory, compute_leaves};
+use parquet::file::writer::SerializedFileWriter;
 use parquet::basic::{Compression, ZstdLevel};
 use parquet::file::metadata::KeyValue;
 use parquet::file::properties::WriterProperties;
@@ -26,6 +28,7 @@ use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::{BufWriter, Read};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 pub const MANIFEST: &str = "manifest.json";
 
@@ -133,7 +136,12 @@ impl Default for TableOptions {
 
 struct OpenFile {
     name: String,
-    writer: ArrowWriter<BufWriter<File>>,
+    writer: SerializedFileWriter<BufWriter<File>>,
+    /// Column writers for each new row group, with the file's properties.
+    factory: ArrowRowGroupWriterFactory,
+    /// Batches of the row group being collected (slices of the caller's batches, not copies).
+    pending: Vec<RecordBatch>,
+    pending_rows: usize,
     rows: u64,
     episodes: u64,
     first_episode: u64,
@@ -243,11 +251,7 @@ impl TableWriter {
         }
         if self.open.is_none() {
             let name = format!("part-{:05}.parquet", self.files.len());
-            let path = self.tmp_dir.join(&name);
-            let file = File::create(&path).map_err(io_err(&path))?;
-            let writer = ArrowWriter::try_new(BufWriter::new(file), self.schema.clone(), Some(self.props.clone()))
-                .map_err(pq_err(&path))?;
-            self.open = Some(OpenFile { name, writer, rows: 0, episodes: 0, first_episode: episodes.value(0), last_episode: None });
+            self.open = Some(self.open_file(name, episodes.value(0))?);
         }
         let rows_per_group = self.options.rows_per_group;
         let open = self.open.as_mut().expect("file is open");
@@ -258,17 +262,30 @@ impl TableWriter {
                 open.last_episode = Some(*e);
             }
         }
-        open.writer.write(batch).map_err(pq_err(&path))?;
+        open.pending.push(batch.clone());
+        open.pending_rows += batch.num_rows();
         open.rows += batch.num_rows() as u64;
-        if open.writer.in_progress_rows() >= rows_per_group {
-            open.writer.flush().map_err(pq_err(&path))?;
+        if open.pending_rows >= rows_per_group {
+            encode_row_group(open, &self.schema).map_err(pq_err(&path))?;
         }
         Ok(())
     }
 
+    /// Creates file `name` in the temporary directory, with the table's schema and properties
+    /// (the Arrow schema is embedded in the footer as [`ArrowWriter`] does).
+    fn open_file(&self, name: String, first_episode: u64) -> Result<OpenFile, TableError> {
+        let path = self.tmp_dir.join(&name);
+        let file = File::create(&path).map_err(io_err(&path))?;
+        let (writer, factory) = ArrowWriter::try_new(BufWriter::new(file), self.schema.clone(), Some(self.props.clone()))
+            .and_then(ArrowWriter::into_serialized_writer)
+            .map_err(pq_err(&path))?;
+        Ok(OpenFile { name, writer, factory, pending: Vec::new(), pending_rows: 0, rows: 0, episodes: 0, first_episode, last_episode: None })
+    }
+
     fn close_file(&mut self) -> Result<(), TableError> {
-        let Some(open) = self.open.take() else { return Ok(()) };
+        let Some(mut open) = self.open.take() else { return Ok(()) };
         let path = self.tmp_dir.join(&open.name);
+        encode_row_group(&mut open, &self.schema).map_err(pq_err(&path))?;
         let meta = open.writer.close().map_err(pq_err(&path))?;
         let sha256 = sha256_file(&path)?;
         self.files.push(ManifestFile {
@@ -288,11 +305,7 @@ impl TableWriter {
     pub fn finish(mut self) -> Result<Manifest, TableError> {
         if self.open.is_none() && self.files.is_empty() {
             // An empty table still gets one file: it carries the schema for readers (SQL).
-            let name = "part-00000.parquet".to_string();
-            let path = self.tmp_dir.join(&name);
-            let file = File::create(&path).map_err(io_err(&path))?;
-            let writer = ArrowWriter::try_new(BufWriter::new(file), self.schema.clone(), Some(self.props.clone())).map_err(pq_err(&path))?;
-            self.open = Some(OpenFile { name, writer, rows: 0, episodes: 0, first_episode: 0, last_episode: None });
+            self.open = Some(self.open_file("part-00000.parquet".to_string(), 0)?);
         }
         self.close_file()?;
         let manifest = Manifest {
@@ -332,6 +345,48 @@ impl Drop for TableWriter {
             let _ = std::fs::remove_dir_all(&self.tmp_dir);
         }
     }
+}
+
+/// Encodes the open file's pending batches as one row group, the columns in parallel (rayon):
+/// each column's values, levels and pages are encoded independently, then the column chunks
+/// are appended to the file in schema order. The bytes are the same as [`ArrowWriter`]'s for
+/// the same batches, whatever the number of threads. Encoding is most of the cost of writing a
+/// table (the fixed-size-list state columns carry repetition and definition levels for every
+/// value); on one thread it took 10 of the 14 s of materializing 1.9M counterfactual rows.
+fn encode_row_group(open: &mut OpenFile, schema: &SchemaRef) -> Result<(), parquet::errors::ParquetError> {
+    use rayon::prelude::*;
+    if open.pending.is_empty() {
+        return Ok(());
+    }
+    let batches = std::mem::take(&mut open.pending);
+    open.pending_rows = 0;
+    let writers = open.factory.create_column_writers(open.writer.flushed_row_groups().len())?;
+    // The Parquet leaves of each top-level Arrow field (one for every caiac column; a struct
+    // column would have several), in schema order.
+    let descr = open.writer.schema_descr();
+    let mut per_field: Vec<Vec<ArrowColumnWriter>> = (0..schema.fields().len()).map(|_| Vec::new()).collect();
+    for (leaf, writer) in writers.into_iter().enumerate() {
+        per_field[descr.get_column_root_idx(leaf)].push(writer);
+    }
+    let chunks: Vec<Vec<ArrowColumnChunk>> = per_field
+        .into_par_iter()
+        .enumerate()
+        .map(|(f, mut writers)| {
+            let field = &schema.fields()[f];
+            for batch in &batches {
+                for (writer, leaf) in writers.iter_mut().zip(compute_leaves(field, batch.column(f))?) {
+                    writer.write(&leaf)?;
+                }
+            }
+            writers.into_iter().map(ArrowColumnWriter::close).collect()
+        })
+        .collect::<Result<_, _>>()?;
+    let mut row_group = open.writer.next_row_group()?;
+    for chunk in chunks.into_iter().flatten() {
+        chunk.append_to_row_group(&mut row_group)?;
+    }
+    row_group.close()?;
+    Ok(())
 }
 
 /// Parquet writer settings of every table file: zstd level 1 (level 3 took 3.1 s instead of
@@ -417,33 +472,50 @@ pub fn file_schema(path: &Path) -> Result<SchemaRef, TableError> {
 
 /// Reads one table file into a single batch, only the named columns (all when `None`), in the
 /// file's column order. A missing column is an error naming the file and the column.
+///
+/// The columns are decoded in parallel (rayon), one reader per column sharing the parsed
+/// footer, each reading its whole column as one array (no copy into a concatenated batch).
+/// Decoding the fixed-size-list state columns is most of the cost of reading a table.
 pub fn read_file(path: &Path, columns: Option<&[&str]>) -> Result<RecordBatch, TableError> {
     use parquet::arrow::ProjectionMask;
-    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+    use parquet::arrow::arrow_reader::{ArrowReaderMetadata, ArrowReaderOptions, ParquetRecordBatchReaderBuilder};
+    use rayon::prelude::*;
     let file = File::open(path).map_err(io_err(path))?;
-    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq_err(path))?;
-    let schema = builder.schema().clone();
-    let builder = match columns {
-        None => builder,
-        Some(cols) => {
-            let mut roots = Vec::with_capacity(cols.len());
-            for c in cols {
-                roots.push(schema.index_of(c).map_err(|_| TableError::Invalid {
-                    path: path.to_path_buf(),
-                    message: format!("column `{c}` is missing"),
-                })?);
-            }
-            let mask = ProjectionMask::roots(builder.parquet_schema(), roots);
-            builder.with_projection(mask)
-        }
+    let metadata = ArrowReaderMetadata::load(&file, ArrowReaderOptions::new()).map_err(pq_err(path))?;
+    drop(file);
+    let schema = metadata.schema().clone();
+    let mut roots: Vec<usize> = match columns {
+        None => (0..schema.fields().len()).collect(),
+        Some(cols) => cols
+            .iter()
+            .map(|c| schema.index_of(c).map_err(|_| TableError::Invalid { path: path.to_path_buf(), message: format!("column `{c}` is missing") }))
+            .collect::<Result<_, _>>()?,
     };
-    let reader = builder.with_batch_size(64 * 1024).build().map_err(pq_err(path))?;
-    let out_schema = arrow::array::RecordBatchReader::schema(&reader);
-    let batches = reader
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(|e| TableError::Invalid { path: path.to_path_buf(), message: e.to_string() })?;
-    arrow::compute::concat_batches(&out_schema, &batches)
-        .map_err(|e| TableError::Invalid { path: path.to_path_buf(), message: e.to_string() })
+    roots.sort_unstable();
+    roots.dedup();
+    let rows = metadata.metadata().file_metadata().num_rows() as usize;
+    let invalid = |e: arrow::error::ArrowError| TableError::Invalid { path: path.to_path_buf(), message: e.to_string() };
+    let arrays: Vec<arrow::array::ArrayRef> = roots
+        .par_iter()
+        .map(|&root| -> Result<_, TableError> {
+            // Its own file handle: a cloned handle would share the read offset between threads.
+            let file = File::open(path).map_err(io_err(path))?;
+            let mask = ProjectionMask::roots(metadata.parquet_schema(), [root]);
+            let reader = ParquetRecordBatchReaderBuilder::new_with_metadata(file, metadata.clone())
+                .with_projection(mask)
+                .with_batch_size(rows.max(1))
+                .build()
+                .map_err(pq_err(path))?;
+            let parts: Vec<arrow::array::ArrayRef> = reader.map(|b| b.map(|b| b.column(0).clone())).collect::<Result<_, _>>().map_err(invalid)?;
+            match parts.len() {
+                0 => Ok(arrow::array::new_empty_array(schema.field(root).data_type())),
+                1 => Ok(parts.into_iter().next().expect("one part")),
+                _ => arrow::compute::concat(&parts.iter().map(|a| a.as_ref()).collect::<Vec<_>>()).map_err(invalid),
+            }
+        })
+        .collect::<Result<_, _>>()?;
+    let projected = Arc::new(schema.project(&roots).map_err(invalid)?);
+    RecordBatch::try_new_with_options(projected, arrays, &arrow::array::RecordBatchOptions::new().with_row_count(Some(rows))).map_err(invalid)
 }
 
 #[cfg(test)]
@@ -543,6 +615,76 @@ mod tests {
             hashes.push(w.finish().unwrap().content_hash());
         }
         assert_eq!(hashes[0], hashes[1]);
+    }
+
+    /// The column-parallel encoder writes the bytes [`ArrowWriter`] writes for the same batches
+    /// and row-group cuts, for every column kind the tables use (vectors of f32 and f64, lists
+    /// of strings and numbers, dictionaries, booleans).
+    #[test]
+    fn parallel_column_encoding_matches_arrow_writer_bytes() {
+        use arrow::array::{ArrayRef, BooleanArray, DictionaryArray, FixedSizeListArray, Float64Array, ListBuilder, StringArray, StringBuilder, UInt32Array};
+        use arrow::datatypes::Int32Type;
+        let vector = |name: &str, inner: DataType, dim: i32| Field::new(name, DataType::FixedSizeList(Arc::new(Field::new("item", inner, false)), dim), false);
+        let s: SchemaRef = Arc::new(
+            Schema::new(vec![
+                Field::new("episode", DataType::UInt64, false),
+                Field::new("t", DataType::UInt32, false),
+                vector("obs", DataType::Float32, 5),
+                vector("qpos", DataType::Float64, 3),
+                Field::new("done", DataType::Boolean, false),
+                Field::new("entity", DataType::Dictionary(Box::new(DataType::Int32), Box::new(DataType::Utf8)), false),
+                Field::new("names", DataType::List(Arc::new(Field::new("item", DataType::Utf8, true))), false),
+            ])
+            .with_metadata([("caiac.table".to_string(), "test".to_string())].into()),
+        );
+        let batch = |episode: u64, len: usize| -> RecordBatch {
+            let mut names = ListBuilder::new(StringBuilder::new());
+            for i in 0..len {
+                for j in 0..i % 3 {
+                    names.values().append_value(format!("cube{j}"));
+                }
+                names.append(true);
+            }
+            let cols: Vec<ArrayRef> = vec![
+                Arc::new(UInt64Array::from(vec![episode; len])),
+                Arc::new(UInt32Array::from_iter_values(0..len as u32)),
+                Arc::new(FixedSizeListArray::new(Arc::new(Field::new("item", DataType::Float32, false)), 5, Arc::new(Float32Array::from_iter_values((0..len * 5).map(|i| (i as f32 * 0.37).sin()))), None)),
+                Arc::new(FixedSizeListArray::new(Arc::new(Field::new("item", DataType::Float64, false)), 3, Arc::new(Float64Array::from_iter_values((0..len * 3).map(|i| episode as f64 + i as f64 * 1e-3))), None)),
+                Arc::new(BooleanArray::from_iter((0..len).map(|i| Some(i + 1 == len)))),
+                Arc::new(DictionaryArray::<Int32Type>::try_new((0..len as i32).map(|i| i % 2).collect(), Arc::new(StringArray::from(vec!["cube0", "cube1"]))).unwrap()),
+                Arc::new(names.finish()),
+            ];
+            RecordBatch::try_new(s.clone(), cols).unwrap()
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let options = TableOptions { rows_per_file: 1000, rows_per_group: 100 };
+        let mut w = TableWriter::create(&dir.path().join("t"), "test", s.clone(), options).unwrap();
+        let batches: Vec<RecordBatch> = (0..9).map(|e| batch(e, 30 + 7 * e as usize)).collect();
+        for b in &batches {
+            w.write_episodes(b).unwrap();
+        }
+        let m = w.finish().unwrap();
+        assert_eq!(m.files.len(), 1);
+        assert!(m.files[0].row_groups > 2, "several row groups: {}", m.files[0].row_groups);
+        // The same batches through ArrowWriter, flushed where the table writer ends its groups.
+        let mut expected = Vec::new();
+        let mut aw = ArrowWriter::try_new(&mut expected, s.clone(), Some(writer_properties(&s))).unwrap();
+        for b in &batches {
+            aw.write(b).unwrap();
+            if aw.in_progress_rows() >= options.rows_per_group {
+                aw.flush().unwrap();
+            }
+        }
+        aw.close().unwrap();
+        let written = std::fs::read(dir.path().join("t").join(&m.files[0].path)).unwrap();
+        assert!(written == expected, "the parallel encoder's file differs from ArrowWriter's ({} vs {} bytes)", written.len(), expected.len());
+        // Read back, with a projection out of order: columns come in file order.
+        let back = read_file(&dir.path().join("t").join(&m.files[0].path), Some(&["qpos", "episode"])).unwrap();
+        assert_eq!(back.schema().fields().iter().map(|f| f.name().as_str()).collect::<Vec<_>>(), ["episode", "qpos"]);
+        let all = arrow::compute::concat_batches(&s, &batches).unwrap();
+        assert_eq!(back.column(0).as_ref(), all.column(0).as_ref());
+        assert_eq!(back.column(1).as_ref(), all.column(3).as_ref());
+        assert_eq!(read_file(&dir.path().join("t").join(&m.files[0].path), None).unwrap().columns(), all.columns());
     }
 
     #[test]

@@ -396,6 +396,10 @@ pub enum BenchCommand {
         /// Memory the swap plan's SQL may use before spilling (as `caiac augment --memory-mib`).
         #[arg(long, default_value_t = 1024)]
         memory_mib: usize,
+        /// Also copy the base transitions table (read every file, write it again): what reading
+        /// and writing that many rows costs on this machine, the ceiling for materializing.
+        #[arg(long)]
+        copy_ceiling: bool,
     },
     /// CAI scoring throughput (f32, bf16, bf16x3), FLOPs per transition, the fraction of the
     /// measured matmul peak and the estimator's time alone.
@@ -796,7 +800,7 @@ fn execute(cli: Cli) -> Result<(), Failure> {
             );
             Ok(())
         }
-        Command::Bench(BenchCommand::Augment { env, episodes, window, copies, dir, rows_per_file, memory_mib }) => {
+        Command::Bench(BenchCommand::Augment { env, episodes, window, copies, dir, rows_per_file, memory_mib, copy_ceiling }) => {
             use caiac_pipeline::{augment, bench};
             let spec = load_spec(&env)?;
             // Without --dir, a temporary directory that is removed whatever happens (a failed run
@@ -847,6 +851,17 @@ fn execute(cli: Cli) -> Result<(), Failure> {
                 "  materialize (CPU seconds per phase; the writer thread and the parallel donor gather overlap): index {:.1} s, read {:.1} s, take {:.1} s, spill {:.1} s, splice {:.1} s, write {:.1} s",
                 m.index_seconds, m.read_seconds, m.take_seconds, m.spill_seconds, m.splice_seconds, m.write_seconds
             );
+            if copy_ceiling {
+                let c = bench::table_copy(&dir.join("transitions"), &dir.join("copy"), TableOptions { rows_per_file, ..TableOptions::default() }).map_err(|e| Failure::failed(e.to_string()))?;
+                println!(
+                    "  copy ceiling: the {} base transitions read and written again in {:.1} s = {:.0} rows/s (CPU seconds: read {:.1}, write {:.1})",
+                    c.rows,
+                    c.seconds,
+                    c.rows as f64 / c.seconds,
+                    c.read_seconds,
+                    c.write_seconds
+                );
+            }
             Ok(())
         }
         Command::Bench(BenchCommand::Score { env, states, actions, batch_states }) => {

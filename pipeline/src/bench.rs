@@ -162,3 +162,52 @@ pub fn synthetic_augment_inputs(spec: &EnvSpec, dir: &std::path::Path, episodes:
     iw.finish()?;
     Ok(())
 }
+
+/// What copying a table costs: the ceiling of any stage that reads a table and writes as
+/// many rows of the same width (augment's materialization reads more, base and donor files,
+/// and writes wider rows).
+#[derive(Debug, Clone, Serialize)]
+pub struct CopyBench {
+    pub rows: u64,
+    pub seconds: f64,
+    /// CPU seconds reading (parallel column decode) and writing (parallel column encode).
+    pub read_seconds: f64,
+    pub write_seconds: f64,
+}
+
+/// Reads every file of the table at `src` with [`crate::table::read_file`] and writes its rows
+/// to a new table at `dst` with [`crate::table::TableWriter`], a writer thread encoding the
+/// previous file while the next is read (as augment's materialization does).
+pub fn table_copy(src: &std::path::Path, dst: &std::path::Path, options: crate::table::TableOptions) -> Result<CopyBench, crate::table::TableError> {
+    use crate::table::{Manifest, TableWriter, file_schema, read_file};
+    let manifest = Manifest::load(src)?;
+    let first = src.join(&manifest.files.first().ok_or_else(|| crate::table::TableError::Invalid { path: src.to_path_buf(), message: "the table has no files".into() })?.path);
+    let writer = TableWriter::create(dst, &manifest.table, file_schema(&first)?, options)?;
+    let started = Instant::now();
+    let (read_seconds, (writer, write_seconds)) = std::thread::scope(|scope| -> Result<_, crate::table::TableError> {
+        let (tx, rx) = std::sync::mpsc::sync_channel::<arrow::array::RecordBatch>(1);
+        let writing = scope.spawn(move || -> Result<(TableWriter, f64), crate::table::TableError> {
+            let (mut writer, mut seconds) = (writer, 0.0);
+            for batch in rx {
+                let clock = Instant::now();
+                writer.write_episodes(&batch)?;
+                seconds += clock.elapsed().as_secs_f64();
+            }
+            Ok((writer, seconds))
+        });
+        let mut read_seconds = 0.0;
+        for f in &manifest.files {
+            let clock = Instant::now();
+            let batch = read_file(&src.join(&f.path), None)?;
+            read_seconds += clock.elapsed().as_secs_f64();
+            if tx.send(batch).is_err() {
+                break;
+            }
+        }
+        drop(tx);
+        Ok((read_seconds, writing.join().expect("the writer thread does not panic")?))
+    })?;
+    let clock = Instant::now();
+    let m = writer.finish()?;
+    Ok(CopyBench { rows: m.rows, seconds: started.elapsed().as_secs_f64(), read_seconds, write_seconds: write_seconds + clock.elapsed().as_secs_f64() })
+}

@@ -861,6 +861,8 @@ fn execute(cli: Cli) -> Result<(), Failure> {
                     c.read_seconds,
                     c.write_seconds
                 );
+                // The copy is only a measurement: never left in a kept --dir.
+                let _ = std::fs::remove_dir_all(dir.join("copy"));
             }
             Ok(())
         }

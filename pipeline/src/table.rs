@@ -15,7 +15,7 @@
 //! previous table (or nothing) at the final path; the next writer removes the leftovers.
 
 use arrow::array::{Array, RecordBatch, UInt64Array};
-use arrow::datatypes::SchemaRef;
+use arrow::datatypes::{Schema, SchemaRef};
 use parquet::arrow::ArrowWriter;
 use parquet::arrow::arrow_writer::{ArrowColumnChunk, ArrowColumnWriter, ArrowRowGroupWriterFactory, compute_leaves};
 use parquet::file::writer::SerializedFileWriter;
@@ -139,9 +139,10 @@ struct OpenFile {
     writer: SerializedFileWriter<BufWriter<File>>,
     /// Column writers for each new row group, with the file's properties.
     factory: ArrowRowGroupWriterFactory,
-    /// Batches of the row group being collected (slices of the caller's batches, not copies).
-    pending: Vec<RecordBatch>,
-    pending_rows: usize,
+    /// The open row group's column writers, grouped by top-level field, and its row count.
+    /// Each batch is encoded into them as it arrives, so no batch is kept.
+    group: Option<Vec<Vec<ArrowColumnWriter>>>,
+    group_rows: usize,
     rows: u64,
     episodes: u64,
     first_episode: u64,
@@ -262,11 +263,10 @@ impl TableWriter {
                 open.last_episode = Some(*e);
             }
         }
-        open.pending.push(batch.clone());
-        open.pending_rows += batch.num_rows();
+        encode_into_group(open, &self.schema, batch).map_err(pq_err(&path))?;
         open.rows += batch.num_rows() as u64;
-        if open.pending_rows >= rows_per_group {
-            encode_row_group(open, &self.schema).map_err(pq_err(&path))?;
+        if open.group_rows >= rows_per_group {
+            close_row_group(open).map_err(pq_err(&path))?;
         }
         Ok(())
     }
@@ -279,13 +279,13 @@ impl TableWriter {
         let (writer, factory) = ArrowWriter::try_new(BufWriter::new(file), self.schema.clone(), Some(self.props.clone()))
             .and_then(ArrowWriter::into_serialized_writer)
             .map_err(pq_err(&path))?;
-        Ok(OpenFile { name, writer, factory, pending: Vec::new(), pending_rows: 0, rows: 0, episodes: 0, first_episode, last_episode: None })
+        Ok(OpenFile { name, writer, factory, group: None, group_rows: 0, rows: 0, episodes: 0, first_episode, last_episode: None })
     }
 
     fn close_file(&mut self) -> Result<(), TableError> {
         let Some(mut open) = self.open.take() else { return Ok(()) };
         let path = self.tmp_dir.join(&open.name);
-        encode_row_group(&mut open, &self.schema).map_err(pq_err(&path))?;
+        close_row_group(&mut open).map_err(pq_err(&path))?;
         let meta = open.writer.close().map_err(pq_err(&path))?;
         let sha256 = sha256_file(&path)?;
         self.files.push(ManifestFile {
@@ -347,40 +347,60 @@ impl Drop for TableWriter {
     }
 }
 
-/// Encodes the open file's pending batches as one row group, the columns in parallel (rayon):
-/// each column's values, levels and pages are encoded independently, then the column chunks
-/// are appended to the file in schema order. The bytes are the same as [`ArrowWriter`]'s for
-/// the same batches, whatever the number of threads. Encoding is most of the cost of writing a
-/// table (the fixed-size-list state columns carry repetition and definition levels for every
-/// value); on one thread it took 10 of the 14 s of materializing 1.9M counterfactual rows.
-fn encode_row_group(open: &mut OpenFile, schema: &SchemaRef) -> Result<(), parquet::errors::ParquetError> {
+/// Whether to split work over rayon's threads here: not when already on one of them. There
+/// the caller's own parallelism (one task per file, say) occupies the pool, and a worker
+/// waiting for its nested tasks would run other queued outer tasks meanwhile, holding several
+/// of their inputs at once.
+fn split_work() -> bool {
+    rayon::current_thread_index().is_none()
+}
+
+/// Encodes `batch` into the open row group of `open` (starting one if none is open), each
+/// top-level field's columns on its own rayon task: its values, levels and pages are encoded
+/// independently of the other columns'. Encoding is most of the cost of writing a table (the
+/// fixed-size-list state columns carry repetition and definition levels for every value).
+///
+/// The calling thread blocks until the pool has encoded the batch, so a thread that feeds this
+/// writer must not hold the only rayon thread (e.g. a producer running inside a one-thread
+/// `install` while the writer runs elsewhere).
+fn encode_into_group(open: &mut OpenFile, schema: &SchemaRef, batch: &RecordBatch) -> Result<(), parquet::errors::ParquetError> {
     use rayon::prelude::*;
-    if open.pending.is_empty() {
-        return Ok(());
+    if open.group.is_none() {
+        let writers = open.factory.create_column_writers(open.writer.flushed_row_groups().len())?;
+        // The Parquet leaves of each top-level Arrow field (one for every caiac column; a
+        // struct column would have several), in schema order.
+        let descr = open.writer.schema_descr();
+        let mut per_field: Vec<Vec<ArrowColumnWriter>> = (0..schema.fields().len()).map(|_| Vec::new()).collect();
+        for (leaf, writer) in writers.into_iter().enumerate() {
+            per_field[descr.get_column_root_idx(leaf)].push(writer);
+        }
+        open.group = Some(per_field);
     }
-    let batches = std::mem::take(&mut open.pending);
-    open.pending_rows = 0;
-    let writers = open.factory.create_column_writers(open.writer.flushed_row_groups().len())?;
-    // The Parquet leaves of each top-level Arrow field (one for every caiac column; a struct
-    // column would have several), in schema order.
-    let descr = open.writer.schema_descr();
-    let mut per_field: Vec<Vec<ArrowColumnWriter>> = (0..schema.fields().len()).map(|_| Vec::new()).collect();
-    for (leaf, writer) in writers.into_iter().enumerate() {
-        per_field[descr.get_column_root_idx(leaf)].push(writer);
+    let group = open.group.as_mut().expect("row group is open");
+    let encode = |(f, writers): (usize, &mut Vec<ArrowColumnWriter>)| -> Result<(), parquet::errors::ParquetError> {
+        for (writer, leaf) in writers.iter_mut().zip(compute_leaves(&schema.fields()[f], batch.column(f))?) {
+            writer.write(&leaf)?;
+        }
+        Ok(())
+    };
+    if split_work() {
+        group.par_iter_mut().enumerate().try_for_each(encode)?;
+    } else {
+        group.iter_mut().enumerate().try_for_each(encode)?;
     }
-    let chunks: Vec<Vec<ArrowColumnChunk>> = per_field
-        .into_par_iter()
-        .enumerate()
-        .map(|(f, mut writers)| {
-            let field = &schema.fields()[f];
-            for batch in &batches {
-                for (writer, leaf) in writers.iter_mut().zip(compute_leaves(field, batch.column(f))?) {
-                    writer.write(&leaf)?;
-                }
-            }
-            writers.into_iter().map(ArrowColumnWriter::close).collect()
-        })
-        .collect::<Result<_, _>>()?;
+    open.group_rows += batch.num_rows();
+    Ok(())
+}
+
+/// Ends the open row group (if any): its column chunks are closed (flushing their last pages,
+/// in parallel) and appended to the file in schema order. The bytes are the same as
+/// [`ArrowWriter`]'s for the same batches and cuts, whatever the number of threads.
+fn close_row_group(open: &mut OpenFile) -> Result<(), parquet::errors::ParquetError> {
+    use rayon::prelude::*;
+    let Some(group) = open.group.take() else { return Ok(()) };
+    open.group_rows = 0;
+    let close = |writers: Vec<ArrowColumnWriter>| writers.into_iter().map(ArrowColumnWriter::close).collect::<Result<Vec<ArrowColumnChunk>, _>>();
+    let chunks: Vec<Vec<ArrowColumnChunk>> = if split_work() { group.into_par_iter().map(close).collect::<Result<_, _>>()? } else { group.into_iter().map(close).collect::<Result<_, _>>()? };
     let mut row_group = open.writer.next_row_group()?;
     for chunk in chunks.into_iter().flatten() {
         chunk.append_to_row_group(&mut row_group)?;
@@ -473,8 +493,9 @@ pub fn file_schema(path: &Path) -> Result<SchemaRef, TableError> {
 /// Reads one table file into a single batch, only the named columns (all when `None`), in the
 /// file's column order. A missing column is an error naming the file and the column.
 ///
-/// The columns are decoded in parallel (rayon), one reader per column sharing the parsed
-/// footer, each reading its whole column as one array (no copy into a concatenated batch).
+/// The columns are decoded in parallel (rayon; one after another when called on a rayon
+/// thread, see [`split_work`]), one reader per column sharing the parsed footer, each reading
+/// its whole column as one array (no copy into a concatenated batch).
 /// Decoding the fixed-size-list state columns is most of the cost of reading a table.
 pub fn read_file(path: &Path, columns: Option<&[&str]>) -> Result<RecordBatch, TableError> {
     use parquet::arrow::ProjectionMask;
@@ -495,9 +516,7 @@ pub fn read_file(path: &Path, columns: Option<&[&str]>) -> Result<RecordBatch, T
     roots.dedup();
     let rows = metadata.metadata().file_metadata().num_rows() as usize;
     let invalid = |e: arrow::error::ArrowError| TableError::Invalid { path: path.to_path_buf(), message: e.to_string() };
-    let arrays: Vec<arrow::array::ArrayRef> = roots
-        .par_iter()
-        .map(|&root| -> Result<_, TableError> {
+    let read = |&root: &usize| -> Result<arrow::array::ArrayRef, TableError> {
             // Its own file handle: a cloned handle would share the read offset between threads.
             let file = File::open(path).map_err(io_err(path))?;
             let mask = ProjectionMask::roots(metadata.parquet_schema(), [root]);
@@ -512,9 +531,10 @@ pub fn read_file(path: &Path, columns: Option<&[&str]>) -> Result<RecordBatch, T
                 1 => Ok(parts.into_iter().next().expect("one part")),
                 _ => arrow::compute::concat(&parts.iter().map(|a| a.as_ref()).collect::<Vec<_>>()).map_err(invalid),
             }
-        })
-        .collect::<Result<_, _>>()?;
-    let projected = Arc::new(schema.project(&roots).map_err(invalid)?);
+        };
+    let arrays: Vec<arrow::array::ArrayRef> = if split_work() { roots.par_iter().map(read).collect::<Result<_, _>>()? } else { roots.iter().map(read).collect::<Result<_, _>>()? };
+    // The fields only, as Parquet's record batch reader returns them (no schema metadata).
+    let projected = Arc::new(Schema::new(schema.project(&roots).map_err(invalid)?.fields().clone()));
     RecordBatch::try_new_with_options(projected, arrays, &arrow::array::RecordBatchOptions::new().with_row_count(Some(rows))).map_err(invalid)
 }
 
@@ -678,6 +698,19 @@ mod tests {
         aw.close().unwrap();
         let written = std::fs::read(dir.path().join("t").join(&m.files[0].path)).unwrap();
         assert!(written == expected, "the parallel encoder's file differs from ArrowWriter's ({} vs {} bytes)", written.len(), expected.len());
+        // On a rayon thread the columns are encoded one after another: the same bytes.
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+        let serial = pool.install(|| {
+            let mut w = TableWriter::create(&dir.path().join("serial"), "test", s.clone(), options).unwrap();
+            for b in &batches {
+                w.write_episodes(b).unwrap();
+            }
+            let m = w.finish().unwrap();
+            let back = read_file(&dir.path().join("serial").join(&m.files[0].path), None).unwrap();
+            (std::fs::read(dir.path().join("serial").join(&m.files[0].path)).unwrap(), back)
+        });
+        assert!(serial.0 == expected, "the serial encoder's file differs from ArrowWriter's");
+        assert_eq!(serial.1.columns(), arrow::compute::concat_batches(&s, &batches).unwrap().columns());
         // Read back, with a projection out of order: columns come in file order.
         let back = read_file(&dir.path().join("t").join(&m.files[0].path), Some(&["qpos", "episode"])).unwrap();
         assert_eq!(back.schema().fields().iter().map(|f| f.name().as_str()).collect::<Vec<_>>(), ["episode", "qpos"]);

@@ -184,18 +184,8 @@ pub fn table_copy(src: &std::path::Path, dst: &std::path::Path, options: crate::
     let first = src.join(&manifest.files.first().ok_or_else(|| crate::table::TableError::Invalid { path: src.to_path_buf(), message: "the table has no files".into() })?.path);
     let writer = TableWriter::create(dst, &manifest.table, file_schema(&first)?, options)?;
     let started = Instant::now();
-    let (read_seconds, (writer, write_seconds)) = std::thread::scope(|scope| -> Result<_, crate::table::TableError> {
-        let (tx, rx) = std::sync::mpsc::sync_channel::<arrow::array::RecordBatch>(1);
-        let writing = scope.spawn(move || -> Result<(TableWriter, f64), crate::table::TableError> {
-            let (mut writer, mut seconds) = (writer, 0.0);
-            for batch in rx {
-                let clock = Instant::now();
-                writer.write_episodes(&batch)?;
-                seconds += clock.elapsed().as_secs_f64();
-            }
-            Ok((writer, seconds))
-        });
-        let mut read_seconds = 0.0;
+    let mut read_seconds = 0.0;
+    let (writer, write_seconds) = writer.write_behind(|tx| -> Result<(), crate::table::TableError> {
         for f in &manifest.files {
             let clock = Instant::now();
             let batch = read_file(&src.join(&f.path), None)?;
@@ -204,8 +194,7 @@ pub fn table_copy(src: &std::path::Path, dst: &std::path::Path, options: crate::
                 break;
             }
         }
-        drop(tx);
-        Ok((read_seconds, writing.join().expect("the writer thread does not panic")?))
+        Ok(())
     })?;
     let clock = Instant::now();
     let m = writer.finish()?;

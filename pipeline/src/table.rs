@@ -330,6 +330,31 @@ impl TableWriter {
         Ok(manifest)
     }
 
+    /// Runs `produce` on the calling thread while a writer thread feeds the batches it sends
+    /// to [`TableWriter::write_episodes`], so encoding one batch overlaps producing the next
+    /// (at most one batch waits in between). A send fails once the writer has stopped on an
+    /// error; `produce` should then return, and that error is reported before any of
+    /// `produce`'s own. Returns the writer, still to be finished, and the seconds spent writing.
+    pub fn write_behind<E: From<TableError>>(self, produce: impl FnOnce(&std::sync::mpsc::SyncSender<RecordBatch>) -> Result<(), E>) -> Result<(TableWriter, f64), E> {
+        std::thread::scope(|scope| {
+            let (tx, rx) = std::sync::mpsc::sync_channel::<RecordBatch>(1);
+            let writing = scope.spawn(move || -> Result<(TableWriter, f64), TableError> {
+                let (mut writer, mut seconds) = (self, 0.0);
+                for batch in rx {
+                    let clock = std::time::Instant::now();
+                    writer.write_episodes(&batch)?;
+                    seconds += clock.elapsed().as_secs_f64();
+                }
+                Ok((writer, seconds))
+            });
+            let produced = produce(&tx);
+            drop(tx);
+            let written = writing.join().expect("the writer thread does not panic")?;
+            produced?;
+            Ok(written)
+        })
+    }
+
     /// Drops everything written so far; the final path is left untouched.
     pub fn abort(mut self) {
         self.open = None;
@@ -355,6 +380,12 @@ fn split_work() -> bool {
     rayon::current_thread_index().is_none()
 }
 
+/// `items.map(f)`, in parallel unless [`split_work`] says not to; results in item order.
+fn map_columns<T: Send, R: Send>(items: Vec<T>, f: impl Fn(T) -> R + Sync + Send) -> Vec<R> {
+    use rayon::prelude::*;
+    if split_work() { items.into_par_iter().map(f).collect() } else { items.into_iter().map(f).collect() }
+}
+
 /// Encodes `batch` into the open row group of `open` (starting one if none is open), each
 /// top-level field's columns on its own rayon task: its values, levels and pages are encoded
 /// independently of the other columns'. Encoding is most of the cost of writing a table (the
@@ -364,7 +395,6 @@ fn split_work() -> bool {
 /// writer must not hold the only rayon thread (e.g. a producer running inside a one-thread
 /// `install` while the writer runs elsewhere).
 fn encode_into_group(open: &mut OpenFile, schema: &SchemaRef, batch: &RecordBatch) -> Result<(), parquet::errors::ParquetError> {
-    use rayon::prelude::*;
     if open.group.is_none() {
         let writers = open.factory.create_column_writers(open.writer.flushed_row_groups().len())?;
         // The Parquet leaves of each top-level Arrow field (one for every caiac column; a
@@ -383,11 +413,7 @@ fn encode_into_group(open: &mut OpenFile, schema: &SchemaRef, batch: &RecordBatc
         }
         Ok(())
     };
-    if split_work() {
-        group.par_iter_mut().enumerate().try_for_each(encode)?;
-    } else {
-        group.iter_mut().enumerate().try_for_each(encode)?;
-    }
+    map_columns(group.iter_mut().enumerate().collect(), encode).into_iter().collect::<Result<(), _>>()?;
     open.group_rows += batch.num_rows();
     Ok(())
 }
@@ -396,11 +422,10 @@ fn encode_into_group(open: &mut OpenFile, schema: &SchemaRef, batch: &RecordBatc
 /// in parallel) and appended to the file in schema order. The bytes are the same as
 /// [`ArrowWriter`]'s for the same batches and cuts, whatever the number of threads.
 fn close_row_group(open: &mut OpenFile) -> Result<(), parquet::errors::ParquetError> {
-    use rayon::prelude::*;
     let Some(group) = open.group.take() else { return Ok(()) };
     open.group_rows = 0;
     let close = |writers: Vec<ArrowColumnWriter>| writers.into_iter().map(ArrowColumnWriter::close).collect::<Result<Vec<ArrowColumnChunk>, _>>();
-    let chunks: Vec<Vec<ArrowColumnChunk>> = if split_work() { group.into_par_iter().map(close).collect::<Result<_, _>>()? } else { group.into_iter().map(close).collect::<Result<_, _>>()? };
+    let chunks: Vec<Vec<ArrowColumnChunk>> = map_columns(group, close).into_iter().collect::<Result<_, _>>()?;
     let mut row_group = open.writer.next_row_group()?;
     for chunk in chunks.into_iter().flatten() {
         chunk.append_to_row_group(&mut row_group)?;
@@ -459,26 +484,14 @@ pub fn sha256_file(path: &Path) -> Result<String, TableError> {
 /// counts. For tests and small tables; stages stream files one by one.
 pub fn read_table(dir: &Path) -> Result<(Manifest, Vec<RecordBatch>), TableError> {
     let manifest = Manifest::load(dir)?;
-    let mut batches = Vec::new();
+    let mut batches = Vec::with_capacity(manifest.files.len());
     for f in &manifest.files {
         let path = dir.join(&f.path);
-        let file = File::open(&path).map_err(io_err(&path))?;
-        let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
-            .map_err(pq_err(&path))?
-            .build()
-            .map_err(pq_err(&path))?;
-        let mut rows = 0u64;
-        for batch in reader {
-            let batch = batch.map_err(|e| TableError::Invalid { path: path.clone(), message: e.to_string() })?;
-            rows += batch.num_rows() as u64;
-            batches.push(batch);
+        let batch = read_file(&path, None)?;
+        if batch.num_rows() as u64 != f.rows {
+            return Err(TableError::Invalid { path, message: format!("holds {} rows, the manifest says {}", batch.num_rows(), f.rows) });
         }
-        if rows != f.rows {
-            return Err(TableError::Invalid {
-                path,
-                message: format!("holds {rows} rows, the manifest says {}", f.rows),
-            });
-        }
+        batches.push(batch);
     }
     Ok((manifest, batches))
 }
@@ -500,7 +513,6 @@ pub fn file_schema(path: &Path) -> Result<SchemaRef, TableError> {
 pub fn read_file(path: &Path, columns: Option<&[&str]>) -> Result<RecordBatch, TableError> {
     use parquet::arrow::ProjectionMask;
     use parquet::arrow::arrow_reader::{ArrowReaderMetadata, ArrowReaderOptions, ParquetRecordBatchReaderBuilder};
-    use rayon::prelude::*;
     let file = File::open(path).map_err(io_err(path))?;
     let metadata = ArrowReaderMetadata::load(&file, ArrowReaderOptions::new()).map_err(pq_err(path))?;
     drop(file);
@@ -516,23 +528,23 @@ pub fn read_file(path: &Path, columns: Option<&[&str]>) -> Result<RecordBatch, T
     roots.dedup();
     let rows = metadata.metadata().file_metadata().num_rows() as usize;
     let invalid = |e: arrow::error::ArrowError| TableError::Invalid { path: path.to_path_buf(), message: e.to_string() };
-    let read = |&root: &usize| -> Result<arrow::array::ArrayRef, TableError> {
-            // Its own file handle: a cloned handle would share the read offset between threads.
-            let file = File::open(path).map_err(io_err(path))?;
-            let mask = ProjectionMask::roots(metadata.parquet_schema(), [root]);
-            let reader = ParquetRecordBatchReaderBuilder::new_with_metadata(file, metadata.clone())
-                .with_projection(mask)
-                .with_batch_size(rows.max(1))
-                .build()
-                .map_err(pq_err(path))?;
-            let parts: Vec<arrow::array::ArrayRef> = reader.map(|b| b.map(|b| b.column(0).clone())).collect::<Result<_, _>>().map_err(invalid)?;
-            match parts.len() {
-                0 => Ok(arrow::array::new_empty_array(schema.field(root).data_type())),
-                1 => Ok(parts.into_iter().next().expect("one part")),
-                _ => arrow::compute::concat(&parts.iter().map(|a| a.as_ref()).collect::<Vec<_>>()).map_err(invalid),
-            }
-        };
-    let arrays: Vec<arrow::array::ArrayRef> = if split_work() { roots.par_iter().map(read).collect::<Result<_, _>>()? } else { roots.iter().map(read).collect::<Result<_, _>>()? };
+    let read = |root: usize| -> Result<arrow::array::ArrayRef, TableError> {
+        // Its own file handle: a cloned handle would share the read offset between threads.
+        let file = File::open(path).map_err(io_err(path))?;
+        let mask = ProjectionMask::roots(metadata.parquet_schema(), [root]);
+        let reader = ParquetRecordBatchReaderBuilder::new_with_metadata(file, metadata.clone())
+            .with_projection(mask)
+            .with_batch_size(rows.max(1))
+            .build()
+            .map_err(pq_err(path))?;
+        let parts: Vec<arrow::array::ArrayRef> = reader.map(|b| b.map(|b| b.column(0).clone())).collect::<Result<_, _>>().map_err(invalid)?;
+        match parts.len() {
+            0 => Ok(arrow::array::new_empty_array(schema.field(root).data_type())),
+            1 => Ok(parts.into_iter().next().expect("one part")),
+            _ => arrow::compute::concat(&parts.iter().map(|a| a.as_ref()).collect::<Vec<_>>()).map_err(invalid),
+        }
+    };
+    let arrays: Vec<arrow::array::ArrayRef> = map_columns(roots.clone(), read).into_iter().collect::<Result<_, _>>()?;
     // The fields only, as Parquet's record batch reader returns them (no schema metadata).
     let projected = Arc::new(Schema::new(schema.project(&roots).map_err(invalid)?.fields().clone()));
     RecordBatch::try_new_with_options(projected, arrays, &arrow::array::RecordBatchOptions::new().with_row_count(Some(rows))).map_err(invalid)

@@ -471,136 +471,118 @@ pub fn materialize(
     let writer = TableWriter::create(out, "counterfactuals", schema.clone(), options)?;
     let pb = bar(n_files as u64, "augment: counterfactuals");
     let mut cursor = PlanCursor::new(plan_dir, &plan_manifest, &objects);
-    let ((mut writer, write_seconds), finished) = std::thread::scope(|scope| -> Result<((TableWriter, f64), Result<(), AugmentError>), AugmentError> {
-        let (tx, rx) = std::sync::mpsc::sync_channel::<RecordBatch>(1);
-        let writing = scope.spawn(move || -> Result<(TableWriter, f64), TableError> {
-            let mut writer = writer;
-            let mut seconds = 0.0;
-            for batch in rx {
-                let clock = std::time::Instant::now();
-                writer.write_episodes(&batch)?;
-                seconds += clock.elapsed().as_secs_f64();
+    let (mut writer, write_seconds) = writer.write_behind(|tx| -> Result<(), AugmentError> {
+        for (b, file) in manifest.files.iter().enumerate() {
+            pb.inc(1);
+            let plan = cursor.take_through(file.last_episode)?;
+            let windows = windows_of(&plan);
+            if windows.is_empty() {
+                continue;
             }
-            Ok((writer, seconds))
-        });
-        let mut splice_all = || -> Result<(), AugmentError> {
-            for (b, file) in manifest.files.iter().enumerate() {
-                pb.inc(1);
-                let plan = cursor.take_through(file.last_episode)?;
-                let windows = windows_of(&plan);
-                if windows.is_empty() {
-                    continue;
-                }
-                let path = data.join(&file.path);
+            let path = data.join(&file.path);
+            let clock = std::time::Instant::now();
+            let base = read_file(&path, None)?;
+            stats.read_seconds += clock.elapsed().as_secs_f64();
+            let clock = std::time::Instant::now();
+            let mut spilled: Vec<RecordBatch> = Vec::new();
+            for (sp, batches) in &spill_files[b] {
+                spilled.extend(read_spill_batches(sp, batches)?);
+            }
+            stats.spill_seconds += clock.elapsed().as_secs_f64();
+            let index = RowIndex::new(&base, &path);
+            // Output batches of about two row groups, so that memory does not grow with
+            // copies x file size.
+            let per_chunk = ((2 * options.rows_per_group) / k).max(1);
+            for (chunk_no, chunk) in windows.chunks(per_chunk).enumerate() {
+                let first_window = window_start[b] + (chunk_no * per_chunk) as u64;
                 let clock = std::time::Instant::now();
-                let base = read_file(&path, None)?;
-                stats.read_seconds += clock.elapsed().as_secs_f64();
-                let clock = std::time::Instant::now();
-                let mut spilled: Vec<RecordBatch> = Vec::new();
-                for (sp, batches) in &spill_files[b] {
-                    spilled.extend(read_spill_batches(sp, batches)?);
+                let mut rows = Vec::with_capacity(chunk.len() * k);
+                for win in chunk {
+                    for step in 0..k {
+                        rows.push(index.row(win.episode, win.t + step as u32)?);
+                    }
                 }
-                stats.spill_seconds += clock.elapsed().as_secs_f64();
-                let index = RowIndex::new(&base, &path);
-                // Output batches of about two row groups, so that memory does not grow with
-                // copies x file size.
-                let per_chunk = ((2 * options.rows_per_group) / k).max(1);
-                for (chunk_no, chunk) in windows.chunks(per_chunk).enumerate() {
-                    let first_window = window_start[b] + (chunk_no * per_chunk) as u64;
+                // The state columns are copied once, straight from the base rows, into buffers
+                // whose entity slices the donors then overwrite; the other columns are taken.
+                let mut state: Vec<StateColumn> = columns.iter().map(|(name, slices)| StateColumn::gather(&base, name, slices.clone(), &rows)).collect();
+                stats.take_seconds += clock.elapsed().as_secs_f64();
+                let row0 = first_window * k as u64;
+                let row_end = row0 + rows.len() as u64;
+                for all in &spilled {
                     let clock = std::time::Instant::now();
-                    let mut rows = Vec::with_capacity(chunk.len() * k);
-                    for win in chunk {
-                        for step in 0..k {
-                            rows.push(index.row(win.episode, win.t + step as u32)?);
-                        }
+                    // Spilled rows are in output-row order: this chunk's are one range.
+                    let out = all.column(0).as_primitive::<UInt64Type>().values();
+                    let (lo, hi) = (out.partition_point(|&r| r < row0), out.partition_point(|&r| r < row_end));
+                    if lo == hi {
+                        continue;
                     }
-                    // The state columns are copied once, straight from the base rows, into buffers
-                    // whose entity slices the donors then overwrite; the other columns are taken.
-                    let mut state: Vec<StateColumn> = columns.iter().map(|(name, slices)| StateColumn::gather(&base, name, slices.clone(), &rows)).collect();
-                    stats.take_seconds += clock.elapsed().as_secs_f64();
-                    let row0 = first_window * k as u64;
-                    let row_end = row0 + rows.len() as u64;
-                    for all in &spilled {
-                        let clock = std::time::Instant::now();
-                        // Spilled rows are in output-row order: this chunk's are one range.
-                        let out = all.column(0).as_primitive::<UInt64Type>().values();
-                        let (lo, hi) = (out.partition_point(|&r| r < row0), out.partition_point(|&r| r < row_end));
-                        if lo == hi {
-                            continue;
-                        }
-                        let donors = all.slice(lo, hi - lo);
-                        let out_rows = donors.column(0).as_primitive::<UInt64Type>();
-                        let ents = donors.column(1).as_primitive::<UInt16Type>();
-                        for col in state.iter_mut() {
-                            let src = donors.column_by_name(col.name).expect("spill files hold every state column");
-                            col.splice_from(src, out_rows, ents, row0);
-                        }
-                        stats.splice_seconds += clock.elapsed().as_secs_f64();
+                    let donors = all.slice(lo, hi - lo);
+                    let out_rows = donors.column(0).as_primitive::<UInt64Type>();
+                    let ents = donors.column(1).as_primitive::<UInt16Type>();
+                    for col in state.iter_mut() {
+                        let src = donors.column_by_name(col.name).expect("spill files hold every state column");
+                        col.splice_from(src, out_rows, ents, row0);
                     }
-                    let clock = std::time::Instant::now();
-                    let rows = UInt32Array::from(rows);
-                    let mut taken: Vec<ArrayRef> = Vec::with_capacity(base.num_columns());
-                    for (field, column) in base.schema().fields().iter().zip(base.columns()) {
-                        taken.push(match state.iter().position(|c| c.name == field.name()) {
-                            Some(i) => state.swap_remove(i).into_array(field),
-                            None => take(column, &rows, None).map_err(arrow_err(&path))?,
-                        });
-                    }
-                    let mut cf = RecordBatch::try_new(base.schema(), taken).map_err(arrow_err(&path))?;
-                    stats.take_seconds += clock.elapsed().as_secs_f64();
-                    let clock = std::time::Instant::now();
-                    if has_goal {
-                        cf = recompute_goals(spec, cf).map_err(arrow_err(&path))?;
-                    }
-                    // Provenance columns.
-                    let n = chunk.len() * k;
-                    let mut window_ids = UInt64Builder::with_capacity(n);
-                    let mut steps = UInt32Builder::with_capacity(n);
-                    let mut copies = UInt32Builder::with_capacity(n);
-                    let mut names = ListBuilder::new(StringBuilder::new());
-                    let mut donor_eps = ListBuilder::new(UInt64Builder::new());
-                    let mut donor_ts = ListBuilder::new(UInt32Builder::new());
-                    for (i, win) in chunk.iter().enumerate() {
-                        for step in 0..k {
-                            window_ids.append_value(first_window + i as u64);
-                            steps.append_value(step as u32);
-                            copies.append_value(win.copy);
-                            for s in &plan[win.swaps.clone()] {
-                                names.values().append_value(&objects[s.entity as usize]);
-                                donor_eps.values().append_value(s.donor_episode);
-                                donor_ts.values().append_value(s.donor_t + step as u32);
-                            }
-                            names.append(true);
-                            donor_eps.append(true);
-                            donor_ts.append(true);
-                        }
-                        stats.swapped_entity_windows += win.swaps.len() as u64;
-                    }
-                    let mut cols = cf.columns().to_vec();
-                    cols.push(Arc::new(window_ids.finish()));
-                    cols.push(Arc::new(steps.finish()));
-                    cols.push(Arc::new(copies.finish()));
-                    cols.push(Arc::new(names.finish()));
-                    cols.push(Arc::new(donor_eps.finish()));
-                    cols.push(Arc::new(donor_ts.finish()));
-                    let out_batch = RecordBatch::try_new(schema.clone(), cols).map_err(arrow_err(&path))?;
-                    stats.windows += chunk.len() as u64;
-                    stats.rows += n as u64;
                     stats.splice_seconds += clock.elapsed().as_secs_f64();
-                    if tx.send(out_batch).is_err() {
-                        // The writer stopped on an error; it is reported below.
-                        return Ok(());
+                }
+                let clock = std::time::Instant::now();
+                let rows = UInt32Array::from(rows);
+                let mut taken: Vec<ArrayRef> = Vec::with_capacity(base.num_columns());
+                for (field, column) in base.schema().fields().iter().zip(base.columns()) {
+                    taken.push(match state.iter().position(|c| c.name == field.name()) {
+                        Some(i) => state.swap_remove(i).into_array(field),
+                        None => take(column, &rows, None).map_err(arrow_err(&path))?,
+                    });
+                }
+                let mut cf = RecordBatch::try_new(base.schema(), taken).map_err(arrow_err(&path))?;
+                stats.take_seconds += clock.elapsed().as_secs_f64();
+                let clock = std::time::Instant::now();
+                if has_goal {
+                    cf = recompute_goals(spec, cf).map_err(arrow_err(&path))?;
+                }
+                // Provenance columns.
+                let n = chunk.len() * k;
+                let mut window_ids = UInt64Builder::with_capacity(n);
+                let mut steps = UInt32Builder::with_capacity(n);
+                let mut copies = UInt32Builder::with_capacity(n);
+                let mut names = ListBuilder::new(StringBuilder::new());
+                let mut donor_eps = ListBuilder::new(UInt64Builder::new());
+                let mut donor_ts = ListBuilder::new(UInt32Builder::new());
+                for (i, win) in chunk.iter().enumerate() {
+                    for step in 0..k {
+                        window_ids.append_value(first_window + i as u64);
+                        steps.append_value(step as u32);
+                        copies.append_value(win.copy);
+                        for s in &plan[win.swaps.clone()] {
+                            names.values().append_value(&objects[s.entity as usize]);
+                            donor_eps.values().append_value(s.donor_episode);
+                            donor_ts.values().append_value(s.donor_t + step as u32);
+                        }
+                        names.append(true);
+                        donor_eps.append(true);
+                        donor_ts.append(true);
                     }
+                    stats.swapped_entity_windows += win.swaps.len() as u64;
+                }
+                let mut cols = cf.columns().to_vec();
+                cols.push(Arc::new(window_ids.finish()));
+                cols.push(Arc::new(steps.finish()));
+                cols.push(Arc::new(copies.finish()));
+                cols.push(Arc::new(names.finish()));
+                cols.push(Arc::new(donor_eps.finish()));
+                cols.push(Arc::new(donor_ts.finish()));
+                let out_batch = RecordBatch::try_new(schema.clone(), cols).map_err(arrow_err(&path))?;
+                stats.windows += chunk.len() as u64;
+                stats.rows += n as u64;
+                stats.splice_seconds += clock.elapsed().as_secs_f64();
+                if tx.send(out_batch).is_err() {
+                    // The writer stopped on an error; write_behind reports it.
+                    return Ok(());
                 }
             }
-            Ok(())
-        };
-        let spliced = splice_all();
-        drop(tx);
-        let written = writing.join().expect("the writer thread does not panic")?;
-        Ok((written, spliced))
+        }
+        Ok(())
     })?;
-    finished?;
     pb.finish_and_clear();
     let clock = std::time::Instant::now();
     writer.set_stat("windows", stats.windows.into());

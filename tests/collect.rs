@@ -6,9 +6,9 @@
 use arrow::array::{AsArray, RecordBatch};
 use arrow::datatypes::{Float32Type, Float64Type, UInt32Type, UInt64Type};
 use caiac_integration_tests::*;
-use caiac_pipeline::collect::{self, CollectConfig};
+use caiac_pipeline::stages::collect::{self, CollectConfig};
 use caiac_pipeline::sim::{self, FetchEnv, InitMode, SimState};
-use caiac_pipeline::table::{TableOptions, read_table};
+use caiac_pipeline::data::table::{TableOptions, read_table};
 use caiac_schemas::{EnvSpec, TransitionsLayout};
 use std::path::Path;
 
@@ -66,7 +66,7 @@ fn table_rows_replay_in_the_simulator() {
     let b = concat(&batches);
     assert_eq!(b.num_rows() as u64, m.rows);
     assert_eq!(TransitionsLayout::from_schema(&b.schema()).unwrap(), TransitionsLayout::for_spec(&spec, true));
-    let task = collect::task_for_spec(&spec).unwrap();
+    let task = caiac_pipeline::sim::task_for_spec(&spec).unwrap();
     let model = sim::load_model(task.n_cubes).unwrap();
     let mut env = FetchEnv::new(&model, task).unwrap();
     let mut max_err = 0.0f32;

@@ -5,8 +5,8 @@
 use arrow::array::{AsArray, RecordBatch};
 use arrow::datatypes::{Float32Type, UInt32Type, UInt64Type};
 use caiac_integration_tests::*;
-use caiac_pipeline::ingest::{self, Format, IngestConfig, IngestError};
-use caiac_pipeline::table::{Manifest, TableOptions, read_table};
+use caiac_pipeline::stages::ingest::{self, Format, IngestConfig, IngestError};
+use caiac_pipeline::data::table::{Manifest, TableOptions, read_table};
 use caiac_schemas::{EnvSpec, TransitionsLayout};
 use std::path::Path;
 

@@ -47,10 +47,10 @@ fn write_job(dir: &Path, name: &str, text: &str) -> PathBuf {
 fn outputs(dir: &Path) -> Vec<(String, String)> {
     let mut out = Vec::new();
     for t in ["transitions", "oracle", "influence", "swap_plan", "counterfactuals", "validation"] {
-        out.push((t.to_string(), caiac_pipeline::table::Manifest::load(&dir.join(t)).unwrap().content_hash()));
+        out.push((t.to_string(), caiac_pipeline::data::table::Manifest::load(&dir.join(t)).unwrap().content_hash()));
     }
     for f in ["model/model.safetensors", "calibration.json", "report/summary.json"] {
-        out.push((f.to_string(), caiac_pipeline::table::sha256_file(&dir.join(f)).unwrap()));
+        out.push((f.to_string(), caiac_pipeline::data::table::sha256_file(&dir.join(f)).unwrap()));
     }
     out
 }
@@ -63,7 +63,7 @@ fn assert_clean(dir: &Path) {
         assert!(!name.ends_with(".tmp") && !name.ends_with(".spill") && !name.ends_with(".old"), "leftover {name}");
         let path = entry.path();
         if path.join("manifest.json").exists() {
-            let m = caiac_pipeline::table::Manifest::load(&path).unwrap();
+            let m = caiac_pipeline::data::table::Manifest::load(&path).unwrap();
             for f in std::fs::read_dir(&path).unwrap().flatten() {
                 let n = f.file_name().to_string_lossy().into_owned();
                 let listed = m.files.iter().any(|x| x.path == n) || n == "manifest.json" || (name == "influence" && m.files.iter().any(|x| x.path.replace(".parquet", ".json") == n));
@@ -172,7 +172,7 @@ fn bad_job_files_name_the_key() {
 fn obs_by_key(dir: &Path) -> std::collections::HashMap<(u64, u32), (Vec<f32>, Vec<f32>)> {
     use arrow::array::AsArray;
     use arrow::datatypes::{Float32Type, UInt32Type, UInt64Type};
-    let (_, batches) = caiac_pipeline::table::read_table(dir).unwrap();
+    let (_, batches) = caiac_pipeline::data::table::read_table(dir).unwrap();
     let mut out = std::collections::HashMap::new();
     for b in &batches {
         let ep = b.column_by_name("episode").unwrap().as_primitive::<UInt64Type>();
@@ -201,7 +201,7 @@ fn counterfactuals_of_collected_data_and_support_growth() {
     assert_eq!(caiac(&["run", job.to_str().unwrap()]), 0);
     let spec = caiac_schemas::EnvSpec::builtin("push2").unwrap();
     let base = obs_by_key(&dir.join("transitions"));
-    let (m, cfs) = caiac_pipeline::table::read_table(&dir.join("counterfactuals")).unwrap();
+    let (m, cfs) = caiac_pipeline::data::table::read_table(&dir.join("counterfactuals")).unwrap();
     assert!(m.rows > 100, "the tiny job makes counterfactuals ({} rows)", m.rows);
     for b in &cfs {
         let ep = b.column_by_name("episode").unwrap().as_primitive::<UInt64Type>();
@@ -228,7 +228,7 @@ fn counterfactuals_of_collected_data_and_support_growth() {
         }
     }
     // The swap plan is queryable with the other tables.
-    let rows = caiac_pipeline::sql::query(&dir, "SELECT count(*) AS n FROM swap_plan p JOIN influence i ON i.episode = p.donor_episode AND i.t = p.donor_t AND i.entity = p.entity WHERE i.controlled").unwrap();
+    let rows = caiac_pipeline::data::sql::query(&dir, "SELECT count(*) AS n FROM swap_plan p JOIN influence i ON i.episode = p.donor_episode AND i.t = p.donor_t AND i.entity = p.entity WHERE i.controlled").unwrap();
     let n = arrow::compute::cast(rows[0].column(0), &arrow::datatypes::DataType::Int64).unwrap();
     assert_eq!(n.as_primitive::<arrow::datatypes::Int64Type>().value(0), 0, "no donor step is controlled");
 

@@ -14,12 +14,12 @@ fn job_tables_are_queryable_by_name() {
     // A leftover of an interrupted write is not a table and is not read.
     std::fs::create_dir_all(job.join(".influence.tmp")).unwrap();
 
-    let b = caiac_pipeline::sql::query(job, "SELECT count(*) AS n, count(DISTINCT episode) AS e FROM transitions").unwrap();
+    let b = caiac_pipeline::data::sql::query(job, "SELECT count(*) AS n, count(DISTINCT episode) AS e FROM transitions").unwrap();
     assert_eq!(b[0].column(0).as_primitive::<Int64Type>().value(0), 500);
     assert_eq!(b[0].column(1).as_primitive::<Int64Type>().value(0), 5);
 
     let q = "SELECT CAST(entity AS VARCHAR) AS entity, avg(CAST(influenced AS DOUBLE)) AS f FROM oracle GROUP BY 1 ORDER BY 1";
-    let b = caiac_pipeline::sql::query(job, q).unwrap();
+    let b = caiac_pipeline::data::sql::query(job, q).unwrap();
     let b = arrow::compute::concat_batches(&b[0].schema(), &b).unwrap();
     let names = arrow::compute::cast(b.column(0), &arrow::datatypes::DataType::Utf8).unwrap();
     assert_eq!(names.as_string::<i32>().value(0), "agent");
@@ -28,7 +28,7 @@ fn job_tables_are_queryable_by_name() {
 
     // Joins across tables work on the shared keys.
     let q = "SELECT count(*) FROM oracle o JOIN transitions t ON o.episode = t.episode AND o.t = t.t";
-    let b = caiac_pipeline::sql::query(job, q).unwrap();
+    let b = caiac_pipeline::data::sql::query(job, q).unwrap();
     assert_eq!(b[0].column(0).as_primitive::<Int64Type>().value(0), 180);
 
     // The command prints, or writes CSV / Parquet.

@@ -1,7 +1,7 @@
 //! Benchmarks behind `caiac bench`: figures printed for the notes, never asserted in tests.
 
-use crate::model::WorldModel;
-use crate::score::{Precision, ScoringNet, score_many, score_many_timed, score_states};
+use crate::engines::world_model::WorldModel;
+use crate::engines::scoring::{Precision, ScoringNet, score_many, score_many_timed, score_states};
 use crate::sim::Rng;
 use caiac_schemas::EnvSpec;
 use serde::Serialize;
@@ -47,10 +47,10 @@ pub fn mlp_flops(obs_dim: usize, action_dim: usize, hidden: &[usize], out: usize
 /// Scores `states` random states of `spec` with a freshly initialized model of the spec's
 /// architecture (throughput does not depend on the weights).
 pub fn score_throughput(spec: &EnvSpec, precision: Precision, states: usize, k: usize, batch_states: usize) -> ScoreBench {
-    let (predicted, _) = crate::model::output_layout(spec);
+    let (predicted, _) = crate::engines::world_model::output_layout(spec);
     let in_dim = spec.obs_dim + spec.action_dim;
     let model = WorldModel::new(spec.obs_dim, spec.action_dim, &predicted, true, &spec.model.hidden, &vec![0.0; in_dim], &vec![1.0; in_dim], Device::Cpu);
-    let card = crate::model::ModelCard::untrained(spec);
+    let card = crate::engines::world_model::ModelCard::untrained(spec);
     let net = ScoringNet::new(&model, precision);
     let mut rng = Rng::seed_from_u64(1);
     let obs: Vec<f32> = (0..states * spec.obs_dim).map(|_| rng.uniform(-0.5, 0.5) as f32).collect();
@@ -59,7 +59,7 @@ pub fn score_throughput(spec: &EnvSpec, precision: Precision, states: usize, k: 
     let warm = batch_states.min(states);
     score_many(&net, &card, spec, &obs[..warm * spec.obs_dim], &keys[..warm], k, 0, batch_states, Device::Cpu);
     // One batch's model outputs for timing the estimator alone, below.
-    let (mu, v) = crate::score::model_outputs(&net, spec, &obs[..warm * spec.obs_dim], &keys[..warm], k, 0, Device::Cpu);
+    let (mu, v) = crate::engines::scoring::model_outputs(&net, spec, &obs[..warm * spec.obs_dim], &keys[..warm], k, 0, Device::Cpu);
     // The path `caiac score` takes, with the time per step summed over its workers.
     let started = Instant::now();
     let (_, times) = score_many_timed(&net, &card, spec, &obs, &keys, k, 0, batch_states, Device::Cpu);
@@ -70,7 +70,7 @@ pub fn score_throughput(spec: &EnvSpec, precision: Precision, states: usize, k: 
     let estimator_us_per_state = (0..5)
         .map(|_| {
             let started = Instant::now();
-            std::hint::black_box(crate::score::cai_of_outputs(&card, &mu, &v, warm, k, false));
+            std::hint::black_box(crate::engines::scoring::cai_of_outputs(&card, &mu, &v, warm, k, false));
             started.elapsed().as_secs_f64() * 1e6 / warm as f64
         })
         .fold(f64::INFINITY, f64::min);
@@ -123,15 +123,15 @@ pub fn peak_rss_mib() -> f64 {
 /// columns) and a matching influence table for the augmentation benchmark: each object is
 /// controlled during one random contact interval of 5-30 steps per episode and uncontrolled
 /// elsewhere, so windows of any length up to ~episode length qualify.
-pub fn synthetic_augment_inputs(spec: &EnvSpec, dir: &std::path::Path, episodes: u64, len: usize, seed: u64, options: crate::table::TableOptions) -> Result<(), crate::table::TableError> {
-    use crate::episodes::{episodes_to_batch, random_episode};
-    use crate::table::{TableError, TableOptions, TableWriter};
+pub fn synthetic_augment_inputs(spec: &EnvSpec, dir: &std::path::Path, episodes: u64, len: usize, seed: u64, options: crate::data::table::TableOptions) -> Result<(), crate::data::table::TableError> {
+    use crate::data::episodes::{episodes_to_batch, random_episode};
+    use crate::data::table::{TableError, TableOptions, TableWriter};
     use caiac_schemas::TransitionsLayout;
     let layout = TransitionsLayout::for_spec(spec, true);
     let schema = layout.schema_with_metadata(spec, "bench:synthetic");
     let mut rng = Rng::seed_from_u64(seed);
     let mut tw = TableWriter::create(&dir.join("transitions"), "transitions", schema.clone(), options)?;
-    let ischema = crate::score::influence_schema(spec, "bench:synthetic", "synthetic");
+    let ischema = crate::data::influence::influence_schema(spec, "bench:synthetic", "synthetic");
     let mut iw = TableWriter::create(&dir.join("influence"), "influence", ischema.clone(), TableOptions { rows_per_file: options.rows_per_file * spec.entities.len(), ..options })?;
     let names: Vec<String> = spec.entities.iter().map(|e| e.name.clone()).collect();
     let invalid = |message: String| TableError::Invalid { path: dir.to_path_buf(), message };
@@ -156,7 +156,7 @@ pub fn synthetic_augment_inputs(spec: &EnvSpec, dir: &std::path::Path, episodes:
         }
         tw.write_episodes(&episodes_to_batch(&layout, &schema, &eps).map_err(invalid)?)?;
         let cai: Vec<f32> = controlled.iter().map(|&c| if c { 1.0 } else { 0.0 }).collect();
-        iw.write_episodes(&crate::score::influence_batch(&ischema, &names, &keys, cai.clone(), cai, controlled).map_err(|e| invalid(e.to_string()))?)?;
+        iw.write_episodes(&crate::data::influence::influence_batch(&ischema, &names, &keys, cai.clone(), cai, controlled).map_err(|e| invalid(e.to_string()))?)?;
     }
     tw.finish()?;
     iw.finish()?;
@@ -175,17 +175,17 @@ pub struct CopyBench {
     pub write_seconds: f64,
 }
 
-/// Reads every file of the table at `src` with [`crate::table::read_file`] and writes its rows
-/// to a new table at `dst` with [`crate::table::TableWriter`], a writer thread encoding the
+/// Reads every file of the table at `src` with [`crate::data::table::read_file`] and writes its rows
+/// to a new table at `dst` with [`crate::data::table::TableWriter`], a writer thread encoding the
 /// previous file while the next is read (as augment's materialization does).
-pub fn table_copy(src: &std::path::Path, dst: &std::path::Path, options: crate::table::TableOptions) -> Result<CopyBench, crate::table::TableError> {
-    use crate::table::{Manifest, TableWriter, file_schema, read_file};
+pub fn table_copy(src: &std::path::Path, dst: &std::path::Path, options: crate::data::table::TableOptions) -> Result<CopyBench, crate::data::table::TableError> {
+    use crate::data::table::{Manifest, TableWriter, file_schema, read_file};
     let manifest = Manifest::load(src)?;
-    let first = src.join(&manifest.files.first().ok_or_else(|| crate::table::TableError::Invalid { path: src.to_path_buf(), message: "the table has no files".into() })?.path);
+    let first = src.join(&manifest.files.first().ok_or_else(|| crate::data::table::TableError::Invalid { path: src.to_path_buf(), message: "the table has no files".into() })?.path);
     let writer = TableWriter::create(dst, &manifest.table, file_schema(&first)?, options)?;
     let started = Instant::now();
     let mut read_seconds = 0.0;
-    let (writer, write_seconds) = writer.write_behind(|tx| -> Result<(), crate::table::TableError> {
+    let (writer, write_seconds) = writer.write_behind(|tx| -> Result<(), crate::data::table::TableError> {
         for f in &manifest.files {
             let clock = Instant::now();
             let batch = read_file(&src.join(&f.path), None)?;

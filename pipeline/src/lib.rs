@@ -1,31 +1,24 @@
-//! The stages of the CAIAC pipeline. Each stage is a function of its input tables and its
-//! config, writing Parquet tables with a manifest (see [`table`]).
+//! The CAIAC pipeline in layers; each layer imports only the layers listed after it.
 //!
-//! - [`ingest`]: raw datasets (D4RL HDF5, Minari, NumPy `.npz`) into the transitions table.
-//! - [`collect`]: our MuJoCo scene ([`sim`]) with scripted experts into the transitions table.
-//! - [`oracle`]: exact influence ground truth from the simulator.
-//! - [`episodes`]: in-memory episodes and their Arrow form.
-//! - [`table`]: atomic, manifest-carrying table directories.
-//! - [`native`]: checks that libtorch and libmujoco load.
+//! - [`stages`]: ingest, collect, oracle, calibrate, score, augment, validate, report. Each is a
+//!   function of its input tables and its config, writing Parquet tables with a manifest.
+//! - [`engines`]: the Gaussian world model, the scoring forward pass, the CAI estimator and
+//!   the metrics, shared by the stages.
+//! - [`data`]: table directories and manifests, the tables' formats, typed column access,
+//!   episodes, SQL over a job directory.
+//! - [`sim`]: the MuJoCo scene, its tasks and scripted experts.
+//! - [`error`]: whose fault an error is (the exit code).
+//!
+//! [`bench`] measures throughput; [`native`] checks that libtorch and libmujoco load.
+//! `docs/METHOD.md` says what the code computes, formula by formula.
 
-pub mod augment;
 pub mod bench;
-pub mod calibrate;
-pub mod cai;
-pub mod collect;
-pub mod episodes;
-pub mod ingest;
-pub mod metrics;
-pub mod mlp_cpu;
-pub mod model;
+pub mod data;
+pub mod engines;
+pub mod error;
 pub mod native;
-pub mod oracle;
-pub mod score;
 pub mod sim;
-pub mod sql;
-pub mod report;
-pub mod table;
-pub mod validate;
+pub mod stages;
 
 /// Keeps large activation buffers on the heap instead of mapping and unmapping them for every
 /// forward pass: glibc mmaps allocations above its threshold (128 KiB by default, adapting

@@ -19,6 +19,7 @@ pub mod expert;
 pub mod rng;
 pub mod rollout;
 pub mod scene;
+pub mod task;
 
 #[cfg(test)]
 mod tests;
@@ -27,6 +28,7 @@ pub use env::{
     FetchEnv, InitMode, SimError, SimState, TaskKind, TaskSpec, clip_action, load_model, obs_dim, quat_to_euler,
 };
 pub use expert::{ObsView, PickLiftExpert, Policy, PushExpert, RandomPolicy};
-pub use rng::{Rng, episode_seed};
+pub use rng::{Rng, episode_seed, sample_indices};
 pub use rollout::{EpisodeSummary, Transition, run_episode};
 pub use scene::{SceneConfig, scene_xml};
+pub use task::{SpecError, task_for_spec};

@@ -103,3 +103,18 @@ impl Rng {
         }
     }
 }
+
+/// Uniformly samples `m` distinct indices of `0..n` (Floyd's algorithm), sorted.
+pub fn sample_indices(n: usize, m: usize, rng: &mut Rng) -> Vec<usize> {
+    if m >= n {
+        return (0..n).collect();
+    }
+    let mut chosen = std::collections::BTreeSet::new();
+    for j in n - m..n {
+        let r = rng.below(j as u64 + 1) as usize;
+        if !chosen.insert(r) {
+            chosen.insert(j);
+        }
+    }
+    chosen.into_iter().collect()
+}

@@ -14,9 +14,11 @@
 //! noise, `rollouts` times; fit a Gaussian to the final predicted dims (every entity's
 //! `predicted` slices) with covariance `S + ridge I`; score the window's recorded final state.
 
-use crate::oracle::sample_indices;
+use crate::data::validation::METHODS;
+use crate::engines::metrics::quantile;
+use crate::sim::sample_indices;
 use crate::sim::{self, FetchEnv, Rng, SimState};
-use crate::table::{Manifest, TableError, TableOptions, TableWriter, io_err, read_file};
+use crate::data::table::{Manifest, TableError, TableOptions, TableWriter, io_err, read_file};
 use arrow::array::{Array, ArrayRef, AsArray, DictionaryArray, Float64Array, Int32Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
 use arrow::datatypes::{DataType, Field, Float32Type, Float64Type, Int32Type, Schema, UInt32Type, UInt64Type};
 use caiac_schemas::EnvSpec;
@@ -52,7 +54,6 @@ pub enum ValidateError {
     Table(#[from] TableError),
 }
 
-pub const METHODS: [&str; 3] = ["real", "caiac", "random_swap"];
 
 /// Distribution of one method's log-likelihoods.
 #[derive(Debug, Clone, Serialize)]
@@ -136,7 +137,7 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
     if cfg.sample == 0 || cfg.rollouts < 2 {
         return Err(ValidateError::Config("--sample must be positive and --rollouts at least 2".into()));
     }
-    let task = crate::collect::task_for_spec(spec).map_err(|e| ValidateError::Config(e.to_string()))?;
+    let task = sim::task_for_spec(spec).map_err(|e| ValidateError::Config(e.to_string()))?;
     if spec.action_dim != 4 {
         return Err(ValidateError::Config(format!("env spec `{}` has action_dim {}, the fetch_cubes scene takes 4", spec.name, spec.action_dim)));
     }
@@ -317,17 +318,6 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
     Ok(ValidateSummary { window: k, methods, seconds: started.elapsed().as_secs_f64() })
 }
 
-/// Quantile by linear interpolation between order statistics (NaN for no values).
-pub fn quantile(values: &[f64], q: f64) -> f64 {
-    if values.is_empty() {
-        return f64::NAN;
-    }
-    let mut v = values.to_vec();
-    v.sort_by(f64::total_cmp);
-    let pos = q * (v.len() - 1) as f64;
-    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
-    v[lo] + (v[hi] - v[lo]) * (pos - lo as f64)
-}
 
 /// Log-density of `x` under the maximum-likelihood Gaussian of `samples` with `ridge` added to
 /// the covariance's diagonal (Cholesky factorization).

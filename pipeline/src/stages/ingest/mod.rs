@@ -18,8 +18,8 @@ mod hdf5util;
 pub mod minari;
 pub mod npz;
 
-use crate::episodes::{Episode, episodes_to_batch};
-use crate::table::{Manifest, TableError, TableOptions, TableWriter};
+use crate::data::episodes::{Episode, episodes_to_batch};
+use crate::data::table::{Manifest, TableError, TableOptions, TableWriter};
 use caiac_schemas::{EnvSpec, TransitionsLayout};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};

@@ -7,15 +7,16 @@
 //! atomically (temporary name, then rename) and records its state only afterwards, so a job
 //! killed at any point redoes at most the interrupted stage (scoring resumes shard by shard).
 
-use caiac_pipeline::augment::{self, AugmentConfig};
-use caiac_pipeline::calibrate;
-use caiac_pipeline::collect::{self, CollectConfig};
-use caiac_pipeline::model::{self, TrainConfig};
-use caiac_pipeline::oracle::{self, OracleConfig};
-use caiac_pipeline::report::{self, ReportConfig};
-use caiac_pipeline::score::{self, Precision, ScoreConfig};
-use caiac_pipeline::table::{Manifest, TableOptions, sha256_file};
-use caiac_pipeline::validate::{self, ValidateConfig};
+use caiac_pipeline::stages::augment::{self, AugmentConfig};
+use caiac_pipeline::stages::calibrate;
+use caiac_pipeline::stages::collect::{self, CollectConfig};
+use caiac_pipeline::engines::world_model::{self as model, TrainConfig};
+use caiac_pipeline::stages::oracle::{self, OracleConfig};
+use caiac_pipeline::stages::report::{self, ReportConfig};
+use caiac_pipeline::engines::scoring::Precision;
+use caiac_pipeline::stages::score::{self, ScoreConfig};
+use caiac_pipeline::data::table::{Manifest, TableOptions, sha256_file};
+use caiac_pipeline::stages::validate::{self, ValidateConfig};
 use caiac_schemas::EnvSpec;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};

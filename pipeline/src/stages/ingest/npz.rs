@@ -7,7 +7,7 @@
 //! episode is truncated (time limit).
 
 use super::{ColumnKeys, InputError, Locator, ReadResult, check_finite, keep_obs_dims, source_obs_dim};
-use crate::episodes::Episode;
+use crate::data::episodes::Episode;
 use caiac_schemas::{EnvSpec, TransitionsLayout};
 use npyz::npz::NpzArchive;
 use npyz::{DType, TypeChar};

@@ -24,7 +24,7 @@ pub fn job_tables(dir: &Path) -> Result<Vec<(String, PathBuf)>, SqlError> {
     for entry in entries.flatten() {
         let path = entry.path();
         let name = entry.file_name().to_string_lossy().into_owned();
-        if path.is_dir() && !name.starts_with('.') && path.join(crate::table::MANIFEST).exists() {
+        if path.is_dir() && !name.starts_with('.') && path.join(crate::data::table::MANIFEST).exists() {
             tables.push((name, path));
         }
     }

@@ -5,8 +5,8 @@
 
 pub mod job;
 
-use caiac_pipeline::ingest::{self, Format, IngestConfig, IngestError};
-use caiac_pipeline::table::TableOptions;
+use caiac_pipeline::stages::ingest::{self, Format, IngestConfig, IngestError};
+use caiac_pipeline::data::table::TableOptions;
 use caiac_schemas::EnvSpec;
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
@@ -542,7 +542,7 @@ fn execute(cli: Cli) -> Result<(), Failure> {
             Ok(())
         }
         Command::Collect(a) => {
-            use caiac_pipeline::collect::{self, CollectConfig, CollectError};
+            use caiac_pipeline::stages::collect::{self, CollectConfig, CollectError};
             let spec = load_spec(&a.env)?;
             let config = CollectConfig {
                 episodes: a.episodes,
@@ -573,7 +573,7 @@ fn execute(cli: Cli) -> Result<(), Failure> {
             Ok(())
         }
         Command::Oracle(a) => {
-            use caiac_pipeline::oracle::{self, OracleConfig, OracleError};
+            use caiac_pipeline::stages::oracle::{self, OracleConfig, OracleError};
             let spec = load_spec(&a.env)?;
             let config = OracleConfig { data: a.data, sample: a.sample, actions: a.actions, epsilon: a.epsilon, seed: a.seed, out: a.out };
             let m = oracle::run(&spec, &config).map_err(|e| match e {
@@ -589,7 +589,7 @@ fn execute(cli: Cli) -> Result<(), Failure> {
             Ok(())
         }
         Command::TrainModel(a) => {
-            use caiac_pipeline::model::{self, ModelError, TrainConfig};
+            use caiac_pipeline::engines::world_model::{self as model, ModelError, TrainConfig};
             let spec = load_spec(&a.env)?;
             let mut cfg = TrainConfig::for_spec(&spec, a.steps);
             if let Some(lr) = a.lr {
@@ -627,7 +627,7 @@ fn execute(cli: Cli) -> Result<(), Failure> {
             Ok(())
         }
         Command::Score(a) => {
-            use caiac_pipeline::score::{self, ScoreConfig, ScoreError};
+            use caiac_pipeline::stages::score::{self, ScoreConfig, ScoreError};
             let spec = load_spec(&a.env)?;
             let cfg = ScoreConfig {
                 model_dir: a.model,
@@ -662,9 +662,9 @@ fn execute(cli: Cli) -> Result<(), Failure> {
             Ok(())
         }
         Command::Calibrate { env, model, data, oracle, actions, seed, precision } => {
-            use caiac_pipeline::calibrate::{CalibrateError, calibrate};
+            use caiac_pipeline::stages::calibrate::{CalibrateError, calibrate};
             let spec = load_spec(&env)?;
-            let precision: caiac_pipeline::score::Precision = precision.parse().map_err(Failure::bad_input)?;
+            let precision: caiac_pipeline::engines::scoring::Precision = precision.parse().map_err(Failure::bad_input)?;
             let c = calibrate(&spec, &model, &data, &oracle, actions, seed, precision, tch::Device::Cpu).map_err(|e| match e {
                 CalibrateError::Model(m) => Failure::bad_input(m.to_string()),
                 CalibrateError::Table(t) => Failure::bad_input(t.to_string()),
@@ -683,7 +683,7 @@ fn execute(cli: Cli) -> Result<(), Failure> {
             Ok(())
         }
         Command::Augment(a) => {
-            use caiac_pipeline::augment::{self, AugmentConfig, AugmentError};
+            use caiac_pipeline::stages::augment::{self, AugmentConfig, AugmentError};
             let spec = load_spec(&a.env)?;
             let cfg = AugmentConfig {
                 data: a.data,
@@ -715,7 +715,7 @@ fn execute(cli: Cli) -> Result<(), Failure> {
             Ok(())
         }
         Command::Validate { env, dir, sample, rollouts, action_noise, ridge, seed } => {
-            use caiac_pipeline::validate::{self, ValidateConfig, ValidateError};
+            use caiac_pipeline::stages::validate::{self, ValidateConfig, ValidateError};
             let spec = load_spec(&env)?;
             let cfg = ValidateConfig { data: dir.join("transitions"), counterfactuals: dir.join("counterfactuals"), out: dir.join("validation"), sample, rollouts, action_noise, ridge, seed };
             let s = validate::run(&spec, &cfg).map_err(|e| match e {
@@ -730,8 +730,8 @@ fn execute(cli: Cli) -> Result<(), Failure> {
         }
         Command::Report { env, dir } => {
             let spec = load_spec(&env)?;
-            let cfg = caiac_pipeline::report::ReportConfig { job_dir: dir.clone(), job_name: dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(), support_sample: 1000, seed: 0 };
-            caiac_pipeline::report::run(&spec, &cfg).map_err(|e| Failure::failed(e.to_string()))?;
+            let cfg = caiac_pipeline::stages::report::ReportConfig { job_dir: dir.clone(), job_name: dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(), support_sample: 1000, seed: 0 };
+            caiac_pipeline::stages::report::run(&spec, &cfg).map_err(|e| Failure::failed(e.to_string()))?;
             println!("report written to {}", dir.join("report").display());
             Ok(())
         }
@@ -743,18 +743,18 @@ fn execute(cli: Cli) -> Result<(), Failure> {
         }
         Command::EvaluateInfluence { env, influence, oracle } => {
             let spec = load_spec(&env)?;
-            let e = caiac_pipeline::metrics::evaluate_influence(&influence, &oracle, &spec.agent().name)
+            let e = caiac_pipeline::engines::metrics::evaluate_influence(&influence, &oracle, &spec.agent().name)
                 .map_err(|e| Failure::bad_input(e.to_string()))?;
             let fmt = |a: Option<f64>| a.map(|x| format!("{x:.4}")).unwrap_or_else(|| "n/a (one class)".into());
             println!("ROC AUC of CAI vs the simulator oracle over {} object (state, entity) pairs: {}", e.pairs, fmt(e.auc_objects));
-            println!("ROC AUC vs the paper's ground truth (gripper within {} m of the object): {}", caiac_pipeline::metrics::PROXIMITY, fmt(e.auc_proximity));
+            println!("ROC AUC vs the paper's ground truth (gripper within {} m of the object): {}", caiac_pipeline::engines::metrics::PROXIMITY, fmt(e.auc_proximity));
             for (name, auc, n) in &e.per_entity {
                 println!("  {name:<10} {} ({n} pairs)", fmt(*auc));
             }
             Ok(())
         }
         Command::Sql { dir, out, query } => {
-            let batches = caiac_pipeline::sql::query(&dir, &query).map_err(|e| Failure::bad_input(e.to_string()))?;
+            let batches = caiac_pipeline::data::sql::query(&dir, &query).map_err(|e| Failure::bad_input(e.to_string()))?;
             match out {
                 None => {
                     let table = arrow::util::pretty::pretty_format_batches(&batches).map_err(|e| Failure::failed(e.to_string()))?;
@@ -765,7 +765,7 @@ fn execute(cli: Cli) -> Result<(), Failure> {
             Ok(())
         }
         Command::Bench(BenchCommand::Collect { env, episodes, expert_fraction, threads }) => {
-            use caiac_pipeline::collect::{self, CollectConfig};
+            use caiac_pipeline::stages::collect::{self, CollectConfig};
             let spec = load_spec(&env)?;
             let tmp = tempfile::Builder::new().prefix("caiac-bench-collect-").tempdir().map_err(|e| Failure::failed(format!("a temporary directory: {e}")))?;
             let dir = tmp.path().to_path_buf();
@@ -801,7 +801,7 @@ fn execute(cli: Cli) -> Result<(), Failure> {
             Ok(())
         }
         Command::Bench(BenchCommand::Augment { env, episodes, window, copies, dir, rows_per_file, memory_mib, copy_ceiling }) => {
-            use caiac_pipeline::{augment, bench};
+            use caiac_pipeline::{bench, stages::augment};
             let spec = load_spec(&env)?;
             // Without --dir, a temporary directory that is removed whatever happens (a failed run
             // can leave gigabytes).
@@ -872,7 +872,7 @@ fn execute(cli: Cli) -> Result<(), Failure> {
             let peak32 = bench::matmul_peak(tch::Kind::Float, 2048, 10);
             let peak16 = bench::matmul_peak(tch::Kind::BFloat16, 2048, 10);
             println!("matmul peak (2048^3, libtorch, {} threads): f32 {peak32:.0} GFLOP/s, bf16 {peak16:.0} GFLOP/s", tch::get_num_threads());
-            for (precision, peak) in [(caiac_pipeline::score::Precision::F32, peak32), (caiac_pipeline::score::Precision::Bf16, peak16), (caiac_pipeline::score::Precision::Bf16x3, peak16)] {
+            for (precision, peak) in [(caiac_pipeline::engines::scoring::Precision::F32, peak32), (caiac_pipeline::engines::scoring::Precision::Bf16, peak16), (caiac_pipeline::engines::scoring::Precision::Bf16x3, peak16)] {
                 let b = bench::score_throughput(&spec, precision, states, actions, batch_states);
                 println!(
                     "bench score {env} {:?}: {:.0} transitions/s ({} states, K={}, batch {}); CPU seconds: model {:.2} s, KL {:.2} s (the estimator alone on one idle thread: {:.1} us per state); {:.2} MFLOP/transition, model at {:.0} GFLOP/s = {:.0}% of the {:?} matmul peak{}; 2M transitions would take {:.1} min (one batch at a time on shared threads instead of one worker per thread: {:.0} transitions/s)",
@@ -888,7 +888,7 @@ fn execute(cli: Cli) -> Result<(), Failure> {
                     b.mlp_gflops,
                     100.0 * b.mlp_gflops / peak,
                     b.precision,
-                    if b.precision == caiac_pipeline::score::Precision::Bf16x3 { " (counting the model's FLOPs once; bf16x3's hidden-layer GEMMs do three times as many)" } else { "" },
+                    if b.precision == caiac_pipeline::engines::scoring::Precision::Bf16x3 { " (counting the model's FLOPs once; bf16x3's hidden-layer GEMMs do three times as many)" } else { "" },
                     2e6 / b.transitions_per_second / 60.0,
                     b.shared_threads_transitions_per_second
                 );

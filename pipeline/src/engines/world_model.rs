@@ -15,7 +15,7 @@
 //! A model directory holds `model.safetensors` (weights) and `card.json` ([`ModelCard`]:
 //! spec and data hashes, hyperparameters, input statistics, validation NLL per entity).
 
-use crate::table::{Manifest, TableError, read_table};
+use crate::data::table::{TableError, read_table};
 use arrow::array::{AsArray, RecordBatch};
 use arrow::datatypes::{Float32Type, UInt64Type};
 use caiac_schemas::EnvSpec;
@@ -392,7 +392,7 @@ pub fn train(spec: &EnvSpec, data_dir: &Path, model_dir: &Path, cfg: &TrainConfi
     }
     let started = std::time::Instant::now();
     let (manifest, batches) = read_table(data_dir)?;
-    check_table_spec(&manifest, spec, data_dir)?;
+    manifest.check_spec(spec, data_dir)?;
     let data = training_data(spec, &batches);
     drop(batches);
     let (predicted, ranges) = output_layout(spec);
@@ -528,7 +528,7 @@ pub fn train(spec: &EnvSpec, data_dir: &Path, model_dir: &Path, cfg: &TrainConfi
         val_nll: best.0,
         val_nll_per_entity: ranges.iter().map(|r| r.0.clone()).zip(best.1.iter().copied()).collect(),
         seconds: started.elapsed().as_secs_f64(),
-        weights_sha256: crate::table::sha256_file(&weights)?,
+        weights_sha256: crate::data::table::sha256_file(&weights)?,
     };
     let card_path = tmp.join(CARD);
     std::fs::write(&card_path, serde_json::to_string_pretty(&card).expect("card serializes") + "\n").map_err(|e| io(&card_path, e))?;
@@ -542,20 +542,6 @@ pub fn train(spec: &EnvSpec, data_dir: &Path, model_dir: &Path, cfg: &TrainConfi
     Ok(Trained { model, card })
 }
 
-/// Checks that a table was written for this env spec.
-pub fn check_table_spec(manifest: &Manifest, spec: &EnvSpec, dir: &Path) -> Result<(), ModelError> {
-    let hash = manifest.metadata.get(caiac_schemas::metadata::ENV_HASH);
-    if hash != Some(&spec.content_hash()) {
-        return Err(ModelError::Config(format!(
-            "{}: the table was written for env spec `{}` (hash {}), not for `{}` as loaded now; pass the spec it was made with or redo the table",
-            dir.display(),
-            manifest.metadata.get(caiac_schemas::metadata::ENV_NAME).map(String::as_str).unwrap_or("?"),
-            hash.map(String::as_str).unwrap_or("none"),
-            spec.name
-        )));
-    }
-    Ok(())
-}
 
 /// Loads a model directory written by [`train`].
 pub fn load(model_dir: &Path, device: Device) -> Result<(WorldModel, ModelCard), ModelError> {

@@ -14,7 +14,7 @@ pub mod plan;
 #[cfg(test)]
 mod tests;
 
-use crate::table::{Manifest, TableError, TableOptions, TableWriter, io_err};
+use crate::data::table::{Manifest, TableError, TableOptions, TableWriter, io_err};
 use arrow::array::{ArrayRef, AsArray, DictionaryArray, RecordBatch, StringArray};
 use arrow::compute::cast;
 use arrow::datatypes::{DataType, Field, Int32Type, Schema, SchemaRef, UInt64Type};
@@ -144,7 +144,7 @@ pub const SWAP_PLAN: &str = "swap_plan";
 /// (two objects, kappa 1, `caiac bench augment`): as one query, 4M candidates (2M transitions)
 /// ran but 8M failed to merge the final sort, and 40M (`--copies 10`) failed even in 3 GiB.
 /// In blocks of 1M, 2M transitions plan in 6.1-6.5 s at 1.42 GB peak, against 10.4 s and
-/// 2.2 GB as one query (both with the build sides as written, see [`crate::sql::bounded_session`]).
+/// 2.2 GB as one query (both with the build sides as written, see [`crate::data::sql::bounded_session`]).
 pub const PLAN_BLOCK_PER_GIB: u64 = 1_000_000;
 
 /// The block size for a memory limit: [`PLAN_BLOCK_PER_GIB`] per GiB, at least 100k.
@@ -174,7 +174,7 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
     let data = Manifest::load(&cfg.data)?;
     let influence = Manifest::load(&cfg.influence)?;
     for (m, dir) in [(&data, &cfg.data), (&influence, &cfg.influence)] {
-        crate::model::check_table_spec(m, spec, dir).map_err(|e| AugmentError::Config(e.to_string()))?;
+        m.check_spec(spec, dir)?;
     }
     if data.rows == 0 {
         return Err(AugmentError::Config(format!("{}: the transitions table holds no rows", cfg.data.display())));
@@ -209,7 +209,7 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
     let plan_seconds = started.elapsed().as_secs_f64();
 
     let started = std::time::Instant::now();
-    let input_schema = crate::table::file_schema(&cfg.data.join(&data.files[0].path))?;
+    let input_schema = crate::data::table::file_schema(&cfg.data.join(&data.files[0].path))?;
     meta.insert(caiac_schemas::metadata::TABLE.into(), COUNTERFACTUALS.into());
     let schema = materialize::counterfactual_schema(&input_schema, meta);
     let spill = cfg.out.join(".counterfactuals.spill");
@@ -244,11 +244,11 @@ fn query_plan(cfg: &AugmentConfig, params: &PlanParams, manifest: &Manifest, dir
         }
     }
     let pool_dir = cfg.out.join(".swap_plan.pool");
-    crate::sql::block_on(async move {
+    crate::data::sql::block_on(async move {
         let params = &params;
-        let ctx = crate::sql::bounded_session(memory_limit)?;
-        crate::sql::register(&ctx, "transitions", &data).await?;
-        crate::sql::register(&ctx, "influence", &influence).await?;
+        let ctx = crate::data::sql::bounded_session(memory_limit)?;
+        crate::data::sql::register(&ctx, "transitions", &data).await?;
+        crate::data::sql::register(&ctx, "influence", &influence).await?;
         // Streamed: each result batch goes to the table writer and is dropped, so DataFusion's
         // result batches are never all held at once (the writer keeps an episode that continues
         // across batches in one file).
@@ -274,13 +274,13 @@ fn query_plan(cfg: &AugmentConfig, params: &PlanParams, manifest: &Manifest, dir
                 let file = pool_dir.join(format!("part-{i:05}.parquet"));
                 let sql = plan::pool_part_sql(params, (lo, hi), &offsets);
                 ctx.sql(&sql).await?.write_parquet(file.to_str().expect("utf-8 path"), datafusion::dataframe::DataFrameWriteOptions::new().with_single_file_output(true), None).await?;
-                let ids = crate::table::read_file(&file, Some(&["entity_id"]))?;
+                let ids = crate::data::table::read_file(&file, Some(&["entity_id"]))?;
                 let ids = cast(ids.column(0), &DataType::UInt64)?;
                 for &id in ids.as_primitive::<UInt64Type>().values() {
                     offsets[id as usize] += 1;
                 }
             }
-            crate::sql::register(&ctx, "donor_pool", &pool_dir).await?;
+            crate::data::sql::register(&ctx, "donor_pool", &pool_dir).await?;
             let sizes: Vec<(usize, u64)> = offsets.iter().copied().enumerate().filter(|&(_, n)| n > 0).collect();
             let queries = blocks.iter().map(|&(lo, hi, _)| plan::Block { pool_table: Some("donor_pool".into()), pool_sizes: sizes.clone(), episodes: Some((lo, hi)) }).collect();
             pool_sizes = Some(sizes);

@@ -20,8 +20,8 @@
 //! layouts): the paper's own ground truth was "gripper within 7 cm of the object" (METHOD.md
 //! section 6), so reports give the AUC against that too, for comparison with the paper.
 
-use crate::sim::{self, FetchEnv, Rng, SimState};
-use crate::table::{Manifest, TableError, TableOptions, TableWriter, io_err, pq_err};
+use crate::sim::{self, FetchEnv, Rng, SimState, sample_indices};
+use crate::data::table::{Manifest, TableError, TableOptions, TableWriter, io_err, pq_err};
 use arrow::array::{ArrayRef, AsArray, BooleanArray, Float32Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
 use arrow::datatypes::{DataType, Field, Float64Type, Int32Type, Schema, UInt32Type, UInt64Type};
 use caiac_schemas::EnvSpec;
@@ -29,7 +29,6 @@ use caiac_schemas::transitions::{self as tcols, table_metadata};
 use parquet::arrow::ProjectionMask;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use rayon::prelude::*;
-use std::collections::BTreeSet;
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -80,20 +79,6 @@ pub fn oracle_schema(spec: &EnvSpec, source: &str) -> Arc<Schema> {
     )
 }
 
-/// Uniformly samples `m` distinct indices of `0..n` (Floyd's algorithm), sorted.
-pub fn sample_indices(n: usize, m: usize, rng: &mut Rng) -> Vec<usize> {
-    if m >= n {
-        return (0..n).collect();
-    }
-    let mut chosen = BTreeSet::new();
-    for j in n - m..n {
-        let r = rng.below(j as u64 + 1) as usize;
-        if !chosen.insert(r) {
-            chosen.insert(j);
-        }
-    }
-    chosen.into_iter().collect()
-}
 
 fn read_samples(cfg: &OracleConfig, spec: &EnvSpec) -> Result<(Manifest, Vec<Sample>), OracleError> {
     let manifest = Manifest::load(&cfg.data)?;
@@ -192,7 +177,7 @@ pub fn run(spec: &EnvSpec, cfg: &OracleConfig) -> Result<Manifest, OracleError> 
     if cfg.actions < 2 {
         return Err(OracleError::Config("--actions must be at least 2 to measure a spread".into()));
     }
-    let task = crate::collect::task_for_spec(spec).map_err(|e| OracleError::Config(e.to_string()))?;
+    let task = sim::task_for_spec(spec).map_err(|e| OracleError::Config(e.to_string()))?;
     if spec.action_dim != 4 {
         return Err(OracleError::Config(format!("env spec `{}` has action_dim {}, the fetch_cubes scene takes 4", spec.name, spec.action_dim)));
     }

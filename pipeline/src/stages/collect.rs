@@ -10,9 +10,9 @@
 //! `floor((i+1) F) > floor(i F)` for expert fraction `F`, so exactly `floor(N F)` of `N`
 //! episodes are expert ones (paper: push 30%, pick&lift 50%).
 
-use crate::episodes::{Episode, episodes_to_batch};
-use crate::sim::{self, FetchEnv, InitMode, PickLiftExpert, Policy, PushExpert, RandomPolicy, TaskKind, TaskSpec};
-use crate::table::{Manifest, TableError, TableOptions, TableWriter};
+use crate::data::episodes::{Episode, episodes_to_batch};
+use crate::sim::{self, FetchEnv, InitMode, PickLiftExpert, Policy, PushExpert, RandomPolicy, TaskKind};
+use crate::data::table::{Manifest, TableError, TableOptions, TableWriter};
 use caiac_schemas::{EnvSpec, TransitionsLayout};
 use rayon::prelude::*;
 use serde::Serialize;
@@ -59,48 +59,6 @@ pub struct CollectSummary {
     pub random_successes: u64,
     pub seconds: f64,
     pub env_steps_per_second: f64,
-}
-
-/// The simulator task an env spec describes.
-pub fn task_for_spec(spec: &EnvSpec) -> Result<TaskSpec, CollectError> {
-    let sim = spec.simulator.as_ref().ok_or_else(|| {
-        CollectError::Config(format!("env spec `{}` has no [simulator] table: it cannot be collected in MuJoCo", spec.name))
-    })?;
-    if sim.scene != "fetch_cubes" {
-        return Err(CollectError::Config(format!(
-            "env spec `{}`: key `simulator.scene` is `{}`, the only scene available is `fetch_cubes`",
-            spec.name, sim.scene
-        )));
-    }
-    let n_cubes = spec.objects().count();
-    let base = match sim.task.as_str() {
-        "push" => TaskSpec::push(),
-        "picklift" => TaskSpec::picklift(),
-        other => {
-            return Err(CollectError::Config(format!(
-                "env spec `{}`: key `simulator.task` is `{other}`, expected `push` or `picklift`",
-                spec.name
-            )));
-        }
-    };
-    let mut task = base.with_cubes(n_cubes);
-    if let Some(len) = spec.episode_length {
-        task.max_steps = len;
-    }
-    if sim.nq != 2 + 7 * n_cubes || sim.nv != 2 + 6 * n_cubes || sim.nmocap != 1 || spec.obs_dim != sim::obs_dim(n_cubes) {
-        return Err(CollectError::Config(format!(
-            "env spec `{}`: simulator.nq/nv/nmocap/obs_dim ({}, {}, {}, {}) do not match the fetch_cubes scene with {n_cubes} cubes ({}, {}, 1, {})",
-            spec.name,
-            sim.nq,
-            sim.nv,
-            sim.nmocap,
-            spec.obs_dim,
-            2 + 7 * n_cubes,
-            2 + 6 * n_cubes,
-            sim::obs_dim(n_cubes)
-        )));
-    }
-    Ok(task)
 }
 
 /// Whether episode `i` uses the expert, for expert fraction `f`.
@@ -158,7 +116,7 @@ pub fn run(spec: &EnvSpec, cfg: &CollectConfig) -> Result<(Manifest, CollectSumm
     if cfg.episodes == 0 {
         return Err(CollectError::Config("--episodes must be at least 1".into()));
     }
-    let task = task_for_spec(spec)?;
+    let task = sim::task_for_spec(spec).map_err(|e| CollectError::Config(e.to_string()))?;
     let init = cfg.init.unwrap_or(match task.kind {
         TaskKind::Push => InitMode::Uniform,
         TaskKind::PickLift => InitMode::Line,
@@ -252,11 +210,11 @@ mod tests {
 
     #[test]
     fn specs_map_to_tasks() {
-        let push = task_for_spec(&EnvSpec::builtin("push2").unwrap()).unwrap();
+        let push = sim::task_for_spec(&EnvSpec::builtin("push2").unwrap()).unwrap();
         assert_eq!((push.kind, push.n_cubes, push.max_steps), (TaskKind::Push, 2, 100));
-        let pick = task_for_spec(&EnvSpec::builtin("picklift4").unwrap()).unwrap();
+        let pick = sim::task_for_spec(&EnvSpec::builtin("picklift4").unwrap()).unwrap();
         assert_eq!((pick.kind, pick.n_cubes, pick.max_steps), (TaskKind::PickLift, 4, 50));
-        let err = task_for_spec(&EnvSpec::builtin("kitchen").unwrap()).unwrap_err().to_string();
+        let err = sim::task_for_spec(&EnvSpec::builtin("kitchen").unwrap()).unwrap_err().to_string();
         assert!(err.contains("no [simulator] table"), "{err}");
     }
 }

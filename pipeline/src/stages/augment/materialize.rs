@@ -19,7 +19,7 @@
 //! (no encoding cost).
 
 use super::AugmentError;
-use crate::table::{Manifest, TableError, TableOptions, TableWriter, read_file};
+use crate::data::table::{Manifest, TableError, TableOptions, TableWriter, read_file};
 use arrow::array::{
     Array, ArrayRef, AsArray, FixedSizeListArray, Float32Array, Float64Array, ListBuilder, RecordBatch, StringBuilder, UInt16Array, UInt32Array, UInt32Builder, UInt64Array, UInt64Builder,
 };
@@ -299,9 +299,9 @@ pub fn materialize(
         })
     };
     if spill.exists() {
-        std::fs::remove_dir_all(spill).map_err(crate::table::io_err(spill))?;
+        std::fs::remove_dir_all(spill).map_err(crate::data::table::io_err(spill))?;
     }
-    std::fs::create_dir_all(spill).map_err(crate::table::io_err(spill))?;
+    std::fs::create_dir_all(spill).map_err(crate::data::table::io_err(spill))?;
     let bar = |len: u64, what: &str| {
         let b = if progress { indicatif::ProgressBar::new(len) } else { indicatif::ProgressBar::hidden() };
         b.set_style(indicatif::ProgressStyle::with_template(&format!("{what} {{bar:30}} {{pos}}/{{len}} files  eta {{eta}}")).expect("template"));
@@ -364,7 +364,7 @@ pub fn materialize(
     let gather_cols: Vec<&str> = [tcols::EPISODE, tcols::T].into_iter().chain(columns.iter().map(|(c, _)| *c)).collect();
     // The spill rows: output row, entity, then per state column only the swapped entity's
     // slice (padded to the widest object slice of that column), not the whole row.
-    let file_schema = crate::table::file_schema(&first_path)?;
+    let file_schema = crate::data::table::file_schema(&first_path)?;
     let widths: Vec<usize> = columns.iter().map(|(_, slices)| slices.iter().map(Slice::len).max().unwrap_or(0)).collect();
     let spill_schema = {
         let mut fields = vec![Field::new("out_row", DataType::UInt64, false), Field::new("entity", DataType::UInt16, false)];
@@ -589,7 +589,7 @@ pub fn materialize(
     writer.set_stat("swapped_entity_windows", stats.swapped_entity_windows.into());
     writer.finish()?;
     stats.write_seconds = write_seconds + clock.elapsed().as_secs_f64();
-    std::fs::remove_dir_all(spill).map_err(crate::table::io_err(spill))?;
+    std::fs::remove_dir_all(spill).map_err(crate::data::table::io_err(spill))?;
     Ok(stats)
 }
 
@@ -616,7 +616,7 @@ struct SpillWriter {
 impl SpillWriter {
     fn create(path: &Path, schema: &SchemaRef) -> Result<SpillWriter, AugmentError> {
         let tmp = path.with_extension("arrow.tmp");
-        let file = std::io::BufWriter::new(std::fs::File::create(&tmp).map_err(crate::table::io_err(&tmp))?);
+        let file = std::io::BufWriter::new(std::fs::File::create(&tmp).map_err(crate::data::table::io_err(&tmp))?);
         let writer = arrow_ipc::writer::FileWriter::try_new(file, schema).map_err(|e| spill_write_err(&tmp, e))?;
         Ok(SpillWriter { path: path.to_path_buf(), tmp, writer, batches: 0 })
     }
@@ -631,7 +631,7 @@ impl SpillWriter {
     fn finish(mut self) -> Result<(), AugmentError> {
         self.writer.finish().map_err(|e| spill_write_err(&self.tmp, e))?;
         drop(self.writer);
-        std::fs::rename(&self.tmp, &self.path).map_err(crate::table::io_err(&self.path))?;
+        std::fs::rename(&self.tmp, &self.path).map_err(crate::data::table::io_err(&self.path))?;
         Ok(())
     }
 }
@@ -642,7 +642,7 @@ fn spill_write_err(path: &Path, e: arrow::error::ArrowError) -> AugmentError {
 
 /// Reads batches `indices` of a spill file.
 fn read_spill_batches(path: &Path, indices: &[usize]) -> Result<Vec<RecordBatch>, AugmentError> {
-    let file = std::io::BufReader::new(std::fs::File::open(path).map_err(crate::table::io_err(path))?);
+    let file = std::io::BufReader::new(std::fs::File::open(path).map_err(crate::data::table::io_err(path))?);
     let invalid = |e: arrow::error::ArrowError| AugmentError::Table(TableError::Invalid { path: path.to_path_buf(), message: format!("reading the spill file: {e}; rerun augment") });
     let mut reader = arrow_ipc::reader::FileReader::try_new(file, None).map_err(invalid)?;
     let mut out = Vec::with_capacity(indices.len());

@@ -2,8 +2,8 @@
 //! influence tables, checked against an independent reference of METHOD.md section 4.
 
 use super::*;
-use crate::episodes::{Episode, episodes_to_batch, random_episode};
-use crate::table::read_table;
+use crate::data::episodes::{Episode, episodes_to_batch, random_episode};
+use crate::data::table::read_table;
 use arrow::array::{Array, AsArray};
 use arrow::datatypes::{Float32Type, Float64Type, Int64Type, UInt32Type};
 use caiac_schemas::TransitionsLayout;
@@ -66,7 +66,7 @@ fn write_case(spec: &EnvSpec, c: &Case) -> Data {
     }
     w.finish().unwrap();
     // Influence: every entity every step; the agent always controlled.
-    let ischema = crate::score::influence_schema(spec, "test", "model");
+    let ischema = crate::data::influence::influence_schema(spec, "test", "model");
     let names: Vec<String> = spec.entities.iter().map(|e| e.name.clone()).collect();
     let mut controlled = HashMap::new();
     let mut w = TableWriter::create(&root.join("influence"), "influence", ischema.clone(), TableOptions { rows_per_file: 60, rows_per_group: 30 }).unwrap();
@@ -85,7 +85,7 @@ fn write_case(spec: &EnvSpec, c: &Case) -> Data {
             }
         }
         let cai: Vec<f32> = flags.iter().map(|&c| if c { 1.0 } else { 0.0 }).collect();
-        w.write_episodes(&crate::score::influence_batch(&ischema, &names, &keys, cai.clone(), cai, flags).unwrap()).unwrap();
+        w.write_episodes(&crate::data::influence::influence_batch(&ischema, &names, &keys, cai.clone(), cai, flags).unwrap()).unwrap();
     }
     w.finish().unwrap();
     Data { _dir: dir, root, rows, controlled, lengths }
@@ -318,12 +318,12 @@ fn a_lone_qualifying_window_has_no_donor_and_is_counted() {
     let c = Case { lengths: vec![6], controlled_prob: 1.0, data_seed: 1, window: 1, stride: 1, copies: 1, swap_prob: 1.0, seed: 0 };
     let d = write_case(&spec, &c);
     // Rewrite the influence table: everything controlled except cube0 at t = 0, 1.
-    let ischema = crate::score::influence_schema(&spec, "test", "model");
+    let ischema = crate::data::influence::influence_schema(&spec, "test", "model");
     let names: Vec<String> = ["agent", "cube0", "cube1"].map(String::from).to_vec();
     let keys: Vec<(u64, u32)> = (0..6u32).map(|t| (1, t)).collect();
     let flags: Vec<bool> = (0..18).map(|r| !(r % 3 == 1 && r / 3 <= 1)).collect();
     let cai: Vec<f32> = flags.iter().map(|&c| c as u8 as f32).collect();
-    let batch = crate::score::influence_batch(&ischema, &names, &keys, cai.clone(), cai, flags).unwrap();
+    let batch = crate::data::influence::influence_batch(&ischema, &names, &keys, cai.clone(), cai, flags).unwrap();
     let mut w = TableWriter::create(&d.root.join("influence"), "influence", ischema.clone(), TableOptions::default()).unwrap();
     w.write_episodes(&batch).unwrap();
     w.finish().unwrap();
@@ -336,14 +336,14 @@ fn a_lone_qualifying_window_has_no_donor_and_is_counted() {
     assert_eq!((s.swaps, s.counterfactual_windows), (0, 0));
     assert!(d.root.join("job/counterfactuals/manifest.json").exists());
     // The empty table still has a schema for SQL.
-    let b = crate::sql::query(&d.root.join("job"), "SELECT count(*) AS n, count(DISTINCT swapped_entities) AS s FROM counterfactuals").unwrap();
+    let b = crate::data::sql::query(&d.root.join("job"), "SELECT count(*) AS n, count(DISTINCT swapped_entities) AS s FROM counterfactuals").unwrap();
     assert_eq!(cast(b[0].column(0), &DataType::Int64).unwrap().as_primitive::<Int64Type>().value(0), 0);
 }
 
 #[test]
 fn sql_hash_matches_its_rust_mirror() {
     let sql = plan::sql_mix("SELECT * FROM (VALUES (5, 7, 1, 0), (4294967296, 0, 2, 1)) AS v(episode, t, copy, entity_id)", "h", 42, 2, &["episode", "t", "copy", "entity_id"]);
-    let batches = crate::sql::block_on(async move { datafusion::prelude::SessionContext::new().sql(&format!("SELECT h FROM ({sql})")).await.unwrap().collect().await.unwrap() }).unwrap();
+    let batches = crate::data::sql::block_on(async move { datafusion::prelude::SessionContext::new().sql(&format!("SELECT h FROM ({sql})")).await.unwrap().collect().await.unwrap() }).unwrap();
     let h = cast(batches[0].column(0), &DataType::Int64).unwrap();
     let h = h.as_primitive::<Int64Type>();
     assert_eq!(h.value(0), plan::mix(42, 2, &[5, 7, 1, 0]));

@@ -1,6 +1,6 @@
 //! Measures of the pipeline's outputs: ROC AUC of CAI scores against the simulator oracle.
 
-use crate::table::{TableError, read_table};
+use crate::data::table::{TableError, read_table};
 use arrow::array::{AsArray, RecordBatch};
 use arrow::datatypes::{Float32Type, Int32Type, UInt32Type, UInt64Type};
 use serde::Serialize;
@@ -141,6 +141,18 @@ pub fn evaluate_influence(influence: &Path, oracle: &Path, agent: &str) -> Resul
     let near: Option<Vec<bool>> = near.into_iter().collect();
     let auc_proximity = near.and_then(|n| roc_auc(&scores, &n));
     Ok(InfluenceEvaluation { auc_objects: roc_auc(&scores, &labels), auc_proximity, per_entity, pairs: scores.len(), scores, labels })
+}
+
+/// Quantile by linear interpolation between order statistics (NaN for no values).
+pub fn quantile(values: &[f64], q: f64) -> f64 {
+    if values.is_empty() {
+        return f64::NAN;
+    }
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    let pos = q * (v.len() - 1) as f64;
+    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
+    v[lo] + (v[hi] - v[lo]) * (pos - lo as f64)
 }
 
 #[cfg(test)]

@@ -14,10 +14,10 @@
 //! Plots are SVG rather than PNG: plotters' bitmap backend needs a font rasterizer and fonts,
 //! which this project does not ship; SVG text needs neither.
 
-use crate::metrics::{evaluate_influence, roc_curve};
-use crate::oracle::sample_indices;
+use crate::engines::metrics::{evaluate_influence, roc_curve};
+use crate::sim::sample_indices;
 use crate::sim::Rng;
-use crate::table::{Manifest, TableError, read_file};
+use crate::data::table::{Manifest, TableError, read_file};
 use arrow::array::AsArray;
 use arrow::datatypes::{Float32Type, Float64Type, Int32Type, UInt64Type};
 use caiac_schemas::EnvSpec;
@@ -118,7 +118,7 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
             "## Influence detection\n\nROC AUC of CAI against the simulator oracle over {} object (state, entity) pairs: **{}**. Against the paper's ground truth (gripper within {} m of the object; the paper reports about 0.9): {}. Threshold theta = {:.4}.\n\n![ROC curve](roc.svg)\n\n",
             e.pairs,
             e.auc_objects.map_or("n/a".into(), |a| format!("{a:.3}")),
-            crate::metrics::PROXIMITY,
+            crate::engines::metrics::PROXIMITY,
             e.auc_proximity.map_or("n/a".into(), |a| format!("{a:.3}")),
             theta_value
         );
@@ -233,7 +233,7 @@ fn episode_cai(influence: &Path, spec: &EnvSpec) -> Result<(u64, Vec<(String, Ve
 
 fn read_logliks(dir: &Path) -> Result<Vec<(String, Vec<f64>)>, ReportError> {
     let m = Manifest::load(dir)?;
-    let mut out: Vec<(String, Vec<f64>)> = crate::validate::METHODS.iter().map(|n| (n.to_string(), Vec::new())).collect();
+    let mut out: Vec<(String, Vec<f64>)> = crate::data::validation::METHODS.iter().map(|n| (n.to_string(), Vec::new())).collect();
     for path in m.file_paths(dir) {
         let b = read_file(&path, Some(&["method", "loglik"]))?;
         let mth = b.column(0).as_dictionary::<Int32Type>();
@@ -298,7 +298,7 @@ fn plot_logliks(path: &Path, logliks: &[(String, Vec<f64>)]) -> Result<(), Repor
     if all.is_empty() {
         return Ok(());
     }
-    let (lo, hi) = (crate::validate::quantile(&all, 0.02), crate::validate::quantile(&all, 0.98).max(crate::validate::quantile(&all, 0.02) + 1e-9));
+    let (lo, hi) = (crate::engines::metrics::quantile(&all, 0.02), crate::engines::metrics::quantile(&all, 0.98).max(crate::engines::metrics::quantile(&all, 0.02) + 1e-9));
     let bins = 30;
     let width = (hi - lo) / bins as f64;
     let dens: Vec<Vec<f64>> = logliks

@@ -13,7 +13,7 @@
 
 use super::hdf5util::{self, F32Array};
 use super::{ColumnKeys, InputError, Locator, ReadResult, check_finite, keep_obs_dims, source_obs_dim};
-use crate::episodes::Episode;
+use crate::data::episodes::Episode;
 use caiac_schemas::{EnvSpec, TransitionsLayout};
 use std::path::Path;
 

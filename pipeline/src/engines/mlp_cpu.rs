@@ -23,12 +23,12 @@
 //! (f32), 176 s (bf16x3, same AUC) and 133 s (bf16) instead of 304-316 s (f32 through
 //! libtorch).
 //!
-//! Computes exactly the network of [`crate::model::WorldModel`]: `h_1 = relu(W_s s' + b_1 +
+//! Computes exactly the network of [`crate::engines::world_model::WorldModel`]: `h_1 = relu(W_s s' + b_1 +
 //! W_a a')` on standardized inputs, `h_{i+1} = relu(W_i h_i + b_i)`, `mu = s_D + W_mu h + b_mu`
 //! (residual) and `v = clamp(softplus(W_v h + b_v + c) + 1e-8, 1e-8, 200)`.
 
-use crate::model::{self, WorldModel};
-use crate::score::Precision;
+use crate::engines::world_model::{self as model, WorldModel};
+use crate::engines::scoring::Precision;
 use std::cell::RefCell;
 use std::os::raw::{c_char, c_int};
 

@@ -89,6 +89,24 @@ pub struct Manifest {
 }
 
 impl Manifest {
+    /// Checks that the table was written for this env spec (its content hash), so a table of
+    /// another environment is refused instead of misread.
+    pub fn check_spec(&self, spec: &caiac_schemas::EnvSpec, dir: &Path) -> Result<(), TableError> {
+        let hash = self.metadata.get(caiac_schemas::metadata::ENV_HASH);
+        if hash != Some(&spec.content_hash()) {
+            return Err(TableError::Invalid {
+                path: dir.to_path_buf(),
+                message: format!(
+                    "the table was written for env spec `{}` (hash {}), not for `{}` as loaded now; pass the spec it was made with or redo the table",
+                    self.metadata.get(caiac_schemas::metadata::ENV_NAME).map(String::as_str).unwrap_or("?"),
+                    hash.map(String::as_str).unwrap_or("none"),
+                    spec.name
+                ),
+            });
+        }
+        Ok(())
+    }
+
     /// Reads `DIR/manifest.json`. A directory without one is not a complete table.
     pub fn load(dir: &Path) -> Result<Manifest, TableError> {
         let path = dir.join(MANIFEST);

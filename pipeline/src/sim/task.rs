@@ -1,0 +1,52 @@
+//! Which simulator task an env spec describes, checked against the scene's layout.
+
+use super::{TaskSpec, obs_dim};
+use caiac_schemas::EnvSpec;
+
+/// An env spec that does not describe a task of our MuJoCo scene (the user's to fix).
+#[derive(Debug, Clone, thiserror::Error)]
+#[error("{0}")]
+pub struct SpecError(pub String);
+
+/// The simulator task an env spec describes.
+pub fn task_for_spec(spec: &EnvSpec) -> Result<TaskSpec, SpecError> {
+    let sim = spec.simulator.as_ref().ok_or_else(|| {
+        SpecError(format!("env spec `{}` has no [simulator] table: it cannot be collected in MuJoCo", spec.name))
+    })?;
+    if sim.scene != "fetch_cubes" {
+        return Err(SpecError(format!(
+            "env spec `{}`: key `simulator.scene` is `{}`, the only scene available is `fetch_cubes`",
+            spec.name, sim.scene
+        )));
+    }
+    let n_cubes = spec.objects().count();
+    let base = match sim.task.as_str() {
+        "push" => TaskSpec::push(),
+        "picklift" => TaskSpec::picklift(),
+        other => {
+            return Err(SpecError(format!(
+                "env spec `{}`: key `simulator.task` is `{other}`, expected `push` or `picklift`",
+                spec.name
+            )));
+        }
+    };
+    let mut task = base.with_cubes(n_cubes);
+    if let Some(len) = spec.episode_length {
+        task.max_steps = len;
+    }
+    if sim.nq != 2 + 7 * n_cubes || sim.nv != 2 + 6 * n_cubes || sim.nmocap != 1 || spec.obs_dim != obs_dim(n_cubes) {
+        return Err(SpecError(format!(
+            "env spec `{}`: simulator.nq/nv/nmocap/obs_dim ({}, {}, {}, {}) do not match the fetch_cubes scene with {n_cubes} cubes ({}, {}, 1, {})",
+            spec.name,
+            sim.nq,
+            sim.nv,
+            sim.nmocap,
+            spec.obs_dim,
+            2 + 7 * n_cubes,
+            2 + 6 * n_cubes,
+            obs_dim(n_cubes)
+        )));
+    }
+    Ok(task)
+}
+

@@ -1,0 +1,12 @@
+//! The pipeline's stages. Each stage is a function of its input tables and its config and
+//! writes its output tables atomically; a stage imports engines, data and `sim`, never another
+//! stage.
+
+pub mod augment;
+pub mod calibrate;
+pub mod collect;
+pub mod ingest;
+pub mod oracle;
+pub mod report;
+pub mod score;
+pub mod validate;

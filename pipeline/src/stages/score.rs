@@ -1,0 +1,446 @@
+//! Score: causal action influence per transition and entity into the influence table.
+//!
+//! For every transition's state `s` (METHOD.md section 3):
+//! 1. draw K actions uniformly from the action box, seeded by `(seed, episode, t)`, so a
+//!    state's score does not depend on how the work is partitioned;
+//! 2. run the world model on `(s, a_k)`. The first layer splits into a state part, computed
+//!    once per state, and an action part: `W1 [s; a] + b = (W_s s + b) + W_a a`;
+//! 3-6. compute `C_j(s)` per entity with the fused estimator in [`crate::engines::cai`]. On the CPU,
+//!    batches of states run in parallel, one worker per core, each doing its batch's forward
+//!    passes and estimator single-threaded ([`score_many`]);
+//! 7. smooth each entity's scores over time within each episode (width `w` from the spec);
+//! 8. `controlled = smoothed > theta`.
+//!
+//! Partitions: the influence table has one shard per input file (`part-NNNNN.parquet`, same
+//! name as the input file; episodes never span files, so smoothing never needs a neighbour
+//! file). `--partition i/n` scores the i-th of n contiguous ranges of input files, so several
+//! processes can share the work. Each shard is written atomically with a sidecar
+//! `part-NNNNN.json` fingerprint (input file hash, model card hash, K, seed, precision); a
+//! shard whose fingerprint matches is skipped, so reruns resume. The manifest is written by
+//! whichever run finds every shard present and matching: until then the table is incomplete.
+
+
+use crate::engines::scoring::{Precision, ScoringNet, score_many};
+use crate::data::influence::{influence_batch, influence_schema};
+use crate::engines::cai;
+use crate::engines::world_model::{self as model, ModelCard, ModelError};
+use crate::data::table::{MANIFEST, Manifest, ManifestFile, TableError, io_err, pq_err, sha256_file};
+use arrow::array::{AsArray, RecordBatch};
+use arrow::datatypes::{Float32Type, Schema, UInt32Type, UInt64Type};
+use caiac_schemas::EnvSpec;
+use parquet::arrow::ArrowWriter;
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use tch::Device;
+/// What to score.
+#[derive(Debug, Clone)]
+pub struct ScoreConfig {
+    pub model_dir: PathBuf,
+    pub data: PathBuf,
+    pub out: PathBuf,
+    /// Number of uniform actions K (METHOD.md: 64).
+    pub actions: usize,
+    /// States per forward batch (rows = states x K).
+    pub batch_states: usize,
+    pub seed: u64,
+    /// `Some((i, n))`: only the i-th of n partitions (0-based).
+    pub partition: Option<(usize, usize)>,
+    pub precision: Precision,
+    pub device: Device,
+    pub progress: bool,
+    /// CAI threshold theta; `None` takes the env spec's `[influence] threshold`. The spec's
+    /// value is the paper's; a model's CAI scale differs, so jobs calibrate it against the
+    /// oracle (see [`crate::stages::calibrate`]).
+    pub threshold: Option<f64>,
+}
+
+impl ScoreConfig {
+    /// The threshold in effect.
+    pub fn threshold(&self, spec: &EnvSpec) -> f64 {
+        self.threshold.unwrap_or(spec.influence.threshold)
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ScoreError {
+    #[error("{0}")]
+    Config(String),
+    #[error("{0}")]
+    Model(#[from] ModelError),
+    #[error("{0}")]
+    Table(#[from] TableError),
+}
+
+/// The fingerprint a shard is written with; equal fingerprints mean equal shards.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ShardFingerprint {
+    pub input_file: String,
+    pub input_sha256: String,
+    pub model_hash: String,
+    pub actions: usize,
+    pub seed: u64,
+    pub precision: Precision,
+    pub threshold: f64,
+    pub smoothing_width: usize,
+}
+
+/// A shard's sidecar: its fingerprint and what it holds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ShardSidecar {
+    pub fingerprint: ShardFingerprint,
+    pub file: ManifestFile,
+}
+
+/// Summary of a score run.
+#[derive(Debug, Clone, Serialize)]
+pub struct ScoreSummary {
+    pub shards_scored: usize,
+    pub shards_skipped: usize,
+    pub transitions: u64,
+    pub seconds: f64,
+    pub transitions_per_second: f64,
+    /// True when the manifest was written (every shard is present).
+    pub complete: bool,
+}
+
+
+/// Scores one input file into influence batches (one batch per group of whole episodes).
+fn score_file(path: &Path, net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, cfg: &ScoreConfig, schema: &Arc<Schema>) -> Result<Vec<RecordBatch>, ScoreError> {
+    let file = std::fs::File::open(path).map_err(io_err(path))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq_err(path))?;
+    let roots: Vec<usize> = ["episode", "t", "obs"]
+        .iter()
+        .map(|c| builder.schema().index_of(c).map_err(|_| ScoreError::Config(format!("{}: column `{c}` is missing; expected a transitions table", path.display()))))
+        .collect::<Result<_, _>>()?;
+    let mask = parquet::arrow::ProjectionMask::roots(builder.parquet_schema(), roots);
+    let reader = builder.with_projection(mask).build().map_err(pq_err(path))?;
+    let (mut keys, mut obs): (Vec<(u64, u32)>, Vec<f32>) = (Vec::new(), Vec::new());
+    for batch in reader {
+        let batch = batch.map_err(|e| TableError::Invalid { path: path.to_path_buf(), message: e.to_string() })?;
+        let ep = batch.column(0).as_primitive::<UInt64Type>();
+        let t = batch.column(1).as_primitive::<UInt32Type>();
+        let o = batch.column(2).as_fixed_size_list();
+        if o.value_length() as usize != spec.obs_dim {
+            return Err(ScoreError::Config(format!("{}: column `obs` has {} dims, the model expects {}", path.display(), o.value_length(), spec.obs_dim)));
+        }
+        for r in 0..batch.num_rows() {
+            keys.push((ep.value(r), t.value(r)));
+        }
+        obs.extend_from_slice(o.values().as_primitive::<Float32Type>().values());
+    }
+    // CAI per state, in batches.
+    let n_ent = card.entities.len();
+    let scores = score_many(net, card, spec, &obs, &keys, cfg.actions, cfg.seed, cfg.batch_states, cfg.device);
+    // Smoothing and threshold per episode and entity.
+    let w = spec.influence.smoothing_width;
+    let theta = cfg.threshold(spec) as f32;
+    let mut smoothed = vec![0f32; scores.len()];
+    let mut start = 0;
+    while start < keys.len() {
+        let mut end = start + 1;
+        while end < keys.len() && keys[end].0 == keys[start].0 {
+            end += 1;
+        }
+        for j in 0..n_ent {
+            let x: Vec<f32> = (start..end).map(|r| scores[r * n_ent + j]).collect();
+            for (i, s) in cai::smooth_episode(&x, w).into_iter().enumerate() {
+                smoothed[(start + i) * n_ent + j] = s;
+            }
+        }
+        start = end;
+    }
+    let names: Vec<String> = card.entities.iter().map(|e| e.0.clone()).collect();
+    let controlled = smoothed.iter().map(|&s| s > theta).collect();
+    let batch = influence_batch(schema, &names, &keys, scores, smoothed, controlled).map_err(|e| ScoreError::Config(format!("internal error: {e}")))?;
+    Ok(vec![batch])
+}
+
+/// Writes one Parquet shard atomically (temporary name, then rename).
+fn write_shard(path: &Path, schema: &Arc<Schema>, batches: &[RecordBatch]) -> Result<ManifestFile, TableError> {
+    let tmp = path.with_file_name(format!(".{}.tmp", path.file_name().unwrap().to_string_lossy()));
+    let props = crate::data::table::writer_properties(schema);
+    let file = std::fs::File::create(&tmp).map_err(io_err(&tmp))?;
+    let mut w = ArrowWriter::try_new(std::io::BufWriter::new(file), schema.clone(), Some(props)).map_err(pq_err(&tmp))?;
+    let (mut rows, mut episodes, mut first, mut last) = (0u64, 0u64, None, None);
+    for b in batches {
+        w.write(b).map_err(pq_err(&tmp))?;
+        rows += b.num_rows() as u64;
+        for &e in b.column(0).as_primitive::<UInt64Type>().values().iter() {
+            if last != Some(e) {
+                episodes += 1;
+                first.get_or_insert(e);
+                last = Some(e);
+            }
+        }
+    }
+    let meta = w.close().map_err(pq_err(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(io_err(path))?;
+    Ok(ManifestFile {
+        path: path.file_name().unwrap().to_string_lossy().into_owned(),
+        rows,
+        row_groups: meta.num_row_groups() as u64,
+        episodes,
+        first_episode: first.unwrap_or(0),
+        last_episode: last.unwrap_or(0),
+        sha256: sha256_file(path)?,
+    })
+}
+
+/// The contiguous range of file indices of partition `i` of `n` over `files` files.
+pub fn partition_range(files: usize, i: usize, n: usize) -> std::ops::Range<usize> {
+    (i * files / n)..((i + 1) * files / n)
+}
+
+fn sidecar_path(out: &Path, shard: &str) -> PathBuf {
+    out.join(shard.replace(".parquet", ".json"))
+}
+
+fn read_sidecar(path: &Path) -> Option<ShardSidecar> {
+    serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()
+}
+
+/// Runs scoring (all partitions, or one with `cfg.partition`).
+pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, ScoreSummary), ScoreError> {
+    if cfg.actions < 2 || cfg.batch_states == 0 {
+        return Err(ScoreError::Config("--actions must be at least 2 and the batch size positive".into()));
+    }
+    if cfg.precision == Precision::Bf16x3 && cfg.device != Device::Cpu {
+        return Err(ScoreError::Config("--precision bf16x3 runs on the CPU's bf16 GEMMs; on CUDA use f32 or bf16".into()));
+    }
+    let started = std::time::Instant::now();
+    let (model, card) = model::load(&cfg.model_dir, cfg.device)?;
+    if card.env_hash != spec.content_hash() {
+        return Err(ScoreError::Config(format!(
+            "{}: the model was trained for env spec `{}` with a different content hash than `{}` has now; retrain it",
+            cfg.model_dir.display(),
+            card.env,
+            spec.name
+        )));
+    }
+    let input = Manifest::load(&cfg.data)?;
+    input.check_spec(spec, &cfg.data)?;
+    let model_hash = card.hash();
+    let (part_i, part_n) = cfg.partition.unwrap_or((0, 1));
+    if part_n == 0 || part_i >= part_n {
+        return Err(ScoreError::Config(format!("--partition {part_i}/{part_n}: expected i/n with 0 <= i < n")));
+    }
+    let source = format!("score:data={}:model={}:actions={}:seed={}:precision={:?}:threshold={}", cfg.data.display(), cfg.model_dir.display(), cfg.actions, cfg.seed, cfg.precision, cfg.threshold(spec));
+    let schema = influence_schema(spec, &source, &model_hash);
+    std::fs::create_dir_all(&cfg.out).map_err(io_err(&cfg.out))?;
+    let net = ScoringNet::new(&model, cfg.precision);
+    let fingerprint = |f: &ManifestFile| ShardFingerprint {
+        input_file: f.path.clone(),
+        input_sha256: f.sha256.clone(),
+        model_hash: model_hash.clone(),
+        actions: cfg.actions,
+        seed: cfg.seed,
+        precision: cfg.precision,
+        threshold: cfg.threshold(spec),
+        smoothing_width: spec.influence.smoothing_width,
+    };
+    let range = partition_range(input.files.len(), part_i, part_n);
+    let bar = if cfg.progress { indicatif::ProgressBar::new(input.files[range.clone()].iter().map(|f| f.rows).sum()) } else { indicatif::ProgressBar::hidden() };
+    bar.set_style(indicatif::ProgressStyle::with_template("score {bar:30} {pos}/{len} transitions  {per_sec}  eta {eta}").expect("template"));
+    let (mut scored, mut skipped, mut transitions) = (0, 0, 0u64);
+    for f in &input.files[range] {
+        let shard = cfg.out.join(&f.path);
+        let side = sidecar_path(&cfg.out, &f.path);
+        let fp = fingerprint(f);
+        if let Some(existing) = read_sidecar(&side)
+            && existing.fingerprint == fp
+            && shard.exists()
+        {
+            skipped += 1;
+            bar.inc(f.rows);
+            continue;
+        }
+        let batches = score_file(&cfg.data.join(&f.path), &net, &card, spec, cfg, &schema)?;
+        let file = write_shard(&shard, &schema, &batches)?;
+        let sidecar = ShardSidecar { fingerprint: fp, file };
+        let tmp = side.with_extension("json.tmp");
+        std::fs::write(&tmp, serde_json::to_string_pretty(&sidecar).expect("serializes")).map_err(io_err(&tmp))?;
+        std::fs::rename(&tmp, &side).map_err(io_err(&side))?;
+        scored += 1;
+        transitions += f.rows;
+        bar.inc(f.rows);
+    }
+    bar.finish_and_clear();
+
+    // Write the manifest when every shard of the table is present and current.
+    let mut files = Vec::new();
+    for f in &input.files {
+        match read_sidecar(&sidecar_path(&cfg.out, &f.path)) {
+            Some(s) if s.fingerprint == fingerprint(f) && cfg.out.join(&f.path).exists() => files.push(s.file),
+            _ => break,
+        }
+    }
+    let complete = files.len() == input.files.len();
+    let manifest = if complete {
+        let mut stats = BTreeMap::new();
+        stats.insert("model".to_string(), serde_json::json!(cfg.model_dir.display().to_string()));
+        stats.insert("model_hash".to_string(), serde_json::json!(model_hash));
+        stats.insert("actions".to_string(), serde_json::json!(cfg.actions));
+        stats.insert("precision".to_string(), serde_json::json!(cfg.precision));
+        let m = Manifest {
+            table: "influence".into(),
+            metadata: schema.metadata().iter().map(|(k, v)| (k.clone(), v.clone())).collect(),
+            rows: files.iter().map(|f| f.rows).sum(),
+            episodes: files.iter().map(|f| f.episodes).sum(),
+            files,
+            stats,
+        };
+        let path = cfg.out.join(MANIFEST);
+        let tmp = cfg.out.join(".manifest.json.tmp");
+        std::fs::write(&tmp, serde_json::to_string_pretty(&m).expect("serializes") + "\n").map_err(io_err(&tmp))?;
+        std::fs::rename(&tmp, &path).map_err(io_err(&path))?;
+        Some(m)
+    } else {
+        // An incomplete table has no manifest, even if an older one was there.
+        let _ = std::fs::remove_file(cfg.out.join(MANIFEST));
+        None
+    };
+    let seconds = started.elapsed().as_secs_f64();
+    Ok((
+        manifest,
+        ScoreSummary {
+            shards_scored: scored,
+            shards_skipped: skipped,
+            transitions,
+            seconds,
+            transitions_per_second: transitions as f64 / seconds.max(1e-9),
+            complete,
+        },
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::engines::scoring::{score_many_timed, score_states, state_actions};
+    use crate::engines::world_model::WorldModel;
+    use crate::sim::Rng;
+    use tch::Tensor;
+
+    /// A two-entity toy env: entity `agent` (obs 0) and `object` (obs 1), one action.
+    fn toy_spec() -> EnvSpec {
+        EnvSpec::from_toml(
+            r#"
+name = "toy"
+obs_dim = 2
+action_dim = 1
+action_low = [-1.0]
+action_high = [1.0]
+[[entities]]
+name = "agent"
+agent = true
+obs = [0, 1]
+predicted = [[0, 1]]
+[[entities]]
+name = "object"
+obs = [1, 2]
+predicted = [[0, 1]]
+[influence]
+threshold = 0.1
+smoothing_width = 1
+[model]
+hidden = [4]
+lr = 1e-3
+batch_size = 10
+"#,
+            "toy",
+        )
+        .unwrap()
+    }
+
+    /// A hand-set network: mean of `agent` = w * a (via relu(a) - relu(-a)), mean of
+    /// `object` = its own state, independent of the action; all variances 1.
+    fn synthetic_model(w: f32) -> (WorldModel, ModelCard) {
+        let m = WorldModel::new(2, 1, &[0, 1], false, &[4], &[0.0; 3], &[1.0; 3], Device::Cpu);
+        tch::no_grad(|| {
+            let w1 = Tensor::from_slice(&[0.0f32, 0.0, 1.0, 0.0, 0.0, -1.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0]).view([4, 3]);
+            m.hidden[0].ws.shallow_clone().copy_(&w1);
+            let wm = Tensor::from_slice(&[w, -w, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]).view([2, 4]);
+            m.mean_head.ws.shallow_clone().copy_(&wm);
+            let _ = m.var_head.ws.shallow_clone().zero_();
+        });
+        let card = ModelCard::untrained(&toy_spec());
+        (m, card)
+    }
+
+    #[test]
+    fn synthetic_model_cai_tracks_the_action_weight() {
+        let spec = toy_spec();
+        let obs = [0.3f32, -0.2, 0.5, 0.7];
+        let keys = [(0u64, 0u32), (0, 1)];
+        let mut last = -1.0f32;
+        for (i, w) in [0.0f32, 0.5, 1.0, 2.0, 4.0].into_iter().enumerate() {
+            let (m, card) = synthetic_model(w);
+            for precision in [Precision::F32, Precision::Bf16] {
+                let net = ScoringNet::new(&m, precision);
+                let c = score_states(&net, &card, &spec, &obs, &keys, 64, 3, Device::Cpu);
+                // The object's prediction ignores the action: no influence, in any precision.
+                assert!(c[1].abs() < 1e-5 && c[3].abs() < 1e-5, "w={w}: object CAI {c:?}");
+                if precision == Precision::F32 {
+                    if i == 0 {
+                        assert!(c[0].abs() < 1e-5, "zero weight gives zero CAI: {c:?}");
+                    } else {
+                        assert!(c[0] > last, "w={w}: CAI {} not above {last}", c[0]);
+                    }
+                    last = c[0];
+                }
+            }
+        }
+        assert!(last > 1.0, "a strong action effect gives a large CAI: {last}");
+    }
+
+    #[test]
+    fn parallel_workers_give_the_single_batch_scores() {
+        let spec = toy_spec();
+        let (m, card) = synthetic_model(1.5);
+        let net = ScoringNet::new(&m, Precision::F32);
+        let mut rng = Rng::seed_from_u64(11);
+        let n = 37;
+        let obs: Vec<f32> = (0..n * 2).map(|_| rng.uniform(-1.0, 1.0) as f32).collect();
+        let keys: Vec<(u64, u32)> = (0..n as u32).map(|t| (u64::from(t / 10), t % 10)).collect();
+        let one_batch = score_states(&net, &card, &spec, &obs, &keys, 16, 5, Device::Cpu);
+        let threads = tch::get_num_threads();
+        for batch in [1, 4, 36, 37, 100] {
+            // Several workers (batches in parallel) or one, in every batch size: the same scores.
+            let (many, times) = score_many_timed(&net, &card, &spec, &obs, &keys, 16, 5, batch, Device::Cpu);
+            assert_eq!(many.len(), one_batch.len());
+            for (a, b) in many.iter().zip(&one_batch) {
+                assert!((a - b).abs() <= 1e-6 * b.abs().max(1.0), "batch {batch}: {a} vs {b}");
+            }
+            assert!(times.model_seconds > 0.0 && times.cai_seconds > 0.0);
+            // The caller's thread count is restored after the workers ran.
+            assert_eq!(tch::get_num_threads(), threads);
+        }
+    }
+
+    #[test]
+    fn partitions_cover_all_files_once() {
+        for files in [1, 2, 5, 17] {
+            for n in 1..=6 {
+                let mut covered = Vec::new();
+                for i in 0..n {
+                    covered.extend(partition_range(files, i, n));
+                }
+                assert_eq!(covered, (0..files).collect::<Vec<_>>(), "{files} files, {n} partitions");
+            }
+        }
+    }
+
+    #[test]
+    fn actions_are_seeded_per_state_and_inside_the_box() {
+        let spec = EnvSpec::builtin("push2").unwrap();
+        let a = state_actions(&spec, 1, 3, 7, 64);
+        assert_eq!(a.len(), 64 * 4);
+        assert!(a.iter().all(|x| (-1.0..=1.0).contains(x)));
+        assert_eq!(a, state_actions(&spec, 1, 3, 7, 64));
+        assert_ne!(a, state_actions(&spec, 1, 3, 8, 64));
+    }
+}

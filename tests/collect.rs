@@ -8,7 +8,7 @@ use arrow::datatypes::{Float32Type, Float64Type, UInt32Type, UInt64Type};
 use caiac_integration_tests::*;
 use caiac_pipeline::stages::collect::{self, CollectConfig};
 use caiac_pipeline::sim::{self, FetchEnv, InitMode, SimState};
-use caiac_pipeline::data::table::{TableOptions, read_table};
+use caiac_pipeline::data::table::read_table;
 use caiac_schemas::{EnvSpec, TransitionsLayout};
 use std::path::Path;
 
@@ -20,7 +20,8 @@ fn config(episodes: u64, fraction: f64, seed: u64, out: &Path) -> CollectConfig 
         seed,
         init: None,
         out: out.to_path_buf(),
-        table: TableOptions { rows_per_file: 1000, rows_per_group: 300 },
+        rows_per_file: 1000,
+        rows_per_group: 300,
         progress: false,
     }
 }

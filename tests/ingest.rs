@@ -6,7 +6,7 @@ use arrow::array::{AsArray, RecordBatch};
 use arrow::datatypes::{Float32Type, UInt32Type, UInt64Type};
 use caiac_integration_tests::*;
 use caiac_pipeline::stages::ingest::{self, Format, IngestConfig, IngestError};
-use caiac_pipeline::data::table::{Manifest, TableOptions, read_table};
+use caiac_pipeline::data::table::{Manifest, read_table};
 use caiac_schemas::{EnvSpec, TransitionsLayout};
 use std::path::Path;
 
@@ -185,7 +185,7 @@ fn assert_rejected(env: &str, fixture: &str, parts: &[&str]) {
         format: None,
         out: out.clone(),
         drop_invalid_episodes: false,
-        table: TableOptions::default(),
+        ..IngestConfig::default()
     };
     let err = ingest::run(&spec, &config).unwrap_err();
     let msg = err.to_string();

@@ -5,7 +5,7 @@
 //! and mismatched inputs are refused.
 
 use caiac_integration_tests::*;
-use caiac_pipeline::engines::metrics::{evaluate_influence, roc_auc};
+use caiac_pipeline::engines::metrics::evaluate_influence;
 use caiac_pipeline::data::table::{Manifest, read_table};
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;

@@ -131,7 +131,7 @@ pub fn synthetic_augment_inputs(spec: &EnvSpec, dir: &std::path::Path, episodes:
     let schema = layout.schema_with_metadata(spec, "bench:synthetic");
     let mut rng = Rng::seed_from_u64(seed);
     let mut tw = TableWriter::create(&dir.join("transitions"), "transitions", schema.clone(), options)?;
-    let ischema = crate::data::influence::influence_schema(spec, "bench:synthetic", "synthetic");
+    let ischema = crate::data::influence::influence_schema(spec, "bench:synthetic", "synthetic", &crate::data::influence::Theta { value: spec.influence.threshold, source: crate::data::influence::ThetaSource::Spec });
     let mut iw = TableWriter::create(&dir.join("influence"), "influence", ischema.clone(), TableOptions { rows_per_file: options.rows_per_file * spec.entities.len(), ..options })?;
     let names: Vec<String> = spec.entities.iter().map(|e| e.name.clone()).collect();
     let invalid = |message: String| TableError::Invalid { path: dir.to_path_buf(), message };

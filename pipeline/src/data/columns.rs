@@ -3,7 +3,8 @@
 //! expected, instead of panicking on an `unwrap`.
 
 use super::table::TableError;
-use arrow::array::{Array, RecordBatch};
+use arrow::array::{Array, ArrowPrimitiveType, AsArray, DictionaryArray, FixedSizeListArray, PrimitiveArray, RecordBatch};
+use arrow::datatypes::Int32Type;
 use std::path::Path;
 
 /// Column `name` of `batch` as array type `T`, or an error naming `table`, the column, the
@@ -20,6 +21,43 @@ pub fn column<'a, T: Array + 'static>(batch: &'a RecordBatch, name: &str, table:
         path: table.to_path_buf(),
         message: format!("column `{name}` is {}, expected {}; is this the right table for this command?", col.data_type(), short_type_name::<T>()),
     })
+}
+
+/// A primitive column (`UInt64`, `Float32`, ...).
+pub fn primitive<'a, T: ArrowPrimitiveType>(batch: &'a RecordBatch, name: &str, table: &Path) -> Result<&'a PrimitiveArray<T>, TableError> {
+    column::<PrimitiveArray<T>>(batch, name, table)
+}
+
+/// A fixed-size list column of primitive values (a vector per row, e.g. `obs`): the list
+/// array and its flattened values, checked to hold `T`s (and `width` values per row if given).
+pub fn fixed_size_list<'a, T: ArrowPrimitiveType>(
+    batch: &'a RecordBatch,
+    name: &str,
+    table: &Path,
+    width: Option<usize>,
+) -> Result<(&'a FixedSizeListArray, &'a PrimitiveArray<T>), TableError> {
+    let list = column::<FixedSizeListArray>(batch, name, table)?;
+    let invalid = |message: String| TableError::Invalid { path: table.to_path_buf(), message };
+    let values = list
+        .values()
+        .as_primitive_opt::<T>()
+        .ok_or_else(|| invalid(format!("column `{name}` holds {} values, expected {}", list.value_type(), T::DATA_TYPE)))?;
+    if let Some(w) = width
+        && list.value_length() as usize != w
+    {
+        return Err(invalid(format!("column `{name}` has {} values per row, expected {w} (the env spec's width)", list.value_length())));
+    }
+    Ok((list, values))
+}
+
+/// The names of a dictionary-encoded string column, one per row (e.g. `entity`).
+pub fn dictionary_names(batch: &RecordBatch, name: &str, table: &Path) -> Result<Vec<String>, TableError> {
+    let d = column::<DictionaryArray<Int32Type>>(batch, name, table)?;
+    let names = d.values().as_string_opt::<i32>().ok_or_else(|| TableError::Invalid {
+        path: table.to_path_buf(),
+        message: format!("column `{name}` is a dictionary of {}, expected strings", d.values().data_type()),
+    })?;
+    d.keys().iter().map(|k| k.and_then(|k| names.is_valid(k as usize).then(|| names.value(k as usize).to_string()))).map(|n| n.ok_or_else(|| TableError::Invalid { path: table.to_path_buf(), message: format!("column `{name}` has a null entry") })).collect()
 }
 
 /// `PrimitiveArray<Float32Type>` instead of the full module path of the type.

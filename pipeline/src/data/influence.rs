@@ -6,10 +6,12 @@ use arrow::datatypes::{DataType, Field, Int32Type, Schema};
 use caiac_schemas::EnvSpec;
 use std::sync::Arc;
 
-/// The influence table's schema (long format: one row per transition and entity).
-pub fn influence_schema(spec: &EnvSpec, source: &str, model_hash: &str) -> Arc<Schema> {
+/// The influence table's schema (long format: one row per transition and entity), with the
+/// applied theta in its metadata.
+pub fn influence_schema(spec: &EnvSpec, source: &str, model_hash: &str, theta: &Theta) -> Arc<Schema> {
     let mut meta = caiac_schemas::transitions::table_metadata("influence", spec, source);
     meta.insert("caiac.model.hash".into(), model_hash.into());
+    meta.extend(theta.metadata());
     Arc::new(
         Schema::new(vec![
             Field::new("episode", DataType::UInt64, false),
@@ -41,4 +43,120 @@ pub fn influence_batch(schema: &Arc<Schema>, entities: &[String], keys: &[(u64, 
             Arc::new(BooleanArray::from(controlled)),
         ],
     )
+}
+
+/// Metadata key of the theta an influence table's `controlled` column was thresholded at.
+pub const THETA: &str = "caiac.influence.theta";
+/// Metadata key of where that theta came from (`spec`, `oracle` or `user`).
+pub const THETA_SOURCE: &str = "caiac.influence.theta_source";
+
+/// The CAI threshold theta a user asks for (`--threshold`, or `[score] threshold` in a job
+/// file): the env spec's value, the value calibrated against the simulator oracle, or a
+/// number. Written as `"spec"`, `"oracle"` or the number.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Threshold {
+    Spec,
+    Oracle,
+    Value(f64),
+}
+
+impl std::str::FromStr for Threshold {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "spec" => Ok(Threshold::Spec),
+            "oracle" => Ok(Threshold::Oracle),
+            _ => match s.parse::<f64>() {
+                Ok(v) if v.is_finite() && v >= 0.0 => Ok(Threshold::Value(v)),
+                _ => Err(format!("threshold `{s}`: expected \"spec\", \"oracle\" or a finite number >= 0")),
+            },
+        }
+    }
+}
+
+impl std::fmt::Display for Threshold {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Threshold::Spec => f.write_str("spec"),
+            Threshold::Oracle => f.write_str("oracle"),
+            Threshold::Value(v) => write!(f, "{v}"),
+        }
+    }
+}
+
+impl serde::Serialize for Threshold {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        match self {
+            Threshold::Value(v) => s.serialize_f64(*v),
+            other => s.serialize_str(&other.to_string()),
+        }
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for Threshold {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        #[derive(serde::Deserialize)]
+        #[serde(untagged)]
+        enum Raw {
+            Number(f64),
+            Integer(i64),
+            Name(String),
+        }
+        match Raw::deserialize(d)? {
+            Raw::Number(v) => v.to_string().parse(),
+            Raw::Integer(v) => v.to_string().parse(),
+            Raw::Name(s) => s.parse(),
+        }
+        .map_err(serde::de::Error::custom)
+    }
+}
+
+/// Where an applied theta came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ThetaSource {
+    Spec,
+    Oracle,
+    User,
+}
+
+/// The theta an influence table was thresholded at, and where it came from. Recorded in the
+/// table's metadata ([`THETA`], [`THETA_SOURCE`]), from which augment and report read it.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Theta {
+    pub value: f64,
+    pub source: ThetaSource,
+}
+
+impl Theta {
+    /// The theta to apply for a request: the spec's value, the calibrated one (`calibrated`,
+    /// from `caiac calibrate`; required for [`Threshold::Oracle`]) or the given number.
+    pub fn resolve(request: Threshold, spec: &EnvSpec, calibrated: Option<f64>) -> Result<Theta, String> {
+        match request {
+            Threshold::Spec => Ok(Theta { value: spec.influence.threshold, source: ThetaSource::Spec }),
+            Threshold::Value(value) => Ok(Theta { value, source: ThetaSource::User }),
+            Threshold::Oracle => match calibrated {
+                Some(value) => Ok(Theta { value, source: ThetaSource::Oracle }),
+                None => Err("threshold `oracle` needs the calibrated value: run `caiac calibrate` and pass the theta it prints as --threshold".into()),
+            },
+        }
+    }
+
+    /// The table metadata entries that record it.
+    pub fn metadata(&self) -> [(String, String); 2] {
+        let source = serde_json::to_value(self.source).ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_default();
+        [(THETA.to_string(), self.value.to_string()), (THETA_SOURCE.to_string(), source)]
+    }
+
+    /// Reads the theta recorded in an influence table's metadata.
+    pub fn from_metadata(metadata: &std::collections::BTreeMap<String, String>, table: &std::path::Path) -> Result<Theta, crate::data::table::TableError> {
+        let invalid = |message: String| crate::data::table::TableError::Invalid { path: table.to_path_buf(), message };
+        let value = metadata
+            .get(THETA)
+            .ok_or_else(|| invalid(format!("no `{THETA}` metadata; expected an influence table written by `caiac score` (rescore older tables)")))?
+            .parse::<f64>()
+            .map_err(|e| invalid(format!("`{THETA}` metadata: {e}")))?;
+        let source = metadata.get(THETA_SOURCE).map(|s| serde_json::from_value(serde_json::Value::String(s.clone()))).transpose().map_err(|e| invalid(format!("`{THETA_SOURCE}` metadata: {e}")))?;
+        Ok(Theta { value, source: source.unwrap_or(ThetaSource::User) })
+    }
 }

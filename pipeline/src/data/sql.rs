@@ -17,6 +17,17 @@ pub enum SqlError {
     DataFusion(#[from] datafusion::error::DataFusionError),
 }
 
+impl crate::error::Blamed for SqlError {
+    fn blame(&self) -> crate::error::Blame {
+        use datafusion::error::DataFusionError as E;
+        match self {
+            // DataFusion's own bugs are ours; anything else comes from the user's query or tables.
+            SqlError::DataFusion(E::Internal(_)) => crate::error::Blame::Internal,
+            _ => crate::error::Blame::User,
+        }
+    }
+}
+
 /// The tables of a job directory: (name, directory), sorted by name.
 pub fn job_tables(dir: &Path) -> Result<Vec<(String, PathBuf)>, SqlError> {
     let entries = std::fs::read_dir(dir).map_err(|e| SqlError::Dir { path: dir.to_path_buf(), message: format!("{e}; pass the job directory that holds the tables") })?;

@@ -51,6 +51,14 @@ pub enum TableError {
     Invalid { path: PathBuf, message: String },
 }
 
+/// Every table error is about an input or output path the user can inspect: a missing or
+/// damaged table, a table of the wrong kind, or a directory that cannot be written.
+impl crate::error::Blamed for TableError {
+    fn blame(&self) -> crate::error::Blame {
+        crate::error::Blame::User
+    }
+}
+
 /// Maps an I/O error to a [`TableError`] naming `path`.
 pub(crate) fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TableError + '_ {
     move |source| TableError::Io { path: path.to_path_buf(), source }

@@ -1,8 +1,9 @@
 //! Measures of the pipeline's outputs: ROC AUC of CAI scores against the simulator oracle.
 
+use crate::data::columns::{column, dictionary_names, primitive};
 use crate::data::table::{TableError, read_table};
-use arrow::array::{AsArray, RecordBatch};
-use arrow::datatypes::{Float32Type, Int32Type, UInt32Type, UInt64Type};
+use arrow::array::BooleanArray;
+use arrow::datatypes::{Float32Type, UInt32Type, UInt64Type};
 use serde::Serialize;
 use std::collections::HashMap;
 use std::path::Path;
@@ -92,12 +93,6 @@ pub struct InfluenceEvaluation {
     pub labels: Vec<bool>,
 }
 
-fn entity_names(b: &RecordBatch) -> Vec<String> {
-    let d = b.column_by_name("entity").unwrap().as_dictionary::<Int32Type>();
-    let names = d.values().as_string::<i32>();
-    d.keys().values().iter().map(|&k| names.value(k as usize).to_string()).collect()
-}
-
 /// The paper's proximity ground truth on push: the gripper within 7 cm of the object.
 pub const PROXIMITY: f32 = 0.07;
 
@@ -108,11 +103,11 @@ pub fn evaluate_influence(influence: &Path, oracle: &Path, agent: &str) -> Resul
     let (_, ob) = read_table(oracle)?;
     let mut label: HashMap<(u64, u32, String), (bool, Option<bool>)> = HashMap::new();
     for b in &ob {
-        let ep = b.column_by_name("episode").unwrap().as_primitive::<UInt64Type>();
-        let t = b.column_by_name("t").unwrap().as_primitive::<UInt32Type>();
-        let inf = b.column_by_name("influenced").unwrap().as_boolean();
-        let near = b.column_by_name("distance").map(|d| d.as_primitive::<Float32Type>());
-        for (r, name) in entity_names(b).into_iter().enumerate() {
+        let ep = primitive::<UInt64Type>(b, "episode", oracle)?;
+        let t = primitive::<UInt32Type>(b, "t", oracle)?;
+        let inf = column::<BooleanArray>(b, "influenced", oracle)?;
+        let near = if b.column_by_name("distance").is_some() { Some(primitive::<Float32Type>(b, "distance", oracle)?) } else { None };
+        for (r, name) in dictionary_names(b, "entity", oracle)?.into_iter().enumerate() {
             label.insert((ep.value(r), t.value(r), name), (inf.value(r), near.map(|d| d.value(r) < PROXIMITY)));
         }
     }
@@ -120,10 +115,10 @@ pub fn evaluate_influence(influence: &Path, oracle: &Path, agent: &str) -> Resul
     let mut per: HashMap<String, (Vec<f32>, Vec<bool>)> = HashMap::new();
     let (mut scores, mut labels, mut near) = (Vec::new(), Vec::new(), Vec::new());
     for b in &ib {
-        let ep = b.column_by_name("episode").unwrap().as_primitive::<UInt64Type>();
-        let t = b.column_by_name("t").unwrap().as_primitive::<UInt32Type>();
-        let cai = b.column_by_name("cai").unwrap().as_primitive::<Float32Type>();
-        for (r, name) in entity_names(b).into_iter().enumerate() {
+        let ep = primitive::<UInt64Type>(b, "episode", influence)?;
+        let t = primitive::<UInt32Type>(b, "t", influence)?;
+        let cai = primitive::<Float32Type>(b, "cai", influence)?;
+        for (r, name) in dictionary_names(b, "entity", influence)?.into_iter().enumerate() {
             if let Some(&(l, close)) = label.get(&(ep.value(r), t.value(r), name.clone())) {
                 let e = per.entry(name.clone()).or_default();
                 e.0.push(cai.value(r));

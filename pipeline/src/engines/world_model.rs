@@ -15,8 +15,9 @@
 //! A model directory holds `model.safetensors` (weights) and `card.json` ([`ModelCard`]:
 //! spec and data hashes, hyperparameters, input statistics, validation NLL per entity).
 
+use crate::data::columns::{fixed_size_list, primitive};
 use crate::data::table::{TableError, read_table};
-use arrow::array::{AsArray, RecordBatch};
+use arrow::array::RecordBatch;
 use arrow::datatypes::{Float32Type, UInt64Type};
 use caiac_schemas::EnvSpec;
 use serde::{Deserialize, Serialize};
@@ -46,15 +47,104 @@ pub enum ModelError {
     Config(String),
     #[error("{0}")]
     Table(#[from] TableError),
-    #[error("libtorch: {0}")]
+    #[error("libtorch: {}", crate::error::torch_message(.0))]
     Torch(#[from] tch::TchError),
     #[error("{path}: {message}")]
     Io { path: PathBuf, message: String },
+    /// A failure of ours (a bug or a library failure), not of the input.
+    #[error("internal error: {0}")]
+    Internal(String),
 }
 
-/// Training hyperparameters (defaults from the env spec's `[model]` table).
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+impl crate::error::Blamed for ModelError {
+    fn blame(&self) -> crate::error::Blame {
+        use crate::error::Blame;
+        match self {
+            // A model directory that is missing or unreadable is the user's to fix.
+            ModelError::Config(_) | ModelError::Io { .. } => Blame::User,
+            ModelError::Table(e) => e.blame(),
+            ModelError::Torch(_) | ModelError::Internal(_) => Blame::Internal,
+        }
+    }
+}
+
+/// How to train the world model: the flags of `caiac train-model` and the `[train]` table of a
+/// job file, with one set of defaults ([`Default`]) for both. `None` takes the env spec's
+/// `[model]` value. [`TrainConfig::settings`] resolves it into the [`TrainSettings`] the model
+/// card records.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, clap::Args)]
+#[serde(default, deny_unknown_fields)]
 pub struct TrainConfig {
+    /// Gradient steps (the reference's 100k).
+    #[arg(long, default_value_t = TrainConfig::default().steps)]
+    pub steps: usize,
+    /// Learning rate (default: the spec's model.lr).
+    #[arg(long)]
+    pub lr: Option<f64>,
+    /// Batch size (default: the spec's model.batch_size).
+    #[arg(long)]
+    pub batch_size: Option<usize>,
+    /// Hidden layer widths, comma separated (default: the spec's model.hidden).
+    #[arg(long, value_delimiter = ',')]
+    pub hidden: Option<Vec<usize>>,
+    /// Fraction of episodes held out for validation, in (0, 1).
+    #[arg(long, default_value_t = TrainConfig::default().val_fraction)]
+    pub val_fraction: f64,
+    /// Validate (and keep the best checkpoint) every this many steps.
+    #[arg(long, default_value_t = TrainConfig::default().eval_every)]
+    pub eval_every: usize,
+    #[arg(long, default_value_t = TrainConfig::default().seed)]
+    pub seed: u64,
+    /// Predict the absolute next value directly (the reference code's parametrization)
+    /// instead of the state plus a learned change (docs/METHOD.md section 2).
+    #[arg(long)]
+    pub absolute_mean: bool,
+    /// Keep the learning rate constant instead of the cosine decay to 0.
+    #[arg(long)]
+    pub constant_lr: bool,
+    /// Train the mean head on raw targets (metres) instead of target standardization
+    /// (docs/METHOD.md section 2; measured effect in docs/BENCHMARKS.md).
+    #[arg(long)]
+    pub raw_targets: bool,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            steps: 100_000,
+            lr: None,
+            batch_size: None,
+            hidden: None,
+            val_fraction: 0.1,
+            eval_every: 1000,
+            seed: 0,
+            absolute_mean: false,
+            constant_lr: false,
+            raw_targets: false,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// The settings to train with: this config over the spec's `[model]` values.
+    pub fn settings(&self, spec: &EnvSpec) -> TrainSettings {
+        let mut s = TrainSettings::for_spec(spec, self.steps);
+        s.lr = self.lr.unwrap_or(s.lr);
+        s.batch_size = self.batch_size.unwrap_or(s.batch_size);
+        s.hidden = self.hidden.clone().unwrap_or(s.hidden);
+        s.val_fraction = self.val_fraction;
+        s.eval_every = self.eval_every;
+        s.seed = self.seed;
+        s.residual = !self.absolute_mean;
+        s.cosine_lr = !self.constant_lr;
+        s.standardize_targets = !self.raw_targets;
+        s
+    }
+}
+
+/// Resolved training hyperparameters, as the model card records them.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct TrainSettings {
     pub hidden: Vec<usize>,
     pub lr: f64,
     pub batch_size: usize,
@@ -88,10 +178,10 @@ pub struct TrainConfig {
     pub standardize_targets: bool,
 }
 
-impl TrainConfig {
+impl TrainSettings {
     /// The spec's reference settings with a given number of steps.
     pub fn for_spec(spec: &EnvSpec, steps: usize) -> Self {
-        TrainConfig {
+        TrainSettings {
             hidden: spec.model.hidden.clone(),
             lr: spec.model.lr,
             batch_size: spec.model.batch_size,
@@ -115,7 +205,7 @@ pub struct ModelCard {
     /// [`Manifest::content_hash`] of the training table.
     pub data_hash: String,
     pub data: String,
-    pub train: TrainConfig,
+    pub train: TrainSettings,
     pub obs_dim: usize,
     pub action_dim: usize,
     /// Absolute observation indices the model predicts, in output order.
@@ -124,7 +214,7 @@ pub struct ModelCard {
     pub entities: Vec<(String, usize, usize)>,
     pub input_mean: Vec<f32>,
     pub input_std: Vec<f32>,
-    /// Target standardization of the mean head (see [`TrainConfig::standardize_targets`]),
+    /// Target standardization of the mean head (see [`TrainSettings::standardize_targets`]),
     /// one per output; empty (identity) for models trained without it.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub output_mean: Vec<f32>,
@@ -151,7 +241,7 @@ impl ModelCard {
             env_hash: spec.content_hash(),
             data_hash: String::new(),
             data: String::new(),
-            train: TrainConfig::for_spec(spec, 0),
+            train: TrainSettings::for_spec(spec, 0),
             obs_dim: spec.obs_dim,
             action_dim: spec.action_dim,
             predicted,
@@ -313,15 +403,15 @@ pub fn output_layout(spec: &EnvSpec) -> (Vec<usize>, Vec<(String, usize, usize)>
 }
 
 /// Turns transitions batches into model inputs `[s, a]` and targets `s'[predicted]`.
-pub fn training_data(spec: &EnvSpec, batches: &[RecordBatch]) -> TrainingData {
+pub fn training_data(spec: &EnvSpec, batches: &[RecordBatch], table: &Path) -> Result<TrainingData, TableError> {
     let (predicted, _) = output_layout(spec);
     let (o, a) = (spec.obs_dim, spec.action_dim);
     let mut data = TrainingData { x: Vec::new(), y: Vec::new(), episode: Vec::new(), rows: 0 };
     for b in batches {
-        let obs = b.column_by_name("obs").unwrap().as_fixed_size_list().values().as_primitive::<Float32Type>().clone();
-        let act = b.column_by_name("action").unwrap().as_fixed_size_list().values().as_primitive::<Float32Type>().clone();
-        let next = b.column_by_name("next_obs").unwrap().as_fixed_size_list().values().as_primitive::<Float32Type>().clone();
-        let ep = b.column_by_name("episode").unwrap().as_primitive::<UInt64Type>();
+        let (_, obs) = fixed_size_list::<Float32Type>(b, "obs", table, Some(o))?;
+        let (_, act) = fixed_size_list::<Float32Type>(b, "action", table, Some(a))?;
+        let (_, next) = fixed_size_list::<Float32Type>(b, "next_obs", table, Some(o))?;
+        let ep = primitive::<UInt64Type>(b, "episode", table)?;
         for r in 0..b.num_rows() {
             data.x.extend_from_slice(&obs.values()[r * o..(r + 1) * o]);
             data.x.extend_from_slice(&act.values()[r * a..(r + 1) * a]);
@@ -331,7 +421,7 @@ pub fn training_data(spec: &EnvSpec, batches: &[RecordBatch]) -> TrainingData {
         }
         data.rows += b.num_rows();
     }
-    data
+    Ok(data)
 }
 
 /// Per column `d` of `rows` rows, the mean and standard deviation of `value(row, d)` (in f64);
@@ -383,9 +473,12 @@ pub struct Trained {
 }
 
 /// Trains the world model on a transitions table and writes `model_dir` atomically.
-pub fn train(spec: &EnvSpec, data_dir: &Path, model_dir: &Path, cfg: &TrainConfig, device: Device, progress: bool) -> Result<Trained, ModelError> {
-    if cfg.steps == 0 || cfg.batch_size == 0 || cfg.hidden.is_empty() || cfg.eval_every == 0 {
-        return Err(ModelError::Config("steps, batch size, eval interval and hidden layers must be positive".into()));
+pub fn train(spec: &EnvSpec, data_dir: &Path, model_dir: &Path, cfg: &TrainSettings, device: Device, progress: bool) -> Result<Trained, ModelError> {
+    if cfg.steps == 0 || cfg.batch_size == 0 || cfg.hidden.is_empty() || cfg.hidden.contains(&0) || cfg.eval_every == 0 {
+        return Err(ModelError::Config("--steps, --batch-size, --eval-every and every --hidden width must be positive".into()));
+    }
+    if !(cfg.lr.is_finite() && cfg.lr > 0.0) {
+        return Err(ModelError::Config(format!("--lr is {}, expected a positive number", cfg.lr)));
     }
     if !(0.0..1.0).contains(&cfg.val_fraction) || cfg.val_fraction == 0.0 {
         return Err(ModelError::Config(format!("validation fraction is {}, expected a number in (0, 1)", cfg.val_fraction)));
@@ -393,7 +486,7 @@ pub fn train(spec: &EnvSpec, data_dir: &Path, model_dir: &Path, cfg: &TrainConfi
     let started = std::time::Instant::now();
     let (manifest, batches) = read_table(data_dir)?;
     manifest.check_spec(spec, data_dir)?;
-    let data = training_data(spec, &batches);
+    let data = training_data(spec, &batches, data_dir)?;
     drop(batches);
     let (predicted, ranges) = output_layout(spec);
     let in_dim = spec.obs_dim + spec.action_dim;
@@ -542,6 +635,16 @@ pub fn train(spec: &EnvSpec, data_dir: &Path, model_dir: &Path, cfg: &TrainConfi
     Ok(Trained { model, card })
 }
 
+
+/// Parses `--device`: `cpu`, or `cuda` when libtorch sees a CUDA device.
+pub fn parse_device(s: &str) -> Result<Device, String> {
+    match s {
+        "cpu" => Ok(Device::Cpu),
+        "cuda" if tch::Cuda::is_available() => Ok(Device::Cuda(0)),
+        "cuda" => Err("libtorch sees no CUDA device (see the README, CUDA mode)".into()),
+        other => Err(format!("`{other}`, expected cpu or cuda")),
+    }
+}
 
 /// Loads a model directory written by [`train`].
 pub fn load(model_dir: &Path, device: Device) -> Result<(WorldModel, ModelCard), ModelError> {

@@ -176,7 +176,8 @@ impl TaskSpec {
 }
 
 /// How initial cube positions are sampled on reset.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
 pub enum InitMode {
     /// Cubes uniform in the workspace (rejection-sampled to keep [`MIN_CUBE_SEPARATION`]).
     Uniform,

@@ -16,13 +16,13 @@ use crate::data::table::{Manifest, TableError, read_file, read_table};
 use arrow::array::{Array, AsArray, BooleanArray, DictionaryArray, FixedSizeListArray, UInt32Array, UInt64Array};
 use arrow::datatypes::{Float32Type, Int32Type};
 use caiac_schemas::EnvSpec;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::collections::{HashMap, HashSet};
 use std::path::Path;
 use tch::Device;
 
 /// The calibrated threshold and how well it separates the oracle's labels.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Calibration {
     pub threshold: f64,
     /// True positive rate (influenced states above theta) on the oracle sample.
@@ -45,7 +45,12 @@ pub enum CalibrateError {
     Model(#[from] ModelError),
     #[error("{0}")]
     Config(String),
+    /// A failure of ours (a bug or a library failure), not of the input.
+    #[error("internal error: {0}")]
+    Internal(String),
 }
+
+crate::blame!(CalibrateError { user: [Config], wrapped: [Table, Model] });
 
 /// Scores the oracle's sampled states with the model (K actions, seeded like `caiac score`)
 /// at `precision` and returns the Youden-optimal threshold over object entities.

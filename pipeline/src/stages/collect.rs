@@ -15,27 +15,70 @@ use crate::sim::{self, FetchEnv, InitMode, PickLiftExpert, Policy, PushExpert, R
 use crate::data::table::{Manifest, TableError, TableOptions, TableWriter};
 use caiac_schemas::{EnvSpec, TransitionsLayout};
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 use std::time::Instant;
 
-/// What to collect.
-#[derive(Debug, Clone)]
+/// What to collect: the flags of `caiac collect` and the `[collect]` table of a job file, with
+/// one set of defaults ([`Default`]) for both.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, clap::Args)]
+#[serde(default, deny_unknown_fields)]
 pub struct CollectConfig {
+    /// Episodes to collect.
+    #[arg(long, default_value_t = CollectConfig::default().episodes)]
     pub episodes: u64,
-    /// Fraction of expert episodes in [0, 1]; the rest use the uniform random policy.
+    /// Fraction of episodes run by the scripted expert, in [0, 1]; the rest use the uniform
+    /// random policy (push reference: 0.3; pick&lift: 0.5).
+    #[arg(long, default_value_t = CollectConfig::default().expert_fraction)]
     pub expert_fraction: f64,
     /// Standard deviation of Gaussian noise added to the expert's actions. Without noise the
     /// expert's action is nearly its previous one (visible as the grip velocity in the state),
     /// so a world model cannot tell the action's effect from the state's.
+    #[arg(long, default_value_t = CollectConfig::default().expert_noise)]
     pub expert_noise: f64,
+    #[arg(long, default_value_t = CollectConfig::default().seed)]
     pub seed: u64,
-    /// Initial-state distribution; `None`: the task's default (push: uniform, pick&lift: line).
+    /// Initial cube placement; default: the task's (push: uniform, pick&lift: line).
+    #[arg(long, value_enum)]
     pub init: Option<InitMode>,
+    /// Start a new Parquet file after this many rows (files end on episode boundaries).
+    #[arg(long, default_value_t = CollectConfig::default().rows_per_file)]
+    pub rows_per_file: usize,
+    /// End a row group after this many rows (on an episode boundary).
+    #[arg(long, default_value_t = CollectConfig::default().rows_per_group)]
+    pub rows_per_group: usize,
+    /// Output table directory.
+    #[arg(long)]
+    #[serde(skip)]
     pub out: PathBuf,
-    pub table: TableOptions,
     /// Show a progress bar on stderr (hidden when stderr is not a terminal).
+    #[arg(skip = true)]
+    #[serde(skip)]
     pub progress: bool,
+}
+
+impl Default for CollectConfig {
+    fn default() -> Self {
+        let table = TableOptions::default();
+        CollectConfig {
+            episodes: 1000,
+            expert_fraction: 0.3,
+            expert_noise: 0.1,
+            seed: 0,
+            init: None,
+            rows_per_file: table.rows_per_file,
+            rows_per_group: table.rows_per_group,
+            out: PathBuf::new(),
+            progress: false,
+        }
+    }
+}
+
+impl CollectConfig {
+    /// File and row-group sizes of the output table.
+    pub fn table(&self) -> TableOptions {
+        TableOptions { rows_per_file: self.rows_per_file, rows_per_group: self.rows_per_group }
+    }
 }
 
 /// Why collection failed.
@@ -47,7 +90,12 @@ pub enum CollectError {
     Sim(String),
     #[error("{0}")]
     Table(#[from] TableError),
+    /// A failure of ours (a bug or a library failure), not of the input.
+    #[error("internal error: {0}")]
+    Internal(String),
 }
+
+crate::blame!(CollectError { user: [Config], wrapped: [Table] });
 
 /// Facts about a collection run (also stored in the manifest's stats).
 #[derive(Debug, Clone, Serialize)]
@@ -116,6 +164,9 @@ pub fn run(spec: &EnvSpec, cfg: &CollectConfig) -> Result<(Manifest, CollectSumm
     if cfg.episodes == 0 {
         return Err(CollectError::Config("--episodes must be at least 1".into()));
     }
+    if cfg.rows_per_file == 0 || cfg.rows_per_group == 0 {
+        return Err(CollectError::Config("--rows-per-file and --rows-per-group must be at least 1".into()));
+    }
     let task = sim::task_for_spec(spec).map_err(|e| CollectError::Config(e.to_string()))?;
     let init = cfg.init.unwrap_or(match task.kind {
         TaskKind::Push => InitMode::Uniform,
@@ -131,7 +182,7 @@ pub fn run(spec: &EnvSpec, cfg: &CollectConfig) -> Result<(Manifest, CollectSumm
         spec.name, cfg.seed, cfg.episodes, cfg.expert_fraction, cfg.expert_noise
     );
     let schema = layout.schema_with_metadata(spec, &source);
-    let mut writer = TableWriter::create(&cfg.out, "transitions", schema.clone(), cfg.table)?;
+    let mut writer = TableWriter::create(&cfg.out, "transitions", schema.clone(), cfg.table())?;
 
     let bar = if cfg.progress { indicatif::ProgressBar::new(cfg.episodes) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(
@@ -142,7 +193,7 @@ pub fn run(spec: &EnvSpec, cfg: &CollectConfig) -> Result<(Manifest, CollectSumm
     // Episodes are simulated in parallel chunks of a fixed size and written in batches of
     // whole episodes that fill one row group each. Neither size depends on the thread
     // count, so neither do the files.
-    let per_group = cfg.table.rows_per_group.div_ceil(task.max_steps.max(1)).max(1);
+    let per_group = cfg.rows_per_group.div_ceil(task.max_steps.max(1)).max(1);
     let per_chunk = (per_group as u64).max(256);
     let (mut expert_episodes, mut expert_successes, mut random_successes) = (0u64, 0u64, 0u64);
     let mut start = 0u64;

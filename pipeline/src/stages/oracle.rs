@@ -20,6 +20,7 @@
 //! layouts): the paper's own ground truth was "gripper within 7 cm of the object" (METHOD.md
 //! section 6), so reports give the AUC against that too, for comparison with the paper.
 
+use crate::data::columns::{fixed_size_list, primitive};
 use crate::sim::{self, FetchEnv, Rng, SimState, sample_indices};
 use crate::data::table::{Manifest, TableError, TableOptions, TableWriter, io_err, pq_err};
 use arrow::array::{ArrayRef, AsArray, BooleanArray, Float32Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
@@ -29,22 +30,40 @@ use caiac_schemas::transitions::{self as tcols, table_metadata};
 use parquet::arrow::ProjectionMask;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 use std::sync::Arc;
 
-/// What the oracle computes.
-#[derive(Debug, Clone)]
+/// What the oracle computes: the flags of `caiac oracle` and the `[oracle]` table of a job
+/// file, with one set of defaults ([`Default`]) for both.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, clap::Args)]
+#[serde(default, deny_unknown_fields)]
 pub struct OracleConfig {
-    /// Transitions table directory (collected, with simulator state).
+    /// Collected transitions table directory (with simulator state).
+    #[arg(long)]
+    #[serde(skip)]
     pub data: PathBuf,
     /// Number of transitions to sample (all rows when larger than the table).
+    #[arg(long, default_value_t = OracleConfig::default().sample)]
     pub sample: usize,
-    /// Number of uniform actions applied per state.
+    /// Uniform actions applied per sampled state.
+    #[arg(long, default_value_t = OracleConfig::default().actions)]
     pub actions: usize,
-    /// Spread above which an entity counts as influenced.
+    /// Spread (observation units) above which an entity counts as influenced.
+    #[arg(long, default_value_t = OracleConfig::default().epsilon)]
     pub epsilon: f64,
+    #[arg(long, default_value_t = OracleConfig::default().seed)]
     pub seed: u64,
+    /// Oracle table directory to write.
+    #[arg(long)]
+    #[serde(skip)]
     pub out: PathBuf,
+}
+
+impl Default for OracleConfig {
+    fn default() -> Self {
+        OracleConfig { data: PathBuf::new(), sample: 2000, actions: 32, epsilon: 1e-4, seed: 0, out: PathBuf::new() }
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -53,7 +72,12 @@ pub enum OracleError {
     Config(String),
     #[error("{0}")]
     Table(#[from] TableError),
+    /// A failure of ours (a bug or a library failure), not of the input.
+    #[error("internal error: {0}")]
+    Internal(String),
 }
+
+crate::blame!(OracleError { user: [Config], wrapped: [Table] });
 
 /// One sampled state.
 struct Sample {
@@ -109,11 +133,11 @@ fn read_samples(cfg: &OracleConfig, spec: &EnvSpec) -> Result<(Manifest, Vec<Sam
             let mut row = file_start;
             for batch in reader {
                 let batch = batch.map_err(|e| TableError::Invalid { path: path.clone(), message: e.to_string() })?;
-                let ep = batch.column_by_name(tcols::EPISODE).unwrap().as_primitive::<UInt64Type>();
-                let t = batch.column_by_name(tcols::T).unwrap().as_primitive::<UInt32Type>();
-                let qpos = batch.column_by_name(tcols::QPOS).unwrap().as_fixed_size_list();
-                let qvel = batch.column_by_name(tcols::QVEL).unwrap().as_fixed_size_list();
-                let mocap = batch.column_by_name(tcols::MOCAP_POS).unwrap().as_fixed_size_list();
+                let ep = primitive::<UInt64Type>(&batch, tcols::EPISODE, &path)?;
+                let t = primitive::<UInt32Type>(&batch, tcols::T, &path)?;
+                let (qpos, _) = fixed_size_list::<Float64Type>(&batch, tcols::QPOS, &path, None)?;
+                let (qvel, _) = fixed_size_list::<Float64Type>(&batch, tcols::QVEL, &path, None)?;
+                let (mocap, _) = fixed_size_list::<Float64Type>(&batch, tcols::MOCAP_POS, &path, None)?;
                 let batch_end = row + batch.num_rows();
                 while next < wanted.len() && wanted[next] < batch_end {
                     let i = wanted[next] - row;
@@ -177,6 +201,12 @@ pub fn run(spec: &EnvSpec, cfg: &OracleConfig) -> Result<Manifest, OracleError> 
     if cfg.actions < 2 {
         return Err(OracleError::Config("--actions must be at least 2 to measure a spread".into()));
     }
+    if cfg.sample == 0 {
+        return Err(OracleError::Config("--sample must be at least 1".into()));
+    }
+    if !(cfg.epsilon.is_finite() && cfg.epsilon > 0.0) {
+        return Err(OracleError::Config(format!("--epsilon is {}, expected a positive number", cfg.epsilon)));
+    }
     let task = sim::task_for_spec(spec).map_err(|e| OracleError::Config(e.to_string()))?;
     if spec.action_dim != 4 {
         return Err(OracleError::Config(format!("env spec `{}` has action_dim {}, the fetch_cubes scene takes 4", spec.name, spec.action_dim)));
@@ -229,7 +259,7 @@ pub fn run(spec: &EnvSpec, cfg: &OracleConfig) -> Result<Manifest, OracleError> 
             Arc::new(Float32Array::from_iter_values(distances.into_iter().flatten())),
         ],
     )
-    .map_err(|e| OracleError::Config(format!("internal error: {e}")))?;
+    .map_err(|e| OracleError::Internal(e.to_string()))?;
     let mut writer = TableWriter::create(&cfg.out, "oracle", schema, TableOptions::default())?;
     writer.write_episodes(&batch)?;
     for (j, e) in spec.entities.iter().enumerate() {

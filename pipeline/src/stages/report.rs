@@ -17,6 +17,7 @@
 use crate::engines::metrics::{evaluate_influence, roc_curve};
 use crate::sim::sample_indices;
 use crate::sim::Rng;
+use crate::data::influence::{Theta, ThetaSource};
 use crate::data::table::{Manifest, TableError, read_file};
 use arrow::array::AsArray;
 use arrow::datatypes::{Float32Type, Float64Type, Int32Type, UInt64Type};
@@ -26,6 +27,7 @@ use serde_json::{Value, json};
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
 
+/// What the report covers. `job_dir` holds the tables; `job_name` titles the report.
 #[derive(Debug, Clone)]
 pub struct ReportConfig {
     pub job_dir: PathBuf,
@@ -35,13 +37,32 @@ pub struct ReportConfig {
     pub seed: u64,
 }
 
+impl ReportConfig {
+    /// The report of job directory `dir`, titled with its name, with the default sample (1000
+    /// rows per support sample, docs/METHOD.md section 6) and seed.
+    pub fn for_dir(dir: &Path) -> Self {
+        ReportConfig {
+            job_dir: dir.to_path_buf(),
+            job_name: dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+            support_sample: 1000,
+            seed: 0,
+        }
+    }
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum ReportError {
     #[error("{0}")]
     Table(#[from] TableError),
+    /// The job directory or its tables are not what the report needs.
+    #[error("{0}")]
+    Config(String),
+    /// Writing the report failed (plots, files).
     #[error("{0}")]
     Other(String),
 }
+
+crate::blame!(ReportError { user: [Config], wrapped: [Table] });
 
 fn other(e: impl std::fmt::Display) -> ReportError {
     ReportError::Other(e.to_string())
@@ -98,6 +119,13 @@ pub fn split_point(values: &[f32]) -> f32 {
 /// Writes `report/` in the job directory (atomically: a temporary directory, then renamed).
 pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
     let dir = &cfg.job_dir;
+    if !dir.is_dir() {
+        return Err(ReportError::Config(format!("{}: not a directory; pass the job directory that holds the tables", dir.display())));
+    }
+    // Every table of the job must be of this env spec, or the figures would be misread.
+    for name in crate::data::sql::job_tables(dir).map_err(|e| ReportError::Config(e.to_string()))?.into_iter().map(|(_, p)| p) {
+        Manifest::load(&name)?.check_spec(spec, &name)?;
+    }
     let out = dir.join("report");
     let tmp = dir.join(".report.tmp");
     if tmp.exists() {
@@ -108,12 +136,23 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
     let mut md = format!("# CAIAC report: {}\n\nEnv spec `{}`. Every figure is also in `summary.json`.\n\n", cfg.job_name, spec.name);
 
     // Influence detection.
-    let theta = std::fs::read_to_string(dir.join("calibration.json")).ok().and_then(|t| serde_json::from_str::<Value>(&t).ok());
-    let theta_value = theta.as_ref().and_then(|v| v["threshold"].as_f64()).unwrap_or(spec.influence.threshold);
-    if dir.join("oracle/manifest.json").exists() && dir.join("influence/manifest.json").exists() {
+    // The theta the influence table was thresholded at, as its metadata records it.
+    let theta = match Manifest::load(&dir.join("influence")) {
+        Ok(m) => Some(Theta::from_metadata(&m.metadata, &dir.join("influence"))?),
+        Err(_) => None,
+    };
+    // calibration.json describes the applied theta only when the table says it came from there.
+    let calibration = match theta {
+        Some(t) if t.source == ThetaSource::Oracle => std::fs::read_to_string(dir.join("calibration.json")).ok().and_then(|t| serde_json::from_str::<Value>(&t).ok()),
+        _ => None,
+    };
+    if let Some(theta) = theta
+        && dir.join("oracle/manifest.json").exists()
+    {
+        let theta_value = theta.value;
         let e = evaluate_influence(&dir.join("influence"), &dir.join("oracle"), &spec.agent().name)?;
         let curve = roc_curve(&e.scores, &e.labels);
-        summary["influence"] = json!({ "auc_objects": e.auc_objects, "auc_proximity": e.auc_proximity, "per_entity": e.per_entity, "pairs": e.pairs, "threshold": theta_value, "calibration": theta });
+        summary["influence"] = json!({ "auc_objects": e.auc_objects, "auc_proximity": e.auc_proximity, "per_entity": e.per_entity, "pairs": e.pairs, "threshold": theta_value, "threshold_source": theta.source, "calibration": calibration });
         md += &format!(
             "## Influence detection\n\nROC AUC of CAI against the simulator oracle over {} object (state, entity) pairs: **{}**. Against the paper's ground truth (gripper within {} m of the object; the paper reports about 0.9): {}. Threshold theta = {:.4}.\n\n![ROC curve](roc.svg)\n\n",
             e.pairs,

@@ -21,7 +21,7 @@
 
 
 use crate::engines::scoring::{Precision, ScoringNet, score_many};
-use crate::data::influence::{influence_batch, influence_schema};
+use crate::data::influence::{Theta, Threshold, influence_batch, influence_schema};
 use crate::engines::cai;
 use crate::engines::world_model::{self as model, ModelCard, ModelError};
 use crate::data::table::{MANIFEST, Manifest, ManifestFile, TableError, io_err, pq_err, sha256_file};
@@ -36,33 +36,97 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use tch::Device;
-/// What to score.
-#[derive(Debug, Clone)]
+/// What to score and how: the flags of `caiac score` and the `[score]` table of a job file,
+/// with one set of defaults ([`Default`]) for both.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, clap::Args)]
+#[serde(default, deny_unknown_fields)]
 pub struct ScoreConfig {
+    /// Model directory written by train-model.
+    #[arg(long = "model")]
+    #[serde(skip)]
     pub model_dir: PathBuf,
+    /// Transitions table directory.
+    #[arg(long)]
+    #[serde(skip)]
     pub data: PathBuf,
+    /// Influence table directory to write.
+    #[arg(long)]
+    #[serde(skip)]
     pub out: PathBuf,
-    /// Number of uniform actions K (METHOD.md: 64).
+    /// Uniform actions per state (K; docs/METHOD.md section 3: 64).
+    #[arg(long, default_value_t = ScoreConfig::default().actions)]
     pub actions: usize,
     /// States per forward batch (rows = states x K).
+    #[arg(long, default_value_t = ScoreConfig::default().batch_states)]
     pub batch_states: usize,
+    #[arg(long, default_value_t = ScoreConfig::default().seed)]
     pub seed: u64,
-    /// `Some((i, n))`: only the i-th of n partitions (0-based).
+    /// Score only partition i of n (0-based), e.g. 0/4; other processes can score the rest.
+    #[arg(long, value_parser = parse_partition)]
+    #[serde(skip)]
     pub partition: Option<(usize, usize)>,
+    /// f32, bf16x3 or bf16: the hidden layers' GEMMs (docs/BENCHMARKS.md has speed and AUC).
+    /// bf16x3 matches f32's AUC; bf16 is fastest but shifts CAI, so calibrate its threshold
+    /// on bf16 scores.
+    #[arg(long, default_value_t = ScoreConfig::default().precision)]
     pub precision: Precision,
+    /// cpu or cuda.
+    #[arg(long, value_parser = model::parse_device, default_value = "cpu")]
+    #[serde(skip, default = "cpu")]
     pub device: Device,
+    #[arg(skip = true)]
+    #[serde(skip)]
     pub progress: bool,
-    /// CAI threshold theta; `None` takes the env spec's `[influence] threshold`. The spec's
-    /// value is the paper's; a model's CAI scale differs, so jobs calibrate it against the
-    /// oracle (see [`crate::stages::calibrate`]).
-    pub threshold: Option<f64>,
+    /// CAI threshold theta for `controlled`: `spec` (the env spec's, the paper's value),
+    /// `oracle` (calibrated against the simulator oracle; in a job file only, where the
+    /// calibrate stage runs first) or a number (e.g. the theta `caiac calibrate` printed).
+    #[arg(long, default_value_t = ScoreConfig::default().threshold)]
+    pub threshold: Threshold,
+    /// The calibrated theta, for `threshold = oracle` (set by the job runner).
+    #[arg(skip)]
+    #[serde(skip)]
+    pub calibrated: Option<f64>,
+}
+
+fn cpu() -> Device {
+    Device::Cpu
+}
+
+impl Default for ScoreConfig {
+    fn default() -> Self {
+        ScoreConfig {
+            model_dir: PathBuf::new(),
+            data: PathBuf::new(),
+            out: PathBuf::new(),
+            actions: 64,
+            batch_states: 256,
+            seed: 0,
+            partition: None,
+            precision: Precision::F32,
+            device: Device::Cpu,
+            progress: false,
+            threshold: Threshold::Spec,
+            calibrated: None,
+        }
+    }
 }
 
 impl ScoreConfig {
-    /// The threshold in effect.
-    pub fn threshold(&self, spec: &EnvSpec) -> f64 {
-        self.threshold.unwrap_or(spec.influence.threshold)
+    /// The theta this run applies.
+    pub fn theta(&self, spec: &EnvSpec) -> Result<Theta, ScoreError> {
+        Theta::resolve(self.threshold, spec, self.calibrated).map_err(ScoreError::Config)
     }
+}
+
+/// Parses `i/n` with `0 <= i < n`.
+pub fn parse_partition(s: &str) -> Result<(usize, usize), String> {
+    let bad = || format!("`{s}`: expected i/n with 0 <= i < n, e.g. 0/4");
+    let (i, n) = s.split_once('/').ok_or_else(bad)?;
+    let (i, n): (usize, usize) = (i.trim().parse().map_err(|_| bad())?, n.trim().parse().map_err(|_| bad())?);
+    if n == 0 || i >= n {
+        return Err(bad());
+    }
+    Ok((i, n))
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -73,7 +137,12 @@ pub enum ScoreError {
     Model(#[from] ModelError),
     #[error("{0}")]
     Table(#[from] TableError),
+    /// A failure of ours (a bug or a library failure), not of the input.
+    #[error("internal error: {0}")]
+    Internal(String),
 }
+
+crate::blame!(ScoreError { user: [Config], wrapped: [Model, Table] });
 
 /// The fingerprint a shard is written with; equal fingerprints mean equal shards.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -109,7 +178,8 @@ pub struct ScoreSummary {
 
 
 /// Scores one input file into influence batches (one batch per group of whole episodes).
-fn score_file(path: &Path, net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, cfg: &ScoreConfig, schema: &Arc<Schema>) -> Result<Vec<RecordBatch>, ScoreError> {
+#[allow(clippy::too_many_arguments)]
+fn score_file(path: &Path, net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, cfg: &ScoreConfig, theta: Theta, schema: &Arc<Schema>) -> Result<Vec<RecordBatch>, ScoreError> {
     let file = std::fs::File::open(path).map_err(io_err(path))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq_err(path))?;
     let roots: Vec<usize> = ["episode", "t", "obs"]
@@ -137,7 +207,7 @@ fn score_file(path: &Path, net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, c
     let scores = score_many(net, card, spec, &obs, &keys, cfg.actions, cfg.seed, cfg.batch_states, cfg.device);
     // Smoothing and threshold per episode and entity.
     let w = spec.influence.smoothing_width;
-    let theta = cfg.threshold(spec) as f32;
+    let theta = theta.value as f32;
     let mut smoothed = vec![0f32; scores.len()];
     let mut start = 0;
     while start < keys.len() {
@@ -155,7 +225,7 @@ fn score_file(path: &Path, net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, c
     }
     let names: Vec<String> = card.entities.iter().map(|e| e.0.clone()).collect();
     let controlled = smoothed.iter().map(|&s| s > theta).collect();
-    let batch = influence_batch(schema, &names, &keys, scores, smoothed, controlled).map_err(|e| ScoreError::Config(format!("internal error: {e}")))?;
+    let batch = influence_batch(schema, &names, &keys, scores, smoothed, controlled).map_err(|e| ScoreError::Internal(e.to_string()))?;
     Ok(vec![batch])
 }
 
@@ -211,6 +281,7 @@ pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, Score
     if cfg.precision == Precision::Bf16x3 && cfg.device != Device::Cpu {
         return Err(ScoreError::Config("--precision bf16x3 runs on the CPU's bf16 GEMMs; on CUDA use f32 or bf16".into()));
     }
+    let theta = cfg.theta(spec)?;
     let started = std::time::Instant::now();
     let (model, card) = model::load(&cfg.model_dir, cfg.device)?;
     if card.env_hash != spec.content_hash() {
@@ -228,8 +299,8 @@ pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, Score
     if part_n == 0 || part_i >= part_n {
         return Err(ScoreError::Config(format!("--partition {part_i}/{part_n}: expected i/n with 0 <= i < n")));
     }
-    let source = format!("score:data={}:model={}:actions={}:seed={}:precision={:?}:threshold={}", cfg.data.display(), cfg.model_dir.display(), cfg.actions, cfg.seed, cfg.precision, cfg.threshold(spec));
-    let schema = influence_schema(spec, &source, &model_hash);
+    let source = format!("score:data={}:model={}:actions={}:seed={}:precision={:?}:threshold={}", cfg.data.display(), cfg.model_dir.display(), cfg.actions, cfg.seed, cfg.precision, theta.value);
+    let schema = influence_schema(spec, &source, &model_hash, &theta);
     std::fs::create_dir_all(&cfg.out).map_err(io_err(&cfg.out))?;
     let net = ScoringNet::new(&model, cfg.precision);
     let fingerprint = |f: &ManifestFile| ShardFingerprint {
@@ -239,7 +310,7 @@ pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, Score
         actions: cfg.actions,
         seed: cfg.seed,
         precision: cfg.precision,
-        threshold: cfg.threshold(spec),
+        threshold: theta.value,
         smoothing_width: spec.influence.smoothing_width,
     };
     let range = partition_range(input.files.len(), part_i, part_n);
@@ -258,7 +329,7 @@ pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, Score
             bar.inc(f.rows);
             continue;
         }
-        let batches = score_file(&cfg.data.join(&f.path), &net, &card, spec, cfg, &schema)?;
+        let batches = score_file(&cfg.data.join(&f.path), &net, &card, spec, cfg, theta, &schema)?;
         let file = write_shard(&shard, &schema, &batches)?;
         let sidecar = ShardSidecar { fingerprint: fp, file };
         let tmp = side.with_extension("json.tmp");

@@ -14,36 +14,77 @@
 //! noise, `rollouts` times; fit a Gaussian to the final predicted dims (every entity's
 //! `predicted` slices) with covariance `S + ridge I`; score the window's recorded final state.
 
+use crate::data::columns::{column, fixed_size_list, primitive};
 use crate::data::validation::METHODS;
 use crate::engines::metrics::quantile;
 use crate::sim::sample_indices;
 use crate::sim::{self, FetchEnv, Rng, SimState};
 use crate::data::table::{Manifest, TableError, TableOptions, TableWriter, io_err, read_file};
-use arrow::array::{Array, ArrayRef, AsArray, DictionaryArray, Float64Array, Int32Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
+use arrow::array::{Array, ArrayRef, AsArray, FixedSizeListArray, ListArray, DictionaryArray, Float64Array, Int32Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
 use arrow::datatypes::{DataType, Field, Float32Type, Float64Type, Int32Type, Schema, UInt32Type, UInt64Type};
 use caiac_schemas::EnvSpec;
 use caiac_schemas::transitions as tcols;
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-#[derive(Debug, Clone)]
+/// How to validate: the flags of `caiac validate` and the `[validate]` table of a job file,
+/// with one set of defaults ([`Default`]) for both. The table paths are set by the caller
+/// (`caiac validate --dir JOB`, or the job runner).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, clap::Args)]
+#[serde(default, deny_unknown_fields)]
 pub struct ValidateConfig {
+    #[arg(skip)]
+    #[serde(skip)]
     pub data: PathBuf,
+    #[arg(skip)]
+    #[serde(skip)]
     pub counterfactuals: PathBuf,
     /// The validation table's directory.
+    #[arg(skip)]
+    #[serde(skip)]
     pub out: PathBuf,
     /// Windows per method.
+    #[arg(long, default_value_t = ValidateConfig::default().sample)]
     pub sample: usize,
-    /// Noisy rollouts per window (METHOD.md: 50).
+    /// Noisy rollouts per window (docs/METHOD.md section 5: 50).
+    #[arg(long, default_value_t = ValidateConfig::default().rollouts)]
     pub rollouts: usize,
     /// Standard deviation of the Gaussian noise added to each action component.
+    #[arg(long, default_value_t = ValidateConfig::default().action_noise)]
     pub action_noise: f64,
     /// Added to the fitted covariance's diagonal.
+    #[arg(long, default_value_t = ValidateConfig::default().ridge)]
     pub ridge: f64,
+    #[arg(long, default_value_t = ValidateConfig::default().seed)]
     pub seed: u64,
+}
+
+impl Default for ValidateConfig {
+    fn default() -> Self {
+        ValidateConfig {
+            data: PathBuf::new(),
+            counterfactuals: PathBuf::new(),
+            out: PathBuf::new(),
+            sample: 200,
+            rollouts: 50,
+            action_noise: 0.05,
+            ridge: 1e-6,
+            seed: 0,
+        }
+    }
+}
+
+impl ValidateConfig {
+    /// The config with the tables of job directory `dir`.
+    pub fn in_dir(mut self, dir: &Path) -> Self {
+        self.data = dir.join("transitions");
+        self.counterfactuals = dir.join("counterfactuals");
+        self.out = dir.join("validation");
+        self
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -52,7 +93,12 @@ pub enum ValidateError {
     Config(String),
     #[error("{0}")]
     Table(#[from] TableError),
+    /// A failure of ours (a bug or a library failure), not of the input.
+    #[error("internal error: {0}")]
+    Internal(String),
 }
+
+crate::blame!(ValidateError { user: [Config], wrapped: [Table] });
 
 
 /// Distribution of one method's log-likelihoods.
@@ -98,17 +144,38 @@ struct Row {
     next_obs: Vec<f32>,
 }
 
-fn row_at(b: &RecordBatch, r: usize) -> Row {
-    let f64s = |name: &str| b.column_by_name(name).unwrap().as_fixed_size_list().value(r).as_primitive::<Float64Type>().values().to_vec();
-    let a = b.column_by_name(tcols::ACTION).unwrap().as_fixed_size_list().value(r);
-    let a = a.as_primitive::<Float32Type>().values();
-    let m = f64s(tcols::MOCAP_POS);
-    Row {
-        qpos: f64s(tcols::QPOS),
-        qvel: f64s(tcols::QVEL),
-        mocap: [m[0], m[1], m[2]],
-        action: [a[0], a[1], a[2], a[3]],
-        next_obs: b.column_by_name(tcols::NEXT_OBS).unwrap().as_fixed_size_list().value(r).as_primitive::<Float32Type>().values().to_vec(),
+/// The columns [`Row`] is read from, checked once per batch (types and widths).
+struct RowColumns<'a> {
+    qpos: &'a FixedSizeListArray,
+    qvel: &'a FixedSizeListArray,
+    mocap: &'a FixedSizeListArray,
+    action: &'a FixedSizeListArray,
+    next_obs: &'a FixedSizeListArray,
+}
+
+impl<'a> RowColumns<'a> {
+    fn new(b: &'a RecordBatch, path: &Path) -> Result<Self, TableError> {
+        Ok(RowColumns {
+            qpos: fixed_size_list::<Float64Type>(b, tcols::QPOS, path, None)?.0,
+            qvel: fixed_size_list::<Float64Type>(b, tcols::QVEL, path, None)?.0,
+            mocap: fixed_size_list::<Float64Type>(b, tcols::MOCAP_POS, path, Some(3))?.0,
+            action: fixed_size_list::<Float32Type>(b, tcols::ACTION, path, Some(4))?.0,
+            next_obs: fixed_size_list::<Float32Type>(b, tcols::NEXT_OBS, path, None)?.0,
+        })
+    }
+
+    fn row(&self, r: usize) -> Row {
+        let f64s = |c: &FixedSizeListArray| c.value(r).as_primitive::<Float64Type>().values().to_vec();
+        let a = self.action.value(r);
+        let a = a.as_primitive::<Float32Type>().values();
+        let m = f64s(self.mocap);
+        Row {
+            qpos: f64s(self.qpos),
+            qvel: f64s(self.qvel),
+            mocap: [m[0], m[1], m[2]],
+            action: [a[0], a[1], a[2], a[3]],
+            next_obs: self.next_obs.value(r).as_primitive::<Float32Type>().values().to_vec(),
+        }
     }
 }
 
@@ -119,12 +186,13 @@ fn fetch_rows(dir: &Path, manifest: &Manifest, wanted: &HashSet<(u64, u32)>) -> 
     let mut out = HashMap::with_capacity(wanted.len());
     for path in manifest.file_paths(dir) {
         let b = read_file(&path, Some(&ROW_COLUMNS)).map_err(|e| ValidateError::Config(format!("{e}; validation needs simulator state (a table from caiac collect)")))?;
-        let ep = b.column(0).as_primitive::<UInt64Type>();
-        let t = b.column(1).as_primitive::<UInt32Type>();
+        let ep = primitive::<UInt64Type>(&b, tcols::EPISODE, &path)?;
+        let t = primitive::<UInt32Type>(&b, tcols::T, &path)?;
+        let rows = RowColumns::new(&b, &path)?;
         for r in 0..b.num_rows() {
             let key = (ep.value(r), t.value(r));
             if wanted.contains(&key) {
-                out.insert(key, row_at(&b, r));
+                out.insert(key, rows.row(r));
             }
         }
     }
@@ -162,17 +230,18 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
     for path in cf_manifest.file_paths(&cfg.counterfactuals) {
         let cols: Vec<&str> = ROW_COLUMNS.iter().copied().chain(["window", "step", "swapped_entities"]).collect();
         let b = read_file(&path, Some(&cols))?;
-        let win = b.column_by_name("window").unwrap().as_primitive::<UInt64Type>();
-        let step = b.column_by_name("step").unwrap().as_primitive::<UInt32Type>();
-        let ep = b.column_by_name(tcols::EPISODE).unwrap().as_primitive::<UInt64Type>();
-        let t = b.column_by_name(tcols::T).unwrap().as_primitive::<UInt32Type>();
-        let swapped = b.column_by_name("swapped_entities").unwrap().as_list::<i32>();
+        let win = primitive::<UInt64Type>(&b, "window", &path)?;
+        let step = primitive::<UInt32Type>(&b, "step", &path)?;
+        let ep = primitive::<UInt64Type>(&b, tcols::EPISODE, &path)?;
+        let t = primitive::<UInt32Type>(&b, tcols::T, &path)?;
+        let swapped = column::<ListArray>(&b, "swapped_entities", &path)?;
+        let rows = RowColumns::new(&b, &path)?;
         for r in 0..b.num_rows() {
             if chosen.contains(&win.value(r)) {
                 let names = swapped.value(r);
-                let names = names.as_string::<i32>();
+                let names = names.as_string_opt::<i32>().ok_or_else(|| TableError::Invalid { path: path.clone(), message: "column `swapped_entities` does not hold names; expected a counterfactuals table".into() })?;
                 let names = (0..names.len()).map(|i| names.value(i).to_string()).collect();
-                cf_rows.entry(win.value(r)).or_default().push((step.value(r), ep.value(r), t.value(r), row_at(&b, r), names));
+                cf_rows.entry(win.value(r)).or_default().push((step.value(r), ep.value(r), t.value(r), rows.row(r), names));
             }
         }
     }
@@ -180,8 +249,8 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
     let mut lengths: Vec<(u64, u32)> = Vec::new();
     for path in data.file_paths(&cfg.data) {
         let b = read_file(&path, Some(&[tcols::EPISODE, tcols::T]))?;
-        let ep = b.column(0).as_primitive::<UInt64Type>();
-        let t = b.column(1).as_primitive::<UInt32Type>();
+        let ep = primitive::<UInt64Type>(&b, tcols::EPISODE, &path)?;
+        let t = primitive::<UInt32Type>(&b, tcols::T, &path)?;
         for r in 0..b.num_rows() {
             match lengths.last_mut() {
                 Some((e, n)) if *e == ep.value(r) => *n = (*n).max(t.value(r) + 1),
@@ -293,7 +362,7 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
         Arc::new(UInt64Array::from_iter_values(windows.iter().map(|w| w.window))),
         Arc::new(Float64Array::from(logliks.clone())),
     ];
-    let batch = RecordBatch::try_new(schema.clone(), cols).map_err(|e| ValidateError::Config(format!("internal error: {e}")))?;
+    let batch = RecordBatch::try_new(schema.clone(), cols).map_err(|e| ValidateError::Internal(e.to_string()))?;
     std::fs::create_dir_all(cfg.out.parent().unwrap_or(Path::new("."))).map_err(io_err(&cfg.out))?;
     let mut writer = TableWriter::create(&cfg.out, "validation", schema, TableOptions::default())?;
     writer.write_episodes(&batch)?;

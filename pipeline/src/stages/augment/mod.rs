@@ -20,38 +20,85 @@ use arrow::compute::cast;
 use arrow::datatypes::{DataType, Field, Int32Type, Schema, SchemaRef, UInt64Type};
 use caiac_schemas::EnvSpec;
 use plan::PlanParams;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-/// What to augment and how (the flags of `caiac augment`).
-#[derive(Debug, Clone)]
+/// What to augment and how: the flags of `caiac augment` and the `[augment]` table of a job
+/// file, with one set of defaults ([`Default`]) for both.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, clap::Args)]
+#[serde(default, deny_unknown_fields)]
 pub struct AugmentConfig {
-    /// Transitions table.
+    /// Transitions table directory.
+    #[arg(long)]
+    #[serde(skip)]
     pub data: PathBuf,
-    /// Influence table scored from it.
+    /// Influence table directory scored from it.
+    #[arg(long)]
+    #[serde(skip)]
     pub influence: PathBuf,
     /// Output directory: `swap_plan/` and `counterfactuals/` are written in it.
+    #[arg(long)]
+    #[serde(skip)]
     pub out: PathBuf,
-    /// Window length kappa (METHOD.md: 1 for Fetch tasks, 10 for kitchen skills).
+    /// Window length kappa (docs/METHOD.md section 4: 1 for Fetch tasks, 10 for kitchen skills).
+    #[arg(long, default_value_t = AugmentConfig::default().window)]
     pub window: u32,
-    /// Base windows start every `stride` steps; `None`: every `window` steps.
+    /// Base windows start every this many steps (default: the window length).
+    #[arg(long)]
     pub stride: Option<u32>,
     /// Counterfactual copies per base window.
+    #[arg(long, default_value_t = AugmentConfig::default().copies)]
     pub copies: u32,
     /// Probability of swapping each uncontrollable entity (kitchen reference: 0.8).
+    #[arg(long, default_value_t = AugmentConfig::default().swap_prob)]
     pub swap_prob: f64,
+    #[arg(long, default_value_t = AugmentConfig::default().seed)]
     pub seed: u64,
-    /// `Some(theta)`: re-threshold `cai_smoothed`; `None`: the influence table's `controlled`.
+    /// Re-threshold `cai_smoothed` at this theta instead of using the influence table's
+    /// `controlled` (which is thresholded at the theta its metadata records).
+    #[arg(long)]
     pub threshold: Option<f64>,
-    /// Memory DataFusion may use for the plan's sorts and windows before spilling to disk.
-    pub memory_limit: usize,
+    /// Memory the swap plan's SQL may use for sorts and windows before spilling, in MiB.
+    #[arg(long, default_value_t = AugmentConfig::default().memory_mib)]
+    pub memory_mib: usize,
+    /// Start a new Parquet file after this many rows.
+    #[arg(long, default_value_t = AugmentConfig::default().rows_per_file)]
+    pub rows_per_file: usize,
+    /// End a row group after this many rows.
+    #[arg(long, default_value_t = AugmentConfig::default().rows_per_group)]
+    pub rows_per_group: usize,
     /// Most candidate rows (base windows x copies x objects, an upper bound) one plan query
     /// sorts. Larger plans run one query per block of base files, against a donor pool
     /// written as a table. `None`: [`plan_block_for`] the memory limit.
+    #[arg(skip)]
+    #[serde(skip)]
     pub plan_block_candidates: Option<u64>,
-    pub options: TableOptions,
+    #[arg(skip = true)]
+    #[serde(skip)]
     pub progress: bool,
+}
+
+impl Default for AugmentConfig {
+    fn default() -> Self {
+        let table = TableOptions::default();
+        AugmentConfig {
+            data: PathBuf::new(),
+            influence: PathBuf::new(),
+            out: PathBuf::new(),
+            window: 1,
+            stride: None,
+            copies: 1,
+            swap_prob: 1.0,
+            seed: 0,
+            threshold: None,
+            memory_mib: 1024,
+            rows_per_file: table.rows_per_file,
+            rows_per_group: table.rows_per_group,
+            plan_block_candidates: None,
+            progress: false,
+        }
+    }
 }
 
 impl AugmentConfig {
@@ -70,10 +117,23 @@ impl AugmentConfig {
         if !(0.0..=1.0).contains(&self.swap_prob) {
             return bad("--swap-prob must be between 0 and 1");
         }
-        if self.threshold.is_some_and(|t| !t.is_finite()) {
-            return bad("--threshold must be a finite number");
+        if self.threshold.is_some_and(|t| !(t.is_finite() && t >= 0.0)) {
+            return bad("--threshold must be a finite number >= 0");
+        }
+        if self.rows_per_file == 0 || self.rows_per_group == 0 {
+            return bad("--rows-per-file and --rows-per-group must be at least 1");
         }
         Ok(())
+    }
+
+    /// Memory DataFusion may use for the plan's sorts and windows, in bytes (at least 16 MiB).
+    pub fn memory_limit(&self) -> usize {
+        self.memory_mib.max(16) << 20
+    }
+
+    /// File and row-group sizes of the output tables.
+    pub fn table(&self) -> TableOptions {
+        TableOptions { rows_per_file: self.rows_per_file, rows_per_group: self.rows_per_group }
     }
 
     fn params(&self, spec: &EnvSpec) -> PlanParams {
@@ -107,6 +167,22 @@ pub enum AugmentError {
     Sql(#[from] datafusion::error::DataFusionError),
     #[error("swap plan result: {0}")]
     Arrow(#[from] arrow::error::ArrowError),
+    /// A failure of ours (a bug or a library failure), not of the input.
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl crate::error::Blamed for AugmentError {
+    fn blame(&self) -> crate::error::Blame {
+        use crate::error::Blame;
+        match self {
+            AugmentError::Config(_) => Blame::User,
+            AugmentError::Table(e) => e.blame(),
+            // The memory limit is the user's to raise (the message says how).
+            AugmentError::Sql(datafusion::error::DataFusionError::ResourcesExhausted(_)) => Blame::User,
+            AugmentError::Sql(_) | AugmentError::Arrow(_) | AugmentError::Internal(_) => Blame::Internal,
+        }
+    }
 }
 
 /// Per-entity counts of the plan.
@@ -213,7 +289,7 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
     meta.insert(caiac_schemas::metadata::TABLE.into(), COUNTERFACTUALS.into());
     let schema = materialize::counterfactual_schema(&input_schema, meta);
     let spill = cfg.out.join(".counterfactuals.spill");
-    let stats = materialize::materialize(spec, &cfg.data, &data, &plan_dir, params.window, &cfg.out.join(COUNTERFACTUALS), &spill, schema, cfg.options, cfg.progress)?;
+    let stats = materialize::materialize(spec, &cfg.data, &data, &plan_dir, params.window, &cfg.out.join(COUNTERFACTUALS), &spill, schema, cfg.table(), cfg.progress)?;
     Ok(AugmentSummary {
         base_windows,
         entities,
@@ -231,10 +307,10 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
 /// `dir` (with the per-entity counts in its manifest stats); returns the number of swaps, the
 /// per-entity counts and the number of base windows.
 fn query_plan(cfg: &AugmentConfig, params: &PlanParams, manifest: &Manifest, dir: &Path, meta: std::collections::HashMap<String, String>) -> Result<(u64, Vec<EntityCounts>, u64, f64), AugmentError> {
-    let (data, influence, memory_limit, params, dir, options) = (cfg.data.clone(), cfg.influence.clone(), cfg.memory_limit, params.clone(), dir.to_path_buf(), cfg.options);
+    let (data, influence, memory_limit, params, dir, options) = (cfg.data.clone(), cfg.influence.clone(), cfg.memory_limit(), params.clone(), dir.to_path_buf(), cfg.table());
     // Blocks of consecutive base files whose candidates stay under the block size.
     let per_row = (params.copies as u64 * params.objects.len() as u64).div_ceil(params.stride as u64).max(1);
-    let block_size = cfg.plan_block_candidates.unwrap_or_else(|| plan_block_for(cfg.memory_limit)).max(1);
+    let block_size = cfg.plan_block_candidates.unwrap_or_else(|| plan_block_for(cfg.memory_limit())).max(1);
     let mut blocks: Vec<(u64, u64, u64)> = Vec::new(); // (first episode, last episode, candidates)
     for f in &manifest.files {
         let n = f.rows * per_row;
@@ -354,5 +430,5 @@ fn query_plan(cfg: &AugmentConfig, params: &PlanParams, manifest: &Manifest, dir
         writer.finish()?;
         Ok((swaps, counts, base_windows, counting.elapsed().as_secs_f64()))
     })
-    .map_err(|e| AugmentError::Config(format!("the query runtime failed: {e}")))?
+    .map_err(|e| AugmentError::Internal(format!("the query runtime failed: {e}")))?
 }

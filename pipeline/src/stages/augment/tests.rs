@@ -66,7 +66,7 @@ fn write_case(spec: &EnvSpec, c: &Case) -> Data {
     }
     w.finish().unwrap();
     // Influence: every entity every step; the agent always controlled.
-    let ischema = crate::data::influence::influence_schema(spec, "test", "model");
+    let ischema = crate::data::influence::influence_schema(spec, "test", "model", &crate::data::influence::Theta { value: spec.influence.threshold, source: crate::data::influence::ThetaSource::Spec });
     let names: Vec<String> = spec.entities.iter().map(|e| e.name.clone()).collect();
     let mut controlled = HashMap::new();
     let mut w = TableWriter::create(&root.join("influence"), "influence", ischema.clone(), TableOptions { rows_per_file: 60, rows_per_group: 30 }).unwrap();
@@ -124,9 +124,10 @@ fn config(data: &Data, c: &Case, seed: u64, out: &str) -> AugmentConfig {
         swap_prob: c.swap_prob,
         seed,
         threshold: None,
-        memory_limit: 64 << 20,
+        memory_mib: 64,
         plan_block_candidates: if c.seed % 2 == 0 { Some(40) } else { None },
-        options: TableOptions { rows_per_file: 30, rows_per_group: 15 },
+        rows_per_file: 30,
+        rows_per_group: 15,
         progress: false,
     }
 }
@@ -318,7 +319,7 @@ fn a_lone_qualifying_window_has_no_donor_and_is_counted() {
     let c = Case { lengths: vec![6], controlled_prob: 1.0, data_seed: 1, window: 1, stride: 1, copies: 1, swap_prob: 1.0, seed: 0 };
     let d = write_case(&spec, &c);
     // Rewrite the influence table: everything controlled except cube0 at t = 0, 1.
-    let ischema = crate::data::influence::influence_schema(&spec, "test", "model");
+    let ischema = crate::data::influence::influence_schema(&spec, "test", "model", &crate::data::influence::Theta { value: spec.influence.threshold, source: crate::data::influence::ThetaSource::Spec });
     let names: Vec<String> = ["agent", "cube0", "cube1"].map(String::from).to_vec();
     let keys: Vec<(u64, u32)> = (0..6u32).map(|t| (1, t)).collect();
     let flags: Vec<bool> = (0..18).map(|r| !(r % 3 == 1 && r / 3 <= 1)).collect();

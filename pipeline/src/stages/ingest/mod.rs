@@ -65,16 +65,43 @@ impl std::str::FromStr for Format {
     }
 }
 
-/// What to ingest and how.
-#[derive(Debug, Clone)]
+/// What to ingest and how: the flags of `caiac ingest`, with their defaults ([`Default`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, clap::Args)]
+#[serde(default, deny_unknown_fields)]
 pub struct IngestConfig {
+    /// Input: a D4RL .hdf5 file, a Minari dataset directory, or a .npz archive.
+    #[arg(long)]
     pub input: PathBuf,
-    /// `None`: detect from the path.
+    /// Input format; detected from the path when omitted.
+    #[arg(long)]
     pub format: Option<Format>,
+    /// Output table directory.
+    #[arg(long)]
+    #[serde(skip)]
     pub out: PathBuf,
     /// Drop (and count) episodes with non-finite values or ragged lengths instead of failing.
+    #[arg(long)]
     pub drop_invalid_episodes: bool,
-    pub table: TableOptions,
+    /// Start a new Parquet file after this many rows (files end on episode boundaries).
+    #[arg(long, default_value_t = IngestConfig::default().rows_per_file)]
+    pub rows_per_file: usize,
+    /// End a row group after this many rows (on an episode boundary).
+    #[arg(long, default_value_t = IngestConfig::default().rows_per_group)]
+    pub rows_per_group: usize,
+}
+
+impl Default for IngestConfig {
+    fn default() -> Self {
+        let table = TableOptions::default();
+        IngestConfig { input: PathBuf::new(), format: None, out: PathBuf::new(), drop_invalid_episodes: false, rows_per_file: table.rows_per_file, rows_per_group: table.rows_per_group }
+    }
+}
+
+impl IngestConfig {
+    /// File and row-group sizes of the output table.
+    pub fn table(&self) -> TableOptions {
+        TableOptions { rows_per_file: self.rows_per_file, rows_per_group: self.rows_per_group }
+    }
 }
 
 /// A problem in the input, located as precisely as the format allows.
@@ -111,6 +138,8 @@ pub enum IngestError {
     #[error("{0}")]
     Table(#[from] TableError),
 }
+
+crate::blame!(IngestError { user: [Input], wrapped: [Table] });
 
 impl From<InputError> for IngestError {
     fn from(e: InputError) -> Self {
@@ -257,13 +286,13 @@ pub fn run(spec: &EnvSpec, config: &IngestConfig) -> Result<(Manifest, IngestSum
         .into());
     }
 
-    let mut writer = TableWriter::create(&config.out, "transitions", schema.clone(), config.table)?;
+    let mut writer = TableWriter::create(&config.out, "transitions", schema.clone(), config.table())?;
     // Batches of whole episodes, each just reaching a row group's size.
     let mut groups: Vec<&[Episode]> = Vec::new();
     let (mut start, mut rows) = (0, 0);
     for (i, e) in kept.iter().enumerate() {
         rows += e.len();
-        if rows >= config.table.rows_per_group || i + 1 == kept.len() {
+        if rows >= config.rows_per_group || i + 1 == kept.len() {
             groups.push(&kept[start..=i]);
             (start, rows) = (i + 1, 0);
         }

@@ -1,0 +1,188 @@
+//! `caiac bench ...`: throughput figures (build with --release for real numbers). The figures
+//! measured so far, with the command and machine, are in docs/BENCHMARKS.md.
+
+use crate::Failure;
+use crate::commands::spec_by_name;
+use caiac_pipeline::bench;
+use caiac_pipeline::data::table::TableOptions;
+use caiac_pipeline::engines::scoring::Precision;
+use caiac_pipeline::stages::{augment, collect};
+use clap::Subcommand;
+use std::path::PathBuf;
+
+#[derive(Subcommand, Debug)]
+pub enum BenchCommand {
+    /// Collection throughput: env steps/s and transitions/s written, into a temporary table.
+    Collect {
+        #[arg(long, default_value = "push2")]
+        env: String,
+        #[arg(long, default_value_t = 200)]
+        episodes: u64,
+        #[arg(long, default_value_t = collect::CollectConfig::default().expert_fraction)]
+        expert_fraction: f64,
+        /// Worker threads (default: all cores).
+        #[arg(long)]
+        threads: Option<usize>,
+    },
+    /// Augmentation throughput (swap plan + materialization) and peak memory on a synthetic
+    /// push2-layout table of `episodes` x 100 transitions.
+    Augment {
+        #[arg(long, default_value = "push2")]
+        env: String,
+        #[arg(long, default_value_t = 20000)]
+        episodes: u64,
+        #[arg(long, default_value_t = augment::AugmentConfig::default().window)]
+        window: u32,
+        #[arg(long, default_value_t = augment::AugmentConfig::default().copies)]
+        copies: u32,
+        /// Keep the inputs and outputs here instead of a temporary directory.
+        #[arg(long)]
+        dir: Option<PathBuf>,
+        /// Rows per file of the synthetic input and of the output (memory scales with it).
+        #[arg(long, default_value_t = TableOptions::default().rows_per_file)]
+        rows_per_file: usize,
+        /// Memory the swap plan's SQL may use before spilling (as `caiac augment --memory-mib`).
+        #[arg(long, default_value_t = augment::AugmentConfig::default().memory_mib)]
+        memory_mib: usize,
+        /// Also copy the base transitions table (read every file, write it again): what reading
+        /// and writing that many rows costs on this machine, the ceiling for materializing.
+        #[arg(long)]
+        copy_ceiling: bool,
+    },
+    /// CAI scoring throughput (f32, bf16, bf16x3), FLOPs per transition, the fraction of the
+    /// measured matmul peak and the estimator's time alone.
+    Score {
+        #[arg(long, default_value = "push2")]
+        env: String,
+        #[arg(long, default_value_t = 8192)]
+        states: usize,
+        #[arg(long, default_value_t = 64)]
+        actions: usize,
+        #[arg(long, default_value_t = 256)]
+        batch_states: usize,
+    },
+}
+
+fn temp_dir(prefix: &str) -> Result<tempfile::TempDir, Failure> {
+    tempfile::Builder::new().prefix(prefix).tempdir().map_err(|e| Failure::failed(format!("a temporary directory: {e}")))
+}
+
+pub(crate) fn execute(command: BenchCommand) -> Result<(), Failure> {
+    match command {
+        BenchCommand::Collect { env, episodes, expert_fraction, threads } => {
+            let spec = spec_by_name(&env)?;
+            let tmp = temp_dir("caiac-bench-collect-")?;
+            let config = collect::CollectConfig { episodes, expert_fraction, out: tmp.path().join("transitions"), ..Default::default() };
+            let mut pool = rayon::ThreadPoolBuilder::new();
+            if let Some(t) = threads {
+                pool = pool.num_threads(t);
+            }
+            let pool = pool.build().map_err(|e| Failure::failed(e.to_string()))?;
+            let threads = pool.current_num_threads();
+            let started = std::time::Instant::now();
+            let result = pool.install(|| collect::run(&spec, &config));
+            let wall = started.elapsed().as_secs_f64();
+            let (m, s) = result?;
+            let per_2m = 2_000_000.0 / (s.transitions as f64 / wall) / 60.0;
+            println!(
+                "bench collect {env}: {} episodes, {} transitions, {threads} threads, {wall:.2} s wall: {:.0} env steps/s ({:.0} transitions/s written); 2M transitions would take {per_2m:.1} min ({} files)",
+                s.episodes,
+                s.transitions,
+                s.env_steps_per_second,
+                s.transitions as f64 / wall,
+                m.files.len()
+            );
+            Ok(())
+        }
+        BenchCommand::Augment { env, episodes, window, copies, dir, rows_per_file, memory_mib, copy_ceiling } => {
+            let spec = spec_by_name(&env)?;
+            // Without --dir, a temporary directory that is removed whatever happens (a failed run
+            // can leave gigabytes).
+            let tmp = if dir.is_none() { Some(temp_dir("caiac-bench-augment-")?) } else { None };
+            let dir = match (&dir, &tmp) {
+                (Some(d), _) => d.clone(),
+                (None, Some(t)) => t.path().to_path_buf(),
+                (None, None) => unreachable!("a temporary directory exists without --dir"),
+            };
+            let started = std::time::Instant::now();
+            let options = TableOptions { rows_per_file, ..TableOptions::default() };
+            if !dir.join("influence/manifest.json").exists() {
+                bench::synthetic_augment_inputs(&spec, &dir, episodes, 100, 0, options)?;
+            }
+            let generated = started.elapsed().as_secs_f64();
+            let rss_before = bench::peak_rss_mib();
+            let cfg = augment::AugmentConfig {
+                data: dir.join("transitions"),
+                influence: dir.join("influence"),
+                out: dir.join("out"),
+                window,
+                copies,
+                memory_mib,
+                rows_per_file,
+                ..Default::default()
+            };
+            let started = std::time::Instant::now();
+            let s = augment::run(&spec, &cfg)?;
+            let wall = started.elapsed().as_secs_f64();
+            println!(
+                "bench augment {env}: {} base transitions in files of {rows_per_file} rows (generated in {generated:.1} s), window {window}, copies {copies}: {} swaps, {} counterfactual rows in {wall:.1} s (plan {:.1} s of which counts {:.1} s, materialize {:.1} s) = {:.0} rows/s; peak RSS {:.0} MiB (before augment {:.0} MiB)",
+                episodes * 100,
+                s.swaps,
+                s.counterfactual_rows,
+                s.plan_seconds,
+                s.counts_seconds,
+                s.materialize_seconds,
+                s.counterfactual_rows as f64 / wall,
+                bench::peak_rss_mib(),
+                rss_before
+            );
+            let m = &s.materialize;
+            println!(
+                "  materialize (CPU seconds per phase; the writer thread and the parallel donor gather overlap): index {:.1} s, read {:.1} s, take {:.1} s, spill {:.1} s, splice {:.1} s, write {:.1} s",
+                m.index_seconds, m.read_seconds, m.take_seconds, m.spill_seconds, m.splice_seconds, m.write_seconds
+            );
+            if copy_ceiling {
+                let c = bench::table_copy(&dir.join("transitions"), &dir.join("copy"), options)?;
+                println!(
+                    "  copy ceiling: the {} base transitions read and written again in {:.1} s = {:.0} rows/s (CPU seconds: read {:.1}, write {:.1})",
+                    c.rows,
+                    c.seconds,
+                    c.rows as f64 / c.seconds,
+                    c.read_seconds,
+                    c.write_seconds
+                );
+                // The copy is only a measurement: never left in a kept --dir.
+                let _ = std::fs::remove_dir_all(dir.join("copy"));
+            }
+            Ok(())
+        }
+        BenchCommand::Score { env, states, actions, batch_states } => {
+            let spec = spec_by_name(&env)?;
+            let peak32 = bench::matmul_peak(tch::Kind::Float, 2048, 10);
+            let peak16 = bench::matmul_peak(tch::Kind::BFloat16, 2048, 10);
+            println!("matmul peak (2048^3, libtorch, {} threads): f32 {peak32:.0} GFLOP/s, bf16 {peak16:.0} GFLOP/s", tch::get_num_threads());
+            for (precision, peak) in [(Precision::F32, peak32), (Precision::Bf16, peak16), (Precision::Bf16x3, peak16)] {
+                let b = bench::score_throughput(&spec, precision, states, actions, batch_states);
+                println!(
+                    "bench score {env} {:?}: {:.0} transitions/s ({} states, K={}, batch {}); CPU seconds: model {:.2} s, KL {:.2} s (the estimator alone on one idle thread: {:.1} us per state); {:.2} MFLOP/transition, model at {:.0} GFLOP/s = {:.0}% of the {:?} matmul peak{}; 2M transitions would take {:.1} min (one batch at a time on shared threads instead of one worker per thread: {:.0} transitions/s)",
+                    b.precision,
+                    b.transitions_per_second,
+                    b.states,
+                    b.actions,
+                    b.batch_states,
+                    b.model_seconds,
+                    b.kl_seconds,
+                    b.estimator_us_per_state,
+                    b.mlp_flops_per_transition / 1e6,
+                    b.mlp_gflops,
+                    100.0 * b.mlp_gflops / peak,
+                    b.precision,
+                    if b.precision == Precision::Bf16x3 { " (counting the model's FLOPs once; bf16x3's hidden-layer GEMMs do three times as many)" } else { "" },
+                    2e6 / b.transitions_per_second / 60.0,
+                    b.shared_threads_transitions_per_second
+                );
+            }
+            Ok(())
+        }
+    }
+}

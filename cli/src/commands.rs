@@ -1,0 +1,232 @@
+//! One function per command: load the env spec, run the stage, print what it did.
+
+use crate::{Command, EnvArg, Failure, job};
+use caiac_pipeline::data::sql;
+use caiac_pipeline::engines::{metrics, world_model};
+use caiac_pipeline::stages::{augment, calibrate, collect, ingest, oracle, report, score, validate};
+use caiac_schemas::EnvSpec;
+use std::path::Path;
+
+pub(crate) fn load_spec(env: &EnvArg) -> Result<EnvSpec, Failure> {
+    spec_by_name(&env.env)
+}
+
+pub(crate) fn spec_by_name(name: &str) -> Result<EnvSpec, Failure> {
+    EnvSpec::load(name).map_err(|e| Failure::bad_input(e.to_string()))
+}
+
+pub(crate) fn execute(command: Command) -> Result<(), Failure> {
+    match command {
+        Command::Ingest { env, config } => ingest(&load_spec(&env)?, &config),
+        Command::Collect { env, config } => collect(&load_spec(&env)?, &config),
+        Command::Oracle { env, config } => oracle(&load_spec(&env)?, &config),
+        Command::TrainModel { env, data, out, device, config } => train_model(&load_spec(&env)?, &data, &out, device, &config),
+        Command::Score { env, config } => score(&load_spec(&env)?, &config),
+        Command::Calibrate { env, model, data, oracle, actions, seed, precision } => {
+            let spec = load_spec(&env)?;
+            let c = calibrate::calibrate(&spec, &model, &data, &oracle, actions, seed, precision, tch::Device::Cpu)?;
+            println!(
+                "threshold {:.6} for {:?} scores (true positive rate {:.3}, false positive rate {:.3} over {} object pairs; AUC of the smoothed CAI {}); spec default {}",
+                c.threshold,
+                c.precision,
+                c.tpr,
+                c.fpr,
+                c.pairs,
+                c.auc.map_or("n/a".into(), |a| format!("{a:.4}")),
+                spec.influence.threshold
+            );
+            Ok(())
+        }
+        Command::Augment { env, config } => augment(&load_spec(&env)?, &config),
+        Command::Validate { env, dir, config } => validate(&load_spec(&env)?, config.in_dir(&dir)),
+        Command::Report { env, dir } => {
+            report::run(&load_spec(&env)?, &report::ReportConfig::for_dir(&dir))?;
+            println!("report written to {}", dir.join("report").display());
+            Ok(())
+        }
+        Command::Run { job, force } => {
+            let started = std::time::Instant::now();
+            let (loaded, runs) = job::run(&job, &force)?;
+            job::print_summary(&loaded, &runs, started.elapsed().as_secs_f64());
+            Ok(())
+        }
+        Command::EvaluateInfluence { env, influence, oracle } => evaluate_influence(&load_spec(&env)?, &influence, &oracle),
+        Command::Sql { dir, out, query } => {
+            let batches = sql::query(&dir, &query)?;
+            match out {
+                None => {
+                    let table = arrow::util::pretty::pretty_format_batches(&batches).map_err(|e| Failure::failed(e.to_string()))?;
+                    println!("{table}");
+                }
+                Some(path) => write_result(&path, &batches)?,
+            }
+            Ok(())
+        }
+        Command::Bench(b) => crate::bench::execute(b),
+        Command::Spec { spec } => {
+            let spec = spec_by_name(&spec)?;
+            println!("{}: obs {} action {} (hash {})", spec.name, spec.obs_dim, spec.action_dim, spec.content_hash());
+            for e in &spec.entities {
+                println!(
+                    "  {:<10} obs {:<9} predicted {:?}{}{}",
+                    e.name,
+                    e.obs.to_string(),
+                    e.predicted_indices(),
+                    e.qpos.map(|s| format!(" qpos {s}")).unwrap_or_default(),
+                    if e.agent { " (agent)" } else { "" }
+                );
+            }
+            Ok(())
+        }
+        Command::Doctor => {
+            let r = caiac_pipeline::native::check().map_err(Failure::failed)?;
+            println!("{}", serde_json::to_string_pretty(&r).map_err(|e| Failure::failed(e.to_string()))?);
+            Ok(())
+        }
+    }
+}
+
+fn ingest(spec: &EnvSpec, config: &ingest::IngestConfig) -> Result<(), Failure> {
+    if config.rows_per_file == 0 || config.rows_per_group == 0 {
+        return Err(Failure::bad_input("--rows-per-file and --rows-per-group must be at least 1"));
+    }
+    let (_, s) = ingest::run(spec, config)?;
+    println!(
+        "ingested {} episodes, {} transitions ({} dropped) into {} ({} file{})",
+        s.episodes,
+        s.rows,
+        s.dropped_episodes,
+        s.out.display(),
+        s.files,
+        if s.files == 1 { "" } else { "s" }
+    );
+    Ok(())
+}
+
+fn collect(spec: &EnvSpec, config: &collect::CollectConfig) -> Result<(), Failure> {
+    let (_, s) = collect::run(spec, config)?;
+    println!(
+        "collected {} episodes, {} transitions into {} in {:.1} s ({:.0} env steps/s); expert {}/{} successful, random {}/{}",
+        s.episodes,
+        s.transitions,
+        config.out.display(),
+        s.seconds,
+        s.env_steps_per_second,
+        s.expert_successes,
+        s.expert_episodes,
+        s.random_successes,
+        s.episodes - s.expert_episodes
+    );
+    Ok(())
+}
+
+fn oracle(spec: &EnvSpec, config: &oracle::OracleConfig) -> Result<(), Failure> {
+    let m = oracle::run(spec, config)?;
+    let fractions: Vec<String> = m
+        .stats
+        .iter()
+        .filter_map(|(k, v)| k.strip_prefix("influenced_fraction.").map(|e| format!("{e} {:.2}", v.as_f64().unwrap_or(0.0))))
+        .collect();
+    println!("oracle: {} rows into {}; influenced fraction: {}", m.rows, config.out.display(), fractions.join(", "));
+    Ok(())
+}
+
+fn train_model(spec: &EnvSpec, data: &Path, out: &Path, device: tch::Device, config: &world_model::TrainConfig) -> Result<(), Failure> {
+    let settings = config.settings(spec);
+    let t = world_model::train(spec, data, out, &settings, device, true)?;
+    let per: Vec<String> = t.card.val_nll_per_entity.iter().map(|(n, v)| format!("{n} {v:.3}")).collect();
+    println!(
+        "trained {} steps in {:.1} s on {} rows; best validation NLL {:.3} at step {} ({}); model in {}",
+        settings.steps,
+        t.card.seconds,
+        t.card.train_rows,
+        t.card.val_nll,
+        t.card.best_step,
+        per.join(", "),
+        out.display()
+    );
+    Ok(())
+}
+
+fn score(spec: &EnvSpec, config: &score::ScoreConfig) -> Result<(), Failure> {
+    let (m, s) = score::run(spec, config)?;
+    println!(
+        "scored {} shards ({} already current), {} transitions in {:.1} s ({:.0} transitions/s); {}",
+        s.shards_scored,
+        s.shards_skipped,
+        s.transitions,
+        s.seconds,
+        s.transitions_per_second,
+        match m {
+            Some(m) => format!("influence table complete: {} rows in {}", m.rows, config.out.display()),
+            None => "table incomplete until every partition is scored".to_string(),
+        }
+    );
+    Ok(())
+}
+
+fn augment(spec: &EnvSpec, config: &augment::AugmentConfig) -> Result<(), Failure> {
+    let s = augment::run(spec, config)?;
+    println!(
+        "augment: {} base windows, {} swaps, {} counterfactual windows ({} rows) into {} (plan {:.1} s, materialize {:.1} s)",
+        s.base_windows,
+        s.swaps,
+        s.counterfactual_windows,
+        s.counterfactual_rows,
+        config.out.display(),
+        s.plan_seconds,
+        s.materialize_seconds
+    );
+    for e in &s.entities {
+        println!("  {:<10} pool {:>8}  candidates {:>8}  without donor {}", e.entity, e.pool_size, e.candidates, e.without_donor);
+    }
+    Ok(())
+}
+
+fn validate(spec: &EnvSpec, config: validate::ValidateConfig) -> Result<(), Failure> {
+    let s = validate::run(spec, &config)?;
+    println!("validated windows of length {} in {:.1} s; log-likelihood of the final state:", s.window, s.seconds);
+    for m in &s.methods {
+        println!(
+            "  {:<12} median {:>10.1}  5% {:>10.1}  95% {:>10.1}  above real 5%: {:.2} ({} windows)",
+            m.method, m.median, m.q05, m.q95, m.above_real_q05, m.windows
+        );
+    }
+    Ok(())
+}
+
+fn evaluate_influence(spec: &EnvSpec, influence: &Path, oracle: &Path) -> Result<(), Failure> {
+    let e = metrics::evaluate_influence(influence, oracle, &spec.agent().name)?;
+    let fmt = |a: Option<f64>| a.map(|x| format!("{x:.4}")).unwrap_or_else(|| "n/a (one class)".into());
+    println!("ROC AUC of CAI vs the simulator oracle over {} object (state, entity) pairs: {}", e.pairs, fmt(e.auc_objects));
+    println!("ROC AUC vs the paper's ground truth (gripper within {} m of the object): {}", metrics::PROXIMITY, fmt(e.auc_proximity));
+    for (name, auc, n) in &e.per_entity {
+        println!("  {name:<10} {} ({n} pairs)", fmt(*auc));
+    }
+    Ok(())
+}
+
+/// Writes a query result to `.csv` or `.parquet`, under a temporary name first.
+fn write_result(path: &Path, batches: &[arrow::array::RecordBatch]) -> Result<(), Failure> {
+    let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("");
+    if !matches!(ext, "csv" | "parquet") {
+        return Err(Failure::bad_input(format!("--out {}: extension `{ext}`, expected .csv or .parquet", path.display())));
+    }
+    let tmp = path.with_extension(format!("{ext}.tmp"));
+    let fail = |e: String| Failure::failed(format!("{}: {e}", path.display()));
+    let file = std::fs::File::create(&tmp).map_err(|e| Failure::bad_input(format!("{}: {e}", tmp.display())))?;
+    if ext == "csv" {
+        let mut w = arrow::csv::Writer::new(file);
+        for b in batches {
+            w.write(b).map_err(|e| fail(e.to_string()))?;
+        }
+    } else {
+        let schema = batches.first().map(|b| b.schema()).ok_or_else(|| fail("the query returned no batches".into()))?;
+        let mut w = parquet::arrow::ArrowWriter::try_new(file, schema, None).map_err(|e| fail(e.to_string()))?;
+        for b in batches {
+            w.write(b).map_err(|e| fail(e.to_string()))?;
+        }
+        w.close().map_err(|e| fail(e.to_string()))?;
+    }
+    std::fs::rename(&tmp, path).map_err(|e| fail(e.to_string()))
+}

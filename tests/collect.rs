@@ -6,9 +6,9 @@
 use arrow::array::{AsArray, RecordBatch};
 use arrow::datatypes::{Float32Type, Float64Type, UInt32Type, UInt64Type};
 use caiac_integration_tests::*;
-use caiac_pipeline::stages::collect::{self, CollectConfig};
-use caiac_pipeline::sim::{self, FetchEnv, InitMode, SimState};
 use caiac_pipeline::data::table::read_table;
+use caiac_pipeline::sim::{self, FetchEnv, InitMode, SimState};
+use caiac_pipeline::stages::collect::{self, CollectConfig};
 use caiac_schemas::{EnvSpec, TransitionsLayout};
 use std::path::Path;
 
@@ -75,7 +75,8 @@ fn table_rows_replay_in_the_simulator() {
     // Every 7th row: restore qpos/qvel and the mocap grip, apply the action.
     for i in (0..b.num_rows()).step_by(7) {
         let m = f64_row(&b, "mocap_pos", i);
-        let state = SimState { qpos: f64_row(&b, "qpos", i), qvel: f64_row(&b, "qvel", i), mocap_pos: [m[0], m[1], m[2]] };
+        let state =
+            SimState { qpos: f64_row(&b, "qpos", i), qvel: f64_row(&b, "qvel", i), mocap_pos: [m[0], m[1], m[2]] };
         env.restore(&state);
         let a = f32_row(&b, "action", i);
         let next = env.step([a[0], a[1], a[2], a[3]]);
@@ -83,7 +84,8 @@ fn table_rows_replay_in_the_simulator() {
             max_err = max_err.max((x - y).abs());
         }
         let s = env.state();
-        let want: Vec<f64> = [f64_row(&b, "next_qpos", i), f64_row(&b, "next_qvel", i), f64_row(&b, "next_mocap_pos", i)].concat();
+        let want: Vec<f64> =
+            [f64_row(&b, "next_qpos", i), f64_row(&b, "next_qvel", i), f64_row(&b, "next_mocap_pos", i)].concat();
         for (x, y) in s.qpos.iter().chain(&s.qvel).chain(&s.mocap_pos).zip(&want) {
             max_state_err = max_state_err.max((x - y).abs());
         }
@@ -171,8 +173,26 @@ fn oracle_marks_the_agent_always_and_far_cubes_never() {
     let data = dir.path().join("transitions");
     let oracle_dir = dir.path().join("oracle");
     let d = data.to_str().unwrap();
-    assert_eq!(caiac(&["collect", "--env", "push2", "--episodes", "8", "--expert-fraction", "0.5", "--seed", "4", "--out", d]), 0);
-    assert_eq!(caiac(&["oracle", "--env", "push2", "--data", d, "--sample", "200", "--actions", "16", "--out", oracle_dir.to_str().unwrap()]), 0);
+    assert_eq!(
+        caiac(&["collect", "--env", "push2", "--episodes", "8", "--expert-fraction", "0.5", "--seed", "4", "--out", d]),
+        0
+    );
+    assert_eq!(
+        caiac(&[
+            "oracle",
+            "--env",
+            "push2",
+            "--data",
+            d,
+            "--sample",
+            "200",
+            "--actions",
+            "16",
+            "--out",
+            oracle_dir.to_str().unwrap()
+        ]),
+        0
+    );
     let (m, batches) = read_table(&oracle_dir).unwrap();
     assert_eq!(m.rows, 600);
     let o = concat(&batches);

@@ -17,17 +17,34 @@ fn demo_counterfactuals_are_closer_to_real_windows_than_random_swaps() {
     let job = tmp.path().join("push2-demo.toml");
     std::fs::write(&job, text).unwrap();
     assert_eq!(caiac(&["run", job.to_str().unwrap()]), 0);
-    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("report/summary.json")).unwrap()).unwrap();
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("report/summary.json")).unwrap()).unwrap();
     let auc = s["influence"]["auc_objects"].as_f64().unwrap();
     assert!(auc >= 0.9, "CAI detects influence at demo scale: AUC {auc} against the exact oracle (0.971 measured)");
     let proximity = s["influence"]["auc_proximity"].as_f64().unwrap();
-    assert!(proximity > 0.9, "AUC {proximity} against the paper's ground truth (gripper within 7 cm; the paper reports about 0.9)");
-    let method = |name: &str| s["validation"]["methods"].as_array().unwrap().iter().find(|m| m["method"] == name).unwrap().clone();
+    assert!(
+        proximity > 0.9,
+        "AUC {proximity} against the paper's ground truth (gripper within 7 cm; the paper reports about 0.9)"
+    );
+    let method = |name: &str| {
+        s["validation"]["methods"].as_array().unwrap().iter().find(|m| m["method"] == name).unwrap().clone()
+    };
     let (real, caiac_m, random) = (method("real"), method("caiac"), method("random_swap"));
     let med = |m: &serde_json::Value| m["median"].as_f64().unwrap();
     let (d_caiac, d_random) = ((med(&caiac_m) - med(&real)).abs(), (med(&random) - med(&real)).abs());
-    assert!(d_caiac < d_random, "median log-likelihood: real {}, caiac {}, random swap {}", med(&real), med(&caiac_m), med(&random));
+    assert!(
+        d_caiac < d_random,
+        "median log-likelihood: real {}, caiac {}, random swap {}",
+        med(&real),
+        med(&caiac_m),
+        med(&random)
+    );
     let above = |m: &serde_json::Value| m["above_real_q05"].as_f64().unwrap();
-    assert!(above(&caiac_m) > above(&random), "share above the real windows' 5th percentile: caiac {}, random swap {}", above(&caiac_m), above(&random));
+    assert!(
+        above(&caiac_m) > above(&random),
+        "share above the real windows' 5th percentile: caiac {}, random swap {}",
+        above(&caiac_m),
+        above(&random)
+    );
     assert!(s["augment"]["counterfactual_rows"].as_u64().unwrap() > 10_000);
 }

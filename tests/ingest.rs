@@ -5,8 +5,8 @@
 use arrow::array::{AsArray, RecordBatch};
 use arrow::datatypes::{Float32Type, UInt32Type, UInt64Type};
 use caiac_integration_tests::*;
-use caiac_pipeline::stages::ingest::{self, Format, IngestConfig, IngestError};
 use caiac_pipeline::data::table::{Manifest, read_table};
+use caiac_pipeline::stages::ingest::{self, Format, IngestConfig, IngestError};
 use caiac_schemas::{EnvSpec, TransitionsLayout};
 use std::path::Path;
 
@@ -140,20 +140,28 @@ fn episodes_never_span_files_or_row_groups() {
     // Episodes of 8, 9 and 10 rows: a new file starts once a file holds >= 10 rows, a row
     // group ends once it holds >= 5 rows, both only between episodes.
     let (m, _) = ingest_ok("push2", "push2_minari", &out, &["--rows-per-file", "10", "--rows-per-group", "5"]);
-    let spans: Vec<(u64, u64, u64, u64)> = m.files.iter().map(|f| (f.first_episode, f.last_episode, f.rows, f.row_groups)).collect();
+    let spans: Vec<(u64, u64, u64, u64)> =
+        m.files.iter().map(|f| (f.first_episode, f.last_episode, f.rows, f.row_groups)).collect();
     assert_eq!(spans, [(0, 1, 17, 2), (2, 2, 10, 1)]);
     let mut seen = std::collections::HashSet::new();
     for f in &m.files {
         let path = out.join(&f.path);
-        let builder = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(std::fs::File::open(&path).unwrap()).unwrap();
+        let builder =
+            parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(std::fs::File::open(&path).unwrap())
+                .unwrap();
         let groups = builder.metadata().num_row_groups();
         for g in 0..groups {
             let file = std::fs::File::open(&path).unwrap();
-            let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).unwrap().with_row_groups(vec![g]).build().unwrap();
+            let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+                .unwrap()
+                .with_row_groups(vec![g])
+                .build()
+                .unwrap();
             let mut in_group = std::collections::HashSet::new();
             for b in reader {
                 let b = b.unwrap();
-                in_group.extend(b.column_by_name("episode").unwrap().as_primitive::<UInt64Type>().values().iter().copied());
+                in_group
+                    .extend(b.column_by_name("episode").unwrap().as_primitive::<UInt64Type>().values().iter().copied());
             }
             for e in in_group {
                 assert!(seen.insert(e), "episode {e} appears in more than one row group");
@@ -204,13 +212,21 @@ fn assert_rejected(env: &str, fixture: &str, parts: &[&str]) {
 
 #[test]
 fn nan_values_are_located() {
-    assert_rejected("kitchen", "bad_nan_d4rl.hdf5", &["key `observations`", "episode 1", "NaN", "step 12 dim 5", "--drop-invalid-episodes"]);
+    assert_rejected(
+        "kitchen",
+        "bad_nan_d4rl.hdf5",
+        &["key `observations`", "episode 1", "NaN", "step 12 dim 5", "--drop-invalid-episodes"],
+    );
     assert_rejected("push2", "bad_nan.npz", &["key `u`", "episode 2", "inf", "step 3 dim 1"]);
 }
 
 #[test]
 fn wrong_dims_are_reported_with_the_expected_shape() {
-    assert_rejected("kitchen", "bad_dims_d4rl.hdf5", &["key `observations`", "[45, 59]", "expected [N, 60]", "kitchen"]);
+    assert_rejected(
+        "kitchen",
+        "bad_dims_d4rl.hdf5",
+        &["key `observations`", "[45, 59]", "expected [N, 60]", "kitchen"],
+    );
     assert_rejected("push2", "bad_dims.npz", &["key `o`", "[3, 11, 33]", "expected [3, 11, 34]"]);
     // The right file under the wrong spec is a dims error too.
     assert_rejected("push2", "kitchen_d4rl.hdf5", &["key `observations`", "expected [N, 34]"]);
@@ -227,7 +243,11 @@ fn missing_keys_are_named() {
 #[test]
 fn ragged_episodes_are_reported() {
     assert_rejected("kitchen", "bad_ragged_d4rl.hdf5", &["key `rewards`", "44 rows", "observations has 45"]);
-    assert_rejected("push2", "bad_ragged_minari", &["key `episode_1/observations`", "episode 1", "ragged", "expected 10"]);
+    assert_rejected(
+        "push2",
+        "bad_ragged_minari",
+        &["key `episode_1/observations`", "episode 1", "ragged", "expected 10"],
+    );
 }
 
 #[test]
@@ -272,7 +292,10 @@ fn format_detection_and_bad_arguments() {
     assert_eq!(caiac(&["ingest", "--env", "push2", "--format", "csv", "--input", "x", "--out", o]), 2);
     // A file that is not HDF5 at all.
     let npz_as_hdf5 = fixtures().join("push2.npz");
-    assert_eq!(caiac(&["ingest", "--env", "push2", "--format", "d4rl", "--input", npz_as_hdf5.to_str().unwrap(), "--out", o]), 2);
+    assert_eq!(
+        caiac(&["ingest", "--env", "push2", "--format", "d4rl", "--input", npz_as_hdf5.to_str().unwrap(), "--out", o]),
+        2
+    );
     assert!(!out.exists());
 }
 

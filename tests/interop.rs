@@ -9,7 +9,19 @@ fn ingest_and_check(env: &str, fixture: &str, format: &str) {
     let out = dir.path().join("transitions");
     let input = fixtures().join(fixture);
     // Several files and row groups, so readers must combine them.
-    let args = ["ingest", "--env", env, "--input", input.to_str().unwrap(), "--out", out.to_str().unwrap(), "--rows-per-file", "12", "--rows-per-group", "6"];
+    let args = [
+        "ingest",
+        "--env",
+        env,
+        "--input",
+        input.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--rows-per-file",
+        "12",
+        "--rows-per-group",
+        "6",
+    ];
     assert_eq!(caiac(&args), 0);
     let spec = EnvSpec::builtin(env).unwrap();
     let report = run_python(

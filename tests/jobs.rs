@@ -66,7 +66,9 @@ fn assert_clean(dir: &Path) {
             let m = caiac_pipeline::data::table::Manifest::load(&path).unwrap();
             for f in std::fs::read_dir(&path).unwrap().flatten() {
                 let n = f.file_name().to_string_lossy().into_owned();
-                let listed = m.files.iter().any(|x| x.path == n) || n == "manifest.json" || (name == "influence" && m.files.iter().any(|x| x.path.replace(".parquet", ".json") == n));
+                let listed = m.files.iter().any(|x| x.path == n)
+                    || n == "manifest.json"
+                    || (name == "influence" && m.files.iter().any(|x| x.path.replace(".parquet", ".json") == n));
                 assert!(listed, "{}: unexpected file {n}", path.display());
             }
         }
@@ -142,7 +144,11 @@ fn killed_jobs_resume_to_the_uninterrupted_outputs() {
     let before = std::fs::read_to_string(reference_dir.join(".stages/validate.json")).unwrap();
     assert_eq!(caiac(&["run", reference_job.to_str().unwrap(), "--force", "augment"]), 0);
     assert_eq!(outputs(&reference_dir), reference);
-    assert_eq!(std::fs::read_to_string(reference_dir.join(".stages/validate.json")).unwrap(), before, "validate was not redone");
+    assert_eq!(
+        std::fs::read_to_string(reference_dir.join(".stages/validate.json")).unwrap(),
+        before,
+        "validate was not redone"
+    );
     assert_eq!(caiac(&["run", reference_job.to_str().unwrap(), "--force", "nonsense"]), 2);
 }
 
@@ -160,7 +166,11 @@ fn bad_job_files_name_the_key() {
     ];
     for (text, key) in cases {
         let path = write_job(tmp.path(), "bad.toml", &text);
-        let out = Command::new(std::env::current_exe().unwrap()).args(["--exact", "child_runs_job_when_asked", "--nocapture"]).env("CAIAC_TEST_JOB", &path).output().unwrap();
+        let out = Command::new(std::env::current_exe().unwrap())
+            .args(["--exact", "child_runs_job_when_asked", "--nocapture"])
+            .env("CAIAC_TEST_JOB", &path)
+            .output()
+            .unwrap();
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert_eq!(out.status.code(), Some(2), "{key}: {stderr}");
         assert!(stderr.contains(key) && stderr.contains("bad.toml"), "{key}: {stderr}");
@@ -221,7 +231,10 @@ fn counterfactuals_of_collected_data_and_support_growth() {
             assert!(!names.is_empty());
             for i in 0..names.len() {
                 let ent = spec.entity(names.value(i)).unwrap();
-                let key = (dep.value(r).as_primitive::<UInt64Type>().value(i), dt.value(r).as_primitive::<UInt32Type>().value(i));
+                let key = (
+                    dep.value(r).as_primitive::<UInt64Type>().value(i),
+                    dt.value(r).as_primitive::<UInt32Type>().value(i),
+                );
                 let range = ent.obs.range();
                 assert_eq!(&o[range.clone()], &base[&key].0[range], "{} comes from donor {key:?}", ent.name);
             }
@@ -250,7 +263,8 @@ fn counterfactuals_of_collected_data_and_support_growth() {
         .join("\n");
     let job = write_job(tmp.path(), "picklift4.toml", &small);
     assert_eq!(caiac(&["run", job.to_str().unwrap()]), 0);
-    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(pl_dir.join("report/summary.json")).unwrap()).unwrap();
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(pl_dir.join("report/summary.json")).unwrap()).unwrap();
     let values = summary["support"]["values"].as_array().unwrap();
     let (real, mixed) = (values[0]["support"].as_f64().unwrap(), values[1]["support"].as_f64().unwrap());
     assert!(real < 0.5, "cubes collected in a line cover few joint bins: {real}");

@@ -5,8 +5,8 @@
 //! and mismatched inputs are refused.
 
 use caiac_integration_tests::*;
-use caiac_pipeline::engines::metrics::evaluate_influence;
 use caiac_pipeline::data::table::{Manifest, read_table};
+use caiac_pipeline::engines::metrics::evaluate_influence;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
@@ -30,10 +30,61 @@ fn fixture() -> &'static Fixture {
         let f = Fixture { root: process_tempdir("caiac-score-") };
         let (data, oracle, model) = (f.s("transitions"), f.s("oracle"), f.s("model"));
         // 200 episodes in 4 files of 50 episodes, half of them noisy expert ones (contacts).
-        let collect = ["collect", "--env", "push2", "--episodes", "200", "--expert-fraction", "0.5", "--seed", "11", "--out", &data, "--rows-per-file", "5000", "--rows-per-group", "2500"];
+        let collect = [
+            "collect",
+            "--env",
+            "push2",
+            "--episodes",
+            "200",
+            "--expert-fraction",
+            "0.5",
+            "--seed",
+            "11",
+            "--out",
+            &data,
+            "--rows-per-file",
+            "5000",
+            "--rows-per-group",
+            "2500",
+        ];
         assert_eq!(caiac(&collect), 0);
-        assert_eq!(caiac(&["oracle", "--env", "push2", "--data", &data, "--sample", "1500", "--actions", "16", "--seed", "2", "--out", &oracle]), 0);
-        let train = ["train-model", "--env", "push2", "--data", &data, "--out", &model, "--steps", "2000", "--batch-size", "500", "--lr", "1e-3", "--eval-every", "500", "--seed", "3"];
+        assert_eq!(
+            caiac(&[
+                "oracle",
+                "--env",
+                "push2",
+                "--data",
+                &data,
+                "--sample",
+                "1500",
+                "--actions",
+                "16",
+                "--seed",
+                "2",
+                "--out",
+                &oracle
+            ]),
+            0
+        );
+        let train = [
+            "train-model",
+            "--env",
+            "push2",
+            "--data",
+            &data,
+            "--out",
+            &model,
+            "--steps",
+            "2000",
+            "--batch-size",
+            "500",
+            "--lr",
+            "1e-3",
+            "--eval-every",
+            "500",
+            "--seed",
+            "3",
+        ];
         assert_eq!(caiac(&train), 0);
         f
     })
@@ -101,15 +152,27 @@ fn partitions_scored_separately_equal_a_full_run() {
     assert_eq!(score(f, "parts", &["--partition", "0/2"]), 0);
     assert_eq!(shard_hashes(&f.path("parts")), shard_hashes(&f.path("full")));
     // A rerun finds every shard current and rewrites nothing.
-    let before: Vec<_> = std::fs::read_dir(f.path("parts")).unwrap().map(|e| e.unwrap().metadata().unwrap().modified().unwrap()).collect();
+    let before: Vec<_> = std::fs::read_dir(f.path("parts"))
+        .unwrap()
+        .map(|e| e.unwrap().metadata().unwrap().modified().unwrap())
+        .collect();
     assert_eq!(score(f, "parts", &[]), 0);
-    let after: Vec<_> = std::fs::read_dir(f.path("parts")).unwrap().map(|e| e.unwrap().metadata().unwrap().modified().unwrap()).collect();
+    let after: Vec<_> = std::fs::read_dir(f.path("parts"))
+        .unwrap()
+        .map(|e| e.unwrap().metadata().unwrap().modified().unwrap())
+        .collect();
     assert_eq!(before.len(), after.len());
     // A deleted shard is redone and the table completes again with the same content.
     std::fs::remove_file(f.path("parts").join("part-00002.parquet")).unwrap();
     assert_eq!(score(f, "parts", &[]), 0);
     assert_eq!(shard_hashes(&f.path("parts")), shard_hashes(&f.path("full")));
-    assert!(!std::fs::read_dir(f.path("parts")).unwrap().any(|e| e.unwrap().file_name().to_string_lossy().ends_with(".tmp")));
+    assert!(
+        !std::fs::read_dir(f.path("parts")).unwrap().any(|e| e
+            .unwrap()
+            .file_name()
+            .to_string_lossy()
+            .ends_with(".tmp"))
+    );
 }
 
 #[test]
@@ -142,7 +205,12 @@ fn bf16_scoring_runs_and_reports_its_distance_from_f32() {
     assert!(max_diff(&e16x3.scores) < 1e-3, "bf16x3 moved CAI by {}", max_diff(&e16x3.scores));
     assert!((e16x3.auc_objects.unwrap() - e32.auc_objects.unwrap()).abs() < 1e-3);
     // bf16's rounding noise shifts CAI up (see the README) but keeps its ranking.
-    assert!(e16.auc_objects.unwrap() > e32.auc_objects.unwrap() - 0.05, "bf16 AUC {:?} vs f32 {:?}", e16.auc_objects, e32.auc_objects);
+    assert!(
+        e16.auc_objects.unwrap() > e32.auc_objects.unwrap() - 0.05,
+        "bf16 AUC {:?} vs f32 {:?}",
+        e16.auc_objects,
+        e32.auc_objects
+    );
 }
 
 #[test]
@@ -154,7 +222,13 @@ fn mismatched_inputs_are_refused() {
     assert_eq!(caiac(&["score", "--env", "picklift4", "--model", &m, "--data", &d, "--out", &out]), 2);
     // Not a model directory.
     assert_eq!(caiac(&["score", "--env", "push2", "--model", &d, "--data", &d, "--out", &out]), 2);
-    assert_eq!(caiac(&["score", "--env", "push2", "--model", &m, "--data", &d, "--out", &out, "--partition", "2/2"]), 2);
-    assert_eq!(caiac(&["score", "--env", "push2", "--model", &m, "--data", &d, "--out", &out, "--precision", "f16"]), 2);
+    assert_eq!(
+        caiac(&["score", "--env", "push2", "--model", &m, "--data", &d, "--out", &out, "--partition", "2/2"]),
+        2
+    );
+    assert_eq!(
+        caiac(&["score", "--env", "push2", "--model", &m, "--data", &d, "--out", &out, "--precision", "f16"]),
+        2
+    );
     assert!(Manifest::load(&f.path("refused")).is_err());
 }

@@ -9,12 +9,32 @@ fn job_tables_are_queryable_by_name() {
     let dir = tempfile::tempdir().unwrap();
     let job = dir.path();
     let (t, o) = (job.join("transitions"), job.join("oracle"));
-    assert_eq!(caiac(&["collect", "--env", "push2", "--episodes", "5", "--seed", "2", "--out", t.to_str().unwrap()]), 0);
-    assert_eq!(caiac(&["oracle", "--env", "push2", "--data", t.to_str().unwrap(), "--sample", "60", "--actions", "8", "--out", o.to_str().unwrap()]), 0);
+    assert_eq!(
+        caiac(&["collect", "--env", "push2", "--episodes", "5", "--seed", "2", "--out", t.to_str().unwrap()]),
+        0
+    );
+    assert_eq!(
+        caiac(&[
+            "oracle",
+            "--env",
+            "push2",
+            "--data",
+            t.to_str().unwrap(),
+            "--sample",
+            "60",
+            "--actions",
+            "8",
+            "--out",
+            o.to_str().unwrap()
+        ]),
+        0
+    );
     // A leftover of an interrupted write is not a table and is not read.
     std::fs::create_dir_all(job.join(".influence.tmp")).unwrap();
 
-    let b = caiac_pipeline::data::sql::query(job, "SELECT count(*) AS n, count(DISTINCT episode) AS e FROM transitions").unwrap();
+    let b =
+        caiac_pipeline::data::sql::query(job, "SELECT count(*) AS n, count(DISTINCT episode) AS e FROM transitions")
+            .unwrap();
     assert_eq!(b[0].column(0).as_primitive::<Int64Type>().value(0), 500);
     assert_eq!(b[0].column(1).as_primitive::<Int64Type>().value(0), 5);
 
@@ -35,7 +55,17 @@ fn job_tables_are_queryable_by_name() {
     let j = job.to_str().unwrap();
     assert_eq!(caiac(&["sql", "--dir", j, "SELECT episode, count(*) FROM transitions GROUP BY episode"]), 0);
     let csv = job.join("per_episode.csv");
-    assert_eq!(caiac(&["sql", "--dir", j, "--out", csv.to_str().unwrap(), "SELECT episode, count(*) AS n FROM transitions GROUP BY episode ORDER BY episode"]), 0);
+    assert_eq!(
+        caiac(&[
+            "sql",
+            "--dir",
+            j,
+            "--out",
+            csv.to_str().unwrap(),
+            "SELECT episode, count(*) AS n FROM transitions GROUP BY episode ORDER BY episode"
+        ]),
+        0
+    );
     let text = std::fs::read_to_string(&csv).unwrap();
     assert_eq!(text.lines().next(), Some("episode,n"));
     assert_eq!(text.lines().count(), 6);

@@ -64,7 +64,10 @@ pub enum BenchCommand {
 }
 
 fn temp_dir(prefix: &str) -> Result<tempfile::TempDir, Failure> {
-    tempfile::Builder::new().prefix(prefix).tempdir().map_err(|e| Failure::failed(format!("a temporary directory: {e}")))
+    tempfile::Builder::new()
+        .prefix(prefix)
+        .tempdir()
+        .map_err(|e| Failure::failed(format!("a temporary directory: {e}")))
 }
 
 pub(crate) fn execute(command: BenchCommand) -> Result<(), Failure> {
@@ -72,7 +75,12 @@ pub(crate) fn execute(command: BenchCommand) -> Result<(), Failure> {
         BenchCommand::Collect { env, episodes, expert_fraction, threads } => {
             let spec = spec_by_name(&env)?;
             let tmp = temp_dir("caiac-bench-collect-")?;
-            let config = collect::CollectConfig { episodes, expert_fraction, out: tmp.path().join("transitions"), ..Default::default() };
+            let config = collect::CollectConfig {
+                episodes,
+                expert_fraction,
+                out: tmp.path().join("transitions"),
+                ..Default::default()
+            };
             let mut pool = rayon::ThreadPoolBuilder::new();
             if let Some(t) = threads {
                 pool = pool.num_threads(t);
@@ -160,8 +168,12 @@ pub(crate) fn execute(command: BenchCommand) -> Result<(), Failure> {
             let spec = spec_by_name(&env)?;
             let peak32 = bench::matmul_peak(tch::Kind::Float, 2048, 10);
             let peak16 = bench::matmul_peak(tch::Kind::BFloat16, 2048, 10);
-            println!("matmul peak (2048^3, libtorch, {} threads): f32 {peak32:.0} GFLOP/s, bf16 {peak16:.0} GFLOP/s", tch::get_num_threads());
-            for (precision, peak) in [(Precision::F32, peak32), (Precision::Bf16, peak16), (Precision::Bf16x3, peak16)] {
+            println!(
+                "matmul peak (2048^3, libtorch, {} threads): f32 {peak32:.0} GFLOP/s, bf16 {peak16:.0} GFLOP/s",
+                tch::get_num_threads()
+            );
+            for (precision, peak) in [(Precision::F32, peak32), (Precision::Bf16, peak16), (Precision::Bf16x3, peak16)]
+            {
                 let b = bench::score_throughput(&spec, precision, states, actions, batch_states);
                 println!(
                     "bench score {env} {:?}: {:.0} transitions/s ({} states, K={}, batch {}); CPU seconds: model {:.2} s, KL {:.2} s (the estimator alone on one idle thread: {:.1} us per state); {:.2} MFLOP/transition, model at {:.0} GFLOP/s = {:.0}% of the {:?} matmul peak{}; 2M transitions would take {:.1} min (one batch at a time on shared threads instead of one worker per thread: {:.0} transitions/s)",
@@ -177,7 +189,11 @@ pub(crate) fn execute(command: BenchCommand) -> Result<(), Failure> {
                     b.mlp_gflops,
                     100.0 * b.mlp_gflops / peak,
                     b.precision,
-                    if b.precision == Precision::Bf16x3 { " (counting the model's FLOPs once; bf16x3's hidden-layer GEMMs do three times as many)" } else { "" },
+                    if b.precision == Precision::Bf16x3 {
+                        " (counting the model's FLOPs once; bf16x3's hidden-layer GEMMs do three times as many)"
+                    } else {
+                        ""
+                    },
                     2e6 / b.transitions_per_second / 60.0,
                     b.shared_threads_transitions_per_second
                 );

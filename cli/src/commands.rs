@@ -20,7 +20,9 @@ pub(crate) fn execute(command: Command) -> Result<(), Failure> {
         Command::Ingest { env, config } => ingest(&load_spec(&env)?, &config),
         Command::Collect { env, config } => collect(&load_spec(&env)?, &config),
         Command::Oracle { env, config } => oracle(&load_spec(&env)?, &config),
-        Command::TrainModel { env, data, out, device, config } => train_model(&load_spec(&env)?, &data, &out, device, &config),
+        Command::TrainModel { env, data, out, device, config } => {
+            train_model(&load_spec(&env)?, &data, &out, device, &config)
+        }
         Command::Score { env, config } => score(&load_spec(&env)?, &config),
         Command::Calibrate { env, model, data, oracle, actions, seed, precision } => {
             let spec = load_spec(&env)?;
@@ -50,12 +52,15 @@ pub(crate) fn execute(command: Command) -> Result<(), Failure> {
             job::print_summary(&loaded, &runs, started.elapsed().as_secs_f64());
             Ok(())
         }
-        Command::EvaluateInfluence { env, influence, oracle } => evaluate_influence(&load_spec(&env)?, &influence, &oracle),
+        Command::EvaluateInfluence { env, influence, oracle } => {
+            evaluate_influence(&load_spec(&env)?, &influence, &oracle)
+        }
         Command::Sql { dir, out, query } => {
             let batches = sql::query(&dir, &query)?;
             match out {
                 None => {
-                    let table = arrow::util::pretty::pretty_format_batches(&batches).map_err(|e| Failure::failed(e.to_string()))?;
+                    let table = arrow::util::pretty::pretty_format_batches(&batches)
+                        .map_err(|e| Failure::failed(e.to_string()))?;
                     println!("{table}");
                 }
                 Some(path) => write_result(&path, &batches)?,
@@ -125,13 +130,21 @@ fn oracle(spec: &EnvSpec, config: &oracle::OracleConfig) -> Result<(), Failure> 
     let fractions: Vec<String> = m
         .stats
         .iter()
-        .filter_map(|(k, v)| k.strip_prefix("influenced_fraction.").map(|e| format!("{e} {:.2}", v.as_f64().unwrap_or(0.0))))
+        .filter_map(|(k, v)| {
+            k.strip_prefix("influenced_fraction.").map(|e| format!("{e} {:.2}", v.as_f64().unwrap_or(0.0)))
+        })
         .collect();
     println!("oracle: {} rows into {}; influenced fraction: {}", m.rows, config.out.display(), fractions.join(", "));
     Ok(())
 }
 
-fn train_model(spec: &EnvSpec, data: &Path, out: &Path, device: tch::Device, config: &world_model::TrainConfig) -> Result<(), Failure> {
+fn train_model(
+    spec: &EnvSpec,
+    data: &Path,
+    out: &Path,
+    device: tch::Device,
+    config: &world_model::TrainConfig,
+) -> Result<(), Failure> {
     let settings = config.settings(spec);
     let t = world_model::train(spec, data, out, &settings, device, true)?;
     let per: Vec<String> = t.card.val_nll_per_entity.iter().map(|(n, v)| format!("{n} {v:.3}")).collect();
@@ -178,7 +191,10 @@ fn augment(spec: &EnvSpec, config: &augment::AugmentConfig) -> Result<(), Failur
         s.materialize_seconds
     );
     for e in &s.entities {
-        println!("  {:<10} pool {:>8}  candidates {:>8}  without donor {}", e.entity, e.pool_size, e.candidates, e.without_donor);
+        println!(
+            "  {:<10} pool {:>8}  candidates {:>8}  without donor {}",
+            e.entity, e.pool_size, e.candidates, e.without_donor
+        );
     }
     Ok(())
 }
@@ -198,8 +214,16 @@ fn validate(spec: &EnvSpec, config: validate::ValidateConfig) -> Result<(), Fail
 fn evaluate_influence(spec: &EnvSpec, influence: &Path, oracle: &Path) -> Result<(), Failure> {
     let e = metrics::evaluate_influence(influence, oracle, &spec.agent().name)?;
     let fmt = |a: Option<f64>| a.map(|x| format!("{x:.4}")).unwrap_or_else(|| "n/a (one class)".into());
-    println!("ROC AUC of CAI vs the simulator oracle over {} object (state, entity) pairs: {}", e.pairs, fmt(e.auc_objects));
-    println!("ROC AUC vs the paper's ground truth (gripper within {} m of the object): {}", metrics::PROXIMITY, fmt(e.auc_proximity));
+    println!(
+        "ROC AUC of CAI vs the simulator oracle over {} object (state, entity) pairs: {}",
+        e.pairs,
+        fmt(e.auc_objects)
+    );
+    println!(
+        "ROC AUC vs the paper's ground truth (gripper within {} m of the object): {}",
+        metrics::PROXIMITY,
+        fmt(e.auc_proximity)
+    );
     for (name, auc, n) in &e.per_entity {
         println!("  {name:<10} {} ({n} pairs)", fmt(*auc));
     }
@@ -210,7 +234,10 @@ fn evaluate_influence(spec: &EnvSpec, influence: &Path, oracle: &Path) -> Result
 fn write_result(path: &Path, batches: &[arrow::array::RecordBatch]) -> Result<(), Failure> {
     let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("");
     if !matches!(ext, "csv" | "parquet") {
-        return Err(Failure::bad_input(format!("--out {}: extension `{ext}`, expected .csv or .parquet", path.display())));
+        return Err(Failure::bad_input(format!(
+            "--out {}: extension `{ext}`, expected .csv or .parquet",
+            path.display()
+        )));
     }
     let tmp = path.with_extension(format!("{ext}.tmp"));
     let fail = |e: String| Failure::failed(format!("{}: {e}", path.display()));

@@ -50,7 +50,8 @@ pub struct JobFile {
 }
 
 /// The stages in order.
-pub const STAGES: [&str; 8] = ["collect", "train-model", "oracle", "calibrate", "score", "augment", "validate", "report"];
+pub const STAGES: [&str; 8] =
+    ["collect", "train-model", "oracle", "calibrate", "score", "augment", "validate", "report"];
 
 impl JobFile {
     /// Reads and validates a job file; errors name the file and the key.
@@ -151,14 +152,20 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>)
     let mut runs = Vec::new();
     // Once a stage reruns, every later stage's inputs may have changed: their fingerprints
     // include the input hashes, so they rerun exactly when an input's content changed.
-    let mut stage = |name: &str, inputs: Vec<String>, outputs: &[&str], body: &mut dyn FnMut() -> Result<(), Failure>| -> Result<(), Failure> {
+    let mut stage = |name: &str,
+                     inputs: Vec<String>,
+                     outputs: &[&str],
+                     body: &mut dyn FnMut() -> Result<(), Failure>|
+     -> Result<(), Failure> {
         let mut parts = vec![name.to_string(), code_version.clone(), env_hash.clone()];
         parts.extend(inputs);
         let fingerprint = sha(&parts);
         let state_path = stages_dir.join(format!("{name}.json"));
-        let previous: Option<StageState> = std::fs::read_to_string(&state_path).ok().and_then(|t| serde_json::from_str(&t).ok());
+        let previous: Option<StageState> =
+            std::fs::read_to_string(&state_path).ok().and_then(|t| serde_json::from_str(&t).ok());
         let current = previous.as_ref().is_some_and(|s| {
-            s.fingerprint == fingerprint && outputs.iter().all(|o| s.outputs.get(*o).is_some_and(|h| Some(h.clone()) == output_hash(&p(o))))
+            s.fingerprint == fingerprint
+                && outputs.iter().all(|o| s.outputs.get(*o).is_some_and(|h| Some(h.clone()) == output_hash(&p(o))))
         });
         if current && !force.iter().any(|f| f == name) {
             eprintln!("[{name}] up to date, skipped");
@@ -177,7 +184,9 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>)
     };
 
     let collect_cfg = CollectConfig { out: p("transitions"), progress: true, ..job.collect.clone() };
-    stage("collect", vec![json(&job.collect)?], &["transitions"], &mut || Ok(collect::run(&spec, &collect_cfg).map(|_| ())?))?;
+    stage("collect", vec![json(&job.collect)?], &["transitions"], &mut || {
+        Ok(collect::run(&spec, &collect_cfg).map(|_| ())?)
+    })?;
 
     let settings = job.train.settings(&spec);
     stage("train-model", vec![json(&job.train)?, h("transitions")], &["model"], &mut || {
@@ -185,37 +194,76 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>)
     })?;
 
     let oracle_cfg = OracleConfig { data: p("transitions"), out: p("oracle"), ..job.oracle.clone() };
-    stage("oracle", vec![json(&job.oracle)?, h("transitions")], &["oracle"], &mut || Ok(oracle::run(&spec, &oracle_cfg).map(|_| ())?))?;
+    stage("oracle", vec![json(&job.oracle)?, h("transitions")], &["oracle"], &mut || {
+        Ok(oracle::run(&spec, &oracle_cfg).map(|_| ())?)
+    })?;
 
     // theta: calibrated against the oracle when the job asks for it (written to
     // calibration.json, the calibrate stage's output), else the spec's or the given number.
     let s = &job.score;
     let calibrated = if s.threshold == Threshold::Oracle {
-        stage("calibrate", vec![json(s)?, h("model"), h("oracle"), h("transitions")], &["calibration.json"], &mut || {
-            let c = calibrate::calibrate(&spec, &p("model"), &p("transitions"), &p("oracle"), s.actions, s.seed, s.precision, tch::Device::Cpu)?;
-            write_atomic(&p("calibration.json"), &json(&c)?)
-        })?;
+        stage(
+            "calibrate",
+            vec![json(s)?, h("model"), h("oracle"), h("transitions")],
+            &["calibration.json"],
+            &mut || {
+                let c = calibrate::calibrate(
+                    &spec,
+                    &p("model"),
+                    &p("transitions"),
+                    &p("oracle"),
+                    s.actions,
+                    s.seed,
+                    s.precision,
+                    tch::Device::Cpu,
+                )?;
+                write_atomic(&p("calibration.json"), &json(&c)?)
+            },
+        )?;
         Some(read_calibration(&p("calibration.json"))?.threshold)
     } else {
         None
     };
-    let score_cfg = ScoreConfig { model_dir: p("model"), data: p("transitions"), out: p("influence"), progress: true, calibrated, ..s.clone() };
+    let score_cfg = ScoreConfig {
+        model_dir: p("model"),
+        data: p("transitions"),
+        out: p("influence"),
+        progress: true,
+        calibrated,
+        ..s.clone()
+    };
     let theta = score_cfg.theta(&spec)?;
     stage("score", vec![json(s)?, h("model"), h("transitions"), theta.value.to_string()], &["influence"], &mut || {
         Ok(score::run(&spec, &score_cfg).map(|_| ())?)
     })?;
 
-    let augment_cfg = AugmentConfig { data: p("transitions"), influence: p("influence"), out: dir.clone(), progress: true, ..job.augment.clone() };
-    stage("augment", vec![json(&job.augment)?, h("transitions"), h("influence")], &["swap_plan", "counterfactuals"], &mut || {
-        Ok(augment::run(&spec, &augment_cfg).map(|_| ())?)
-    })?;
+    let augment_cfg = AugmentConfig {
+        data: p("transitions"),
+        influence: p("influence"),
+        out: dir.clone(),
+        progress: true,
+        ..job.augment.clone()
+    };
+    stage(
+        "augment",
+        vec![json(&job.augment)?, h("transitions"), h("influence")],
+        &["swap_plan", "counterfactuals"],
+        &mut || Ok(augment::run(&spec, &augment_cfg).map(|_| ())?),
+    )?;
 
     let validate_cfg = job.validate.clone().in_dir(&dir);
-    stage("validate", vec![json(&job.validate)?, h("transitions"), h("counterfactuals")], &["validation"], &mut || {
-        Ok(validate::run(&spec, &validate_cfg).map(|_| ())?)
-    })?;
+    stage(
+        "validate",
+        vec![json(&job.validate)?, h("transitions"), h("counterfactuals")],
+        &["validation"],
+        &mut || Ok(validate::run(&spec, &validate_cfg).map(|_| ())?),
+    )?;
 
-    let inputs: Vec<String> = ["transitions", "oracle", "influence", "counterfactuals", "validation", "calibration.json"].iter().map(|n| h(n)).collect();
+    let inputs: Vec<String> =
+        ["transitions", "oracle", "influence", "counterfactuals", "validation", "calibration.json"]
+            .iter()
+            .map(|n| h(n))
+            .collect();
     stage("report", inputs, &["report"], &mut || {
         let cfg = ReportConfig { job_name: job.name.clone(), ..ReportConfig::for_dir(&dir) };
         Ok(report::run(&spec, &cfg).map(|_| ())?)
@@ -238,13 +286,22 @@ fn read_calibration(path: &Path) -> Result<Calibration, Failure> {
 pub fn print_summary(job: &JobFile, runs: &[StageRun], seconds: f64) {
     println!("job `{}` finished in {:.1} s; directory {}", job.name, seconds, job.dir.display());
     for r in runs {
-        println!("  {:<12} {}", r.stage, if r.skipped { "up to date".to_string() } else { format!("{:.1} s", r.seconds) });
+        println!(
+            "  {:<12} {}",
+            r.stage,
+            if r.skipped { "up to date".to_string() } else { format!("{:.1} s", r.seconds) }
+        );
     }
-    let summary = std::fs::read_to_string(job.dir.join("report/summary.json")).ok().and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
+    let summary = std::fs::read_to_string(job.dir.join("report/summary.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
     if let Some(s) = summary {
         println!(
             "  influence ROC AUC {} (vs the paper's 7 cm ground truth {}) at theta {} ({})",
-            s["influence"]["auc_objects"], s["influence"]["auc_proximity"], s["influence"]["threshold"], s["influence"]["threshold_source"]
+            s["influence"]["auc_objects"],
+            s["influence"]["auc_proximity"],
+            s["influence"]["threshold"],
+            s["influence"]["threshold_source"]
         );
         println!("  counterfactual rows {}, swaps {}", s["augment"]["counterfactual_rows"], s["augment"]["swaps"]);
         for m in s["validation"]["methods"].as_array().into_iter().flatten() {
@@ -256,7 +313,11 @@ pub fn print_summary(job: &JobFile, runs: &[StageRun], seconds: f64) {
             );
         }
         for v in s["support"]["values"].as_array().into_iter().flatten() {
-            println!("  support ({}) {:.3}", v["data"].as_str().unwrap_or("?"), v["support"].as_f64().unwrap_or(f64::NAN));
+            println!(
+                "  support ({}) {:.3}",
+                v["data"].as_str().unwrap_or("?"),
+                v["support"].as_f64().unwrap_or(f64::NAN)
+            );
         }
         println!("  report: {}", job.dir.join("report/index.md").display());
     }

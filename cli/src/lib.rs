@@ -10,11 +10,13 @@ mod bench;
 mod commands;
 pub mod job;
 
-use caiac_pipeline::error::{Blame, Blamed};
-use caiac_pipeline::stages::{augment::AugmentConfig, collect::CollectConfig, ingest::IngestConfig, oracle::OracleConfig};
-use caiac_pipeline::stages::{score::ScoreConfig, validate::ValidateConfig};
-use caiac_pipeline::engines::world_model::TrainConfig;
 use caiac_pipeline::engines::scoring::Precision;
+use caiac_pipeline::engines::world_model::TrainConfig;
+use caiac_pipeline::error::{Blame, Blamed};
+use caiac_pipeline::stages::{
+    augment::AugmentConfig, collect::CollectConfig, ingest::IngestConfig, oracle::OracleConfig,
+};
+use caiac_pipeline::stages::{score::ScoreConfig, validate::ValidateConfig};
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 
@@ -247,19 +249,51 @@ mod tests {
     #[test]
     fn cli_and_job_file_defaults_agree() {
         let job = |table: &str| -> job::JobFile {
-            toml::from_str(&format!("name = \"x\"\nenv = \"push2\"\ndir = \"out/x\"\n[collect]\n{table}")).expect("a valid job file")
+            toml::from_str(&format!("name = \"x\"\nenv = \"push2\"\ndir = \"out/x\"\n[collect]\n{table}"))
+                .expect("a valid job file")
         };
         let empty = job("");
         let Command::Collect { config, .. } = parse(&["collect", "--env", "push2", "--out", "o"]) else { panic!() };
         assert_eq!(CollectConfig { out: PathBuf::new(), progress: false, ..config }, empty.collect);
-        let Command::TrainModel { config, .. } = parse(&["train-model", "--env", "push2", "--data", "d", "--out", "o"]) else { panic!() };
+        let Command::TrainModel { config, .. } = parse(&["train-model", "--env", "push2", "--data", "d", "--out", "o"])
+        else {
+            panic!()
+        };
         assert_eq!(config, empty.train);
-        let Command::Oracle { config, .. } = parse(&["oracle", "--env", "push2", "--data", "d", "--out", "o"]) else { panic!() };
+        let Command::Oracle { config, .. } = parse(&["oracle", "--env", "push2", "--data", "d", "--out", "o"]) else {
+            panic!()
+        };
         assert_eq!(OracleConfig { data: PathBuf::new(), out: PathBuf::new(), ..config }, empty.oracle);
-        let Command::Score { config, .. } = parse(&["score", "--env", "push2", "--model", "m", "--data", "d", "--out", "o"]) else { panic!() };
-        assert_eq!(ScoreConfig { model_dir: PathBuf::new(), data: PathBuf::new(), out: PathBuf::new(), progress: false, ..config }, empty.score);
-        let Command::Augment { config, .. } = parse(&["augment", "--env", "push2", "--data", "d", "--influence", "i", "--out", "o"]) else { panic!() };
-        assert_eq!(AugmentConfig { data: PathBuf::new(), influence: PathBuf::new(), out: PathBuf::new(), progress: false, ..config }, empty.augment);
+        let Command::Score { config, .. } =
+            parse(&["score", "--env", "push2", "--model", "m", "--data", "d", "--out", "o"])
+        else {
+            panic!()
+        };
+        assert_eq!(
+            ScoreConfig {
+                model_dir: PathBuf::new(),
+                data: PathBuf::new(),
+                out: PathBuf::new(),
+                progress: false,
+                ..config
+            },
+            empty.score
+        );
+        let Command::Augment { config, .. } =
+            parse(&["augment", "--env", "push2", "--data", "d", "--influence", "i", "--out", "o"])
+        else {
+            panic!()
+        };
+        assert_eq!(
+            AugmentConfig {
+                data: PathBuf::new(),
+                influence: PathBuf::new(),
+                out: PathBuf::new(),
+                progress: false,
+                ..config
+            },
+            empty.augment
+        );
         let Command::Validate { config, .. } = parse(&["validate", "--env", "push2", "--dir", "j"]) else { panic!() };
         assert_eq!(config, empty.validate);
         // A stage table that sets one key takes the defaults for the others.

@@ -1,7 +1,7 @@
 //! Benchmarks behind `caiac bench`: figures printed for the notes, never asserted in tests.
 
-use crate::engines::world_model::WorldModel;
 use crate::engines::scoring::{Precision, ScoringNet, score_many, score_many_timed, score_states};
+use crate::engines::world_model::WorldModel;
 use crate::sim::Rng;
 use caiac_schemas::EnvSpec;
 use serde::Serialize;
@@ -46,10 +46,25 @@ pub fn mlp_flops(obs_dim: usize, action_dim: usize, hidden: &[usize], out: usize
 
 /// Scores `states` random states of `spec` with a freshly initialized model of the spec's
 /// architecture (throughput does not depend on the weights).
-pub fn score_throughput(spec: &EnvSpec, precision: Precision, states: usize, k: usize, batch_states: usize) -> ScoreBench {
+pub fn score_throughput(
+    spec: &EnvSpec,
+    precision: Precision,
+    states: usize,
+    k: usize,
+    batch_states: usize,
+) -> ScoreBench {
     let (predicted, _) = crate::engines::world_model::output_layout(spec);
     let in_dim = spec.obs_dim + spec.action_dim;
-    let model = WorldModel::new(spec.obs_dim, spec.action_dim, &predicted, true, &spec.model.hidden, &vec![0.0; in_dim], &vec![1.0; in_dim], Device::Cpu);
+    let model = WorldModel::new(
+        spec.obs_dim,
+        spec.action_dim,
+        &predicted,
+        true,
+        &spec.model.hidden,
+        &vec![0.0; in_dim],
+        &vec![1.0; in_dim],
+        Device::Cpu,
+    );
     let card = crate::engines::world_model::ModelCard::untrained(spec);
     let net = ScoringNet::new(&model, precision);
     let mut rng = Rng::seed_from_u64(1);
@@ -59,7 +74,15 @@ pub fn score_throughput(spec: &EnvSpec, precision: Precision, states: usize, k: 
     let warm = batch_states.min(states);
     score_many(&net, &card, spec, &obs[..warm * spec.obs_dim], &keys[..warm], k, 0, batch_states, Device::Cpu);
     // One batch's model outputs for timing the estimator alone, below.
-    let (mu, v) = crate::engines::scoring::model_outputs(&net, spec, &obs[..warm * spec.obs_dim], &keys[..warm], k, 0, Device::Cpu);
+    let (mu, v) = crate::engines::scoring::model_outputs(
+        &net,
+        spec,
+        &obs[..warm * spec.obs_dim],
+        &keys[..warm],
+        k,
+        0,
+        Device::Cpu,
+    );
     // The path `caiac score` takes, with the time per step summed over its workers.
     let started = Instant::now();
     let (_, times) = score_many_timed(&net, &card, spec, &obs, &keys, k, 0, batch_states, Device::Cpu);
@@ -115,7 +138,9 @@ pub fn matmul_peak(kind: Kind, n: i64, reps: usize) -> f64 {
 pub fn peak_rss_mib() -> f64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok()))
+        .and_then(|s| {
+            s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+        })
         .map_or(f64::NAN, |kb| kb / 1024.0)
 }
 
@@ -123,7 +148,14 @@ pub fn peak_rss_mib() -> f64 {
 /// columns) and a matching influence table for the augmentation benchmark: each object is
 /// controlled during one random contact interval of 5-30 steps per episode and uncontrolled
 /// elsewhere, so windows of any length up to ~episode length qualify.
-pub fn synthetic_augment_inputs(spec: &EnvSpec, dir: &std::path::Path, episodes: u64, len: usize, seed: u64, options: crate::data::table::TableOptions) -> Result<(), crate::data::table::TableError> {
+pub fn synthetic_augment_inputs(
+    spec: &EnvSpec,
+    dir: &std::path::Path,
+    episodes: u64,
+    len: usize,
+    seed: u64,
+    options: crate::data::table::TableOptions,
+) -> Result<(), crate::data::table::TableError> {
     use crate::data::episodes::{episodes_to_batch, random_episode};
     use crate::data::table::{TableError, TableOptions, TableWriter};
     use caiac_schemas::TransitionsLayout;
@@ -131,8 +163,21 @@ pub fn synthetic_augment_inputs(spec: &EnvSpec, dir: &std::path::Path, episodes:
     let schema = layout.schema_with_metadata(spec, "bench:synthetic");
     let mut rng = Rng::seed_from_u64(seed);
     let mut tw = TableWriter::create(&dir.join("transitions"), "transitions", schema.clone(), options)?;
-    let ischema = crate::data::influence::influence_schema(spec, "bench:synthetic", "synthetic", &crate::data::influence::Theta { value: spec.influence.threshold, source: crate::data::influence::ThetaSource::Spec });
-    let mut iw = TableWriter::create(&dir.join("influence"), "influence", ischema.clone(), TableOptions { rows_per_file: options.rows_per_file * spec.entities.len(), ..options })?;
+    let ischema = crate::data::influence::influence_schema(
+        spec,
+        "bench:synthetic",
+        "synthetic",
+        &crate::data::influence::Theta {
+            value: spec.influence.threshold,
+            source: crate::data::influence::ThetaSource::Spec,
+        },
+    );
+    let mut iw = TableWriter::create(
+        &dir.join("influence"),
+        "influence",
+        ischema.clone(),
+        TableOptions { rows_per_file: options.rows_per_file * spec.entities.len(), ..options },
+    )?;
     let names: Vec<String> = spec.entities.iter().map(|e| e.name.clone()).collect();
     let invalid = |message: String| TableError::Invalid { path: dir.to_path_buf(), message };
     let chunk = 100u64;
@@ -156,7 +201,10 @@ pub fn synthetic_augment_inputs(spec: &EnvSpec, dir: &std::path::Path, episodes:
         }
         tw.write_episodes(&episodes_to_batch(&layout, &schema, &eps).map_err(invalid)?)?;
         let cai: Vec<f32> = controlled.iter().map(|&c| if c { 1.0 } else { 0.0 }).collect();
-        iw.write_episodes(&crate::data::influence::influence_batch(&ischema, &names, &keys, cai.clone(), cai, controlled).map_err(|e| invalid(e.to_string()))?)?;
+        iw.write_episodes(
+            &crate::data::influence::influence_batch(&ischema, &names, &keys, cai.clone(), cai, controlled)
+                .map_err(|e| invalid(e.to_string()))?,
+        )?;
     }
     tw.finish()?;
     iw.finish()?;
@@ -178,10 +226,23 @@ pub struct CopyBench {
 /// Reads every file of the table at `src` with [`crate::data::table::read_file`] and writes its rows
 /// to a new table at `dst` with [`crate::data::table::TableWriter`], a writer thread encoding the
 /// previous file while the next is read (as augment's materialization does).
-pub fn table_copy(src: &std::path::Path, dst: &std::path::Path, options: crate::data::table::TableOptions) -> Result<CopyBench, crate::data::table::TableError> {
+pub fn table_copy(
+    src: &std::path::Path,
+    dst: &std::path::Path,
+    options: crate::data::table::TableOptions,
+) -> Result<CopyBench, crate::data::table::TableError> {
     use crate::data::table::{Manifest, TableWriter, file_schema, read_file};
     let manifest = Manifest::load(src)?;
-    let first = src.join(&manifest.files.first().ok_or_else(|| crate::data::table::TableError::Invalid { path: src.to_path_buf(), message: "the table has no files".into() })?.path);
+    let first = src.join(
+        &manifest
+            .files
+            .first()
+            .ok_or_else(|| crate::data::table::TableError::Invalid {
+                path: src.to_path_buf(),
+                message: "the table has no files".into(),
+            })?
+            .path,
+    );
     let writer = TableWriter::create(dst, &manifest.table, file_schema(&first)?, options)?;
     let started = Instant::now();
     let mut read_seconds = 0.0;
@@ -198,5 +259,10 @@ pub fn table_copy(src: &std::path::Path, dst: &std::path::Path, options: crate::
     })?;
     let clock = Instant::now();
     let m = writer.finish()?;
-    Ok(CopyBench { rows: m.rows, seconds: started.elapsed().as_secs_f64(), read_seconds, write_seconds: write_seconds + clock.elapsed().as_secs_f64() })
+    Ok(CopyBench {
+        rows: m.rows,
+        seconds: started.elapsed().as_secs_f64(),
+        read_seconds,
+        write_seconds: write_seconds + clock.elapsed().as_secs_f64(),
+    })
 }

@@ -86,10 +86,7 @@ pub struct Entity {
 impl Entity {
     /// Absolute observation indices of the predicted dims, in order.
     pub fn predicted_indices(&self) -> Vec<usize> {
-        self.predicted
-            .iter()
-            .flat_map(|s| s.range().map(|i| self.obs.start + i))
-            .collect()
+        self.predicted.iter().flat_map(|s| s.range().map(|i| self.obs.start + i)).collect()
     }
 }
 
@@ -194,11 +191,7 @@ pub enum SpecError {
     #[error("env spec {origin} is not valid TOML for a spec: {message}")]
     Parse { origin: String, message: String },
     #[error("env spec {origin}: key `{key}`: {message}")]
-    Invalid {
-        origin: String,
-        key: String,
-        message: String,
-    },
+    Invalid { origin: String, key: String, message: String },
     #[error(
         "unknown env spec `{0}`: pass a path to a spec TOML file or one of the built-in names: {names}",
         names = builtin_names().join(", ")
@@ -214,10 +207,7 @@ pub fn builtin_names() -> Vec<&'static str> {
 impl EnvSpec {
     /// A spec shipped in `schemas/envs/`, by name (`push2`, `picklift4`, `kitchen`).
     pub fn builtin(name: &str) -> Result<EnvSpec, SpecError> {
-        let (_, text) = BUILTIN
-            .iter()
-            .find(|(n, _)| *n == name)
-            .ok_or_else(|| SpecError::Unknown(name.to_string()))?;
+        let (_, text) = BUILTIN.iter().find(|(n, _)| *n == name).ok_or_else(|| SpecError::Unknown(name.to_string()))?;
         EnvSpec::from_toml(text, &format!("schemas/envs/{name}.toml (built in)"))
     }
 
@@ -226,10 +216,8 @@ impl EnvSpec {
     pub fn load(path_or_name: &str) -> Result<EnvSpec, SpecError> {
         let path = Path::new(path_or_name);
         if path.exists() {
-            let text = std::fs::read_to_string(path).map_err(|source| SpecError::Io {
-                path: path.to_path_buf(),
-                source,
-            })?;
+            let text =
+                std::fs::read_to_string(path).map_err(|source| SpecError::Io { path: path.to_path_buf(), source })?;
             return EnvSpec::from_toml(&text, &path.display().to_string());
         }
         if !path_or_name.contains('/') && !path_or_name.ends_with(".toml") {
@@ -243,21 +231,15 @@ impl EnvSpec {
 
     /// Parses and validates a spec; `origin` names it in errors (usually the file path).
     pub fn from_toml(text: &str, origin: &str) -> Result<EnvSpec, SpecError> {
-        let spec: EnvSpec = toml::from_str(text).map_err(|e| SpecError::Parse {
-            origin: origin.to_string(),
-            message: e.to_string(),
-        })?;
+        let spec: EnvSpec = toml::from_str(text)
+            .map_err(|e| SpecError::Parse { origin: origin.to_string(), message: e.to_string() })?;
         spec.validate(origin)?;
         Ok(spec)
     }
 
     /// Checks every invariant the pipeline relies on. Called by all constructors.
     pub fn validate(&self, origin: &str) -> Result<(), SpecError> {
-        let bad = |key: String, message: String| SpecError::Invalid {
-            origin: origin.to_string(),
-            key,
-            message,
-        };
+        let bad = |key: String, message: String| SpecError::Invalid { origin: origin.to_string(), key, message };
         if self.name.is_empty() {
             return Err(bad("name".into(), "must not be empty".into()));
         }
@@ -267,10 +249,7 @@ impl EnvSpec {
         if let Some(src) = self.source_obs_dim
             && src < self.obs_dim
         {
-            return Err(bad(
-                "source_obs_dim".into(),
-                format!("is {src}, smaller than obs_dim {}", self.obs_dim),
-            ));
+            return Err(bad("source_obs_dim".into(), format!("is {src}, smaller than obs_dim {}", self.obs_dim)));
         }
         if self.action_dim == 0 {
             return Err(bad("action_dim".into(), "must be at least 1".into()));
@@ -290,26 +269,18 @@ impl EnvSpec {
             if self.action_low[i] >= self.action_high[i] {
                 return Err(bad(
                     format!("action_low[{i}]"),
-                    format!(
-                        "is {}, expected less than action_high[{i}] = {}",
-                        self.action_low[i], self.action_high[i]
-                    ),
+                    format!("is {}, expected less than action_high[{i}] = {}", self.action_low[i], self.action_high[i]),
                 ));
             }
         }
         if self.entities.is_empty() {
             return Err(bad("entities".into(), "must list at least one entity".into()));
         }
-        let agents: Vec<&str> =
-            self.entities.iter().filter(|e| e.agent).map(|e| e.name.as_str()).collect();
+        let agents: Vec<&str> = self.entities.iter().filter(|e| e.agent).map(|e| e.name.as_str()).collect();
         if agents.len() != 1 {
             return Err(bad(
                 "entities".into(),
-                format!(
-                    "exactly one entity must have agent = true, found {} ({})",
-                    agents.len(),
-                    agents.join(", ")
-                ),
+                format!("exactly one entity must have agent = true, found {} ({})", agents.len(), agents.join(", ")),
             ));
         }
         for (i, e) in self.entities.iter().enumerate() {
@@ -333,21 +304,14 @@ impl EnvSpec {
                 ("qvel", &e.qvel, self.simulator.as_ref().map(|s| s.nv), "simulator.nv"),
             ] {
                 match (slice, dim) {
-                    (Some(s), Some(n)) => {
-                        check_slice(s, n, dim_name)
-                            .map_err(|m| bad(key(field), m))?
-                    }
+                    (Some(s), Some(n)) => check_slice(s, n, dim_name).map_err(|m| bad(key(field), m))?,
                     (Some(_), None) => {
-                        return Err(bad(
-                            key(field),
-                            "is set but the spec has no [simulator] table".into(),
-                        ));
+                        return Err(bad(key(field), "is set but the spec has no [simulator] table".into()));
                     }
                     (None, Some(_)) => {
                         return Err(bad(
                             key(field),
-                            "is missing: with a [simulator] table every entity needs qpos and qvel slices"
-                                .into(),
+                            "is missing: with a [simulator] table every entity needs qpos and qvel slices".into(),
                         ));
                     }
                     (None, None) => {}
@@ -358,11 +322,7 @@ impl EnvSpec {
         for i in 0..self.entities.len() {
             for j in 0..i {
                 let (a, b) = (&self.entities[i], &self.entities[j]);
-                let pairs = [
-                    ("obs", Some(a.obs), Some(b.obs)),
-                    ("qpos", a.qpos, b.qpos),
-                    ("qvel", a.qvel, b.qvel),
-                ];
+                let pairs = [("obs", Some(a.obs), Some(b.obs)), ("qpos", a.qpos, b.qpos), ("qvel", a.qvel, b.qvel)];
                 for (field, sa, sb) in pairs {
                     if let (Some(sa), Some(sb)) = (sa, sb)
                         && !sa.is_empty()
@@ -382,8 +342,7 @@ impl EnvSpec {
                 return Err(bad("goal.achieved".into(), "must list at least one slice".into()));
             }
             for (k, s) in goal.achieved.iter().enumerate() {
-                check_slice(s, self.obs_dim, "obs_dim")
-                    .map_err(|m| bad(format!("goal.achieved[{k}]"), m))?;
+                check_slice(s, self.obs_dim, "obs_dim").map_err(|m| bad(format!("goal.achieved[{k}]"), m))?;
             }
         }
         if let Some(reward) = &self.reward {

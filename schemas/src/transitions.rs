@@ -140,16 +140,9 @@ impl TransitionsLayout {
         };
         let expected = layout.schema();
         for f in expected.fields() {
-            let got = schema
-                .field_with_name(f.name())
-                .map_err(|_| format!("column `{}` is missing", f.name()))?;
+            let got = schema.field_with_name(f.name()).map_err(|_| format!("column `{}` is missing", f.name()))?;
             if got.data_type() != f.data_type() {
-                return Err(format!(
-                    "column `{}` has type {}, expected {}",
-                    f.name(),
-                    got.data_type(),
-                    f.data_type()
-                ));
+                return Err(format!("column `{}` has type {}, expected {}", f.name(), got.data_type(), f.data_type()));
             }
         }
         Ok(layout)
@@ -170,11 +163,7 @@ pub fn table_metadata(table: &str, spec: &EnvSpec, source: &str) -> HashMap<Stri
 
 /// A non-null fixed-size vector column of `dim` values of `inner`.
 pub fn vector_field(name: &str, inner: DataType, dim: usize) -> Field {
-    Field::new(
-        name,
-        DataType::FixedSizeList(Arc::new(Field::new("item", inner, false)), dim as i32),
-        false,
-    )
+    Field::new(name, DataType::FixedSizeList(Arc::new(Field::new("item", inner, false)), dim as i32), false)
 }
 
 #[cfg(test)]
@@ -190,9 +179,23 @@ mod tests {
         assert_eq!(
             names,
             [
-                "episode", "t", "obs", "action", "next_obs", "reward", "terminated", "truncated",
-                "achieved_goal", "next_achieved_goal", "desired_goal", "qpos", "qvel", "next_qpos",
-                "next_qvel", "mocap_pos", "next_mocap_pos"
+                "episode",
+                "t",
+                "obs",
+                "action",
+                "next_obs",
+                "reward",
+                "terminated",
+                "truncated",
+                "achieved_goal",
+                "next_achieved_goal",
+                "desired_goal",
+                "qpos",
+                "qvel",
+                "next_qpos",
+                "next_qvel",
+                "mocap_pos",
+                "next_mocap_pos"
             ]
         );
         assert_eq!(TransitionsLayout::from_schema(&schema).unwrap(), layout);

@@ -3,7 +3,9 @@
 //! expected, instead of panicking on an `unwrap`.
 
 use super::table::TableError;
-use arrow::array::{Array, ArrowPrimitiveType, AsArray, DictionaryArray, FixedSizeListArray, PrimitiveArray, RecordBatch};
+use arrow::array::{
+    Array, ArrowPrimitiveType, AsArray, DictionaryArray, FixedSizeListArray, PrimitiveArray, RecordBatch,
+};
 use arrow::datatypes::Int32Type;
 use std::path::Path;
 
@@ -19,12 +21,20 @@ pub fn column<'a, T: Array + 'static>(batch: &'a RecordBatch, name: &str, table:
     })?;
     col.as_any().downcast_ref::<T>().ok_or_else(|| TableError::Invalid {
         path: table.to_path_buf(),
-        message: format!("column `{name}` is {}, expected {}; is this the right table for this command?", col.data_type(), short_type_name::<T>()),
+        message: format!(
+            "column `{name}` is {}, expected {}; is this the right table for this command?",
+            col.data_type(),
+            short_type_name::<T>()
+        ),
     })
 }
 
 /// A primitive column (`UInt64`, `Float32`, ...).
-pub fn primitive<'a, T: ArrowPrimitiveType>(batch: &'a RecordBatch, name: &str, table: &Path) -> Result<&'a PrimitiveArray<T>, TableError> {
+pub fn primitive<'a, T: ArrowPrimitiveType>(
+    batch: &'a RecordBatch,
+    name: &str,
+    table: &Path,
+) -> Result<&'a PrimitiveArray<T>, TableError> {
     column::<PrimitiveArray<T>>(batch, name, table)
 }
 
@@ -38,14 +48,16 @@ pub fn fixed_size_list<'a, T: ArrowPrimitiveType>(
 ) -> Result<(&'a FixedSizeListArray, &'a PrimitiveArray<T>), TableError> {
     let list = column::<FixedSizeListArray>(batch, name, table)?;
     let invalid = |message: String| TableError::Invalid { path: table.to_path_buf(), message };
-    let values = list
-        .values()
-        .as_primitive_opt::<T>()
-        .ok_or_else(|| invalid(format!("column `{name}` holds {} values, expected {}", list.value_type(), T::DATA_TYPE)))?;
+    let values = list.values().as_primitive_opt::<T>().ok_or_else(|| {
+        invalid(format!("column `{name}` holds {} values, expected {}", list.value_type(), T::DATA_TYPE))
+    })?;
     if let Some(w) = width
         && list.value_length() as usize != w
     {
-        return Err(invalid(format!("column `{name}` has {} values per row, expected {w} (the env spec's width)", list.value_length())));
+        return Err(invalid(format!(
+            "column `{name}` has {} values per row, expected {w} (the env spec's width)",
+            list.value_length()
+        )));
     }
     Ok((list, values))
 }
@@ -57,7 +69,16 @@ pub fn dictionary_names(batch: &RecordBatch, name: &str, table: &Path) -> Result
         path: table.to_path_buf(),
         message: format!("column `{name}` is a dictionary of {}, expected strings", d.values().data_type()),
     })?;
-    d.keys().iter().map(|k| k.and_then(|k| names.is_valid(k as usize).then(|| names.value(k as usize).to_string()))).map(|n| n.ok_or_else(|| TableError::Invalid { path: table.to_path_buf(), message: format!("column `{name}` has a null entry") })).collect()
+    d.keys()
+        .iter()
+        .map(|k| k.and_then(|k| names.is_valid(k as usize).then(|| names.value(k as usize).to_string())))
+        .map(|n| {
+            n.ok_or_else(|| TableError::Invalid {
+                path: table.to_path_buf(),
+                message: format!("column `{name}` has a null entry"),
+            })
+        })
+        .collect()
 }
 
 /// `PrimitiveArray<Float32Type>` instead of the full module path of the type.
@@ -92,7 +113,12 @@ mod tests {
         let table = Path::new("influence");
         assert_eq!(column::<Float32Array>(&batch, "cai", table).unwrap().value(0), 1.0);
         let wrong = column::<UInt64Array>(&batch, "cai", table).unwrap_err().to_string();
-        assert!(wrong.contains("influence") && wrong.contains("`cai` is Float32") && wrong.contains("PrimitiveArray<UInt64Type>"), "{wrong}");
+        assert!(
+            wrong.contains("influence")
+                && wrong.contains("`cai` is Float32")
+                && wrong.contains("PrimitiveArray<UInt64Type>"),
+            "{wrong}"
+        );
         let missing = column::<Float32Array>(&batch, "episode", table).unwrap_err().to_string();
         assert!(missing.contains("no column `episode` (columns: cai)"), "{missing}");
     }

@@ -4,7 +4,9 @@
 //! buffers, one row per transition. [`episodes_to_batch`] turns a run of them into one Arrow
 //! batch of the canonical transitions schema without per-row work.
 
-use arrow::array::{ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, RecordBatch, UInt32Array, UInt64Array};
+use arrow::array::{
+    ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, RecordBatch, UInt32Array, UInt64Array,
+};
 use arrow::datatypes::{DataType, Field, SchemaRef};
 use caiac_schemas::TransitionsLayout;
 use std::sync::Arc;
@@ -116,7 +118,11 @@ pub fn random_episode(layout: &TransitionsLayout, episode: u64, len: usize, rng:
 }
 
 /// Concatenates episodes into one batch of `schema` (which must be `layout`'s schema).
-pub fn episodes_to_batch(layout: &TransitionsLayout, schema: &SchemaRef, episodes: &[Episode]) -> Result<RecordBatch, String> {
+pub fn episodes_to_batch(
+    layout: &TransitionsLayout,
+    schema: &SchemaRef,
+    episodes: &[Episode],
+) -> Result<RecordBatch, String> {
     for e in episodes {
         e.check_layout(layout)?;
     }
@@ -163,5 +169,6 @@ pub fn episodes_to_batch(layout: &TransitionsLayout, schema: &SchemaRef, episode
             columns.push(f64_list(cat_f64(|e| &e.next_mocap_pos), 3 * sim.nmocap));
         }
     }
-    RecordBatch::try_new(schema.clone(), columns).map_err(|e| format!("internal error building a transitions batch: {e}"))
+    RecordBatch::try_new(schema.clone(), columns)
+        .map_err(|e| format!("internal error building a transitions batch: {e}"))
 }

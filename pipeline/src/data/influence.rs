@@ -1,7 +1,10 @@
 //! The influence table's format: one row per transition and entity (long format), with the
 //! per-step CAI, its smoothed value and the `controlled` flag at the applied theta.
 
-use arrow::array::{ArrayRef, BooleanArray, DictionaryArray, Float32Array, Int32Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
+use arrow::array::{
+    ArrayRef, BooleanArray, DictionaryArray, Float32Array, Int32Array, RecordBatch, StringArray, UInt32Array,
+    UInt64Array,
+};
 use arrow::datatypes::{DataType, Field, Int32Type, Schema};
 use caiac_schemas::EnvSpec;
 use std::sync::Arc;
@@ -27,11 +30,21 @@ pub fn influence_schema(spec: &EnvSpec, source: &str, model_hash: &str, theta: &
 
 /// One influence batch for `keys.len()` states: row `s * entities + j` is state `keys[s]` and
 /// entity `j` (spec order); `cai`, `smoothed` and `controlled` are laid out the same way.
-pub fn influence_batch(schema: &Arc<Schema>, entities: &[String], keys: &[(u64, u32)], cai: Vec<f32>, smoothed: Vec<f32>, controlled: Vec<bool>) -> Result<RecordBatch, arrow::error::ArrowError> {
+pub fn influence_batch(
+    schema: &Arc<Schema>,
+    entities: &[String],
+    keys: &[(u64, u32)],
+    cai: Vec<f32>,
+    smoothed: Vec<f32>,
+    controlled: Vec<bool>,
+) -> Result<RecordBatch, arrow::error::ArrowError> {
     let n_ent = entities.len();
     let rows = keys.len() * n_ent;
     let names = Arc::new(StringArray::from(entities.to_vec()));
-    let entity: ArrayRef = Arc::new(DictionaryArray::<Int32Type>::try_new(Int32Array::from_iter_values((0..rows).map(|r| (r % n_ent) as i32)), names)?);
+    let entity: ArrayRef = Arc::new(DictionaryArray::<Int32Type>::try_new(
+        Int32Array::from_iter_values((0..rows).map(|r| (r % n_ent) as i32)),
+        names,
+    )?);
     RecordBatch::try_new(
         schema.clone(),
         vec![
@@ -144,19 +157,31 @@ impl Theta {
 
     /// The table metadata entries that record it.
     pub fn metadata(&self) -> [(String, String); 2] {
-        let source = serde_json::to_value(self.source).ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_default();
+        let source =
+            serde_json::to_value(self.source).ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_default();
         [(THETA.to_string(), self.value.to_string()), (THETA_SOURCE.to_string(), source)]
     }
 
     /// Reads the theta recorded in an influence table's metadata.
-    pub fn from_metadata(metadata: &std::collections::BTreeMap<String, String>, table: &std::path::Path) -> Result<Theta, crate::data::table::TableError> {
+    pub fn from_metadata(
+        metadata: &std::collections::BTreeMap<String, String>,
+        table: &std::path::Path,
+    ) -> Result<Theta, crate::data::table::TableError> {
         let invalid = |message: String| crate::data::table::TableError::Invalid { path: table.to_path_buf(), message };
         let value = metadata
             .get(THETA)
-            .ok_or_else(|| invalid(format!("no `{THETA}` metadata; expected an influence table written by `caiac score` (rescore older tables)")))?
+            .ok_or_else(|| {
+                invalid(format!(
+                    "no `{THETA}` metadata; expected an influence table written by `caiac score` (rescore older tables)"
+                ))
+            })?
             .parse::<f64>()
             .map_err(|e| invalid(format!("`{THETA}` metadata: {e}")))?;
-        let source = metadata.get(THETA_SOURCE).map(|s| serde_json::from_value(serde_json::Value::String(s.clone()))).transpose().map_err(|e| invalid(format!("`{THETA_SOURCE}` metadata: {e}")))?;
+        let source = metadata
+            .get(THETA_SOURCE)
+            .map(|s| serde_json::from_value(serde_json::Value::String(s.clone())))
+            .transpose()
+            .map_err(|e| invalid(format!("`{THETA_SOURCE}` metadata: {e}")))?;
         Ok(Theta { value, source: source.unwrap_or(ThetaSource::User) })
     }
 }

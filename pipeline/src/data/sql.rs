@@ -30,7 +30,10 @@ impl crate::error::Blamed for SqlError {
 
 /// The tables of a job directory: (name, directory), sorted by name.
 pub fn job_tables(dir: &Path) -> Result<Vec<(String, PathBuf)>, SqlError> {
-    let entries = std::fs::read_dir(dir).map_err(|e| SqlError::Dir { path: dir.to_path_buf(), message: format!("{e}; pass the job directory that holds the tables") })?;
+    let entries = std::fs::read_dir(dir).map_err(|e| SqlError::Dir {
+        path: dir.to_path_buf(),
+        message: format!("{e}; pass the job directory that holds the tables"),
+    })?;
     let mut tables = Vec::new();
     for entry in entries.flatten() {
         let path = entry.path();

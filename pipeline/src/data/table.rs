@@ -18,10 +18,10 @@ use arrow::array::{Array, RecordBatch, UInt64Array};
 use arrow::datatypes::{Schema, SchemaRef};
 use parquet::arrow::ArrowWriter;
 use parquet::arrow::arrow_writer::{ArrowColumnChunk, ArrowColumnWriter, ArrowRowGroupWriterFactory, compute_leaves};
-use parquet::file::writer::SerializedFileWriter;
 use parquet::basic::{Compression, ZstdLevel};
 use parquet::file::metadata::KeyValue;
 use parquet::file::properties::WriterProperties;
+use parquet::file::writer::SerializedFileWriter;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
@@ -273,7 +273,11 @@ impl TableWriter {
     /// Writes whole episodes that fit about one row group (the first may continue the open
     /// file's last episode, which then keeps the file open).
     fn write_slice(&mut self, batch: &RecordBatch, episodes: &UInt64Array) -> Result<(), TableError> {
-        if self.open.as_ref().is_some_and(|f| f.rows >= self.options.rows_per_file as u64 && f.last_episode != Some(episodes.value(0))) {
+        if self
+            .open
+            .as_ref()
+            .is_some_and(|f| f.rows >= self.options.rows_per_file as u64 && f.last_episode != Some(episodes.value(0)))
+        {
             self.close_file()?;
         }
         if self.open.is_none() {
@@ -302,10 +306,21 @@ impl TableWriter {
     fn open_file(&self, name: String, first_episode: u64) -> Result<OpenFile, TableError> {
         let path = self.tmp_dir.join(&name);
         let file = File::create(&path).map_err(io_err(&path))?;
-        let (writer, factory) = ArrowWriter::try_new(BufWriter::new(file), self.schema.clone(), Some(self.props.clone()))
-            .and_then(ArrowWriter::into_serialized_writer)
-            .map_err(pq_err(&path))?;
-        Ok(OpenFile { name, writer, factory, group: None, group_rows: 0, rows: 0, episodes: 0, first_episode, last_episode: None })
+        let (writer, factory) =
+            ArrowWriter::try_new(BufWriter::new(file), self.schema.clone(), Some(self.props.clone()))
+                .and_then(ArrowWriter::into_serialized_writer)
+                .map_err(pq_err(&path))?;
+        Ok(OpenFile {
+            name,
+            writer,
+            factory,
+            group: None,
+            group_rows: 0,
+            rows: 0,
+            episodes: 0,
+            first_episode,
+            last_episode: None,
+        })
     }
 
     fn close_file(&mut self) -> Result<(), TableError> {
@@ -361,7 +376,10 @@ impl TableWriter {
     /// (at most one batch waits in between). A send fails once the writer has stopped on an
     /// error; `produce` should then return, and that error is reported before any of
     /// `produce`'s own. Returns the writer, still to be finished, and the seconds spent writing.
-    pub fn write_behind<E: From<TableError>>(self, produce: impl FnOnce(&std::sync::mpsc::SyncSender<RecordBatch>) -> Result<(), E>) -> Result<(TableWriter, f64), E> {
+    pub fn write_behind<E: From<TableError>>(
+        self,
+        produce: impl FnOnce(&std::sync::mpsc::SyncSender<RecordBatch>) -> Result<(), E>,
+    ) -> Result<(TableWriter, f64), E> {
         std::thread::scope(|scope| {
             let (tx, rx) = std::sync::mpsc::sync_channel::<RecordBatch>(1);
             let writing = scope.spawn(move || -> Result<(TableWriter, f64), TableError> {
@@ -420,7 +438,11 @@ fn map_columns<T: Send, R: Send>(items: Vec<T>, f: impl Fn(T) -> R + Sync + Send
 /// The calling thread blocks until the pool has encoded the batch, so a thread that feeds this
 /// writer must not hold the only rayon thread (e.g. a producer running inside a one-thread
 /// `install` while the writer runs elsewhere).
-fn encode_into_group(open: &mut OpenFile, schema: &SchemaRef, batch: &RecordBatch) -> Result<(), parquet::errors::ParquetError> {
+fn encode_into_group(
+    open: &mut OpenFile,
+    schema: &SchemaRef,
+    batch: &RecordBatch,
+) -> Result<(), parquet::errors::ParquetError> {
     if open.group.is_none() {
         let writers = open.factory.create_column_writers(open.writer.flushed_row_groups().len())?;
         // The Parquet leaves of each top-level Arrow field (one for every caiac column; a
@@ -450,7 +472,9 @@ fn encode_into_group(open: &mut OpenFile, schema: &SchemaRef, batch: &RecordBatc
 fn close_row_group(open: &mut OpenFile) -> Result<(), parquet::errors::ParquetError> {
     let Some(group) = open.group.take() else { return Ok(()) };
     open.group_rows = 0;
-    let close = |writers: Vec<ArrowColumnWriter>| writers.into_iter().map(ArrowColumnWriter::close).collect::<Result<Vec<ArrowColumnChunk>, _>>();
+    let close = |writers: Vec<ArrowColumnWriter>| {
+        writers.into_iter().map(ArrowColumnWriter::close).collect::<Result<Vec<ArrowColumnChunk>, _>>()
+    };
     let chunks: Vec<Vec<ArrowColumnChunk>> = map_columns(group, close).into_iter().collect::<Result<_, _>>()?;
     let mut row_group = open.writer.next_row_group()?;
     for chunk in chunks.into_iter().flatten() {
@@ -515,7 +539,10 @@ pub fn read_table(dir: &Path) -> Result<(Manifest, Vec<RecordBatch>), TableError
         let path = dir.join(&f.path);
         let batch = read_file(&path, None)?;
         if batch.num_rows() as u64 != f.rows {
-            return Err(TableError::Invalid { path, message: format!("holds {} rows, the manifest says {}", batch.num_rows(), f.rows) });
+            return Err(TableError::Invalid {
+                path,
+                message: format!("holds {} rows, the manifest says {}", batch.num_rows(), f.rows),
+            });
         }
         batches.push(batch);
     }
@@ -547,13 +574,19 @@ pub fn read_file(path: &Path, columns: Option<&[&str]>) -> Result<RecordBatch, T
         None => (0..schema.fields().len()).collect(),
         Some(cols) => cols
             .iter()
-            .map(|c| schema.index_of(c).map_err(|_| TableError::Invalid { path: path.to_path_buf(), message: format!("column `{c}` is missing") }))
+            .map(|c| {
+                schema.index_of(c).map_err(|_| TableError::Invalid {
+                    path: path.to_path_buf(),
+                    message: format!("column `{c}` is missing"),
+                })
+            })
             .collect::<Result<_, _>>()?,
     };
     roots.sort_unstable();
     roots.dedup();
     let rows = metadata.metadata().file_metadata().num_rows() as usize;
-    let invalid = |e: arrow::error::ArrowError| TableError::Invalid { path: path.to_path_buf(), message: e.to_string() };
+    let invalid =
+        |e: arrow::error::ArrowError| TableError::Invalid { path: path.to_path_buf(), message: e.to_string() };
     let read = |root: usize| -> Result<arrow::array::ArrayRef, TableError> {
         // Its own file handle: a cloned handle would share the read offset between threads.
         let file = File::open(path).map_err(io_err(path))?;
@@ -563,7 +596,8 @@ pub fn read_file(path: &Path, columns: Option<&[&str]>) -> Result<RecordBatch, T
             .with_batch_size(rows.max(1))
             .build()
             .map_err(pq_err(path))?;
-        let parts: Vec<arrow::array::ArrayRef> = reader.map(|b| b.map(|b| b.column(0).clone())).collect::<Result<_, _>>().map_err(invalid)?;
+        let parts: Vec<arrow::array::ArrayRef> =
+            reader.map(|b| b.map(|b| b.column(0).clone())).collect::<Result<_, _>>().map_err(invalid)?;
         match parts.len() {
             0 => Ok(arrow::array::new_empty_array(schema.field(root).data_type())),
             1 => Ok(parts.into_iter().next().expect("one part")),
@@ -573,7 +607,12 @@ pub fn read_file(path: &Path, columns: Option<&[&str]>) -> Result<RecordBatch, T
     let arrays: Vec<arrow::array::ArrayRef> = map_columns(roots.clone(), read).into_iter().collect::<Result<_, _>>()?;
     // The fields only, as Parquet's record batch reader returns them (no schema metadata).
     let projected = Arc::new(Schema::new(schema.project(&roots).map_err(invalid)?.fields().clone()));
-    RecordBatch::try_new_with_options(projected, arrays, &arrow::array::RecordBatchOptions::new().with_row_count(Some(rows))).map_err(invalid)
+    RecordBatch::try_new_with_options(
+        projected,
+        arrays,
+        &arrow::array::RecordBatchOptions::new().with_row_count(Some(rows)),
+    )
+    .map_err(invalid)
 }
 
 #[cfg(test)]
@@ -585,8 +624,11 @@ mod tests {
 
     fn schema() -> SchemaRef {
         Arc::new(
-            Schema::new(vec![Field::new("episode", DataType::UInt64, false), Field::new("x", DataType::Float32, false)])
-                .with_metadata([("caiac.table".to_string(), "test".to_string())].into()),
+            Schema::new(vec![
+                Field::new("episode", DataType::UInt64, false),
+                Field::new("x", DataType::Float32, false),
+            ])
+            .with_metadata([("caiac.table".to_string(), "test".to_string())].into()),
         )
     }
 
@@ -606,7 +648,9 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let out = dir.path().join("t");
         let s = schema();
-        let mut w = TableWriter::create(&out, "test", s.clone(), TableOptions { rows_per_file: 25, rows_per_group: 10 }).unwrap();
+        let mut w =
+            TableWriter::create(&out, "test", s.clone(), TableOptions { rows_per_file: 25, rows_per_group: 10 })
+                .unwrap();
         for e in 0..7 {
             w.write_episodes(&episode_batch(&s, e, 10)).unwrap();
         }
@@ -629,7 +673,9 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let out = dir.path().join("t");
         let s = schema();
-        let mut w = TableWriter::create(&out, "test", s.clone(), TableOptions { rows_per_file: 10, rows_per_group: 10 }).unwrap();
+        let mut w =
+            TableWriter::create(&out, "test", s.clone(), TableOptions { rows_per_file: 10, rows_per_group: 10 })
+                .unwrap();
         // Episode 0 arrives in three batches, past the file size; episode 1 starts a new file.
         for len in [10, 10, 5] {
             w.write_episodes(&episode_batch(&s, 0, len)).unwrap();
@@ -668,7 +714,8 @@ mod tests {
         let s = schema();
         let mut hashes = Vec::new();
         for name in ["a", "b"] {
-            let mut w = TableWriter::create(&dir.path().join(name), "test", s.clone(), TableOptions::default()).unwrap();
+            let mut w =
+                TableWriter::create(&dir.path().join(name), "test", s.clone(), TableOptions::default()).unwrap();
             w.write_episodes(&episode_batch(&s, 1, 100)).unwrap();
             hashes.push(w.finish().unwrap().content_hash());
         }
@@ -680,9 +727,14 @@ mod tests {
     /// of strings and numbers, dictionaries, booleans).
     #[test]
     fn parallel_column_encoding_matches_arrow_writer_bytes() {
-        use arrow::array::{ArrayRef, BooleanArray, DictionaryArray, FixedSizeListArray, Float64Array, ListBuilder, StringArray, StringBuilder, UInt32Array};
+        use arrow::array::{
+            ArrayRef, BooleanArray, DictionaryArray, FixedSizeListArray, Float64Array, ListBuilder, StringArray,
+            StringBuilder, UInt32Array,
+        };
         use arrow::datatypes::Int32Type;
-        let vector = |name: &str, inner: DataType, dim: i32| Field::new(name, DataType::FixedSizeList(Arc::new(Field::new("item", inner, false)), dim), false);
+        let vector = |name: &str, inner: DataType, dim: i32| {
+            Field::new(name, DataType::FixedSizeList(Arc::new(Field::new("item", inner, false)), dim), false)
+        };
         let s: SchemaRef = Arc::new(
             Schema::new(vec![
                 Field::new("episode", DataType::UInt64, false),
@@ -706,10 +758,26 @@ mod tests {
             let cols: Vec<ArrayRef> = vec![
                 Arc::new(UInt64Array::from(vec![episode; len])),
                 Arc::new(UInt32Array::from_iter_values(0..len as u32)),
-                Arc::new(FixedSizeListArray::new(Arc::new(Field::new("item", DataType::Float32, false)), 5, Arc::new(Float32Array::from_iter_values((0..len * 5).map(|i| (i as f32 * 0.37).sin()))), None)),
-                Arc::new(FixedSizeListArray::new(Arc::new(Field::new("item", DataType::Float64, false)), 3, Arc::new(Float64Array::from_iter_values((0..len * 3).map(|i| episode as f64 + i as f64 * 1e-3))), None)),
+                Arc::new(FixedSizeListArray::new(
+                    Arc::new(Field::new("item", DataType::Float32, false)),
+                    5,
+                    Arc::new(Float32Array::from_iter_values((0..len * 5).map(|i| (i as f32 * 0.37).sin()))),
+                    None,
+                )),
+                Arc::new(FixedSizeListArray::new(
+                    Arc::new(Field::new("item", DataType::Float64, false)),
+                    3,
+                    Arc::new(Float64Array::from_iter_values((0..len * 3).map(|i| episode as f64 + i as f64 * 1e-3))),
+                    None,
+                )),
                 Arc::new(BooleanArray::from_iter((0..len).map(|i| Some(i + 1 == len)))),
-                Arc::new(DictionaryArray::<Int32Type>::try_new((0..len as i32).map(|i| i % 2).collect(), Arc::new(StringArray::from(vec!["cube0", "cube1"]))).unwrap()),
+                Arc::new(
+                    DictionaryArray::<Int32Type>::try_new(
+                        (0..len as i32).map(|i| i % 2).collect(),
+                        Arc::new(StringArray::from(vec!["cube0", "cube1"])),
+                    )
+                    .unwrap(),
+                ),
                 Arc::new(names.finish()),
             ];
             RecordBatch::try_new(s.clone(), cols).unwrap()
@@ -735,7 +803,12 @@ mod tests {
         }
         aw.close().unwrap();
         let written = std::fs::read(dir.path().join("t").join(&m.files[0].path)).unwrap();
-        assert!(written == expected, "the parallel encoder's file differs from ArrowWriter's ({} vs {} bytes)", written.len(), expected.len());
+        assert!(
+            written == expected,
+            "the parallel encoder's file differs from ArrowWriter's ({} vs {} bytes)",
+            written.len(),
+            expected.len()
+        );
         // On a rayon thread the columns are encoded one after another: the same bytes.
         let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
         let serial = pool.install(|| {

@@ -126,7 +126,9 @@ pub fn cai_parts_with(sc: &mut CaiScratch, mu: &[f32], v: &[f32], k: usize, d: u
 /// Whether the CPU has the features [`cai_kernel_avx512`] is compiled for.
 #[cfg(target_arch = "x86_64")]
 fn has_avx512() -> bool {
-    std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512dq") && std::arch::is_x86_feature_detected!("avx512vl")
+    std::arch::is_x86_feature_detected!("avx512f")
+        && std::arch::is_x86_feature_detected!("avx512dq")
+        && std::arch::is_x86_feature_detected!("avx512vl")
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -263,7 +265,13 @@ pub fn exp_nonpositive(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     // Round to nearest by the 1.5 * 2^23 trick (no SSE4.1 `round` on the baseline target).
     const ROUND: f32 = 12_582_912.0;
-    let x = if x < -87.0 { -87.0 } else if x > 0.0 { 0.0 } else { x };
+    let x = if x < -87.0 {
+        -87.0
+    } else if x > 0.0 {
+        0.0
+    } else {
+        x
+    };
     let shifted = x * LOG2E + ROUND;
     let n = shifted - ROUND;
     // n as an integer, read from the mantissa of `shifted` (integer ops only: Rust's saturating
@@ -411,7 +419,9 @@ mod tests {
     fn fused_kernel_matches_the_pairwise_definitions() {
         // Random components: compare with kl_diag / ln_product_integral / entropy_diag, also at
         // the variance floor and cap with more dims than one f32 product of sums takes.
-        for (d, v_lo, v_hi, spread) in [(3, 0.05, 2.0, 1.0), (13, 1e-8, 3e-8, 1e-4), (13, 150.0, 200.0, 30.0), (7, 1e-8, 200.0, 1.0)] {
+        for (d, v_lo, v_hi, spread) in
+            [(3, 0.05, 2.0, 1.0), (13, 1e-8, 3e-8, 1e-4), (13, 150.0, 200.0, 30.0), (7, 1e-8, 200.0, 1.0)]
+        {
             fused_kernel_case(37, d, v_lo, v_hi, spread);
         }
     }
@@ -423,8 +433,10 @@ mod tests {
         let row = |x: &[f32], i: usize| x[i * d..(i + 1) * d].to_vec();
         let (mut var, mut prod) = (0f64, 0f64);
         for a in 0..k {
-            let neg: Vec<f32> = (0..k).map(|b| -kl_diag(&row(&mu, a), &row(&v, a), &row(&mu, b), &row(&v, b))).collect();
-            let z: Vec<f32> = (0..k).map(|b| ln_product_integral(&row(&mu, a), &row(&v, a), &row(&mu, b), &row(&v, b))).collect();
+            let neg: Vec<f32> =
+                (0..k).map(|b| -kl_diag(&row(&mu, a), &row(&v, a), &row(&mu, b), &row(&v, b))).collect();
+            let z: Vec<f32> =
+                (0..k).map(|b| ln_product_integral(&row(&mu, a), &row(&v, a), &row(&mu, b), &row(&v, b))).collect();
             var += ((k as f32).ln() - logsumexp(&neg)) as f64;
             prod += ((k as f32).ln() - entropy_diag(&row(&v, a)) - logsumexp(&z)).max(0.0) as f64;
         }

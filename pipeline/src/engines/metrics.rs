@@ -41,7 +41,11 @@ pub fn roc_curve(scores: &[f32], labels: &[bool]) -> Vec<(f64, f64)> {
     let (mut tp, mut fp) = (0f64, 0f64);
     let mut points = vec![(0.0, 0.0)];
     for (n, &k) in idx.iter().enumerate() {
-        if labels[k] { tp += 1.0 } else { fp += 1.0 }
+        if labels[k] {
+            tp += 1.0
+        } else {
+            fp += 1.0
+        }
         if n + 1 == idx.len() || scores[idx[n + 1]] != scores[k] {
             points.push((fp / neg, tp / pos));
         }
@@ -64,7 +68,11 @@ pub fn youden_threshold(scores: &[f32], labels: &[bool]) -> Option<(f64, f64, f6
     let mut best = (scores[idx[0]] as f64 + 1.0, 0.0, 0.0, 0.0);
     let (mut tp, mut fp) = (0usize, 0usize);
     for (n, &k) in idx.iter().enumerate() {
-        if labels[k] { tp += 1 } else { fp += 1 }
+        if labels[k] {
+            tp += 1
+        } else {
+            fp += 1
+        }
         let last_of_tie = n + 1 == idx.len() || scores[idx[n + 1]] != scores[k];
         if last_of_tie {
             let (tpr, fpr) = (tp as f64 / pos as f64, fp as f64 / neg as f64);
@@ -106,7 +114,11 @@ pub fn evaluate_influence(influence: &Path, oracle: &Path, agent: &str) -> Resul
         let ep = primitive::<UInt64Type>(b, "episode", oracle)?;
         let t = primitive::<UInt32Type>(b, "t", oracle)?;
         let inf = column::<BooleanArray>(b, "influenced", oracle)?;
-        let near = if b.column_by_name("distance").is_some() { Some(primitive::<Float32Type>(b, "distance", oracle)?) } else { None };
+        let near = if b.column_by_name("distance").is_some() {
+            Some(primitive::<Float32Type>(b, "distance", oracle)?)
+        } else {
+            None
+        };
         for (r, name) in dictionary_names(b, "entity", oracle)?.into_iter().enumerate() {
             label.insert((ep.value(r), t.value(r), name), (inf.value(r), near.map(|d| d.value(r) < PROXIMITY)));
         }
@@ -131,11 +143,19 @@ pub fn evaluate_influence(influence: &Path, oracle: &Path, agent: &str) -> Resul
             }
         }
     }
-    let mut per_entity: Vec<(String, Option<f64>, usize)> = per.iter().map(|(n, (s, l))| (n.clone(), roc_auc(s, l), s.len())).collect();
+    let mut per_entity: Vec<(String, Option<f64>, usize)> =
+        per.iter().map(|(n, (s, l))| (n.clone(), roc_auc(s, l), s.len())).collect();
     per_entity.sort_by(|a, b| a.0.cmp(&b.0));
     let near: Option<Vec<bool>> = near.into_iter().collect();
     let auc_proximity = near.and_then(|n| roc_auc(&scores, &n));
-    Ok(InfluenceEvaluation { auc_objects: roc_auc(&scores, &labels), auc_proximity, per_entity, pairs: scores.len(), scores, labels })
+    Ok(InfluenceEvaluation {
+        auc_objects: roc_auc(&scores, &labels),
+        auc_proximity,
+        per_entity,
+        pairs: scores.len(),
+        scores,
+        labels,
+    })
 }
 
 /// Quantile by linear interpolation between order statistics (NaN for no values).
@@ -172,7 +192,8 @@ mod tests {
         assert!((theta - 0.5).abs() < 1e-6, "{theta}");
         assert_eq!((tpr, fpr), (1.0, 0.0));
         // Overlapping classes: the best cut keeps both positives above it and one negative.
-        let (theta, tpr, fpr) = youden_threshold(&[0.1, 0.7, 0.6, 0.9, 0.05], &[false, false, true, true, false]).unwrap();
+        let (theta, tpr, fpr) =
+            youden_threshold(&[0.1, 0.7, 0.6, 0.9, 0.05], &[false, false, true, true, false]).unwrap();
         assert!(theta > 0.1 && theta < 0.6, "{theta}");
         assert_eq!(tpr, 1.0);
         assert!((fpr - 1.0 / 3.0).abs() < 1e-9);

@@ -27,8 +27,8 @@
 //! W_a a')` on standardized inputs, `h_{i+1} = relu(W_i h_i + b_i)`, `mu = s_D + W_mu h + b_mu`
 //! (residual) and `v = clamp(softplus(W_v h + b_v + c) + 1e-8, 1e-8, 200)`.
 
-use crate::engines::world_model::{self as model, WorldModel};
 use crate::engines::scoring::Precision;
+use crate::engines::world_model::{self as model, WorldModel};
 use std::cell::RefCell;
 use std::os::raw::{c_char, c_int};
 
@@ -37,9 +37,38 @@ pub const TILE_STATES: usize = 16;
 
 unsafe extern "C" {
     /// Fortran BLAS `sgemm` (column-major), as MKL exports it.
-    fn sgemm_(transa: *const c_char, transb: *const c_char, m: *const c_int, n: *const c_int, k: *const c_int, alpha: *const f32, a: *const f32, lda: *const c_int, b: *const f32, ldb: *const c_int, beta: *const f32, c: *mut f32, ldc: *const c_int);
+    fn sgemm_(
+        transa: *const c_char,
+        transb: *const c_char,
+        m: *const c_int,
+        n: *const c_int,
+        k: *const c_int,
+        alpha: *const f32,
+        a: *const f32,
+        lda: *const c_int,
+        b: *const f32,
+        ldb: *const c_int,
+        beta: *const f32,
+        c: *mut f32,
+        ldc: *const c_int,
+    );
     /// MKL's `C = alpha op(A) op(B) + beta C` with bf16 `A`, `B` and f32 `C`.
-    fn cblas_gemm_bf16bf16f32(layout: c_int, transa: c_int, transb: c_int, m: c_int, n: c_int, k: c_int, alpha: f32, a: *const u16, lda: c_int, b: *const u16, ldb: c_int, beta: f32, c: *mut f32, ldc: c_int);
+    fn cblas_gemm_bf16bf16f32(
+        layout: c_int,
+        transa: c_int,
+        transb: c_int,
+        m: c_int,
+        n: c_int,
+        k: c_int,
+        alpha: f32,
+        a: *const u16,
+        lda: c_int,
+        b: *const u16,
+        ldb: c_int,
+        beta: f32,
+        c: *mut f32,
+        ldc: c_int,
+    );
 }
 
 const CBLAS_ROW_MAJOR: c_int = 101;
@@ -55,7 +84,23 @@ fn gemm_f32(a: &[f32], w: &[f32], c: &mut [f32], m: usize, n: usize, k: usize) {
     // Row-major c^T = w a^T in column-major terms: sgemm('T', 'N', n, m, k, w, a).
     // SAFETY: the slices hold the dimensions passed (asserted above); MKL reads a and w and
     // writes only the m x n block of c.
-    unsafe { sgemm_(c"T".as_ptr(), c"N".as_ptr(), &ni, &mi, &ki, &one, w.as_ptr(), &ki, a.as_ptr(), &ki, &zero, c.as_mut_ptr(), &ni) }
+    unsafe {
+        sgemm_(
+            c"T".as_ptr(),
+            c"N".as_ptr(),
+            &ni,
+            &mi,
+            &ki,
+            &one,
+            w.as_ptr(),
+            &ki,
+            a.as_ptr(),
+            &ki,
+            &zero,
+            c.as_mut_ptr(),
+            &ni,
+        )
+    }
 }
 
 /// [`gemm_f32`] with bf16 `a` and `w` (f32 accumulation and output).
@@ -63,7 +108,24 @@ fn gemm_bf16(a: &[u16], w: &[u16], c: &mut [f32], m: usize, n: usize, k: usize) 
     assert!(a.len() >= m * k && w.len() >= n * k && c.len() >= m * n);
     let (mi, ni, ki) = dims(m, n, k);
     // SAFETY: as in gemm_f32.
-    unsafe { cblas_gemm_bf16bf16f32(CBLAS_ROW_MAJOR, CBLAS_NO_TRANS, CBLAS_TRANS, mi, ni, ki, 1.0, a.as_ptr(), ki, w.as_ptr(), ki, 0.0, c.as_mut_ptr(), ni) }
+    unsafe {
+        cblas_gemm_bf16bf16f32(
+            CBLAS_ROW_MAJOR,
+            CBLAS_NO_TRANS,
+            CBLAS_TRANS,
+            mi,
+            ni,
+            ki,
+            1.0,
+            a.as_ptr(),
+            ki,
+            w.as_ptr(),
+            ki,
+            0.0,
+            c.as_mut_ptr(),
+            ni,
+        )
+    }
 }
 
 /// GEMM dimensions as BLAS integers (32-bit: a tile is far smaller).
@@ -119,7 +181,8 @@ pub struct CpuMlp {
 }
 
 fn to_vec(t: &tch::Tensor) -> Vec<f32> {
-    Vec::try_from(&t.detach().to_device(tch::Device::Cpu).to_kind(tch::Kind::Float).contiguous().flatten(0, -1)).expect("f32 tensor")
+    Vec::try_from(&t.detach().to_device(tch::Device::Cpu).to_kind(tch::Kind::Float).contiguous().flatten(0, -1))
+        .expect("f32 tensor")
 }
 
 /// Per-thread buffers of [`CpuMlp::forward`], grown once and reused.
@@ -183,7 +246,13 @@ impl CpuMlp {
         heads_w.extend(to_vec(&model.var_head.ws));
         let mut heads_b = to_vec(&mean_b);
         heads_b.extend(to_vec(model.var_head.bs.as_ref().expect("bias")));
-        let residual = model.residual.then(|| Vec::<i64>::try_from(&model.predicted.to_device(tch::Device::Cpu)).expect("indices").into_iter().map(|i| i as usize).collect());
+        let residual = model.residual.then(|| {
+            Vec::<i64>::try_from(&model.predicted.to_device(tch::Device::Cpu))
+                .expect("indices")
+                .into_iter()
+                .map(|i| i as usize)
+                .collect()
+        });
         CpuMlp {
             obs_dim: o,
             action_dim: a,
@@ -222,7 +291,14 @@ impl CpuMlp {
                 let ns = TILE_STATES.min(b - s0);
                 let rows = ns * k;
                 let r0 = s0 * k;
-                self.tile(sc, &obs[s0 * o..(s0 + ns) * o], &actions[r0 * a_dim..(r0 + rows) * a_dim], k, &mut mu[r0 * out..(r0 + rows) * out], &mut v[r0 * out..(r0 + rows) * out]);
+                self.tile(
+                    sc,
+                    &obs[s0 * o..(s0 + ns) * o],
+                    &actions[r0 * a_dim..(r0 + rows) * a_dim],
+                    k,
+                    &mut mu[r0 * out..(r0 + rows) * out],
+                    &mut v[r0 * out..(r0 + rows) * out],
+                );
             }
         });
         (mu, v)
@@ -235,7 +311,11 @@ impl CpuMlp {
         let rows = ns * k;
         // Standardized state; first layer's state part once per state: h_s = W_s s' (+ b_1 below).
         sc.s_std.clear();
-        sc.s_std.extend(obs.chunks(o).flat_map(|s| s.iter().zip(&self.mean[..o]).zip(&self.inv_std[..o]).map(|((&x, &m), &is)| (x - m) * is)));
+        sc.s_std.extend(
+            obs.chunks(o).flat_map(|s| {
+                s.iter().zip(&self.mean[..o]).zip(&self.inv_std[..o]).map(|((&x, &m), &is)| (x - m) * is)
+            }),
+        );
         sc.h_s.resize(ns * h0, 0.0);
         gemm_f32(&sc.s_std, &self.w_state, &mut sc.h_s, ns, h0, o);
         // First layer's action part, bias and ReLU, fused: h_1 = relu(h_s + W_a a').
@@ -369,7 +449,9 @@ mod tests {
                 Precision::Bf16x3 => 1e-4,
                 Precision::Bf16 => 3e-2,
             };
-            let worst = |x: &[f32], y: &[f32]| x.iter().zip(y).map(|(p, q)| (p - q).abs() / q.abs().max(1.0)).fold(0f32, f32::max);
+            let worst = |x: &[f32], y: &[f32]| {
+                x.iter().zip(y).map(|(p, q)| (p - q).abs() / q.abs().max(1.0)).fold(0f32, f32::max)
+            };
             assert!(worst(&mu, &mu_ref) < tol, "{precision:?} mu off by {}", worst(&mu, &mu_ref));
             assert!(worst(&v, &v_ref) < tol, "{precision:?} v off by {}", worst(&v, &v_ref));
         }

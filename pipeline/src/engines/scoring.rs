@@ -12,7 +12,6 @@ use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 use tch::{Device, Kind, Tensor};
 
-
 /// Numeric precision of the model's hidden layers during scoring. The KL math is f32 in every
 /// precision.
 ///
@@ -66,7 +65,6 @@ impl std::str::FromStr for Precision {
     }
 }
 
-
 /// The model prepared for scoring at a precision: on the CPU, its weights copied for MKL's
 /// GEMMs ([`CpuMlp`]); elsewhere (CUDA), libtorch's ops on (shallow) handles to the model's
 /// tensors. A copy per worker thread ([`ScoringNet::shallow_clone`]) shares the weights and
@@ -78,7 +76,11 @@ pub enum ScoringNet {
 
 impl ScoringNet {
     pub fn new(model: &WorldModel, precision: Precision) -> Self {
-        if model.input_mean.device() == Device::Cpu { ScoringNet::Cpu(Arc::new(CpuMlp::new(model, precision))) } else { ScoringNet::Torch(TorchNet::new(model, precision)) }
+        if model.input_mean.device() == Device::Cpu {
+            ScoringNet::Cpu(Arc::new(CpuMlp::new(model, precision)))
+        } else {
+            ScoringNet::Torch(TorchNet::new(model, precision))
+        }
     }
 
     /// Another handle to the same weights (no copy), for another thread.
@@ -118,7 +120,8 @@ impl TorchNet {
         };
         let o = model.obs_dim as i64;
         let first = &model.hidden[0];
-        let conv = |l: &tch::nn::Linear| (l.ws.detach().to_kind(kind), l.bs.as_ref().expect("bias").detach().to_kind(kind));
+        let conv =
+            |l: &tch::nn::Linear| (l.ws.detach().to_kind(kind), l.bs.as_ref().expect("bias").detach().to_kind(kind));
         TorchNet {
             obs_dim: o,
             action_dim: model.action_dim as i64,
@@ -195,21 +198,42 @@ impl TorchNet {
 pub fn state_actions(spec: &EnvSpec, seed: u64, episode: u64, t: u32, k: usize) -> Vec<f32> {
     let mut rng = Rng::for_episode(seed ^ 0x6361_6920, (episode << 24) | t as u64);
     (0..k)
-        .flat_map(|_| (0..spec.action_dim).map(|a| rng.uniform(spec.action_low[a], spec.action_high[a]) as f32).collect::<Vec<_>>())
+        .flat_map(|_| {
+            (0..spec.action_dim)
+                .map(|a| rng.uniform(spec.action_low[a], spec.action_high[a]) as f32)
+                .collect::<Vec<_>>()
+        })
         .collect()
 }
 
 /// CAI of every entity for a run of states, as one batch: returns `states x entities`
 /// (row-major). The estimator runs in parallel over states (rayon); see [`score_many`] for
 /// the CPU path that runs whole batches in parallel instead.
-pub fn score_states(net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, obs: &[f32], keys: &[(u64, u32)], k: usize, seed: u64, device: Device) -> Vec<f32> {
+pub fn score_states(
+    net: &ScoringNet,
+    card: &ModelCard,
+    spec: &EnvSpec,
+    obs: &[f32],
+    keys: &[(u64, u32)],
+    k: usize,
+    seed: u64,
+    device: Device,
+) -> Vec<f32> {
     let (mu, v) = model_outputs(net, spec, obs, keys, k, seed, device);
     cai_of_outputs(card, &mu, &v, keys.len(), k, true)
 }
 
 /// Steps 1-2 for a batch of states: the K seeded actions per state and the model's means and
 /// variances, `(b*k) x out` row-major each, copied to the CPU.
-pub fn model_outputs(net: &ScoringNet, spec: &EnvSpec, obs: &[f32], keys: &[(u64, u32)], k: usize, seed: u64, device: Device) -> (Vec<f32>, Vec<f32>) {
+pub fn model_outputs(
+    net: &ScoringNet,
+    spec: &EnvSpec,
+    obs: &[f32],
+    keys: &[(u64, u32)],
+    k: usize,
+    seed: u64,
+    device: Device,
+) -> (Vec<f32>, Vec<f32>) {
     let b = keys.len();
     let actions: Vec<f32> = keys.iter().flat_map(|&(e, t)| state_actions(spec, seed, e, t, k)).collect();
     let net = match net {
@@ -231,7 +255,8 @@ pub fn model_outputs(net: &ScoringNet, spec: &EnvSpec, obs: &[f32], keys: &[(u64
 pub fn cai_of_outputs(card: &ModelCard, mu: &[f32], v: &[f32], b: usize, k: usize, parallel: bool) -> Vec<f32> {
     let n_ent = card.entities.len();
     let mut result = vec![0f32; b * n_ent];
-    let state = |scratch: &mut StateScratch, (s, row): (usize, &mut [f32])| scratch.cai_of_state(card, mu, v, s, k, row);
+    let state =
+        |scratch: &mut StateScratch, (s, row): (usize, &mut [f32])| scratch.cai_of_state(card, mu, v, s, k, row);
     if parallel {
         result.par_chunks_mut(n_ent).enumerate().for_each_init(StateScratch::default, state);
     } else {
@@ -284,12 +309,32 @@ pub struct ScoreTimes {
 /// the GPU, the estimator on rayon). Results do not depend on the number of workers, up to
 /// the rounding differences of MKL's GEMM kernels for different row counts (measured: within
 /// 1e-6).
-pub fn score_many(net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, obs: &[f32], keys: &[(u64, u32)], k: usize, seed: u64, batch_states: usize, device: Device) -> Vec<f32> {
+pub fn score_many(
+    net: &ScoringNet,
+    card: &ModelCard,
+    spec: &EnvSpec,
+    obs: &[f32],
+    keys: &[(u64, u32)],
+    k: usize,
+    seed: u64,
+    batch_states: usize,
+    device: Device,
+) -> Vec<f32> {
     score_many_timed(net, card, spec, obs, keys, k, seed, batch_states, device).0
 }
 
 /// [`score_many`], also returning where the time went.
-pub fn score_many_timed(net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, obs: &[f32], keys: &[(u64, u32)], k: usize, seed: u64, batch_states: usize, device: Device) -> (Vec<f32>, ScoreTimes) {
+pub fn score_many_timed(
+    net: &ScoringNet,
+    card: &ModelCard,
+    spec: &EnvSpec,
+    obs: &[f32],
+    keys: &[(u64, u32)],
+    k: usize,
+    seed: u64,
+    batch_states: usize,
+    device: Device,
+) -> (Vec<f32>, ScoreTimes) {
     use std::time::Instant;
     let batch_states = batch_states.max(1);
     let od = spec.obs_dim;

@@ -292,13 +292,26 @@ pub struct WorldModel {
 }
 
 fn linear(p: nn::Path, i: usize, o: usize) -> nn::Linear {
-    let cfg = nn::LinearConfig { ws_init: nn::Init::Orthogonal { gain: 1.0 }, bs_init: Some(nn::Init::Const(0.0)), bias: true };
+    let cfg = nn::LinearConfig {
+        ws_init: nn::Init::Orthogonal { gain: 1.0 },
+        bs_init: Some(nn::Init::Const(0.0)),
+        bias: true,
+    };
     nn::linear(p, i as i64, o as i64, cfg)
 }
 
 impl WorldModel {
     /// A freshly initialized network.
-    pub fn new(obs_dim: usize, action_dim: usize, predicted: &[usize], residual: bool, hidden: &[usize], mean: &[f32], std: &[f32], device: Device) -> Self {
+    pub fn new(
+        obs_dim: usize,
+        action_dim: usize,
+        predicted: &[usize],
+        residual: bool,
+        hidden: &[usize],
+        mean: &[f32],
+        std: &[f32],
+        device: Device,
+    ) -> Self {
         let out_dim = predicted.len();
         let vs = nn::VarStore::new(device);
         let root = vs.root();
@@ -371,7 +384,6 @@ impl WorldModel {
         let (mu, v) = self.heads(&h);
         if self.residual { (mu + self.state_part(x), v) } else { (mu, v) }
     }
-
 }
 
 /// Gaussian NLL summed over dims, per row: `sum_d 1/2 [(y - mu)^2 / v + ln v + ln 2pi]`.
@@ -449,10 +461,18 @@ fn mean_std(rows: usize, dims: usize, floor: f64, value: impl Fn(usize, usize) -
 /// Per output dim, the mean and standard deviation over the rows of the mean head's target:
 /// `y - x[predicted]` with `residual`, else `y`. A dim whose target is constant (below 1e-8,
 /// e.g. fingers that never move) keeps scale 1.
-pub fn target_statistics(x: &[f32], y: &[f32], in_dim: usize, predicted: &[usize], residual: bool) -> (Vec<f32>, Vec<f32>) {
+pub fn target_statistics(
+    x: &[f32],
+    y: &[f32],
+    in_dim: usize,
+    predicted: &[usize],
+    residual: bool,
+) -> (Vec<f32>, Vec<f32>) {
     let out_dim = predicted.len();
     let rows = y.len() / out_dim.max(1);
-    mean_std(rows, out_dim, 1e-8, |r, d| y[r * out_dim + d] as f64 - if residual { x[r * in_dim + predicted[d]] as f64 } else { 0.0 })
+    mean_std(rows, out_dim, 1e-8, |r, d| {
+        y[r * out_dim + d] as f64 - if residual { x[r * in_dim + predicted[d]] as f64 } else { 0.0 }
+    })
 }
 
 /// Whether an episode is held out for validation: a seeded hash of its id, so the split is
@@ -473,15 +493,28 @@ pub struct Trained {
 }
 
 /// Trains the world model on a transitions table and writes `model_dir` atomically.
-pub fn train(spec: &EnvSpec, data_dir: &Path, model_dir: &Path, cfg: &TrainSettings, device: Device, progress: bool) -> Result<Trained, ModelError> {
-    if cfg.steps == 0 || cfg.batch_size == 0 || cfg.hidden.is_empty() || cfg.hidden.contains(&0) || cfg.eval_every == 0 {
-        return Err(ModelError::Config("--steps, --batch-size, --eval-every and every --hidden width must be positive".into()));
+pub fn train(
+    spec: &EnvSpec,
+    data_dir: &Path,
+    model_dir: &Path,
+    cfg: &TrainSettings,
+    device: Device,
+    progress: bool,
+) -> Result<Trained, ModelError> {
+    if cfg.steps == 0 || cfg.batch_size == 0 || cfg.hidden.is_empty() || cfg.hidden.contains(&0) || cfg.eval_every == 0
+    {
+        return Err(ModelError::Config(
+            "--steps, --batch-size, --eval-every and every --hidden width must be positive".into(),
+        ));
     }
     if !(cfg.lr.is_finite() && cfg.lr > 0.0) {
         return Err(ModelError::Config(format!("--lr is {}, expected a positive number", cfg.lr)));
     }
     if !(0.0..1.0).contains(&cfg.val_fraction) || cfg.val_fraction == 0.0 {
-        return Err(ModelError::Config(format!("validation fraction is {}, expected a number in (0, 1)", cfg.val_fraction)));
+        return Err(ModelError::Config(format!(
+            "validation fraction is {}, expected a number in (0, 1)",
+            cfg.val_fraction
+        )));
     }
     let started = std::time::Instant::now();
     let (manifest, batches) = read_table(data_dir)?;
@@ -518,10 +551,24 @@ pub fn train(spec: &EnvSpec, data_dir: &Path, model_dir: &Path, cfg: &TrainSetti
     let (input_mean, input_std) = mean_std(n_train, in_dim, 1e-6, |r, i| xt[r * in_dim + i] as f64);
 
     // Target statistics of what the mean head learns (the change with `residual`).
-    let (output_mean, output_std) = if cfg.standardize_targets { target_statistics(&xt, &yt, in_dim, &predicted, cfg.residual) } else { (vec![], vec![]) };
+    let (output_mean, output_std) = if cfg.standardize_targets {
+        target_statistics(&xt, &yt, in_dim, &predicted, cfg.residual)
+    } else {
+        (vec![], vec![])
+    };
 
     tch::manual_seed(cfg.seed as i64);
-    let model = WorldModel::new(spec.obs_dim, spec.action_dim, &predicted, cfg.residual, &cfg.hidden, &input_mean, &input_std, device).with_output_scale(&output_mean, &output_std);
+    let model = WorldModel::new(
+        spec.obs_dim,
+        spec.action_dim,
+        &predicted,
+        cfg.residual,
+        &cfg.hidden,
+        &input_mean,
+        &input_std,
+        device,
+    )
+    .with_output_scale(&output_mean, &output_std);
     let x_train = model.standardize(&tensor2d(&xt, in_dim, device));
     let y_train = tensor2d(&yt, out_dim, device);
     let x_val = model.standardize(&tensor2d(&xv, in_dim, device));
@@ -541,7 +588,11 @@ pub fn train(spec: &EnvSpec, data_dir: &Path, model_dir: &Path, cfg: &TrainSetti
                 let y = y_val.narrow(0, start, len);
                 for (j, (_, a, b)) in ranges.iter().enumerate() {
                     let w = (*b - *a) as i64;
-                    let nll = gaussian_nll_rows(&mu.narrow(1, *a as i64, w), &v.narrow(1, *a as i64, w), &y.narrow(1, *a as i64, w));
+                    let nll = gaussian_nll_rows(
+                        &mu.narrow(1, *a as i64, w),
+                        &v.narrow(1, *a as i64, w),
+                        &y.narrow(1, *a as i64, w),
+                    );
                     total[j] += nll.sum(Kind::Double).double_value(&[]);
                 }
                 start += len;
@@ -552,7 +603,8 @@ pub fn train(spec: &EnvSpec, data_dir: &Path, model_dir: &Path, cfg: &TrainSetti
     };
     let mut best = (f64::INFINITY, Vec::new(), 0usize);
     let snapshot = |m: &WorldModel| -> Vec<(String, Tensor)> {
-        let mut vars: Vec<(String, Tensor)> = m.vs.variables().into_iter().map(|(k, t)| (k, t.detach().copy())).collect();
+        let mut vars: Vec<(String, Tensor)> =
+            m.vs.variables().into_iter().map(|(k, t)| (k, t.detach().copy())).collect();
         vars.sort_by(|a, b| a.0.cmp(&b.0));
         vars
     };
@@ -593,7 +645,10 @@ pub fn train(spec: &EnvSpec, data_dir: &Path, model_dir: &Path, cfg: &TrainSetti
     }
 
     // Write the model directory atomically.
-    let tmp = model_dir.with_file_name(format!(".{}.tmp", model_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()));
+    let tmp = model_dir.with_file_name(format!(
+        ".{}.tmp",
+        model_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
+    ));
     let io = |path: &Path, e: std::io::Error| ModelError::Io { path: path.to_path_buf(), message: e.to_string() };
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
@@ -624,7 +679,8 @@ pub fn train(spec: &EnvSpec, data_dir: &Path, model_dir: &Path, cfg: &TrainSetti
         weights_sha256: crate::data::table::sha256_file(&weights)?,
     };
     let card_path = tmp.join(CARD);
-    std::fs::write(&card_path, serde_json::to_string_pretty(&card).expect("card serializes") + "\n").map_err(|e| io(&card_path, e))?;
+    std::fs::write(&card_path, serde_json::to_string_pretty(&card).expect("card serializes") + "\n")
+        .map_err(|e| io(&card_path, e))?;
     if model_dir.exists() {
         std::fs::remove_dir_all(model_dir).map_err(|e| io(model_dir, e))?;
     }
@@ -634,7 +690,6 @@ pub fn train(spec: &EnvSpec, data_dir: &Path, model_dir: &Path, cfg: &TrainSetti
     std::fs::rename(&tmp, model_dir).map_err(|e| io(model_dir, e))?;
     Ok(Trained { model, card })
 }
-
 
 /// Parses `--device`: `cpu`, or `cuda` when libtorch sees a CUDA device.
 pub fn parse_device(s: &str) -> Result<Device, String> {
@@ -653,15 +708,32 @@ pub fn load(model_dir: &Path, device: Device) -> Result<(WorldModel, ModelCard),
         path: card_path.clone(),
         message: format!("{e}; is this a model directory written by `caiac train-model`?"),
     })?;
-    let card: ModelCard = serde_json::from_str(&text).map_err(|e| ModelError::Io { path: card_path.clone(), message: format!("not a model card: {e}") })?;
-    if card.output_mean.len() != card.output_std.len() || !(card.output_mean.is_empty() || card.output_mean.len() == card.predicted.len()) {
+    let card: ModelCard = serde_json::from_str(&text)
+        .map_err(|e| ModelError::Io { path: card_path.clone(), message: format!("not a model card: {e}") })?;
+    if card.output_mean.len() != card.output_std.len()
+        || !(card.output_mean.is_empty() || card.output_mean.len() == card.predicted.len())
+    {
         return Err(ModelError::Io {
             path: card_path,
-            message: format!("output_mean and output_std have {} and {} entries, expected {} (one per predicted dim) or none", card.output_mean.len(), card.output_std.len(), card.predicted.len()),
+            message: format!(
+                "output_mean and output_std have {} and {} entries, expected {} (one per predicted dim) or none",
+                card.output_mean.len(),
+                card.output_std.len(),
+                card.predicted.len()
+            ),
         });
     }
-    let mut model = WorldModel::new(card.obs_dim, card.action_dim, &card.predicted, card.train.residual, &card.train.hidden, &card.input_mean, &card.input_std, device)
-        .with_output_scale(&card.output_mean, &card.output_std);
+    let mut model = WorldModel::new(
+        card.obs_dim,
+        card.action_dim,
+        &card.predicted,
+        card.train.residual,
+        &card.train.hidden,
+        &card.input_mean,
+        &card.input_std,
+        device,
+    )
+    .with_output_scale(&card.output_mean, &card.output_std);
     model.vs.load(model_dir.join(WEIGHTS))?;
     Ok((model, card))
 }
@@ -710,7 +782,8 @@ mod tests {
 
     #[test]
     fn output_scale_maps_the_mean_head_and_folds_into_its_weights() {
-        let m = WorldModel::new(3, 1, &[0, 2], true, &[8], &[0.0; 4], &[1.0; 4], Device::Cpu).with_output_scale(&[0.5, -1.0], &[0.01, 3.0]);
+        let m = WorldModel::new(3, 1, &[0, 2], true, &[8], &[0.0; 4], &[1.0; 4], Device::Cpu)
+            .with_output_scale(&[0.5, -1.0], &[0.01, 3.0]);
         let x = Tensor::from_slice(&[0.3f32, -0.7, 1.1, 0.4, -0.2, 0.9, 0.1, -1.0]).view([2, 4]);
         let (mu, _) = m.forward_std(&x);
         let h = m.hidden[0].forward(&x).relu();

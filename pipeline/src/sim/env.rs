@@ -49,8 +49,8 @@ use mujoco_rs::prelude::*;
 
 use super::rng::Rng;
 use super::scene::{
-    CUBE_HALF, CUBE_MASS, ENV_DT, FINGER_HALF, FINGER_KP, FINGER_MAX, MAX_CUBES, N_SUBSTEPS,
-    TABLE_Z, WORKSPACE_HALF, cube_body_name, scene_xml,
+    CUBE_HALF, CUBE_MASS, ENV_DT, FINGER_HALF, FINGER_KP, FINGER_MAX, MAX_CUBES, N_SUBSTEPS, TABLE_Z, WORKSPACE_HALF,
+    cube_body_name, scene_xml,
 };
 
 /// Maximum grip displacement per environment step for a unit action component (metres).
@@ -139,20 +139,12 @@ pub struct TaskSpec {
 impl TaskSpec {
     /// `push`: 2 cubes, 100 steps.
     pub fn push() -> Self {
-        Self {
-            kind: TaskKind::Push,
-            n_cubes: 2,
-            max_steps: 100,
-        }
+        Self { kind: TaskKind::Push, n_cubes: 2, max_steps: 100 }
     }
 
     /// `picklift`: 4 cubes, 50 steps.
     pub fn picklift() -> Self {
-        Self {
-            kind: TaskKind::PickLift,
-            n_cubes: 4,
-            max_steps: 50,
-        }
+        Self { kind: TaskKind::PickLift, n_cubes: 4, max_steps: 50 }
     }
 
     /// Same task with a different number of cubes.
@@ -222,9 +214,7 @@ impl<'m> FetchEnv<'m> {
     pub fn new(model: &'m MjModel, task: TaskSpec) -> Result<Self, SimError> {
         let n = task.n_cubes;
         if !(1..=MAX_CUBES).contains(&n) {
-            return Err(SimError::Layout(format!(
-                "n_cubes={n} outside 1..={MAX_CUBES}"
-            )));
+            return Err(SimError::Layout(format!("n_cubes={n} outside 1..={MAX_CUBES}")));
         }
         let (nq, nv) = (model.nq() as usize, model.nv() as usize);
         if nq != 2 + 7 * n || nv != 2 + 6 * n {
@@ -235,25 +225,17 @@ impl<'m> FetchEnv<'m> {
             )));
         }
         let id = |ty: MjtObjBase, name: &str| {
-            model
-                .name_to_id(ty, name)
-                .ok_or_else(|| SimError::Layout(format!("missing {ty:?} '{name}'")))
+            model.name_to_id(ty, name).ok_or_else(|| SimError::Layout(format!("missing {ty:?} '{name}'")))
         };
         let grip = id(MjtObjBase::mjOBJ_BODY, "grip")?;
         let mocap_id = usize::try_from(model.body_mocapid()[grip])
             .map_err(|_| SimError::Layout("body 'grip' is not a mocap body".into()))?;
-        let finger_geoms = [
-            id(MjtObjBase::mjOBJ_GEOM, "finger_l")?,
-            id(MjtObjBase::mjOBJ_GEOM, "finger_r")?,
-        ];
+        let finger_geoms = [id(MjtObjBase::mjOBJ_GEOM, "finger_l")?, id(MjtObjBase::mjOBJ_GEOM, "finger_r")?];
         let qposadr = model.jnt_qposadr();
         for (k, name) in ["finger_l", "finger_r"].into_iter().enumerate() {
             let j = id(MjtObjBase::mjOBJ_JOINT, name)?;
             if qposadr[j] as usize != k {
-                return Err(SimError::Layout(format!(
-                    "joint {name} at qpos {}",
-                    qposadr[j]
-                )));
+                return Err(SimError::Layout(format!("joint {name} at qpos {}", qposadr[j])));
             }
         }
         let mut cube_geoms = Vec::with_capacity(n);
@@ -262,10 +244,7 @@ impl<'m> FetchEnv<'m> {
             let name = cube_body_name(i);
             let j = id(MjtObjBase::mjOBJ_JOINT, &name)?;
             if qposadr[j] as usize != 2 + 7 * i {
-                return Err(SimError::Layout(format!(
-                    "joint {name} at qpos {}",
-                    qposadr[j]
-                )));
+                return Err(SimError::Layout(format!("joint {name} at qpos {}", qposadr[j])));
             }
             cube_geoms.push(id(MjtObjBase::mjOBJ_GEOM, &name)?);
             cube_bodies.push(id(MjtObjBase::mjOBJ_BODY, &name)?);
@@ -331,11 +310,7 @@ impl<'m> FetchEnv<'m> {
             TaskKind::PickLift => {
                 let mut g = Vec::with_capacity(3 * self.n_cubes);
                 for (i, c) in cubes.iter().enumerate() {
-                    let z = if i == 0 {
-                        TABLE_Z + rng.uniform(0.1, 0.2)
-                    } else {
-                        TABLE_Z + CUBE_HALF
-                    };
+                    let z = if i == 0 { TABLE_Z + rng.uniform(0.1, 0.2) } else { TABLE_Z + CUBE_HALF };
                     g.extend_from_slice(&[c[0], c[1], z]);
                 }
                 g
@@ -350,15 +325,7 @@ impl<'m> FetchEnv<'m> {
             qpos[1] = 0.0;
             for (i, c) in cubes.iter().enumerate() {
                 let a = 2 + 7 * i;
-                qpos[a..a + 7].copy_from_slice(&[
-                    c[0],
-                    c[1],
-                    TABLE_Z + CUBE_HALF,
-                    1.0,
-                    0.0,
-                    0.0,
-                    0.0,
-                ]);
+                qpos[a..a + 7].copy_from_slice(&[c[0], c[1], TABLE_Z + CUBE_HALF, 1.0, 0.0, 0.0, 0.0]);
             }
         }
         self.data.qvel_mut().fill(0.0);
@@ -385,11 +352,7 @@ impl<'m> FetchEnv<'m> {
             (start[1] + ACTION_SCALE * a[1]).clamp(-lim, lim),
             (start[2] + ACTION_SCALE * a[2]).clamp(GRIP_Z_MIN, GRIP_Z_MAX),
         ];
-        let finger_cmd = if self.task.fingers_locked_closed() {
-            -1.0
-        } else {
-            a[3]
-        };
+        let finger_cmd = if self.task.fingers_locked_closed() { -1.0 } else { a[3] };
         let finger_target = 0.5 * (finger_cmd + 1.0) * FINGER_MAX;
         self.data.ctrl_mut()[0] = finger_target;
         self.data.ctrl_mut()[1] = finger_target;
@@ -397,8 +360,7 @@ impl<'m> FetchEnv<'m> {
 
         for s in 1..=N_SUBSTEPS {
             let f = s as f64 / N_SUBSTEPS as f64;
-            self.data.mocap_pos_mut()[self.mocap_id] =
-                std::array::from_fn(|k| start[k] + f * (target[k] - start[k]));
+            self.data.mocap_pos_mut()[self.mocap_id] = std::array::from_fn(|k| start[k] + f * (target[k] - start[k]));
             if self.grasp_assist {
                 self.data.step1();
                 self.apply_grasp_assist(&grip_vel, finger_target);
@@ -508,11 +470,8 @@ impl<'m> FetchEnv<'m> {
             let p = &qpos[2 + 7 * i..2 + 7 * i + 7];
             let v = &qvel[2 + 6 * i..2 + 6 * i + 6];
             let e = quat_to_euler([p[3], p[4], p[5], p[6]]);
-            let o =
-                &mut out[AGENT_OBS_DIM + CUBE_OBS_DIM * i..AGENT_OBS_DIM + CUBE_OBS_DIM * (i + 1)];
-            let vals = [
-                p[0], p[1], p[2], e[0], e[1], e[2], v[0], v[1], v[2], v[3], v[4], v[5],
-            ];
+            let o = &mut out[AGENT_OBS_DIM + CUBE_OBS_DIM * i..AGENT_OBS_DIM + CUBE_OBS_DIM * (i + 1)];
+            let vals = [p[0], p[1], p[2], e[0], e[1], e[2], v[0], v[1], v[2], v[3], v[4], v[5]];
             for (ok, vk) in o.iter_mut().zip(vals) {
                 *ok = vk as f32;
             }
@@ -522,9 +481,7 @@ impl<'m> FetchEnv<'m> {
     /// Concatenated cube positions (`3N`).
     pub fn achieved_goal(&self) -> Vec<f32> {
         let qpos = self.data.qpos();
-        (0..self.n_cubes)
-            .flat_map(|i| qpos[2 + 7 * i..2 + 7 * i + 3].iter().map(|&v| v as f32))
-            .collect()
+        (0..self.n_cubes).flat_map(|i| qpos[2 + 7 * i..2 + 7 * i + 3].iter().map(|&v| v as f32)).collect()
     }
 
     /// Desired goal of the current episode (`3N`).
@@ -567,10 +524,7 @@ impl<'m> FetchEnv<'m> {
         self.data.qpos_mut().copy_from_slice(&state.qpos);
         self.data.qvel_mut().copy_from_slice(&state.qvel);
         self.data.mocap_pos_mut()[self.mocap_id] = state.mocap_pos;
-        self.data
-            .xfrc_applied_mut()
-            .iter_mut()
-            .for_each(|w| *w = [0.0; 6]);
+        self.data.xfrc_applied_mut().iter_mut().for_each(|w| *w = [0.0; 6]);
         self.data.qacc_warmstart_mut().fill(0.0);
         self.data.forward();
         self.grip_vel = [0.0; 3];
@@ -629,9 +583,7 @@ pub fn quat_to_euler(q: [f64; 4]) -> [f64; 3] {
 }
 
 fn far_enough(p: [f64; 2], others: &[[f64; 2]], min_dist: f64) -> bool {
-    others
-        .iter()
-        .all(|o| ((p[0] - o[0]).powi(2) + (p[1] - o[1]).powi(2)).sqrt() >= min_dist)
+    others.iter().all(|o| ((p[0] - o[0]).powi(2) + (p[1] - o[1]).powi(2)).sqrt() >= min_dist)
 }
 
 /// Rejection-sample `n` points in the workspace at least `min_dist` apart and from `avoid`.
@@ -660,9 +612,7 @@ fn sample_separated(rng: &mut Rng, n: usize, min_dist: f64, avoid: &[[f64; 2]]) 
 /// Initial cube xy positions for `init`.
 pub fn sample_cube_xy(rng: &mut Rng, n: usize, init: InitMode) -> Vec<[f64; 2]> {
     match init {
-        InitMode::Uniform | InitMode::Independent => {
-            sample_separated(rng, n, MIN_CUBE_SEPARATION, &[])
-        }
+        InitMode::Uniform | InitMode::Independent => sample_separated(rng, n, MIN_CUBE_SEPARATION, &[]),
         InitMode::Line => {
             let x = LINE_X_OPTIONS[rng.below(LINE_X_OPTIONS.len() as u64) as usize];
             // Sorted uniform offsets within the slack left by the minimum spacing.
@@ -670,11 +620,8 @@ pub fn sample_cube_xy(rng: &mut Rng, n: usize, init: InitMode) -> Vec<[f64; 2]> 
             let slack = (span - LINE_Y_SPACING * (n.saturating_sub(1)) as f64).max(0.0);
             let mut u: Vec<f64> = (0..n).map(|_| rng.uniform(0.0, slack)).collect();
             u.sort_by(f64::total_cmp);
-            let mut ys: Vec<f64> = u
-                .iter()
-                .enumerate()
-                .map(|(k, &uk)| -WORKSPACE_HALF + uk + LINE_Y_SPACING * k as f64)
-                .collect();
+            let mut ys: Vec<f64> =
+                u.iter().enumerate().map(|(k, &uk)| -WORKSPACE_HALF + uk + LINE_Y_SPACING * k as f64).collect();
             rng.shuffle(&mut ys);
             ys.into_iter().map(|y| [x, y]).collect()
         }
@@ -693,10 +640,8 @@ pub fn sample_push_goals(rng: &mut Rng, cubes: &[[f64; 2]]) -> Vec<f64> {
             let mut placed = false;
             for _ in 0..1000 {
                 let g = [rng.uniform(-h, h), rng.uniform(-h, h)];
-                let others_ok = cubes
-                    .iter()
-                    .enumerate()
-                    .all(|(j, o)| j == i || far_enough(g, &[*o], MIN_CUBE_SEPARATION));
+                let others_ok =
+                    cubes.iter().enumerate().all(|(j, o)| j == i || far_enough(g, &[*o], MIN_CUBE_SEPARATION));
                 if others_ok
                     && far_enough(g, &goals, MIN_CUBE_SEPARATION)
                     && far_enough(g, &[*c], 1.2 * SUCCESS_THRESHOLD)
@@ -710,9 +655,6 @@ pub fn sample_push_goals(rng: &mut Rng, cubes: &[[f64; 2]]) -> Vec<f64> {
                 continue 'restart;
             }
         }
-        return goals
-            .iter()
-            .flat_map(|g| [g[0], g[1], TABLE_Z + CUBE_HALF])
-            .collect();
+        return goals.iter().flat_map(|g| [g[0], g[1], TABLE_Z + CUBE_HALF]).collect();
     }
 }

@@ -100,22 +100,14 @@ pub struct PushExpert {
 
 impl Default for PushExpert {
     fn default() -> Self {
-        Self {
-            done_tol: 0.015,
-            noise_std: 0.0,
-            phase: PushPhase::Approach,
-            current: None,
-        }
+        Self { done_tol: 0.015, noise_std: 0.0, phase: PushPhase::Approach, current: None }
     }
 }
 
 impl PushExpert {
     /// Push expert with Gaussian action noise of standard deviation `noise_std`.
     pub fn with_noise(noise_std: f64) -> Self {
-        Self {
-            noise_std,
-            ..Self::default()
-        }
+        Self { noise_std, ..Self::default() }
     }
 
     fn core(&mut self, obs: &[f32], goal: &[f32]) -> [f32; 4] {
@@ -126,9 +118,7 @@ impl PushExpert {
         let unfinished = |i: usize| xy_dist(o.cube(i), goal_of(goal, i)) > self.done_tol;
         let cur = match self.current {
             Some(i) if unfinished(i) => Some(i),
-            _ => (0..n)
-                .filter(|&i| unfinished(i))
-                .min_by_key(|&i| (push_conflicts(&o, goal, i, self.done_tol), i)),
+            _ => (0..n).filter(|&i| unfinished(i)).min_by_key(|&i| (push_conflicts(&o, goal, i, self.done_tol), i)),
         };
         if cur != self.current {
             self.phase = PushPhase::Approach;
@@ -142,11 +132,7 @@ impl PushExpert {
         let g = goal_of(goal, i);
         let dist = xy_dist(cube, g);
         let d = [(g[0] - cube[0]) / dist, (g[1] - cube[1]) / dist];
-        let behind = [
-            cube[0] - d[0] * PUSH_OFFSET,
-            cube[1] - d[1] * PUSH_OFFSET,
-            PUSH_Z,
-        ];
+        let behind = [cube[0] - d[0] * PUSH_OFFSET, cube[1] - d[1] * PUSH_OFFSET, PUSH_Z];
 
         // Geometry of the grip relative to the cube and push direction.
         let rel = [cube[0] - grip[0], cube[1] - grip[1]];
@@ -181,11 +167,7 @@ impl PushExpert {
         let advance = (0.5 * dist).clamp(0.006, 0.03);
         let to_line = [behind[0] - grip[0], behind[1] - grip[1]];
         let perp = to_line[0] * d[1] - to_line[1] * d[0];
-        let target = [
-            grip[0] + d[0] * advance + perp * d[1],
-            grip[1] + d[1] * advance - perp * d[0],
-            PUSH_Z,
-        ];
+        let target = [grip[0] + d[0] * advance + perp * d[1], grip[1] + d[1] * advance - perp * d[0], PUSH_Z];
         move_to(grip, target, ACTION_SCALE, -1.0)
     }
 }
@@ -194,11 +176,7 @@ impl PushExpert {
 fn seg_dist(p: [f64; 3], a: [f64; 3], b: [f64; 3]) -> f64 {
     let ab = [b[0] - a[0], b[1] - a[1]];
     let len2 = ab[0] * ab[0] + ab[1] * ab[1];
-    let t = if len2 > 0.0 {
-        (((p[0] - a[0]) * ab[0] + (p[1] - a[1]) * ab[1]) / len2).clamp(0.0, 1.0)
-    } else {
-        0.0
-    };
+    let t = if len2 > 0.0 { (((p[0] - a[0]) * ab[0] + (p[1] - a[1]) * ab[1]) / len2).clamp(0.0, 1.0) } else { 0.0 };
     ((p[0] - a[0] - t * ab[0]).powi(2) + (p[1] - a[1] - t * ab[1]).powi(2)).sqrt()
 }
 
@@ -270,21 +248,14 @@ pub struct PickLiftExpert {
 
 impl Default for PickLiftExpert {
     fn default() -> Self {
-        Self {
-            noise_std: 0.0,
-            close_steps: 3,
-            phase: PickPhase::Above,
-        }
+        Self { noise_std: 0.0, close_steps: 3, phase: PickPhase::Above }
     }
 }
 
 impl PickLiftExpert {
     /// Pick-and-lift expert with Gaussian action noise of standard deviation `noise_std`.
     pub fn with_noise(noise_std: f64) -> Self {
-        Self {
-            noise_std,
-            ..Self::default()
-        }
+        Self { noise_std, ..Self::default() }
     }
 
     fn core(&mut self, obs: &[f32], goal: &[f32]) -> [f32; 4] {
@@ -299,10 +270,7 @@ impl PickLiftExpert {
             match self.phase {
                 PickPhase::Above => {
                     let fingers_open = o.fingers().iter().all(|&q| q > PICK_OPEN_Q - 0.004);
-                    if xy_dist(grip, hover) < 0.004
-                        && (grip[2] - hover[2]).abs() < 0.01
-                        && fingers_open
-                    {
+                    if xy_dist(grip, hover) < 0.004 && (grip[2] - hover[2]).abs() < 0.01 && fingers_open {
                         self.phase = PickPhase::Descend;
                         continue;
                     }

@@ -58,23 +58,10 @@ pub fn run_episode<P: Policy + ?Sized>(
         let reward = env.reward();
         return_ += reward;
         let next_state = env.state();
-        let t = Transition {
-            obs,
-            action,
-            next_obs,
-            achieved_goal: env.achieved_goal(),
-            reward,
-            state,
-            next_state,
-        };
+        let t = Transition { obs, action, next_obs, achieved_goal: env.achieved_goal(), reward, state, next_state };
         on_step(&t);
         obs = t.next_obs;
         state = t.next_state;
     }
-    EpisodeSummary {
-        steps: max_steps,
-        success: env.is_success(),
-        return_,
-        desired_goal: goal,
-    }
+    EpisodeSummary { steps: max_steps, success: env.is_success(), return_, desired_goal: goal }
 }

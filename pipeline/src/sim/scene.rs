@@ -97,10 +97,7 @@ pub fn cube_body_name(i: usize) -> String {
 /// # Panics
 /// If `n_cubes` is 0 or larger than [`MAX_CUBES`].
 pub fn scene_xml(n_cubes: usize) -> String {
-    assert!(
-        (1..=MAX_CUBES).contains(&n_cubes),
-        "n_cubes must be in 1..={MAX_CUBES}, got {n_cubes}"
-    );
+    assert!((1..=MAX_CUBES).contains(&n_cubes), "n_cubes must be in 1..={MAX_CUBES}, got {n_cubes}");
     let [fx, fy, fz] = FINGER_HALF;
     let table_half_z = TABLE_Z / 2.0;
     let rim_z = TABLE_Z + RIM_HALF;
@@ -151,11 +148,7 @@ pub fn scene_xml(n_cubes: usize) -> String {
 "#,
             name = cube_body_name(i),
             z = TABLE_Z + CUBE_HALF,
-            rgba = if i == 0 {
-                "0.9 0.1 0.1 1"
-            } else {
-                "0.1 0.7 0.2 1"
-            },
+            rgba = if i == 0 { "0.9 0.1 0.1 1" } else { "0.1 0.7 0.2 1" },
         );
     }
     let _ = write!(

@@ -49,4 +49,3 @@ pub fn task_for_spec(spec: &EnvSpec) -> Result<TaskSpec, SpecError> {
     }
     Ok(task)
 }
-

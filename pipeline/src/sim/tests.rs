@@ -25,10 +25,7 @@ fn layout_and_dimensions() {
         for i in 0..n {
             for k in 0..3 {
                 assert_eq!(obs[10 + 12 * i + k], ag[3 * i + k]);
-                assert_eq!(
-                    obs[10 + 12 * i + k] as f64,
-                    env.data().qpos()[2 + 7 * i + k] as f32 as f64
-                );
+                assert_eq!(obs[10 + 12 * i + k] as f64, env.data().qpos()[2 + 7 * i + k] as f32 as f64);
             }
         }
     }
@@ -102,9 +99,7 @@ fn episodes_are_determined_by_seed() {
     let mut env = env_for(&model, TaskSpec::push());
     let record = |env: &mut FetchEnv<'_>, policy: &mut dyn Policy, idx: u64| {
         let mut out = Vec::new();
-        run_episode(env, policy, InitMode::Uniform, 77, idx, |t| {
-            out.extend_from_slice(&t.next_obs)
-        });
+        run_episode(env, policy, InitMode::Uniform, 77, idx, |t| out.extend_from_slice(&t.next_obs));
         out
     };
     let a = record(&mut env, &mut RandomPolicy, 3);
@@ -125,10 +120,7 @@ fn episodes_are_determined_by_seed() {
 /// states visited by random and expert rollouts in both tasks.
 #[test]
 fn restore_and_replay_reproduces_next_obs() {
-    for (task, init) in [
-        (TaskSpec::push(), InitMode::Uniform),
-        (TaskSpec::picklift(), InitMode::Line),
-    ] {
+    for (task, init) in [(TaskSpec::push(), InitMode::Uniform), (TaskSpec::picklift(), InitMode::Line)] {
         let model = load_model(task.n_cubes).unwrap();
         let mut env = env_for(&model, task);
         let mut replay = env_for(&model, task);
@@ -164,11 +156,7 @@ fn restore_and_replay_reproduces_next_obs() {
             }
         }
         assert!(checked > 200);
-        assert!(
-            max_err <= 1e-6,
-            "{}: max replay error {max_err}",
-            task.name()
-        );
+        assert!(max_err <= 1e-6, "{}: max replay error {max_err}", task.name());
     }
 }
 
@@ -184,10 +172,7 @@ fn action_clipping_and_grip_bounds() {
         env.step([0.0, 0.0, -1.0, 1.0]);
     }
     let obs = env.step([0.0, 0.0, -1.0, 1.0]);
-    assert!(
-        (obs[2] as f64 - GRIP_Z_MIN).abs() < 1e-6,
-        "grip clamped above table"
-    );
+    assert!((obs[2] as f64 - GRIP_Z_MIN).abs() < 1e-6, "grip clamped above table");
     assert_eq!(obs[5..8], [0.0, 0.0, 0.0]);
     // Push keeps the fingers closed whatever the command.
     assert!(obs[3].abs() < 1e-3 && obs[4].abs() < 1e-3);
@@ -208,14 +193,8 @@ fn experts_solve_most_episodes() {
             TaskKind::PickLift => Box::new(PickLiftExpert::default()),
         };
         let n = 30;
-        let ok = (0..n)
-            .filter(|&ep| run_episode(&mut env, policy.as_mut(), init, 2024, ep, |_| {}).success)
-            .count();
-        assert!(
-            ok * 10 >= n as usize * 8,
-            "{} {init:?}: {ok}/{n}",
-            task.name()
-        );
+        let ok = (0..n).filter(|&ep| run_episode(&mut env, policy.as_mut(), init, 2024, ep, |_| {}).success).count();
+        assert!(ok * 10 >= n as usize * 8, "{} {init:?}: {ok}/{n}", task.name());
     }
 }
 
@@ -227,16 +206,9 @@ fn picklift_expert_lifts_without_disturbing_others() {
     run_episode(&mut env, &mut expert, InitMode::Line, 8, 0, |_| {});
     let ag = env.achieved_goal();
     let g = env.desired_goal();
-    assert!(
-        ag[2] > (TABLE_Z + 0.09) as f32,
-        "cube 0 lifted: z={}",
-        ag[2]
-    );
+    assert!(ag[2] > (TABLE_Z + 0.09) as f32, "cube 0 lifted: z={}", ag[2]);
     for i in 0..4 {
-        let d: f32 = (0..3)
-            .map(|k| (ag[3 * i + k] - g[3 * i + k]).powi(2))
-            .sum::<f32>()
-            .sqrt();
+        let d: f32 = (0..3).map(|k| (ag[3 * i + k] - g[3 * i + k]).powi(2)).sum::<f32>().sqrt();
         assert!((d as f64) < SUCCESS_THRESHOLD, "cube {i} off by {d}");
     }
 }

@@ -9,10 +9,10 @@
 //! (Youden's J on the smoothed CAI of the oracle's sampled states, the quantity `score`
 //! thresholds), and scoring uses it.
 
-use crate::engines::world_model::{self as model, ModelError};
-use crate::engines::scoring::{Precision, ScoringNet, score_many};
 use crate::data::columns::column;
 use crate::data::table::{Manifest, TableError, read_file, read_table};
+use crate::engines::scoring::{Precision, ScoringNet, score_many};
+use crate::engines::world_model::{self as model, ModelError};
 use arrow::array::{Array, AsArray, BooleanArray, DictionaryArray, FixedSizeListArray, UInt32Array, UInt64Array};
 use arrow::datatypes::{Float32Type, Int32Type};
 use caiac_schemas::EnvSpec;
@@ -55,7 +55,16 @@ crate::blame!(CalibrateError { user: [Config], wrapped: [Table, Model] });
 /// Scores the oracle's sampled states with the model (K actions, seeded like `caiac score`)
 /// at `precision` and returns the Youden-optimal threshold over object entities.
 #[allow(clippy::too_many_arguments)]
-pub fn calibrate(spec: &EnvSpec, model_dir: &Path, data: &Path, oracle: &Path, actions: usize, seed: u64, precision: Precision, device: Device) -> Result<Calibration, CalibrateError> {
+pub fn calibrate(
+    spec: &EnvSpec,
+    model_dir: &Path,
+    data: &Path,
+    oracle: &Path,
+    actions: usize,
+    seed: u64,
+    precision: Precision,
+    device: Device,
+) -> Result<Calibration, CalibrateError> {
     let (wm, card) = model::load(model_dir, device)?;
     // Oracle labels per (episode, t) and entity.
     let (_, ob) = read_table(oracle)?;
@@ -64,7 +73,12 @@ pub fn calibrate(spec: &EnvSpec, model_dir: &Path, data: &Path, oracle: &Path, a
         let ep = column::<UInt64Array>(b, "episode", oracle)?;
         let t = column::<UInt32Array>(b, "t", oracle)?;
         let ent = column::<DictionaryArray<Int32Type>>(b, "entity", oracle)?;
-        let names = ent.values().as_string_opt::<i32>().ok_or_else(|| CalibrateError::Config(format!("{}: column `entity` does not hold names; expected an oracle table", oracle.display())))?;
+        let names = ent.values().as_string_opt::<i32>().ok_or_else(|| {
+            CalibrateError::Config(format!(
+                "{}: column `entity` does not hold names; expected an oracle table",
+                oracle.display()
+            ))
+        })?;
         let inf = column::<BooleanArray>(b, "influenced", oracle)?;
         for r in 0..b.num_rows() {
             let name = names.value(ent.keys().value(r) as usize).to_string();
@@ -96,7 +110,11 @@ pub fn calibrate(spec: &EnvSpec, model_dir: &Path, data: &Path, oracle: &Path, a
     }
     let row_of: HashMap<(u64, u32), usize> = keys.iter().enumerate().map(|(i, &k)| (k, i)).collect();
     if !labels.keys().any(|k| row_of.contains_key(k)) {
-        return Err(CalibrateError::Config(format!("{}: none of the oracle's states are in {}; run the oracle on this transitions table", oracle.display(), data.display())));
+        return Err(CalibrateError::Config(format!(
+            "{}: none of the oracle's states are in {}; run the oracle on this transitions table",
+            oracle.display(),
+            data.display()
+        )));
     }
     let net = ScoringNet::new(&wm, precision);
     let n_ent = card.entities.len();
@@ -121,7 +139,17 @@ pub fn calibrate(spec: &EnvSpec, model_dir: &Path, data: &Path, oracle: &Path, a
         }
     }
     let (threshold, tpr, fpr) = crate::engines::metrics::youden_threshold(&scores, &truth).ok_or_else(|| {
-        CalibrateError::Config(format!("{}: the oracle sample has only one class of object labels; sample more states", oracle.display()))
+        CalibrateError::Config(format!(
+            "{}: the oracle sample has only one class of object labels; sample more states",
+            oracle.display()
+        ))
     })?;
-    Ok(Calibration { threshold, tpr, fpr, pairs: scores.len(), auc: crate::engines::metrics::roc_auc(&scores, &truth), precision })
+    Ok(Calibration {
+        threshold,
+        tpr,
+        fpr,
+        pairs: scores.len(),
+        auc: crate::engines::metrics::roc_auc(&scores, &truth),
+        precision,
+    })
 }

@@ -11,8 +11,8 @@
 //! episodes are expert ones (paper: push 30%, pick&lift 50%).
 
 use crate::data::episodes::{Episode, episodes_to_batch};
-use crate::sim::{self, FetchEnv, InitMode, PickLiftExpert, Policy, PushExpert, RandomPolicy, TaskKind};
 use crate::data::table::{Manifest, TableError, TableOptions, TableWriter};
+use crate::sim::{self, FetchEnv, InitMode, PickLiftExpert, Policy, PushExpert, RandomPolicy, TaskKind};
 use caiac_schemas::{EnvSpec, TransitionsLayout};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -156,10 +156,16 @@ fn collect_episode(env: &mut FetchEnv<'_>, spec: &EnvSpec, cfg: &CollectConfig, 
 /// Runs collection for `spec` and writes the transitions table at `cfg.out`.
 pub fn run(spec: &EnvSpec, cfg: &CollectConfig) -> Result<(Manifest, CollectSummary), CollectError> {
     if !(0.0..=1.0).contains(&cfg.expert_fraction) {
-        return Err(CollectError::Config(format!("--expert-fraction is {}, expected a number in [0, 1]", cfg.expert_fraction)));
+        return Err(CollectError::Config(format!(
+            "--expert-fraction is {}, expected a number in [0, 1]",
+            cfg.expert_fraction
+        )));
     }
     if !(cfg.expert_noise >= 0.0 && cfg.expert_noise.is_finite()) {
-        return Err(CollectError::Config(format!("--expert-noise is {}, expected a non-negative number", cfg.expert_noise)));
+        return Err(CollectError::Config(format!(
+            "--expert-noise is {}, expected a non-negative number",
+            cfg.expert_noise
+        )));
     }
     if cfg.episodes == 0 {
         return Err(CollectError::Config("--episodes must be at least 1".into()));

@@ -21,8 +21,8 @@
 //! section 6), so reports give the AUC against that too, for comparison with the paper.
 
 use crate::data::columns::{fixed_size_list, primitive};
-use crate::sim::{self, FetchEnv, Rng, SimState, sample_indices};
 use crate::data::table::{Manifest, TableError, TableOptions, TableWriter, io_err, pq_err};
+use crate::sim::{self, FetchEnv, Rng, SimState, sample_indices};
 use arrow::array::{ArrayRef, AsArray, BooleanArray, Float32Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
 use arrow::datatypes::{DataType, Field, Float64Type, Int32Type, Schema, UInt32Type, UInt64Type};
 use caiac_schemas::EnvSpec;
@@ -103,7 +103,6 @@ pub fn oracle_schema(spec: &EnvSpec, source: &str) -> Arc<Schema> {
     )
 }
 
-
 fn read_samples(cfg: &OracleConfig, spec: &EnvSpec) -> Result<(Manifest, Vec<Sample>), OracleError> {
     let manifest = Manifest::load(&cfg.data)?;
     let total = manifest.rows as usize;
@@ -168,7 +167,14 @@ fn read_samples(cfg: &OracleConfig, spec: &EnvSpec) -> Result<(Manifest, Vec<Sam
 
 /// Spread of every entity's predicted dims across `k` uniform actions from state `s`.
 /// `dims[j]` are entity `j`'s predicted observation indices.
-pub fn entity_spreads(env: &mut FetchEnv<'_>, spec: &EnvSpec, dims: &[Vec<usize>], state: &SimState, k: usize, rng: &mut Rng) -> Vec<f64> {
+pub fn entity_spreads(
+    env: &mut FetchEnv<'_>,
+    spec: &EnvSpec,
+    dims: &[Vec<usize>],
+    state: &SimState,
+    k: usize,
+    rng: &mut Rng,
+) -> Vec<f64> {
     let mut lo: Vec<Vec<f64>> = dims.iter().map(|d| vec![f64::INFINITY; d.len()]).collect();
     let mut hi: Vec<Vec<f64>> = dims.iter().map(|d| vec![f64::NEG_INFINITY; d.len()]).collect();
     for _ in 0..k {
@@ -183,9 +189,7 @@ pub fn entity_spreads(env: &mut FetchEnv<'_>, spec: &EnvSpec, dims: &[Vec<usize>
             }
         }
     }
-    (0..dims.len())
-        .map(|j| lo[j].iter().zip(&hi[j]).map(|(l, h)| h - l).fold(0.0, f64::max))
-        .collect()
+    (0..dims.len()).map(|j| lo[j].iter().zip(&hi[j]).map(|(l, h)| h - l).fold(0.0, f64::max)).collect()
 }
 
 /// Per entity, the distance between the agent's position and the entity's position in `obs`
@@ -209,7 +213,10 @@ pub fn run(spec: &EnvSpec, cfg: &OracleConfig) -> Result<Manifest, OracleError> 
     }
     let task = sim::task_for_spec(spec).map_err(|e| OracleError::Config(e.to_string()))?;
     if spec.action_dim != 4 {
-        return Err(OracleError::Config(format!("env spec `{}` has action_dim {}, the fetch_cubes scene takes 4", spec.name, spec.action_dim)));
+        return Err(OracleError::Config(format!(
+            "env spec `{}` has action_dim {}, the fetch_cubes scene takes 4",
+            spec.name, spec.action_dim
+        )));
     }
     let (_, samples) = read_samples(cfg, spec)?;
     let model = sim::load_model(task.n_cubes).map_err(|e| OracleError::Config(e.to_string()))?;
@@ -236,7 +243,8 @@ pub fn run(spec: &EnvSpec, cfg: &OracleConfig) -> Result<Manifest, OracleError> 
     let rows = samples.len() * n_ent;
     let names = StringArray::from(spec.entities.iter().map(|e| e.name.clone()).collect::<Vec<_>>());
     let keys = arrow::array::PrimitiveArray::<Int32Type>::from_iter_values((0..rows).map(|r| (r % n_ent) as i32));
-    let entity: ArrayRef = Arc::new(arrow::array::DictionaryArray::<Int32Type>::try_new(keys, Arc::new(names)).expect("valid keys"));
+    let entity: ArrayRef =
+        Arc::new(arrow::array::DictionaryArray::<Int32Type>::try_new(keys, Arc::new(names)).expect("valid keys"));
     let spread: Vec<f32> = spreads.iter().flatten().map(|&s| s as f32).collect();
     let influenced = BooleanArray::from(spreads.iter().flatten().map(|&s| s > cfg.epsilon).collect::<Vec<_>>());
     let source = format!(
@@ -264,7 +272,10 @@ pub fn run(spec: &EnvSpec, cfg: &OracleConfig) -> Result<Manifest, OracleError> 
     writer.write_episodes(&batch)?;
     for (j, e) in spec.entities.iter().enumerate() {
         let n = spreads.iter().filter(|s| s[j] > cfg.epsilon).count();
-        writer.set_stat(&format!("influenced_fraction.{}", e.name), serde_json::json!(n as f64 / samples.len().max(1) as f64));
+        writer.set_stat(
+            &format!("influenced_fraction.{}", e.name),
+            serde_json::json!(n as f64 / samples.len().max(1) as f64),
+        );
     }
     writer.set_stat("sampled_transitions", serde_json::json!(samples.len()));
     Ok(writer.finish()?)

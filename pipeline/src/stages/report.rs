@@ -14,11 +14,11 @@
 //! Plots are SVG rather than PNG: plotters' bitmap backend needs a font rasterizer and fonts,
 //! which this project does not ship; SVG text needs neither.
 
-use crate::engines::metrics::{evaluate_influence, roc_curve};
-use crate::sim::sample_indices;
-use crate::sim::Rng;
 use crate::data::influence::{Theta, ThetaSource};
 use crate::data::table::{Manifest, TableError, read_file};
+use crate::engines::metrics::{evaluate_influence, roc_curve};
+use crate::sim::Rng;
+use crate::sim::sample_indices;
 use arrow::array::AsArray;
 use arrow::datatypes::{Float32Type, Float64Type, Int32Type, UInt64Type};
 use caiac_schemas::EnvSpec;
@@ -70,7 +70,8 @@ fn other(e: impl std::fmt::Display) -> ReportError {
 
 /// Support of a set of rows' object states: distinct joint bins / 2^N.
 pub fn support(x_positions: &[Vec<f32>], boundaries: &[f32]) -> f64 {
-    let bins: HashSet<Vec<bool>> = x_positions.iter().map(|row| row.iter().zip(boundaries).map(|(x, m)| x > m).collect()).collect();
+    let bins: HashSet<Vec<bool>> =
+        x_positions.iter().map(|row| row.iter().zip(boundaries).map(|(x, m)| x > m).collect()).collect();
     bins.len() as f64 / 2f64.powi(boundaries.len() as i32)
 }
 
@@ -120,10 +121,15 @@ pub fn split_point(values: &[f32]) -> f32 {
 pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
     let dir = &cfg.job_dir;
     if !dir.is_dir() {
-        return Err(ReportError::Config(format!("{}: not a directory; pass the job directory that holds the tables", dir.display())));
+        return Err(ReportError::Config(format!(
+            "{}: not a directory; pass the job directory that holds the tables",
+            dir.display()
+        )));
     }
     // Every table of the job must be of this env spec, or the figures would be misread.
-    for name in crate::data::sql::job_tables(dir).map_err(|e| ReportError::Config(e.to_string()))?.into_iter().map(|(_, p)| p) {
+    for name in
+        crate::data::sql::job_tables(dir).map_err(|e| ReportError::Config(e.to_string()))?.into_iter().map(|(_, p)| p)
+    {
         Manifest::load(&name)?.check_spec(spec, &name)?;
     }
     let out = dir.join("report");
@@ -133,7 +139,10 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
     }
     std::fs::create_dir_all(&tmp).map_err(other)?;
     let mut summary = json!({ "job": cfg.job_name, "env": spec.name });
-    let mut md = format!("# CAIAC report: {}\n\nEnv spec `{}`. Every figure is also in `summary.json`.\n\n", cfg.job_name, spec.name);
+    let mut md = format!(
+        "# CAIAC report: {}\n\nEnv spec `{}`. Every figure is also in `summary.json`.\n\n",
+        cfg.job_name, spec.name
+    );
 
     // Influence detection.
     // The theta the influence table was thresholded at, as its metadata records it.
@@ -143,7 +152,9 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
     };
     // calibration.json describes the applied theta only when the table says it came from there.
     let calibration = match theta {
-        Some(t) if t.source == ThetaSource::Oracle => std::fs::read_to_string(dir.join("calibration.json")).ok().and_then(|t| serde_json::from_str::<Value>(&t).ok()),
+        Some(t) if t.source == ThetaSource::Oracle => std::fs::read_to_string(dir.join("calibration.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<Value>(&t).ok()),
         _ => None,
     };
     if let Some(theta) = theta
@@ -164,7 +175,9 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
         plot_roc(&tmp.join("roc.svg"), &curve)?;
         let (episode, series) = episode_cai(&dir.join("influence"), spec)?;
         plot_episode(&tmp.join("cai_episode.svg"), episode, &series, theta_value)?;
-        md += &format!("CAI over episode {episode} per entity, with the threshold:\n\n![CAI over one episode](cai_episode.svg)\n\n");
+        md += &format!(
+            "CAI over episode {episode} per entity, with the threshold:\n\n![CAI over one episode](cai_episode.svg)\n\n"
+        );
     }
 
     // Augmentation.
@@ -176,7 +189,12 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
             "swaps": plan.as_ref().map(|p| p.rows),
             "entities": plan.as_ref().and_then(|p| p.stats.get("entities").cloned()),
         });
-        md += &format!("## Augmentation\n\n{} counterfactual rows in {} windows; {} swaps.\n\n", m.rows, m.stats.get("windows").cloned().unwrap_or(Value::Null), plan.map_or(0, |p| p.rows));
+        md += &format!(
+            "## Augmentation\n\n{} counterfactual rows in {} windows; {} swaps.\n\n",
+            m.rows,
+            m.stats.get("windows").cloned().unwrap_or(Value::Null),
+            plan.map_or(0, |p| p.rows)
+        );
     }
 
     // Feasibility.
@@ -220,7 +238,11 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
             bars.push(("real + counterfactual".to_string(), support(&mixed, &boundaries)));
         }
         summary["support"] = json!({ "sample": cfg.support_sample, "bins": 1u64 << n_obj, "x_boundary": boundary, "values": bars.iter().map(|(n, v)| json!({"data": n, "support": v})).collect::<Vec<_>>() });
-        md += &format!("## Support\n\nEach object's x position in 2 bins (split at x = {boundary:.3}), {} joint bins, samples of {} rows:\n\n", 1u64 << n_obj, cfg.support_sample);
+        md += &format!(
+            "## Support\n\nEach object's x position in 2 bins (split at x = {boundary:.3}), {} joint bins, samples of {} rows:\n\n",
+            1u64 << n_obj,
+            cfg.support_sample
+        );
         for (n, v) in &bars {
             md += &format!("- {n}: {v:.3}\n");
         }
@@ -228,7 +250,8 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
         md += "\n![support](support.svg)\n";
     }
 
-    std::fs::write(tmp.join("summary.json"), serde_json::to_string_pretty(&summary).expect("serializes") + "\n").map_err(other)?;
+    std::fs::write(tmp.join("summary.json"), serde_json::to_string_pretty(&summary).expect("serializes") + "\n")
+        .map_err(other)?;
     std::fs::write(tmp.join("index.md"), md).map_err(other)?;
     if out.exists() {
         std::fs::remove_dir_all(&out).map_err(other)?;
@@ -263,7 +286,10 @@ fn episode_cai(influence: &Path, spec: &EnvSpec) -> Result<(u64, Vec<(String, Ve
         .entities
         .iter()
         .map(|e| {
-            let v = (0..b.num_rows()).filter(|&r| ep.value(r) == best.0 && names.value(ent.keys().value(r) as usize) == e.name).map(|r| cai.value(r)).collect();
+            let v = (0..b.num_rows())
+                .filter(|&r| ep.value(r) == best.0 && names.value(ent.keys().value(r) as usize) == e.name)
+                .map(|r| cai.value(r))
+                .collect();
             (e.name.clone(), v)
         })
         .collect();
@@ -272,7 +298,8 @@ fn episode_cai(influence: &Path, spec: &EnvSpec) -> Result<(u64, Vec<(String, Ve
 
 fn read_logliks(dir: &Path) -> Result<Vec<(String, Vec<f64>)>, ReportError> {
     let m = Manifest::load(dir)?;
-    let mut out: Vec<(String, Vec<f64>)> = crate::data::validation::METHODS.iter().map(|n| (n.to_string(), Vec::new())).collect();
+    let mut out: Vec<(String, Vec<f64>)> =
+        crate::data::validation::METHODS.iter().map(|n| (n.to_string(), Vec::new())).collect();
     for path in m.file_paths(dir) {
         let b = read_file(&path, Some(&["method", "loglik"]))?;
         let mth = b.column(0).as_dictionary::<Int32Type>();
@@ -288,12 +315,24 @@ fn read_logliks(dir: &Path) -> Result<Vec<(String, Vec<f64>)>, ReportError> {
     Ok(out)
 }
 
-const COLORS: [RGBColor; 5] = [RGBColor(31, 119, 180), RGBColor(255, 127, 14), RGBColor(44, 160, 44), RGBColor(214, 39, 40), RGBColor(148, 103, 189)];
+const COLORS: [RGBColor; 5] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+];
 
 fn plot_roc(path: &Path, curve: &[(f64, f64)]) -> Result<(), ReportError> {
     let root = SVGBackend::new(path, (480, 420)).into_drawing_area();
     root.fill(&WHITE).map_err(other)?;
-    let mut chart = ChartBuilder::on(&root).caption("ROC of CAI vs the oracle", ("sans-serif", 18)).margin(10).x_label_area_size(35).y_label_area_size(45).build_cartesian_2d(0f64..1f64, 0f64..1f64).map_err(other)?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption("ROC of CAI vs the oracle", ("sans-serif", 18))
+        .margin(10)
+        .x_label_area_size(35)
+        .y_label_area_size(45)
+        .build_cartesian_2d(0f64..1f64, 0f64..1f64)
+        .map_err(other)?;
     chart.configure_mesh().x_desc("false positive rate").y_desc("true positive rate").draw().map_err(other)?;
     chart.draw_series(LineSeries::new(curve.iter().copied(), &COLORS[0])).map_err(other)?;
     chart.draw_series(LineSeries::new([(0.0, 0.0), (1.0, 1.0)], &RGBColor(180, 180, 180))).map_err(other)?;
@@ -337,7 +376,10 @@ fn plot_logliks(path: &Path, logliks: &[(String, Vec<f64>)]) -> Result<(), Repor
     if all.is_empty() {
         return Ok(());
     }
-    let (lo, hi) = (crate::engines::metrics::quantile(&all, 0.02), crate::engines::metrics::quantile(&all, 0.98).max(crate::engines::metrics::quantile(&all, 0.02) + 1e-9));
+    let (lo, hi) = (
+        crate::engines::metrics::quantile(&all, 0.02),
+        crate::engines::metrics::quantile(&all, 0.98).max(crate::engines::metrics::quantile(&all, 0.02) + 1e-9),
+    );
     let bins = 30;
     let width = (hi - lo) / bins as f64;
     let dens: Vec<Vec<f64>> = logliks
@@ -354,12 +396,26 @@ fn plot_logliks(path: &Path, logliks: &[(String, Vec<f64>)]) -> Result<(), Repor
     let ymax = dens.iter().flatten().fold(1e-12f64, |a, &b| a.max(b)) * 1.1;
     let root = SVGBackend::new(path, (640, 360)).into_drawing_area();
     root.fill(&WHITE).map_err(other)?;
-    let mut chart = ChartBuilder::on(&root).caption("log-likelihood of the window's final state", ("sans-serif", 18)).margin(10).x_label_area_size(35).y_label_area_size(55).build_cartesian_2d(lo..hi, 0f64..ymax).map_err(other)?;
-    chart.configure_mesh().x_desc("log-likelihood (values outside 2-98% clipped)").y_desc("density").draw().map_err(other)?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption("log-likelihood of the window's final state", ("sans-serif", 18))
+        .margin(10)
+        .x_label_area_size(35)
+        .y_label_area_size(55)
+        .build_cartesian_2d(lo..hi, 0f64..ymax)
+        .map_err(other)?;
+    chart
+        .configure_mesh()
+        .x_desc("log-likelihood (values outside 2-98% clipped)")
+        .y_desc("density")
+        .draw()
+        .map_err(other)?;
     for (i, ((name, _), d)) in logliks.iter().zip(&dens).enumerate() {
         let color = COLORS[i % COLORS.len()];
         chart
-            .draw_series(LineSeries::new(d.iter().enumerate().map(|(b, &y)| (lo + (b as f64 + 0.5) * width, y)), &color))
+            .draw_series(LineSeries::new(
+                d.iter().enumerate().map(|(b, &y)| (lo + (b as f64 + 0.5) * width, y)),
+                &color,
+            ))
             .map_err(other)?
             .label(name.clone())
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], color));
@@ -371,12 +427,26 @@ fn plot_logliks(path: &Path, logliks: &[(String, Vec<f64>)]) -> Result<(), Repor
 fn plot_bars(path: &Path, bars: &[(String, f64)]) -> Result<(), ReportError> {
     let root = SVGBackend::new(path, (480, 360)).into_drawing_area();
     root.fill(&WHITE).map_err(other)?;
-    let mut chart = ChartBuilder::on(&root).caption("support (distinct joint bins / 2^N)", ("sans-serif", 18)).margin(10).x_label_area_size(35).y_label_area_size(45).build_cartesian_2d(0f64..bars.len() as f64, 0f64..1.05f64).map_err(other)?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption("support (distinct joint bins / 2^N)", ("sans-serif", 18))
+        .margin(10)
+        .x_label_area_size(35)
+        .y_label_area_size(45)
+        .build_cartesian_2d(0f64..bars.len() as f64, 0f64..1.05f64)
+        .map_err(other)?;
     chart.configure_mesh().disable_x_mesh().x_labels(0).y_desc("support").draw().map_err(other)?;
     for (i, (name, v)) in bars.iter().enumerate() {
         let color = COLORS[i % COLORS.len()];
-        chart.draw_series([Rectangle::new([(i as f64 + 0.15, 0.0), (i as f64 + 0.85, *v)], color.filled())]).map_err(other)?;
-        chart.draw_series([Text::new(format!("{name}: {v:.2}"), (i as f64 + 0.15, (*v + 0.02).min(1.0)), ("sans-serif", 14))]).map_err(other)?;
+        chart
+            .draw_series([Rectangle::new([(i as f64 + 0.15, 0.0), (i as f64 + 0.85, *v)], color.filled())])
+            .map_err(other)?;
+        chart
+            .draw_series([Text::new(
+                format!("{name}: {v:.2}"),
+                (i as f64 + 0.15, (*v + 0.02).min(1.0)),
+                ("sans-serif", 14),
+            )])
+            .map_err(other)?;
     }
     root.present().map_err(other)
 }
@@ -388,7 +458,10 @@ mod tests {
     #[test]
     fn split_point_falls_in_the_widest_central_gap() {
         // Discrete positions with millimetre nudges: the boundary lies between two options.
-        let v: Vec<f32> = [-0.1f32, -0.05, 0.0, 0.05, 0.1].iter().flat_map(|&x| (0..20).map(move |i| x + 0.0001 * i as f32)).collect();
+        let v: Vec<f32> = [-0.1f32, -0.05, 0.0, 0.05, 0.1]
+            .iter()
+            .flat_map(|&x| (0..20).map(move |i| x + 0.0001 * i as f32))
+            .collect();
         let b = split_point(&v);
         assert!([-0.025f32, 0.025].iter().any(|m| (b - m).abs() < 0.003), "{b}");
     }

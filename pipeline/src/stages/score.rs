@@ -19,12 +19,11 @@
 //! shard whose fingerprint matches is skipped, so reruns resume. The manifest is written by
 //! whichever run finds every shard present and matching: until then the table is incomplete.
 
-
-use crate::engines::scoring::{Precision, ScoringNet, score_many};
 use crate::data::influence::{Theta, Threshold, influence_batch, influence_schema};
-use crate::engines::cai;
-use crate::engines::world_model::{self as model, ModelCard, ModelError};
 use crate::data::table::{MANIFEST, Manifest, ManifestFile, TableError, io_err, pq_err, sha256_file};
+use crate::engines::cai;
+use crate::engines::scoring::{Precision, ScoringNet, score_many};
+use crate::engines::world_model::{self as model, ModelCard, ModelError};
 use arrow::array::{AsArray, RecordBatch};
 use arrow::datatypes::{Float32Type, Schema, UInt32Type, UInt64Type};
 use caiac_schemas::EnvSpec;
@@ -176,15 +175,26 @@ pub struct ScoreSummary {
     pub complete: bool,
 }
 
-
 /// Scores one input file into influence batches (one batch per group of whole episodes).
 #[allow(clippy::too_many_arguments)]
-fn score_file(path: &Path, net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, cfg: &ScoreConfig, theta: Theta, schema: &Arc<Schema>) -> Result<Vec<RecordBatch>, ScoreError> {
+fn score_file(
+    path: &Path,
+    net: &ScoringNet,
+    card: &ModelCard,
+    spec: &EnvSpec,
+    cfg: &ScoreConfig,
+    theta: Theta,
+    schema: &Arc<Schema>,
+) -> Result<Vec<RecordBatch>, ScoreError> {
     let file = std::fs::File::open(path).map_err(io_err(path))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq_err(path))?;
     let roots: Vec<usize> = ["episode", "t", "obs"]
         .iter()
-        .map(|c| builder.schema().index_of(c).map_err(|_| ScoreError::Config(format!("{}: column `{c}` is missing; expected a transitions table", path.display()))))
+        .map(|c| {
+            builder.schema().index_of(c).map_err(|_| {
+                ScoreError::Config(format!("{}: column `{c}` is missing; expected a transitions table", path.display()))
+            })
+        })
         .collect::<Result<_, _>>()?;
     let mask = parquet::arrow::ProjectionMask::roots(builder.parquet_schema(), roots);
     let reader = builder.with_projection(mask).build().map_err(pq_err(path))?;
@@ -195,7 +205,12 @@ fn score_file(path: &Path, net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, c
         let t = batch.column(1).as_primitive::<UInt32Type>();
         let o = batch.column(2).as_fixed_size_list();
         if o.value_length() as usize != spec.obs_dim {
-            return Err(ScoreError::Config(format!("{}: column `obs` has {} dims, the model expects {}", path.display(), o.value_length(), spec.obs_dim)));
+            return Err(ScoreError::Config(format!(
+                "{}: column `obs` has {} dims, the model expects {}",
+                path.display(),
+                o.value_length(),
+                spec.obs_dim
+            )));
         }
         for r in 0..batch.num_rows() {
             keys.push((ep.value(r), t.value(r)));
@@ -225,7 +240,8 @@ fn score_file(path: &Path, net: &ScoringNet, card: &ModelCard, spec: &EnvSpec, c
     }
     let names: Vec<String> = card.entities.iter().map(|e| e.0.clone()).collect();
     let controlled = smoothed.iter().map(|&s| s > theta).collect();
-    let batch = influence_batch(schema, &names, &keys, scores, smoothed, controlled).map_err(|e| ScoreError::Internal(e.to_string()))?;
+    let batch = influence_batch(schema, &names, &keys, scores, smoothed, controlled)
+        .map_err(|e| ScoreError::Internal(e.to_string()))?;
     Ok(vec![batch])
 }
 
@@ -234,7 +250,8 @@ fn write_shard(path: &Path, schema: &Arc<Schema>, batches: &[RecordBatch]) -> Re
     let tmp = path.with_file_name(format!(".{}.tmp", path.file_name().unwrap().to_string_lossy()));
     let props = crate::data::table::writer_properties(schema);
     let file = std::fs::File::create(&tmp).map_err(io_err(&tmp))?;
-    let mut w = ArrowWriter::try_new(std::io::BufWriter::new(file), schema.clone(), Some(props)).map_err(pq_err(&tmp))?;
+    let mut w =
+        ArrowWriter::try_new(std::io::BufWriter::new(file), schema.clone(), Some(props)).map_err(pq_err(&tmp))?;
     let (mut rows, mut episodes, mut first, mut last) = (0u64, 0u64, None, None);
     for b in batches {
         w.write(b).map_err(pq_err(&tmp))?;
@@ -279,7 +296,9 @@ pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, Score
         return Err(ScoreError::Config("--actions must be at least 2 and the batch size positive".into()));
     }
     if cfg.precision == Precision::Bf16x3 && cfg.device != Device::Cpu {
-        return Err(ScoreError::Config("--precision bf16x3 runs on the CPU's bf16 GEMMs; on CUDA use f32 or bf16".into()));
+        return Err(ScoreError::Config(
+            "--precision bf16x3 runs on the CPU's bf16 GEMMs; on CUDA use f32 or bf16".into(),
+        ));
     }
     let theta = cfg.theta(spec)?;
     let started = std::time::Instant::now();
@@ -299,7 +318,15 @@ pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, Score
     if part_n == 0 || part_i >= part_n {
         return Err(ScoreError::Config(format!("--partition {part_i}/{part_n}: expected i/n with 0 <= i < n")));
     }
-    let source = format!("score:data={}:model={}:actions={}:seed={}:precision={:?}:threshold={}", cfg.data.display(), cfg.model_dir.display(), cfg.actions, cfg.seed, cfg.precision, theta.value);
+    let source = format!(
+        "score:data={}:model={}:actions={}:seed={}:precision={:?}:threshold={}",
+        cfg.data.display(),
+        cfg.model_dir.display(),
+        cfg.actions,
+        cfg.seed,
+        cfg.precision,
+        theta.value
+    );
     let schema = influence_schema(spec, &source, &model_hash, &theta);
     std::fs::create_dir_all(&cfg.out).map_err(io_err(&cfg.out))?;
     let net = ScoringNet::new(&model, cfg.precision);
@@ -314,8 +341,15 @@ pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, Score
         smoothing_width: spec.influence.smoothing_width,
     };
     let range = partition_range(input.files.len(), part_i, part_n);
-    let bar = if cfg.progress { indicatif::ProgressBar::new(input.files[range.clone()].iter().map(|f| f.rows).sum()) } else { indicatif::ProgressBar::hidden() };
-    bar.set_style(indicatif::ProgressStyle::with_template("score {bar:30} {pos}/{len} transitions  {per_sec}  eta {eta}").expect("template"));
+    let bar = if cfg.progress {
+        indicatif::ProgressBar::new(input.files[range.clone()].iter().map(|f| f.rows).sum())
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("score {bar:30} {pos}/{len} transitions  {per_sec}  eta {eta}")
+            .expect("template"),
+    );
     let (mut scored, mut skipped, mut transitions) = (0, 0, 0u64);
     for f in &input.files[range] {
         let shard = cfg.out.join(&f.path);

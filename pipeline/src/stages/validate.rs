@@ -15,12 +15,15 @@
 //! `predicted` slices) with covariance `S + ridge I`; score the window's recorded final state.
 
 use crate::data::columns::{column, fixed_size_list, primitive};
+use crate::data::table::{Manifest, TableError, TableOptions, TableWriter, io_err, read_file};
 use crate::data::validation::METHODS;
 use crate::engines::metrics::quantile;
 use crate::sim::sample_indices;
 use crate::sim::{self, FetchEnv, Rng, SimState};
-use crate::data::table::{Manifest, TableError, TableOptions, TableWriter, io_err, read_file};
-use arrow::array::{Array, ArrayRef, AsArray, FixedSizeListArray, ListArray, DictionaryArray, Float64Array, Int32Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
+use arrow::array::{
+    Array, ArrayRef, AsArray, DictionaryArray, FixedSizeListArray, Float64Array, Int32Array, ListArray, RecordBatch,
+    StringArray, UInt32Array, UInt64Array,
+};
 use arrow::datatypes::{DataType, Field, Float32Type, Float64Type, Int32Type, Schema, UInt32Type, UInt64Type};
 use caiac_schemas::EnvSpec;
 use caiac_schemas::transitions as tcols;
@@ -100,7 +103,6 @@ pub enum ValidateError {
 
 crate::blame!(ValidateError { user: [Config], wrapped: [Table] });
 
-
 /// Distribution of one method's log-likelihoods.
 #[derive(Debug, Clone, Serialize)]
 pub struct MethodSummary {
@@ -179,13 +181,20 @@ impl<'a> RowColumns<'a> {
     }
 }
 
-const ROW_COLUMNS: [&str; 7] = [tcols::EPISODE, tcols::T, tcols::QPOS, tcols::QVEL, tcols::MOCAP_POS, tcols::ACTION, tcols::NEXT_OBS];
+const ROW_COLUMNS: [&str; 7] =
+    [tcols::EPISODE, tcols::T, tcols::QPOS, tcols::QVEL, tcols::MOCAP_POS, tcols::ACTION, tcols::NEXT_OBS];
 
 /// Streams the transitions table once and keeps the rows with the wanted keys.
-fn fetch_rows(dir: &Path, manifest: &Manifest, wanted: &HashSet<(u64, u32)>) -> Result<HashMap<(u64, u32), Row>, ValidateError> {
+fn fetch_rows(
+    dir: &Path,
+    manifest: &Manifest,
+    wanted: &HashSet<(u64, u32)>,
+) -> Result<HashMap<(u64, u32), Row>, ValidateError> {
     let mut out = HashMap::with_capacity(wanted.len());
     for path in manifest.file_paths(dir) {
-        let b = read_file(&path, Some(&ROW_COLUMNS)).map_err(|e| ValidateError::Config(format!("{e}; validation needs simulator state (a table from caiac collect)")))?;
+        let b = read_file(&path, Some(&ROW_COLUMNS)).map_err(|e| {
+            ValidateError::Config(format!("{e}; validation needs simulator state (a table from caiac collect)"))
+        })?;
         let ep = primitive::<UInt64Type>(&b, tcols::EPISODE, &path)?;
         let t = primitive::<UInt32Type>(&b, tcols::T, &path)?;
         let rows = RowColumns::new(&b, &path)?;
@@ -207,17 +216,24 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
     }
     let task = sim::task_for_spec(spec).map_err(|e| ValidateError::Config(e.to_string()))?;
     if spec.action_dim != 4 {
-        return Err(ValidateError::Config(format!("env spec `{}` has action_dim {}, the fetch_cubes scene takes 4", spec.name, spec.action_dim)));
+        return Err(ValidateError::Config(format!(
+            "env spec `{}` has action_dim {}, the fetch_cubes scene takes 4",
+            spec.name, spec.action_dim
+        )));
     }
     let cf_manifest = Manifest::load(&cfg.counterfactuals)?;
-    let k: u32 = cf_manifest
-        .metadata
-        .get("caiac.augment.window")
-        .and_then(|v| v.parse().ok())
-        .ok_or_else(|| ValidateError::Config(format!("{}: no `caiac.augment.window` metadata; expected a counterfactuals table from caiac augment", cfg.counterfactuals.display())))?;
+    let k: u32 = cf_manifest.metadata.get("caiac.augment.window").and_then(|v| v.parse().ok()).ok_or_else(|| {
+        ValidateError::Config(format!(
+            "{}: no `caiac.augment.window` metadata; expected a counterfactuals table from caiac augment",
+            cfg.counterfactuals.display()
+        ))
+    })?;
     let n_windows = cf_manifest.stats.get("windows").and_then(|v| v.as_u64()).unwrap_or(0) as usize;
     if n_windows == 0 {
-        return Err(ValidateError::Config(format!("{}: holds no counterfactual windows; nothing to validate (check the influence threshold)", cfg.counterfactuals.display())));
+        return Err(ValidateError::Config(format!(
+            "{}: holds no counterfactual windows; nothing to validate (check the influence threshold)",
+            cfg.counterfactuals.display()
+        )));
     }
     let data = Manifest::load(&cfg.data)?;
     let objects: Vec<&caiac_schemas::env::Entity> = spec.objects().collect();
@@ -239,9 +255,18 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
         for r in 0..b.num_rows() {
             if chosen.contains(&win.value(r)) {
                 let names = swapped.value(r);
-                let names = names.as_string_opt::<i32>().ok_or_else(|| TableError::Invalid { path: path.clone(), message: "column `swapped_entities` does not hold names; expected a counterfactuals table".into() })?;
+                let names = names.as_string_opt::<i32>().ok_or_else(|| TableError::Invalid {
+                    path: path.clone(),
+                    message: "column `swapped_entities` does not hold names; expected a counterfactuals table".into(),
+                })?;
                 let names = (0..names.len()).map(|i| names.value(i).to_string()).collect();
-                cf_rows.entry(win.value(r)).or_default().push((step.value(r), ep.value(r), t.value(r), rows.row(r), names));
+                cf_rows.entry(win.value(r)).or_default().push((
+                    step.value(r),
+                    ep.value(r),
+                    t.value(r),
+                    rows.row(r),
+                    names,
+                ));
             }
         }
     }
@@ -258,7 +283,8 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
             }
         }
     }
-    let eligible: Vec<(u64, u32)> = lengths.iter().filter(|(_, n)| *n >= k).flat_map(|&(e, n)| (0..=n - k).map(move |t| (e, t))).collect();
+    let eligible: Vec<(u64, u32)> =
+        lengths.iter().filter(|(_, n)| *n >= k).flat_map(|&(e, n)| (0..=n - k).map(move |t| (e, t))).collect();
 
     // Base windows and random donors: which transitions rows are needed.
     let mut ids: Vec<u64> = cf_rows.keys().copied().collect();
@@ -288,7 +314,12 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
     }
     let rows = fetch_rows(&cfg.data, &data, &wanted)?;
     let get = |e: u64, t: u32| {
-        rows.get(&(e, t)).ok_or_else(|| ValidateError::Config(format!("{}: episode {e} step {t} is missing; the counterfactuals were not made from this transitions table", cfg.data.display())))
+        rows.get(&(e, t)).ok_or_else(|| {
+            ValidateError::Config(format!(
+                "{}: episode {e} step {t} is missing; the counterfactuals were not made from this transitions table",
+                cfg.data.display()
+            ))
+        })
     };
     let target_of = |next_obs: &[f32]| dims.iter().map(|&i| next_obs[i] as f64).collect::<Vec<f64>>();
     let mut windows = Vec::new();
@@ -298,28 +329,64 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
         let actions: Vec<[f32; 4]> = base.iter().map(|r| r.action).collect();
         let first = &cf[0].3;
         let last = &cf[cf.len() - 1].3;
-        windows.push(SimWindow { method: 1, window: *w, episode: *be, t: *bt, start: SimState { qpos: first.qpos.clone(), qvel: first.qvel.clone(), mocap_pos: first.mocap }, actions: actions.clone(), target: target_of(&last.next_obs) });
-        windows.push(SimWindow { method: 0, window: *w, episode: *be, t: *bt, start: SimState { qpos: base[0].qpos.clone(), qvel: base[0].qvel.clone(), mocap_pos: base[0].mocap }, actions: actions.clone(), target: target_of(&base[k as usize - 1].next_obs) });
+        windows.push(SimWindow {
+            method: 1,
+            window: *w,
+            episode: *be,
+            t: *bt,
+            start: SimState { qpos: first.qpos.clone(), qvel: first.qvel.clone(), mocap_pos: first.mocap },
+            actions: actions.clone(),
+            target: target_of(&last.next_obs),
+        });
+        windows.push(SimWindow {
+            method: 0,
+            window: *w,
+            episode: *be,
+            t: *bt,
+            start: SimState { qpos: base[0].qpos.clone(), qvel: base[0].qvel.clone(), mocap_pos: base[0].mocap },
+            actions: actions.clone(),
+            target: target_of(&base[k as usize - 1].next_obs),
+        });
         // The random swap: base, entities and donors all ignoring influence.
         let foil: Vec<&Row> = (0..k).map(|s| get(*fe, ft + s)).collect::<Result<_, _>>()?;
         let (mut qpos, mut qvel) = (foil[0].qpos.clone(), foil[0].qvel.clone());
         let mut final_obs = foil[k as usize - 1].next_obs.clone();
         for (name, d) in names.iter().zip(donors) {
-            let ent = objects.iter().find(|o| &o.name == name).ok_or_else(|| ValidateError::Config(format!("entity `{name}` of the counterfactuals is not an object of env spec `{}`", spec.name)))?;
+            let ent = objects.iter().find(|o| &o.name == name).ok_or_else(|| {
+                ValidateError::Config(format!(
+                    "entity `{name}` of the counterfactuals is not an object of env spec `{}`",
+                    spec.name
+                ))
+            })?;
             let (d0, dl) = (get(d.0, d.1)?, get(d.0, d.1 + k - 1)?);
-            let (qp, qv, o) = (ent.qpos.expect("validated by augment").range(), ent.qvel.expect("validated by augment").range(), ent.obs.range());
+            let (qp, qv, o) = (
+                ent.qpos.expect("validated by augment").range(),
+                ent.qvel.expect("validated by augment").range(),
+                ent.obs.range(),
+            );
             qpos[qp.clone()].copy_from_slice(&d0.qpos[qp]);
             qvel[qv.clone()].copy_from_slice(&d0.qvel[qv]);
             final_obs[o.clone()].copy_from_slice(&dl.next_obs[o]);
         }
         let foil_actions = foil.iter().map(|r| r.action).collect();
-        windows.push(SimWindow { method: 2, window: *w, episode: *fe, t: *ft, start: SimState { qpos, qvel, mocap_pos: foil[0].mocap }, actions: foil_actions, target: target_of(&final_obs) });
+        windows.push(SimWindow {
+            method: 2,
+            window: *w,
+            episode: *fe,
+            t: *ft,
+            start: SimState { qpos, qvel, mocap_pos: foil[0].mocap },
+            actions: foil_actions,
+            target: target_of(&final_obs),
+        });
     }
 
     // Simulate, in parallel over windows.
     let model = sim::load_model(task.n_cubes).map_err(|e| ValidateError::Config(e.to_string()))?;
     let bar = indicatif::ProgressBar::new(windows.len() as u64);
-    bar.set_style(indicatif::ProgressStyle::with_template("validate {bar:30} {pos}/{len} windows  {per_sec}  eta {eta}").expect("template"));
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("validate {bar:30} {pos}/{len} windows  {per_sec}  eta {eta}")
+            .expect("template"),
+    );
     let logliks: Vec<f64> = windows
         .par_iter()
         .map_init(
@@ -353,12 +420,29 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
             Field::new("window", DataType::UInt64, false),
             Field::new("loglik", DataType::Float64, false),
         ])
-        .with_metadata(caiac_schemas::transitions::table_metadata("validation", spec, &format!("validate:counterfactuals={}:sample={}:rollouts={}:noise={}:seed={}", cfg.counterfactuals.display(), cfg.sample, cfg.rollouts, cfg.action_noise, cfg.seed))),
+        .with_metadata(caiac_schemas::transitions::table_metadata(
+            "validation",
+            spec,
+            &format!(
+                "validate:counterfactuals={}:sample={}:rollouts={}:noise={}:seed={}",
+                cfg.counterfactuals.display(),
+                cfg.sample,
+                cfg.rollouts,
+                cfg.action_noise,
+                cfg.seed
+            ),
+        )),
     );
     let cols: Vec<ArrayRef> = vec![
         Arc::new(UInt64Array::from_iter_values(windows.iter().map(|w| w.episode))),
         Arc::new(UInt32Array::from_iter_values(windows.iter().map(|w| w.t))),
-        Arc::new(DictionaryArray::<Int32Type>::try_new(Int32Array::from_iter_values(windows.iter().map(|w| w.method as i32)), Arc::new(StringArray::from(METHODS.to_vec()))).expect("keys index the methods")),
+        Arc::new(
+            DictionaryArray::<Int32Type>::try_new(
+                Int32Array::from_iter_values(windows.iter().map(|w| w.method as i32)),
+                Arc::new(StringArray::from(METHODS.to_vec())),
+            )
+            .expect("keys index the methods"),
+        ),
         Arc::new(UInt64Array::from_iter_values(windows.iter().map(|w| w.window))),
         Arc::new(Float64Array::from(logliks.clone())),
     ];
@@ -366,7 +450,9 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
     std::fs::create_dir_all(cfg.out.parent().unwrap_or(Path::new("."))).map_err(io_err(&cfg.out))?;
     let mut writer = TableWriter::create(&cfg.out, "validation", schema, TableOptions::default())?;
     writer.write_episodes(&batch)?;
-    let per_method: Vec<Vec<f64>> = (0..3).map(|m| windows.iter().zip(&logliks).filter(|(w, _)| w.method == m).map(|(_, l)| *l).collect()).collect();
+    let per_method: Vec<Vec<f64>> = (0..3)
+        .map(|m| windows.iter().zip(&logliks).filter(|(w, _)| w.method == m).map(|(_, l)| *l).collect())
+        .collect();
     let real_q05 = quantile(&per_method[0], 0.05);
     let methods: Vec<MethodSummary> = METHODS
         .iter()
@@ -386,7 +472,6 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
     writer.finish()?;
     Ok(ValidateSummary { window: k, methods, seconds: started.elapsed().as_secs_f64() })
 }
-
 
 /// Log-density of `x` under the maximum-likelihood Gaussian of `samples` with `ridge` added to
 /// the covariance's diagonal (Cholesky factorization).

@@ -21,10 +21,13 @@
 use super::AugmentError;
 use crate::data::table::{Manifest, TableError, TableOptions, TableWriter, read_file};
 use arrow::array::{
-    Array, ArrayRef, AsArray, FixedSizeListArray, Float32Array, Float64Array, ListBuilder, RecordBatch, StringBuilder, UInt16Array, UInt32Array, UInt32Builder, UInt64Array, UInt64Builder,
+    Array, ArrayRef, AsArray, FixedSizeListArray, Float32Array, Float64Array, ListBuilder, RecordBatch, StringBuilder,
+    UInt16Array, UInt32Array, UInt32Builder, UInt64Array, UInt64Builder,
 };
 use arrow::compute::{cast, take};
-use arrow::datatypes::{DataType, Field, Float32Type, Float64Type, Schema, SchemaRef, UInt16Type, UInt32Type, UInt64Type};
+use arrow::datatypes::{
+    DataType, Field, Float32Type, Float64Type, Schema, SchemaRef, UInt16Type, UInt32Type, UInt64Type,
+};
 use caiac_schemas::EnvSpec;
 use caiac_schemas::env::Slice;
 use caiac_schemas::transitions as tcols;
@@ -70,7 +73,9 @@ fn state_columns(spec: &EnvSpec, has_sim: bool) -> Result<Vec<(&'static str, Vec
     let obs: Vec<Slice> = objects.iter().map(|e| e.obs).collect();
     let mut cols = vec![(tcols::OBS, obs.clone()), (tcols::NEXT_OBS, obs)];
     if has_sim {
-        let get = |f: fn(&caiac_schemas::env::Entity) -> Option<Slice>, what: &str| -> Result<Vec<Slice>, AugmentError> {
+        let get = |f: fn(&caiac_schemas::env::Entity) -> Option<Slice>,
+                   what: &str|
+         -> Result<Vec<Slice>, AugmentError> {
             objects
                 .iter()
                 .map(|e| {
@@ -103,7 +108,8 @@ struct RowIndex<'a> {
 
 impl<'a> RowIndex<'a> {
     fn new(batch: &'a RecordBatch, path: &'a Path) -> RowIndex<'a> {
-        let episodes = batch.column_by_name(tcols::EPISODE).expect("episode column").as_primitive::<UInt64Type>().values();
+        let episodes =
+            batch.column_by_name(tcols::EPISODE).expect("episode column").as_primitive::<UInt64Type>().values();
         let ts = batch.column_by_name(tcols::T).expect("t column").as_primitive::<UInt32Type>().values();
         let mut first_row = HashMap::new();
         for (r, e) in episodes.iter().enumerate() {
@@ -119,7 +125,9 @@ impl<'a> RowIndex<'a> {
             Some(r) if r < ts.len() && ts[r] == t && eps[r] == episode => Ok(r as u32),
             _ => Err(AugmentError::Table(TableError::Invalid {
                 path: path.to_path_buf(),
-                message: format!("episode {episode} has no step t = {t} at the expected row (episodes must be contiguous with t = 0, 1, ...); the swap plan does not match this transitions table, rerun augment"),
+                message: format!(
+                    "episode {episode} has no step t = {t} at the expected row (episodes must be contiguous with t = 0, 1, ...); the swap plan does not match this transitions table, rerun augment"
+                ),
             })),
         }
     }
@@ -166,8 +174,16 @@ pub fn counterfactual_schema(transitions: &Schema, metadata: HashMap<String, Str
     fields.push(Field::new("window", DataType::UInt64, false));
     fields.push(Field::new("step", DataType::UInt32, false));
     fields.push(Field::new("copy", DataType::UInt32, false));
-    fields.push(Field::new("swapped_entities", DataType::List(Arc::new(Field::new("item", DataType::Utf8, true))), false));
-    fields.push(Field::new("donor_episode", DataType::List(Arc::new(Field::new("item", DataType::UInt64, true))), false));
+    fields.push(Field::new(
+        "swapped_entities",
+        DataType::List(Arc::new(Field::new("item", DataType::Utf8, true))),
+        false,
+    ));
+    fields.push(Field::new(
+        "donor_episode",
+        DataType::List(Arc::new(Field::new("item", DataType::UInt64, true))),
+        false,
+    ));
     fields.push(Field::new("donor_t", DataType::List(Arc::new(Field::new("item", DataType::UInt32, true))), false));
     Arc::new(Schema::new(fields).with_metadata(metadata))
 }
@@ -228,8 +244,17 @@ fn read_plan_file(path: &Path, objects: &[String]) -> Result<Vec<Swap>, AugmentE
     );
     (0..b.num_rows())
         .map(|r| {
-            let entity = *ids.get(names.value(r)).ok_or_else(|| invalid(format!("row {r}: entity `{}` is not an object of the env spec; rerun augment", names.value(r))))?;
-            Ok(Swap { episode: ep.value(r), t: t.value(r), copy: copy.value(r), entity, donor_episode: dep.value(r), donor_t: dt.value(r) })
+            let entity = *ids.get(names.value(r)).ok_or_else(|| {
+                invalid(format!("row {r}: entity `{}` is not an object of the env spec; rerun augment", names.value(r)))
+            })?;
+            Ok(Swap {
+                episode: ep.value(r),
+                t: t.value(r),
+                copy: copy.value(r),
+                entity,
+                donor_episode: dep.value(r),
+                donor_t: dt.value(r),
+            })
         })
         .collect()
 }
@@ -295,7 +320,10 @@ pub fn materialize(
     let objects: Vec<String> = spec.objects().map(|e| e.name.clone()).collect();
     let locate = |episode: u64| {
         file_of(manifest, episode).ok_or_else(|| {
-            AugmentError::Config(format!("{}: the swap plan names episode {episode}, which the transitions table does not hold; rerun augment", data.display()))
+            AugmentError::Config(format!(
+                "{}: the swap plan names episode {episode}, which the transitions table does not hold; rerun augment",
+                data.display()
+            ))
         })
     };
     if spill.exists() {
@@ -304,7 +332,10 @@ pub fn materialize(
     std::fs::create_dir_all(spill).map_err(crate::data::table::io_err(spill))?;
     let bar = |len: u64, what: &str| {
         let b = if progress { indicatif::ProgressBar::new(len) } else { indicatif::ProgressBar::hidden() };
-        b.set_style(indicatif::ProgressStyle::with_template(&format!("{what} {{bar:30}} {{pos}}/{{len}} files  eta {{eta}}")).expect("template"));
+        b.set_style(
+            indicatif::ProgressStyle::with_template(&format!("{what} {{bar:30}} {{pos}}/{{len}} files  eta {{eta}}"))
+                .expect("template"),
+        );
         b
     };
     let n_files = manifest.files.len();
@@ -318,17 +349,18 @@ pub fn materialize(
     let mut buckets: Vec<Vec<DonorRequest>> = vec![Vec::new(); n_files];
     let mut bucket_files: Vec<Vec<PathBuf>> = vec![Vec::new(); n_files];
     let mut buffered = 0usize;
-    let flush = |buckets: &mut Vec<Vec<DonorRequest>>, bucket_files: &mut Vec<Vec<PathBuf>>| -> Result<(), AugmentError> {
-        for (d, reqs) in buckets.iter_mut().enumerate() {
-            if !reqs.is_empty() {
-                let path = spill.join(format!("requests-d{d:05}-{:05}.arrow", bucket_files[d].len()));
-                write_spill(&path, &requests_batch(reqs))?;
-                bucket_files[d].push(path);
-                reqs.clear();
+    let flush =
+        |buckets: &mut Vec<Vec<DonorRequest>>, bucket_files: &mut Vec<Vec<PathBuf>>| -> Result<(), AugmentError> {
+            for (d, reqs) in buckets.iter_mut().enumerate() {
+                if !reqs.is_empty() {
+                    let path = spill.join(format!("requests-d{d:05}-{:05}.arrow", bucket_files[d].len()));
+                    write_spill(&path, &requests_batch(reqs))?;
+                    bucket_files[d].push(path);
+                    reqs.clear();
+                }
             }
-        }
-        Ok(())
-    };
+            Ok(())
+        };
     let mut cursor = PlanCursor::new(plan_dir, &plan_manifest, &objects);
     let mut next_window = 0u64;
     for (b, file) in manifest.files.iter().enumerate() {
@@ -339,7 +371,12 @@ pub fn materialize(
         }
         for w in windows_of(&rows) {
             for s in &rows[w.swaps.clone()] {
-                buckets[locate(s.donor_episode)?].push(DonorRequest { window: next_window, entity: s.entity, donor_episode: s.donor_episode, donor_t: s.donor_t });
+                buckets[locate(s.donor_episode)?].push(DonorRequest {
+                    window: next_window,
+                    entity: s.entity,
+                    donor_episode: s.donor_episode,
+                    donor_t: s.donor_t,
+                });
                 buffered += 1;
             }
             next_window += 1;
@@ -361,17 +398,25 @@ pub fn materialize(
     // Pass 1: donor gather, donor files in parallel. Each donor file is read once (state
     // columns only); the swapped entities' slices of every requested step are gathered and
     // spilled, split by the base file whose counterfactuals need them.
-    let gather_cols: Vec<&str> = [tcols::EPISODE, tcols::T].into_iter().chain(columns.iter().map(|(c, _)| *c)).collect();
+    let gather_cols: Vec<&str> =
+        [tcols::EPISODE, tcols::T].into_iter().chain(columns.iter().map(|(c, _)| *c)).collect();
     // The spill rows: output row, entity, then per state column only the swapped entity's
     // slice (padded to the widest object slice of that column), not the whole row.
     let file_schema = crate::data::table::file_schema(&first_path)?;
-    let widths: Vec<usize> = columns.iter().map(|(_, slices)| slices.iter().map(Slice::len).max().unwrap_or(0)).collect();
+    let widths: Vec<usize> =
+        columns.iter().map(|(_, slices)| slices.iter().map(Slice::len).max().unwrap_or(0)).collect();
     let spill_schema = {
-        let mut fields = vec![Field::new("out_row", DataType::UInt64, false), Field::new("entity", DataType::UInt16, false)];
+        let mut fields =
+            vec![Field::new("out_row", DataType::UInt64, false), Field::new("entity", DataType::UInt16, false)];
         for ((name, _), w) in columns.iter().zip(&widths) {
             let inner = match file_schema.field_with_name(name).map(|f| f.data_type().clone()) {
                 Ok(DataType::FixedSizeList(item, _)) => item.data_type().clone(),
-                _ => return Err(AugmentError::Config(format!("{}: column `{name}` is missing or not a vector", first_path.display()))),
+                _ => {
+                    return Err(AugmentError::Config(format!(
+                        "{}: column `{name}` is missing or not a vector",
+                        first_path.display()
+                    )));
+                }
             };
             fields.push(caiac_schemas::transitions::vector_field(name, inner, *w));
         }
@@ -414,7 +459,8 @@ pub fn materialize(
                     );
                     // One row per (swap, step), in output-row order.
                     let n = reqs.num_rows() * k;
-                    let (mut out_rows, mut rows, mut row_ents) = (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
+                    let (mut out_rows, mut rows, mut row_ents) =
+                        (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
                     for i in 0..reqs.num_rows() {
                         for step in 0..k {
                             out_rows.push(wins[i] * k as u64 + step as u64);
@@ -426,7 +472,9 @@ pub fn materialize(
                     // from them are the same memory.
                     let (out_rows, row_ents) = (UInt64Array::from(out_rows), UInt16Array::from(row_ents));
                     let mut cols: Vec<ArrayRef> = vec![Arc::new(out_rows.clone()), Arc::new(row_ents.clone())];
-                    for (((name, slices), w), field) in columns.iter().zip(&widths).zip(spill_schema.fields().iter().skip(2)) {
+                    for (((name, slices), w), field) in
+                        columns.iter().zip(&widths).zip(spill_schema.fields().iter().skip(2))
+                    {
                         let list = batch.column_by_name(name).expect("projected state column").as_fixed_size_list();
                         cols.push(gather_slices(list, &rows, row_ents.values(), slices, *w, field));
                     }
@@ -504,7 +552,10 @@ pub fn materialize(
                 }
                 // The state columns are copied once, straight from the base rows, into buffers
                 // whose entity slices the donors then overwrite; the other columns are taken.
-                let mut state: Vec<StateColumn> = columns.iter().map(|(name, slices)| StateColumn::gather(&base, name, slices.clone(), &rows)).collect();
+                let mut state: Vec<StateColumn> = columns
+                    .iter()
+                    .map(|(name, slices)| StateColumn::gather(&base, name, slices.clone(), &rows))
+                    .collect();
                 stats.take_seconds += clock.elapsed().as_secs_f64();
                 let row0 = first_window * k as u64;
                 let row_end = row0 + rows.len() as u64;
@@ -637,13 +688,21 @@ impl SpillWriter {
 }
 
 fn spill_write_err(path: &Path, e: arrow::error::ArrowError) -> AugmentError {
-    AugmentError::Table(TableError::Invalid { path: path.to_path_buf(), message: format!("writing the spill file: {e}") })
+    AugmentError::Table(TableError::Invalid {
+        path: path.to_path_buf(),
+        message: format!("writing the spill file: {e}"),
+    })
 }
 
 /// Reads batches `indices` of a spill file.
 fn read_spill_batches(path: &Path, indices: &[usize]) -> Result<Vec<RecordBatch>, AugmentError> {
     let file = std::io::BufReader::new(std::fs::File::open(path).map_err(crate::data::table::io_err(path))?);
-    let invalid = |e: arrow::error::ArrowError| AugmentError::Table(TableError::Invalid { path: path.to_path_buf(), message: format!("reading the spill file: {e}; rerun augment") });
+    let invalid = |e: arrow::error::ArrowError| {
+        AugmentError::Table(TableError::Invalid {
+            path: path.to_path_buf(),
+            message: format!("reading the spill file: {e}; rerun augment"),
+        })
+    };
     let mut reader = arrow_ipc::reader::FileReader::try_new(file, None).map_err(invalid)?;
     let mut out = Vec::with_capacity(indices.len());
     for &i in indices {
@@ -688,7 +747,9 @@ impl StateColumn {
         let dim = list.value_length() as usize;
         let off = list.offset() * dim;
         let values = match list.value_type() {
-            DataType::Float32 => Values::F32(go(&list.values().as_primitive::<Float32Type>().values()[off..], dim, rows)),
+            DataType::Float32 => {
+                Values::F32(go(&list.values().as_primitive::<Float32Type>().values()[off..], dim, rows))
+            }
             _ => Values::F64(go(&list.values().as_primitive::<Float64Type>().values()[off..], dim, rows)),
         };
         StateColumn { name, dim, slices, values }
@@ -727,7 +788,16 @@ impl StateColumn {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn splice<T: Copy>(dst: &mut [T], src: &[T], dim: usize, width: usize, slices: &[Slice], out_rows: &UInt64Array, ents: &UInt16Array, row0: u64) {
+fn splice<T: Copy>(
+    dst: &mut [T],
+    src: &[T],
+    dim: usize,
+    width: usize,
+    slices: &[Slice],
+    out_rows: &UInt64Array,
+    ents: &UInt16Array,
+    row0: u64,
+) {
     for i in 0..out_rows.len() {
         let r = (out_rows.value(i) - row0) as usize;
         let s = slices[ents.value(i) as usize];
@@ -736,8 +806,22 @@ fn splice<T: Copy>(dst: &mut [T], src: &[T], dim: usize, width: usize, slices: &
 }
 
 /// Entity `ents[i]`'s slice of row `rows[i]` of `list`, at offset 0 of a `width`-wide row.
-fn gather_slices(list: &FixedSizeListArray, rows: &[u32], ents: &[u16], slices: &[Slice], width: usize, field: &Field) -> ArrayRef {
-    fn go<T: Copy + Default>(src: &[T], dim: usize, rows: &[u32], ents: &[u16], slices: &[Slice], width: usize) -> Vec<T> {
+fn gather_slices(
+    list: &FixedSizeListArray,
+    rows: &[u32],
+    ents: &[u16],
+    slices: &[Slice],
+    width: usize,
+    field: &Field,
+) -> ArrayRef {
+    fn go<T: Copy + Default>(
+        src: &[T],
+        dim: usize,
+        rows: &[u32],
+        ents: &[u16],
+        slices: &[Slice],
+        width: usize,
+    ) -> Vec<T> {
         let mut out = vec![T::default(); rows.len() * width];
         for (i, (&r, &e)) in rows.iter().zip(ents).enumerate() {
             let s = slices[e as usize];
@@ -753,8 +837,22 @@ fn gather_slices(list: &FixedSizeListArray, rows: &[u32], ents: &[u16], slices: 
         _ => unreachable!("spill state columns are fixed-size lists"),
     };
     let values: ArrayRef = match list.value_type() {
-        DataType::Float32 => Arc::new(Float32Array::from(go(&list.values().as_primitive::<Float32Type>().values()[off..], dim, rows, ents, slices, width))),
-        _ => Arc::new(Float64Array::from(go(&list.values().as_primitive::<Float64Type>().values()[off..], dim, rows, ents, slices, width))),
+        DataType::Float32 => Arc::new(Float32Array::from(go(
+            &list.values().as_primitive::<Float32Type>().values()[off..],
+            dim,
+            rows,
+            ents,
+            slices,
+            width,
+        ))),
+        _ => Arc::new(Float64Array::from(go(
+            &list.values().as_primitive::<Float64Type>().values()[off..],
+            dim,
+            rows,
+            ents,
+            slices,
+            width,
+        ))),
     };
     Arc::new(FixedSizeListArray::new(item, width as i32, values, None))
 }
@@ -776,7 +874,9 @@ fn recompute_goals(spec: &EnvSpec, batch: RecordBatch) -> Result<RecordBatch, ar
     let dv = &desired.values().as_primitive::<Float32Type>().values()[desired.offset() * g..];
     let old_reward = batch.column_by_name(tcols::REWARD).expect("reward").as_primitive::<Float32Type>();
     let reward: Float32Array = (0..batch.num_rows())
-        .map(|r| spec.reward(&next_achieved[r * g..(r + 1) * g], &dv[r * g..(r + 1) * g]).unwrap_or(old_reward.value(r)))
+        .map(|r| {
+            spec.reward(&next_achieved[r * g..(r + 1) * g], &dv[r * g..(r + 1) * g]).unwrap_or(old_reward.value(r))
+        })
         .collect::<Vec<f32>>()
         .into();
     let list = |name: &str, v: Vec<f32>| -> ArrayRef {

@@ -152,7 +152,9 @@ impl AugmentConfig {
 /// What to do when the plan's SQL ran out of its memory pool.
 fn memory_hint(e: &datafusion::error::DataFusionError) -> &'static str {
     match e.find_root() {
-        datafusion::error::DataFusionError::ResourcesExhausted(_) => "\nThe plan's SQL ran out of its memory limit: raise it (`[augment] memory_mib` in the job file, `--memory-mib` for `caiac augment`).",
+        datafusion::error::DataFusionError::ResourcesExhausted(_) => {
+            "\nThe plan's SQL ran out of its memory limit: raise it (`[augment] memory_mib` in the job file, `--memory-mib` for `caiac augment`)."
+        }
         _ => "",
     }
 }
@@ -269,7 +271,11 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
     let params = cfg.params(spec);
 
     // Metadata shared by both tables: the parameters and the inputs' content hashes.
-    let mut meta = caiac_schemas::transitions::table_metadata(SWAP_PLAN, spec, &format!("augment:data={}:influence={}", cfg.data.display(), cfg.influence.display()));
+    let mut meta = caiac_schemas::transitions::table_metadata(
+        SWAP_PLAN,
+        spec,
+        &format!("augment:data={}:influence={}", cfg.data.display(), cfg.influence.display()),
+    );
     meta.insert("caiac.augment.window".into(), params.window.to_string());
     meta.insert("caiac.augment.stride".into(), params.stride.to_string());
     meta.insert("caiac.augment.copies".into(), params.copies.to_string());
@@ -289,7 +295,18 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
     meta.insert(caiac_schemas::metadata::TABLE.into(), COUNTERFACTUALS.into());
     let schema = materialize::counterfactual_schema(&input_schema, meta);
     let spill = cfg.out.join(".counterfactuals.spill");
-    let stats = materialize::materialize(spec, &cfg.data, &data, &plan_dir, params.window, &cfg.out.join(COUNTERFACTUALS), &spill, schema, cfg.table(), cfg.progress)?;
+    let stats = materialize::materialize(
+        spec,
+        &cfg.data,
+        &data,
+        &plan_dir,
+        params.window,
+        &cfg.out.join(COUNTERFACTUALS),
+        &spill,
+        schema,
+        cfg.table(),
+        cfg.progress,
+    )?;
     Ok(AugmentSummary {
         base_windows,
         entities,
@@ -306,8 +323,15 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
 /// Runs the plan queries in DataFusion and streams the plan rows into the swap plan table at
 /// `dir` (with the per-entity counts in its manifest stats); returns the number of swaps, the
 /// per-entity counts and the number of base windows.
-fn query_plan(cfg: &AugmentConfig, params: &PlanParams, manifest: &Manifest, dir: &Path, meta: std::collections::HashMap<String, String>) -> Result<(u64, Vec<EntityCounts>, u64, f64), AugmentError> {
-    let (data, influence, memory_limit, params, dir, options) = (cfg.data.clone(), cfg.influence.clone(), cfg.memory_limit(), params.clone(), dir.to_path_buf(), cfg.table());
+fn query_plan(
+    cfg: &AugmentConfig,
+    params: &PlanParams,
+    manifest: &Manifest,
+    dir: &Path,
+    meta: std::collections::HashMap<String, String>,
+) -> Result<(u64, Vec<EntityCounts>, u64, f64), AugmentError> {
+    let (data, influence, memory_limit, params, dir, options) =
+        (cfg.data.clone(), cfg.influence.clone(), cfg.memory_limit(), params.clone(), dir.to_path_buf(), cfg.table());
     // Blocks of consecutive base files whose candidates stay under the block size.
     let per_row = (params.copies as u64 * params.objects.len() as u64).div_ceil(params.stride as u64).max(1);
     let block_size = cfg.plan_block_candidates.unwrap_or_else(|| plan_block_for(cfg.memory_limit())).max(1);
@@ -349,7 +373,14 @@ fn query_plan(cfg: &AugmentConfig, params: &PlanParams, manifest: &Manifest, dir
             for (i, &(lo, hi, _)) in blocks.iter().enumerate() {
                 let file = pool_dir.join(format!("part-{i:05}.parquet"));
                 let sql = plan::pool_part_sql(params, (lo, hi), &offsets);
-                ctx.sql(&sql).await?.write_parquet(file.to_str().expect("utf-8 path"), datafusion::dataframe::DataFrameWriteOptions::new().with_single_file_output(true), None).await?;
+                ctx.sql(&sql)
+                    .await?
+                    .write_parquet(
+                        file.to_str().expect("utf-8 path"),
+                        datafusion::dataframe::DataFrameWriteOptions::new().with_single_file_output(true),
+                        None,
+                    )
+                    .await?;
                 let ids = crate::data::table::read_file(&file, Some(&["entity_id"]))?;
                 let ids = cast(ids.column(0), &DataType::UInt64)?;
                 for &id in ids.as_primitive::<UInt64Type>().values() {
@@ -358,12 +389,23 @@ fn query_plan(cfg: &AugmentConfig, params: &PlanParams, manifest: &Manifest, dir
             }
             crate::data::sql::register(&ctx, "donor_pool", &pool_dir).await?;
             let sizes: Vec<(usize, u64)> = offsets.iter().copied().enumerate().filter(|&(_, n)| n > 0).collect();
-            let queries = blocks.iter().map(|&(lo, hi, _)| plan::Block { pool_table: Some("donor_pool".into()), pool_sizes: sizes.clone(), episodes: Some((lo, hi)) }).collect();
+            let queries = blocks
+                .iter()
+                .map(|&(lo, hi, _)| plan::Block {
+                    pool_table: Some("donor_pool".into()),
+                    pool_sizes: sizes.clone(),
+                    episodes: Some((lo, hi)),
+                })
+                .collect();
             pool_sizes = Some(sizes);
             queries
         };
         let mut swaps = 0u64;
-        let mut counts: Vec<EntityCounts> = params.objects.iter().map(|n| EntityCounts { entity: n.clone(), pool_size: 0, candidates: 0, without_donor: 0 }).collect();
+        let mut counts: Vec<EntityCounts> = params
+            .objects
+            .iter()
+            .map(|n| EntityCounts { entity: n.clone(), pool_size: 0, candidates: 0, without_donor: 0 })
+            .collect();
         for block in &queries {
             let mut stream = ctx.sql(&plan::swap_plan_sql(params, block)).await?.execute_stream().await?;
             while let Some(b) = stream.next().await {
@@ -393,7 +435,10 @@ fn query_plan(cfg: &AugmentConfig, params: &PlanParams, manifest: &Manifest, dir
                     col(0, &DataType::UInt64)?,
                     col(1, &DataType::UInt32)?,
                     col(2, &DataType::UInt32)?,
-                    Arc::new(DictionaryArray::<Int32Type>::try_new(keys.as_primitive::<Int32Type>().clone(), names.clone())?),
+                    Arc::new(DictionaryArray::<Int32Type>::try_new(
+                        keys.as_primitive::<Int32Type>().clone(),
+                        names.clone(),
+                    )?),
                     col(4, &DataType::UInt64)?,
                     col(5, &DataType::UInt32)?,
                 ];
@@ -421,7 +466,10 @@ fn query_plan(cfg: &AugmentConfig, params: &PlanParams, manifest: &Manifest, dir
                 let names = cast(b.column(0), &DataType::Utf8)?;
                 let pool = cast(b.column(1), &DataType::UInt64)?;
                 for r in 0..b.num_rows() {
-                    let c = counts.iter_mut().find(|c| c.entity == names.as_string::<i32>().value(r)).expect("entity from the plan");
+                    let c = counts
+                        .iter_mut()
+                        .find(|c| c.entity == names.as_string::<i32>().value(r))
+                        .expect("entity from the plan");
                     c.pool_size = pool.as_primitive::<UInt64Type>().value(r);
                 }
             }

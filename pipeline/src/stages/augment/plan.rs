@@ -48,7 +48,9 @@ pub fn mix(seed: u64, tag: i64, keys: &[u64]) -> i64 {
 /// chain of nested subqueries over `from` so that each round refers to the previous one by
 /// name. Returns a `SELECT *, ... AS {out}` query.
 pub fn sql_mix(from: &str, out: &str, seed: u64, tag: i64, keys: &[&str]) -> String {
-    let round = |h: &str, x: &str| format!("(((({h}) | (({x}) & {MASK31})) - (({h}) & (({x}) & {MASK31}))) * {MUL}) % {MODULUS}");
+    let round = |h: &str, x: &str| {
+        format!("(((({h}) | (({x}) & {MASK31})) - (({h}) & (({x}) & {MASK31}))) * {MUL}) % {MODULUS}")
+    };
     let seed_lo = (seed & MASK31 as u64) as i64;
     let seed_hi = (seed >> 31) as i64;
     let h0 = round(&round(&seed_lo.to_string(), &seed_hi.to_string()), &tag.to_string());
@@ -167,7 +169,9 @@ fn base_windows_sql(p: &PlanParams, episodes: Option<(u64, u64)>) -> String {
 pub fn draws_sql(p: &PlanParams, block: &Block) -> String {
     // A block's base windows only look up their own pool rows: the lookup's hash table holds
     // the block's share of the pool, not all of it.
-    let own_pool = block.episodes.map_or("pool".to_string(), |(lo, hi)| format!("(SELECT * FROM pool WHERE episode BETWEEN {lo} AND {hi})"));
+    let own_pool = block
+        .episodes
+        .map_or("pool".to_string(), |(lo, hi)| format!("(SELECT * FROM pool WHERE episode BETWEEN {lo} AND {hi})"));
     let keep_hash = sql_mix(
         &format!(
             "SELECT b.episode, b.t, c.copy, u.entity_id, u.slot AS own_slot, u.pool_size FROM copies c \
@@ -183,7 +187,13 @@ pub fn draws_sql(p: &PlanParams, block: &Block) -> String {
     } else {
         format!("keep_h % {} < {}", KEEP_SCALE as i64, (p.swap_prob * KEEP_SCALE).round() as i64)
     };
-    let draw_hash = sql_mix("SELECT episode, t, copy, entity_id, own_slot, pool_size FROM candidates", "draw_h", p.seed, 2, &["episode", "t", "copy", "entity_id"]);
+    let draw_hash = sql_mix(
+        "SELECT episode, t, copy, entity_id, own_slot, pool_size FROM candidates",
+        "draw_h",
+        p.seed,
+        2,
+        &["episode", "t", "copy", "entity_id"],
+    );
     format!(
         "{windowed},
 {pool},
@@ -311,7 +321,15 @@ mod tests {
     fn mix_stays_in_range_and_depends_on_every_key() {
         let base = mix(7, 2, &[10, 3, 0, 1]);
         assert!((0..MODULUS).contains(&base));
-        for changed in [mix(8, 2, &[10, 3, 0, 1]), mix(7, 1, &[10, 3, 0, 1]), mix(7, 2, &[11, 3, 0, 1]), mix(7, 2, &[10, 4, 0, 1]), mix(7, 2, &[10, 3, 1, 1]), mix(7, 2, &[10, 3, 0, 0]), mix(7, 2, &[10 + (1 << 31), 3, 0, 1])] {
+        for changed in [
+            mix(8, 2, &[10, 3, 0, 1]),
+            mix(7, 1, &[10, 3, 0, 1]),
+            mix(7, 2, &[11, 3, 0, 1]),
+            mix(7, 2, &[10, 4, 0, 1]),
+            mix(7, 2, &[10, 3, 1, 1]),
+            mix(7, 2, &[10, 3, 0, 0]),
+            mix(7, 2, &[10 + (1 << 31), 3, 0, 1]),
+        ] {
             assert_ne!(changed, base);
         }
     }

@@ -34,7 +34,16 @@ fn case() -> impl Strategy<Value = Case> {
         prop_oneof![Just(1.0), Just(0.5)],
         any::<u64>(),
     )
-        .prop_map(|(lengths, controlled_prob, data_seed, window, stride, copies, swap_prob, seed)| Case { lengths, controlled_prob, data_seed, window, stride, copies, swap_prob, seed })
+        .prop_map(|(lengths, controlled_prob, data_seed, window, stride, copies, swap_prob, seed)| Case {
+            lengths,
+            controlled_prob,
+            data_seed,
+            window,
+            stride,
+            copies,
+            swap_prob,
+            seed,
+        })
 }
 
 struct Data {
@@ -54,7 +63,13 @@ fn write_case(spec: &EnvSpec, c: &Case) -> Data {
     let schema = layout.schema_with_metadata(spec, "test");
     let mut rows = HashMap::new();
     let mut lengths = HashMap::new();
-    let mut w = TableWriter::create(&root.join("transitions"), "transitions", schema.clone(), TableOptions { rows_per_file: 20, rows_per_group: 10 }).unwrap();
+    let mut w = TableWriter::create(
+        &root.join("transitions"),
+        "transitions",
+        schema.clone(),
+        TableOptions { rows_per_file: 20, rows_per_group: 10 },
+    )
+    .unwrap();
     for (i, &len) in c.lengths.iter().enumerate() {
         let episode = 3 * i as u64 + 1; // ids need not be contiguous
         let ep = random_episode(&layout, episode, len, &mut rng);
@@ -66,10 +81,24 @@ fn write_case(spec: &EnvSpec, c: &Case) -> Data {
     }
     w.finish().unwrap();
     // Influence: every entity every step; the agent always controlled.
-    let ischema = crate::data::influence::influence_schema(spec, "test", "model", &crate::data::influence::Theta { value: spec.influence.threshold, source: crate::data::influence::ThetaSource::Spec });
+    let ischema = crate::data::influence::influence_schema(
+        spec,
+        "test",
+        "model",
+        &crate::data::influence::Theta {
+            value: spec.influence.threshold,
+            source: crate::data::influence::ThetaSource::Spec,
+        },
+    );
     let names: Vec<String> = spec.entities.iter().map(|e| e.name.clone()).collect();
     let mut controlled = HashMap::new();
-    let mut w = TableWriter::create(&root.join("influence"), "influence", ischema.clone(), TableOptions { rows_per_file: 60, rows_per_group: 30 }).unwrap();
+    let mut w = TableWriter::create(
+        &root.join("influence"),
+        "influence",
+        ischema.clone(),
+        TableOptions { rows_per_file: 60, rows_per_group: 30 },
+    )
+    .unwrap();
     let mut episodes: Vec<_> = lengths.iter().map(|(e, l)| (*e, *l)).collect();
     episodes.sort();
     for (episode, len) in episodes {
@@ -85,7 +114,10 @@ fn write_case(spec: &EnvSpec, c: &Case) -> Data {
             }
         }
         let cai: Vec<f32> = flags.iter().map(|&c| if c { 1.0 } else { 0.0 }).collect();
-        w.write_episodes(&crate::data::influence::influence_batch(&ischema, &names, &keys, cai.clone(), cai, flags).unwrap()).unwrap();
+        w.write_episodes(
+            &crate::data::influence::influence_batch(&ischema, &names, &keys, cai.clone(), cai, flags).unwrap(),
+        )
+        .unwrap();
     }
     w.finish().unwrap();
     Data { _dir: dir, root, rows, controlled, lengths }
@@ -135,7 +167,9 @@ fn config(data: &Data, c: &Case, seed: u64, out: &str) -> AugmentConfig {
 /// Reference `U_j(t:t+K)` straight from METHOD.md section 4.
 fn uncontrollable_window(d: &Data, episode: u64, t: u32, j: usize, k: u32) -> bool {
     let len = d.lengths[&episode];
-    t + k <= len && (t..t + k).all(|tau| tau + 1 < len && !d.controlled[&(episode, tau, j)] && !d.controlled[&(episode, tau + 1, j)])
+    t + k <= len
+        && (t..t + k)
+            .all(|tau| tau + 1 < len && !d.controlled[&(episode, tau, j)] && !d.controlled[&(episode, tau + 1, j)])
 }
 
 fn fsl_f32(b: &RecordBatch, name: &str, r: usize) -> Vec<f32> {
@@ -172,8 +206,16 @@ fn check(spec: &EnvSpec, d: &Data, c: &Case) -> Result<(), TestCaseError> {
             prop_assert_ne!(name, agent.name.as_str(), "the agent is never swapped");
             let j = objects.iter().position(|o| o.name == name).unwrap();
             prop_assert_eq!(t.value(r) % c.stride, 0, "base windows start every stride steps");
-            prop_assert!(uncontrollable_window(d, ep.value(r), t.value(r), j, c.window), "entity {} is uncontrollable over the base window", name);
-            prop_assert!(uncontrollable_window(d, dep.value(r), dt.value(r), j, c.window), "entity {} is uncontrollable over the donor window", name);
+            prop_assert!(
+                uncontrollable_window(d, ep.value(r), t.value(r), j, c.window),
+                "entity {} is uncontrollable over the base window",
+                name
+            );
+            prop_assert!(
+                uncontrollable_window(d, dep.value(r), dt.value(r), j, c.window),
+                "entity {} is uncontrollable over the donor window",
+                name
+            );
             prop_assert!((dep.value(r), dt.value(r)) != (ep.value(r), t.value(r)), "the donor is another window");
             planned.insert((ep.value(r), t.value(r), copy.value(r), j));
             donors_seen.insert((dep.value(r), dt.value(r), j));
@@ -181,25 +223,57 @@ fn check(spec: &EnvSpec, d: &Data, c: &Case) -> Result<(), TestCaseError> {
     }
     // The summary's counts against the reference: pool sizes always; with P = 1 also the
     // candidates (every qualifying base window, copy and entity) and those without a donor.
-    let base_windows: u64 = d.lengths.values().map(|&len| (0..len).step_by(c.stride as usize).filter(|&t| t + c.window <= len).count() as u64).sum();
+    let base_windows: u64 = d
+        .lengths
+        .values()
+        .map(|&len| (0..len).step_by(c.stride as usize).filter(|&t| t + c.window <= len).count() as u64)
+        .sum();
     prop_assert_eq!(summary.base_windows, base_windows);
     for (j, counts) in summary.entities.iter().enumerate() {
-        let pool: u64 = d.lengths.iter().map(|(&e, &l)| (0..l).filter(|&t| uncontrollable_window(d, e, t, j, c.window)).count() as u64).sum();
+        let pool: u64 = d
+            .lengths
+            .iter()
+            .map(|(&e, &l)| (0..l).filter(|&t| uncontrollable_window(d, e, t, j, c.window)).count() as u64)
+            .sum();
         prop_assert_eq!(counts.pool_size, pool, "pool size of {}", &counts.entity);
         if c.swap_prob >= 1.0 {
-            let own: u64 = d.lengths.iter().map(|(&e, &l)| (0..l).step_by(c.stride as usize).filter(|&t| uncontrollable_window(d, e, t, j, c.window)).count() as u64).sum();
+            let own: u64 = d
+                .lengths
+                .iter()
+                .map(|(&e, &l)| {
+                    (0..l).step_by(c.stride as usize).filter(|&t| uncontrollable_window(d, e, t, j, c.window)).count()
+                        as u64
+                })
+                .sum();
             prop_assert_eq!(counts.candidates, own * c.copies as u64, "candidates of {}", &counts.entity);
-            prop_assert_eq!(counts.without_donor, if pool == 1 { own * c.copies as u64 } else { 0 }, "without donor of {}", &counts.entity);
+            prop_assert_eq!(
+                counts.without_donor,
+                if pool == 1 { own * c.copies as u64 } else { 0 },
+                "without donor of {}",
+                &counts.entity
+            );
         }
     }
     if c.swap_prob >= 1.0 {
         for (&e, &len) in &d.lengths {
             for t in (0..len).step_by(c.stride as usize) {
                 for j in 0..objects.len() {
-                    let pool: usize = d.lengths.iter().map(|(&e2, &l2)| (0..l2).filter(|&t2| uncontrollable_window(d, e2, t2, j, c.window)).count()).sum();
+                    let pool: usize = d
+                        .lengths
+                        .iter()
+                        .map(|(&e2, &l2)| (0..l2).filter(|&t2| uncontrollable_window(d, e2, t2, j, c.window)).count())
+                        .sum();
                     let qualifies = uncontrollable_window(d, e, t, j, c.window) && pool > 1;
                     for copy in 0..c.copies {
-                        prop_assert_eq!(planned.contains(&(e, t, copy, j)), qualifies, "episode {} t {} copy {} entity {}", e, t, copy, j);
+                        prop_assert_eq!(
+                            planned.contains(&(e, t, copy, j)),
+                            qualifies,
+                            "episode {} t {} copy {} entity {}",
+                            e,
+                            t,
+                            copy,
+                            j
+                        );
                     }
                 }
             }
@@ -232,8 +306,16 @@ fn check(spec: &EnvSpec, d: &Data, c: &Case) -> Result<(), TestCaseError> {
                 let donor = (0..names.len()).find(|&i| names.value(i) == ent.name);
                 let src = match donor {
                     Some(i) => {
-                        let (de, dtt) = (deps.as_primitive::<UInt64Type>().value(i), dts.as_primitive::<UInt32Type>().value(i));
-                        prop_assert!(donors_seen.contains(&(de, dtt - s, objects.iter().position(|o| o.name == ent.name).unwrap())), "donor recorded in the plan");
+                        let (de, dtt) =
+                            (deps.as_primitive::<UInt64Type>().value(i), dts.as_primitive::<UInt32Type>().value(i));
+                        prop_assert!(
+                            donors_seen.contains(&(
+                                de,
+                                dtt - s,
+                                objects.iter().position(|o| o.name == ent.name).unwrap()
+                            )),
+                            "donor recorded in the plan"
+                        );
                         &d.rows[&(de, dtt)]
                     }
                     None => base,
@@ -260,7 +342,10 @@ fn check(spec: &EnvSpec, d: &Data, c: &Case) -> Result<(), TestCaseError> {
     let again = config(d, c, c.seed, "again");
     run(spec, &again).unwrap();
     for t in [SWAP_PLAN, COUNTERFACTUALS] {
-        prop_assert_eq!(Manifest::load(&cfg.out.join(t)).unwrap().content_hash(), Manifest::load(&again.out.join(t)).unwrap().content_hash());
+        prop_assert_eq!(
+            Manifest::load(&cfg.out.join(t)).unwrap().content_hash(),
+            Manifest::load(&again.out.join(t)).unwrap().content_hash()
+        );
     }
     // The blocked plan (one query per block of base files, against a spilled pool) gives the
     // same plan rows and counts as the single query.
@@ -287,7 +372,10 @@ fn check(spec: &EnvSpec, d: &Data, c: &Case) -> Result<(), TestCaseError> {
         rows
     };
     prop_assert_eq!(plan_rows(&cfg.out), plan_rows(&blocked.out), "blocked and single-query plans agree");
-    prop_assert_eq!(serde_json::to_value(&summary.entities).unwrap(), serde_json::to_value(&blocked_summary.entities).unwrap());
+    prop_assert_eq!(
+        serde_json::to_value(&summary.entities).unwrap(),
+        serde_json::to_value(&blocked_summary.entities).unwrap()
+    );
     prop_assert_eq!(summary.base_windows, blocked_summary.base_windows);
     prop_assert!(!blocked.out.join(".swap_plan.pool").exists(), "the spilled pool is removed");
     if summary.swaps >= 20 && summary.entities.iter().all(|e| e.pool_size >= 5) {
@@ -316,16 +404,34 @@ proptest! {
 fn a_lone_qualifying_window_has_no_donor_and_is_counted() {
     // One episode; cube0 uncontrollable only at steps 0-1, cube1 never.
     let spec = EnvSpec::builtin("push2").unwrap();
-    let c = Case { lengths: vec![6], controlled_prob: 1.0, data_seed: 1, window: 1, stride: 1, copies: 1, swap_prob: 1.0, seed: 0 };
+    let c = Case {
+        lengths: vec![6],
+        controlled_prob: 1.0,
+        data_seed: 1,
+        window: 1,
+        stride: 1,
+        copies: 1,
+        swap_prob: 1.0,
+        seed: 0,
+    };
     let d = write_case(&spec, &c);
     // Rewrite the influence table: everything controlled except cube0 at t = 0, 1.
-    let ischema = crate::data::influence::influence_schema(&spec, "test", "model", &crate::data::influence::Theta { value: spec.influence.threshold, source: crate::data::influence::ThetaSource::Spec });
+    let ischema = crate::data::influence::influence_schema(
+        &spec,
+        "test",
+        "model",
+        &crate::data::influence::Theta {
+            value: spec.influence.threshold,
+            source: crate::data::influence::ThetaSource::Spec,
+        },
+    );
     let names: Vec<String> = ["agent", "cube0", "cube1"].map(String::from).to_vec();
     let keys: Vec<(u64, u32)> = (0..6u32).map(|t| (1, t)).collect();
     let flags: Vec<bool> = (0..18).map(|r| !(r % 3 == 1 && r / 3 <= 1)).collect();
     let cai: Vec<f32> = flags.iter().map(|&c| c as u8 as f32).collect();
     let batch = crate::data::influence::influence_batch(&ischema, &names, &keys, cai.clone(), cai, flags).unwrap();
-    let mut w = TableWriter::create(&d.root.join("influence"), "influence", ischema.clone(), TableOptions::default()).unwrap();
+    let mut w =
+        TableWriter::create(&d.root.join("influence"), "influence", ischema.clone(), TableOptions::default()).unwrap();
     w.write_episodes(&batch).unwrap();
     w.finish().unwrap();
     let s = run(&spec, &config(&d, &c, 0, "job")).unwrap();
@@ -337,14 +443,33 @@ fn a_lone_qualifying_window_has_no_donor_and_is_counted() {
     assert_eq!((s.swaps, s.counterfactual_windows), (0, 0));
     assert!(d.root.join("job/counterfactuals/manifest.json").exists());
     // The empty table still has a schema for SQL.
-    let b = crate::data::sql::query(&d.root.join("job"), "SELECT count(*) AS n, count(DISTINCT swapped_entities) AS s FROM counterfactuals").unwrap();
+    let b = crate::data::sql::query(
+        &d.root.join("job"),
+        "SELECT count(*) AS n, count(DISTINCT swapped_entities) AS s FROM counterfactuals",
+    )
+    .unwrap();
     assert_eq!(cast(b[0].column(0), &DataType::Int64).unwrap().as_primitive::<Int64Type>().value(0), 0);
 }
 
 #[test]
 fn sql_hash_matches_its_rust_mirror() {
-    let sql = plan::sql_mix("SELECT * FROM (VALUES (5, 7, 1, 0), (4294967296, 0, 2, 1)) AS v(episode, t, copy, entity_id)", "h", 42, 2, &["episode", "t", "copy", "entity_id"]);
-    let batches = crate::data::sql::block_on(async move { datafusion::prelude::SessionContext::new().sql(&format!("SELECT h FROM ({sql})")).await.unwrap().collect().await.unwrap() }).unwrap();
+    let sql = plan::sql_mix(
+        "SELECT * FROM (VALUES (5, 7, 1, 0), (4294967296, 0, 2, 1)) AS v(episode, t, copy, entity_id)",
+        "h",
+        42,
+        2,
+        &["episode", "t", "copy", "entity_id"],
+    );
+    let batches = crate::data::sql::block_on(async move {
+        datafusion::prelude::SessionContext::new()
+            .sql(&format!("SELECT h FROM ({sql})"))
+            .await
+            .unwrap()
+            .collect()
+            .await
+            .unwrap()
+    })
+    .unwrap();
     let h = cast(batches[0].column(0), &DataType::Int64).unwrap();
     let h = h.as_primitive::<Int64Type>();
     assert_eq!(h.value(0), plan::mix(42, 2, &[5, 7, 1, 0]));
@@ -354,7 +479,16 @@ fn sql_hash_matches_its_rust_mirror() {
 #[test]
 fn bad_parameters_name_the_flag() {
     let spec = EnvSpec::builtin("push2").unwrap();
-    let c = Case { lengths: vec![4], controlled_prob: 0.5, data_seed: 1, window: 1, stride: 1, copies: 1, swap_prob: 1.0, seed: 0 };
+    let c = Case {
+        lengths: vec![4],
+        controlled_prob: 0.5,
+        data_seed: 1,
+        window: 1,
+        stride: 1,
+        copies: 1,
+        swap_prob: 1.0,
+        seed: 0,
+    };
     let d = write_case(&spec, &c);
     for (edit, flag) in [
         (Box::new(|c: &mut AugmentConfig| c.window = 0) as Box<dyn Fn(&mut AugmentConfig)>, "--window"),

@@ -34,7 +34,13 @@ pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError
     let has = |k: &str| datasets.iter().any(|d| d == k);
     let need = |k: &str| -> Result<F32Array, InputError> {
         if !has(k) {
-            return Err(loc.err(k, format!("is missing; a D4RL file has datasets observations, actions, rewards, terminals (found: {})", datasets.join(", "))));
+            return Err(loc.err(
+                k,
+                format!(
+                    "is missing; a D4RL file has datasets observations, actions, rewards, terminals (found: {})",
+                    datasets.join(", ")
+                ),
+            ));
         }
         let ds = file.dataset(k).map_err(|e| loc.err(k, format!("cannot open: {e}")))?;
         hdf5util::read_f32(&ds, &loc, k)
@@ -44,12 +50,18 @@ pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError
     let obs = need("observations")?;
     let (n, d) = obs.rows_cols(&loc, "observations", None)?;
     if d != src_dim {
-        return Err(loc.err("observations", format!("has shape {:?}, expected [N, {src_dim}] for env spec `{}`", obs.shape, spec.name)));
+        return Err(loc.err(
+            "observations",
+            format!("has shape {:?}, expected [N, {src_dim}] for env spec `{}`", obs.shape, spec.name),
+        ));
     }
     let actions = need("actions")?;
     let (na, da) = actions.rows_cols(&loc, "actions", None)?;
     if da != spec.action_dim {
-        return Err(loc.err("actions", format!("has shape {:?}, expected [N, {}] for env spec `{}`", actions.shape, spec.action_dim, spec.name)));
+        return Err(loc.err(
+            "actions",
+            format!("has shape {:?}, expected [N, {}] for env spec `{}`", actions.shape, spec.action_dim, spec.name),
+        ));
     }
     let rewards = need("rewards")?;
     let (nr, dr) = rewards.rows_cols(&loc, "rewards", None)?;
@@ -58,7 +70,9 @@ pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError
     }
     let terminals = {
         if !has("terminals") {
-            return Err(loc.err("terminals", "is missing; a D4RL file has datasets observations, actions, rewards, terminals"));
+            return Err(
+                loc.err("terminals", "is missing; a D4RL file has datasets observations, actions, rewards, terminals")
+            );
         }
         let ds = file.dataset("terminals").map_err(|e| loc.err("terminals", format!("cannot open: {e}")))?;
         hdf5util::read_bool(&ds, &loc, "terminals")?.0
@@ -106,7 +120,10 @@ pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError
     };
     for (key, len) in lengths {
         if len != n {
-            return Err(loc.err(key, format!("has {len} rows but observations has {n}; every per-step array needs one row per step")));
+            return Err(loc.err(
+                key,
+                format!("has {len} rows but observations has {n}; every per-step array needs one row per step"),
+            ));
         }
     }
 

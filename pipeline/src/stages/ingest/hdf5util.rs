@@ -44,7 +44,9 @@ pub fn read_f32(ds: &Dataset, loc: &Locator, key: &str) -> Result<F32Array, Inpu
     let read_err = |e: hdf5_reader::error::Error| loc.err(key, format!("cannot read: {e}"));
     let values: Vec<f32> = match ds.dtype() {
         Datatype::FloatingPoint { size: 4, .. } => ds.read_array::<f32>().map_err(read_err)?.iter().copied().collect(),
-        Datatype::FloatingPoint { size: 8, .. } => ds.read_array::<f64>().map_err(read_err)?.iter().map(|&x| x as f32).collect(),
+        Datatype::FloatingPoint { size: 8, .. } => {
+            ds.read_array::<f64>().map_err(read_err)?.iter().map(|&x| x as f32).collect()
+        }
         dt @ (Datatype::FixedPoint { .. } | Datatype::Enum { .. }) => {
             let (size, signed) = int_info(dt).ok_or_else(|| loc.err(key, format!("unsupported datatype {dt:?}")))?;
             let bytes = ds.read_native_bytes().map_err(read_err)?;

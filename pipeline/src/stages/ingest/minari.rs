@@ -26,7 +26,9 @@ const KEYS: ColumnKeys = ColumnKeys {
 };
 
 pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError> {
-    let (dir, h5) = if path.is_dir() { (path.to_path_buf(), path.join("data").join("main_data.hdf5")) } else {
+    let (dir, h5) = if path.is_dir() {
+        (path.to_path_buf(), path.join("data").join("main_data.hdf5"))
+    } else {
         (path.parent().and_then(|p| p.parent()).map(Path::to_path_buf).unwrap_or_default(), path.to_path_buf())
     };
     if !h5.exists() {
@@ -40,8 +42,12 @@ pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError
     // metadata.json is optional; when present it must parse and agree with the file.
     let meta_path = dir.join("metadata.json");
     let metadata: Option<serde_json::Value> = if meta_path.exists() {
-        let text = std::fs::read_to_string(&meta_path)
-            .map_err(|e| InputError { file: meta_path.clone(), key: None, episode: None, message: e.to_string() })?;
+        let text = std::fs::read_to_string(&meta_path).map_err(|e| InputError {
+            file: meta_path.clone(),
+            key: None,
+            episode: None,
+            message: e.to_string(),
+        })?;
         Some(serde_json::from_str(&text).map_err(|e| InputError {
             file: meta_path.clone(),
             key: None,
@@ -59,9 +65,8 @@ pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError
     names.retain(|n| n.starts_with("episode_"));
     let mut ids: Vec<(u64, String)> = Vec::new();
     for name in names {
-        let id = name["episode_".len()..]
-            .parse::<u64>()
-            .map_err(|_| loc.err(&name, "is not named episode_{integer}"))?;
+        let id =
+            name["episode_".len()..].parse::<u64>().map_err(|_| loc.err(&name, "is not named episode_{integer}"))?;
         ids.push((id, name));
     }
     ids.sort();
@@ -127,20 +132,29 @@ fn read_episode(
             let ds = og.dataset(k).map_err(|e| loc.err(&full, format!("cannot open: {e}")))?;
             Ok(Some(hdf5util::read_f32(&ds, loc, &full)?))
         };
-        let obs = sub("observation")?
-            .ok_or_else(|| loc.episode_err(&key("observations/observation"), id, "is missing from the dict observations"))?;
+        let obs = sub("observation")?.ok_or_else(|| {
+            loc.episode_err(&key("observations/observation"), id, "is missing from the dict observations")
+        })?;
         (obs, sub("achieved_goal")?, sub("desired_goal")?)
     } else {
         (dataset("observations")?, None, None)
     };
     let (n_obs, d) = obs.rows_cols(loc, &key("observations"), Some(id))?;
     if d != src_dim {
-        return Err(loc.episode_err(&key("observations"), id, format!("has shape {:?}, expected [T+1, {src_dim}] for env spec `{}`", obs.shape, spec.name)));
+        return Err(loc.episode_err(
+            &key("observations"),
+            id,
+            format!("has shape {:?}, expected [T+1, {src_dim}] for env spec `{}`", obs.shape, spec.name),
+        ));
     }
     let actions = dataset("actions")?;
     let (t, da) = actions.rows_cols(loc, &key("actions"), Some(id))?;
     if da != spec.action_dim {
-        return Err(loc.episode_err(&key("actions"), id, format!("has shape {:?}, expected [T, {}] for env spec `{}`", actions.shape, spec.action_dim, spec.name)));
+        return Err(loc.episode_err(
+            &key("actions"),
+            id,
+            format!("has shape {:?}, expected [T, {}] for env spec `{}`", actions.shape, spec.action_dim, spec.name),
+        ));
     }
     let rewards = dataset("rewards")?;
     let term = {
@@ -152,21 +166,41 @@ fn read_episode(
         a.values.iter().map(|&v| v != 0.0).collect::<Vec<bool>>()
     };
     // Lengths within the episode must agree: T+1 observations for T actions.
-    let mut lengths = vec![("observations", n_obs, t + 1), ("rewards", rewards.values.len(), t), ("terminations", term.len(), t), ("truncations", trunc.len(), t)];
+    let mut lengths = vec![
+        ("observations", n_obs, t + 1),
+        ("rewards", rewards.values.len(), t),
+        ("terminations", term.len(), t),
+        ("truncations", trunc.len(), t),
+    ];
     let g = layout.goal_dim.unwrap_or(0);
     if layout.goal_dim.is_some() {
         let Some(dg) = &dg else {
-            return Err(loc.episode_err(&key("observations/desired_goal"), id, format!("is missing: env spec `{}` has goals, so observations must be a dict with desired_goal", spec.name)));
+            return Err(loc.episode_err(
+                &key("observations/desired_goal"),
+                id,
+                format!(
+                    "is missing: env spec `{}` has goals, so observations must be a dict with desired_goal",
+                    spec.name
+                ),
+            ));
         };
         let (_, gd) = dg.rows_cols(loc, &key("observations/desired_goal"), Some(id))?;
         if gd != g {
-            return Err(loc.episode_err(&key("observations/desired_goal"), id, format!("has shape {:?}, expected [T+1, {g}]", dg.shape)));
+            return Err(loc.episode_err(
+                &key("observations/desired_goal"),
+                id,
+                format!("has shape {:?}, expected [T+1, {g}]", dg.shape),
+            ));
         }
         lengths.push(("observations/desired_goal", dg.shape[0], t + 1));
         if let Some(ag) = &ag {
             let (_, gd) = ag.rows_cols(loc, &key("observations/achieved_goal"), Some(id))?;
             if gd != g {
-                return Err(loc.episode_err(&key("observations/achieved_goal"), id, format!("has shape {:?}, expected [T+1, {g}]", ag.shape)));
+                return Err(loc.episode_err(
+                    &key("observations/achieved_goal"),
+                    id,
+                    format!("has shape {:?}, expected [T+1, {g}]", ag.shape),
+                ));
             }
             lengths.push(("observations/achieved_goal", ag.shape[0], t + 1));
         }

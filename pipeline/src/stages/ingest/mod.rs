@@ -93,7 +93,14 @@ pub struct IngestConfig {
 impl Default for IngestConfig {
     fn default() -> Self {
         let table = TableOptions::default();
-        IngestConfig { input: PathBuf::new(), format: None, out: PathBuf::new(), drop_invalid_episodes: false, rows_per_file: table.rows_per_file, rows_per_group: table.rows_per_group }
+        IngestConfig {
+            input: PathBuf::new(),
+            format: None,
+            out: PathBuf::new(),
+            drop_invalid_episodes: false,
+            rows_per_file: table.rows_per_file,
+            rows_per_group: table.rows_per_group,
+        }
     }
 }
 
@@ -158,7 +165,12 @@ impl Locator {
         InputError { file: self.file.clone(), key: Some(key.to_string()), episode: None, message: message.into() }
     }
     pub fn episode_err(&self, key: &str, episode: u64, message: impl Into<String>) -> InputError {
-        InputError { file: self.file.clone(), key: Some(key.to_string()), episode: Some(episode), message: message.into() }
+        InputError {
+            file: self.file.clone(),
+            key: Some(key.to_string()),
+            episode: Some(episode),
+            message: message.into(),
+        }
     }
     pub fn file_err(&self, message: impl Into<String>) -> InputError {
         InputError { file: self.file.clone(), key: None, episode: None, message: message.into() }
@@ -174,7 +186,12 @@ pub(crate) struct ReadResult {
 
 /// Checks an episode's values: every float finite. Returns the first problem found, naming
 /// the column, step and dim.
-pub(crate) fn check_finite(ep: &Episode, layout: &TransitionsLayout, loc: &Locator, keys: &ColumnKeys) -> Result<(), InputError> {
+pub(crate) fn check_finite(
+    ep: &Episode,
+    layout: &TransitionsLayout,
+    loc: &Locator,
+    keys: &ColumnKeys,
+) -> Result<(), InputError> {
     let g = layout.goal_dim.unwrap_or(0);
     let cols: [(&str, &[f32], usize); 6] = [
         (keys.obs, &ep.obs, layout.obs_dim),
@@ -243,8 +260,12 @@ pub struct IngestSummary {
 pub fn run(spec: &EnvSpec, config: &IngestConfig) -> Result<(Manifest, IngestSummary), IngestError> {
     let format = match config.format {
         Some(f) => f,
-        None => Format::detect(&config.input)
-            .map_err(|m| InputError { file: config.input.clone(), key: None, episode: None, message: m })?,
+        None => Format::detect(&config.input).map_err(|m| InputError {
+            file: config.input.clone(),
+            key: None,
+            episode: None,
+            message: m,
+        })?,
     };
     if !config.input.exists() {
         return Err(InputError {
@@ -268,7 +289,9 @@ pub fn run(spec: &EnvSpec, config: &IngestConfig) -> Result<(Manifest, IngestSum
     let mut dropped = Vec::new();
     for ep in read.episodes {
         match ep {
-            Ok(e) if e.is_empty() => dropped.push(serde_json::json!({"episode": e.episode, "reason": "no transitions"})),
+            Ok(e) if e.is_empty() => {
+                dropped.push(serde_json::json!({"episode": e.episode, "reason": "no transitions"}))
+            }
             Ok(e) => kept.push(e),
             Err(problem) if config.drop_invalid_episodes => {
                 dropped.push(serde_json::json!({"episode": problem.episode, "reason": problem.to_string()}))
@@ -298,8 +321,12 @@ pub fn run(spec: &EnvSpec, config: &IngestConfig) -> Result<(Manifest, IngestSum
         }
     }
     for group in groups {
-        let batch = episodes_to_batch(&layout, &schema, group)
-            .map_err(|m| InputError { file: config.input.clone(), key: None, episode: None, message: m })?;
+        let batch = episodes_to_batch(&layout, &schema, group).map_err(|m| InputError {
+            file: config.input.clone(),
+            key: None,
+            episode: None,
+            message: m,
+        })?;
         writer.write_episodes(&batch)?;
     }
     writer.set_stat("format", serde_json::json!(format));

@@ -13,7 +13,8 @@ use npyz::npz::NpzArchive;
 use npyz::{DType, TypeChar};
 use std::path::Path;
 
-const KEYS: ColumnKeys = ColumnKeys { obs: "o", action: "u", next_obs: "o", reward: "ag", achieved_goal: "ag", desired_goal: "g" };
+const KEYS: ColumnKeys =
+    ColumnKeys { obs: "o", action: "u", next_obs: "o", reward: "ag", achieved_goal: "ag", desired_goal: "g" };
 
 /// A 3-D array (N, T, D) as f32.
 struct Array3 {
@@ -21,11 +22,15 @@ struct Array3 {
     shape: [usize; 3],
 }
 
-fn read_array(npz: &mut NpzArchive<std::io::BufReader<std::fs::File>>, loc: &Locator, key: &str, names: &[String]) -> Result<Array3, InputError> {
-    let arr = npz
-        .by_name(key)
-        .map_err(|e| loc.err(key, format!("cannot read: {e}")))?
-        .ok_or_else(|| loc.err(key, format!("is missing; a CAIAC Fetch .npz has arrays o, ag, g, u (found: {})", names.join(", "))))?;
+fn read_array(
+    npz: &mut NpzArchive<std::io::BufReader<std::fs::File>>,
+    loc: &Locator,
+    key: &str,
+    names: &[String],
+) -> Result<Array3, InputError> {
+    let arr = npz.by_name(key).map_err(|e| loc.err(key, format!("cannot read: {e}")))?.ok_or_else(|| {
+        loc.err(key, format!("is missing; a CAIAC Fetch .npz has arrays o, ag, g, u (found: {})", names.join(", ")))
+    })?;
     let shape: Vec<usize> = arr.shape().iter().map(|&d| d as usize).collect();
     let [n, t, d] = shape[..] else {
         return Err(loc.err(key, format!("has shape {shape:?}, expected 3 dims (episodes, steps, dim)")));
@@ -50,14 +55,19 @@ fn read_array(npz: &mut NpzArchive<std::io::BufReader<std::fs::File>>, loc: &Loc
 
 pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError> {
     let loc = Locator { file: path.to_path_buf() };
-    let mut npz = NpzArchive::open(path).map_err(|e| loc.file_err(format!("cannot open as a NumPy .npz archive: {e}")))?;
+    let mut npz =
+        NpzArchive::open(path).map_err(|e| loc.file_err(format!("cannot open as a NumPy .npz archive: {e}")))?;
     let names: Vec<String> = npz.array_names().map(str::to_owned).collect();
     let layout = TransitionsLayout::for_spec(spec, false);
     let Some(g) = layout.goal_dim else {
-        return Err(loc.file_err(format!("the .npz Fetch layout needs a goal env, but env spec `{}` has no [goal]", spec.name)));
+        return Err(
+            loc.file_err(format!("the .npz Fetch layout needs a goal env, but env spec `{}` has no [goal]", spec.name))
+        );
     };
     if spec.reward.is_none() {
-        return Err(loc.file_err(format!("env spec `{}` has no [reward]; .npz files carry no rewards to keep", spec.name)));
+        return Err(
+            loc.file_err(format!("env spec `{}` has no [reward]; .npz files carry no rewards to keep", spec.name))
+        );
     }
     let o = read_array(&mut npz, &loc, "o", &names)?;
     let ag = read_array(&mut npz, &loc, "ag", &names)?;
@@ -78,7 +88,10 @@ pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError
         if shape != want {
             return Err(loc.err(
                 key,
-                format!("has shape {shape:?}, expected {want:?} (o is (N, T+1, obs) with N = {n}, T = {t}; env spec `{}`)", spec.name),
+                format!(
+                    "has shape {shape:?}, expected {want:?} (o is (N, T+1, obs) with N = {n}, T = {t}; env spec `{}`)",
+                    spec.name
+                ),
             ));
         }
     }
@@ -104,7 +117,13 @@ pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError
             .next_achieved_goal
             .chunks_exact(g)
             .zip(ep.desired_goal.chunks_exact(g))
-            .map(|(a, d)| if a.iter().chain(d).all(|v| v.is_finite()) { spec.reward(a, d).expect("spec has a reward") } else { f32::NAN })
+            .map(|(a, d)| {
+                if a.iter().chain(d).all(|v| v.is_finite()) {
+                    spec.reward(a, d).expect("spec has a reward")
+                } else {
+                    f32::NAN
+                }
+            })
             .collect();
         episodes.push(check_finite(&ep, &layout, &loc, &KEYS).map(|_| ep));
     }

@@ -12,9 +12,9 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 bash "$ROOT/scripts/setup.sh"
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/caiac/target}"
 cd "$ROOT"
-# The dev profile shares its build with the test command and already optimizes the pipeline
-# crate (the numeric work is there, in libtorch and in libmujoco); a separate optimized
-# profile cost a newcomer ~20 min of cold build for datafusion alone.
+# The dev profile shares its build with the test command (one feature set: see the getrandom
+# note in Cargo.toml) and already optimizes the pipeline crate (the numeric work is there, in
+# libtorch and in libmujoco); a separate optimized profile would build every dependency again.
 echo "[demo] building caiac (dev profile, target dir $CARGO_TARGET_DIR)" >&2
 cargo build --locked -p caiac
 CAIAC="$CARGO_TARGET_DIR/debug/caiac"

@@ -20,7 +20,10 @@ fn demo_counterfactuals_are_closer_to_real_windows_than_random_swaps() {
     let s: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("report/summary.json")).unwrap()).unwrap();
     let auc = s["influence"]["auc_objects"].as_f64().unwrap();
-    assert!(auc >= 0.9, "CAI detects influence at demo scale: AUC {auc} against the exact oracle (0.971 measured)");
+    assert!(
+        auc >= 0.9,
+        "CAI detects influence at demo scale: AUC {auc} against the exact oracle (docs/BENCHMARKS.md has the measured figure)"
+    );
     let proximity = s["influence"]["auc_proximity"].as_f64().unwrap();
     assert!(
         proximity > 0.9,

@@ -204,7 +204,7 @@ fn bf16_scoring_runs_and_reports_its_distance_from_f32() {
     // bf16x3 keeps about 16 mantissa bits: the same scores up to rounding.
     assert!(max_diff(&e16x3.scores) < 1e-3, "bf16x3 moved CAI by {}", max_diff(&e16x3.scores));
     assert!((e16x3.auc_objects.unwrap() - e32.auc_objects.unwrap()).abs() < 1e-3);
-    // bf16's rounding noise shifts CAI up (see the README) but keeps its ranking.
+    // bf16's rounding noise shifts CAI up (docs/BENCHMARKS.md) but keeps its ranking.
     assert!(
         e16.auc_objects.unwrap() > e32.auc_objects.unwrap() - 0.05,
         "bf16 AUC {:?} vs f32 {:?}",

@@ -69,7 +69,7 @@ pub fn bounded_session(memory_limit: usize) -> Result<SessionContext, datafusion
     // Hash joins build on their left input as the SQL writes it: the swap plan puts the side
     // whose size a block bounds on the left. Statistics-driven swapping had made the donor pool
     // (one row per donor window of the whole dataset) the build side of every block's donor
-    // join, so 8M push transitions exhausted a 1 GiB pool.
+    // join, so large tables exhausted the memory pool.
     config.options_mut().optimizer.join_reordering = false;
     Ok(SessionContext::new_with_config_rt(config, runtime))
 }

@@ -484,16 +484,16 @@ fn close_row_group(open: &mut OpenFile) -> Result<(), parquet::errors::ParquetEr
     Ok(())
 }
 
-/// Parquet writer settings of every table file: zstd level 1 (level 3 took 3.1 s instead of
-/// 2.0 s to write 480k counterfactual rows in `caiac bench augment`), the schema's `caiac.*` metadata as
+/// Parquet writer settings of every table file: zstd level 1 (level 3 was about half again as
+/// slow to write in `caiac bench augment`), the schema's `caiac.*` metadata as
 /// key-value metadata (sorted, so files are byte-identical for identical input), and row
 /// groups ended by the writer on episode boundaries (the row-count limit is only a backstop).
 ///
 /// Floating-point columns (states, actions, goals, scores) are written without a dictionary
 /// and with the BYTE_STREAM_SPLIT encoding: their values are nearly all distinct, so a
 /// dictionary is built, hashed and then abandoned for every column chunk, while splitting the
-/// bytes of each value into streams lets zstd find the shared exponent bytes. Measured with
-/// `caiac bench augment`; see the README.
+/// bytes of each value into streams lets zstd find the shared exponent bytes (measured with
+/// `caiac bench augment`; docs/BENCHMARKS.md).
 pub fn writer_properties(schema: &SchemaRef) -> WriterProperties {
     let mut kv: Vec<_> = schema.metadata().iter().collect();
     kv.sort();

@@ -1,4 +1,4 @@
-//! The causal action influence estimator (METHOD.md section 3), on model outputs.
+//! The causal action influence estimator (docs/METHOD.md section 3), on model outputs.
 //!
 //! For a state `s` and entity `j`, `C_j(s) = I(S'_j ; A | S = s)`. Given the world model's
 //! Gaussians `N_k = N(mu_k, diag v_k)` over the entity's predicted dims for `K` actions

@@ -1,9 +1,9 @@
 //! The scoring forward pass on the CPU, on the GEMMs of the MKL that libtorch's x86-64 build
 //! carries (`libtorch_cpu.so` exports `sgemm_` and `cblas_gemm_bf16bf16f32`).
 //!
-//! Why not libtorch's ops here (measured on push2, 2 cores, `caiac bench score`): the tch
-//! forward reached 42% of the f32 matmul peak, because every op allocates and passes over the
-//! whole `b*K x 256` activation (16 MiB at 256 states) separately (bias, ReLU, copies), and
+//! Why not libtorch's ops here: the tch forward reached well under half of the f32 matmul peak
+//! (`caiac bench score`; figures in docs/BENCHMARKS.md), because every op allocates and passes
+//! over the whole `b*K x 256` activation (16 MiB at 256 states) separately (bias, ReLU, copies), and
 //! libtorch's CPU bf16 matmul rounds its *outputs* to bf16, which is what made bf16 CAI
 //! meaningless. This module instead
 //! - runs the rows in tiles of [`TILE_STATES`] states, so a tile's activations stay in L2;
@@ -17,11 +17,6 @@
 //!   `A W = A_hi W_hi + A_lo W_hi + A_hi W_lo` as one GEMM over a three times longer inner
 //!   dimension, which keeps about 16 mantissa bits. The first layer, the heads, the residual
 //!   and the variance transform stay in f32 in every precision.
-//!
-//! Measured: with `caiac bench score --env push2`, the f32 model at 82-83% of the f32 matmul
-//! peak instead of 42%; with `caiac score --precision P`, push2's 2M transitions in 200 s
-//! (f32), 176 s (bf16x3, same AUC) and 133 s (bf16) instead of 304-316 s (f32 through
-//! libtorch).
 //!
 //! Computes exactly the network of [`crate::engines::world_model::WorldModel`]: `h_1 = relu(W_s s' + b_1 +
 //! W_a a')` on standardized inputs, `h_{i+1} = relu(W_i h_i + b_i)`, `mu = s_D + W_mu h + b_mu`

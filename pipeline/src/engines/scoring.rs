@@ -20,13 +20,10 @@ use tch::{Device, Kind, Tensor};
 /// through libtorch, where `Bf16` runs the hidden layers and heads in bfloat16; `Bf16x3` is
 /// CPU-only (refused on CUDA).
 ///
-/// Measured on push2's 2M transitions with the 100k-step model (`caiac score --precision P`,
-/// release, this 2-core machine): f32 200 s (10.0k transitions/s), ROC AUC 0.9727 against the
-/// exact oracle; bf16x3 176 s (11.4k/s), AUC 0.9727, CAI within 7e-4 of f32 (mean 2e-5); bf16
-/// 133 s (15.0k/s), AUC 0.9608, but CAI shifted up by 0.096 on average (mean 0.115 in f32), so
-/// a threshold calibrated on f32 scores does not carry over.
-/// IEEE f16 is not offered: this CPU has AVX-512 FP16 but no AMX-FP16, and libtorch's f16
-/// matmul peaked at 199 GFLOP/s against f32's 275 (2048^3).
+/// bf16 is the fastest and keeps the ranking but shifts CAI upwards, so a threshold calibrated
+/// on f32 scores does not carry over; bf16x3 keeps f32's AUC (speeds and AUCs per precision are
+/// in docs/BENCHMARKS.md). IEEE f16 is not offered: without AMX-FP16, libtorch's f16 matmul was
+/// slower than f32 on this CPU.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
@@ -302,13 +299,12 @@ pub struct ScoreTimes {
 /// CAI of every entity for many states, in batches of `batch_states`: `states x entities`.
 ///
 /// On the CPU, batches run in parallel on one worker thread per libtorch thread, each running
-/// its batch's forward passes single-threaded and then its estimator. Measured on push2 (2
-/// cores), this beat running each forward pass on MKL's (OpenMP) threads and the estimator on
+/// its batch's forward passes single-threaded and then its estimator. On push2 (2 cores) this
+/// beat running each forward pass on MKL's (OpenMP) threads and the estimator on
 /// rayon's: between the two, libgomp's threads keep spinning (GOMP_SPINCOUNT) and take the
 /// cores from the estimator. On CUDA the batches run one after another (the forward passes on
 /// the GPU, the estimator on rayon). Results do not depend on the number of workers, up to
-/// the rounding differences of MKL's GEMM kernels for different row counts (measured: within
-/// 1e-6).
+/// the rounding differences of MKL's GEMM kernels for different row counts (about 1e-6).
 pub fn score_many(
     net: &ScoringNet,
     card: &ModelCard,

@@ -1,4 +1,4 @@
-//! The Gaussian world model used to estimate causal action influence (METHOD.md section 2).
+//! The Gaussian world model used to estimate causal action influence (docs/METHOD.md section 2).
 //!
 //! `p(s'_D | s, a) = N(mu(s, a), diag v(s, a))` over the predicted dims `D` of every entity
 //! (entities in spec order, each entity's dims in order), predicting *absolute* next values.
@@ -162,8 +162,8 @@ pub struct TrainSettings {
     #[serde(default)]
     pub residual: bool,
     /// Cosine decay of the learning rate to 0 over the run (constant when false, as in the
-    /// reference code). Measured here on 200k push2 transitions, 30k steps: validation NLL
-    /// -62.3 constant vs -80.7 with decay (and batch 1000), CAI ROC AUC 0.77 vs 0.86.
+    /// reference code); decay gave a lower validation NLL and a higher CAI AUC
+    /// (docs/BENCHMARKS.md).
     #[serde(default)]
     pub cosine_lr: bool,
     /// Target standardization of the mean head: `mu = [s_D +] m + sigma * head(h)`, with
@@ -173,7 +173,7 @@ pub struct TrainSettings {
     /// of Adam's steps: with raw targets a resting cube's change (0, to within 0.1 mm) had
     /// to come out of weights trained for metre-scale outputs, and the leftover jitter
     /// across actions read as influence. The variance head stays in raw units (its floor,
-    /// cap and offset are METHOD.md's).
+    /// cap and offset are docs/METHOD.md's).
     #[serde(default)]
     pub standardize_targets: bool,
 }

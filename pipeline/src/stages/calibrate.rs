@@ -1,6 +1,6 @@
 //! Calibrating the CAI threshold theta against the simulator oracle.
 //!
-//! METHOD.md section 3 thresholds the smoothed CAI at theta (the paper's push value is 0.05).
+//! docs/METHOD.md section 3 thresholds the smoothed CAI at theta (the paper's push value is 0.05).
 //! The scale of CAI depends on the trained model: a model whose predicted mean still moves a
 //! little with the action for a cube out of reach gives that cube a CAI floor well above 0.05
 //! and then nearly every step counts as controlled

@@ -5,7 +5,7 @@
 //! `K` different actions drawn uniformly from the action box for one env step each, and for
 //! every entity measure the spread of its predicted dims of `s_{t+1}` across the actions:
 //! `spread_j = max over d in D_j of (max_k x_kd - min_k x_kd)`. The action influences entity
-//! `j` in `s_t` when `spread_j > epsilon`. This is METHOD.md section 6's exact ground truth,
+//! `j` in `s_t` when `spread_j > epsilon`. This is docs/METHOD.md section 6's exact ground truth,
 //! stronger than the paper's 7 cm heuristic; CAI scores are measured against it (ROC AUC).
 //!
 //! The simulator is deterministic given state and action (warm-starting disabled), so an
@@ -17,7 +17,7 @@
 //! row per sampled transition and entity, sorted by (episode, t, entity in spec order).
 //! `distance` is the distance in `s_t` between the agent's and the entity's positions (the
 //! first three observation dims of each entity's slice: grip and cube positions in the Fetch
-//! layouts): the paper's own ground truth was "gripper within 7 cm of the object" (METHOD.md
+//! layouts): the paper's own ground truth was "gripper within 7 cm of the object" (docs/METHOD.md
 //! section 6), so reports give the AUC against that too, for comparison with the paper.
 
 use crate::data::columns::{fixed_size_list, primitive};

@@ -1,4 +1,4 @@
-//! The job report (METHOD.md section 6): `JOB/report/` with `summary.json` (every figure),
+//! The job report (docs/METHOD.md section 6): `JOB/report/` with `summary.json` (every figure),
 //! `index.md`, and SVG plots drawn with plotters.
 //!
 //! - Influence: ROC AUC of CAI against the simulator oracle, and the ROC curve.

@@ -1,6 +1,6 @@
 //! Score: causal action influence per transition and entity into the influence table.
 //!
-//! For every transition's state `s` (METHOD.md section 3):
+//! For every transition's state `s` (docs/METHOD.md section 3):
 //! 1. draw K actions uniformly from the action box, seeded by `(seed, episode, t)`, so a
 //!    state's score does not depend on how the work is partitioned;
 //! 2. run the world model on `(s, a_k)`. The first layer splits into a state part, computed

@@ -1,4 +1,4 @@
-//! Feasibility of counterfactuals in the simulator (METHOD.md section 5): `caiac validate`.
+//! Feasibility of counterfactuals in the simulator (docs/METHOD.md section 5): `caiac validate`.
 //!
 //! Three methods, N windows each, all of the counterfactuals' window length K:
 //! - `caiac`: sampled counterfactual windows;

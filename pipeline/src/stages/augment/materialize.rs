@@ -1,4 +1,4 @@
-//! Materializing counterfactual windows from the swap plan (METHOD.md section 4), with Arrow
+//! Materializing counterfactual windows from the swap plan (docs/METHOD.md section 4), with Arrow
 //! `take` and slice copies on the typed value buffers.
 //!
 //! The swap plan is read back from its table, and the transition data stream through two
@@ -425,7 +425,7 @@ pub fn materialize(
     let pb = bar(n_files as u64, "augment: gather donors");
     // One spill file per donor file, one IPC batch per (request chunk, base file) section:
     // `(base file, batch index)` per section. (A file per section made base files x donor
-    // files x chunks files, 11k for 4M transitions, and creating them dominated the spill time.)
+    // files x chunks files, and creating them dominated the spill time.)
     type Sections = Option<(PathBuf, Vec<(usize, usize)>)>;
     let gathered: Vec<(Sections, MaterializeStats)> = {
         use rayon::prelude::*;
@@ -858,7 +858,7 @@ fn gather_slices(
 }
 
 /// Recomputes `achieved_goal` and `next_achieved_goal` from the (counterfactual) states and the
-/// reward from the next achieved goal and the desired goal (METHOD.md section 4).
+/// reward from the next achieved goal and the desired goal (docs/METHOD.md section 4).
 fn recompute_goals(spec: &EnvSpec, batch: RecordBatch) -> Result<RecordBatch, arrow::error::ArrowError> {
     let schema = batch.schema();
     let g = spec.goal_dim();

@@ -1,4 +1,4 @@
-//! Counterfactual augmentation (METHOD.md section 4): `caiac augment`.
+//! Counterfactual augmentation (docs/METHOD.md section 4): `caiac augment`.
 //!
 //! Two tables come out, in the output (job) directory:
 //! - `swap_plan`: one row per (base window, copy, swapped entity) with its donor window, the
@@ -218,11 +218,9 @@ pub struct AugmentSummary {
 
 pub const SWAP_PLAN: &str = "swap_plan";
 
-/// Candidates one plan query may sort per GiB of `memory_limit`. Measured with 1 GiB on push2
-/// (two objects, kappa 1, `caiac bench augment`): as one query, 4M candidates (2M transitions)
-/// ran but 8M failed to merge the final sort, and 40M (`--copies 10`) failed even in 3 GiB.
-/// In blocks of 1M, 2M transitions plan in 6.1-6.5 s at 1.42 GB peak, against 10.4 s and
-/// 2.2 GB as one query (both with the build sides as written, see [`crate::data::sql::bounded_session`]).
+/// Candidates one plan query may sort per GiB of `memory_limit`: with 1 GiB, a single query over
+/// twice this many candidates failed to merge its final sort, and blocks of this size were also
+/// faster and smaller than one query (`caiac bench augment`; docs/BENCHMARKS.md).
 pub const PLAN_BLOCK_PER_GIB: u64 = 1_000_000;
 
 /// The block size for a memory limit: [`PLAN_BLOCK_PER_GIB`] per GiB, at least 100k.

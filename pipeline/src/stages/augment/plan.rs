@@ -1,4 +1,4 @@
-//! The swap plan in SQL (METHOD.md section 4), run by DataFusion.
+//! The swap plan in SQL (docs/METHOD.md section 4), run by DataFusion.
 //!
 //! Only built-in functions, window functions and equi-joins are used, so the same query runs
 //! unchanged on a distributed DataFusion engine (Ballista). The steps, each a CTE named after
@@ -249,7 +249,7 @@ const SLOT: &str = "CAST(ROW_NUMBER() OVER (PARTITION BY entity_id ORDER BY epis
 /// alone, to be written as one part of the pool table of a blocked plan. `offsets[j]` is the
 /// number of entity `j`'s pool windows in earlier episodes, so the slots match the single
 /// query's. Computing the pool block by block keeps each query's sorts at the size of a block:
-/// as one query over 8M push transitions, the sorts' merges exhausted a 1 GiB pool. (The pool
+/// as one query over a large table, the sorts' merges exhausted the memory pool. (The pool
 /// sizes come from the written parts' row counts; `COUNT(*) OVER (PARTITION BY entity_id)`
 /// would buffer each entity's whole pool.)
 pub fn pool_part_sql(p: &PlanParams, episodes: (u64, u64), offsets: &[u64]) -> String {

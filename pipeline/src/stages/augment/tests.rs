@@ -1,5 +1,5 @@
 //! Property tests of the swap plan and the counterfactuals over random small datasets and
-//! influence tables, checked against an independent reference of METHOD.md section 4.
+//! influence tables, checked against an independent reference of docs/METHOD.md section 4.
 
 use super::*;
 use crate::data::episodes::{Episode, episodes_to_batch, random_episode};
@@ -164,7 +164,7 @@ fn config(data: &Data, c: &Case, seed: u64, out: &str) -> AugmentConfig {
     }
 }
 
-/// Reference `U_j(t:t+K)` straight from METHOD.md section 4.
+/// Reference `U_j(t:t+K)` straight from docs/METHOD.md section 4.
 fn uncontrollable_window(d: &Data, episode: u64, t: u32, j: usize, k: u32) -> bool {
     let len = d.lengths[&episode];
     t + k <= len

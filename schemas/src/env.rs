@@ -1,4 +1,4 @@
-//! Environment specs: the factored state layout of an environment (METHOD.md section 1).
+//! Environment specs: the factored state layout of an environment (docs/METHOD.md section 1).
 //!
 //! A spec is a TOML file under `schemas/envs/`. It names the observation and action
 //! dimensions, the action box, the entities (exactly one agent) with their observation slices,
@@ -113,7 +113,7 @@ pub struct Goal {
     pub achieved: Vec<Slice>,
 }
 
-/// The sparse goal reward of METHOD.md section 1: `0` when every goal part (3 dims each) of the
+/// The sparse goal reward of docs/METHOD.md section 1: `0` when every goal part (3 dims each) of the
 /// achieved goal is within `threshold` (Euclidean) of the desired goal, else `-1`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -128,7 +128,7 @@ fn default_part_dim() -> usize {
     3
 }
 
-/// Per-env CAI settings (METHOD.md section 3, step 7-8).
+/// Per-env CAI settings (docs/METHOD.md section 3, step 7-8).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Influence {
@@ -138,7 +138,7 @@ pub struct Influence {
     pub smoothing_width: usize,
 }
 
-/// Reference world-model settings (METHOD.md section 2).
+/// Reference world-model settings (docs/METHOD.md section 2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelDefaults {
@@ -353,7 +353,7 @@ impl EnvSpec {
                 return Err(bad("reward.threshold".into(), "must be a positive number".into()));
             }
             let gdim = self.goal_dim();
-            if reward.part_dim == 0 || gdim % reward.part_dim != 0 {
+            if reward.part_dim == 0 || !gdim.is_multiple_of(reward.part_dim) {
                 return Err(bad(
                     "reward.part_dim".into(),
                     format!("is {}, expected a divisor of the goal dim {gdim}", reward.part_dim),
@@ -369,7 +369,7 @@ impl EnvSpec {
         if self.model.hidden.is_empty() || self.model.hidden.contains(&0) {
             return Err(bad("model.hidden".into(), "must list positive layer widths".into()));
         }
-        if !(self.model.lr > 0.0) || self.model.batch_size == 0 {
+        if self.model.lr.is_nan() || self.model.lr <= 0.0 || self.model.batch_size == 0 {
             return Err(bad("model".into(), "lr and batch_size must be positive".into()));
         }
         Ok(())

@@ -261,6 +261,8 @@ pub const LANES: usize = 16;
 /// -87 give about 1.6e-38 instead of smaller numbers (they vanish next to the `e^0 = 1` term
 /// that every log-sum-exp here contains).
 #[inline(always)]
+// Not `clamp`: these two compares keep the loop vectorized and pass NaN through unchanged.
+#[allow(clippy::manual_clamp)]
 pub fn exp_nonpositive(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     // Round to nearest by the 1.5 * 2^23 trick (no SSE4.1 `round` on the baseline target).
@@ -283,7 +285,7 @@ pub fn exp_nonpositive(x: f32) -> f32 {
     p = p * r + 8.333_452e-3;
     p = p * r + 4.166_579_6e-2;
     p = p * r + 1.666_666_5e-1;
-    p = p * r + 5.000_000_1e-1;
+    p = p * r + 5e-1;
     let y = p * r * r + r + 1.0;
     // (wrapping: no overflow check, which would keep debug builds from vectorizing this)
     y * f32::from_bits((n_int.wrapping_add(127) as u32) << 23)
@@ -320,7 +322,7 @@ pub fn cai(mu: &[f32], v: &[f32], k: usize, d: usize) -> f64 {
     cai_parts(mu, v, k, d).0
 }
 
-/// 7. Moving average of width `w` over one episode's scores: the window of step `t` is
+/// Step 7: moving average of width `w` over one episode's scores: the window of step `t` is
 /// `t - (w-1)/2 ..= t + w/2` clipped to the episode; edges average only existing neighbours.
 pub fn smooth_episode(x: &[f32], w: usize) -> Vec<f32> {
     let n = x.len();

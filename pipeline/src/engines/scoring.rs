@@ -184,7 +184,7 @@ impl TorchNet {
             // mu = s_D + head(h): the same state term for all K actions of a state.
             let s_d = obs.index_select(1, predicted);
             let d = s_d.size()[1];
-            mu = mu + s_d.unsqueeze(1).expand([b, k, d], false).reshape([b * k, d]);
+            mu += s_d.unsqueeze(1).expand([b, k, d], false).reshape([b * k, d]);
         }
         let v = model::variance(&both.narrow(1, self.out, self.out));
         (mu, v)

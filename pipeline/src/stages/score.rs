@@ -1,15 +1,15 @@
 //! Score: causal action influence per transition and entity into the influence table.
 //!
 //! For every transition's state `s` (docs/METHOD.md section 3):
-//! 1. draw K actions uniformly from the action box, seeded by `(seed, episode, t)`, so a
-//!    state's score does not depend on how the work is partitioned;
-//! 2. run the world model on `(s, a_k)`. The first layer splits into a state part, computed
-//!    once per state, and an action part: `W1 [s; a] + b = (W_s s + b) + W_a a`;
-//! 3-6. compute `C_j(s)` per entity with the fused estimator in [`crate::engines::cai`]. On the CPU,
-//!    batches of states run in parallel, one worker per core, each doing its batch's forward
-//!    passes and estimator single-threaded ([`score_many`]);
-//! 7. smooth each entity's scores over time within each episode (width `w` from the spec);
-//! 8. `controlled = smoothed > theta`.
+//! - step 1: draw K actions uniformly from the action box, seeded by `(seed, episode, t)`, so a
+//!   state's score does not depend on how the work is partitioned;
+//! - step 2: run the world model on `(s, a_k)`. The first layer splits into a state part, computed
+//!   once per state, and an action part: `W1 [s; a] + b = (W_s s + b) + W_a a`;
+//! - steps 3-6: compute `C_j(s)` per entity with the fused estimator in [`crate::engines::cai`]. On the CPU,
+//!   batches of states run in parallel, one worker per core, each doing its batch's forward
+//!   passes and estimator single-threaded ([`score_many`]);
+//! - step 7: smooth each entity's scores over time within each episode (width `w` from the spec);
+//! - step 8: `controlled = smoothed > theta`.
 //!
 //! Partitions: the influence table has one shard per input file (`part-NNNNN.parquet`, same
 //! name as the input file; episodes never span files, so smoothing never needs a neighbour

@@ -157,7 +157,7 @@ fn config(data: &Data, c: &Case, seed: u64, out: &str) -> AugmentConfig {
         seed,
         threshold: None,
         memory_mib: 64,
-        plan_block_candidates: if c.seed % 2 == 0 { Some(40) } else { None },
+        plan_block_candidates: if c.seed.is_multiple_of(2) { Some(40) } else { None },
         rows_per_file: 30,
         rows_per_group: 15,
         progress: false,

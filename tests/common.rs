@@ -79,3 +79,26 @@ pub fn no_leftovers(dir: &Path) -> bool {
     let parent = dir.parent().unwrap();
     !parent.join(format!(".{name}.tmp")).exists() && !parent.join(format!(".{name}.old")).exists()
 }
+
+/// The demo job scaled down to seconds.
+pub fn tiny_job(dir: &Path) -> String {
+    let demo = std::fs::read_to_string(root().join("jobs/push2-demo.toml")).unwrap();
+    let mut out = String::new();
+    for line in demo.lines() {
+        let line = match line.split(" = ").next().unwrap_or("") {
+            "name" => "name = \"tiny\"".to_string(),
+            "dir" => format!("dir = \"{}\"", dir.display()),
+            "episodes" => "episodes = 60".into(),
+            "steps" => "steps = 600".into(),
+            "eval_every" => "eval_every = 200".into(),
+            "actions" if out.contains("[score]") => "actions = 16".into(),
+            "sample" if out.contains("[validate]") => "sample = 40".into(),
+            "sample" => "sample = 400".into(),
+            "rollouts" => "rollouts = 20".into(),
+            _ => line.to_string(),
+        };
+        out.push_str(&line);
+        out.push('\n');
+    }
+    out
+}

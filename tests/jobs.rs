@@ -14,29 +14,6 @@ use std::time::{Duration, Instant};
 /// the same trainings alone (one job per process, as `caiac run` does, is).
 static IN_PROCESS: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
-/// The demo job scaled down to seconds.
-fn tiny_job(dir: &Path) -> String {
-    let demo = std::fs::read_to_string(root().join("jobs/push2-demo.toml")).unwrap();
-    let mut out = String::new();
-    for line in demo.lines() {
-        let line = match line.split(" = ").next().unwrap_or("") {
-            "name" => "name = \"tiny\"".to_string(),
-            "dir" => format!("dir = \"{}\"", dir.display()),
-            "episodes" => "episodes = 60".into(),
-            "steps" => "steps = 600".into(),
-            "eval_every" => "eval_every = 200".into(),
-            "actions" if out.contains("[score]") => "actions = 16".into(),
-            "sample" if out.contains("[validate]") => "sample = 40".into(),
-            "sample" => "sample = 400".into(),
-            "rollouts" => "rollouts = 20".into(),
-            _ => line.to_string(),
-        };
-        out.push_str(&line);
-        out.push('\n');
-    }
-    out
-}
-
 fn write_job(dir: &Path, name: &str, text: &str) -> PathBuf {
     let path = dir.join(name);
     std::fs::write(&path, text).unwrap();
@@ -158,7 +135,7 @@ fn bad_job_files_name_the_key() {
     let good = tiny_job(&tmp.path().join("job"));
     let cases = [
         (good.replace("[augment]\n", "[augment]\nwindw = 3\n"), "windw"),
-        (good.replace("threshold = \"oracle\"", "threshold = \"median\""), "score.threshold"),
+        (good.replace("threshold = \"oracle\"", "threshold = \"median\""), "threshold `median`"),
         (good.replace("episodes = 60", "episodes = 0"), "collect.episodes"),
         (good.replace("env = \"push2\"", "env = \"nope\""), "env"),
         (good.replace("swap_prob = 1.0", "swap_prob = 2.0"), "augment"),

@@ -215,7 +215,7 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
         }
         let logliks = read_logliks(&dir.join("validation"))?;
         plot_logliks(&tmp.join("loglik.svg"), &logliks)?;
-        md += "\n![log-likelihood per method](loglik.svg)\n\n";
+        md += "\nShare of windows at least a given distance below the best log-likelihood (log axis; the tails are where the methods differ):\n\n![log-likelihood per method](loglik.svg)\n\n";
     }
 
     // Support.
@@ -371,54 +371,58 @@ fn plot_episode(path: &Path, episode: u64, series: &[(String, Vec<f32>)], theta:
 
 /// Histogram densities (as lines over 30 bins) of each method's log-likelihoods, clipped to
 /// the 2nd-98th percentile range of all values.
+/// Per method, the share of windows whose final state's log-likelihood lies at least `u` below
+/// the best of all windows, against `u` on a log axis: a density of the log-likelihood is one
+/// spike near the best values and hides the tails, where the methods differ. The dashed line is
+/// the real windows' 5th percentile (the feasibility table's reference).
 fn plot_logliks(path: &Path, logliks: &[(String, Vec<f64>)]) -> Result<(), ReportError> {
     let all: Vec<f64> = logliks.iter().flat_map(|(_, v)| v.iter().copied()).filter(|v| v.is_finite()).collect();
-    if all.is_empty() {
-        return Ok(());
-    }
-    let (lo, hi) = (
-        crate::engines::metrics::quantile(&all, 0.02),
-        crate::engines::metrics::quantile(&all, 0.98).max(crate::engines::metrics::quantile(&all, 0.02) + 1e-9),
-    );
-    let bins = 30;
-    let width = (hi - lo) / bins as f64;
-    let dens: Vec<Vec<f64>> = logliks
-        .iter()
-        .map(|(_, v)| {
-            let mut c = vec![0f64; bins];
-            for &x in v.iter().filter(|x| x.is_finite()) {
-                let b = (((x.clamp(lo, hi) - lo) / width) as usize).min(bins - 1);
-                c[b] += 1.0;
-            }
-            c.iter().map(|n| n / (v.len().max(1) as f64 * width)).collect()
-        })
-        .collect();
-    let ymax = dens.iter().flatten().fold(1e-12f64, |a, &b| a.max(b)) * 1.1;
+    let Some(best) = all.iter().copied().reduce(f64::max) else { return Ok(()) };
+    // Distance below the best, plus 1 so that it is >= 1 on the log axis.
+    let below = |x: f64| best - x + 1.0;
+    let worst = all.iter().map(|&x| below(x)).fold(10.0f64, f64::max) * 1.5;
     let root = SVGBackend::new(path, (640, 360)).into_drawing_area();
     root.fill(&WHITE).map_err(other)?;
     let mut chart = ChartBuilder::on(&root)
-        .caption("log-likelihood of the window's final state", ("sans-serif", 18))
+        .caption("windows at least this far below the best log-likelihood", ("sans-serif", 18))
         .margin(10)
         .x_label_area_size(35)
         .y_label_area_size(55)
-        .build_cartesian_2d(lo..hi, 0f64..ymax)
+        .build_cartesian_2d((1f64..worst).log_scale(), 0f64..1.02f64)
         .map_err(other)?;
     chart
         .configure_mesh()
-        .x_desc("log-likelihood (values outside 2-98% clipped)")
-        .y_desc("density")
+        .x_desc("best log-likelihood - log-likelihood + 1 (log scale)")
+        .y_desc("share of windows")
         .draw()
         .map_err(other)?;
-    for (i, ((name, _), d)) in logliks.iter().zip(&dens).enumerate() {
+    for (i, (name, values)) in logliks.iter().enumerate() {
         let color = COLORS[i % COLORS.len()];
+        let mut u: Vec<f64> = values.iter().map(|&x| if x.is_finite() { below(x) } else { worst }).collect();
+        u.sort_by(f64::total_cmp);
+        let n = u.len().max(1) as f64;
+        // The complementary ECDF: after the k-th smallest distance, (n - k - 1) / n remain.
+        let points =
+            std::iter::once((1.0, 1.0)).chain(u.iter().enumerate().map(|(k, &x)| (x, (n - k as f64 - 1.0) / n)));
         chart
-            .draw_series(LineSeries::new(
-                d.iter().enumerate().map(|(b, &y)| (lo + (b as f64 + 0.5) * width, y)),
-                &color,
-            ))
+            .draw_series(LineSeries::new(points, &color))
             .map_err(other)?
             .label(name.clone())
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], color));
+    }
+    if let Some((_, real)) = logliks.iter().find(|(n, _)| n == "real") {
+        let q05 = crate::engines::metrics::quantile(
+            &real.iter().copied().filter(|x| x.is_finite()).collect::<Vec<_>>(),
+            0.05,
+        );
+        if q05.is_finite() {
+            let x = below(q05);
+            chart
+                .draw_series(DashedLineSeries::new(vec![(x, 0.0), (x, 1.02)], 4, 4, BLACK.into()))
+                .map_err(other)?
+                .label("real 5th percentile")
+                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], BLACK));
+        }
     }
     chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(other)?;
     root.present().map_err(other)

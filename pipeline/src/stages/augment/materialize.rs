@@ -296,7 +296,8 @@ fn requests_batch(reqs: &[DonorRequest]) -> RecordBatch {
 /// Builds the counterfactual table at `out` from the swap plan table at `plan_dir` (sorted by
 /// episode, t, copy, entity). `spill` is a scratch directory, removed afterwards.
 ///
-/// Memory is bounded by the file sizes, not the dataset (see the module doc); at most
+/// The three phases of the module doc, in order: [`index_windows`], [`gather_donors`],
+/// [`splice_counterfactuals`]. Memory is bounded by the file sizes, not the dataset; at most
 /// [`BUCKET_LIMIT`] donor requests are buffered before they are spilled.
 #[allow(clippy::too_many_arguments)]
 pub fn materialize(
@@ -311,67 +312,121 @@ pub fn materialize(
     options: TableOptions,
     progress: bool,
 ) -> Result<MaterializeStats, AugmentError> {
-    let k = window as usize;
-    let plan_manifest = Manifest::load(plan_dir)?;
-    let first_path = data.join(&manifest.files[0].path);
     let has_sim = schema.field_with_name(tcols::QPOS).is_ok();
-    let has_goal = schema.field_with_name(tcols::ACHIEVED_GOAL).is_ok();
-    let columns = state_columns(spec, has_sim)?;
-    let objects: Vec<String> = spec.objects().map(|e| e.name.clone()).collect();
-    let locate = |episode: u64| {
-        file_of(manifest, episode).ok_or_else(|| {
-            AugmentError::Config(format!(
-                "{}: the swap plan names episode {episode}, which the transitions table does not hold; rerun augment",
-                data.display()
-            ))
-        })
+    let run = Run {
+        spec,
+        data,
+        manifest,
+        plan_dir,
+        plan_manifest: Manifest::load(plan_dir)?,
+        k: window as usize,
+        columns: state_columns(spec, has_sim)?,
+        objects: spec.objects().map(|e| e.name.clone()).collect(),
+        spill,
+        progress,
     };
     if spill.exists() {
         std::fs::remove_dir_all(spill).map_err(crate::data::table::io_err(spill))?;
     }
     std::fs::create_dir_all(spill).map_err(crate::data::table::io_err(spill))?;
-    let bar = |len: u64, what: &str| {
-        let b = if progress { indicatif::ProgressBar::new(len) } else { indicatif::ProgressBar::hidden() };
+    let mut stats = MaterializeStats::default();
+    let index = index_windows(&run, &mut stats)?;
+    let spill_files = gather_donors(&run, &index, &mut stats)?;
+    splice_counterfactuals(&run, &index, &spill_files, out, schema, options, &mut stats)?;
+    std::fs::remove_dir_all(spill).map_err(crate::data::table::io_err(spill))?;
+    Ok(stats)
+}
+
+/// What every phase of [`materialize`] reads.
+struct Run<'a> {
+    spec: &'a EnvSpec,
+    data: &'a Path,
+    manifest: &'a Manifest,
+    plan_dir: &'a Path,
+    plan_manifest: Manifest,
+    /// The window length kappa.
+    k: usize,
+    /// The state columns and each object entity's slice of them.
+    columns: Vec<(&'static str, Vec<Slice>)>,
+    objects: Vec<String>,
+    spill: &'a Path,
+    progress: bool,
+}
+
+impl Run<'_> {
+    /// The base file that holds `episode`, or an error when the plan names an episode the
+    /// transitions table does not hold.
+    fn locate(&self, episode: u64) -> Result<usize, AugmentError> {
+        file_of(self.manifest, episode).ok_or_else(|| {
+            AugmentError::Config(format!(
+                "{}: the swap plan names episode {episode}, which the transitions table does not hold; rerun augment",
+                self.data.display()
+            ))
+        })
+    }
+
+    fn bar(&self, len: u64, what: &str) -> indicatif::ProgressBar {
+        let b = if self.progress { indicatif::ProgressBar::new(len) } else { indicatif::ProgressBar::hidden() };
         b.set_style(
             indicatif::ProgressStyle::with_template(&format!("{what} {{bar:30}} {{pos}}/{{len}} files  eta {{eta}}"))
                 .expect("template"),
         );
         b
-    };
-    let n_files = manifest.files.len();
-    let mut stats = MaterializeStats::default();
+    }
 
-    // Pass 0: number the windows in plan order (window ids are the output rows / k), note
-    // each base file's window range, and bucket the swaps by donor file, spilling the buckets
-    // whenever BUCKET_LIMIT requests are buffered.
+    fn plan_cursor(&self) -> PlanCursor<'_> {
+        PlanCursor::new(self.plan_dir, &self.plan_manifest, &self.objects)
+    }
+}
+
+/// Phase 0's result: window numbering and the spilled donor requests.
+struct WindowIndex {
+    /// `window_start[b]`: the first window id of base file `b` (one more entry at the end).
+    window_start: Vec<u64>,
+    /// Per donor file, the spilled request files that name it.
+    request_files: Vec<Vec<PathBuf>>,
+}
+
+impl WindowIndex {
+    /// The base file of window `w`.
+    fn base_of_window(&self, w: u64) -> usize {
+        self.window_start.partition_point(|&s| s <= w) - 1
+    }
+}
+
+/// Phase 0, index: number the windows in plan order (window ids are the output rows / k),
+/// note each base file's window range, and bucket the swaps by donor file, spilling the
+/// buckets whenever [`BUCKET_LIMIT`] requests are buffered.
+fn index_windows(run: &Run, stats: &mut MaterializeStats) -> Result<WindowIndex, AugmentError> {
     let clock = std::time::Instant::now();
+    let n_files = run.manifest.files.len();
     let mut window_start = vec![0u64; n_files + 1];
     let mut buckets: Vec<Vec<DonorRequest>> = vec![Vec::new(); n_files];
-    let mut bucket_files: Vec<Vec<PathBuf>> = vec![Vec::new(); n_files];
+    let mut request_files: Vec<Vec<PathBuf>> = vec![Vec::new(); n_files];
     let mut buffered = 0usize;
     let flush =
-        |buckets: &mut Vec<Vec<DonorRequest>>, bucket_files: &mut Vec<Vec<PathBuf>>| -> Result<(), AugmentError> {
+        |buckets: &mut Vec<Vec<DonorRequest>>, request_files: &mut Vec<Vec<PathBuf>>| -> Result<(), AugmentError> {
             for (d, reqs) in buckets.iter_mut().enumerate() {
                 if !reqs.is_empty() {
-                    let path = spill.join(format!("requests-d{d:05}-{:05}.arrow", bucket_files[d].len()));
+                    let path = run.spill.join(format!("requests-d{d:05}-{:05}.arrow", request_files[d].len()));
                     write_spill(&path, &requests_batch(reqs))?;
-                    bucket_files[d].push(path);
+                    request_files[d].push(path);
                     reqs.clear();
                 }
             }
             Ok(())
         };
-    let mut cursor = PlanCursor::new(plan_dir, &plan_manifest, &objects);
+    let mut cursor = run.plan_cursor();
     let mut next_window = 0u64;
-    for (b, file) in manifest.files.iter().enumerate() {
+    for (b, file) in run.manifest.files.iter().enumerate() {
         window_start[b] = next_window;
         let rows = cursor.take_through(file.last_episode)?;
         if let Some(s) = rows.first().filter(|s| s.episode < file.first_episode) {
-            locate(s.episode)?;
+            run.locate(s.episode)?;
         }
         for w in windows_of(&rows) {
             for s in &rows[w.swaps.clone()] {
-                buckets[locate(s.donor_episode)?].push(DonorRequest {
+                buckets[run.locate(s.donor_episode)?].push(DonorRequest {
                     window: next_window,
                     entity: s.entity,
                     donor_episode: s.donor_episode,
@@ -382,22 +437,29 @@ pub fn materialize(
             next_window += 1;
         }
         if buffered >= BUCKET_LIMIT {
-            flush(&mut buckets, &mut bucket_files)?;
+            flush(&mut buckets, &mut request_files)?;
             buffered = 0;
         }
     }
     window_start[n_files] = next_window;
     if let Some(s) = cursor.take_through(u64::MAX)?.first() {
-        locate(s.episode)?;
+        run.locate(s.episode)?;
     }
-    flush(&mut buckets, &mut bucket_files)?;
-    drop(buckets);
+    flush(&mut buckets, &mut request_files)?;
     stats.index_seconds += clock.elapsed().as_secs_f64();
-    let base_of_window = |w: u64| window_start.partition_point(|&s| s <= w) - 1;
+    Ok(WindowIndex { window_start, request_files })
+}
 
-    // Pass 1: donor gather, donor files in parallel. Each donor file is read once (state
-    // columns only); the swapped entities' slices of every requested step are gathered and
-    // spilled, split by the base file whose counterfactuals need them.
+/// Per base file: the donor spill files holding its sections, and their batch indices.
+type SpillFiles = Vec<Vec<(PathBuf, Vec<usize>)>>;
+
+/// Phase 1, donor gather, donor files in parallel. Each donor file is read once (state columns
+/// only); the swapped entities' slices of every requested step are gathered and spilled,
+/// split by the base file whose counterfactuals need them.
+fn gather_donors(run: &Run, index: &WindowIndex, stats: &mut MaterializeStats) -> Result<SpillFiles, AugmentError> {
+    let (k, columns, data, manifest, spill) = (run.k, &run.columns, run.data, run.manifest, run.spill);
+    let (window_start, n_files) = (&index.window_start, manifest.files.len());
+    let first_path = data.join(&manifest.files[0].path);
     let gather_cols: Vec<&str> =
         [tcols::EPISODE, tcols::T].into_iter().chain(columns.iter().map(|(c, _)| *c)).collect();
     // The spill rows: output row, entity, then per state column only the swapped entity's
@@ -422,14 +484,16 @@ pub fn materialize(
         }
         Arc::new(Schema::new(fields))
     };
-    let pb = bar(n_files as u64, "augment: gather donors");
+    let base_of_window = |w: u64| index.base_of_window(w);
+    let pb = run.bar(n_files as u64, "augment: gather donors");
     // One spill file per donor file, one IPC batch per (request chunk, base file) section:
     // `(base file, batch index)` per section. (A file per section made base files x donor
     // files x chunks files, and creating them dominated the spill time.)
     type Sections = Option<(PathBuf, Vec<(usize, usize)>)>;
     let gathered: Vec<(Sections, MaterializeStats)> = {
         use rayon::prelude::*;
-        bucket_files
+        index
+            .request_files
             .par_iter()
             .enumerate()
             .map(|(d, requests)| -> Result<_, AugmentError> {
@@ -500,8 +564,7 @@ pub fn materialize(
             .collect::<Result<_, _>>()?
     };
     pb.finish_and_clear();
-    // Per base file: the donor spill files holding its sections, and their batch indices.
-    let mut spill_files: Vec<Vec<(PathBuf, Vec<usize>)>> = vec![Vec::new(); n_files];
+    let mut spill_files: SpillFiles = vec![Vec::new(); n_files];
     for (sections, timing) in gathered {
         stats.add_seconds(&timing);
         if let Some((path, sections)) = sections {
@@ -513,21 +576,33 @@ pub fn materialize(
             }
         }
     }
+    Ok(spill_files)
+}
 
-    // Pass 2: splice per base file, in order, in chunks; a writer thread encodes and writes the
-    // previous chunk while the next is spliced.
+/// Phase 2, splice: per base file, in order, in chunks of windows; a writer thread encodes and
+/// writes the previous chunk while the next is spliced.
+fn splice_counterfactuals(
+    run: &Run,
+    index: &WindowIndex,
+    spill_files: &SpillFiles,
+    out: &Path,
+    schema: SchemaRef,
+    options: TableOptions,
+    stats: &mut MaterializeStats,
+) -> Result<(), AugmentError> {
+    let (k, n_files) = (run.k, run.manifest.files.len());
     let writer = TableWriter::create(out, "counterfactuals", schema.clone(), options)?;
-    let pb = bar(n_files as u64, "augment: counterfactuals");
-    let mut cursor = PlanCursor::new(plan_dir, &plan_manifest, &objects);
+    let pb = run.bar(n_files as u64, "augment: counterfactuals");
+    let mut cursor = run.plan_cursor();
     let (mut writer, write_seconds) = writer.write_behind(|tx| -> Result<(), AugmentError> {
-        for (b, file) in manifest.files.iter().enumerate() {
+        for (b, file) in run.manifest.files.iter().enumerate() {
             pb.inc(1);
             let plan = cursor.take_through(file.last_episode)?;
             let windows = windows_of(&plan);
             if windows.is_empty() {
                 continue;
             }
-            let path = data.join(&file.path);
+            let path = run.data.join(&file.path);
             let clock = std::time::Instant::now();
             let base = read_file(&path, None)?;
             stats.read_seconds += clock.elapsed().as_secs_f64();
@@ -537,95 +612,14 @@ pub fn materialize(
                 spilled.extend(read_spill_batches(sp, batches)?);
             }
             stats.spill_seconds += clock.elapsed().as_secs_f64();
-            let index = RowIndex::new(&base, &path);
+            let rows_index = RowIndex::new(&base, &path);
             // Output batches of about two row groups, so that memory does not grow with
             // copies x file size.
             let per_chunk = ((2 * options.rows_per_group) / k).max(1);
             for (chunk_no, chunk) in windows.chunks(per_chunk).enumerate() {
-                let first_window = window_start[b] + (chunk_no * per_chunk) as u64;
-                let clock = std::time::Instant::now();
-                let mut rows = Vec::with_capacity(chunk.len() * k);
-                for win in chunk {
-                    for step in 0..k {
-                        rows.push(index.row(win.episode, win.t + step as u32)?);
-                    }
-                }
-                // The state columns are copied once, straight from the base rows, into buffers
-                // whose entity slices the donors then overwrite; the other columns are taken.
-                let mut state: Vec<StateColumn> = columns
-                    .iter()
-                    .map(|(name, slices)| StateColumn::gather(&base, name, slices.clone(), &rows))
-                    .collect();
-                stats.take_seconds += clock.elapsed().as_secs_f64();
-                let row0 = first_window * k as u64;
-                let row_end = row0 + rows.len() as u64;
-                for all in &spilled {
-                    let clock = std::time::Instant::now();
-                    // Spilled rows are in output-row order: this chunk's are one range.
-                    let out = all.column(0).as_primitive::<UInt64Type>().values();
-                    let (lo, hi) = (out.partition_point(|&r| r < row0), out.partition_point(|&r| r < row_end));
-                    if lo == hi {
-                        continue;
-                    }
-                    let donors = all.slice(lo, hi - lo);
-                    let out_rows = donors.column(0).as_primitive::<UInt64Type>();
-                    let ents = donors.column(1).as_primitive::<UInt16Type>();
-                    for col in state.iter_mut() {
-                        let src = donors.column_by_name(col.name).expect("spill files hold every state column");
-                        col.splice_from(src, out_rows, ents, row0);
-                    }
-                    stats.splice_seconds += clock.elapsed().as_secs_f64();
-                }
-                let clock = std::time::Instant::now();
-                let rows = UInt32Array::from(rows);
-                let mut taken: Vec<ArrayRef> = Vec::with_capacity(base.num_columns());
-                for (field, column) in base.schema().fields().iter().zip(base.columns()) {
-                    taken.push(match state.iter().position(|c| c.name == field.name()) {
-                        Some(i) => state.swap_remove(i).into_array(field),
-                        None => take(column, &rows, None).map_err(arrow_err(&path))?,
-                    });
-                }
-                let mut cf = RecordBatch::try_new(base.schema(), taken).map_err(arrow_err(&path))?;
-                stats.take_seconds += clock.elapsed().as_secs_f64();
-                let clock = std::time::Instant::now();
-                if has_goal {
-                    cf = recompute_goals(spec, cf).map_err(arrow_err(&path))?;
-                }
-                // Provenance columns.
-                let n = chunk.len() * k;
-                let mut window_ids = UInt64Builder::with_capacity(n);
-                let mut steps = UInt32Builder::with_capacity(n);
-                let mut copies = UInt32Builder::with_capacity(n);
-                let mut names = ListBuilder::new(StringBuilder::new());
-                let mut donor_eps = ListBuilder::new(UInt64Builder::new());
-                let mut donor_ts = ListBuilder::new(UInt32Builder::new());
-                for (i, win) in chunk.iter().enumerate() {
-                    for step in 0..k {
-                        window_ids.append_value(first_window + i as u64);
-                        steps.append_value(step as u32);
-                        copies.append_value(win.copy);
-                        for s in &plan[win.swaps.clone()] {
-                            names.values().append_value(&objects[s.entity as usize]);
-                            donor_eps.values().append_value(s.donor_episode);
-                            donor_ts.values().append_value(s.donor_t + step as u32);
-                        }
-                        names.append(true);
-                        donor_eps.append(true);
-                        donor_ts.append(true);
-                    }
-                    stats.swapped_entity_windows += win.swaps.len() as u64;
-                }
-                let mut cols = cf.columns().to_vec();
-                cols.push(Arc::new(window_ids.finish()));
-                cols.push(Arc::new(steps.finish()));
-                cols.push(Arc::new(copies.finish()));
-                cols.push(Arc::new(names.finish()));
-                cols.push(Arc::new(donor_eps.finish()));
-                cols.push(Arc::new(donor_ts.finish()));
-                let out_batch = RecordBatch::try_new(schema.clone(), cols).map_err(arrow_err(&path))?;
-                stats.windows += chunk.len() as u64;
-                stats.rows += n as u64;
-                stats.splice_seconds += clock.elapsed().as_secs_f64();
+                let first_window = index.window_start[b] + (chunk_no * per_chunk) as u64;
+                let out_batch =
+                    splice_chunk(run, &base, &path, &rows_index, &plan, chunk, first_window, &spilled, &schema, stats)?;
                 if tx.send(out_batch).is_err() {
                     // The writer stopped on an error; write_behind reports it.
                     return Ok(());
@@ -640,8 +634,109 @@ pub fn materialize(
     writer.set_stat("swapped_entity_windows", stats.swapped_entity_windows.into());
     writer.finish()?;
     stats.write_seconds = write_seconds + clock.elapsed().as_secs_f64();
-    std::fs::remove_dir_all(spill).map_err(crate::data::table::io_err(spill))?;
-    Ok(stats)
+    Ok(())
+}
+
+/// One chunk of counterfactual windows of base file `base`: the base rows taken, each swapped
+/// entity's slices overwritten with the spilled donor slices, goals and rewards recomputed,
+/// and the provenance columns appended.
+#[allow(clippy::too_many_arguments)]
+fn splice_chunk(
+    run: &Run,
+    base: &RecordBatch,
+    path: &Path,
+    index: &RowIndex,
+    plan: &[Swap],
+    chunk: &[Window],
+    first_window: u64,
+    spilled: &[RecordBatch],
+    schema: &SchemaRef,
+    stats: &mut MaterializeStats,
+) -> Result<RecordBatch, AugmentError> {
+    let (k, columns, objects, spec) = (run.k, &run.columns, &run.objects, run.spec);
+    let has_goal = schema.field_with_name(tcols::ACHIEVED_GOAL).is_ok();
+    let clock = std::time::Instant::now();
+    let mut rows = Vec::with_capacity(chunk.len() * k);
+    for win in chunk {
+        for step in 0..k {
+            rows.push(index.row(win.episode, win.t + step as u32)?);
+        }
+    }
+    // The state columns are copied once, straight from the base rows, into buffers
+    // whose entity slices the donors then overwrite; the other columns are taken.
+    let mut state: Vec<StateColumn> =
+        columns.iter().map(|(name, slices)| StateColumn::gather(base, name, slices.clone(), &rows)).collect();
+    stats.take_seconds += clock.elapsed().as_secs_f64();
+    let row0 = first_window * k as u64;
+    let row_end = row0 + rows.len() as u64;
+    for all in spilled {
+        let clock = std::time::Instant::now();
+        // Spilled rows are in output-row order: this chunk's are one range.
+        let out = all.column(0).as_primitive::<UInt64Type>().values();
+        let (lo, hi) = (out.partition_point(|&r| r < row0), out.partition_point(|&r| r < row_end));
+        if lo == hi {
+            continue;
+        }
+        let donors = all.slice(lo, hi - lo);
+        let out_rows = donors.column(0).as_primitive::<UInt64Type>();
+        let ents = donors.column(1).as_primitive::<UInt16Type>();
+        for col in state.iter_mut() {
+            let src = donors.column_by_name(col.name).expect("spill files hold every state column");
+            col.splice_from(src, out_rows, ents, row0);
+        }
+        stats.splice_seconds += clock.elapsed().as_secs_f64();
+    }
+    let clock = std::time::Instant::now();
+    let rows = UInt32Array::from(rows);
+    let mut taken: Vec<ArrayRef> = Vec::with_capacity(base.num_columns());
+    for (field, column) in base.schema().fields().iter().zip(base.columns()) {
+        taken.push(match state.iter().position(|c| c.name == field.name()) {
+            Some(i) => state.swap_remove(i).into_array(field),
+            None => take(column, &rows, None).map_err(arrow_err(path))?,
+        });
+    }
+    let mut cf = RecordBatch::try_new(base.schema(), taken).map_err(arrow_err(path))?;
+    stats.take_seconds += clock.elapsed().as_secs_f64();
+    let clock = std::time::Instant::now();
+    if has_goal {
+        cf = recompute_goals(spec, cf).map_err(arrow_err(path))?;
+    }
+    // Provenance columns.
+    let n = chunk.len() * k;
+    let mut window_ids = UInt64Builder::with_capacity(n);
+    let mut steps = UInt32Builder::with_capacity(n);
+    let mut copies = UInt32Builder::with_capacity(n);
+    let mut names = ListBuilder::new(StringBuilder::new());
+    let mut donor_eps = ListBuilder::new(UInt64Builder::new());
+    let mut donor_ts = ListBuilder::new(UInt32Builder::new());
+    for (i, win) in chunk.iter().enumerate() {
+        for step in 0..k {
+            window_ids.append_value(first_window + i as u64);
+            steps.append_value(step as u32);
+            copies.append_value(win.copy);
+            for s in &plan[win.swaps.clone()] {
+                names.values().append_value(&objects[s.entity as usize]);
+                donor_eps.values().append_value(s.donor_episode);
+                donor_ts.values().append_value(s.donor_t + step as u32);
+            }
+            names.append(true);
+            donor_eps.append(true);
+            donor_ts.append(true);
+        }
+        stats.swapped_entity_windows += win.swaps.len() as u64;
+    }
+    let mut cols = cf.columns().to_vec();
+    cols.push(Arc::new(window_ids.finish()));
+    cols.push(Arc::new(steps.finish()));
+    cols.push(Arc::new(copies.finish()));
+    cols.push(Arc::new(names.finish()));
+    cols.push(Arc::new(donor_eps.finish()));
+    cols.push(Arc::new(donor_ts.finish()));
+    let out_batch = RecordBatch::try_new(schema.clone(), cols).map_err(arrow_err(path))?;
+    stats.windows += chunk.len() as u64;
+    stats.rows += n as u64;
+    stats.splice_seconds += clock.elapsed().as_secs_f64();
+    Ok(out_batch)
 }
 
 fn arrow_err(path: &Path) -> impl Fn(arrow::error::ArrowError) -> AugmentError + '_ {

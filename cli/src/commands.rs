@@ -181,7 +181,9 @@ fn score(spec: &EnvSpec, config: &score::ScoreConfig) -> Result<(), Failure> {
 fn augment(spec: &EnvSpec, config: &augment::AugmentConfig) -> Result<(), Failure> {
     let s = augment::run(spec, config)?;
     println!(
-        "augment: {} base windows, {} swaps, {} counterfactual windows ({} rows) into {} (plan {:.1} s, materialize {:.1} s)",
+        "augment at theta {} ({:?}): {} base windows, {} swaps, {} counterfactual windows ({} rows) into {} (plan {:.1} s, materialize {:.1} s)",
+        s.theta.value,
+        s.theta.source,
         s.base_windows,
         s.swaps,
         s.counterfactual_windows,

@@ -184,6 +184,7 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
     if let Ok(m) = Manifest::load(&dir.join("counterfactuals")) {
         let plan = Manifest::load(&dir.join("swap_plan")).ok();
         summary["augment"] = json!({
+            "theta": Theta::from_metadata(&m.metadata, &dir.join("counterfactuals")).ok(),
             "counterfactual_rows": m.rows,
             "windows": m.stats.get("windows"),
             "swaps": plan.as_ref().map(|p| p.rows),

@@ -14,6 +14,7 @@ pub mod plan;
 #[cfg(test)]
 mod tests;
 
+use crate::data::influence::{Theta, ThetaSource};
 use crate::data::table::{Manifest, TableError, TableOptions, TableWriter, io_err};
 use arrow::array::{ArrayRef, AsArray, DictionaryArray, RecordBatch, StringArray};
 use arrow::compute::cast;
@@ -202,6 +203,8 @@ pub struct EntityCounts {
 /// What a run produced.
 #[derive(Debug, Clone, Serialize)]
 pub struct AugmentSummary {
+    /// The theta the swaps' uncontrollable windows were decided at.
+    pub theta: Theta,
     pub base_windows: u64,
     pub entities: Vec<EntityCounts>,
     pub swaps: u64,
@@ -267,6 +270,12 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
         )));
     }
     let params = cfg.params(spec);
+    // The theta the plan's `controlled` means: the one score recorded in the influence table,
+    // or the re-threshold asked for with --threshold.
+    let theta = match cfg.threshold {
+        Some(value) => Theta { value, source: ThetaSource::User },
+        None => Theta::from_metadata(&influence.metadata, &cfg.influence)?,
+    };
 
     // Metadata shared by both tables: the parameters and the inputs' content hashes.
     let mut meta = caiac_schemas::transitions::table_metadata(
@@ -280,6 +289,7 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
     meta.insert("caiac.augment.swap_prob".into(), params.swap_prob.to_string());
     meta.insert("caiac.augment.seed".into(), params.seed.to_string());
     meta.insert("caiac.augment.threshold".into(), params.threshold.map_or("controlled".into(), |t| t.to_string()));
+    meta.extend(theta.metadata());
     meta.insert("caiac.augment.data_hash".into(), data.content_hash());
     meta.insert("caiac.augment.influence_hash".into(), influence.content_hash());
     std::fs::create_dir_all(&cfg.out).map_err(io_err(&cfg.out))?;
@@ -306,6 +316,7 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
         cfg.progress,
     )?;
     Ok(AugmentSummary {
+        theta,
         base_windows,
         entities,
         swaps,

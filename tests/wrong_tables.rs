@@ -1,7 +1,174 @@
-//! Every command given a table of the wrong kind (or a path that is not a table) refuses with
-//! exit code 2 and a message naming the table: no panic, no exit 1.
+//! Bad inputs and unsafe outputs, tried as an adversarial user would on a tiny job directory:
+//! every command given a table of the wrong kind refuses with exit code 2 (no panic, no exit
+//! 1); `--out` never deletes what the command did not write; a failed score leaves the old
+//! table whole; readers read exactly the manifest's files; `caiac sql` cannot write.
 
 use caiac_integration_tests::*;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+/// One tiny job, run once per test process: (scratch root, job directory).
+fn job() -> &'static (PathBuf, PathBuf) {
+    static JOB: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
+    JOB.get_or_init(|| {
+        let root_dir = process_tempdir("caiac-wrong-tables-");
+        let job_dir = root_dir.join("job");
+        let job = root_dir.join("tiny.toml");
+        std::fs::write(&job, tiny_job(&job_dir)).unwrap();
+        assert_eq!(caiac(&["run", job.to_str().unwrap()]), 0, "the tiny job runs");
+        (root_dir, job_dir)
+    })
+}
+
+/// SHA-256 of every file under `dir`, by relative path.
+fn snapshot(dir: &Path) -> Vec<(String, String)> {
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir(dir).unwrap().flatten() {
+        let path = entry.path();
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if path.is_dir() {
+            out.extend(snapshot(&path).into_iter().map(|(n, h)| (format!("{name}/{n}"), h)));
+        } else {
+            out.push((name, caiac_pipeline::data::table::sha256_file(&path).unwrap()));
+        }
+    }
+    out.sort();
+    out
+}
+
+fn run(args: &[&dyn AsRef<std::ffi::OsStr>]) -> i32 {
+    let owned: Vec<String> = args.iter().map(|p| p.as_ref().to_string_lossy().into_owned()).collect();
+    caiac(&owned.iter().map(String::as_str).collect::<Vec<_>>())
+}
+
+#[test]
+fn outputs_never_replace_what_the_command_did_not_write() {
+    let (_, job_dir) = job();
+    let scratch = process_tempdir("caiac-outputs-");
+    let t = |name: &str| job_dir.join(name);
+    // A user directory with a file of its own, a regular file, and the job directory.
+    let user = scratch.join("user");
+    std::fs::create_dir_all(&user).unwrap();
+    std::fs::write(user.join("notes.txt"), "mine").unwrap();
+    let file = scratch.join("file.txt");
+    std::fs::write(&file, "mine").unwrap();
+    let before = (snapshot(&user), snapshot(job_dir), std::fs::read(&file).unwrap());
+    let cases: Vec<(&str, i32)> = vec![
+        ("collect into a user directory", run(&[&"collect", &"--env", &"push2", &"--episodes", &"2", &"--out", &user])),
+        ("collect into a regular file", run(&[&"collect", &"--env", &"push2", &"--episodes", &"2", &"--out", &file])),
+        (
+            "train-model into the job directory",
+            run(&[
+                &"train-model",
+                &"--env",
+                &"push2",
+                &"--data",
+                &t("transitions"),
+                &"--out",
+                job_dir,
+                &"--steps",
+                &"5",
+            ]),
+        ),
+        (
+            "train-model into a table",
+            run(&[
+                &"train-model",
+                &"--env",
+                &"push2",
+                &"--data",
+                &t("transitions"),
+                &"--out",
+                &t("oracle"),
+                &"--steps",
+                &"5",
+            ]),
+        ),
+        (
+            "score into its input",
+            run(&[
+                &"score",
+                &"--env",
+                &"push2",
+                &"--model",
+                &t("model"),
+                &"--data",
+                &t("transitions"),
+                &"--out",
+                &t("transitions"),
+            ]),
+        ),
+        (
+            "oracle into the directory holding its input",
+            run(&[&"oracle", &"--env", &"push2", &"--data", &t("transitions"), &"--out", job_dir]),
+        ),
+        (
+            "oracle into the transitions table",
+            run(&[&"oracle", &"--env", &"push2", &"--data", &t("transitions"), &"--out", &t("transitions")]),
+        ),
+    ];
+    let wrong: Vec<String> = cases.iter().filter(|(_, c)| *c != 2).map(|(w, c)| format!("{w}: exit {c}")).collect();
+    assert!(wrong.is_empty(), "expected exit 2:\n{}", wrong.join("\n"));
+    assert_eq!((snapshot(&user), snapshot(job_dir), std::fs::read(&file).unwrap()), before, "nothing was changed");
+}
+
+#[test]
+fn a_failed_score_leaves_the_old_table_whole() {
+    let (_, job_dir) = job();
+    let scratch = process_tempdir("caiac-failed-score-");
+    // A copy of the job's transitions table with its data file missing.
+    let broken = scratch.join("transitions");
+    std::fs::create_dir_all(&broken).unwrap();
+    std::fs::copy(job_dir.join("transitions/manifest.json"), broken.join("manifest.json")).unwrap();
+    // A copy of the complete influence table (the other tests read the job directory).
+    let influence = scratch.join("influence");
+    std::fs::create_dir_all(&influence).unwrap();
+    for entry in std::fs::read_dir(job_dir.join("influence")).unwrap().flatten() {
+        std::fs::copy(entry.path(), influence.join(entry.file_name())).unwrap();
+    }
+    let before = snapshot(&influence);
+    let code = run(&[
+        &"score",
+        &"--env",
+        &"push2",
+        &"--model",
+        &job_dir.join("model"),
+        &"--data",
+        &broken,
+        &"--out",
+        &influence,
+        &"--seed",
+        &"7",
+    ]);
+    assert_eq!(code, 2, "the missing part is the user's to fix");
+    assert_eq!(snapshot(&influence), before, "the complete influence table is untouched");
+}
+
+#[test]
+fn readers_read_exactly_the_manifest_and_sql_cannot_write() {
+    let (_, job_dir) = job();
+    // A copy of the job directory with a stray copy of a part in its transitions table.
+    let copy = process_tempdir("caiac-stray-part-").join("job");
+    std::fs::create_dir_all(copy.join("transitions")).unwrap();
+    for entry in std::fs::read_dir(job_dir.join("transitions")).unwrap().flatten() {
+        std::fs::copy(entry.path(), copy.join("transitions").join(entry.file_name())).unwrap();
+    }
+    std::fs::copy(copy.join("transitions/part-00000.parquet"), copy.join("transitions/part-00004.parquet")).unwrap();
+    let rows = caiac_pipeline::data::table::Manifest::load(&copy.join("transitions")).unwrap().rows;
+    let counted = caiac_pipeline::data::sql::query(&copy, "SELECT count(*) AS n FROM transitions").unwrap();
+    let n = counted[0].column(0).as_any().downcast_ref::<arrow::array::Int64Array>().unwrap().value(0);
+    assert_eq!(n as u64, rows, "the stray part is not read");
+    let before = snapshot(&copy);
+    let target = copy.join("copied.parquet");
+    for query in [
+        "INSERT INTO transitions SELECT * FROM transitions".to_string(),
+        format!("COPY (SELECT 1 AS x) TO '{}'", target.display()),
+        "CREATE TABLE x AS SELECT 1".to_string(),
+    ] {
+        assert_eq!(run(&[&"sql", &"--dir", &copy, &query]), 2, "{query}");
+    }
+    assert_eq!(snapshot(&copy), before, "sql wrote nothing");
+}
 
 fn args(parts: &[&dyn AsRef<std::ffi::OsStr>]) -> Vec<String> {
     parts.iter().map(|p| p.as_ref().to_string_lossy().into_owned()).collect()
@@ -9,11 +176,7 @@ fn args(parts: &[&dyn AsRef<std::ffi::OsStr>]) -> Vec<String> {
 
 #[test]
 fn every_command_refuses_a_table_of_the_wrong_kind() {
-    let root_dir = process_tempdir("caiac-wrong-tables-");
-    let job_dir = root_dir.join("job");
-    let job = root_dir.join("tiny.toml");
-    std::fs::write(&job, tiny_job(&job_dir)).unwrap();
-    assert_eq!(caiac(&["run", job.to_str().unwrap()]), 0, "the tiny job runs");
+    let (root_dir, job_dir) = job();
     let t = |name: &str| job_dir.join(name);
     let out = |name: &str| root_dir.join(name);
     // A job directory whose `transitions` is the influence table.

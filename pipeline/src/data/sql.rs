@@ -2,11 +2,11 @@
 //!
 //! Every subdirectory of the job directory that holds a complete table (a `manifest.json`)
 //! is registered under its directory name: `transitions`, `oracle`, `influence`, and later
-//! `swap_plan` and `counterfactuals`. Only `part-*.parquet` files are read, so temporary
-//! files of an unfinished write and shard sidecars are never seen.
+//! `swap_plan` and `counterfactuals`. Exactly the files the manifest lists are read, so
+//! temporary files, shard sidecars and stray files are never seen. `caiac sql` is read-only.
 
 use arrow::array::RecordBatch;
-use datafusion::prelude::{ParquetReadOptions, SessionContext};
+use datafusion::prelude::SessionContext;
 use std::path::{Path, PathBuf};
 
 #[derive(Debug, thiserror::Error)]
@@ -52,11 +52,31 @@ pub fn job_tables(dir: &Path) -> Result<Vec<(String, PathBuf)>, SqlError> {
     Ok(tables)
 }
 
-/// Registers the table directory `path` as `name`: its `part-*.parquet` files.
+/// Registers the table directory `path` as `name`: exactly the Parquet files its manifest
+/// lists (a stray file in the directory is never read), in manifest order.
 pub async fn register(ctx: &SessionContext, name: &str, path: &Path) -> Result<(), datafusion::error::DataFusionError> {
-    let options = ParquetReadOptions::default().file_extension(".parquet");
-    let url = format!("{}/", path.canonicalize().unwrap_or(path.to_path_buf()).display());
-    ctx.register_parquet(name, &url, options).await
+    let manifest = crate::data::table::Manifest::load(path)
+        .map_err(|e| datafusion::error::DataFusionError::External(Box::new(e)))?;
+    register_files(ctx, name, &manifest.file_paths(path)).await
+}
+
+/// Registers the Parquet files `files` (in this order) as the table `name`.
+pub async fn register_files(
+    ctx: &SessionContext,
+    name: &str,
+    files: &[PathBuf],
+) -> Result<(), datafusion::error::DataFusionError> {
+    use datafusion::datasource::file_format::parquet::ParquetFormat;
+    use datafusion::datasource::listing::{ListingOptions, ListingTable, ListingTableConfig, ListingTableUrl};
+    let urls = files
+        .iter()
+        .map(|f| ListingTableUrl::parse(f.canonicalize().unwrap_or(f.clone()).to_string_lossy()))
+        .collect::<Result<Vec<_>, _>>()?;
+    let options = ListingOptions::new(std::sync::Arc::new(ParquetFormat::default())).with_file_extension(".parquet");
+    let config =
+        ListingTableConfig::new_with_multi_paths(urls).with_listing_options(options).infer_schema(&ctx.state()).await?;
+    ctx.register_table(name, std::sync::Arc::new(ListingTable::try_new(config)?))?;
+    Ok(())
 }
 
 /// A session whose sorts, joins and window functions may use at most `memory_limit` bytes
@@ -101,7 +121,12 @@ pub fn query(dir: &Path, sql: &str) -> Result<Vec<RecordBatch>, SqlError> {
     let (owned_dir, sql) = (dir.to_path_buf(), sql.to_string());
     block_on(async move {
         let ctx = session(&owned_dir).await?;
-        let df = ctx.sql(&sql).await?;
+        // Read-only: no INSERT, COPY ... TO, CREATE or SET; results leave only through --out.
+        let options = datafusion::execution::context::SQLOptions::new()
+            .with_allow_ddl(false)
+            .with_allow_dml(false)
+            .with_allow_statements(false);
+        let df = ctx.sql_with_options(&sql, options).await?;
         Ok(df.collect().await?)
     })
     .map_err(|e| SqlError::Dir { path: dir.to_path_buf(), message: format!("query runtime: {e}") })?

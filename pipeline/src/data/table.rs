@@ -188,15 +188,113 @@ pub struct TableWriter {
     stats: BTreeMap<String, serde_json::Value>,
 }
 
-fn sibling(dir: &Path, suffix: &str) -> PathBuf {
+/// The hidden sibling `.NAME.SUFFIX` of `dir`, for its temporaries.
+pub(crate) fn sibling(dir: &Path, suffix: &str) -> PathBuf {
     let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "table".into());
     dir.with_file_name(format!(".{name}.{suffix}"))
+}
+
+/// What a stage's output path may replace. A command replaces only what it writes itself.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum OutputKind<'a> {
+    /// A table directory whose manifest names this table kind (`transitions`, `oracle`, ...).
+    Table(&'a str),
+    /// A model directory (`card.json` and `model.safetensors`, written by train-model).
+    Model,
+}
+
+/// Checks that a stage may write `out`: it does not exist, is an empty directory, or is a
+/// directory of the kind the stage writes (which the stage then replaces whole); and it is
+/// neither equal to one of `inputs`, nor inside one, nor contains one. Anything else (a user
+/// directory with other files, a regular file, a table of another kind, the directory holding
+/// the input) is refused before the stage does any work, naming the path and what to do.
+pub fn check_output(out: &Path, kind: OutputKind, inputs: &[&Path]) -> Result<(), TableError> {
+    let refuse = |message: String| Err(TableError::Invalid { path: out.to_path_buf(), message });
+    let resolved = resolve(out);
+    for input in inputs {
+        let input = resolve(input);
+        if resolved == input || input.starts_with(&resolved) || resolved.starts_with(&input) {
+            return refuse(format!(
+                "the output would replace or sit inside an input ({}); choose an --out outside the inputs",
+                input.display()
+            ));
+        }
+    }
+    if !out.exists() {
+        return Ok(());
+    }
+    if !out.is_dir() {
+        return refuse("exists and is not a directory; remove it or choose another --out".into());
+    }
+    let names: Vec<String> = std::fs::read_dir(out)
+        .map_err(io_err(out))?
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
+    let empty = names.is_empty();
+    // An incomplete table: only part files, their sidecars and hidden temporaries (score's
+    // shards before every partition is done; score resumes from them).
+    let incomplete = !names.contains(&MANIFEST.to_string())
+        && names.iter().all(|n| {
+            n.starts_with('.') || (n.starts_with("part-") && (n.ends_with(".parquet") || n.ends_with(".json")))
+        });
+    let ours = match kind {
+        OutputKind::Table(table) => incomplete || Manifest::load(out).is_ok_and(|m| m.table == table),
+        OutputKind::Model => out.join("card.json").is_file(),
+    };
+    if empty || ours {
+        return Ok(());
+    }
+    let what = match kind {
+        OutputKind::Table(table) => format!("a `{table}` table"),
+        OutputKind::Model => "a model directory".to_string(),
+    };
+    refuse(format!(
+        "exists and is not {what} (the command replaces only what it writes); remove it or choose another --out"
+    ))
+}
+
+/// The absolute, symlink-free form of `path`, also for a path that does not exist yet (its
+/// nearest existing ancestor resolved, the rest appended).
+fn resolve(path: &Path) -> PathBuf {
+    let absolute = std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
+    let mut existing = absolute.as_path();
+    let mut rest = Vec::new();
+    loop {
+        if let Ok(real) = existing.canonicalize() {
+            return rest.iter().rev().fold(real, |p: PathBuf, c| p.join(c));
+        }
+        match (existing.parent(), existing.file_name()) {
+            (Some(parent), Some(name)) => {
+                rest.push(name.to_os_string());
+                existing = parent;
+            }
+            _ => return absolute,
+        }
+    }
+}
+
+/// Moves the complete directory `tmp` to `final_dir`, replacing what was there whole (the old
+/// directory is renamed aside first and removed last).
+pub(crate) fn move_into_place(tmp: &Path, final_dir: &Path) -> Result<(), TableError> {
+    if final_dir.exists() {
+        let old = sibling(final_dir, "old");
+        if old.exists() {
+            std::fs::remove_dir_all(&old).map_err(io_err(&old))?;
+        }
+        std::fs::rename(final_dir, &old).map_err(io_err(final_dir))?;
+        std::fs::rename(tmp, final_dir).map_err(io_err(final_dir))?;
+        std::fs::remove_dir_all(&old).map_err(io_err(&old))
+    } else {
+        std::fs::rename(tmp, final_dir).map_err(io_err(final_dir))
+    }
 }
 
 impl TableWriter {
     /// Starts writing the table `table` at `dir`. Nothing appears at `dir` until
     /// [`TableWriter::finish`]; leftovers of an interrupted earlier write are removed.
     pub fn create(dir: &Path, table: &str, schema: SchemaRef, options: TableOptions) -> Result<Self, TableError> {
+        check_output(dir, OutputKind::Table(table), &[])?;
         if let Some(parent) = dir.parent().filter(|p| !p.as_os_str().is_empty()) {
             std::fs::create_dir_all(parent).map_err(io_err(parent))?;
         }
@@ -360,14 +458,7 @@ impl TableWriter {
         let mpath = self.tmp_dir.join(MANIFEST);
         let text = serde_json::to_string_pretty(&manifest).expect("manifest serializes");
         std::fs::write(&mpath, text + "\n").map_err(io_err(&mpath))?;
-        if self.final_dir.exists() {
-            let old = sibling(&self.final_dir, "old");
-            std::fs::rename(&self.final_dir, &old).map_err(io_err(&self.final_dir))?;
-            std::fs::rename(&self.tmp_dir, &self.final_dir).map_err(io_err(&self.final_dir))?;
-            std::fs::remove_dir_all(&old).map_err(io_err(&old))?;
-        } else {
-            std::fs::rename(&self.tmp_dir, &self.final_dir).map_err(io_err(&self.final_dir))?;
-        }
+        move_into_place(&self.tmp_dir, &self.final_dir)?;
         Ok(manifest)
     }
 
@@ -618,6 +709,44 @@ pub fn read_file(path: &Path, columns: Option<&[&str]>) -> Result<RecordBatch, T
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn outputs_replace_only_what_the_stage_writes() {
+        let dir = tempfile::tempdir().unwrap();
+        let user = dir.path().join("user");
+        std::fs::create_dir_all(&user).unwrap();
+        std::fs::write(user.join("notes.txt"), "mine").unwrap();
+        let file = dir.path().join("file.txt");
+        std::fs::write(&file, "mine").unwrap();
+        let input = dir.path().join("input.hdf5");
+        std::fs::write(&input, "data").unwrap();
+        let kind = OutputKind::Table("transitions");
+        assert!(check_output(&dir.path().join("new"), kind, &[&input]).is_ok());
+        let refused = |out: &Path, inputs: &[&Path]| check_output(out, kind, inputs).unwrap_err().to_string();
+        assert!(refused(&user, &[]).contains("is not a `transitions` table"));
+        assert!(refused(&file, &[]).contains("not a directory"));
+        // The directory holding the input, and a path inside an input.
+        assert!(refused(dir.path(), &[&input]).contains("inside an input"));
+        assert!(refused(&input.join("out"), &[&input]).contains("inside an input"));
+        assert!(refused(&input, &[&input]).contains("inside an input"));
+        // An existing table of the kind is replaced; of another kind it is refused.
+        let schema = std::sync::Arc::new(Schema::new(vec![arrow::datatypes::Field::new(
+            "episode",
+            arrow::datatypes::DataType::UInt64,
+            false,
+        )]));
+        let table = dir.path().join("t");
+        TableWriter::create(&table, "transitions", schema.clone(), TableOptions::default()).unwrap().finish().unwrap();
+        assert!(check_output(&table, kind, &[]).is_ok());
+        assert!(
+            check_output(&table, OutputKind::Table("oracle"), &[])
+                .unwrap_err()
+                .to_string()
+                .contains("not a `oracle` table")
+        );
+        assert!(TableWriter::create(&user, "transitions", schema, TableOptions::default()).is_err());
+        assert_eq!(std::fs::read_to_string(user.join("notes.txt")).unwrap(), "mine");
+    }
     use arrow::array::{Float32Array, UInt64Array};
     use arrow::datatypes::{DataType, Field, Schema};
     use std::sync::Arc;

@@ -16,6 +16,7 @@
 //! spec and data hashes, hyperparameters, input statistics, validation NLL per entity).
 
 use crate::data::columns::{fixed_size_list, primitive};
+use crate::data::table::{OutputKind, check_output};
 use crate::data::table::{TableError, read_table};
 use arrow::array::RecordBatch;
 use arrow::datatypes::{Float32Type, UInt64Type};
@@ -501,6 +502,7 @@ pub fn train(
     device: Device,
     progress: bool,
 ) -> Result<Trained, ModelError> {
+    check_output(model_dir, OutputKind::Model, &[data_dir])?;
     if cfg.steps == 0 || cfg.batch_size == 0 || cfg.hidden.is_empty() || cfg.hidden.contains(&0) || cfg.eval_every == 0
     {
         return Err(ModelError::Config(

@@ -22,6 +22,7 @@
 
 use crate::data::columns::{fixed_size_list, primitive};
 use crate::data::table::{Manifest, TableError, TableOptions, TableWriter, io_err, pq_err};
+use crate::data::table::{OutputKind, check_output};
 use crate::sim::{self, FetchEnv, Rng, SimState, sample_indices};
 use arrow::array::{ArrayRef, AsArray, BooleanArray, Float32Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
 use arrow::datatypes::{DataType, Field, Float64Type, Int32Type, Schema, UInt32Type, UInt64Type};
@@ -202,6 +203,7 @@ pub fn agent_distances(spec: &EnvSpec, obs: &[f32]) -> Vec<f32> {
 
 /// Runs the oracle and writes its table at `cfg.out`.
 pub fn run(spec: &EnvSpec, cfg: &OracleConfig) -> Result<Manifest, OracleError> {
+    check_output(&cfg.out, OutputKind::Table("oracle"), &[&cfg.data])?;
     if cfg.actions < 2 {
         return Err(OracleError::Config("--actions must be at least 2 to measure a spread".into()));
     }

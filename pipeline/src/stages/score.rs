@@ -21,6 +21,7 @@
 
 use crate::data::influence::{Theta, Threshold, influence_batch, influence_schema};
 use crate::data::table::{MANIFEST, Manifest, ManifestFile, TableError, io_err, pq_err, sha256_file};
+use crate::data::table::{OutputKind, check_output, move_into_place, sibling};
 use crate::engines::cai;
 use crate::engines::scoring::{Precision, ScoringNet, score_many};
 use crate::engines::world_model::{self as model, ModelCard, ModelError};
@@ -292,6 +293,7 @@ fn read_sidecar(path: &Path) -> Option<ShardSidecar> {
 
 /// Runs scoring (all partitions, or one with `cfg.partition`).
 pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, ScoreSummary), ScoreError> {
+    check_output(&cfg.out, OutputKind::Table("influence"), &[&cfg.model_dir, &cfg.data])?;
     if cfg.actions < 2 || cfg.batch_states == 0 {
         return Err(ScoreError::Config("--actions must be at least 2 and the batch size positive".into()));
     }
@@ -328,7 +330,6 @@ pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, Score
         theta.value
     );
     let schema = influence_schema(spec, &source, &model_hash, &theta);
-    std::fs::create_dir_all(&cfg.out).map_err(io_err(&cfg.out))?;
     let net = ScoringNet::new(&model, cfg.precision);
     let fingerprint = |f: &ManifestFile| ShardFingerprint {
         input_file: f.path.clone(),
@@ -341,6 +342,30 @@ pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, Score
         smoothing_width: spec.influence.smoothing_width,
     };
     let range = partition_range(input.files.len(), part_i, part_n);
+    // A shard is current in `dir` when its sidecar holds this run's fingerprint.
+    let current = |dir: &Path, f: &ManifestFile| {
+        read_sidecar(&sidecar_path(dir, &f.path))
+            .filter(|s| s.fingerprint == fingerprint(f) && dir.join(&f.path).exists())
+    };
+    if let Ok(existing) = Manifest::load(&cfg.out)
+        && input.files.iter().all(|f| current(&cfg.out, f).is_some())
+    {
+        let seconds = started.elapsed().as_secs_f64();
+        let summary = ScoreSummary {
+            shards_scored: 0,
+            shards_skipped: range.len(),
+            transitions: 0,
+            seconds,
+            transitions_per_second: 0.0,
+            complete: true,
+        };
+        return Ok((Some(existing), summary));
+    }
+    // Shards go into a staging sibling, never beside the files of a table already at
+    // `cfg.out`: that table stays exactly as it is until the new one is complete and replaces
+    // it whole. Reruns and other partitions resume from the staged shards.
+    let staging = sibling(&cfg.out, "partial");
+    std::fs::create_dir_all(&staging).map_err(io_err(&staging))?;
     let bar = if cfg.progress {
         indicatif::ProgressBar::new(input.files[range.clone()].iter().map(|f| f.rows).sum())
     } else {
@@ -352,8 +377,8 @@ pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, Score
     );
     let (mut scored, mut skipped, mut transitions) = (0, 0, 0u64);
     for f in &input.files[range] {
-        let shard = cfg.out.join(&f.path);
-        let side = sidecar_path(&cfg.out, &f.path);
+        let shard = staging.join(&f.path);
+        let side = sidecar_path(&staging, &f.path);
         let fp = fingerprint(f);
         if let Some(existing) = read_sidecar(&side)
             && existing.fingerprint == fp
@@ -378,9 +403,9 @@ pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, Score
     // Write the manifest when every shard of the table is present and current.
     let mut files = Vec::new();
     for f in &input.files {
-        match read_sidecar(&sidecar_path(&cfg.out, &f.path)) {
-            Some(s) if s.fingerprint == fingerprint(f) && cfg.out.join(&f.path).exists() => files.push(s.file),
-            _ => break,
+        match current(&staging, f) {
+            Some(s) => files.push(s.file),
+            None => break,
         }
     }
     let complete = files.len() == input.files.len();
@@ -398,14 +423,12 @@ pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, Score
             files,
             stats,
         };
-        let path = cfg.out.join(MANIFEST);
-        let tmp = cfg.out.join(".manifest.json.tmp");
-        std::fs::write(&tmp, serde_json::to_string_pretty(&m).expect("serializes") + "\n").map_err(io_err(&tmp))?;
-        std::fs::rename(&tmp, &path).map_err(io_err(&path))?;
+        let path = staging.join(MANIFEST);
+        let text = serde_json::to_string_pretty(&m).map_err(|e| ScoreError::Internal(e.to_string()))? + "\n";
+        std::fs::write(&path, text).map_err(io_err(&path))?;
+        move_into_place(&staging, &cfg.out)?;
         Some(m)
     } else {
-        // An incomplete table has no manifest, even if an older one was there.
-        let _ = std::fs::remove_file(cfg.out.join(MANIFEST));
         None
     };
     let seconds = started.elapsed().as_secs_f64();

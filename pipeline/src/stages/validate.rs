@@ -16,6 +16,7 @@
 
 use crate::data::columns::{column, fixed_size_list, primitive};
 use crate::data::table::{Manifest, TableError, TableOptions, TableWriter, io_err, read_file};
+use crate::data::table::{OutputKind, check_output};
 use crate::data::validation::METHODS;
 use crate::engines::metrics::quantile;
 use crate::sim::sample_indices;
@@ -210,6 +211,7 @@ fn fetch_rows(
 
 /// Runs the validation and writes the validation table.
 pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, ValidateError> {
+    check_output(&cfg.out, OutputKind::Table("validation"), &[&cfg.data, &cfg.counterfactuals])?;
     let started = std::time::Instant::now();
     if cfg.sample == 0 || cfg.rollouts < 2 {
         return Err(ValidateError::Config("--sample must be positive and --rollouts at least 2".into()));

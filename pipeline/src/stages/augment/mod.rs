@@ -16,6 +16,7 @@ mod tests;
 
 use crate::data::influence::{Theta, ThetaSource};
 use crate::data::table::{Manifest, TableError, TableOptions, TableWriter, io_err};
+use crate::data::table::{OutputKind, check_output};
 use arrow::array::{ArrayRef, AsArray, DictionaryArray, RecordBatch, StringArray};
 use arrow::compute::cast;
 use arrow::datatypes::{DataType, Field, Int32Type, Schema, SchemaRef, UInt64Type};
@@ -249,6 +250,9 @@ pub fn swap_plan_schema(metadata: std::collections::HashMap<String, String>) -> 
 
 /// Runs the swap-plan query and materializes the counterfactuals.
 pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, AugmentError> {
+    for table in [SWAP_PLAN, COUNTERFACTUALS] {
+        check_output(&cfg.out.join(table), OutputKind::Table(table), &[&cfg.data, &cfg.influence])?;
+    }
     cfg.validate()?;
     let data = Manifest::load(&cfg.data)?;
     let influence = Manifest::load(&cfg.influence)?;
@@ -379,8 +383,10 @@ fn query_plan(
             std::fs::create_dir_all(&pool_dir).map_err(io_err(&pool_dir))?;
             // The pool in parts, one per block, numbered on from the previous parts.
             let mut offsets = vec![0u64; params.objects.len()];
+            let mut pool_files = Vec::with_capacity(blocks.len());
             for (i, &(lo, hi, _)) in blocks.iter().enumerate() {
                 let file = pool_dir.join(format!("part-{i:05}.parquet"));
+                pool_files.push(file.clone());
                 let sql = plan::pool_part_sql(params, (lo, hi), &offsets);
                 ctx.sql(&sql)
                     .await?
@@ -396,7 +402,7 @@ fn query_plan(
                     offsets[id as usize] += 1;
                 }
             }
-            crate::data::sql::register(&ctx, "donor_pool", &pool_dir).await?;
+            crate::data::sql::register_files(&ctx, "donor_pool", &pool_files).await?;
             let sizes: Vec<(usize, u64)> = offsets.iter().copied().enumerate().filter(|&(_, n)| n > 0).collect();
             let queries = blocks
                 .iter()

@@ -20,6 +20,7 @@ pub mod npz;
 
 use crate::data::episodes::{Episode, episodes_to_batch};
 use crate::data::table::{Manifest, TableError, TableOptions, TableWriter};
+use crate::data::table::{OutputKind, check_output};
 use caiac_schemas::{EnvSpec, TransitionsLayout};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -258,6 +259,7 @@ pub struct IngestSummary {
 /// Runs ingest: reads `config.input`, validates it against `spec`, writes the transitions
 /// table at `config.out`.
 pub fn run(spec: &EnvSpec, config: &IngestConfig) -> Result<(Manifest, IngestSummary), IngestError> {
+    check_output(&config.out, OutputKind::Table("transitions"), &[&config.input])?;
     let format = match config.format {
         Some(f) => f,
         None => Format::detect(&config.input).map_err(|m| InputError {

@@ -39,12 +39,12 @@ fn assert_clean(dir: &Path) {
         let name = entry.file_name().to_string_lossy().into_owned();
         assert!(!name.ends_with(".tmp") && !name.ends_with(".spill") && !name.ends_with(".old"), "leftover {name}");
         let path = entry.path();
-        if path.join("manifest.json").exists() {
+        if caiac_pipeline::data::table::Manifest::exists(&path) {
             let m = caiac_pipeline::data::table::Manifest::load(&path).unwrap();
             for f in std::fs::read_dir(&path).unwrap().flatten() {
                 let n = f.file_name().to_string_lossy().into_owned();
                 let listed = m.files.iter().any(|x| x.path == n)
-                    || n == "manifest.json"
+                    || n == caiac_pipeline::data::table::MANIFEST
                     || (name == "influence" && m.files.iter().any(|x| x.path.replace(".parquet", ".json") == n));
                 assert!(listed, "{}: unexpected file {n}", path.display());
             }
@@ -94,10 +94,11 @@ fn killed_jobs_resume_to_the_uninterrupted_outputs() {
         ("mid-early", None, 0.2),
         ("mid-late", None, 0.6),
     ];
-    // Tables record their inputs' paths as provenance, so every run uses the same directory.
+    // Each run in a directory of its own: tables record content hashes, not paths, so identical
+    // jobs in different directories write identical tables.
     for (name, boundary, fraction) in kill_points {
-        let (dir, job) = (reference_dir.clone(), reference_job.clone());
-        std::fs::remove_dir_all(&dir).unwrap();
+        let dir = tmp.path().join(name);
+        let job = write_job(tmp.path(), &format!("{name}.toml"), &tiny_job(&dir));
         let mut child = spawn_child(&job);
         let deadline = Instant::now() + full.mul_f64(3.0) + Duration::from_secs(30);
         match boundary {
@@ -127,6 +128,19 @@ fn killed_jobs_resume_to_the_uninterrupted_outputs() {
         "validate was not redone"
     );
     assert_eq!(caiac(&["run", reference_job.to_str().unwrap(), "--force", "nonsense"]), 2);
+
+    // A deleted or changed part is noticed: the run redoes the stage that wrote it (and what
+    // depends on it) instead of reporting everything up to date, and ends with the same outputs.
+    let part = reference_dir.join("counterfactuals/part-00000.parquet");
+    std::fs::remove_file(&part).unwrap();
+    assert_eq!(caiac(&["run", reference_job.to_str().unwrap()]), 0);
+    assert_eq!(outputs(&reference_dir), reference, "the deleted counterfactual part was written again");
+    let mut bytes = std::fs::read(&part).unwrap();
+    let middle = bytes.len() / 2;
+    bytes[middle] ^= 1;
+    std::fs::write(&part, bytes).unwrap();
+    assert_eq!(caiac(&["run", reference_job.to_str().unwrap()]), 0);
+    assert_eq!(outputs(&reference_dir), reference, "the bit-flipped counterfactual part was written again");
 }
 
 #[test]

@@ -119,7 +119,8 @@ fn a_failed_score_leaves_the_old_table_whole() {
     // A copy of the job's transitions table with its data file missing.
     let broken = scratch.join("transitions");
     std::fs::create_dir_all(&broken).unwrap();
-    std::fs::copy(job_dir.join("transitions/manifest.json"), broken.join("manifest.json")).unwrap();
+    let manifest = caiac_pipeline::data::table::MANIFEST;
+    std::fs::copy(job_dir.join("transitions").join(manifest), broken.join(manifest)).unwrap();
     // A copy of the complete influence table (the other tests read the job directory).
     let influence = scratch.join("influence");
     std::fs::create_dir_all(&influence).unwrap();
@@ -286,4 +287,108 @@ fn every_command_refuses_a_table_of_the_wrong_kind() {
     }
     assert!(wrong.is_empty(), "expected exit 2 from every case:\n{}", wrong.join("\n"));
     assert!(!missing.exists(), "report must not create the directory it was given");
+}
+
+#[test]
+fn tables_of_different_datasets_are_not_joined_and_damaged_parts_are_refused() {
+    let (_, job_dir) = job();
+    let t = |name: &str| job_dir.join(name);
+    let other = process_tempdir("caiac-other-dataset-");
+    let o = |name: &str| other.join(name);
+    // Another dataset of the same shape, with its own oracle.
+    assert_eq!(
+        run(&[&"collect", &"--env", &"push2", &"--episodes", &"20", &"--seed", &"9", &"--out", &o("transitions")]),
+        0
+    );
+    assert_eq!(
+        run(&[&"oracle", &"--env", &"push2", &"--data", &o("transitions"), &"--sample", &"50", &"--out", &o("oracle")]),
+        0
+    );
+    let cases: Vec<(&str, i32)> = vec![
+        (
+            "augment with an influence table scored from another dataset",
+            run(&[
+                &"augment",
+                &"--env",
+                &"push2",
+                &"--data",
+                &o("transitions"),
+                &"--influence",
+                &t("influence"),
+                &"--out",
+                &o("aug"),
+            ]),
+        ),
+        (
+            "calibrate with another dataset's oracle",
+            run(&[
+                &"calibrate",
+                &"--env",
+                &"push2",
+                &"--model",
+                &t("model"),
+                &"--data",
+                &t("transitions"),
+                &"--oracle",
+                &o("oracle"),
+            ]),
+        ),
+        (
+            "evaluate-influence against another dataset's oracle",
+            run(&[
+                &"evaluate-influence",
+                &"--env",
+                &"push2",
+                &"--influence",
+                &t("influence"),
+                &"--oracle",
+                &o("oracle"),
+            ]),
+        ),
+    ];
+    let wrong: Vec<String> = cases.iter().filter(|(_, c)| *c != 2).map(|(w, c)| format!("{w}: exit {c}")).collect();
+    assert!(wrong.is_empty(), "expected exit 2:\n{}", wrong.join("\n"));
+    // A bit flipped in a part of the other dataset: every reader refuses it.
+    let part = o("transitions/part-00000.parquet");
+    let mut bytes = std::fs::read(&part).unwrap();
+    let middle = bytes.len() / 2;
+    bytes[middle] ^= 1;
+    std::fs::write(&part, bytes).unwrap();
+    let damaged: Vec<(&str, i32)> = vec![
+        (
+            "train-model",
+            run(&[
+                &"train-model",
+                &"--env",
+                &"push2",
+                &"--data",
+                &o("transitions"),
+                &"--out",
+                &o("m"),
+                &"--steps",
+                &"5",
+            ]),
+        ),
+        (
+            "score",
+            run(&[
+                &"score",
+                &"--env",
+                &"push2",
+                &"--model",
+                &t("model"),
+                &"--data",
+                &o("transitions"),
+                &"--out",
+                &o("i"),
+            ]),
+        ),
+        (
+            "oracle",
+            run(&[&"oracle", &"--env", &"push2", &"--data", &o("transitions"), &"--sample", &"5", &"--out", &o("o2")]),
+        ),
+    ];
+    let wrong: Vec<String> = damaged.iter().filter(|(_, c)| *c != 2).map(|(w, c)| format!("{w}: exit {c}")).collect();
+    assert!(wrong.is_empty(), "a damaged part must be refused:\n{}", wrong.join("\n"));
+    assert!(!o("m").exists() && !o("i").exists() && !o("o2").exists(), "nothing written from damaged input");
 }

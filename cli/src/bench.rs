@@ -114,7 +114,7 @@ pub(crate) fn execute(command: BenchCommand) -> Result<(), Failure> {
             };
             let started = std::time::Instant::now();
             let options = TableOptions { rows_per_file, ..TableOptions::default() };
-            if !dir.join("influence/manifest.json").exists() {
+            if !caiac_pipeline::data::table::Manifest::exists(&dir.join("influence")) {
                 bench::synthetic_augment_inputs(&spec, &dir, episodes, 100, 0, options)?;
             }
             let generated = started.elapsed().as_secs_f64();

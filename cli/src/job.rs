@@ -94,10 +94,12 @@ struct StageState {
     seconds: f64,
 }
 
-/// Content hash of a stage output: a table's manifest hash, or a file's or model's SHA-256.
+/// Content hash of a stage output: a table's manifest hash once its files are checked against
+/// the manifest (so a deleted or changed part makes the stage rerun instead of being reported
+/// up to date), or a file's or model's SHA-256.
 fn output_hash(path: &Path) -> Option<String> {
-    if path.join("manifest.json").exists() {
-        return Manifest::load(path).ok().map(|m| m.content_hash());
+    if Manifest::exists(path) {
+        return Manifest::load_verified(path).ok().map(|m| m.content_hash());
     }
     if path.join("model.safetensors").exists() {
         return sha256_file(&path.join("model.safetensors")).ok();
@@ -146,7 +148,12 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>)
     let stages_dir = dir.join(".stages");
     std::fs::create_dir_all(&stages_dir).map_err(|e| Failure::bad_input(format!("{}: {e}", stages_dir.display())))?;
     let p = |name: &str| dir.join(name);
-    let h = |name: &str| output_hash(&p(name)).unwrap_or_default();
+    // Each output is hashed (and its files verified) once per run, and again after the stage
+    // that writes it ran.
+    let hashes: std::cell::RefCell<BTreeMap<String, String>> = Default::default();
+    let h = |name: &str| -> String {
+        hashes.borrow_mut().entry(name.to_string()).or_insert_with(|| output_hash(&p(name)).unwrap_or_default()).clone()
+    };
     let code_version = env!("CARGO_PKG_VERSION").to_string();
     let env_hash = spec.content_hash();
     let mut runs = Vec::new();
@@ -163,10 +170,9 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>)
         let state_path = stages_dir.join(format!("{name}.json"));
         let previous: Option<StageState> =
             std::fs::read_to_string(&state_path).ok().and_then(|t| serde_json::from_str(&t).ok());
-        let current = previous.as_ref().is_some_and(|s| {
-            s.fingerprint == fingerprint
-                && outputs.iter().all(|o| s.outputs.get(*o).is_some_and(|h| Some(h.clone()) == output_hash(&p(o))))
-        });
+        let current = previous
+            .as_ref()
+            .is_some_and(|s| s.fingerprint == fingerprint && outputs.iter().all(|o| s.outputs.get(*o) == Some(&h(o))));
         if current && !force.iter().any(|f| f == name) {
             eprintln!("[{name}] up to date, skipped");
             runs.push(StageRun { stage: name.to_string(), skipped: true, seconds: 0.0 });
@@ -176,7 +182,10 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>)
         let started = std::time::Instant::now();
         body().map_err(|f| Failure { code: f.code, message: format!("stage {name}: {}", f.message) })?;
         let seconds = started.elapsed().as_secs_f64();
-        let outputs = outputs.iter().map(|o| (o.to_string(), output_hash(&p(o)).unwrap_or_default())).collect();
+        for o in outputs {
+            hashes.borrow_mut().remove(*o);
+        }
+        let outputs = outputs.iter().map(|o| (o.to_string(), h(o))).collect();
         let state = StageState { fingerprint, outputs, seconds };
         write_atomic(&state_path, &json(&state)?)?;
         runs.push(StageRun { stage: name.to_string(), skipped: false, seconds });

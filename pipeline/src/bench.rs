@@ -163,24 +163,12 @@ pub fn synthetic_augment_inputs(
     let schema = layout.schema_with_metadata(spec, "bench:synthetic");
     let mut rng = Rng::seed_from_u64(seed);
     let mut tw = TableWriter::create(&dir.join("transitions"), "transitions", schema.clone(), options)?;
-    let ischema = crate::data::influence::influence_schema(
-        spec,
-        "bench:synthetic",
-        "synthetic",
-        &crate::data::influence::Theta {
-            value: spec.influence.threshold,
-            source: crate::data::influence::ThetaSource::Spec,
-        },
-    );
-    let mut iw = TableWriter::create(
-        &dir.join("influence"),
-        "influence",
-        ischema.clone(),
-        TableOptions { rows_per_file: options.rows_per_file * spec.entities.len(), ..options },
-    )?;
     let names: Vec<String> = spec.entities.iter().map(|e| e.name.clone()).collect();
     let invalid = |message: String| TableError::Invalid { path: dir.to_path_buf(), message };
     let chunk = 100u64;
+    // The transitions first (the influence table records their content hash), keeping each
+    // chunk's keys and controlled flags for the influence rows.
+    let mut chunks = Vec::new();
     for start in (0..episodes).step_by(chunk as usize) {
         let mut eps = Vec::new();
         let (mut keys, mut controlled) = (Vec::new(), Vec::new());
@@ -200,13 +188,32 @@ pub fn synthetic_augment_inputs(
             }
         }
         tw.write_episodes(&episodes_to_batch(&layout, &schema, &eps).map_err(invalid)?)?;
+        chunks.push((keys, controlled));
+    }
+    let transitions = tw.finish()?;
+    let ischema = crate::data::influence::influence_schema(
+        spec,
+        "bench:synthetic",
+        "synthetic",
+        &crate::data::influence::Theta {
+            value: spec.influence.threshold,
+            source: crate::data::influence::ThetaSource::Spec,
+        },
+        &transitions.content_hash(),
+    );
+    let mut iw = TableWriter::create(
+        &dir.join("influence"),
+        "influence",
+        ischema.clone(),
+        TableOptions { rows_per_file: options.rows_per_file * spec.entities.len(), ..options },
+    )?;
+    for (keys, controlled) in chunks {
         let cai: Vec<f32> = controlled.iter().map(|&c| if c { 1.0 } else { 0.0 }).collect();
         iw.write_episodes(
             &crate::data::influence::influence_batch(&ischema, &names, &keys, cai.clone(), cai, controlled)
                 .map_err(|e| invalid(e.to_string()))?,
         )?;
     }
-    tw.finish()?;
     iw.finish()?;
     Ok(())
 }

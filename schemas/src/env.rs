@@ -246,6 +246,9 @@ impl EnvSpec {
         if self.obs_dim == 0 {
             return Err(bad("obs_dim".into(), "must be at least 1".into()));
         }
+        if self.episode_length == Some(0) {
+            return Err(bad("episode_length".into(), "must be at least 1".into()));
+        }
         if let Some(src) = self.source_obs_dim
             && src < self.obs_dim
         {

@@ -14,5 +14,10 @@ pub const ENV_HASH: &str = "caiac.env.hash";
 /// Where the rows came from: `ingest:d4rl:<file>`, `collect:push2:seed=..`, ...
 pub const SOURCE: &str = "caiac.source";
 
+/// [`DERIVED_FROM`]`.<table>`: the content hash of the input table a table was computed from
+/// (e.g. `caiac.derived_from.transitions` on the oracle and influence tables); consumers
+/// that join two tables compare these instead of trusting that the user paired them right.
+pub const DERIVED_FROM: &str = "caiac.derived_from";
+
 /// Current version of the transitions schema.
 pub const SCHEMA_VERSION: &str = "1";

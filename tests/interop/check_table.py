@@ -2,7 +2,7 @@
 
 Usage: check_table.py TABLE_DIR SOURCE FORMAT OBS_DIM ACTION_DIM GOAL_DIM
 
-Reads the table's Parquet files with pyarrow (via manifest.json) and with polars (a glob over
+Reads the table's Parquet files with pyarrow (via _manifest.json) and with polars (a glob over
 the directory), and re-derives the expected transitions from the raw SOURCE with h5py/numpy,
 independently of the Rust reader: dims, row counts, episode structure and every value.
 Prints "N passed, 0 failed" and exits 0 when all checks hold.
@@ -80,7 +80,7 @@ def expected_from_source():
     raise SystemExit(f"unknown format {fmt}")
 
 
-manifest = json.load(open(os.path.join(table_dir, "manifest.json")))
+manifest = json.load(open(os.path.join(table_dir, "_manifest.json")))
 files = [os.path.join(table_dir, f["path"]) for f in manifest["files"]]
 
 # pyarrow: read via the manifest, check schema, metadata and values.
@@ -121,4 +121,11 @@ check(np.array_equal(df["action"].to_numpy(), e_act), "polars action values")
 per_ep = df.group_by("episode").agg(pl.len().alias("n"), pl.col("t").max().alias("tmax")).sort("episode")
 check((per_ep["tmax"] + 1 == per_ep["n"]).all(), "t contiguous per episode")
 check(per_ep.height == manifest["episodes"], "episode count")
+
+# The table directory itself, as users point pyarrow at it: the manifest's leading underscore
+# makes pyarrow's dataset discovery skip it. (polars' directory reader refuses a directory
+# holding any file that is not .parquet, so polars users pass the glob `dir/*.parquet`, as
+# above.)
+whole = pq.read_table(table_dir)
+check(whole.num_rows == manifest["rows"], f"pq.read_table(dir) rows {whole.num_rows}")
 print(f"{checks} passed, 0 failed")

@@ -10,10 +10,11 @@ use caiac_schemas::EnvSpec;
 use std::sync::Arc;
 
 /// The influence table's schema (long format: one row per transition and entity), with the
-/// applied theta in its metadata.
-pub fn influence_schema(spec: &EnvSpec, source: &str, model_hash: &str, theta: &Theta) -> Arc<Schema> {
+/// applied theta and the scored transitions table's content hash in its metadata.
+pub fn influence_schema(spec: &EnvSpec, source: &str, model_hash: &str, theta: &Theta, data_hash: &str) -> Arc<Schema> {
     let mut meta = caiac_schemas::transitions::table_metadata("influence", spec, source);
     meta.insert("caiac.model.hash".into(), model_hash.into());
+    meta.insert(format!("{}.transitions", caiac_schemas::metadata::DERIVED_FROM), data_hash.into());
     meta.extend(theta.metadata());
     Arc::new(
         Schema::new(vec![

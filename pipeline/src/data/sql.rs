@@ -38,7 +38,7 @@ pub fn job_tables(dir: &Path) -> Result<Vec<(String, PathBuf)>, SqlError> {
     for entry in entries.flatten() {
         let path = entry.path();
         let name = entry.file_name().to_string_lossy().into_owned();
-        if path.is_dir() && !name.starts_with('.') && path.join(crate::data::table::MANIFEST).exists() {
+        if path.is_dir() && !name.starts_with('.') && crate::data::table::Manifest::exists(&path) {
             tables.push((name, path));
         }
     }
@@ -46,7 +46,7 @@ pub fn job_tables(dir: &Path) -> Result<Vec<(String, PathBuf)>, SqlError> {
     if tables.is_empty() {
         return Err(SqlError::Dir {
             path: dir.to_path_buf(),
-            message: "holds no complete table (a subdirectory with manifest.json); run a stage into it first".into(),
+            message: "holds no complete table (a subdirectory with a manifest); run a stage into it first".into(),
         });
     }
     Ok(tables)
@@ -94,10 +94,33 @@ pub fn bounded_session(memory_limit: usize) -> Result<SessionContext, datafusion
     Ok(SessionContext::new_with_config_rt(config, runtime))
 }
 
+/// `swap_plan` and `counterfactuals` are one augment run's outputs: both record the run's
+/// parameters and input hashes (`caiac.augment.*`). A pair from different runs (a run killed
+/// between moving the two into place) is refused instead of joined.
+fn check_augment_pair(tables: &[(String, PathBuf)]) -> Result<(), SqlError> {
+    let find = |name: &str| tables.iter().find(|(n, _)| n == name).map(|(_, p)| p);
+    let (Some(plan), Some(cf)) = (find("swap_plan"), find("counterfactuals")) else { return Ok(()) };
+    let augment_keys = |dir: &Path| -> Result<Vec<(String, String)>, SqlError> {
+        let m = crate::data::table::Manifest::load(dir)
+            .map_err(|e| SqlError::Dir { path: dir.to_path_buf(), message: e.to_string() })?;
+        Ok(m.metadata.into_iter().filter(|(k, _)| k.starts_with("caiac.augment.")).collect())
+    };
+    if augment_keys(plan)? != augment_keys(cf)? {
+        return Err(SqlError::Dir {
+            path: cf.clone(),
+            message: "comes from another augment run than swap_plan (different parameters or inputs); rerun augment"
+                .into(),
+        });
+    }
+    Ok(())
+}
+
 /// A DataFusion session with every table of `dir` registered by name.
 pub async fn session(dir: &Path) -> Result<SessionContext, SqlError> {
     let ctx = SessionContext::new();
-    for (name, path) in job_tables(dir)? {
+    let tables = job_tables(dir)?;
+    check_augment_pair(&tables)?;
+    for (name, path) in tables {
         register(&ctx, &name, &path).await?;
     }
     Ok(ctx)

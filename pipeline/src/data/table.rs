@@ -30,7 +30,11 @@ use std::io::{BufWriter, Read};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-pub const MANIFEST: &str = "manifest.json";
+/// The manifest's file name. Its leading underscore makes pyarrow, polars and Hugging Face
+/// `datasets` skip it when they read the table directory as a Parquet dataset.
+pub const MANIFEST: &str = "_manifest.json";
+/// The manifest's name before 2026-12-16: still read, never written.
+pub const LEGACY_MANIFEST: &str = "manifest.json";
 
 /// Errors while writing or reading a table directory; each names the path.
 #[derive(Debug, thiserror::Error)]
@@ -97,6 +101,27 @@ pub struct Manifest {
 }
 
 impl Manifest {
+    /// The content hash of the `table` this table was computed from, as its metadata records.
+    pub fn derived_from(&self, table: &str) -> Option<&str> {
+        self.metadata.get(&format!("{}.{table}", caiac_schemas::metadata::DERIVED_FROM)).map(String::as_str)
+    }
+
+    /// Checks that this table (at `dir`) was computed from the `table` whose content hash is
+    /// `hash` (at `source`): joining tables of different datasets would match rows by accident.
+    pub fn check_derived_from(&self, dir: &Path, table: &str, hash: &str, source: &Path) -> Result<(), TableError> {
+        match self.derived_from(table) {
+            Some(h) if h == hash => Ok(()),
+            recorded => Err(TableError::Invalid {
+                path: dir.to_path_buf(),
+                message: format!(
+                    "was computed from the {table} table with content hash {}, expected {hash} (that of {}); pass the tables of one dataset, or redo this one",
+                    recorded.unwrap_or("(not recorded)"),
+                    source.display()
+                ),
+            }),
+        }
+    }
+
     /// Checks that the table was written for this env spec (its content hash), so a table of
     /// another environment is refused instead of misread.
     pub fn check_spec(&self, spec: &caiac_schemas::EnvSpec, dir: &Path) -> Result<(), TableError> {
@@ -117,7 +142,11 @@ impl Manifest {
 
     /// Reads `DIR/manifest.json`. A directory without one is not a complete table.
     pub fn load(dir: &Path) -> Result<Manifest, TableError> {
-        let path = dir.join(MANIFEST);
+        let path = if !dir.join(MANIFEST).exists() && dir.join(LEGACY_MANIFEST).exists() {
+            dir.join(LEGACY_MANIFEST)
+        } else {
+            dir.join(MANIFEST)
+        };
         let text = std::fs::read_to_string(&path).map_err(|source| TableError::Io {
             path: path.clone(),
             source: std::io::Error::new(
@@ -127,6 +156,40 @@ impl Manifest {
         })?;
         serde_json::from_str(&text)
             .map_err(|e| TableError::Invalid { path, message: format!("not a valid manifest: {e}") })
+    }
+
+    /// Whether `dir` holds a complete table (a manifest).
+    pub fn exists(dir: &Path) -> bool {
+        dir.join(MANIFEST).is_file() || dir.join(LEGACY_MANIFEST).is_file()
+    }
+
+    /// Loads the manifest of `dir` and checks every listed file against it (present, and its
+    /// SHA-256 as recorded; files hashed in parallel): a truncated, bit-flipped, deleted or
+    /// swapped part is refused, naming the file, instead of being read.
+    pub fn load_verified(dir: &Path) -> Result<Manifest, TableError> {
+        use rayon::prelude::*;
+        let manifest = Manifest::load(dir)?;
+        manifest.files.par_iter().try_for_each(|f| {
+            let path = dir.join(&f.path);
+            if !path.is_file() {
+                return Err(TableError::Invalid {
+                    path,
+                    message: "listed in the manifest but missing; the table is damaged, redo the stage that wrote it".into(),
+                });
+            }
+            let found = sha256_file(&path)?;
+            if found != f.sha256 {
+                return Err(TableError::Invalid {
+                    path,
+                    message: format!(
+                        "SHA-256 {found} differs from the manifest's {}: the file was changed or replaced; redo the stage that wrote it",
+                        f.sha256
+                    ),
+                });
+            }
+            Ok(())
+        })?;
+        Ok(manifest)
     }
 
     /// SHA-256 over the file hashes: identifies the table's content.
@@ -234,7 +297,7 @@ pub fn check_output(out: &Path, kind: OutputKind, inputs: &[&Path]) -> Result<()
     let empty = names.is_empty();
     // An incomplete table: only part files, their sidecars and hidden temporaries (score's
     // shards before every partition is done; score resumes from them).
-    let incomplete = !names.contains(&MANIFEST.to_string())
+    let incomplete = !Manifest::exists(out)
         && names.iter().all(|n| {
             n.starts_with('.') || (n.starts_with("part-") && (n.ends_with(".parquet") || n.ends_with(".json")))
         });
@@ -295,6 +358,10 @@ impl TableWriter {
     /// [`TableWriter::finish`]; leftovers of an interrupted earlier write are removed.
     pub fn create(dir: &Path, table: &str, schema: SchemaRef, options: TableOptions) -> Result<Self, TableError> {
         check_output(dir, OutputKind::Table(table), &[])?;
+        // Files are cut where a row group ends: a group larger than a file would ignore
+        // `rows_per_file`.
+        let options =
+            TableOptions { rows_per_group: options.rows_per_group.min(options.rows_per_file).max(1), ..options };
         if let Some(parent) = dir.parent().filter(|p| !p.as_os_str().is_empty()) {
             std::fs::create_dir_all(parent).map_err(io_err(parent))?;
         }
@@ -621,10 +688,10 @@ pub fn sha256_file(path: &Path) -> Result<String, TableError> {
     Ok(hex::encode(h.finalize()))
 }
 
-/// Reads a whole table into memory, checking the manifest's files exist and match their row
-/// counts. For tests and small tables; stages stream files one by one.
+/// Reads a whole table into memory, checking the manifest's files against their hashes and
+/// row counts. For small tables and whole-table stages (train-model, the metrics).
 pub fn read_table(dir: &Path) -> Result<(Manifest, Vec<RecordBatch>), TableError> {
-    let manifest = Manifest::load(dir)?;
+    let manifest = Manifest::load_verified(dir)?;
     let mut batches = Vec::with_capacity(manifest.files.len());
     for f in &manifest.files {
         let path = dir.join(&f.path);

@@ -108,7 +108,7 @@ pub const PROXIMITY: f32 = 0.07;
 /// AUC of the raw CAI against `influenced`, for object entities (the agent is always
 /// influenced, so it has one class only).
 pub fn evaluate_influence(influence: &Path, oracle: &Path, agent: &str) -> Result<InfluenceEvaluation, TableError> {
-    let (_, ob) = read_table(oracle)?;
+    let (oracle_manifest, ob) = read_table(oracle)?;
     let mut label: HashMap<(u64, u32, String), (bool, Option<bool>)> = HashMap::new();
     for b in &ob {
         let ep = primitive::<UInt64Type>(b, "episode", oracle)?;
@@ -123,7 +123,22 @@ pub fn evaluate_influence(influence: &Path, oracle: &Path, agent: &str) -> Resul
             label.insert((ep.value(r), t.value(r), name), (inf.value(r), near.map(|d| d.value(r) < PROXIMITY)));
         }
     }
-    let (_, ib) = read_table(influence)?;
+    let (influence_manifest, ib) = read_table(influence)?;
+    // Both must come from one transitions table, or the join matches rows by accident.
+    match (oracle_manifest.derived_from("transitions"), influence_manifest.derived_from("transitions")) {
+        (Some(o), Some(i)) if o == i => {}
+        (o, i) => {
+            return Err(TableError::Invalid {
+                path: influence.to_path_buf(),
+                message: format!(
+                    "was scored from the transitions table with content hash {}, the oracle {} from {}; pass the tables of one dataset",
+                    i.unwrap_or("(not recorded)"),
+                    oracle.display(),
+                    o.unwrap_or("(not recorded)")
+                ),
+            });
+        }
+    }
     let mut per: HashMap<String, (Vec<f32>, Vec<bool>)> = HashMap::new();
     let (mut scores, mut labels, mut near) = (Vec::new(), Vec::new(), Vec::new());
     for b in &ib {

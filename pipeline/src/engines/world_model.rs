@@ -479,8 +479,34 @@ pub fn target_statistics(
 /// Whether an episode is held out for validation: a seeded hash of its id, so the split is
 /// by episode and stable under reordering.
 pub fn is_validation_episode(episode: u64, fraction: f64, seed: u64) -> bool {
+    validation_draw(episode, seed) <= fraction
+}
+
+/// The episode's seeded uniform draw in [0, 1) that [`is_validation_episode`] compares with
+/// the fraction.
+fn validation_draw(episode: u64, seed: u64) -> f64 {
     let h = crate::sim::episode_seed(seed ^ 0x76616c, episode);
-    (h >> 11) as f64 / (1u64 << 53) as f64 <= fraction
+    (h >> 11) as f64 / (1u64 << 53) as f64
+}
+
+/// The held-out episodes of `episodes`: those [`is_validation_episode`] picks, but at least
+/// one and never all when there are two or more (a small dataset's draw can pick none: then
+/// the episode with the lowest draw is held out; or all: then the highest draw trains).
+pub fn validation_episodes(episodes: &[u64], fraction: f64, seed: u64) -> std::collections::HashSet<u64> {
+    let mut held: std::collections::HashSet<u64> =
+        episodes.iter().copied().filter(|&e| is_validation_episode(e, fraction, seed)).collect();
+    let distinct: std::collections::BTreeSet<u64> = episodes.iter().copied().collect();
+    let by_draw = |a: &&u64, b: &&u64| validation_draw(**a, seed).total_cmp(&validation_draw(**b, seed));
+    if distinct.len() >= 2 {
+        if held.is_empty() {
+            held.extend(distinct.iter().min_by(by_draw).copied());
+        } else if held.len() == distinct.len()
+            && let Some(e) = distinct.iter().max_by(by_draw)
+        {
+            held.remove(e);
+        }
+    }
+    held
 }
 
 fn tensor2d(v: &[f32], cols: usize, device: Device) -> Tensor {
@@ -528,10 +554,11 @@ pub fn train(
     let out_dim = predicted.len();
 
     // Split by episode.
+    let held = validation_episodes(&data.episode, cfg.val_fraction, cfg.seed);
     let (mut xt, mut yt, mut xv, mut yv) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for r in 0..data.rows {
         let (x, y) = (&data.x[r * in_dim..(r + 1) * in_dim], &data.y[r * out_dim..(r + 1) * out_dim]);
-        if is_validation_episode(data.episode[r], cfg.val_fraction, cfg.seed) {
+        if held.contains(&data.episode[r]) {
             xv.extend_from_slice(x);
             yv.extend_from_slice(y);
         } else {
@@ -662,7 +689,9 @@ pub fn train(
         env: spec.name.clone(),
         env_hash: spec.content_hash(),
         data_hash: manifest.content_hash(),
-        data: data_dir.display().to_string(),
+        // The directory's name, not its path: the card is hashed into downstream tables, and
+        // identical jobs in different directories must write identical tables.
+        data: data_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
         train: cfg.clone(),
         obs_dim: spec.obs_dim,
         action_dim: spec.action_dim,
@@ -722,6 +751,23 @@ pub fn load(model_dir: &Path, device: Device) -> Result<(WorldModel, ModelCard),
                 card.output_mean.len(),
                 card.output_std.len(),
                 card.predicted.len()
+            ),
+        });
+    }
+    let in_dim = card.obs_dim + card.action_dim;
+    let bad_layout = card.input_mean.len() != in_dim
+        || card.input_std.len() != in_dim
+        || card.predicted.iter().any(|&i| i >= card.obs_dim)
+        || card.entities.iter().any(|(_, lo, hi)| lo > hi || *hi > card.predicted.len())
+        || card.train.hidden.is_empty()
+        || card.train.hidden.contains(&0);
+    if bad_layout {
+        return Err(ModelError::Io {
+            path: card_path,
+            message: format!(
+                "input_mean/input_std have {}/{} entries for {in_dim} inputs, or the predicted dims, entity ranges or hidden widths do not fit; the card is damaged, retrain the model",
+                card.input_mean.len(),
+                card.input_std.len()
             ),
         });
     }
@@ -804,6 +850,23 @@ mod tests {
         let held: Vec<u64> = (0..1000).filter(|&e| is_validation_episode(e, 0.1, 0)).collect();
         assert!((70..130).contains(&held.len()), "{}", held.len());
         assert_eq!(held, (0..1000).filter(|&e| is_validation_episode(e, 0.1, 0)).collect::<Vec<_>>());
+    }
+
+    #[test]
+    fn the_validation_split_holds_out_at_least_one_episode_and_trains_on_one() {
+        // 20 episodes with seed 0 drew no validation episode at fraction 0.1.
+        let episodes: Vec<u64> = (0..20).flat_map(|e| std::iter::repeat_n(e, 5)).collect();
+        for seed in 0..20 {
+            let held = validation_episodes(&episodes, 0.1, seed);
+            assert!(!held.is_empty() && held.len() < 20, "seed {seed}: {} held out", held.len());
+            let all = validation_episodes(&episodes, 1.0, seed);
+            assert_eq!(all.len(), 19, "seed {seed}: one episode still trains");
+        }
+        // Where the draw picks some, the split is exactly the draw.
+        let many: Vec<u64> = (0..1000).collect();
+        let drawn: std::collections::HashSet<u64> =
+            many.iter().copied().filter(|&e| is_validation_episode(e, 0.1, 0)).collect();
+        assert_eq!(validation_episodes(&many, 0.1, 0), drawn);
     }
 
     #[test]

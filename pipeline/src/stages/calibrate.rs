@@ -67,7 +67,7 @@ pub fn calibrate(
 ) -> Result<Calibration, CalibrateError> {
     let (wm, card) = model::load(model_dir, device)?;
     // Oracle labels per (episode, t) and entity.
-    let (_, ob) = read_table(oracle)?;
+    let (oracle_manifest, ob) = read_table(oracle)?;
     let mut labels: HashMap<(u64, u32), Vec<(String, bool)>> = HashMap::new();
     for b in &ob {
         let ep = column::<UInt64Array>(b, "episode", oracle)?;
@@ -92,7 +92,8 @@ pub fn calibrate(
     let (back, fwd) = ((w - 1) / 2, w / 2);
     let window = |t: u32| t.saturating_sub(back as u32)..=t.saturating_add(fwd as u32);
     let wanted: HashSet<(u64, u32)> = labels.keys().flat_map(|&(e, t)| window(t).map(move |u| (e, u))).collect();
-    let manifest = Manifest::load(data)?;
+    let manifest = Manifest::load_verified(data)?;
+    oracle_manifest.check_derived_from(oracle, "transitions", &manifest.content_hash(), data)?;
     let (mut keys, mut obs) = (Vec::new(), Vec::new());
     for path in manifest.file_paths(data) {
         let b = read_file(&path, Some(&["episode", "t", "obs"]))?;

@@ -90,7 +90,9 @@ struct Sample {
 }
 
 /// The oracle table's schema.
-pub fn oracle_schema(spec: &EnvSpec, source: &str) -> Arc<Schema> {
+pub fn oracle_schema(spec: &EnvSpec, source: &str, data_hash: &str) -> Arc<Schema> {
+    let mut meta = table_metadata("oracle", spec, source);
+    meta.insert(format!("{}.transitions", caiac_schemas::metadata::DERIVED_FROM), data_hash.to_string());
     Arc::new(
         Schema::new(vec![
             Field::new("episode", DataType::UInt64, false),
@@ -100,12 +102,12 @@ pub fn oracle_schema(spec: &EnvSpec, source: &str) -> Arc<Schema> {
             Field::new("influenced", DataType::Boolean, false),
             Field::new("distance", DataType::Float32, false),
         ])
-        .with_metadata(table_metadata("oracle", spec, source)),
+        .with_metadata(meta),
     )
 }
 
 fn read_samples(cfg: &OracleConfig, spec: &EnvSpec) -> Result<(Manifest, Vec<Sample>), OracleError> {
-    let manifest = Manifest::load(&cfg.data)?;
+    let manifest = Manifest::load_verified(&cfg.data)?;
     let total = manifest.rows as usize;
     let mut rng = Rng::seed_from_u64(cfg.seed);
     let wanted = sample_indices(total, cfg.sample, &mut rng);
@@ -220,7 +222,8 @@ pub fn run(spec: &EnvSpec, cfg: &OracleConfig) -> Result<Manifest, OracleError> 
             spec.name, spec.action_dim
         )));
     }
-    let (_, samples) = read_samples(cfg, spec)?;
+    let (data, samples) = read_samples(cfg, spec)?;
+    let data_hash = data.content_hash();
     let model = sim::load_model(task.n_cubes).map_err(|e| OracleError::Config(e.to_string()))?;
     let dims: Vec<Vec<usize>> = spec.entities.iter().map(|e| e.predicted_indices()).collect();
     let (spreads, distances): (Vec<Vec<f64>>, Vec<Vec<f32>>) = samples
@@ -251,13 +254,13 @@ pub fn run(spec: &EnvSpec, cfg: &OracleConfig) -> Result<Manifest, OracleError> 
     let influenced = BooleanArray::from(spreads.iter().flatten().map(|&s| s > cfg.epsilon).collect::<Vec<_>>());
     let source = format!(
         "oracle:data={}:sample={}:actions={}:epsilon={}:seed={}",
-        cfg.data.display(),
+        &data_hash[..16],
         cfg.sample,
         cfg.actions,
         cfg.epsilon,
         cfg.seed
     );
-    let schema = oracle_schema(spec, &source);
+    let schema = oracle_schema(spec, &source, &data_hash);
     let batch = RecordBatch::try_new(
         schema.clone(),
         vec![

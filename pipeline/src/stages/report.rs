@@ -130,7 +130,7 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
     for name in
         crate::data::sql::job_tables(dir).map_err(|e| ReportError::Config(e.to_string()))?.into_iter().map(|(_, p)| p)
     {
-        Manifest::load(&name)?.check_spec(spec, &name)?;
+        Manifest::load_verified(&name)?.check_spec(spec, &name)?;
     }
     let out = dir.join("report");
     let tmp = dir.join(".report.tmp");
@@ -158,7 +158,7 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
         _ => None,
     };
     if let Some(theta) = theta
-        && dir.join("oracle/manifest.json").exists()
+        && Manifest::exists(&dir.join("oracle"))
     {
         let theta_value = theta.value;
         let e = evaluate_influence(&dir.join("influence"), &dir.join("oracle"), &spec.agent().name)?;
@@ -220,7 +220,7 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
     }
 
     // Support.
-    if dir.join("transitions/manifest.json").exists() {
+    if Manifest::exists(&dir.join("transitions")) {
         let mut rng = Rng::seed_from_u64(cfg.seed);
         let real = sample_x(&dir.join("transitions"), spec, cfg.support_sample, &mut rng)?;
         let n_obj = spec.objects().count();

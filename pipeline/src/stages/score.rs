@@ -14,10 +14,12 @@
 //! Partitions: the influence table has one shard per input file (`part-NNNNN.parquet`, same
 //! name as the input file; episodes never span files, so smoothing never needs a neighbour
 //! file). `--partition i/n` scores the i-th of n contiguous ranges of input files, so several
-//! processes can share the work. Each shard is written atomically with a sidecar
-//! `part-NNNNN.json` fingerprint (input file hash, model card hash, K, seed, precision); a
-//! shard whose fingerprint matches is skipped, so reruns resume. The manifest is written by
-//! whichever run finds every shard present and matching: until then the table is incomplete.
+//! processes can share the work. Shards are staged in the hidden sibling `.NAME.partial`, each
+//! written atomically with a sidecar `part-NNNNN.json` fingerprint (input file hash, model
+//! card hash, K, seed, precision, theta); a shard whose fingerprint matches is skipped, so
+//! reruns resume. Whichever run finds every shard present and matching writes the manifest
+//! (with the fingerprints, so the finished table needs no sidecars) and moves the table into
+//! place, replacing the previous one whole.
 
 use crate::data::influence::{Theta, Threshold, influence_batch, influence_schema};
 use crate::data::table::{MANIFEST, Manifest, ManifestFile, TableError, io_err, pq_err, sha256_file};
@@ -283,6 +285,9 @@ pub fn partition_range(files: usize, i: usize, n: usize) -> std::ops::Range<usiz
     (i * files / n)..((i + 1) * files / n)
 }
 
+/// Manifest stats key of the complete table's shard fingerprints (one per input file).
+const SHARDS: &str = "shards";
+
 fn sidecar_path(out: &Path, shard: &str) -> PathBuf {
     out.join(shard.replace(".parquet", ".json"))
 }
@@ -313,23 +318,25 @@ pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, Score
             spec.name
         )));
     }
-    let input = Manifest::load(&cfg.data)?;
+    let input = Manifest::load_verified(&cfg.data)?;
     input.check_spec(spec, &cfg.data)?;
     let model_hash = card.hash();
     let (part_i, part_n) = cfg.partition.unwrap_or((0, 1));
     if part_n == 0 || part_i >= part_n {
         return Err(ScoreError::Config(format!("--partition {part_i}/{part_n}: expected i/n with 0 <= i < n")));
     }
+    // Hashes, not paths: identical jobs in different directories write identical tables.
+    let data_hash = input.content_hash();
     let source = format!(
         "score:data={}:model={}:actions={}:seed={}:precision={:?}:threshold={}",
-        cfg.data.display(),
-        cfg.model_dir.display(),
+        &data_hash[..16],
+        &model_hash[..16],
         cfg.actions,
         cfg.seed,
         cfg.precision,
         theta.value
     );
-    let schema = influence_schema(spec, &source, &model_hash, &theta);
+    let schema = influence_schema(spec, &source, &model_hash, &theta, &data_hash);
     let net = ScoringNet::new(&model, cfg.precision);
     let fingerprint = |f: &ManifestFile| ShardFingerprint {
         input_file: f.path.clone(),
@@ -342,13 +349,20 @@ pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, Score
         smoothing_width: spec.influence.smoothing_width,
     };
     let range = partition_range(input.files.len(), part_i, part_n);
-    // A shard is current in `dir` when its sidecar holds this run's fingerprint.
+    // A staged shard is current when its sidecar holds this run's fingerprint.
     let current = |dir: &Path, f: &ManifestFile| {
         read_sidecar(&sidecar_path(dir, &f.path))
             .filter(|s| s.fingerprint == fingerprint(f) && dir.join(&f.path).exists())
     };
-    if let Ok(existing) = Manifest::load(&cfg.out)
-        && input.files.iter().all(|f| current(&cfg.out, f).is_some())
+    // A complete table is current when its manifest records this run's fingerprints (and its
+    // files are what the manifest says).
+    let table_is_current = |m: &Manifest| {
+        let recorded: Vec<ShardFingerprint> =
+            m.stats.get(SHARDS).and_then(|v| serde_json::from_value(v.clone()).ok()).unwrap_or_default();
+        recorded.len() == input.files.len() && recorded.iter().zip(&input.files).all(|(r, f)| *r == fingerprint(f))
+    };
+    if let Ok(existing) = Manifest::load_verified(&cfg.out)
+        && table_is_current(&existing)
     {
         let seconds = started.elapsed().as_secs_f64();
         let summary = ScoreSummary {
@@ -415,6 +429,16 @@ pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, Score
         stats.insert("model_hash".to_string(), serde_json::json!(model_hash));
         stats.insert("actions".to_string(), serde_json::json!(cfg.actions));
         stats.insert("precision".to_string(), serde_json::json!(cfg.precision));
+        let shards: Vec<ShardFingerprint> = input.files.iter().map(&fingerprint).collect();
+        stats.insert(
+            SHARDS.to_string(),
+            serde_json::to_value(&shards).map_err(|e| ScoreError::Internal(e.to_string()))?,
+        );
+        // The fingerprints now live in the manifest: the sidecars stay behind in staging.
+        for f in &input.files {
+            let side = sidecar_path(&staging, &f.path);
+            std::fs::remove_file(&side).map_err(io_err(&side))?;
+        }
         let m = Manifest {
             table: "influence".into(),
             metadata: schema.metadata().iter().map(|(k, v)| (k.clone(), v.clone())).collect(),

@@ -223,7 +223,7 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
             spec.name, spec.action_dim
         )));
     }
-    let cf_manifest = Manifest::load(&cfg.counterfactuals)?;
+    let cf_manifest = Manifest::load_verified(&cfg.counterfactuals)?;
     let k: u32 = cf_manifest.metadata.get("caiac.augment.window").and_then(|v| v.parse().ok()).ok_or_else(|| {
         ValidateError::Config(format!(
             "{}: no `caiac.augment.window` metadata; expected a counterfactuals table from caiac augment",
@@ -237,7 +237,14 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
             cfg.counterfactuals.display()
         )));
     }
-    let data = Manifest::load(&cfg.data)?;
+    let data = Manifest::load_verified(&cfg.data)?;
+    if cf_manifest.metadata.get("caiac.augment.data_hash") != Some(&data.content_hash()) {
+        return Err(ValidateError::Config(format!(
+            "{}: the counterfactuals were not made from the transitions table {}; pass the job directory that holds both",
+            cfg.counterfactuals.display(),
+            cfg.data.display()
+        )));
+    }
     let objects: Vec<&caiac_schemas::env::Entity> = spec.objects().collect();
     let dims: Vec<usize> = spec.entities.iter().flat_map(|e| e.predicted_indices()).collect();
     let mut rng = Rng::seed_from_u64(cfg.seed);
@@ -427,7 +434,7 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
             spec,
             &format!(
                 "validate:counterfactuals={}:sample={}:rollouts={}:noise={}:seed={}",
-                cfg.counterfactuals.display(),
+                &cf_manifest.content_hash()[..16],
                 cfg.sample,
                 cfg.rollouts,
                 cfg.action_noise,

@@ -254,14 +254,15 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
         check_output(&cfg.out.join(table), OutputKind::Table(table), &[&cfg.data, &cfg.influence])?;
     }
     cfg.validate()?;
-    let data = Manifest::load(&cfg.data)?;
-    let influence = Manifest::load(&cfg.influence)?;
+    let data = Manifest::load_verified(&cfg.data)?;
+    let influence = Manifest::load_verified(&cfg.influence)?;
     for (m, dir) in [(&data, &cfg.data), (&influence, &cfg.influence)] {
         m.check_spec(spec, dir)?;
     }
     if data.rows == 0 {
         return Err(AugmentError::Config(format!("{}: the transitions table holds no rows", cfg.data.display())));
     }
+    influence.check_derived_from(&cfg.influence, "transitions", &data.content_hash(), &cfg.data)?;
     if influence.rows != data.rows * spec.entities.len() as u64 {
         return Err(AugmentError::Config(format!(
             "{}: {} rows, expected {} ({} transitions x {} entities of {}); score this transitions table again",
@@ -283,9 +284,10 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
 
     // Metadata shared by both tables: the parameters and the inputs' content hashes.
     let mut meta = caiac_schemas::transitions::table_metadata(
-        SWAP_PLAN,
-        spec,
-        &format!("augment:data={}:influence={}", cfg.data.display(), cfg.influence.display()),
+        SWAP_PLAN, spec,
+        // The inputs' content hashes follow below; no paths, so identical jobs in different
+        // directories write identical tables.
+        "augment",
     );
     meta.insert("caiac.augment.window".into(), params.window.to_string());
     meta.insert("caiac.augment.stride".into(), params.stride.to_string());
@@ -296,29 +298,41 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
     meta.extend(theta.metadata());
     meta.insert("caiac.augment.data_hash".into(), data.content_hash());
     meta.insert("caiac.augment.influence_hash".into(), influence.content_hash());
-    std::fs::create_dir_all(&cfg.out).map_err(io_err(&cfg.out))?;
-    let plan_dir = cfg.out.join(SWAP_PLAN);
+    // Both tables are written into a staging directory and moved into place only once both
+    // are complete, so a failed or killed run never leaves a new plan beside old
+    // counterfactuals; the staging directory (with the plan's pool and the donor spill) of a
+    // failed run is removed, by this run's guard or by the next run.
+    let staging = Staging::create(&cfg.out)?;
+    let plan_dir = staging.dir.join(SWAP_PLAN);
     let started = std::time::Instant::now();
-    let (swaps, entities, base_windows, counts_seconds) = query_plan(cfg, &params, &data, &plan_dir, meta.clone())?;
+    let (swaps, entities, base_windows, counts_seconds) =
+        query_plan(cfg, &params, &data, &plan_dir, &staging.dir.join("pool"), meta.clone())?;
     let plan_seconds = started.elapsed().as_secs_f64();
+    if base_windows == 0 {
+        return Err(AugmentError::Config(format!(
+            "{}: no base window of length --window {} fits in an episode; pass a shorter window",
+            cfg.data.display(),
+            params.window
+        )));
+    }
 
     let started = std::time::Instant::now();
     let input_schema = crate::data::table::file_schema(&cfg.data.join(&data.files[0].path))?;
     meta.insert(caiac_schemas::metadata::TABLE.into(), COUNTERFACTUALS.into());
     let schema = materialize::counterfactual_schema(&input_schema, meta);
-    let spill = cfg.out.join(".counterfactuals.spill");
     let stats = materialize::materialize(
         spec,
         &cfg.data,
         &data,
         &plan_dir,
         params.window,
-        &cfg.out.join(COUNTERFACTUALS),
-        &spill,
+        &staging.dir.join(COUNTERFACTUALS),
+        &staging.dir.join("spill"),
         schema,
         cfg.table(),
         cfg.progress,
     )?;
+    staging.commit(&[SWAP_PLAN, COUNTERFACTUALS])?;
     Ok(AugmentSummary {
         theta,
         base_windows,
@@ -333,6 +347,46 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
     })
 }
 
+/// The hidden `.augment.partial` directory in the output directory, where a run writes its
+/// tables before [`Staging::commit`] moves them into place. Dropped without a commit (an
+/// error), it is removed.
+struct Staging {
+    dir: PathBuf,
+    out: PathBuf,
+    committed: bool,
+}
+
+impl Staging {
+    fn create(out: &Path) -> Result<Staging, AugmentError> {
+        let dir = out.join(".augment.partial");
+        if dir.exists() {
+            // A failed or killed earlier run's leftovers: written by this stage, never read.
+            std::fs::remove_dir_all(&dir).map_err(io_err(&dir))?;
+        }
+        std::fs::create_dir_all(&dir).map_err(io_err(&dir))?;
+        Ok(Staging { dir, out: out.to_path_buf(), committed: false })
+    }
+
+    /// Moves the complete `tables` into the output directory, replacing the previous ones,
+    /// and removes the staging directory.
+    fn commit(mut self, tables: &[&str]) -> Result<(), AugmentError> {
+        for t in tables {
+            crate::data::table::move_into_place(&self.dir.join(t), &self.out.join(t))?;
+        }
+        std::fs::remove_dir_all(&self.dir).map_err(io_err(&self.dir))?;
+        self.committed = true;
+        Ok(())
+    }
+}
+
+impl Drop for Staging {
+    fn drop(&mut self) {
+        if !self.committed {
+            let _ = std::fs::remove_dir_all(&self.dir);
+        }
+    }
+}
+
 /// Runs the plan queries in DataFusion and streams the plan rows into the swap plan table at
 /// `dir` (with the per-entity counts in its manifest stats); returns the number of swaps, the
 /// per-entity counts and the number of base windows.
@@ -341,6 +395,7 @@ fn query_plan(
     params: &PlanParams,
     manifest: &Manifest,
     dir: &Path,
+    pool_dir: &Path,
     meta: std::collections::HashMap<String, String>,
 ) -> Result<(u64, Vec<EntityCounts>, u64, f64), AugmentError> {
     let (data, influence, memory_limit, params, dir, options) =
@@ -356,7 +411,7 @@ fn query_plan(
             _ => blocks.push((f.first_episode, f.last_episode, n)),
         }
     }
-    let pool_dir = cfg.out.join(".swap_plan.pool");
+    let pool_dir = pool_dir.to_path_buf();
     crate::data::sql::block_on(async move {
         let params = &params;
         let ctx = crate::data::sql::bounded_session(memory_limit)?;

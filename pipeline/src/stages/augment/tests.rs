@@ -79,7 +79,7 @@ fn write_case(spec: &EnvSpec, c: &Case) -> Data {
         lengths.insert(episode, len as u32);
         w.write_episodes(&episodes_to_batch(&layout, &schema, &[ep]).unwrap()).unwrap();
     }
-    w.finish().unwrap();
+    let transitions = w.finish().unwrap();
     // Influence: every entity every step; the agent always controlled.
     let ischema = crate::data::influence::influence_schema(
         spec,
@@ -89,6 +89,7 @@ fn write_case(spec: &EnvSpec, c: &Case) -> Data {
             value: spec.influence.threshold,
             source: crate::data::influence::ThetaSource::Spec,
         },
+        &transitions.content_hash(),
     );
     let names: Vec<String> = spec.entities.iter().map(|e| e.name.clone()).collect();
     let mut controlled = HashMap::new();
@@ -377,7 +378,7 @@ fn check(spec: &EnvSpec, d: &Data, c: &Case) -> Result<(), TestCaseError> {
         serde_json::to_value(&blocked_summary.entities).unwrap()
     );
     prop_assert_eq!(summary.base_windows, blocked_summary.base_windows);
-    prop_assert!(!blocked.out.join(".swap_plan.pool").exists(), "the spilled pool is removed");
+    prop_assert!(!blocked.out.join(".augment.partial").exists(), "the staging directory (pool, spill) is removed");
     if summary.swaps >= 20 && summary.entities.iter().all(|e| e.pool_size >= 5) {
         let other = config(d, c, c.seed ^ 0x5eed, "other");
         run(spec, &other).unwrap();
@@ -424,6 +425,7 @@ fn a_lone_qualifying_window_has_no_donor_and_is_counted() {
             value: spec.influence.threshold,
             source: crate::data::influence::ThetaSource::Spec,
         },
+        &Manifest::load(&d.root.join("transitions")).unwrap().content_hash(),
     );
     let names: Vec<String> = ["agent", "cube0", "cube1"].map(String::from).to_vec();
     let keys: Vec<(u64, u32)> = (0..6u32).map(|t| (1, t)).collect();
@@ -441,7 +443,7 @@ fn a_lone_qualifying_window_has_no_donor_and_is_counted() {
     assert_eq!(s.entities[0].without_donor, 1);
     assert_eq!(s.entities[1].pool_size, 0);
     assert_eq!((s.swaps, s.counterfactual_windows), (0, 0));
-    assert!(d.root.join("job/counterfactuals/manifest.json").exists());
+    assert!(Manifest::exists(&d.root.join("job/counterfactuals")));
     // The empty table still has a schema for SQL.
     let b = crate::data::sql::query(
         &d.root.join("job"),

@@ -252,8 +252,18 @@ pub struct IngestSummary {
     pub episodes: u64,
     pub rows: u64,
     pub dropped_episodes: u64,
+    /// Transitions whose action lies outside the spec's bounds (kept, and warned about).
+    pub actions_out_of_bounds: usize,
     pub files: usize,
     pub out: PathBuf,
+}
+
+/// How many transitions of `episodes` have an action outside the spec's bounds.
+pub fn actions_out_of_bounds(spec: &EnvSpec, episodes: &[Episode]) -> usize {
+    let outside = |a: &[f32]| {
+        a.iter().enumerate().any(|(i, &x)| (x as f64) < spec.action_low[i] || (x as f64) > spec.action_high[i])
+    };
+    episodes.iter().map(|e| e.action.chunks_exact(spec.action_dim).filter(|a| outside(a)).count()).sum()
 }
 
 /// Runs ingest: reads `config.input`, validates it against `spec`, writes the transitions
@@ -311,7 +321,19 @@ pub fn run(spec: &EnvSpec, config: &IngestConfig) -> Result<(Manifest, IngestSum
         .into());
     }
 
+    // Actions outside the spec's bounds are kept (the data is what it is) but counted and
+    // reported: the CAI estimator draws its K actions from the spec's box only.
+    let out_of_bounds = actions_out_of_bounds(spec, &kept);
+    if out_of_bounds > 0 {
+        eprintln!(
+            "warning: {}: {out_of_bounds} of {} actions lie outside env spec `{}`'s action bounds; they are kept (see the manifest's actions_out_of_bounds)",
+            config.input.display(),
+            kept.iter().map(Episode::len).sum::<usize>(),
+            spec.name
+        );
+    }
     let mut writer = TableWriter::create(&config.out, "transitions", schema.clone(), config.table())?;
+    writer.set_stat("actions_out_of_bounds", serde_json::json!(out_of_bounds));
     // Batches of whole episodes, each just reaching a row group's size.
     let mut groups: Vec<&[Episode]> = Vec::new();
     let (mut start, mut rows) = (0, 0);
@@ -344,8 +366,24 @@ pub fn run(spec: &EnvSpec, config: &IngestConfig) -> Result<(Manifest, IngestSum
         episodes: manifest.episodes,
         rows: manifest.rows,
         dropped_episodes: manifest.stats["dropped_episodes"].as_u64().unwrap_or(0),
+        actions_out_of_bounds: out_of_bounds,
         files: manifest.files.len(),
         out: config.out.clone(),
     };
     Ok((manifest, summary))
+}
+
+#[cfg(test)]
+mod bounds_tests {
+    use super::*;
+
+    #[test]
+    fn actions_outside_the_spec_box_are_counted() {
+        let spec = EnvSpec::builtin("push2").unwrap();
+        let ep = |actions: Vec<f32>| Episode { action: actions, ..Default::default() };
+        let inside = ep(vec![0.0, 1.0, -1.0, 0.5, 0.2, 0.2, 0.2, 0.2]);
+        let outside = ep(vec![0.0, 1.5, 0.0, 0.0, 0.0, 0.0, -1.01, 0.0, 0.3, 0.3, 0.3, 0.3]);
+        assert_eq!(actions_out_of_bounds(&spec, std::slice::from_ref(&inside)), 0);
+        assert_eq!(actions_out_of_bounds(&spec, &[inside, outside]), 2);
+    }
 }

@@ -392,3 +392,150 @@ fn tables_of_different_datasets_are_not_joined_and_damaged_parts_are_refused() {
     assert!(wrong.is_empty(), "a damaged part must be refused:\n{}", wrong.join("\n"));
     assert!(!o("m").exists() && !o("i").exists() && !o("o2").exists(), "nothing written from damaged input");
 }
+
+/// Child mode: run `caiac` with the arguments in `CAIAC_TEST_ARGS` (unit-separated); the
+/// parent kills this process.
+#[test]
+fn child_runs_command_when_asked() {
+    if let Ok(args) = std::env::var("CAIAC_TEST_ARGS") {
+        std::process::exit(caiac(&args.split('\u{1f}').collect::<Vec<_>>()));
+    }
+}
+
+fn spawn_command(args: &[String]) -> std::process::Child {
+    std::process::Command::new(std::env::current_exe().unwrap())
+        .args(["--exact", "child_runs_command_when_asked", "--nocapture", "--test-threads", "1"])
+        .env("CAIAC_TEST_ARGS", args.join("\u{1f}"))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
+/// Kills `score` and `augment` at seeded random points while they replace complete tables,
+/// then checks that every table directory holds either the old complete table or the new
+/// complete one (never a mix), and that a rerun finishes with the new one.
+#[test]
+fn killed_score_and_augment_leave_the_old_or_the_new_table() {
+    let (_, job_dir) = job();
+    let work = process_tempdir("caiac-fault-injection-");
+    let copy_dir = |from: &Path, to: &Path| {
+        std::fs::create_dir_all(to).unwrap();
+        for entry in std::fs::read_dir(from).unwrap().flatten() {
+            std::fs::copy(entry.path(), to.join(entry.file_name())).unwrap();
+        }
+    };
+    let hash = |dir: &Path| caiac_pipeline::data::table::Manifest::load(dir).ok().map(|m| m.content_hash());
+    let s = |p: &Path| p.to_string_lossy().into_owned();
+    let t = |name: &str| job_dir.join(name);
+    // The new tables (seed 7), from uninterrupted runs, and how long those take.
+    let reference = work.join("reference");
+    let score_args = |out: &Path| -> Vec<String> {
+        [
+            "score",
+            "--env",
+            "push2",
+            "--model",
+            &s(&t("model")),
+            "--data",
+            &s(&t("transitions")),
+            "--out",
+            &s(out),
+            "--seed",
+            "7",
+        ]
+        .map(String::from)
+        .to_vec()
+    };
+    let augment_args = |influence: &Path, out: &Path| -> Vec<String> {
+        [
+            "augment",
+            "--env",
+            "push2",
+            "--data",
+            &s(&t("transitions")),
+            "--influence",
+            &s(influence),
+            "--out",
+            &s(out),
+            "--seed",
+            "7",
+        ]
+        .map(String::from)
+        .to_vec()
+    };
+    let timed = |args: Vec<String>| {
+        let started = std::time::Instant::now();
+        assert_eq!(spawn_command(&args).wait().unwrap().code(), Some(0), "{args:?}");
+        started.elapsed()
+    };
+    let score_time = timed(score_args(&reference.join("influence")));
+    let augment_time = timed(augment_args(&t("influence"), &reference));
+    let new_influence = hash(&reference.join("influence")).unwrap();
+    let new_tables = (hash(&reference.join("swap_plan")).unwrap(), hash(&reference.join("counterfactuals")).unwrap());
+    let old_influence = hash(&t("influence")).unwrap();
+    let old_tables = (hash(&t("swap_plan")).unwrap(), hash(&t("counterfactuals")).unwrap());
+    let mut draw = 0x2545_f491_4f6c_dd1du64;
+    let mut fraction = move || {
+        draw ^= draw << 13;
+        draw ^= draw >> 7;
+        draw ^= draw << 17;
+        (draw % 1000) as f64 / 1000.0 * 1.2
+    };
+    for round in 0..6 {
+        // score over a complete table.
+        let dir = work.join(format!("score-{round}"));
+        copy_dir(&t("influence"), &dir.join("influence"));
+        let mut child = spawn_command(&score_args(&dir.join("influence")));
+        std::thread::sleep(score_time.mul_f64(fraction()));
+        let _ = child.kill();
+        let _ = child.wait();
+        let got = hash(&dir.join("influence"));
+        assert!(
+            got == Some(old_influence.clone()) || got == Some(new_influence.clone()),
+            "score round {round}: {got:?}"
+        );
+        let kind = if got == Some(old_influence.clone()) { "old" } else { "new" };
+        eprintln!("score round {round}: killed with the {kind} table in place");
+        assert_eq!(spawn_command(&score_args(&dir.join("influence"))).wait().unwrap().code(), Some(0));
+        assert_eq!(
+            hash(&dir.join("influence")),
+            Some(new_influence.clone()),
+            "score round {round}: the rerun finishes"
+        );
+        // augment over complete swap_plan and counterfactuals.
+        let dir = work.join(format!("augment-{round}"));
+        copy_dir(&t("swap_plan"), &dir.join("swap_plan"));
+        copy_dir(&t("counterfactuals"), &dir.join("counterfactuals"));
+        let mut child = spawn_command(&augment_args(&t("influence"), &dir));
+        std::thread::sleep(augment_time.mul_f64(fraction()));
+        let _ = child.kill();
+        let _ = child.wait();
+        let got = (hash(&dir.join("swap_plan")), hash(&dir.join("counterfactuals")));
+        let old = (Some(old_tables.0.clone()), Some(old_tables.1.clone()));
+        let new = (Some(new_tables.0.clone()), Some(new_tables.1.clone()));
+        // Killed between the two moves into place: the plan is new and the counterfactuals
+        // old; `caiac sql` refuses that pair (tested below) and a rerun repairs it.
+        let between = (new.0.clone(), old.1.clone());
+        assert!(got == old || got == new || got == between, "augment round {round}: {got:?}");
+        eprintln!(
+            "augment round {round}: killed with {}",
+            if got == old {
+                "the old tables"
+            } else if got == new {
+                "the new tables"
+            } else {
+                "a new plan beside old counterfactuals"
+            }
+        );
+        if got == between {
+            assert_eq!(run(&[&"sql", &"--dir", &dir, &"SELECT count(*) FROM counterfactuals"]), 2);
+        }
+        assert_eq!(spawn_command(&augment_args(&t("influence"), &dir)).wait().unwrap().code(), Some(0));
+        assert_eq!(
+            (hash(&dir.join("swap_plan")), hash(&dir.join("counterfactuals"))),
+            new,
+            "augment round {round}: the rerun finishes"
+        );
+    }
+}

@@ -36,9 +36,19 @@ fn snapshot(dir: &Path) -> Vec<(String, String)> {
     out
 }
 
-fn run(args: &[&dyn AsRef<std::ffi::OsStr>]) -> i32 {
-    let owned: Vec<String> = args.iter().map(|p| p.as_ref().to_string_lossy().into_owned()).collect();
+fn args(parts: &[&dyn AsRef<std::ffi::OsStr>]) -> Vec<String> {
+    parts.iter().map(|p| p.as_ref().to_string_lossy().into_owned()).collect()
+}
+
+fn run(parts: &[&dyn AsRef<std::ffi::OsStr>]) -> i32 {
+    let owned = args(parts);
     caiac(&owned.iter().map(String::as_str).collect::<Vec<_>>())
+}
+
+/// Asserts that every case exited with 2, listing those that did not.
+fn assert_all_exit_2(cases: &[(&str, i32)], what: &str) {
+    let wrong: Vec<String> = cases.iter().filter(|(_, c)| *c != 2).map(|(w, c)| format!("{w}: exit {c}")).collect();
+    assert!(wrong.is_empty(), "{what}:\n{}", wrong.join("\n"));
 }
 
 #[test]
@@ -107,8 +117,7 @@ fn outputs_never_replace_what_the_command_did_not_write() {
             run(&[&"oracle", &"--env", &"push2", &"--data", &t("transitions"), &"--out", &t("transitions")]),
         ),
     ];
-    let wrong: Vec<String> = cases.iter().filter(|(_, c)| *c != 2).map(|(w, c)| format!("{w}: exit {c}")).collect();
-    assert!(wrong.is_empty(), "expected exit 2:\n{}", wrong.join("\n"));
+    assert_all_exit_2(&cases, "expected exit 2");
     assert_eq!((snapshot(&user), snapshot(job_dir), std::fs::read(&file).unwrap()), before, "nothing was changed");
 }
 
@@ -169,10 +178,6 @@ fn readers_read_exactly_the_manifest_and_sql_cannot_write() {
         assert_eq!(run(&[&"sql", &"--dir", &copy, &query]), 2, "{query}");
     }
     assert_eq!(snapshot(&copy), before, "sql wrote nothing");
-}
-
-fn args(parts: &[&dyn AsRef<std::ffi::OsStr>]) -> Vec<String> {
-    parts.iter().map(|p| p.as_ref().to_string_lossy().into_owned()).collect()
 }
 
 #[test]
@@ -277,15 +282,9 @@ fn every_command_refuses_a_table_of_the_wrong_kind() {
         ),
         ("sql over a directory that does not exist", args(&[&"sql", &"--dir", &missing, &"SELECT 1"])),
     ];
-    let mut wrong = Vec::new();
-    for (what, a) in &cases {
-        let refs: Vec<&str> = a.iter().map(String::as_str).collect();
-        let code = caiac(&refs);
-        if code != 2 {
-            wrong.push(format!("{what}: exit {code}"));
-        }
-    }
-    assert!(wrong.is_empty(), "expected exit 2 from every case:\n{}", wrong.join("\n"));
+    let codes: Vec<(&str, i32)> =
+        cases.iter().map(|(what, a)| (*what, caiac(&a.iter().map(String::as_str).collect::<Vec<_>>()))).collect();
+    assert_all_exit_2(&codes, "expected exit 2 from every case");
     assert!(!missing.exists(), "report must not create the directory it was given");
 }
 
@@ -346,8 +345,7 @@ fn tables_of_different_datasets_are_not_joined_and_damaged_parts_are_refused() {
             ]),
         ),
     ];
-    let wrong: Vec<String> = cases.iter().filter(|(_, c)| *c != 2).map(|(w, c)| format!("{w}: exit {c}")).collect();
-    assert!(wrong.is_empty(), "expected exit 2:\n{}", wrong.join("\n"));
+    assert_all_exit_2(&cases, "expected exit 2");
     // A bit flipped in a part of the other dataset: every reader refuses it.
     let part = o("transitions/part-00000.parquet");
     let mut bytes = std::fs::read(&part).unwrap();
@@ -388,8 +386,7 @@ fn tables_of_different_datasets_are_not_joined_and_damaged_parts_are_refused() {
             run(&[&"oracle", &"--env", &"push2", &"--data", &o("transitions"), &"--sample", &"5", &"--out", &o("o2")]),
         ),
     ];
-    let wrong: Vec<String> = damaged.iter().filter(|(_, c)| *c != 2).map(|(w, c)| format!("{w}: exit {c}")).collect();
-    assert!(wrong.is_empty(), "a damaged part must be refused:\n{}", wrong.join("\n"));
+    assert_all_exit_2(&damaged, "a damaged part must be refused");
     assert!(!o("m").exists() && !o("i").exists() && !o("o2").exists(), "nothing written from damaged input");
 }
 

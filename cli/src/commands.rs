@@ -92,9 +92,6 @@ pub(crate) fn execute(command: Command) -> Result<(), Failure> {
 }
 
 fn ingest(spec: &EnvSpec, config: &ingest::IngestConfig) -> Result<(), Failure> {
-    if config.rows_per_file == 0 || config.rows_per_group == 0 {
-        return Err(Failure::bad_input("--rows-per-file and --rows-per-group must be at least 1"));
-    }
     let (_, s) = ingest::run(spec, config)?;
     println!(
         "ingested {} episodes, {} transitions ({} dropped) into {} ({} file{})",

@@ -19,5 +19,10 @@ pub const SOURCE: &str = "caiac.source";
 /// that join two tables compare these instead of trusting that the user paired them right.
 pub const DERIVED_FROM: &str = "caiac.derived_from";
 
+/// The metadata key recording the content hash of the input `table` (see [`DERIVED_FROM`]).
+pub fn derived_from(table: &str) -> String {
+    format!("{DERIVED_FROM}.{table}")
+}
+
 /// Current version of the transitions schema.
 pub const SCHEMA_VERSION: &str = "1";

@@ -14,7 +14,7 @@ use std::sync::Arc;
 pub fn influence_schema(spec: &EnvSpec, source: &str, model_hash: &str, theta: &Theta, data_hash: &str) -> Arc<Schema> {
     let mut meta = caiac_schemas::transitions::table_metadata("influence", spec, source);
     meta.insert("caiac.model.hash".into(), model_hash.into());
-    meta.insert(format!("{}.transitions", caiac_schemas::metadata::DERIVED_FROM), data_hash.into());
+    meta.insert(caiac_schemas::metadata::derived_from("transitions"), data_hash.into());
     meta.extend(theta.metadata());
     Arc::new(
         Schema::new(vec![

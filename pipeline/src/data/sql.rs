@@ -95,7 +95,7 @@ pub fn bounded_session(memory_limit: usize) -> Result<SessionContext, datafusion
 }
 
 /// `swap_plan` and `counterfactuals` are one augment run's outputs: both record the run's
-/// parameters and input hashes (`caiac.augment.*`). A pair from different runs (a run killed
+/// parameters (`caiac.augment.*`) and input hashes (`caiac.derived_from.*`). A pair from different runs (a run killed
 /// between moving the two into place) is refused instead of joined.
 fn check_augment_pair(tables: &[(String, PathBuf)]) -> Result<(), SqlError> {
     let find = |name: &str| tables.iter().find(|(n, _)| n == name).map(|(_, p)| p);
@@ -103,7 +103,9 @@ fn check_augment_pair(tables: &[(String, PathBuf)]) -> Result<(), SqlError> {
     let augment_keys = |dir: &Path| -> Result<Vec<(String, String)>, SqlError> {
         let m = crate::data::table::Manifest::load(dir)
             .map_err(|e| SqlError::Dir { path: dir.to_path_buf(), message: e.to_string() })?;
-        Ok(m.metadata.into_iter().filter(|(k, _)| k.starts_with("caiac.augment.")).collect())
+        let run_keys =
+            |k: &str| k.starts_with("caiac.augment.") || k.starts_with(caiac_schemas::metadata::DERIVED_FROM);
+        Ok(m.metadata.into_iter().filter(|(k, _)| run_keys(k)).collect())
     };
     if augment_keys(plan)? != augment_keys(cf)? {
         return Err(SqlError::Dir {

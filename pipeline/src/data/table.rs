@@ -103,7 +103,7 @@ pub struct Manifest {
 impl Manifest {
     /// The content hash of the `table` this table was computed from, as its metadata records.
     pub fn derived_from(&self, table: &str) -> Option<&str> {
-        self.metadata.get(&format!("{}.{table}", caiac_schemas::metadata::DERIVED_FROM)).map(String::as_str)
+        self.metadata.get(&caiac_schemas::metadata::derived_from(table)).map(String::as_str)
     }
 
     /// Checks that this table (at `dir`) was computed from the `table` whose content hash is
@@ -177,7 +177,7 @@ impl Manifest {
                     message: "listed in the manifest but missing; the table is damaged, redo the stage that wrote it".into(),
                 });
             }
-            let found = sha256_file(&path)?;
+            let found = verified_sha256(&path)?;
             if found != f.sha256 {
                 return Err(TableError::Invalid {
                     path,
@@ -358,10 +358,15 @@ impl TableWriter {
     /// [`TableWriter::finish`]; leftovers of an interrupted earlier write are removed.
     pub fn create(dir: &Path, table: &str, schema: SchemaRef, options: TableOptions) -> Result<Self, TableError> {
         check_output(dir, OutputKind::Table(table), &[])?;
+        if options.rows_per_file == 0 || options.rows_per_group == 0 {
+            return Err(TableError::Invalid {
+                path: dir.to_path_buf(),
+                message: "--rows-per-file and --rows-per-group must be at least 1".into(),
+            });
+        }
         // Files are cut where a row group ends: a group larger than a file would ignore
         // `rows_per_file`.
-        let options =
-            TableOptions { rows_per_group: options.rows_per_group.min(options.rows_per_file).max(1), ..options };
+        let options = TableOptions { rows_per_group: options.rows_per_group.min(options.rows_per_file), ..options };
         if let Some(parent) = dir.parent().filter(|p| !p.as_os_str().is_empty()) {
             std::fs::create_dir_all(parent).map_err(io_err(parent))?;
         }
@@ -686,6 +691,26 @@ pub fn sha256_file(path: &Path) -> Result<String, TableError> {
         h.update(&buf[..n]);
     }
     Ok(hex::encode(h.finalize()))
+}
+
+/// SHA-256 of `path` for [`Manifest::load_verified`], hashed once per process while the file
+/// keeps its inode, size and modification time (as make and cargo decide staleness): a job run
+/// verifies its transitions table before every stage that reads it, and each of those stages
+/// verifies it again.
+fn verified_sha256(path: &Path) -> Result<String, TableError> {
+    use std::os::unix::fs::MetadataExt;
+    type Key = (PathBuf, u64, u64, i64, i64);
+    static HASHED: std::sync::Mutex<Option<std::collections::HashMap<Key, String>>> = std::sync::Mutex::new(None);
+    let meta = std::fs::metadata(path).map_err(io_err(path))?;
+    let key = (path.to_path_buf(), meta.ino(), meta.len(), meta.mtime(), meta.mtime_nsec());
+    if let Some(hash) = HASHED.lock().ok().and_then(|m| m.as_ref().and_then(|m| m.get(&key).cloned())) {
+        return Ok(hash);
+    }
+    let hash = sha256_file(path)?;
+    if let Ok(mut m) = HASHED.lock() {
+        m.get_or_insert_with(Default::default).insert(key, hash.clone());
+    }
+    Ok(hash)
 }
 
 /// Reads a whole table into memory, checking the manifest's files against their hashes and

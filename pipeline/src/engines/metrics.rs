@@ -125,20 +125,8 @@ pub fn evaluate_influence(influence: &Path, oracle: &Path, agent: &str) -> Resul
     }
     let (influence_manifest, ib) = read_table(influence)?;
     // Both must come from one transitions table, or the join matches rows by accident.
-    match (oracle_manifest.derived_from("transitions"), influence_manifest.derived_from("transitions")) {
-        (Some(o), Some(i)) if o == i => {}
-        (o, i) => {
-            return Err(TableError::Invalid {
-                path: influence.to_path_buf(),
-                message: format!(
-                    "was scored from the transitions table with content hash {}, the oracle {} from {}; pass the tables of one dataset",
-                    i.unwrap_or("(not recorded)"),
-                    oracle.display(),
-                    o.unwrap_or("(not recorded)")
-                ),
-            });
-        }
-    }
+    let oracle_data = oracle_manifest.derived_from("transitions").unwrap_or("(not recorded)").to_string();
+    influence_manifest.check_derived_from(influence, "transitions", &oracle_data, oracle)?;
     let mut per: HashMap<String, (Vec<f32>, Vec<bool>)> = HashMap::new();
     let (mut scores, mut labels, mut near) = (Vec::new(), Vec::new(), Vec::new());
     for b in &ib {

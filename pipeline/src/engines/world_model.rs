@@ -493,9 +493,9 @@ fn validation_draw(episode: u64, seed: u64) -> f64 {
 /// one and never all when there are two or more (a small dataset's draw can pick none: then
 /// the episode with the lowest draw is held out; or all: then the highest draw trains).
 pub fn validation_episodes(episodes: &[u64], fraction: f64, seed: u64) -> std::collections::HashSet<u64> {
-    let mut held: std::collections::HashSet<u64> =
-        episodes.iter().copied().filter(|&e| is_validation_episode(e, fraction, seed)).collect();
     let distinct: std::collections::BTreeSet<u64> = episodes.iter().copied().collect();
+    let mut held: std::collections::HashSet<u64> =
+        distinct.iter().copied().filter(|&e| is_validation_episode(e, fraction, seed)).collect();
     let by_draw = |a: &&u64, b: &&u64| validation_draw(**a, seed).total_cmp(&validation_draw(**b, seed));
     if distinct.len() >= 2 {
         if held.is_empty() {

@@ -170,9 +170,6 @@ pub fn run(spec: &EnvSpec, cfg: &CollectConfig) -> Result<(Manifest, CollectSumm
     if cfg.episodes == 0 {
         return Err(CollectError::Config("--episodes must be at least 1".into()));
     }
-    if cfg.rows_per_file == 0 || cfg.rows_per_group == 0 {
-        return Err(CollectError::Config("--rows-per-file and --rows-per-group must be at least 1".into()));
-    }
     let task = sim::task_for_spec(spec).map_err(|e| CollectError::Config(e.to_string()))?;
     let init = cfg.init.unwrap_or(match task.kind {
         TaskKind::Push => InitMode::Uniform,

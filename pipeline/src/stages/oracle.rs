@@ -92,7 +92,7 @@ struct Sample {
 /// The oracle table's schema.
 pub fn oracle_schema(spec: &EnvSpec, source: &str, data_hash: &str) -> Arc<Schema> {
     let mut meta = table_metadata("oracle", spec, source);
-    meta.insert(format!("{}.transitions", caiac_schemas::metadata::DERIVED_FROM), data_hash.to_string());
+    meta.insert(caiac_schemas::metadata::derived_from("transitions"), data_hash.to_string());
     Arc::new(
         Schema::new(vec![
             Field::new("episode", DataType::UInt64, false),

@@ -127,10 +127,8 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
         )));
     }
     // Every table of the job must be of this env spec, or the figures would be misread.
-    for name in
-        crate::data::sql::job_tables(dir).map_err(|e| ReportError::Config(e.to_string()))?.into_iter().map(|(_, p)| p)
-    {
-        Manifest::load_verified(&name)?.check_spec(spec, &name)?;
+    for (_, table) in crate::data::sql::job_tables(dir).map_err(|e| ReportError::Config(e.to_string()))? {
+        Manifest::load_verified(&table)?.check_spec(spec, &table)?;
     }
     let out = dir.join("report");
     let tmp = dir.join(".report.tmp");

@@ -238,13 +238,7 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
         )));
     }
     let data = Manifest::load_verified(&cfg.data)?;
-    if cf_manifest.metadata.get("caiac.augment.data_hash") != Some(&data.content_hash()) {
-        return Err(ValidateError::Config(format!(
-            "{}: the counterfactuals were not made from the transitions table {}; pass the job directory that holds both",
-            cfg.counterfactuals.display(),
-            cfg.data.display()
-        )));
-    }
+    cf_manifest.check_derived_from(&cfg.counterfactuals, "transitions", &data.content_hash(), &cfg.data)?;
     let objects: Vec<&caiac_schemas::env::Entity> = spec.objects().collect();
     let dims: Vec<usize> = spec.entities.iter().flat_map(|e| e.predicted_indices()).collect();
     let mut rng = Rng::seed_from_u64(cfg.seed);

@@ -122,9 +122,6 @@ impl AugmentConfig {
         if self.threshold.is_some_and(|t| !(t.is_finite() && t >= 0.0)) {
             return bad("--threshold must be a finite number >= 0");
         }
-        if self.rows_per_file == 0 || self.rows_per_group == 0 {
-            return bad("--rows-per-file and --rows-per-group must be at least 1");
-        }
         Ok(())
     }
 
@@ -296,8 +293,8 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
     meta.insert("caiac.augment.seed".into(), params.seed.to_string());
     meta.insert("caiac.augment.threshold".into(), params.threshold.map_or("controlled".into(), |t| t.to_string()));
     meta.extend(theta.metadata());
-    meta.insert("caiac.augment.data_hash".into(), data.content_hash());
-    meta.insert("caiac.augment.influence_hash".into(), influence.content_hash());
+    meta.insert(caiac_schemas::metadata::derived_from("transitions"), data.content_hash());
+    meta.insert(caiac_schemas::metadata::derived_from("influence"), influence.content_hash());
     // Both tables are written into a staging directory and moved into place only once both
     // are complete, so a failed or killed run never leaves a new plan beside old
     // counterfactuals; the staging directory (with the plan's pool and the donor spill) of a

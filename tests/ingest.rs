@@ -70,6 +70,8 @@ fn d4rl_kitchen_keeps_30_dims_and_splits_at_terminals_and_timeouts() {
     let ep = b.column_by_name("episode").unwrap().as_primitive::<UInt64Type>();
     let counts: Vec<usize> = (0..3).map(|e| ep.values().iter().filter(|&&x| x == e).count()).collect();
     assert_eq!(counts, [19, 14, 9]);
+    // The first episode ended at a terminal whose next state the file does not hold: counted.
+    assert_eq!(m.stats["terminal_rows_dropped"], 1);
     assert_eq!(list_row(&b, "obs", 0).len(), 30);
     assert!(no_leftovers(&out));
 }

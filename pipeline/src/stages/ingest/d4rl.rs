@@ -7,7 +7,10 @@
 //!
 //! Without `next_observations` the next state of row i is row i+1 of the same episode, so the
 //! last row of each episode has no next state in the file: it is dropped, and the new last row
-//! is marked `truncated` (the terminal state itself lies beyond the kept rows).
+//! is marked `truncated` (the terminal state itself lies beyond the kept rows). D4RL's own
+//! `qlearning_dataset` instead pairs a terminal row with the next episode's first observation;
+//! that is harmless for a masked TD target but teaches a world model a jump that never
+//! happened, so we drop it and count the dropped terminal steps (`terminal_rows_dropped`).
 //!
 //! For the kitchen spec (`source_obs_dim = 60`) the first 30 observation dims are kept.
 
@@ -136,6 +139,7 @@ pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError
     let mut episodes = Vec::new();
     let mut start = 0usize;
     let mut id = 0u64;
+    let mut terminal_rows_dropped = 0usize;
     while start < n {
         // Last row of this episode: the first terminal/timeout at or after `start`.
         let mut end = start;
@@ -143,6 +147,9 @@ pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError
             end += 1;
         }
         let ended_terminal = terminals[end];
+        if next_kept.is_none() && ended_terminal {
+            terminal_rows_dropped += 1;
+        }
         let rows: std::ops::Range<usize> = if next_kept.is_some() { start..end + 1 } else { start..end };
         let len = rows.len();
         let mut ep = Episode { episode: id, ..Default::default() };
@@ -172,5 +179,5 @@ pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError
         start = end + 1;
     }
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    Ok(ReadResult { source: format!("ingest:d4rl:{name}"), episodes })
+    Ok(ReadResult { source: format!("ingest:d4rl:{name}"), episodes, terminal_rows_dropped })
 }

@@ -96,7 +96,7 @@ pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError
         .and_then(|v| v.as_str())
         .map(str::to_string)
         .unwrap_or_else(|| dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default());
-    Ok(ReadResult { source: format!("ingest:minari:{dataset_id}"), episodes })
+    Ok(ReadResult { source: format!("ingest:minari:{dataset_id}"), episodes, terminal_rows_dropped: 0 })
 }
 
 /// Reads one episode group. Structural problems (missing key, wrong width) are returned as

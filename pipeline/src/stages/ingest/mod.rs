@@ -183,6 +183,9 @@ impl Locator {
 pub(crate) struct ReadResult {
     pub source: String,
     pub episodes: Vec<Result<Episode, InputError>>,
+    /// Terminal transitions the file holds no next state for (D4RL files without
+    /// `next_observations`): dropped, counted and warned about.
+    pub terminal_rows_dropped: usize,
 }
 
 /// Checks an episode's values: every float finite. Returns the first problem found, naming
@@ -254,6 +257,8 @@ pub struct IngestSummary {
     pub dropped_episodes: u64,
     /// Transitions whose action lies outside the spec's bounds (kept, and warned about).
     pub actions_out_of_bounds: usize,
+    /// Terminal steps dropped because the file holds no next state for them.
+    pub terminal_rows_dropped: usize,
     pub files: usize,
     pub out: PathBuf,
 }
@@ -332,8 +337,16 @@ pub fn run(spec: &EnvSpec, config: &IngestConfig) -> Result<(Manifest, IngestSum
             spec.name
         );
     }
+    if read.terminal_rows_dropped > 0 {
+        eprintln!(
+            "warning: {}: {} episodes end at a terminal step whose next state the file does not hold (no `next_observations`); those steps are dropped and no row is `terminated` (see the manifest's terminal_rows_dropped; write `next_observations` to keep them)",
+            config.input.display(),
+            read.terminal_rows_dropped
+        );
+    }
     let mut writer = TableWriter::create(&config.out, "transitions", schema.clone(), config.table())?;
     writer.set_stat("actions_out_of_bounds", serde_json::json!(out_of_bounds));
+    writer.set_stat("terminal_rows_dropped", serde_json::json!(read.terminal_rows_dropped));
     // Batches of whole episodes, each just reaching a row group's size.
     let mut groups: Vec<&[Episode]> = Vec::new();
     let (mut start, mut rows) = (0, 0);
@@ -367,6 +380,7 @@ pub fn run(spec: &EnvSpec, config: &IngestConfig) -> Result<(Manifest, IngestSum
         rows: manifest.rows,
         dropped_episodes: manifest.stats["dropped_episodes"].as_u64().unwrap_or(0),
         actions_out_of_bounds: out_of_bounds,
+        terminal_rows_dropped: read.terminal_rows_dropped,
         files: manifest.files.len(),
         out: config.out.clone(),
     };

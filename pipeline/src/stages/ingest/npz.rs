@@ -128,5 +128,5 @@ pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError
         episodes.push(check_finite(&ep, &layout, &loc, &KEYS).map(|_| ep));
     }
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    Ok(ReadResult { source: format!("ingest:npz:{name}"), episodes })
+    Ok(ReadResult { source: format!("ingest:npz:{name}"), episodes, terminal_rows_dropped: 0 })
 }

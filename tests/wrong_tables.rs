@@ -536,3 +536,242 @@ fn killed_score_and_augment_leave_the_old_or_the_new_table() {
         );
     }
 }
+
+/// Copies a job directory (tables only, no hidden leftovers) so each damage case starts whole.
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap().flatten() {
+        let name = entry.file_name();
+        if name.to_string_lossy().starts_with('.') {
+            continue;
+        }
+        let path = entry.path();
+        if path.is_dir() {
+            copy_dir(&path, &to.join(&name));
+        } else {
+            std::fs::copy(&path, to.join(&name)).unwrap();
+        }
+    }
+}
+
+/// The ways a table's part can be damaged on disk; each one must be refused by every stage
+/// that reads the table (exit 2), and nothing may be written from it.
+const DAMAGES: [&str; 4] = ["truncated", "deleted", "bit-flipped", "foreign"];
+
+fn damage(part: &Path, how: &str, foreign: &Path) {
+    match how {
+        "truncated" => {
+            let bytes = std::fs::read(part).unwrap();
+            std::fs::write(part, &bytes[..bytes.len() * 2 / 3]).unwrap();
+        }
+        "deleted" => std::fs::remove_file(part).unwrap(),
+        "bit-flipped" => {
+            let mut bytes = std::fs::read(part).unwrap();
+            let middle = bytes.len() / 2;
+            bytes[middle] ^= 1;
+            std::fs::write(part, bytes).unwrap();
+        }
+        // A valid Parquet part of the same schema, but not the file the manifest lists.
+        "foreign" => {
+            std::fs::copy(foreign, part).unwrap();
+        }
+        other => unreachable!("{other}"),
+    }
+}
+
+#[test]
+fn damaged_parts_are_refused_by_every_stage_that_reads_them() {
+    let (_, job_dir) = job();
+    let scratch = process_tempdir("caiac-damaged-");
+    // A foreign part: another dataset of the same shape.
+    let other = scratch.join("other");
+    assert_eq!(run(&[&"collect", &"--env", &"push2", &"--episodes", &"20", &"--seed", &"9", &"--out", &other]), 0);
+    let mut wrong = Vec::new();
+    for how in DAMAGES {
+        // (table damaged, command that reads it)
+        let readers: Vec<(&str, Box<dyn Fn(&Path, &Path) -> Vec<String>>)> = vec![
+            (
+                "transitions",
+                Box::new(|j: &Path, o: &Path| {
+                    args(&[
+                        &"train-model",
+                        &"--env",
+                        &"push2",
+                        &"--data",
+                        &j.join("transitions"),
+                        &"--out",
+                        &o.join("m"),
+                        &"--steps",
+                        &"5",
+                    ])
+                }),
+            ),
+            (
+                "transitions",
+                Box::new(|j: &Path, o: &Path| {
+                    args(&[
+                        &"oracle",
+                        &"--env",
+                        &"push2",
+                        &"--data",
+                        &j.join("transitions"),
+                        &"--sample",
+                        &"5",
+                        &"--out",
+                        &o.join("o"),
+                    ])
+                }),
+            ),
+            (
+                "transitions",
+                Box::new(|j: &Path, o: &Path| {
+                    args(&[
+                        &"score",
+                        &"--env",
+                        &"push2",
+                        &"--model",
+                        &j.join("model"),
+                        &"--data",
+                        &j.join("transitions"),
+                        &"--out",
+                        &o.join("i"),
+                    ])
+                }),
+            ),
+            (
+                "transitions",
+                Box::new(|j: &Path, _: &Path| {
+                    args(&[
+                        &"calibrate",
+                        &"--env",
+                        &"push2",
+                        &"--model",
+                        &j.join("model"),
+                        &"--data",
+                        &j.join("transitions"),
+                        &"--oracle",
+                        &j.join("oracle"),
+                    ])
+                }),
+            ),
+            (
+                "transitions",
+                Box::new(|j: &Path, o: &Path| {
+                    args(&[
+                        &"augment",
+                        &"--env",
+                        &"push2",
+                        &"--data",
+                        &j.join("transitions"),
+                        &"--influence",
+                        &j.join("influence"),
+                        &"--out",
+                        &o.join("aug"),
+                    ])
+                }),
+            ),
+            (
+                "transitions",
+                Box::new(|j: &Path, _: &Path| {
+                    args(&[&"validate", &"--env", &"push2", &"--dir", &j, &"--sample", &"5", &"--rollouts", &"4"])
+                }),
+            ),
+            (
+                "transitions",
+                Box::new(|j: &Path, _: &Path| args(&[&"sql", &"--dir", &j, &"SELECT count(*) FROM transitions"])),
+            ),
+            (
+                "influence",
+                Box::new(|j: &Path, o: &Path| {
+                    args(&[
+                        &"augment",
+                        &"--env",
+                        &"push2",
+                        &"--data",
+                        &j.join("transitions"),
+                        &"--influence",
+                        &j.join("influence"),
+                        &"--out",
+                        &o.join("aug"),
+                    ])
+                }),
+            ),
+            (
+                "influence",
+                Box::new(|j: &Path, _: &Path| {
+                    args(&[
+                        &"evaluate-influence",
+                        &"--env",
+                        &"push2",
+                        &"--influence",
+                        &j.join("influence"),
+                        &"--oracle",
+                        &j.join("oracle"),
+                    ])
+                }),
+            ),
+            (
+                "influence",
+                Box::new(|j: &Path, _: &Path| args(&[&"sql", &"--dir", &j, &"SELECT count(*) FROM influence"])),
+            ),
+            (
+                "oracle",
+                Box::new(|j: &Path, _: &Path| {
+                    args(&[
+                        &"evaluate-influence",
+                        &"--env",
+                        &"push2",
+                        &"--influence",
+                        &j.join("influence"),
+                        &"--oracle",
+                        &j.join("oracle"),
+                    ])
+                }),
+            ),
+            (
+                "counterfactuals",
+                Box::new(|j: &Path, _: &Path| {
+                    args(&[&"validate", &"--env", &"push2", &"--dir", &j, &"--sample", &"5", &"--rollouts", &"4"])
+                }),
+            ),
+            (
+                "counterfactuals",
+                Box::new(|j: &Path, _: &Path| args(&[&"sql", &"--dir", &j, &"SELECT count(*) FROM counterfactuals"])),
+            ),
+        ];
+        for (i, (table, command)) in readers.iter().enumerate() {
+            let case = scratch.join(format!("{how}-{i}"));
+            let copy = case.join("job");
+            copy_dir(job_dir, &copy);
+            let foreign = match *table {
+                "transitions" => other.join("part-00000.parquet"),
+                // Another valid part of the same table stands in for a foreign one.
+                _ => {
+                    let parts: Vec<_> = std::fs::read_dir(copy.join(table))
+                        .unwrap()
+                        .flatten()
+                        .map(|e| e.path())
+                        .filter(|p| p.extension().is_some_and(|x| x == "parquet"))
+                        .collect();
+                    parts.iter().max().unwrap().clone()
+                }
+            };
+            let part = copy.join(table).join("part-00000.parquet");
+            if how == "foreign" && foreign == part {
+                continue; // a one-part table has no other part to swap in
+            }
+            damage(&part, how, &foreign);
+            let before = snapshot(&copy);
+            let argv = command(&copy, &case);
+            let code = caiac(&argv.iter().map(String::as_str).collect::<Vec<_>>());
+            if code != 2 {
+                wrong.push(format!("{how} {table}: `caiac {}` exited {code}", argv.join(" ")));
+            }
+            let written: Vec<_> = ["m", "o", "i", "aug"].iter().filter(|n| case.join(n).exists()).collect();
+            if !written.is_empty() || snapshot(&copy) != before {
+                wrong.push(format!("{how} {table}: `caiac {}` wrote {written:?} or changed the job", argv.join(" ")));
+            }
+        }
+    }
+    assert!(wrong.is_empty(), "damaged parts must be refused and nothing written:\n{}", wrong.join("\n"));
+}

@@ -15,6 +15,8 @@ pub enum SqlError {
     Dir { path: PathBuf, message: String },
     #[error("{0}")]
     DataFusion(#[from] datafusion::error::DataFusionError),
+    #[error("{0}")]
+    Table(#[from] crate::data::table::TableError),
 }
 
 impl crate::error::Blamed for SqlError {
@@ -23,6 +25,7 @@ impl crate::error::Blamed for SqlError {
         match self {
             // DataFusion's own bugs are ours; anything else comes from the user's query or tables.
             SqlError::DataFusion(E::Internal(_)) => crate::error::Blame::Internal,
+            SqlError::Table(e) => e.blame(),
             _ => crate::error::Blame::User,
         }
     }
@@ -141,17 +144,41 @@ where
     runtime.block_on(handle).map_err(std::io::Error::other)
 }
 
+/// Checks every file of each table the plan scans (subqueries included) against its
+/// manifest's size and SHA-256 before any row is read: a query over a damaged or replaced
+/// part is refused, while tables the query does not touch cost nothing.
+fn verify_scanned_tables(
+    plan: &datafusion::logical_expr::LogicalPlan,
+    tables: &[(String, PathBuf)],
+) -> Result<(), SqlError> {
+    use datafusion::common::tree_node::TreeNodeRecursion;
+    use datafusion::logical_expr::LogicalPlan;
+    let mut scanned = std::collections::BTreeSet::new();
+    plan.apply_with_subqueries(|node| {
+        if let LogicalPlan::TableScan(scan) = node {
+            scanned.insert(scan.table_name.table().to_string());
+        }
+        Ok(TreeNodeRecursion::Continue)
+    })?;
+    for (_, path) in tables.iter().filter(|(n, _)| scanned.contains(n)) {
+        crate::data::table::Manifest::load_verified(path)?;
+    }
+    Ok(())
+}
+
 /// Runs one SQL query against a job directory and collects the result.
 pub fn query(dir: &Path, sql: &str) -> Result<Vec<RecordBatch>, SqlError> {
     let (owned_dir, sql) = (dir.to_path_buf(), sql.to_string());
     block_on(async move {
         let ctx = session(&owned_dir).await?;
+        let tables = job_tables(&owned_dir)?;
         // Read-only: no INSERT, COPY ... TO, CREATE or SET; results leave only through --out.
         let options = datafusion::execution::context::SQLOptions::new()
             .with_allow_ddl(false)
             .with_allow_dml(false)
             .with_allow_statements(false);
         let df = ctx.sql_with_options(&sql, options).await?;
+        verify_scanned_tables(df.logical_plan(), &tables)?;
         Ok(df.collect().await?)
     })
     .map_err(|e| SqlError::Dir { path: dir.to_path_buf(), message: format!("query runtime: {e}") })?

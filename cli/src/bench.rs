@@ -61,6 +61,16 @@ pub enum BenchCommand {
         #[arg(long, default_value_t = 256)]
         batch_states: usize,
     },
+    /// Policy training throughput: TD3(+BC) gradient steps/s on random batches of the env's
+    /// shapes, and the time per part of a step.
+    Policy {
+        #[arg(long, default_value = "picklift4")]
+        env: String,
+        #[arg(long, default_value_t = 512)]
+        batch_size: usize,
+        #[arg(long, default_value_t = 2000)]
+        steps: usize,
+    },
 }
 
 fn temp_dir(prefix: &str) -> Result<tempfile::TempDir, Failure> {
@@ -162,6 +172,18 @@ pub(crate) fn execute(command: BenchCommand) -> Result<(), Failure> {
                 // The copy is only a measurement: never left in a kept --dir.
                 let _ = std::fs::remove_dir_all(dir.join("copy"));
             }
+            Ok(())
+        }
+        BenchCommand::Policy { env, batch_size, steps } => {
+            let spec = spec_by_name(&env)?;
+            let b = bench::policy_throughput(&spec, batch_size, steps).map_err(|e| Failure::failed(e.to_string()))?;
+            println!(
+                "bench policy {env}: batch {batch_size}, {} threads: {:.0} gradient steps/s ({steps} steps in {:.1} s); 120k steps would take {:.1} min",
+                tch::get_num_threads(),
+                b.steps_per_second,
+                b.seconds,
+                120_000.0 / b.steps_per_second / 60.0
+            );
             Ok(())
         }
         BenchCommand::Score { env, states, actions, batch_states } => {

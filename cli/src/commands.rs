@@ -4,6 +4,7 @@ use crate::{Command, EnvArg, Failure, job};
 use caiac_pipeline::data::sql;
 use caiac_pipeline::engines::{metrics, world_model};
 use caiac_pipeline::stages::{augment, calibrate, collect, ingest, oracle, report, score, validate};
+use caiac_pipeline::stages::{evaluate_policy, train_policy};
 use caiac_schemas::EnvSpec;
 use std::path::Path;
 
@@ -41,6 +42,37 @@ pub(crate) fn execute(command: Command) -> Result<(), Failure> {
         }
         Command::Augment { env, config } => augment(&load_spec(&env)?, &config),
         Command::Validate { env, dir, config } => validate(&load_spec(&env)?, config.in_dir(&dir)),
+        Command::TrainPolicy { env, config } => {
+            let s =
+                train_policy::run(&load_spec(&env)?, &train_policy::TrainPolicyConfig { progress: true, ..config })?;
+            println!(
+                "policy ({}) written to {}: {} steps in {:.1} s ({:.0} steps/s); final critic loss {:.4}, actor loss {:.3}",
+                s.variant,
+                s.out.display(),
+                s.steps,
+                s.seconds,
+                s.steps_per_second,
+                s.final_critic_loss,
+                s.final_actor_loss
+            );
+            Ok(())
+        }
+        Command::EvaluatePolicy { env, config } => {
+            let scores = evaluate_policy::run(&load_spec(&env)?, &config)?;
+            println!(
+                "evaluation ({} episodes each, init {:?}) written to {}:",
+                config.episodes,
+                config.init,
+                config.out.display()
+            );
+            for s in scores {
+                println!(
+                    "  {:<24} {:<12} seed {:<3} success {:.2}  final success {:.2}  mean return {:.1}",
+                    s.policy, s.variant, s.seed, s.success, s.final_success, s.mean_return
+                );
+            }
+            Ok(())
+        }
         Command::Report { env, dir } => {
             report::run(&load_spec(&env)?, &report::ReportConfig::for_dir(&dir))?;
             println!("report written to {}", dir.join("report").display());

@@ -13,12 +13,15 @@ use crate::Failure;
 use caiac_pipeline::data::influence::Threshold;
 use caiac_pipeline::data::table::{Manifest, sha256_file};
 use caiac_pipeline::engines::world_model::{self, TrainConfig};
+use caiac_pipeline::sim::InitMode;
 use caiac_pipeline::stages::augment::{self, AugmentConfig};
 use caiac_pipeline::stages::calibrate::{self, Calibration};
 use caiac_pipeline::stages::collect::{self, CollectConfig};
+use caiac_pipeline::stages::evaluate_policy::{self, EvaluatePolicyConfig};
 use caiac_pipeline::stages::oracle::{self, OracleConfig};
 use caiac_pipeline::stages::report::{self, ReportConfig};
 use caiac_pipeline::stages::score::{self, ScoreConfig};
+use caiac_pipeline::stages::train_policy::{self, TrainPolicyConfig, Variant};
 use caiac_pipeline::stages::validate::{self, ValidateConfig};
 use caiac_schemas::EnvSpec;
 use serde::{Deserialize, Serialize};
@@ -47,11 +50,94 @@ pub struct JobFile {
     pub augment: AugmentConfig,
     #[serde(default)]
     pub validate: ValidateConfig,
+    /// Downstream policies (train-policy, evaluate-policy); left out, the job stops at validate.
+    pub policy: Option<PolicyJob>,
+}
+
+/// The `[policy]` table: which policies to train and how to evaluate them. Each (variant,
+/// seed) is its own train-policy stage (`JOB/policies/VARIANT-sSEED`), each evaluation init its
+/// own evaluate-policy stage (`JOB/evaluation_INIT`, every policy on the same episodes).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PolicyJob {
+    pub variants: Vec<Variant>,
+    pub seeds: Vec<u64>,
+    pub steps: usize,
+    pub batch_size: usize,
+    /// Counterfactual share of the batch (default by task, METHOD 9).
+    pub cf_ratio: Option<f64>,
+    pub her_ratio: f64,
+    /// TD3+BC alpha (default by task; 0 = plain TD3).
+    pub bc_alpha: Option<f64>,
+    pub log_every: usize,
+    /// Initial-state distributions to evaluate on (the first is the headline).
+    pub eval_init: Vec<InitMode>,
+    pub episodes: usize,
+    pub eval_seed: u64,
+}
+
+impl Default for PolicyJob {
+    fn default() -> Self {
+        let t = TrainPolicyConfig::default();
+        let e = EvaluatePolicyConfig::default();
+        Self {
+            variants: vec![Variant::None, Variant::Caiac, Variant::RandomSwap],
+            seeds: vec![0, 1, 2],
+            steps: t.steps,
+            batch_size: t.batch_size,
+            cf_ratio: t.cf_ratio,
+            her_ratio: t.her_ratio,
+            bc_alpha: t.bc_alpha,
+            log_every: t.log_every,
+            eval_init: vec![e.init],
+            episodes: e.episodes,
+            eval_seed: e.seed,
+        }
+    }
+}
+
+impl PolicyJob {
+    fn train_config(&self, variant: Variant, seed: u64, dir: &Path) -> TrainPolicyConfig {
+        TrainPolicyConfig {
+            dir: dir.to_path_buf(),
+            out: dir.join("policies").join(policy_name(variant, seed)),
+            variant,
+            steps: self.steps,
+            batch_size: self.batch_size,
+            cf_ratio: self.cf_ratio,
+            her_ratio: self.her_ratio,
+            bc_alpha: self.bc_alpha,
+            log_every: self.log_every,
+            seed,
+            device: tch::Device::Cpu,
+            progress: true,
+        }
+    }
+}
+
+/// A policy directory's name: `VARIANT-sSEED`.
+pub fn policy_name(variant: Variant, seed: u64) -> String {
+    format!("{variant}-s{seed}")
+}
+
+/// The evaluation table of one init: `evaluation_INIT`.
+pub fn evaluation_name(init: InitMode) -> String {
+    format!("evaluation_{}", format!("{init:?}").to_lowercase())
 }
 
 /// The stages in order.
-pub const STAGES: [&str; 8] =
-    ["collect", "train-model", "oracle", "calibrate", "score", "augment", "validate", "report"];
+pub const STAGES: [&str; 10] = [
+    "collect",
+    "train-model",
+    "oracle",
+    "calibrate",
+    "score",
+    "augment",
+    "validate",
+    "train-policy",
+    "evaluate-policy",
+    "report",
+];
 
 impl JobFile {
     /// Reads and validates a job file; errors name the file and the key.
@@ -82,6 +168,14 @@ impl JobFile {
         if job.validate.sample == 0 || job.validate.rollouts < 2 {
             return key("validate", "sample must be positive and rollouts at least 2");
         }
+        if let Some(p) = &job.policy {
+            if p.variants.is_empty() || p.seeds.is_empty() || p.eval_init.is_empty() {
+                return key("policy", "variants, seeds and eval_init each need at least one entry");
+            }
+            if p.steps == 0 || p.batch_size == 0 || p.episodes == 0 || p.log_every == 0 {
+                return key("policy", "steps, batch_size, episodes and log_every must be positive");
+            }
+        }
         Ok((job, spec))
     }
 }
@@ -100,6 +194,9 @@ struct StageState {
 fn output_hash(path: &Path) -> Option<String> {
     if Manifest::exists(path) {
         return Manifest::load_verified(path).ok().map(|m| m.content_hash());
+    }
+    if path.join(train_policy::WEIGHTS).exists() {
+        return sha256_file(&path.join(train_policy::WEIGHTS)).ok();
     }
     if path.join("model.safetensors").exists() {
         return sha256_file(&path.join("model.safetensors")).ok();
@@ -167,13 +264,15 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>)
         let mut parts = vec![name.to_string(), code_version.clone(), env_hash.clone()];
         parts.extend(inputs);
         let fingerprint = sha(&parts);
-        let state_path = stages_dir.join(format!("{name}.json"));
+        // One state file per stage instance (`train-policy/caiac-s0` -> `train-policy_caiac-s0.json`).
+        let state_path = stages_dir.join(format!("{}.json", name.replace('/', "_")));
+        let forced = force.iter().any(|f| f == name || name.starts_with(&format!("{f}/")));
         let previous: Option<StageState> =
             std::fs::read_to_string(&state_path).ok().and_then(|t| serde_json::from_str(&t).ok());
         let current = previous
             .as_ref()
             .is_some_and(|s| s.fingerprint == fingerprint && outputs.iter().all(|o| s.outputs.get(*o) == Some(&h(o))));
-        if current && !force.iter().any(|f| f == name) {
+        if current && !forced {
             eprintln!("[{name}] up to date, skipped");
             runs.push(StageRun { stage: name.to_string(), skipped: true, seconds: 0.0 });
             return Ok(());
@@ -268,11 +367,49 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>)
         &mut || Ok(validate::run(&spec, &validate_cfg).map(|_| ())?),
     )?;
 
-    let inputs: Vec<String> =
+    let mut evaluations = Vec::new();
+    if let Some(pj) = &job.policy {
+        let mut policies = Vec::new();
+        for &variant in &pj.variants {
+            for &seed in &pj.seeds {
+                let cfg = pj.train_config(variant, seed, &dir);
+                let name = format!("policies/{}", policy_name(variant, seed));
+                let mut inputs = vec![json(&cfg)?, variant.to_string(), seed.to_string(), h("transitions")];
+                if variant != Variant::None {
+                    inputs.extend([h("counterfactuals"), h("influence")]);
+                }
+                stage(&format!("train-policy/{}", policy_name(variant, seed)), inputs, &[&name], &mut || {
+                    let s = train_policy::run(&spec, &cfg)?;
+                    eprintln!("[train-policy] {} {:.0} steps/s", s.out.display(), s.steps_per_second);
+                    Ok(())
+                })?;
+                policies.push(name);
+            }
+        }
+        for &init in &pj.eval_init {
+            let name = evaluation_name(init);
+            let cfg = EvaluatePolicyConfig {
+                policies: policies.iter().map(|n| p(n)).collect(),
+                out: p(&name),
+                init,
+                episodes: pj.episodes,
+                seed: pj.eval_seed,
+            };
+            let mut inputs = vec![json(&cfg)?, format!("{init:?}")];
+            inputs.extend(policies.iter().map(|n| h(n)));
+            stage(&format!("evaluate-policy/{}", format!("{init:?}").to_lowercase()), inputs, &[&name], &mut || {
+                Ok(evaluate_policy::run(&spec, &cfg).map(|_| ())?)
+            })?;
+            evaluations.push(name);
+        }
+    }
+
+    let mut inputs: Vec<String> =
         ["transitions", "oracle", "influence", "counterfactuals", "validation", "calibration.json"]
             .iter()
             .map(|n| h(n))
             .collect();
+    inputs.extend(evaluations.iter().map(|n| h(n)));
     stage("report", inputs, &["report"], &mut || {
         let cfg = ReportConfig { job_name: job.name.clone(), ..ReportConfig::for_dir(&dir) };
         Ok(report::run(&spec, &cfg).map(|_| ())?)

@@ -16,6 +16,7 @@ use caiac_pipeline::error::{Blame, Blamed};
 use caiac_pipeline::stages::{
     augment::AugmentConfig, collect::CollectConfig, ingest::IngestConfig, oracle::OracleConfig,
 };
+use caiac_pipeline::stages::{evaluate_policy::EvaluatePolicyConfig, train_policy::TrainPolicyConfig};
 use caiac_pipeline::stages::{score::ScoreConfig, validate::ValidateConfig};
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
@@ -32,6 +33,8 @@ Stages, each Parquet in and Parquet out:
   score         CAI per entity -> influence table (theta recorded in its metadata)
   augment       SQL swap plan and counterfactual shards
   validate      feasibility of counterfactuals in MuJoCo
+  train-policy  offline goal-conditioned RL (TD3+BC / TD3, HER) on the tables -> policy directory
+  evaluate-policy  deterministic rollouts of policies in MuJoCo -> evaluation table
   report        summary.json, index.md and plots of a job directory
   run           a job file (jobs/*.toml): every stage, resumable
 
@@ -137,6 +140,21 @@ pub enum Command {
         dir: PathBuf,
         #[command(flatten)]
         config: ValidateConfig,
+    },
+    /// Train a goal-conditioned policy (TD3+BC / TD3, HER) on a job directory's transitions
+    /// and, for `--variant caiac` or `random-swap`, counterfactuals.
+    TrainPolicy {
+        #[command(flatten)]
+        env: EnvArg,
+        #[command(flatten)]
+        config: TrainPolicyConfig,
+    },
+    /// Roll out trained policies deterministically in MuJoCo; writes an evaluation table.
+    EvaluatePolicy {
+        #[command(flatten)]
+        env: EnvArg,
+        #[command(flatten)]
+        config: EvaluatePolicyConfig,
     },
     /// Write `report/` (summary.json, index.md, SVG plots) for a job directory.
     Report {

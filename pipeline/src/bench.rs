@@ -273,3 +273,42 @@ pub fn table_copy(
         write_seconds: write_seconds + clock.elapsed().as_secs_f64(),
     })
 }
+
+/// Policy training throughput (`caiac bench policy`).
+#[derive(Debug, Clone)]
+pub struct PolicyBench {
+    pub steps_per_second: f64,
+    pub seconds: f64,
+}
+
+/// TD3+BC updates at `batch` on random batches of `spec`'s shapes (the reference networks);
+/// the first 50 updates warm up and are not timed.
+pub fn policy_throughput(
+    spec: &caiac_schemas::EnvSpec,
+    batch: usize,
+    steps: usize,
+) -> Result<PolicyBench, tch::TchError> {
+    use crate::engines::td3::{Batch, Normalizer, Td3, Td3Settings};
+    let (od, ad, gd) = (spec.obs_dim as i64, spec.action_dim as i64, spec.goal_dim().max(1) as i64);
+    let norm = |d: i64| Normalizer { mean: vec![0.0; d as usize], std: vec![1.0; d as usize] };
+    tch::manual_seed(0);
+    let mut agent = Td3::new(Td3Settings::default(), norm(od), norm(gd), ad as usize, tch::Device::Cpu)?;
+    let b = batch as i64;
+    let opts = (Kind::Float, tch::Device::Cpu);
+    let batch = || Batch {
+        obs: Tensor::randn([b, od], opts),
+        goal: Tensor::randn([b, gd], opts),
+        action: Tensor::rand([b, ad], opts) * 2.0 - 1.0,
+        next_obs: Tensor::randn([b, od], opts),
+        reward: -Tensor::rand([b, 1], opts).round(),
+    };
+    for _ in 0..50 {
+        agent.update(&batch());
+    }
+    let started = std::time::Instant::now();
+    for _ in 0..steps {
+        agent.update(&batch());
+    }
+    let seconds = started.elapsed().as_secs_f64();
+    Ok(PolicyBench { steps_per_second: steps as f64 / seconds, seconds })
+}

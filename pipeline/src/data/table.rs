@@ -264,6 +264,8 @@ pub enum OutputKind<'a> {
     Table(&'a str),
     /// A model directory (`card.json` and `model.safetensors`, written by train-model).
     Model,
+    /// A policy directory (`card.json` and `policy.safetensors`, written by train-policy).
+    Policy,
 }
 
 /// Checks that a stage may write `out`: it does not exist, is an empty directory, or is a
@@ -303,7 +305,8 @@ pub fn check_output(out: &Path, kind: OutputKind, inputs: &[&Path]) -> Result<()
         });
     let ours = match kind {
         OutputKind::Table(table) => incomplete || Manifest::load(out).is_ok_and(|m| m.table == table),
-        OutputKind::Model => out.join("card.json").is_file(),
+        OutputKind::Model => out.join("card.json").is_file() && !out.join("policy.safetensors").exists(),
+        OutputKind::Policy => out.join("card.json").is_file() && out.join("policy.safetensors").is_file(),
     };
     if empty || ours {
         return Ok(());
@@ -311,6 +314,7 @@ pub fn check_output(out: &Path, kind: OutputKind, inputs: &[&Path]) -> Result<()
     let what = match kind {
         OutputKind::Table(table) => format!("a `{table}` table"),
         OutputKind::Model => "a model directory".to_string(),
+        OutputKind::Policy => "a policy directory".to_string(),
     };
     refuse(format!(
         "exists and is not {what} (the command replaces only what it writes); remove it or choose another --out"

@@ -173,6 +173,22 @@ pub fn quantile(values: &[f64], q: f64) -> f64 {
     v[lo] + (v[hi] - v[lo]) * (pos - lo as f64)
 }
 
+/// The 95% percentile-bootstrap confidence interval of the mean of `values` (e.g. one success
+/// rate per seed): `resamples` draws of `values.len()` values with replacement, seeded; the
+/// 2.5th and 97.5th percentiles of their means. One value gives a zero-width interval.
+pub fn bootstrap_mean_ci(values: &[f64], resamples: usize, seed: u64) -> Option<(f64, f64)> {
+    if values.is_empty() {
+        return None;
+    }
+    let mut rng = crate::sim::Rng::seed_from_u64(seed);
+    let n = values.len();
+    let mut means: Vec<f64> = (0..resamples.max(1))
+        .map(|_| (0..n).map(|_| values[rng.below(n as u64) as usize]).sum::<f64>() / n as f64)
+        .collect();
+    means.sort_by(f64::total_cmp);
+    Some((quantile(&means, 0.025), quantile(&means, 0.975)))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -209,5 +225,13 @@ mod tests {
         assert_eq!(c.first(), Some(&(0.0, 0.0)));
         assert_eq!(c.last(), Some(&(1.0, 1.0)));
         assert!(c.windows(2).all(|w| w[0].0 <= w[1].0 && w[0].1 <= w[1].1));
+    }
+
+    #[test]
+    fn bootstrap_interval_brackets_the_mean_and_collapses_for_equal_values() {
+        let (lo, hi) = bootstrap_mean_ci(&[0.2, 0.4, 0.6], 2000, 0).unwrap();
+        assert!(lo >= 0.2 && lo < 0.4 && hi > 0.4 && hi <= 0.6, "({lo}, {hi})");
+        assert_eq!(bootstrap_mean_ci(&[0.5, 0.5], 100, 0), Some((0.5, 0.5)));
+        assert_eq!(bootstrap_mean_ci(&[], 100, 0), None);
     }
 }

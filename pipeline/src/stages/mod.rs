@@ -5,8 +5,10 @@
 pub mod augment;
 pub mod calibrate;
 pub mod collect;
+pub mod evaluate_policy;
 pub mod ingest;
 pub mod oracle;
 pub mod report;
 pub mod score;
+pub mod train_policy;
 pub mod validate;

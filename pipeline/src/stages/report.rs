@@ -249,6 +249,33 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
         md += "\n![support](support.svg)\n";
     }
 
+    // Downstream: policies trained on the tables and evaluated in the simulator.
+    let downstream = downstream(dir)?;
+    if !downstream.is_empty() {
+        md += "## Downstream: policies trained on the data\n\nSuccess (reward 0 at any step) and final success (at the last step) per variant: the mean over seeds of each seed's rate, with a 95% bootstrap interval over seeds.\n\n| evaluation | variant | seeds | episodes per seed | success | 95% CI | final success | 95% CI |\n|---|---|---|---|---|---|---|---|\n";
+        for d in &downstream {
+            md += &format!(
+                "| {} | {} | {} | {} | {:.2} | [{:.2}, {:.2}] | {:.2} | [{:.2}, {:.2}] |\n",
+                d["evaluation"].as_str().unwrap_or("?"),
+                d["variant"].as_str().unwrap_or("?"),
+                d["seeds"],
+                d["episodes_per_seed"],
+                d["success"].as_f64().unwrap_or(f64::NAN),
+                d["success_ci"][0].as_f64().unwrap_or(f64::NAN),
+                d["success_ci"][1].as_f64().unwrap_or(f64::NAN),
+                d["final_success"].as_f64().unwrap_or(f64::NAN),
+                d["final_success_ci"][0].as_f64().unwrap_or(f64::NAN),
+                d["final_success_ci"][1].as_f64().unwrap_or(f64::NAN),
+            );
+        }
+        summary["downstream"] = Value::Array(downstream);
+        let curves = training_curves(&dir.join("policies"))?;
+        if !curves.is_empty() {
+            plot_curves(&tmp.join("policy_training.svg"), &curves)?;
+            md += "\nCritic loss during training per variant (mean over seeds):\n\n![training curves](policy_training.svg)\n\n";
+        }
+    }
+
     std::fs::write(tmp.join("summary.json"), serde_json::to_string_pretty(&summary).expect("serializes") + "\n")
         .map_err(other)?;
     std::fs::write(tmp.join("index.md"), md).map_err(other)?;
@@ -257,6 +284,108 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
     }
     std::fs::rename(&tmp, &out).map_err(other)?;
     Ok(summary)
+}
+
+/// Per evaluation table (`evaluation_*`) and variant: success and final success, the mean over
+/// seeds of each seed's rate with a 95% bootstrap interval over seeds.
+fn downstream(dir: &Path) -> Result<Vec<Value>, ReportError> {
+    use crate::data::columns::column;
+    use arrow::array::{BooleanArray, StringArray};
+    use std::collections::BTreeMap;
+    let mut tables: Vec<(String, PathBuf)> = std::fs::read_dir(dir)
+        .map_err(other)?
+        .flatten()
+        .map(|e| (e.file_name().to_string_lossy().into_owned(), e.path()))
+        .filter(|(n, p)| n.starts_with("evaluation_") && Manifest::exists(p))
+        .collect();
+    tables.sort();
+    let mut out = Vec::new();
+    for (name, path) in tables {
+        let (_, batches) = crate::data::table::read_table(&path)?;
+        // variant -> seed -> (episodes, successes, final successes)
+        let mut by: BTreeMap<String, BTreeMap<u64, (usize, usize, usize)>> = BTreeMap::new();
+        for b in &batches {
+            let variant = column::<StringArray>(b, "variant", &path)?;
+            let seed = crate::data::columns::primitive::<UInt64Type>(b, "seed", &path)?;
+            let success = column::<BooleanArray>(b, "success", &path)?;
+            let fin = column::<BooleanArray>(b, "final_success", &path)?;
+            for i in 0..b.num_rows() {
+                let e = by.entry(variant.value(i).to_string()).or_default().entry(seed.value(i)).or_default();
+                e.0 += 1;
+                e.1 += success.value(i) as usize;
+                e.2 += fin.value(i) as usize;
+            }
+        }
+        for (variant, seeds) in by {
+            let rates =
+                |k: usize| -> Vec<f64> { seeds.values().map(|c| [c.1, c.2][k] as f64 / c.0.max(1) as f64).collect() };
+            let (s, f) = (rates(0), rates(1));
+            let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+            let ci =
+                |v: &[f64]| crate::engines::metrics::bootstrap_mean_ci(v, 10_000, 0).unwrap_or((f64::NAN, f64::NAN));
+            let (sci, fci) = (ci(&s), ci(&f));
+            out.push(json!({
+                "evaluation": name.trim_start_matches("evaluation_"),
+                "variant": variant,
+                "seeds": seeds.len(),
+                "episodes_per_seed": seeds.values().map(|c| c.0).max().unwrap_or(0),
+                "success": mean(&s),
+                "success_ci": [sci.0, sci.1],
+                "final_success": mean(&f),
+                "final_success_ci": [fci.0, fci.1],
+                "success_per_seed": seeds.keys().zip(&s).map(|(k, v)| json!({"seed": k, "success": v})).collect::<Vec<_>>(),
+            }));
+        }
+    }
+    Ok(out)
+}
+
+/// Mean critic loss over seeds per variant and logged step, from `policies/*/card.json`.
+fn training_curves(dir: &Path) -> Result<Vec<(String, Vec<(f64, f64)>)>, ReportError> {
+    use std::collections::BTreeMap;
+    let Ok(entries) = std::fs::read_dir(dir) else { return Ok(vec![]) };
+    let mut by: BTreeMap<String, BTreeMap<usize, (f64, usize)>> = BTreeMap::new();
+    for e in entries.flatten() {
+        if e.file_name().to_string_lossy().starts_with('.') {
+            continue;
+        }
+        let card = crate::engines::td3::load_card(&e.path())?;
+        let v = by.entry(card.variant.to_string()).or_default();
+        for p in &card.curve {
+            let s = v.entry(p.step).or_default();
+            s.0 += p.critic_loss;
+            s.1 += 1;
+        }
+    }
+    Ok(by
+        .into_iter()
+        .map(|(k, v)| (k, v.into_iter().map(|(step, (sum, n))| (step as f64, sum / n as f64)).collect()))
+        .collect())
+}
+
+fn plot_curves(path: &Path, curves: &[(String, Vec<(f64, f64)>)]) -> Result<(), ReportError> {
+    let max_x = curves.iter().flat_map(|(_, c)| c.iter().map(|p| p.0)).fold(1.0, f64::max);
+    let max_y = curves.iter().flat_map(|(_, c)| c.iter().map(|p| p.1)).filter(|v| v.is_finite()).fold(1e-6, f64::max);
+    let root = SVGBackend::new(path, (640, 360)).into_drawing_area();
+    root.fill(&WHITE).map_err(other)?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption("critic loss during policy training", ("sans-serif", 18))
+        .margin(10)
+        .x_label_area_size(35)
+        .y_label_area_size(55)
+        .build_cartesian_2d(0f64..max_x, 0f64..max_y * 1.05)
+        .map_err(other)?;
+    chart.configure_mesh().x_desc("gradient step").y_desc("critic loss").draw().map_err(other)?;
+    for (i, (name, points)) in curves.iter().enumerate() {
+        let color = COLORS[i % COLORS.len()];
+        chart
+            .draw_series(LineSeries::new(points.iter().copied(), &color))
+            .map_err(other)?
+            .label(name.clone())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], color));
+    }
+    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(other)?;
+    root.present().map_err(other)
 }
 
 /// The smoothed CAI of each entity over the episode (of the first file) with the most

@@ -1,0 +1,737 @@
+//! Offline goal-conditioned RL on a job directory's tables (docs/METHOD.md section 9):
+//! `caiac train-policy`.
+//!
+//! Reads `transitions` and, for the augmented variants, `counterfactuals` and `influence`
+//! through their manifests (every file checked against its hash), the way any trainer would,
+//! and trains TD3+BC (pick&lift) or TD3 (push) ([`crate::engines::td3`]). Each batch:
+//!
+//! - **Real rows** (share `1 - cf_ratio`): the row's goal is relabelled with HER "future" with
+//!   probability `her_ratio`: the next achieved goal of step `t + floor(U * (T - t))` of the same
+//!   episode. Without augmentation (`none`), as the reference does, a further quarter of the
+//!   batch gets the next achieved goal of a uniformly drawn row of the dataset. Other rows keep
+//!   their desired goal.
+//! - **Counterfactual rows** (share `cf_ratio`), `caiac`: a row of the counterfactual shards
+//!   (window length 1 gives kappa = 1). Its goal is the base episode's future next achieved
+//!   goal (the HER offset above) whose swapped entities' parts are the counterfactual's own
+//!   (the donor's); an entity the influence table marks controlled at that future step is not
+//!   swapped for this sample (its base slices are put back in `s` and `s'`).
+//! - `random-swap`: the foil `validate` uses, built on the fly: a base row drawn uniformly, as
+//!   many object entities as the drawn counterfactual row swapped, drawn uniformly, each from a
+//!   uniformly drawn donor row, ignoring influence; the goal as for `caiac`, without the
+//!   controlled check.
+//!
+//! Rewards are recomputed from the (counterfactual) next achieved goal and the sample's goal
+//! with the env spec's sparse reward. The output is a policy directory (`policy.safetensors`
+//! with the actor, `card.json` with the data hashes, settings, normalizers and the training
+//! curve), written to a hidden sibling and moved into place when complete.
+
+use crate::data::columns::{column, dictionary_names, fixed_size_list, primitive};
+use crate::data::table::{Manifest, OutputKind, TableError, check_output, move_into_place, read_file, sibling};
+use crate::engines::td3::{Batch, Normalizer, Td3, Td3Settings};
+pub use crate::engines::td3::{CARD, CurvePoint, PolicyCard, Variant, WEIGHTS, load_card};
+use crate::sim::Rng;
+use arrow::array::{Array, AsArray, BooleanArray, ListArray};
+use arrow::datatypes::{Float32Type, UInt32Type, UInt64Type};
+use caiac_schemas::EnvSpec;
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use tch::{Device, Tensor};
+
+/// The flags of `caiac train-policy` and the `[policy]` table of a job file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, clap::Args)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainPolicyConfig {
+    /// Job directory holding `transitions` (and `counterfactuals`, `influence` for the
+    /// augmented variants).
+    #[arg(long)]
+    #[serde(skip)]
+    pub dir: PathBuf,
+    /// Policy directory to write.
+    #[arg(long)]
+    #[serde(skip)]
+    pub out: PathBuf,
+    #[arg(long, value_enum, default_value_t = Variant::Caiac)]
+    #[serde(skip)]
+    pub variant: Variant,
+    /// Gradient steps (METHOD 9: 120k pick&lift, 1.2M push).
+    #[arg(long, default_value_t = TrainPolicyConfig::default().steps)]
+    pub steps: usize,
+    #[arg(long, default_value_t = TrainPolicyConfig::default().batch_size)]
+    pub batch_size: usize,
+    /// Counterfactual share of each batch; default by task (METHOD 9: 0.9 pick&lift, 0.5 push).
+    #[arg(long)]
+    pub cf_ratio: Option<f64>,
+    /// Share of real rows relabelled with a future achieved goal (HER "future").
+    #[arg(long, default_value_t = TrainPolicyConfig::default().her_ratio)]
+    pub her_ratio: f64,
+    /// TD3+BC's alpha; default by task (2.5 pick&lift; push trains plain TD3). 0 = plain TD3.
+    #[arg(long)]
+    pub bc_alpha: Option<f64>,
+    /// Record the training curve every this many steps.
+    #[arg(long, default_value_t = TrainPolicyConfig::default().log_every)]
+    pub log_every: usize,
+    #[arg(long, default_value_t = 0)]
+    #[serde(skip)]
+    pub seed: u64,
+    /// cpu or cuda.
+    #[arg(long, value_parser = crate::engines::world_model::parse_device, default_value = "cpu")]
+    #[serde(skip, default = "cpu")]
+    pub device: Device,
+    #[arg(skip = true)]
+    #[serde(skip)]
+    pub progress: bool,
+}
+
+fn cpu() -> Device {
+    Device::Cpu
+}
+
+impl Default for TrainPolicyConfig {
+    fn default() -> Self {
+        Self {
+            dir: PathBuf::new(),
+            out: PathBuf::new(),
+            variant: Variant::Caiac,
+            steps: 120_000,
+            batch_size: 512,
+            cf_ratio: None,
+            her_ratio: 0.5,
+            bc_alpha: None,
+            log_every: 1000,
+            seed: 0,
+            device: Device::Cpu,
+            progress: false,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum PolicyError {
+    #[error("{0}")]
+    Config(String),
+    #[error("{0}")]
+    Table(#[from] TableError),
+    #[error("libtorch: {}", crate::error::torch_message(.0))]
+    Torch(#[from] tch::TchError),
+    #[error("{path}: {message}")]
+    Io { path: PathBuf, message: String },
+}
+
+crate::blame!(PolicyError { user: [Config], wrapped: [Table] });
+
+/// The real transitions, row-major, with each row's episode end (exclusive row index).
+struct Real {
+    obs: Vec<f32>,
+    next_obs: Vec<f32>,
+    action: Vec<f32>,
+    next_ag: Vec<f32>,
+    desired: Vec<f32>,
+    episode_end: Vec<u32>,
+    /// First row of each episode.
+    first_row: HashMap<u64, usize>,
+    rows: usize,
+}
+
+/// Counterfactual rows: their values, base row and swapped object entities (a bit per object).
+struct Counterfactuals {
+    obs: Vec<f32>,
+    next_obs: Vec<f32>,
+    action: Vec<f32>,
+    base_row: Vec<u32>,
+    swapped: Vec<u32>,
+    rows: usize,
+}
+
+/// Where each object entity lives: its observation range and its goal dims (goal index,
+/// observation index).
+struct Objects {
+    obs: Vec<std::ops::Range<usize>>,
+    goal: Vec<Vec<(usize, usize)>>,
+    names: Vec<String>,
+}
+
+impl Objects {
+    fn of(spec: &EnvSpec) -> Self {
+        let goal_obs: Vec<usize> =
+            spec.goal.as_ref().map(|g| g.achieved.iter().flat_map(|s| s.range()).collect()).unwrap_or_default();
+        let objects: Vec<_> = spec.objects().collect();
+        Self {
+            obs: objects.iter().map(|e| e.obs.range()).collect(),
+            goal: objects
+                .iter()
+                .map(|e| {
+                    goal_obs
+                        .iter()
+                        .enumerate()
+                        .filter(|(_, o)| e.obs.range().contains(o))
+                        .map(|(g, &o)| (g, o))
+                        .collect()
+                })
+                .collect(),
+            names: objects.iter().map(|e| e.name.clone()).collect(),
+        }
+    }
+}
+
+fn verified(dir: &Path, table: &str, spec: &EnvSpec) -> Result<Manifest, PolicyError> {
+    let manifest = Manifest::load_verified(dir)?;
+    if manifest.table != table {
+        return Err(TableError::Invalid {
+            path: dir.to_path_buf(),
+            message: format!("is a `{}` table, expected `{table}`", manifest.table),
+        }
+        .into());
+    }
+    manifest.check_spec(spec, dir)?;
+    Ok(manifest)
+}
+
+fn read_real(dir: &Path, manifest: &Manifest, spec: &EnvSpec) -> Result<Real, PolicyError> {
+    let (od, ad, gd) = (spec.obs_dim, spec.action_dim, spec.goal_dim());
+    let mut r = Real {
+        obs: vec![],
+        next_obs: vec![],
+        action: vec![],
+        next_ag: vec![],
+        desired: vec![],
+        episode_end: vec![],
+        first_row: HashMap::new(),
+        rows: 0,
+    };
+    let cols = ["episode", "t", "obs", "action", "next_obs", "next_achieved_goal", "desired_goal"];
+    let mut ids = Vec::new();
+    for path in manifest.file_paths(dir) {
+        let b = read_file(&path, Some(&cols))?;
+        let ep = primitive::<UInt64Type>(&b, "episode", &path)?;
+        let t = primitive::<UInt32Type>(&b, "t", &path)?;
+        r.obs.extend_from_slice(fixed_size_list::<Float32Type>(&b, "obs", &path, Some(od))?.1.values());
+        r.next_obs.extend_from_slice(fixed_size_list::<Float32Type>(&b, "next_obs", &path, Some(od))?.1.values());
+        r.action.extend_from_slice(fixed_size_list::<Float32Type>(&b, "action", &path, Some(ad))?.1.values());
+        r.next_ag
+            .extend_from_slice(fixed_size_list::<Float32Type>(&b, "next_achieved_goal", &path, Some(gd))?.1.values());
+        r.desired.extend_from_slice(fixed_size_list::<Float32Type>(&b, "desired_goal", &path, Some(gd))?.1.values());
+        ids.extend_from_slice(ep.values());
+        for i in 0..b.num_rows() {
+            let row = r.rows + i;
+            let first = *r.first_row.entry(ep.value(i)).or_insert(row);
+            if row - first != t.value(i) as usize {
+                return Err(TableError::Invalid {
+                    path: path.clone(),
+                    message: format!(
+                        "episode {} step {} is row {} of its episode; a transitions table holds each episode's steps 0, 1, ... in order",
+                        ep.value(i),
+                        t.value(i),
+                        row - first
+                    ),
+                }
+                .into());
+            }
+        }
+        r.rows += b.num_rows();
+    }
+    // Each row's episode end (exclusive): scan backwards over the episode ids.
+    let mut ends = vec![0u32; r.rows];
+    let mut end = r.rows;
+    for row in (0..r.rows).rev() {
+        if row + 1 < r.rows && ids[row + 1] != ids[row] {
+            end = row + 1;
+        }
+        ends[row] = end as u32;
+    }
+    r.episode_end = ends;
+    Ok(r)
+}
+
+fn read_counterfactuals(
+    dir: &Path,
+    manifest: &Manifest,
+    spec: &EnvSpec,
+    real: &Real,
+    objects: &Objects,
+) -> Result<Counterfactuals, PolicyError> {
+    let (od, ad) = (spec.obs_dim, spec.action_dim);
+    let mut c =
+        Counterfactuals { obs: vec![], next_obs: vec![], action: vec![], base_row: vec![], swapped: vec![], rows: 0 };
+    let cols = ["episode", "t", "obs", "action", "next_obs", "swapped_entities"];
+    for path in manifest.file_paths(dir) {
+        let b = read_file(&path, Some(&cols))?;
+        let ep = primitive::<UInt64Type>(&b, "episode", &path)?;
+        let t = primitive::<UInt32Type>(&b, "t", &path)?;
+        c.obs.extend_from_slice(fixed_size_list::<Float32Type>(&b, "obs", &path, Some(od))?.1.values());
+        c.next_obs.extend_from_slice(fixed_size_list::<Float32Type>(&b, "next_obs", &path, Some(od))?.1.values());
+        c.action.extend_from_slice(fixed_size_list::<Float32Type>(&b, "action", &path, Some(ad))?.1.values());
+        let swapped = column::<ListArray>(&b, "swapped_entities", &path)?;
+        for i in 0..b.num_rows() {
+            let base = real.first_row.get(&ep.value(i)).map(|f| f + t.value(i) as usize).ok_or_else(|| {
+                TableError::Invalid {
+                    path: path.clone(),
+                    message: format!("names base episode {} which the transitions table does not hold", ep.value(i)),
+                }
+            })?;
+            c.base_row.push(base as u32);
+            let names = swapped.value(i);
+            let names = names.as_string_opt::<i32>().ok_or_else(|| TableError::Invalid {
+                path: path.clone(),
+                message: "column `swapped_entities` is not a list of strings".into(),
+            })?;
+            let mut bits = 0u32;
+            for k in 0..names.len() {
+                let Some(e) = objects.names.iter().position(|n| n == names.value(k)) else {
+                    return Err(TableError::Invalid {
+                        path: path.clone(),
+                        message: format!("swapped entity `{}` is not an object of the env spec", names.value(k)),
+                    }
+                    .into());
+                };
+                bits |= 1 << e;
+            }
+            c.swapped.push(bits);
+        }
+        c.rows += b.num_rows();
+    }
+    Ok(c)
+}
+
+/// `controlled[row * objects + e]` from the influence table.
+fn read_controlled(dir: &Path, manifest: &Manifest, real: &Real, objects: &Objects) -> Result<Vec<bool>, PolicyError> {
+    let n = objects.names.len();
+    let mut controlled = vec![false; real.rows * n];
+    for path in manifest.file_paths(dir) {
+        let b = read_file(&path, Some(&["episode", "t", "entity", "controlled"]))?;
+        let ep = primitive::<UInt64Type>(&b, "episode", &path)?;
+        let t = primitive::<UInt32Type>(&b, "t", &path)?;
+        let entity = dictionary_names(&b, "entity", &path)?;
+        let flag = column::<BooleanArray>(&b, "controlled", &path)?;
+        for i in 0..b.num_rows() {
+            let (Some(first), Some(e)) =
+                (real.first_row.get(&ep.value(i)), objects.names.iter().position(|x| *x == entity[i]))
+            else {
+                continue;
+            };
+            let row = first + t.value(i) as usize;
+            if row < real.rows {
+                controlled[row * n + e] = flag.value(i);
+            }
+        }
+    }
+    Ok(controlled)
+}
+
+/// Everything a batch is drawn from.
+struct Sampler<'a> {
+    spec: &'a EnvSpec,
+    variant: Variant,
+    real: Real,
+    cf: Option<Counterfactuals>,
+    controlled: Vec<bool>,
+    objects: Objects,
+    cf_ratio: f64,
+    her_ratio: f64,
+}
+
+/// A batch in row-major buffers.
+#[derive(Default)]
+struct Rows {
+    obs: Vec<f32>,
+    goal: Vec<f32>,
+    action: Vec<f32>,
+    next_obs: Vec<f32>,
+    reward: Vec<f32>,
+}
+
+impl Sampler<'_> {
+    /// HER "future": a row of the same episode at offset `floor(U * (T - t))` (possibly 0).
+    fn future(&self, row: usize, rng: &mut Rng) -> usize {
+        let end = self.real.episode_end[row] as usize;
+        row + ((rng.next_f64() * (end - row) as f64) as usize).min(end - row - 1)
+    }
+
+    fn push(&self, out: &mut Rows, obs: &[f32], next_obs: &[f32], action: &[f32], goal: &[f32]) {
+        let next_ag = self.spec.achieved_goal(next_obs);
+        out.reward.push(self.spec.reward(&next_ag, goal).unwrap_or(-1.0));
+        out.obs.extend_from_slice(obs);
+        out.next_obs.extend_from_slice(next_obs);
+        out.action.extend_from_slice(action);
+        out.goal.extend_from_slice(goal);
+    }
+
+    fn sample(&self, n: usize, rng: &mut Rng) -> Rows {
+        let (od, ad, gd) = (self.spec.obs_dim, self.spec.action_dim, self.spec.goal_dim());
+        let real = &self.real;
+        let o = |v: &'_ [f32], r: usize| -> Vec<f32> { v[r * od..(r + 1) * od].to_vec() };
+        let g = |v: &'_ [f32], r: usize| -> Vec<f32> { v[r * gd..(r + 1) * gd].to_vec() };
+        let mut out = Rows::default();
+        let n_cf = match (&self.cf, self.variant) {
+            (Some(_), Variant::Caiac | Variant::RandomSwap) => (self.cf_ratio * n as f64).round() as usize,
+            _ => 0,
+        };
+        for _ in 0..n - n_cf {
+            let r = rng.below(real.rows as u64) as usize;
+            let u = rng.next_f64();
+            let goal = if u < self.her_ratio {
+                g(&real.next_ag, self.future(r, rng))
+            } else if self.variant == Variant::None && u < self.her_ratio + 0.25 {
+                g(&real.next_ag, rng.below(real.rows as u64) as usize)
+            } else {
+                g(&real.desired, r)
+            };
+            self.push(&mut out, &o(&real.obs, r), &o(&real.next_obs, r), &real.action[r * ad..(r + 1) * ad], &goal);
+        }
+        let Some(cf) = &self.cf else { return out };
+        let n_obj = self.objects.names.len();
+        for _ in 0..n_cf {
+            let c = rng.below(cf.rows as u64) as usize;
+            match self.variant {
+                Variant::Caiac => {
+                    let base = cf.base_row[c] as usize;
+                    let f = self.future(base, rng);
+                    let mut goal = g(&real.next_ag, f);
+                    let (mut obs, mut next) = (o(&cf.obs, c), o(&cf.next_obs, c));
+                    for e in (0..n_obj).filter(|e| cf.swapped[c] & (1 << e) != 0) {
+                        if self.controlled[f * n_obj + e] {
+                            // Controlled at the future step: not swapped for this sample.
+                            let range = self.objects.obs[e].clone();
+                            obs[range.clone()].copy_from_slice(&real.obs[base * od..][range.clone()]);
+                            next[range.clone()].copy_from_slice(&real.next_obs[base * od..][range]);
+                        } else {
+                            for &(gi, oi) in &self.objects.goal[e] {
+                                goal[gi] = next[oi];
+                            }
+                        }
+                    }
+                    self.push(&mut out, &obs, &next, &cf.action[c * ad..(c + 1) * ad], &goal);
+                }
+                Variant::RandomSwap => {
+                    let k = cf.swapped[c].count_ones() as usize;
+                    let base = rng.below(real.rows as u64) as usize;
+                    let f = self.future(base, rng);
+                    let mut goal = g(&real.next_ag, f);
+                    let (mut obs, mut next) = (o(&real.obs, base), o(&real.next_obs, base));
+                    for e in crate::sim::sample_indices(n_obj, k.min(n_obj), rng) {
+                        let donor = rng.below(real.rows as u64) as usize;
+                        let range = self.objects.obs[e].clone();
+                        obs[range.clone()].copy_from_slice(&real.obs[donor * od..][range.clone()]);
+                        next[range.clone()].copy_from_slice(&real.next_obs[donor * od..][range]);
+                        for &(gi, oi) in &self.objects.goal[e] {
+                            goal[gi] = next[oi];
+                        }
+                    }
+                    self.push(&mut out, &obs, &next, &real.action[base * ad..(base + 1) * ad], &goal);
+                }
+                Variant::None => unreachable!("no counterfactual rows without augmentation"),
+            }
+        }
+        out
+    }
+}
+
+/// What a training run did.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainPolicySummary {
+    pub out: PathBuf,
+    pub variant: Variant,
+    pub steps: usize,
+    pub seconds: f64,
+    pub steps_per_second: f64,
+    pub final_critic_loss: f64,
+    pub final_actor_loss: f64,
+}
+
+/// The task's defaults: (cf_ratio, bc_alpha), METHOD 9.
+fn task_defaults(spec: &EnvSpec) -> (f64, Option<f64>) {
+    match spec.simulator.as_ref().map(|s| s.task.as_str()) {
+        Some("push") => (0.5, None),
+        _ => (0.9, Some(2.5)),
+    }
+}
+
+/// Runs `caiac train-policy`.
+pub fn run(spec: &EnvSpec, cfg: &TrainPolicyConfig) -> Result<TrainPolicySummary, PolicyError> {
+    let tdir = cfg.dir.join("transitions");
+    let (cdir, idir) = (cfg.dir.join("counterfactuals"), cfg.dir.join("influence"));
+    let augmented = cfg.variant != Variant::None;
+    let mut inputs = vec![tdir.as_path()];
+    if augmented {
+        inputs.extend([cdir.as_path(), idir.as_path()]);
+    }
+    check_output(&cfg.out, OutputKind::Policy, &inputs)?;
+    let (cf_default, bc_default) = task_defaults(spec);
+    let cf_ratio = cfg.cf_ratio.unwrap_or(cf_default);
+    let bc_alpha = match cfg.bc_alpha {
+        Some(a) if a == 0.0 => None,
+        Some(a) => Some(a),
+        None => bc_default,
+    };
+    if cfg.steps == 0 || cfg.batch_size == 0 || cfg.log_every == 0 {
+        return Err(PolicyError::Config("--steps, --batch-size and --log-every must be positive".into()));
+    }
+    if !(0.0..=1.0).contains(&cf_ratio) || !(0.0..=1.0).contains(&cfg.her_ratio) {
+        return Err(PolicyError::Config(format!(
+            "--cf-ratio {cf_ratio} and --her-ratio {} must lie in [0, 1]",
+            cfg.her_ratio
+        )));
+    }
+    if bc_alpha.is_some_and(|a| !(a.is_finite() && a > 0.0)) {
+        return Err(PolicyError::Config("--bc-alpha must be a positive number (0 = plain TD3)".into()));
+    }
+    if spec.goal.is_none() || spec.reward.is_none() {
+        return Err(PolicyError::Config(format!(
+            "env spec `{}` has no goal or reward: train-policy learns goal-conditioned policies",
+            spec.name
+        )));
+    }
+    if !tdir.is_dir() {
+        return Err(PolicyError::Config(format!(
+            "{}: no transitions table; pass the job directory with --dir",
+            tdir.display()
+        )));
+    }
+    let started = std::time::Instant::now();
+    let tman = verified(&tdir, "transitions", spec)?;
+    let real = read_real(&tdir, &tman, spec)?;
+    if real.rows == 0 {
+        return Err(PolicyError::Config(format!("{}: the transitions table is empty", tdir.display())));
+    }
+    let objects = Objects::of(spec);
+    let mut data = HashMap::from([("transitions".to_string(), tman.content_hash())]);
+    let (cf, controlled) = if augmented {
+        for d in [&cdir, &idir] {
+            if !d.is_dir() {
+                return Err(PolicyError::Config(format!(
+                    "{}: missing; variant `{}` needs the augment stage's counterfactuals and the influence table (or use --variant none)",
+                    d.display(),
+                    cfg.variant
+                )));
+            }
+        }
+        let cman = verified(&cdir, "counterfactuals", spec)?;
+        cman.check_derived_from(&cdir, "transitions", &tman.content_hash(), &tdir)?;
+        let iman = verified(&idir, "influence", spec)?;
+        iman.check_derived_from(&idir, "transitions", &tman.content_hash(), &tdir)?;
+        let cf = read_counterfactuals(&cdir, &cman, spec, &real, &objects)?;
+        if cf.rows == 0 {
+            return Err(PolicyError::Config(format!("{}: no counterfactual rows to train on", cdir.display())));
+        }
+        data.insert("counterfactuals".into(), cman.content_hash());
+        data.insert("influence".into(), iman.content_hash());
+        let controlled = read_controlled(&idir, &iman, &real, &objects)?;
+        (Some(cf), controlled)
+    } else {
+        (None, vec![false; real.rows * objects.names.len()])
+    };
+
+    // Normalizers from the data: observations, and goals (achieved and desired).
+    let obs_norm = Normalizer::fit(&real.obs, spec.obs_dim);
+    let mut goals = real.next_ag.clone();
+    goals.extend_from_slice(&real.desired);
+    let goal_norm = Normalizer::fit(&goals, spec.goal_dim());
+    drop(goals);
+
+    let settings = Td3Settings { bc_alpha, ..Default::default() };
+    tch::manual_seed(cfg.seed as i64);
+    let mut agent = Td3::new(settings.clone(), obs_norm.clone(), goal_norm.clone(), spec.action_dim, cfg.device)?;
+    let (real_rows, cf_rows) = (real.rows, cf.as_ref().map_or(0, |c| c.rows));
+    let sampler =
+        Sampler { spec, variant: cfg.variant, real, cf, controlled, objects, cf_ratio, her_ratio: cfg.her_ratio };
+    let mut rng = Rng::seed_from_u64(cfg.seed ^ 0x7d3_b0c5);
+
+    let bar =
+        if cfg.progress { indicatif::ProgressBar::new(cfg.steps as u64) } else { indicatif::ProgressBar::hidden() };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("train-policy {bar:30} {pos}/{len} steps {per_sec} {msg}")
+            .expect("template"),
+    );
+    let (od, ad, gd) = (spec.obs_dim as i64, spec.action_dim as i64, spec.goal_dim() as i64);
+    let tensor = |v: &[f32], cols: i64| Tensor::from_slice(v).view([-1, cols]).to_device(cfg.device);
+    let mut curve = Vec::new();
+    let (mut critic_sum, mut actor_sum, mut since) = (0.0, 0.0, 0usize);
+    let loop_started = std::time::Instant::now();
+    for step in 1..=cfg.steps {
+        let rows = sampler.sample(cfg.batch_size, &mut rng);
+        let batch = Batch {
+            obs: tensor(&rows.obs, od),
+            goal: tensor(&rows.goal, gd),
+            action: tensor(&rows.action, ad),
+            next_obs: tensor(&rows.next_obs, od),
+            reward: tensor(&rows.reward, 1),
+        };
+        let losses = agent.update(&batch);
+        critic_sum += losses.critic;
+        actor_sum += losses.actor;
+        since += 1;
+        if step % cfg.log_every == 0 || step == cfg.steps {
+            let point =
+                CurvePoint { step, critic_loss: critic_sum / since as f64, actor_loss: actor_sum / since as f64 };
+            bar.set_message(format!("critic {:.4}  actor {:.3}", point.critic_loss, point.actor_loss));
+            curve.push(point);
+            (critic_sum, actor_sum, since) = (0.0, 0.0, 0);
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let loop_seconds = loop_started.elapsed().as_secs_f64();
+
+    // Write the policy directory beside its final place, then move it there whole.
+    let tmp = sibling(&cfg.out, "tmp");
+    let io = |path: &Path, e: std::io::Error| PolicyError::Io { path: path.to_path_buf(), message: e.to_string() };
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
+    }
+    std::fs::create_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
+    let weights = tmp.join(WEIGHTS);
+    agent.actor.vs.save(&weights)?;
+    let last = curve.last().cloned().unwrap_or(CurvePoint { step: 0, critic_loss: 0.0, actor_loss: 0.0 });
+    let card = PolicyCard {
+        env: spec.name.clone(),
+        env_hash: spec.content_hash(),
+        variant: cfg.variant,
+        seed: cfg.seed,
+        steps: cfg.steps,
+        batch_size: cfg.batch_size,
+        cf_ratio: if augmented { cf_ratio } else { 0.0 },
+        her_ratio: cfg.her_ratio,
+        td3: settings,
+        obs_norm,
+        goal_norm,
+        data,
+        real_rows,
+        counterfactual_rows: cf_rows,
+        curve,
+        seconds: started.elapsed().as_secs_f64(),
+        steps_per_second: cfg.steps as f64 / loop_seconds.max(1e-9),
+        weights_sha256: crate::data::table::sha256_file(&weights)?,
+    };
+    let card_path = tmp.join(CARD);
+    std::fs::write(&card_path, serde_json::to_string_pretty(&card).expect("card serializes") + "\n")
+        .map_err(|e| io(&card_path, e))?;
+    if let Some(parent) = cfg.out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).map_err(|e| io(parent, e))?;
+    }
+    move_into_place(&tmp, &cfg.out)?;
+    Ok(TrainPolicySummary {
+        out: cfg.out.clone(),
+        variant: cfg.variant,
+        steps: cfg.steps,
+        seconds: card.seconds,
+        steps_per_second: card.steps_per_second,
+        final_critic_loss: last.critic_loss,
+        final_actor_loss: last.actor_loss,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec() -> EnvSpec {
+        EnvSpec::builtin("push2").unwrap()
+    }
+
+    /// A one-episode dataset where every row's values encode (row, dim).
+    fn real(spec: &EnvSpec, len: usize) -> Real {
+        let (od, ad, gd) = (spec.obs_dim, spec.action_dim, spec.goal_dim());
+        let obs: Vec<f32> = (0..len * od).map(|i| i as f32).collect();
+        let next_obs: Vec<f32> = (0..len * od).map(|i| 1e5 + i as f32).collect();
+        let next_ag = next_obs.chunks(od).flat_map(|o| spec.achieved_goal(o)).collect();
+        Real {
+            obs,
+            next_obs,
+            action: vec![0.0; len * ad],
+            next_ag,
+            desired: vec![9.0; len * gd],
+            episode_end: vec![len as u32; len],
+            first_row: HashMap::from([(0, 0)]),
+            rows: len,
+        }
+    }
+
+    #[test]
+    fn her_future_stays_inside_the_episode_and_can_be_the_step_itself() {
+        let s = spec();
+        let mut r = real(&s, 10);
+        // Two episodes: rows 0..4 and 4..10.
+        r.episode_end = (0..10).map(|i| if i < 4 { 4 } else { 10 }).collect();
+        let sampler = Sampler {
+            spec: &s,
+            variant: Variant::None,
+            real: r,
+            cf: None,
+            controlled: vec![false; 20],
+            objects: Objects::of(&s),
+            cf_ratio: 0.0,
+            her_ratio: 1.0,
+        };
+        let mut rng = Rng::seed_from_u64(1);
+        let mut seen_self = false;
+        for _ in 0..2000 {
+            let row = rng.below(10) as usize;
+            let f = sampler.future(row, &mut rng);
+            let end = if row < 4 { 4 } else { 10 };
+            assert!(f >= row && f < end, "row {row} future {f}");
+            seen_self |= f == row;
+        }
+        assert!(seen_self, "offset 0 is possible");
+    }
+
+    #[test]
+    fn counterfactual_goals_use_donor_parts_only_for_uncontrolled_entities() {
+        let s = spec();
+        let od = s.obs_dim;
+        let objects = Objects::of(&s);
+        let len = 5;
+        let r = real(&s, len);
+        // One counterfactual row on base row 1, both cubes swapped with recognisable values.
+        let mut cf_obs = r.obs[od..2 * od].to_vec();
+        let mut cf_next = r.next_obs[od..2 * od].to_vec();
+        for range in &objects.obs {
+            for k in range.clone() {
+                cf_obs[k] = -1000.0 - k as f32;
+                cf_next[k] = -2000.0 - k as f32;
+            }
+        }
+        let cf = Counterfactuals {
+            obs: cf_obs,
+            next_obs: cf_next.clone(),
+            action: vec![0.0; s.action_dim],
+            base_row: vec![1],
+            swapped: vec![0b11],
+            rows: 1,
+        };
+        // cube0 is controlled at every step, cube1 never.
+        let controlled: Vec<bool> = (0..len).flat_map(|_| [true, false]).collect();
+        let sampler = Sampler {
+            spec: &s,
+            variant: Variant::Caiac,
+            real: r,
+            cf: Some(cf),
+            controlled,
+            objects,
+            cf_ratio: 1.0,
+            her_ratio: 0.5,
+        };
+        let mut rng = Rng::seed_from_u64(3);
+        for _ in 0..50 {
+            let rows = sampler.sample(1, &mut rng);
+            let goal = &rows.goal;
+            let (c0, c1) = (&sampler.objects.goal[0], &sampler.objects.goal[1]);
+            // cube1 (uncontrolled): the donor's next position in the goal and in s'.
+            for &(gi, oi) in c1 {
+                assert_eq!(goal[gi], cf_next[oi]);
+                assert_eq!(rows.next_obs[oi], cf_next[oi]);
+            }
+            // cube0 (controlled at the future step): base slices back, goal from the base's future.
+            let base_next = &sampler.real.next_obs[od..2 * od];
+            for &(gi, oi) in c0 {
+                assert_eq!(rows.next_obs[oi], base_next[oi]);
+                assert!(goal[gi] >= 1e5, "goal part from the base episode's future: {}", goal[gi]);
+            }
+            for k in sampler.objects.obs[0].clone() {
+                assert_eq!(rows.obs[k], sampler.real.obs[od + k]);
+            }
+            // The reward is recomputed from the sample's next achieved goal and goal.
+            let want = s.reward(&s.achieved_goal(&rows.next_obs), goal).unwrap();
+            assert_eq!(rows.reward[0], want);
+        }
+    }
+}

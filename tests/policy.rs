@@ -1,0 +1,170 @@
+//! The downstream stages on a tiny push2 job: `caiac run` with a `[policy]` table trains every
+//! (variant, seed) and evaluates them into a table `caiac sql` reads and the report summarizes;
+//! the same seed gives the same policy; bad flags and missing tables are refused with exit 2
+//! and write nothing.
+
+use caiac_integration_tests::*;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+/// Serializes in-process trainings: libtorch's random generator (weight init, target policy
+/// noise) is process-global, so two trainings at once would draw from one stream.
+static IN_PROCESS: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// The tiny job with a `[policy]` table, run once per test process: the job directory.
+fn job() -> &'static PathBuf {
+    static JOB: OnceLock<PathBuf> = OnceLock::new();
+    JOB.get_or_init(|| {
+        let root = process_tempdir("caiac-policy-");
+        let dir = root.join("job");
+        let mut text = tiny_job(&dir);
+        text += "\n[policy]\nvariants = [\"none\", \"caiac\", \"random-swap\"]\nseeds = [0]\nsteps = 40\nbatch_size = 64\nlog_every = 10\neval_init = [\"uniform\"]\nepisodes = 3\n";
+        let path = root.join("tiny-policy.toml");
+        std::fs::write(&path, text).unwrap();
+        assert_eq!(caiac(&["run", path.to_str().unwrap()]), 0, "the tiny job with policies runs");
+        dir
+    })
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+#[test]
+fn the_job_trains_evaluates_and_reports_every_variant() {
+    let dir = job();
+    for name in ["none-s0", "caiac-s0", "random-swap-s0"] {
+        let card: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("policies").join(name).join("card.json")).unwrap())
+                .unwrap();
+        assert_eq!(card["steps"], 40);
+        assert_eq!(card["curve"].as_array().unwrap().len(), 4, "{name}: a curve point every 10 steps");
+        let hashes = card["data"].as_object().unwrap();
+        assert_eq!(hashes.contains_key("counterfactuals"), name != "none-s0", "{name}: {hashes:?}");
+    }
+    let m = caiac_pipeline::data::table::Manifest::load(&dir.join("evaluation_uniform")).unwrap();
+    assert_eq!(m.rows, 9, "3 policies x 3 episodes");
+    let out = dir.parent().unwrap().join("per_variant.csv");
+    assert_eq!(
+        caiac(&[
+            "sql",
+            "--dir",
+            s(dir),
+            "--out",
+            s(&out),
+            "SELECT variant, count(*) AS n, avg(CAST(success AS INT)) AS success FROM evaluation_uniform GROUP BY variant ORDER BY variant"
+        ]),
+        0
+    );
+    let csv = std::fs::read_to_string(&out).unwrap();
+    assert!(csv.contains("caiac,3,") && csv.contains("none,3,") && csv.contains("random-swap,3,"), "{csv}");
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("report/summary.json")).unwrap()).unwrap();
+    let rows = summary["downstream"].as_array().expect("a downstream section");
+    assert_eq!(rows.len(), 3);
+    for r in rows {
+        let (lo, mean, hi) = (
+            r["success_ci"][0].as_f64().unwrap(),
+            r["success"].as_f64().unwrap(),
+            r["success_ci"][1].as_f64().unwrap(),
+        );
+        assert!(lo <= mean && mean <= hi, "{r}");
+    }
+    assert!(dir.join("report/policy_training.svg").is_file());
+}
+
+#[test]
+fn the_same_seed_trains_the_same_policy() {
+    let dir = job();
+    let _one = IN_PROCESS.lock().unwrap_or_else(|e| e.into_inner());
+    let scratch = process_tempdir("caiac-policy-repeat-");
+    let out = scratch.join("again");
+    let args = [
+        "train-policy",
+        "--env",
+        "push2",
+        "--dir",
+        s(dir),
+        "--variant",
+        "caiac",
+        "--steps",
+        "40",
+        "--batch-size",
+        "64",
+        "--log-every",
+        "10",
+        "--out",
+        s(&out),
+    ];
+    assert_eq!(caiac(&args), 0);
+    let weights = |p: &Path| caiac_pipeline::data::table::sha256_file(&p.join("policy.safetensors")).unwrap();
+    assert_eq!(weights(&out), weights(&dir.join("policies/caiac-s0")), "same data, seed and steps: same weights");
+}
+
+#[test]
+fn bad_flags_and_missing_tables_are_refused_and_write_nothing() {
+    let dir = job();
+    let _one = IN_PROCESS.lock().unwrap_or_else(|e| e.into_inner());
+    let scratch = process_tempdir("caiac-policy-bad-");
+    let out = scratch.join("p");
+    // A job directory with only the transitions table.
+    let bare = scratch.join("bare");
+    std::fs::create_dir_all(&bare).unwrap();
+    std::os::unix::fs::symlink(dir.join("transitions"), bare.join("transitions")).unwrap();
+    let train_to = |to: &Path, extra: &[&str]| -> i32 {
+        let mut a = vec!["train-policy", "--env", "push2", "--batch-size", "8", "--out", s(to)];
+        a.extend_from_slice(extra);
+        if !extra.contains(&"--steps") {
+            a.extend(["--steps", "5"]);
+        }
+        caiac(&a)
+    };
+    let train = |extra: &[&str]| train_to(&out, extra);
+    let cases: Vec<(&str, i32)> = vec![
+        ("cf-ratio 2", train(&["--dir", s(dir), "--cf-ratio", "2"])),
+        ("steps 0", train(&["--dir", s(dir), "--steps", "0"])),
+        ("bc-alpha -1", train(&["--dir", s(dir), "--bc-alpha=-1"])),
+        ("caiac without counterfactuals", train(&["--dir", s(&bare), "--variant", "caiac"])),
+        ("no transitions", train(&["--dir", s(&scratch)])),
+        (
+            "wrong env",
+            caiac(&["train-policy", "--env", "picklift4", "--dir", s(dir), "--steps", "5", "--out", s(&out)]),
+        ),
+        ("output is the job's transitions", train_to(&dir.join("transitions"), &["--dir", s(dir)])),
+        (
+            "evaluate a model directory",
+            caiac(&["evaluate-policy", "--env", "push2", "--policy", s(&dir.join("model")), "--out", s(&out)]),
+        ),
+        (
+            "evaluate with another env",
+            caiac(&[
+                "evaluate-policy",
+                "--env",
+                "picklift4",
+                "--policy",
+                s(&dir.join("policies/none-s0")),
+                "--out",
+                s(&out),
+            ]),
+        ),
+        (
+            "evaluate 0 episodes",
+            caiac(&[
+                "evaluate-policy",
+                "--env",
+                "push2",
+                "--policy",
+                s(&dir.join("policies/none-s0")),
+                "--episodes",
+                "0",
+                "--out",
+                s(&out),
+            ]),
+        ),
+    ];
+    let wrong: Vec<String> = cases.iter().filter(|(_, c)| *c != 2).map(|(w, c)| format!("{w}: exit {c}")).collect();
+    assert!(wrong.is_empty(), "expected exit 2:\n{}", wrong.join("\n"));
+    assert!(!out.exists() && no_leftovers(&out), "nothing written");
+    // The bare directory training `none` works: real data only needs the transitions.
+    assert_eq!(train(&["--dir", s(&bare), "--variant", "none"]), 0);
+}

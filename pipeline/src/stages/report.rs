@@ -10,6 +10,8 @@
 //!   sample's pooled object x positions within their interquartile range: near the median for
 //!   continuous positions, and between two of the discrete start positions for `line` data, so
 //!   a cube nudged by a millimetre does not change bin.
+//! - Downstream: per evaluation table and variant, success and final success (mean over seeds
+//!   of each seed's rate, 95% bootstrap interval over seeds) and the policies' training curves.
 //!
 //! Plots are SVG rather than PNG: plotters' bitmap backend needs a font rasterizer and fonts,
 //! which this project does not ship; SVG text needs neither.

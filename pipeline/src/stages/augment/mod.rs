@@ -2,13 +2,16 @@
 //!
 //! Two tables come out, in the output (job) directory:
 //! - `swap_plan`: one row per (base window, copy, swapped entity) with its donor window, the
-//!   provenance of every counterfactual. Computed in SQL by DataFusion ([`plan`]).
+//!   provenance of every counterfactual. Computed in SQL by DataFusion ([`plan`]), which draws
+//!   `1 + max_redraws` donors per candidate; [`collisions`] keeps the first draw that does not
+//!   make two objects interpenetrate.
 //! - `counterfactuals`: the materialized windows, in the transitions schema plus provenance
 //!   columns ([`materialize`]).
 //!
 //! Both are written atomically; a rerun recomputes both from the same inputs and seed and gives
 //! identical files.
 
+pub mod collisions;
 pub mod materialize;
 pub mod plan;
 #[cfg(test)]
@@ -57,6 +60,10 @@ pub struct AugmentConfig {
     pub swap_prob: f64,
     #[arg(long, default_value_t = AugmentConfig::default().seed)]
     pub seed: u64,
+    /// Donor redraws per swapped entity when a draw would make two objects interpenetrate
+    /// (0: keep the first draw, colliding or not, as the paper does).
+    #[arg(long, default_value_t = AugmentConfig::default().max_redraws)]
+    pub max_redraws: u32,
     /// Re-threshold `cai_smoothed` at this theta instead of using the influence table's
     /// `controlled` (which is thresholded at the theta its metadata records).
     #[arg(long)]
@@ -93,6 +100,7 @@ impl Default for AugmentConfig {
             copies: 1,
             swap_prob: 1.0,
             seed: 0,
+            max_redraws: 3,
             threshold: None,
             memory_mib: 1024,
             rows_per_file: table.rows_per_file,
@@ -144,6 +152,7 @@ impl AugmentConfig {
             seed: self.seed,
             threshold: self.threshold,
             objects: spec.objects().map(|e| e.name.clone()).collect(),
+            redraws: if collisions::Geometry::for_spec(spec).is_some() { self.max_redraws } else { 0 },
         }
     }
 }
@@ -196,6 +205,10 @@ pub struct EntityCounts {
     pub candidates: u64,
     /// Candidates left unswapped because no other qualifying window exists.
     pub without_donor: u64,
+    /// Candidates whose first donor draw collided and a later one was used.
+    pub collisions_redrawn: u64,
+    /// Candidates left unswapped because every draw collided.
+    pub collisions_left: u64,
 }
 
 /// What a run produced.
@@ -291,6 +304,7 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
     meta.insert("caiac.augment.copies".into(), params.copies.to_string());
     meta.insert("caiac.augment.swap_prob".into(), params.swap_prob.to_string());
     meta.insert("caiac.augment.seed".into(), params.seed.to_string());
+    meta.insert("caiac.augment.max_redraws".into(), params.redraws.to_string());
     meta.insert("caiac.augment.threshold".into(), params.threshold.map_or("controlled".into(), |t| t.to_string()));
     meta.extend(theta.metadata());
     meta.insert(caiac_schemas::metadata::derived_from("transitions"), data.content_hash());
@@ -302,8 +316,16 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
     let staging = Staging::create(&cfg.out)?;
     let plan_dir = staging.dir.join(SWAP_PLAN);
     let started = std::time::Instant::now();
+    // The objects' positions, for the collision test of every draw.
+    let resolver = match collisions::Geometry::for_spec(spec) {
+        Some(g) if cfg.max_redraws > 0 => {
+            let positions = collisions::Positions::load(&cfg.data, &data, &g, spec.obs_dim)?;
+            Some((g, positions))
+        }
+        _ => None,
+    };
     let (swaps, entities, base_windows, counts_seconds) =
-        query_plan(cfg, &params, &data, &plan_dir, &staging.dir.join("pool"), meta.clone())?;
+        query_plan(cfg, &params, &data, &plan_dir, &staging.dir.join("pool"), meta.clone(), resolver)?;
     let plan_seconds = started.elapsed().as_secs_f64();
     if base_windows == 0 {
         return Err(AugmentError::Config(format!(
@@ -342,6 +364,79 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
         materialize_seconds: started.elapsed().as_secs_f64(),
         materialize: stats,
     })
+}
+
+/// One draw of the plan query, as the collision pass reads it.
+#[derive(Debug, Clone, Copy)]
+struct PlanRow {
+    episode: u64,
+    t: u32,
+    copy: u32,
+    entity: i32,
+    draw: u32,
+    donor_episode: u64,
+    donor_t: u32,
+}
+
+impl PlanRow {
+    fn window(&self) -> (u64, u32, u32) {
+        (self.episode, self.t, self.copy)
+    }
+}
+
+/// The rows of complete windows that go into the swap plan: per window and entity the first
+/// collision-free draw ([`collisions::resolve`]), or draw 0 without a geometry.
+fn choose(
+    rows: &[PlanRow],
+    window: u32,
+    resolver: Option<&(collisions::Geometry, collisions::Positions)>,
+    counts: &mut [EntityCounts],
+) -> Vec<PlanRow> {
+    let Some((geometry, positions)) = resolver else {
+        return rows.iter().filter(|r| r.draw == 0).copied().collect();
+    };
+    let mut out = Vec::new();
+    let mut start = 0;
+    while start < rows.len() {
+        let key = rows[start].window();
+        let end = start + rows[start..].iter().take_while(|r| r.window() == key).count();
+        let win = &rows[start..end];
+        let draws: Vec<collisions::Draw> = win
+            .iter()
+            .map(|r| collisions::Draw { entity: r.entity as usize, donor_episode: r.donor_episode, donor_t: r.donor_t })
+            .collect();
+        let resolved = collisions::resolve(geometry, positions, key.0, key.1, window, &draws);
+        out.extend(resolved.chosen.iter().map(|&i| win[i]));
+        for e in resolved.redrawn {
+            counts[e].collisions_redrawn += 1;
+        }
+        for e in resolved.left {
+            counts[e].collisions_left += 1;
+        }
+        start = end;
+    }
+    out
+}
+
+/// Swap plan rows as a batch of the swap-plan schema.
+fn plan_batch(
+    schema: &SchemaRef,
+    names: &Arc<StringArray>,
+    rows: &[PlanRow],
+) -> Result<RecordBatch, arrow::error::ArrowError> {
+    use arrow::array::{Int32Array, UInt32Array, UInt64Array};
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.episode))),
+        Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.t))),
+        Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.copy))),
+        Arc::new(DictionaryArray::<Int32Type>::try_new(
+            Int32Array::from_iter_values(rows.iter().map(|r| r.entity)),
+            names.clone(),
+        )?),
+        Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.donor_episode))),
+        Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.donor_t))),
+    ];
+    RecordBatch::try_new(schema.clone(), cols)
 }
 
 /// The hidden `.augment.partial` directory in the output directory, where a run writes its
@@ -394,6 +489,7 @@ fn query_plan(
     dir: &Path,
     pool_dir: &Path,
     meta: std::collections::HashMap<String, String>,
+    resolver: Option<(collisions::Geometry, collisions::Positions)>,
 ) -> Result<(u64, Vec<EntityCounts>, u64, f64), AugmentError> {
     let (data, influence, memory_limit, params, dir, options) =
         (cfg.data.clone(), cfg.influence.clone(), cfg.memory_limit(), params.clone(), dir.to_path_buf(), cfg.table());
@@ -471,45 +567,95 @@ fn query_plan(
         let mut counts: Vec<EntityCounts> = params
             .objects
             .iter()
-            .map(|n| EntityCounts { entity: n.clone(), pool_size: 0, candidates: 0, without_donor: 0 })
+            .map(|n| EntityCounts {
+                entity: n.clone(),
+                pool_size: 0,
+                candidates: 0,
+                without_donor: 0,
+                collisions_redrawn: 0,
+                collisions_left: 0,
+            })
             .collect();
+        // Plan rows held until their window is complete (a window's draws can span batches).
+        let mut pending: Vec<PlanRow> = Vec::new();
         for block in &queries {
             let mut stream = ctx.sql(&plan::swap_plan_sql(params, block)).await?.execute_stream().await?;
-            while let Some(b) = stream.next().await {
-                let b = b?;
-                if b.num_rows() == 0 {
-                    continue;
+            loop {
+                let next = stream.next().await;
+                let last = next.is_none();
+                if let Some(b) = next {
+                    let b = b?;
+                    let keys = cast(b.column(6), &DataType::Int32)?;
+                    let pool = cast(b.column(7), &DataType::UInt64)?;
+                    let draw = cast(b.column(8), &DataType::UInt64)?;
+                    let (ids, pool, draw) = (
+                        keys.as_primitive::<Int32Type>(),
+                        pool.as_primitive::<UInt64Type>(),
+                        draw.as_primitive::<UInt64Type>(),
+                    );
+                    let has_donor = arrow::compute::is_not_null(b.column(4))?;
+                    let cols: Vec<ArrayRef> = (0..6)
+                        .map(|i| {
+                            cast(
+                                b.column(i),
+                                &[
+                                    DataType::UInt64,
+                                    DataType::UInt64,
+                                    DataType::UInt64,
+                                    DataType::Utf8,
+                                    DataType::UInt64,
+                                    DataType::UInt64,
+                                ][i],
+                            )
+                        })
+                        .collect::<Result<_, _>>()?;
+                    let (ep, t, copy) = (
+                        cols[0].as_primitive::<UInt64Type>(),
+                        cols[1].as_primitive::<UInt64Type>(),
+                        cols[2].as_primitive::<UInt64Type>(),
+                    );
+                    let (dep, dt) = (cols[4].as_primitive::<UInt64Type>(), cols[5].as_primitive::<UInt64Type>());
+                    for r in 0..b.num_rows() {
+                        // Count every candidate once (its first draw), then keep draws with a donor.
+                        if draw.value(r) == 0 {
+                            let c = &mut counts[ids.value(r) as usize];
+                            c.candidates += 1;
+                            c.without_donor += u64::from(!has_donor.value(r));
+                            c.pool_size = c.pool_size.max(pool.value(r));
+                        }
+                        if has_donor.value(r) {
+                            pending.push(PlanRow {
+                                episode: ep.value(r),
+                                t: t.value(r) as u32,
+                                copy: copy.value(r) as u32,
+                                entity: ids.value(r),
+                                draw: draw.value(r) as u32,
+                                donor_episode: dep.value(r),
+                                donor_t: dt.value(r) as u32,
+                            });
+                        }
+                    }
                 }
-                // Count every candidate, then keep those with a donor.
-                let keys = cast(b.column(6), &DataType::Int32)?;
-                let pool = cast(b.column(7), &DataType::UInt64)?;
-                let (ids, pool) = (keys.as_primitive::<Int32Type>(), pool.as_primitive::<UInt64Type>());
-                let has_donor = arrow::compute::is_not_null(b.column(4))?;
-                for r in 0..b.num_rows() {
-                    let c = &mut counts[ids.value(r) as usize];
-                    c.candidates += 1;
-                    c.without_donor += u64::from(!has_donor.value(r));
-                    c.pool_size = c.pool_size.max(pool.value(r));
+                // Resolve every complete window (all but the last one, unless the block ended).
+                let complete = if last {
+                    pending.len()
+                } else {
+                    match pending.last() {
+                        Some(l) => pending.iter().rposition(|p| p.window() != l.window()).map_or(0, |i| i + 1),
+                        None => 0,
+                    }
+                };
+                if complete > 0 {
+                    let chosen = choose(&pending[..complete], params.window, resolver.as_ref(), &mut counts);
+                    pending.drain(..complete);
+                    if !chosen.is_empty() {
+                        swaps += chosen.len() as u64;
+                        writer.write_episodes(&plan_batch(&schema, &names, &chosen)?)?;
+                    }
                 }
-                let b = arrow::compute::filter_record_batch(&b, &has_donor)?;
-                if b.num_rows() == 0 {
-                    continue;
+                if last {
+                    break;
                 }
-                swaps += b.num_rows() as u64;
-                let keys = arrow::compute::filter(&keys, &has_donor)?;
-                let col = |i: usize, ty: &DataType| cast(b.column(i), ty);
-                let cols: Vec<ArrayRef> = vec![
-                    col(0, &DataType::UInt64)?,
-                    col(1, &DataType::UInt32)?,
-                    col(2, &DataType::UInt32)?,
-                    Arc::new(DictionaryArray::<Int32Type>::try_new(
-                        keys.as_primitive::<Int32Type>().clone(),
-                        names.clone(),
-                    )?),
-                    col(4, &DataType::UInt64)?,
-                    col(5, &DataType::UInt32)?,
-                ];
-                writer.write_episodes(&RecordBatch::try_new(schema.clone(), cols)?)?;
             }
         }
         if !whole {

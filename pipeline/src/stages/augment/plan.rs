@@ -16,6 +16,8 @@
 //! 7. `draws`: a donor slot drawn uniformly from the entity's pool *other than the base window
 //!    itself*: `slot = (own_slot + 1 + h mod (pool_size - 1)) mod pool_size`; an entity whose
 //!    pool holds only the base window has no donor (`slot` is NULL) and stays unswapped.
+//!    Each candidate gets `1 + redraws` draws (`draw = 0, 1, ...`, each its own hash): the
+//!    first that does not make two objects interpenetrate is used (see `collisions`).
 //! 8. the plan: `draws` equi-joined with `pool` on (entity, slot).
 //!
 //! The seeded hash ([`sql_mix`], mirrored by [`mix`]) uses only `|`, `&`, `-`, `*`, `%` and `>>`
@@ -90,6 +92,8 @@ pub struct PlanParams {
     pub threshold: Option<f64>,
     /// The object entities, in spec order (the agent is never swapped, so never listed).
     pub objects: Vec<String>,
+    /// Extra donor draws per candidate, tried in order when a draw collides.
+    pub redraws: u32,
 }
 
 /// Resolution of the keep probability: `P` is compared as `h mod 10^6 < round(P 10^6)`.
@@ -188,12 +192,13 @@ pub fn draws_sql(p: &PlanParams, block: &Block) -> String {
         format!("keep_h % {} < {}", KEEP_SCALE as i64, (p.swap_prob * KEEP_SCALE).round() as i64)
     };
     let draw_hash = sql_mix(
-        "SELECT episode, t, copy, entity_id, own_slot, pool_size FROM candidates",
+        "SELECT c.episode, c.t, c.copy, c.entity_id, c.own_slot, c.pool_size, r.draw FROM candidates c CROSS JOIN redraws r",
         "draw_h",
         p.seed,
         2,
-        &["episode", "t", "copy", "entity_id"],
+        &["episode", "t", "copy", "entity_id", "draw"],
     );
+    let redraws = (0..=p.redraws).map(|r| format!("(CAST({r} AS BIGINT))")).collect::<Vec<_>>().join(", ");
     format!(
         "{windowed},
 {pool},
@@ -201,8 +206,9 @@ base AS (
   {base}
 ),
 candidates AS (SELECT episode, t, copy, entity_id, own_slot, pool_size FROM ({keep_hash}) WHERE {keep_filter}),
+redraws AS (SELECT * FROM (VALUES {redraws}) AS r(draw)),
 draws AS (
-  SELECT episode, t, copy, entity_id, pool_size,
+  SELECT episode, t, copy, entity_id, pool_size, draw,
     CASE WHEN pool_size > 1 THEN (own_slot + 1 + draw_h % (pool_size - 1)) % pool_size END AS slot
   FROM ({draw_hash})
 )",
@@ -268,18 +274,18 @@ SELECT episode, t, entity_id, slot FROM pool",
     )
 }
 
-/// The swap plan query: one row per (base window, copy, candidate entity) with its donor
-/// window, ordered by base episode, t, copy and entity. A candidate without any donor has a
+/// The swap plan query: one row per (base window, copy, candidate entity, draw) with its donor
+/// window, ordered by base episode, t, copy, entity and draw. A candidate without any donor has a
 /// NULL donor (a LEFT JOIN), so the caller counts candidates, candidates without a donor and
 /// pool sizes (`pool_size`) while streaming, without a second pass over the CTEs.
 pub fn swap_plan_sql(p: &PlanParams, block: &Block) -> String {
     format!(
         "{}
-SELECT d.episode, d.t, d.copy, e.entity, u.episode AS donor_episode, u.t AS donor_t, d.entity_id, d.pool_size
+SELECT d.episode, d.t, d.copy, e.entity, u.episode AS donor_episode, u.t AS donor_t, d.entity_id, d.pool_size, d.draw
 FROM entities e
 JOIN draws d ON e.entity_id = d.entity_id
 LEFT JOIN pool u ON u.entity_id = d.entity_id AND u.slot = d.slot
-ORDER BY d.episode, d.t, d.copy, d.entity_id",
+ORDER BY d.episode, d.t, d.copy, d.entity_id, d.draw",
         draws_sql(p, block)
     )
 }
@@ -299,7 +305,7 @@ pub fn counts_sql(p: &PlanParams) -> String {
 pool_sizes AS (SELECT entity_id, MAX(pool_size) AS pool_size FROM pool GROUP BY entity_id),
 drawn AS (
   SELECT entity_id, COUNT(*) AS candidates, SUM(CASE WHEN slot IS NULL THEN 1 ELSE 0 END) AS without_donor
-  FROM draws GROUP BY entity_id
+  FROM draws WHERE draw = 0 GROUP BY entity_id
 ),
 base_count AS (SELECT COUNT(*) AS base_windows FROM base)
 SELECT e.entity, COALESCE(p.pool_size, 0) AS pool_size, COALESCE(d.candidates, 0) AS candidates,

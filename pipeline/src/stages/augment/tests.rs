@@ -156,6 +156,7 @@ fn config(data: &Data, c: &Case, seed: u64, out: &str) -> AugmentConfig {
         copies: c.copies,
         swap_prob: c.swap_prob,
         seed,
+        max_redraws: 0,
         threshold: None,
         memory_mib: 64,
         plan_block_candidates: if c.seed.is_multiple_of(2) { Some(40) } else { None },

@@ -1,0 +1,212 @@
+//! Non-penetration of swapped objects (docs/METHOD.md section 4, "collision-free draws").
+//!
+//! CAIAC swaps each uncontrollable object independently; the combination can put two cubes in
+//! the same place, a state no simulator produces. The swap plan therefore draws `1 + redraws`
+//! donors per (base window, copy, entity) (SQL, [`super::plan`]), and this pass keeps, per
+//! entity in spec order, the first draw whose object does not interpenetrate any other object
+//! of the counterfactual window as assembled so far (earlier entities with their chosen donors,
+//! later ones still the base's), at every step of the window and in its final next state. An
+//! entity with no collision-free draw stays unswapped. Every pair that involves a swapped
+//! object is thus checked once, against the final assignment of the other.
+//!
+//! Geometry: objects of the `fetch_cubes` scene are cubes of edge `2 * CUBE_HALF`; two cubes
+//! whose centres are closer than the edge interpenetrate whatever their orientation (their
+//! inscribed spheres overlap). Positions are the object's goal dims (its position) in `obs`
+//! and `next_obs`. Specs of other scenes have no geometry here: their draws are not checked and
+//! only draw 0 is used. The gripper is not checked.
+//!
+//! The pass runs in Rust over the plan stream rather than in SQL: the test needs the positions
+//! of every object of the assembled window at once, a many-way self-join over the transitions
+//! that built-in SQL can express only for a fixed number of objects, and the greedy choice is
+//! sequential per window.
+
+use crate::data::columns::{fixed_size_list, primitive};
+use crate::data::table::{Manifest, TableError, read_file};
+use arrow::datatypes::{Float32Type, UInt32Type, UInt64Type};
+use caiac_schemas::EnvSpec;
+use std::collections::HashMap;
+use std::path::Path;
+
+/// What a collision is for one spec: the objects' position dims and the minimum distance.
+#[derive(Debug, Clone)]
+pub struct Geometry {
+    /// Centres closer than this interpenetrate (metres).
+    pub min_distance: f32,
+    /// Per object entity (spec order), the 3 observation indices of its position.
+    pub position: Vec<[usize; 3]>,
+}
+
+impl Geometry {
+    /// The geometry of `spec`'s scene, if known (`fetch_cubes`: cubes of edge 5 cm).
+    pub fn for_spec(spec: &EnvSpec) -> Option<Geometry> {
+        let scene = spec.simulator.as_ref()?.scene.as_str();
+        if scene != "fetch_cubes" {
+            return None;
+        }
+        let goal: Vec<usize> = spec.goal.as_ref()?.achieved.iter().flat_map(|s| s.range()).collect();
+        let position = spec
+            .objects()
+            .map(|e| {
+                let dims: Vec<usize> = goal.iter().copied().filter(|o| e.obs.range().contains(o)).collect();
+                (dims.len() == 3).then(|| [dims[0], dims[1], dims[2]])
+            })
+            .collect::<Option<Vec<_>>>()?;
+        Some(Geometry { min_distance: (2.0 * crate::sim::scene::CUBE_HALF) as f32, position })
+    }
+}
+
+/// Every row's object positions in `obs` and `next_obs`, by (episode, t).
+pub struct Positions {
+    first_row: HashMap<u64, usize>,
+    n_obj: usize,
+    obs: Vec<[f32; 3]>,
+    next: Vec<[f32; 3]>,
+}
+
+impl Positions {
+    /// Reads the position dims of every row of the transitions table (checked files). Memory:
+    /// `rows x objects x 24` bytes.
+    pub fn load(dir: &Path, manifest: &Manifest, geometry: &Geometry, obs_dim: usize) -> Result<Positions, TableError> {
+        let n_obj = geometry.position.len();
+        let mut p = Positions { first_row: HashMap::new(), n_obj, obs: vec![], next: vec![] };
+        let mut rows = 0usize;
+        for path in manifest.file_paths(dir) {
+            let b = read_file(&path, Some(&["episode", "t", "obs", "next_obs"]))?;
+            let ep = primitive::<UInt64Type>(&b, "episode", &path)?;
+            let t = primitive::<UInt32Type>(&b, "t", &path)?;
+            let obs = fixed_size_list::<Float32Type>(&b, "obs", &path, Some(obs_dim))?.1.values();
+            let next = fixed_size_list::<Float32Type>(&b, "next_obs", &path, Some(obs_dim))?.1.values();
+            for i in 0..b.num_rows() {
+                let first = *p.first_row.entry(ep.value(i)).or_insert(rows + i);
+                if rows + i - first != t.value(i) as usize {
+                    return Err(TableError::Invalid {
+                        path: path.clone(),
+                        message: format!(
+                            "episode {} step {} is not at its expected row; episodes must be contiguous with t = 0, 1, ...",
+                            ep.value(i),
+                            t.value(i)
+                        ),
+                    });
+                }
+                for pos in &geometry.position {
+                    p.obs.push(pos.map(|d| obs[i * obs_dim + d]));
+                    p.next.push(pos.map(|d| next[i * obs_dim + d]));
+                }
+            }
+            rows += b.num_rows();
+        }
+        Ok(p)
+    }
+
+    /// Object `obj`'s position in state `j` of the window starting at (episode, t) of length
+    /// `k`: `obs` of step `t + j` for `j < k`, `next_obs` of step `t + k - 1` for `j = k`.
+    fn at(&self, episode: u64, t: u32, k: u32, j: u32, obj: usize) -> Option<[f32; 3]> {
+        let first = *self.first_row.get(&episode)?;
+        if j < k {
+            self.obs.get((first + (t + j) as usize) * self.n_obj + obj).copied()
+        } else {
+            self.next.get((first + (t + k - 1) as usize) * self.n_obj + obj).copied()
+        }
+    }
+}
+
+/// One draw of one entity of a window: its donor window.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Draw {
+    pub entity: usize,
+    pub donor_episode: u64,
+    pub donor_t: u32,
+}
+
+/// The outcome for one window: the chosen draw per swapped entity (index into the window's
+/// draws), and per entity whether a redraw was needed or it was left unswapped.
+#[derive(Debug, Default, Clone, PartialEq)]
+pub struct Resolved {
+    pub chosen: Vec<usize>,
+    pub redrawn: Vec<usize>,
+    pub left: Vec<usize>,
+}
+
+/// Chooses draws for the window at (episode, t) of length `k`. `draws` are the window's plan
+/// rows in (entity, draw) order.
+pub fn resolve(geometry: &Geometry, positions: &Positions, episode: u64, t: u32, k: u32, draws: &[Draw]) -> Resolved {
+    let n_obj = geometry.position.len();
+    let min2 = geometry.min_distance * geometry.min_distance;
+    // Current source of each object: None = the base window, Some(i) = draws[i].
+    let mut source: Vec<Option<usize>> = vec![None; n_obj];
+    let pos = |source: Option<usize>, obj: usize, j: u32| -> Option<[f32; 3]> {
+        match source {
+            None => positions.at(episode, t, k, j, obj),
+            Some(i) => positions.at(draws[i].donor_episode, draws[i].donor_t, k, j, obj),
+        }
+    };
+    let mut out = Resolved::default();
+    let mut i = 0;
+    while i < draws.len() {
+        let entity = draws[i].entity;
+        let end = i + draws[i..].iter().take_while(|d| d.entity == entity).count();
+        let free = |cand: usize, source: &[Option<usize>]| {
+            (0..=k).all(|j| {
+                let Some(p) = pos(Some(cand), entity, j) else { return false };
+                (0..n_obj).filter(|&o| o != entity).all(|o| match pos(source[o], o, j) {
+                    Some(q) => (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2) >= min2,
+                    None => true,
+                })
+            })
+        };
+        match (i..end).find(|&c| free(c, &source)) {
+            Some(c) => {
+                source[entity] = Some(c);
+                out.chosen.push(c);
+                if c > i {
+                    out.redrawn.push(entity);
+                }
+            }
+            None => out.left.push(entity),
+        }
+        i = end;
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Two objects, one episode per case: positions given per row (obs and next_obs equal).
+    fn positions(rows: &[(u64, [[f32; 3]; 2])]) -> Positions {
+        let mut p = Positions { first_row: HashMap::new(), n_obj: 2, obs: vec![], next: vec![] };
+        for (r, (ep, pos)) in rows.iter().enumerate() {
+            p.first_row.entry(*ep).or_insert(r);
+            p.obs.extend_from_slice(pos);
+            p.next.extend_from_slice(pos);
+        }
+        p
+    }
+
+    fn geometry() -> Geometry {
+        Geometry { min_distance: 0.05, position: vec![[0, 1, 2], [3, 4, 5]] }
+    }
+
+    #[test]
+    fn a_colliding_draw_is_redrawn_and_one_without_a_free_donor_stays_unswapped() {
+        // Base episode 0: cube0 at x=0, cube1 at x=0.3. Donor episode 1 puts cube1 at x=0.01
+        // (inside cube0); donor episode 2 puts cube1 at x=0.2 (free).
+        let p = positions(&[
+            (0, [[0.0, 0.0, 0.0], [0.3, 0.0, 0.0]]),
+            (1, [[0.5, 0.5, 0.0], [0.01, 0.0, 0.0]]),
+            (2, [[0.5, 0.5, 0.0], [0.2, 0.0, 0.0]]),
+        ]);
+        let g = geometry();
+        let d = |e: usize, ep: u64| Draw { entity: e, donor_episode: ep, donor_t: 0 };
+        let r = resolve(&g, &p, 0, 0, 1, &[d(1, 1), d(1, 2)]);
+        assert_eq!((r.chosen, r.redrawn, r.left), (vec![1], vec![1], vec![]));
+        // Only colliding draws: cube1 stays unswapped and is counted.
+        let r = resolve(&g, &p, 0, 0, 1, &[d(1, 1), d(1, 1)]);
+        assert_eq!((r.chosen, r.redrawn, r.left), (vec![], vec![], vec![1]));
+        // Both swapped: cube0's donor (ep 1: x=0.5,0.5) is free of base cube1; cube1's first
+        // draw (x=0.01) is now free of cube0's new position too, so no redraw is needed.
+        let r = resolve(&g, &p, 0, 0, 1, &[d(0, 1), d(1, 1), d(1, 2)]);
+        assert_eq!((r.chosen, r.redrawn, r.left), (vec![0, 1], vec![], vec![]));
+    }
+}

@@ -1,0 +1,98 @@
+//! Counterfactuals that do not put one cube inside another: on collected push2 and picklift4
+//! (`line`) data, with the default redraws no swapped cube of any counterfactual row (in `obs`
+//! or `next_obs`) is closer than the cube's edge to another cube, while without redraws (the
+//! paper's independent swaps) some are; the plan is the same for the same seed.
+
+use arrow::array::{AsArray, RecordBatch};
+use arrow::datatypes::Float32Type;
+use caiac_integration_tests::*;
+use caiac_pipeline::data::table::{Manifest, read_table};
+use caiac_schemas::EnvSpec;
+use std::path::Path;
+
+/// Counterfactual rows where a swapped cube's centre is closer than `edge` to another cube's.
+fn interpenetrating_rows(spec: &EnvSpec, cf: &Path, edge: f32) -> usize {
+    let (_, batches) = read_table(cf).unwrap();
+    let objects: Vec<(String, std::ops::Range<usize>)> =
+        spec.objects().map(|e| (e.name.clone(), e.obs.start..e.obs.start + 3)).collect();
+    let mut bad = 0;
+    for b in &batches {
+        let swapped = b.column_by_name("swapped_entities").unwrap().as_list::<i32>();
+        let rows = |col: &str, b: &RecordBatch| -> Vec<f32> {
+            b.column_by_name(col).unwrap().as_fixed_size_list().values().as_primitive::<Float32Type>().values().to_vec()
+        };
+        let (obs, next) = (rows("obs", b), rows("next_obs", b));
+        for r in 0..b.num_rows() {
+            let names = swapped.value(r);
+            let names = names.as_string::<i32>();
+            let swapped: Vec<usize> = (0..names.len())
+                .map(|k| objects.iter().position(|(n, _)| n == names.value(k)).unwrap())
+                .collect();
+            let collides = [&obs, &next].iter().any(|v| {
+                let row = &v[r * spec.obs_dim..(r + 1) * spec.obs_dim];
+                swapped.iter().any(|&e| {
+                    (0..objects.len()).filter(|&o| o != e).any(|o| {
+                        let (a, c) = (&row[objects[e].1.clone()], &row[objects[o].1.clone()]);
+                        let d2: f32 = a.iter().zip(c).map(|(x, y)| (x - y).powi(2)).sum();
+                        d2 < edge * edge
+                    })
+                })
+            });
+            bad += collides as usize;
+        }
+    }
+    bad
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn pipeline(env: &str, dir: &Path, episodes: &str, init: &[&str]) {
+    let mut collect = vec!["collect", "--env", env, "--episodes", episodes, "--expert-fraction", "0.5", "--seed", "3"];
+    collect.extend_from_slice(init);
+    let t = dir.join("transitions");
+    collect.extend(["--out", s(&t)]);
+    assert_eq!(caiac(&collect), 0);
+    let m = dir.join("model");
+    assert_eq!(caiac(&["train-model", "--env", env, "--data", s(&t), "--out", s(&m), "--steps", "400", "--eval-every", "200"]), 0);
+    assert_eq!(
+        caiac(&["score", "--env", env, "--model", s(&m), "--data", s(&t), "--out", s(&dir.join("influence")), "--actions", "16"]),
+        0
+    );
+}
+
+fn augment(env: &str, dir: &Path, out: &Path, redraws: &str) {
+    let (t, i) = (dir.join("transitions"), dir.join("influence"));
+    assert_eq!(
+        caiac(&["augment", "--env", env, "--data", s(&t), "--influence", s(&i), "--out", s(out), "--max-redraws", redraws]),
+        0
+    );
+}
+
+#[test]
+fn redrawn_counterfactuals_never_interpenetrate() {
+    let edge = (2.0 * caiac_pipeline::sim::scene::CUBE_HALF) as f32;
+    let root = process_tempdir("caiac-collisions-");
+    for (env, episodes, init) in [("push2", "60", vec![]), ("picklift4", "120", vec!["--init", "line"])] {
+        let spec = EnvSpec::builtin(env).unwrap();
+        let dir = root.join(env);
+        pipeline(env, &dir, episodes, &init);
+        let (paper, ours, again) = (dir.join("paper"), dir.join("ours"), dir.join("again"));
+        augment(env, &dir, &paper, "0");
+        augment(env, &dir, &ours, "3");
+        augment(env, &dir, &again, "3");
+        let before = interpenetrating_rows(&spec, &paper.join("counterfactuals"), edge);
+        let after = interpenetrating_rows(&spec, &ours.join("counterfactuals"), edge);
+        let rows = |d: &Path| Manifest::load(&d.join("counterfactuals")).unwrap().rows;
+        assert!(before > 0, "{env}: independent swaps put cubes inside each other on this data");
+        assert_eq!(after, 0, "{env}: {after} of {} rows interpenetrate after redraws", rows(&ours));
+        // At most 10% fewer counterfactual rows than without redraws.
+        assert!(rows(&ours) as f64 >= 0.9 * rows(&paper) as f64, "{env}: {} vs {}", rows(&ours), rows(&paper));
+        let hash = |d: &Path| Manifest::load(&d.join("swap_plan")).unwrap().content_hash();
+        assert_eq!(hash(&ours), hash(&again), "{env}: the same seed gives the same plan");
+        let stats = Manifest::load(&ours.join("swap_plan")).unwrap().stats;
+        let redrawn: u64 = stats["entities"].as_array().unwrap().iter().map(|e| e["collisions_redrawn"].as_u64().unwrap()).sum();
+        assert!(redrawn > 0, "{env}: redraws are counted");
+    }
+}

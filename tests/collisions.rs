@@ -3,7 +3,7 @@
 //! or `next_obs`) is closer than the cube's edge to another cube, while without redraws (the
 //! paper's independent swaps) some are; the plan is the same for the same seed.
 
-use arrow::array::{AsArray, RecordBatch};
+use arrow::array::{Array, AsArray, RecordBatch};
 use arrow::datatypes::Float32Type;
 use caiac_integration_tests::*;
 use caiac_pipeline::data::table::{Manifest, read_table};
@@ -25,9 +25,8 @@ fn interpenetrating_rows(spec: &EnvSpec, cf: &Path, edge: f32) -> usize {
         for r in 0..b.num_rows() {
             let names = swapped.value(r);
             let names = names.as_string::<i32>();
-            let swapped: Vec<usize> = (0..names.len())
-                .map(|k| objects.iter().position(|(n, _)| n == names.value(k)).unwrap())
-                .collect();
+            let swapped: Vec<usize> =
+                (0..names.len()).map(|k| objects.iter().position(|(n, _)| n == names.value(k)).unwrap()).collect();
             let collides = [&obs, &next].iter().any(|v| {
                 let row = &v[r * spec.obs_dim..(r + 1) * spec.obs_dim];
                 swapped.iter().any(|&e| {
@@ -55,9 +54,24 @@ fn pipeline(env: &str, dir: &Path, episodes: &str, init: &[&str]) {
     collect.extend(["--out", s(&t)]);
     assert_eq!(caiac(&collect), 0);
     let m = dir.join("model");
-    assert_eq!(caiac(&["train-model", "--env", env, "--data", s(&t), "--out", s(&m), "--steps", "400", "--eval-every", "200"]), 0);
     assert_eq!(
-        caiac(&["score", "--env", env, "--model", s(&m), "--data", s(&t), "--out", s(&dir.join("influence")), "--actions", "16"]),
+        caiac(&["train-model", "--env", env, "--data", s(&t), "--out", s(&m), "--steps", "400", "--eval-every", "200"]),
+        0
+    );
+    assert_eq!(
+        caiac(&[
+            "score",
+            "--env",
+            env,
+            "--model",
+            s(&m),
+            "--data",
+            s(&t),
+            "--out",
+            s(&dir.join("influence")),
+            "--actions",
+            "16"
+        ]),
         0
     );
 }
@@ -65,7 +79,19 @@ fn pipeline(env: &str, dir: &Path, episodes: &str, init: &[&str]) {
 fn augment(env: &str, dir: &Path, out: &Path, redraws: &str) {
     let (t, i) = (dir.join("transitions"), dir.join("influence"));
     assert_eq!(
-        caiac(&["augment", "--env", env, "--data", s(&t), "--influence", s(&i), "--out", s(out), "--max-redraws", redraws]),
+        caiac(&[
+            "augment",
+            "--env",
+            env,
+            "--data",
+            s(&t),
+            "--influence",
+            s(&i),
+            "--out",
+            s(out),
+            "--max-redraws",
+            redraws
+        ]),
         0
     );
 }
@@ -92,7 +118,8 @@ fn redrawn_counterfactuals_never_interpenetrate() {
         let hash = |d: &Path| Manifest::load(&d.join("swap_plan")).unwrap().content_hash();
         assert_eq!(hash(&ours), hash(&again), "{env}: the same seed gives the same plan");
         let stats = Manifest::load(&ours.join("swap_plan")).unwrap().stats;
-        let redrawn: u64 = stats["entities"].as_array().unwrap().iter().map(|e| e["collisions_redrawn"].as_u64().unwrap()).sum();
+        let redrawn: u64 =
+            stats["entities"].as_array().unwrap().iter().map(|e| e["collisions_redrawn"].as_u64().unwrap()).sum();
         assert!(redrawn > 0, "{env}: redraws are counted");
     }
 }

@@ -554,6 +554,9 @@ fn copy_dir(from: &Path, to: &Path) {
     }
 }
 
+/// A command line that reads a damaged job copy (first path) and writes under a scratch dir.
+type Reader = Box<dyn Fn(&Path, &Path) -> Vec<String>>;
+
 /// The ways a table's part can be damaged on disk; each one must be refused by every stage
 /// that reads the table (exit 2), and nothing may be written from it.
 const DAMAGES: [&str; 4] = ["truncated", "deleted", "bit-flipped", "foreign"];
@@ -589,7 +592,7 @@ fn damaged_parts_are_refused_by_every_stage_that_reads_them() {
     let mut wrong = Vec::new();
     for how in DAMAGES {
         // (table damaged, command that reads it)
-        let readers: Vec<(&str, Box<dyn Fn(&Path, &Path) -> Vec<String>>)> = vec![
+        let readers: Vec<(&str, Reader)> = vec![
             (
                 "transitions",
                 Box::new(|j: &Path, o: &Path| {

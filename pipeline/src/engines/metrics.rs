@@ -230,7 +230,7 @@ mod tests {
     #[test]
     fn bootstrap_interval_brackets_the_mean_and_collapses_for_equal_values() {
         let (lo, hi) = bootstrap_mean_ci(&[0.2, 0.4, 0.6], 2000, 0).unwrap();
-        assert!(lo >= 0.2 && lo < 0.4 && hi > 0.4 && hi <= 0.6, "({lo}, {hi})");
+        assert!((0.2..0.4).contains(&lo) && hi > 0.4 && hi <= 0.6, "({lo}, {hi})");
         assert_eq!(bootstrap_mean_ci(&[0.5, 0.5], 100, 0), Some((0.5, 0.5)));
         assert_eq!(bootstrap_mean_ci(&[], 100, 0), None);
     }

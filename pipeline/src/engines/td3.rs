@@ -290,7 +290,7 @@ impl Td3 {
         self.critic_opt.backward_step(&critic_loss);
         self.updates += 1;
         // Delayed actor update.
-        if self.updates % s.policy_delay.max(1) == 0 {
+        if self.updates.is_multiple_of(s.policy_delay.max(1)) {
             let pi = self.actor.forward(&input);
             let q = self.critics.q1(&input, &pi);
             let loss = actor_loss(&q, &pi, &b.action, s.bc_alpha);
@@ -298,7 +298,7 @@ impl Td3 {
             self.last_actor_loss = loss.double_value(&[]);
         }
         // Soft target update.
-        if self.updates % s.target_every.max(1) == 0 {
+        if self.updates.is_multiple_of(s.target_every.max(1)) {
             soft_update(&mut self.actor_target.vs, &self.actor.vs, s.polyak);
             soft_update(&mut self.critics_target.vs, &self.critics.vs, s.polyak);
         }

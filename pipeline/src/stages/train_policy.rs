@@ -303,9 +303,9 @@ fn read_controlled(dir: &Path, manifest: &Manifest, real: &Real, objects: &Objec
         let t = primitive::<UInt32Type>(&b, "t", &path)?;
         let entity = dictionary_names(&b, "entity", &path)?;
         let flag = column::<BooleanArray>(&b, "controlled", &path)?;
-        for i in 0..b.num_rows() {
+        for (i, name) in entity.iter().enumerate() {
             let (Some(first), Some(e)) =
-                (real.first_row.get(&ep.value(i)), objects.names.iter().position(|x| *x == entity[i]))
+                (real.first_row.get(&ep.value(i)), objects.names.iter().position(|x| x == name))
             else {
                 continue;
             };
@@ -459,7 +459,7 @@ pub fn run(spec: &EnvSpec, cfg: &TrainPolicyConfig) -> Result<TrainPolicySummary
     let (cf_default, bc_default) = task_defaults(spec);
     let cf_ratio = cfg.cf_ratio.unwrap_or(cf_default);
     let bc_alpha = match cfg.bc_alpha {
-        Some(a) if a == 0.0 => None,
+        Some(0.0) => None,
         Some(a) => Some(a),
         None => bc_default,
     };

@@ -494,7 +494,10 @@ fn query_plan(
     let (data, influence, memory_limit, params, dir, options) =
         (cfg.data.clone(), cfg.influence.clone(), cfg.memory_limit(), params.clone(), dir.to_path_buf(), cfg.table());
     // Blocks of consecutive base files whose candidates stay under the block size.
-    let per_row = (params.copies as u64 * params.objects.len() as u64).div_ceil(params.stride as u64).max(1);
+    // Each candidate has `1 + redraws` draws in the query.
+    let per_row = (params.copies as u64 * params.objects.len() as u64 * (1 + params.redraws as u64))
+        .div_ceil(params.stride as u64)
+        .max(1);
     let block_size = cfg.plan_block_candidates.unwrap_or_else(|| plan_block_for(cfg.memory_limit())).max(1);
     let mut blocks: Vec<(u64, u64, u64)> = Vec::new(); // (first episode, last episode, candidates)
     for f in &manifest.files {

@@ -592,156 +592,101 @@ fn damaged_parts_are_refused_by_every_stage_that_reads_them() {
     let mut wrong = Vec::new();
     for how in DAMAGES {
         // (table damaged, command that reads it)
-        let readers: Vec<(&str, Reader)> = vec![
+        // (tables it reads, command): each command damaged once per table it reads.
+        const ENV: [&str; 2] = ["--env", "push2"];
+        let cmd = |parts: &[&str], paths: &[(&str, &Path)]| -> Vec<String> {
+            let mut v: Vec<String> = parts.iter().map(|s| s.to_string()).collect();
+            v.splice(1..1, ENV.iter().map(|s| s.to_string()));
+            for (flag, p) in paths {
+                v.push(flag.to_string());
+                v.push(p.to_string_lossy().into_owned());
+            }
+            v
+        };
+        let commands: Vec<(&[&str], Reader)> = vec![
             (
-                "transitions",
-                Box::new(|j: &Path, o: &Path| {
-                    args(&[
-                        &"train-model",
-                        &"--env",
-                        &"push2",
-                        &"--data",
-                        &j.join("transitions"),
-                        &"--out",
-                        &o.join("m"),
-                        &"--steps",
-                        &"5",
-                    ])
+                &["transitions"],
+                Box::new(move |j: &Path, o: &Path| {
+                    cmd(
+                        &["train-model", "--steps", "5"],
+                        &[("--data", &j.join("transitions")), ("--out", &o.join("m"))],
+                    )
                 }),
             ),
             (
-                "transitions",
-                Box::new(|j: &Path, o: &Path| {
-                    args(&[
-                        &"oracle",
-                        &"--env",
-                        &"push2",
-                        &"--data",
-                        &j.join("transitions"),
-                        &"--sample",
-                        &"5",
-                        &"--out",
-                        &o.join("o"),
-                    ])
+                &["transitions"],
+                Box::new(move |j: &Path, o: &Path| {
+                    cmd(&["oracle", "--sample", "5"], &[("--data", &j.join("transitions")), ("--out", &o.join("o"))])
                 }),
             ),
             (
-                "transitions",
-                Box::new(|j: &Path, o: &Path| {
-                    args(&[
-                        &"score",
-                        &"--env",
-                        &"push2",
-                        &"--model",
-                        &j.join("model"),
-                        &"--data",
-                        &j.join("transitions"),
-                        &"--out",
-                        &o.join("i"),
-                    ])
+                &["transitions"],
+                Box::new(move |j: &Path, o: &Path| {
+                    cmd(
+                        &["score"],
+                        &[("--model", &j.join("model")), ("--data", &j.join("transitions")), ("--out", &o.join("i"))],
+                    )
                 }),
             ),
             (
-                "transitions",
-                Box::new(|j: &Path, _: &Path| {
-                    args(&[
-                        &"calibrate",
-                        &"--env",
-                        &"push2",
-                        &"--model",
-                        &j.join("model"),
-                        &"--data",
-                        &j.join("transitions"),
-                        &"--oracle",
-                        &j.join("oracle"),
-                    ])
+                &["transitions"],
+                Box::new(move |j: &Path, _: &Path| {
+                    cmd(
+                        &["calibrate"],
+                        &[
+                            ("--model", &j.join("model")),
+                            ("--data", &j.join("transitions")),
+                            ("--oracle", &j.join("oracle")),
+                        ],
+                    )
                 }),
             ),
             (
-                "transitions",
-                Box::new(|j: &Path, o: &Path| {
-                    args(&[
-                        &"augment",
-                        &"--env",
-                        &"push2",
-                        &"--data",
-                        &j.join("transitions"),
-                        &"--influence",
-                        &j.join("influence"),
-                        &"--out",
-                        &o.join("aug"),
-                    ])
+                &["transitions", "influence"],
+                Box::new(move |j: &Path, o: &Path| {
+                    cmd(
+                        &["augment"],
+                        &[
+                            ("--data", &j.join("transitions")),
+                            ("--influence", &j.join("influence")),
+                            ("--out", &o.join("aug")),
+                        ],
+                    )
                 }),
             ),
             (
-                "transitions",
-                Box::new(|j: &Path, _: &Path| {
-                    args(&[&"validate", &"--env", &"push2", &"--dir", &j, &"--sample", &"5", &"--rollouts", &"4"])
+                &["transitions", "counterfactuals"],
+                Box::new(move |j: &Path, _: &Path| {
+                    cmd(&["validate", "--sample", "5", "--rollouts", "4"], &[("--dir", j)])
                 }),
             ),
             (
-                "transitions",
-                Box::new(|j: &Path, _: &Path| args(&[&"sql", &"--dir", &j, &"SELECT count(*) FROM transitions"])),
-            ),
-            (
-                "influence",
-                Box::new(|j: &Path, o: &Path| {
-                    args(&[
-                        &"augment",
-                        &"--env",
-                        &"push2",
-                        &"--data",
-                        &j.join("transitions"),
-                        &"--influence",
-                        &j.join("influence"),
-                        &"--out",
-                        &o.join("aug"),
-                    ])
+                &["influence", "oracle"],
+                Box::new(move |j: &Path, _: &Path| {
+                    cmd(
+                        &["evaluate-influence"],
+                        &[("--influence", &j.join("influence")), ("--oracle", &j.join("oracle"))],
+                    )
                 }),
-            ),
-            (
-                "influence",
-                Box::new(|j: &Path, _: &Path| {
-                    args(&[
-                        &"evaluate-influence",
-                        &"--env",
-                        &"push2",
-                        &"--influence",
-                        &j.join("influence"),
-                        &"--oracle",
-                        &j.join("oracle"),
-                    ])
-                }),
-            ),
-            (
-                "influence",
-                Box::new(|j: &Path, _: &Path| args(&[&"sql", &"--dir", &j, &"SELECT count(*) FROM influence"])),
-            ),
-            (
-                "oracle",
-                Box::new(|j: &Path, _: &Path| {
-                    args(&[
-                        &"evaluate-influence",
-                        &"--env",
-                        &"push2",
-                        &"--influence",
-                        &j.join("influence"),
-                        &"--oracle",
-                        &j.join("oracle"),
-                    ])
-                }),
-            ),
-            (
-                "counterfactuals",
-                Box::new(|j: &Path, _: &Path| {
-                    args(&[&"validate", &"--env", &"push2", &"--dir", &j, &"--sample", &"5", &"--rollouts", &"4"])
-                }),
-            ),
-            (
-                "counterfactuals",
-                Box::new(|j: &Path, _: &Path| args(&[&"sql", &"--dir", &j, &"SELECT count(*) FROM counterfactuals"])),
             ),
         ];
+        let mut readers: Vec<(&str, Reader)> = Vec::new();
+        for (tables, command) in commands {
+            let command: std::rc::Rc<dyn Fn(&Path, &Path) -> Vec<String>> = std::rc::Rc::from(command);
+            for table in tables {
+                let c = command.clone();
+                readers.push((table, Box::new(move |j: &Path, o: &Path| c(j, o))));
+            }
+        }
+        for table in ["transitions", "influence", "counterfactuals"] {
+            readers.push((
+                table,
+                Box::new(move |j: &Path, _: &Path| {
+                    let q = format!("SELECT count(*) FROM {table}");
+                    vec!["sql".to_string(), "--dir".into(), j.to_string_lossy().into_owned(), q]
+                }),
+            ));
+        }
         for (i, (table, command)) in readers.iter().enumerate() {
             let case = scratch.join(format!("{how}-{i}"));
             let copy = case.join("job");

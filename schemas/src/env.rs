@@ -397,6 +397,14 @@ impl EnvSpec {
         self.goal.as_ref().map_or(0, |g| g.achieved.iter().map(Slice::len).sum())
     }
 
+    /// The goal dims that belong to `entity`: (index in the goal vector, index in the
+    /// observation), for every goal dim inside the entity's observation slice. Used wherever an
+    /// entity's part of a goal is swapped or compared (counterfactual goals, collision tests).
+    pub fn goal_dims_of(&self, entity: &Entity) -> Vec<(usize, usize)> {
+        let goal_obs = self.goal.iter().flat_map(|g| g.achieved.iter().flat_map(|s| s.range()));
+        goal_obs.enumerate().filter(|(_, o)| entity.obs.range().contains(o)).collect()
+    }
+
     /// The achieved goal of one observation: its goal slices, concatenated.
     pub fn achieved_goal(&self, obs: &[f32]) -> Vec<f32> {
         let mut out = Vec::with_capacity(self.goal_dim());

@@ -122,6 +122,18 @@ impl Manifest {
         }
     }
 
+    /// Checks that the table is of kind `table` (`transitions`, `counterfactuals`, ...), so a
+    /// table of another kind is refused by name instead of failing on a missing column.
+    pub fn check_table(&self, table: &str, dir: &Path) -> Result<(), TableError> {
+        if self.table != table {
+            return Err(TableError::Invalid {
+                path: dir.to_path_buf(),
+                message: format!("is a `{}` table, expected `{table}`; pass the right table directory", self.table),
+            });
+        }
+        Ok(())
+    }
+
     /// Checks that the table was written for this env spec (its content hash), so a table of
     /// another environment is refused instead of misread.
     pub fn check_spec(&self, spec: &caiac_schemas::EnvSpec, dir: &Path) -> Result<(), TableError> {

@@ -722,6 +722,11 @@ pub fn train(
     Ok(Trained { model, card })
 }
 
+/// The default `--device` of the stage configs (serde's `default` needs a function).
+pub fn cpu() -> Device {
+    Device::Cpu
+}
+
 /// Parses `--device`: `cpu`, or `cuda` when libtorch sees a CUDA device.
 pub fn parse_device(s: &str) -> Result<Device, String> {
     match s {

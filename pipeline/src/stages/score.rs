@@ -74,7 +74,7 @@ pub struct ScoreConfig {
     pub precision: Precision,
     /// cpu or cuda.
     #[arg(long, value_parser = model::parse_device, default_value = "cpu")]
-    #[serde(skip, default = "cpu")]
+    #[serde(skip, default = "model::cpu")]
     pub device: Device,
     #[arg(skip = true)]
     #[serde(skip)]
@@ -88,10 +88,6 @@ pub struct ScoreConfig {
     #[arg(skip)]
     #[serde(skip)]
     pub calibrated: Option<f64>,
-}
-
-fn cpu() -> Device {
-    Device::Cpu
 }
 
 impl Default for ScoreConfig {

@@ -76,15 +76,11 @@ pub struct TrainPolicyConfig {
     pub seed: u64,
     /// cpu or cuda.
     #[arg(long, value_parser = crate::engines::world_model::parse_device, default_value = "cpu")]
-    #[serde(skip, default = "cpu")]
+    #[serde(skip, default = "crate::engines::world_model::cpu")]
     pub device: Device,
     #[arg(skip = true)]
     #[serde(skip)]
     pub progress: bool,
-}
-
-fn cpu() -> Device {
-    Device::Cpu
 }
 
 impl Default for TrainPolicyConfig {
@@ -153,22 +149,10 @@ struct Objects {
 
 impl Objects {
     fn of(spec: &EnvSpec) -> Self {
-        let goal_obs: Vec<usize> =
-            spec.goal.as_ref().map(|g| g.achieved.iter().flat_map(|s| s.range()).collect()).unwrap_or_default();
         let objects: Vec<_> = spec.objects().collect();
         Self {
             obs: objects.iter().map(|e| e.obs.range()).collect(),
-            goal: objects
-                .iter()
-                .map(|e| {
-                    goal_obs
-                        .iter()
-                        .enumerate()
-                        .filter(|(_, o)| e.obs.range().contains(o))
-                        .map(|(g, &o)| (g, o))
-                        .collect()
-                })
-                .collect(),
+            goal: objects.iter().map(|e| spec.goal_dims_of(e)).collect(),
             names: objects.iter().map(|e| e.name.clone()).collect(),
         }
     }
@@ -176,13 +160,7 @@ impl Objects {
 
 fn verified(dir: &Path, table: &str, spec: &EnvSpec) -> Result<Manifest, PolicyError> {
     let manifest = Manifest::load_verified(dir)?;
-    if manifest.table != table {
-        return Err(TableError::Invalid {
-            path: dir.to_path_buf(),
-            message: format!("is a `{}` table, expected `{table}`", manifest.table),
-        }
-        .into());
-    }
+    manifest.check_table(table, dir)?;
     manifest.check_spec(spec, dir)?;
     Ok(manifest)
 }

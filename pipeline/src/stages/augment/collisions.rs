@@ -43,11 +43,10 @@ impl Geometry {
         if scene != "fetch_cubes" {
             return None;
         }
-        let goal: Vec<usize> = spec.goal.as_ref()?.achieved.iter().flat_map(|s| s.range()).collect();
         let position = spec
             .objects()
             .map(|e| {
-                let dims: Vec<usize> = goal.iter().copied().filter(|o| e.obs.range().contains(o)).collect();
+                let dims: Vec<usize> = spec.goal_dims_of(e).into_iter().map(|(_, o)| o).collect();
                 (dims.len() == 3).then(|| [dims[0], dims[1], dims[2]])
             })
             .collect::<Option<Vec<_>>>()?;

@@ -142,7 +142,7 @@ fn experts_succeed_and_random_mostly_fails() {
 }
 
 #[test]
-fn line_mode_aligns_cubes_and_independent_does_not() {
+fn line_mode_aligns_cubes_and_independent_draws_each_cube_from_the_same_positions() {
     let dir = tempfile::tempdir().unwrap();
     let spec = EnvSpec::builtin("picklift4").unwrap();
     let xs_at_start = |init: InitMode, name: &str| -> Vec<Vec<f32>> {
@@ -163,8 +163,19 @@ fn line_mode_aligns_cubes_and_independent_does_not() {
     assert_eq!(line.len(), 20);
     assert!(line.iter().all(|xs| xs.iter().all(|&x| x == xs[0])), "line: all cubes share x");
     let independent = xs_at_start(InitMode::Independent, "independent");
+    // Four cubes each at one of five x positions line up by chance in 1 of 125 episodes.
     let aligned = independent.iter().filter(|xs| xs.iter().all(|&x| (x - xs[0]).abs() < 1e-3)).count();
-    assert_eq!(aligned, 0, "independent placement never lines cubes up");
+    assert!(aligned <= 2, "independent placement rarely lines cubes up: {aligned}/20");
+    // The same x positions in both modes: only the combination differs.
+    let positions = |v: &[Vec<f32>]| {
+        let mut p: Vec<i32> = v.iter().flatten().map(|&x| (x * 1000.0).round() as i32).collect();
+        p.sort();
+        p.dedup();
+        p
+    };
+    let (pl, pi) = (positions(&line), positions(&independent));
+    assert!(pi.iter().all(|x| [-100, -50, 0, 50, 100].contains(x)), "independent x positions {pi:?}");
+    assert!(pl.iter().all(|x| pi.contains(x)), "line x positions {pl:?} also occur independently");
 }
 
 #[test]

@@ -184,6 +184,15 @@ pub(crate) fn execute(command: BenchCommand) -> Result<(), Failure> {
                 b.seconds,
                 120_000.0 / b.steps_per_second / 60.0
             );
+            let achieved = b.flops_per_step * b.steps_per_second;
+            println!(
+                "  {:.2} GFLOP per step (network shapes), {:.0} GFLOP/s achieved; libtorch GEMM [{batch_size}, 256] x [256, 256] here: {:.0} GFLOP/s ({:.0}% of it); at that ceiling: {:.0} steps/s",
+                b.flops_per_step / 1e9,
+                achieved / 1e9,
+                b.gemm_flops_per_second / 1e9,
+                100.0 * achieved / b.gemm_flops_per_second,
+                b.gemm_flops_per_second / b.flops_per_step
+            );
             Ok(())
         }
         BenchCommand::Score { env, states, actions, batch_states } => {

@@ -279,6 +279,14 @@ pub fn table_copy(
 pub struct PolicyBench {
     pub steps_per_second: f64,
     pub seconds: f64,
+    /// Multiply-adds of one update, counted from the network shapes: per sample the target
+    /// actor and both target critics forward, both critics forward and backward (backward
+    /// about twice a forward), and every `policy_delay`-th update the actor and Q1 forward and
+    /// backward.
+    pub flops_per_step: f64,
+    /// What libtorch's GEMM reaches on this machine at the hidden layers' shape
+    /// (`[batch, 256] x [256, 256]`), the ceiling the updates can approach.
+    pub gemm_flops_per_second: f64,
 }
 
 /// TD3+BC updates at `batch` on random batches of `spec`'s shapes (the reference networks);
@@ -310,5 +318,27 @@ pub fn policy_throughput(
         agent.update(&batch());
     }
     let seconds = started.elapsed().as_secs_f64();
-    Ok(PolicyBench { steps_per_second: steps as f64 / seconds, seconds })
+
+    let settings = Td3Settings::default();
+    let macs = |input: usize, out: usize| -> f64 {
+        let mut dims = vec![input];
+        dims.extend_from_slice(&settings.hidden);
+        dims.push(out);
+        dims.windows(2).map(|w| (w[0] * w[1]) as f64).sum()
+    };
+    let (actor, critic) = (macs((od + gd) as usize, ad as usize), macs((od + gd + ad) as usize, 1));
+    let delay = settings.policy_delay.max(1) as f64;
+    let per_sample = (actor + 2.0 * critic) + 3.0 * 2.0 * critic + 3.0 * (actor + critic) / delay;
+    let flops_per_step = 2.0 * per_sample * b as f64;
+
+    let h = *settings.hidden.first().unwrap_or(&256) as i64;
+    let (x, w) = (Tensor::randn([b, h], opts), Tensor::randn([h, h], opts));
+    let _ = x.matmul(&w);
+    let reps = 2000;
+    let gemm = std::time::Instant::now();
+    for _ in 0..reps {
+        let _ = x.matmul(&w);
+    }
+    let gemm_flops_per_second = 2.0 * (b * h * h) as f64 * reps as f64 / gemm.elapsed().as_secs_f64();
+    Ok(PolicyBench { steps_per_second: steps as f64 / seconds, seconds, flops_per_step, gemm_flops_per_second })
 }

@@ -59,11 +59,22 @@ pub const ACTION_SCALE: f64 = 0.05;
 pub const SUCCESS_THRESHOLD: f64 = 0.05;
 /// Minimum centre distance between cubes (and between goals) when sampling (metres).
 pub const MIN_CUBE_SEPARATION: f64 = 0.07;
-/// Minimum y spacing between neighbouring cubes in [`InitMode::Line`] (metres). Larger than
-/// [`MIN_CUBE_SEPARATION`] so the opened fingers (which open along y) fit between cubes.
-pub const LINE_Y_SPACING: f64 = 0.085;
-/// The five x positions one of which is shared by all cubes in [`InitMode::Line`].
+/// The x positions cubes take in [`InitMode::Line`] (one shared by all cubes) and
+/// [`InitMode::Independent`] (one per cube).
 pub const LINE_X_OPTIONS: [f64; 5] = [-0.1, -0.05, 0.0, 0.05, 0.1];
+
+/// Cube `i`'s lane in [`InitMode::Line`] and [`InitMode::Independent`]: its y, fixed by its index,
+/// evenly spaced over the workspace (0.1 m apart for 4 cubes, wide enough for the opened fingers,
+/// which open along y, to pass between neighbours).
+pub fn lane_y(i: usize, n: usize) -> f64 {
+    if n <= 1 { 0.0 } else { -WORKSPACE_HALF + 2.0 * WORKSPACE_HALF * i as f64 / (n - 1) as f64 }
+}
+
+/// The cube a pick&lift goal asks to lift: the one whose goal lies highest above the table.
+pub fn lift_target(goal: &[f32]) -> usize {
+    (0..goal.len() / 3).max_by(|&a, &b| goal[3 * a + 2].total_cmp(&goal[3 * b + 2])).unwrap_or(0)
+}
+
 /// Margin around the sampling workspace inside which the grip may move (metres).
 pub const GRIP_XY_MARGIN: f64 = 0.05;
 /// Lowest allowed grip height: finger pads stay 3 mm above the table.
@@ -121,7 +132,8 @@ pub fn load_model(n_cubes: usize) -> Result<MjModel, SimError> {
 pub enum TaskKind {
     /// Push every cube to its goal on the table, fingers held closed.
     Push,
-    /// Lift the target cube (cube 0) to a goal above the table; other cubes stay in place.
+    /// Lift the target cube (drawn per episode; [`lift_target`] reads it from the goal) to a
+    /// goal above the table; other cubes stay in place.
     PickLift,
 }
 
@@ -173,12 +185,12 @@ impl TaskSpec {
 pub enum InitMode {
     /// Cubes uniform in the workspace (rejection-sampled to keep [`MIN_CUBE_SEPARATION`]).
     Uniform,
-    /// All cubes share one x drawn from [`LINE_X_OPTIONS`]; their y values are spread over
-    /// the workspace with at least [`LINE_Y_SPACING`] between neighbours, in random order.
+    /// The reference's "cubes in a line": cube `i` in its own lane ([`lane_y`]), all cubes at one
+    /// x drawn from [`LINE_X_OPTIONS`].
     Line,
-    /// Each cube is placed on its own, uniformly in the workspace, subject only to the
-    /// separation constraint (for cube placement this is the same distribution as `Uniform`;
-    /// the name marks the out-of-`Line` evaluation setting of `picklift`).
+    /// The reference's out-of-distribution test for data collected in [`InitMode::Line`]: each
+    /// cube in its own lane at its own x drawn from [`LINE_X_OPTIONS`]. Every cube's position
+    /// has the same distribution as in `Line`; only their combination is new.
     Independent,
 }
 
@@ -308,9 +320,11 @@ impl<'m> FetchEnv<'m> {
         let goal = match self.task.kind {
             TaskKind::Push => sample_push_goals(rng, &cubes),
             TaskKind::PickLift => {
+                // One target cube per episode, as the reference draws it; the goal names it.
+                let target = rng.below(self.n_cubes as u64) as usize;
                 let mut g = Vec::with_capacity(3 * self.n_cubes);
                 for (i, c) in cubes.iter().enumerate() {
-                    let z = if i == 0 { TABLE_Z + rng.uniform(0.1, 0.2) } else { TABLE_Z + CUBE_HALF };
+                    let z = if i == target { TABLE_Z + rng.uniform(0.1, 0.2) } else { TABLE_Z + CUBE_HALF };
                     g.extend_from_slice(&[c[0], c[1], z]);
                 }
                 g
@@ -612,18 +626,13 @@ fn sample_separated(rng: &mut Rng, n: usize, min_dist: f64, avoid: &[[f64; 2]]) 
 /// Initial cube xy positions for `init`.
 pub fn sample_cube_xy(rng: &mut Rng, n: usize, init: InitMode) -> Vec<[f64; 2]> {
     match init {
-        InitMode::Uniform | InitMode::Independent => sample_separated(rng, n, MIN_CUBE_SEPARATION, &[]),
+        InitMode::Uniform => sample_separated(rng, n, MIN_CUBE_SEPARATION, &[]),
         InitMode::Line => {
             let x = LINE_X_OPTIONS[rng.below(LINE_X_OPTIONS.len() as u64) as usize];
-            // Sorted uniform offsets within the slack left by the minimum spacing.
-            let span = 2.0 * WORKSPACE_HALF;
-            let slack = (span - LINE_Y_SPACING * (n.saturating_sub(1)) as f64).max(0.0);
-            let mut u: Vec<f64> = (0..n).map(|_| rng.uniform(0.0, slack)).collect();
-            u.sort_by(f64::total_cmp);
-            let mut ys: Vec<f64> =
-                u.iter().enumerate().map(|(k, &uk)| -WORKSPACE_HALF + uk + LINE_Y_SPACING * k as f64).collect();
-            rng.shuffle(&mut ys);
-            ys.into_iter().map(|y| [x, y]).collect()
+            (0..n).map(|i| [x, lane_y(i, n)]).collect()
+        }
+        InitMode::Independent => {
+            (0..n).map(|i| [LINE_X_OPTIONS[rng.below(LINE_X_OPTIONS.len() as u64) as usize], lane_y(i, n)]).collect()
         }
     }
 }

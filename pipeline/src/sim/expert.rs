@@ -5,7 +5,7 @@
 //! randomness comes from the `rng` passed to [`Policy::act`], which the episode runner
 //! derives from the episode seed.
 
-use super::env::{ACTION_SCALE, AGENT_OBS_DIM, CUBE_OBS_DIM, GRIP_Z_MIN};
+use super::env::{ACTION_SCALE, AGENT_OBS_DIM, CUBE_OBS_DIM, GRIP_Z_MIN, lift_target};
 use super::rng::Rng;
 use super::scene::{CUBE_HALF, FINGER_HALF, FINGER_MAX, TABLE_Z};
 
@@ -232,9 +232,9 @@ const PICK_OPEN_Q: f64 = 0.031;
 /// Hover height above the target cube centre before descending.
 const PICK_HOVER: f64 = 0.06;
 
-/// Scripted pick-and-lift expert for the target cube (cube 0).
+/// Scripted pick-and-lift expert for the target cube (the one the goal lifts, [`lift_target`]).
 ///
-/// Phases: hover above cube 0 with the fingers partly open, descend to cube height, close
+/// Phases: hover above the target cube with the fingers partly open, descend to cube height, close
 /// for a few steps, then carry the cube to its goal and hold it there. If the cube is lost
 /// (far from the grip) while lifting, it starts over.
 #[derive(Debug, Clone)]
@@ -261,8 +261,9 @@ impl PickLiftExpert {
     fn core(&mut self, obs: &[f32], goal: &[f32]) -> [f32; 4] {
         let o = ObsView(obs);
         let grip = o.grip();
-        let cube = o.cube(0);
-        let g = goal_of(goal, 0);
+        let target = lift_target(goal);
+        let cube = o.cube(target);
+        let g = goal_of(goal, target);
         let open = 2.0 * PICK_OPEN_Q / FINGER_MAX - 1.0;
         let hover = [cube[0], cube[1], cube[2] + PICK_HOVER];
         let grasp_z = cube[2].max(GRIP_Z_MIN);

@@ -1,6 +1,6 @@
 //! Tests of the `sim` module (they need `libmujoco` at run time).
 
-use super::env::{GRIP_Z_MIN, SUCCESS_THRESHOLD};
+use super::env::{GRIP_Z_MIN, LINE_X_OPTIONS, SUCCESS_THRESHOLD, lane_y, lift_target};
 use super::scene::{CUBE_HALF, TABLE_Z, WORKSPACE_HALF};
 use super::*;
 
@@ -49,12 +49,16 @@ fn quat_to_euler_conventions() {
 fn reset_sampling_respects_constraints() {
     let model = load_model(4).unwrap();
     let mut env = env_for(&model, TaskSpec::picklift());
+    let mut targets = [0usize; 4];
+    let mut mixed_x = 0;
     for ep in 0..50 {
         for init in [InitMode::Line, InitMode::Independent, InitMode::Uniform] {
             let mut rng = Rng::for_episode(3, ep);
             let (_, goal) = env.reset(&mut rng, init);
             let ag = env.achieved_goal();
             let xs: Vec<f32> = (0..4).map(|i| ag[3 * i]).collect();
+            let target = lift_target(&goal);
+            targets[target] += 1;
             for i in 0..4 {
                 let p = &ag[3 * i..3 * i + 3];
                 assert!(p[0].abs() <= WORKSPACE_HALF as f32 + 1e-6);
@@ -65,18 +69,28 @@ fn reset_sampling_respects_constraints() {
                     let d = ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt();
                     assert!(d >= 0.07 - 1e-6, "cubes {i},{j} too close: {d}");
                 }
-                if i > 0 {
+                if i != target {
                     // Non-target goals are the initial positions.
                     assert_eq!(&goal[3 * i..3 * i + 3], p);
                 }
+                if init != InitMode::Uniform {
+                    // Line and Independent: cube i in its lane, at one of the line's x positions.
+                    assert_eq!(p[1], lane_y(i, 4) as f32, "cube {i} in its lane");
+                    assert!(LINE_X_OPTIONS.iter().any(|&x| x as f32 == p[0]), "x {} is a line position", p[0]);
+                }
             }
-            let lift = goal[2] - TABLE_Z as f32;
+            let lift = goal[3 * target + 2] - TABLE_Z as f32;
             assert!((0.1..=0.2).contains(&lift), "lift height {lift}");
             if init == InitMode::Line {
                 assert!(xs.iter().all(|&x| x == xs[0]), "line shares x");
             }
+            if init == InitMode::Independent && xs.iter().any(|&x| x != xs[0]) {
+                mixed_x += 1;
+            }
         }
     }
+    assert!(targets.iter().all(|&n| n > 15), "every cube is a target sometimes: {targets:?}");
+    assert!(mixed_x > 40, "independent x positions differ in most episodes: {mixed_x}/50");
 }
 
 #[test]
@@ -203,14 +217,23 @@ fn picklift_expert_lifts_without_disturbing_others() {
     let model = load_model(4).unwrap();
     let mut env = env_for(&model, TaskSpec::picklift());
     let mut expert = PickLiftExpert::default();
-    run_episode(&mut env, &mut expert, InitMode::Line, 8, 0, |_| {});
-    let ag = env.achieved_goal();
-    let g = env.desired_goal();
-    assert!(ag[2] > (TABLE_Z + 0.09) as f32, "cube 0 lifted: z={}", ag[2]);
-    for i in 0..4 {
-        let d: f32 = (0..3).map(|k| (ag[3 * i + k] - g[3 * i + k]).powi(2)).sum::<f32>().sqrt();
-        assert!((d as f64) < SUCCESS_THRESHOLD, "cube {i} off by {d}");
+    let mut lifted = std::collections::BTreeSet::new();
+    for ep in 0..8 {
+        run_episode(&mut env, &mut expert, InitMode::Line, 8, ep, |_| {});
+        let ag = env.achieved_goal();
+        let g = env.desired_goal();
+        let target = lift_target(&g);
+        if !env.is_success() {
+            continue;
+        }
+        lifted.insert(target);
+        assert!(ag[3 * target + 2] > (TABLE_Z + 0.09) as f32, "cube {target} lifted: z={}", ag[3 * target + 2]);
+        for i in 0..4 {
+            let d: f32 = (0..3).map(|k| (ag[3 * i + k] - g[3 * i + k]).powi(2)).sum::<f32>().sqrt();
+            assert!((d as f64) < SUCCESS_THRESHOLD, "cube {i} off by {d}");
+        }
     }
+    assert!(lifted.len() >= 2, "the expert lifts whichever cube the goal names: {lifted:?}");
 }
 
 #[test]

@@ -10,11 +10,13 @@
 //!   episode. Without augmentation (`none`), as the reference does, a further quarter of the
 //!   batch gets the next achieved goal of a uniformly drawn row of the dataset. Other rows keep
 //!   their desired goal.
-//! - **Counterfactual rows** (share `cf_ratio`), `caiac`: a row of the counterfactual shards
-//!   (window length 1 gives kappa = 1). Its goal is the base episode's future next achieved
-//!   goal (the HER offset above) whose swapped entities' parts are the counterfactual's own
-//!   (the donor's); an entity the influence table marks controlled at that future step is not
-//!   swapped for this sample (its base slices are put back in `s` and `s'`).
+//! - **Counterfactual rows** (share `cf_ratio`), `caiac`: a base row drawn uniformly from the
+//!   real rows, then one of its counterfactual rows (copies); a base row without any serves
+//!   unswapped, as in the reference's buffer (window length 1 gives kappa = 1). Its goal is the
+//!   base episode's future next achieved goal (the HER offset above) whose swapped entities'
+//!   parts are the counterfactual's own (the donor's); an entity the influence table marks
+//!   controlled at that future step is not swapped for this sample (its base slices are put
+//!   back in `s` and `s'`).
 //! - `random-swap`: the foil `validate` uses, built on the fly: a base row drawn uniformly, as
 //!   many object entities as the drawn counterfactual row swapped, drawn uniformly, each from a
 //!   uniformly drawn donor row, ignoring influence; the goal as for `caiac`, without the
@@ -137,6 +139,35 @@ struct Counterfactuals {
     base_row: Vec<u32>,
     swapped: Vec<u32>,
     rows: usize,
+    /// Counterfactual rows grouped by base row: those of base row `b` are
+    /// `by_base[of_base[b]..of_base[b + 1]]`.
+    of_base: Vec<u32>,
+    by_base: Vec<u32>,
+}
+
+impl Counterfactuals {
+    /// Group the rows by base row (a counting sort), for sampling a base row first.
+    fn index_by_base(&mut self, real_rows: usize) {
+        let mut of_base = vec![0u32; real_rows + 1];
+        for &b in &self.base_row {
+            of_base[b as usize + 1] += 1;
+        }
+        for b in 0..real_rows {
+            of_base[b + 1] += of_base[b];
+        }
+        let mut next = of_base.clone();
+        let mut by_base = vec![0u32; self.rows];
+        for (c, &b) in self.base_row.iter().enumerate() {
+            by_base[next[b as usize] as usize] = c as u32;
+            next[b as usize] += 1;
+        }
+        (self.of_base, self.by_base) = (of_base, by_base);
+    }
+
+    /// The counterfactual rows of a base row.
+    fn of(&self, base: usize) -> &[u32] {
+        &self.by_base[self.of_base[base] as usize..self.of_base[base + 1] as usize]
+    }
 }
 
 /// Where each object entity lives: its observation range and its goal dims (goal index,
@@ -229,8 +260,16 @@ fn read_counterfactuals(
     objects: &Objects,
 ) -> Result<Counterfactuals, PolicyError> {
     let (od, ad) = (spec.obs_dim, spec.action_dim);
-    let mut c =
-        Counterfactuals { obs: vec![], next_obs: vec![], action: vec![], base_row: vec![], swapped: vec![], rows: 0 };
+    let mut c = Counterfactuals {
+        obs: vec![],
+        next_obs: vec![],
+        action: vec![],
+        base_row: vec![],
+        swapped: vec![],
+        rows: 0,
+        of_base: vec![],
+        by_base: vec![],
+    };
     let cols = ["episode", "t", "obs", "action", "next_obs", "swapped_entities"];
     for path in manifest.file_paths(dir) {
         let b = read_file(&path, Some(&cols))?;
@@ -268,6 +307,7 @@ fn read_counterfactuals(
         }
         c.rows += b.num_rows();
     }
+    c.index_by_base(real.rows);
     Ok(c)
 }
 
@@ -359,12 +399,22 @@ impl Sampler<'_> {
         let Some(cf) = &self.cf else { return out };
         let n_obj = self.objects.names.len();
         for _ in 0..n_cf {
-            let c = rng.below(cf.rows as u64) as usize;
             match self.variant {
                 Variant::Caiac => {
-                    let base = cf.base_row[c] as usize;
+                    // Counterfactual Sampling: the base row uniformly over the dataset, then one
+                    // of its counterfactual rows (copies); a base with none (no entity
+                    // uncontrollable at t and t+1) keeps its real slices, as the reference's
+                    // buffer does.
+                    let base = rng.below(real.rows as u64) as usize;
+                    let copies = cf.of(base);
                     let f = self.future(base, rng);
                     let mut goal = g(&real.next_ag, f);
+                    let Some(&c) = copies.get(rng.below(copies.len().max(1) as u64) as usize) else {
+                        let (obs, next) = (o(&real.obs, base), o(&real.next_obs, base));
+                        self.push(&mut out, &obs, &next, &real.action[base * ad..(base + 1) * ad], &goal);
+                        continue;
+                    };
+                    let c = c as usize;
                     let (mut obs, mut next) = (o(&cf.obs, c), o(&cf.next_obs, c));
                     for e in (0..n_obj).filter(|e| cf.swapped[c] & (1 << e) != 0) {
                         if self.controlled[f * n_obj + e] {
@@ -381,6 +431,7 @@ impl Sampler<'_> {
                     self.push(&mut out, &obs, &next, &cf.action[c * ad..(c + 1) * ad], &goal);
                 }
                 Variant::RandomSwap => {
+                    let c = rng.below(cf.rows as u64) as usize;
                     let k = cf.swapped[c].count_ones() as usize;
                     let base = rng.below(real.rows as u64) as usize;
                     let f = self.future(base, rng);
@@ -652,30 +703,44 @@ mod tests {
         assert!(seen_self, "offset 0 is possible");
     }
 
+    /// Counterfactual rows whose object slices hold recognisable negative values, one per
+    /// listed base row.
+    fn counterfactuals(s: &EnvSpec, r: &Real, bases: &[usize]) -> Counterfactuals {
+        let od = s.obs_dim;
+        let objects = Objects::of(s);
+        let (mut obs, mut next_obs) = (vec![], vec![]);
+        for &b in bases {
+            let mut o = r.obs[b * od..(b + 1) * od].to_vec();
+            let mut n = r.next_obs[b * od..(b + 1) * od].to_vec();
+            for k in objects.obs.iter().flat_map(|range| range.clone()) {
+                o[k] = -1000.0 - k as f32;
+                n[k] = -2000.0 - k as f32;
+            }
+            obs.extend(o);
+            next_obs.extend(n);
+        }
+        let mut cf = Counterfactuals {
+            obs,
+            next_obs,
+            action: vec![0.0; bases.len() * s.action_dim],
+            base_row: bases.iter().map(|&b| b as u32).collect(),
+            swapped: vec![0b11; bases.len()],
+            rows: bases.len(),
+            of_base: vec![],
+            by_base: vec![],
+        };
+        cf.index_by_base(r.rows);
+        cf
+    }
+
     #[test]
     fn counterfactual_goals_use_donor_parts_only_for_uncontrolled_entities() {
         let s = spec();
-        let od = s.obs_dim;
-        let objects = Objects::of(&s);
         let len = 5;
         let r = real(&s, len);
-        // One counterfactual row on base row 1, both cubes swapped with recognisable values.
-        let mut cf_obs = r.obs[od..2 * od].to_vec();
-        let mut cf_next = r.next_obs[od..2 * od].to_vec();
-        for range in &objects.obs {
-            for k in range.clone() {
-                cf_obs[k] = -1000.0 - k as f32;
-                cf_next[k] = -2000.0 - k as f32;
-            }
-        }
-        let cf = Counterfactuals {
-            obs: cf_obs,
-            next_obs: cf_next.clone(),
-            action: vec![0.0; s.action_dim],
-            base_row: vec![1],
-            swapped: vec![0b11],
-            rows: 1,
-        };
+        // A counterfactual row on every base row, both cubes swapped.
+        let cf = counterfactuals(&s, &r, &(0..len).collect::<Vec<_>>());
+        let cf_next: Vec<f32> = cf.next_obs[..s.obs_dim].to_vec();
         // cube0 is controlled at every step, cube1 never.
         let controlled: Vec<bool> = (0..len).flat_map(|_| [true, false]).collect();
         let sampler = Sampler {
@@ -684,7 +749,7 @@ mod tests {
             real: r,
             cf: Some(cf),
             controlled,
-            objects,
+            objects: Objects::of(&s),
             cf_ratio: 1.0,
             her_ratio: 0.5,
         };
@@ -699,17 +764,47 @@ mod tests {
                 assert_eq!(rows.next_obs[oi], cf_next[oi]);
             }
             // cube0 (controlled at the future step): base slices back, goal from the base's future.
-            let base_next = &sampler.real.next_obs[od..2 * od];
             for &(gi, oi) in c0 {
-                assert_eq!(rows.next_obs[oi], base_next[oi]);
+                assert!(rows.next_obs[oi] >= 1e5, "base slice in s': {}", rows.next_obs[oi]);
                 assert!(goal[gi] >= 1e5, "goal part from the base episode's future: {}", goal[gi]);
             }
             for k in sampler.objects.obs[0].clone() {
-                assert_eq!(rows.obs[k], sampler.real.obs[od + k]);
+                assert!(rows.obs[k] >= 0.0, "base slice in s: {}", rows.obs[k]);
             }
             // The reward is recomputed from the sample's next achieved goal and goal.
             let want = s.reward(&s.achieved_goal(&rows.next_obs), goal).unwrap();
             assert_eq!(rows.reward[0], want);
+        }
+    }
+
+    #[test]
+    fn counterfactual_samples_draw_the_base_row_uniformly_over_the_dataset() {
+        let s = spec();
+        let len = 5;
+        let r = real(&s, len);
+        // Only base row 1 has a counterfactual: the other rows serve as themselves (unswapped),
+        // so the counterfactual share does not lose the steps the plan could not swap.
+        let cf = counterfactuals(&s, &r, &[1]);
+        let sampler = Sampler {
+            spec: &s,
+            variant: Variant::Caiac,
+            real: r,
+            cf: Some(cf),
+            controlled: vec![false; 2 * len],
+            objects: Objects::of(&s),
+            cf_ratio: 1.0,
+            her_ratio: 0.5,
+        };
+        let mut rng = Rng::seed_from_u64(5);
+        let n = 5000;
+        let rows = sampler.sample(n, &mut rng);
+        let k = sampler.objects.obs[1].start;
+        let swapped = rows.obs.chunks(s.obs_dim).filter(|o| o[k] < 0.0).count();
+        let share = swapped as f64 / n as f64;
+        assert!((share - 0.2).abs() < 0.03, "share of samples on base row 1: {share}");
+        for o in rows.obs.chunks(s.obs_dim).filter(|o| o[k] >= 0.0) {
+            let row = o[0] as usize / s.obs_dim;
+            assert_eq!(o, &sampler.real.obs[row * s.obs_dim..(row + 1) * s.obs_dim], "real row {row} unswapped");
         }
     }
 }

@@ -1,7 +1,8 @@
-//! Counterfactuals that do not put one cube inside another: on collected push2 and picklift4
-//! (`line`) data, with the default redraws no swapped cube of any counterfactual row (in `obs`
-//! or `next_obs`) is closer than the cube's edge to another cube, while without redraws (the
-//! paper's independent swaps) some are; the plan is the same for the same seed.
+//! Counterfactuals that do not put one cube inside another or inside a finger: on collected
+//! push2 and picklift4 (`line`) data, with the default redraws no swapped cube of any
+//! counterfactual row (in `obs` or `next_obs`) is closer than the cube's edge to another cube
+//! or reaches (its inscribed sphere) into a finger box of the row's gripper, while without
+//! redraws (the paper's independent swaps) some are; the plan is the same for the same seed.
 
 use arrow::array::{Array, AsArray, RecordBatch};
 use arrow::datatypes::Float32Type;
@@ -10,8 +11,21 @@ use caiac_pipeline::data::table::{Manifest, read_table};
 use caiac_schemas::EnvSpec;
 use std::path::Path;
 
-/// Counterfactual rows where a swapped cube's centre is closer than `edge` to another cube's.
+/// Whether a cube centred at `p` (inscribed radius `edge / 2`) reaches into a finger box of the
+/// gripper whose observation slice (grip position, finger coordinates) is `agent`.
+fn in_finger(p: &[f32], agent: &[f32], edge: f32) -> bool {
+    let half = caiac_pipeline::sim::scene::FINGER_HALF.map(|h| h as f32);
+    [(1.0f32, agent[3]), (-1.0, agent[4])].iter().any(|&(side, q)| {
+        let centre = [agent[0], agent[1] + side * (q + half[1]), agent[2]];
+        let d2: f32 = (0..3).map(|k| ((p[k] - centre[k]).abs() - half[k]).max(0.0).powi(2)).sum();
+        d2 < (edge / 2.0) * (edge / 2.0)
+    })
+}
+
+/// Counterfactual rows where a swapped cube's centre is closer than `edge` to another cube's
+/// or the cube reaches into a finger.
 fn interpenetrating_rows(spec: &EnvSpec, cf: &Path, edge: f32) -> usize {
+    let agent = spec.agent().obs.start..spec.agent().obs.start + 5;
     let (_, batches) = read_table(cf).unwrap();
     let objects: Vec<(String, std::ops::Range<usize>)> =
         spec.objects().map(|e| (e.name.clone(), e.obs.start..e.obs.start + 3)).collect();
@@ -30,11 +44,12 @@ fn interpenetrating_rows(spec: &EnvSpec, cf: &Path, edge: f32) -> usize {
             let collides = [&obs, &next].iter().any(|v| {
                 let row = &v[r * spec.obs_dim..(r + 1) * spec.obs_dim];
                 swapped.iter().any(|&e| {
-                    (0..objects.len()).filter(|&o| o != e).any(|o| {
-                        let (a, c) = (&row[objects[e].1.clone()], &row[objects[o].1.clone()]);
-                        let d2: f32 = a.iter().zip(c).map(|(x, y)| (x - y).powi(2)).sum();
-                        d2 < edge * edge
-                    })
+                    in_finger(&row[objects[e].1.clone()], &row[agent.clone()], edge)
+                        || (0..objects.len()).filter(|&o| o != e).any(|o| {
+                            let (a, c) = (&row[objects[e].1.clone()], &row[objects[o].1.clone()]);
+                            let d2: f32 = a.iter().zip(c).map(|(x, y)| (x - y).powi(2)).sum();
+                            d2 < edge * edge
+                        })
                 })
             });
             bad += collides as usize;

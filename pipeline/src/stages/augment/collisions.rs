@@ -12,8 +12,14 @@
 //! Geometry: objects of the `fetch_cubes` scene are cubes of edge `2 * CUBE_HALF`; two cubes
 //! whose centres are closer than the edge interpenetrate whatever their orientation (their
 //! inscribed spheres overlap). Positions are the object's goal dims (its position) in `obs`
-//! and `next_obs`. Specs of other scenes have no geometry here: their draws are not checked and
-//! only draw 0 is used. The gripper is not checked.
+//! and `next_obs`. A swapped cube must also stay out of the base window's two finger boxes
+//! (the gripper is never swapped): a cube interpenetrates a finger when its inscribed sphere
+//! (radius `CUBE_HALF`) reaches into the finger's box, the box centred at the grip position
+//! shifted along y by `+-(q + FINGER_HALF[1])` for finger coordinate `q` (the scene's layout,
+//! read from the agent's observation: grip position, then the two finger coordinates). The
+//! table is not checked: swapped positions come from real steps, where no cube is below it.
+//! Specs of other scenes have no geometry here: their draws are not checked and only draw 0
+//! is used.
 //!
 //! The pass runs in Rust over the plan stream rather than in SQL: the test needs the positions
 //! of every object of the assembled window at once, a many-way self-join over the transitions
@@ -34,6 +40,31 @@ pub struct Geometry {
     pub min_distance: f32,
     /// Per object entity (spec order), the 3 observation indices of its position.
     pub position: Vec<[usize; 3]>,
+    /// The gripper's fingers, if the scene has them.
+    pub fingers: Option<Fingers>,
+}
+
+/// Where the fingers are in an observation and how large they are.
+#[derive(Debug, Clone)]
+pub struct Fingers {
+    /// Observation indices of the grip position (3) and the two finger coordinates (2).
+    pub obs: [usize; 5],
+    /// Half sizes of a finger box (metres).
+    pub half: [f32; 3],
+    /// Radius of the sphere inscribed in an object (metres).
+    pub object_radius: f32,
+}
+
+impl Fingers {
+    /// Whether an object centred at `p` reaches into either finger box; `grip` holds the grip
+    /// position and the two finger coordinates.
+    fn touch(&self, p: [f32; 3], grip: [f32; 5]) -> bool {
+        [(1.0f32, grip[3]), (-1.0, grip[4])].into_iter().any(|(side, q)| {
+            let centre = [grip[0], grip[1] + side * (q + self.half[1]), grip[2]];
+            let d2: f32 = (0..3).map(|k| ((p[k] - centre[k]).abs() - self.half[k]).max(0.0).powi(2)).sum();
+            d2 < self.object_radius * self.object_radius
+        })
+    }
 }
 
 impl Geometry {
@@ -50,7 +81,14 @@ impl Geometry {
                 (dims.len() == 3).then(|| [dims[0], dims[1], dims[2]])
             })
             .collect::<Option<Vec<_>>>()?;
-        Some(Geometry { min_distance: (2.0 * crate::sim::scene::CUBE_HALF) as f32, position })
+        use crate::sim::scene::{CUBE_HALF, FINGER_HALF};
+        let agent = spec.agent().obs.range();
+        let fingers = (agent.len() >= 5).then(|| Fingers {
+            obs: std::array::from_fn(|k| agent.start + k),
+            half: FINGER_HALF.map(|h| h as f32),
+            object_radius: CUBE_HALF as f32,
+        });
+        Some(Geometry { min_distance: (2.0 * CUBE_HALF) as f32, position, fingers })
     }
 }
 
@@ -60,14 +98,18 @@ pub struct Positions {
     n_obj: usize,
     obs: Vec<[f32; 3]>,
     next: Vec<[f32; 3]>,
+    /// Grip position and finger coordinates per row (`obs`, `next_obs`), if checked.
+    grip: Vec<[f32; 5]>,
+    grip_next: Vec<[f32; 5]>,
 }
 
 impl Positions {
     /// Reads the position dims of every row of the transitions table (checked files). Memory:
-    /// `rows x objects x 24` bytes.
+    /// `rows x (objects x 24 + 40)` bytes.
     pub fn load(dir: &Path, manifest: &Manifest, geometry: &Geometry, obs_dim: usize) -> Result<Positions, TableError> {
         let n_obj = geometry.position.len();
-        let mut p = Positions { first_row: HashMap::new(), n_obj, obs: vec![], next: vec![] };
+        let mut p =
+            Positions { first_row: HashMap::new(), n_obj, obs: vec![], next: vec![], grip: vec![], grip_next: vec![] };
         let mut rows = 0usize;
         for path in manifest.file_paths(dir) {
             let b = read_file(&path, Some(&["episode", "t", "obs", "next_obs"]))?;
@@ -91,6 +133,10 @@ impl Positions {
                     p.obs.push(pos.map(|d| obs[i * obs_dim + d]));
                     p.next.push(pos.map(|d| next[i * obs_dim + d]));
                 }
+                if let Some(f) = &geometry.fingers {
+                    p.grip.push(f.obs.map(|d| obs[i * obs_dim + d]));
+                    p.grip_next.push(f.obs.map(|d| next[i * obs_dim + d]));
+                }
             }
             rows += b.num_rows();
         }
@@ -105,6 +151,16 @@ impl Positions {
             self.obs.get((first + (t + j) as usize) * self.n_obj + obj).copied()
         } else {
             self.next.get((first + (t + k - 1) as usize) * self.n_obj + obj).copied()
+        }
+    }
+
+    /// The grip and fingers in state `j` of the window (as [`Positions::at`]).
+    fn grip_at(&self, episode: u64, t: u32, k: u32, j: u32) -> Option<[f32; 5]> {
+        let first = *self.first_row.get(&episode)?;
+        if j < k {
+            self.grip.get(first + (t + j) as usize).copied()
+        } else {
+            self.grip_next.get(first + (t + k - 1) as usize).copied()
         }
     }
 }
@@ -147,10 +203,15 @@ pub fn resolve(geometry: &Geometry, positions: &Positions, episode: u64, t: u32,
         let free = |cand: usize, source: &[Option<usize>]| {
             (0..=k).all(|j| {
                 let Some(p) = pos(Some(cand), entity, j) else { return false };
-                (0..n_obj).filter(|&o| o != entity).all(|o| match pos(source[o], o, j) {
-                    Some(q) => (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2) >= min2,
-                    None => true,
-                })
+                let clear_of_fingers = match (&geometry.fingers, positions.grip_at(episode, t, k, j)) {
+                    (Some(f), Some(grip)) => !f.touch(p, grip),
+                    _ => true,
+                };
+                clear_of_fingers
+                    && (0..n_obj).filter(|&o| o != entity).all(|o| match pos(source[o], o, j) {
+                        Some(q) => (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2) >= min2,
+                        None => true,
+                    })
             })
         };
         match (i..end).find(|&c| free(c, &source)) {
@@ -174,17 +235,53 @@ mod tests {
 
     /// Two objects, one episode per case: positions given per row (obs and next_obs equal).
     fn positions(rows: &[(u64, [[f32; 3]; 2])]) -> Positions {
-        let mut p = Positions { first_row: HashMap::new(), n_obj: 2, obs: vec![], next: vec![] };
+        let mut p = Positions {
+            first_row: HashMap::new(),
+            n_obj: 2,
+            obs: vec![],
+            next: vec![],
+            grip: vec![],
+            grip_next: vec![],
+        };
         for (r, (ep, pos)) in rows.iter().enumerate() {
             p.first_row.entry(*ep).or_insert(r);
             p.obs.extend_from_slice(pos);
             p.next.extend_from_slice(pos);
+            // The grip far away (x = 5), fingers open 2 cm.
+            p.grip.push([5.0, 0.0, 0.0, 0.02, 0.02]);
+            p.grip_next.push([5.0, 0.0, 0.0, 0.02, 0.02]);
         }
         p
     }
 
     fn geometry() -> Geometry {
-        Geometry { min_distance: 0.05, position: vec![[0, 1, 2], [3, 4, 5]] }
+        let fingers = Fingers { obs: [0, 1, 2, 3, 4], half: [0.015, 0.005, 0.02], object_radius: 0.025 };
+        Geometry { min_distance: 0.05, position: vec![[0, 1, 2], [3, 4, 5]], fingers: Some(fingers) }
+    }
+
+    #[test]
+    fn a_draw_inside_a_finger_of_the_base_gripper_is_redrawn() {
+        // Base episode 0: the grip at the origin, fingers open 3 cm: the left finger's box is
+        // centred at y = 0.035 (faces at y = 0.03 and 0.04). Donor episode 1 puts cube1 at
+        // y = 0.09 (its inscribed sphere reaches down to y = 0.065: clear); donor episode 2 at
+        // y = 0.06 (reaches 0.035: inside the finger); a cube centred between the fingers
+        // (y = 0, reaching 0.025) is clear of both boxes.
+        let mut p = positions(&[
+            (0, [[0.5, 0.5, 0.0], [0.5, -0.5, 0.0]]),
+            (1, [[0.9, 0.9, 0.0], [0.0, 0.09, 0.0]]),
+            (2, [[0.9, 0.9, 0.0], [0.0, 0.06, 0.0]]),
+            (3, [[0.9, 0.9, 0.0], [0.0, 0.0, 0.0]]),
+        ]);
+        p.grip[0] = [0.0, 0.0, 0.0, 0.03, 0.03];
+        p.grip_next[0] = p.grip[0];
+        let g = geometry();
+        let d = |e: usize, ep: u64| Draw { entity: e, donor_episode: ep, donor_t: 0 };
+        let r = resolve(&g, &p, 0, 0, 1, &[d(1, 2), d(1, 1)]);
+        assert_eq!((r.chosen, r.redrawn, r.left), (vec![1], vec![1], vec![]));
+        let r = resolve(&g, &p, 0, 0, 1, &[d(1, 3)]);
+        assert_eq!((r.chosen, r.redrawn, r.left), (vec![0], vec![], vec![]));
+        let r = resolve(&g, &p, 0, 0, 1, &[d(1, 2), d(1, 2)]);
+        assert_eq!((r.chosen, r.redrawn, r.left), (vec![], vec![], vec![1]));
     }
 
     #[test]

@@ -138,3 +138,74 @@ fn redrawn_counterfactuals_never_interpenetrate() {
         assert!(redrawn > 0, "{env}: redraws are counted");
     }
 }
+
+/// `(episode, t, copy)` and `replay_error` of every counterfactual row.
+fn replay_errors(cf: &Path) -> Vec<((u64, u32, u32), f32)> {
+    use arrow::datatypes::{UInt32Type, UInt64Type};
+    let (_, batches) = read_table(cf).unwrap();
+    let mut out = Vec::new();
+    for b in &batches {
+        let col = |n: &str| b.column_by_name(n).unwrap_or_else(|| panic!("column `{n}`"));
+        let (ep, t, copy) = (
+            col("episode").as_primitive::<UInt64Type>(),
+            col("t").as_primitive::<UInt32Type>(),
+            col("copy").as_primitive::<UInt32Type>(),
+        );
+        let err = col("replay_error").as_primitive::<Float32Type>();
+        let per = col("entity_replay_error").as_fixed_size_list();
+        for r in 0..b.num_rows() {
+            let ents = per.value(r);
+            let worst = ents.as_primitive::<Float32Type>().values().iter().copied().fold(0f32, f32::max);
+            assert_eq!(worst, err.value(r), "replay_error is the largest entity_replay_error");
+            out.push(((ep.value(r), t.value(r), copy.value(r)), err.value(r)));
+        }
+    }
+    out
+}
+
+/// Exact replay (docs/METHOD.md section 5): real windows replay with error 0, counterfactuals
+/// that put a cube inside another do not, and `--max-replay-error` drops exactly the windows
+/// above it.
+#[test]
+fn replay_error_is_zero_for_real_windows_and_the_filter_drops_exactly_those_above() {
+    let edge = (2.0 * caiac_pipeline::sim::scene::CUBE_HALF) as f32;
+    let env = "push2";
+    let spec = EnvSpec::builtin(env).unwrap();
+    let dir = process_tempdir("caiac-replay-");
+    pipeline(env, &dir, "40", &[]);
+    // `ours` is the job directory itself, so that `validate --dir` finds both tables.
+    let (paper, ours, filtered) = (dir.join("paper"), dir.clone(), dir.join("filtered"));
+    augment(env, &dir, &paper, "0");
+    augment(env, &dir, &ours, "3");
+
+    // Swaps that put one cube inside another are pushed apart by the first step.
+    let colliding = interpenetrating_rows(&spec, &paper.join("counterfactuals"), edge);
+    assert!(colliding > 0);
+    let paper_errors = replay_errors(&paper.join("counterfactuals"));
+    let above = paper_errors.iter().filter(|(_, e)| *e > 1e-3).count();
+    assert!(above >= colliding / 2, "{above} rows above 1 mm, {colliding} interpenetrating rows");
+
+    // The filter keeps exactly the windows at or below the threshold (the plan is the same).
+    let max = 1e-3f32;
+    let (t, i) = (dir.join("transitions"), dir.join("influence"));
+    let args = ["augment", "--env", env, "--data", s(&t), "--influence", s(&i), "--out", s(&filtered)];
+    assert_eq!(caiac(&[&args[..], &["--max-replay-error", "0.001"]].concat()), 0);
+    let all = replay_errors(&ours.join("counterfactuals"));
+    let kept: Vec<_> = replay_errors(&filtered.join("counterfactuals")).into_iter().map(|(k, _)| k).collect();
+    let expected: Vec<_> = all.iter().filter(|(_, e)| *e <= max).map(|(k, _)| *k).collect();
+    assert!(expected.len() < all.len(), "some windows of this data replay with an error above 1 mm");
+    assert_eq!(kept, expected);
+    let stats = Manifest::load(&filtered.join("counterfactuals")).unwrap().stats;
+    assert_eq!(stats["replay"]["dropped_windows"].as_u64().unwrap() as usize, all.len() - expected.len());
+    assert_eq!(stats["windows"].as_u64().unwrap() as usize, expected.len());
+
+    // Real windows replay with error 0; the validation reports the shares per method.
+    let v = ["validate", "--env", env, "--dir", s(&dir), "--sample", "60", "--rollouts", "4"];
+    assert_eq!(caiac(&v), 0);
+    let methods = Manifest::load(&dir.join("validation")).unwrap().stats["methods"].clone();
+    let real = methods.as_array().unwrap().iter().find(|m| m["method"] == "real").unwrap().clone();
+    assert_eq!(real["replay_median"].as_f64(), Some(0.0), "{real}");
+    assert_eq!(real["replay_above_1mm"].as_f64(), Some(0.0), "{real}");
+    let random = methods.as_array().unwrap().iter().find(|m| m["method"] == "random_swap").unwrap().clone();
+    assert!(random["replay_above_1mm"].as_f64().unwrap() > 0.0, "{random}");
+}

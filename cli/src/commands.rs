@@ -227,6 +227,19 @@ fn augment(spec: &EnvSpec, config: &augment::AugmentConfig) -> Result<(), Failur
             e.entity, e.pool_size, e.candidates, e.without_donor
         );
     }
+    if let Some(r) = &s.materialize.replay {
+        println!(
+            "  exact replay of {} windows in {:.1} s: {:.2}% above 1 mm, {:.2}% above 1 cm{}",
+            r.windows,
+            r.seconds,
+            100.0 * r.above_1mm,
+            100.0 * r.above_1cm,
+            match r.max_replay_error {
+                Some(m) => format!("; {} windows above {m} m dropped", r.dropped_windows),
+                None => String::new(),
+            }
+        );
+    }
     Ok(())
 }
 
@@ -235,8 +248,8 @@ fn validate(spec: &EnvSpec, config: validate::ValidateConfig) -> Result<(), Fail
     println!("validated windows of length {} in {:.1} s; log-likelihood of the final state:", s.window, s.seconds);
     for m in &s.methods {
         println!(
-            "  {:<12} median {:>10.1}  5% {:>10.1}  95% {:>10.1}  above real 5%: {:.2} ({} windows)",
-            m.method, m.median, m.q05, m.q95, m.above_real_q05, m.windows
+            "  {:<12} median {:>10.1}  5% {:>10.1}  95% {:>10.1}  above real 5%: {:.2} ({} windows); replay error > 1 mm {:.3}, > 1 cm {:.3}",
+            m.method, m.median, m.q05, m.q95, m.above_real_q05, m.windows, m.replay_above_1mm, m.replay_above_1cm
         );
     }
     Ok(())

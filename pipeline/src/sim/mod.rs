@@ -16,6 +16,7 @@
 
 pub mod env;
 pub mod expert;
+pub mod replay;
 pub mod rng;
 pub mod rollout;
 pub mod scene;
@@ -28,6 +29,7 @@ pub use env::{
     FetchEnv, InitMode, SimError, SimState, TaskKind, TaskSpec, clip_action, load_model, obs_dim, quat_to_euler,
 };
 pub use expert::{ObsView, PickLiftExpert, Policy, PushExpert, RandomPolicy};
+pub use replay::{entity_dims, replay_error};
 pub use rng::{Rng, episode_seed, sample_indices};
 pub use rollout::{EpisodeSummary, Transition, run_episode};
 pub use scene::{SceneConfig, scene_xml};

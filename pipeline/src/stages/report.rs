@@ -196,26 +196,42 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
             m.stats.get("windows").cloned().unwrap_or(Value::Null),
             plan.map_or(0, |p| p.rows)
         );
+        if let Some(r) = m.stats.get("replay") {
+            summary["augment"]["replay"] = r.clone();
+            md += &format!(
+                "Exact replay of all {} windows (docs/METHOD.md section 5): {:.2}% end more than 1 mm and {:.2}% more than 1 cm from the simulator's result",
+                r["windows"],
+                100.0 * r["above_1mm"].as_f64().unwrap_or(f64::NAN),
+                100.0 * r["above_1cm"].as_f64().unwrap_or(f64::NAN)
+            );
+            match r["max_replay_error"].as_f64() {
+                Some(mx) => md += &format!("; {} windows above {mx} m were dropped.\n\n", r["dropped_windows"]),
+                None => md += ".\n\n",
+            }
+        }
     }
 
     // Feasibility.
     if let Ok(m) = Manifest::load(&dir.join("validation")) {
         let methods = m.stats.get("methods").cloned().unwrap_or(Value::Null);
         summary["validation"] = json!({ "methods": methods });
-        md += "## Feasibility in the simulator\n\n| method | windows | median log-lik | 5% | 95% | above real 5% |\n|---|---|---|---|---|---|\n";
+        md += "## Feasibility in the simulator\n\n| method | windows | median log-lik | 5% | 95% | above real 5% | replay > 1 mm | replay > 1 cm |\n|---|---|---|---|---|---|---|---|\n";
         for mth in methods.as_array().into_iter().flatten() {
             md += &format!(
-                "| {} | {} | {:.1} | {:.1} | {:.1} | {:.2} |\n",
+                "| {} | {} | {:.1} | {:.1} | {:.1} | {:.2} | {:.3} | {:.3} |\n",
                 mth["method"].as_str().unwrap_or("?"),
                 mth["windows"],
                 mth["median"].as_f64().unwrap_or(f64::NAN),
                 mth["q05"].as_f64().unwrap_or(f64::NAN),
                 mth["q95"].as_f64().unwrap_or(f64::NAN),
-                mth["above_real_q05"].as_f64().unwrap_or(f64::NAN)
+                mth["above_real_q05"].as_f64().unwrap_or(f64::NAN),
+                mth["replay_above_1mm"].as_f64().unwrap_or(f64::NAN),
+                mth["replay_above_1cm"].as_f64().unwrap_or(f64::NAN)
             );
         }
         let logliks = read_logliks(&dir.join("validation"))?;
         plot_logliks(&tmp.join("loglik.svg"), &logliks)?;
+        md += "\nThe log-likelihood columns are the paper's protocol (noisy rollouts, final state); the replay columns restore each window's first state, apply its actions without noise and give the share of windows whose entities end more than 1 mm / 1 cm from the recorded states at some step.\n";
         md += "\nShare of windows at least a given distance below the best log-likelihood (log axis; the tails are where the methods differ):\n\n![log-likelihood per method](loglik.svg)\n\n";
     }
 

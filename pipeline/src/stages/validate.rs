@@ -116,6 +116,11 @@ pub struct MethodSummary {
     pub q95: f64,
     /// Fraction of windows above the 5th percentile of the real windows' log-likelihood.
     pub above_real_q05: f64,
+    /// Exact replay (docs/METHOD.md section 5): median replay error (metres) and the shares
+    /// of windows above 1 mm and 1 cm.
+    pub replay_median: f64,
+    pub replay_above_1mm: f64,
+    pub replay_above_1cm: f64,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -125,7 +130,8 @@ pub struct ValidateSummary {
     pub seconds: f64,
 }
 
-/// A window to simulate: start state, actions, recorded final predicted dims.
+/// A window to simulate: start state, actions, recorded next observations per step and the
+/// final predicted dims.
 #[derive(Debug, Clone)]
 struct SimWindow {
     method: usize,
@@ -134,6 +140,7 @@ struct SimWindow {
     t: u32,
     start: SimState,
     actions: Vec<[f32; 4]>,
+    next_obs: Vec<Vec<f32>>,
     target: Vec<f64>,
 }
 
@@ -339,6 +346,7 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
             t: *bt,
             start: SimState { qpos: first.qpos.clone(), qvel: first.qvel.clone(), mocap_pos: first.mocap },
             actions: actions.clone(),
+            next_obs: cf.iter().map(|r| r.3.next_obs.clone()).collect(),
             target: target_of(&last.next_obs),
         });
         windows.push(SimWindow {
@@ -348,12 +356,13 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
             t: *bt,
             start: SimState { qpos: base[0].qpos.clone(), qvel: base[0].qvel.clone(), mocap_pos: base[0].mocap },
             actions: actions.clone(),
+            next_obs: base.iter().map(|r| r.next_obs.clone()).collect(),
             target: target_of(&base[k as usize - 1].next_obs),
         });
         // The random swap: base, entities and donors all ignoring influence.
         let foil: Vec<&Row> = (0..k).map(|s| get(*fe, ft + s)).collect::<Result<_, _>>()?;
         let (mut qpos, mut qvel) = (foil[0].qpos.clone(), foil[0].qvel.clone());
-        let mut final_obs = foil[k as usize - 1].next_obs.clone();
+        let mut foil_next: Vec<Vec<f32>> = foil.iter().map(|r| r.next_obs.clone()).collect();
         for (name, d) in names.iter().zip(donors) {
             let ent = objects.iter().find(|o| &o.name == name).ok_or_else(|| {
                 ValidateError::Config(format!(
@@ -361,7 +370,7 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
                     spec.name
                 ))
             })?;
-            let (d0, dl) = (get(d.0, d.1)?, get(d.0, d.1 + k - 1)?);
+            let d0 = get(d.0, d.1)?;
             let (qp, qv, o) = (
                 ent.qpos.expect("validated by augment").range(),
                 ent.qvel.expect("validated by augment").range(),
@@ -369,8 +378,11 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
             );
             qpos[qp.clone()].copy_from_slice(&d0.qpos[qp]);
             qvel[qv.clone()].copy_from_slice(&d0.qvel[qv]);
-            final_obs[o.clone()].copy_from_slice(&dl.next_obs[o]);
+            for (s, next) in foil_next.iter_mut().enumerate() {
+                next[o.clone()].copy_from_slice(&get(d.0, d.1 + s as u32)?.next_obs[o.clone()]);
+            }
         }
+        let final_obs = foil_next[k as usize - 1].clone();
         let foil_actions = foil.iter().map(|r| r.action).collect();
         windows.push(SimWindow {
             method: 2,
@@ -379,6 +391,7 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
             t: *ft,
             start: SimState { qpos, qvel, mocap_pos: foil[0].mocap },
             actions: foil_actions,
+            next_obs: foil_next,
             target: target_of(&final_obs),
         });
     }
@@ -390,11 +403,16 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
         indicatif::ProgressStyle::with_template("validate {bar:30} {pos}/{len} windows  {per_sec}  eta {eta}")
             .expect("template"),
     );
-    let logliks: Vec<f64> = windows
+    let entity_dims = sim::entity_dims(spec);
+    let results: Vec<(f64, f64)> = windows
         .par_iter()
         .map_init(
             || FetchEnv::new(&model, task).expect("scene matches the task"),
             |env, w| {
+                // Exact replay: no noise, the recorded next observation at every step.
+                let next: Vec<&[f32]> = w.next_obs.iter().map(|o| o.as_slice()).collect();
+                let replay =
+                    sim::replay_error(env, &w.start, &w.actions, &next, &entity_dims).into_iter().fold(0f32, f32::max);
                 let mut rng = Rng::for_episode(cfg.seed ^ 0x7661_6c69, (w.window << 2) | w.method as u64);
                 let finals: Vec<Vec<f64>> = (0..cfg.rollouts)
                     .map(|_| {
@@ -408,10 +426,12 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
                     })
                     .collect();
                 bar.inc(1);
-                gaussian_loglik(&finals, &w.target, cfg.ridge)
+                (gaussian_loglik(&finals, &w.target, cfg.ridge), replay as f64)
             },
         )
         .collect();
+    let logliks: Vec<f64> = results.iter().map(|r| r.0).collect();
+    let replays: Vec<f64> = results.iter().map(|r| r.1).collect();
     bar.finish_and_clear();
 
     // The validation table.
@@ -422,6 +442,7 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
             Field::new("method", DataType::Dictionary(Box::new(DataType::Int32), Box::new(DataType::Utf8)), false),
             Field::new("window", DataType::UInt64, false),
             Field::new("loglik", DataType::Float64, false),
+            Field::new("replay_error", DataType::Float64, false),
         ])
         .with_metadata(caiac_schemas::transitions::table_metadata(
             "validation",
@@ -448,6 +469,7 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
         ),
         Arc::new(UInt64Array::from_iter_values(windows.iter().map(|w| w.window))),
         Arc::new(Float64Array::from(logliks.clone())),
+        Arc::new(Float64Array::from(replays.clone())),
     ];
     let batch = RecordBatch::try_new(schema.clone(), cols).map_err(|e| ValidateError::Internal(e.to_string()))?;
     std::fs::create_dir_all(cfg.out.parent().unwrap_or(Path::new("."))).map_err(io_err(&cfg.out))?;
@@ -456,11 +478,14 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
     let per_method: Vec<Vec<f64>> = (0..3)
         .map(|m| windows.iter().zip(&logliks).filter(|(w, _)| w.method == m).map(|(_, l)| *l).collect())
         .collect();
+    let per_method_replay: Vec<Vec<f64>> = (0..3)
+        .map(|m| windows.iter().zip(&replays).filter(|(w, _)| w.method == m).map(|(_, r)| *r).collect())
+        .collect();
     let real_q05 = quantile(&per_method[0], 0.05);
     let methods: Vec<MethodSummary> = METHODS
         .iter()
-        .zip(&per_method)
-        .map(|(name, v)| MethodSummary {
+        .zip(per_method.iter().zip(&per_method_replay))
+        .map(|(name, (v, r))| MethodSummary {
             method: name.to_string(),
             windows: v.len(),
             median: quantile(v, 0.5),
@@ -469,6 +494,9 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
             q75: quantile(v, 0.75),
             q95: quantile(v, 0.95),
             above_real_q05: v.iter().filter(|&&l| l > real_q05).count() as f64 / v.len().max(1) as f64,
+            replay_median: quantile(r, 0.5),
+            replay_above_1mm: r.iter().filter(|&&x| x > 1e-3).count() as f64 / r.len().max(1) as f64,
+            replay_above_1cm: r.iter().filter(|&&x| x > 1e-2).count() as f64 / r.len().max(1) as f64,
         })
         .collect();
     writer.set_stat("methods", serde_json::to_value(&methods).expect("serializes"));

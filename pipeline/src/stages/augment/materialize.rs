@@ -154,6 +154,36 @@ pub struct MaterializeStats {
     pub write_seconds: f64,
     /// Seconds spent reading the swap plan back and bucketing its swaps by donor file.
     pub index_seconds: f64,
+    /// Exact replay of every window, when the table has simulator state ([`super::replay`]).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub replay: Option<ReplayStats>,
+}
+
+/// What the exact replay of the counterfactual windows found.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct ReplayStats {
+    /// Windows replayed (all the plan's windows, before any were dropped).
+    pub windows: u64,
+    /// Shares of them whose `replay_error` exceeds 1 mm and 1 cm.
+    pub above_1mm: f64,
+    pub above_1cm: f64,
+    /// `--max-replay-error`, when given, and the windows it dropped.
+    pub max_replay_error: Option<f32>,
+    pub dropped_windows: u64,
+    /// Dropped windows per object entity swapped in them (spec order of the objects).
+    pub dropped_by_entity: Vec<u64>,
+    /// Seconds of simulation (wall time).
+    pub seconds: f64,
+    #[serde(skip)]
+    above_1mm_count: u64,
+    #[serde(skip)]
+    above_1cm_count: u64,
+}
+
+/// The exact replay a materialization runs: the simulator and the optional drop threshold.
+pub struct ReplayOptions {
+    pub replayer: super::replay::Replayer,
+    pub max_error: Option<f32>,
 }
 
 impl MaterializeStats {
@@ -168,8 +198,13 @@ impl MaterializeStats {
     }
 }
 
-/// The counterfactual table's schema: the transitions columns, then the window's provenance.
-pub fn counterfactual_schema(transitions: &Schema, metadata: HashMap<String, String>) -> SchemaRef {
+/// The counterfactual table's schema: the transitions columns, then the window's provenance,
+/// then (for `replay_entities = Some(n)`, a table with simulator state) the replay columns.
+pub fn counterfactual_schema(
+    transitions: &Schema,
+    metadata: HashMap<String, String>,
+    replay_entities: Option<usize>,
+) -> SchemaRef {
     let mut fields: Vec<Field> = transitions.fields().iter().map(|f| f.as_ref().clone()).collect();
     fields.push(Field::new("window", DataType::UInt64, false));
     fields.push(Field::new("step", DataType::UInt32, false));
@@ -185,6 +220,9 @@ pub fn counterfactual_schema(transitions: &Schema, metadata: HashMap<String, Str
         false,
     ));
     fields.push(Field::new("donor_t", DataType::List(Arc::new(Field::new("item", DataType::UInt32, true))), false));
+    if let Some(n) = replay_entities {
+        fields.extend(super::replay::fields(n));
+    }
     Arc::new(Schema::new(fields).with_metadata(metadata))
 }
 
@@ -310,9 +348,11 @@ pub fn materialize(
     spill: &Path,
     schema: SchemaRef,
     options: TableOptions,
+    replay: Option<&ReplayOptions>,
     progress: bool,
 ) -> Result<MaterializeStats, AugmentError> {
     let has_sim = schema.field_with_name(tcols::QPOS).is_ok();
+
     let run = Run {
         spec,
         data,
@@ -321,8 +361,9 @@ pub fn materialize(
         plan_manifest: Manifest::load(plan_dir)?,
         k: window as usize,
         columns: state_columns(spec, has_sim)?,
-        objects: spec.objects().map(|e| e.name.clone()).collect(),
+        objects: run_objects(spec),
         spill,
+        replay,
         progress,
     };
     if spill.exists() {
@@ -330,11 +371,22 @@ pub fn materialize(
     }
     std::fs::create_dir_all(spill).map_err(crate::data::table::io_err(spill))?;
     let mut stats = MaterializeStats::default();
+    if let Some(r) = replay {
+        stats.replay = Some(ReplayStats {
+            max_replay_error: r.max_error,
+            dropped_by_entity: vec![0; run.objects.len()],
+            ..Default::default()
+        });
+    }
     let index = index_windows(&run, &mut stats)?;
     let spill_files = gather_donors(&run, &index, &mut stats)?;
     splice_counterfactuals(&run, &index, &spill_files, out, schema, options, &mut stats)?;
     std::fs::remove_dir_all(spill).map_err(crate::data::table::io_err(spill))?;
     Ok(stats)
+}
+
+fn run_objects(spec: &EnvSpec) -> Vec<String> {
+    spec.objects().map(|e| e.name.clone()).collect()
 }
 
 /// What every phase of [`materialize`] reads.
@@ -350,6 +402,7 @@ struct Run<'a> {
     columns: Vec<(&'static str, Vec<Slice>)>,
     objects: Vec<String>,
     spill: &'a Path,
+    replay: Option<&'a ReplayOptions>,
     progress: bool,
 }
 
@@ -594,6 +647,8 @@ fn splice_counterfactuals(
     let writer = TableWriter::create(out, "counterfactuals", schema.clone(), options)?;
     let pb = run.bar(n_files as u64, "augment: counterfactuals");
     let mut cursor = run.plan_cursor();
+    // Output window ids count the windows written (dense also when the replay drops some).
+    let mut next_id = 0u64;
     let (mut writer, write_seconds) = writer.write_behind(|tx| -> Result<(), AugmentError> {
         for (b, file) in run.manifest.files.iter().enumerate() {
             pb.inc(1);
@@ -618,8 +673,19 @@ fn splice_counterfactuals(
             let per_chunk = ((2 * options.rows_per_group) / k).max(1);
             for (chunk_no, chunk) in windows.chunks(per_chunk).enumerate() {
                 let first_window = index.window_start[b] + (chunk_no * per_chunk) as u64;
-                let out_batch =
-                    splice_chunk(run, &base, &path, &rows_index, &plan, chunk, first_window, &spilled, &schema, stats)?;
+                let out_batch = splice_chunk(
+                    run,
+                    &base,
+                    &path,
+                    &rows_index,
+                    &plan,
+                    chunk,
+                    (first_window, &mut next_id),
+                    &spilled,
+                    &schema,
+                    stats,
+                )?;
+                let Some(out_batch) = out_batch else { continue };
                 if tx.send(out_batch).is_err() {
                     // The writer stopped on an error; write_behind reports it.
                     return Ok(());
@@ -632,6 +698,13 @@ fn splice_counterfactuals(
     let clock = std::time::Instant::now();
     writer.set_stat("windows", stats.windows.into());
     writer.set_stat("swapped_entity_windows", stats.swapped_entity_windows.into());
+    if let Some(r) = stats.replay.as_mut() {
+        let n = r.windows.max(1) as f64;
+        (r.above_1mm, r.above_1cm) = (r.above_1mm_count as f64 / n, r.above_1cm_count as f64 / n);
+        let mut v = serde_json::to_value(&*r).expect("serializes");
+        v["dropped_by_entity"] = run.objects.iter().cloned().zip(r.dropped_by_entity.iter().copied()).collect();
+        writer.set_stat("replay", v);
+    }
     writer.finish()?;
     stats.write_seconds = write_seconds + clock.elapsed().as_secs_f64();
     Ok(())
@@ -639,7 +712,10 @@ fn splice_counterfactuals(
 
 /// One chunk of counterfactual windows of base file `base`: the base rows taken, each swapped
 /// entity's slices overwritten with the spilled donor slices, goals and rewards recomputed,
-/// and the provenance columns appended.
+/// the windows replayed (when asked) and those above the replay threshold dropped, and the
+/// provenance and replay columns appended. `first_window` numbers the chunk's windows in plan
+/// order (the spill's keys); `next_id` is the next output window id. `None` when every window
+/// was dropped.
 #[allow(clippy::too_many_arguments)]
 fn splice_chunk(
     run: &Run,
@@ -648,11 +724,11 @@ fn splice_chunk(
     index: &RowIndex,
     plan: &[Swap],
     chunk: &[Window],
-    first_window: u64,
+    (first_window, next_id): (u64, &mut u64),
     spilled: &[RecordBatch],
     schema: &SchemaRef,
     stats: &mut MaterializeStats,
-) -> Result<RecordBatch, AugmentError> {
+) -> Result<Option<RecordBatch>, AugmentError> {
     let (k, columns, objects, spec) = (run.k, &run.columns, &run.objects, run.spec);
     let has_goal = schema.field_with_name(tcols::ACHIEVED_GOAL).is_ok();
     let clock = std::time::Instant::now();
@@ -701,17 +777,50 @@ fn splice_chunk(
     if has_goal {
         cf = recompute_goals(spec, cf).map_err(arrow_err(path))?;
     }
+    stats.splice_seconds += clock.elapsed().as_secs_f64();
+    // Exact replay, and the windows kept.
+    let mut keep: Vec<usize> = (0..chunk.len()).collect();
+    let mut replay_columns = None;
+    if let (Some(opts), Some(rs)) = (run.replay, stats.replay.as_mut()) {
+        let clock = std::time::Instant::now();
+        let n_ent = opts.replayer.entities();
+        let errors = opts.replayer.errors(&cf, k)?;
+        let worst = |w: usize| errors[w * n_ent..(w + 1) * n_ent].iter().copied().fold(0f32, f32::max);
+        rs.windows += chunk.len() as u64;
+        rs.above_1mm_count += (0..chunk.len()).filter(|&w| worst(w) > 1e-3).count() as u64;
+        rs.above_1cm_count += (0..chunk.len()).filter(|&w| worst(w) > 1e-2).count() as u64;
+        if let Some(m) = opts.max_error {
+            keep.retain(|&w| worst(w) <= m);
+            for (_, win) in chunk.iter().enumerate().filter(|&(w, _)| worst(w) > m) {
+                rs.dropped_windows += 1;
+                for s in &plan[win.swaps.clone()] {
+                    rs.dropped_by_entity[s.entity as usize] += 1;
+                }
+            }
+        }
+        rs.seconds += clock.elapsed().as_secs_f64();
+        replay_columns = Some(super::replay::columns(&errors, n_ent, &keep, k));
+    }
+    if keep.is_empty() {
+        return Ok(None);
+    }
+    let clock = std::time::Instant::now();
+    if keep.len() < chunk.len() {
+        let rows = UInt32Array::from_iter_values(keep.iter().flat_map(|&w| (w * k..(w + 1) * k).map(|r| r as u32)));
+        let cols = cf.columns().iter().map(|c| take(c, &rows, None)).collect::<Result<Vec<_>, _>>();
+        cf = RecordBatch::try_new(cf.schema(), cols.map_err(arrow_err(path))?).map_err(arrow_err(path))?;
+    }
     // Provenance columns.
-    let n = chunk.len() * k;
+    let n = keep.len() * k;
     let mut window_ids = UInt64Builder::with_capacity(n);
     let mut steps = UInt32Builder::with_capacity(n);
     let mut copies = UInt32Builder::with_capacity(n);
     let mut names = ListBuilder::new(StringBuilder::new());
     let mut donor_eps = ListBuilder::new(UInt64Builder::new());
     let mut donor_ts = ListBuilder::new(UInt32Builder::new());
-    for (i, win) in chunk.iter().enumerate() {
+    for win in keep.iter().map(|&w| &chunk[w]) {
         for step in 0..k {
-            window_ids.append_value(first_window + i as u64);
+            window_ids.append_value(*next_id);
             steps.append_value(step as u32);
             copies.append_value(win.copy);
             for s in &plan[win.swaps.clone()] {
@@ -723,6 +832,7 @@ fn splice_chunk(
             donor_eps.append(true);
             donor_ts.append(true);
         }
+        *next_id += 1;
         stats.swapped_entity_windows += win.swaps.len() as u64;
     }
     let mut cols = cf.columns().to_vec();
@@ -732,11 +842,12 @@ fn splice_chunk(
     cols.push(Arc::new(names.finish()));
     cols.push(Arc::new(donor_eps.finish()));
     cols.push(Arc::new(donor_ts.finish()));
+    cols.extend(replay_columns.into_iter().flatten());
     let out_batch = RecordBatch::try_new(schema.clone(), cols).map_err(arrow_err(path))?;
-    stats.windows += chunk.len() as u64;
+    stats.windows += keep.len() as u64;
     stats.rows += n as u64;
     stats.splice_seconds += clock.elapsed().as_secs_f64();
-    Ok(out_batch)
+    Ok(Some(out_batch))
 }
 
 fn arrow_err(path: &Path) -> impl Fn(arrow::error::ArrowError) -> AugmentError + '_ {

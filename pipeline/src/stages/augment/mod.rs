@@ -14,6 +14,7 @@
 pub mod collisions;
 pub mod materialize;
 pub mod plan;
+pub mod replay;
 #[cfg(test)]
 mod tests;
 
@@ -68,6 +69,14 @@ pub struct AugmentConfig {
     /// `controlled` (which is thresholded at the theta its metadata records).
     #[arg(long)]
     pub threshold: Option<f64>,
+    /// Replay every counterfactual window in the simulator and record its `replay_error`
+    /// (docs/METHOD.md section 5); on by default when the transitions carry simulator state.
+    #[arg(long, default_value_t = AugmentConfig::default().replay, action = clap::ArgAction::Set)]
+    pub replay: bool,
+    /// Drop counterfactual windows whose replay error (metres, largest over entities and
+    /// steps) exceeds this.
+    #[arg(long)]
+    pub max_replay_error: Option<f64>,
     /// Memory the swap plan's SQL may use for sorts and windows before spilling, in MiB.
     #[arg(long, default_value_t = AugmentConfig::default().memory_mib)]
     pub memory_mib: usize,
@@ -102,6 +111,8 @@ impl Default for AugmentConfig {
             seed: 0,
             max_redraws: 3,
             threshold: None,
+            replay: true,
+            max_replay_error: None,
             memory_mib: 1024,
             rows_per_file: table.rows_per_file,
             rows_per_group: table.rows_per_group,
@@ -129,6 +140,12 @@ impl AugmentConfig {
         }
         if self.threshold.is_some_and(|t| !(t.is_finite() && t >= 0.0)) {
             return bad("--threshold must be a finite number >= 0");
+        }
+        if self.max_replay_error.is_some_and(|m| !(m.is_finite() && m >= 0.0)) {
+            return bad("--max-replay-error must be a finite number of metres >= 0");
+        }
+        if self.max_replay_error.is_some() && !self.replay {
+            return bad("--max-replay-error needs the replay: drop --replay false");
         }
         Ok(())
     }
@@ -338,7 +355,12 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
     let started = std::time::Instant::now();
     let input_schema = crate::data::table::file_schema(&cfg.data.join(&data.files[0].path))?;
     meta.insert(caiac_schemas::metadata::TABLE.into(), COUNTERFACTUALS.into());
-    let schema = materialize::counterfactual_schema(&input_schema, meta);
+    let replay = replay_options(spec, cfg, &input_schema)?;
+    if let Some(r) = &replay {
+        meta.insert("caiac.augment.max_replay_error".into(), r.max_error.map_or("none".into(), |m| m.to_string()));
+    }
+    let schema =
+        materialize::counterfactual_schema(&input_schema, meta, replay.as_ref().map(|r| r.replayer.entities()));
     let stats = materialize::materialize(
         spec,
         &cfg.data,
@@ -349,6 +371,7 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
         &staging.dir.join("spill"),
         schema,
         cfg.table(),
+        replay.as_ref(),
         cfg.progress,
     )?;
     staging.commit(&[SWAP_PLAN, COUNTERFACTUALS])?;
@@ -364,6 +387,33 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
         materialize_seconds: started.elapsed().as_secs_f64(),
         materialize: stats,
     })
+}
+
+/// The replay to run: with `--replay` (the default) when the transitions carry simulator state
+/// and the spec has a simulator; `--max-replay-error` without either is refused.
+fn replay_options(
+    spec: &EnvSpec,
+    cfg: &AugmentConfig,
+    input: &Schema,
+) -> Result<Option<materialize::ReplayOptions>, AugmentError> {
+    let has_state =
+        [caiac_schemas::transitions::QPOS, caiac_schemas::transitions::QVEL, caiac_schemas::transitions::MOCAP_POS]
+            .iter()
+            .all(|c| input.field_with_name(c).is_ok());
+    if !cfg.replay || !has_state || spec.simulator.is_none() {
+        if let Some(m) = cfg.max_replay_error {
+            return Err(AugmentError::Config(format!(
+                "--max-replay-error {m}: {} has no simulator state (qpos, qvel, mocap_pos) or env spec `{}` no simulator, so its counterfactuals cannot be replayed",
+                cfg.data.display(),
+                spec.name
+            )));
+        }
+        return Ok(None);
+    }
+    Ok(Some(materialize::ReplayOptions {
+        replayer: replay::Replayer::for_spec(spec)?,
+        max_error: cfg.max_replay_error.map(|m| m as f32),
+    }))
 }
 
 /// One draw of the plan query, as the collision pass reads it.

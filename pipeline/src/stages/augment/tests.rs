@@ -158,6 +158,10 @@ fn config(data: &Data, c: &Case, seed: u64, out: &str) -> AugmentConfig {
         seed,
         max_redraws: 0,
         threshold: None,
+        // Random states are no physical scene: the replay is tested on collected data
+        // (tests/collisions.rs).
+        replay: false,
+        max_replay_error: None,
         memory_mib: 64,
         plan_block_candidates: if c.seed.is_multiple_of(2) { Some(40) } else { None },
         rows_per_file: 30,

@@ -1,0 +1,128 @@
+//! Exact replay feasibility of every counterfactual window (docs/METHOD.md section 5, "Exact
+//! replay"; beyond the paper): each window is restored in the simulator at its first state,
+//! its actions are applied, and per entity the largest distance between the simulated and the
+//! counterfactual positions over the window becomes the columns `entity_replay_error` (one
+//! value per entity of the spec, in spec order) and `replay_error` (their maximum) of the
+//! counterfactuals table. With `--max-replay-error M`, windows above M are not written.
+
+use super::AugmentError;
+use crate::sim::{self, FetchEnv, SimState, TaskSpec};
+use arrow::array::{Array, AsArray, FixedSizeListArray, Float32Array, RecordBatch};
+use arrow::datatypes::{DataType, Field, Float32Type, Float64Type};
+use caiac_schemas::EnvSpec;
+use caiac_schemas::transitions as tcols;
+use mujoco_rs::prelude::MjModel;
+use rayon::prelude::*;
+use std::sync::Arc;
+
+pub const REPLAY_ERROR: &str = "replay_error";
+pub const ENTITY_REPLAY_ERROR: &str = "entity_replay_error";
+
+/// The two replay columns' fields.
+pub fn fields(n_entities: usize) -> [Field; 2] {
+    [
+        Field::new(REPLAY_ERROR, DataType::Float32, false),
+        Field::new(
+            ENTITY_REPLAY_ERROR,
+            DataType::FixedSizeList(Arc::new(Field::new("item", DataType::Float32, false)), n_entities as i32),
+            false,
+        ),
+    ]
+}
+
+/// The simulator a table's windows are replayed in.
+pub struct Replayer {
+    model: MjModel,
+    task: TaskSpec,
+    dims: Vec<Vec<usize>>,
+}
+
+impl Replayer {
+    /// The replayer for a spec with a simulator.
+    pub fn for_spec(spec: &EnvSpec) -> Result<Self, AugmentError> {
+        let task = sim::task_for_spec(spec).map_err(|e| AugmentError::Config(e.to_string()))?;
+        let model = sim::load_model(task.n_cubes).map_err(|e| AugmentError::Internal(e.to_string()))?;
+        Ok(Replayer { model, task, dims: sim::entity_dims(spec) })
+    }
+
+    pub fn entities(&self) -> usize {
+        self.dims.len()
+    }
+
+    /// Per window of `k` consecutive rows of `batch` (a counterfactuals chunk with simulator
+    /// state), its replay error per entity: `out[w * entities + e]`.
+    pub fn errors(&self, batch: &RecordBatch, k: usize) -> Result<Vec<f32>, AugmentError> {
+        let list = |name: &str| -> Result<&FixedSizeListArray, AugmentError> {
+            batch
+                .column_by_name(name)
+                .and_then(|c| c.as_fixed_size_list_opt())
+                .ok_or_else(|| AugmentError::Internal(format!("counterfactual chunk lacks column `{name}`")))
+        };
+        let f64s = |name: &str| -> Result<(&[f64], usize), AugmentError> {
+            let l = list(name)?;
+            let v = l
+                .values()
+                .as_primitive_opt::<Float64Type>()
+                .ok_or_else(|| AugmentError::Internal(format!("column `{name}` is not a list of float64")))?;
+            Ok((v.values(), l.value_length() as usize))
+        };
+        let f32s = |name: &str| -> Result<(&[f32], usize), AugmentError> {
+            let l = list(name)?;
+            let v = l
+                .values()
+                .as_primitive_opt::<Float32Type>()
+                .ok_or_else(|| AugmentError::Internal(format!("column `{name}` is not a list of float32")))?;
+            Ok((v.values(), l.value_length() as usize))
+        };
+        let (qpos, nq) = f64s(tcols::QPOS)?;
+        let (qvel, nv) = f64s(tcols::QVEL)?;
+        let (mocap, _) = f64s(tcols::MOCAP_POS)?;
+        let (action, ad) = f32s(tcols::ACTION)?;
+        let (next_obs, od) = f32s(tcols::NEXT_OBS)?;
+        if ad != 4 {
+            return Err(AugmentError::Config(format!(
+                "replay needs 4-dim actions (the fetch_cubes scene), found {ad}"
+            )));
+        }
+        let windows = batch.num_rows() / k;
+        let per_window: Vec<Vec<f32>> = (0..windows)
+            .into_par_iter()
+            .map_init(
+                || FetchEnv::new(&self.model, self.task).expect("the scene was built for this task"),
+                |env, w| {
+                    let r0 = w * k;
+                    let start = SimState {
+                        qpos: qpos[r0 * nq..(r0 + 1) * nq].to_vec(),
+                        qvel: qvel[r0 * nv..(r0 + 1) * nv].to_vec(),
+                        mocap_pos: [mocap[r0 * 3], mocap[r0 * 3 + 1], mocap[r0 * 3 + 2]],
+                    };
+                    let actions: Vec<[f32; 4]> =
+                        (r0..r0 + k).map(|r| std::array::from_fn(|i| action[r * 4 + i])).collect();
+                    let next: Vec<&[f32]> = (r0..r0 + k).map(|r| &next_obs[r * od..(r + 1) * od]).collect();
+                    sim::replay_error(env, &start, &actions, &next, &self.dims)
+                },
+            )
+            .collect();
+        Ok(per_window.concat())
+    }
+}
+
+/// The replay columns for rows `keep` (window indices into `errors`, each repeated for its `k`
+/// rows).
+pub fn columns(errors: &[f32], entities: usize, keep: &[usize], k: usize) -> [Arc<dyn Array>; 2] {
+    let mut max = Vec::with_capacity(keep.len() * k);
+    let mut per = Vec::with_capacity(keep.len() * k * entities);
+    for &w in keep {
+        let e = &errors[w * entities..(w + 1) * entities];
+        let m = e.iter().copied().fold(0f32, f32::max);
+        for _ in 0..k {
+            max.push(m);
+            per.extend_from_slice(e);
+        }
+    }
+    let item = Arc::new(Field::new("item", DataType::Float32, false));
+    [
+        Arc::new(Float32Array::from(max)),
+        Arc::new(FixedSizeListArray::new(item, entities as i32, Arc::new(Float32Array::from(per)), None)),
+    ]
+}

@@ -21,7 +21,7 @@ use caiac_pipeline::stages::evaluate_policy::{self, EvaluatePolicyConfig};
 use caiac_pipeline::stages::oracle::{self, OracleConfig};
 use caiac_pipeline::stages::report::{self, ReportConfig};
 use caiac_pipeline::stages::score::{self, ScoreConfig};
-use caiac_pipeline::stages::train_policy::{self, TrainPolicyConfig, Variant};
+use caiac_pipeline::stages::train_policy::{self, CfGoals, TrainPolicyConfig, Variant};
 use caiac_pipeline::stages::validate::{self, ValidateConfig};
 use caiac_schemas::EnvSpec;
 use serde::{Deserialize, Serialize};
@@ -67,6 +67,8 @@ pub struct PolicyJob {
     /// Counterfactual share of the batch (default by task, METHOD 9).
     pub cf_ratio: Option<f64>,
     pub her_ratio: f64,
+    /// Goals of the counterfactual samples: `future` (the reference) or `mixed`.
+    pub cf_goals: CfGoals,
     /// TD3+BC alpha (default by task; 0 = plain TD3).
     pub bc_alpha: Option<f64>,
     pub log_every: usize,
@@ -87,6 +89,7 @@ impl Default for PolicyJob {
             batch_size: t.batch_size,
             cf_ratio: t.cf_ratio,
             her_ratio: t.her_ratio,
+            cf_goals: t.cf_goals,
             bc_alpha: t.bc_alpha,
             log_every: t.log_every,
             eval_init: vec![e.init],
@@ -106,6 +109,7 @@ impl PolicyJob {
             batch_size: self.batch_size,
             cf_ratio: self.cf_ratio,
             her_ratio: self.her_ratio,
+            cf_goals: self.cf_goals,
             bc_alpha: self.bc_alpha,
             log_every: self.log_every,
             seed,

@@ -381,6 +381,27 @@ impl std::fmt::Display for Variant {
     }
 }
 
+/// Which goals the counterfactual share of a batch is trained on (docs/METHOD.md section 9).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum CfGoals {
+    /// The reference's: always the base episode's future achieved goal (HER "future").
+    #[default]
+    Future,
+    /// As the real rows: the future achieved goal with probability `her_ratio`, else the base
+    /// row's desired goal (swapped entities' parts: their counterfactual positions).
+    Mixed,
+}
+
+impl std::fmt::Display for CfGoals {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            CfGoals::Future => "future",
+            CfGoals::Mixed => "mixed",
+        })
+    }
+}
+
 /// Weights and card file names of a policy directory.
 pub const WEIGHTS: &str = "policy.safetensors";
 pub const CARD: &str = "card.json";
@@ -404,6 +425,9 @@ pub struct PolicyCard {
     pub batch_size: usize,
     pub cf_ratio: f64,
     pub her_ratio: f64,
+    /// Goals of the counterfactual samples (cards written before this field: `future`).
+    #[serde(default)]
+    pub cf_goals: CfGoals,
     pub td3: Td3Settings,
     pub obs_norm: Normalizer,
     pub goal_norm: Normalizer,

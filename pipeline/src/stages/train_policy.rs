@@ -16,7 +16,11 @@
 //!   base episode's future next achieved goal (the HER offset above) whose swapped entities'
 //!   parts are the counterfactual's own (the donor's); an entity the influence table marks
 //!   controlled at that future step is not swapped for this sample (its base slices are put
-//!   back in `s` and `s'`).
+//!   back in `s` and `s'`). That is the reference's `--cf-goals future`; with `mixed` the
+//!   sample is relabelled like a real row: the future goal with probability `her_ratio`, else
+//!   the base row's desired goal with the swapped entities' parts at their counterfactual
+//!   positions, and an entity controlled at any step from the base row to the episode's end is
+//!   not swapped (the desired goal is the episode's).
 //! - `random-swap`: the foil `validate` uses, built on the fly: a base row drawn uniformly, as
 //!   many object entities as the drawn counterfactual row swapped, drawn uniformly, each from a
 //!   uniformly drawn donor row, ignoring influence; the goal as for `caiac`, without the
@@ -30,7 +34,7 @@
 use crate::data::columns::{column, dictionary_names, fixed_size_list, primitive};
 use crate::data::table::{Manifest, OutputKind, TableError, check_output, move_into_place, read_file, sibling};
 use crate::engines::td3::{Batch, Normalizer, Td3, Td3Settings};
-pub use crate::engines::td3::{CARD, CurvePoint, PolicyCard, Variant, WEIGHTS, load_card};
+pub use crate::engines::td3::{CARD, CfGoals, CurvePoint, PolicyCard, Variant, WEIGHTS, load_card};
 use crate::sim::Rng;
 use arrow::array::{Array, AsArray, BooleanArray, ListArray};
 use arrow::datatypes::{Float32Type, UInt32Type, UInt64Type};
@@ -67,6 +71,11 @@ pub struct TrainPolicyConfig {
     /// Share of real rows relabelled with a future achieved goal (HER "future").
     #[arg(long, default_value_t = TrainPolicyConfig::default().her_ratio)]
     pub her_ratio: f64,
+    /// Goals of the counterfactual samples: `future` (the reference: always a future achieved
+    /// goal) or `mixed` (as the real rows: future with probability `her_ratio`, else the
+    /// desired goal).
+    #[arg(long, value_enum, default_value_t = TrainPolicyConfig::default().cf_goals)]
+    pub cf_goals: CfGoals,
     /// TD3+BC's alpha; default by task (2.5 pick&lift; push trains plain TD3). 0 = plain TD3.
     #[arg(long)]
     pub bc_alpha: Option<f64>,
@@ -95,6 +104,7 @@ impl Default for TrainPolicyConfig {
             batch_size: 512,
             cf_ratio: None,
             her_ratio: 0.5,
+            cf_goals: CfGoals::Future,
             bc_alpha: None,
             log_every: 1000,
             seed: 0,
@@ -343,9 +353,27 @@ struct Sampler<'a> {
     real: Real,
     cf: Option<Counterfactuals>,
     controlled: Vec<bool>,
+    /// `controlled_later[row * objects + e]`: entity `e` is controlled at some step from `row`
+    /// to its episode's end (the desired goal is the episode's, so it may need the entity).
+    controlled_later: Vec<bool>,
     objects: Objects,
     cf_ratio: f64,
     her_ratio: f64,
+    cf_goals: CfGoals,
+}
+
+/// `controlled_later` from `controlled` by a backward scan over each episode.
+fn controlled_later(controlled: &[bool], episode_end: &[u32], n_obj: usize) -> Vec<bool> {
+    let rows = episode_end.len();
+    let mut later = controlled.to_vec();
+    for row in (0..rows).rev() {
+        if row + 1 < episode_end[row] as usize {
+            for e in 0..n_obj {
+                later[row * n_obj + e] |= later[(row + 1) * n_obj + e];
+            }
+        }
+    }
+    later
 }
 
 /// A batch in row-major buffers.
@@ -363,6 +391,24 @@ impl Sampler<'_> {
     fn future(&self, row: usize, rng: &mut Rng) -> usize {
         let end = self.real.episode_end[row] as usize;
         row + ((rng.next_f64() * (end - row) as f64) as usize).min(end - row - 1)
+    }
+
+    /// A counterfactual sample's goal before its swapped parts are set, and the row whose
+    /// `controlled` flags say which swaps it must undo: the future achieved goal of step `f`
+    /// (flags of `f`), or with `mixed` and probability `1 - her_ratio` the base's desired goal
+    /// (flags of "controlled from here to the episode's end").
+    fn cf_goal(&self, base: usize, rng: &mut Rng) -> (Vec<f32>, &[bool]) {
+        let (gd, n) = (self.spec.goal_dim(), self.objects.names.len());
+        let future = match self.cf_goals {
+            CfGoals::Future => true,
+            CfGoals::Mixed => rng.next_f64() < self.her_ratio,
+        };
+        if future {
+            let f = self.future(base, rng);
+            (self.real.next_ag[f * gd..(f + 1) * gd].to_vec(), &self.controlled[f * n..(f + 1) * n])
+        } else {
+            (self.real.desired[base * gd..(base + 1) * gd].to_vec(), &self.controlled_later[base * n..(base + 1) * n])
+        }
     }
 
     fn push(&self, out: &mut Rows, obs: &[f32], next_obs: &[f32], action: &[f32], goal: &[f32]) {
@@ -407,8 +453,7 @@ impl Sampler<'_> {
                     // buffer does.
                     let base = rng.below(real.rows as u64) as usize;
                     let copies = cf.of(base);
-                    let f = self.future(base, rng);
-                    let mut goal = g(&real.next_ag, f);
+                    let (mut goal, controlled) = self.cf_goal(base, rng);
                     let Some(&c) = copies.get(rng.below(copies.len().max(1) as u64) as usize) else {
                         let (obs, next) = (o(&real.obs, base), o(&real.next_obs, base));
                         self.push(&mut out, &obs, &next, &real.action[base * ad..(base + 1) * ad], &goal);
@@ -417,8 +462,8 @@ impl Sampler<'_> {
                     let c = c as usize;
                     let (mut obs, mut next) = (o(&cf.obs, c), o(&cf.next_obs, c));
                     for e in (0..n_obj).filter(|e| cf.swapped[c] & (1 << e) != 0) {
-                        if self.controlled[f * n_obj + e] {
-                            // Controlled at the future step: not swapped for this sample.
+                        if controlled[e] {
+                            // Controlled at the goal's step: not swapped for this sample.
                             let range = self.objects.obs[e].clone();
                             obs[range.clone()].copy_from_slice(&real.obs[base * od..][range.clone()]);
                             next[range.clone()].copy_from_slice(&real.next_obs[base * od..][range]);
@@ -434,8 +479,7 @@ impl Sampler<'_> {
                     let c = rng.below(cf.rows as u64) as usize;
                     let k = cf.swapped[c].count_ones() as usize;
                     let base = rng.below(real.rows as u64) as usize;
-                    let f = self.future(base, rng);
-                    let mut goal = g(&real.next_ag, f);
+                    let (mut goal, _) = self.cf_goal(base, rng);
                     let (mut obs, mut next) = (o(&real.obs, base), o(&real.next_obs, base));
                     for e in crate::sim::sample_indices(n_obj, k.min(n_obj), rng) {
                         let donor = rng.below(real.rows as u64) as usize;
@@ -561,8 +605,19 @@ pub fn run(spec: &EnvSpec, cfg: &TrainPolicyConfig) -> Result<TrainPolicySummary
     tch::manual_seed(cfg.seed as i64);
     let mut agent = Td3::new(settings.clone(), obs_norm.clone(), goal_norm.clone(), spec.action_dim, cfg.device)?;
     let (real_rows, cf_rows) = (real.rows, cf.as_ref().map_or(0, |c| c.rows));
-    let sampler =
-        Sampler { spec, variant: cfg.variant, real, cf, controlled, objects, cf_ratio, her_ratio: cfg.her_ratio };
+    let later = controlled_later(&controlled, &real.episode_end, objects.names.len());
+    let sampler = Sampler {
+        spec,
+        variant: cfg.variant,
+        real,
+        cf,
+        controlled,
+        controlled_later: later,
+        objects,
+        cf_ratio,
+        her_ratio: cfg.her_ratio,
+        cf_goals: cfg.cf_goals,
+    };
     let mut rng = Rng::seed_from_u64(cfg.seed ^ 0x7d3_b0c5);
 
     let bar =
@@ -620,6 +675,7 @@ pub fn run(spec: &EnvSpec, cfg: &TrainPolicyConfig) -> Result<TrainPolicySummary
         batch_size: cfg.batch_size,
         cf_ratio: if augmented { cf_ratio } else { 0.0 },
         her_ratio: cfg.her_ratio,
+        cf_goals: cfg.cf_goals,
         td3: settings,
         obs_norm,
         goal_norm,
@@ -687,9 +743,11 @@ mod tests {
             real: r,
             cf: None,
             controlled: vec![false; 20],
+            controlled_later: vec![false; 20],
             objects: Objects::of(&s),
             cf_ratio: 0.0,
             her_ratio: 1.0,
+            cf_goals: CfGoals::Future,
         };
         let mut rng = Rng::seed_from_u64(1);
         let mut seen_self = false;
@@ -748,10 +806,12 @@ mod tests {
             variant: Variant::Caiac,
             real: r,
             cf: Some(cf),
+            controlled_later: controlled.clone(),
             controlled,
             objects: Objects::of(&s),
             cf_ratio: 1.0,
             her_ratio: 0.5,
+            cf_goals: CfGoals::Future,
         };
         let mut rng = Rng::seed_from_u64(3);
         for _ in 0..50 {
@@ -791,9 +851,11 @@ mod tests {
             real: r,
             cf: Some(cf),
             controlled: vec![false; 2 * len],
+            controlled_later: vec![false; 2 * len],
             objects: Objects::of(&s),
             cf_ratio: 1.0,
             her_ratio: 0.5,
+            cf_goals: CfGoals::Future,
         };
         let mut rng = Rng::seed_from_u64(5);
         let n = 5000;
@@ -805,6 +867,50 @@ mod tests {
         for o in rows.obs.chunks(s.obs_dim).filter(|o| o[k] >= 0.0) {
             let row = o[0] as usize / s.obs_dim;
             assert_eq!(o, &sampler.real.obs[row * s.obs_dim..(row + 1) * s.obs_dim], "real row {row} unswapped");
+        }
+    }
+
+    #[test]
+    fn controlled_later_looks_ahead_to_the_episode_end_only() {
+        // One object, episodes rows 0..3 and 3..6; controlled at rows 1 and 5.
+        let controlled = [false, true, false, false, false, true];
+        let ends = [3, 3, 3, 6, 6, 6];
+        assert_eq!(controlled_later(&controlled, &ends, 1), vec![true, true, false, true, true, true]);
+    }
+
+    #[test]
+    fn mixed_cf_goals_use_the_desired_goal_with_the_swapped_parts_where_the_swap_put_them() {
+        let s = spec();
+        let len = 5;
+        let r = real(&s, len);
+        let cf = counterfactuals(&s, &r, &(0..len).collect::<Vec<_>>());
+        let cf_next: Vec<f32> = cf.next_obs[..s.obs_dim].to_vec();
+        // cube0 is controlled from row 3 on (so "later" at every row), cube1 never.
+        let controlled: Vec<bool> = (0..len).flat_map(|t| [t >= 3, false]).collect();
+        let later = controlled_later(&controlled, &r.episode_end, 2);
+        let sampler = Sampler {
+            spec: &s,
+            variant: Variant::Caiac,
+            real: r,
+            cf: Some(cf),
+            controlled,
+            controlled_later: later,
+            objects: Objects::of(&s),
+            cf_ratio: 1.0,
+            her_ratio: 0.0,
+            cf_goals: CfGoals::Mixed,
+        };
+        let mut rng = Rng::seed_from_u64(4);
+        for _ in 0..50 {
+            let rows = sampler.sample(1, &mut rng);
+            let (c0, c1) = (&sampler.objects.goal[0], &sampler.objects.goal[1]);
+            for &(gi, oi) in c1 {
+                assert_eq!(rows.goal[gi], cf_next[oi], "swapped cube1: its counterfactual position");
+            }
+            for &(gi, oi) in c0 {
+                assert_eq!(rows.goal[gi], 9.0, "cube0, controlled later: the desired goal");
+                assert!(rows.next_obs[oi] >= 1e5, "cube0 not swapped: base slice in s'");
+            }
         }
     }
 }

@@ -69,6 +69,8 @@ pub struct PolicyJob {
     pub her_ratio: f64,
     /// Goals of the counterfactual samples: `future` (the reference) or `mixed`.
     pub cf_goals: CfGoals,
+    /// Share of samples with a random achieved goal, every variant (docs/METHOD.md section 9).
+    pub random_goals: f64,
     /// TD3+BC alpha (default by task; 0 = plain TD3).
     pub bc_alpha: Option<f64>,
     pub log_every: usize,
@@ -90,6 +92,7 @@ impl Default for PolicyJob {
             cf_ratio: t.cf_ratio,
             her_ratio: t.her_ratio,
             cf_goals: t.cf_goals,
+            random_goals: t.random_goals,
             bc_alpha: t.bc_alpha,
             log_every: t.log_every,
             eval_init: vec![e.init],
@@ -110,6 +113,7 @@ impl PolicyJob {
             cf_ratio: self.cf_ratio,
             her_ratio: self.her_ratio,
             cf_goals: self.cf_goals,
+            random_goals: self.random_goals,
             bc_alpha: self.bc_alpha,
             log_every: self.log_every,
             seed,

@@ -428,6 +428,10 @@ pub struct PolicyCard {
     /// Goals of the counterfactual samples (cards written before this field: `future`).
     #[serde(default)]
     pub cf_goals: CfGoals,
+    /// Share of samples with a random achieved goal (`None` on cards written before this
+    /// field: 0.25 without augmentation, 0 with).
+    #[serde(default)]
+    pub random_goals: Option<f64>,
     pub td3: Td3Settings,
     pub obs_norm: Normalizer,
     pub goal_norm: Normalizer,

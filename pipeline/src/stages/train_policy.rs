@@ -7,9 +7,10 @@
 //!
 //! - **Real rows** (share `1 - cf_ratio`): the row's goal is relabelled with HER "future" with
 //!   probability `her_ratio`: the next achieved goal of step `t + floor(U * (T - t))` of the same
-//!   episode. Without augmentation (`none`), as the reference does, a further quarter of the
-//!   batch gets the next achieved goal of a uniformly drawn row of the dataset. Other rows keep
-//!   their desired goal.
+//!   episode; with probability `random_goals` (0.25) the next achieved goal of a uniformly drawn
+//!   row of the dataset. Other rows keep their desired goal. Counterfactual samples get such a
+//!   random goal with the same probability. (The reference relabels with random goals only
+//!   without augmentation; docs/METHOD.md section 9 gives the measurement behind ours.)
 //! - **Counterfactual rows** (share `cf_ratio`), `caiac`: a base row drawn uniformly from the
 //!   real rows, then one of its counterfactual rows (copies); a base row without any serves
 //!   unswapped, as in the reference's buffer (window length 1 gives kappa = 1). Its goal is the
@@ -76,6 +77,13 @@ pub struct TrainPolicyConfig {
     /// desired goal).
     #[arg(long, value_enum, default_value_t = TrainPolicyConfig::default().cf_goals)]
     pub cf_goals: CfGoals,
+    /// Share of samples whose goal is the next achieved goal of a uniformly drawn real row
+    /// (real rows: instead of their desired goal; counterfactual samples: instead of the goal
+    /// above), for every variant. The reference uses 0.25 without augmentation and 0 with
+    /// (`--random-goals 0` for its augmented runs); docs/METHOD.md section 9 says why ours
+    /// does not.
+    #[arg(long, default_value_t = TrainPolicyConfig::default().random_goals)]
+    pub random_goals: f64,
     /// TD3+BC's alpha; default by task (2.5 pick&lift; push trains plain TD3). 0 = plain TD3.
     #[arg(long)]
     pub bc_alpha: Option<f64>,
@@ -105,6 +113,7 @@ impl Default for TrainPolicyConfig {
             cf_ratio: None,
             her_ratio: 0.5,
             cf_goals: CfGoals::Future,
+            random_goals: 0.25,
             bc_alpha: None,
             log_every: 1000,
             seed: 0,
@@ -360,6 +369,7 @@ struct Sampler<'a> {
     cf_ratio: f64,
     her_ratio: f64,
     cf_goals: CfGoals,
+    random_goals: f64,
 }
 
 /// `controlled_later` from `controlled` by a backward scan over each episode.
@@ -411,6 +421,15 @@ impl Sampler<'_> {
         }
     }
 
+    /// A counterfactual sample's goal replaced, with probability `random_goals`, by the next
+    /// achieved goal of a uniformly drawn real row (no draw when the share is 0).
+    fn random_goal(&self, goal: &mut Vec<f32>, rng: &mut Rng) {
+        if self.random_goals > 0.0 && rng.next_f64() < self.random_goals {
+            let (gd, r) = (self.spec.goal_dim(), rng.below(self.real.rows as u64) as usize);
+            *goal = self.real.next_ag[r * gd..(r + 1) * gd].to_vec();
+        }
+    }
+
     fn push(&self, out: &mut Rows, obs: &[f32], next_obs: &[f32], action: &[f32], goal: &[f32]) {
         let next_ag = self.spec.achieved_goal(next_obs);
         out.reward.push(self.spec.reward(&next_ag, goal).unwrap_or(-1.0));
@@ -435,7 +454,7 @@ impl Sampler<'_> {
             let u = rng.next_f64();
             let goal = if u < self.her_ratio {
                 g(&real.next_ag, self.future(r, rng))
-            } else if self.variant == Variant::None && u < self.her_ratio + 0.25 {
+            } else if u < self.her_ratio + self.random_goals {
                 g(&real.next_ag, rng.below(real.rows as u64) as usize)
             } else {
                 g(&real.desired, r)
@@ -456,6 +475,7 @@ impl Sampler<'_> {
                     let (mut goal, controlled) = self.cf_goal(base, rng);
                     let Some(&c) = copies.get(rng.below(copies.len().max(1) as u64) as usize) else {
                         let (obs, next) = (o(&real.obs, base), o(&real.next_obs, base));
+                        self.random_goal(&mut goal, rng);
                         self.push(&mut out, &obs, &next, &real.action[base * ad..(base + 1) * ad], &goal);
                         continue;
                     };
@@ -473,6 +493,7 @@ impl Sampler<'_> {
                             }
                         }
                     }
+                    self.random_goal(&mut goal, rng);
                     self.push(&mut out, &obs, &next, &cf.action[c * ad..(c + 1) * ad], &goal);
                 }
                 Variant::RandomSwap => {
@@ -490,6 +511,7 @@ impl Sampler<'_> {
                             goal[gi] = next[oi];
                         }
                     }
+                    self.random_goal(&mut goal, rng);
                     self.push(&mut out, &obs, &next, &real.action[base * ad..(base + 1) * ad], &goal);
                 }
                 Variant::None => unreachable!("no counterfactual rows without augmentation"),
@@ -542,6 +564,13 @@ pub fn run(spec: &EnvSpec, cfg: &TrainPolicyConfig) -> Result<TrainPolicySummary
     if !(0.0..=1.0).contains(&cf_ratio) || !(0.0..=1.0).contains(&cfg.her_ratio) {
         return Err(PolicyError::Config(format!(
             "--cf-ratio {cf_ratio} and --her-ratio {} must lie in [0, 1]",
+            cfg.her_ratio
+        )));
+    }
+    let random_goals = cfg.random_goals;
+    if !(0.0..=1.0).contains(&random_goals) || cfg.her_ratio + random_goals > 1.0 {
+        return Err(PolicyError::Config(format!(
+            "--random-goals {random_goals} must lie in [0, 1] and leave --her-ratio {} + it at most 1",
             cfg.her_ratio
         )));
     }
@@ -617,6 +646,7 @@ pub fn run(spec: &EnvSpec, cfg: &TrainPolicyConfig) -> Result<TrainPolicySummary
         cf_ratio,
         her_ratio: cfg.her_ratio,
         cf_goals: cfg.cf_goals,
+        random_goals,
     };
     let mut rng = Rng::seed_from_u64(cfg.seed ^ 0x7d3_b0c5);
 
@@ -676,6 +706,7 @@ pub fn run(spec: &EnvSpec, cfg: &TrainPolicyConfig) -> Result<TrainPolicySummary
         cf_ratio: if augmented { cf_ratio } else { 0.0 },
         her_ratio: cfg.her_ratio,
         cf_goals: cfg.cf_goals,
+        random_goals: Some(random_goals),
         td3: settings,
         obs_norm,
         goal_norm,
@@ -748,6 +779,7 @@ mod tests {
             cf_ratio: 0.0,
             her_ratio: 1.0,
             cf_goals: CfGoals::Future,
+            random_goals: 0.0,
         };
         let mut rng = Rng::seed_from_u64(1);
         let mut seen_self = false;
@@ -812,6 +844,7 @@ mod tests {
             cf_ratio: 1.0,
             her_ratio: 0.5,
             cf_goals: CfGoals::Future,
+            random_goals: 0.0,
         };
         let mut rng = Rng::seed_from_u64(3);
         for _ in 0..50 {
@@ -856,6 +889,7 @@ mod tests {
             cf_ratio: 1.0,
             her_ratio: 0.5,
             cf_goals: CfGoals::Future,
+            random_goals: 0.0,
         };
         let mut rng = Rng::seed_from_u64(5);
         let n = 5000;
@@ -899,6 +933,7 @@ mod tests {
             cf_ratio: 1.0,
             her_ratio: 0.0,
             cf_goals: CfGoals::Mixed,
+            random_goals: 0.0,
         };
         let mut rng = Rng::seed_from_u64(4);
         for _ in 0..50 {

@@ -205,7 +205,10 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
                 100.0 * r["above_1cm"].as_f64().unwrap_or(f64::NAN)
             );
             match r["max_replay_error"].as_f64() {
-                Some(mx) => md += &format!("; {} windows above {mx} m were dropped.\n\n", r["dropped_windows"]),
+                // Stored as f32: print it as one.
+                Some(mx) => {
+                    md += &format!("; {} windows above {} m were dropped.\n\n", r["dropped_windows"], mx as f32)
+                }
                 None => md += ".\n\n",
             }
         }

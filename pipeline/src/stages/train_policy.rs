@@ -948,4 +948,33 @@ mod tests {
             }
         }
     }
+
+    #[test]
+    fn random_goals_replace_counterfactual_goals_with_achieved_goals_of_real_rows() {
+        let s = spec();
+        let len = 5;
+        let r = real(&s, len);
+        let cf = counterfactuals(&s, &r, &(0..len).collect::<Vec<_>>());
+        let gd = s.goal_dim();
+        let achieved: Vec<Vec<f32>> = r.next_ag.chunks(gd).map(|g| g.to_vec()).collect();
+        let sampler = Sampler {
+            spec: &s,
+            variant: Variant::Caiac,
+            real: r,
+            cf: Some(cf),
+            controlled: vec![false; 2 * len],
+            controlled_later: vec![false; 2 * len],
+            objects: Objects::of(&s),
+            cf_ratio: 1.0,
+            her_ratio: 0.0,
+            cf_goals: CfGoals::Future,
+            random_goals: 1.0,
+        };
+        let mut rng = Rng::seed_from_u64(6);
+        let rows = sampler.sample(200, &mut rng);
+        for goal in rows.goal.chunks(gd) {
+            // A future goal would carry the donor's (negative) parts; a random one is a real row's.
+            assert!(achieved.iter().any(|a| a == goal), "goal {goal:?} is some real row's next achieved goal");
+        }
+    }
 }

@@ -703,6 +703,8 @@ fn splice_counterfactuals(
         (r.above_1mm, r.above_1cm) = (r.above_1mm_count as f64 / n, r.above_1cm_count as f64 / n);
         let mut v = serde_json::to_value(&*r).expect("serializes");
         v["dropped_by_entity"] = run.objects.iter().cloned().zip(r.dropped_by_entity.iter().copied()).collect();
+        // The manifest holds what the table is, the same on every run; timings go to the summary.
+        v.as_object_mut().expect("an object").remove("seconds");
         writer.set_stat("replay", v);
     }
     writer.finish()?;

@@ -324,6 +324,12 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
     meta.insert("caiac.augment.max_redraws".into(), params.redraws.to_string());
     meta.insert("caiac.augment.threshold".into(), params.threshold.map_or("controlled".into(), |t| t.to_string()));
     meta.extend(theta.metadata());
+    // The replay's setting is part of both tables' parameters (they are checked to match).
+    let input_schema = crate::data::table::file_schema(&cfg.data.join(&data.files[0].path))?;
+    let replay = replay_options(spec, cfg, &input_schema)?;
+    if let Some(r) = &replay {
+        meta.insert("caiac.augment.max_replay_error".into(), r.max_error.map_or("none".into(), |m| m.to_string()));
+    }
     meta.insert(caiac_schemas::metadata::derived_from("transitions"), data.content_hash());
     meta.insert(caiac_schemas::metadata::derived_from("influence"), influence.content_hash());
     // Both tables are written into a staging directory and moved into place only once both
@@ -353,12 +359,7 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
     }
 
     let started = std::time::Instant::now();
-    let input_schema = crate::data::table::file_schema(&cfg.data.join(&data.files[0].path))?;
     meta.insert(caiac_schemas::metadata::TABLE.into(), COUNTERFACTUALS.into());
-    let replay = replay_options(spec, cfg, &input_schema)?;
-    if let Some(r) = &replay {
-        meta.insert("caiac.augment.max_replay_error".into(), r.max_error.map_or("none".into(), |m| m.to_string()));
-    }
     let schema =
         materialize::counterfactual_schema(&input_schema, meta, replay.as_ref().map(|r| r.replayer.entities()));
     let stats = materialize::materialize(

@@ -786,7 +786,7 @@ fn splice_chunk(
     if let (Some(opts), Some(rs)) = (run.replay, stats.replay.as_mut()) {
         let clock = std::time::Instant::now();
         let n_ent = opts.replayer.entities();
-        let errors = opts.replayer.errors(&cf, k)?;
+        let errors = opts.replayer.errors(&cf, k, path)?;
         let worst = |w: usize| errors[w * n_ent..(w + 1) * n_ent].iter().copied().fold(0f32, f32::max);
         rs.windows += chunk.len() as u64;
         rs.above_1mm_count += (0..chunk.len()).filter(|&w| worst(w) > 1e-3).count() as u64;

@@ -6,13 +6,15 @@
 //! counterfactuals table. With `--max-replay-error M`, windows above M are not written.
 
 use super::AugmentError;
+use crate::data::columns::fixed_size_list;
 use crate::sim::{self, FetchEnv, SimState, TaskSpec};
-use arrow::array::{Array, AsArray, FixedSizeListArray, Float32Array, RecordBatch};
+use arrow::array::{Array, FixedSizeListArray, Float32Array, RecordBatch};
 use arrow::datatypes::{DataType, Field, Float32Type, Float64Type};
 use caiac_schemas::EnvSpec;
 use caiac_schemas::transitions as tcols;
 use mujoco_rs::prelude::MjModel;
 use rayon::prelude::*;
+use std::path::Path;
 use std::sync::Arc;
 
 pub const REPLAY_ERROR: &str = "replay_error";
@@ -50,35 +52,17 @@ impl Replayer {
     }
 
     /// Per window of `k` consecutive rows of `batch` (a counterfactuals chunk with simulator
-    /// state), its replay error per entity: `out[w * entities + e]`.
-    pub fn errors(&self, batch: &RecordBatch, k: usize) -> Result<Vec<f32>, AugmentError> {
-        let list = |name: &str| -> Result<&FixedSizeListArray, AugmentError> {
-            batch
-                .column_by_name(name)
-                .and_then(|c| c.as_fixed_size_list_opt())
-                .ok_or_else(|| AugmentError::Internal(format!("counterfactual chunk lacks column `{name}`")))
-        };
-        let f64s = |name: &str| -> Result<(&[f64], usize), AugmentError> {
-            let l = list(name)?;
-            let v = l
-                .values()
-                .as_primitive_opt::<Float64Type>()
-                .ok_or_else(|| AugmentError::Internal(format!("column `{name}` is not a list of float64")))?;
-            Ok((v.values(), l.value_length() as usize))
-        };
-        let f32s = |name: &str| -> Result<(&[f32], usize), AugmentError> {
-            let l = list(name)?;
-            let v = l
-                .values()
-                .as_primitive_opt::<Float32Type>()
-                .ok_or_else(|| AugmentError::Internal(format!("column `{name}` is not a list of float32")))?;
-            Ok((v.values(), l.value_length() as usize))
-        };
-        let (qpos, nq) = f64s(tcols::QPOS)?;
-        let (qvel, nv) = f64s(tcols::QVEL)?;
-        let (mocap, _) = f64s(tcols::MOCAP_POS)?;
-        let (action, ad) = f32s(tcols::ACTION)?;
-        let (next_obs, od) = f32s(tcols::NEXT_OBS)?;
+    /// state, spliced from base file `path`), its replay error per entity:
+    /// `out[w * entities + e]`.
+    pub fn errors(&self, batch: &RecordBatch, k: usize, path: &Path) -> Result<Vec<f32>, AugmentError> {
+        let list = |name: &str| fixed_size_list::<Float64Type>(batch, name, path, None);
+        let ((q, qpos), (v, qvel)) = (list(tcols::QPOS)?, list(tcols::QVEL)?);
+        let (qpos, nq, qvel, nv) = (qpos.values(), q.value_length() as usize, qvel.values(), v.value_length() as usize);
+        let mocap = fixed_size_list::<Float64Type>(batch, tcols::MOCAP_POS, path, Some(3))?.1.values();
+        let (a, action) = fixed_size_list::<Float32Type>(batch, tcols::ACTION, path, None)?;
+        let (o, next_obs) = fixed_size_list::<Float32Type>(batch, tcols::NEXT_OBS, path, None)?;
+        let (action, ad, next_obs, od) =
+            (action.values(), a.value_length() as usize, next_obs.values(), o.value_length() as usize);
         if ad != 4 {
             return Err(AugmentError::Config(format!(
                 "replay needs 4-dim actions (the fetch_cubes scene), found {ad}"

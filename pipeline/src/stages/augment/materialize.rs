@@ -361,7 +361,7 @@ pub fn materialize(
         plan_manifest: Manifest::load(plan_dir)?,
         k: window as usize,
         columns: state_columns(spec, has_sim)?,
-        objects: run_objects(spec),
+        objects: spec.objects().map(|e| e.name.clone()).collect(),
         spill,
         replay,
         progress,
@@ -383,10 +383,6 @@ pub fn materialize(
     splice_counterfactuals(&run, &index, &spill_files, out, schema, options, &mut stats)?;
     std::fs::remove_dir_all(spill).map_err(crate::data::table::io_err(spill))?;
     Ok(stats)
-}
-
-fn run_objects(spec: &EnvSpec) -> Vec<String> {
-    spec.objects().map(|e| e.name.clone()).collect()
 }
 
 /// What every phase of [`materialize`] reads.
@@ -787,13 +783,13 @@ fn splice_chunk(
         let clock = std::time::Instant::now();
         let n_ent = opts.replayer.entities();
         let errors = opts.replayer.errors(&cf, k, path)?;
-        let worst = |w: usize| errors[w * n_ent..(w + 1) * n_ent].iter().copied().fold(0f32, f32::max);
+        let worst: Vec<f32> = errors.chunks(n_ent).map(|e| e.iter().copied().fold(0f32, f32::max)).collect();
         rs.windows += chunk.len() as u64;
-        rs.above_1mm_count += (0..chunk.len()).filter(|&w| worst(w) > 1e-3).count() as u64;
-        rs.above_1cm_count += (0..chunk.len()).filter(|&w| worst(w) > 1e-2).count() as u64;
+        rs.above_1mm_count += worst.iter().filter(|&&x| x > 1e-3).count() as u64;
+        rs.above_1cm_count += worst.iter().filter(|&&x| x > 1e-2).count() as u64;
         if let Some(m) = opts.max_error {
-            keep.retain(|&w| worst(w) <= m);
-            for (_, win) in chunk.iter().enumerate().filter(|&(w, _)| worst(w) > m) {
+            keep.retain(|&w| worst[w] <= m);
+            for (win, _) in chunk.iter().zip(&worst).filter(|&(_, &x)| x > m) {
                 rs.dropped_windows += 1;
                 for s in &plan[win.swaps.clone()] {
                     rs.dropped_by_entity[s.entity as usize] += 1;
@@ -809,8 +805,7 @@ fn splice_chunk(
     let clock = std::time::Instant::now();
     if keep.len() < chunk.len() {
         let rows = UInt32Array::from_iter_values(keep.iter().flat_map(|&w| (w * k..(w + 1) * k).map(|r| r as u32)));
-        let cols = cf.columns().iter().map(|c| take(c, &rows, None)).collect::<Result<Vec<_>, _>>();
-        cf = RecordBatch::try_new(cf.schema(), cols.map_err(arrow_err(path))?).map_err(arrow_err(path))?;
+        cf = arrow::compute::take_record_batch(&cf, &rows).map_err(arrow_err(path))?;
     }
     // Provenance columns.
     let n = keep.len() * k;

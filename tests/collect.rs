@@ -72,21 +72,19 @@ fn table_rows_replay_in_the_simulator() {
     let mut env = FetchEnv::new(&model, task).unwrap();
     let mut max_err = 0.0f32;
     let mut max_state_err = 0.0f64;
-    // Every 7th row: restore qpos/qvel and the mocap grip, apply the action.
+    // Every 7th row: restore qpos/qvel, check the observation, apply the action.
     for i in (0..b.num_rows()).step_by(7) {
-        let m = f64_row(&b, "mocap_pos", i);
-        let state =
-            SimState { qpos: f64_row(&b, "qpos", i), qvel: f64_row(&b, "qvel", i), mocap_pos: [m[0], m[1], m[2]] };
+        let state = SimState { qpos: f64_row(&b, "qpos", i), qvel: f64_row(&b, "qvel", i) };
         env.restore(&state);
+        assert_eq!(env.observation(), f32_row(&b, "obs", i), "row {i}: the restored state reproduces its observation");
         let a = f32_row(&b, "action", i);
         let next = env.step([a[0], a[1], a[2], a[3]]);
         for (x, y) in next.iter().zip(f32_row(&b, "next_obs", i)) {
             max_err = max_err.max((x - y).abs());
         }
         let s = env.state();
-        let want: Vec<f64> =
-            [f64_row(&b, "next_qpos", i), f64_row(&b, "next_qvel", i), f64_row(&b, "next_mocap_pos", i)].concat();
-        for (x, y) in s.qpos.iter().chain(&s.qvel).chain(&s.mocap_pos).zip(&want) {
+        let want: Vec<f64> = [f64_row(&b, "next_qpos", i), f64_row(&b, "next_qvel", i)].concat();
+        for (x, y) in s.qpos.iter().chain(&s.qvel).zip(&want) {
             max_state_err = max_state_err.max((x - y).abs());
         }
     }
@@ -110,9 +108,11 @@ fn observation_layout_matches_the_spec() {
             let v = e.qvel.unwrap();
             let o = &obs[e.obs.range()];
             if e.agent {
-                // finger qpos and finger velocities
-                assert_eq!(o[3..5], [qpos[q.start] as f32, qpos[q.start + 1] as f32], "row {i}");
-                assert_eq!(o[8..10], [qvel[v.start] as f32, qvel[v.start + 1] as f32], "row {i}");
+                // grip position and finger qpos, then grip and finger velocities
+                let qp: Vec<f32> = qpos[q.range()].iter().map(|&x| x as f32).collect();
+                let qv: Vec<f32> = qvel[v.range()].iter().map(|&x| x as f32).collect();
+                assert_eq!(o[0..5], qp[..], "row {i}");
+                assert_eq!(o[5..10], qv[..], "row {i}");
             } else {
                 // cube position = free-joint position, linear velocity = free-joint qvel[0..3]
                 for k in 0..3 {

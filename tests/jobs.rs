@@ -239,11 +239,22 @@ fn counterfactuals_of_collected_data_and_support_growth() {
     // picklift4 in a line: support grows.
     let pl = std::fs::read_to_string(root().join("jobs/picklift4.toml")).unwrap();
     let pl_dir = tmp.path().join("picklift4");
+    // The world model needs 1,500 steps on these 5,000 transitions: at 600 its CAI ranked the
+    // oracle's influenced cubes below chance (ROC AUC 0.28) and the calibrated threshold left 9
+    // counterfactual rows (measured 2026-12-17 with the dynamic gripper).
+    let mut section = String::new();
     let small: String = pl
         .lines()
-        .map(|l| match l.split(" = ").next().unwrap_or("") {
+        .map(|l| {
+            if l.starts_with('[') {
+                section = l.to_string();
+            }
+            (section.clone(), l)
+        })
+        .map(|(section, l)| match l.split(" = ").next().unwrap_or("") {
             "dir" => format!("dir = \"{}\"", pl_dir.display()),
             "episodes" => "episodes = 100".into(),
+            "steps" if section == "[train]" => "steps = 1500".into(),
             "steps" => "steps = 600".into(),
             "eval_every" => "eval_every = 200".into(),
             "sample" => "sample = 400".into(),

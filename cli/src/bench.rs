@@ -24,6 +24,18 @@ pub enum BenchCommand {
         #[arg(long)]
         threads: Option<usize>,
     },
+    /// Success rates of the scripted policies (expert without and with the collection noise,
+    /// uniform random) over seeded episodes, per initial placement.
+    Experts {
+        #[arg(long, value_delimiter = ',', default_value = "push2,picklift4")]
+        env: Vec<String>,
+        #[arg(long, default_value_t = 100)]
+        episodes: u64,
+        #[arg(long, default_value_t = collect::CollectConfig::default().expert_noise)]
+        expert_noise: f64,
+        #[arg(long, default_value_t = collect::CollectConfig::default().seed)]
+        seed: u64,
+    },
     /// Augmentation throughput (swap plan + materialization) and peak memory on a synthetic
     /// push2-layout table of `episodes` x 100 transitions.
     Augment {
@@ -110,6 +122,38 @@ pub(crate) fn execute(command: BenchCommand) -> Result<(), Failure> {
                 s.transitions as f64 / wall,
                 m.files.len()
             );
+            Ok(())
+        }
+        BenchCommand::Experts { env, episodes, expert_noise, seed } => {
+            use caiac_pipeline::sim::InitMode;
+            for name in env {
+                let spec = spec_by_name(&name)?;
+                let task = caiac_pipeline::sim::task_for_spec(&spec).map_err(|e| Failure::bad_input(e.to_string()))?;
+                let inits: &[InitMode] = match task.kind {
+                    caiac_pipeline::sim::TaskKind::Push => &[InitMode::Uniform],
+                    caiac_pipeline::sim::TaskKind::PickLift => &[InitMode::Line, InitMode::Independent],
+                };
+                for &init in inits {
+                    for policy in [
+                        bench::ScriptedPolicy::Expert(0.0),
+                        bench::ScriptedPolicy::Expert(expert_noise),
+                        bench::ScriptedPolicy::Random,
+                    ] {
+                        let started = std::time::Instant::now();
+                        let ok =
+                            bench::scripted_success(&spec, init, policy, episodes, seed).map_err(Failure::failed)?;
+                        let label = match policy {
+                            bench::ScriptedPolicy::Expert(s) => format!("expert (noise {s})"),
+                            bench::ScriptedPolicy::Random => "random".to_string(),
+                        };
+                        println!(
+                            "bench experts {name} {init:?}: {label}: {ok}/{episodes} successes ({:.0}%) in {:.1} s",
+                            100.0 * ok as f64 / episodes as f64,
+                            started.elapsed().as_secs_f64()
+                        );
+                    }
+                }
+            }
             Ok(())
         }
         BenchCommand::Augment { env, episodes, window, copies, dir, rows_per_file, memory_mib, copy_ceiling } => {

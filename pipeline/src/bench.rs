@@ -342,3 +342,43 @@ pub fn policy_throughput(
     let gemm_flops_per_second = 2.0 * (b * h * h) as f64 * reps as f64 / gemm.elapsed().as_secs_f64();
     Ok(PolicyBench { steps_per_second: steps as f64 / seconds, seconds, flops_per_step, gemm_flops_per_second })
 }
+
+/// Which scripted policy [`scripted_success`] runs.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ScriptedPolicy {
+    /// The task's expert with Gaussian action noise of the given standard deviation.
+    Expert(f64),
+    /// Uniform random actions.
+    Random,
+}
+
+/// Success at the final step of `episodes` seeded episodes (seeds as `collect` draws them)
+/// of `policy` on the simulator task of `spec`, started in `init`.
+pub fn scripted_success(
+    spec: &EnvSpec,
+    init: crate::sim::InitMode,
+    policy: ScriptedPolicy,
+    episodes: u64,
+    seed: u64,
+) -> Result<u64, String> {
+    use crate::sim::{self, FetchEnv, PickLiftExpert, PushExpert, RandomPolicy, TaskKind};
+    use rayon::prelude::*;
+    let task = sim::task_for_spec(spec).map_err(|e| e.to_string())?;
+    let model = sim::load_model(task.n_cubes).map_err(|e| e.to_string())?;
+    let successes = (0..episodes)
+        .into_par_iter()
+        .map_init(
+            || FetchEnv::new(&model, task).expect("the scene was built for this task"),
+            |env, i| {
+                let mut p: Box<dyn sim::Policy> = match (policy, task.kind) {
+                    (ScriptedPolicy::Random, _) => Box::new(RandomPolicy),
+                    (ScriptedPolicy::Expert(s), TaskKind::Push) => Box::new(PushExpert::with_noise(s)),
+                    (ScriptedPolicy::Expert(s), TaskKind::PickLift) => Box::new(PickLiftExpert::with_noise(s)),
+                };
+                u64::from(sim::run_episode(env, p.as_mut(), init, seed, i, |_| {}).success)
+            },
+        )
+        .sum();
+    Ok(successes)
+}

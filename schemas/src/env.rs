@@ -524,10 +524,10 @@ mod tests {
 
     #[test]
     fn simulator_slices_are_checked() {
-        let msg = invalid(|t| t.replace("qpos = [9, 16]", "qpos = [9, 17]"));
+        let msg = invalid(|t| t.replace("qpos = [12, 19]", "qpos = [12, 20]"));
         assert!(msg.contains("entities[2] (cube1).qpos"), "{msg}");
-        assert!(msg.contains("exceeds simulator.nq = 16"), "{msg}");
-        let msg = invalid(|t| t.replace("qvel = [8, 14]", "qvel = [7, 14]"));
+        assert!(msg.contains("exceeds simulator.nq = 19"), "{msg}");
+        let msg = invalid(|t| t.replace("qvel = [11, 17]", "qvel = [10, 17]"));
         assert!(msg.contains("overlaps entities[1] (cube0).qvel"), "{msg}");
     }
 

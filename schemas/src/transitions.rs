@@ -193,13 +193,11 @@ mod tests {
                 "qpos",
                 "qvel",
                 "next_qpos",
-                "next_qvel",
-                "mocap_pos",
-                "next_mocap_pos"
+                "next_qvel"
             ]
         );
         assert_eq!(TransitionsLayout::from_schema(&schema).unwrap(), layout);
-        assert_eq!(layout.sim, Some(SimDims { nq: 16, nv: 14, nmocap: 1 }));
+        assert_eq!(layout.sim, Some(SimDims { nq: 19, nv: 17, nmocap: 0 }));
         assert_eq!(layout.goal_dim, Some(6));
     }
 

@@ -4,9 +4,9 @@
 //!
 //! | index            | content                                                            |
 //! |------------------|--------------------------------------------------------------------|
-//! | `0..3`           | grip position (the mocap body `grip`, world frame, metres)         |
+//! | `0..3`           | grip position (the `grip` body's slide joints, world frame, metres) |
 //! | `3..5`           | finger joint positions (left, right)                               |
-//! | `5..8`           | grip linear velocity `(pos_after - pos_before) / ENV_DT` of the last step |
+//! | `5..8`           | grip linear velocity (the grip joints' `qvel`, world frame)        |
 //! | `8..10`          | finger joint velocities                                            |
 //! | `10+12i ..+3`    | cube `i` position (world)                                          |
 //! | `10+12i+3 ..+3`  | cube `i` Euler angles, see [`quat_to_euler`]                       |
@@ -18,39 +18,24 @@
 //!
 //! # Determinism and restore
 //!
-//! Warm-starting is disabled in the MJCF, the finger actuators have no activation state and
-//! the controls are fully overwritten by every [`FetchEnv::step`], so the next physical state
-//! is a deterministic function of `(qpos, qvel, mocap_pos, action)`, which is exactly
-//! [`SimState`]. The grip velocity in the observation is `(mocap_after - mocap_before) /
-//! ENV_DT`; `mocap_before` is part of the state, so **the observation returned by `step` is a
-//! function of (state, action) only**. The grip velocity is *not* part of [`SimState`]: right
-//! after [`FetchEnv::restore`], [`FetchEnv::observation`] reports a zero grip velocity (like
-//! right after a reset). Use restore for replay (`restore(s); step(a)`), not for reproducing
-//! the observation that was current when `s` was captured — store that observation instead.
+//! Warm-starting is disabled in the MJCF, the actuators have no activation state and the
+//! controls are fully overwritten by every [`FetchEnv::step`] from the current grip position and
+//! the action, so the next physical state is a deterministic function of `(qpos, qvel, action)`,
+//! which is exactly [`SimState`]. The observation is a function of `(qpos, qvel)` too, so after
+//! [`FetchEnv::restore`] the environment reports exactly the observation that was current when
+//! the state was captured.
 //!
-//! # Grasp assist (emulated static friction)
+//! # Physics of the gripper
 //!
-//! The gripper is a kinematic mocap body without degrees of freedom (required by the qpos
-//! layout). MuJoCo assigns mocap bodies (and therefore the fingers' tangential motion) zero
-//! velocity, and its friction is velocity-based, so a teleported finger can push but can never
-//! carry an object by friction: a pinched cube stays put while the fingers slide up (worse,
-//! their friction actively holds it still). The finger pads are therefore frictionless
-//! (`condim="1"`, normal forces only: pushing and squeezing are fully physical), and, to make
-//! pick-and-lift possible, each physics substep (between `mj_step1` and `mj_step2`, i.e. with
-//! the current contacts) the environment applies to every cube that is *pinched* — touching
-//! both finger pads while both fingers are commanded to close further than they are — an
-//! external force in the pad plane (world x/z) that drives the cube's velocity to the grip's
-//! velocity and compensates gravity, plus a damping torque, both capped by a Coulomb-like
-//! limit `mu * (squeeze force of both fingers)`. The force depends on the current state and
-//! action only, so it keeps the determinism property above. It can be switched off with
-//! [`FetchEnv::set_grasp_assist`].
+//! Nothing in the step writes forces: the grip follows its target through its position
+//! actuators, the fingers squeeze through theirs, and a pinched cube is lifted by the friction
+//! MuJoCo computes at the pad contacts (see the `scene` module).
 
 use mujoco_rs::prelude::*;
 
 use super::rng::Rng;
 use super::scene::{
-    CUBE_HALF, CUBE_MASS, ENV_DT, FINGER_HALF, FINGER_KP, FINGER_MAX, MAX_CUBES, N_SUBSTEPS, TABLE_Z, WORKSPACE_HALF,
-    cube_body_name, scene_xml,
+    CUBE_HALF, FINGER_HALF, FINGER_MAX, MAX_CUBES, N_SUBSTEPS, TABLE_Z, WORKSPACE_HALF, cube_body_name, scene_xml,
 };
 
 /// Maximum grip displacement per environment step for a unit action component (metres).
@@ -88,14 +73,12 @@ pub const AGENT_OBS_DIM: usize = 10;
 /// Per-cube part of the observation.
 pub const CUBE_OBS_DIM: usize = 12;
 
-/// Friction coefficient used by the grasp assist's force cap.
-const ASSIST_MU: f64 = 1.0;
-/// Velocity-tracking time constant of the grasp assist (s).
-const ASSIST_TAU: f64 = 0.004;
-/// Minimum commanded squeeze (`q - ctrl`, metres) for a contact to count as a pinch.
-const ASSIST_MIN_SQUEEZE: f64 = 0.001;
-/// Standard gravity (matches MuJoCo's default `gravity="0 0 -9.81"`).
-const GRAVITY: f64 = 9.81;
+/// `qpos` (and `qvel`) offset of the fingers: after the three grip joints.
+const FINGER_QPOS: usize = 3;
+/// `qpos` offset of cube 0: after the grip and finger joints.
+const CUBE_QPOS: usize = 5;
+/// `qvel` offset of cube 0.
+const CUBE_QVEL: usize = 5;
 
 /// Observation dimension for `n_cubes` cubes: `10 + 12N`.
 pub fn obs_dim(n_cubes: usize) -> usize {
@@ -197,12 +180,10 @@ pub enum InitMode {
 /// Full restorable simulator state (see the module docs for what it determines).
 #[derive(Debug, Clone, PartialEq)]
 pub struct SimState {
-    /// Generalized positions (`nq = 2 + 7N`).
+    /// Generalized positions (`nq = 5 + 7N`).
     pub qpos: Vec<f64>,
-    /// Generalized velocities (`nv = 2 + 6N`).
+    /// Generalized velocities (`nv = 5 + 6N`).
     pub qvel: Vec<f64>,
-    /// Grip (mocap) position.
-    pub mocap_pos: [f64; 3],
 }
 
 /// Goal-conditioned Fetch-like cube environment over a borrowed, shared [`MjModel`].
@@ -211,13 +192,7 @@ pub struct FetchEnv<'m> {
     data: MjData<&'m MjModel>,
     task: TaskSpec,
     n_cubes: usize,
-    mocap_id: usize,
-    finger_geoms: [usize; 2],
-    cube_geoms: Vec<usize>,
-    cube_bodies: Vec<usize>,
     goal: Vec<f64>,
-    grip_vel: [f64; 3],
-    grasp_assist: bool,
     steps: usize,
 }
 
@@ -229,54 +204,34 @@ impl<'m> FetchEnv<'m> {
             return Err(SimError::Layout(format!("n_cubes={n} outside 1..={MAX_CUBES}")));
         }
         let (nq, nv) = (model.nq() as usize, model.nv() as usize);
-        if nq != 2 + 7 * n || nv != 2 + 6 * n {
+        if nq != CUBE_QPOS + 7 * n || nv != CUBE_QVEL + 6 * n || model.nu() != 5 {
             return Err(SimError::Layout(format!(
-                "nq={nq}, nv={nv}; expected {} and {} for {n} cubes",
-                2 + 7 * n,
-                2 + 6 * n
+                "nq={nq}, nv={nv}, nu={}; expected {}, {} and 5 for {n} cubes",
+                model.nu(),
+                CUBE_QPOS + 7 * n,
+                CUBE_QVEL + 6 * n
             )));
         }
         let id = |ty: MjtObjBase, name: &str| {
             model.name_to_id(ty, name).ok_or_else(|| SimError::Layout(format!("missing {ty:?} '{name}'")))
         };
-        let grip = id(MjtObjBase::mjOBJ_BODY, "grip")?;
-        let mocap_id = usize::try_from(model.body_mocapid()[grip])
-            .map_err(|_| SimError::Layout("body 'grip' is not a mocap body".into()))?;
-        let finger_geoms = [id(MjtObjBase::mjOBJ_GEOM, "finger_l")?, id(MjtObjBase::mjOBJ_GEOM, "finger_r")?];
         let qposadr = model.jnt_qposadr();
-        for (k, name) in ["finger_l", "finger_r"].into_iter().enumerate() {
+        for (k, name) in ["grip_x", "grip_y", "grip_z", "finger_l", "finger_r"].into_iter().enumerate() {
             let j = id(MjtObjBase::mjOBJ_JOINT, name)?;
             if qposadr[j] as usize != k {
                 return Err(SimError::Layout(format!("joint {name} at qpos {}", qposadr[j])));
             }
         }
-        let mut cube_geoms = Vec::with_capacity(n);
-        let mut cube_bodies = Vec::with_capacity(n);
         for i in 0..n {
             let name = cube_body_name(i);
             let j = id(MjtObjBase::mjOBJ_JOINT, &name)?;
-            if qposadr[j] as usize != 2 + 7 * i {
+            if qposadr[j] as usize != CUBE_QPOS + 7 * i {
                 return Err(SimError::Layout(format!("joint {name} at qpos {}", qposadr[j])));
             }
-            cube_geoms.push(id(MjtObjBase::mjOBJ_GEOM, &name)?);
-            cube_bodies.push(id(MjtObjBase::mjOBJ_BODY, &name)?);
         }
         let mut data = MjData::new(model);
         data.forward();
-        Ok(Self {
-            model,
-            data,
-            task,
-            n_cubes: n,
-            mocap_id,
-            finger_geoms,
-            cube_geoms,
-            cube_bodies,
-            goal: vec![0.0; 3 * n],
-            grip_vel: [0.0; 3],
-            grasp_assist: true,
-            steps: 0,
-        })
+        Ok(Self { model, data, task, n_cubes: n, goal: vec![0.0; 3 * n], steps: 0 })
     }
 
     /// The model this environment simulates.
@@ -309,11 +264,6 @@ impl<'m> FetchEnv<'m> {
         self.steps
     }
 
-    /// Enable or disable the grasp assist (see module docs). Enabled by default.
-    pub fn set_grasp_assist(&mut self, enabled: bool) {
-        self.grasp_assist = enabled;
-    }
-
     /// Reset to a new episode drawn from `rng`; returns `(observation, desired_goal)`.
     pub fn reset(&mut self, rng: &mut Rng, init: InitMode) -> (Vec<f32>, Vec<f32>) {
         let cubes = sample_cube_xy(rng, self.n_cubes, init);
@@ -335,31 +285,33 @@ impl<'m> FetchEnv<'m> {
         self.data.reset();
         {
             let qpos = self.data.qpos_mut();
-            qpos[0] = 0.0;
-            qpos[1] = 0.0;
+            qpos[..FINGER_QPOS].copy_from_slice(&GRIP_HOME);
+            qpos[FINGER_QPOS] = 0.0;
+            qpos[FINGER_QPOS + 1] = 0.0;
             for (i, c) in cubes.iter().enumerate() {
-                let a = 2 + 7 * i;
+                let a = CUBE_QPOS + 7 * i;
                 qpos[a..a + 7].copy_from_slice(&[c[0], c[1], TABLE_Z + CUBE_HALF, 1.0, 0.0, 0.0, 0.0]);
             }
         }
         self.data.qvel_mut().fill(0.0);
         self.data.ctrl_mut().fill(0.0);
-        self.data.mocap_pos_mut()[self.mocap_id] = GRIP_HOME;
         self.data.forward();
-        self.grip_vel = [0.0; 3];
         self.steps = 0;
         (self.observation(), self.desired_goal())
     }
 
     /// Apply `action` (clipped to `[-1, 1]`) for one environment step; returns the observation.
     ///
-    /// `action[0..3]` moves the grip target by up to [`ACTION_SCALE`] per axis (clamped to the
-    /// allowed grip box); the mocap body moves linearly towards it over the substeps.
+    /// `action[0..3]` moves the grip target by up to [`ACTION_SCALE`] per axis from the grip's
+    /// current position (clamped to the allowed grip box); the grip actuators' setpoint moves
+    /// linearly from the current position to the target over the substeps and the grip follows
+    /// it physically (it lags a little behind a fast setpoint and is stopped by what it pushes).
     /// `action[3]` is the finger command: `-1` closed, `+1` fully open ([`FINGER_MAX`]),
     /// ignored (closed) for tasks with [`TaskSpec::fingers_locked_closed`].
     pub fn step(&mut self, action: [f32; 4]) -> Vec<f32> {
         let a = clip_action(action).map(f64::from);
-        let start = self.data.mocap_pos()[self.mocap_id];
+        let qpos = self.data.qpos();
+        let start = [qpos[0], qpos[1], qpos[2]];
         let lim = WORKSPACE_HALF + GRIP_XY_MARGIN;
         let target = [
             (start[0] + ACTION_SCALE * a[0]).clamp(-lim, lim),
@@ -368,88 +320,18 @@ impl<'m> FetchEnv<'m> {
         ];
         let finger_cmd = if self.task.fingers_locked_closed() { -1.0 } else { a[3] };
         let finger_target = 0.5 * (finger_cmd + 1.0) * FINGER_MAX;
-        self.data.ctrl_mut()[0] = finger_target;
-        self.data.ctrl_mut()[1] = finger_target;
-        let grip_vel = std::array::from_fn(|k| (target[k] - start[k]) / ENV_DT);
-
         for s in 1..=N_SUBSTEPS {
             let f = s as f64 / N_SUBSTEPS as f64;
-            self.data.mocap_pos_mut()[self.mocap_id] = std::array::from_fn(|k| start[k] + f * (target[k] - start[k]));
-            if self.grasp_assist {
-                self.data.step1();
-                self.apply_grasp_assist(&grip_vel, finger_target);
-                self.data.step2();
-            } else {
-                self.data.step();
+            let ctrl = self.data.ctrl_mut();
+            for k in 0..3 {
+                ctrl[k] = start[k] + f * (target[k] - start[k]);
             }
+            ctrl[3] = finger_target;
+            ctrl[4] = finger_target;
+            self.data.step();
         }
-        self.grip_vel = grip_vel;
         self.steps += 1;
         self.observation()
-    }
-
-    /// Write the grasp-assist external forces for the current substep (see module docs).
-    fn apply_grasp_assist(&mut self, grip_vel: &[f64; 3], finger_target: f64) {
-        let qpos = self.data.qpos();
-        let squeeze = [qpos[0] - finger_target, qpos[1] - finger_target];
-        let squeezing = squeeze.iter().all(|&s| s > ASSIST_MIN_SQUEEZE);
-        let mut pinched = [false; MAX_CUBES];
-        if squeezing {
-            let mut touch = [[false; 2]; MAX_CUBES];
-            for c in self.data.contact() {
-                let (g1, g2) = (c.geom[0] as usize, c.geom[1] as usize);
-                for (f, &fg) in self.finger_geoms.iter().enumerate() {
-                    let other = if g1 == fg {
-                        g2
-                    } else if g2 == fg {
-                        g1
-                    } else {
-                        continue;
-                    };
-                    if let Some(i) = self.cube_geoms.iter().position(|&cg| cg == other) {
-                        touch[i][f] = true;
-                    }
-                }
-            }
-            for i in 0..self.n_cubes {
-                pinched[i] = touch[i][0] && touch[i][1];
-            }
-        }
-        let f_max = ASSIST_MU * FINGER_KP * (squeeze[0].max(0.0) + squeeze[1].max(0.0));
-        let inertia = CUBE_MASS * (2.0 * CUBE_HALF).powi(2) / 6.0;
-        let mut wrenches = [[0.0f64; 6]; MAX_CUBES];
-        for i in 0..self.n_cubes {
-            if !pinched[i] {
-                continue;
-            }
-            let v = &self.data.qvel()[2 + 6 * i..2 + 6 * i + 6];
-            // Force in the pad plane (world x and z); y is handled by the contact normals.
-            let mut fx = CUBE_MASS * (grip_vel[0] - v[0]) / ASSIST_TAU;
-            let mut fz = CUBE_MASS * ((grip_vel[2] - v[2]) / ASSIST_TAU + GRAVITY);
-            let norm = (fx * fx + fz * fz).sqrt();
-            if norm > f_max {
-                fx *= f_max / norm;
-                fz *= f_max / norm;
-            }
-            // Damping torque towards the (non-rotating) grip; body-frame ω rotated to world.
-            let xmat = self.data.xmat()[self.cube_bodies[i]];
-            let w = [
-                xmat[0] * v[3] + xmat[1] * v[4] + xmat[2] * v[5],
-                xmat[3] * v[3] + xmat[4] * v[4] + xmat[5] * v[5],
-                xmat[6] * v[3] + xmat[7] * v[4] + xmat[8] * v[5],
-            ];
-            let t_max = f_max * CUBE_HALF;
-            let mut t = w.map(|wk| -inertia * wk / ASSIST_TAU);
-            let tn = (t[0] * t[0] + t[1] * t[1] + t[2] * t[2]).sqrt();
-            if tn > t_max {
-                t = t.map(|tk| tk * t_max / tn);
-            }
-            wrenches[i] = [fx, 0.0, fz, t[0], t[1], t[2]];
-        }
-        let xfrc = self.data.xfrc_applied_mut();
-        for i in 0..self.n_cubes {
-            xfrc[self.cube_bodies[i]] = wrenches[i];
-        }
     }
 
     /// Current observation (see module docs for the layout).
@@ -464,25 +346,14 @@ impl<'m> FetchEnv<'m> {
         assert_eq!(out.len(), self.obs_dim(), "observation buffer length");
         let qpos = self.data.qpos();
         let qvel = self.data.qvel();
-        let grip = self.data.mocap_pos()[self.mocap_id];
-        let agent = [
-            grip[0],
-            grip[1],
-            grip[2],
-            qpos[0],
-            qpos[1],
-            self.grip_vel[0],
-            self.grip_vel[1],
-            self.grip_vel[2],
-            qvel[0],
-            qvel[1],
-        ];
-        for (o, v) in out[..AGENT_OBS_DIM].iter_mut().zip(agent) {
+        // Grip position and fingers, then grip velocity and finger velocities.
+        let agent = qpos[..CUBE_QPOS].iter().chain(&qvel[..CUBE_QVEL]);
+        for (o, &v) in out[..AGENT_OBS_DIM].iter_mut().zip(agent) {
             *o = v as f32;
         }
         for i in 0..self.n_cubes {
-            let p = &qpos[2 + 7 * i..2 + 7 * i + 7];
-            let v = &qvel[2 + 6 * i..2 + 6 * i + 6];
+            let p = &qpos[CUBE_QPOS + 7 * i..CUBE_QPOS + 7 * i + 7];
+            let v = &qvel[CUBE_QVEL + 6 * i..CUBE_QVEL + 6 * i + 6];
             let e = quat_to_euler([p[3], p[4], p[5], p[6]]);
             let o = &mut out[AGENT_OBS_DIM + CUBE_OBS_DIM * i..AGENT_OBS_DIM + CUBE_OBS_DIM * (i + 1)];
             let vals = [p[0], p[1], p[2], e[0], e[1], e[2], v[0], v[1], v[2], v[3], v[4], v[5]];
@@ -495,7 +366,9 @@ impl<'m> FetchEnv<'m> {
     /// Concatenated cube positions (`3N`).
     pub fn achieved_goal(&self) -> Vec<f32> {
         let qpos = self.data.qpos();
-        (0..self.n_cubes).flat_map(|i| qpos[2 + 7 * i..2 + 7 * i + 3].iter().map(|&v| v as f32)).collect()
+        (0..self.n_cubes)
+            .flat_map(|i| qpos[CUBE_QPOS + 7 * i..CUBE_QPOS + 7 * i + 3].iter().map(|&v| v as f32))
+            .collect()
     }
 
     /// Desired goal of the current episode (`3N`).
@@ -507,7 +380,7 @@ impl<'m> FetchEnv<'m> {
     pub fn is_success(&self) -> bool {
         let qpos = self.data.qpos();
         (0..self.n_cubes).all(|i| {
-            let p = &qpos[2 + 7 * i..2 + 7 * i + 3];
+            let p = &qpos[CUBE_QPOS + 7 * i..CUBE_QPOS + 7 * i + 3];
             let g = &self.goal[3 * i..3 * i + 3];
             dist3(p, g) < SUCCESS_THRESHOLD
         })
@@ -520,15 +393,10 @@ impl<'m> FetchEnv<'m> {
 
     /// Snapshot of the restorable state.
     pub fn state(&self) -> SimState {
-        SimState {
-            qpos: self.data.qpos().to_vec(),
-            qvel: self.data.qvel().to_vec(),
-            mocap_pos: self.data.mocap_pos()[self.mocap_id],
-        }
+        SimState { qpos: self.data.qpos().to_vec(), qvel: self.data.qvel().to_vec() }
     }
 
-    /// Restore a state captured by [`FetchEnv::state`] (goal and step counter are untouched;
-    /// the reported grip velocity becomes zero until the next step, see module docs).
+    /// Restore a state captured by [`FetchEnv::state`] (goal and step counter are untouched).
     ///
     /// # Panics
     /// If the state's vector lengths do not match the model.
@@ -537,11 +405,8 @@ impl<'m> FetchEnv<'m> {
         assert_eq!(state.qvel.len(), self.data.qvel().len(), "qvel length");
         self.data.qpos_mut().copy_from_slice(&state.qpos);
         self.data.qvel_mut().copy_from_slice(&state.qvel);
-        self.data.mocap_pos_mut()[self.mocap_id] = state.mocap_pos;
-        self.data.xfrc_applied_mut().iter_mut().for_each(|w| *w = [0.0; 6]);
         self.data.qacc_warmstart_mut().fill(0.0);
         self.data.forward();
-        self.grip_vel = [0.0; 3];
     }
 
     /// Set the desired goal (`3N` values), e.g. when replaying a recorded episode.

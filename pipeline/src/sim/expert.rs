@@ -39,6 +39,10 @@ impl ObsView<'_> {
         let o = AGENT_OBS_DIM + CUBE_OBS_DIM * i;
         [self.0[o], self.0[o + 1], self.0[o + 2]].map(f64::from)
     }
+    /// Yaw (rotation about world z, the third Euler angle) of cube `i`.
+    pub fn cube_yaw(&self, i: usize) -> f64 {
+        f64::from(self.0[AGENT_OBS_DIM + CUBE_OBS_DIM * i + 5])
+    }
 }
 
 fn goal_of(goal: &[f32], i: usize) -> [f64; 3] {
@@ -72,6 +76,22 @@ const PUSH_Z: f64 = TABLE_Z + CUBE_HALF;
 const SAFE_Z: f64 = TABLE_Z + 2.0 * CUBE_HALF + FINGER_HALF[2] + 0.02;
 /// Distance from the cube centre to the grip centre when the paddle touches the cube.
 const PUSH_OFFSET: f64 = CUBE_HALF + FINGER_HALF[0] + 0.006;
+/// Half-extents (x, y) of the closed fingers' footprint: one pad's length, two pads' thickness.
+const PADS_HALF: [f64; 2] = [FINGER_HALF[0], 2.0 * FINGER_HALF[1]];
+/// Gap left between the pads and the cube when the grip descends behind it.
+const DESCEND_GAP: f64 = 0.006;
+
+/// Distance behind the centre of a cube with yaw `yaw`, along the push direction `d`, at which
+/// the closed fingers' footprint clears the cube by [`DESCEND_GAP`]: where the ray from the cube
+/// centre along `-d` leaves the sum of the two footprints (the cube's as its world-aligned
+/// bounding box). For a push along an axis this is [`PUSH_OFFSET`]; for a diagonal one it is
+/// longer, and a grip descending any closer lands on the cube's corner, which stops it (it is a
+/// physical body) instead of letting it push.
+fn descend_offset(d: [f64; 2], yaw: f64) -> f64 {
+    let cube = CUBE_HALF * (yaw.cos().abs() + yaw.sin().abs());
+    let exit = |k: usize| if d[k].abs() > 1e-9 { (cube + PADS_HALF[k]) / d[k].abs() } else { f64::INFINITY };
+    exit(0).min(exit(1)) + DESCEND_GAP
+}
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum PushPhase {
@@ -84,8 +104,10 @@ enum PushPhase {
 /// Scripted push expert (fingers closed).
 ///
 /// Cubes are handled in index order; a cube is done when it is within `done_tol` of its goal.
-/// For the current cube it rises to a safe height, flies to the point behind the cube on the
-/// goal→cube ray, descends to cube height and pushes, re-aiming every step with the
+/// For the current cube it rises to a safe height, flies to a point behind the cube on the
+/// goal→cube ray where the fingers clear the cube (`descend_offset`), descends to cube height
+/// and pushes,
+/// re-aiming every step with the
 /// current cube position and slowing down near the goal. If the cube slides off the push
 /// line it goes back to the approach phase.
 #[derive(Debug, Clone)]
@@ -132,16 +154,15 @@ impl PushExpert {
         let g = goal_of(goal, i);
         let dist = xy_dist(cube, g);
         let d = [(g[0] - cube[0]) / dist, (g[1] - cube[1]) / dist];
-        let behind = [cube[0] - d[0] * PUSH_OFFSET, cube[1] - d[1] * PUSH_OFFSET, PUSH_Z];
+        let back = descend_offset(d, o.cube_yaw(i));
+        let behind = [cube[0] - d[0] * back, cube[1] - d[1] * back, PUSH_Z];
 
         // Geometry of the grip relative to the cube and push direction.
         let rel = [cube[0] - grip[0], cube[1] - grip[1]];
         let along = rel[0] * d[0] + rel[1] * d[1];
         let lateral = (rel[0] * d[1] - rel[1] * d[0]).abs();
 
-        if self.phase == PushPhase::Push
-            && (lateral > 0.012 || !(0.5 * PUSH_OFFSET..=PUSH_OFFSET + 0.03).contains(&along))
-        {
+        if self.phase == PushPhase::Push && (lateral > 0.012 || !(0.5 * PUSH_OFFSET..=back + 0.01).contains(&along)) {
             self.phase = PushPhase::Approach;
         }
         if self.phase == PushPhase::Approach {

@@ -3,7 +3,7 @@
 //! without noise, and measure per entity how far the simulated state ends up from the
 //! recorded one.
 //!
-//! The simulator is deterministic in `(qpos, qvel, mocap_pos, action)` (see [`super::env`]),
+//! The simulator is deterministic in `(qpos, qvel, action)` (see [`super::env`]),
 //! so a window of real transitions replays with error exactly 0, and a counterfactual window
 //! replays with error 0 exactly when the simulator, started from its first state and given its
 //! actions, arrives at its states. A donor cube swapped into a place where it rests replays

@@ -1,9 +1,14 @@
 //! MJCF generation for the `fetch_cubes` scene.
 //!
 //! The scene is a table whose top surface is at [`TABLE_Z`], `N` free 5 cm cubes and a
-//! Fetch-like parallel gripper. The gripper is a kinematic mocap body `grip` carrying two
-//! finger bodies (`finger_l`, `finger_r`), each on a slide joint along the world y axis and
-//! driven by a position actuator.
+//! Fetch-like parallel gripper. The gripper is a dynamic body `grip` on three slide joints
+//! (world x, y, z), each driven by a stiff, critically damped position actuator: the
+//! "equivalently stiff actuated slide joints" way of driving an end effector the way
+//! Gymnasium-Robotics Fetch does with its mocap weld, but with the grip's position and velocity
+//! in `qpos`/`qvel`. It carries two finger bodies (`finger_l`, `finger_r`), each on a slide joint
+//! along the world y axis and driven by a position actuator. The grip and the fingers are
+//! gravity-compensated (`gravcomp="1"`, a passive force of the model, like a real arm's
+//! gravity compensation), so a lifted cube's weight is the only load the z actuator carries.
 //!
 //! # Layout guarantees
 //!
@@ -12,19 +17,24 @@
 //!
 //! | range                      | content                                   |
 //! |----------------------------|-------------------------------------------|
-//! | `qpos[0..2]`               | finger slide joints (left, right), metres |
-//! | `qpos[2+7i .. 2+7i+7]`     | cube `i` free joint: pos (3), quat wxyz (4) |
-//! | `qvel[0..2]`               | finger slide velocities                   |
-//! | `qvel[2+6i .. 2+6i+6]`     | cube `i`: linear vel (world), angular vel (body frame) |
+//! | `qpos[0..3]`               | grip slide joints: the grip's world position (x, y, z), metres |
+//! | `qpos[3..5]`               | finger slide joints (left, right), metres |
+//! | `qpos[5+7i .. 5+7i+7]`     | cube `i` free joint: pos (3), quat wxyz (4) |
+//! | `qvel[0..3]`               | grip linear velocity (world)              |
+//! | `qvel[3..5]`               | finger slide velocities                   |
+//! | `qvel[5+6i .. 5+6i+6]`     | cube `i`: linear vel (world), angular vel (body frame) |
 //!
-//! so `nq = 2 + 7N` and `nv = 2 + 6N` (checked by the environment at construction).
+//! so `nq = 5 + 7N` and `nv = 5 + 6N` (checked by the environment at construction), and the
+//! actuators (`ctrl`) are grip x, y, z, then finger left, right. The grip body sits at the home
+//! height with `grip_z`'s `ref` at that height, so every grip joint's `qpos` is the grip's world
+//! coordinate. The grip actuators' force is limited to [`GRIP_FORCE_MAX`], as a real arm's is.
 //!
 //! Finger coordinate `q` is the distance of the finger's inner face from the gripper's
 //! centre plane (`y = grip.y`): `q = 0` is fully closed, [`FINGER_MAX`] fully open.
 //!
-//! The finger pads are frictionless (`condim="1"`, `priority="1"`); tangential grip forces on a
-//! pinched cube come from the environment's grasp assist (see `env` module docs) because a
-//! mocap body has no velocity for MuJoCo's friction to act on.
+//! The finger pads have friction (`friction="1 0.005 0.0001"`, `condim="4"`: sliding and
+//! torsional): a pinched cube is carried by the contact forces MuJoCo computes between it and the
+//! pads, nothing else. No code writes external forces into the simulation.
 
 use std::fmt::Write as _;
 
@@ -50,8 +60,24 @@ pub const ENV_DT: f64 = TIMESTEP * N_SUBSTEPS as f64;
 pub const FINGER_MAX: f64 = 0.04;
 /// Finger pad half-sizes (x, y, z) in metres. The y half-size is the half-thickness.
 pub const FINGER_HALF: [f64; 3] = [0.015, 0.005, 0.02];
-/// Position-actuator stiffness of each finger (N/m).
+/// Position-actuator stiffness of each finger (N/m): the squeeze on a 5 cm cube is about
+/// `FINGER_KP * CUBE_HALF` = 7.5 N per pad, which friction 1 turns into 15 N of grip against the
+/// cube's 1 N weight.
 pub const FINGER_KP: f64 = 300.0;
+/// Mass of the grip body without its fingers (kg).
+pub const GRIP_MASS: f64 = 0.5;
+/// Mass of each finger (kg).
+pub const FINGER_MASS: f64 = 0.05;
+/// Position-actuator stiffness of each grip axis (N/m): a lifted cube's weight (1 N) moves the
+/// grip by 0.05 mm.
+pub const GRIP_KP: f64 = 20000.0;
+/// Damping of each grip axis's actuator (N s/m): critical damping `2 sqrt(kp m)` for the moving
+/// mass (grip and fingers, 0.6 kg), so the grip follows its target without overshoot.
+pub const GRIP_KV: f64 = 220.0;
+/// Largest force each grip actuator exerts (N), as a real arm's is limited: a grip blocked by
+/// a cube presses on it with at most this, instead of the spring's `GRIP_KP` times the setpoint
+/// error (1000 N for a full 5 cm step), which launched cubes.
+pub const GRIP_FORCE_MAX: f64 = 50.0;
 
 /// Largest supported number of cubes.
 pub const MAX_CUBES: usize = 8;
@@ -69,14 +95,14 @@ impl SceneConfig {
         Self { n_cubes }
     }
 
-    /// Number of position coordinates `nq = 2 + 7N`.
+    /// Number of position coordinates `nq = 5 + 7N`.
     pub fn nq(&self) -> usize {
-        2 + 7 * self.n_cubes
+        5 + 7 * self.n_cubes
     }
 
-    /// Number of velocity coordinates `nv = 2 + 6N`.
+    /// Number of velocity coordinates `nv = 5 + 6N`.
     pub fn nv(&self) -> usize {
-        2 + 6 * self.n_cubes
+        5 + 6 * self.n_cubes
     }
 
     /// The MJCF document for this configuration (see [`scene_xml`]).
@@ -122,15 +148,19 @@ pub fn scene_xml(n_cubes: usize) -> String {
     <geom name="rim_nx" type="box" pos="-0.52 0 {rim_z}" size="0.02 0.54 {RIM_HALF}" rgba="0.6 0.45 0.3 0.2"/>
     <geom name="rim_py" type="box" pos="0 0.52 {rim_z}" size="0.5 0.02 {RIM_HALF}" rgba="0.6 0.45 0.3 0.2"/>
     <geom name="rim_ny" type="box" pos="0 -0.52 {rim_z}" size="0.5 0.02 {RIM_HALF}" rgba="0.6 0.45 0.3 0.2"/>
-    <body name="grip" mocap="true" pos="0 0 {grip_z}">
+    <body name="grip" pos="0 0 {grip_z}" gravcomp="1">
+      <joint name="grip_x" type="slide" axis="1 0 0"/>
+      <joint name="grip_y" type="slide" axis="0 1 0"/>
+      <joint name="grip_z" type="slide" axis="0 0 1" ref="{grip_z}"/>
+      <inertial pos="0 0 0" mass="{GRIP_MASS}" diaginertia="0.001 0.001 0.001"/>
       <geom name="palm" type="box" size="0.02 0.06 0.005" pos="0 0 {palm_z}" contype="0" conaffinity="0" rgba="0.3 0.3 0.3 0.5"/>
-      <body name="finger_l">
+      <body name="finger_l" gravcomp="1">
         <joint name="finger_l" type="slide" axis="0 1 0" range="0 {FINGER_MAX}" damping="8" armature="0.001"/>
-        <geom name="finger_l" type="box" size="{fx} {fy} {fz}" pos="0 {fy} 0" mass="0.05" condim="1" priority="1" rgba="0.2 0.2 0.8 1"/>
+        <geom name="finger_l" type="box" size="{fx} {fy} {fz}" pos="0 {fy} 0" mass="{FINGER_MASS}" condim="4" friction="1 0.005 0.0001" rgba="0.2 0.2 0.8 1"/>
       </body>
-      <body name="finger_r">
+      <body name="finger_r" gravcomp="1">
         <joint name="finger_r" type="slide" axis="0 -1 0" range="0 {FINGER_MAX}" damping="8" armature="0.001"/>
-        <geom name="finger_r" type="box" size="{fx} {fy} {fz}" pos="0 -{fy} 0" mass="0.05" condim="1" priority="1" rgba="0.2 0.2 0.8 1"/>
+        <geom name="finger_r" type="box" size="{fx} {fy} {fz}" pos="0 -{fy} 0" mass="{FINGER_MASS}" condim="4" friction="1 0.005 0.0001" rgba="0.2 0.2 0.8 1"/>
       </body>
     </body>
 "#,
@@ -158,6 +188,9 @@ pub fn scene_xml(n_cubes: usize) -> String {
     <exclude body1="finger_l" body2="finger_r"/>
   </contact>
   <actuator>
+    <position name="grip_x" joint="grip_x" kp="{GRIP_KP}" kv="{GRIP_KV}" forcerange="-{GRIP_FORCE_MAX} {GRIP_FORCE_MAX}"/>
+    <position name="grip_y" joint="grip_y" kp="{GRIP_KP}" kv="{GRIP_KV}" forcerange="-{GRIP_FORCE_MAX} {GRIP_FORCE_MAX}"/>
+    <position name="grip_z" joint="grip_z" kp="{GRIP_KP}" kv="{GRIP_KV}" forcerange="-{GRIP_FORCE_MAX} {GRIP_FORCE_MAX}"/>
     <position name="finger_l" joint="finger_l" kp="{FINGER_KP}" ctrlrange="0 {FINGER_MAX}"/>
     <position name="finger_r" joint="finger_r" kp="{FINGER_KP}" ctrlrange="0 {FINGER_MAX}"/>
   </actuator>

@@ -1,6 +1,6 @@
 //! Which simulator task an env spec describes, checked against the scene's layout.
 
-use super::{TaskSpec, obs_dim};
+use super::{SceneConfig, TaskSpec, obs_dim};
 use caiac_schemas::EnvSpec;
 
 /// An env spec that does not describe a task of our MuJoCo scene (the user's to fix).
@@ -34,16 +34,17 @@ pub fn task_for_spec(spec: &EnvSpec) -> Result<TaskSpec, SpecError> {
     if let Some(len) = spec.episode_length {
         task.max_steps = len;
     }
-    if sim.nq != 2 + 7 * n_cubes || sim.nv != 2 + 6 * n_cubes || sim.nmocap != 1 || spec.obs_dim != obs_dim(n_cubes) {
+    let scene = SceneConfig::new(n_cubes);
+    if sim.nq != scene.nq() || sim.nv != scene.nv() || sim.nmocap != 0 || spec.obs_dim != obs_dim(n_cubes) {
         return Err(SpecError(format!(
-            "env spec `{}`: simulator.nq/nv/nmocap/obs_dim ({}, {}, {}, {}) do not match the fetch_cubes scene with {n_cubes} cubes ({}, {}, 1, {})",
+            "env spec `{}`: simulator.nq/nv/nmocap/obs_dim ({}, {}, {}, {}) do not match the fetch_cubes scene with {n_cubes} cubes ({}, {}, 0, {}); the scene's gripper has been a dynamic body on slide joints (no mocap body) since 2026-12-17, so a spec written for the old mocap gripper needs its `simulator` and agent `qpos`/`qvel` slices updated (see schemas/envs/push2.toml)",
             spec.name,
             sim.nq,
             sim.nv,
             sim.nmocap,
             spec.obs_dim,
-            2 + 7 * n_cubes,
-            2 + 6 * n_cubes,
+            scene.nq(),
+            scene.nv(),
             obs_dim(n_cubes)
         )));
     }

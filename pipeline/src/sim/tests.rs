@@ -12,8 +12,9 @@ fn env_for(model: &mujoco_rs::prelude::MjModel, task: TaskSpec) -> FetchEnv<'_> 
 fn layout_and_dimensions() {
     for n in [2, 4] {
         let model = load_model(n).unwrap();
-        assert_eq!(model.nq() as usize, 2 + 7 * n);
-        assert_eq!(model.nv() as usize, 2 + 6 * n);
+        assert_eq!(model.nq() as usize, 5 + 7 * n);
+        assert_eq!(model.nv() as usize, 5 + 6 * n);
+        assert_eq!(model.nmocap(), 0, "no mocap body: the grip is dynamic");
         let mut env = env_for(&model, TaskSpec::push().with_cubes(n));
         let (obs, goal) = env.reset(&mut Rng::seed_from_u64(1), InitMode::Uniform);
         assert_eq!(obs.len(), 10 + 12 * n);
@@ -25,7 +26,7 @@ fn layout_and_dimensions() {
         for i in 0..n {
             for k in 0..3 {
                 assert_eq!(obs[10 + 12 * i + k], ag[3 * i + k]);
-                assert_eq!(obs[10 + 12 * i + k] as f64, env.data().qpos()[2 + 7 * i + k] as f32 as f64);
+                assert_eq!(obs[10 + 12 * i + k] as f64, env.data().qpos()[5 + 7 * i + k] as f32 as f64);
             }
         }
     }
@@ -180,14 +181,22 @@ fn action_clipping_and_grip_bounds() {
     let mut env = env_for(&model, TaskSpec::push());
     let (obs0, _) = env.reset(&mut Rng::seed_from_u64(2), InitMode::Uniform);
     let obs = env.step([10.0, 0.0, 0.0, 0.0]);
-    assert!((obs[0] - obs0[0] - 0.05).abs() < 1e-6, "clipped to 5 cm");
-    assert!((obs[5] - 0.05 / 0.04).abs() < 1e-4, "grip velocity");
+    let moved = obs[0] - obs0[0];
+    // The setpoint moves 5 cm (the clipped action); the grip follows it with a lag.
+    assert!((0.03..=0.05).contains(&moved), "clipped to 5 cm of setpoint: moved {moved}");
+    assert!(obs[5] > 1.0 && obs[6].abs() < 1e-6, "grip velocity {:?}", &obs[5..8]);
+    // A zero action holds the setpoint where the grip is: the force-limited actuators brake it
+    // within a step and it settles in the next.
+    let obs = env.step([0.0, 0.0, 0.0, 0.0]);
+    assert!(obs[5..8].iter().all(|v| v.abs() < 0.15), "a zero action brakes the grip: {:?}", &obs[5..8]);
+    let obs = env.step([0.0, 0.0, 0.0, 0.0]);
+    assert!(obs[5..8].iter().all(|v| v.abs() < 0.02), "and stops it: {:?}", &obs[5..8]);
     for _ in 0..30 {
         env.step([0.0, 0.0, -1.0, 1.0]);
     }
     let obs = env.step([0.0, 0.0, -1.0, 1.0]);
-    assert!((obs[2] as f64 - GRIP_Z_MIN).abs() < 1e-6, "grip clamped above table");
-    assert_eq!(obs[5..8], [0.0, 0.0, 0.0]);
+    assert!((obs[2] as f64 - GRIP_Z_MIN).abs() < 1e-4, "grip clamped above table: {}", obs[2]);
+    assert!(obs[5..8].iter().all(|v| v.abs() < 1e-3), "at rest: {:?}", &obs[5..8]);
     // Push keeps the fingers closed whatever the command.
     assert!(obs[3].abs() < 1e-3 && obs[4].abs() < 1e-3);
 }
@@ -237,12 +246,18 @@ fn picklift_expert_lifts_without_disturbing_others() {
 }
 
 #[test]
-fn grasp_assist_off_cannot_lift() {
-    // Documents why the assist exists: a kinematic gripper cannot carry by friction alone.
+fn pinched_cube_lifts_by_friction_alone() {
+    // No code writes forces: the expert's grasp carries the cube by the pads' friction.
     let model = load_model(4).unwrap();
     let mut env = env_for(&model, TaskSpec::picklift());
-    env.set_grasp_assist(false);
     let mut expert = PickLiftExpert::default();
     run_episode(&mut env, &mut expert, InitMode::Line, 8, 0, |_| {});
-    assert!(env.achieved_goal()[2] < (TABLE_Z + 0.05) as f32);
+    let target = lift_target(&env.desired_goal());
+    assert!(env.achieved_goal()[3 * target + 2] > (TABLE_Z + 0.09) as f32, "lifted: {:?}", env.achieved_goal());
+    assert!(env.data().xfrc_applied().iter().all(|w| w.iter().all(|&f| f == 0.0)), "no external forces");
+    // Opening the fingers drops it.
+    for _ in 0..15 {
+        env.step([0.0, 0.0, 0.0, 1.0]);
+    }
+    assert!(env.achieved_goal()[3 * target + 2] < (TABLE_Z + CUBE_HALF + 0.01) as f32, "dropped when released");
 }

@@ -144,8 +144,6 @@ fn collect_episode(env: &mut FetchEnv<'_>, spec: &EnvSpec, cfg: &CollectConfig, 
         ep.qvel.extend_from_slice(&tr.state.qvel);
         ep.next_qpos.extend_from_slice(&tr.next_state.qpos);
         ep.next_qvel.extend_from_slice(&tr.next_state.qvel);
-        ep.mocap_pos.extend_from_slice(&tr.state.mocap_pos);
-        ep.next_mocap_pos.extend_from_slice(&tr.next_state.mocap_pos);
     });
     for _ in 0..steps {
         ep.desired_goal.extend_from_slice(&summary.desired_goal);

@@ -1,7 +1,7 @@
 //! Oracle: exact ground truth of causal action influence from the simulator.
 //!
 //! For sampled transitions of a collected table, restore the simulator state `s_t` (`qpos`,
-//! `qvel` and the mocap grip position `mocap_pos`), apply
+//! `qvel`), apply
 //! `K` different actions drawn uniformly from the action box for one env step each, and for
 //! every entity measure the spread of its predicted dims of `s_{t+1}` across the actions:
 //! `spread_j = max over d in D_j of (max_k x_kd - min_k x_kd)`. The action influences entity
@@ -86,7 +86,6 @@ struct Sample {
     t: u32,
     qpos: Vec<f64>,
     qvel: Vec<f64>,
-    mocap: Vec<f64>,
 }
 
 /// The oracle table's schema.
@@ -122,10 +121,10 @@ fn read_samples(cfg: &OracleConfig, spec: &EnvSpec) -> Result<(Manifest, Vec<Sam
             let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq_err(&path))?;
             let schema = builder.schema().clone();
             let mut roots = Vec::new();
-            for name in [tcols::EPISODE, tcols::T, tcols::QPOS, tcols::QVEL, tcols::MOCAP_POS] {
+            for name in [tcols::EPISODE, tcols::T, tcols::QPOS, tcols::QVEL] {
                 roots.push(schema.index_of(name).map_err(|_| {
                     OracleError::Config(format!(
-                        "{}: column `{name}` is missing; the oracle needs a table collected in the simulator (caiac collect), with qpos/qvel/mocap_pos",
+                        "{}: column `{name}` is missing; the oracle needs a table collected in the simulator (caiac collect), with qpos/qvel",
                         path.display()
                     ))
                 })?);
@@ -139,7 +138,6 @@ fn read_samples(cfg: &OracleConfig, spec: &EnvSpec) -> Result<(Manifest, Vec<Sam
                 let t = primitive::<UInt32Type>(&batch, tcols::T, &path)?;
                 let (qpos, _) = fixed_size_list::<Float64Type>(&batch, tcols::QPOS, &path, None)?;
                 let (qvel, _) = fixed_size_list::<Float64Type>(&batch, tcols::QVEL, &path, None)?;
-                let (mocap, _) = fixed_size_list::<Float64Type>(&batch, tcols::MOCAP_POS, &path, None)?;
                 let batch_end = row + batch.num_rows();
                 while next < wanted.len() && wanted[next] < batch_end {
                     let i = wanted[next] - row;
@@ -148,7 +146,6 @@ fn read_samples(cfg: &OracleConfig, spec: &EnvSpec) -> Result<(Manifest, Vec<Sam
                         t: t.value(i),
                         qpos: qpos.value(i).as_primitive::<Float64Type>().values().to_vec(),
                         qvel: qvel.value(i).as_primitive::<Float64Type>().values().to_vec(),
-                        mocap: mocap.value(i).as_primitive::<Float64Type>().values().to_vec(),
                     });
                     next += 1;
                 }
@@ -231,11 +228,7 @@ pub fn run(spec: &EnvSpec, cfg: &OracleConfig) -> Result<Manifest, OracleError> 
         .map_init(
             || FetchEnv::new(&model, task).expect("scene matches the task"),
             |env, s| {
-                let state = SimState {
-                    qpos: s.qpos.clone(),
-                    qvel: s.qvel.clone(),
-                    mocap_pos: [s.mocap[0], s.mocap[1], s.mocap[2]],
-                };
+                let state = SimState { qpos: s.qpos.clone(), qvel: s.qvel.clone() };
                 let mut rng = Rng::for_episode(cfg.seed ^ 0x6f72_6163_6c65, (s.episode << 24) | s.t as u64);
                 env.restore(&state);
                 let distances = agent_distances(spec, &env.observation());

@@ -10,7 +10,7 @@
 //!   those bases were chosen because their cubes are uncontrollable.)
 //!
 //! Per window: reset the simulator to the window's start state (qpos/qvel with the swapped
-//! entities' slices, the base's mocap), apply the window's actions with seeded Gaussian action
+//! entities' slices), apply the window's actions with seeded Gaussian action
 //! noise, `rollouts` times; fit a Gaussian to the final predicted dims (every entity's
 //! `predicted` slices) with covariance `S + ridge I`; score the window's recorded final state.
 
@@ -149,7 +149,6 @@ struct SimWindow {
 struct Row {
     qpos: Vec<f64>,
     qvel: Vec<f64>,
-    mocap: [f64; 3],
     action: [f32; 4],
     next_obs: Vec<f32>,
 }
@@ -158,7 +157,6 @@ struct Row {
 struct RowColumns<'a> {
     qpos: &'a FixedSizeListArray,
     qvel: &'a FixedSizeListArray,
-    mocap: &'a FixedSizeListArray,
     action: &'a FixedSizeListArray,
     next_obs: &'a FixedSizeListArray,
 }
@@ -168,7 +166,6 @@ impl<'a> RowColumns<'a> {
         Ok(RowColumns {
             qpos: fixed_size_list::<Float64Type>(b, tcols::QPOS, path, None)?.0,
             qvel: fixed_size_list::<Float64Type>(b, tcols::QVEL, path, None)?.0,
-            mocap: fixed_size_list::<Float64Type>(b, tcols::MOCAP_POS, path, Some(3))?.0,
             action: fixed_size_list::<Float32Type>(b, tcols::ACTION, path, Some(4))?.0,
             next_obs: fixed_size_list::<Float32Type>(b, tcols::NEXT_OBS, path, None)?.0,
         })
@@ -178,19 +175,16 @@ impl<'a> RowColumns<'a> {
         let f64s = |c: &FixedSizeListArray| c.value(r).as_primitive::<Float64Type>().values().to_vec();
         let a = self.action.value(r);
         let a = a.as_primitive::<Float32Type>().values();
-        let m = f64s(self.mocap);
         Row {
             qpos: f64s(self.qpos),
             qvel: f64s(self.qvel),
-            mocap: [m[0], m[1], m[2]],
             action: [a[0], a[1], a[2], a[3]],
             next_obs: self.next_obs.value(r).as_primitive::<Float32Type>().values().to_vec(),
         }
     }
 }
 
-const ROW_COLUMNS: [&str; 7] =
-    [tcols::EPISODE, tcols::T, tcols::QPOS, tcols::QVEL, tcols::MOCAP_POS, tcols::ACTION, tcols::NEXT_OBS];
+const ROW_COLUMNS: [&str; 6] = [tcols::EPISODE, tcols::T, tcols::QPOS, tcols::QVEL, tcols::ACTION, tcols::NEXT_OBS];
 
 /// Streams the transitions table once and keeps the rows with the wanted keys.
 fn fetch_rows(
@@ -344,7 +338,7 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
             window: *w,
             episode: *be,
             t: *bt,
-            start: SimState { qpos: first.qpos.clone(), qvel: first.qvel.clone(), mocap_pos: first.mocap },
+            start: SimState { qpos: first.qpos.clone(), qvel: first.qvel.clone() },
             actions: actions.clone(),
             next_obs: cf.iter().map(|r| r.3.next_obs.clone()).collect(),
             target: target_of(&last.next_obs),
@@ -354,7 +348,7 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
             window: *w,
             episode: *be,
             t: *bt,
-            start: SimState { qpos: base[0].qpos.clone(), qvel: base[0].qvel.clone(), mocap_pos: base[0].mocap },
+            start: SimState { qpos: base[0].qpos.clone(), qvel: base[0].qvel.clone() },
             actions: actions.clone(),
             next_obs: base.iter().map(|r| r.next_obs.clone()).collect(),
             target: target_of(&base[k as usize - 1].next_obs),
@@ -389,7 +383,7 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
             window: *w,
             episode: *fe,
             t: *ft,
-            start: SimState { qpos, qvel, mocap_pos: foil[0].mocap },
+            start: SimState { qpos, qvel },
             actions: foil_actions,
             next_obs: foil_next,
             target: target_of(&final_obs),

@@ -397,14 +397,13 @@ fn replay_options(
     cfg: &AugmentConfig,
     input: &Schema,
 ) -> Result<Option<materialize::ReplayOptions>, AugmentError> {
-    let has_state =
-        [caiac_schemas::transitions::QPOS, caiac_schemas::transitions::QVEL, caiac_schemas::transitions::MOCAP_POS]
-            .iter()
-            .all(|c| input.field_with_name(c).is_ok());
+    let has_state = [caiac_schemas::transitions::QPOS, caiac_schemas::transitions::QVEL]
+        .iter()
+        .all(|c| input.field_with_name(c).is_ok());
     if !cfg.replay || !has_state || spec.simulator.is_none() {
         if let Some(m) = cfg.max_replay_error {
             return Err(AugmentError::Config(format!(
-                "--max-replay-error {m}: {} has no simulator state (qpos, qvel, mocap_pos) or env spec `{}` no simulator, so its counterfactuals cannot be replayed",
+                "--max-replay-error {m}: {} has no simulator state (qpos, qvel) or env spec `{}` no simulator, so its counterfactuals cannot be replayed",
                 cfg.data.display(),
                 spec.name
             )));

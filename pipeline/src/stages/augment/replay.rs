@@ -58,7 +58,6 @@ impl Replayer {
         let list = |name: &str| fixed_size_list::<Float64Type>(batch, name, path, None);
         let ((q, qpos), (v, qvel)) = (list(tcols::QPOS)?, list(tcols::QVEL)?);
         let (qpos, nq, qvel, nv) = (qpos.values(), q.value_length() as usize, qvel.values(), v.value_length() as usize);
-        let mocap = fixed_size_list::<Float64Type>(batch, tcols::MOCAP_POS, path, Some(3))?.1.values();
         let (a, action) = fixed_size_list::<Float32Type>(batch, tcols::ACTION, path, None)?;
         let (o, next_obs) = fixed_size_list::<Float32Type>(batch, tcols::NEXT_OBS, path, None)?;
         let (action, ad, next_obs, od) =
@@ -78,7 +77,6 @@ impl Replayer {
                     let start = SimState {
                         qpos: qpos[r0 * nq..(r0 + 1) * nq].to_vec(),
                         qvel: qvel[r0 * nv..(r0 + 1) * nv].to_vec(),
-                        mocap_pos: [mocap[r0 * 3], mocap[r0 * 3 + 1], mocap[r0 * 3 + 2]],
                     };
                     let actions: Vec<[f32; 4]> =
                         (r0..r0 + k).map(|r| std::array::from_fn(|i| action[r * 4 + i])).collect();

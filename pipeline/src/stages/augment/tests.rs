@@ -141,7 +141,6 @@ fn row_of(ep: &Episode, t: usize, spec: &EnvSpec, layout: &TransitionsLayout) ->
         qvel: d(&ep.qvel, sim.nv),
         next_qpos: d(&ep.next_qpos, sim.nq),
         next_qvel: d(&ep.next_qvel, sim.nv),
-        mocap_pos: d(&ep.mocap_pos, 3),
         ..Default::default()
     }
 }
@@ -300,7 +299,11 @@ fn check(spec: &EnvSpec, d: &Data, c: &Case) -> Result<(), TestCaseError> {
             let base = &d.rows[&(e, tt)];
             prop_assert_eq!(fsl_f32(b, "action", r), base.action.clone(), "actions are the base's");
             prop_assert_eq!(fsl_f32(b, "desired_goal", r), base.desired_goal.clone());
-            prop_assert_eq!(fsl_f64(b, "mocap_pos", r), base.mocap_pos.clone());
+            prop_assert_eq!(
+                fsl_f64(b, "qpos", r)[..5].to_vec(),
+                base.qpos[..5].to_vec(),
+                "the agent's state is the base's"
+            );
             let names = swapped.value(r);
             let names = names.as_string::<i32>();
             let deps = dep.value(r);

@@ -272,3 +272,51 @@ fn counterfactuals_of_collected_data_and_support_growth() {
     assert!(real < 0.5, "cubes collected in a line cover few joint bins: {real}");
     assert!(mixed > real + 0.2, "counterfactuals grow the support: {real} -> {mixed}");
 }
+
+/// A scheduled job over a user's raw file: `[ingest]` as the source, the simulator stages left
+/// out (the kitchen spec has none) and named in the summary, theta from the spec; a rerun skips
+/// everything, and new contents of the raw file rerun ingest and what follows.
+#[test]
+fn ingest_job_over_a_raw_dataset_leaves_out_the_simulator_stages() {
+    let _alone = IN_PROCESS.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let raw = tmp.path().join("raw.hdf5");
+    std::fs::copy(fixtures().join("kitchen_d4rl.hdf5"), &raw).unwrap();
+    let dir = tmp.path().join("kitchen");
+    let text = format!(
+        "name = \"raw\"\nenv = \"kitchen\"\ndir = \"{}\"\n\n[ingest]\ninput = \"{}\"\ndrop_invalid_episodes = true\n\n[train]\nsteps = 100\nbatch_size = 64\neval_every = 50\n\n[score]\nactions = 8\nthreshold = \"oracle\"\n\n[policy]\nsteps = 10\n",
+        dir.display(),
+        raw.display()
+    );
+    let job = write_job(tmp.path(), "raw.toml", &text);
+    assert_eq!(caiac(&["run", job.to_str().unwrap()]), 0);
+    let summary = |d: &Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(d.join("report/summary.json")).unwrap()).unwrap()
+    };
+    let s = summary(&dir);
+    let left: Vec<&str> = s["left_out"].as_array().unwrap().iter().map(|v| v["stage"].as_str().unwrap()).collect();
+    assert_eq!(left, ["oracle", "calibrate", "validate", "train-policy", "evaluate-policy"]);
+    assert!(s["left_out"][0]["reason"].as_str().unwrap().contains("declares no simulator"), "{s}");
+    assert!(!dir.join("oracle").exists() && !dir.join("validation").exists() && !dir.join("policies").exists());
+    let influence = caiac_pipeline::data::table::Manifest::load(&dir.join("influence")).unwrap();
+    assert!(influence.rows > 0);
+    assert!(caiac_pipeline::data::table::Manifest::load(&dir.join("counterfactuals")).is_ok());
+    let report = std::fs::read_to_string(dir.join("report/index.md")).unwrap();
+    assert!(report.contains("`oracle`: env spec `kitchen` declares no simulator"), "{report}");
+
+    let before = caiac_pipeline::data::table::Manifest::load(&dir.join("transitions")).unwrap();
+    let state = |d: &Path| std::fs::read_to_string(d.join(".stages/ingest.json")).unwrap();
+    let ingest_state = state(&dir);
+    assert_eq!(caiac(&["run", job.to_str().unwrap()]), 0);
+    assert_eq!(state(&dir), ingest_state, "an unchanged input is not ingested again");
+    // New contents under the same path: ingest reruns (here one episode with NaNs is dropped).
+    std::fs::copy(fixtures().join("bad_nan_d4rl.hdf5"), &raw).unwrap();
+    assert_eq!(caiac(&["run", job.to_str().unwrap()]), 0);
+    let after = caiac_pipeline::data::table::Manifest::load(&dir.join("transitions")).unwrap();
+    assert_ne!(after.content_hash(), before.content_hash(), "the changed raw file was ingested again");
+
+    // A job with both sources, or neither, is refused naming the tables.
+    let both = text.replace("[ingest]\n", "[collect]\nepisodes = 2\n\n[ingest]\n");
+    let job = write_job(tmp.path(), "both.toml", &both);
+    assert_eq!(caiac(&["run", job.to_str().unwrap()]), 2);
+}

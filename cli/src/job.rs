@@ -1,7 +1,11 @@
 //! `caiac run jobs/NAME.toml`: the stages wired into one resumable batch job.
 //!
-//! collect -> train-model -> oracle -> calibrate -> score -> augment -> validate -> report, all
-//! into one job directory. A job file's stage tables (`[collect]`, `[train]`, ...) are the
+//! collect (or ingest) -> train-model -> oracle -> calibrate -> score -> augment -> validate ->
+//! report, all into one job directory. A job's source is either `[collect]` (episodes simulated
+//! in MuJoCo) or `[ingest]` (a user's raw dataset); the stages that need the simulator (oracle,
+//! calibrate against it, validate, and the policies, which are evaluated in it) are left out
+//! when the spec has no simulator or the ingested rows carry no simulator state, and the
+//! summary and report say which and why; theta then comes from the spec. A job file's stage tables (`[collect]`, `[train]`, ...) are the
 //! stages' own configs, so a key means what the command-line flag of the same name means and
 //! takes the same default. Each stage records, in `JOB/.stages/STAGE.json`, the fingerprint of
 //! its config and input contents and the content hashes of its outputs; a rerun skips a stage
@@ -18,6 +22,7 @@ use caiac_pipeline::stages::augment::{self, AugmentConfig};
 use caiac_pipeline::stages::calibrate::{self, Calibration};
 use caiac_pipeline::stages::collect::{self, CollectConfig};
 use caiac_pipeline::stages::evaluate_policy::{self, EvaluatePolicyConfig};
+use caiac_pipeline::stages::ingest::{self, IngestConfig};
 use caiac_pipeline::stages::oracle::{self, OracleConfig};
 use caiac_pipeline::stages::report::{self, ReportConfig};
 use caiac_pipeline::stages::score::{self, ScoreConfig};
@@ -39,7 +44,11 @@ pub struct JobFile {
     pub env: String,
     /// Job directory, relative to the working directory.
     pub dir: PathBuf,
-    pub collect: CollectConfig,
+    /// The job's source, exactly one of these two: `[collect]` simulates episodes in MuJoCo,
+    /// `[ingest]` reads a raw dataset (`input`, relative to the working directory; a D4RL or
+    /// Minari HDF5 file or directory, or a NumPy archive).
+    pub collect: Option<CollectConfig>,
+    pub ingest: Option<IngestConfig>,
     #[serde(default)]
     pub train: TrainConfig,
     #[serde(default)]
@@ -155,11 +164,29 @@ impl JobFile {
         let job: JobFile = toml::from_str(&text).map_err(|e| bad(e.to_string()))?;
         let spec = EnvSpec::load(&job.env).map_err(|e| bad(format!("key `env`: {e}")))?;
         let key = |key: &str, what: &str| Err(bad(format!("key `{key}`: {what}")));
-        if job.collect.episodes == 0 {
-            return key("collect.episodes", "must be positive");
-        }
-        if !(0.0..=1.0).contains(&job.collect.expert_fraction) {
-            return key("collect.expert_fraction", "must be between 0 and 1");
+        match (&job.collect, &job.ingest) {
+            (Some(_), Some(_)) | (None, None) => {
+                return key(
+                    "collect / ingest",
+                    "a job has exactly one source table: [collect] (simulate episodes in MuJoCo) or [ingest] (read a raw dataset: input = \"PATH\")",
+                );
+            }
+            (Some(c), None) => {
+                if c.episodes == 0 {
+                    return key("collect.episodes", "must be positive");
+                }
+                if !(0.0..=1.0).contains(&c.expert_fraction) {
+                    return key("collect.expert_fraction", "must be between 0 and 1");
+                }
+            }
+            (None, Some(i)) => {
+                if i.input.as_os_str().is_empty() {
+                    return key(
+                        "ingest.input",
+                        "is required: the raw dataset's path (a D4RL .hdf5 file, a Minari dataset directory or a .npz archive)",
+                    );
+                }
+            }
         }
         if job.train.steps == 0 {
             return key("train.steps", "must be positive");
@@ -231,8 +258,11 @@ fn sha(parts: &[String]) -> String {
 #[derive(Debug, Clone, Serialize)]
 pub struct StageRun {
     pub stage: String,
+    /// Up to date: its fingerprint and outputs matched, so it did not run again.
     pub skipped: bool,
     pub seconds: f64,
+    /// Why the stage is not part of this job at all (no simulator), when it is not.
+    pub left_out: Option<String>,
 }
 
 /// Canonical JSON of a stage config (its paths are not serialized), for fingerprints.
@@ -282,7 +312,7 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>)
             .is_some_and(|s| s.fingerprint == fingerprint && outputs.iter().all(|o| s.outputs.get(*o) == Some(&h(o))));
         if current && !forced {
             eprintln!("[{name}] up to date, skipped");
-            runs.push(StageRun { stage: name.to_string(), skipped: true, seconds: 0.0 });
+            runs.push(StageRun { stage: name.to_string(), skipped: true, seconds: 0.0, left_out: None });
             return Ok(());
         }
         eprintln!("[{name}] running");
@@ -295,14 +325,34 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>)
         let outputs = outputs.iter().map(|o| (o.to_string(), h(o))).collect();
         let state = StageState { fingerprint, outputs, seconds };
         write_atomic(&state_path, &json(&state)?)?;
-        runs.push(StageRun { stage: name.to_string(), skipped: false, seconds });
+        runs.push(StageRun { stage: name.to_string(), skipped: false, seconds, left_out: None });
         Ok(())
     };
 
-    let collect_cfg = CollectConfig { out: p("transitions"), progress: true, ..job.collect.clone() };
-    stage("collect", vec![json(&job.collect)?], &["transitions"], &mut || {
-        Ok(collect::run(&spec, &collect_cfg).map(|_| ())?)
-    })?;
+    match (&job.collect, &job.ingest) {
+        (Some(c), _) => {
+            let collect_cfg = CollectConfig { out: p("transitions"), progress: true, ..c.clone() };
+            stage("collect", vec![json(c)?], &["transitions"], &mut || {
+                Ok(collect::run(&spec, &collect_cfg).map(|_| ())?)
+            })?;
+        }
+        (None, Some(i)) => {
+            // The fingerprint covers the input's contents, so a changed or added raw file reruns it.
+            let ingest_cfg = IngestConfig { out: p("transitions"), ..i.clone() };
+            stage("ingest", vec![json(i)?, input_hash(&i.input)?], &["transitions"], &mut || {
+                Ok(ingest::run(&spec, &ingest_cfg).map(|_| ())?)
+            })?;
+        }
+        (None, None) => return Err(Failure::bad_input("the job has no source table ([collect] or [ingest])")),
+    }
+    // The stages that restore simulator states run only when there are states to restore.
+    let no_simulator = simulator_missing(&spec, &p("transitions"))?;
+    let mut left_out: Vec<(String, String)> = Vec::new();
+    let mut leave_out = |stage: &str| {
+        let why = no_simulator.clone().unwrap_or_default();
+        eprintln!("[{stage}] left out: {why}");
+        left_out.push((stage.to_string(), why));
+    };
 
     let settings = job.train.settings(&spec);
     stage("train-model", vec![json(&job.train)?, h("transitions")], &["model"], &mut || {
@@ -310,13 +360,24 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>)
     })?;
 
     let oracle_cfg = OracleConfig { data: p("transitions"), out: p("oracle"), ..job.oracle.clone() };
-    stage("oracle", vec![json(&job.oracle)?, h("transitions")], &["oracle"], &mut || {
-        Ok(oracle::run(&spec, &oracle_cfg).map(|_| ())?)
-    })?;
+    if no_simulator.is_some() {
+        leave_out("oracle");
+    } else {
+        stage("oracle", vec![json(&job.oracle)?, h("transitions")], &["oracle"], &mut || {
+            Ok(oracle::run(&spec, &oracle_cfg).map(|_| ())?)
+        })?;
+    }
 
     // theta: calibrated against the oracle when the job asks for it (written to
-    // calibration.json, the calibrate stage's output), else the spec's or the given number.
-    let s = &job.score;
+    // calibration.json, the calibrate stage's output), else the spec's or the given number;
+    // without a simulator there is no oracle, and the spec's theta stands in.
+    let score_job = if no_simulator.is_some() && job.score.threshold == Threshold::Oracle {
+        leave_out("calibrate");
+        ScoreConfig { threshold: Threshold::Spec, ..job.score.clone() }
+    } else {
+        job.score.clone()
+    };
+    let s = &score_job;
     let calibrated = if s.threshold == Threshold::Oracle {
         stage(
             "calibrate",
@@ -368,15 +429,22 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>)
     )?;
 
     let validate_cfg = job.validate.clone().in_dir(&dir);
-    stage(
-        "validate",
-        vec![json(&job.validate)?, h("transitions"), h("counterfactuals")],
-        &["validation"],
-        &mut || Ok(validate::run(&spec, &validate_cfg).map(|_| ())?),
-    )?;
+    if no_simulator.is_some() {
+        leave_out("validate");
+    } else {
+        stage(
+            "validate",
+            vec![json(&job.validate)?, h("transitions"), h("counterfactuals")],
+            &["validation"],
+            &mut || Ok(validate::run(&spec, &validate_cfg).map(|_| ())?),
+        )?;
+    }
 
     let mut evaluations = Vec::new();
-    if let Some(pj) = &job.policy {
+    if job.policy.is_some() && no_simulator.is_some() {
+        leave_out("train-policy");
+        leave_out("evaluate-policy");
+    } else if let Some(pj) = &job.policy {
         let mut policies = Vec::new();
         for &variant in &pj.variants {
             for &seed in &pj.seeds {
@@ -418,11 +486,70 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>)
             .map(|n| h(n))
             .collect();
     inputs.extend(evaluations.iter().map(|n| h(n)));
+    inputs.extend(left_out.iter().map(|(stage, why)| format!("{stage}: {why}")));
     stage("report", inputs, &["report"], &mut || {
-        let cfg = ReportConfig { job_name: job.name.clone(), ..ReportConfig::for_dir(&dir) };
+        let cfg =
+            ReportConfig { job_name: job.name.clone(), left_out: left_out.clone(), ..ReportConfig::for_dir(&dir) };
         Ok(report::run(&spec, &cfg).map(|_| ())?)
     })?;
+    runs.extend(left_out.into_iter().map(|(stage, why)| StageRun {
+        stage,
+        skipped: false,
+        seconds: 0.0,
+        left_out: Some(why),
+    }));
     Ok((job, runs))
+}
+
+/// Why the simulator stages cannot run on this job's transitions, if they cannot: the spec
+/// declares no simulator, or the rows carry no simulator state (`qpos`, `qvel`), as ingested
+/// datasets usually do not.
+fn simulator_missing(spec: &EnvSpec, transitions: &Path) -> Result<Option<String>, Failure> {
+    if spec.simulator.is_none() {
+        return Ok(Some(format!("env spec `{}` declares no simulator", spec.name)));
+    }
+    let manifest = Manifest::load(transitions)?;
+    let Some(first) = manifest.file_paths(transitions).into_iter().next() else {
+        return Ok(Some(format!("{} has no files", transitions.display())));
+    };
+    let schema = caiac_pipeline::data::table::file_schema(&first)?;
+    let has = |c: &str| schema.field_with_name(c).is_ok();
+    if has(caiac_schemas::transitions::QPOS) && has(caiac_schemas::transitions::QVEL) {
+        Ok(None)
+    } else {
+        Ok(Some(format!("{} carries no simulator state (qpos, qvel columns)", transitions.display())))
+    }
+}
+
+/// Content hash of a job's raw input: the file's SHA-256, or for a directory (a Minari
+/// dataset) the hash over every file's relative path and SHA-256, in path order.
+fn input_hash(input: &Path) -> Result<String, Failure> {
+    let bad = |e: String| Failure::bad_input(format!("key `ingest.input`: {}: {e}", input.display()));
+    if input.is_file() {
+        return sha256_file(input).map_err(|e| bad(e.to_string()));
+    }
+    if !input.is_dir() {
+        return Err(bad("no such file or directory".to_string()));
+    }
+    let mut files = Vec::new();
+    let mut todo = vec![input.to_path_buf()];
+    while let Some(d) = todo.pop() {
+        for entry in std::fs::read_dir(&d).map_err(|e| bad(e.to_string()))? {
+            let path = entry.map_err(|e| bad(e.to_string()))?.path();
+            if path.is_dir() {
+                todo.push(path);
+            } else {
+                files.push(path);
+            }
+        }
+    }
+    files.sort();
+    let mut parts = Vec::new();
+    for f in files {
+        parts.push(f.strip_prefix(input).unwrap_or(&f).display().to_string());
+        parts.push(sha256_file(&f).map_err(|e| bad(e.to_string()))?);
+    }
+    Ok(sha(&parts))
 }
 
 fn write_atomic(path: &Path, text: &str) -> Result<(), Failure> {
@@ -443,7 +570,11 @@ pub fn print_summary(job: &JobFile, runs: &[StageRun], seconds: f64) {
         println!(
             "  {:<12} {}",
             r.stage,
-            if r.skipped { "up to date".to_string() } else { format!("{:.1} s", r.seconds) }
+            match (&r.left_out, r.skipped) {
+                (Some(why), _) => format!("left out: {why}"),
+                (None, true) => "up to date".to_string(),
+                (None, false) => format!("{:.1} s", r.seconds),
+            }
         );
     }
     let summary = std::fs::read_to_string(job.dir.join("report/summary.json"))

@@ -272,7 +272,13 @@ mod tests {
         };
         let empty = job("");
         let Command::Collect { config, .. } = parse(&["collect", "--env", "push2", "--out", "o"]) else { panic!() };
-        assert_eq!(CollectConfig { out: PathBuf::new(), progress: false, ..config }, empty.collect);
+        assert_eq!(Some(CollectConfig { out: PathBuf::new(), progress: false, ..config }), empty.collect);
+        let Command::Ingest { config, .. } = parse(&["ingest", "--env", "push2", "--input", "i", "--out", "o"]) else {
+            panic!()
+        };
+        let ingest: job::JobFile =
+            toml::from_str("name = \"x\"\nenv = \"push2\"\ndir = \"out/x\"\n[ingest]\ninput = \"i\"\n").expect("valid");
+        assert_eq!(Some(IngestConfig { out: PathBuf::new(), ..config }), ingest.ingest);
         let Command::TrainModel { config, .. } = parse(&["train-model", "--env", "push2", "--data", "d", "--out", "o"])
         else {
             panic!()

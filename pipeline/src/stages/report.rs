@@ -37,6 +37,8 @@ pub struct ReportConfig {
     /// Rows per support sample.
     pub support_sample: usize,
     pub seed: u64,
+    /// Stages the job left out, with the reason (e.g. no simulator for an ingested dataset).
+    pub left_out: Vec<(String, String)>,
 }
 
 impl ReportConfig {
@@ -48,6 +50,7 @@ impl ReportConfig {
             job_name: dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
             support_sample: 1000,
             seed: 0,
+            left_out: Vec::new(),
         }
     }
 }
@@ -143,6 +146,15 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
         "# CAIAC report: {}\n\nEnv spec `{}`. Every figure is also in `summary.json`.\n\n",
         cfg.job_name, spec.name
     );
+    if !cfg.left_out.is_empty() {
+        summary["left_out"] =
+            json!(cfg.left_out.iter().map(|(stage, why)| json!({"stage": stage, "reason": why})).collect::<Vec<_>>());
+        md.push_str("Stages left out of this job, so their sections are missing:\n\n");
+        for (stage, why) in &cfg.left_out {
+            md.push_str(&format!("- `{stage}`: {why}\n"));
+        }
+        md.push('\n');
+    }
 
     // Influence detection.
     // The theta the influence table was thresholded at, as its metadata records it.

@@ -38,7 +38,8 @@ use super::scene::{
     CUBE_HALF, FINGER_HALF, FINGER_MAX, MAX_CUBES, N_SUBSTEPS, TABLE_Z, WORKSPACE_HALF, cube_body_name, scene_xml,
 };
 
-/// Maximum grip displacement per environment step for a unit action component (metres).
+/// Largest move of the grip's setpoint per environment step for a unit action component
+/// (metres); the grip follows the setpoint physically, see [`FetchEnv::step`].
 pub const ACTION_SCALE: f64 = 0.05;
 /// Distance under which a cube counts as being at its goal (metres).
 pub const SUCCESS_THRESHOLD: f64 = 0.05;

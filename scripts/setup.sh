@@ -7,7 +7,8 @@
 #       from the nvidia-cuda-runtime / nvidia-cuda-cupti wheels (libtorch_cpu links them).
 #       CUDA mode (CAIAC_TORCH=cuda): the whole torch wheel with its NVIDIA dependencies,
 #       installed with pip --target into .native/torch-cuda; LIBTORCH points at it.
-#   - a Python virtual environment .native/venv with numpy, h5py, pyarrow, polars, used only
+#   - a Python virtual environment .native/venv with numpy, h5py, pyarrow, polars, minari[hdf5]
+#     (and pillow, which its HDF5 storage imports), used only
 #     to write test fixtures and as an independent reader in interop tests.
 # It is idempotent: each part is skipped when its stamp file records the expected version.
 # Run it directly, or let scripts/test.sh and scripts/demo.sh run it on first use.
@@ -20,7 +21,7 @@ MUJOCO_VERSION="3.17.0"
 TORCH_VERSION="2.13.0"
 CUDART_SPEC="nvidia-cuda-runtime==13.0.96.*"
 CUPTI_SPEC="nvidia-cuda-cupti==13.0.85.*"
-PY_PACKAGES=("numpy>=2,<3" "h5py>=3.10,<4" "pyarrow>=18" "polars>=1.20")
+PY_PACKAGES=("numpy>=2,<3" "h5py>=3.10,<4" "pyarrow>=18" "polars>=1.20" "minari[hdf5]==0.5.3" "pillow>=10")
 TORCH_MODE="${CAIAC_TORCH:-cpu}"
 
 say() { echo "[setup] $*" >&2; }

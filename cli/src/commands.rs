@@ -4,7 +4,7 @@ use crate::{Command, EnvArg, Failure, job};
 use caiac_pipeline::data::sql;
 use caiac_pipeline::engines::{metrics, world_model};
 use caiac_pipeline::stages::{augment, calibrate, collect, ingest, oracle, report, score, validate};
-use caiac_pipeline::stages::{evaluate_policy, train_policy};
+use caiac_pipeline::stages::{evaluate_policy, export, train_policy};
 use caiac_schemas::EnvSpec;
 use std::path::Path;
 
@@ -73,6 +73,19 @@ pub(crate) fn execute(command: Command) -> Result<(), Failure> {
             }
             Ok(())
         }
+        Command::Export { env, config } => {
+            let s = export::run(&load_spec(&env)?, &config)?;
+            println!(
+                "exported {} real and {} counterfactual episodes ({} steps, {:.1} MB) as Minari dataset `{}` into {}",
+                s.real_episodes,
+                s.counterfactual_episodes,
+                s.total_steps,
+                s.bytes as f64 / 1e6,
+                s.dataset_id,
+                s.out.display()
+            );
+            Ok(())
+        }
         Command::Report { env, dir } => {
             report::run(&load_spec(&env)?, &report::ReportConfig::for_dir(&dir))?;
             println!("report written to {}", dir.join("report").display());
@@ -112,6 +125,27 @@ pub(crate) fn execute(command: Command) -> Result<(), Failure> {
                     e.qpos.map(|s| format!(" qpos {s}")).unwrap_or_default(),
                     if e.agent { " (agent)" } else { "" }
                 );
+            }
+            if let Some(src) = &spec.source {
+                let parts: Vec<String> = src
+                    .obs
+                    .iter()
+                    .map(|p| match p {
+                        caiac_schemas::SourcePart::Copy(s) => s.to_string(),
+                        caiac_schemas::SourcePart::Sum { from, plus } => format!("{from}+{plus}"),
+                    })
+                    .collect();
+                println!("  source layout: {} dims, canonical = {}", src.obs_dim, parts.join(" "));
+                for d in &src.derived {
+                    println!("    derived {} {} = {} - {}", d.name, d.dims, d.equals, d.minus);
+                }
+                for s in &src.dropped {
+                    println!("    dropped {s}");
+                }
+                if !src.goal_groups.is_empty() {
+                    let g: Vec<String> = src.goal_groups.iter().map(|g| format!("{} ({})", g.name, g.dim)).collect();
+                    println!("    goal groups: {}", g.join(", "));
+                }
             }
             Ok(())
         }

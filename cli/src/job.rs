@@ -45,7 +45,7 @@ pub struct JobFile {
     /// Job directory, relative to the working directory.
     pub dir: PathBuf,
     /// The job's source, exactly one of these two: `[collect]` simulates episodes in MuJoCo,
-    /// `[ingest]` reads a raw dataset (`input`, relative to the working directory; a D4RL or
+    /// `[ingest]` reads a raw dataset (`input`, relative to the working directory, or a glob; a D4RL or
     /// Minari HDF5 file or directory, or a NumPy archive).
     pub collect: Option<CollectConfig>,
     pub ingest: Option<IngestConfig>,
@@ -522,8 +522,24 @@ fn simulator_missing(spec: &EnvSpec, transitions: &Path) -> Result<Option<String
 }
 
 /// Content hash of a job's raw input: the file's SHA-256, or for a directory (a Minari
-/// dataset) the hash over every file's relative path and SHA-256, in path order.
+/// dataset) the hash over every file's relative path and SHA-256, in path order; for a glob,
+/// the hash over every match's path and content hash, so a file added to the glob reruns ingest.
 fn input_hash(input: &Path) -> Result<String, Failure> {
+    let bad = |e: String| Failure::bad_input(format!("key `ingest.input`: {}: {e}", input.display()));
+    let matches = ingest::expand_inputs(input).map_err(|e| bad(e.message))?;
+    if matches.len() == 1 && matches[0] == input {
+        return path_hash(input);
+    }
+    let mut parts = Vec::new();
+    for m in &matches {
+        parts.push(m.display().to_string());
+        parts.push(path_hash(m)?);
+    }
+    Ok(sha(&parts))
+}
+
+/// SHA-256 of one input file, or of a directory's files (relative path and hash, path order).
+fn path_hash(input: &Path) -> Result<String, Failure> {
     let bad = |e: String| Failure::bad_input(format!("key `ingest.input`: {}: {e}", input.display()));
     if input.is_file() {
         return sha256_file(input).map_err(|e| bad(e.to_string()));

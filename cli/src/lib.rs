@@ -36,10 +36,11 @@ Stages, each Parquet in and Parquet out:
   train-policy  offline goal-conditioned RL (TD3+BC / TD3, HER) on the tables -> policy directory
   evaluate-policy  deterministic rollouts of policies in MuJoCo -> evaluation table
   report        summary.json, index.md and plots of a job directory
+  export        a job directory's tables as a Minari dataset (real and counterfactual episodes)
   run           a job file (jobs/*.toml): every stage, resumable
 
-Env specs (schemas/envs/) are built in by name: push2, picklift4, kitchen; a path to a spec
-TOML file works everywhere a name does. docs/METHOD.md says what each stage computes.";
+Env specs (schemas/envs/) are built in by name: push2, picklift4, kitchen, kitchen-minari,
+fetch-push, fetch-pick-and-place; a path to a spec TOML file works everywhere a name does. docs/METHOD.md says what each stage computes.";
 
 #[derive(Parser, Debug)]
 #[command(name = "caiac", version, about = ABOUT, long_about = LONG_ABOUT)]
@@ -51,7 +52,8 @@ pub struct Cli {
 /// The env spec every stage command takes.
 #[derive(clap::Args, Debug, Clone)]
 pub struct EnvArg {
-    /// Env spec: built-in name (push2, picklift4, kitchen) or path to a spec TOML file.
+    /// Env spec: built-in name (push2, picklift4, kitchen, kitchen-minari, fetch-push,
+    /// fetch-pick-and-place) or path to a spec TOML file.
     #[arg(long)]
     pub env: String,
 }
@@ -163,6 +165,14 @@ pub enum Command {
         #[arg(long)]
         dir: PathBuf,
     },
+    /// Export a job directory's transitions and counterfactuals as a Minari dataset
+    /// (`minari.load_dataset` / `minari.MinariDataset` read it), in the dataset's source layout.
+    Export {
+        #[command(flatten)]
+        env: EnvArg,
+        #[command(flatten)]
+        config: caiac_pipeline::stages::export::ExportConfig,
+    },
     /// Run a job file: collect -> train-model -> oracle -> calibrate -> score -> augment ->
     /// validate -> report, skipping stages whose inputs and outputs are unchanged.
     Run {
@@ -198,7 +208,8 @@ pub enum Command {
     Bench(bench::BenchCommand),
     /// Validate an env spec and print its layout and content hash.
     Spec {
-        /// Built-in name (push2, picklift4, kitchen) or path to a spec TOML file.
+        /// Built-in name (push2, picklift4, kitchen, kitchen-minari, fetch-push,
+        /// fetch-pick-and-place) or path to a spec TOML file.
         spec: String,
     },
     /// Check that the native libraries (libtorch, libmujoco) load and compute.

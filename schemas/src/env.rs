@@ -19,6 +19,9 @@ const BUILTIN: &[(&str, &str)] = &[
     ("push2", include_str!("../envs/push2.toml")),
     ("picklift4", include_str!("../envs/picklift4.toml")),
     ("kitchen", include_str!("../envs/kitchen.toml")),
+    ("kitchen-minari", include_str!("../envs/kitchen-minari.toml")),
+    ("fetch-push", include_str!("../envs/fetch-push.toml")),
+    ("fetch-pick-and-place", include_str!("../envs/fetch-pick-and-place.toml")),
 ];
 
 /// A half-open index range `[start, end)`, written `[start, end]` in TOML.
@@ -149,6 +152,266 @@ pub struct ModelDefaults {
     pub grad_clip: Option<f64>,
 }
 
+/// One canonical observation part, read from the source observation: a copy of a source range,
+/// or the element-wise sum of two equally long source ranges (`{ from = [14, 17], plus = [20, 23] }`:
+/// Fetch stores the object's velocity relative to the gripper's, the canonical object entity
+/// holds its own velocity, so a swapped object does not carry the donor gripper's motion).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum SourcePart {
+    Copy(Slice),
+    Sum { from: Slice, plus: Slice },
+}
+
+impl SourcePart {
+    /// The source range this part's values come from (the first term of a sum).
+    pub fn from(&self) -> Slice {
+        match self {
+            SourcePart::Copy(s) | SourcePart::Sum { from: s, .. } => *s,
+        }
+    }
+}
+
+/// Source dims that are a function of other source dims and are therefore not kept: at ingest
+/// they are checked against `equals - minus` and dropped; wherever a source-layout observation
+/// is written (the Minari export) they are recomputed from the canonical values. Fetch's
+/// `object_rel_pos = object_pos - grip_pos` depends on two entities, so a swap would leave a
+/// stored copy stale.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DerivedDims {
+    /// What the dims are called in the source (error messages, docs).
+    pub name: String,
+    /// The derived dims, a source range.
+    pub dims: Slice,
+    /// Source range of the minuend; not derived, not dropped.
+    pub equals: Slice,
+    /// Source range of the subtrahend; not derived, not dropped.
+    pub minus: Slice,
+    /// Largest accepted |stored - recomputed| at ingest, scaled by max(1, |value|).
+    #[serde(default = "default_derived_tolerance")]
+    pub tolerance: f64,
+}
+
+fn default_derived_tolerance() -> f64 {
+    1e-4
+}
+
+/// The per-task goal datasets of a dict goal (Franka-Kitchen's `achieved_goal/microwave`, ...):
+/// their names in the goal vector's order, each as wide as its goal slice.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GoalGroup {
+    pub name: String,
+    pub dim: usize,
+}
+
+/// A raw dataset's observation layout and its mapping onto the canonical one (the spec's
+/// `[source]` table). Every source dim is exactly one of: read by an `obs` part, `derived`, or
+/// `dropped`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SourceLayout {
+    /// Width of the raw observation vector.
+    pub obs_dim: usize,
+    /// The canonical observation, part after part.
+    pub obs: Vec<SourcePart>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub derived: Vec<DerivedDims>,
+    /// Source dims the canonical layout does not keep and cannot restore (D4RL kitchen's 30
+    /// goal dims); a source-layout export of such a spec is refused.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub dropped: Vec<Slice>,
+    /// Key of the observation vector inside a dict observation.
+    #[serde(default = "default_observation_key")]
+    pub observation_key: String,
+    /// When the dict goals are groups of per-task datasets: the tasks, in goal order.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub goal_groups: Vec<GoalGroup>,
+}
+
+fn default_observation_key() -> String {
+    "observation".into()
+}
+
+/// A source-layout observation whose derived dims disagree with their recomputation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DerivedMismatch {
+    pub name: String,
+    /// Source dim index.
+    pub dim: usize,
+    pub stored: f32,
+    pub recomputed: f32,
+}
+
+impl SourceLayout {
+    /// Canonical observation of one source row (`src.len() == self.obs_dim`).
+    pub fn to_canonical(&self, src: &[f32], out: &mut Vec<f32>) {
+        for part in &self.obs {
+            match part {
+                SourcePart::Copy(s) => out.extend_from_slice(&src[s.range()]),
+                SourcePart::Sum { from, plus } => {
+                    out.extend(src[from.range()].iter().zip(&src[plus.range()]).map(|(a, b)| a + b))
+                }
+            }
+        }
+    }
+
+    /// The first derived dim of a source row that disagrees with `equals - minus`.
+    pub fn check_derived(&self, src: &[f32]) -> Option<DerivedMismatch> {
+        for d in &self.derived {
+            for k in 0..d.dims.len() {
+                let stored = src[d.dims.start + k];
+                let recomputed = src[d.equals.start + k] - src[d.minus.start + k];
+                let scale = 1f64.max(recomputed.abs() as f64);
+                if ((stored - recomputed).abs() as f64) > d.tolerance * scale || !stored.is_finite() {
+                    return Some(DerivedMismatch { name: d.name.clone(), dim: d.dims.start + k, stored, recomputed });
+                }
+            }
+        }
+        None
+    }
+
+    /// The source row of one canonical observation: parts written back (a sum part as
+    /// `canonical - plus`, after the copies), derived dims recomputed. Fails when the layout
+    /// drops dims, which no write-back can restore.
+    pub fn to_source(&self, canonical: &[f32]) -> Result<Vec<f32>, String> {
+        if let Some(d) = self.dropped.first() {
+            return Err(format!(
+                "the source layout drops dims {d} at ingest, so a source-layout observation cannot be rebuilt"
+            ));
+        }
+        let mut src = vec![0f32; self.obs_dim];
+        let mut at = 0;
+        let mut sums = Vec::new();
+        for part in &self.obs {
+            let n = part.from().len();
+            match part {
+                SourcePart::Copy(s) => src[s.range()].copy_from_slice(&canonical[at..at + n]),
+                SourcePart::Sum { from, plus } => sums.push((*from, *plus, at)),
+            }
+            at += n;
+        }
+        for (from, plus, at) in sums {
+            for k in 0..from.len() {
+                src[from.start + k] = canonical[at + k] - src[plus.start + k];
+            }
+        }
+        for d in &self.derived {
+            for k in 0..d.dims.len() {
+                src[d.dims.start + k] = src[d.equals.start + k] - src[d.minus.start + k];
+            }
+        }
+        Ok(src)
+    }
+
+    fn validate(&self, canonical_dim: usize, goal_dim: Option<usize>, origin: &str) -> Result<(), SpecError> {
+        let bad = |key: String, message: String| SpecError::Invalid { origin: origin.to_string(), key, message };
+        let n = self.obs_dim;
+        if self.obs.is_empty() {
+            return Err(bad("source.obs".into(), "must list at least one part".into()));
+        }
+        // Which role each source dim has (the key that claims it); every dim exactly one.
+        let mut role: Vec<Option<String>> = vec![None; n];
+        let mut claim = |s: &Slice, key: String| -> Result<(), SpecError> {
+            check_slice(s, n, "source.obs_dim").map_err(|m| bad(key.clone(), m))?;
+            for i in s.range() {
+                if let Some(other) = &role[i] {
+                    return Err(bad(key.clone(), format!("{s} claims source dim {i}, already claimed by {other}")));
+                }
+                role[i] = Some(key.clone());
+            }
+            Ok(())
+        };
+        for (k, part) in self.obs.iter().enumerate() {
+            claim(&part.from(), format!("source.obs[{k}]"))?;
+        }
+        for (k, d) in self.derived.iter().enumerate() {
+            claim(&d.dims, format!("source.derived[{k}] ({}).dims", d.name))?;
+        }
+        for (k, s) in self.dropped.iter().enumerate() {
+            claim(s, format!("source.dropped[{k}]"))?;
+        }
+        if let Some(i) = role.iter().position(Option::is_none) {
+            return Err(bad(
+                "source".into(),
+                format!(
+                    "source dim {i} is neither read by an obs part, derived nor dropped; each of the {n} source dims must be exactly one"
+                ),
+            ));
+        }
+        let kept: usize = self.obs.iter().map(|p| p.from().len()).sum();
+        if kept != canonical_dim {
+            return Err(bad(
+                "source.obs".into(),
+                format!("parts read {kept} dims, expected obs_dim = {canonical_dim}"),
+            ));
+        }
+        // Write-back reads `plus`, `equals` and `minus` from dims that a plain copy part restores.
+        let mut copied = vec![false; n];
+        for part in &self.obs {
+            if let SourcePart::Copy(s) = part {
+                copied[s.range()].iter_mut().for_each(|c| *c = true);
+            }
+        }
+        let is_copied = |s: &Slice| s.end <= n && copied[s.range()].iter().all(|c| *c);
+        for (k, part) in self.obs.iter().enumerate() {
+            if let SourcePart::Sum { from, plus } = part {
+                let key = format!("source.obs[{k}].plus");
+                check_slice(plus, n, "source.obs_dim").map_err(|m| bad(key.clone(), m))?;
+                if plus.len() != from.len() {
+                    return Err(bad(
+                        key,
+                        format!("{plus} has {} dims, expected {} like `from` {from}", plus.len(), from.len()),
+                    ));
+                }
+                if !is_copied(plus) {
+                    return Err(bad(key, format!("{plus} must lie in source dims that a plain copy part reads")));
+                }
+            }
+        }
+        for (k, d) in self.derived.iter().enumerate() {
+            for (field, s) in [("equals", &d.equals), ("minus", &d.minus)] {
+                let key = format!("source.derived[{k}] ({}).{field}", d.name);
+                check_slice(s, n, "source.obs_dim").map_err(|m| bad(key.clone(), m))?;
+                if s.len() != d.dims.len() {
+                    return Err(bad(
+                        key,
+                        format!("{s} has {} dims, expected {} like `dims` {}", s.len(), d.dims.len(), d.dims),
+                    ));
+                }
+                if !is_copied(s) {
+                    return Err(bad(key, format!("{s} must lie in source dims that a plain copy part reads")));
+                }
+            }
+            if !(d.tolerance.is_finite() && d.tolerance >= 0.0) {
+                return Err(bad(
+                    format!("source.derived[{k}] ({}).tolerance", d.name),
+                    "must be a non-negative number".into(),
+                ));
+            }
+        }
+        if self.observation_key.is_empty() {
+            return Err(bad("source.observation_key".into(), "must not be empty".into()));
+        }
+        if !self.goal_groups.is_empty() {
+            let Some(g) = goal_dim else {
+                return Err(bad("source.goal_groups".into(), "needs a [goal] table".into()));
+            };
+            let total: usize = self.goal_groups.iter().map(|t| t.dim).sum();
+            if total != g || self.goal_groups.iter().any(|t| t.dim == 0 || t.name.is_empty()) {
+                return Err(bad(
+                    "source.goal_groups".into(),
+                    format!(
+                        "named groups with dims summing to {total}, expected the goal dim {g} (each dim at least 1)"
+                    ),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
 /// A validated environment spec. Construct with [`EnvSpec::load`], [`EnvSpec::builtin`] or
 /// [`EnvSpec::from_toml`]; all of them validate.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -158,10 +421,10 @@ pub struct EnvSpec {
     #[serde(default)]
     pub description: String,
     pub obs_dim: usize,
-    /// Observation dim of raw datasets when it is larger than `obs_dim`: ingest keeps the first
-    /// `obs_dim` dims (D4RL kitchen: 60 raw, 30 kept).
+    /// How a raw dataset's observation maps onto this canonical layout, when it differs
+    /// (docs/METHOD.md section 1, "Source layouts"). Without it raw observations are canonical.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub source_obs_dim: Option<usize>,
+    pub source: Option<SourceLayout>,
     pub action_dim: usize,
     pub action_low: Vec<f64>,
     pub action_high: Vec<f64>,
@@ -248,11 +511,6 @@ impl EnvSpec {
         }
         if self.episode_length == Some(0) {
             return Err(bad("episode_length".into(), "must be at least 1".into()));
-        }
-        if let Some(src) = self.source_obs_dim
-            && src < self.obs_dim
-        {
-            return Err(bad("source_obs_dim".into(), format!("is {src}, smaller than obs_dim {}", self.obs_dim)));
         }
         if self.action_dim == 0 {
             return Err(bad("action_dim".into(), "must be at least 1".into()));
@@ -363,6 +621,9 @@ impl EnvSpec {
                 ));
             }
         }
+        if let Some(source) = &self.source {
+            source.validate(self.obs_dim, self.goal.as_ref().map(|_| self.goal_dim()), origin)?;
+        }
         if !(self.influence.threshold.is_finite() && self.influence.threshold >= 0.0) {
             return Err(bad("influence.threshold".into(), "must be a non-negative number".into()));
         }
@@ -376,6 +637,11 @@ impl EnvSpec {
             return Err(bad("model".into(), "lr and batch_size must be positive".into()));
         }
         Ok(())
+    }
+
+    /// Width of a raw dataset's observation vector.
+    pub fn source_obs_dim(&self) -> usize {
+        self.source.as_ref().map_or(self.obs_dim, |s| s.obs_dim)
     }
 
     /// The agent entity (validation guarantees exactly one).
@@ -466,12 +732,13 @@ mod tests {
         assert_eq!(pick.objects().count(), 4);
         let kitchen = EnvSpec::builtin("kitchen").unwrap();
         assert_eq!(kitchen.obs_dim, 30);
-        assert_eq!(kitchen.source_obs_dim, Some(60));
+        assert_eq!(kitchen.source_obs_dim(), 60);
         assert_eq!(kitchen.action_dim, 9);
         assert_eq!(kitchen.entities.len(), 10);
         assert_eq!(kitchen.entity("kettle").unwrap().obs, Slice { start: 23, end: 30 });
-        // Entities tile the observation exactly in all three specs.
-        for spec in [&push, &pick, &kitchen] {
+        // Entities tile the observation exactly in every built-in spec.
+        let all: Vec<EnvSpec> = builtin_names().iter().map(|n| EnvSpec::builtin(n).unwrap()).collect();
+        for spec in &all {
             let covered: usize = spec.entities.iter().map(|e| e.obs.len()).sum();
             assert_eq!(covered, spec.obs_dim, "{}", spec.name);
         }
@@ -543,7 +810,108 @@ mod tests {
         assert!(msg.contains("push2-edited.toml"), "{msg}");
         assert!(msg.contains("obs_dims"), "{msg}");
         let msg = EnvSpec::builtin("nope").unwrap_err().to_string();
-        assert!(msg.contains("push2, picklift4, kitchen"), "{msg}");
+        assert!(msg.contains("push2, picklift4, kitchen, kitchen-minari, fetch-push"), "{msg}");
+    }
+
+    /// A FetchPush-v4 observation row with the given parts (object velp stored relative).
+    fn fetch_row(grip: [f32; 3], object: [f32; 3], grip_velp: [f32; 3], object_velp_own: [f32; 3]) -> Vec<f32> {
+        let mut row = vec![0f32; 25];
+        row[0..3].copy_from_slice(&grip);
+        row[3..6].copy_from_slice(&object);
+        for k in 0..3 {
+            row[6 + k] = object[k] - grip[k];
+            row[14 + k] = object_velp_own[k] - grip_velp[k];
+        }
+        row[9..11].copy_from_slice(&[0.02, 0.021]);
+        row[11..14].copy_from_slice(&[0.1, 0.2, 0.3]);
+        row[17..20].copy_from_slice(&[0.4, 0.5, 0.6]);
+        row[20..23].copy_from_slice(&grip_velp);
+        row[23..25].copy_from_slice(&[0.001, -0.001]);
+        row
+    }
+
+    #[test]
+    fn fetch_source_layout_regroups_entities_and_round_trips() {
+        let spec = EnvSpec::builtin("fetch-push").unwrap();
+        let source = spec.source.as_ref().unwrap();
+        let row = fetch_row([1.3, 0.7, 0.42], [1.4, 0.8, 0.425], [0.01, 0.0, -0.02], [0.03, 0.0, 0.0]);
+        assert_eq!(source.check_derived(&row), None);
+        let mut canon = Vec::new();
+        source.to_canonical(&row, &mut canon);
+        assert_eq!(canon.len(), 22);
+        assert_eq!(&canon[0..3], &[1.3, 0.7, 0.42]); // grip pos
+        assert_eq!(&canon[3..5], &[0.02, 0.021]); // fingers
+        assert_eq!(&canon[10..13], &[1.4, 0.8, 0.425]); // object pos = the achieved goal
+        // The object's own velocity, not the one relative to the gripper.
+        for (k, v) in [0.03f32, 0.0, 0.0].iter().enumerate() {
+            assert!((canon[16 + k] - v).abs() < 1e-7, "{canon:?}");
+        }
+        assert_eq!(spec.achieved_goal(&canon), vec![1.4, 0.8, 0.425]);
+        let back = source.to_source(&canon).unwrap();
+        for (a, b) in back.iter().zip(&row) {
+            assert!((a - b).abs() < 1e-6, "{back:?} vs {row:?}");
+        }
+        // A swapped object: the write-back recomputes object_rel_pos and the relative velocity
+        // against the base's gripper.
+        canon[10..13].copy_from_slice(&[1.2, 0.9, 0.425]);
+        let back = source.to_source(&canon).unwrap();
+        assert!((back[6] - (1.2 - 1.3)).abs() < 1e-6 && (back[7] - (0.9 - 0.7)).abs() < 1e-6);
+        // A stale derived dim is found and named.
+        let mut stale = row.clone();
+        stale[7] += 0.01;
+        let m = source.check_derived(&stale).unwrap();
+        assert_eq!((m.name.as_str(), m.dim), ("object_rel_pos", 7));
+    }
+
+    #[test]
+    fn kitchen_layouts() {
+        let d4rl = EnvSpec::builtin("kitchen").unwrap();
+        let err = d4rl.source.as_ref().unwrap().to_source(&[0.0; 30]).unwrap_err();
+        assert!(err.contains("drops dims [30, 60]"), "{err}");
+        let minari = EnvSpec::builtin("kitchen-minari").unwrap();
+        let source = minari.source.as_ref().unwrap();
+        let row: Vec<f32> = (0..59).map(|i| i as f32).collect();
+        let mut canon = Vec::new();
+        source.to_canonical(&row, &mut canon);
+        // Each object entity holds its joint positions, then its velocities.
+        let kettle = minari.entity("kettle").unwrap();
+        let want: Vec<f32> = (32..39).chain(53..59).map(|i| i as f32).collect();
+        assert_eq!(&canon[kettle.obs.range()], want.as_slice());
+        assert_eq!(&canon[minari.entity("microwave").unwrap().obs.range()], &[31.0, 52.0]);
+        assert_eq!(source.to_source(&canon).unwrap(), row);
+        // The goal is microwave, kettle, light switch, slide cabinet: their joint positions.
+        assert_eq!(
+            minari.achieved_goal(&canon),
+            vec![31.0, 32.0, 33.0, 34.0, 35.0, 36.0, 37.0, 38.0, 26.0, 27.0, 28.0]
+        );
+        let names: Vec<&str> = source.goal_groups.iter().map(|g| g.name.as_str()).collect();
+        assert_eq!(names, ["microwave", "kettle", "light switch", "slide cabinet"]);
+    }
+
+    #[test]
+    fn source_layout_errors_name_the_key() {
+        let fetch = include_str!("../envs/fetch-push.toml");
+        let err = |t: String| EnvSpec::from_toml(&t, "f.toml").unwrap_err().to_string();
+        // A source dim nobody claims.
+        let msg = err(fetch
+            .replace("dims = [6, 9]", "dims = [6, 8]")
+            .replace("equals = [3, 6]", "equals = [3, 5]")
+            .replace("minus = [0, 3]", "minus = [0, 2]"));
+        assert!(msg.contains("source dim 8 is neither read by an obs part, derived nor dropped"), "{msg}");
+        // Two claims on one dim.
+        let msg = err(fetch.replace("dims = [6, 9]", "dims = [5, 8]"));
+        assert!(msg.contains("source.derived[0] (object_rel_pos).dims"), "{msg}");
+        assert!(msg.contains("already claimed by source.obs[4]"), "{msg}");
+        // A derived term that is not a plain copy.
+        let msg = err(fetch.replace("equals = [3, 6]", "equals = [14, 17]"));
+        assert!(msg.contains("source.derived[0] (object_rel_pos).equals"), "{msg}");
+        assert!(msg.contains("plain copy part"), "{msg}");
+        // Parts that do not add up to obs_dim.
+        let msg = err(fetch.replace("obs_dim = 22", "obs_dim = 23"));
+        assert!(msg.contains("parts read 22 dims, expected obs_dim = 23") || msg.contains("exceeds obs_dim"), "{msg}");
+        let kitchen = include_str!("../envs/kitchen-minari.toml");
+        let msg = err(kitchen.replace("name = \"kettle\"\ndim = 7", "name = \"kettle\"\ndim = 6"));
+        assert!(msg.contains("source.goal_groups"), "{msg}");
     }
 
     #[test]

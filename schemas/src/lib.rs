@@ -12,5 +12,5 @@ pub mod env;
 pub mod metadata;
 pub mod transitions;
 
-pub use env::{Entity, EnvSpec, SpecError};
+pub use env::{Entity, EnvSpec, GoalGroup, SourceLayout, SourcePart, SpecError};
 pub use transitions::TransitionsLayout;

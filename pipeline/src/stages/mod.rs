@@ -6,6 +6,7 @@ pub mod augment;
 pub mod calibrate;
 pub mod collect;
 pub mod evaluate_policy;
+pub mod export;
 pub mod ingest;
 pub mod oracle;
 pub mod report;

@@ -12,10 +12,11 @@
 //! that is harmless for a masked TD target but teaches a world model a jump that never
 //! happened, so we drop it and count the dropped terminal steps (`terminal_rows_dropped`).
 //!
-//! For the kitchen spec (`source_obs_dim = 60`) the first 30 observation dims are kept.
+//! Observations are mapped onto the canonical layout with the spec's source layout (D4RL kitchen:
+//! the first 30 of 60 dims are kept).
 
 use super::hdf5util::{self, F32Array};
-use super::{ColumnKeys, InputError, Locator, ReadResult, check_finite, keep_obs_dims, source_obs_dim};
+use super::{ColumnKeys, InputError, Locator, ReadResult, canonical_obs, check_finite, source_obs_dim};
 use crate::data::episodes::Episode;
 use caiac_schemas::{EnvSpec, TransitionsLayout};
 use std::path::Path;
@@ -130,8 +131,11 @@ pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError
         }
     }
 
-    let obs_kept = keep_obs_dims(&obs.values, src_dim, spec);
-    let next_kept = next_obs.as_ref().map(|a| keep_obs_dims(&a.values, src_dim, spec));
+    let obs_kept = canonical_obs(&obs.values, spec, &loc, "observations", None)?;
+    let next_kept = match &next_obs {
+        Some(a) => Some(canonical_obs(&a.values, spec, &loc, "next_observations", None)?),
+        None => None,
+    };
     let od = spec.obs_dim;
     let ad = spec.action_dim;
     let g = layout.goal_dim.unwrap_or(0);

@@ -4,15 +4,20 @@
 //! `observations` (T+1 rows: a dataset, or for dict observation spaces a group with datasets
 //! `observation`, `achieved_goal`, `desired_goal`), `actions` (T), `rewards` (T),
 //! `terminations` (T) and `truncations` (T) (booleans, stored by h5py as int8 enums).
-//! `DIR/metadata.json`, when present, gives `dataset_id` and `total_episodes` (checked).
+//! `DIR/data/metadata.json` (Minari 0.5; `DIR/metadata.json` is read when that is absent), when
+//! present, gives `dataset_id` and `total_episodes` (checked).
 //!
-//! The episode id is `i` from the group name. For goal envs without stored achieved goals,
-//! they are computed from the observations with the env spec's goal layout.
+//! The episode id is `i` from the group name. The observation vector's key inside a dict is the
+//! spec's `source.observation_key` (default `observation`); it is mapped onto the canonical
+//! layout with the spec's source layout. When the spec lists `source.goal_groups`, the dict goals
+//! are groups of per-task datasets (Franka-Kitchen), concatenated in the declared order. For
+//! goal envs without stored achieved goals, they are computed from the observations with the
+//! env spec's goal layout.
 
 use super::hdf5util::{self, F32Array};
-use super::{ColumnKeys, InputError, Locator, ReadResult, check_finite, keep_obs_dims, source_obs_dim};
+use super::{ColumnKeys, InputError, Locator, ReadResult, canonical_obs, check_finite, source_obs_dim};
 use crate::data::episodes::Episode;
-use caiac_schemas::{EnvSpec, TransitionsLayout};
+use caiac_schemas::{EnvSpec, GoalGroup, TransitionsLayout};
 use hdf5_reader::group::Group;
 use std::path::Path;
 
@@ -40,7 +45,10 @@ pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError
         });
     }
     // metadata.json is optional; when present it must parse and agree with the file.
-    let meta_path = dir.join("metadata.json");
+    let meta_path = [dir.join("data").join("metadata.json"), dir.join("metadata.json")]
+        .into_iter()
+        .find(|p| p.exists())
+        .unwrap_or_else(|| dir.join("data").join("metadata.json"));
     let metadata: Option<serde_json::Value> = if meta_path.exists() {
         let text = std::fs::read_to_string(&meta_path).map_err(|e| InputError {
             file: meta_path.clone(),
@@ -121,7 +129,13 @@ fn read_episode(
 
     // Observations: a plain dataset or a dict group.
     let src_dim = source_obs_dim(spec);
-    let (obs, ag, dg) = if sub_groups.iter().any(|g| g == "observations") {
+    let dict_obs = sub_groups.iter().any(|g| g == "observations");
+    let obs_path = match (&spec.source, dict_obs) {
+        (_, false) => key("observations"),
+        (Some(s), true) => key(&format!("observations/{}", s.observation_key)),
+        (None, true) => key("observations/observation"),
+    };
+    let (obs, ag, dg) = if dict_obs {
         let og = group.group("observations").map_err(|e| loc.err(&key("observations"), format!("cannot open: {e}")))?;
         let (_, od) = hdf5util::members(&og, loc, &key("observations"))?;
         let sub = |k: &str| -> Result<Option<F32Array>, InputError> {
@@ -132,10 +146,22 @@ fn read_episode(
             let ds = og.dataset(k).map_err(|e| loc.err(&full, format!("cannot open: {e}")))?;
             Ok(Some(hdf5util::read_f32(&ds, loc, &full)?))
         };
-        let obs = sub("observation")?.ok_or_else(|| {
-            loc.episode_err(&key("observations/observation"), id, "is missing from the dict observations")
+        let obs_key = spec.source.as_ref().map_or("observation", |s| s.observation_key.as_str());
+        let obs = sub(obs_key)?.ok_or_else(|| {
+            loc.episode_err(
+                &key(&format!("observations/{obs_key}")),
+                id,
+                format!("is missing from the dict observations (found: {})", od.join(", ")),
+            )
         })?;
-        (obs, sub("achieved_goal")?, sub("desired_goal")?)
+        let groups = spec.source.as_ref().map(|s| s.goal_groups.as_slice()).unwrap_or_default();
+        if !groups.is_empty() {
+            let ag = goal_groups(&og, groups, &key("observations/achieved_goal"), id, loc)?;
+            let dg = goal_groups(&og, groups, &key("observations/desired_goal"), id, loc)?;
+            (obs, ag, dg)
+        } else {
+            (obs, sub("achieved_goal")?, sub("desired_goal")?)
+        }
     } else {
         (dataset("observations")?, None, None)
     };
@@ -216,7 +242,10 @@ fn read_episode(
     }
 
     let od = spec.obs_dim;
-    let obs_kept = keep_obs_dims(&obs.values, src_dim, spec);
+    let obs_kept = match canonical_obs(&obs.values, spec, loc, &obs_path, Some(id)) {
+        Ok(o) => o,
+        Err(problem) => return Ok(Err(problem)),
+    };
     let mut ep = Episode {
         episode: id,
         obs: obs_kept[..t * od].to_vec(),
@@ -242,4 +271,70 @@ fn read_episode(
         }
     }
     Ok(check_finite(&ep, layout, loc, &KEYS).map(|_| ep))
+}
+
+/// A dict goal stored as one dataset per task (`observations/desired_goal/microwave`, ...): the
+/// declared tasks' rows concatenated in order, as one `[T+1, goal_dim]` array. `None` when the
+/// group is absent; a missing or extra task, or a task of the wrong width, is an error naming it.
+fn goal_groups(
+    parent: &Group,
+    groups: &[GoalGroup],
+    full_key: &str,
+    id: u64,
+    loc: &Locator,
+) -> Result<Option<F32Array>, InputError> {
+    let name = full_key.rsplit('/').next().unwrap_or(full_key);
+    let (sub_groups, _) = hdf5util::members(parent, loc, full_key)?;
+    if !sub_groups.iter().any(|g| g == name) {
+        return Ok(None);
+    }
+    let group = parent.group(name).map_err(|e| loc.err(full_key, format!("cannot open: {e}")))?;
+    let (_, tasks) = hdf5util::members(&group, loc, full_key)?;
+    let declared: Vec<&str> = groups.iter().map(|g| g.name.as_str()).collect();
+    let mut found = tasks.clone();
+    found.sort();
+    let mut want: Vec<String> = declared.iter().map(|s| s.to_string()).collect();
+    want.sort();
+    if found != want {
+        return Err(loc.episode_err(
+            full_key,
+            id,
+            format!(
+                "holds the tasks [{}], but the env spec's source.goal_groups declare [{}]; write a spec whose goal groups list this dataset's tasks (see schemas/envs/kitchen-minari.toml)",
+                tasks.join(", "),
+                declared.join(", ")
+            ),
+        ));
+    }
+    let mut parts = Vec::with_capacity(groups.len());
+    let mut rows = None;
+    for g in groups {
+        let k = format!("{full_key}/{}", g.name);
+        let ds = group.dataset(&g.name).map_err(|e| loc.err(&k, format!("cannot open: {e}")))?;
+        let mut a = hdf5util::read_f32(&ds, loc, &k)?;
+        if a.shape.len() == 1 {
+            a.shape.push(1);
+        }
+        let (n, d) = a.rows_cols(loc, &k, Some(id))?;
+        if d != g.dim {
+            return Err(loc.episode_err(&k, id, format!("has shape {:?}, expected [T+1, {}]", a.shape, g.dim)));
+        }
+        if *rows.get_or_insert(n) != n {
+            return Err(loc.episode_err(
+                &k,
+                id,
+                format!("has {n} rows, expected {} like the other tasks", rows.unwrap_or(0)),
+            ));
+        }
+        parts.push(a);
+    }
+    let n = rows.unwrap_or(0);
+    let dim: usize = groups.iter().map(|g| g.dim).sum();
+    let mut values = Vec::with_capacity(n * dim);
+    for r in 0..n {
+        for (a, g) in parts.iter().zip(groups) {
+            values.extend_from_slice(&a.values[r * g.dim..(r + 1) * g.dim]);
+        }
+    }
+    Ok(Some(F32Array { values, shape: vec![n, dim] }))
 }

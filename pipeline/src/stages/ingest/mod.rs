@@ -70,7 +70,8 @@ impl std::str::FromStr for Format {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, clap::Args)]
 #[serde(default, deny_unknown_fields)]
 pub struct IngestConfig {
-    /// Input: a D4RL .hdf5 file, a Minari dataset directory, or a .npz archive.
+    /// Input: a D4RL .hdf5 file, a Minari dataset directory, or a .npz archive; or a glob
+    /// pattern (`data/*.hdf5`) matching several, ingested into one table in path order.
     #[arg(long)]
     pub input: PathBuf,
     /// Input format; detected from the path when omitted.
@@ -237,15 +238,38 @@ pub(crate) struct ColumnKeys {
 
 /// The observation dim raw files must have for this spec.
 pub(crate) fn source_obs_dim(spec: &EnvSpec) -> usize {
-    spec.source_obs_dim.unwrap_or(spec.obs_dim)
+    spec.source_obs_dim()
 }
 
-/// Keeps the first `spec.obs_dim` of each `src_dim`-wide row.
-pub(crate) fn keep_obs_dims(values: &[f32], src_dim: usize, spec: &EnvSpec) -> Vec<f32> {
-    if src_dim == spec.obs_dim {
-        return values.to_vec();
+/// Turns `src_dim`-wide raw observation rows into canonical ones with the spec's source layout
+/// (docs/METHOD.md section 1, "Source layouts"), after checking each row's derived dims
+/// against their recomputation. A mismatch is this episode's problem (`Err`), named by key,
+/// episode, step and source dim.
+pub(crate) fn canonical_obs(
+    values: &[f32],
+    spec: &EnvSpec,
+    loc: &Locator,
+    key: &str,
+    episode: Option<u64>,
+) -> Result<Vec<f32>, InputError> {
+    let Some(source) = &spec.source else {
+        return Ok(values.to_vec());
+    };
+    let mut out = Vec::with_capacity(values.len() / source.obs_dim.max(1) * spec.obs_dim);
+    for (step, row) in values.chunks_exact(source.obs_dim).enumerate() {
+        if let Some(m) = source.check_derived(row) {
+            let message = format!(
+                "row {step} dim {}: {} is {}, but env spec `{}` declares it derived ({} recomputed from the other dims); is this the spec of the dataset?",
+                m.dim, m.name, m.stored, spec.name, m.recomputed
+            );
+            return Err(match episode {
+                Some(e) => loc.episode_err(key, e, message),
+                None => loc.err(key, message),
+            });
+        }
+        source.to_canonical(row, &mut out);
     }
-    values.chunks_exact(src_dim).flat_map(|row| row[..spec.obs_dim].iter().copied()).collect()
+    Ok(out)
 }
 
 /// Summary of one ingest run.
@@ -271,33 +295,75 @@ pub fn actions_out_of_bounds(spec: &EnvSpec, episodes: &[Episode]) -> usize {
     episodes.iter().map(|e| e.action.chunks_exact(spec.action_dim).filter(|a| outside(a)).count()).sum()
 }
 
-/// Runs ingest: reads `config.input`, validates it against `spec`, writes the transitions
-/// table at `config.out`.
-pub fn run(spec: &EnvSpec, config: &IngestConfig) -> Result<(Manifest, IngestSummary), IngestError> {
-    check_output(&config.out, OutputKind::Table("transitions"), &[&config.input])?;
-    let format = match config.format {
+/// The files an `input` names: itself, or for a glob pattern (`*`, `?`, `[`) every match, in
+/// path order. A pattern that matches nothing is an error naming it.
+pub fn expand_inputs(input: &Path) -> Result<Vec<PathBuf>, InputError> {
+    let text = input.to_string_lossy();
+    let err = |message: String| InputError { file: input.to_path_buf(), key: None, episode: None, message };
+    if !text.contains(['*', '?', '[']) {
+        return Ok(vec![input.to_path_buf()]);
+    }
+    let paths = glob::glob(&text).map_err(|e| err(format!("is not a valid glob pattern: {e}")))?;
+    let mut out: Vec<PathBuf> = paths.collect::<Result<_, _>>().map_err(|e| err(e.to_string()))?;
+    out.sort();
+    if out.is_empty() {
+        return Err(err("matches no file or directory".into()));
+    }
+    Ok(out)
+}
+
+/// Reads one input file in its format (given, or detected from the path).
+fn read_one(input: &Path, format: Option<Format>, spec: &EnvSpec) -> Result<(Format, ReadResult), InputError> {
+    let err = |message: String| InputError { file: input.to_path_buf(), key: None, episode: None, message };
+    let format = match format {
         Some(f) => f,
-        None => Format::detect(&config.input).map_err(|m| InputError {
-            file: config.input.clone(),
-            key: None,
-            episode: None,
-            message: m,
-        })?,
+        None => Format::detect(input).map_err(err)?,
     };
-    if !config.input.exists() {
-        return Err(InputError {
-            file: config.input.clone(),
-            key: None,
-            episode: None,
-            message: "no such file or directory".into(),
-        }
-        .into());
+    if !input.exists() {
+        return Err(err("no such file or directory".into()));
     }
     let read = match format {
-        Format::D4rl => d4rl::read(&config.input, spec)?,
-        Format::Minari => minari::read(&config.input, spec)?,
-        Format::Npz => npz::read(&config.input, spec)?,
+        Format::D4rl => d4rl::read(input, spec)?,
+        Format::Minari => minari::read(input, spec)?,
+        Format::Npz => npz::read(input, spec)?,
     };
+    Ok((format, read))
+}
+
+/// Runs ingest: reads `config.input` (every file a glob matches), validates it against `spec`,
+/// writes the transitions table at `config.out`.
+pub fn run(spec: &EnvSpec, config: &IngestConfig) -> Result<(Manifest, IngestSummary), IngestError> {
+    let inputs = expand_inputs(&config.input)?;
+    let input_refs: Vec<&Path> = inputs.iter().map(PathBuf::as_path).collect();
+    check_output(&config.out, OutputKind::Table("transitions"), &input_refs)?;
+    // One input keeps its episode ids; several are numbered on in path order, and the manifest
+    // records which ids came from which file.
+    let mut format = None;
+    let mut read = ReadResult { source: String::new(), episodes: Vec::new(), terminal_rows_dropped: 0 };
+    let mut sources = Vec::new();
+    let mut per_input = Vec::new();
+    for input in &inputs {
+        let (f, one) = read_one(input, config.format, spec)?;
+        format.get_or_insert(f);
+        let first = read.episodes.len() as u64;
+        let count = one.episodes.len();
+        for (k, ep) in one.episodes.into_iter().enumerate() {
+            read.episodes.push(match ep {
+                Ok(mut e) if inputs.len() > 1 => {
+                    e.episode = first + k as u64;
+                    Ok(e)
+                }
+                other => other,
+            });
+        }
+        read.terminal_rows_dropped += one.terminal_rows_dropped;
+        sources.push(one.source);
+        per_input.push(serde_json::json!({
+            "input": input.display().to_string(), "format": f, "first_episode": first, "episodes": count
+        }));
+    }
+    let format = format.expect("expand_inputs returns at least one input");
+    read.source = sources.join(",");
     let layout = TransitionsLayout::for_spec(spec, false);
     let schema = layout.schema_with_metadata(spec, &read.source);
 
@@ -368,6 +434,9 @@ pub fn run(spec: &EnvSpec, config: &IngestConfig) -> Result<(Manifest, IngestSum
     }
     writer.set_stat("format", serde_json::json!(format));
     writer.set_stat("input", serde_json::json!(config.input.display().to_string()));
+    if inputs.len() > 1 {
+        writer.set_stat("inputs", serde_json::Value::Array(per_input));
+    }
     writer.set_stat("dropped_episodes", serde_json::json!(dropped.len()));
     if !dropped.is_empty() {
         dropped.truncate(100);

@@ -6,7 +6,7 @@
 //! achieved goal and the desired goal, no step is terminal, and the last step of each
 //! episode is truncated (time limit).
 
-use super::{ColumnKeys, InputError, Locator, ReadResult, check_finite, keep_obs_dims, source_obs_dim};
+use super::{ColumnKeys, InputError, Locator, ReadResult, canonical_obs, check_finite, source_obs_dim};
 use crate::data::episodes::Episode;
 use caiac_schemas::{EnvSpec, TransitionsLayout};
 use npyz::npz::NpzArchive;
@@ -99,7 +99,19 @@ pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError
     let ad = spec.action_dim;
     let mut episodes = Vec::with_capacity(n);
     for i in 0..n {
-        let obs_all = keep_obs_dims(&o.values[i * (t + 1) * src_dim..(i + 1) * (t + 1) * src_dim], src_dim, spec);
+        let obs_all = match canonical_obs(
+            &o.values[i * (t + 1) * src_dim..(i + 1) * (t + 1) * src_dim],
+            spec,
+            &loc,
+            "o",
+            Some(i as u64),
+        ) {
+            Ok(obs) => obs,
+            Err(problem) => {
+                episodes.push(Err(problem));
+                continue;
+            }
+        };
         let ag_all = &ag.values[i * (t + 1) * g..(i + 1) * (t + 1) * g];
         let mut ep = Episode {
             episode: i as u64,

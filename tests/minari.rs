@@ -1,0 +1,243 @@
+//! Real datasets in, real datasets out: Minari datasets written by the `minari` package in the
+//! layouts of Gymnasium-Robotics FetchPush-v4 and FrankaKitchen-v1 (tests/fixtures/
+//! make_minari_fixtures.py) go through ingest with the specs' source layouts and through a whole
+//! job, and `caiac export` writes them back as a Minari dataset that the `minari` package loads
+//! (tests/interop/check_minari.py checks both directions independently, in Python).
+
+use caiac_integration_tests::*;
+use caiac_pipeline::data::table::Manifest;
+use std::path::{Path, PathBuf};
+use std::sync::{Mutex, OnceLock};
+
+/// Jobs run in-process one at a time (they share the rayon and libtorch thread pools).
+static IN_PROCESS: Mutex<()> = Mutex::new(());
+
+/// The Minari fixtures, generated once per test process.
+fn minari_fixture(name: &str) -> PathBuf {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    let dir = DIR.get_or_init(|| {
+        let dir = process_tempdir("caiac-minari-fixtures-");
+        run_python(&root().join("tests/fixtures/make_minari_fixtures.py"), &[dir.to_str().unwrap()]);
+        dir
+    });
+    let expected: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("expected.json")).unwrap()).unwrap();
+    PathBuf::from(expected[name]["dir"].as_str().unwrap_or_else(|| panic!("no fixture {name}")))
+}
+
+fn check(mode: &str, env: &str, a: &Path, b: &Path) {
+    let out = run_python(
+        &root().join("tests/interop/check_minari.py"),
+        &[mode, env, a.to_str().unwrap(), b.to_str().unwrap()],
+    );
+    assert!(out.contains(&format!("ok {mode} {env}")), "{out}");
+}
+
+#[test]
+fn fetch_push_minari_ingests_into_the_canonical_entity_layout() {
+    let tmp = tempfile::tempdir().unwrap();
+    let raw = minari_fixture("fetch_push");
+    let out = tmp.path().join("transitions");
+    assert_eq!(
+        caiac(&["ingest", "--env", "fetch-push", "--input", raw.to_str().unwrap(), "--out", out.to_str().unwrap()]),
+        0
+    );
+    let m = Manifest::load(&out).unwrap();
+    assert_eq!((m.episodes, m.rows), (40, 2000));
+    // Python maps the raw 25 dims with its own statement of the layout and compares.
+    check("ingest", "fetch-push", &raw, &out);
+}
+
+#[test]
+fn a_stale_derived_dim_is_named_and_its_episode_can_be_dropped() {
+    let tmp = tempfile::tempdir().unwrap();
+    let raw = minari_fixture("fetch_push_stale");
+    let out = tmp.path().join("transitions");
+    let args = ["ingest", "--env", "fetch-push", "--input", raw.to_str().unwrap(), "--out", out.to_str().unwrap()];
+    let msg = caiac_pipeline::stages::ingest::run(
+        &caiac_schemas::EnvSpec::builtin("fetch-push").unwrap(),
+        &caiac_pipeline::stages::ingest::IngestConfig { input: raw.clone(), out: out.clone(), ..Default::default() },
+    )
+    .unwrap_err()
+    .to_string();
+    for part in ["main_data.hdf5", "episode_1/observations", "episode 1", "row 7 dim 7", "object_rel_pos", "fetch-push"]
+    {
+        assert!(msg.contains(part), "`{part}` missing from: {msg}");
+    }
+    assert!(!out.exists(), "nothing is written");
+    assert_eq!(caiac(&args), 2);
+    let mut dropping = args.to_vec();
+    dropping.push("--drop-invalid-episodes");
+    assert_eq!(caiac(&dropping), 0);
+    let m = Manifest::load(&out).unwrap();
+    assert_eq!((m.episodes, m.stats["dropped_episodes"].as_u64()), (2, Some(1)));
+}
+
+#[test]
+fn kitchen_goal_groups_are_read_in_the_declared_order_and_other_tasks_are_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let raw = minari_fixture("kitchen_v2");
+    let out = tmp.path().join("transitions");
+    assert_eq!(
+        caiac(&["ingest", "--env", "kitchen-minari", "--input", raw.to_str().unwrap(), "--out", out.to_str().unwrap()]),
+        0
+    );
+    check("ingest", "kitchen-minari", &raw, &out);
+    let mixed = minari_fixture("kitchen_v2_mixed");
+    let msg = caiac_pipeline::stages::ingest::run(
+        &caiac_schemas::EnvSpec::builtin("kitchen-minari").unwrap(),
+        &caiac_pipeline::stages::ingest::IngestConfig {
+            input: mixed,
+            out: tmp.path().join("mixed"),
+            ..Default::default()
+        },
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(msg.contains("episode_0/observations/achieved_goal"), "{msg}");
+    assert!(msg.contains("[bottom burner, kettle, light switch, microwave]"), "{msg}");
+    assert!(msg.contains("declare [microwave, kettle, light switch, slide cabinet]"), "{msg}");
+    assert!(!tmp.path().join("mixed").exists());
+}
+
+/// Copies a Minari dataset directory (its `data/` files).
+fn copy_dataset(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to.join("data")).unwrap();
+    for f in ["main_data.hdf5", "metadata.json"] {
+        std::fs::copy(from.join("data").join(f), to.join("data").join(f)).unwrap();
+    }
+}
+
+/// A job over the raw dataset (ingest, train, score, augment, report), then the export. The
+/// job's input is a glob over a directory of datasets; a dataset added to it reruns ingest.
+fn job_then_export(env: &str, fixture: &str, threshold: f64) {
+    let _alone = IN_PROCESS.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let raw = tmp.path().join("raw");
+    copy_dataset(&minari_fixture(fixture), &raw.join("a"));
+    let dir = tmp.path().join("job");
+    let text = format!(
+        "name = \"{fixture}\"\nenv = \"{env}\"\ndir = \"{}\"\n\n[ingest]\ninput = \"{}\"\n\n[train]\nsteps = 200\nbatch_size = 64\neval_every = 100\n\n[score]\nactions = 8\nthreshold = {threshold}\n\n[augment]\nwindow = 2\ncopies = 1\nswap_prob = 1.0\n",
+        dir.display(),
+        raw.join("*").display()
+    );
+    let job = tmp.path().join("job.toml");
+    std::fs::write(&job, text).unwrap();
+    assert_eq!(caiac(&["run", job.to_str().unwrap()]), 0);
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("report/summary.json")).unwrap()).unwrap();
+    let left: Vec<&str> =
+        summary["left_out"].as_array().unwrap().iter().map(|v| v["stage"].as_str().unwrap()).collect();
+    assert_eq!(left, ["oracle", "validate"], "{summary}");
+    let cf = Manifest::load(&dir.join("counterfactuals")).unwrap();
+    assert!(cf.rows > 0, "the job made counterfactuals to export");
+
+    let out = tmp.path().join("exported");
+    let args = ["export", "--env", env, "--dir", dir.to_str().unwrap(), "--out", out.to_str().unwrap()];
+    assert_eq!(caiac(&args), 0);
+    check("export", env, &out, &dir);
+    // A rerun replaces its own export (here with a sample of the windows); a directory the user
+    // owns is refused and left alone.
+    let mut sample = args.to_vec();
+    sample.extend(["--max-windows", "10"]);
+    assert_eq!(caiac(&sample), 0);
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("data/metadata.json")).unwrap()).unwrap();
+    assert_eq!(meta["caiac"]["counterfactual_episodes"], 10);
+    let mine = tmp.path().join("mine");
+    std::fs::create_dir(&mine).unwrap();
+    std::fs::write(mine.join("notes.txt"), "keep").unwrap();
+    assert_eq!(caiac(&["export", "--env", env, "--dir", dir.to_str().unwrap(), "--out", mine.to_str().unwrap()]), 2);
+    assert_eq!(std::fs::read_to_string(mine.join("notes.txt")).unwrap(), "keep");
+    assert_eq!(std::fs::read_dir(&mine).unwrap().count(), 1);
+
+    // A second dataset under the glob: the rerun ingests both, numbering episodes on.
+    let before = Manifest::load(&dir.join("transitions")).unwrap();
+    copy_dataset(&minari_fixture(fixture), &raw.join("b"));
+    assert_eq!(caiac(&["run", job.to_str().unwrap()]), 0);
+    let after = Manifest::load(&dir.join("transitions")).unwrap();
+    assert_eq!((after.episodes, after.rows), (2 * before.episodes, 2 * before.rows));
+    assert_eq!(after.stats["inputs"].as_array().map(Vec::len), Some(2), "{:?}", after.stats);
+}
+
+#[test]
+fn fetch_push_job_from_minari_and_export_round_trip() {
+    job_then_export("fetch-push", "fetch_push", 0.5);
+}
+
+#[test]
+fn kitchen_job_from_minari_and_export_round_trip() {
+    job_then_export("kitchen-minari", "kitchen_v2", 2.0);
+}
+
+#[test]
+fn a_layout_that_drops_dims_exports_only_canonically() {
+    let _alone = IN_PROCESS.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("job");
+    let out = dir.join("transitions");
+    let raw = fixtures().join("kitchen_d4rl.hdf5");
+    assert_eq!(
+        caiac(&["ingest", "--env", "kitchen", "--input", raw.to_str().unwrap(), "--out", out.to_str().unwrap()]),
+        0
+    );
+    let export = tmp.path().join("exported");
+    let base = [
+        "export",
+        "--env",
+        "kitchen",
+        "--dir",
+        dir.to_str().unwrap(),
+        "--out",
+        export.to_str().unwrap(),
+        "--include",
+        "real",
+    ];
+    let err = caiac_pipeline::stages::export::run(
+        &caiac_schemas::EnvSpec::builtin("kitchen").unwrap(),
+        &caiac_pipeline::stages::export::ExportConfig {
+            format: caiac_pipeline::stages::export::ExportFormat::Minari,
+            dir: dir.clone(),
+            out: export.clone(),
+            include: caiac_pipeline::stages::export::Include::Real,
+            layout: caiac_pipeline::stages::export::ObsLayout::Source,
+            dataset_id: None,
+            max_windows: None,
+        },
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("drops dims [30, 60]") && err.contains("--layout canonical"), "{err}");
+    assert!(!export.exists());
+    let mut canonical = base.to_vec();
+    canonical.extend(["--layout", "canonical"]);
+    assert_eq!(caiac(&canonical), 0);
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(export.join("data/metadata.json")).unwrap()).unwrap();
+    assert_eq!(meta["total_episodes"], Manifest::load(&out).unwrap().episodes);
+    assert_eq!(meta["caiac"]["layout"], "canonical");
+    // The export is ingestible again: the same rows come back.
+    let again = tmp.path().join("again");
+    let (m1, m2) = (Manifest::load(&out).unwrap(), {
+        // A canonical kitchen export has 30-dim observations: a spec without the [source] table reads it.
+        let text = std::fs::read_to_string(root().join("schemas/envs/kitchen.toml")).unwrap();
+        let cut = text.find("\n[source]\n").unwrap();
+        let end = text.find("\n[influence]\n").unwrap();
+        let spec_path = tmp.path().join("kitchen30.toml");
+        std::fs::write(&spec_path, format!("{}{}", &text[..cut], &text[end..])).unwrap();
+        assert_eq!(
+            caiac(&[
+                "ingest",
+                "--env",
+                spec_path.to_str().unwrap(),
+                "--input",
+                export.to_str().unwrap(),
+                "--out",
+                again.to_str().unwrap()
+            ]),
+            0
+        );
+        Manifest::load(&again).unwrap()
+    });
+    assert_eq!((m1.episodes, m1.rows), (m2.episodes, m2.rows));
+}

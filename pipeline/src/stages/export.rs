@@ -175,7 +175,7 @@ pub fn run(spec: &EnvSpec, config: &ExportConfig) -> Result<ExportSummary, Expor
             let mut start = 0;
             for r in 1..=ids.len() {
                 if r == ids.len() || ids[r] != ids[start] {
-                    episodes.push(EpisodeRows { batch, rows: start..r, kind: *kind });
+                    episodes.push(EpisodeRows { batch, rows: start..r, kind });
                     start = r;
                 }
             }

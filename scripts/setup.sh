@@ -7,6 +7,8 @@
 #       from the nvidia-cuda-runtime / nvidia-cuda-cupti wheels (libtorch_cpu links them).
 #       CUDA mode (CAIAC_TORCH=cuda): the whole torch wheel with its NVIDIA dependencies,
 #       installed with pip --target into .native/torch-cuda; LIBTORCH points at it.
+#   - the Franka-Kitchen MJCF model and meshes from PyPI's gymnasium-robotics==1.4.1 wheel
+#     (gymnasium_robotics/envs/assets/kitchen_franka/ only)      -> .native/kitchen_franka
 #   - a Python virtual environment .native/venv with numpy, h5py, pyarrow, polars, minari[hdf5]
 #     (and pillow, which its HDF5 storage imports), used only
 #     to write test fixtures and as an independent reader in interop tests.
@@ -19,6 +21,7 @@ NATIVE="$ROOT/.native"
 DOWNLOADS="$NATIVE/downloads"
 MUJOCO_VERSION="3.17.0"
 TORCH_VERSION="2.13.0"
+GYMROBOTICS_VERSION="1.4.1"
 CUDART_SPEC="nvidia-cuda-runtime==13.0.96.*"
 CUPTI_SPEC="nvidia-cuda-cupti==13.0.85.*"
 PY_PACKAGES=("numpy>=2,<3" "h5py>=3.10,<4" "pyarrow>=18" "polars>=1.20" "minari[hdf5]==0.5.3" "pillow>=10")
@@ -124,6 +127,27 @@ install_libtorch_cuda() {
     ln -sfn "torch-cuda/torch" "$NATIVE/libtorch-cuda"
 }
 
+# ---------------------------------------------------------------- Franka-Kitchen assets
+install_kitchen_assets() {
+    local dir="$NATIVE/kitchen_franka" stamp="$NATIVE/kitchen_franka/VERSION"
+    if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "gymnasium-robotics $GYMROBOTICS_VERSION" ]; then
+        say "Franka-Kitchen assets (gymnasium-robotics $GYMROBOTICS_VERSION) present"
+        return
+    fi
+    local whl
+    whl="$(wheel_for "gymnasium_robotics-$GYMROBOTICS_VERSION-*.whl")"
+    [ -n "$whl" ] || pip_download "gymnasium-robotics==$GYMROBOTICS_VERSION"
+    whl="$(wheel_for "gymnasium_robotics-$GYMROBOTICS_VERSION-*.whl")"
+    [ -n "$whl" ] || die "gymnasium-robotics wheel missing after download"
+    say "unpacking the Franka-Kitchen model (gymnasium_robotics/envs/assets/kitchen_franka) into .native/kitchen_franka"
+    rm -rf "$NATIVE/unpack.tmp" "$dir.tmp" && mkdir -p "$NATIVE/unpack.tmp"
+    unzip -q -o "$whl" 'gymnasium_robotics/envs/assets/kitchen_franka/*' -d "$NATIVE/unpack.tmp"
+    mv "$NATIVE/unpack.tmp/gymnasium_robotics/envs/assets/kitchen_franka" "$dir.tmp"
+    rm -rf "$NATIVE/unpack.tmp"
+    echo "gymnasium-robotics $GYMROBOTICS_VERSION" >"$dir.tmp/VERSION"
+    rm -rf "$dir" && mv "$dir.tmp" "$dir"
+}
+
 # ---------------------------------------------------------------- Python test environment
 install_venv() {
     local venv="$NATIVE/venv" stamp="$NATIVE/venv/CAIAC_PACKAGES" want="${PY_PACKAGES[*]}"
@@ -147,8 +171,9 @@ cpu) install_libtorch_cpu ;;
 cuda) install_libtorch_cuda ;;
 *) die "CAIAC_TORCH must be 'cpu' or 'cuda', not '$TORCH_MODE'" ;;
 esac
+install_kitchen_assets
 install_venv
 
 # The cargo configuration is committed and points at .native/libtorch; CUDA mode overrides
 # LIBTORCH through the environment (see README).
-say "ready: .native/mujoco/lib, .native/libtorch$([ "$TORCH_MODE" = cuda ] && echo -cuda), .native/venv"
+say "ready: .native/mujoco/lib, .native/libtorch$([ "$TORCH_MODE" = cuda ] && echo -cuda), .native/kitchen_franka, .native/venv"

@@ -16,6 +16,7 @@
 
 pub mod env;
 pub mod expert;
+pub mod kitchen;
 pub mod replay;
 pub mod rng;
 pub mod rollout;

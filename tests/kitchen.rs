@@ -1,0 +1,79 @@
+//! The Franka-Kitchen simulator (pipeline/src/sim/kitchen.rs) against FrankaKitchen-v1 itself:
+//! tests/fixtures/kitchen_steps.json holds 40 steps of Gymnasium-Robotics' own Python
+//! environment (recorded by tests/fixtures/record_kitchen_steps.py, noise off), and our step
+//! must reproduce them from the same reset and actions.
+
+use caiac_integration_tests::root;
+use caiac_pipeline::sim::kitchen::{KITCHEN_OBS_DIM, KitchenEnv, KitchenModel, default_assets_dir};
+
+struct Recorded {
+    dt: f64,
+    actions: Vec<Vec<f32>>,
+    observations: Vec<Vec<f64>>,
+}
+
+fn recorded() -> Recorded {
+    let text = std::fs::read_to_string(root().join("tests/fixtures/kitchen_steps.json")).unwrap();
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let rows = |k: &str| -> Vec<Vec<f64>> {
+        v[k].as_array()
+            .unwrap()
+            .iter()
+            .map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect())
+            .collect()
+    };
+    Recorded {
+        dt: v["dt"].as_f64().unwrap(),
+        actions: rows("actions").into_iter().map(|a| a.into_iter().map(|x| x as f32).collect()).collect(),
+        observations: rows("observations"),
+    }
+}
+
+fn max_diff(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max)
+}
+
+#[test]
+fn kitchen_steps_match_gymnasium_robotics() {
+    let model = KitchenModel::load(&default_assets_dir()).unwrap();
+    let rec = recorded();
+    assert!((model.dt() - rec.dt).abs() < 1e-12, "dt {} vs {}", model.dt(), rec.dt);
+    let mut env = KitchenEnv::new(&model);
+    let first = env.reset();
+    assert_eq!(first.len(), KITCHEN_OBS_DIM);
+    assert!(max_diff(&first, &rec.observations[0]) < 1e-12, "reset state");
+    // The actions were recorded as float64; ours are float32 actions, so the targets differ
+    // by float32 rounding (measured: at most 4.7e-8 over the 40 steps).
+    let mut worst: f64 = 0.0;
+    for (t, a) in rec.actions.iter().enumerate() {
+        let obs = env.step(a);
+        let d = max_diff(&obs, &rec.observations[t + 1]);
+        worst = worst.max(d);
+        assert!(d < 1e-6, "step {t}: our observation differs by {d:e} from FrankaKitchen-v1's");
+    }
+    eprintln!("max |ours - FrankaKitchen-v1| over 40 steps: {worst:e}");
+}
+
+#[test]
+fn restoring_an_observation_continues_the_episode() {
+    let model = KitchenModel::load(&default_assets_dir()).unwrap();
+    let rec = recorded();
+    let mut env = KitchenEnv::new(&model);
+    // From each recorded observation alone, the recorded action gives the next observation, up
+    // to the constraint solver's warm start, which a restore cannot carry.
+    let mut worst: f64 = 0.0;
+    for (t, a) in rec.actions.iter().enumerate() {
+        env.restore_observation(&rec.observations[t]);
+        assert!(max_diff(&env.observation(), &rec.observations[t]) < 1e-12, "restore reproduces the observation");
+        let obs = env.step(a);
+        worst = worst.max(max_diff(&obs, &rec.observations[t + 1]));
+    }
+    eprintln!("max one-step error after a restore: {worst:e}");
+    assert!(worst < 1e-6, "one step after a restore differs by {worst:e}");
+}
+
+#[test]
+fn missing_assets_say_how_to_get_them() {
+    let err = KitchenModel::load(std::path::Path::new("/nonexistent/kitchen")).err().unwrap().to_string();
+    assert!(err.contains("kitchen_env_model.xml is missing") && err.contains("scripts/setup.sh"), "{err}");
+}

@@ -72,6 +72,32 @@ fn restoring_an_observation_continues_the_episode() {
     assert!(worst < 1e-6, "one step after a restore differs by {worst:e}");
 }
 
+/// The joint positions of a 59-dim observation (what D4RL's 30 kept dims hold).
+fn positions(obs: &[f64]) -> Vec<f64> {
+    obs[..9].iter().chain(&obs[18..39]).copied().collect()
+}
+
+#[test]
+fn restoring_d4rl_positions_with_finite_difference_velocities_is_approximate() {
+    let model = KitchenModel::load(&default_assets_dir()).unwrap();
+    let rec = recorded();
+    let mut env = KitchenEnv::new(&model);
+    let (mut worst_pos, mut worst_zero): (f64, f64) = (0.0, 0.0);
+    for t in 1..rec.actions.len() {
+        let q = positions(&rec.observations[t]);
+        let want = positions(&rec.observations[t + 1]);
+        env.restore_positions(&q, Some(&positions(&rec.observations[t - 1])));
+        worst_pos = worst_pos.max(max_diff(&positions(&env.step(&rec.actions[t])), &want));
+        env.restore_positions(&q, None);
+        worst_zero = worst_zero.max(max_diff(&positions(&env.step(&rec.actions[t])), &want));
+    }
+    eprintln!(
+        "max one-step joint position error after a D4RL restore: {worst_pos:e} (finite differences), {worst_zero:e} (zero velocities)"
+    );
+    // Velocities from positions are an estimate: the error is bounded, not zero.
+    assert!(worst_pos < 0.05, "{worst_pos}");
+}
+
 #[test]
 fn missing_assets_say_how_to_get_them() {
     let err = KitchenModel::load(std::path::Path::new("/nonexistent/kitchen")).err().unwrap().to_string();

@@ -237,4 +237,43 @@ impl<'m> KitchenEnv<'m> {
         self.data.forward();
         self.last_robot_qpos.copy_from_slice(&obs[..r]);
     }
+
+    /// Restores a D4RL kitchen observation's 30 joint positions (robot 9, objects 21), with
+    /// velocities estimated by finite differences against the previous step's positions
+    /// (`(q_t - q_{t-1}) / dt`; for the kettle's free joint the linear part so, the angular part
+    /// from the quaternion change, in the body frame as MuJoCo's free joints have it), or zero
+    /// velocities without a previous step. Approximate: D4RL stores no velocities.
+    pub fn restore_positions(&mut self, qpos: &[f64], previous: Option<&[f64]>) {
+        assert_eq!(qpos.len(), NQ, "kitchen joint positions");
+        let dt = self.model.dt();
+        let mut qvel = [0.0; NV];
+        if let Some(prev) = previous {
+            assert_eq!(prev.len(), NQ, "kitchen joint positions");
+            // Every joint but the kettle (the last 7 qpos, 6 qvel) has one dof per qpos.
+            for i in 0..NQ - 7 {
+                qvel[i] = (qpos[i] - prev[i]) / dt;
+            }
+            let (p, v) = (NQ - 7, NV - 6);
+            for k in 0..3 {
+                qvel[v + k] = (qpos[p + k] - prev[p + k]) / dt;
+            }
+            let (q0, q1) = (&prev[p + 3..p + 7], &qpos[p + 3..p + 7]);
+            // conj(q0) * q1 = the rotation over the step in the body frame; omega = 2 vec / dt.
+            let (w0, x0, y0, z0) = (q0[0], -q0[1], -q0[2], -q0[3]);
+            let (w1, x1, y1, z1) = (q1[0], q1[1], q1[2], q1[3]);
+            let dw = w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1;
+            let dx = w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1;
+            let dy = w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1;
+            let dz = w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1;
+            let sign = if dw < 0.0 { -1.0 } else { 1.0 };
+            for (k, d) in [dx, dy, dz].into_iter().enumerate() {
+                qvel[v + 3 + k] = 2.0 * sign * d / dt;
+            }
+        }
+        self.data.qpos_mut().copy_from_slice(qpos);
+        self.data.qvel_mut().copy_from_slice(&qvel);
+        self.data.qacc_warmstart_mut().fill(0.0);
+        self.data.forward();
+        self.last_robot_qpos.copy_from_slice(&qpos[..ROBOT_JOINTS]);
+    }
 }

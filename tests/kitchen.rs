@@ -103,3 +103,39 @@ fn missing_assets_say_how_to_get_them() {
     let err = KitchenModel::load(std::path::Path::new("/nonexistent/kitchen")).err().unwrap().to_string();
     assert!(err.contains("kitchen_env_model.xml is missing") && err.contains("scripts/setup.sh"), "{err}");
 }
+
+#[test]
+fn a_kitchen_job_collects_scores_against_the_oracle_and_replays_in_the_kitchen_model() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("kitchen");
+    let demo = std::fs::read_to_string(root().join("jobs/kitchen-demo.toml")).unwrap();
+    let text = demo
+        .replace("dir = \"out/kitchen-demo\"", &format!("dir = \"{}\"", dir.display()))
+        .replace("episodes = 500", "episodes = 12")
+        .replace("steps = 10000", "steps = 200")
+        .replace("eval_every = 1000", "eval_every = 100")
+        .replace("sample = 2000", "sample = 120")
+        .replace("actions = 64", "actions = 8")
+        .replace("window = 10", "window = 3");
+    let job = tmp.path().join("kitchen.toml");
+    std::fs::write(&job, text).unwrap();
+    assert_eq!(caiac_integration_tests::caiac(&["run", job.to_str().unwrap()]), 0);
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("report/summary.json")).unwrap()).unwrap();
+    let left: Vec<&str> =
+        summary["left_out"].as_array().unwrap().iter().map(|v| v["stage"].as_str().unwrap()).collect();
+    assert_eq!(left, ["validate"], "{summary}");
+    assert!(summary["left_out"][0]["reason"].as_str().unwrap().contains("franka_kitchen"), "{summary}");
+    use caiac_pipeline::data::table::Manifest;
+    let transitions = Manifest::load(&dir.join("transitions")).unwrap();
+    assert_eq!(transitions.rows, 12 * 100);
+    // The oracle ran in the kitchen model: the agent is always influenced, the burners never
+    // (random actions from the reset state do not reach them).
+    let oracle = Manifest::load(&dir.join("oracle")).unwrap();
+    assert_eq!(oracle.stats["influenced_fraction.agent"], 1.0);
+    assert_eq!(oracle.stats["influenced_fraction.br_burner"], 0.0);
+    // Counterfactual windows were replayed in the kitchen model.
+    let (_, cf) = caiac_pipeline::data::table::read_table(&dir.join("counterfactuals")).unwrap();
+    assert!(cf.iter().map(|b| b.num_rows()).sum::<usize>() > 0);
+    assert!(cf[0].column_by_name("replay_error").is_some());
+}

@@ -347,9 +347,15 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>)
     }
     // The stages that restore simulator states run only when there are states to restore.
     let no_simulator = simulator_missing(&spec, &p("transitions"))?;
+    // Validation and the policies roll out in the fetch_cubes scene only.
+    let no_rollouts = no_simulator.clone().or_else(|| {
+        spec.simulator.as_ref().filter(|s| s.scene != "fetch_cubes").map(|s| {
+            format!("the {} scene has no validation protocol or policy evaluation yet (fetch_cubes only)", s.scene)
+        })
+    });
     let mut left_out: Vec<(String, String)> = Vec::new();
-    let mut leave_out = |stage: &str| {
-        let why = no_simulator.clone().unwrap_or_default();
+    let mut leave_out = |stage: &str, why: &Option<String>| {
+        let why = why.clone().unwrap_or_default();
         eprintln!("[{stage}] left out: {why}");
         left_out.push((stage.to_string(), why));
     };
@@ -361,7 +367,7 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>)
 
     let oracle_cfg = OracleConfig { data: p("transitions"), out: p("oracle"), ..job.oracle.clone() };
     if no_simulator.is_some() {
-        leave_out("oracle");
+        leave_out("oracle", &no_simulator);
     } else {
         stage("oracle", vec![json(&job.oracle)?, h("transitions")], &["oracle"], &mut || {
             Ok(oracle::run(&spec, &oracle_cfg).map(|_| ())?)
@@ -372,7 +378,7 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>)
     // calibration.json, the calibrate stage's output), else the spec's or the given number;
     // without a simulator there is no oracle, and the spec's theta stands in.
     let score_job = if no_simulator.is_some() && job.score.threshold == Threshold::Oracle {
-        leave_out("calibrate");
+        leave_out("calibrate", &no_simulator);
         ScoreConfig { threshold: Threshold::Spec, ..job.score.clone() }
     } else {
         job.score.clone()
@@ -429,8 +435,8 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>)
     )?;
 
     let validate_cfg = job.validate.clone().in_dir(&dir);
-    if no_simulator.is_some() {
-        leave_out("validate");
+    if no_rollouts.is_some() {
+        leave_out("validate", &no_rollouts);
     } else {
         stage(
             "validate",
@@ -441,9 +447,9 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>)
     }
 
     let mut evaluations = Vec::new();
-    if job.policy.is_some() && no_simulator.is_some() {
-        leave_out("train-policy");
-        leave_out("evaluate-policy");
+    if job.policy.is_some() && no_rollouts.is_some() {
+        leave_out("train-policy", &no_rollouts);
+        leave_out("evaluate-policy", &no_rollouts);
     } else if let Some(pj) = &job.policy {
         let mut policies = Vec::new();
         for &variant in &pj.variants {

@@ -238,6 +238,21 @@ impl<'m> KitchenEnv<'m> {
         self.last_robot_qpos.copy_from_slice(&obs[..r]);
     }
 
+    /// The simulator state (`qpos` 30, `qvel` 29).
+    pub fn state(&self) -> super::SimState {
+        super::SimState { qpos: self.data.qpos().to_vec(), qvel: self.data.qvel().to_vec() }
+    }
+
+    /// Restores a state captured by [`KitchenEnv::state`] (warm start cleared).
+    pub fn restore_state(&mut self, state: &super::SimState) {
+        assert_eq!((state.qpos.len(), state.qvel.len()), (NQ, NV), "kitchen state widths");
+        self.data.qpos_mut().copy_from_slice(&state.qpos);
+        self.data.qvel_mut().copy_from_slice(&state.qvel);
+        self.data.qacc_warmstart_mut().fill(0.0);
+        self.data.forward();
+        self.last_robot_qpos.copy_from_slice(&state.qpos[..ROBOT_JOINTS]);
+    }
+
     /// Restores a D4RL kitchen observation's 30 joint positions (robot 9, objects 21), with
     /// velocities estimated by finite differences against the previous step's positions
     /// (`(q_t - q_{t-1}) / dt`; for the kettle's free joint the linear part so, the angular part
@@ -276,4 +291,76 @@ impl<'m> KitchenEnv<'m> {
         self.data.forward();
         self.last_robot_qpos.copy_from_slice(&qpos[..ROBOT_JOINTS]);
     }
+}
+
+/// `OBS_ELEMENT_GOALS` of gymnasium-robotics 1.4.1's `kitchen_env.py`: each task's goal joint
+/// positions.
+pub fn task_goal(task: &str) -> Option<&'static [f64]> {
+    Some(match task {
+        "bottom burner" => &[-0.88, -0.01],
+        "top burner" => &[-0.92, -0.01],
+        "light switch" => &[-0.69, -0.05],
+        "slide cabinet" => &[0.37],
+        "hinge cabinet" => &[0.0, 1.45],
+        "microwave" => &[-0.75],
+        "kettle" => &[-0.23, 0.75, 1.62, 0.99, 0.0, 0.0, -0.06],
+        _ => return None,
+    })
+}
+
+/// `BONUS_THRESH`: a task is complete when its joints are this close (Euclidean) to the goal.
+pub const TASK_THRESHOLD: f64 = 0.3;
+
+/// One step of a kitchen episode, as the collector records it.
+pub struct KitchenStep {
+    pub obs: Vec<f64>,
+    pub state: super::SimState,
+    pub action: Vec<f32>,
+    pub next_obs: Vec<f64>,
+    pub next_state: super::SimState,
+    /// Tasks completed at this step (FrankaKitchen-v1's reward).
+    pub reward: f32,
+    /// Every task has been completed (FrankaKitchen-v1 terminates then).
+    pub terminated: bool,
+}
+
+/// Runs one episode of uniform random actions from the reset state, `steps` long or until
+/// every task in `tasks` (name, its source-observation indices) is complete, with the episode's
+/// own seeded randomness. The reward follows FrankaKitchen-v1 with its defaults: the number of
+/// tasks first completed at this step (a completed task is removed from the remaining ones).
+pub fn random_episode(
+    env: &mut KitchenEnv<'_>,
+    tasks: &[(String, Vec<usize>)],
+    steps: usize,
+    rng: &mut super::Rng,
+) -> Vec<KitchenStep> {
+    let mut obs = env.reset();
+    let mut remaining: Vec<&(String, Vec<usize>)> = tasks.iter().collect();
+    let mut out = Vec::with_capacity(steps);
+    for _ in 0..steps {
+        let state = env.state();
+        let action: Vec<f32> = (0..KITCHEN_ACTION_DIM).map(|_| rng.uniform(-1.0, 1.0) as f32).collect();
+        let next_obs = env.step(&action);
+        let before = remaining.len();
+        remaining.retain(|(name, idx)| {
+            let goal = task_goal(name).unwrap_or(&[]);
+            let d2: f64 = idx.iter().zip(goal).map(|(&i, g)| (next_obs[i] - g).powi(2)).sum();
+            d2.sqrt() >= TASK_THRESHOLD
+        });
+        let terminated = !tasks.is_empty() && remaining.is_empty();
+        out.push(KitchenStep {
+            obs,
+            state,
+            action,
+            next_obs: next_obs.clone(),
+            next_state: env.state(),
+            reward: (before - remaining.len()) as f32,
+            terminated,
+        });
+        obs = next_obs;
+        if terminated {
+            break;
+        }
+    }
+    out
 }

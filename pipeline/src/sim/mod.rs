@@ -21,6 +21,7 @@ pub mod replay;
 pub mod rng;
 pub mod rollout;
 pub mod scene;
+pub mod simulator;
 pub mod task;
 
 #[cfg(test)]
@@ -34,4 +35,5 @@ pub use replay::{entity_dims, replay_error};
 pub use rng::{Rng, episode_seed, sample_indices};
 pub use rollout::{EpisodeSummary, Transition, run_episode};
 pub use scene::{SceneConfig, scene_xml};
+pub use simulator::{SceneError, SimModel, Simulator};
 pub use task::{SpecError, task_for_spec};

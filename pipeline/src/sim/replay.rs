@@ -9,7 +9,8 @@
 //! actions, arrives at its states. A donor cube swapped into a place where it rests replays
 //! with error 0; one swapped into another cube, into a finger or into mid-air does not.
 
-use super::env::{FetchEnv, SimState};
+use super::env::SimState;
+use super::simulator::Simulator;
 
 /// The obs indices compared for each entity: its predicted dims (in the `fetch_cubes` scene
 /// positions in metres: grip position and finger joints, cube positions).
@@ -23,10 +24,10 @@ pub fn entity_dims(spec: &caiac_schemas::EnvSpec) -> Vec<Vec<usize>> {
 ///
 /// # Panics
 /// If `actions` and `next_obs` differ in length or a dim lies outside an observation.
-pub fn replay_error(
-    env: &mut FetchEnv,
+pub fn replay_error<A: AsRef<[f32]>>(
+    env: &mut dyn Simulator,
     start: &SimState,
-    actions: &[[f32; 4]],
+    actions: &[A],
     next_obs: &[&[f32]],
     dims: &[Vec<usize>],
 ) -> Vec<f32> {
@@ -34,7 +35,7 @@ pub fn replay_error(
     env.restore(start);
     let mut worst = vec![0f32; dims.len()];
     for (a, recorded) in actions.iter().zip(next_obs) {
-        let simulated = env.step(*a);
+        let simulated = env.step(a.as_ref());
         for (w, d) in worst.iter_mut().zip(dims) {
             let sq: f64 = d.iter().map(|&i| (simulated[i] as f64 - recorded[i] as f64).powi(2)).sum();
             *w = w.max(sq.sqrt() as f32);
@@ -46,7 +47,7 @@ pub fn replay_error(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::{InitMode, Rng, TaskSpec, load_model};
+    use crate::sim::{FetchEnv, InitMode, Rng, TaskSpec, load_model};
 
     #[test]
     fn recorded_steps_replay_with_error_zero_and_a_moved_cube_does_not() {

@@ -15,7 +15,7 @@ pub fn task_for_spec(spec: &EnvSpec) -> Result<TaskSpec, SpecError> {
     })?;
     if sim.scene != "fetch_cubes" {
         return Err(SpecError(format!(
-            "env spec `{}`: key `simulator.scene` is `{}`, the only scene available is `fetch_cubes`",
+            "env spec `{}`: key `simulator.scene` is `{}`; this command runs in the `fetch_cubes` scene only (`franka_kitchen` has collect, oracle, calibrate and the exact replay)",
             spec.name, sim.scene
         )));
     }

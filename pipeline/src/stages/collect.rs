@@ -9,10 +9,16 @@
 //! Expert episodes are spread evenly: episode `i` is an expert episode when
 //! `floor((i+1) F) > floor(i F)` for expert fraction `F`, so exactly `floor(N F)` of `N`
 //! episodes are expert ones (paper: push 30%, pick&lift 50%).
+//!
+//! In the `franka_kitchen` scene (the `kitchen-minari` spec) every episode is uniform random
+//! actions from the environment's reset state (no scripted kitchen controllers yet, so the
+//! expert fraction must be 0), `episode_length` steps or until every goal task is complete;
+//! rewards and termination follow FrankaKitchen-v1 (docs/METHOD.md section 10).
 
 use crate::data::episodes::{Episode, episodes_to_batch};
 use crate::data::table::{Manifest, TableError, TableOptions, TableWriter};
-use crate::sim::{self, FetchEnv, InitMode, PickLiftExpert, Policy, PushExpert, RandomPolicy, TaskKind};
+use crate::sim::kitchen::{self, KitchenEnv, KitchenModel};
+use crate::sim::{self, FetchEnv, InitMode, PickLiftExpert, Policy, PushExpert, RandomPolicy, Rng, TaskKind};
 use caiac_schemas::{EnvSpec, TransitionsLayout};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -151,6 +157,92 @@ fn collect_episode(env: &mut FetchEnv<'_>, spec: &EnvSpec, cfg: &CollectConfig, 
     Collected { episode: ep, expert, success: summary.success }
 }
 
+/// Source-observation indices of each goal task of a kitchen spec (its goal groups, in order),
+/// for checking completion on the simulator's 59-dim observation.
+fn kitchen_tasks(spec: &EnvSpec) -> Result<Vec<(String, Vec<usize>)>, CollectError> {
+    let (Some(source), Some(goal)) = (&spec.source, &spec.goal) else {
+        return Ok(Vec::new());
+    };
+    // Canonical index -> source index, through the copy parts.
+    let mut to_source = Vec::new();
+    for part in &source.obs {
+        match part {
+            caiac_schemas::SourcePart::Copy(s) => to_source.extend(s.range().map(Some)),
+            caiac_schemas::SourcePart::Sum { from, .. } => to_source.extend(from.range().map(|_| None)),
+        }
+    }
+    let dims: Vec<usize> = goal.achieved.iter().flat_map(|s| s.range()).collect();
+    let mut at = 0;
+    let mut tasks = Vec::new();
+    for g in &source.goal_groups {
+        if kitchen::task_goal(&g.name).is_none() {
+            return Err(CollectError::Config(format!(
+                "env spec `{}`: goal group `{}` is not a FrankaKitchen-v1 task (bottom burner, top burner, light switch, slide cabinet, hinge cabinet, microwave, kettle)",
+                spec.name, g.name
+            )));
+        }
+        let idx: Option<Vec<usize>> = dims[at..at + g.dim].iter().map(|&c| to_source[c]).collect();
+        let idx = idx.ok_or_else(|| CollectError::Config(format!("goal group `{}` reads summed dims", g.name)))?;
+        tasks.push((g.name.clone(), idx));
+        at += g.dim;
+    }
+    Ok(tasks)
+}
+
+/// One random kitchen episode as table rows (module docs).
+fn collect_kitchen_episode(
+    env: &mut KitchenEnv<'_>,
+    spec: &EnvSpec,
+    tasks: &[(String, Vec<usize>)],
+    cfg: &CollectConfig,
+    steps: usize,
+    i: u64,
+) -> Collected {
+    let mut rng = Rng::for_episode(cfg.seed, i);
+    let rows = kitchen::random_episode(env, tasks, steps, &mut rng);
+    let canonical = |obs: &[f64]| -> Vec<f32> {
+        let src: Vec<f32> = obs.iter().map(|&v| v as f32).collect();
+        match &spec.source {
+            Some(l) => {
+                let mut out = Vec::with_capacity(spec.obs_dim);
+                l.to_canonical(&src, &mut out);
+                out
+            }
+            None => src,
+        }
+    };
+    let desired: Vec<f32> =
+        tasks.iter().flat_map(|(name, _)| kitchen::task_goal(name).unwrap_or(&[]).iter().map(|&g| g as f32)).collect();
+    let mut ep = Episode { episode: i, ..Default::default() };
+    let n = rows.len();
+    for (k, r) in rows.into_iter().enumerate() {
+        let (obs, next) = (canonical(&r.obs), canonical(&r.next_obs));
+        if spec.goal.is_some() {
+            ep.achieved_goal.extend(spec.achieved_goal(&obs));
+            ep.next_achieved_goal.extend(spec.achieved_goal(&next));
+            ep.desired_goal.extend_from_slice(&desired);
+        }
+        ep.obs.extend(obs);
+        ep.next_obs.extend(next);
+        ep.action.extend(r.action);
+        ep.reward.push(r.reward);
+        ep.terminated.push(r.terminated);
+        ep.truncated.push(!r.terminated && k + 1 == n);
+        ep.qpos.extend(r.state.qpos);
+        ep.qvel.extend(r.state.qvel);
+        ep.next_qpos.extend(r.next_state.qpos);
+        ep.next_qvel.extend(r.next_state.qvel);
+    }
+    let success = ep.terminated.last().copied().unwrap_or(false);
+    Collected { episode: ep, expert: false, success }
+}
+
+/// A worker's environment: one per rayon thread, over the shared model of the spec's scene.
+enum Worker<'m> {
+    Fetch(FetchEnv<'m>),
+    Kitchen(KitchenEnv<'m>),
+}
+
 /// Runs collection for `spec` and writes the transitions table at `cfg.out`.
 pub fn run(spec: &EnvSpec, cfg: &CollectConfig) -> Result<(Manifest, CollectSummary), CollectError> {
     if !(0.0..=1.0).contains(&cfg.expert_fraction) {
@@ -168,14 +260,35 @@ pub fn run(spec: &EnvSpec, cfg: &CollectConfig) -> Result<(Manifest, CollectSumm
     if cfg.episodes == 0 {
         return Err(CollectError::Config("--episodes must be at least 1".into()));
     }
-    let task = sim::task_for_spec(spec).map_err(|e| CollectError::Config(e.to_string()))?;
-    let init = cfg.init.unwrap_or(match task.kind {
-        TaskKind::Push => InitMode::Uniform,
-        TaskKind::PickLift => InitMode::Line,
+    let kitchen_scene = spec.simulator.as_ref().is_some_and(|s| s.scene == "franka_kitchen");
+    let (model, kitchen_model, task, tasks) = if kitchen_scene {
+        if cfg.expert_fraction > 0.0 {
+            return Err(CollectError::Config(format!(
+                "--expert-fraction is {}: the franka_kitchen scene has no scripted experts yet, only random actions; pass --expert-fraction 0",
+                cfg.expert_fraction
+            )));
+        }
+        if let Err(e) = sim::SimModel::for_spec(spec) {
+            return Err(CollectError::Config(e.to_string()));
+        }
+        let km = KitchenModel::load(&kitchen::default_assets_dir()).map_err(|e| CollectError::Sim(e.to_string()))?;
+        (None, Some(km), None, kitchen_tasks(spec)?)
+    } else {
+        let task = sim::task_for_spec(spec).map_err(|e| CollectError::Config(e.to_string()))?;
+        let model = sim::load_model(task.n_cubes).map_err(|e| CollectError::Sim(e.to_string()))?;
+        // Fail early (not inside a worker) if the scene does not fit the task.
+        FetchEnv::new(&model, task).map_err(|e| CollectError::Sim(e.to_string()))?;
+        (Some(model), None, Some(task), Vec::new())
+    };
+    let init = cfg.init.unwrap_or(match task.map(|t| t.kind) {
+        Some(TaskKind::PickLift) => InitMode::Line,
+        _ => InitMode::Uniform,
     });
-    let model = sim::load_model(task.n_cubes).map_err(|e| CollectError::Sim(e.to_string()))?;
-    // Fail early (not inside a worker) if the scene does not fit the task.
-    FetchEnv::new(&model, task).map_err(|e| CollectError::Sim(e.to_string()))?;
+    // Steps per episode: the task's, or the spec's episode length in the kitchen.
+    let max_steps = match task {
+        Some(t) => t.max_steps,
+        None => spec.episode_length.unwrap_or(100),
+    };
 
     let layout = TransitionsLayout::for_spec(spec, true);
     let source = format!(
@@ -194,18 +307,26 @@ pub fn run(spec: &EnvSpec, cfg: &CollectConfig) -> Result<(Manifest, CollectSumm
     // Episodes are simulated in parallel chunks of a fixed size and written in batches of
     // whole episodes that fill one row group each. Neither size depends on the thread
     // count, so neither do the files.
-    let per_group = cfg.rows_per_group.div_ceil(task.max_steps.max(1)).max(1);
+    let per_group = cfg.rows_per_group.div_ceil(max_steps.max(1)).max(1);
     let per_chunk = (per_group as u64).max(256);
     let (mut expert_episodes, mut expert_successes, mut random_successes) = (0u64, 0u64, 0u64);
+    let mut transitions = 0u64;
     let mut start = 0u64;
     while start < cfg.episodes {
         let end = (start + per_chunk).min(cfg.episodes);
         let collected: Vec<Collected> = (start..end)
             .into_par_iter()
             .map_init(
-                || FetchEnv::new(&model, task).expect("checked above"),
-                |env, i| {
-                    let c = collect_episode(env, spec, cfg, init, i);
+                || match (&model, &kitchen_model, task) {
+                    (Some(m), _, Some(t)) => Worker::Fetch(FetchEnv::new(m, t).expect("checked above")),
+                    (_, Some(k), _) => Worker::Kitchen(KitchenEnv::new(k)),
+                    _ => unreachable!("one scene is loaded"),
+                },
+                |worker, i| {
+                    let c = match worker {
+                        Worker::Fetch(env) => collect_episode(env, spec, cfg, init, i),
+                        Worker::Kitchen(env) => collect_kitchen_episode(env, spec, &tasks, cfg, max_steps, i),
+                    };
                     bar.inc(1);
                     c
                 },
@@ -213,6 +334,7 @@ pub fn run(spec: &EnvSpec, cfg: &CollectConfig) -> Result<(Manifest, CollectSumm
             .collect();
         let mut episodes = Vec::with_capacity(collected.len());
         for c in collected {
+            transitions += c.episode.len() as u64;
             expert_episodes += c.expert as u64;
             expert_successes += (c.expert && c.success) as u64;
             random_successes += (!c.expert && c.success) as u64;
@@ -226,7 +348,6 @@ pub fn run(spec: &EnvSpec, cfg: &CollectConfig) -> Result<(Manifest, CollectSumm
     }
     bar.finish_and_clear();
     let seconds = started.elapsed().as_secs_f64();
-    let transitions = cfg.episodes * task.max_steps as u64;
     let summary = CollectSummary {
         episodes: cfg.episodes,
         transitions,

@@ -23,7 +23,7 @@
 use crate::data::columns::{fixed_size_list, primitive};
 use crate::data::table::{Manifest, TableError, TableOptions, TableWriter, io_err, pq_err};
 use crate::data::table::{OutputKind, check_output};
-use crate::sim::{self, FetchEnv, Rng, SimState, sample_indices};
+use crate::sim::{Rng, SimModel, SimState, Simulator, sample_indices};
 use arrow::array::{ArrayRef, AsArray, BooleanArray, Float32Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
 use arrow::datatypes::{DataType, Field, Float64Type, Int32Type, Schema, UInt32Type, UInt64Type};
 use caiac_schemas::EnvSpec;
@@ -168,7 +168,7 @@ fn read_samples(cfg: &OracleConfig, spec: &EnvSpec) -> Result<(Manifest, Vec<Sam
 /// Spread of every entity's predicted dims across `k` uniform actions from state `s`.
 /// `dims[j]` are entity `j`'s predicted observation indices.
 pub fn entity_spreads(
-    env: &mut FetchEnv<'_>,
+    env: &mut dyn Simulator,
     spec: &EnvSpec,
     dims: &[Vec<usize>],
     state: &SimState,
@@ -178,9 +178,10 @@ pub fn entity_spreads(
     let mut lo: Vec<Vec<f64>> = dims.iter().map(|d| vec![f64::INFINITY; d.len()]).collect();
     let mut hi: Vec<Vec<f64>> = dims.iter().map(|d| vec![f64::NEG_INFINITY; d.len()]).collect();
     for _ in 0..k {
-        let action: [f32; 4] = std::array::from_fn(|a| rng.uniform(spec.action_low[a], spec.action_high[a]) as f32);
+        let action: Vec<f32> =
+            (0..spec.action_dim).map(|a| rng.uniform(spec.action_low[a], spec.action_high[a]) as f32).collect();
         env.restore(state);
-        let next = env.step(action);
+        let next = env.step(&action);
         for (j, d) in dims.iter().enumerate() {
             for (n, &idx) in d.iter().enumerate() {
                 let v = next[idx] as f64;
@@ -212,27 +213,20 @@ pub fn run(spec: &EnvSpec, cfg: &OracleConfig) -> Result<Manifest, OracleError> 
     if !(cfg.epsilon.is_finite() && cfg.epsilon > 0.0) {
         return Err(OracleError::Config(format!("--epsilon is {}, expected a positive number", cfg.epsilon)));
     }
-    let task = sim::task_for_spec(spec).map_err(|e| OracleError::Config(e.to_string()))?;
-    if spec.action_dim != 4 {
-        return Err(OracleError::Config(format!(
-            "env spec `{}` has action_dim {}, the fetch_cubes scene takes 4",
-            spec.name, spec.action_dim
-        )));
-    }
+    let model = SimModel::for_spec(spec).map_err(|e| OracleError::Config(e.to_string()))?;
     let (data, samples) = read_samples(cfg, spec)?;
     let data_hash = data.content_hash();
-    let model = sim::load_model(task.n_cubes).map_err(|e| OracleError::Config(e.to_string()))?;
     let dims: Vec<Vec<usize>> = spec.entities.iter().map(|e| e.predicted_indices()).collect();
     let (spreads, distances): (Vec<Vec<f64>>, Vec<Vec<f32>>) = samples
         .par_iter()
         .map_init(
-            || FetchEnv::new(&model, task).expect("scene matches the task"),
+            || model.env(),
             |env, s| {
                 let state = SimState { qpos: s.qpos.clone(), qvel: s.qvel.clone() };
                 let mut rng = Rng::for_episode(cfg.seed ^ 0x6f72_6163_6c65, (s.episode << 24) | s.t as u64);
                 env.restore(&state);
                 let distances = agent_distances(spec, &env.observation());
-                (entity_spreads(env, spec, &dims, &state, cfg.actions, &mut rng), distances)
+                (entity_spreads(env.as_mut(), spec, &dims, &state, cfg.actions, &mut rng), distances)
             },
         )
         .unzip();

@@ -7,12 +7,11 @@
 
 use super::AugmentError;
 use crate::data::columns::fixed_size_list;
-use crate::sim::{self, FetchEnv, SimState, TaskSpec};
+use crate::sim::{self, SimModel, SimState};
 use arrow::array::{Array, FixedSizeListArray, Float32Array, RecordBatch};
 use arrow::datatypes::{DataType, Field, Float32Type, Float64Type};
 use caiac_schemas::EnvSpec;
 use caiac_schemas::transitions as tcols;
-use mujoco_rs::prelude::MjModel;
 use rayon::prelude::*;
 use std::path::Path;
 use std::sync::Arc;
@@ -34,17 +33,15 @@ pub fn fields(n_entities: usize) -> [Field; 2] {
 
 /// The simulator a table's windows are replayed in.
 pub struct Replayer {
-    model: MjModel,
-    task: TaskSpec,
+    model: SimModel,
     dims: Vec<Vec<usize>>,
 }
 
 impl Replayer {
     /// The replayer for a spec with a simulator.
     pub fn for_spec(spec: &EnvSpec) -> Result<Self, AugmentError> {
-        let task = sim::task_for_spec(spec).map_err(|e| AugmentError::Config(e.to_string()))?;
-        let model = sim::load_model(task.n_cubes).map_err(|e| AugmentError::Internal(e.to_string()))?;
-        Ok(Replayer { model, task, dims: sim::entity_dims(spec) })
+        let model = SimModel::for_spec(spec).map_err(|e| AugmentError::Config(e.to_string()))?;
+        Ok(Replayer { model, dims: sim::entity_dims(spec) })
     }
 
     pub fn entities(&self) -> usize {
@@ -62,26 +59,20 @@ impl Replayer {
         let (o, next_obs) = fixed_size_list::<Float32Type>(batch, tcols::NEXT_OBS, path, None)?;
         let (action, ad, next_obs, od) =
             (action.values(), a.value_length() as usize, next_obs.values(), o.value_length() as usize);
-        if ad != 4 {
-            return Err(AugmentError::Config(format!(
-                "replay needs 4-dim actions (the fetch_cubes scene), found {ad}"
-            )));
-        }
         let windows = batch.num_rows() / k;
         let per_window: Vec<Vec<f32>> = (0..windows)
             .into_par_iter()
             .map_init(
-                || FetchEnv::new(&self.model, self.task).expect("the scene was built for this task"),
+                || self.model.env(),
                 |env, w| {
                     let r0 = w * k;
                     let start = SimState {
                         qpos: qpos[r0 * nq..(r0 + 1) * nq].to_vec(),
                         qvel: qvel[r0 * nv..(r0 + 1) * nv].to_vec(),
                     };
-                    let actions: Vec<[f32; 4]> =
-                        (r0..r0 + k).map(|r| std::array::from_fn(|i| action[r * 4 + i])).collect();
+                    let actions: Vec<&[f32]> = (r0..r0 + k).map(|r| &action[r * ad..(r + 1) * ad]).collect();
                     let next: Vec<&[f32]> = (r0..r0 + k).map(|r| &next_obs[r * od..(r + 1) * od]).collect();
-                    sim::replay_error(env, &start, &actions, &next, &self.dims)
+                    sim::replay_error(env.as_mut(), &start, &actions, &next, &self.dims)
                 },
             )
             .collect();

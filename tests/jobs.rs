@@ -320,3 +320,21 @@ fn ingest_job_over_a_raw_dataset_leaves_out_the_simulator_stages() {
     let job = write_job(tmp.path(), "both.toml", &both);
     assert_eq!(caiac(&["run", job.to_str().unwrap()]), 2);
 }
+
+#[test]
+fn every_shipped_job_file_loads() {
+    let mut names = Vec::new();
+    for entry in std::fs::read_dir(root().join("jobs")).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_some_and(|e| e == "toml") {
+            let loaded = caiac::job::JobFile::load(&path);
+            assert!(loaded.is_ok(), "{}: {:?}", path.display(), loaded.err().map(|f| f.message));
+            names.push(path.file_name().unwrap().to_string_lossy().into_owned());
+        }
+    }
+    names.sort();
+    assert!(
+        names.contains(&"kitchen-demo.toml".to_string()) && names.contains(&"kitchen.toml".to_string()),
+        "{names:?}"
+    );
+}

@@ -110,14 +110,14 @@ fn copy_dataset(from: &Path, to: &Path) {
 
 /// A job over the raw dataset (ingest, train, score, augment, report), then the export. The
 /// job's input is a glob over a directory of datasets; a dataset added to it reruns ingest.
-fn job_then_export(env: &str, fixture: &str, threshold: f64) {
+fn job_then_export(env: &str, fixture: &str, threshold: f64, left_out: &[&str]) {
     let _alone = IN_PROCESS.lock().unwrap_or_else(|e| e.into_inner());
     let tmp = tempfile::tempdir().unwrap();
     let raw = tmp.path().join("raw");
     copy_dataset(&minari_fixture(fixture), &raw.join("a"));
     let dir = tmp.path().join("job");
     let text = format!(
-        "name = \"{fixture}\"\nenv = \"{env}\"\ndir = \"{}\"\n\n[ingest]\ninput = \"{}\"\n\n[train]\nsteps = 200\nbatch_size = 64\neval_every = 100\n\n[score]\nactions = 8\nthreshold = {threshold}\n\n[augment]\nwindow = 2\ncopies = 1\nswap_prob = 1.0\n",
+        "name = \"{fixture}\"\nenv = \"{env}\"\ndir = \"{}\"\n\n[ingest]\ninput = \"{}\"\n\n[train]\nsteps = 200\nbatch_size = 64\neval_every = 100\n\n[oracle]\nsample = 60\n\n[score]\nactions = 8\nthreshold = {threshold}\n\n[augment]\nwindow = 2\ncopies = 1\nswap_prob = 1.0\n",
         dir.display(),
         raw.join("*").display()
     );
@@ -128,7 +128,7 @@ fn job_then_export(env: &str, fixture: &str, threshold: f64) {
         serde_json::from_str(&std::fs::read_to_string(dir.join("report/summary.json")).unwrap()).unwrap();
     let left: Vec<&str> =
         summary["left_out"].as_array().unwrap().iter().map(|v| v["stage"].as_str().unwrap()).collect();
-    assert_eq!(left, ["oracle", "validate"], "{summary}");
+    assert_eq!(left, left_out, "{summary}");
     let cf = Manifest::load(&dir.join("counterfactuals")).unwrap();
     assert!(cf.rows > 0, "the job made counterfactuals to export");
 
@@ -162,12 +162,14 @@ fn job_then_export(env: &str, fixture: &str, threshold: f64) {
 
 #[test]
 fn fetch_push_job_from_minari_and_export_round_trip() {
-    job_then_export("fetch-push", "fetch_push", 0.5);
+    job_then_export("fetch-push", "fetch_push", 0.5, &["oracle", "validate"]);
 }
 
 #[test]
 fn kitchen_job_from_minari_and_export_round_trip() {
-    job_then_export("kitchen-minari", "kitchen_v2", 2.0);
+    // The kitchen observation is the simulator state: the oracle runs in the kitchen model on
+    // the ingested rows (validation is fetch_cubes only).
+    job_then_export("kitchen-minari", "kitchen_v2", 2.0, &["validate"]);
 }
 
 #[test]

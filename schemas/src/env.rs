@@ -228,6 +228,13 @@ pub struct SourceLayout {
     /// When the dict goals are groups of per-task datasets: the tasks, in goal order.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub goal_groups: Vec<GoalGroup>,
+    /// When the raw observation holds the whole simulator state (FrankaKitchen-v1's does): the
+    /// source ranges whose concatenation is `qpos`, and those that make `qvel`. Ingest then
+    /// writes the simulator-state columns, so the stages that restore states run on the data.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub qpos: Vec<Slice>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub qvel: Vec<Slice>,
 }
 
 fn default_observation_key() -> String {
@@ -254,6 +261,21 @@ impl SourceLayout {
                     out.extend(src[from.range()].iter().zip(&src[plus.range()]).map(|(a, b)| a + b))
                 }
             }
+        }
+    }
+
+    /// True when the layout names the simulator state inside the raw observation.
+    pub fn carries_state(&self) -> bool {
+        !self.qpos.is_empty()
+    }
+
+    /// `qpos` and `qvel` of one source row (see [`SourceLayout::qpos`]), appended to `qpos` and `qvel`.
+    pub fn state_of(&self, src: &[f32], qpos: &mut Vec<f64>, qvel: &mut Vec<f64>) {
+        for s in &self.qpos {
+            qpos.extend(src[s.range()].iter().map(|&v| f64::from(v)));
+        }
+        for s in &self.qvel {
+            qvel.extend(src[s.range()].iter().map(|&v| f64::from(v)));
         }
     }
 
@@ -305,7 +327,13 @@ impl SourceLayout {
         Ok(src)
     }
 
-    fn validate(&self, canonical_dim: usize, goal_dim: Option<usize>, origin: &str) -> Result<(), SpecError> {
+    fn validate(
+        &self,
+        canonical_dim: usize,
+        goal_dim: Option<usize>,
+        sim: Option<&Simulator>,
+        origin: &str,
+    ) -> Result<(), SpecError> {
         let bad = |key: String, message: String| SpecError::Invalid { origin: origin.to_string(), key, message };
         let n = self.obs_dim;
         if self.obs.is_empty() {
@@ -393,6 +421,29 @@ impl SourceLayout {
         }
         if self.observation_key.is_empty() {
             return Err(bad("source.observation_key".into(), "must not be empty".into()));
+        }
+        if self.qpos.is_empty() != self.qvel.is_empty() {
+            return Err(bad(
+                "source.qpos".into(),
+                "source.qpos and source.qvel go together: give both or neither".into(),
+            ));
+        }
+        if !self.qpos.is_empty() {
+            let Some(sim) = sim else {
+                return Err(bad("source.qpos".into(), "needs a [simulator] table whose state it describes".into()));
+            };
+            for (field, slices, want, dim) in [("qpos", &self.qpos, sim.nq, "nq"), ("qvel", &self.qvel, sim.nv, "nv")] {
+                for (k, s) in slices.iter().enumerate() {
+                    check_slice(s, n, "source.obs_dim").map_err(|m| bad(format!("source.{field}[{k}]"), m))?;
+                }
+                let total: usize = slices.iter().map(Slice::len).sum();
+                if total != want {
+                    return Err(bad(
+                        format!("source.{field}"),
+                        format!("ranges hold {total} dims, expected simulator.{dim} = {want}"),
+                    ));
+                }
+            }
         }
         if !self.goal_groups.is_empty() {
             let Some(g) = goal_dim else {
@@ -622,7 +673,12 @@ impl EnvSpec {
             }
         }
         if let Some(source) = &self.source {
-            source.validate(self.obs_dim, self.goal.as_ref().map(|_| self.goal_dim()), origin)?;
+            source.validate(
+                self.obs_dim,
+                self.goal.as_ref().map(|_| self.goal_dim()),
+                self.simulator.as_ref(),
+                origin,
+            )?;
         }
         if !(self.influence.threshold.is_finite() && self.influence.threshold >= 0.0) {
             return Err(bad("influence.threshold".into(), "must be a non-negative number".into()));
@@ -637,6 +693,11 @@ impl EnvSpec {
             return Err(bad("model".into(), "lr and batch_size must be positive".into()));
         }
         Ok(())
+    }
+
+    /// True when ingested rows carry the simulator state (the source layout names it).
+    pub fn source_carries_state(&self) -> bool {
+        self.source.as_ref().is_some_and(SourceLayout::carries_state)
     }
 
     /// Width of a raw dataset's observation vector.
@@ -912,6 +973,8 @@ mod tests {
         let kitchen = include_str!("../envs/kitchen-minari.toml");
         let msg = err(kitchen.replace("name = \"kettle\"\ndim = 7", "name = \"kettle\"\ndim = 6"));
         assert!(msg.contains("source.goal_groups"), "{msg}");
+        let msg = err(kitchen.replace("qpos = [[0, 9], [18, 39]]", "qpos = [[0, 9], [18, 38]]"));
+        assert!(msg.contains("key `source.qpos`: ranges hold 29 dims, expected simulator.nq = 30"), "{msg}");
     }
 
     #[test]

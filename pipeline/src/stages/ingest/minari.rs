@@ -92,7 +92,7 @@ pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError
         });
     }
 
-    let layout = TransitionsLayout::for_spec(spec, false);
+    let layout = TransitionsLayout::for_spec(spec, spec.source_carries_state());
     let mut episodes = Vec::new();
     for (id, name) in &ids {
         let group = root.group(name).map_err(|e| loc.err(name, format!("cannot open: {e}")))?;
@@ -246,8 +246,20 @@ fn read_episode(
         Ok(o) => o,
         Err(problem) => return Ok(Err(problem)),
     };
+    // The simulator state, when the raw observation holds it (FrankaKitchen-v1).
+    let (mut qpos, mut qvel) = (Vec::new(), Vec::new());
+    if let Some(source) = spec.source.as_ref().filter(|s| s.carries_state()) {
+        for row in obs.values.chunks_exact(source.obs_dim) {
+            source.state_of(row, &mut qpos, &mut qvel);
+        }
+    }
+    let (nq, nv) = (qpos.len() / (t + 1), qvel.len() / (t + 1));
     let mut ep = Episode {
         episode: id,
+        qpos: qpos[..t * nq].to_vec(),
+        qvel: qvel[..t * nv].to_vec(),
+        next_qpos: qpos[nq..].to_vec(),
+        next_qvel: qvel[nv..].to_vec(),
         obs: obs_kept[..t * od].to_vec(),
         next_obs: obs_kept[od..(t + 1) * od].to_vec(),
         action: actions.values,

@@ -364,7 +364,19 @@ pub fn run(spec: &EnvSpec, config: &IngestConfig) -> Result<(Manifest, IngestSum
     }
     let format = format.expect("expand_inputs returns at least one input");
     read.source = sources.join(",");
-    let layout = TransitionsLayout::for_spec(spec, false);
+    if spec.source_carries_state() && format != Format::Minari {
+        return Err(InputError {
+            file: config.input.clone(),
+            key: None,
+            episode: None,
+            message: format!(
+                "env spec `{}` reads the simulator state from Minari dict observations (source.qpos); this input is {format:?}",
+                spec.name
+            ),
+        }
+        .into());
+    }
+    let layout = TransitionsLayout::for_spec(spec, spec.source_carries_state());
     let schema = layout.schema_with_metadata(spec, &read.source);
 
     // Decide on every episode before writing anything, so a fatal problem leaves no output.

@@ -33,15 +33,29 @@ fn check(mode: &str, env: &str, a: &Path, b: &Path) {
     assert!(out.contains(&format!("ok {mode} {env}")), "{out}");
 }
 
+/// `caiac ingest --env ENV --input RAW --out OUT`'s exit code.
+fn ingest(env: &str, raw: &Path, out: &Path) -> i32 {
+    caiac(&["ingest", "--env", env, "--input", raw.to_str().unwrap(), "--out", out.to_str().unwrap()])
+}
+
+/// The message of the ingest stage's error on `raw` (called directly: the command prints it).
+fn ingest_error(env: &str, raw: &Path, out: &Path) -> String {
+    let config = caiac_pipeline::stages::ingest::IngestConfig {
+        input: raw.to_path_buf(),
+        out: out.to_path_buf(),
+        ..Default::default()
+    };
+    caiac_pipeline::stages::ingest::run(&caiac_schemas::EnvSpec::builtin(env).unwrap(), &config)
+        .unwrap_err()
+        .to_string()
+}
+
 #[test]
 fn fetch_push_minari_ingests_into_the_canonical_entity_layout() {
     let tmp = tempfile::tempdir().unwrap();
     let raw = minari_fixture("fetch_push");
     let out = tmp.path().join("transitions");
-    assert_eq!(
-        caiac(&["ingest", "--env", "fetch-push", "--input", raw.to_str().unwrap(), "--out", out.to_str().unwrap()]),
-        0
-    );
+    assert_eq!(ingest("fetch-push", &raw, &out), 0);
     let m = Manifest::load(&out).unwrap();
     assert_eq!((m.episodes, m.rows), (40, 2000));
     // Python maps the raw 25 dims with its own statement of the layout and compares.
@@ -54,12 +68,7 @@ fn a_stale_derived_dim_is_named_and_its_episode_can_be_dropped() {
     let raw = minari_fixture("fetch_push_stale");
     let out = tmp.path().join("transitions");
     let args = ["ingest", "--env", "fetch-push", "--input", raw.to_str().unwrap(), "--out", out.to_str().unwrap()];
-    let msg = caiac_pipeline::stages::ingest::run(
-        &caiac_schemas::EnvSpec::builtin("fetch-push").unwrap(),
-        &caiac_pipeline::stages::ingest::IngestConfig { input: raw.clone(), out: out.clone(), ..Default::default() },
-    )
-    .unwrap_err()
-    .to_string();
+    let msg = ingest_error("fetch-push", &raw, &out);
     for part in ["main_data.hdf5", "episode_1/observations", "episode 1", "row 7 dim 7", "object_rel_pos", "fetch-push"]
     {
         assert!(msg.contains(part), "`{part}` missing from: {msg}");
@@ -78,22 +87,10 @@ fn kitchen_goal_groups_are_read_in_the_declared_order_and_other_tasks_are_refuse
     let tmp = tempfile::tempdir().unwrap();
     let raw = minari_fixture("kitchen_v2");
     let out = tmp.path().join("transitions");
-    assert_eq!(
-        caiac(&["ingest", "--env", "kitchen-minari", "--input", raw.to_str().unwrap(), "--out", out.to_str().unwrap()]),
-        0
-    );
+    assert_eq!(ingest("kitchen-minari", &raw, &out), 0);
     check("ingest", "kitchen-minari", &raw, &out);
     let mixed = minari_fixture("kitchen_v2_mixed");
-    let msg = caiac_pipeline::stages::ingest::run(
-        &caiac_schemas::EnvSpec::builtin("kitchen-minari").unwrap(),
-        &caiac_pipeline::stages::ingest::IngestConfig {
-            input: mixed,
-            out: tmp.path().join("mixed"),
-            ..Default::default()
-        },
-    )
-    .unwrap_err()
-    .to_string();
+    let msg = ingest_error("kitchen-minari", &mixed, &tmp.path().join("mixed"));
     assert!(msg.contains("episode_0/observations/achieved_goal"), "{msg}");
     assert!(msg.contains("[bottom burner, kettle, light switch, microwave]"), "{msg}");
     assert!(msg.contains("declare [microwave, kettle, light switch, slide cabinet]"), "{msg}");
@@ -179,10 +176,7 @@ fn a_layout_that_drops_dims_exports_only_canonically() {
     let dir = tmp.path().join("job");
     let out = dir.join("transitions");
     let raw = fixtures().join("kitchen_d4rl.hdf5");
-    assert_eq!(
-        caiac(&["ingest", "--env", "kitchen", "--input", raw.to_str().unwrap(), "--out", out.to_str().unwrap()]),
-        0
-    );
+    assert_eq!(ingest("kitchen", &raw, &out), 0);
     let export = tmp.path().join("exported");
     let base = [
         "export",

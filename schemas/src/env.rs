@@ -700,6 +700,19 @@ impl EnvSpec {
         self.source.as_ref().is_some_and(SourceLayout::carries_state)
     }
 
+    /// The canonical observation of one raw (source-layout) observation row; the row itself
+    /// when the spec has no `[source]` table.
+    pub fn canonical_of(&self, src: &[f32]) -> Vec<f32> {
+        match &self.source {
+            Some(l) => {
+                let mut out = Vec::with_capacity(self.obs_dim);
+                l.to_canonical(src, &mut out);
+                out
+            }
+            None => src.to_vec(),
+        }
+    }
+
     /// Width of a raw dataset's observation vector.
     pub fn source_obs_dim(&self) -> usize {
         self.source.as_ref().map_or(self.obs_dim, |s| s.obs_dim)

@@ -278,6 +278,8 @@ pub enum OutputKind<'a> {
     Model,
     /// A policy directory (`card.json` and `policy.safetensors`, written by train-policy).
     Policy,
+    /// A Minari dataset written by `caiac export` (`data/metadata.json` with a `caiac` object).
+    MinariExport,
 }
 
 /// Checks that a stage may write `out`: it does not exist, is an empty directory, or is a
@@ -319,6 +321,10 @@ pub fn check_output(out: &Path, kind: OutputKind, inputs: &[&Path]) -> Result<()
         OutputKind::Table(table) => incomplete || Manifest::load(out).is_ok_and(|m| m.table == table),
         OutputKind::Model => out.join("card.json").is_file() && !out.join("policy.safetensors").exists(),
         OutputKind::Policy => out.join("card.json").is_file() && out.join("policy.safetensors").is_file(),
+        OutputKind::MinariExport => std::fs::read_to_string(out.join("data").join("metadata.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .is_some_and(|m| m.get("caiac").is_some()),
     };
     if empty || ours {
         return Ok(());
@@ -327,6 +333,7 @@ pub fn check_output(out: &Path, kind: OutputKind, inputs: &[&Path]) -> Result<()
         OutputKind::Table(table) => format!("a `{table}` table"),
         OutputKind::Model => "a model directory".to_string(),
         OutputKind::Policy => "a policy directory".to_string(),
+        OutputKind::MinariExport => "a caiac export".to_string(),
     };
     refuse(format!(
         "exists and is not {what} (the command replaces only what it writes); remove it or choose another --out"

@@ -5,7 +5,7 @@
 
 use super::kitchen::{KITCHEN_ACTION_DIM, KitchenEnv, KitchenModel, default_assets_dir};
 use super::{FetchEnv, SimState, TaskSpec, load_model, task_for_spec};
-use caiac_schemas::{EnvSpec, SourceLayout};
+use caiac_schemas::EnvSpec;
 use mujoco_rs::prelude::MjModel;
 
 /// One environment instance of a scene.
@@ -23,8 +23,15 @@ pub trait Simulator {
 
 /// A scene's model, shared by the environments of all threads.
 pub enum SimModel {
-    Fetch { model: MjModel, task: TaskSpec },
-    Kitchen { model: Box<KitchenModel>, layout: Option<SourceLayout> },
+    Fetch {
+        model: MjModel,
+        task: TaskSpec,
+    },
+    /// The kitchen model with the spec whose source layout maps its observation.
+    Kitchen {
+        model: Box<KitchenModel>,
+        spec: Box<EnvSpec>,
+    },
 }
 
 /// A spec's `[simulator]` that names no scene we have, or does not match it.
@@ -46,7 +53,7 @@ impl SimModel {
                 )));
             }
             let model = KitchenModel::load(&default_assets_dir()).map_err(|e| SceneError(e.to_string()))?;
-            return Ok(SimModel::Kitchen { model: Box::new(model), layout: spec.source.clone() });
+            return Ok(SimModel::Kitchen { model: Box::new(model), spec: Box::new(spec.clone()) });
         }
         let task = task_for_spec(spec).map_err(|e| SceneError(e.to_string()))?;
         if spec.action_dim != 4 {
@@ -64,9 +71,7 @@ impl SimModel {
     pub fn env(&self) -> Box<dyn Simulator + '_> {
         match self {
             SimModel::Fetch { model, task } => Box::new(FetchEnv::new(model, *task).expect("checked in for_spec")),
-            SimModel::Kitchen { model, layout } => {
-                Box::new(KitchenSim { env: KitchenEnv::new(model), layout: layout.as_ref() })
-            }
+            SimModel::Kitchen { model, spec } => Box::new(KitchenSim { env: KitchenEnv::new(model), spec }),
         }
     }
 }
@@ -91,20 +96,12 @@ impl Simulator for FetchEnv<'_> {
 /// canonical layout.
 pub struct KitchenSim<'m> {
     pub env: KitchenEnv<'m>,
-    layout: Option<&'m SourceLayout>,
+    spec: &'m EnvSpec,
 }
 
 impl KitchenSim<'_> {
     fn canonical(&self, obs: &[f64]) -> Vec<f32> {
-        let src: Vec<f32> = obs.iter().map(|&v| v as f32).collect();
-        match self.layout {
-            Some(l) => {
-                let mut out = Vec::with_capacity(src.len());
-                l.to_canonical(&src, &mut out);
-                out
-            }
-            None => src,
-        }
+        self.spec.canonical_of(&obs.iter().map(|&v| v as f32).collect::<Vec<_>>())
     }
 }
 

@@ -17,8 +17,8 @@
 
 use crate::data::episodes::{Episode, episodes_to_batch};
 use crate::data::table::{Manifest, TableError, TableOptions, TableWriter};
-use crate::sim::kitchen::{self, KitchenEnv, KitchenModel};
-use crate::sim::{self, FetchEnv, InitMode, PickLiftExpert, Policy, PushExpert, RandomPolicy, Rng, TaskKind};
+use crate::sim::kitchen::{self, KitchenEnv};
+use crate::sim::{self, FetchEnv, InitMode, PickLiftExpert, Policy, PushExpert, RandomPolicy, Rng, SimModel, TaskKind};
 use caiac_schemas::{EnvSpec, TransitionsLayout};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -200,17 +200,7 @@ fn collect_kitchen_episode(
 ) -> Collected {
     let mut rng = Rng::for_episode(cfg.seed, i);
     let rows = kitchen::random_episode(env, tasks, steps, &mut rng);
-    let canonical = |obs: &[f64]| -> Vec<f32> {
-        let src: Vec<f32> = obs.iter().map(|&v| v as f32).collect();
-        match &spec.source {
-            Some(l) => {
-                let mut out = Vec::with_capacity(spec.obs_dim);
-                l.to_canonical(&src, &mut out);
-                out
-            }
-            None => src,
-        }
-    };
+    let canonical = |obs: &[f64]| spec.canonical_of(&obs.iter().map(|&v| v as f32).collect::<Vec<_>>());
     let desired: Vec<f32> =
         tasks.iter().flat_map(|(name, _)| kitchen::task_goal(name).unwrap_or(&[]).iter().map(|&g| g as f32)).collect();
     let mut ep = Episode { episode: i, ..Default::default() };
@@ -260,25 +250,19 @@ pub fn run(spec: &EnvSpec, cfg: &CollectConfig) -> Result<(Manifest, CollectSumm
     if cfg.episodes == 0 {
         return Err(CollectError::Config("--episodes must be at least 1".into()));
     }
-    let kitchen_scene = spec.simulator.as_ref().is_some_and(|s| s.scene == "franka_kitchen");
-    let (model, kitchen_model, task, tasks) = if kitchen_scene {
-        if cfg.expert_fraction > 0.0 {
-            return Err(CollectError::Config(format!(
-                "--expert-fraction is {}: the franka_kitchen scene has no scripted experts yet, only random actions; pass --expert-fraction 0",
-                cfg.expert_fraction
-            )));
+    // The spec's scene, loaded and checked against the spec once (not inside a worker).
+    let scene = SimModel::for_spec(spec).map_err(|e| CollectError::Config(e.to_string()))?;
+    let (task, tasks) = match &scene {
+        SimModel::Fetch { task, .. } => (Some(*task), Vec::new()),
+        SimModel::Kitchen { .. } => {
+            if cfg.expert_fraction > 0.0 {
+                return Err(CollectError::Config(format!(
+                    "--expert-fraction is {}: the franka_kitchen scene has no scripted experts yet, only random actions; pass --expert-fraction 0",
+                    cfg.expert_fraction
+                )));
+            }
+            (None, kitchen_tasks(spec)?)
         }
-        if let Err(e) = sim::SimModel::for_spec(spec) {
-            return Err(CollectError::Config(e.to_string()));
-        }
-        let km = KitchenModel::load(&kitchen::default_assets_dir()).map_err(|e| CollectError::Sim(e.to_string()))?;
-        (None, Some(km), None, kitchen_tasks(spec)?)
-    } else {
-        let task = sim::task_for_spec(spec).map_err(|e| CollectError::Config(e.to_string()))?;
-        let model = sim::load_model(task.n_cubes).map_err(|e| CollectError::Sim(e.to_string()))?;
-        // Fail early (not inside a worker) if the scene does not fit the task.
-        FetchEnv::new(&model, task).map_err(|e| CollectError::Sim(e.to_string()))?;
-        (Some(model), None, Some(task), Vec::new())
     };
     let init = cfg.init.unwrap_or(match task.map(|t| t.kind) {
         Some(TaskKind::PickLift) => InitMode::Line,
@@ -317,10 +301,11 @@ pub fn run(spec: &EnvSpec, cfg: &CollectConfig) -> Result<(Manifest, CollectSumm
         let collected: Vec<Collected> = (start..end)
             .into_par_iter()
             .map_init(
-                || match (&model, &kitchen_model, task) {
-                    (Some(m), _, Some(t)) => Worker::Fetch(FetchEnv::new(m, t).expect("checked above")),
-                    (_, Some(k), _) => Worker::Kitchen(KitchenEnv::new(k)),
-                    _ => unreachable!("one scene is loaded"),
+                || match &scene {
+                    SimModel::Fetch { model, task } => {
+                        Worker::Fetch(FetchEnv::new(model, *task).expect("checked above"))
+                    }
+                    SimModel::Kitchen { model, .. } => Worker::Kitchen(KitchenEnv::new(model)),
                 },
                 |worker, i| {
                     let c = match worker {

@@ -27,7 +27,9 @@
 //! episode; `--max-windows` bounds the counterfactual episodes) and moved into place whole.
 
 use crate::data::columns::{column, fixed_size_list, primitive};
-use crate::data::table::{Manifest, TableError, io_err, move_into_place, read_table, sibling};
+use crate::data::table::{
+    Manifest, OutputKind, TableError, check_output, io_err, move_into_place, read_table, sibling,
+};
 use arrow::array::{AsArray, BooleanArray, RecordBatch};
 use arrow::datatypes::{Float32Type, UInt32Type, UInt64Type};
 use caiac_schemas::EnvSpec;
@@ -143,7 +145,8 @@ pub fn run(spec: &EnvSpec, config: &ExportConfig) -> Result<ExportSummary, Expor
             format!("env spec `{}`: {why}; export with --layout canonical", spec.name),
         ));
     }
-    check_export_output(&config.out, &config.dir)?;
+    // Replaces only an earlier export (or an empty directory), never inside the job directory.
+    check_output(&config.out, OutputKind::MinariExport, &[&config.dir])?;
 
     let mut tables: Vec<(&'static str, PathBuf)> = Vec::new();
     if config.include != Include::Counterfactuals {
@@ -275,32 +278,6 @@ pub fn run(spec: &EnvSpec, config: &ExportConfig) -> Result<ExportSummary, Expor
         bytes: bytes.len() as u64,
         out: config.out.clone(),
     })
-}
-
-/// The export replaces only an earlier export (a `data/metadata.json` with a `caiac` object)
-/// or an empty directory, and never sits inside the job directory it reads.
-fn check_export_output(out: &Path, job: &Path) -> Result<(), ExportError> {
-    let refuse = |message: String| Err(input_error(out, message));
-    let (o, j) = (std::path::absolute(out).unwrap_or(out.into()), std::path::absolute(job).unwrap_or(job.into()));
-    if o.starts_with(&j) || j.starts_with(&o) {
-        return refuse(format!("is inside (or holds) the job directory {}; choose an --out outside it", job.display()));
-    }
-    if !out.exists() {
-        return Ok(());
-    }
-    if !out.is_dir() {
-        return refuse("exists and is not a directory; remove it or choose another --out".into());
-    }
-    let empty = std::fs::read_dir(out).map_err(io_err(out))?.next().is_none();
-    let ours = std::fs::read_to_string(out.join("data").join("metadata.json"))
-        .ok()
-        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-        .is_some_and(|m| m.get("caiac").is_some());
-    if empty || ours {
-        Ok(())
-    } else {
-        refuse("exists and is not a caiac export (the command replaces only what it wrote); remove it or choose another --out".into())
-    }
 }
 
 /// One `episode_{id}` group.

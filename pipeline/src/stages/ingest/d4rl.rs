@@ -16,7 +16,7 @@
 //! the first 30 of 60 dims are kept).
 
 use super::hdf5util::{self, F32Array};
-use super::{ColumnKeys, InputError, Locator, ReadResult, canonical_obs, check_finite, source_obs_dim};
+use super::{ColumnKeys, InputError, Locator, ReadResult, canonical_obs, check_finite};
 use crate::data::episodes::Episode;
 use caiac_schemas::{EnvSpec, TransitionsLayout};
 use std::path::Path;
@@ -50,7 +50,7 @@ pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError
         hdf5util::read_f32(&ds, &loc, k)
     };
 
-    let src_dim = source_obs_dim(spec);
+    let src_dim = spec.source_obs_dim();
     let obs = need("observations")?;
     let (n, d) = obs.rows_cols(&loc, "observations", None)?;
     if d != src_dim {

@@ -15,7 +15,7 @@
 //! env spec's goal layout.
 
 use super::hdf5util::{self, F32Array};
-use super::{ColumnKeys, InputError, Locator, ReadResult, canonical_obs, check_finite, source_obs_dim};
+use super::{ColumnKeys, InputError, Locator, ReadResult, canonical_obs, check_finite};
 use crate::data::episodes::Episode;
 use caiac_schemas::{EnvSpec, GoalGroup, TransitionsLayout};
 use hdf5_reader::group::Group;
@@ -128,7 +128,7 @@ fn read_episode(
     };
 
     // Observations: a plain dataset or a dict group.
-    let src_dim = source_obs_dim(spec);
+    let src_dim = spec.source_obs_dim();
     let dict_obs = sub_groups.iter().any(|g| g == "observations");
     let obs_path = match (&spec.source, dict_obs) {
         (_, false) => key("observations"),

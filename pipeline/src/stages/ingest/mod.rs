@@ -236,11 +236,6 @@ pub(crate) struct ColumnKeys {
     pub desired_goal: &'static str,
 }
 
-/// The observation dim raw files must have for this spec.
-pub(crate) fn source_obs_dim(spec: &EnvSpec) -> usize {
-    spec.source_obs_dim()
-}
-
 /// Turns `src_dim`-wide raw observation rows into canonical ones with the spec's source layout
 /// (docs/METHOD.md section 1, "Source layouts"), after checking each row's derived dims
 /// against their recomputation. A mismatch is this episode's problem (`Err`), named by key,

@@ -6,7 +6,7 @@
 //! achieved goal and the desired goal, no step is terminal, and the last step of each
 //! episode is truncated (time limit).
 
-use super::{ColumnKeys, InputError, Locator, ReadResult, canonical_obs, check_finite, source_obs_dim};
+use super::{ColumnKeys, InputError, Locator, ReadResult, canonical_obs, check_finite};
 use crate::data::episodes::Episode;
 use caiac_schemas::{EnvSpec, TransitionsLayout};
 use npyz::npz::NpzArchive;
@@ -73,7 +73,7 @@ pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError
     let ag = read_array(&mut npz, &loc, "ag", &names)?;
     let dg = read_array(&mut npz, &loc, "g", &names)?;
     let u = read_array(&mut npz, &loc, "u", &names)?;
-    let src_dim = source_obs_dim(spec);
+    let src_dim = spec.source_obs_dim();
     let [n, t1, _] = o.shape;
     if t1 < 2 {
         return Err(loc.err("o", format!("has shape {:?}, expected at least 2 observations per episode", o.shape)));

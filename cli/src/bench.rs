@@ -60,6 +60,15 @@ pub enum BenchCommand {
         /// and writing that many rows costs on this machine, the ceiling for materializing.
         #[arg(long)]
         copy_ceiling: bool,
+        /// The materialization path (as `caiac augment --materialize`).
+        #[arg(long, value_enum, default_value_t = augment::AugmentConfig::default().materialize)]
+        materialize: augment::Materializer,
+        /// Run the SQL on the Ballista scheduler at df://HOST:PORT (as `caiac augment --cluster`).
+        #[arg(long, value_parser = caiac_pipeline::data::cluster::parse_cluster_url)]
+        cluster: Option<String>,
+        /// Skip the exact replay of the Arrow path (the SQL path never replays).
+        #[arg(long)]
+        no_replay: bool,
     },
     /// CAI scoring throughput (f32, bf16, bf16x3), FLOPs per transition, the fraction of the
     /// measured matmul peak and the estimator's time alone.
@@ -156,7 +165,19 @@ pub(crate) fn execute(command: BenchCommand) -> Result<(), Failure> {
             }
             Ok(())
         }
-        BenchCommand::Augment { env, episodes, window, copies, dir, rows_per_file, memory_mib, copy_ceiling } => {
+        BenchCommand::Augment {
+            env,
+            episodes,
+            window,
+            copies,
+            dir,
+            rows_per_file,
+            memory_mib,
+            copy_ceiling,
+            materialize,
+            cluster,
+            no_replay,
+        } => {
             let spec = spec_by_name(&env)?;
             // Without --dir, a temporary directory that is removed whatever happens (a failed run
             // can leave gigabytes).
@@ -181,13 +202,18 @@ pub(crate) fn execute(command: BenchCommand) -> Result<(), Failure> {
                 copies,
                 memory_mib,
                 rows_per_file,
+                materialize,
+                cluster: cluster.clone(),
+                // The SQL path does not replay.
+                replay: materialize == augment::Materializer::Arrow && !no_replay,
                 ..Default::default()
             };
             let started = std::time::Instant::now();
             let s = augment::run(&spec, &cfg)?;
             let wall = started.elapsed().as_secs_f64();
             println!(
-                "bench augment {env}: {} base transitions in files of {rows_per_file} rows (generated in {generated:.1} s), window {window}, copies {copies}: {} swaps, {} counterfactual rows in {wall:.1} s (plan {:.1} s of which counts {:.1} s, materialize {:.1} s) = {:.0} rows/s; peak RSS {:.0} MiB (before augment {:.0} MiB)",
+                "bench augment {env} ({materialize:?} materialization, {}): {} base transitions in files of {rows_per_file} rows (generated in {generated:.1} s), window {window}, copies {copies}: {} swaps, {} counterfactual rows in {wall:.1} s (plan {:.1} s of which counts {:.1} s, materialize {:.1} s) = {:.0} rows/s; peak RSS {:.0} MiB (before augment {:.0} MiB)",
+                cluster.as_deref().unwrap_or("in-process"),
                 episodes * 100,
                 s.swaps,
                 s.counterfactual_rows,

@@ -1,6 +1,7 @@
 //! One function per command: load the env spec, run the stage, print what it did.
 
 use crate::{Command, EnvArg, Failure, job};
+use caiac_pipeline::data::cluster::{self as cluster_engine, SqlEngine};
 use caiac_pipeline::data::sql;
 use caiac_pipeline::engines::{metrics, world_model};
 use caiac_pipeline::stages::{augment, calibrate, collect, ingest, oracle, report, score, validate};
@@ -100,8 +101,8 @@ pub(crate) fn execute(command: Command) -> Result<(), Failure> {
         Command::EvaluateInfluence { env, influence, oracle } => {
             evaluate_influence(&load_spec(&env)?, &influence, &oracle)
         }
-        Command::Sql { dir, out, query } => {
-            let batches = sql::query(&dir, &query)?;
+        Command::Sql { dir, out, query, cluster } => {
+            let batches = sql::query_on(&SqlEngine(cluster), &dir, &query)?;
             match out {
                 None => {
                     let table = arrow::util::pretty::pretty_format_batches(&batches)
@@ -112,6 +113,7 @@ pub(crate) fn execute(command: Command) -> Result<(), Failure> {
             }
             Ok(())
         }
+        Command::Cluster(c) => cluster(c),
         Command::Bench(b) => crate::bench::execute(b),
         Command::Spec { spec } => {
             let spec = spec_by_name(&spec)?;
@@ -361,4 +363,53 @@ fn write_result(path: &Path, batches: &[arrow::array::RecordBatch]) -> Result<()
         w.close().map_err(|e| fail(e.to_string()))?;
     }
     std::fs::rename(&tmp, path).map_err(|e| fail(e.to_string()))
+}
+
+fn cluster(command: crate::ClusterCommand) -> Result<(), Failure> {
+    match command {
+        crate::ClusterCommand::Scheduler { bind, port, task_max_failures, executor_timeout } => {
+            cluster_engine::run_scheduler(&cluster_engine::SchedulerOptions {
+                bind_host: bind,
+                port,
+                task_max_failures,
+                executor_timeout_seconds: executor_timeout,
+            })
+        }
+        crate::ClusterCommand::Executor {
+            scheduler,
+            bind,
+            external_host,
+            port,
+            grpc_port,
+            vcores,
+            work_dir,
+            heartbeat,
+        } => {
+            let (host, sport) = match scheduler.rsplit_once(':') {
+                Some((h, p)) if !h.is_empty() => match p.parse::<u16>() {
+                    Ok(p) => (h.to_string(), p),
+                    Err(_) => {
+                        return Err(Failure::bad_input(format!("--scheduler {scheduler}: port `{p}` is not a number")));
+                    }
+                },
+                _ => {
+                    return Err(Failure::bad_input(format!(
+                        "--scheduler {scheduler}: expected HOST:PORT, e.g. localhost:50050"
+                    )));
+                }
+            };
+            cluster_engine::run_executor(&cluster_engine::ExecutorOptions {
+                scheduler_host: host,
+                scheduler_port: sport,
+                bind_host: bind,
+                external_host,
+                port,
+                grpc_port,
+                vcores,
+                work_dir: work_dir.map(|d| d.to_string_lossy().into_owned()),
+                heartbeat_seconds: heartbeat,
+            })
+        }
+    }
+    .map_err(Failure::failed)
 }

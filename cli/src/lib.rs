@@ -200,9 +200,16 @@ pub enum Command {
         /// Write the result to a .csv or .parquet file instead of printing it.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Run the query on the Ballista scheduler at df://HOST:PORT (its executors must read
+        /// the job directory at the same path).
+        #[arg(long, value_parser = caiac_pipeline::data::cluster::parse_cluster_url)]
+        cluster: Option<String>,
         /// The query, e.g. "SELECT entity, avg(cai) FROM influence GROUP BY entity".
         query: String,
     },
+    /// Start a Ballista scheduler or executor that runs our SQL stages (`--cluster`).
+    #[command(subcommand)]
+    Cluster(ClusterCommand),
     /// Benchmarks that print throughput figures (build with --release for real numbers).
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -214,6 +221,53 @@ pub enum Command {
     },
     /// Check that the native libraries (libtorch, libmujoco) load and compute.
     Doctor,
+}
+
+/// The processes of a Ballista cluster, from this binary so that executors carry the
+/// client's function registry.
+#[derive(Subcommand, Debug)]
+pub enum ClusterCommand {
+    /// Run a scheduler (until stopped); clients pass `--cluster df://THIS_HOST:PORT`.
+    Scheduler {
+        /// Address to listen on (0.0.0.0 for other machines).
+        #[arg(long, default_value = "127.0.0.1")]
+        bind: String,
+        #[arg(long, default_value_t = caiac_pipeline::data::cluster::DEFAULT_SCHEDULER_PORT)]
+        port: u16,
+        /// Attempts per task before its query fails (a lost executor's tasks are retried).
+        #[arg(long, default_value_t = 4)]
+        task_max_failures: usize,
+        /// Seconds without a heartbeat before an executor counts as lost and its tasks are
+        /// retried elsewhere.
+        #[arg(long, default_value_t = 180)]
+        executor_timeout: u64,
+    },
+    /// Run an executor (until stopped) that joins the scheduler at HOST:PORT.
+    Executor {
+        /// The scheduler, HOST:PORT.
+        #[arg(long)]
+        scheduler: String,
+        /// Address to listen on (0.0.0.0 for other machines).
+        #[arg(long, default_value = "127.0.0.1")]
+        bind: String,
+        /// The host name the scheduler and other executors reach this one by (default: --bind).
+        #[arg(long)]
+        external_host: Option<String>,
+        /// Arrow Flight port (shuffle data); the task gRPC port is --grpc-port.
+        #[arg(long, default_value_t = 50051)]
+        port: u16,
+        #[arg(long, default_value_t = 50052)]
+        grpc_port: u16,
+        /// Tasks at once (0: every core).
+        #[arg(long, default_value_t = 0)]
+        vcores: usize,
+        /// Directory for shuffle files (default: a temporary directory).
+        #[arg(long)]
+        work_dir: Option<PathBuf>,
+        /// Seconds between heartbeats (keep it below the scheduler's --executor-timeout).
+        #[arg(long, default_value_t = 60)]
+        heartbeat: u64,
+    },
 }
 
 /// A failure with its exit code.

@@ -5,6 +5,7 @@
 //! `swap_plan` and `counterfactuals`. Exactly the files the manifest lists are read, so
 //! temporary files, shard sidecars and stray files are never seen. `caiac sql` is read-only.
 
+use crate::data::cluster::SqlEngine;
 use arrow::array::RecordBatch;
 use datafusion::prelude::SessionContext;
 use std::path::{Path, PathBuf};
@@ -82,19 +83,56 @@ pub async fn register_files(
     Ok(())
 }
 
-/// A session whose sorts, joins and window functions may use at most `memory_limit` bytes
-/// before they spill to the OS temporary directory: memory stays bounded whatever the
-/// table size.
-pub fn bounded_session(memory_limit: usize) -> Result<SessionContext, datafusion::error::DataFusionError> {
-    use datafusion::execution::runtime_env::RuntimeEnvBuilder;
-    let runtime = RuntimeEnvBuilder::new().with_memory_limit(memory_limit, 1.0).build_arc()?;
+/// The session options of every query we run, in this process or on a cluster.
+pub fn session_config() -> datafusion::prelude::SessionConfig {
     let mut config = datafusion::prelude::SessionConfig::new().with_target_partitions(2);
     // Hash joins build on their left input as the SQL writes it: the swap plan puts the side
     // whose size a block bounds on the left. Statistics-driven swapping had made the donor pool
     // (one row per donor window of the whole dataset) the build side of every block's donor
     // join, so large tables exhausted the memory pool.
     config.options_mut().optimizer.join_reordering = false;
-    Ok(SessionContext::new_with_config_rt(config, runtime))
+    config
+}
+
+/// A session whose sorts, joins and window functions may use at most `memory_limit` bytes
+/// before they spill to the OS temporary directory: memory stays bounded whatever the
+/// table size.
+pub fn bounded_session(memory_limit: usize) -> Result<SessionContext, datafusion::error::DataFusionError> {
+    use datafusion::execution::runtime_env::RuntimeEnvBuilder;
+    let runtime = RuntimeEnvBuilder::new().with_memory_limit(memory_limit, 1.0).build_arc()?;
+    Ok(SessionContext::new_with_config_rt(session_config(), runtime))
+}
+
+/// A session on `engine`: in this process with `memory_limit` ([`bounded_session`]), or on
+/// the Ballista scheduler it names (each executor bounds its own memory).
+pub async fn open_session(
+    engine: &SqlEngine,
+    memory_limit: usize,
+) -> Result<SessionContext, datafusion::error::DataFusionError> {
+    match &engine.0 {
+        None => bounded_session(memory_limit),
+        Some(url) => crate::data::cluster::remote_session(url, session_config()).await,
+    }
+}
+
+/// Writes the result of `df` to the Parquet file `path` in this process, batch by batch, and
+/// returns its row count.
+pub async fn write_result_file(
+    df: datafusion::dataframe::DataFrame,
+    path: &Path,
+) -> Result<u64, datafusion::error::DataFusionError> {
+    use futures::StreamExt;
+    let mut stream = df.execute_stream().await?;
+    let file = std::fs::File::create(path)?;
+    let mut writer = parquet::arrow::ArrowWriter::try_new(file, stream.schema(), None)?;
+    let mut rows = 0u64;
+    while let Some(batch) = stream.next().await {
+        let batch = batch?;
+        rows += batch.num_rows() as u64;
+        writer.write(&batch)?;
+    }
+    writer.close()?;
+    Ok(rows)
 }
 
 /// `swap_plan` and `counterfactuals` are one augment run's outputs: both record the run's
@@ -122,7 +160,16 @@ fn check_augment_pair(tables: &[(String, PathBuf)]) -> Result<(), SqlError> {
 
 /// A DataFusion session with every table of `dir` registered by name.
 pub async fn session(dir: &Path) -> Result<SessionContext, SqlError> {
-    let ctx = SessionContext::new();
+    session_on(&SqlEngine::local(), dir).await
+}
+
+/// [`session`] on `engine`.
+pub async fn session_on(engine: &SqlEngine, dir: &Path) -> Result<SessionContext, SqlError> {
+    // DataFusion's default options for the user's own queries.
+    let ctx = match &engine.0 {
+        None => SessionContext::new(),
+        Some(url) => crate::data::cluster::remote_session(url, datafusion::prelude::SessionConfig::new()).await?,
+    };
     let tables = job_tables(dir)?;
     check_augment_pair(&tables)?;
     for (name, path) in tables {
@@ -139,7 +186,12 @@ where
     F: std::future::Future + Send + 'static,
     F::Output: Send + 'static,
 {
-    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).thread_stack_size(64 << 20).build()?;
+    // IO and timers: a Ballista client talks gRPC to the scheduler.
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .thread_stack_size(64 << 20)
+        .enable_all()
+        .build()?;
     let handle = runtime.spawn(future);
     runtime.block_on(handle).map_err(std::io::Error::other)
 }
@@ -168,9 +220,14 @@ fn verify_scanned_tables(
 
 /// Runs one SQL query against a job directory and collects the result.
 pub fn query(dir: &Path, sql: &str) -> Result<Vec<RecordBatch>, SqlError> {
-    let (owned_dir, sql) = (dir.to_path_buf(), sql.to_string());
+    query_on(&SqlEngine::local(), dir, sql)
+}
+
+/// [`query`] on `engine` (in this process, or on a Ballista cluster).
+pub fn query_on(engine: &SqlEngine, dir: &Path, sql: &str) -> Result<Vec<RecordBatch>, SqlError> {
+    let (owned_dir, sql, engine) = (dir.to_path_buf(), sql.to_string(), engine.clone());
     block_on(async move {
-        let ctx = session(&owned_dir).await?;
+        let ctx = session_on(&engine, &owned_dir).await?;
         let tables = job_tables(&owned_dir)?;
         // Read-only: no INSERT, COPY ... TO, CREATE or SET; results leave only through --out.
         let options = datafusion::execution::context::SQLOptions::new()

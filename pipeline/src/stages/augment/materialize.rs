@@ -68,7 +68,7 @@ fn windows_of(plan: &[Swap]) -> Vec<Window> {
 }
 
 /// The state columns whose entity slices are swapped, with the spec slice that applies.
-fn state_columns(spec: &EnvSpec, has_sim: bool) -> Result<Vec<(&'static str, Vec<Slice>)>, AugmentError> {
+pub(super) fn state_columns(spec: &EnvSpec, has_sim: bool) -> Result<Vec<(&'static str, Vec<Slice>)>, AugmentError> {
     let objects: Vec<_> = spec.objects().collect();
     let obs: Vec<Slice> = objects.iter().map(|e| e.obs).collect();
     let mut cols = vec![(tcols::OBS, obs.clone()), (tcols::NEXT_OBS, obs)];

@@ -13,11 +13,13 @@
 
 pub mod collisions;
 pub mod materialize;
+pub mod materialize_sql;
 pub mod plan;
 pub mod replay;
 #[cfg(test)]
 mod tests;
 
+use crate::data::cluster::SqlEngine;
 use crate::data::influence::{Theta, ThetaSource};
 use crate::data::table::{Manifest, TableError, TableOptions, TableWriter, io_err};
 use crate::data::table::{OutputKind, check_output};
@@ -92,9 +94,29 @@ pub struct AugmentConfig {
     #[arg(skip)]
     #[serde(skip)]
     pub plan_block_candidates: Option<u64>,
+    /// How counterfactual rows are built: `arrow` (typed buffers in this process, with the
+    /// exact replay) or `sql` (one query over `transitions` and `swap_plan`, which runs on
+    /// `--cluster` too; no replay, so it needs `--replay false`).
+    #[arg(long, value_enum, default_value_t = AugmentConfig::default().materialize)]
+    pub materialize: Materializer,
+    /// Run the swap plan's queries (and `--materialize sql`) on the Ballista scheduler at
+    /// df://HOST:PORT; every executor must read the job's paths (a shared filesystem).
+    #[arg(long, value_parser = crate::data::cluster::parse_cluster_url)]
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub cluster: Option<String>,
     #[arg(skip = true)]
     #[serde(skip)]
     pub progress: bool,
+}
+
+/// The two materialization paths (docs/METHOD.md section 11).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Materializer {
+    /// Arrow kernels on the typed buffers, two passes over the files ([`materialize`]).
+    Arrow,
+    /// One SQL query ([`materialize_sql`]).
+    Sql,
 }
 
 impl Default for AugmentConfig {
@@ -117,6 +139,8 @@ impl Default for AugmentConfig {
             rows_per_file: table.rows_per_file,
             rows_per_group: table.rows_per_group,
             plan_block_candidates: None,
+            materialize: Materializer::Arrow,
+            cluster: None,
             progress: false,
         }
     }
@@ -207,6 +231,8 @@ impl crate::error::Blamed for AugmentError {
             AugmentError::Table(e) => e.blame(),
             // The memory limit is the user's to raise (the message says how).
             AugmentError::Sql(datafusion::error::DataFusionError::ResourcesExhausted(_)) => Blame::User,
+            // An unreachable --cluster scheduler (the message says what to start).
+            AugmentError::Sql(datafusion::error::DataFusionError::Configuration(_)) => Blame::User,
             AugmentError::Sql(_) | AugmentError::Arrow(_) | AugmentError::Internal(_) => Blame::Internal,
         }
     }
@@ -327,6 +353,11 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
     // The replay's setting is part of both tables' parameters (they are checked to match).
     let input_schema = crate::data::table::file_schema(&cfg.data.join(&data.files[0].path))?;
     let replay = replay_options(spec, cfg, &input_schema)?;
+    if replay.is_some() && cfg.materialize == Materializer::Sql {
+        return Err(AugmentError::Config(
+            "--materialize sql does not replay windows in the simulator; pass --replay false with it, or use --materialize arrow".into(),
+        ));
+    }
     if let Some(r) = &replay {
         meta.insert("caiac.augment.max_replay_error".into(), r.max_error.map_or("none".into(), |m| m.to_string()));
     }
@@ -362,19 +393,40 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
     meta.insert(caiac_schemas::metadata::TABLE.into(), COUNTERFACTUALS.into());
     let schema =
         materialize::counterfactual_schema(&input_schema, meta, replay.as_ref().map(|r| r.replayer.entities()));
-    let stats = materialize::materialize(
-        spec,
-        &cfg.data,
-        &data,
-        &plan_dir,
-        params.window,
-        &staging.dir.join(COUNTERFACTUALS),
-        &staging.dir.join("spill"),
-        schema,
-        cfg.table(),
-        replay.as_ref(),
-        cfg.progress,
-    )?;
+    let stats = match cfg.materialize {
+        Materializer::Arrow => materialize::materialize(
+            spec,
+            &cfg.data,
+            &data,
+            &plan_dir,
+            params.window,
+            &staging.dir.join(COUNTERFACTUALS),
+            &staging.dir.join("spill"),
+            schema,
+            cfg.table(),
+            replay.as_ref(),
+            cfg.progress,
+        )?,
+        Materializer::Sql => {
+            let s = materialize_sql::materialize_sql(
+                &SqlEngine(cfg.cluster.clone()),
+                spec,
+                &cfg.data,
+                &plan_dir,
+                params.window,
+                &staging.dir.join(COUNTERFACTUALS),
+                schema,
+                cfg.table(),
+                cfg.memory_limit(),
+            )?;
+            materialize::MaterializeStats {
+                windows: s.windows,
+                rows: s.rows,
+                swapped_entity_windows: s.swapped_entity_windows,
+                ..Default::default()
+            }
+        }
+    };
     staging.commit(&[SWAP_PLAN, COUNTERFACTUALS])?;
     Ok(AugmentSummary {
         theta,
@@ -543,6 +595,7 @@ fn query_plan(
 ) -> Result<(u64, Vec<EntityCounts>, u64, f64), AugmentError> {
     let (data, influence, memory_limit, params, dir, options) =
         (cfg.data.clone(), cfg.influence.clone(), cfg.memory_limit(), params.clone(), dir.to_path_buf(), cfg.table());
+    let engine = SqlEngine(cfg.cluster.clone());
     // Blocks of consecutive base files whose candidates stay under the block size.
     // Each candidate has `1 + redraws` draws in the query.
     let per_row = (params.copies as u64 * params.objects.len() as u64 * (1 + params.redraws as u64))
@@ -560,7 +613,7 @@ fn query_plan(
     let pool_dir = pool_dir.to_path_buf();
     crate::data::sql::block_on(async move {
         let params = &params;
-        let ctx = crate::data::sql::bounded_session(memory_limit)?;
+        let ctx = crate::data::sql::open_session(&engine, memory_limit).await?;
         crate::data::sql::register(&ctx, "transitions", &data).await?;
         crate::data::sql::register(&ctx, "influence", &influence).await?;
         // Streamed: each result batch goes to the table writer and is dropped, so DataFusion's
@@ -589,14 +642,9 @@ fn query_plan(
                 let file = pool_dir.join(format!("part-{i:05}.parquet"));
                 pool_files.push(file.clone());
                 let sql = plan::pool_part_sql(params, (lo, hi), &offsets);
-                ctx.sql(&sql)
-                    .await?
-                    .write_parquet(
-                        file.to_str().expect("utf-8 path"),
-                        datafusion::dataframe::DataFrameWriteOptions::new().with_single_file_output(true),
-                        None,
-                    )
-                    .await?;
+                // Written here from the result stream (not by the engine): on a cluster the
+                // executors would write it where they run.
+                crate::data::sql::write_result_file(ctx.sql(&sql).await?, &file).await?;
                 let ids = crate::data::table::read_file(&file, Some(&["entity_id"]))?;
                 let ids = cast(ids.column(0), &DataType::UInt64)?;
                 for &id in ids.as_primitive::<UInt64Type>().values() {

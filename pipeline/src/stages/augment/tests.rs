@@ -165,8 +165,16 @@ fn config(data: &Data, c: &Case, seed: u64, out: &str) -> AugmentConfig {
         plan_block_candidates: if c.seed.is_multiple_of(2) { Some(40) } else { None },
         rows_per_file: 30,
         rows_per_group: 15,
+        materialize: Materializer::Arrow,
+        cluster: None,
         progress: false,
     }
+}
+
+/// A table's rows as one batch (files concatenated).
+fn table_rows(dir: &Path) -> RecordBatch {
+    let (_, batches) = read_table(dir).unwrap();
+    arrow::compute::concat_batches(&batches[0].schema(), &batches).unwrap()
 }
 
 /// Reference `U_j(t:t+K)` straight from docs/METHOD.md section 4.
@@ -381,6 +389,19 @@ fn check(spec: &EnvSpec, d: &Data, c: &Case) -> Result<(), TestCaseError> {
         rows
     };
     prop_assert_eq!(plan_rows(&cfg.out), plan_rows(&blocked.out), "blocked and single-query plans agree");
+    // The SQL materialization gives the Arrow path's rows, goals and rewards included.
+    let sql = AugmentConfig { materialize: Materializer::Sql, ..config(d, c, c.seed, "sql") };
+    let sql_summary = run(spec, &sql).unwrap();
+    prop_assert_eq!(sql_summary.counterfactual_rows, summary.counterfactual_rows);
+    prop_assert_eq!(sql_summary.materialize.swapped_entity_windows, summary.materialize.swapped_entity_windows);
+    if summary.counterfactual_rows > 0 {
+        let (arrow_rows, sql_rows) =
+            (table_rows(&cfg.out.join(COUNTERFACTUALS)), table_rows(&sql.out.join(COUNTERFACTUALS)));
+        prop_assert_eq!(arrow_rows.schema(), sql_rows.schema());
+        for (i, f) in arrow_rows.schema().fields().iter().enumerate() {
+            prop_assert_eq!(arrow_rows.column(i), sql_rows.column(i), "column {}", f.name());
+        }
+    }
     prop_assert_eq!(
         serde_json::to_value(&summary.entities).unwrap(),
         serde_json::to_value(&blocked_summary.entities).unwrap()

@@ -1,0 +1,228 @@
+//! The SQL stages on an Apache Ballista cluster (docs/METHOD.md section 11).
+//!
+//! A [`SqlEngine`] says where a query runs: in this process (DataFusion, as always), or on the
+//! Ballista scheduler at `df://HOST:PORT`, which splits the plan into stages and runs them on
+//! its executors. The queries are the same text either way; only the session differs. Tables
+//! are registered by file path, so every executor must read the same paths (a shared
+//! filesystem mounted at the same place everywhere).
+//!
+//! [`run_scheduler`] and [`run_executor`] start Ballista's scheduler and executor inside our
+//! binary, so executors carry the function registry the client plans with: a stock executor's
+//! registry lacks the nested array functions (`array_slice`, `array_concat`) that the SQL
+//! materialization uses.
+
+use datafusion::error::DataFusionError;
+use datafusion::prelude::SessionContext;
+use serde::{Deserialize, Serialize};
+
+/// Ballista's default scheduler port.
+pub const DEFAULT_SCHEDULER_PORT: u16 = 50050;
+
+/// Where SQL runs: `None` in this process, `Some(url)` on the Ballista scheduler at `url`
+/// (`df://HOST:PORT`).
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct SqlEngine(pub Option<String>);
+
+impl SqlEngine {
+    pub fn local() -> Self {
+        SqlEngine(None)
+    }
+    pub fn is_cluster(&self) -> bool {
+        self.0.is_some()
+    }
+}
+
+/// Checks a `--cluster` value: `df://HOST:PORT` (the port defaults to 50050).
+pub fn parse_cluster_url(s: &str) -> Result<String, String> {
+    let rest = s.strip_prefix("df://").ok_or_else(|| {
+        format!("`{s}` is not a Ballista scheduler address; expected df://HOST:PORT, e.g. df://localhost:50050")
+    })?;
+    let (host, port) = match rest.rsplit_once(':') {
+        Some((h, p)) => (h, Some(p)),
+        None => (rest, None),
+    };
+    if host.is_empty() || host.contains('/') {
+        return Err(format!("`{s}`: expected df://HOST:PORT with a host name, e.g. df://localhost:50050"));
+    }
+    if let Some(p) = port {
+        p.parse::<u16>().map_err(|_| format!("`{s}`: port `{p}` is not a number from 1 to 65535"))?;
+    }
+    Ok(s.to_string())
+}
+
+/// A session on the scheduler at `url`, with our session options (`config`): the queries it
+/// plans run on the cluster's executors.
+#[cfg(feature = "cluster")]
+pub async fn remote_session(
+    url: &str,
+    config: datafusion::prelude::SessionConfig,
+) -> Result<SessionContext, DataFusionError> {
+    use ballista::prelude::SessionContextExt;
+    use datafusion::execution::SessionStateBuilder;
+    // The session connects lazily; a scheduler that is not there is named now, not halfway
+    // through a stage.
+    let address = url.trim_start_matches("df://");
+    let address =
+        if address.contains(':') { address.to_string() } else { format!("{address}:{DEFAULT_SCHEDULER_PORT}") };
+    let probe = tokio::time::timeout(std::time::Duration::from_secs(10), tokio::net::TcpStream::connect(&address));
+    match probe.await {
+        Ok(Ok(_)) => {}
+        Ok(Err(e)) => {
+            return Err(DataFusionError::Configuration(format!(
+                "cannot reach the Ballista scheduler at {url}: {e}; start one with `caiac cluster scheduler` and at least one `caiac cluster executor`"
+            )));
+        }
+        Err(_) => {
+            return Err(DataFusionError::Configuration(format!(
+                "the Ballista scheduler at {url} did not answer within 10 s; check the address and that `caiac cluster scheduler` runs there"
+            )));
+        }
+    }
+    let state = SessionStateBuilder::new().with_default_features().with_config(config).build();
+    SessionContext::remote_with_state(url, state).await.map_err(|e| {
+        DataFusionError::Configuration(format!(
+            "cannot reach the Ballista scheduler at {url}: {e}; start one with `caiac cluster scheduler` and at least one `caiac cluster executor`"
+        ))
+    })
+}
+
+#[cfg(not(feature = "cluster"))]
+pub async fn remote_session(
+    url: &str,
+    _config: datafusion::prelude::SessionConfig,
+) -> Result<SessionContext, DataFusionError> {
+    Err(DataFusionError::Configuration(format!(
+        "--cluster {url}: this caiac was built without the `cluster` feature; build it with default features"
+    )))
+}
+
+/// A scheduler and one executor inside this process (Ballista's standalone mode), with our
+/// session options: the cluster path without any other process, for tests.
+#[cfg(feature = "cluster")]
+pub async fn standalone_session(config: datafusion::prelude::SessionConfig) -> Result<SessionContext, DataFusionError> {
+    use ballista::prelude::SessionContextExt;
+    use datafusion::execution::SessionStateBuilder;
+    let state = SessionStateBuilder::new().with_default_features().with_config(config).build();
+    SessionContext::standalone_with_state(state).await
+}
+
+/// Where a scheduler listens.
+#[derive(Debug, Clone)]
+pub struct SchedulerOptions {
+    /// Address to bind (0.0.0.0 to accept executors and clients from other machines).
+    pub bind_host: String,
+    pub port: u16,
+    /// Attempts per task before its job fails (a lost executor's tasks are retried on another).
+    pub task_max_failures: usize,
+    /// Seconds without a heartbeat after which an executor counts as lost.
+    pub executor_timeout_seconds: u64,
+}
+
+/// Runs a Ballista scheduler until the process is stopped.
+#[cfg(feature = "cluster")]
+pub fn run_scheduler(opts: &SchedulerOptions) -> Result<(), String> {
+    use ballista_scheduler::cluster::BallistaCluster;
+    use ballista_scheduler::config::SchedulerConfig;
+    let addr: std::net::SocketAddr = format!("{}:{}", opts.bind_host, opts.port)
+        .parse()
+        .map_err(|e| format!("--bind {} --port {}: {e}", opts.bind_host, opts.port))?;
+    let config = SchedulerConfig {
+        bind_host: opts.bind_host.clone(),
+        bind_port: opts.port,
+        task_max_failures: opts.task_max_failures,
+        executor_timeout_seconds: opts.executor_timeout_seconds,
+        no_executors_grace_period_seconds: opts.executor_timeout_seconds,
+        expire_dead_executor_interval_seconds: opts.executor_timeout_seconds.clamp(1, 15),
+        ..Default::default()
+    };
+    runtime()?.block_on(async move {
+        let cluster = BallistaCluster::new_from_config(&config).await.map_err(|e| e.to_string())?;
+        eprintln!("caiac cluster scheduler: listening on {addr} (clients: --cluster df://HOST:{})", opts.port);
+        ballista_scheduler::scheduler_process::start_server(cluster, addr, std::sync::Arc::new(config))
+            .await
+            .map_err(|e| format!("scheduler on {addr}: {e}"))
+    })
+}
+
+/// Where an executor listens and which scheduler it joins.
+#[derive(Debug, Clone)]
+pub struct ExecutorOptions {
+    pub scheduler_host: String,
+    pub scheduler_port: u16,
+    pub bind_host: String,
+    /// The host name other machines reach this executor by (default: `bind_host`).
+    pub external_host: Option<String>,
+    /// Arrow Flight port (shuffle data) and gRPC port (tasks).
+    pub port: u16,
+    pub grpc_port: u16,
+    /// Tasks run at once (0: every core).
+    pub vcores: usize,
+    /// Shuffle files (default: a temporary directory).
+    pub work_dir: Option<String>,
+    /// Seconds between heartbeats to the scheduler (below its executor timeout).
+    pub heartbeat_seconds: u64,
+}
+
+/// Runs a Ballista executor until the process is stopped, with the function registry of our
+/// client sessions (DataFusion's default functions, nested array functions included).
+#[cfg(feature = "cluster")]
+pub fn run_executor(opts: &ExecutorOptions) -> Result<(), String> {
+    use ballista_core::registry::BallistaFunctionRegistry;
+    use ballista_executor::executor_process::{ExecutorProcessConfig, start_executor_process};
+    use datafusion::execution::SessionStateBuilder;
+    let registry = BallistaFunctionRegistry::from(&SessionStateBuilder::new().with_default_features().build());
+    let config = ExecutorProcessConfig {
+        bind_host: opts.bind_host.clone(),
+        external_host: opts.external_host.clone(),
+        port: opts.port,
+        grpc_port: opts.grpc_port,
+        scheduler_host: opts.scheduler_host.clone(),
+        scheduler_port: opts.scheduler_port,
+        vcores: opts.vcores,
+        work_dir: opts.work_dir.clone(),
+        executor_heartbeat_interval_seconds: opts.heartbeat_seconds,
+        override_function_registry: Some(std::sync::Arc::new(registry)),
+        ..Default::default()
+    };
+    eprintln!(
+        "caiac cluster executor: flight port {}, grpc port {}, joining the scheduler at {}:{}",
+        opts.port, opts.grpc_port, opts.scheduler_host, opts.scheduler_port
+    );
+    runtime()?.block_on(async move {
+        start_executor_process(std::sync::Arc::new(config)).await.map_err(|e| format!("executor: {e}"))
+    })
+}
+
+#[cfg(not(feature = "cluster"))]
+pub fn run_scheduler(_: &SchedulerOptions) -> Result<(), String> {
+    Err("this caiac was built without the `cluster` feature; build it with default features".into())
+}
+
+#[cfg(not(feature = "cluster"))]
+pub fn run_executor(_: &ExecutorOptions) -> Result<(), String> {
+    Err("this caiac was built without the `cluster` feature; build it with default features".into())
+}
+
+#[cfg(feature = "cluster")]
+fn runtime() -> Result<tokio::runtime::Runtime, String> {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .thread_stack_size(64 << 20)
+        .build()
+        .map_err(|e| format!("cannot start the async runtime: {e}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cluster_urls_are_checked() {
+        assert_eq!(parse_cluster_url("df://localhost:50050").unwrap(), "df://localhost:50050");
+        assert!(parse_cluster_url("df://sched").is_ok());
+        assert!(parse_cluster_url("localhost:50050").unwrap_err().contains("expected df://HOST:PORT"));
+        assert!(parse_cluster_url("df://:50050").is_err());
+        assert!(parse_cluster_url("df://h:http").unwrap_err().contains("port `http`"));
+    }
+}

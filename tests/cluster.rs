@@ -1,0 +1,258 @@
+//! The SQL stages on Ballista: a scheduler and executors started from our code (in this test
+//! process, and as separate processes), against the in-process results on collected data.
+
+use arrow::array::RecordBatch;
+use caiac_integration_tests::*;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// Child mode: run `caiac` with the arguments in `CAIAC_TEST_ARGS` (tab-separated) and exit.
+#[test]
+fn child_runs_caiac_when_asked() {
+    if let Ok(args) = std::env::var("CAIAC_TEST_ARGS") {
+        let args: Vec<&str> = args.split('\t').collect();
+        std::process::exit(caiac(&args));
+    }
+}
+
+fn spawn_caiac(args: &[&str]) -> Child {
+    Command::new(std::env::current_exe().unwrap())
+        .args(["--exact", "child_runs_caiac_when_asked", "--nocapture", "--test-threads", "1"])
+        .env("CAIAC_TEST_ARGS", args.join("\t"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
+/// A port nothing listens on now.
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+/// Waits until something accepts connections on `port`.
+fn wait_for_port(port: u16) {
+    let started = Instant::now();
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        assert!(started.elapsed() < Duration::from_secs(60), "nothing listens on port {port} after 60 s");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+/// A small collected push2 job directory: transitions, a briefly trained model's influence,
+/// an oracle sample.
+fn collected_job(dir: &Path) {
+    let p = |name: &str| dir.join(name).to_string_lossy().into_owned();
+    let env = ["--env", "push2"];
+    let ok = |args: &[&str]| assert_eq!(caiac(args), 0, "caiac {args:?}");
+    ok(&[&["collect"][..], &env, &["--episodes", "12", "--seed", "5", "--out", &p("transitions")]].concat());
+    ok(&[&["train-model"][..], &env, &["--data", &p("transitions"), "--out", &p("model"), "--steps", "200"]].concat());
+    ok(&[
+        &["score"][..],
+        &env,
+        &["--model", &p("model"), "--data", &p("transitions"), "--out", &p("influence"), "--actions", "8"],
+    ]
+    .concat());
+    ok(&[
+        &["oracle"][..],
+        &env,
+        &["--data", &p("transitions"), "--sample", "60", "--actions", "8", "--out", &p("oracle")],
+    ]
+    .concat());
+}
+
+/// `caiac augment` from `job`'s transitions and influence into `out`, with `extra` flags.
+fn augment(job: &Path, out: &Path, extra: &[&str]) -> i32 {
+    let (t, i, o) = (job.join("transitions"), job.join("influence"), out.to_string_lossy().into_owned());
+    let mut args = vec![
+        "augment",
+        "--env",
+        "push2",
+        "--data",
+        t.to_str().unwrap(),
+        "--influence",
+        i.to_str().unwrap(),
+        "--out",
+        &o,
+        "--copies",
+        "2",
+        "--replay",
+        "false",
+    ];
+    args.extend_from_slice(extra);
+    caiac(&args)
+}
+
+/// A table's rows, files concatenated.
+fn rows(dir: &Path) -> RecordBatch {
+    let (_, batches) = caiac_pipeline::data::table::read_table(dir).unwrap();
+    arrow::compute::concat_batches(&batches[0].schema(), &batches).unwrap()
+}
+
+fn assert_same_tables(a: &Path, b: &Path) {
+    for table in ["swap_plan", "counterfactuals"] {
+        let (x, y) = (rows(&a.join(table)), rows(&b.join(table)));
+        assert_eq!(x.num_rows(), y.num_rows(), "{table}: row counts");
+        assert_eq!(x.schema(), y.schema(), "{table}: schemas");
+        for (i, f) in x.schema().fields().iter().enumerate() {
+            assert_eq!(x.column(i), y.column(i), "{table}: column {}", f.name());
+        }
+    }
+}
+
+/// The README's example queries over a push2 job directory.
+const README_QUERIES: &[&str] = &[
+    "SELECT CAST(entity AS VARCHAR) AS entity, avg(CAST(controlled AS DOUBLE)) AS share_controlled FROM influence GROUP BY 1 ORDER BY 1",
+    "SELECT CAST(entity AS VARCHAR) AS entity, count(DISTINCT (donor_episode, donor_t)) AS donor_windows, count(*) AS swaps FROM swap_plan GROUP BY 1 ORDER BY 1",
+    "SELECT episode, count(DISTINCT \"window\") AS windows, count(*) AS rows FROM counterfactuals GROUP BY episode ORDER BY episode",
+    "SELECT CAST(i.entity AS VARCHAR) AS entity, o.influenced, avg(i.cai) AS mean_cai, count(*) AS n FROM influence i JOIN oracle o USING (episode, t, entity) GROUP BY 1, 2 ORDER BY 1, 2",
+];
+
+fn printed(batches: &[RecordBatch]) -> String {
+    arrow::util::pretty::pretty_format_batches(batches).unwrap().to_string()
+}
+
+/// One job directory for both tests (built once: collecting and scoring take a while).
+fn shared_job() -> &'static Path {
+    static JOB: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    JOB.get_or_init(|| {
+        let dir = process_tempdir("caiac-cluster-");
+        collected_job(&dir);
+        // The in-process reference: the Arrow materialization, and the SQL one.
+        assert_eq!(augment(&dir, &dir, &[]), 0);
+        assert_eq!(augment(&dir, &dir.join("local-sql"), &["--materialize", "sql"]), 0);
+        dir
+    })
+}
+
+/// A scheduler and an executor on threads of this test process.
+fn in_process_cluster() -> String {
+    static URL: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    URL.get_or_init(|| {
+        let port = free_port();
+        std::thread::spawn(move || {
+            caiac_pipeline::data::cluster::run_scheduler(&caiac_pipeline::data::cluster::SchedulerOptions {
+                bind_host: "127.0.0.1".into(),
+                port,
+                task_max_failures: 4,
+                executor_timeout_seconds: 180,
+            })
+        });
+        wait_for_port(port);
+        let (flight, grpc) = (free_port(), free_port());
+        std::thread::spawn(move || {
+            caiac_pipeline::data::cluster::run_executor(&caiac_pipeline::data::cluster::ExecutorOptions {
+                scheduler_host: "127.0.0.1".into(),
+                scheduler_port: port,
+                bind_host: "127.0.0.1".into(),
+                external_host: None,
+                port: flight,
+                grpc_port: grpc,
+                vcores: 2,
+                work_dir: None,
+                heartbeat_seconds: 60,
+            })
+        });
+        wait_for_port(flight);
+        format!("df://127.0.0.1:{port}")
+    })
+    .clone()
+}
+
+#[test]
+fn the_cluster_gives_the_in_process_plan_counterfactuals_and_queries() {
+    let job = shared_job();
+    let url = in_process_cluster();
+    // The SQL materialization in-process equals the Arrow path, goals and rewards included.
+    assert_same_tables(job, &job.join("local-sql"));
+    // The swap plan and the SQL materialization on the cluster.
+    let out = job.join("cluster");
+    assert_eq!(augment(job, &out, &["--cluster", &url, "--materialize", "sql"]), 0);
+    assert_same_tables(job, &out);
+    // The plan on the cluster, the Arrow materialization here.
+    let out = job.join("cluster-arrow");
+    assert_eq!(augment(job, &out, &["--cluster", &url]), 0);
+    assert_same_tables(job, &out);
+    // `caiac sql` on the cluster prints what it prints in-process.
+    let engine = caiac_pipeline::data::cluster::SqlEngine(Some(url.clone()));
+    for q in README_QUERIES {
+        let local = caiac_pipeline::data::sql::query(job, q).unwrap();
+        let remote = caiac_pipeline::data::sql::query_on(&engine, job, q).unwrap();
+        assert_eq!(printed(&local), printed(&remote), "{q}");
+    }
+    assert_eq!(caiac(&["sql", "--dir", job.to_str().unwrap(), "--cluster", &url, README_QUERIES[0]]), 0);
+}
+
+#[test]
+fn an_unreachable_scheduler_is_a_clear_error_and_writes_nothing() {
+    let job = shared_job();
+    let out = job.join("unreachable");
+    let url = format!("df://127.0.0.1:{}", free_port());
+    assert_eq!(augment(job, &out, &["--cluster", &url]), 2);
+    assert!(!out.join("swap_plan").exists() && !out.join("counterfactuals").exists());
+    assert_eq!(caiac(&["sql", "--dir", job.to_str().unwrap(), "--cluster", "localhost:1", "SELECT 1"]), 2);
+}
+
+struct Killed(Vec<Child>);
+impl Drop for Killed {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+#[test]
+fn separate_processes_give_the_same_tables_and_a_lost_executor_never_a_partial_table() {
+    let job = shared_job();
+    let port = free_port();
+    let port_s = port.to_string();
+    let mut procs = Killed(vec![spawn_caiac(&["cluster", "scheduler", "--port", &port_s, "--executor-timeout", "6"])]);
+    wait_for_port(port);
+    let scheduler = format!("127.0.0.1:{port}");
+    let mut flights = Vec::new();
+    for _ in 0..2 {
+        let (flight, grpc) = (free_port(), free_port());
+        let (f, g) = (flight.to_string(), grpc.to_string());
+        procs.0.push(spawn_caiac(&[
+            "cluster",
+            "executor",
+            "--scheduler",
+            &scheduler,
+            "--port",
+            &f,
+            "--grpc-port",
+            &g,
+            "--vcores",
+            "1",
+            "--heartbeat",
+            "2",
+        ]));
+        flights.push(flight);
+    }
+    for &f in &flights {
+        wait_for_port(f);
+    }
+    let url = format!("df://{scheduler}");
+    let out = job.join("two-executors");
+    assert_eq!(augment(job, &out, &["--cluster", &url, "--materialize", "sql"]), 0);
+    assert_same_tables(job, &out);
+
+    // One executor killed while a run is under way: the run either fails with a message or
+    // succeeds on the other executor; the tables are complete and right, or absent.
+    let out = job.join("killed");
+    let (job2, out2, url2) = (job.to_path_buf(), out.clone(), url.clone());
+    let running = std::thread::spawn(move || augment(&job2, &out2, &["--cluster", &url2, "--materialize", "sql"]));
+    std::thread::sleep(Duration::from_millis(300));
+    let mut victim = procs.0.remove(1);
+    victim.kill().unwrap();
+    victim.wait().unwrap();
+    let code = running.join().unwrap();
+    if code == 0 {
+        assert_same_tables(job, &out);
+    } else {
+        assert!(!out.join("swap_plan").exists() && !out.join("counterfactuals").exists(), "no partial table");
+    }
+}

@@ -79,6 +79,8 @@ fn augment(job: &Path, out: &Path, extra: &[&str]) -> i32 {
         "2",
         "--replay",
         "false",
+        "--cluster-partitions",
+        "2",
     ];
     args.extend_from_slice(extra);
     caiac(&args)
@@ -175,7 +177,7 @@ fn the_cluster_gives_the_in_process_plan_counterfactuals_and_queries() {
     assert_eq!(augment(job, &out, &["--cluster", &url]), 0);
     assert_same_tables(job, &out);
     // `caiac sql` on the cluster prints what it prints in-process.
-    let engine = caiac_pipeline::data::cluster::SqlEngine(Some(url.clone()));
+    let engine = caiac_pipeline::data::cluster::SqlEngine::new(Some(url.clone()), 2);
     for q in README_QUERIES {
         let local = caiac_pipeline::data::sql::query(job, q).unwrap();
         let remote = caiac_pipeline::data::sql::query_on(&engine, job, q).unwrap();
@@ -246,10 +248,12 @@ fn separate_processes_give_the_same_tables_and_a_lost_executor_never_a_partial_t
     let (job2, out2, url2) = (job.to_path_buf(), out.clone(), url.clone());
     let running = std::thread::spawn(move || augment(&job2, &out2, &["--cluster", &url2, "--materialize", "sql"]));
     std::thread::sleep(Duration::from_millis(300));
+    assert!(!running.is_finished(), "the run is under way when the executor is killed");
     let mut victim = procs.0.remove(1);
     victim.kill().unwrap();
     victim.wait().unwrap();
     let code = running.join().unwrap();
+    eprintln!("augment with an executor killed after 300 ms: exit code {code}");
     if code == 0 {
         assert_same_tables(job, &out);
     } else {

@@ -66,6 +66,9 @@ pub enum BenchCommand {
         /// Run the SQL on the Ballista scheduler at df://HOST:PORT (as `caiac augment --cluster`).
         #[arg(long, value_parser = caiac_pipeline::data::cluster::parse_cluster_url)]
         cluster: Option<String>,
+        /// Partitions per stage on --cluster.
+        #[arg(long, default_value_t = augment::AugmentConfig::default().cluster_partitions)]
+        cluster_partitions: usize,
         /// Skip the exact replay of the Arrow path (the SQL path never replays).
         #[arg(long)]
         no_replay: bool,
@@ -176,6 +179,7 @@ pub(crate) fn execute(command: BenchCommand) -> Result<(), Failure> {
             copy_ceiling,
             materialize,
             cluster,
+            cluster_partitions,
             no_replay,
         } => {
             let spec = spec_by_name(&env)?;
@@ -204,6 +208,7 @@ pub(crate) fn execute(command: BenchCommand) -> Result<(), Failure> {
                 rows_per_file,
                 materialize,
                 cluster: cluster.clone(),
+                cluster_partitions,
                 // The SQL path does not replay.
                 replay: materialize == augment::Materializer::Arrow && !no_replay,
                 ..Default::default()

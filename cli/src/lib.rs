@@ -204,6 +204,9 @@ pub enum Command {
         /// the job directory at the same path).
         #[arg(long, value_parser = caiac_pipeline::data::cluster::parse_cluster_url)]
         cluster: Option<String>,
+        /// Partitions per stage on --cluster (at least the executors' task slots).
+        #[arg(long, default_value_t = caiac_pipeline::data::cluster::DEFAULT_CLUSTER_PARTITIONS)]
+        cluster_partitions: usize,
         /// The query, e.g. "SELECT entity, avg(cai) FROM influence GROUP BY entity".
         query: String,
     },

@@ -13,23 +13,29 @@
 
 use datafusion::error::DataFusionError;
 use datafusion::prelude::SessionContext;
-use serde::{Deserialize, Serialize};
 
 /// Ballista's default scheduler port.
 pub const DEFAULT_SCHEDULER_PORT: u16 = 50050;
 
-/// Where SQL runs: `None` in this process, `Some(url)` on the Ballista scheduler at `url`
-/// (`df://HOST:PORT`).
-#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(transparent)]
-pub struct SqlEngine(pub Option<String>);
+/// The default number of partitions per stage on a cluster: the most tasks one stage runs at
+/// once, so at least the executors' task slots (`--cluster-partitions`).
+pub const DEFAULT_CLUSTER_PARTITIONS: usize = 16;
+
+/// Where SQL runs: in this process (`url` is `None`), or on the Ballista scheduler at `url`
+/// (`df://HOST:PORT`) with `partitions` partitions per stage.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SqlEngine {
+    pub url: Option<String>,
+    pub partitions: usize,
+}
 
 impl SqlEngine {
     pub fn local() -> Self {
-        SqlEngine(None)
+        SqlEngine { url: None, partitions: DEFAULT_CLUSTER_PARTITIONS }
     }
-    pub fn is_cluster(&self) -> bool {
-        self.0.is_some()
+    /// On the scheduler at `url` when given, else in this process.
+    pub fn new(url: Option<String>, partitions: usize) -> Self {
+        SqlEngine { url, partitions: partitions.max(1) }
     }
 }
 
@@ -95,16 +101,6 @@ pub async fn remote_session(
     Err(DataFusionError::Configuration(format!(
         "--cluster {url}: this caiac was built without the `cluster` feature; build it with default features"
     )))
-}
-
-/// A scheduler and one executor inside this process (Ballista's standalone mode), with our
-/// session options: the cluster path without any other process, for tests.
-#[cfg(feature = "cluster")]
-pub async fn standalone_session(config: datafusion::prelude::SessionConfig) -> Result<SessionContext, DataFusionError> {
-    use ballista::prelude::SessionContextExt;
-    use datafusion::execution::SessionStateBuilder;
-    let state = SessionStateBuilder::new().with_default_features().with_config(config).build();
-    SessionContext::standalone_with_state(state).await
 }
 
 /// Where a scheduler listens.

@@ -109,9 +109,11 @@ pub async fn open_session(
     engine: &SqlEngine,
     memory_limit: usize,
 ) -> Result<SessionContext, datafusion::error::DataFusionError> {
-    match &engine.0 {
+    match &engine.url {
         None => bounded_session(memory_limit),
-        Some(url) => crate::data::cluster::remote_session(url, session_config()).await,
+        Some(url) => {
+            crate::data::cluster::remote_session(url, session_config().with_target_partitions(engine.partitions)).await
+        }
     }
 }
 
@@ -166,9 +168,12 @@ pub async fn session(dir: &Path) -> Result<SessionContext, SqlError> {
 /// [`session`] on `engine`.
 pub async fn session_on(engine: &SqlEngine, dir: &Path) -> Result<SessionContext, SqlError> {
     // DataFusion's default options for the user's own queries.
-    let ctx = match &engine.0 {
+    let ctx = match &engine.url {
         None => SessionContext::new(),
-        Some(url) => crate::data::cluster::remote_session(url, datafusion::prelude::SessionConfig::new()).await?,
+        Some(url) => {
+            let config = datafusion::prelude::SessionConfig::new().with_target_partitions(engine.partitions);
+            crate::data::cluster::remote_session(url, config).await?
+        }
     };
     let tables = job_tables(dir)?;
     check_augment_pair(&tables)?;

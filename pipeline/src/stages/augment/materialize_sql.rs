@@ -237,6 +237,9 @@ pub struct SqlMaterializeStats {
     pub windows: u64,
     pub rows: u64,
     pub swapped_entity_windows: u64,
+    /// Seconds spent writing the table in this process (the rest of the wall time is the
+    /// query, here or on the cluster).
+    pub write_seconds: f64,
 }
 
 /// Runs [`counterfactuals_sql`] on `engine` over the transitions table at `data` and the swap
@@ -277,11 +280,15 @@ pub fn materialize_sql(
                 stats.swapped_entity_windows += entities.value_length(r) as u64;
             }
             stats.rows += batch.num_rows() as u64;
+            let clock = std::time::Instant::now();
             writer.write_episodes(&batch)?;
+            stats.write_seconds += clock.elapsed().as_secs_f64();
         }
         writer.set_stat("windows", stats.windows.into());
         writer.set_stat("swapped_entity_windows", stats.swapped_entity_windows.into());
+        let clock = std::time::Instant::now();
         writer.finish()?;
+        stats.write_seconds += clock.elapsed().as_secs_f64();
         Ok::<_, AugmentError>(stats)
     })
     .map_err(|e| AugmentError::Internal(format!("the query runtime failed: {e}")))?

@@ -104,6 +104,9 @@ pub struct AugmentConfig {
     #[arg(long, value_parser = crate::data::cluster::parse_cluster_url)]
     #[serde(skip_serializing_if = "Option::is_none")]
     pub cluster: Option<String>,
+    /// Partitions per stage on `--cluster` (at least the executors' task slots).
+    #[arg(long, default_value_t = AugmentConfig::default().cluster_partitions)]
+    pub cluster_partitions: usize,
     #[arg(skip = true)]
     #[serde(skip)]
     pub progress: bool,
@@ -141,6 +144,7 @@ impl Default for AugmentConfig {
             plan_block_candidates: None,
             materialize: Materializer::Arrow,
             cluster: None,
+            cluster_partitions: crate::data::cluster::DEFAULT_CLUSTER_PARTITIONS,
             progress: false,
         }
     }
@@ -409,7 +413,7 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
         )?,
         Materializer::Sql => {
             let s = materialize_sql::materialize_sql(
-                &SqlEngine(cfg.cluster.clone()),
+                &SqlEngine::new(cfg.cluster.clone(), cfg.cluster_partitions),
                 spec,
                 &cfg.data,
                 &plan_dir,
@@ -423,6 +427,7 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
                 windows: s.windows,
                 rows: s.rows,
                 swapped_entity_windows: s.swapped_entity_windows,
+                write_seconds: s.write_seconds,
                 ..Default::default()
             }
         }
@@ -595,7 +600,7 @@ fn query_plan(
 ) -> Result<(u64, Vec<EntityCounts>, u64, f64), AugmentError> {
     let (data, influence, memory_limit, params, dir, options) =
         (cfg.data.clone(), cfg.influence.clone(), cfg.memory_limit(), params.clone(), dir.to_path_buf(), cfg.table());
-    let engine = SqlEngine(cfg.cluster.clone());
+    let engine = SqlEngine::new(cfg.cluster.clone(), cfg.cluster_partitions);
     // Blocks of consecutive base files whose candidates stay under the block size.
     // Each candidate has `1 + redraws` draws in the query.
     let per_row = (params.copies as u64 * params.objects.len() as u64 * (1 + params.redraws as u64))

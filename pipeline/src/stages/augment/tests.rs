@@ -167,6 +167,7 @@ fn config(data: &Data, c: &Case, seed: u64, out: &str) -> AugmentConfig {
         rows_per_group: 15,
         materialize: Materializer::Arrow,
         cluster: None,
+        cluster_partitions: 2,
         progress: false,
     }
 }

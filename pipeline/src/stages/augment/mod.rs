@@ -175,6 +175,12 @@ impl AugmentConfig {
         if self.max_replay_error.is_some() && !self.replay {
             return bad("--max-replay-error needs the replay: drop --replay false");
         }
+        if let Some(url) = &self.cluster {
+            crate::data::cluster::parse_cluster_url(url).map_err(|m| AugmentError::Config(format!("--cluster {m}")))?;
+        }
+        if self.cluster_partitions == 0 {
+            return bad("--cluster-partitions must be at least 1");
+        }
         Ok(())
     }
 

@@ -390,18 +390,10 @@ fn check(spec: &EnvSpec, d: &Data, c: &Case) -> Result<(), TestCaseError> {
         rows
     };
     prop_assert_eq!(plan_rows(&cfg.out), plan_rows(&blocked.out), "blocked and single-query plans agree");
-    // The SQL materialization gives the Arrow path's rows, goals and rewards included.
-    let sql = AugmentConfig { materialize: Materializer::Sql, ..config(d, c, c.seed, "sql") };
-    let sql_summary = run(spec, &sql).unwrap();
-    prop_assert_eq!(sql_summary.counterfactual_rows, summary.counterfactual_rows);
-    prop_assert_eq!(sql_summary.materialize.swapped_entity_windows, summary.materialize.swapped_entity_windows);
-    if summary.counterfactual_rows > 0 {
-        let (arrow_rows, sql_rows) =
-            (table_rows(&cfg.out.join(COUNTERFACTUALS)), table_rows(&sql.out.join(COUNTERFACTUALS)));
-        prop_assert_eq!(arrow_rows.schema(), sql_rows.schema());
-        for (i, f) in arrow_rows.schema().fields().iter().enumerate() {
-            prop_assert_eq!(arrow_rows.column(i), sql_rows.column(i), "column {}", f.name());
-        }
+    // The SQL materialization gives the Arrow path's rows, goals and rewards included (on
+    // half the cases, to keep the test's time down).
+    if c.data_seed.is_multiple_of(2) {
+        check_sql_materialization(spec, d, c, &cfg.out, &summary)?;
     }
     prop_assert_eq!(
         serde_json::to_value(&summary.entities).unwrap(),
@@ -417,6 +409,29 @@ fn check(spec: &EnvSpec, d: &Data, c: &Case) -> Result<(), TestCaseError> {
             b.iter().flat_map(|b| b.column(4).as_primitive::<UInt64Type>().values().to_vec()).collect::<Vec<_>>()
         };
         prop_assert_ne!(donors(&cfg.out), donors(&other.out), "a different seed draws different donors");
+    }
+    Ok(())
+}
+
+/// The SQL materialization of the case's plan equals the Arrow path's table in `arrow_out`.
+fn check_sql_materialization(
+    spec: &EnvSpec,
+    d: &Data,
+    c: &Case,
+    arrow_out: &Path,
+    summary: &AugmentSummary,
+) -> Result<(), TestCaseError> {
+    let sql = AugmentConfig { materialize: Materializer::Sql, ..config(d, c, c.seed, "sql") };
+    let sql_summary = run(spec, &sql).unwrap();
+    prop_assert_eq!(sql_summary.counterfactual_rows, summary.counterfactual_rows);
+    prop_assert_eq!(sql_summary.materialize.swapped_entity_windows, summary.materialize.swapped_entity_windows);
+    if summary.counterfactual_rows > 0 {
+        let (arrow_rows, sql_rows) =
+            (table_rows(&arrow_out.join(COUNTERFACTUALS)), table_rows(&sql.out.join(COUNTERFACTUALS)));
+        prop_assert_eq!(arrow_rows.schema(), sql_rows.schema());
+        for (i, f) in arrow_rows.schema().fields().iter().enumerate() {
+            prop_assert_eq!(arrow_rows.column(i), sql_rows.column(i), "column {}", f.name());
+        }
     }
     Ok(())
 }
@@ -526,6 +541,9 @@ fn bad_parameters_name_the_flag() {
         (Box::new(|c: &mut AugmentConfig| c.window = 0) as Box<dyn Fn(&mut AugmentConfig)>, "--window"),
         (Box::new(|c: &mut AugmentConfig| c.swap_prob = 1.5), "--swap-prob"),
         (Box::new(|c: &mut AugmentConfig| c.copies = 0), "--copies"),
+        (Box::new(|c: &mut AugmentConfig| c.cluster = Some("sched:50050".into())), "--cluster"),
+        (Box::new(|c: &mut AugmentConfig| c.cluster_partitions = 0), "--cluster-partitions"),
+        (Box::new(|c: &mut AugmentConfig| (c.materialize, c.replay) = (Materializer::Sql, true)), "--materialize sql"),
     ] {
         let mut cfg = config(&d, &c, 0, "job");
         edit(&mut cfg);

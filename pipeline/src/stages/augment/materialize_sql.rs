@@ -242,14 +242,15 @@ pub struct SqlMaterializeStats {
     pub write_seconds: f64,
 }
 
-/// Runs [`counterfactuals_sql`] on `engine` over the transitions table at `data` and the swap
-/// plan at `plan_dir`, and writes its rows as the counterfactual table at `out` (`schema`:
+/// Runs [`counterfactuals_sql`] on `engine` over the transitions table at `data` (schema
+/// `input`) and the swap plan at `plan_dir`, and writes its rows as the counterfactual table at `out` (`schema`:
 /// [`super::materialize::counterfactual_schema`] without replay columns).
 #[allow(clippy::too_many_arguments)]
 pub fn materialize_sql(
     engine: &SqlEngine,
     spec: &EnvSpec,
     data: &Path,
+    input: &Schema,
     plan_dir: &Path,
     window: u32,
     out: &Path,
@@ -257,10 +258,9 @@ pub fn materialize_sql(
     options: TableOptions,
     memory_limit: usize,
 ) -> Result<SqlMaterializeStats, AugmentError> {
-    let input = crate::data::table::file_schema(&data.join(&crate::data::table::Manifest::load(data)?.files[0].path))?;
     let has_sim = input.field_with_name(tcols::QPOS).is_ok();
     let columns = super::materialize::state_columns(spec, has_sim)?;
-    let sql = counterfactuals_sql(spec, &input, &columns, window)?;
+    let sql = counterfactuals_sql(spec, input, &columns, window)?;
     let (engine, data, plan_dir, out): (SqlEngine, PathBuf, PathBuf, PathBuf) =
         (engine.clone(), data.to_path_buf(), plan_dir.to_path_buf(), out.to_path_buf());
     crate::data::sql::block_on(async move {

@@ -422,6 +422,7 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
                 &SqlEngine::new(cfg.cluster.clone(), cfg.cluster_partitions),
                 spec,
                 &cfg.data,
+                &input_schema,
                 &plan_dir,
                 params.window,
                 &staging.dir.join(COUNTERFACTUALS),

@@ -385,19 +385,8 @@ fn cluster(command: crate::ClusterCommand) -> Result<(), Failure> {
             work_dir,
             heartbeat,
         } => {
-            let (host, sport) = match scheduler.rsplit_once(':') {
-                Some((h, p)) if !h.is_empty() => match p.parse::<u16>() {
-                    Ok(p) => (h.to_string(), p),
-                    Err(_) => {
-                        return Err(Failure::bad_input(format!("--scheduler {scheduler}: port `{p}` is not a number")));
-                    }
-                },
-                _ => {
-                    return Err(Failure::bad_input(format!(
-                        "--scheduler {scheduler}: expected HOST:PORT, e.g. localhost:50050"
-                    )));
-                }
-            };
+            let (host, sport) =
+                cluster_engine::host_port(&scheduler).map_err(|m| Failure::bad_input(format!("--scheduler {m}")))?;
             cluster_engine::run_executor(&cluster_engine::ExecutorOptions {
                 scheduler_host: host,
                 scheduler_port: sport,

@@ -39,21 +39,28 @@ impl SqlEngine {
     }
 }
 
+/// Splits `HOST[:PORT]` (the port defaults to 50050), with messages naming what is wrong.
+pub fn host_port(s: &str) -> Result<(String, u16), String> {
+    let (host, port) = match s.rsplit_once(':') {
+        Some((h, p)) => (h, Some(p)),
+        None => (s, None),
+    };
+    if host.is_empty() || host.contains('/') {
+        return Err(format!("`{s}`: expected HOST:PORT with a host name, e.g. localhost:50050"));
+    }
+    let port = match port {
+        Some(p) => p.parse::<u16>().map_err(|_| format!("`{s}`: port `{p}` is not a number from 1 to 65535"))?,
+        None => DEFAULT_SCHEDULER_PORT,
+    };
+    Ok((host.to_string(), port))
+}
+
 /// Checks a `--cluster` value: `df://HOST:PORT` (the port defaults to 50050).
 pub fn parse_cluster_url(s: &str) -> Result<String, String> {
     let rest = s.strip_prefix("df://").ok_or_else(|| {
         format!("`{s}` is not a Ballista scheduler address; expected df://HOST:PORT, e.g. df://localhost:50050")
     })?;
-    let (host, port) = match rest.rsplit_once(':') {
-        Some((h, p)) => (h, Some(p)),
-        None => (rest, None),
-    };
-    if host.is_empty() || host.contains('/') {
-        return Err(format!("`{s}`: expected df://HOST:PORT with a host name, e.g. df://localhost:50050"));
-    }
-    if let Some(p) = port {
-        p.parse::<u16>().map_err(|_| format!("`{s}`: port `{p}` is not a number from 1 to 65535"))?;
-    }
+    host_port(rest)?;
     Ok(s.to_string())
 }
 
@@ -68,10 +75,8 @@ pub async fn remote_session(
     use datafusion::execution::SessionStateBuilder;
     // The session connects lazily; a scheduler that is not there is named now, not halfway
     // through a stage.
-    let address = url.trim_start_matches("df://");
-    let address =
-        if address.contains(':') { address.to_string() } else { format!("{address}:{DEFAULT_SCHEDULER_PORT}") };
-    let probe = tokio::time::timeout(std::time::Duration::from_secs(10), tokio::net::TcpStream::connect(&address));
+    let address = host_port(url.trim_start_matches("df://")).map_err(DataFusionError::Configuration)?;
+    let probe = tokio::time::timeout(std::time::Duration::from_secs(10), tokio::net::TcpStream::connect(address));
     match probe.await {
         Ok(Ok(_)) => {}
         Ok(Err(e)) => {
@@ -220,5 +225,6 @@ mod tests {
         assert!(parse_cluster_url("localhost:50050").unwrap_err().contains("expected df://HOST:PORT"));
         assert!(parse_cluster_url("df://:50050").is_err());
         assert!(parse_cluster_url("df://h:http").unwrap_err().contains("port `http`"));
+        assert_eq!(host_port("sched").unwrap(), ("sched".to_string(), DEFAULT_SCHEDULER_PORT));
     }
 }

@@ -117,24 +117,20 @@ pub async fn open_session(
     }
 }
 
-/// Writes the result of `df` to the Parquet file `path` in this process, batch by batch, and
-/// returns its row count.
+/// Writes the result of `df` to the Parquet file `path` in this process, batch by batch.
 pub async fn write_result_file(
     df: datafusion::dataframe::DataFrame,
     path: &Path,
-) -> Result<u64, datafusion::error::DataFusionError> {
+) -> Result<(), datafusion::error::DataFusionError> {
     use futures::StreamExt;
     let mut stream = df.execute_stream().await?;
     let file = std::fs::File::create(path)?;
     let mut writer = parquet::arrow::ArrowWriter::try_new(file, stream.schema(), None)?;
-    let mut rows = 0u64;
     while let Some(batch) = stream.next().await {
-        let batch = batch?;
-        rows += batch.num_rows() as u64;
-        writer.write(&batch)?;
+        writer.write(&batch?)?;
     }
     writer.close()?;
-    Ok(rows)
+    Ok(())
 }
 
 /// `swap_plan` and `counterfactuals` are one augment run's outputs: both record the run's

@@ -184,6 +184,11 @@ impl AugmentConfig {
         Ok(())
     }
 
+    /// Where the SQL runs: `--cluster` with `--cluster-partitions`, else in this process.
+    pub fn engine(&self) -> SqlEngine {
+        SqlEngine::new(self.cluster.clone(), self.cluster_partitions)
+    }
+
     /// Memory DataFusion may use for the plan's sorts and windows, in bytes (at least 16 MiB).
     pub fn memory_limit(&self) -> usize {
         self.memory_mib.max(16) << 20
@@ -419,7 +424,7 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
         )?,
         Materializer::Sql => {
             let s = materialize_sql::materialize_sql(
-                &SqlEngine::new(cfg.cluster.clone(), cfg.cluster_partitions),
+                &cfg.engine(),
                 spec,
                 &cfg.data,
                 &input_schema,
@@ -607,7 +612,7 @@ fn query_plan(
 ) -> Result<(u64, Vec<EntityCounts>, u64, f64), AugmentError> {
     let (data, influence, memory_limit, params, dir, options) =
         (cfg.data.clone(), cfg.influence.clone(), cfg.memory_limit(), params.clone(), dir.to_path_buf(), cfg.table());
-    let engine = SqlEngine::new(cfg.cluster.clone(), cfg.cluster_partitions);
+    let engine = cfg.engine();
     // Blocks of consecutive base files whose candidates stay under the block size.
     // Each candidate has `1 + redraws` draws in the query.
     let per_row = (params.copies as u64 * params.objects.len() as u64 * (1 + params.redraws as u64))

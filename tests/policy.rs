@@ -18,7 +18,7 @@ fn job() -> &'static PathBuf {
         let root = process_tempdir("caiac-policy-");
         let dir = root.join("job");
         let mut text = tiny_job(&dir);
-        text += "\n[policy]\nvariants = [\"none\", \"caiac\", \"random-swap\"]\nseeds = [0]\nsteps = 40\nbatch_size = 64\nlog_every = 10\neval_init = [\"uniform\"]\nepisodes = 3\n";
+        text += "\n[policy]\nvariants = [\"none\", \"caiac\", \"random-swap\"]\nseeds = [0]\nsteps = 40\nbatch_size = 64\nlog_every = 10\nsnapshot_every = 20\neval_init = [\"uniform\"]\nepisodes = 3\n";
         let path = root.join("tiny-policy.toml");
         std::fs::write(&path, text).unwrap();
         assert_eq!(caiac(&["run", path.to_str().unwrap()]), 0, "the tiny job with policies runs");
@@ -43,7 +43,7 @@ fn the_job_trains_evaluates_and_reports_every_variant() {
         assert_eq!(hashes.contains_key("counterfactuals"), name != "none-s0", "{name}: {hashes:?}");
     }
     let m = caiac_pipeline::data::table::Manifest::load(&dir.join("evaluation_uniform")).unwrap();
-    assert_eq!(m.rows, 9, "3 policies x 3 episodes");
+    assert_eq!(m.rows, 18, "3 policies x (their snapshot at step 20 and the final policy) x 3 episodes");
     let out = dir.parent().unwrap().join("per_variant.csv");
     assert_eq!(
         caiac(&[
@@ -52,7 +52,7 @@ fn the_job_trains_evaluates_and_reports_every_variant() {
             s(dir),
             "--out",
             s(&out),
-            "SELECT variant, count(*) AS n, avg(CAST(success AS INT)) AS success FROM evaluation_uniform GROUP BY variant ORDER BY variant"
+            "SELECT variant, count(*) AS n, avg(CAST(success AS INT)) AS success FROM evaluation_uniform WHERE steps = 40 GROUP BY variant ORDER BY variant"
         ]),
         0
     );
@@ -62,7 +62,14 @@ fn the_job_trains_evaluates_and_reports_every_variant() {
         serde_json::from_str(&std::fs::read_to_string(dir.join("report/summary.json")).unwrap()).unwrap();
     let rows = summary["downstream"].as_array().expect("a downstream section");
     assert_eq!(rows.len(), 3);
+    let curve = summary["downstream_curve"].as_array().expect("success against steps (snapshots)");
+    let points: Vec<(&str, u64)> =
+        curve.iter().map(|c| (c["variant"].as_str().unwrap(), c["steps"].as_u64().unwrap())).collect();
+    assert_eq!(points.len(), 6, "{points:?}");
+    assert!(points.contains(&("caiac", 20)) && points.contains(&("none", 40)), "{points:?}");
+    assert!(dir.join("report/policy_success_uniform.svg").is_file());
     for r in rows {
+        assert_eq!(r["episodes_per_seed"], 3, "the headline counts the final policies only: {r}");
         let (lo, mean, hi) = (
             r["success_ci"][0].as_f64().unwrap(),
             r["success"].as_f64().unwrap(),
@@ -93,12 +100,49 @@ fn the_same_seed_trains_the_same_policy() {
         "64",
         "--log-every",
         "10",
+        "--snapshot-every",
+        "20",
         "--out",
         s(&out),
     ];
     assert_eq!(caiac(&args), 0);
     let weights = |p: &Path| caiac_pipeline::data::table::sha256_file(&p.join("policy.safetensors")).unwrap();
-    assert_eq!(weights(&out), weights(&dir.join("policies/caiac-s0")), "same data, seed and steps: same weights");
+    assert_eq!(
+        weights(&out),
+        weights(&dir.join("policies/caiac-s0")),
+        "same data, seed and steps: same weights (keeping snapshots changes nothing)"
+    );
+
+    // The snapshot at step 20 is a policy directory of its own, evaluated like the final one.
+    let snapshot = out.join("snapshots/step-0000020");
+    let card: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(snapshot.join("card.json")).unwrap()).unwrap();
+    assert_eq!(card["steps"], 20);
+    assert_eq!(card["curve"].as_array().unwrap().len(), 2, "the curve up to the snapshot");
+    assert_ne!(weights(&snapshot), weights(&out));
+    let snapshots: Vec<_> = std::fs::read_dir(out.join("snapshots")).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert_eq!(snapshots, ["step-0000020"], "no snapshot of the final step: that is the policy itself");
+    let eval = scratch.join("eval").join("evaluation");
+    let code = caiac(&[
+        "evaluate-policy",
+        "--env",
+        "push2",
+        "--policy",
+        s(&snapshot),
+        s(&out),
+        "--episodes",
+        "2",
+        "--init",
+        "uniform",
+        "--out",
+        s(&eval),
+    ]);
+    assert_eq!(code, 0);
+    let csv = scratch.join("steps.csv");
+    let query = "SELECT policy, steps, count(*) AS n FROM evaluation GROUP BY 1, 2 ORDER BY steps";
+    assert_eq!(caiac(&["sql", "--dir", s(eval.parent().unwrap()), "--out", s(&csv), query]), 0);
+    let text = std::fs::read_to_string(&csv).unwrap();
+    assert!(text.contains("again/step-0000020,20,2") && text.contains("again,40,2"), "{text}");
 }
 
 #[test]

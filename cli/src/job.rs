@@ -83,6 +83,8 @@ pub struct PolicyJob {
     /// TD3+BC alpha (default by task; 0 = plain TD3).
     pub bc_alpha: Option<f64>,
     pub log_every: usize,
+    /// Keep the actor every this many steps (`snapshots/` in each policy directory; 0 = none).
+    pub snapshot_every: usize,
     /// Initial-state distributions to evaluate on (the first is the headline).
     pub eval_init: Vec<InitMode>,
     pub episodes: usize,
@@ -104,6 +106,7 @@ impl Default for PolicyJob {
             random_goals: t.random_goals,
             bc_alpha: t.bc_alpha,
             log_every: t.log_every,
+            snapshot_every: t.snapshot_every,
             eval_init: vec![e.init],
             episodes: e.episodes,
             eval_seed: e.seed,
@@ -125,6 +128,7 @@ impl PolicyJob {
             random_goals: self.random_goals,
             bc_alpha: self.bc_alpha,
             log_every: self.log_every,
+            snapshot_every: self.snapshot_every,
             seed,
             device: tch::Device::Cpu,
             progress: true,
@@ -468,6 +472,12 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>)
                     eprintln!("[train-policy] {} {:.0} steps/s", s.out.display(), s.steps_per_second);
                     Ok(())
                 })?;
+                // Snapshots are evaluated with the final policies (success against steps).
+                if pj.snapshot_every > 0 {
+                    for step in (pj.snapshot_every..pj.steps).step_by(pj.snapshot_every) {
+                        policies.push(format!("{name}/{}/step-{step:07}", train_policy::SNAPSHOTS));
+                    }
+                }
                 policies.push(name);
             }
         }

@@ -405,6 +405,9 @@ impl std::fmt::Display for CfGoals {
 /// Weights and card file names of a policy directory.
 pub const WEIGHTS: &str = "policy.safetensors";
 pub const CARD: &str = "card.json";
+/// The folder of a policy directory holding its snapshots (`snapshot_every`), each a policy
+/// directory `step-NNNNNNN` of its own.
+pub const SNAPSHOTS: &str = "snapshots";
 
 /// One point of the training curve.
 #[derive(Debug, Clone, Serialize, Deserialize)]

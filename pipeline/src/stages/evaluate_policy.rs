@@ -80,6 +80,8 @@ pub fn evaluation_schema(spec: &EnvSpec, init: InitMode) -> Arc<Schema> {
             Field::new("policy", DataType::Utf8, false),
             Field::new("variant", DataType::Utf8, false),
             Field::new("seed", DataType::UInt64, false),
+            // The gradient steps the policy was trained for (a snapshot's: its step).
+            Field::new("steps", DataType::UInt64, false),
             // A row id over the whole table (policy k's rollout i is k * episodes + i).
             Field::new("episode", DataType::UInt64, false),
             // The rollout's initial-state index: the same start for every policy.
@@ -90,6 +92,18 @@ pub fn evaluation_schema(spec: &EnvSpec, init: InitMode) -> Arc<Schema> {
         ])
         .with_metadata(meta),
     )
+}
+
+/// A policy's name in the table: its directory's name, and for a snapshot
+/// (`POLICY/snapshots/step-N`) `POLICY/step-N`.
+fn policy_name(dir: &Path) -> String {
+    let name = |p: &Path| p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    match dir.parent() {
+        Some(parent) if name(parent) == td3::SNAPSHOTS => {
+            parent.parent().map_or_else(|| name(dir), |policy| format!("{}/{}", name(policy), name(dir)))
+        }
+        _ => name(dir),
+    }
 }
 
 /// The trained actor as a simulator policy.
@@ -131,7 +145,7 @@ pub fn run(spec: &EnvSpec, cfg: &EvaluatePolicyConfig) -> Result<Vec<PolicyScore
             card.goal_norm.clone(),
             spec.action_dim,
         )?;
-        let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let name = policy_name(dir);
         loaded.push((name, card, policy));
     }
     let model = sim::load_model(task.n_cubes).map_err(|e| EvaluateError::Sim(e.to_string()))?;
@@ -155,6 +169,7 @@ pub fn run(spec: &EnvSpec, cfg: &EvaluatePolicyConfig) -> Result<Vec<PolicyScore
             Arc::new(StringArray::from(vec![name.as_str(); n])),
             Arc::new(StringArray::from(vec![card.variant.to_string(); n])),
             Arc::new(UInt64Array::from(vec![card.seed; n])),
+            Arc::new(UInt64Array::from(vec![card.steps as u64; n])),
             Arc::new(UInt64Array::from_iter_values((0..n as u64).map(|i| (k * n) as u64 + i))),
             Arc::new(UInt64Array::from_iter_values(0..n as u64)),
             Arc::new(BooleanArray::from(success.clone())),

@@ -318,7 +318,7 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
     }
 
     // Downstream: policies trained on the tables and evaluated in the simulator.
-    let downstream = downstream(dir)?;
+    let (downstream, success_curves) = downstream(dir)?;
     if !downstream.is_empty() {
         md += "## Downstream: policies trained on the data\n\nSuccess (reward 0 at any step) and final success (at the last step) per variant: the mean over seeds of each seed's rate, with a 95% bootstrap interval over seeds.\n\n| evaluation | variant | seeds | episodes per seed | success | 95% CI | final success | 95% CI |\n|---|---|---|---|---|---|---|---|\n";
         for d in &downstream {
@@ -337,6 +337,33 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
             );
         }
         summary["downstream"] = Value::Array(downstream);
+        let mut evaluations: Vec<&str> = success_curves.iter().filter_map(|c| c["evaluation"].as_str()).collect();
+        evaluations.dedup();
+        for evaluation in evaluations {
+            let mut series: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
+            for c in success_curves.iter().filter(|c| c["evaluation"] == evaluation) {
+                let variant = c["variant"].as_str().unwrap_or("?").to_string();
+                let point = (c["steps"].as_f64().unwrap_or(0.0), c["success"].as_f64().unwrap_or(f64::NAN));
+                match series.last_mut() {
+                    Some((v, points)) if *v == variant => points.push(point),
+                    _ => series.push((variant, vec![point])),
+                }
+            }
+            let file = format!("policy_success_{evaluation}.svg");
+            plot_lines(
+                &tmp.join(&file),
+                &format!("success ({evaluation}) against training steps"),
+                "success",
+                &series,
+                1.0,
+            )?;
+            md += &format!(
+                "\nSuccess ({evaluation}) against gradient steps per variant, the mean over seeds (snapshots of each policy):\n\n![success against steps]({file})\n"
+            );
+        }
+        if !success_curves.is_empty() {
+            summary["downstream_curve"] = Value::Array(success_curves);
+        }
         let curves = training_curves(&dir.join("policies"))?;
         if !curves.is_empty() {
             plot_curves(&tmp.join("policy_training.svg"), &curves)?;
@@ -354,9 +381,11 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
     Ok(summary)
 }
 
-/// Per evaluation table (`evaluation_*`) and variant: success and final success, the mean over
-/// seeds of each seed's rate with a 95% bootstrap interval over seeds.
-fn downstream(dir: &Path) -> Result<Vec<Value>, ReportError> {
+/// Per evaluation table (`evaluation_*`) and variant: success and final success of the final
+/// policies, the mean over seeds of each seed's rate with a 95% bootstrap interval over seeds;
+/// and, where the table also holds snapshots (`POLICY/step-N`), success against training steps
+/// per variant (the mean over seeds at each step count, the final policies included).
+fn downstream(dir: &Path) -> Result<(Vec<Value>, Vec<Value>), ReportError> {
     use crate::data::columns::column;
     use arrow::array::{BooleanArray, StringArray};
     use std::collections::BTreeMap;
@@ -367,24 +396,53 @@ fn downstream(dir: &Path) -> Result<Vec<Value>, ReportError> {
         .filter(|(n, p)| n.starts_with("evaluation_") && Manifest::exists(p))
         .collect();
     tables.sort();
-    let mut out = Vec::new();
+    let (mut out, mut curves) = (Vec::new(), Vec::new());
     for (name, path) in tables {
+        let evaluation = name.trim_start_matches("evaluation_");
         let (_, batches) = crate::data::table::read_table(&path)?;
-        // variant -> seed -> (episodes, successes, final successes)
-        let mut by: BTreeMap<String, BTreeMap<u64, (usize, usize, usize)>> = BTreeMap::new();
+        // (variant, seed) -> steps -> (episodes, successes, final successes, is a snapshot)
+        type Counts = (usize, usize, usize, bool);
+        let mut by: BTreeMap<(String, u64), BTreeMap<u64, Counts>> = BTreeMap::new();
         for b in &batches {
+            let policy = column::<StringArray>(b, "policy", &path)?;
             let variant = column::<StringArray>(b, "variant", &path)?;
             let seed = crate::data::columns::primitive::<UInt64Type>(b, "seed", &path)?;
+            // Tables written before the column: every row a final policy.
+            let steps = b
+                .column_by_name("steps")
+                .map(|_| crate::data::columns::primitive::<UInt64Type>(b, "steps", &path))
+                .transpose()?;
             let success = column::<BooleanArray>(b, "success", &path)?;
             let fin = column::<BooleanArray>(b, "final_success", &path)?;
             for i in 0..b.num_rows() {
-                let e = by.entry(variant.value(i).to_string()).or_default().entry(seed.value(i)).or_default();
+                let key = (variant.value(i).to_string(), seed.value(i));
+                let e = by.entry(key).or_default().entry(steps.map_or(0, |s| s.value(i))).or_default();
                 e.0 += 1;
                 e.1 += success.value(i) as usize;
                 e.2 += fin.value(i) as usize;
+                e.3 |= policy.value(i).contains('/');
             }
         }
-        for (variant, seeds) in by {
+        // The final policy of each (variant, seed): its rows that are not a snapshot's.
+        let mut finals: BTreeMap<String, BTreeMap<u64, Counts>> = BTreeMap::new();
+        // variant -> steps -> per-seed success rates
+        let mut curve: BTreeMap<String, BTreeMap<u64, Vec<f64>>> = BTreeMap::new();
+        let mut has_snapshots = false;
+        for ((variant, seed), per_steps) in &by {
+            for (&steps, &c) in per_steps {
+                has_snapshots |= c.3;
+                curve
+                    .entry(variant.clone())
+                    .or_default()
+                    .entry(steps)
+                    .or_default()
+                    .push(c.1 as f64 / c.0.max(1) as f64);
+                if !c.3 {
+                    finals.entry(variant.clone()).or_default().insert(*seed, c);
+                }
+            }
+        }
+        for (variant, seeds) in finals {
             let rates =
                 |k: usize| -> Vec<f64> { seeds.values().map(|c| [c.1, c.2][k] as f64 / c.0.max(1) as f64).collect() };
             let (s, f) = (rates(0), rates(1));
@@ -393,7 +451,7 @@ fn downstream(dir: &Path) -> Result<Vec<Value>, ReportError> {
                 |v: &[f64]| crate::engines::metrics::bootstrap_mean_ci(v, 10_000, 0).unwrap_or((f64::NAN, f64::NAN));
             let (sci, fci) = (ci(&s), ci(&f));
             out.push(json!({
-                "evaluation": name.trim_start_matches("evaluation_"),
+                "evaluation": evaluation,
                 "variant": variant,
                 "seeds": seeds.len(),
                 "episodes_per_seed": seeds.values().map(|c| c.0).max().unwrap_or(0),
@@ -404,8 +462,21 @@ fn downstream(dir: &Path) -> Result<Vec<Value>, ReportError> {
                 "success_per_seed": seeds.keys().zip(&s).map(|(k, v)| json!({"seed": k, "success": v})).collect::<Vec<_>>(),
             }));
         }
+        if has_snapshots {
+            for (variant, points) in curve {
+                for (steps, rates) in points {
+                    curves.push(json!({
+                        "evaluation": evaluation,
+                        "variant": variant,
+                        "steps": steps,
+                        "seeds": rates.len(),
+                        "success": rates.iter().sum::<f64>() / rates.len().max(1) as f64,
+                    }));
+                }
+            }
+        }
     }
-    Ok(out)
+    Ok((out, curves))
 }
 
 /// Mean critic loss over seeds per variant and logged step, from `policies/*/card.json`.
@@ -432,18 +503,29 @@ fn training_curves(dir: &Path) -> Result<Vec<(String, Vec<(f64, f64)>)>, ReportE
 }
 
 fn plot_curves(path: &Path, curves: &[(String, Vec<(f64, f64)>)]) -> Result<(), ReportError> {
-    let max_x = curves.iter().flat_map(|(_, c)| c.iter().map(|p| p.0)).fold(1.0, f64::max);
     let max_y = curves.iter().flat_map(|(_, c)| c.iter().map(|p| p.1)).filter(|v| v.is_finite()).fold(1e-6, f64::max);
+    plot_lines(path, "critic loss during policy training", "critic loss", curves, max_y * 1.05)
+}
+
+/// One line per series against the gradient step, from 0 to `max_y`.
+fn plot_lines(
+    path: &Path,
+    caption: &str,
+    y_desc: &str,
+    curves: &[(String, Vec<(f64, f64)>)],
+    max_y: f64,
+) -> Result<(), ReportError> {
+    let max_x = curves.iter().flat_map(|(_, c)| c.iter().map(|p| p.0)).fold(1.0, f64::max);
     let root = SVGBackend::new(path, (640, 360)).into_drawing_area();
     root.fill(&WHITE).map_err(other)?;
     let mut chart = ChartBuilder::on(&root)
-        .caption("critic loss during policy training", ("sans-serif", 18))
+        .caption(caption, ("sans-serif", 18))
         .margin(10)
         .x_label_area_size(35)
         .y_label_area_size(55)
-        .build_cartesian_2d(0f64..max_x, 0f64..max_y * 1.05)
+        .build_cartesian_2d(0f64..max_x, 0f64..max_y)
         .map_err(other)?;
-    chart.configure_mesh().x_desc("gradient step").y_desc("critic loss").draw().map_err(other)?;
+    chart.configure_mesh().x_desc("gradient step").y_desc(y_desc).draw().map_err(other)?;
     for (i, (name, points)) in curves.iter().enumerate() {
         let color = COLORS[i % COLORS.len()];
         chart

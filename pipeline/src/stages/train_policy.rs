@@ -35,7 +35,7 @@
 use crate::data::columns::{column, dictionary_names, fixed_size_list, primitive};
 use crate::data::table::{Manifest, OutputKind, TableError, check_output, move_into_place, read_file, sibling};
 use crate::engines::td3::{Batch, Normalizer, Td3, Td3Settings};
-pub use crate::engines::td3::{CARD, CfGoals, CurvePoint, PolicyCard, Variant, WEIGHTS, load_card};
+pub use crate::engines::td3::{CARD, CfGoals, CurvePoint, PolicyCard, SNAPSHOTS, Variant, WEIGHTS, load_card};
 use crate::sim::Rng;
 use arrow::array::{Array, AsArray, BooleanArray, ListArray};
 use arrow::datatypes::{Float32Type, UInt32Type, UInt64Type};
@@ -90,6 +90,11 @@ pub struct TrainPolicyConfig {
     /// Record the training curve every this many steps.
     #[arg(long, default_value_t = TrainPolicyConfig::default().log_every)]
     pub log_every: usize,
+    /// Also keep the actor every this many steps, each a complete policy directory
+    /// `snapshots/step-NNNNNNN` inside the output (evaluate it like the final policy, for
+    /// success against training steps). 0 = none.
+    #[arg(long, default_value_t = TrainPolicyConfig::default().snapshot_every)]
+    pub snapshot_every: usize,
     #[arg(long, default_value_t = 0)]
     #[serde(skip)]
     pub seed: u64,
@@ -116,6 +121,7 @@ impl Default for TrainPolicyConfig {
             random_goals: 0.25,
             bc_alpha: None,
             log_every: 1000,
+            snapshot_every: 0,
             seed: 0,
             device: Device::Cpu,
             progress: false,
@@ -656,6 +662,36 @@ pub fn run(spec: &EnvSpec, cfg: &TrainPolicyConfig) -> Result<TrainPolicySummary
         indicatif::ProgressStyle::with_template("train-policy {bar:30} {pos}/{len} steps {per_sec} {msg}")
             .expect("template"),
     );
+    // The policy directory is written beside its final place (snapshots as training goes),
+    // then moved there whole.
+    let tmp = sibling(&cfg.out, "tmp");
+    let io = |path: &Path, e: std::io::Error| PolicyError::Io { path: path.to_path_buf(), message: e.to_string() };
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
+    }
+    std::fs::create_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
+    let card_at = |steps: usize, curve: &[CurvePoint], loop_seconds: f64| PolicyCard {
+        env: spec.name.clone(),
+        env_hash: spec.content_hash(),
+        variant: cfg.variant,
+        seed: cfg.seed,
+        steps,
+        batch_size: cfg.batch_size,
+        cf_ratio: if augmented { cf_ratio } else { 0.0 },
+        her_ratio: cfg.her_ratio,
+        cf_goals: cfg.cf_goals,
+        random_goals: Some(random_goals),
+        td3: settings.clone(),
+        obs_norm: obs_norm.clone(),
+        goal_norm: goal_norm.clone(),
+        data: data.clone(),
+        real_rows,
+        counterfactual_rows: cf_rows,
+        curve: curve.to_vec(),
+        seconds: started.elapsed().as_secs_f64(),
+        steps_per_second: steps as f64 / loop_seconds.max(1e-9),
+        weights_sha256: String::new(),
+    };
     let (od, ad, gd) = (spec.obs_dim as i64, spec.action_dim as i64, spec.goal_dim() as i64);
     let tensor = |v: &[f32], cols: i64| Tensor::from_slice(v).view([-1, cols]).to_device(cfg.device);
     let mut curve = Vec::new();
@@ -681,50 +717,23 @@ pub fn run(spec: &EnvSpec, cfg: &TrainPolicyConfig) -> Result<TrainPolicySummary
             curve.push(point);
             (critic_sum, actor_sum, since) = (0.0, 0.0, 0);
         }
+        if cfg.snapshot_every > 0 && step % cfg.snapshot_every == 0 && step < cfg.steps {
+            let dir = tmp.join(SNAPSHOTS).join(format!("step-{step:07}"));
+            std::fs::create_dir_all(&dir).map_err(|e| io(&dir, e))?;
+            write_policy(&dir, &agent, card_at(step, &curve, loop_started.elapsed().as_secs_f64()))?;
+        }
         bar.inc(1);
     }
     bar.finish_and_clear();
     let loop_seconds = loop_started.elapsed().as_secs_f64();
 
-    // Write the policy directory beside its final place, then move it there whole.
-    let tmp = sibling(&cfg.out, "tmp");
-    let io = |path: &Path, e: std::io::Error| PolicyError::Io { path: path.to_path_buf(), message: e.to_string() };
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
-    }
-    std::fs::create_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
-    let weights = tmp.join(WEIGHTS);
-    agent.actor.vs.save(&weights)?;
-    let last = curve.last().cloned().unwrap_or(CurvePoint { step: 0, critic_loss: 0.0, actor_loss: 0.0 });
-    let card = PolicyCard {
-        env: spec.name.clone(),
-        env_hash: spec.content_hash(),
-        variant: cfg.variant,
-        seed: cfg.seed,
-        steps: cfg.steps,
-        batch_size: cfg.batch_size,
-        cf_ratio: if augmented { cf_ratio } else { 0.0 },
-        her_ratio: cfg.her_ratio,
-        cf_goals: cfg.cf_goals,
-        random_goals: Some(random_goals),
-        td3: settings,
-        obs_norm,
-        goal_norm,
-        data,
-        real_rows,
-        counterfactual_rows: cf_rows,
-        curve,
-        seconds: started.elapsed().as_secs_f64(),
-        steps_per_second: cfg.steps as f64 / loop_seconds.max(1e-9),
-        weights_sha256: crate::data::table::sha256_file(&weights)?,
-    };
-    let card_path = tmp.join(CARD);
-    std::fs::write(&card_path, serde_json::to_string_pretty(&card).expect("card serializes") + "\n")
-        .map_err(|e| io(&card_path, e))?;
+    let card = card_at(cfg.steps, &curve, loop_seconds);
+    write_policy(&tmp, &agent, card.clone())?;
     if let Some(parent) = cfg.out.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent).map_err(|e| io(parent, e))?;
     }
     move_into_place(&tmp, &cfg.out)?;
+    let last = curve.last().cloned().unwrap_or(CurvePoint { step: 0, critic_loss: 0.0, actor_loss: 0.0 });
     Ok(TrainPolicySummary {
         out: cfg.out.clone(),
         variant: cfg.variant,
@@ -734,6 +743,16 @@ pub fn run(spec: &EnvSpec, cfg: &TrainPolicyConfig) -> Result<TrainPolicySummary
         final_critic_loss: last.critic_loss,
         final_actor_loss: last.actor_loss,
     })
+}
+
+/// Writes the actor's weights and `card` (with the weights' hash) into `dir`.
+fn write_policy(dir: &Path, agent: &Td3, mut card: PolicyCard) -> Result<(), PolicyError> {
+    let weights = dir.join(WEIGHTS);
+    agent.actor.vs.save(&weights)?;
+    card.weights_sha256 = crate::data::table::sha256_file(&weights)?;
+    let card_path = dir.join(CARD);
+    std::fs::write(&card_path, serde_json::to_string_pretty(&card).expect("card serializes") + "\n")
+        .map_err(|e| PolicyError::Io { path: card_path.clone(), message: e.to_string() })
 }
 
 #[cfg(test)]

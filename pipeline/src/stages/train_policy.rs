@@ -30,7 +30,9 @@
 //! Rewards are recomputed from the (counterfactual) next achieved goal and the sample's goal
 //! with the env spec's sparse reward. The output is a policy directory (`policy.safetensors`
 //! with the actor, `card.json` with the data hashes, settings, normalizers and the training
-//! curve), written to a hidden sibling and moved into place when complete.
+//! curve), written to a hidden sibling and moved into place when complete; with
+//! `--snapshot-every N` it also holds the actor every `N` steps as policy directories of their
+//! own (`snapshots/step-NNNNNNN`), for success against training steps.
 
 use crate::data::columns::{column, dictionary_names, fixed_size_list, primitive};
 use crate::data::table::{Manifest, OutputKind, TableError, check_output, move_into_place, read_file, sibling};

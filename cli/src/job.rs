@@ -475,7 +475,7 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>)
                 // Snapshots are evaluated with the final policies (success against steps).
                 if pj.snapshot_every > 0 {
                     for step in (pj.snapshot_every..pj.steps).step_by(pj.snapshot_every) {
-                        policies.push(format!("{name}/{}/step-{step:07}", train_policy::SNAPSHOTS));
+                        policies.push(format!("{name}/{}", train_policy::snapshot_path(step).display()));
                     }
                 }
                 policies.push(name);

@@ -409,6 +409,11 @@ pub const CARD: &str = "card.json";
 /// directory `step-NNNNNNN` of its own.
 pub const SNAPSHOTS: &str = "snapshots";
 
+/// The path of a policy directory's snapshot after `step` gradient steps, relative to it.
+pub fn snapshot_path(step: usize) -> std::path::PathBuf {
+    Path::new(SNAPSHOTS).join(format!("step-{step:07}"))
+}
+
 /// One point of the training curve.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct CurvePoint {

@@ -37,7 +37,9 @@
 use crate::data::columns::{column, dictionary_names, fixed_size_list, primitive};
 use crate::data::table::{Manifest, OutputKind, TableError, check_output, move_into_place, read_file, sibling};
 use crate::engines::td3::{Batch, Normalizer, Td3, Td3Settings};
-pub use crate::engines::td3::{CARD, CfGoals, CurvePoint, PolicyCard, SNAPSHOTS, Variant, WEIGHTS, load_card};
+pub use crate::engines::td3::{
+    CARD, CfGoals, CurvePoint, PolicyCard, SNAPSHOTS, Variant, WEIGHTS, load_card, snapshot_path,
+};
 use crate::sim::Rng;
 use arrow::array::{Array, AsArray, BooleanArray, ListArray};
 use arrow::datatypes::{Float32Type, UInt32Type, UInt64Type};
@@ -720,7 +722,7 @@ pub fn run(spec: &EnvSpec, cfg: &TrainPolicyConfig) -> Result<TrainPolicySummary
             (critic_sum, actor_sum, since) = (0.0, 0.0, 0);
         }
         if cfg.snapshot_every > 0 && step % cfg.snapshot_every == 0 && step < cfg.steps {
-            let dir = tmp.join(SNAPSHOTS).join(format!("step-{step:07}"));
+            let dir = tmp.join(snapshot_path(step));
             std::fs::create_dir_all(&dir).map_err(|e| io(&dir, e))?;
             write_policy(&dir, &agent, card_at(step, &curve, loop_started.elapsed().as_secs_f64()))?;
         }

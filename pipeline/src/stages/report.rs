@@ -383,7 +383,7 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
 
 /// Per evaluation table (`evaluation_*`) and variant: success and final success of the final
 /// policies, the mean over seeds of each seed's rate with a 95% bootstrap interval over seeds;
-/// and, where the table also holds snapshots (`POLICY/step-N`), success against training steps
+/// and, where the table also holds snapshots (fewer steps, same variant and seed), success against training steps
 /// per variant (the mean over seeds at each step count, the final policies included).
 fn downstream(dir: &Path) -> Result<(Vec<Value>, Vec<Value>), ReportError> {
     use crate::data::columns::column;
@@ -400,11 +400,10 @@ fn downstream(dir: &Path) -> Result<(Vec<Value>, Vec<Value>), ReportError> {
     for (name, path) in tables {
         let evaluation = name.trim_start_matches("evaluation_");
         let (_, batches) = crate::data::table::read_table(&path)?;
-        // (variant, seed) -> steps -> (episodes, successes, final successes, is a snapshot)
-        type Counts = (usize, usize, usize, bool);
+        // (variant, seed) -> steps -> (episodes, successes, final successes)
+        type Counts = (usize, usize, usize);
         let mut by: BTreeMap<(String, u64), BTreeMap<u64, Counts>> = BTreeMap::new();
         for b in &batches {
-            let policy = column::<StringArray>(b, "policy", &path)?;
             let variant = column::<StringArray>(b, "variant", &path)?;
             let seed = crate::data::columns::primitive::<UInt64Type>(b, "seed", &path)?;
             // Tables written before the column: every row a final policy.
@@ -420,26 +419,26 @@ fn downstream(dir: &Path) -> Result<(Vec<Value>, Vec<Value>), ReportError> {
                 e.0 += 1;
                 e.1 += success.value(i) as usize;
                 e.2 += fin.value(i) as usize;
-                e.3 |= policy.value(i).contains('/');
             }
         }
-        // The final policy of each (variant, seed): its rows that are not a snapshot's.
+        // The final policy of each (variant, seed) is the one trained longest; its snapshots
+        // come before it.
         let mut finals: BTreeMap<String, BTreeMap<u64, Counts>> = BTreeMap::new();
         // variant -> steps -> per-seed success rates
         let mut curve: BTreeMap<String, BTreeMap<u64, Vec<f64>>> = BTreeMap::new();
         let mut has_snapshots = false;
         for ((variant, seed), per_steps) in &by {
+            has_snapshots |= per_steps.len() > 1;
             for (&steps, &c) in per_steps {
-                has_snapshots |= c.3;
                 curve
                     .entry(variant.clone())
                     .or_default()
                     .entry(steps)
                     .or_default()
                     .push(c.1 as f64 / c.0.max(1) as f64);
-                if !c.3 {
-                    finals.entry(variant.clone()).or_default().insert(*seed, c);
-                }
+            }
+            if let Some((_, &c)) = per_steps.last_key_value() {
+                finals.entry(variant.clone()).or_default().insert(*seed, c);
             }
         }
         for (variant, seeds) in finals {

@@ -246,7 +246,11 @@ fn separate_processes_give_the_same_tables_and_a_lost_executor_never_a_partial_t
     // succeeds on the other executor; the tables are complete and right, or absent.
     let out = job.join("killed");
     let (job2, out2, url2) = (job.to_path_buf(), out.clone(), url.clone());
-    let running = std::thread::spawn(move || augment(&job2, &out2, &["--cluster", &url2, "--materialize", "sql"]));
+    // A deadline: a Ballista job whose executor is lost at the wrong moment can wait on the
+    // scheduler forever (apache/datafusion-ballista#2226); the run must end either way.
+    let running = std::thread::spawn(move || {
+        augment(&job2, &out2, &["--cluster", &url2, "--materialize", "sql", "--cluster-timeout", "120"])
+    });
     std::thread::sleep(Duration::from_millis(300));
     assert!(!running.is_finished(), "the run is under way when the executor is killed");
     let mut victim = procs.0.remove(1);
@@ -259,4 +263,17 @@ fn separate_processes_give_the_same_tables_and_a_lost_executor_never_a_partial_t
     } else {
         assert!(!out.join("swap_plan").exists() && !out.join("counterfactuals").exists(), "no partial table");
     }
+
+    // Every executor gone: the job waits on the scheduler for one to register, and the run
+    // gives up at its deadline with a message, writing nothing.
+    for mut executor in procs.0.drain(1..) {
+        executor.kill().unwrap();
+        executor.wait().unwrap();
+    }
+    let out = job.join("no-executors");
+    let started = Instant::now();
+    let code = augment(job, &out, &["--cluster", &url, "--materialize", "sql", "--cluster-timeout", "3"]);
+    assert_eq!(code, 2, "a run past its --cluster-timeout fails as the user's to act on");
+    assert!(started.elapsed() < Duration::from_secs(60), "the deadline ends the run: {:?}", started.elapsed());
+    assert!(!out.join("swap_plan").exists() && !out.join("counterfactuals").exists(), "nothing written");
 }

@@ -101,8 +101,9 @@ pub(crate) fn execute(command: Command) -> Result<(), Failure> {
         Command::EvaluateInfluence { env, influence, oracle } => {
             evaluate_influence(&load_spec(&env)?, &influence, &oracle)
         }
-        Command::Sql { dir, out, query, cluster, cluster_partitions } => {
-            let batches = sql::query_on(&SqlEngine::new(cluster, cluster_partitions), &dir, &query)?;
+        Command::Sql { dir, out, query, cluster, cluster_partitions, cluster_timeout } => {
+            let engine = SqlEngine::new(cluster, cluster_partitions).with_timeout(cluster_timeout);
+            let batches = sql::query_on(&engine, &dir, &query)?;
             match out {
                 None => {
                     let table = arrow::util::pretty::pretty_format_batches(&batches)

@@ -207,6 +207,10 @@ pub enum Command {
         /// Partitions per stage on --cluster (at least the executors' task slots).
         #[arg(long, default_value_t = caiac_pipeline::data::cluster::DEFAULT_CLUSTER_PARTITIONS)]
         cluster_partitions: usize,
+        /// Seconds to wait for the query on --cluster before failing (a job whose executor was
+        /// lost can wait on the scheduler forever).
+        #[arg(long, default_value_t = caiac_pipeline::data::cluster::DEFAULT_CLUSTER_TIMEOUT_SECONDS)]
+        cluster_timeout: u64,
         /// The query, e.g. "SELECT entity, avg(cai) FROM influence GROUP BY entity".
         query: String,
     },

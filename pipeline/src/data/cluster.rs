@@ -21,21 +21,36 @@ pub const DEFAULT_SCHEDULER_PORT: u16 = 50050;
 /// once, so at least the executors' task slots (`--cluster-partitions`).
 pub const DEFAULT_CLUSTER_PARTITIONS: usize = 16;
 
+/// The default for how long a command waits for its queries on a cluster (`--cluster-timeout`).
+/// A Ballista job whose executor is lost at the wrong moment can stay `Running` on the
+/// scheduler forever (apache/datafusion-ballista#2029, #2226); a batch job must fail instead.
+pub const DEFAULT_CLUSTER_TIMEOUT_SECONDS: u64 = 3600;
+
 /// Where SQL runs: in this process (`url` is `None`), or on the Ballista scheduler at `url`
-/// (`df://HOST:PORT`) with `partitions` partitions per stage.
+/// (`df://HOST:PORT`) with `partitions` partitions per stage, giving up after
+/// `timeout_seconds` (a cluster only: in this process a query cannot be left waiting).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct SqlEngine {
     pub url: Option<String>,
     pub partitions: usize,
+    pub timeout_seconds: u64,
 }
 
 impl SqlEngine {
     pub fn local() -> Self {
-        SqlEngine { url: None, partitions: DEFAULT_CLUSTER_PARTITIONS }
+        SqlEngine {
+            url: None,
+            partitions: DEFAULT_CLUSTER_PARTITIONS,
+            timeout_seconds: DEFAULT_CLUSTER_TIMEOUT_SECONDS,
+        }
     }
     /// On the scheduler at `url` when given, else in this process.
     pub fn new(url: Option<String>, partitions: usize) -> Self {
-        SqlEngine { url, partitions: partitions.max(1) }
+        SqlEngine { url, partitions: partitions.max(1), timeout_seconds: DEFAULT_CLUSTER_TIMEOUT_SECONDS }
+    }
+    /// The same engine, giving up on the cluster after `seconds` (at least 1).
+    pub fn with_timeout(self, seconds: u64) -> Self {
+        SqlEngine { timeout_seconds: seconds.max(1), ..self }
     }
 }
 

@@ -197,6 +197,31 @@ where
     runtime.block_on(handle).map_err(std::io::Error::other)
 }
 
+/// [`block_on`] for work on `engine`: on a cluster, the work fails with an error of kind
+/// `TimedOut` once it has run `engine.timeout_seconds`, instead of waiting on a job the
+/// scheduler may never finish (a lost executor). Dropping the work drops what it was writing;
+/// the job keeps its slots on the cluster until the scheduler ends it.
+pub fn block_on_engine<F, T, E>(engine: &SqlEngine, future: F) -> std::io::Result<Result<T, E>>
+where
+    F: std::future::Future<Output = Result<T, E>> + Send + 'static,
+    T: Send + 'static,
+    E: Send + 'static,
+{
+    let Some(url) = engine.url.clone() else { return block_on(future) };
+    let seconds = engine.timeout_seconds;
+    let outcome = block_on(async move { tokio::time::timeout(std::time::Duration::from_secs(seconds), future).await })?;
+    outcome.map_err(|_| {
+        std::io::Error::new(
+            std::io::ErrorKind::TimedOut,
+            format!(
+                "the queries on the cluster at {url} did not finish within {seconds} s (--cluster-timeout); \
+                 nothing was written. An executor may have been lost: check that `caiac cluster executor` \
+                 processes run and reach the scheduler, or raise --cluster-timeout for a larger job"
+            ),
+        )
+    })
+}
+
 /// Checks every file of each table the plan scans (subqueries included) against its
 /// manifest's size and SHA-256 before any row is read: a query over a damaged or replaced
 /// part is refused, while tables the query does not touch cost nothing.
@@ -227,7 +252,7 @@ pub fn query(dir: &Path, sql: &str) -> Result<Vec<RecordBatch>, SqlError> {
 /// [`query`] on `engine` (in this process, or on a Ballista cluster).
 pub fn query_on(engine: &SqlEngine, dir: &Path, sql: &str) -> Result<Vec<RecordBatch>, SqlError> {
     let (owned_dir, sql, engine) = (dir.to_path_buf(), sql.to_string(), engine.clone());
-    block_on(async move {
+    block_on_engine(&engine.clone(), async move {
         let ctx = session_on(&engine, &owned_dir).await?;
         let tables = job_tables(&owned_dir)?;
         // Read-only: no INSERT, COPY ... TO, CREATE or SET; results leave only through --out.

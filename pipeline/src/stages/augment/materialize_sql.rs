@@ -263,7 +263,7 @@ pub fn materialize_sql(
     let sql = counterfactuals_sql(spec, input, &columns, window)?;
     let (engine, data, plan_dir, out): (SqlEngine, PathBuf, PathBuf, PathBuf) =
         (engine.clone(), data.to_path_buf(), plan_dir.to_path_buf(), out.to_path_buf());
-    crate::data::sql::block_on(async move {
+    crate::data::sql::block_on_engine(&engine.clone(), async move {
         use futures::StreamExt;
         let ctx = crate::data::sql::open_session(&engine, memory_limit).await?;
         crate::data::sql::register(&ctx, "transitions", &data).await?;
@@ -291,7 +291,7 @@ pub fn materialize_sql(
         stats.write_seconds += clock.elapsed().as_secs_f64();
         Ok::<_, AugmentError>(stats)
     })
-    .map_err(|e| AugmentError::Internal(format!("the query runtime failed: {e}")))?
+    .map_err(AugmentError::runtime)?
 }
 
 /// The query's batch with each column cast to the table's type (variable lists back to the

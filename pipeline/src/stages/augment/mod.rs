@@ -107,6 +107,10 @@ pub struct AugmentConfig {
     /// Partitions per stage on `--cluster` (at least the executors' task slots).
     #[arg(long, default_value_t = AugmentConfig::default().cluster_partitions)]
     pub cluster_partitions: usize,
+    /// Seconds the stage waits for its queries on `--cluster` before it fails and writes
+    /// nothing (a job whose executor was lost can wait on the scheduler forever).
+    #[arg(long, default_value_t = AugmentConfig::default().cluster_timeout)]
+    pub cluster_timeout: u64,
     #[arg(skip = true)]
     #[serde(skip)]
     pub progress: bool,
@@ -145,6 +149,7 @@ impl Default for AugmentConfig {
             materialize: Materializer::Arrow,
             cluster: None,
             cluster_partitions: crate::data::cluster::DEFAULT_CLUSTER_PARTITIONS,
+            cluster_timeout: crate::data::cluster::DEFAULT_CLUSTER_TIMEOUT_SECONDS,
             progress: false,
         }
     }
@@ -181,12 +186,15 @@ impl AugmentConfig {
         if self.cluster_partitions == 0 {
             return bad("--cluster-partitions must be at least 1");
         }
+        if self.cluster_timeout == 0 {
+            return bad("--cluster-timeout must be at least 1 second");
+        }
         Ok(())
     }
 
     /// Where the SQL runs: `--cluster` with `--cluster-partitions`, else in this process.
     pub fn engine(&self) -> SqlEngine {
-        SqlEngine::new(self.cluster.clone(), self.cluster_partitions)
+        SqlEngine::new(self.cluster.clone(), self.cluster_partitions).with_timeout(self.cluster_timeout)
     }
 
     /// Memory DataFusion may use for the plan's sorts and windows, in bytes (at least 16 MiB).
@@ -233,16 +241,30 @@ pub enum AugmentError {
     Sql(#[from] datafusion::error::DataFusionError),
     #[error("swap plan result: {0}")]
     Arrow(#[from] arrow::error::ArrowError),
+    /// The cluster did not finish the stage's queries in time (`--cluster-timeout`).
+    #[error("{0}")]
+    ClusterTimeout(String),
     /// A failure of ours (a bug or a library failure), not of the input.
     #[error("internal error: {0}")]
     Internal(String),
+}
+
+impl AugmentError {
+    /// The query runtime's error: a cluster's timeout (the user's to act on), else ours.
+    fn runtime(e: std::io::Error) -> Self {
+        match e.kind() {
+            std::io::ErrorKind::TimedOut => AugmentError::ClusterTimeout(e.to_string()),
+            _ => AugmentError::Internal(format!("the query runtime failed: {e}")),
+        }
+    }
 }
 
 impl crate::error::Blamed for AugmentError {
     fn blame(&self) -> crate::error::Blame {
         use crate::error::Blame;
         match self {
-            AugmentError::Config(_) => Blame::User,
+            // The message names the executors to check and the flag to raise.
+            AugmentError::Config(_) | AugmentError::ClusterTimeout(_) => Blame::User,
             AugmentError::Table(e) => e.blame(),
             // The memory limit is the user's to raise (the message says how).
             AugmentError::Sql(datafusion::error::DataFusionError::ResourcesExhausted(_)) => Blame::User,
@@ -628,7 +650,7 @@ fn query_plan(
         }
     }
     let pool_dir = pool_dir.to_path_buf();
-    crate::data::sql::block_on(async move {
+    crate::data::sql::block_on_engine(&engine.clone(), async move {
         let params = &params;
         let ctx = crate::data::sql::open_session(&engine, memory_limit).await?;
         crate::data::sql::register(&ctx, "transitions", &data).await?;
@@ -809,5 +831,5 @@ fn query_plan(
         writer.finish()?;
         Ok((swaps, counts, base_windows, counting.elapsed().as_secs_f64()))
     })
-    .map_err(|e| AugmentError::Internal(format!("the query runtime failed: {e}")))?
+    .map_err(AugmentError::runtime)?
 }

@@ -168,6 +168,7 @@ fn config(data: &Data, c: &Case, seed: u64, out: &str) -> AugmentConfig {
         materialize: Materializer::Arrow,
         cluster: None,
         cluster_partitions: 2,
+        cluster_timeout: 60,
         progress: false,
     }
 }

@@ -128,6 +128,12 @@ fn killed_jobs_resume_to_the_uninterrupted_outputs() {
         "validate was not redone"
     );
     assert_eq!(caiac(&["run", reference_job.to_str().unwrap(), "--force", "nonsense"]), 2);
+    // A device libtorch does not see is refused before any stage runs (on a GPU machine the
+    // tch stages would rerun on it instead: their fingerprints name a non-CPU device).
+    if std::process::Command::new("nvidia-smi").output().is_err() {
+        assert_eq!(caiac(&["run", reference_job.to_str().unwrap(), "--device", "cuda"]), 2);
+        assert_eq!(outputs(&reference_dir), reference, "nothing changed");
+    }
 
     // A deleted or changed part is noticed: the run redoes the stage that wrote it (and what
     // depends on it) instead of reporting everything up to date, and ends with the same outputs.

@@ -92,9 +92,9 @@ pub(crate) fn execute(command: Command) -> Result<(), Failure> {
             println!("report written to {}", dir.join("report").display());
             Ok(())
         }
-        Command::Run { job, force } => {
+        Command::Run { job, force, device } => {
             let started = std::time::Instant::now();
-            let (loaded, runs) = job::run(&job, &force)?;
+            let (loaded, runs) = job::run(&job, &force, device)?;
             job::print_summary(&loaded, &runs, started.elapsed().as_secs_f64());
             Ok(())
         }

@@ -115,7 +115,7 @@ impl Default for PolicyJob {
 }
 
 impl PolicyJob {
-    fn train_config(&self, variant: Variant, seed: u64, dir: &Path) -> TrainPolicyConfig {
+    fn train_config(&self, variant: Variant, seed: u64, dir: &Path, device: tch::Device) -> TrainPolicyConfig {
         TrainPolicyConfig {
             dir: dir.to_path_buf(),
             out: dir.join("policies").join(policy_name(variant, seed)),
@@ -130,7 +130,7 @@ impl PolicyJob {
             log_every: self.log_every,
             snapshot_every: self.snapshot_every,
             seed,
-            device: tch::Device::Cpu,
+            device,
             progress: true,
         }
     }
@@ -276,7 +276,10 @@ fn json<T: Serialize>(config: &T) -> Result<String, Failure> {
 
 /// Runs a job; `force` names stages to redo even when current. Returns the loaded job file and
 /// what each stage did.
-pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>), Failure> {
+/// Runs `job_path`'s stages in order, each only when its fingerprint changed (or it is in
+/// `force`). The tch stages (train-model, calibrate, score, train-policy) run on `device`; a
+/// device other than the CPU joins their fingerprints, since results differ in the last bits.
+pub fn run(job_path: &Path, force: &[String], device: tch::Device) -> Result<(JobFile, Vec<StageRun>), Failure> {
     let (job, spec) = JobFile::load(job_path)?;
     for f in force {
         if !STAGES.contains(&f.as_str()) {
@@ -295,6 +298,13 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>)
     };
     let code_version = env!("CARGO_PKG_VERSION").to_string();
     let env_hash = spec.content_hash();
+    // The inputs of a tch stage: the device too, unless the CPU (fingerprints of CPU runs as before).
+    let on_device = |mut inputs: Vec<String>| -> Vec<String> {
+        if device != tch::Device::Cpu {
+            inputs.push(format!("device={device:?}"));
+        }
+        inputs
+    };
     let mut runs = Vec::new();
     // Once a stage reruns, every later stage's inputs may have changed: their fingerprints
     // include the input hashes, so they rerun exactly when an input's content changed.
@@ -368,8 +378,8 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>)
     };
 
     let settings = job.train.settings(&spec);
-    stage("train-model", vec![json(&job.train)?, h("transitions")], &["model"], &mut || {
-        Ok(world_model::train(&spec, &p("transitions"), &p("model"), &settings, tch::Device::Cpu, true).map(|_| ())?)
+    stage("train-model", on_device(vec![json(&job.train)?, h("transitions")]), &["model"], &mut || {
+        Ok(world_model::train(&spec, &p("transitions"), &p("model"), &settings, device, true).map(|_| ())?)
     })?;
 
     let oracle_cfg = OracleConfig { data: p("transitions"), out: p("oracle"), ..job.oracle.clone() };
@@ -394,7 +404,7 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>)
     let calibrated = if s.threshold == Threshold::Oracle {
         stage(
             "calibrate",
-            vec![json(s)?, h("model"), h("oracle"), h("transitions")],
+            on_device(vec![json(s)?, h("model"), h("oracle"), h("transitions")]),
             &["calibration.json"],
             &mut || {
                 let c = calibrate::calibrate(
@@ -405,7 +415,7 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>)
                     s.actions,
                     s.seed,
                     s.precision,
-                    tch::Device::Cpu,
+                    device,
                 )?;
                 write_atomic(&p("calibration.json"), &json(&c)?)
             },
@@ -420,12 +430,12 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>)
         out: p("influence"),
         progress: true,
         calibrated,
+        device,
         ..s.clone()
     };
     let theta = score_cfg.theta(&spec)?;
-    stage("score", vec![json(s)?, h("model"), h("transitions"), theta.value.to_string()], &["influence"], &mut || {
-        Ok(score::run(&spec, &score_cfg).map(|_| ())?)
-    })?;
+    let score_inputs = on_device(vec![json(s)?, h("model"), h("transitions"), theta.value.to_string()]);
+    stage("score", score_inputs, &["influence"], &mut || Ok(score::run(&spec, &score_cfg).map(|_| ())?))?;
 
     let augment_cfg = AugmentConfig {
         data: p("transitions"),
@@ -461,9 +471,9 @@ pub fn run(job_path: &Path, force: &[String]) -> Result<(JobFile, Vec<StageRun>)
         let mut policies = Vec::new();
         for &variant in &pj.variants {
             for &seed in &pj.seeds {
-                let cfg = pj.train_config(variant, seed, &dir);
+                let cfg = pj.train_config(variant, seed, &dir, device);
                 let name = format!("policies/{}", policy_name(variant, seed));
-                let mut inputs = vec![json(&cfg)?, variant.to_string(), seed.to_string(), h("transitions")];
+                let mut inputs = on_device(vec![json(&cfg)?, variant.to_string(), seed.to_string(), h("transitions")]);
                 if variant != Variant::None {
                     inputs.extend([h("counterfactuals"), h("influence")]);
                 }

@@ -181,6 +181,9 @@ pub enum Command {
         /// Redo these stages even when current (repeatable).
         #[arg(long)]
         force: Vec<String>,
+        /// Where the tch stages (train-model, calibrate, score, train-policy) run: cpu or cuda.
+        #[arg(long, value_parser = caiac_pipeline::engines::world_model::parse_device, default_value = "cpu")]
+        device: tch::Device,
     },
     /// ROC AUC of an influence table's CAI against an oracle table.
     EvaluateInfluence {

@@ -274,10 +274,8 @@ fn json<T: Serialize>(config: &T) -> Result<String, Failure> {
     serde_json::to_string(config).map_err(|e| Failure::failed(format!("a stage config does not serialize: {e}")))
 }
 
-/// Runs a job; `force` names stages to redo even when current. Returns the loaded job file and
-/// what each stage did.
 /// Runs `job_path`'s stages in order, each only when its fingerprint changed (or it is in
-/// `force`). The tch stages (train-model, calibrate, score, train-policy) run on `device`; a
+/// `force`); returns the loaded job file and what each stage did. The tch stages (train-model, calibrate, score, train-policy) run on `device`; a
 /// device other than the CPU joins their fingerprints, since results differ in the last bits.
 pub fn run(job_path: &Path, force: &[String], device: tch::Device) -> Result<(JobFile, Vec<StageRun>), Failure> {
     let (job, spec) = JobFile::load(job_path)?;

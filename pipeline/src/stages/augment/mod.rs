@@ -108,8 +108,11 @@ pub struct AugmentConfig {
     #[arg(long, default_value_t = AugmentConfig::default().cluster_partitions)]
     pub cluster_partitions: usize,
     /// Seconds the stage waits for its queries on `--cluster` before it fails and writes
-    /// nothing (a job whose executor was lost can wait on the scheduler forever).
+    /// nothing (a job whose executor was lost can wait on the scheduler forever). Read from
+    /// job files but never written: it does not change the outputs, so it stays out of the
+    /// stage's fingerprint and the tables' parameters.
     #[arg(long, default_value_t = AugmentConfig::default().cluster_timeout)]
+    #[serde(skip_serializing)]
     pub cluster_timeout: u64,
     #[arg(skip = true)]
     #[serde(skip)]

@@ -18,7 +18,7 @@ fn child_runs_caiac_when_asked() {
 
 fn spawn_caiac(args: &[&str]) -> Child {
     Command::new(std::env::current_exe().unwrap())
-        .args(["--exact", "child_runs_caiac_when_asked", "--nocapture", "--test-threads", "1"])
+        .args(["--exact", "cluster::child_runs_caiac_when_asked", "--nocapture", "--test-threads", "1"])
         .env("CAIAC_TEST_ARGS", args.join("\t"))
         .stdout(Stdio::null())
         .stderr(Stdio::null())

@@ -68,8 +68,39 @@ pub fn expected(name: &str) -> (u64, u64) {
     (v[name]["episodes"].as_u64().unwrap(), v[name]["rows"].as_u64().unwrap())
 }
 
+/// Every in-process `caiac` run holds this lock shared; a test that needs its trainings alone
+/// in the process holds it exclusively ([`alone`]). libtorch's random generator (weight init,
+/// policy noise) is process-global and its CPU kernels' OpenMP teams size themselves by what
+/// else is busy, so two trainings at once in one process are not bit-identical to the same
+/// trainings alone (one job per process, as `caiac run` does, is).
+static IN_PROCESS: std::sync::RwLock<()> = std::sync::RwLock::new(());
+
+thread_local! {
+    static ALONE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Held by a test whose in-process runs must be alone in the process (see [`IN_PROCESS`]).
+pub struct Alone {
+    _guard: std::sync::RwLockWriteGuard<'static, ()>,
+}
+
+impl Drop for Alone {
+    fn drop(&mut self) {
+        ALONE.with(|a| a.set(false));
+    }
+}
+
+/// Waits until no other in-process run is going on, and keeps others out until dropped.
+pub fn alone() -> Alone {
+    let guard = IN_PROCESS.write().unwrap_or_else(|e| e.into_inner());
+    ALONE.with(|a| a.set(true));
+    Alone { _guard: guard }
+}
+
 /// Runs `caiac ARGS...` in-process; returns the exit code.
 pub fn caiac(args: &[&str]) -> i32 {
+    let _shared =
+        if ALONE.with(|a| a.get()) { None } else { Some(IN_PROCESS.read().unwrap_or_else(|e| e.into_inner())) };
     caiac::run(std::iter::once("caiac").chain(args.iter().copied()))
 }
 

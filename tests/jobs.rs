@@ -8,12 +8,6 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-/// Serializes the tests of this file that train in-process. libtorch's CPU kernels run on
-/// OpenMP teams whose size depends on how many other teams are busy, and the float summation
-/// order follows the team size: two trainings at once in one process are not bit-identical to
-/// the same trainings alone (one job per process, as `caiac run` does, is).
-static IN_PROCESS: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
 fn write_job(dir: &Path, name: &str, text: &str) -> PathBuf {
     let path = dir.join(name);
     std::fs::write(&path, text).unwrap();
@@ -62,7 +56,7 @@ fn child_runs_job_when_asked() {
 
 fn spawn_child(job: &Path) -> std::process::Child {
     Command::new(std::env::current_exe().unwrap())
-        .args(["--exact", "child_runs_job_when_asked", "--nocapture", "--test-threads", "1"])
+        .args(["--exact", "jobs::child_runs_job_when_asked", "--nocapture", "--test-threads", "1"])
         .env("CAIAC_TEST_JOB", job)
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())
@@ -72,7 +66,7 @@ fn spawn_child(job: &Path) -> std::process::Child {
 
 #[test]
 fn killed_jobs_resume_to_the_uninterrupted_outputs() {
-    let _alone = IN_PROCESS.lock().unwrap_or_else(|e| e.into_inner());
+    let _alone = alone();
     let tmp = tempfile::Builder::new().prefix("caiac-jobs-").tempdir().unwrap();
     // Uninterrupted reference run.
     let reference_dir = tmp.path().join("reference");
@@ -128,6 +122,30 @@ fn killed_jobs_resume_to_the_uninterrupted_outputs() {
         "validate was not redone"
     );
     assert_eq!(caiac(&["run", reference_job.to_str().unwrap(), "--force", "nonsense"]), 2);
+    // Every stage name is accepted by --force, the source stage of the other kind included.
+    assert_eq!(caiac(&["run", reference_job.to_str().unwrap(), "--force", "ingest"]), 0);
+    assert_eq!(outputs(&reference_dir), reference);
+
+    // Two runs of one job at once: the second waits for the first's lock, says so, then finds
+    // every stage up to date; the tables are a single run's.
+    let dir = tmp.path().join("concurrent");
+    let job = write_job(tmp.path(), "concurrent.toml", &tiny_job(&dir));
+    let spawn = || {
+        Command::new(std::env::current_exe().unwrap())
+            .args(["--exact", "jobs::child_runs_job_when_asked", "--nocapture", "--test-threads", "1"])
+            .env("CAIAC_TEST_JOB", &job)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let (first, second) = (spawn(), spawn());
+    let (first, second) = (first.wait_with_output().unwrap(), second.wait_with_output().unwrap());
+    assert!(first.status.success() && second.status.success(), "both runs finish");
+    let said = format!("{}{}", String::from_utf8_lossy(&first.stderr), String::from_utf8_lossy(&second.stderr));
+    assert!(said.contains("waiting for it to finish"), "one run says it waited:\n{said}");
+    assert_eq!(outputs(&dir), reference, "the tables are a single run's");
+    assert_clean(&dir);
     // A device libtorch does not see is refused before any stage runs (on a GPU machine the
     // tch stages would rerun on it instead: their fingerprints name a non-CPU device).
     if std::process::Command::new("nvidia-smi").output().is_err() {
@@ -164,7 +182,7 @@ fn bad_job_files_name_the_key() {
     for (text, key) in cases {
         let path = write_job(tmp.path(), "bad.toml", &text);
         let out = Command::new(std::env::current_exe().unwrap())
-            .args(["--exact", "child_runs_job_when_asked", "--nocapture"])
+            .args(["--exact", "jobs::child_runs_job_when_asked", "--nocapture"])
             .env("CAIAC_TEST_JOB", &path)
             .output()
             .unwrap();
@@ -199,7 +217,7 @@ fn obs_by_key(dir: &Path) -> std::collections::HashMap<(u64, u32), (Vec<f32>, Ve
 /// the counterfactuals grow the support of the joint cube positions.
 #[test]
 fn counterfactuals_of_collected_data_and_support_growth() {
-    let _alone = IN_PROCESS.lock().unwrap_or_else(|e| e.into_inner());
+    let _alone = alone();
     use arrow::array::{Array, AsArray};
     use arrow::datatypes::{Float32Type, UInt32Type, UInt64Type};
     let tmp = tempfile::Builder::new().prefix("caiac-jobs-cf-").tempdir().unwrap();
@@ -301,7 +319,7 @@ fn counterfactuals_of_collected_data_and_support_growth() {
 /// everything, and new contents of the raw file rerun ingest and what follows.
 #[test]
 fn ingest_job_over_a_raw_dataset_leaves_out_the_simulator_stages() {
-    let _alone = IN_PROCESS.lock().unwrap_or_else(|e| e.into_inner());
+    let _alone = alone();
     let tmp = tempfile::tempdir().unwrap();
     let raw = tmp.path().join("raw.hdf5");
     std::fs::copy(fixtures().join("kitchen_d4rl.hdf5"), &raw).unwrap();

@@ -7,10 +7,7 @@
 use caiac_integration_tests::*;
 use caiac_pipeline::data::table::Manifest;
 use std::path::{Path, PathBuf};
-use std::sync::{Mutex, OnceLock};
-
-/// Jobs run in-process one at a time (they share the rayon and libtorch thread pools).
-static IN_PROCESS: Mutex<()> = Mutex::new(());
+use std::sync::OnceLock;
 
 /// The Minari fixtures, generated once per test process.
 fn minari_fixture(name: &str) -> PathBuf {
@@ -108,7 +105,7 @@ fn copy_dataset(from: &Path, to: &Path) {
 /// A job over the raw dataset (ingest, train, score, augment, report), then the export. The
 /// job's input is a glob over a directory of datasets; a dataset added to it reruns ingest.
 fn job_then_export(env: &str, fixture: &str, threshold: f64, left_out: &[&str]) {
-    let _alone = IN_PROCESS.lock().unwrap_or_else(|e| e.into_inner());
+    let _alone = alone();
     let tmp = tempfile::tempdir().unwrap();
     let raw = tmp.path().join("raw");
     copy_dataset(&minari_fixture(fixture), &raw.join("a"));
@@ -174,7 +171,7 @@ fn kitchen_job_from_minari_and_export_round_trip() {
 
 #[test]
 fn a_layout_that_drops_dims_exports_only_canonically() {
-    let _alone = IN_PROCESS.lock().unwrap_or_else(|e| e.into_inner());
+    let _alone = alone();
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("job");
     let out = dir.join("transitions");

@@ -7,10 +7,6 @@ use caiac_integration_tests::*;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-/// Serializes in-process trainings: libtorch's random generator (weight init, target policy
-/// noise) is process-global, so two trainings at once would draw from one stream.
-static IN_PROCESS: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
 /// The tiny job with a `[policy]` table, run once per test process: the job directory.
 fn job() -> &'static PathBuf {
     static JOB: OnceLock<PathBuf> = OnceLock::new();
@@ -83,7 +79,7 @@ fn the_job_trains_evaluates_and_reports_every_variant() {
 #[test]
 fn the_same_seed_trains_the_same_policy() {
     let dir = job();
-    let _one = IN_PROCESS.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = alone();
     let scratch = process_tempdir("caiac-policy-repeat-");
     let out = scratch.join("again");
     let args = [
@@ -148,7 +144,7 @@ fn the_same_seed_trains_the_same_policy() {
 #[test]
 fn bad_flags_and_missing_tables_are_refused_and_write_nothing() {
     let dir = job();
-    let _one = IN_PROCESS.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = alone();
     let scratch = process_tempdir("caiac-policy-bad-");
     let out = scratch.join("p");
     // A job directory with only the transitions table.

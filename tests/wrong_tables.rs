@@ -401,7 +401,7 @@ fn child_runs_command_when_asked() {
 
 fn spawn_command(args: &[String]) -> std::process::Child {
     std::process::Command::new(std::env::current_exe().unwrap())
-        .args(["--exact", "child_runs_command_when_asked", "--nocapture", "--test-threads", "1"])
+        .args(["--exact", "wrong_tables::child_runs_command_when_asked", "--nocapture", "--test-threads", "1"])
         .env("CAIAC_TEST_ARGS", args.join("\u{1f}"))
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())
@@ -557,9 +557,18 @@ fn copy_dir(from: &Path, to: &Path) {
 /// A command line that reads a damaged job copy (first path) and writes under a scratch dir.
 type Reader = Box<dyn Fn(&Path, &Path) -> Vec<String>>;
 
-/// The ways a table's part can be damaged on disk; each one must be refused by every stage
-/// that reads the table (exit 2), and nothing may be written from it.
-const DAMAGES: [&str; 4] = ["truncated", "deleted", "bit-flipped", "foreign"];
+/// The ways a table's part, or its manifest, can be damaged on disk; each one must be refused
+/// by every stage that reads the table (exit 2), and nothing may be written from it.
+const DAMAGES: [&str; 8] =
+    ["truncated", "deleted", "bit-flipped", "foreign", "outside-path", "listed-twice", "rows-edited", "entry-deleted"];
+
+/// Edits the manifest of the table holding `part`.
+fn edit_manifest(part: &Path, edit: impl FnOnce(&mut serde_json::Value)) {
+    let path = part.parent().unwrap().join(caiac_pipeline::data::table::MANIFEST);
+    let mut m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    edit(&mut m);
+    std::fs::write(&path, serde_json::to_string_pretty(&m).unwrap()).unwrap();
+}
 
 fn damage(part: &Path, how: &str, foreign: &Path) {
     match how {
@@ -578,6 +587,27 @@ fn damage(part: &Path, how: &str, foreign: &Path) {
         "foreign" => {
             std::fs::copy(foreign, part).unwrap();
         }
+        // The part moved out of the table and the manifest pointed at it there.
+        "outside-path" => {
+            let outside = part.parent().unwrap().parent().unwrap().parent().unwrap().join("outside.parquet");
+            std::fs::rename(part, &outside).unwrap();
+            edit_manifest(part, |m| m["files"][0]["path"] = serde_json::json!("../../outside.parquet"));
+        }
+        "listed-twice" => edit_manifest(part, |m| {
+            let first = m["files"][0].clone();
+            m["files"].as_array_mut().unwrap().push(first);
+        }),
+        "rows-edited" => edit_manifest(part, |m| m["rows"] = serde_json::json!(5)),
+        // A file entry deleted with the totals made to agree: a consistent smaller table, which
+        // only the manifest's checksum tells from the one caiac wrote.
+        "entry-deleted" => edit_manifest(part, |m| {
+            let files = m["files"].as_array_mut().unwrap();
+            let gone = files.remove(0);
+            let rows = m["rows"].as_u64().unwrap() - gone["rows"].as_u64().unwrap();
+            let episodes = m["episodes"].as_u64().unwrap() - gone["episodes"].as_u64().unwrap();
+            m["rows"] = serde_json::json!(rows);
+            m["episodes"] = serde_json::json!(episodes);
+        }),
         other => unreachable!("{other}"),
     }
 }
@@ -722,4 +752,300 @@ fn damaged_parts_are_refused_by_every_stage_that_reads_them() {
         }
     }
     assert!(wrong.is_empty(), "damaged parts must be refused and nothing written:\n{}", wrong.join("\n"));
+}
+
+/// Round 3 of the data-safety review (issue 41, cases 1-5): a manifest's paths never lead out
+/// of the table, `sql --out` writes only new files or its own results, a directory counts as
+/// ours only through our listing, and a user's file inside one of our outputs is refused and
+/// kept. Every case exits 2 and changes no byte of what was there before.
+#[test]
+fn nothing_outside_our_own_listing_is_ever_replaced() {
+    let (_, job_dir) = job();
+    let scratch = process_tempdir("caiac-round3-");
+    let copy = scratch.join("job");
+    copy_dir(job_dir, &copy);
+    let t = |name: &str| copy.join(name);
+    // An export of our own to put a user's file into (the one command run before the snapshot;
+    // without --env, the env is the one the tables record).
+    let export = scratch.join("export");
+    assert_eq!(run(&[&"export", &"--dir", &copy, &"--out", &export, &"--include", &"real"]), 0);
+
+    // 1. Manifests naming a file outside the table (absolute, or leading up and out).
+    let outside = scratch.join("outside");
+    std::fs::create_dir_all(&outside).unwrap();
+    std::fs::copy(t("transitions/part-00000.parquet"), outside.join("p.parquet")).unwrap();
+    let escaping: Vec<PathBuf> = [outside.join("p.parquet").display().to_string(), "../../outside/p.parquet".into()]
+        .iter()
+        .enumerate()
+        .map(|(i, path)| {
+            let table = scratch.join(format!("escape-{i}")).join("transitions");
+            copy_dir(&t("transitions"), &table);
+            let manifest_path = table.join(caiac_pipeline::data::table::MANIFEST);
+            let mut m: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(&manifest_path).unwrap()).unwrap();
+            m["files"][0]["path"] = serde_json::json!(path);
+            std::fs::write(&manifest_path, serde_json::to_string_pretty(&m).unwrap()).unwrap();
+            table
+        })
+        .collect();
+    // 2. A user's CSV file.
+    let user_csv = scratch.join("existing.csv");
+    std::fs::write(&user_csv, "mine\n").unwrap();
+    // 3. Hidden entries and files named like parts, which are not our marker.
+    let hidden = scratch.join("hidden");
+    std::fs::create_dir_all(hidden.join(".git")).unwrap();
+    std::fs::write(hidden.join(".git/HEAD"), "ref").unwrap();
+    std::fs::write(hidden.join(".env"), "KEY=1").unwrap();
+    let notes = scratch.join("notes");
+    std::fs::create_dir_all(&notes).unwrap();
+    std::fs::write(notes.join("part-notes.json"), "{}").unwrap();
+    std::fs::remove_dir_all(t("validation")).unwrap();
+    std::fs::create_dir_all(t("validation")).unwrap();
+    std::fs::write(t("validation/.notes"), "mine").unwrap();
+    // 4. and 5. A user's file in the report, a table, a model and an export.
+    std::fs::write(t("report/chapter.tex"), "mine").unwrap();
+    std::fs::write(t("oracle/NOTES.md"), "mine").unwrap();
+    std::fs::write(t("model/notes.txt"), "mine").unwrap();
+    std::fs::write(export.join("README.md"), "mine").unwrap();
+    let before = snapshot(&scratch);
+
+    let mut cases: Vec<(String, i32)> = Vec::new();
+    for table in &escaping {
+        let out = table.parent().unwrap().join("influence");
+        let code = run(&[&"score", &"--env", &"push2", &"--model", &t("model"), &"--data", table, &"--out", &out]);
+        cases.push((format!("score on {}", table.display()), code));
+        let model = table.parent().unwrap().join("model");
+        let code = run(&[&"train-model", &"--env", &"push2", &"--data", table, &"--out", &model, &"--steps", &"5"]);
+        cases.push((format!("train-model on {}", table.display()), code));
+        let code = run(&[&"sql", &"--dir", &table.parent().unwrap(), &"SELECT count(*) FROM transitions"]);
+        cases.push((format!("sql on {}", table.display()), code));
+    }
+    for (what, out) in [
+        ("sql --out over a part of an input", t("transitions/part-00000.parquet")),
+        ("sql --out into a table", t("transitions/extra.parquet")),
+        ("sql --out over a user's file", user_csv.clone()),
+    ] {
+        cases.push((what.into(), run(&[&"sql", &"--dir", &copy, &"--out", &out, &"SELECT episode FROM transitions"])));
+    }
+    for (what, out) in [("collect into .git and .env", &hidden), ("collect into part-notes.json", &notes)] {
+        cases.push((what.into(), run(&[&"collect", &"--env", &"push2", &"--episodes", &"2", &"--out", out])));
+    }
+    cases.push((
+        "validate into a directory holding .notes".into(),
+        run(&[&"validate", &"--env", &"push2", &"--dir", &copy, &"--sample", &"2"]),
+    ));
+    cases.push(("report over chapter.tex".into(), run(&[&"report", &"--env", &"push2", &"--dir", &copy])));
+    cases.push((
+        "oracle over a table holding NOTES.md".into(),
+        run(&[&"oracle", &"--env", &"push2", &"--data", &t("transitions"), &"--out", &t("oracle"), &"--sample", &"20"]),
+    ));
+    cases.push((
+        "train-model over a model holding notes.txt".into(),
+        run(&[
+            &"train-model",
+            &"--env",
+            &"push2",
+            &"--data",
+            &t("transitions"),
+            &"--out",
+            &t("model"),
+            &"--steps",
+            &"5",
+        ]),
+    ));
+    cases.push((
+        "export over an export holding README.md".into(),
+        run(&[&"export", &"--env", &"push2", &"--dir", &copy, &"--out", &export, &"--include", &"real"]),
+    ));
+    let cases: Vec<(&str, i32)> = cases.iter().map(|(w, c)| (w.as_str(), *c)).collect();
+    assert_all_exit_2(&cases, "expected exit 2");
+    assert_eq!(snapshot(&scratch), before, "no byte changed, nothing added");
+    assert!(no_leftovers(&export) && no_leftovers(&t("model")) && no_leftovers(&t("report")));
+}
+
+/// Round 3, cases 6-8 and 14: settings outside their domain and diverged training are refused
+/// (exit 2) and write nothing.
+#[test]
+fn nonsense_settings_and_diverged_training_write_nothing() {
+    let (_, job_dir) = job();
+    let scratch = process_tempdir("caiac-round3-flags-");
+    let copy = scratch.join("job");
+    copy_dir(job_dir, &copy);
+    let t = |name: &str| copy.join(name);
+    std::fs::remove_dir_all(t("validation")).unwrap();
+    let before = snapshot(&copy);
+    let mut cases: Vec<(&str, i32)> = Vec::new();
+    for (what, flag, value) in [
+        ("validate --ridge NaN", "--ridge", "NaN"),
+        ("validate --ridge -1", "--ridge", "-1"),
+        ("validate --action-noise NaN", "--action-noise", "NaN"),
+        ("validate --action-noise -1", "--action-noise", "-1"),
+    ] {
+        cases.push((what, run(&[&"validate", &"--env", &"push2", &"--dir", &copy, &flag, &value])));
+    }
+    for actions in ["0", "1"] {
+        let code = run(&[
+            &"calibrate",
+            &"--env",
+            &"push2",
+            &"--model",
+            &t("model"),
+            &"--data",
+            &t("transitions"),
+            &"--oracle",
+            &t("oracle"),
+            &"--actions",
+            &actions,
+        ]);
+        cases.push(("calibrate --actions 0 or 1", code));
+    }
+    let model = scratch.join("model");
+    let code = run(&[
+        &"train-model",
+        &"--env",
+        &"push2",
+        &"--data",
+        &t("transitions"),
+        &"--out",
+        &model,
+        &"--lr",
+        &"1e30",
+        &"--steps",
+        &"20",
+    ]);
+    cases.push(("train-model --lr 1e30", code));
+    let job = scratch.join("empty-dir.toml");
+    std::fs::write(&job, tiny_job(Path::new("x")).replace("dir = \"x\"", "dir = \"\"")).unwrap();
+    cases.push(("a job with dir = \"\"", run(&[&"run", &job])));
+    assert_all_exit_2(&cases, "expected exit 2");
+    assert!(!model.exists() && no_leftovers(&model), "a diverged model is not written");
+    assert_eq!(snapshot(&copy), before, "nothing written");
+}
+
+/// A part rewritten by another tool, its manifest entry updated to match (so hashes and row
+/// counts agree): `t` with a gap or a repeat, `t` of another integer type, a NaN in `obs`.
+/// The stages that read every row (train-model, score, train-policy) refuse each with exit 2
+/// and write nothing.
+#[test]
+fn rewritten_parts_with_bad_episodes_or_values_are_refused() {
+    use arrow::array::{Array, AsArray, FixedSizeListArray, Float32Array, RecordBatch, UInt32Array};
+    use arrow::datatypes::{DataType, UInt32Type};
+    use std::sync::Arc;
+    let (_, job_dir) = job();
+    let scratch = process_tempdir("caiac-rewritten-");
+    let rewrite = |part: &Path, change: &dyn Fn(&RecordBatch) -> RecordBatch| {
+        let file = std::fs::File::open(part).unwrap();
+        let reader =
+            parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).unwrap().build().unwrap();
+        let batches: Vec<RecordBatch> = reader.map(|b| change(&b.unwrap())).collect();
+        let mut out = Vec::new();
+        let mut w = parquet::arrow::ArrowWriter::try_new(&mut out, batches[0].schema(), None).unwrap();
+        for b in &batches {
+            w.write(b).unwrap();
+        }
+        w.close().unwrap();
+        std::fs::write(part, out).unwrap();
+        let sha = caiac_pipeline::data::table::sha256_file(part).unwrap();
+        edit_manifest(part, |m| {
+            m["files"][0]["sha256"] = serde_json::json!(sha);
+            m.as_object_mut().unwrap().remove("checksum");
+        });
+    };
+    let with_column = |b: &RecordBatch, name: &str, array: Arc<dyn Array>, data_type: Option<DataType>| {
+        let i = b.schema().index_of(name).unwrap();
+        let mut fields: Vec<_> = b.schema().fields().iter().map(|f| f.as_ref().clone()).collect();
+        if let Some(t) = data_type {
+            fields[i] = fields[i].clone().with_data_type(t);
+        }
+        let mut columns = b.columns().to_vec();
+        columns[i] = array;
+        let schema = arrow::datatypes::Schema::new_with_metadata(fields, b.schema().metadata().clone());
+        RecordBatch::try_new(Arc::new(schema), columns).unwrap()
+    };
+    let shift_t = |b: &RecordBatch, to: u32| {
+        let mut t: Vec<u32> = b.column_by_name("t").unwrap().as_primitive::<UInt32Type>().values().to_vec();
+        t[1] = to;
+        with_column(b, "t", Arc::new(UInt32Array::from(t)), None)
+    };
+    type Change<'a> = Box<dyn Fn(&RecordBatch) -> RecordBatch + 'a>;
+    let damages: Vec<(&str, Change)> = vec![
+        ("a gap in t", Box::new(move |b: &RecordBatch| shift_t(b, 2))),
+        ("a repeated t", Box::new(move |b: &RecordBatch| shift_t(b, 0))),
+        (
+            "t as Int64",
+            Box::new(move |b: &RecordBatch| {
+                let t = arrow::compute::cast(b.column_by_name("t").unwrap(), &DataType::Int64).unwrap();
+                with_column(b, "t", t, Some(DataType::Int64))
+            }),
+        ),
+        (
+            "NaN in obs",
+            Box::new(move |b: &RecordBatch| {
+                let obs = b.column_by_name("obs").unwrap().as_fixed_size_list().clone();
+                let mut values = obs.values().as_primitive::<arrow::datatypes::Float32Type>().values().to_vec();
+                values[3] = f32::NAN;
+                let (field, width) = match obs.data_type() {
+                    DataType::FixedSizeList(f, w) => (f.clone(), *w),
+                    _ => unreachable!(),
+                };
+                let array = FixedSizeListArray::new(field, width, Arc::new(Float32Array::from(values)), None);
+                with_column(b, "obs", Arc::new(array), None)
+            }),
+        ),
+    ];
+    let mut wrong = Vec::new();
+    for (i, (what, change)) in damages.iter().enumerate() {
+        let copy = scratch.join(format!("case-{i}"));
+        copy_dir(job_dir, &copy);
+        rewrite(&copy.join("transitions/part-00000.parquet"), change.as_ref());
+        let before = snapshot(&copy);
+        let (t, out) = (copy.join("transitions"), scratch.join(format!("out-{i}")));
+        let cases: Vec<(&str, Vec<String>)> = vec![
+            (
+                "train-model",
+                args(&[&"train-model", &"--env", &"push2", &"--data", &t, &"--out", &out.join("m"), &"--steps", &"5"]),
+            ),
+            (
+                "score",
+                args(&[
+                    &"score",
+                    &"--env",
+                    &"push2",
+                    &"--model",
+                    &copy.join("model"),
+                    &"--data",
+                    &t,
+                    &"--out",
+                    &out.join("i"),
+                ]),
+            ),
+            (
+                "train-policy",
+                args(&[
+                    &"train-policy",
+                    &"--env",
+                    &"push2",
+                    &"--dir",
+                    &copy,
+                    &"--variant",
+                    &"none",
+                    &"--steps",
+                    &"5",
+                    &"--out",
+                    &out.join("p"),
+                ]),
+            ),
+        ];
+        for (stage, argv) in cases {
+            let code = caiac(&argv.iter().map(String::as_str).collect::<Vec<_>>());
+            if code != 2 {
+                wrong.push(format!("{what}: {stage} exited {code}"));
+            }
+        }
+        // (score keeps the shards it finished in its `.i.partial` staging sibling, to resume.)
+        if ["m", "i", "p"].iter().any(|n| out.join(n).exists()) || snapshot(&copy) != before {
+            wrong.push(format!("{what}: something was written"));
+        }
+    }
+    assert!(wrong.is_empty(), "rewritten parts must be refused:\n{}", wrong.join("\n"));
 }

@@ -17,6 +17,21 @@ pub(crate) fn spec_by_name(name: &str) -> Result<EnvSpec, Failure> {
     EnvSpec::load(name).map_err(|e| Failure::bad_input(e.to_string()))
 }
 
+/// The built-in env spec a job directory's tables were written for (its name and content
+/// hash, as the transitions table's manifest records them).
+fn recorded_spec(dir: &std::path::Path) -> Result<EnvSpec, Failure> {
+    let table = dir.join("transitions");
+    let manifest = caiac_pipeline::data::table::Manifest::load(&table)?;
+    let name = manifest.metadata.get(caiac_schemas::metadata::ENV_NAME).cloned().unwrap_or_default();
+    let spec = EnvSpec::builtin(&name).ok().filter(|s| manifest.check_spec(s, &table).is_ok());
+    spec.ok_or_else(|| {
+        Failure::bad_input(format!(
+            "{}: written for env spec `{name}`, which is not a built-in spec as this caiac has it; pass --env with the spec file the job used",
+            table.display()
+        ))
+    })
+}
+
 pub(crate) fn execute(command: Command) -> Result<(), Failure> {
     match command {
         Command::Ingest { env, config } => ingest(&load_spec(&env)?, &config),
@@ -75,7 +90,11 @@ pub(crate) fn execute(command: Command) -> Result<(), Failure> {
             Ok(())
         }
         Command::Export { env, config } => {
-            let s = export::run(&load_spec(&env)?, &config)?;
+            let spec = match env {
+                Some(name) => spec_by_name(&name)?,
+                None => recorded_spec(&config.dir)?,
+            };
+            let s = export::run(&spec, &config)?;
             println!(
                 "exported {} real and {} counterfactual episodes ({} steps, {:.1} MB) as Minari dataset `{}` into {}",
                 s.real_episodes,
@@ -103,14 +122,18 @@ pub(crate) fn execute(command: Command) -> Result<(), Failure> {
         }
         Command::Sql { dir, out, query, cluster, cluster_partitions, cluster_timeout } => {
             let engine = SqlEngine::new(cluster, cluster_partitions).with_timeout(cluster_timeout);
-            let batches = sql::query_on(&engine, &dir, &query)?;
+            // The output is checked before the query runs: a refused --out costs nothing.
+            if let Some(path) = &out {
+                caiac_pipeline::data::output::check_query_output(path)?;
+            }
+            let (schema, batches) = sql::query_with_schema(&engine, &dir, &query)?;
             match out {
                 None => {
                     let table = arrow::util::pretty::pretty_format_batches(&batches)
                         .map_err(|e| Failure::failed(e.to_string()))?;
                     println!("{table}");
                 }
-                Some(path) => write_result(&path, &batches)?,
+                Some(path) => caiac_pipeline::data::output::write_query_result(&path, &query, schema, &batches)?,
             }
             Ok(())
         }
@@ -303,9 +326,10 @@ fn augment(spec: &EnvSpec, config: &augment::AugmentConfig) -> Result<(), Failur
 fn validate(spec: &EnvSpec, config: validate::ValidateConfig) -> Result<(), Failure> {
     let s = validate::run(spec, &config)?;
     if !s.complete {
+        let (i, n) = config.partition.unwrap_or((0, 1));
         println!(
-            "validated partition {:?} in {:.1} s; the table is written when every partition has run",
-            config.partition, s.seconds
+            "validated partition {i}/{n} in {:.1} s; the table is written when every partition has run",
+            s.seconds
         );
         return Ok(());
     }
@@ -336,34 +360,6 @@ fn evaluate_influence(spec: &EnvSpec, influence: &Path, oracle: &Path) -> Result
         println!("  {name:<10} {} ({n} pairs)", fmt(*auc));
     }
     Ok(())
-}
-
-/// Writes a query result to `.csv` or `.parquet`, under a temporary name first.
-fn write_result(path: &Path, batches: &[arrow::array::RecordBatch]) -> Result<(), Failure> {
-    let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("");
-    if !matches!(ext, "csv" | "parquet") {
-        return Err(Failure::bad_input(format!(
-            "--out {}: extension `{ext}`, expected .csv or .parquet",
-            path.display()
-        )));
-    }
-    let tmp = path.with_extension(format!("{ext}.tmp"));
-    let fail = |e: String| Failure::failed(format!("{}: {e}", path.display()));
-    let file = std::fs::File::create(&tmp).map_err(|e| Failure::bad_input(format!("{}: {e}", tmp.display())))?;
-    if ext == "csv" {
-        let mut w = arrow::csv::Writer::new(file);
-        for b in batches {
-            w.write(b).map_err(|e| fail(e.to_string()))?;
-        }
-    } else {
-        let schema = batches.first().map(|b| b.schema()).ok_or_else(|| fail("the query returned no batches".into()))?;
-        let mut w = parquet::arrow::ArrowWriter::try_new(file, schema, None).map_err(|e| fail(e.to_string()))?;
-        for b in batches {
-            w.write(b).map_err(|e| fail(e.to_string()))?;
-        }
-        w.close().map_err(|e| fail(e.to_string()))?;
-    }
-    std::fs::rename(&tmp, path).map_err(|e| fail(e.to_string()))
 }
 
 fn cluster(command: crate::ClusterCommand) -> Result<(), Failure> {

@@ -15,6 +15,7 @@
 
 use crate::Failure;
 use caiac_pipeline::data::influence::Threshold;
+use caiac_pipeline::data::output::WriterLock;
 use caiac_pipeline::data::table::{Manifest, sha256_file};
 use caiac_pipeline::engines::world_model::{self, TrainConfig};
 use caiac_pipeline::sim::InitMode;
@@ -146,9 +147,10 @@ pub fn evaluation_name(init: InitMode) -> String {
     format!("evaluation_{}", format!("{init:?}").to_lowercase())
 }
 
-/// The stages in order.
-pub const STAGES: [&str; 10] = [
+/// The stages in order (a job has `collect` or `ingest`, not both).
+pub const STAGES: [&str; 11] = [
     "collect",
+    "ingest",
     "train-model",
     "oracle",
     "calibrate",
@@ -168,6 +170,9 @@ impl JobFile {
         let job: JobFile = toml::from_str(&text).map_err(|e| bad(e.to_string()))?;
         let spec = EnvSpec::load(&job.env).map_err(|e| bad(format!("key `env`: {e}")))?;
         let key = |key: &str, what: &str| Err(bad(format!("key `{key}`: {what}")));
+        if job.dir.as_os_str().is_empty() {
+            return key("dir", "is empty; name the job directory the tables go into (e.g. dir = \"out/my-job\")");
+        }
         match (&job.collect, &job.ingest) {
             (Some(_), Some(_)) | (None, None) => {
                 return key(
@@ -204,8 +209,8 @@ impl JobFile {
         if let Err(e) = job.augment.validate() {
             return key("augment", &e.to_string());
         }
-        if job.validate.sample == 0 || job.validate.rollouts < 2 {
-            return key("validate", "sample must be positive and rollouts at least 2");
+        if let Err(e) = job.validate.check() {
+            return key("validate", &format!("{e} (the flag's job-file key is the same name with `_`)"));
         }
         if let Some(p) = &job.policy {
             if p.variants.is_empty() || p.seeds.is_empty() || p.eval_init.is_empty() {
@@ -287,6 +292,8 @@ pub fn run(job_path: &Path, force: &[String], device: tch::Device) -> Result<(Jo
     let dir = job.dir.clone();
     let stages_dir = dir.join(".stages");
     std::fs::create_dir_all(&stages_dir).map_err(|e| Failure::bad_input(format!("{}: {e}", stages_dir.display())))?;
+    // One writer per job directory: a second `caiac run` waits, then finds the stages done.
+    let _lock = WriterLock::acquire(&stages_dir.join("lock"), &format!("the job directory {}", dir.display()))?;
     let p = |name: &str| dir.join(name);
     // Each output is hashed (and its files verified) once per run, and again after the stage
     // that writes it ran.
@@ -296,7 +303,7 @@ pub fn run(job_path: &Path, force: &[String], device: tch::Device) -> Result<(Jo
     };
     let code_version = env!("CARGO_PKG_VERSION").to_string();
     let env_hash = spec.content_hash();
-    // The inputs of a tch stage: the device too, unless the CPU (fingerprints of CPU runs as before).
+    // The inputs of a tch stage: the device too, unless the CPU (so CPU fingerprints carry no device).
     let on_device = |mut inputs: Vec<String>| -> Vec<String> {
         if device != tch::Device::Cpu {
             inputs.push(format!("device={device:?}"));

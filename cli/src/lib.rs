@@ -168,8 +168,10 @@ pub enum Command {
     /// Export a job directory's transitions and counterfactuals as a Minari dataset
     /// (`minari.load_dataset` / `minari.MinariDataset` read it), in the dataset's source layout.
     Export {
-        #[command(flatten)]
-        env: EnvArg,
+        /// Env spec: built-in name or path; left out, the built-in spec the job directory's
+        /// tables record.
+        #[arg(long)]
+        env: Option<String>,
         #[command(flatten)]
         config: caiac_pipeline::stages::export::ExportConfig,
     },

@@ -2,7 +2,7 @@
 
 use crate::engines::scoring::{Precision, ScoringNet, score_many, score_many_timed, score_states};
 use crate::engines::world_model::WorldModel;
-use crate::sim::Rng;
+use crate::rng::Rng;
 use caiac_schemas::EnvSpec;
 use serde::Serialize;
 use std::time::Instant;

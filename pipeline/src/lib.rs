@@ -1,13 +1,17 @@
 //! The CAIAC pipeline in layers; each layer imports only the layers listed after it.
 //!
-//! - [`stages`]: ingest, collect, oracle, calibrate, score, augment, validate, report. Each is a
-//!   function of its input tables and its config, writing Parquet tables with a manifest.
-//! - [`engines`]: the Gaussian world model, the scoring forward pass, the CAI estimator and
-//!   the metrics, shared by the stages.
-//! - [`data`]: table directories and manifests, the tables' formats, typed column access,
-//!   episodes, SQL over a job directory.
-//! - [`sim`]: the MuJoCo scene, its tasks and scripted experts.
-//! - [`error`]: whose fault an error is (the exit code).
+//! - [`stages`]: ingest, collect, oracle, calibrate, score, augment, validate, train-policy,
+//!   evaluate-policy, report, export. Each is a function of its input tables and its config,
+//!   writing Parquet tables with a manifest (or a model, policy, report or Minari directory).
+//! - [`engines`]: the Gaussian world model, the scoring forward pass, the CAI estimator, TD3
+//!   and the metrics, shared by the stages.
+//! - [`data`]: table directories and manifests, the output rule every writer follows, the
+//!   tables' formats, typed column access, episodes and their index, SQL over a job directory,
+//!   Ballista's servers.
+//! - [`sim`]: the `fetch_cubes` MuJoCo scene with its tasks and scripted experts, and the
+//!   Franka-Kitchen model with its scripted controllers.
+//! - [`error`]: whose fault an error is (the exit code); [`rng`]: the seeded random numbers
+//!   every layer draws from.
 //!
 //! [`bench`] measures throughput; [`native`] checks that libtorch and libmujoco load.
 //! `docs/METHOD.md` says what the code computes, formula by formula.
@@ -17,6 +21,7 @@ pub mod data;
 pub mod engines;
 pub mod error;
 pub mod native;
+pub mod rng;
 pub mod sim;
 pub mod stages;
 

@@ -60,13 +60,19 @@ pub fn host_port(s: &str) -> Result<(String, u16), String> {
         Some((h, p)) => (h, Some(p)),
         None => (s, None),
     };
+    if host.starts_with('[') || host.contains(':') {
+        return Err(format!(
+            "`{s}`: IPv6 address literals are not supported here; use a host name or an IPv4 address (e.g. localhost:50050)"
+        ));
+    }
     if host.is_empty() || host.contains('/') {
         return Err(format!("`{s}`: expected HOST:PORT with a host name, e.g. localhost:50050"));
     }
     let port = match port {
-        Some(p) => p.parse::<u16>().map_err(|_| format!("`{s}`: port `{p}` is not a number from 1 to 65535"))?,
-        None => DEFAULT_SCHEDULER_PORT,
-    };
+        Some(p) => p.parse::<u16>().ok().filter(|&p| p > 0),
+        None => Some(DEFAULT_SCHEDULER_PORT),
+    }
+    .ok_or_else(|| format!("`{s}`: the port is not a number from 1 to 65535"))?;
     Ok((host.to_string(), port))
 }
 
@@ -239,7 +245,9 @@ mod tests {
         assert!(parse_cluster_url("df://sched").is_ok());
         assert!(parse_cluster_url("localhost:50050").unwrap_err().contains("expected df://HOST:PORT"));
         assert!(parse_cluster_url("df://:50050").is_err());
-        assert!(parse_cluster_url("df://h:http").unwrap_err().contains("port `http`"));
+        assert!(parse_cluster_url("df://h:http").unwrap_err().contains("port is not a number"));
+        assert!(parse_cluster_url("df://127.0.0.1:0").unwrap_err().contains("port is not a number from 1"));
+        assert!(parse_cluster_url("df://[::1]:50050").unwrap_err().contains("IPv6"));
         assert_eq!(host_port("sched").unwrap(), ("sched".to_string(), DEFAULT_SCHEDULER_PORT));
     }
 }

@@ -6,7 +6,7 @@ use super::table::TableError;
 use arrow::array::{
     Array, ArrowPrimitiveType, AsArray, DictionaryArray, FixedSizeListArray, PrimitiveArray, RecordBatch,
 };
-use arrow::datatypes::Int32Type;
+use arrow::datatypes::{Float32Type, Int32Type, UInt64Type};
 use std::path::Path;
 
 /// Column `name` of `batch` as array type `T`, or an error naming `table`, the column, the
@@ -58,6 +58,34 @@ pub fn fixed_size_list<'a, T: ArrowPrimitiveType>(
             "column `{name}` has {} values per row, expected {w} (the env spec's width)",
             list.value_length()
         )));
+    }
+    Ok((list, values))
+}
+
+/// A fixed-size list column of `f32` vectors whose every value is finite: a NaN or an
+/// infinity is refused naming the column, the row and its episode, instead of flowing into a
+/// model, a score or a policy that would then be NaN.
+pub fn finite_f32_list<'a>(
+    batch: &'a RecordBatch,
+    name: &str,
+    table: &Path,
+    width: Option<usize>,
+) -> Result<(&'a FixedSizeListArray, &'a PrimitiveArray<Float32Type>), TableError> {
+    let (list, values) = fixed_size_list::<Float32Type>(batch, name, table, width)?;
+    if let Some(i) = values.values().iter().position(|v| !v.is_finite()) {
+        let row = i / (list.value_length().max(1) as usize);
+        let episode = batch
+            .column_by_name("episode")
+            .and_then(|c| c.as_primitive_opt::<UInt64Type>())
+            .map(|e| format!(" (episode {})", e.value(row)))
+            .unwrap_or_default();
+        return Err(TableError::Invalid {
+            path: table.to_path_buf(),
+            message: format!(
+                "column `{name}` holds {} at row {row}{episode}; tables hold finite values only (fix or drop that episode at the source and ingest again)",
+                values.value(i)
+            ),
+        });
     }
     Ok((list, values))
 }
@@ -121,5 +149,22 @@ mod tests {
         );
         let missing = column::<Float32Array>(&batch, "episode", table).unwrap_err().to_string();
         assert!(missing.contains("no column `episode` (columns: cai)"), "{missing}");
+    }
+
+    #[test]
+    fn non_finite_values_are_refused_with_their_episode() {
+        let item = Arc::new(Field::new("item", DataType::Float32, false));
+        let schema = Arc::new(Schema::new(vec![
+            Field::new("episode", DataType::UInt64, false),
+            Field::new("obs", DataType::FixedSizeList(item.clone(), 2), false),
+        ]));
+        let batch = |v: Vec<f32>| {
+            let obs = FixedSizeListArray::new(item.clone(), 2, Arc::new(Float32Array::from(v)), None);
+            RecordBatch::try_new(schema.clone(), vec![Arc::new(UInt64Array::from(vec![3, 7])), Arc::new(obs)]).unwrap()
+        };
+        let table = Path::new("transitions/part-00000.parquet");
+        assert!(finite_f32_list(&batch(vec![0.0, 1.0, 2.0, 3.0]), "obs", table, Some(2)).is_ok());
+        let err = finite_f32_list(&batch(vec![0.0, 1.0, f32::NAN, 3.0]), "obs", table, Some(2)).unwrap_err();
+        assert!(err.to_string().contains("column `obs` holds NaN at row 1 (episode 7)"), "{err}");
     }
 }

@@ -89,7 +89,7 @@ fn f64_list(values: Vec<f64>, dim: usize) -> ArrayRef {
 /// An episode of `len` transitions whose every value is uniform in [-1, 1] (rewards -1, truncated
 /// at the end), with simulator columns when `layout` has them: inputs for benchmarks and
 /// property tests, where only the layout matters.
-pub fn random_episode(layout: &TransitionsLayout, episode: u64, len: usize, rng: &mut crate::sim::Rng) -> Episode {
+pub fn random_episode(layout: &TransitionsLayout, episode: u64, len: usize, rng: &mut crate::rng::Rng) -> Episode {
     let mut f32s = |n: usize| (0..n).map(|_| rng.uniform(-1.0, 1.0) as f32).collect::<Vec<_>>();
     let g = layout.goal_dim.unwrap_or(0);
     let mut ep = Episode {

@@ -3,8 +3,10 @@
 
 pub mod cluster;
 pub mod columns;
+pub mod episode_index;
 pub mod episodes;
 pub mod influence;
+pub mod output;
 pub mod partition;
 pub mod sql;
 pub mod table;

@@ -14,9 +14,11 @@ pub fn parse_partition(s: &str) -> Result<(usize, usize), String> {
     Ok((i, n))
 }
 
-/// The contiguous range of unit indices of partition `i` of `n` over `units` units.
+/// The contiguous range of unit indices of partition `i` of `n` over `units` units (in u128,
+/// so that no `i/n` a user can type overflows).
 pub fn partition_range(units: usize, i: usize, n: usize) -> std::ops::Range<usize> {
-    (i * units / n)..((i + 1) * units / n)
+    let bound = |j: usize| (j as u128 * units as u128 / n.max(1) as u128) as usize;
+    bound(i)..bound(i + 1)
 }
 
 #[cfg(test)]
@@ -42,5 +44,9 @@ mod tests {
         assert!(parse_partition("4/4").is_err());
         assert!(parse_partition("0/0").is_err());
         assert!(parse_partition("x").is_err());
+        // The largest partitions a user can type do not overflow.
+        let (i, n) = parse_partition("18446744073709551614/18446744073709551615").unwrap();
+        assert_eq!(partition_range(10, i, n), 9..10);
+        assert_eq!(partition_range(10, 0, n), 0..0);
     }
 }

@@ -251,6 +251,15 @@ pub fn query(dir: &Path, sql: &str) -> Result<Vec<RecordBatch>, SqlError> {
 
 /// [`query`] on `engine` (in this process, or on a Ballista cluster).
 pub fn query_on(engine: &SqlEngine, dir: &Path, sql: &str) -> Result<Vec<RecordBatch>, SqlError> {
+    Ok(query_with_schema(engine, dir, sql)?.1)
+}
+
+/// [`query_on`], with the result's schema (which an empty result has no batch to carry).
+pub fn query_with_schema(
+    engine: &SqlEngine,
+    dir: &Path,
+    sql: &str,
+) -> Result<(arrow::datatypes::SchemaRef, Vec<RecordBatch>), SqlError> {
     let (owned_dir, sql, engine) = (dir.to_path_buf(), sql.to_string(), engine.clone());
     block_on_engine(&engine.clone(), async move {
         let ctx = session_on(&engine, &owned_dir).await?;
@@ -262,7 +271,8 @@ pub fn query_on(engine: &SqlEngine, dir: &Path, sql: &str) -> Result<Vec<RecordB
             .with_allow_statements(false);
         let df = ctx.sql_with_options(&sql, options).await?;
         verify_scanned_tables(df.logical_plan(), &tables)?;
-        Ok(df.collect().await?)
+        let schema = df.schema().inner().clone();
+        Ok((schema, df.collect().await?))
     })
     .map_err(|e| SqlError::Dir { path: dir.to_path_buf(), message: format!("query runtime: {e}") })?
 }

@@ -1,6 +1,6 @@
 //! Table directories: the on-disk form of every table the pipeline writes.
 //!
-//! A table is a directory of Parquet files plus a `manifest.json`:
+//! A table is a directory of Parquet files plus a manifest, `_manifest.json` ([`MANIFEST`]):
 //! - files are named `part-00000.parquet`, `part-00001.parquet`, ... in write order, so the
 //!   same input gives the same names;
 //! - an episode never spans files, and row groups end on episode boundaries (several episodes
@@ -11,8 +11,11 @@
 //!   table's totals.
 //!
 //! Writes are atomic: everything goes into a hidden sibling `.NAME.tmp` directory, the
-//! manifest is written last, and the directory is renamed into place. A crash leaves the
-//! previous table (or nothing) at the final path; the next writer removes the leftovers.
+//! manifest is written last, and the directory is renamed into place under the output rule of
+//! [`crate::data::output`]. A crash leaves the previous table (or nothing) at the final path;
+//! the next writer removes the leftovers. [`Manifest::load`] checks what a manifest says of
+//! itself (plain file names inside the table, listed once, totals that add up);
+//! [`Manifest::load_verified`] also checks every file's SHA-256 and row count.
 
 use arrow::array::{Array, RecordBatch, UInt64Array};
 use arrow::datatypes::{Schema, SchemaRef};
@@ -30,10 +33,13 @@ use std::io::{BufWriter, Read};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+pub(crate) use crate::data::output::sibling;
+pub use crate::data::output::{OutputKind, check_output, move_into_place};
+
 /// The manifest's file name. Its leading underscore makes pyarrow, polars and Hugging Face
 /// `datasets` skip it when they read the table directory as a Parquet dataset.
 pub const MANIFEST: &str = "_manifest.json";
-/// The manifest's name before 2026-12-16: still read, never written.
+/// The manifest's earlier name: still read, never written.
 pub const LEGACY_MANIFEST: &str = "manifest.json";
 
 /// Errors while writing or reading a table directory; each names the path.
@@ -85,7 +91,7 @@ pub struct ManifestFile {
     pub sha256: String,
 }
 
-/// `manifest.json`: what a complete table directory holds.
+/// The manifest ([`MANIFEST`]): what a complete table directory holds.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Manifest {
     /// Table kind (`transitions`, `influence`, ...).
@@ -98,6 +104,12 @@ pub struct Manifest {
     /// Free-form facts a stage records about its run (e.g. dropped episodes).
     #[serde(default)]
     pub stats: BTreeMap<String, serde_json::Value>,
+    /// SHA-256 of the manifest's kind, metadata, totals and files as written
+    /// ([`Manifest::sealed`]): a manifest edited afterwards (a file entry deleted with the
+    /// totals made to agree, a relabelled kind) is refused. Absent in manifests of earlier
+    /// versions, which are checked without it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub checksum: Option<String>,
 }
 
 impl Manifest {
@@ -152,7 +164,8 @@ impl Manifest {
         Ok(())
     }
 
-    /// Reads `DIR/manifest.json`. A directory without one is not a complete table.
+    /// Reads the manifest of `dir` and checks what it says of itself. A directory without one
+    /// is not a complete table.
     pub fn load(dir: &Path) -> Result<Manifest, TableError> {
         let path = if !dir.join(MANIFEST).exists() && dir.join(LEGACY_MANIFEST).exists() {
             dir.join(LEGACY_MANIFEST)
@@ -166,8 +179,57 @@ impl Manifest {
                 format!("{source}: not a complete table directory (was the stage that writes it run?)"),
             ),
         })?;
-        serde_json::from_str(&text)
-            .map_err(|e| TableError::Invalid { path, message: format!("not a valid manifest: {e}") })
+        let manifest: Manifest = serde_json::from_str(&text)
+            .map_err(|e| TableError::Invalid { path: path.clone(), message: format!("not a valid manifest: {e}") })?;
+        manifest.check_listing(&path)?;
+        Ok(manifest)
+    }
+
+    /// Checks what the manifest says of itself: every file a plain `.parquet` name inside the
+    /// table's own directory (a path is never followed out of the table), listed once, and the
+    /// totals the sums of the files' counts.
+    fn check_listing(&self, path: &Path) -> Result<(), TableError> {
+        let invalid = |message: String| Err(TableError::Invalid { path: path.to_path_buf(), message });
+        let mut seen = std::collections::BTreeSet::new();
+        for f in &self.files {
+            if !crate::data::output::is_plain_name(&f.path) || !f.path.ends_with(".parquet") {
+                return invalid(format!(
+                    "lists the file `{}`: a table's files are plain `.parquet` names inside its own directory; the manifest was edited or is not ours, redo the stage that wrote it",
+                    f.path
+                ));
+            }
+            if !seen.insert(f.path.as_str()) {
+                return invalid(format!("lists the file `{}` twice; redo the stage that wrote the table", f.path));
+            }
+        }
+        // Tables keyed by base episode hold increasing episode ranges, file after file: readers
+        // find an episode's file by binary search.
+        if matches!(self.table.as_str(), "transitions" | "influence") {
+            for (prev, f) in self.files.iter().zip(self.files.iter().skip(1)) {
+                if f.first_episode > f.last_episode || f.first_episode <= prev.last_episode {
+                    return invalid(format!(
+                        "lists `{}` (episodes {}..={}) after `{}` (episodes up to {}): a table's files hold increasing episode ranges; the manifest was edited, redo the stage that wrote it",
+                        f.path, f.first_episode, f.last_episode, prev.path, prev.last_episode
+                    ));
+                }
+            }
+        }
+        if let Some(recorded) = &self.checksum
+            && *recorded != self.listing_checksum()
+        {
+            return invalid(
+                "was edited after caiac wrote it (its checksum does not match its contents); redo the stage that wrote the table".into(),
+            );
+        }
+        let (rows, episodes) =
+            (self.files.iter().map(|f| f.rows).sum::<u64>(), self.files.iter().map(|f| f.episodes).sum::<u64>());
+        if (rows, episodes) != (self.rows, self.episodes) {
+            return invalid(format!(
+                "says {} rows in {} episodes, but its files list {rows} rows in {episodes} episodes; the manifest was edited, redo the stage that wrote the table",
+                self.rows, self.episodes
+            ));
+        }
+        Ok(())
     }
 
     /// Whether `dir` holds a complete table (a manifest).
@@ -190,6 +252,18 @@ impl Manifest {
                 });
             }
             let found = verified_sha256(&path)?;
+            if found == f.sha256 {
+                let rows = parquet_rows(&path)?;
+                if rows != f.rows {
+                    return Err(TableError::Invalid {
+                        path,
+                        message: format!(
+                            "holds {rows} rows where the manifest lists {}: the manifest was edited; redo the stage that wrote the table",
+                            f.rows
+                        ),
+                    });
+                }
+            }
             if found != f.sha256 {
                 return Err(TableError::Invalid {
                     path,
@@ -202,6 +276,20 @@ impl Manifest {
             Ok(())
         })?;
         Ok(manifest)
+    }
+
+    /// The checksum of what the manifest says the table is: its kind, metadata, totals and
+    /// files, in their canonical JSON form. `stats` (free-form facts, floats among them) is left
+    /// out: serde_json's float parsing does not promise to read back every float bit for bit.
+    fn listing_checksum(&self) -> String {
+        let listing = (&self.table, &self.metadata, self.rows, self.episodes, &self.files);
+        hex::encode(Sha256::digest(serde_json::to_string(&listing).expect("manifest serializes")))
+    }
+
+    /// The manifest with its checksum set: how writers finish a manifest.
+    pub fn sealed(mut self) -> Manifest {
+        self.checksum = Some(self.listing_checksum());
+        self
     }
 
     /// SHA-256 over the file hashes: identifies the table's content.
@@ -218,6 +306,14 @@ impl Manifest {
     pub fn file_paths(&self, dir: &Path) -> Vec<PathBuf> {
         self.files.iter().map(|f| dir.join(&f.path)).collect()
     }
+}
+
+/// The row count a Parquet file's footer records.
+fn parquet_rows(path: &Path) -> Result<u64, TableError> {
+    use parquet::file::reader::FileReader;
+    let file = File::open(path).map_err(io_err(path))?;
+    let reader = parquet::file::reader::SerializedFileReader::new(file).map_err(pq_err(path))?;
+    Ok(reader.metadata().file_metadata().num_rows().max(0) as u64)
 }
 
 /// Sizing of a table's files and row groups.
@@ -261,119 +357,6 @@ pub struct TableWriter {
     open: Option<OpenFile>,
     files: Vec<ManifestFile>,
     stats: BTreeMap<String, serde_json::Value>,
-}
-
-/// The hidden sibling `.NAME.SUFFIX` of `dir`, for its temporaries.
-pub(crate) fn sibling(dir: &Path, suffix: &str) -> PathBuf {
-    let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "table".into());
-    dir.with_file_name(format!(".{name}.{suffix}"))
-}
-
-/// What a stage's output path may replace. A command replaces only what it writes itself.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum OutputKind<'a> {
-    /// A table directory whose manifest names this table kind (`transitions`, `oracle`, ...).
-    Table(&'a str),
-    /// A model directory (`card.json` and `model.safetensors`, written by train-model).
-    Model,
-    /// A policy directory (`card.json` and `policy.safetensors`, written by train-policy).
-    Policy,
-    /// A Minari dataset written by `caiac export` (`data/metadata.json` with a `caiac` object).
-    MinariExport,
-}
-
-/// Checks that a stage may write `out`: it does not exist, is an empty directory, or is a
-/// directory of the kind the stage writes (which the stage then replaces whole); and it is
-/// neither equal to one of `inputs`, nor inside one, nor contains one. Anything else (a user
-/// directory with other files, a regular file, a table of another kind, the directory holding
-/// the input) is refused before the stage does any work, naming the path and what to do.
-pub fn check_output(out: &Path, kind: OutputKind, inputs: &[&Path]) -> Result<(), TableError> {
-    let refuse = |message: String| Err(TableError::Invalid { path: out.to_path_buf(), message });
-    let resolved = resolve(out);
-    for input in inputs {
-        let input = resolve(input);
-        if resolved == input || input.starts_with(&resolved) || resolved.starts_with(&input) {
-            return refuse(format!(
-                "the output would replace or sit inside an input ({}); choose an --out outside the inputs",
-                input.display()
-            ));
-        }
-    }
-    if !out.exists() {
-        return Ok(());
-    }
-    if !out.is_dir() {
-        return refuse("exists and is not a directory; remove it or choose another --out".into());
-    }
-    let names: Vec<String> = std::fs::read_dir(out)
-        .map_err(io_err(out))?
-        .flatten()
-        .map(|e| e.file_name().to_string_lossy().into_owned())
-        .collect();
-    let empty = names.is_empty();
-    // An incomplete table: only part files, their sidecars and hidden temporaries (score's
-    // shards before every partition is done; score resumes from them).
-    let incomplete = !Manifest::exists(out)
-        && names.iter().all(|n| {
-            n.starts_with('.') || (n.starts_with("part-") && (n.ends_with(".parquet") || n.ends_with(".json")))
-        });
-    let ours = match kind {
-        OutputKind::Table(table) => incomplete || Manifest::load(out).is_ok_and(|m| m.table == table),
-        OutputKind::Model => out.join("card.json").is_file() && !out.join("policy.safetensors").exists(),
-        OutputKind::Policy => out.join("card.json").is_file() && out.join("policy.safetensors").is_file(),
-        OutputKind::MinariExport => std::fs::read_to_string(out.join("data").join("metadata.json"))
-            .ok()
-            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-            .is_some_and(|m| m.get("caiac").is_some()),
-    };
-    if empty || ours {
-        return Ok(());
-    }
-    let what = match kind {
-        OutputKind::Table(table) => format!("a `{table}` table"),
-        OutputKind::Model => "a model directory".to_string(),
-        OutputKind::Policy => "a policy directory".to_string(),
-        OutputKind::MinariExport => "a caiac export".to_string(),
-    };
-    refuse(format!(
-        "exists and is not {what} (the command replaces only what it writes); remove it or choose another --out"
-    ))
-}
-
-/// The absolute, symlink-free form of `path`, also for a path that does not exist yet (its
-/// nearest existing ancestor resolved, the rest appended).
-fn resolve(path: &Path) -> PathBuf {
-    let absolute = std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
-    let mut existing = absolute.as_path();
-    let mut rest = Vec::new();
-    loop {
-        if let Ok(real) = existing.canonicalize() {
-            return rest.iter().rev().fold(real, |p: PathBuf, c| p.join(c));
-        }
-        match (existing.parent(), existing.file_name()) {
-            (Some(parent), Some(name)) => {
-                rest.push(name.to_os_string());
-                existing = parent;
-            }
-            _ => return absolute,
-        }
-    }
-}
-
-/// Moves the complete directory `tmp` to `final_dir`, replacing what was there whole (the old
-/// directory is renamed aside first and removed last).
-pub(crate) fn move_into_place(tmp: &Path, final_dir: &Path) -> Result<(), TableError> {
-    if final_dir.exists() {
-        let old = sibling(final_dir, "old");
-        if old.exists() {
-            std::fs::remove_dir_all(&old).map_err(io_err(&old))?;
-        }
-        std::fs::rename(final_dir, &old).map_err(io_err(final_dir))?;
-        std::fs::rename(tmp, final_dir).map_err(io_err(final_dir))?;
-        std::fs::remove_dir_all(&old).map_err(io_err(&old))
-    } else {
-        std::fs::rename(tmp, final_dir).map_err(io_err(final_dir))
-    }
 }
 
 impl TableWriter {
@@ -549,11 +532,13 @@ impl TableWriter {
             episodes: self.files.iter().map(|f| f.episodes).sum(),
             files: std::mem::take(&mut self.files),
             stats: std::mem::take(&mut self.stats),
-        };
+            checksum: None,
+        }
+        .sealed();
         let mpath = self.tmp_dir.join(MANIFEST);
         let text = serde_json::to_string_pretty(&manifest).expect("manifest serializes");
         std::fs::write(&mpath, text + "\n").map_err(io_err(&mpath))?;
-        move_into_place(&self.tmp_dir, &self.final_dir)?;
+        move_into_place(&self.tmp_dir, &self.final_dir, OutputKind::Table(&self.table))?;
         Ok(manifest)
     }
 
@@ -825,43 +810,6 @@ pub fn read_file(path: &Path, columns: Option<&[&str]>) -> Result<RecordBatch, T
 mod tests {
     use super::*;
 
-    #[test]
-    fn outputs_replace_only_what_the_stage_writes() {
-        let dir = tempfile::tempdir().unwrap();
-        let user = dir.path().join("user");
-        std::fs::create_dir_all(&user).unwrap();
-        std::fs::write(user.join("notes.txt"), "mine").unwrap();
-        let file = dir.path().join("file.txt");
-        std::fs::write(&file, "mine").unwrap();
-        let input = dir.path().join("input.hdf5");
-        std::fs::write(&input, "data").unwrap();
-        let kind = OutputKind::Table("transitions");
-        assert!(check_output(&dir.path().join("new"), kind, &[&input]).is_ok());
-        let refused = |out: &Path, inputs: &[&Path]| check_output(out, kind, inputs).unwrap_err().to_string();
-        assert!(refused(&user, &[]).contains("is not a `transitions` table"));
-        assert!(refused(&file, &[]).contains("not a directory"));
-        // The directory holding the input, and a path inside an input.
-        assert!(refused(dir.path(), &[&input]).contains("inside an input"));
-        assert!(refused(&input.join("out"), &[&input]).contains("inside an input"));
-        assert!(refused(&input, &[&input]).contains("inside an input"));
-        // An existing table of the kind is replaced; of another kind it is refused.
-        let schema = std::sync::Arc::new(Schema::new(vec![arrow::datatypes::Field::new(
-            "episode",
-            arrow::datatypes::DataType::UInt64,
-            false,
-        )]));
-        let table = dir.path().join("t");
-        TableWriter::create(&table, "transitions", schema.clone(), TableOptions::default()).unwrap().finish().unwrap();
-        assert!(check_output(&table, kind, &[]).is_ok());
-        assert!(
-            check_output(&table, OutputKind::Table("oracle"), &[])
-                .unwrap_err()
-                .to_string()
-                .contains("not a `oracle` table")
-        );
-        assert!(TableWriter::create(&user, "transitions", schema, TableOptions::default()).is_err());
-        assert_eq!(std::fs::read_to_string(user.join("notes.txt")).unwrap(), "mine");
-    }
     use arrow::array::{Float32Array, UInt64Array};
     use arrow::datatypes::{DataType, Field, Schema};
     use std::sync::Arc;
@@ -1073,6 +1021,88 @@ mod tests {
         assert_eq!(back.column(0).as_ref(), all.column(0).as_ref());
         assert_eq!(back.column(1).as_ref(), all.column(3).as_ref());
         assert_eq!(read_file(&dir.path().join("t").join(&m.files[0].path), None).unwrap().columns(), all.columns());
+    }
+
+    /// A manifest that lists a path out of its table, a file twice, totals that do not add
+    /// up, files out of episode order, or anything changed after it was sealed is refused.
+    #[test]
+    fn edited_manifests_are_refused_by_name() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("transitions");
+        let s = schema();
+        let mut w =
+            TableWriter::create(&out, "transitions", s.clone(), TableOptions { rows_per_file: 10, rows_per_group: 10 })
+                .unwrap();
+        for e in 0..3 {
+            w.write_episodes(&episode_batch(&s, e, 10)).unwrap();
+        }
+        let written = w.finish().unwrap();
+        assert!(written.checksum.is_some());
+        assert_eq!(Manifest::load_verified(&out).unwrap(), written);
+        let refused = |edit: &dyn Fn(&mut Manifest)| {
+            let mut m = written.clone();
+            edit(&mut m);
+            std::fs::write(out.join(MANIFEST), serde_json::to_string_pretty(&m).unwrap()).unwrap();
+            Manifest::load(&out).unwrap_err().to_string()
+        };
+        let unsealed = |m: &mut Manifest| m.checksum = None;
+        assert!(
+            refused(&|m| {
+                unsealed(m);
+                m.files[0].path = "../outside.parquet".into();
+            })
+            .contains("plain `.parquet` names")
+        );
+        assert!(
+            refused(&|m| {
+                unsealed(m);
+                m.files[1].path = "/abs/part.parquet".into();
+            })
+            .contains("plain `.parquet` names")
+        );
+        assert!(
+            refused(&|m| {
+                unsealed(m);
+                let f = m.files[0].clone();
+                m.files.push(f);
+            })
+            .contains("twice")
+        );
+        assert!(
+            refused(&|m| {
+                unsealed(m);
+                m.rows = 5;
+            })
+            .contains("says 5 rows")
+        );
+        assert!(
+            refused(&|m| {
+                unsealed(m);
+                m.files.reverse();
+            })
+            .contains("increasing episode ranges")
+        );
+        // Consistent edits of a sealed manifest: only the checksum tells.
+        assert!(
+            refused(&|m| {
+                let gone = m.files.remove(0);
+                m.rows -= gone.rows;
+                m.episodes -= gone.episodes;
+            })
+            .contains("was edited after caiac wrote it")
+        );
+        assert!(refused(&|m| m.table = "oracle".into()).contains("was edited after caiac wrote it"));
+        // A manifest of an earlier version (no checksum) that is otherwise consistent is read.
+        let legacy = Manifest { checksum: None, ..written.clone() };
+        std::fs::write(out.join(MANIFEST), serde_json::to_string_pretty(&legacy).unwrap()).unwrap();
+        assert!(Manifest::load(&out).is_ok());
+        // A file whose rows differ from its entry is refused by the verified load.
+        let mut m = written.clone();
+        m.files[0].rows = 9;
+        m.rows -= 1;
+        std::fs::write(out.join(MANIFEST), serde_json::to_string_pretty(&m.sealed()).unwrap()).unwrap();
+        let err = Manifest::load_verified(&out).unwrap_err().to_string();
+        assert!(err.contains("holds 10 rows where the manifest lists 9"), "{err}");
     }
 
     #[test]

@@ -85,6 +85,10 @@ const VAR_SCALE: f32 = 1024.0;
 /// `(2e-8 * 2^10)^6 = 7e-29` and `(400 * 2^10)^6 = 5e33`.
 pub const PRODUCT_DIMS: usize = 6;
 
+/// The most actions `K` per state that score, calibrate and the oracle accept: far above the
+/// method's 64, below where the per-batch buffers exhaust memory.
+pub const MAX_ACTIONS: usize = 4096;
+
 /// CAI of one entity in one state: `mu` and `v` are `K x D` row-major (component `k`, dim `d`).
 /// Returns `(C, mean KLvar, mean KLprod)`. Variances must lie in the model's range
 /// `[1e-8, 200]` (see [`MEAN_SCALE`]: outside it the f32 product of variance sums can leave
@@ -429,7 +433,7 @@ mod tests {
     }
 
     fn fused_kernel_case(k: usize, d: usize, v_lo: f64, v_hi: f64, spread: f64) {
-        let mut rng = crate::sim::Rng::seed_from_u64(4);
+        let mut rng = crate::rng::Rng::seed_from_u64(4);
         let mu: Vec<f32> = (0..k * d).map(|_| rng.uniform(-spread, spread) as f32).collect();
         let v: Vec<f32> = (0..k * d).map(|_| rng.uniform(v_lo, v_hi) as f32).collect();
         let row = |x: &[f32], i: usize| x[i * d..(i + 1) * d].to_vec();
@@ -463,7 +467,7 @@ mod tests {
         }
         assert_eq!(exp_nonpositive(0.0), 1.0);
         // Every normal f32 scale, and around 1.
-        let mut rng = crate::sim::Rng::seed_from_u64(9);
+        let mut rng = crate::rng::Rng::seed_from_u64(9);
         for _ in 0..20_000 {
             let p = 10f64.powf(rng.uniform(-37.5, 38.3)) as f32;
             let want = (p as f64).ln();
@@ -484,7 +488,7 @@ mod tests {
     }
 
     fn same_bits_on_every_instruction_set(k: usize, d: usize) {
-        let mut rng = crate::sim::Rng::seed_from_u64(5);
+        let mut rng = crate::rng::Rng::seed_from_u64(5);
         let mu: Vec<f32> = (0..k * d).map(|_| 0.5 + rng.uniform(-1e-3, 1e-3) as f32).collect();
         let v: Vec<f32> = (0..k * d).map(|_| 10f64.powf(rng.uniform(-8.0, 0.0)) as f32).collect();
         let mut sc = CaiScratch::default();

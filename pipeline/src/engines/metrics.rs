@@ -109,6 +109,7 @@ pub const PROXIMITY: f32 = 0.07;
 /// influenced, so it has one class only).
 pub fn evaluate_influence(influence: &Path, oracle: &Path, agent: &str) -> Result<InfluenceEvaluation, TableError> {
     let (oracle_manifest, ob) = read_table(oracle)?;
+    oracle_manifest.check_table("oracle", oracle)?;
     let mut label: HashMap<(u64, u32, String), (bool, Option<bool>)> = HashMap::new();
     for b in &ob {
         let ep = primitive::<UInt64Type>(b, "episode", oracle)?;
@@ -124,6 +125,7 @@ pub fn evaluate_influence(influence: &Path, oracle: &Path, agent: &str) -> Resul
         }
     }
     let (influence_manifest, ib) = read_table(influence)?;
+    influence_manifest.check_table("influence", influence)?;
     // Both must come from one transitions table, or the join matches rows by accident.
     let oracle_data = oracle_manifest.derived_from("transitions").unwrap_or("(not recorded)").to_string();
     influence_manifest.check_derived_from(influence, "transitions", &oracle_data, oracle)?;
@@ -180,7 +182,7 @@ pub fn bootstrap_mean_ci(values: &[f64], resamples: usize, seed: u64) -> Option<
     if values.is_empty() {
         return None;
     }
-    let mut rng = crate::sim::Rng::seed_from_u64(seed);
+    let mut rng = crate::rng::Rng::seed_from_u64(seed);
     let n = values.len();
     let mut means: Vec<f64> = (0..resamples.max(1))
         .map(|_| (0..n).map(|_| values[rng.below(n as u64) as usize]).sum::<f64>() / n as f64)

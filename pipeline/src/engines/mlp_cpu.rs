@@ -12,7 +12,7 @@
 //!   (once per state), bias and ReLU into one pass, and bias + ReLU into one pass after each
 //!   GEMM;
 //! - in [`Precision::Bf16`], feeds the hidden layers' GEMMs bf16 inputs with f32 accumulation
-//!   and f32 outputs (AMX on this CPU); in [`Precision::Bf16x3`], splits each f32 activation
+//!   and f32 outputs (AMX where the CPU has it); in [`Precision::Bf16x3`], splits each f32 activation
 //!   and weight into a bf16 high part and a bf16 remainder and computes
 //!   `A W = A_hi W_hi + A_lo W_hi + A_hi W_lo` as one GEMM over a three times longer inner
 //!   dimension, which keeps about 16 mantissa bits. The first layer, the heads, the residual
@@ -403,7 +403,7 @@ mod tests {
 
     fn random_model() -> WorldModel {
         let (o, a) = (9, 3);
-        let mut rng = crate::sim::Rng::seed_from_u64(7);
+        let mut rng = crate::rng::Rng::seed_from_u64(7);
         let mean: Vec<f32> = (0..o + a).map(|_| rng.uniform(-0.5, 0.5) as f32).collect();
         let std: Vec<f32> = (0..o + a).map(|_| rng.uniform(0.5, 2.0) as f32).collect();
         // A target standardization of the mean head too, so the test sees it folded in.
@@ -424,7 +424,7 @@ mod tests {
     fn f32_forward_matches_libtorch() {
         let m = random_model();
         let (b, k) = (37, 5); // 37 states: more than two tiles, the last one partial
-        let mut rng = crate::sim::Rng::seed_from_u64(8);
+        let mut rng = crate::rng::Rng::seed_from_u64(8);
         let obs: Vec<f32> = (0..b * 9).map(|_| rng.uniform(-1.0, 1.0) as f32).collect();
         let act: Vec<f32> = (0..b * k * 3).map(|_| rng.uniform(-1.0, 1.0) as f32).collect();
         let (mu_ref, v_ref) = tch::no_grad(|| {

@@ -5,7 +5,7 @@
 use super::cai;
 use super::mlp_cpu::CpuMlp;
 use super::world_model::{self as model, ModelCard, WorldModel};
-use crate::sim::Rng;
+use crate::rng::Rng;
 use caiac_schemas::EnvSpec;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -22,14 +22,14 @@ use tch::{Device, Kind, Tensor};
 ///
 /// bf16 is the fastest and keeps the ranking but shifts CAI upwards, so a threshold calibrated
 /// on f32 scores does not carry over; bf16x3 keeps f32's AUC (speeds and AUCs per precision are
-/// in docs/BENCHMARKS.md). IEEE f16 is not offered: without AMX-FP16, libtorch's f16 matmul was
-/// slower than f32 on this CPU.
+/// in docs/BENCHMARKS.md). IEEE f16 is not offered: without AMX-FP16, libtorch's f16 matmul is
+/// slower than f32 (docs/BENCHMARKS.md).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
     #[default]
     F32,
-    /// Hidden layers' GEMMs on bf16 inputs and weights (AMX on this CPU), accumulating and
+    /// Hidden layers' GEMMs on bf16 inputs and weights (AMX where the CPU has it), accumulating and
     /// returning f32. bf16's 8-bit mantissa adds noise that differs between the K actions and
     /// reads as influence: the ranking survives, the scale does not.
     Bf16,

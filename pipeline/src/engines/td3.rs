@@ -562,7 +562,7 @@ mod tests {
     #[test]
     fn td3_bc_learns_to_reach_a_goal_from_random_data() {
         tch::manual_seed(0);
-        let mut rng = crate::sim::Rng::seed_from_u64(0);
+        let mut rng = crate::rng::Rng::seed_from_u64(0);
         let step = |x: f32, a: f32| (x + 0.2 * a.clamp(-1.0, 1.0)).clamp(-1.0, 1.0);
         let reward = |x: f32, g: f32| if (x - g).abs() < 0.1 { 0.0f32 } else { -1.0 };
         // Offline data: random walks; goals relabelled to a future point of the walk (HER).

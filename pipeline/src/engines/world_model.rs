@@ -16,10 +16,11 @@
 //! spec and data hashes, hyperparameters, input statistics, validation NLL per entity).
 
 use crate::data::columns::{fixed_size_list, primitive};
+use crate::data::episode_index::EpisodeIndex;
 use crate::data::table::{OutputKind, check_output};
 use crate::data::table::{TableError, read_table};
 use arrow::array::RecordBatch;
-use arrow::datatypes::{Float32Type, UInt64Type};
+use arrow::datatypes::{Float32Type, UInt32Type, UInt64Type};
 use caiac_schemas::EnvSpec;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
@@ -420,11 +421,14 @@ pub fn training_data(spec: &EnvSpec, batches: &[RecordBatch], table: &Path) -> R
     let (predicted, _) = output_layout(spec);
     let (o, a) = (spec.obs_dim, spec.action_dim);
     let mut data = TrainingData { x: Vec::new(), y: Vec::new(), episode: Vec::new(), rows: 0 };
+    // Checks the episode layout (unique episodes, t = 0, 1, ...) as the rows are read.
+    let mut index = EpisodeIndex::new();
     for b in batches {
         let (_, obs) = fixed_size_list::<Float32Type>(b, "obs", table, Some(o))?;
         let (_, act) = fixed_size_list::<Float32Type>(b, "action", table, Some(a))?;
         let (_, next) = fixed_size_list::<Float32Type>(b, "next_obs", table, Some(o))?;
         let ep = primitive::<UInt64Type>(b, "episode", table)?;
+        index.extend(ep.values(), primitive::<UInt32Type>(b, "t", table)?.values(), table)?;
         for r in 0..b.num_rows() {
             data.x.extend_from_slice(&obs.values()[r * o..(r + 1) * o]);
             data.x.extend_from_slice(&act.values()[r * a..(r + 1) * a]);
@@ -485,7 +489,7 @@ pub fn is_validation_episode(episode: u64, fraction: f64, seed: u64) -> bool {
 /// The episode's seeded uniform draw in [0, 1) that [`is_validation_episode`] compares with
 /// the fraction.
 fn validation_draw(episode: u64, seed: u64) -> f64 {
-    let h = crate::sim::episode_seed(seed ^ 0x76616c, episode);
+    let h = crate::rng::episode_seed(seed ^ 0x76616c, episode);
     (h >> 11) as f64 / (1u64 << 53) as f64
 }
 
@@ -535,6 +539,9 @@ pub fn train(
             "--steps, --batch-size, --eval-every and every --hidden width must be positive".into(),
         ));
     }
+    if cfg.batch_size > MAX_BATCH {
+        return Err(ModelError::Config(format!("--batch-size {}: at most {MAX_BATCH}", cfg.batch_size)));
+    }
     if !(cfg.lr.is_finite() && cfg.lr > 0.0) {
         return Err(ModelError::Config(format!("--lr is {}, expected a positive number", cfg.lr)));
     }
@@ -546,6 +553,7 @@ pub fn train(
     }
     let started = std::time::Instant::now();
     let (manifest, batches) = read_table(data_dir)?;
+    manifest.check_table("transitions", data_dir)?;
     manifest.check_spec(spec, data_dir)?;
     let data = training_data(spec, &batches, data_dir)?;
     drop(batches);
@@ -573,6 +581,18 @@ pub fn train(
             data_dir.display(),
             n_train,
             n_val
+        )));
+    }
+    if let Some(r) = (0..data.episode.len()).find(|&r| {
+        data.x[r * in_dim..(r + 1) * in_dim]
+            .iter()
+            .chain(&data.y[r * out_dim..(r + 1) * out_dim])
+            .any(|v| !v.is_finite())
+    }) {
+        return Err(ModelError::Config(format!(
+            "{}: episode {} holds a non-finite value (NaN or infinity) in obs, action or next_obs; fix or drop that episode and ingest again",
+            data_dir.display(),
+            data.episode[r]
         )));
     }
     // Input statistics from the training rows. Constant inputs (e.g. closed fingers in push)
@@ -647,13 +667,20 @@ pub fn train(
         let idx = Tensor::randint(n_train as i64, [cfg.batch_size as i64], (Kind::Int64, device));
         let (mu, v) = model.forward_std(&x_train.index_select(0, &idx));
         let loss = gaussian_nll_rows(&mu, &v, &y_train.index_select(0, &idx)).mean(Kind::Float);
+        let loss_value = loss.double_value(&[]);
+        if !loss_value.is_finite() {
+            return Err(diverged(step, loss_value, cfg));
+        }
         match cfg.grad_clip {
             Some(c) => opt.backward_step_clip_norm(&loss, c),
             None => opt.backward_step(&loss),
         }
-        train_nll = 0.98 * train_nll + 0.02 * loss.double_value(&[]);
+        train_nll = 0.98 * train_nll + 0.02 * loss_value;
         if step % cfg.eval_every == 0 || step == cfg.steps {
             let (val, per) = val_loss(&model);
+            if !val.is_finite() {
+                return Err(diverged(step, val, cfg));
+            }
             if val < best.0 {
                 best = (val, per, step);
                 best_weights = Some(snapshot(&model));
@@ -674,15 +701,9 @@ pub fn train(
     }
 
     // Write the model directory atomically.
-    let tmp = model_dir.with_file_name(format!(
-        ".{}.tmp",
-        model_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
-    ));
+    let staging = crate::data::output::Staging::dir(model_dir)?;
+    let tmp = staging.as_path().to_path_buf();
     let io = |path: &Path, e: std::io::Error| ModelError::Io { path: path.to_path_buf(), message: e.to_string() };
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
-    }
-    std::fs::create_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
     let weights = tmp.join(WEIGHTS);
     model.vs.save(&weights)?;
     let card = ModelCard {
@@ -712,14 +733,20 @@ pub fn train(
     let card_path = tmp.join(CARD);
     std::fs::write(&card_path, serde_json::to_string_pretty(&card).expect("card serializes") + "\n")
         .map_err(|e| io(&card_path, e))?;
-    if model_dir.exists() {
-        std::fs::remove_dir_all(model_dir).map_err(|e| io(model_dir, e))?;
-    }
-    if let Some(parent) = model_dir.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent).map_err(|e| io(parent, e))?;
-    }
-    std::fs::rename(&tmp, model_dir).map_err(|e| io(model_dir, e))?;
+    crate::data::output::move_into_place(&tmp, model_dir, OutputKind::Model)?;
+    staging.keep();
     Ok(Trained { model, card })
+}
+
+/// The largest `--batch-size`: far above any useful batch, below what exhausts memory.
+pub const MAX_BATCH: usize = 1 << 22;
+
+/// The error of a training run whose loss stopped being finite; nothing is written.
+fn diverged(step: usize, loss: f64, cfg: &TrainSettings) -> ModelError {
+    ModelError::Config(format!(
+        "training diverged at step {step} (loss {loss}); nothing was written. Lower --lr (now {}) or set --grad-clip",
+        cfg.lr
+    ))
 }
 
 /// The default `--device` of the stage configs (serde's `default` needs a function).

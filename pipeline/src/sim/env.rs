@@ -33,10 +33,10 @@
 
 use mujoco_rs::prelude::*;
 
-use super::rng::Rng;
 use super::scene::{
     CUBE_HALF, FINGER_HALF, FINGER_MAX, MAX_CUBES, N_SUBSTEPS, TABLE_Z, WORKSPACE_HALF, cube_body_name, scene_xml,
 };
+use crate::rng::Rng;
 
 /// Largest move of the grip's setpoint per environment step for a unit action component
 /// (metres); the grip follows the setpoint physically, see [`FetchEnv::step`].

@@ -6,8 +6,8 @@
 //! derives from the episode seed.
 
 use super::env::{ACTION_SCALE, AGENT_OBS_DIM, CUBE_OBS_DIM, GRIP_Z_MIN, lift_target};
-use super::rng::Rng;
 use super::scene::{CUBE_HALF, FINGER_HALF, FINGER_MAX, TABLE_Z};
+use crate::rng::Rng;
 
 /// A policy mapping (observation, desired goal) to a 4-dimensional action in `[-1, 1]`.
 pub trait Policy {

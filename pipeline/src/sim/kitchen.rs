@@ -340,7 +340,7 @@ pub fn random_episode(
     env: &mut KitchenEnv<'_>,
     tasks: &[(String, Vec<usize>)],
     steps: usize,
-    rng: &mut super::Rng,
+    rng: &mut crate::rng::Rng,
 ) -> Vec<KitchenStep> {
     run_episode(env, tasks, steps, |_| std::array::from_fn(|_| rng.uniform(-1.0, 1.0) as f32))
 }

@@ -1,10 +1,10 @@
-//! MuJoCo simulation of the Fetch-like `fetch_cubes` scene: scene generation, the
-//! goal-conditioned environment (`push`, `picklift`), scripted experts and a seeded
-//! episode runner.
+//! MuJoCo simulation: the Fetch-like `fetch_cubes` scene (scene generation, the
+//! goal-conditioned environment for `push` and `picklift`, scripted experts, a seeded episode
+//! runner), the Franka-Kitchen model stepped as FrankaKitchen-v1 (`kitchen`) with its scripted
+//! controllers (`kitchen_expert`), and the interface both give the stages (`simulator`).
 //!
 //! Typical use:
 //! ```no_run
-//! // (path is `caiac_pipeline::sim` in the scratch crate; `crate::sim` once moved)
 //! use caiac_pipeline::sim::{load_model, FetchEnv, TaskSpec, InitMode, PushExpert, run_episode};
 //! let model = load_model(2).unwrap();
 //! let mut env = FetchEnv::new(&model, TaskSpec::push()).unwrap();
@@ -19,7 +19,6 @@ pub mod expert;
 pub mod kitchen;
 pub mod kitchen_expert;
 pub mod replay;
-pub mod rng;
 pub mod rollout;
 pub mod scene;
 pub mod simulator;
@@ -33,7 +32,6 @@ pub use env::{
 };
 pub use expert::{ObsView, PickLiftExpert, Policy, PushExpert, RandomPolicy};
 pub use replay::{entity_dims, replay_error};
-pub use rng::{Rng, episode_seed, sample_indices};
 pub use rollout::{EpisodeSummary, Transition, run_episode};
 pub use scene::{SceneConfig, scene_xml};
 pub use simulator::{SceneError, SimModel, Simulator};

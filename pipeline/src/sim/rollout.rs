@@ -2,7 +2,7 @@
 
 use super::env::{FetchEnv, InitMode, SimState};
 use super::expert::Policy;
-use super::rng::Rng;
+use crate::rng::Rng;
 
 /// Summary of one episode.
 #[derive(Debug, Clone, PartialEq)]

@@ -3,6 +3,7 @@
 use super::env::{GRIP_Z_MIN, LINE_X_OPTIONS, SUCCESS_THRESHOLD, lane_y, lift_target};
 use super::scene::{CUBE_HALF, TABLE_Z, WORKSPACE_HALF};
 use super::*;
+use crate::rng::Rng;
 
 fn env_for(model: &mujoco_rs::prelude::MjModel, task: TaskSpec) -> FetchEnv<'_> {
     FetchEnv::new(model, task).expect("env")

@@ -65,9 +65,16 @@ pub fn calibrate(
     precision: Precision,
     device: Device,
 ) -> Result<Calibration, CalibrateError> {
+    if !(2..=crate::engines::cai::MAX_ACTIONS).contains(&actions) {
+        return Err(CalibrateError::Config(format!(
+            "--actions {actions}: expected 2 to {} (CAI compares the predictions of K sampled actions)",
+            crate::engines::cai::MAX_ACTIONS
+        )));
+    }
     let (wm, card) = model::load(model_dir, device)?;
     // Oracle labels per (episode, t) and entity.
     let (oracle_manifest, ob) = read_table(oracle)?;
+    oracle_manifest.check_table("oracle", oracle)?;
     let mut labels: HashMap<(u64, u32), Vec<(String, bool)>> = HashMap::new();
     for b in &ob {
         let ep = column::<UInt64Array>(b, "episode", oracle)?;
@@ -93,6 +100,7 @@ pub fn calibrate(
     let window = |t: u32| t.saturating_sub(back as u32)..=t.saturating_add(fwd as u32);
     let wanted: HashSet<(u64, u32)> = labels.keys().flat_map(|&(e, t)| window(t).map(move |u| (e, u))).collect();
     let manifest = Manifest::load_verified(data)?;
+    manifest.check_table("transitions", data)?;
     oracle_manifest.check_derived_from(oracle, "transitions", &manifest.content_hash(), data)?;
     let (mut keys, mut obs) = (Vec::new(), Vec::new());
     for path in manifest.file_paths(data) {

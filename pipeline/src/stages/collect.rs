@@ -28,9 +28,10 @@ use crate::data::partition::{parse_partition, partition_range};
 use crate::data::table::{
     Manifest, OutputKind, TableError, TableOptions, TableWriter, check_output, io_err, read_file, sibling,
 };
+use crate::rng::Rng;
 use crate::sim::kitchen::{self, KitchenEnv};
 use crate::sim::kitchen_expert::{KitchenExpert, KitchenTask};
-use crate::sim::{self, FetchEnv, InitMode, PickLiftExpert, Policy, PushExpert, RandomPolicy, Rng, SimModel, TaskKind};
+use crate::sim::{self, FetchEnv, InitMode, PickLiftExpert, Policy, PushExpert, RandomPolicy, SimModel, TaskKind};
 use arrow::array::RecordBatch;
 use caiac_schemas::{EnvSpec, TransitionsLayout};
 use rayon::prelude::*;

@@ -9,7 +9,8 @@
 
 use crate::data::table::{OutputKind, TableError, TableOptions, TableWriter, check_output};
 use crate::engines::td3::{self, LoadedPolicy};
-use crate::sim::{self, FetchEnv, InitMode, Policy, Rng, run_episode};
+use crate::rng::Rng;
+use crate::sim::{self, FetchEnv, InitMode, Policy, run_episode};
 use arrow::array::{ArrayRef, BooleanArray, Float32Array, RecordBatch, StringArray, UInt64Array};
 use arrow::datatypes::{DataType, Field, Schema};
 use caiac_schemas::EnvSpec;

@@ -27,9 +27,7 @@
 //! episode; `--max-windows` bounds the counterfactual episodes) and moved into place whole.
 
 use crate::data::columns::{column, fixed_size_list, primitive};
-use crate::data::table::{
-    Manifest, OutputKind, TableError, check_output, io_err, move_into_place, read_table, sibling,
-};
+use crate::data::table::{Manifest, OutputKind, TableError, check_output, io_err, move_into_place, read_table};
 use arrow::array::{AsArray, BooleanArray, RecordBatch};
 use arrow::datatypes::{Float32Type, UInt32Type, UInt64Type};
 use caiac_schemas::EnvSpec;
@@ -131,6 +129,27 @@ struct EpisodeRows<'a> {
     kind: &'static str,
 }
 
+/// Checks a Minari dataset id: `[NAMESPACE/]NAME-vVERSION`, each part of letters, digits and
+/// `_ - . :`, as `minari.load_dataset` accepts it.
+fn check_dataset_id(id: &str) -> Result<(), String> {
+    let (name, version) = id.rsplit_once("-v").ok_or("expected NAMESPACE/NAME-vVERSION, e.g. caiac/push2-demo-v0")?;
+    if version.is_empty() || !version.bytes().all(|b| b.is_ascii_digit()) {
+        return Err(format!("the version after `-v` must be a number, not `{version}`"));
+    }
+    for part in name.split('/') {
+        let valid = !part.is_empty()
+            && part != "."
+            && part != ".."
+            && part.bytes().all(|b| b.is_ascii_alphanumeric() || b"_-.:".contains(&b));
+        if !valid {
+            return Err(format!(
+                "`{part}` is not a valid part of a dataset id (letters, digits and _ - . : only, no empty or dot parts)"
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// Runs the export of `config.dir`'s tables into `config.out`.
 pub fn run(spec: &EnvSpec, config: &ExportConfig) -> Result<ExportSummary, ExportError> {
     let source = match config.layout {
@@ -144,6 +163,11 @@ pub fn run(spec: &EnvSpec, config: &ExportConfig) -> Result<ExportSummary, Expor
             &config.dir,
             format!("env spec `{}`: {why}; export with --layout canonical", spec.name),
         ));
+    }
+    if let Some(id) = &config.dataset_id
+        && let Err(why) = check_dataset_id(id)
+    {
+        return Err(input_error(&config.dir, format!("--dataset-id `{id}`: {why}")));
     }
     // Replaces only an earlier export (or an empty directory), never inside the job directory.
     check_output(&config.out, OutputKind::MinariExport, &[&config.dir])?;
@@ -164,8 +188,13 @@ pub fn run(spec: &EnvSpec, config: &ExportConfig) -> Result<ExportSummary, Expor
             ));
         }
         let (manifest, batches) = read_table(dir)?;
+        manifest.check_table(if *kind == "real" { "transitions" } else { "counterfactuals" }, dir)?;
         manifest.check_spec(spec, dir)?;
         loaded.push((*kind, dir.clone(), manifest, batches));
+    }
+    // Counterfactuals of another dataset would be exported as if they were this one's.
+    if let [(_, real_dir, real, _), (_, cf_dir, cf, _)] = loaded.as_slice() {
+        cf.check_derived_from(cf_dir, "transitions", &real.content_hash(), real_dir)?;
     }
 
     // Episodes: consecutive rows of one episode (real) or one window (counterfactual).
@@ -258,10 +287,8 @@ pub fn run(spec: &EnvSpec, config: &ExportConfig) -> Result<ExportSummary, Expor
     });
 
     // Written beside the output and moved into place whole.
-    let tmp = sibling(&config.out, "tmp");
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(io_err(&tmp))?;
-    }
+    let staging = crate::data::output::Staging::dir(&config.out)?;
+    let tmp = staging.as_path().to_path_buf();
     let data = tmp.join("data");
     std::fs::create_dir_all(&data).map_err(io_err(&data))?;
     let h5 = data.join("main_data.hdf5");
@@ -269,7 +296,8 @@ pub fn run(spec: &EnvSpec, config: &ExportConfig) -> Result<ExportSummary, Expor
     let meta = data.join("metadata.json");
     let text = serde_json::to_string_pretty(&metadata).expect("metadata serializes");
     std::fs::write(&meta, text).map_err(io_err(&meta))?;
-    move_into_place(&tmp, &config.out)?;
+    move_into_place(&tmp, &config.out, OutputKind::MinariExport)?;
+    staging.keep();
     Ok(ExportSummary {
         dataset_id,
         real_episodes: real,

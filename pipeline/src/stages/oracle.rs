@@ -23,7 +23,9 @@
 use crate::data::columns::{fixed_size_list, primitive};
 use crate::data::table::{Manifest, TableError, TableOptions, TableWriter, io_err, pq_err};
 use crate::data::table::{OutputKind, check_output};
-use crate::sim::{Rng, SimModel, SimState, Simulator, sample_indices};
+use crate::engines::cai::MAX_ACTIONS;
+use crate::rng::{Rng, sample_indices};
+use crate::sim::{SimModel, SimState, Simulator};
 use arrow::array::{ArrayRef, AsArray, BooleanArray, Float32Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
 use arrow::datatypes::{DataType, Field, Float64Type, Int32Type, Schema, UInt32Type, UInt64Type};
 use caiac_schemas::EnvSpec;
@@ -107,6 +109,7 @@ pub fn oracle_schema(spec: &EnvSpec, source: &str, data_hash: &str) -> Arc<Schem
 
 fn read_samples(cfg: &OracleConfig, spec: &EnvSpec) -> Result<(Manifest, Vec<Sample>), OracleError> {
     let manifest = Manifest::load_verified(&cfg.data)?;
+    manifest.check_table("transitions", &cfg.data)?;
     let total = manifest.rows as usize;
     let mut rng = Rng::seed_from_u64(cfg.seed);
     let wanted = sample_indices(total, cfg.sample, &mut rng);
@@ -204,8 +207,11 @@ pub fn agent_distances(spec: &EnvSpec, obs: &[f32]) -> Vec<f32> {
 /// Runs the oracle and writes its table at `cfg.out`.
 pub fn run(spec: &EnvSpec, cfg: &OracleConfig) -> Result<Manifest, OracleError> {
     check_output(&cfg.out, OutputKind::Table("oracle"), &[&cfg.data])?;
-    if cfg.actions < 2 {
-        return Err(OracleError::Config("--actions must be at least 2 to measure a spread".into()));
+    if !(2..=MAX_ACTIONS).contains(&cfg.actions) {
+        return Err(OracleError::Config(format!(
+            "--actions {}: expected 2 to {MAX_ACTIONS} actions per state to measure a spread",
+            cfg.actions
+        )));
     }
     if cfg.sample == 0 {
         return Err(OracleError::Config("--sample must be at least 1".into()));

@@ -19,10 +19,11 @@
 //! which this project does not ship; SVG text needs neither.
 
 use crate::data::influence::{Theta, ThetaSource};
+use crate::data::output::{OutputKind, REPORT_SUMMARY, Staging, check_output, move_into_place};
 use crate::data::table::{Manifest, TableError, read_file};
 use crate::engines::metrics::{evaluate_influence, roc_curve};
-use crate::sim::Rng;
-use crate::sim::sample_indices;
+use crate::rng::Rng;
+use crate::rng::sample_indices;
 use arrow::array::AsArray;
 use arrow::datatypes::{Float32Type, Float64Type, Int32Type, UInt64Type};
 use caiac_schemas::EnvSpec;
@@ -160,11 +161,9 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
         Manifest::load_verified(&table)?.check_spec(spec, &table)?;
     }
     let out = dir.join("report");
-    let tmp = dir.join(".report.tmp");
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(other)?;
-    }
-    std::fs::create_dir_all(&tmp).map_err(other)?;
+    check_output(&out, OutputKind::Report, &[])?;
+    let staging = Staging::dir(&out)?;
+    let tmp = staging.as_path().to_path_buf();
     let mut summary = json!({ "job": cfg.job_name, "env": spec.name });
     let mut md = format!(
         "# CAIAC report: {}\n\nEnv spec `{}`. Every figure is also in `summary.json`.\n\n",
@@ -371,13 +370,19 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
         }
     }
 
-    std::fs::write(tmp.join("summary.json"), serde_json::to_string_pretty(&summary).expect("serializes") + "\n")
-        .map_err(other)?;
     std::fs::write(tmp.join("index.md"), md).map_err(other)?;
-    if out.exists() {
-        std::fs::remove_dir_all(&out).map_err(other)?;
-    }
-    std::fs::rename(&tmp, &out).map_err(other)?;
+    // The summary lists the report's files: they are what a rerun may replace.
+    let mut files: Vec<String> = std::fs::read_dir(&tmp)
+        .map_err(other)?
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
+    files.sort();
+    summary["files"] = json!(files);
+    std::fs::write(tmp.join(REPORT_SUMMARY), serde_json::to_string_pretty(&summary).expect("serializes") + "\n")
+        .map_err(other)?;
+    move_into_place(&tmp, &out, OutputKind::Report)?;
+    staging.keep();
     Ok(summary)
 }
 

@@ -21,15 +21,17 @@
 //! (with the fingerprints, so the finished table needs no sidecars) and moves the table into
 //! place, replacing the previous one whole.
 
+use crate::data::columns::{finite_f32_list, primitive};
+use crate::data::episode_index::EpisodeIndex;
 use crate::data::influence::{Theta, Threshold, influence_batch, influence_schema};
 use crate::data::partition::{parse_partition, partition_range};
 use crate::data::table::{MANIFEST, Manifest, ManifestFile, TableError, io_err, pq_err, sha256_file};
 use crate::data::table::{OutputKind, check_output, move_into_place, sibling};
-use crate::engines::cai;
+use crate::engines::cai::{self, MAX_ACTIONS};
 use crate::engines::scoring::{Precision, ScoringNet, score_many};
 use crate::engines::world_model::{self as model, ModelCard, ModelError};
 use arrow::array::{AsArray, RecordBatch};
-use arrow::datatypes::{Float32Type, Schema, UInt32Type, UInt64Type};
+use arrow::datatypes::{Schema, UInt32Type, UInt64Type};
 use caiac_schemas::EnvSpec;
 use parquet::arrow::ArrowWriter;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
@@ -188,23 +190,19 @@ fn score_file(
     let mask = parquet::arrow::ProjectionMask::roots(builder.parquet_schema(), roots);
     let reader = builder.with_projection(mask).build().map_err(pq_err(path))?;
     let (mut keys, mut obs): (Vec<(u64, u32)>, Vec<f32>) = (Vec::new(), Vec::new());
+    // Checks the episode layout (unique episodes, t = 0, 1, ...) as the rows are read.
+    let mut index = EpisodeIndex::new();
     for batch in reader {
         let batch = batch.map_err(|e| TableError::Invalid { path: path.to_path_buf(), message: e.to_string() })?;
-        let ep = batch.column(0).as_primitive::<UInt64Type>();
-        let t = batch.column(1).as_primitive::<UInt32Type>();
-        let o = batch.column(2).as_fixed_size_list();
-        if o.value_length() as usize != spec.obs_dim {
-            return Err(ScoreError::Config(format!(
-                "{}: column `obs` has {} dims, the model expects {}",
-                path.display(),
-                o.value_length(),
-                spec.obs_dim
-            )));
-        }
+        // Typed access: a column of another Arrow type is refused by name, not a panic.
+        let ep = primitive::<UInt64Type>(&batch, "episode", path)?;
+        let t = primitive::<UInt32Type>(&batch, "t", path)?;
+        let (_, o) = finite_f32_list(&batch, "obs", path, Some(spec.obs_dim))?;
+        index.extend(ep.values(), t.values(), path)?;
         for r in 0..batch.num_rows() {
             keys.push((ep.value(r), t.value(r)));
         }
-        obs.extend_from_slice(o.values().as_primitive::<Float32Type>().values());
+        obs.extend_from_slice(o.values());
     }
     // CAI per state, in batches.
     let n_ent = card.entities.len();
@@ -280,8 +278,11 @@ fn read_sidecar(path: &Path) -> Option<ShardSidecar> {
 /// Runs scoring (all partitions, or one with `cfg.partition`).
 pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, ScoreSummary), ScoreError> {
     check_output(&cfg.out, OutputKind::Table("influence"), &[&cfg.model_dir, &cfg.data])?;
-    if cfg.actions < 2 || cfg.batch_states == 0 {
-        return Err(ScoreError::Config("--actions must be at least 2 and the batch size positive".into()));
+    if !(2..=MAX_ACTIONS).contains(&cfg.actions) || cfg.batch_states == 0 || cfg.batch_states > 1 << 20 {
+        return Err(ScoreError::Config(format!(
+            "--actions must be 2 to {MAX_ACTIONS} (now {}) and the batch size 1 to 1048576 states (now {})",
+            cfg.actions, cfg.batch_states
+        )));
     }
     if cfg.precision == Precision::Bf16x3 && cfg.device != Device::Cpu {
         return Err(ScoreError::Config(
@@ -300,6 +301,7 @@ pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, Score
         )));
     }
     let input = Manifest::load_verified(&cfg.data)?;
+    input.check_table("transitions", &cfg.data)?;
     input.check_spec(spec, &cfg.data)?;
     let model_hash = card.hash();
     let (part_i, part_n) = cfg.partition.unwrap_or((0, 1));
@@ -427,11 +429,13 @@ pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, Score
             episodes: files.iter().map(|f| f.episodes).sum(),
             files,
             stats,
-        };
+            checksum: None,
+        }
+        .sealed();
         let path = staging.join(MANIFEST);
         let text = serde_json::to_string_pretty(&m).map_err(|e| ScoreError::Internal(e.to_string()))? + "\n";
         std::fs::write(&path, text).map_err(io_err(&path))?;
-        move_into_place(&staging, &cfg.out)?;
+        move_into_place(&staging, &cfg.out, OutputKind::Table("influence"))?;
         Some(m)
     } else {
         None
@@ -455,7 +459,7 @@ mod tests {
     use super::*;
     use crate::engines::scoring::{score_many_timed, score_states, state_actions};
     use crate::engines::world_model::WorldModel;
-    use crate::sim::Rng;
+    use crate::rng::Rng;
     use tch::Tensor;
 
     /// A two-entity toy env: entity `agent` (obs 0) and `object` (obs 1), one action.

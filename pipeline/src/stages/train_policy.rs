@@ -34,13 +34,15 @@
 //! `--snapshot-every N` it also holds the actor every `N` steps as policy directories of their
 //! own (`snapshots/step-NNNNNNN`), for success against training steps.
 
-use crate::data::columns::{column, dictionary_names, fixed_size_list, primitive};
-use crate::data::table::{Manifest, OutputKind, TableError, check_output, move_into_place, read_file, sibling};
+use crate::data::columns::{column, dictionary_names, finite_f32_list, fixed_size_list, primitive};
+use crate::data::episode_index::EpisodeIndex;
+use crate::data::output::Staging;
+use crate::data::table::{Manifest, OutputKind, TableError, check_output, move_into_place, read_file};
 use crate::engines::td3::{Batch, Normalizer, Td3, Td3Settings};
 pub use crate::engines::td3::{
     CARD, CfGoals, CurvePoint, PolicyCard, SNAPSHOTS, Variant, WEIGHTS, load_card, snapshot_path,
 };
-use crate::sim::Rng;
+use crate::rng::Rng;
 use arrow::array::{Array, AsArray, BooleanArray, ListArray};
 use arrow::datatypes::{Float32Type, UInt32Type, UInt64Type};
 use caiac_schemas::EnvSpec;
@@ -155,8 +157,8 @@ struct Real {
     next_ag: Vec<f32>,
     desired: Vec<f32>,
     episode_end: Vec<u32>,
-    /// First row of each episode.
-    first_row: HashMap<u64, usize>,
+    /// Each episode's rows.
+    index: EpisodeIndex,
     rows: usize,
 }
 
@@ -234,7 +236,7 @@ fn read_real(dir: &Path, manifest: &Manifest, spec: &EnvSpec) -> Result<Real, Po
         next_ag: vec![],
         desired: vec![],
         episode_end: vec![],
-        first_row: HashMap::new(),
+        index: EpisodeIndex::new(),
         rows: 0,
     };
     let cols = ["episode", "t", "obs", "action", "next_obs", "next_achieved_goal", "desired_goal"];
@@ -243,29 +245,13 @@ fn read_real(dir: &Path, manifest: &Manifest, spec: &EnvSpec) -> Result<Real, Po
         let b = read_file(&path, Some(&cols))?;
         let ep = primitive::<UInt64Type>(&b, "episode", &path)?;
         let t = primitive::<UInt32Type>(&b, "t", &path)?;
-        r.obs.extend_from_slice(fixed_size_list::<Float32Type>(&b, "obs", &path, Some(od))?.1.values());
-        r.next_obs.extend_from_slice(fixed_size_list::<Float32Type>(&b, "next_obs", &path, Some(od))?.1.values());
-        r.action.extend_from_slice(fixed_size_list::<Float32Type>(&b, "action", &path, Some(ad))?.1.values());
-        r.next_ag
-            .extend_from_slice(fixed_size_list::<Float32Type>(&b, "next_achieved_goal", &path, Some(gd))?.1.values());
-        r.desired.extend_from_slice(fixed_size_list::<Float32Type>(&b, "desired_goal", &path, Some(gd))?.1.values());
+        r.obs.extend_from_slice(finite_f32_list(&b, "obs", &path, Some(od))?.1.values());
+        r.next_obs.extend_from_slice(finite_f32_list(&b, "next_obs", &path, Some(od))?.1.values());
+        r.action.extend_from_slice(finite_f32_list(&b, "action", &path, Some(ad))?.1.values());
+        r.next_ag.extend_from_slice(finite_f32_list(&b, "next_achieved_goal", &path, Some(gd))?.1.values());
+        r.desired.extend_from_slice(finite_f32_list(&b, "desired_goal", &path, Some(gd))?.1.values());
         ids.extend_from_slice(ep.values());
-        for i in 0..b.num_rows() {
-            let row = r.rows + i;
-            let first = *r.first_row.entry(ep.value(i)).or_insert(row);
-            if row - first != t.value(i) as usize {
-                return Err(TableError::Invalid {
-                    path: path.clone(),
-                    message: format!(
-                        "episode {} step {} is row {} of its episode; a transitions table holds each episode's steps 0, 1, ... in order",
-                        ep.value(i),
-                        t.value(i),
-                        row - first
-                    ),
-                }
-                .into());
-            }
-        }
+        r.index.extend(ep.values(), t.values(), &path)?;
         r.rows += b.num_rows();
     }
     // Each row's episode end (exclusive): scan backwards over the episode ids.
@@ -309,11 +295,13 @@ fn read_counterfactuals(
         c.action.extend_from_slice(fixed_size_list::<Float32Type>(&b, "action", &path, Some(ad))?.1.values());
         let swapped = column::<ListArray>(&b, "swapped_entities", &path)?;
         for i in 0..b.num_rows() {
-            let base = real.first_row.get(&ep.value(i)).map(|f| f + t.value(i) as usize).ok_or_else(|| {
-                TableError::Invalid {
-                    path: path.clone(),
-                    message: format!("names base episode {} which the transitions table does not hold", ep.value(i)),
-                }
+            let base = real.index.row(ep.value(i), t.value(i)).ok_or_else(|| TableError::Invalid {
+                path: path.clone(),
+                message: format!(
+                    "names step {} of base episode {}, which the transitions table does not hold",
+                    t.value(i),
+                    ep.value(i)
+                ),
             })?;
             c.base_row.push(base as u32);
             let names = swapped.value(i);
@@ -351,15 +339,12 @@ fn read_controlled(dir: &Path, manifest: &Manifest, real: &Real, objects: &Objec
         let entity = dictionary_names(&b, "entity", &path)?;
         let flag = column::<BooleanArray>(&b, "controlled", &path)?;
         for (i, name) in entity.iter().enumerate() {
-            let (Some(first), Some(e)) =
-                (real.first_row.get(&ep.value(i)), objects.names.iter().position(|x| x == name))
+            let (Some(row), Some(e)) =
+                (real.index.row(ep.value(i), t.value(i)), objects.names.iter().position(|x| x == name))
             else {
                 continue;
             };
-            let row = first + t.value(i) as usize;
-            if row < real.rows {
-                controlled[row * n + e] = flag.value(i);
-            }
+            controlled[row * n + e] = flag.value(i);
         }
     }
     Ok(controlled)
@@ -512,7 +497,7 @@ impl Sampler<'_> {
                     let base = rng.below(real.rows as u64) as usize;
                     let (mut goal, _) = self.cf_goal(base, rng);
                     let (mut obs, mut next) = (o(&real.obs, base), o(&real.next_obs, base));
-                    for e in crate::sim::sample_indices(n_obj, k.min(n_obj), rng) {
+                    for e in crate::rng::sample_indices(n_obj, k.min(n_obj), rng) {
                         let donor = rng.below(real.rows as u64) as usize;
                         let range = self.objects.obs[e].clone();
                         obs[range.clone()].copy_from_slice(&real.obs[donor * od..][range.clone()]);
@@ -668,12 +653,9 @@ pub fn run(spec: &EnvSpec, cfg: &TrainPolicyConfig) -> Result<TrainPolicySummary
     );
     // The policy directory is written beside its final place (snapshots as training goes),
     // then moved there whole.
-    let tmp = sibling(&cfg.out, "tmp");
+    let staging = Staging::dir(&cfg.out)?;
+    let tmp = staging.as_path().to_path_buf();
     let io = |path: &Path, e: std::io::Error| PolicyError::Io { path: path.to_path_buf(), message: e.to_string() };
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
-    }
-    std::fs::create_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
     let card_at = |steps: usize, curve: &[CurvePoint], loop_seconds: f64| PolicyCard {
         env: spec.name.clone(),
         env_hash: spec.content_hash(),
@@ -711,6 +693,12 @@ pub fn run(spec: &EnvSpec, cfg: &TrainPolicyConfig) -> Result<TrainPolicySummary
             reward: tensor(&rows.reward, 1),
         };
         let losses = agent.update(&batch);
+        if !(losses.critic.is_finite() && losses.actor.is_finite()) {
+            return Err(PolicyError::Config(format!(
+                "training diverged at step {step} (critic loss {}, actor loss {}); nothing was written. Lower --bc-alpha or the learning rates",
+                losses.critic, losses.actor
+            )));
+        }
         critic_sum += losses.critic;
         actor_sum += losses.actor;
         since += 1;
@@ -736,7 +724,8 @@ pub fn run(spec: &EnvSpec, cfg: &TrainPolicyConfig) -> Result<TrainPolicySummary
     if let Some(parent) = cfg.out.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent).map_err(|e| io(parent, e))?;
     }
-    move_into_place(&tmp, &cfg.out)?;
+    move_into_place(&tmp, &cfg.out, OutputKind::Policy)?;
+    staging.keep();
     let last = curve.last().cloned().unwrap_or(CurvePoint { step: 0, critic_loss: 0.0, actor_loss: 0.0 });
     Ok(TrainPolicySummary {
         out: cfg.out.clone(),
@@ -780,7 +769,8 @@ mod tests {
             next_ag,
             desired: vec![9.0; len * gd],
             episode_end: vec![len as u32; len],
-            first_row: HashMap::from([(0, 0)]),
+            index: EpisodeIndex::from_rows(&vec![0; len], &(0..len as u32).collect::<Vec<_>>(), Path::new("test"))
+                .unwrap(),
             rows: len,
         }
     }

@@ -20,8 +20,9 @@ use crate::data::table::{Manifest, TableError, TableOptions, TableWriter, io_err
 use crate::data::table::{OutputKind, check_output, sibling};
 use crate::data::validation::METHODS;
 use crate::engines::metrics::quantile;
-use crate::sim::sample_indices;
-use crate::sim::{self, Rng, SimModel, SimState};
+use crate::rng::Rng;
+use crate::rng::sample_indices;
+use crate::sim::{self, SimModel, SimState};
 use arrow::array::{
     Array, ArrayRef, AsArray, DictionaryArray, FixedSizeListArray, Float64Array, Int32Array, ListArray, RecordBatch,
     StringArray, UInt32Array, UInt64Array,
@@ -89,6 +90,24 @@ impl Default for ValidateConfig {
 }
 
 impl ValidateConfig {
+    /// Checks every numeric setting's domain (the CLI and job files alike): a NaN or negative
+    /// ridge or noise would give NaN log-likelihoods that compare as "not above" anything.
+    pub fn check(&self) -> Result<(), String> {
+        if self.sample == 0 || self.rollouts < 2 {
+            return Err("--sample must be positive and --rollouts at least 2".into());
+        }
+        if !(self.ridge.is_finite() && self.ridge > 0.0) {
+            return Err(format!("--ridge {}: expected a finite number above 0 (default 1e-6)", self.ridge));
+        }
+        if !(self.action_noise.is_finite() && self.action_noise >= 0.0) {
+            return Err(format!(
+                "--action-noise {}: expected a finite number of at least 0 (default 0.05)",
+                self.action_noise
+            ));
+        }
+        Ok(())
+    }
+
     /// The config with the tables of job directory `dir`.
     pub fn in_dir(mut self, dir: &Path) -> Self {
         self.data = dir.join("transitions");
@@ -240,12 +259,11 @@ fn fetch_rows(
 pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, ValidateError> {
     check_output(&cfg.out, OutputKind::Table("validation"), &[&cfg.data, &cfg.counterfactuals])?;
     let started = std::time::Instant::now();
-    if cfg.sample == 0 || cfg.rollouts < 2 {
-        return Err(ValidateError::Config("--sample must be positive and --rollouts at least 2".into()));
-    }
+    cfg.check().map_err(ValidateError::Config)?;
     // The spec's scene, loaded and checked against the spec before anything is read.
     let scene = SimModel::for_spec(spec).map_err(|e| ValidateError::Config(e.to_string()))?;
     let cf_manifest = Manifest::load_verified(&cfg.counterfactuals)?;
+    cf_manifest.check_table("counterfactuals", &cfg.counterfactuals)?;
     let k: u32 = cf_manifest.metadata.get("caiac.augment.window").and_then(|v| v.parse().ok()).ok_or_else(|| {
         ValidateError::Config(format!(
             "{}: no `caiac.augment.window` metadata; expected a counterfactuals table from caiac augment",
@@ -260,6 +278,7 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
         )));
     }
     let data = Manifest::load_verified(&cfg.data)?;
+    data.check_table("transitions", &cfg.data)?;
     cf_manifest.check_derived_from(&cfg.counterfactuals, "transitions", &data.content_hash(), &cfg.data)?;
     let objects: Vec<&caiac_schemas::env::Entity> = spec.objects().collect();
     let dims: Vec<usize> = spec.entities.iter().flat_map(|e| e.predicted_indices()).collect();

@@ -27,10 +27,10 @@
 //! sequential per window.
 
 use crate::data::columns::{fixed_size_list, primitive};
+use crate::data::episode_index::EpisodeIndex;
 use crate::data::table::{Manifest, TableError, read_file};
 use arrow::datatypes::{Float32Type, UInt32Type, UInt64Type};
 use caiac_schemas::EnvSpec;
-use std::collections::HashMap;
 use std::path::Path;
 
 /// What a collision is for one spec: the objects' position dims and the minimum distance.
@@ -94,7 +94,7 @@ impl Geometry {
 
 /// Every row's object positions in `obs` and `next_obs`, by (episode, t).
 pub struct Positions {
-    first_row: HashMap<u64, usize>,
+    index: EpisodeIndex,
     n_obj: usize,
     obs: Vec<[f32; 3]>,
     next: Vec<[f32; 3]>,
@@ -109,26 +109,15 @@ impl Positions {
     pub fn load(dir: &Path, manifest: &Manifest, geometry: &Geometry, obs_dim: usize) -> Result<Positions, TableError> {
         let n_obj = geometry.position.len();
         let mut p =
-            Positions { first_row: HashMap::new(), n_obj, obs: vec![], next: vec![], grip: vec![], grip_next: vec![] };
-        let mut rows = 0usize;
+            Positions { index: EpisodeIndex::new(), n_obj, obs: vec![], next: vec![], grip: vec![], grip_next: vec![] };
         for path in manifest.file_paths(dir) {
             let b = read_file(&path, Some(&["episode", "t", "obs", "next_obs"]))?;
             let ep = primitive::<UInt64Type>(&b, "episode", &path)?;
             let t = primitive::<UInt32Type>(&b, "t", &path)?;
             let obs = fixed_size_list::<Float32Type>(&b, "obs", &path, Some(obs_dim))?.1.values();
             let next = fixed_size_list::<Float32Type>(&b, "next_obs", &path, Some(obs_dim))?.1.values();
+            p.index.extend(ep.values(), t.values(), &path)?;
             for i in 0..b.num_rows() {
-                let first = *p.first_row.entry(ep.value(i)).or_insert(rows + i);
-                if rows + i - first != t.value(i) as usize {
-                    return Err(TableError::Invalid {
-                        path: path.clone(),
-                        message: format!(
-                            "episode {} step {} is not at its expected row; episodes must be contiguous with t = 0, 1, ...",
-                            ep.value(i),
-                            t.value(i)
-                        ),
-                    });
-                }
                 for pos in &geometry.position {
                     p.obs.push(pos.map(|d| obs[i * obs_dim + d]));
                     p.next.push(pos.map(|d| next[i * obs_dim + d]));
@@ -138,7 +127,6 @@ impl Positions {
                     p.grip_next.push(f.obs.map(|d| next[i * obs_dim + d]));
                 }
             }
-            rows += b.num_rows();
         }
         Ok(p)
     }
@@ -146,21 +134,19 @@ impl Positions {
     /// Object `obj`'s position in state `j` of the window starting at (episode, t) of length
     /// `k`: `obs` of step `t + j` for `j < k`, `next_obs` of step `t + k - 1` for `j = k`.
     fn at(&self, episode: u64, t: u32, k: u32, j: u32, obj: usize) -> Option<[f32; 3]> {
-        let first = *self.first_row.get(&episode)?;
         if j < k {
-            self.obs.get((first + (t + j) as usize) * self.n_obj + obj).copied()
+            self.obs.get(self.index.row(episode, t + j)? * self.n_obj + obj).copied()
         } else {
-            self.next.get((first + (t + k - 1) as usize) * self.n_obj + obj).copied()
+            self.next.get(self.index.row(episode, t + k - 1)? * self.n_obj + obj).copied()
         }
     }
 
     /// The grip and fingers in state `j` of the window (as [`Positions::at`]).
     fn grip_at(&self, episode: u64, t: u32, k: u32, j: u32) -> Option<[f32; 5]> {
-        let first = *self.first_row.get(&episode)?;
         if j < k {
-            self.grip.get(first + (t + j) as usize).copied()
+            self.grip.get(self.index.row(episode, t + j)?).copied()
         } else {
-            self.grip_next.get(first + (t + k - 1) as usize).copied()
+            self.grip_next.get(self.index.row(episode, t + k - 1)?).copied()
         }
     }
 }
@@ -235,16 +221,18 @@ mod tests {
 
     /// Two objects, one episode per case: positions given per row (obs and next_obs equal).
     fn positions(rows: &[(u64, [[f32; 3]; 2])]) -> Positions {
+        let episodes: Vec<u64> = rows.iter().map(|r| r.0).collect();
+        let ts: Vec<u32> =
+            episodes.iter().enumerate().map(|(r, e)| episodes[..r].iter().filter(|x| *x == e).count() as u32).collect();
         let mut p = Positions {
-            first_row: HashMap::new(),
+            index: EpisodeIndex::from_rows(&episodes, &ts, Path::new("test")).unwrap(),
             n_obj: 2,
             obs: vec![],
             next: vec![],
             grip: vec![],
             grip_next: vec![],
         };
-        for (r, (ep, pos)) in rows.iter().enumerate() {
-            p.first_row.entry(*ep).or_insert(r);
+        for (_, pos) in rows {
             p.obs.extend_from_slice(pos);
             p.next.extend_from_slice(pos);
             // The grip far away (x = 5), fingers open 2 cm.

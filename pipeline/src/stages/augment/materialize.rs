@@ -19,6 +19,8 @@
 //! (no encoding cost).
 
 use super::AugmentError;
+use crate::data::columns::primitive;
+use crate::data::episode_index::EpisodeIndex;
 use crate::data::table::{Manifest, TableError, TableOptions, TableWriter, read_file};
 use arrow::array::{
     Array, ArrayRef, AsArray, FixedSizeListArray, Float32Array, Float64Array, ListBuilder, RecordBatch, StringBuilder,
@@ -98,38 +100,29 @@ pub(super) fn state_columns(spec: &EnvSpec, has_sim: bool) -> Result<Vec<(&'stat
     Ok(cols)
 }
 
-/// Row of (episode, t) in a file's batch: episodes are contiguous and `t` counts from 0.
+/// Row of (episode, t) in one input file's batch ([`EpisodeIndex`], which checks the file's
+/// episode layout as it is built).
 struct RowIndex<'a> {
-    first_row: HashMap<u64, usize>,
-    episodes: &'a [u64],
-    ts: &'a [u32],
+    index: EpisodeIndex,
     path: &'a Path,
 }
 
 impl<'a> RowIndex<'a> {
-    fn new(batch: &'a RecordBatch, path: &'a Path) -> RowIndex<'a> {
-        let episodes =
-            batch.column_by_name(tcols::EPISODE).expect("episode column").as_primitive::<UInt64Type>().values();
-        let ts = batch.column_by_name(tcols::T).expect("t column").as_primitive::<UInt32Type>().values();
-        let mut first_row = HashMap::new();
-        for (r, e) in episodes.iter().enumerate() {
-            first_row.entry(*e).or_insert(r);
-        }
-        RowIndex { first_row, episodes, ts, path }
+    fn new(batch: &RecordBatch, path: &'a Path) -> Result<RowIndex<'a>, AugmentError> {
+        let episodes = primitive::<UInt64Type>(batch, tcols::EPISODE, path)?;
+        let ts = primitive::<UInt32Type>(batch, tcols::T, path)?;
+        Ok(RowIndex { index: EpisodeIndex::from_rows(episodes.values(), ts.values(), path)?, path })
     }
 
     fn row(&self, episode: u64, t: u32) -> Result<u32, AugmentError> {
-        let (ts, eps, path) = (self.ts, self.episodes, self.path);
-        let r = self.first_row.get(&episode).map(|f| f + t as usize);
-        match r {
-            Some(r) if r < ts.len() && ts[r] == t && eps[r] == episode => Ok(r as u32),
-            _ => Err(AugmentError::Table(TableError::Invalid {
-                path: path.to_path_buf(),
+        self.index.row(episode, t).map(|r| r as u32).ok_or_else(|| {
+            AugmentError::Table(TableError::Invalid {
+                path: self.path.to_path_buf(),
                 message: format!(
-                    "episode {episode} has no step t = {t} at the expected row (episodes must be contiguous with t = 0, 1, ...); the swap plan does not match this transitions table, rerun augment"
+                    "holds no step t = {t} of episode {episode}; the swap plan does not match this transitions table, rerun augment"
                 ),
-            })),
-        }
+            })
+        })
     }
 }
 
@@ -558,7 +551,7 @@ fn gather_donors(run: &Run, index: &WindowIndex, stats: &mut MaterializeStats) -
                 let clock = std::time::Instant::now();
                 let batch = read_file(&path, Some(&gather_cols))?;
                 timing.read_seconds += clock.elapsed().as_secs_f64();
-                let index = RowIndex::new(&batch, &path);
+                let index = RowIndex::new(&batch, &path)?;
                 for request_file in requests {
                     let clock = std::time::Instant::now();
                     let reqs = read_spill(request_file)?;
@@ -663,7 +656,7 @@ fn splice_counterfactuals(
                 spilled.extend(read_spill_batches(sp, batches)?);
             }
             stats.spill_seconds += clock.elapsed().as_secs_f64();
-            let rows_index = RowIndex::new(&base, &path);
+            let rows_index = RowIndex::new(&base, &path)?;
             // Output batches of about two row groups, so that memory does not grow with
             // copies x file size.
             let per_chunk = ((2 * options.rows_per_group) / k).max(1);

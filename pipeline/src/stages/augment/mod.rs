@@ -189,6 +189,14 @@ impl AugmentConfig {
         if self.cluster_partitions == 0 {
             return bad("--cluster-partitions must be at least 1");
         }
+        if self.max_redraws > 100 {
+            return bad("--max-redraws must be at most 100 (each redraw is a full donor draw per candidate)");
+        }
+        if self.memory_mib < 16 {
+            return bad(
+                "--memory-mib must be at least 16 (MiB of memory for the plan's sorts and joins; default 1024)",
+            );
+        }
         if self.cluster_timeout == 0 {
             return bad("--cluster-timeout must be at least 1 second");
         }
@@ -349,7 +357,8 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
     cfg.validate()?;
     let data = Manifest::load_verified(&cfg.data)?;
     let influence = Manifest::load_verified(&cfg.influence)?;
-    for (m, dir) in [(&data, &cfg.data), (&influence, &cfg.influence)] {
+    for (m, dir, table) in [(&data, &cfg.data, "transitions"), (&influence, &cfg.influence, "influence")] {
+        m.check_table(table, dir)?;
         m.check_spec(spec, dir)?;
     }
     if data.rows == 0 {
@@ -606,8 +615,12 @@ impl Staging {
     /// Moves the complete `tables` into the output directory, replacing the previous ones,
     /// and removes the staging directory.
     fn commit(mut self, tables: &[&str]) -> Result<(), AugmentError> {
+        // Both tables are checked before either moves, so they change together or not at all.
         for t in tables {
-            crate::data::table::move_into_place(&self.dir.join(t), &self.out.join(t))?;
+            check_output(&self.out.join(t), OutputKind::Table(t), &[])?;
+        }
+        for t in tables {
+            crate::data::table::move_into_place(&self.dir.join(t), &self.out.join(t), OutputKind::Table(t))?;
         }
         std::fs::remove_dir_all(&self.dir).map_err(io_err(&self.dir))?;
         self.committed = true;

@@ -56,7 +56,7 @@ struct Data {
 }
 
 fn write_case(spec: &EnvSpec, c: &Case) -> Data {
-    let mut rng = crate::sim::rng::Rng::seed_from_u64(c.data_seed);
+    let mut rng = crate::rng::Rng::seed_from_u64(c.data_seed);
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path().to_path_buf();
     let layout = TransitionsLayout::for_spec(spec, true);

@@ -78,6 +78,11 @@ pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError
         ids.push((id, name));
     }
     ids.sort();
+    // `episode_1` and `episode_01` name the same episode id: refuse, naming both groups.
+    if let Some(w) = ids.windows(2).find(|w| w[0].0 == w[1].0) {
+        return Err(loc
+            .err(&w[1].1, format!("names episode {} as `{}` does; each episode id must appear once", w[0].0, w[0].1)));
+    }
     if ids.is_empty() {
         return Err(loc.file_err("has no episode_{i} groups; is this a Minari main_data.hdf5?"));
     }
@@ -92,6 +97,9 @@ pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError
         });
     }
 
+    if let Some(m) = &metadata {
+        check_spaces(m, spec, &meta_path)?;
+    }
     let layout = TransitionsLayout::for_spec(spec, spec.source_carries_state());
     let mut episodes = Vec::new();
     for (id, name) in &ids {
@@ -105,6 +113,56 @@ pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError
         .map(str::to_string)
         .unwrap_or_else(|| dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default());
     Ok(ReadResult { source: format!("ingest:minari:{dataset_id}"), episodes, terminal_rows_dropped: 0 })
+}
+
+/// Checks the spaces metadata.json declares against the spec the data is read with: a
+/// dataset whose metadata contradicts its data is refused instead of read on trust. Minari
+/// stores each space as a JSON string (or object) with `type`, `shape` and, for Dict spaces,
+/// `subspaces`; only Box spaces carry a flat shape to compare.
+fn check_spaces(metadata: &serde_json::Value, spec: &EnvSpec, path: &Path) -> Result<(), InputError> {
+    let space = |key: &str| -> Option<serde_json::Value> {
+        match metadata.get(key)? {
+            serde_json::Value::String(s) => serde_json::from_str(s).ok(),
+            v @ serde_json::Value::Object(_) => Some(v.clone()),
+            _ => None,
+        }
+    };
+    let err = |key: &str, message: String| InputError {
+        file: path.to_path_buf(),
+        key: Some(key.to_string()),
+        episode: None,
+        message,
+    };
+    let shape = |s: &serde_json::Value| -> Option<Vec<u64>> {
+        s.get("shape")?.as_array()?.iter().map(|d| d.as_u64()).collect()
+    };
+    if let Some(a) = space("action_space") {
+        let kind = a.get("type").and_then(|t| t.as_str()).unwrap_or("?");
+        if kind != "Box" {
+            return Err(err(
+                "action_space",
+                format!("is a `{kind}` space; caiac reads continuous (Box) actions of {} dims", spec.action_dim),
+            ));
+        }
+        if let Some(s) = shape(&a).filter(|s| s.as_slice() != [spec.action_dim as u64]) {
+            return Err(err(
+                "action_space",
+                format!("has shape {s:?}, but env spec `{}` has {} action dims", spec.name, spec.action_dim),
+            ));
+        }
+    }
+    if let Some(o) = space("observation_space")
+        && o.get("type").and_then(|t| t.as_str()) == Some("Box")
+    {
+        let width = spec.source.as_ref().map_or(spec.obs_dim, |s| s.obs_dim);
+        if let Some(s) = shape(&o).filter(|s| s.as_slice() != [width as u64]) {
+            return Err(err(
+                "observation_space",
+                format!("has shape {s:?}, but env spec `{}` reads observations of {width} dims", spec.name),
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// Reads one episode group. Structural problems (missing key, wrong width) are returned as
@@ -349,4 +407,28 @@ fn goal_groups(
         }
     }
     Ok(Some(F32Array { values, shape: vec![n, dim] }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Spaces in metadata.json that contradict the spec the data is read with are refused.
+    #[test]
+    fn metadata_spaces_that_contradict_the_data_are_refused() {
+        let spec = EnvSpec::builtin("push2").unwrap();
+        let path = Path::new("d/data/metadata.json");
+        let boxed = |dims: usize| format!(r#"{{"type": "Box", "dtype": "float32", "shape": [{dims}]}}"#);
+        let meta = |action: String, obs: String| serde_json::json!({"action_space": action, "observation_space": obs});
+        let width = spec.source.as_ref().map_or(spec.obs_dim, |s| s.obs_dim);
+        assert!(check_spaces(&meta(boxed(spec.action_dim), boxed(width)), &spec, path).is_ok());
+        let err = |m: serde_json::Value| check_spaces(&m, &spec, path).unwrap_err().to_string();
+        assert!(err(meta(r#"{"type": "Discrete", "n": 4}"#.into(), boxed(width))).contains("`Discrete` space"));
+        assert!(err(meta(boxed(spec.action_dim + 1), boxed(width))).contains("action dims"));
+        assert!(err(meta(boxed(spec.action_dim), boxed(width + 3))).contains("observations of"));
+        // A Dict observation space has no flat shape to compare; metadata without spaces passes.
+        let dict = r#"{"type": "Dict", "subspaces": {}}"#.to_string();
+        assert!(check_spaces(&meta(boxed(spec.action_dim), dict), &spec, path).is_ok());
+        assert!(check_spaces(&serde_json::json!({}), &spec, path).is_ok());
+    }
 }

@@ -1,0 +1,16 @@
+//! The integration tests, one module per area, in one test binary. Helpers and fixtures shared
+//! by the modules are in the `caiac_integration_tests` library (`common.rs`).
+
+mod cluster;
+mod collect;
+mod collisions;
+mod demo;
+mod ingest;
+mod interop;
+mod jobs;
+mod kitchen;
+mod minari;
+mod policy;
+mod score;
+mod sql;
+mod wrong_tables;

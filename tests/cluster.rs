@@ -194,6 +194,9 @@ fn an_unreachable_scheduler_is_a_clear_error_and_writes_nothing() {
     assert_eq!(augment(job, &out, &["--cluster", &url]), 2);
     assert!(!out.join("swap_plan").exists() && !out.join("counterfactuals").exists());
     assert_eq!(caiac(&["sql", "--dir", job.to_str().unwrap(), "--cluster", "localhost:1", "SELECT 1"]), 2);
+    // An executor pointed at no scheduler is the user's to fix: exit 2, before Ballista starts.
+    let scheduler = format!("127.0.0.1:{}", free_port());
+    assert_eq!(caiac(&["cluster", "executor", "--scheduler", &scheduler]), 2);
 }
 
 struct Killed(Vec<Child>);

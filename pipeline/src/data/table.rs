@@ -776,8 +776,14 @@ pub fn read_file(path: &Path, columns: Option<&[&str]>) -> Result<RecordBatch, T
     roots.sort_unstable();
     roots.dedup();
     let rows = metadata.metadata().file_metadata().num_rows() as usize;
-    let invalid =
-        |e: arrow::error::ArrowError| TableError::Invalid { path: path.to_path_buf(), message: e.to_string() };
+    // Arrow's own words ("number of columns must match", "non-nullable but contains null") say
+    // what broke, not what to do: ours say which file and that it is not a table file we wrote.
+    let invalid = |e: arrow::error::ArrowError| TableError::Invalid {
+        path: path.to_path_buf(),
+        message: format!(
+            "cannot be read as a caiac table file ({e}); it was changed or written by another program, so redo the stage that wrote the table"
+        ),
+    };
     let read = |root: usize| -> Result<arrow::array::ArrayRef, TableError> {
         // Its own file handle: a cloned handle would share the read offset between threads.
         let file = File::open(path).map_err(io_err(path))?;

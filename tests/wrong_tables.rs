@@ -45,6 +45,14 @@ fn run(parts: &[&dyn AsRef<std::ffi::OsStr>]) -> i32 {
     caiac(&owned.iter().map(String::as_str).collect::<Vec<_>>())
 }
 
+/// `caiac calibrate` with the model and transitions of job directory `job`, against `oracle`.
+fn calibrate(job: &Path, oracle: &Path, extra: &[&str]) -> i32 {
+    let mut argv = args(&[&"calibrate", &"--env", &"push2", &"--model", &job.join("model")]);
+    argv.extend(args(&[&"--data", &job.join("transitions"), &"--oracle", &oracle]));
+    argv.extend(extra.iter().map(|s| s.to_string()));
+    caiac(&argv.iter().map(String::as_str).collect::<Vec<_>>())
+}
+
 /// Asserts that every case exited with 2, listing those that did not.
 fn assert_all_exit_2(cases: &[(&str, i32)], what: &str) {
     let wrong: Vec<String> = cases.iter().filter(|(_, c)| *c != 2).map(|(w, c)| format!("{w}: exit {c}")).collect();
@@ -318,20 +326,7 @@ fn tables_of_different_datasets_are_not_joined_and_damaged_parts_are_refused() {
                 &o("aug"),
             ]),
         ),
-        (
-            "calibrate with another dataset's oracle",
-            run(&[
-                &"calibrate",
-                &"--env",
-                &"push2",
-                &"--model",
-                &t("model"),
-                &"--data",
-                &t("transitions"),
-                &"--oracle",
-                &o("oracle"),
-            ]),
-        ),
+        ("calibrate with another dataset's oracle", calibrate(job_dir, &o("oracle"), &[])),
         (
             "evaluate-influence against another dataset's oracle",
             run(&[
@@ -884,20 +879,7 @@ fn nonsense_settings_and_diverged_training_write_nothing() {
         cases.push((what, run(&[&"validate", &"--env", &"push2", &"--dir", &copy, &flag, &value])));
     }
     for actions in ["0", "1"] {
-        let code = run(&[
-            &"calibrate",
-            &"--env",
-            &"push2",
-            &"--model",
-            &t("model"),
-            &"--data",
-            &t("transitions"),
-            &"--oracle",
-            &t("oracle"),
-            &"--actions",
-            &actions,
-        ]);
-        cases.push(("calibrate --actions 0 or 1", code));
+        cases.push(("calibrate --actions 0 or 1", calibrate(&copy, &t("oracle"), &["--actions", actions])));
     }
     let model = scratch.join("model");
     let code = run(&[

@@ -362,19 +362,6 @@ fn evaluate_influence(spec: &EnvSpec, influence: &Path, oracle: &Path) -> Result
     Ok(())
 }
 
-/// Whether a TCP connection to `host:port` opens within 10 seconds.
-fn reachable(host: &str, port: u16) -> std::io::Result<()> {
-    use std::net::ToSocketAddrs;
-    let mut last = std::io::Error::new(std::io::ErrorKind::NotFound, "the host name does not resolve");
-    for addr in (host, port).to_socket_addrs()? {
-        match std::net::TcpStream::connect_timeout(&addr, std::time::Duration::from_secs(10)) {
-            Ok(_) => return Ok(()),
-            Err(e) => last = e,
-        }
-    }
-    Err(last)
-}
-
 fn cluster(command: crate::ClusterCommand) -> Result<(), Failure> {
     match command {
         crate::ClusterCommand::Scheduler { bind, port, task_max_failures, executor_timeout } => {
@@ -398,7 +385,7 @@ fn cluster(command: crate::ClusterCommand) -> Result<(), Failure> {
             let (host, sport) =
                 cluster_engine::host_port(&scheduler).map_err(|m| Failure::bad_input(format!("--scheduler {m}")))?;
             // An unreachable scheduler is the user's to fix (exit 2), named before Ballista starts.
-            reachable(&host, sport).map_err(|e| {
+            cluster_engine::reachable(&host, sport).map_err(|e| {
                 Failure::bad_input(format!(
                     "--scheduler {scheduler}: cannot reach a scheduler there ({e}); start `caiac cluster scheduler` on that host first, or fix the address"
                 ))

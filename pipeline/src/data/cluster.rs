@@ -76,6 +76,20 @@ pub fn host_port(s: &str) -> Result<(String, u16), String> {
     Ok((host.to_string(), port))
 }
 
+/// Whether a TCP connection to `host:port` opens within 10 seconds (the scheduler probe of a
+/// starting executor; sessions probe the same way, asynchronously, in `remote_session`).
+pub fn reachable(host: &str, port: u16) -> std::io::Result<()> {
+    use std::net::ToSocketAddrs;
+    let mut last = std::io::Error::new(std::io::ErrorKind::NotFound, "the host name does not resolve");
+    for addr in (host, port).to_socket_addrs()? {
+        match std::net::TcpStream::connect_timeout(&addr, std::time::Duration::from_secs(10)) {
+            Ok(_) => return Ok(()),
+            Err(e) => last = e,
+        }
+    }
+    Err(last)
+}
+
 /// Checks a `--cluster` value: `df://HOST:PORT` (the port defaults to 50050).
 pub fn parse_cluster_url(s: &str) -> Result<String, String> {
     let rest = s.strip_prefix("df://").ok_or_else(|| {

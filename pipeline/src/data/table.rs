@@ -252,24 +252,22 @@ impl Manifest {
                 });
             }
             let found = verified_sha256(&path)?;
-            if found == f.sha256 {
-                let rows = parquet_rows(&path)?;
-                if rows != f.rows {
-                    return Err(TableError::Invalid {
-                        path,
-                        message: format!(
-                            "holds {rows} rows where the manifest lists {}: the manifest was edited; redo the stage that wrote the table",
-                            f.rows
-                        ),
-                    });
-                }
-            }
             if found != f.sha256 {
                 return Err(TableError::Invalid {
                     path,
                     message: format!(
                         "SHA-256 {found} differs from the manifest's {}: the file was changed or replaced; redo the stage that wrote it",
                         f.sha256
+                    ),
+                });
+            }
+            let rows = parquet_rows(&path)?;
+            if rows != f.rows {
+                return Err(TableError::Invalid {
+                    path,
+                    message: format!(
+                        "holds {rows} rows where the manifest lists {}: the manifest was edited; redo the stage that wrote the table",
+                        f.rows
                     ),
                 });
             }

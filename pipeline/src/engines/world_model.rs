@@ -15,12 +15,12 @@
 //! A model directory holds `model.safetensors` (weights) and `card.json` ([`ModelCard`]:
 //! spec and data hashes, hyperparameters, input statistics, validation NLL per entity).
 
-use crate::data::columns::{fixed_size_list, primitive};
+use crate::data::columns::{finite_f32_list, primitive};
 use crate::data::episode_index::EpisodeIndex;
 use crate::data::table::{OutputKind, check_output};
 use crate::data::table::{TableError, read_table};
 use arrow::array::RecordBatch;
-use arrow::datatypes::{Float32Type, UInt32Type, UInt64Type};
+use arrow::datatypes::{UInt32Type, UInt64Type};
 use caiac_schemas::EnvSpec;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
@@ -424,9 +424,10 @@ pub fn training_data(spec: &EnvSpec, batches: &[RecordBatch], table: &Path) -> R
     // Checks the episode layout (unique episodes, t = 0, 1, ...) as the rows are read.
     let mut index = EpisodeIndex::new();
     for b in batches {
-        let (_, obs) = fixed_size_list::<Float32Type>(b, "obs", table, Some(o))?;
-        let (_, act) = fixed_size_list::<Float32Type>(b, "action", table, Some(a))?;
-        let (_, next) = fixed_size_list::<Float32Type>(b, "next_obs", table, Some(o))?;
+        // Finite values only: one NaN row would make every weight NaN.
+        let (_, obs) = finite_f32_list(b, "obs", table, Some(o))?;
+        let (_, act) = finite_f32_list(b, "action", table, Some(a))?;
+        let (_, next) = finite_f32_list(b, "next_obs", table, Some(o))?;
         let ep = primitive::<UInt64Type>(b, "episode", table)?;
         index.extend(ep.values(), primitive::<UInt32Type>(b, "t", table)?.values(), table)?;
         for r in 0..b.num_rows() {
@@ -581,18 +582,6 @@ pub fn train(
             data_dir.display(),
             n_train,
             n_val
-        )));
-    }
-    if let Some(r) = (0..data.episode.len()).find(|&r| {
-        data.x[r * in_dim..(r + 1) * in_dim]
-            .iter()
-            .chain(&data.y[r * out_dim..(r + 1) * out_dim])
-            .any(|v| !v.is_finite())
-    }) {
-        return Err(ModelError::Config(format!(
-            "{}: episode {} holds a non-finite value (NaN or infinity) in obs, action or next_obs; fix or drop that episode and ingest again",
-            data_dir.display(),
-            data.episode[r]
         )));
     }
     // Input statistics from the training rows. Constant inputs (e.g. closed fingers in push)

@@ -154,7 +154,7 @@ fn check_spaces(metadata: &serde_json::Value, spec: &EnvSpec, path: &Path) -> Re
     if let Some(o) = space("observation_space")
         && o.get("type").and_then(|t| t.as_str()) == Some("Box")
     {
-        let width = spec.source.as_ref().map_or(spec.obs_dim, |s| s.obs_dim);
+        let width = spec.source_obs_dim();
         if let Some(s) = shape(&o).filter(|s| s.as_slice() != [width as u64]) {
             return Err(err(
                 "observation_space",
@@ -420,7 +420,7 @@ mod tests {
         let path = Path::new("d/data/metadata.json");
         let boxed = |dims: usize| format!(r#"{{"type": "Box", "dtype": "float32", "shape": [{dims}]}}"#);
         let meta = |action: String, obs: String| serde_json::json!({"action_space": action, "observation_space": obs});
-        let width = spec.source.as_ref().map_or(spec.obs_dim, |s| s.obs_dim);
+        let width = spec.source_obs_dim();
         assert!(check_spaces(&meta(boxed(spec.action_dim), boxed(width)), &spec, path).is_ok());
         let err = |m: serde_json::Value| check_spaces(&m, &spec, path).unwrap_err().to_string();
         assert!(err(meta(r#"{"type": "Discrete", "n": 4}"#.into(), boxed(width))).contains("`Discrete` space"));

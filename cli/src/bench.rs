@@ -94,6 +94,10 @@ pub enum BenchCommand {
         batch_size: usize,
         #[arg(long, default_value_t = 2000)]
         steps: usize,
+        /// A job directory with tables of the env (transitions, influence, counterfactuals):
+        /// also time drawing batches from them per variant (caiac: fresh counterfactuals).
+        #[arg(long)]
+        dir: Option<PathBuf>,
     },
 }
 
@@ -249,7 +253,7 @@ pub(crate) fn execute(command: BenchCommand) -> Result<(), Failure> {
             }
             Ok(())
         }
-        BenchCommand::Policy { env, batch_size, steps } => {
+        BenchCommand::Policy { env, batch_size, steps, dir } => {
             let spec = spec_by_name(&env)?;
             let b = bench::policy_throughput(&spec, batch_size, steps).map_err(|e| Failure::failed(e.to_string()))?;
             println!(
@@ -268,6 +272,22 @@ pub(crate) fn execute(command: BenchCommand) -> Result<(), Failure> {
                 100.0 * achieved / b.gemm_flops_per_second,
                 b.gemm_flops_per_second / b.flops_per_step
             );
+            let Some(dir) = dir else { return Ok(()) };
+            use caiac_pipeline::stages::train_policy::{self, TrainPolicyConfig, Variant};
+            let step_seconds = 1.0 / b.steps_per_second;
+            for variant in [Variant::None, Variant::Caiac, Variant::CaiacShards, Variant::RandomSwap] {
+                let cfg = TrainPolicyConfig { dir: dir.clone(), variant, batch_size, ..TrainPolicyConfig::default() };
+                let t = train_policy::time_sampling(&spec, &cfg, 200)?;
+                println!(
+                    "  sampling {variant} from {}: {:.2} ms per batch of {batch_size} ({:.1}% of an update's {:.1} ms): {:.0} gradient steps/s with sampling; tables read and pools built in {:.1} s",
+                    dir.display(),
+                    1e3 * t.seconds_per_batch,
+                    100.0 * t.seconds_per_batch / step_seconds,
+                    1e3 * step_seconds,
+                    1.0 / (step_seconds + t.seconds_per_batch),
+                    t.load_seconds
+                );
+            }
             Ok(())
         }
         BenchCommand::Score { env, states, actions, batch_states } => {

@@ -27,7 +27,7 @@ use caiac_pipeline::stages::ingest::{self, IngestConfig};
 use caiac_pipeline::stages::oracle::{self, OracleConfig};
 use caiac_pipeline::stages::report::{self, ReportConfig};
 use caiac_pipeline::stages::score::{self, ScoreConfig};
-use caiac_pipeline::stages::train_policy::{self, CfGoals, TrainPolicyConfig, Variant};
+use caiac_pipeline::stages::train_policy::{self, CfGoals, RandomGoalsFrom, TrainPolicyConfig, Variant};
 use caiac_pipeline::stages::validate::{self, ValidateConfig};
 use caiac_schemas::EnvSpec;
 use serde::{Deserialize, Serialize};
@@ -81,6 +81,8 @@ pub struct PolicyJob {
     pub cf_goals: CfGoals,
     /// Share of samples with a random achieved goal, every variant (docs/METHOD.md section 9).
     pub random_goals: f64,
+    /// Where the counterfactual samples' random goals come from: `real` or `counterfactuals`.
+    pub random_goals_from: RandomGoalsFrom,
     /// TD3+BC alpha (default by task; 0 = plain TD3).
     pub bc_alpha: Option<f64>,
     pub log_every: usize,
@@ -105,6 +107,7 @@ impl Default for PolicyJob {
             her_ratio: t.her_ratio,
             cf_goals: t.cf_goals,
             random_goals: t.random_goals,
+            random_goals_from: t.random_goals_from,
             bc_alpha: t.bc_alpha,
             log_every: t.log_every,
             snapshot_every: t.snapshot_every,
@@ -127,6 +130,7 @@ impl PolicyJob {
             her_ratio: self.her_ratio,
             cf_goals: self.cf_goals,
             random_goals: self.random_goals,
+            random_goals_from: self.random_goals_from,
             bc_alpha: self.bc_alpha,
             log_every: self.log_every,
             snapshot_every: self.snapshot_every,
@@ -479,8 +483,13 @@ pub fn run(job_path: &Path, force: &[String], device: tch::Device) -> Result<(Jo
                 let cfg = pj.train_config(variant, seed, &dir, device);
                 let name = format!("policies/{}", policy_name(variant, seed));
                 let mut inputs = on_device(vec![json(&cfg)?, variant.to_string(), seed.to_string(), h("transitions")]);
+                // What each variant reads (train_policy::run): the influence table for every
+                // augmented one, the counterfactual shards for `caiac-shards` only.
                 if variant != Variant::None {
-                    inputs.extend([h("counterfactuals"), h("influence")]);
+                    inputs.push(h("influence"));
+                }
+                if variant == Variant::CaiacShards {
+                    inputs.push(h("counterfactuals"));
                 }
                 stage(&format!("train-policy/{}", policy_name(variant, seed)), inputs, &[&name], &mut || {
                     let s = train_policy::run(&spec, &cfg)?;

@@ -106,6 +106,11 @@ pub struct Simulator {
     /// Number of mocap bodies; their positions are part of the restorable state.
     #[serde(default)]
     pub nmocap: usize,
+    /// Revision of the scene's physics the spec was written for (absent: the first). Part of
+    /// the spec's hash, so tables collected under other physics are refused; the simulator
+    /// refuses a revision it does not build.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scene_version: Option<u32>,
 }
 
 /// How the report's support measure bins object states (docs/METHOD.md section 6), when an

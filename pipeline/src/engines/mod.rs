@@ -1,10 +1,11 @@
 //! Numeric engines shared by the stages: the Gaussian world model and its training
 //! ([`world_model`]), the scoring forward pass and its precisions ([`scoring`], [`mlp_cpu`]),
-//! the CAI estimator ([`cai`]), the evaluation metrics ([`metrics`]) and goal-conditioned
+//! the CAI estimator ([`cai`]), the non-penetration test of swapped objects ([`collisions`]), the evaluation metrics ([`metrics`]) and goal-conditioned
 //! TD3 / TD3+BC ([`td3`]). Engines import only
 //! the data layer and `sim`, never a stage.
 
 pub mod cai;
+pub mod collisions;
 pub mod metrics;
 pub mod mlp_cpu;
 pub mod scoring;

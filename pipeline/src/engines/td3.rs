@@ -365,8 +365,12 @@ impl LoadedPolicy {
 pub enum Variant {
     /// Real transitions only.
     None,
-    /// Real transitions and CAIAC's counterfactual shards.
+    /// Real transitions and CAIAC's counterfactuals drawn fresh per batch from the influence
+    /// table (the reference's way).
     Caiac,
+    /// Real transitions and CAIAC's materialized counterfactual shards (what a trainer that
+    /// reads our files gets).
+    CaiacShards,
     /// Real transitions and swaps that ignore influence (the foil).
     RandomSwap,
 }
@@ -376,6 +380,7 @@ impl std::fmt::Display for Variant {
         f.write_str(match self {
             Variant::None => "none",
             Variant::Caiac => "caiac",
+            Variant::CaiacShards => "caiac-shards",
             Variant::RandomSwap => "random-swap",
         })
     }
@@ -398,6 +403,26 @@ impl std::fmt::Display for CfGoals {
         f.write_str(match self {
             CfGoals::Future => "future",
             CfGoals::Mixed => "mixed",
+        })
+    }
+}
+
+/// Where the counterfactual samples' random goals come from (docs/METHOD.md section 9).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum RandomGoalsFrom {
+    /// The next achieved goal of a uniformly drawn real row.
+    #[default]
+    Real,
+    /// The next achieved goal of another counterfactual sample of the same batch.
+    Counterfactuals,
+}
+
+impl std::fmt::Display for RandomGoalsFrom {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            RandomGoalsFrom::Real => "real",
+            RandomGoalsFrom::Counterfactuals => "counterfactuals",
         })
     }
 }
@@ -440,6 +465,9 @@ pub struct PolicyCard {
     /// field: 0.25 without augmentation, 0 with).
     #[serde(default)]
     pub random_goals: Option<f64>,
+    /// Where the counterfactual samples' random goals come from (older cards: `real`).
+    #[serde(default)]
+    pub random_goals_from: RandomGoalsFrom,
     pub td3: Td3Settings,
     pub obs_norm: Normalizer,
     pub goal_norm: Normalizer,

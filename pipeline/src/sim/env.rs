@@ -61,6 +61,11 @@ pub fn lift_target(goal: &[f32]) -> usize {
     (0..goal.len() / 3).max_by(|&a, &b| goal[3 * a + 2].total_cmp(&goal[3 * b + 2])).unwrap_or(0)
 }
 
+/// Finger command at and above which the fingers open fully (`FetchEnv::step`): the
+/// reference clips its finger command to [0, 0.2] against a 0.05 m finger range.
+pub const FINGER_OPEN_CMD: f64 = 0.25;
+/// Height of a pick&lift target cube's goal above its resting height (metres), the reference's.
+pub const LIFT_HEIGHT: f64 = 0.2;
 /// Margin around the sampling workspace inside which the grip may move (metres).
 pub const GRIP_XY_MARGIN: f64 = 0.05;
 /// Lowest allowed grip height: finger pads stay 3 mm above the table.
@@ -275,7 +280,7 @@ impl<'m> FetchEnv<'m> {
                 let target = rng.below(self.n_cubes as u64) as usize;
                 let mut g = Vec::with_capacity(3 * self.n_cubes);
                 for (i, c) in cubes.iter().enumerate() {
-                    let z = if i == target { TABLE_Z + rng.uniform(0.1, 0.2) } else { TABLE_Z + CUBE_HALF };
+                    let z = TABLE_Z + CUBE_HALF + if i == target { LIFT_HEIGHT } else { 0.0 };
                     g.extend_from_slice(&[c[0], c[1], z]);
                 }
                 g
@@ -307,8 +312,11 @@ impl<'m> FetchEnv<'m> {
     /// current position (clamped to the allowed grip box); the grip actuators' setpoint moves
     /// linearly from the current position to the target over the substeps and the grip follows
     /// it physically (it lags a little behind a fast setpoint and is stopped by what it pushes).
-    /// `action[3]` is the finger command: `-1` closed, `+1` fully open ([`FINGER_MAX`]),
-    /// ignored (closed) for tasks with [`TaskSpec::fingers_locked_closed`].
+    /// `action[3]` is the finger command, a near-binary clamp as the reference's: every command
+    /// at or below 0 targets fully closed (a cube between the fingers is squeezed with the
+    /// finger actuators' full limited force), [`FINGER_OPEN_CMD`] and above fully open
+    /// ([`FINGER_MAX`]), linear between; ignored (closed) for tasks with
+    /// [`TaskSpec::fingers_locked_closed`].
     pub fn step(&mut self, action: [f32; 4]) -> Vec<f32> {
         let a = clip_action(action).map(f64::from);
         let qpos = self.data.qpos();
@@ -320,7 +328,7 @@ impl<'m> FetchEnv<'m> {
             (start[2] + ACTION_SCALE * a[2]).clamp(GRIP_Z_MIN, GRIP_Z_MAX),
         ];
         let finger_cmd = if self.task.fingers_locked_closed() { -1.0 } else { a[3] };
-        let finger_target = 0.5 * (finger_cmd + 1.0) * FINGER_MAX;
+        let finger_target = (finger_cmd / FINGER_OPEN_CMD).clamp(0.0, 1.0) * FINGER_MAX;
         for s in 1..=N_SUBSTEPS {
             let f = s as f64 / N_SUBSTEPS as f64;
             let ctrl = self.data.ctrl_mut();

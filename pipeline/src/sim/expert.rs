@@ -248,8 +248,10 @@ enum PickPhase {
     Lift,
 }
 
-/// Finger opening used while approaching (narrow enough to fit between neighbouring cubes).
-const PICK_OPEN_Q: f64 = 0.031;
+/// Finger opening taken for open before descending (the command opens them fully, to
+/// [`FINGER_MAX`]: 15 mm clear of each face of the cube, and the outer faces 25 mm clear of
+/// the neighbouring lanes' cubes).
+const PICK_OPEN_Q: f64 = FINGER_MAX - 0.004;
 /// Hover height above the target cube centre before descending.
 const PICK_HOVER: f64 = 0.06;
 
@@ -285,13 +287,13 @@ impl PickLiftExpert {
         let target = lift_target(goal);
         let cube = o.cube(target);
         let g = goal_of(goal, target);
-        let open = 2.0 * PICK_OPEN_Q / FINGER_MAX - 1.0;
+        let open = 1.0;
         let hover = [cube[0], cube[1], cube[2] + PICK_HOVER];
         let grasp_z = cube[2].max(GRIP_Z_MIN);
         loop {
             match self.phase {
                 PickPhase::Above => {
-                    let fingers_open = o.fingers().iter().all(|&q| q > PICK_OPEN_Q - 0.004);
+                    let fingers_open = o.fingers().iter().all(|&q| q > PICK_OPEN_Q);
                     if xy_dist(grip, hover) < 0.004 && (grip[2] - hover[2]).abs() < 0.01 && fingers_open {
                         self.phase = PickPhase::Descend;
                         continue;

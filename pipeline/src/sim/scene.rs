@@ -32,6 +32,12 @@
 //! Finger coordinate `q` is the distance of the finger's inner face from the gripper's
 //! centre plane (`y = grip.y`): `q = 0` is fully closed, [`FINGER_MAX`] fully open.
 //!
+//! The fingers are a near-binary clamp, as the reference's Fetch gripper: stiff position
+//! actuators ([`FINGER_KP`]) whose force is limited to [`FINGER_FORCE_MAX`], so any target
+//! inside a cube squeezes it with the full limited force, and the environment maps the finger
+//! command to the target so that every command at or below 0 closes fully
+//! (`FetchEnv::step`).
+//!
 //! The finger pads have friction (`friction="1 0.005 0.0001"`, `condim="4"`: sliding and
 //! torsional): a pinched cube is carried by the contact forces MuJoCo computes between it and the
 //! pads, nothing else. No code writes external forces into the simulation.
@@ -46,6 +52,10 @@ pub const TABLE_Z: f64 = 0.4;
 pub const RIM_HALF: f64 = 0.1;
 /// Half the edge length of every cube (metres).
 pub const CUBE_HALF: f64 = 0.025;
+/// Revision of the scene's physics, written as `simulator.scene_version` in the env specs of
+/// this scene: 2 since the fingers became a clamp (stiff, force-limited actuators). Tables
+/// collected under another revision carry another spec hash and are refused.
+pub const SCENE_VERSION: u32 = 2;
 /// Mass of every cube (kg).
 pub const CUBE_MASS: f64 = 0.1;
 /// Half-extent of the sampling workspace for cubes and goals, around the table centre (0, 0).
@@ -60,10 +70,16 @@ pub const ENV_DT: f64 = TIMESTEP * N_SUBSTEPS as f64;
 pub const FINGER_MAX: f64 = 0.04;
 /// Finger pad half-sizes (x, y, z) in metres. The y half-size is the half-thickness.
 pub const FINGER_HALF: [f64; 3] = [0.015, 0.005, 0.02];
-/// Position-actuator stiffness of each finger (N/m): the squeeze on a 5 cm cube is about
-/// `FINGER_KP * CUBE_HALF` = 7.5 N per pad, which friction 1 turns into 15 N of grip against the
-/// cube's 1 N weight.
-pub const FINGER_KP: f64 = 300.0;
+/// Position-actuator stiffness of each finger (N/m): a closed target pressed into a 5 cm cube
+/// asks `FINGER_KP * CUBE_HALF` = 75 N per pad, far above [`FINGER_FORCE_MAX`], so the squeeze is
+/// the force limit unless the target lies within 3 mm of the cube's face.
+pub const FINGER_KP: f64 = 3000.0;
+/// Largest force of each finger actuator (N): 10 N per pad, which pad friction 1 turns into
+/// 20 N of grip against the cube's 1 N weight (and the few newtons the grip's accelerations add).
+pub const FINGER_FORCE_MAX: f64 = 10.0;
+/// Damping of each finger joint (N s/m): about critical for the finger's mass at
+/// [`FINGER_KP`]; with the force limit the fingers close at up to 0.5 m/s (fully in 2 env steps).
+pub const FINGER_DAMPING: f64 = 20.0;
 /// Mass of the grip body without its fingers (kg).
 pub const GRIP_MASS: f64 = 0.5;
 /// Mass of each finger (kg).
@@ -155,11 +171,11 @@ pub fn scene_xml(n_cubes: usize) -> String {
       <inertial pos="0 0 0" mass="{GRIP_MASS}" diaginertia="0.001 0.001 0.001"/>
       <geom name="palm" type="box" size="0.02 0.06 0.005" pos="0 0 {palm_z}" contype="0" conaffinity="0" rgba="0.3 0.3 0.3 0.5"/>
       <body name="finger_l" gravcomp="1">
-        <joint name="finger_l" type="slide" axis="0 1 0" range="0 {FINGER_MAX}" damping="8" armature="0.001"/>
+        <joint name="finger_l" type="slide" axis="0 1 0" range="0 {FINGER_MAX}" damping="{FINGER_DAMPING}" armature="0.001"/>
         <geom name="finger_l" type="box" size="{fx} {fy} {fz}" pos="0 {fy} 0" mass="{FINGER_MASS}" condim="4" friction="1 0.005 0.0001" rgba="0.2 0.2 0.8 1"/>
       </body>
       <body name="finger_r" gravcomp="1">
-        <joint name="finger_r" type="slide" axis="0 -1 0" range="0 {FINGER_MAX}" damping="8" armature="0.001"/>
+        <joint name="finger_r" type="slide" axis="0 -1 0" range="0 {FINGER_MAX}" damping="{FINGER_DAMPING}" armature="0.001"/>
         <geom name="finger_r" type="box" size="{fx} {fy} {fz}" pos="0 -{fy} 0" mass="{FINGER_MASS}" condim="4" friction="1 0.005 0.0001" rgba="0.2 0.2 0.8 1"/>
       </body>
     </body>
@@ -191,8 +207,8 @@ pub fn scene_xml(n_cubes: usize) -> String {
     <position name="grip_x" joint="grip_x" kp="{GRIP_KP}" kv="{GRIP_KV}" forcerange="-{GRIP_FORCE_MAX} {GRIP_FORCE_MAX}"/>
     <position name="grip_y" joint="grip_y" kp="{GRIP_KP}" kv="{GRIP_KV}" forcerange="-{GRIP_FORCE_MAX} {GRIP_FORCE_MAX}"/>
     <position name="grip_z" joint="grip_z" kp="{GRIP_KP}" kv="{GRIP_KV}" forcerange="-{GRIP_FORCE_MAX} {GRIP_FORCE_MAX}"/>
-    <position name="finger_l" joint="finger_l" kp="{FINGER_KP}" ctrlrange="0 {FINGER_MAX}"/>
-    <position name="finger_r" joint="finger_r" kp="{FINGER_KP}" ctrlrange="0 {FINGER_MAX}"/>
+    <position name="finger_l" joint="finger_l" kp="{FINGER_KP}" ctrlrange="0 {FINGER_MAX}" forcerange="-{FINGER_FORCE_MAX} {FINGER_FORCE_MAX}"/>
+    <position name="finger_r" joint="finger_r" kp="{FINGER_KP}" ctrlrange="0 {FINGER_MAX}" forcerange="-{FINGER_FORCE_MAX} {FINGER_FORCE_MAX}"/>
   </actuator>
 </mujoco>
 "#

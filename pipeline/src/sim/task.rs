@@ -1,5 +1,6 @@
 //! Which simulator task an env spec describes, checked against the scene's layout.
 
+use super::scene::SCENE_VERSION;
 use super::{SceneConfig, TaskSpec, obs_dim};
 use caiac_schemas::EnvSpec;
 
@@ -17,6 +18,13 @@ pub fn task_for_spec(spec: &EnvSpec) -> Result<TaskSpec, SpecError> {
         return Err(SpecError(format!(
             "env spec `{}`: key `simulator.scene` is `{}`; this command runs in the `fetch_cubes` scene only (`franka_kitchen` has collect, oracle, calibrate and the exact replay)",
             spec.name, sim.scene
+        )));
+    }
+    let version = sim.scene_version.unwrap_or(1);
+    if version != SCENE_VERSION {
+        return Err(SpecError(format!(
+            "env spec `{}`: key `simulator.scene_version` is {version}, this caiac simulates revision {SCENE_VERSION} of the fetch_cubes scene (the fingers became a force-limited clamp on 2026-12-21); set `scene_version = {SCENE_VERSION}` in the spec's [simulator] table and collect the tables again (see schemas/envs/picklift4.toml)",
+            spec.name
         )));
     }
     let n_cubes = spec.objects().count();

@@ -1,6 +1,6 @@
 //! Tests of the `sim` module (they need `libmujoco` at run time).
 
-use super::env::{GRIP_Z_MIN, LINE_X_OPTIONS, SUCCESS_THRESHOLD, lane_y, lift_target};
+use super::env::{GRIP_Z_MIN, LIFT_HEIGHT, LINE_X_OPTIONS, SUCCESS_THRESHOLD, lane_y, lift_target};
 use super::scene::{CUBE_HALF, TABLE_Z, WORKSPACE_HALF};
 use super::*;
 use crate::rng::Rng;
@@ -81,8 +81,8 @@ fn reset_sampling_respects_constraints() {
                     assert!(LINE_X_OPTIONS.iter().any(|&x| x as f32 == p[0]), "x {} is a line position", p[0]);
                 }
             }
-            let lift = goal[3 * target + 2] - TABLE_Z as f32;
-            assert!((0.1..=0.2).contains(&lift), "lift height {lift}");
+            let lift = goal[3 * target + 2] - (TABLE_Z + CUBE_HALF) as f32;
+            assert!((lift - LIFT_HEIGHT as f32).abs() < 1e-6, "lift height {lift}: the reference's 0.2 m above rest");
             if init == InitMode::Line {
                 assert!(xs.iter().all(|&x| x == xs[0]), "line shares x");
             }

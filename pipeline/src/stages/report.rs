@@ -339,25 +339,21 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
         let mut evaluations: Vec<&str> = success_curves.iter().filter_map(|c| c["evaluation"].as_str()).collect();
         evaluations.dedup();
         for evaluation in evaluations {
-            let mut series: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
+            let mut series: Vec<(String, Vec<SpreadPoint>)> = Vec::new();
             for c in success_curves.iter().filter(|c| c["evaluation"] == evaluation) {
                 let variant = c["variant"].as_str().unwrap_or("?").to_string();
-                let point = (c["steps"].as_f64().unwrap_or(0.0), c["success"].as_f64().unwrap_or(f64::NAN));
+                let f = |k: &str| c[k].as_f64().unwrap_or(f64::NAN);
+                let point =
+                    SpreadPoint { x: f("steps"), mean: f("success"), lo: f("success_min"), hi: f("success_max") };
                 match series.last_mut() {
                     Some((v, points)) if *v == variant => points.push(point),
                     _ => series.push((variant, vec![point])),
                 }
             }
             let file = format!("policy_success_{evaluation}.svg");
-            plot_lines(
-                &tmp.join(&file),
-                &format!("success ({evaluation}) against training steps"),
-                "success",
-                &series,
-                1.0,
-            )?;
+            plot_success(&tmp.join(&file), &format!("success ({evaluation}) against training steps"), &series)?;
             md += &format!(
-                "\nSuccess ({evaluation}) against gradient steps per variant, the mean over seeds (snapshots of each policy):\n\n![success against steps]({file})\n"
+                "\nSuccess ({evaluation}) against gradient steps per variant: the mean over seeds, the bars from the worst to the best seed (snapshots of each policy):\n\n![success against steps]({file})\n"
             );
         }
         if !success_curves.is_empty() {
@@ -475,6 +471,8 @@ fn downstream(dir: &Path) -> Result<(Vec<Value>, Vec<Value>), ReportError> {
                         "steps": steps,
                         "seeds": rates.len(),
                         "success": rates.iter().sum::<f64>() / rates.len().max(1) as f64,
+                        "success_min": rates.iter().copied().fold(f64::INFINITY, f64::min),
+                        "success_max": rates.iter().copied().fold(f64::NEG_INFINITY, f64::max),
                     }));
                 }
             }
@@ -509,6 +507,53 @@ fn training_curves(dir: &Path) -> Result<Vec<(String, Vec<(f64, f64)>)>, ReportE
 fn plot_curves(path: &Path, curves: &[(String, Vec<(f64, f64)>)]) -> Result<(), ReportError> {
     let max_y = curves.iter().flat_map(|(_, c)| c.iter().map(|p| p.1)).filter(|v| v.is_finite()).fold(1e-6, f64::max);
     plot_lines(path, "critic loss during policy training", "critic loss", curves, max_y * 1.05)
+}
+
+/// A success rate at a step count: the mean over seeds and the range the seeds span.
+#[derive(Debug, Clone, Copy)]
+struct SpreadPoint {
+    x: f64,
+    mean: f64,
+    lo: f64,
+    hi: f64,
+}
+
+/// Success against gradient steps: a line per variant through the seeds' mean, a vertical bar
+/// from the worst to the best seed at each step count (offset a little per variant so the bars
+/// do not hide each other).
+fn plot_success(path: &Path, caption: &str, series: &[(String, Vec<SpreadPoint>)]) -> Result<(), ReportError> {
+    let lines: Vec<(String, Vec<(f64, f64)>)> =
+        series.iter().map(|(n, p)| (n.clone(), p.iter().map(|q| (q.x, q.mean)).collect())).collect();
+    let max_x = lines.iter().flat_map(|(_, c)| c.iter().map(|p| p.0)).fold(1.0, f64::max);
+    let root = SVGBackend::new(path, (640, 360)).into_drawing_area();
+    root.fill(&WHITE).map_err(other)?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(caption, ("sans-serif", 18))
+        .margin(10)
+        .x_label_area_size(35)
+        .y_label_area_size(55)
+        .build_cartesian_2d(0f64..max_x * 1.03, 0f64..1.0)
+        .map_err(other)?;
+    chart.configure_mesh().x_desc("gradient step").y_desc("success").draw().map_err(other)?;
+    for (i, ((name, points), (_, spread))) in lines.iter().zip(series).enumerate() {
+        let color = COLORS[i % COLORS.len()];
+        let shift = max_x * 0.006 * (i as f64 - (series.len() as f64 - 1.0) / 2.0);
+        chart
+            .draw_series(LineSeries::new(points.iter().copied(), &color))
+            .map_err(other)?
+            .label(name.clone())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], color));
+        chart
+            .draw_series(
+                spread
+                    .iter()
+                    .filter(|p| p.lo.is_finite() && p.hi.is_finite())
+                    .map(|p| PathElement::new(vec![(p.x + shift, p.lo), (p.x + shift, p.hi)], color.stroke_width(2))),
+            )
+            .map_err(other)?;
+    }
+    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(other)?;
+    root.present().map_err(other)
 }
 
 /// One line per series against the gradient step, from 0 to `max_y`.

@@ -38,9 +38,10 @@ use crate::data::columns::{column, dictionary_names, finite_f32_list, fixed_size
 use crate::data::episode_index::EpisodeIndex;
 use crate::data::output::Staging;
 use crate::data::table::{Manifest, OutputKind, TableError, check_output, move_into_place, read_file};
+use crate::engines::collisions::{self, DEFAULT_REDRAWS, Draw, Geometry, Positions};
 use crate::engines::td3::{Batch, Normalizer, Td3, Td3Settings};
 pub use crate::engines::td3::{
-    CARD, CfGoals, CurvePoint, PolicyCard, SNAPSHOTS, Variant, WEIGHTS, load_card, snapshot_path,
+    CARD, CfGoals, CurvePoint, PolicyCard, RandomGoalsFrom, SNAPSHOTS, Variant, WEIGHTS, load_card, snapshot_path,
 };
 use crate::rng::Rng;
 use arrow::array::{Array, AsArray, BooleanArray, ListArray};
@@ -90,6 +91,10 @@ pub struct TrainPolicyConfig {
     /// does not.
     #[arg(long, default_value_t = TrainPolicyConfig::default().random_goals)]
     pub random_goals: f64,
+    /// Where the counterfactual samples' random goals come from: `real` rows or other
+    /// `counterfactuals` of the same batch (real rows always draw from real rows).
+    #[arg(long, value_enum, default_value_t = TrainPolicyConfig::default().random_goals_from)]
+    pub random_goals_from: RandomGoalsFrom,
     /// TD3+BC's alpha; default by task (2.5 pick&lift; push trains plain TD3). 0 = plain TD3.
     #[arg(long)]
     pub bc_alpha: Option<f64>,
@@ -125,6 +130,7 @@ impl Default for TrainPolicyConfig {
             her_ratio: 0.5,
             cf_goals: CfGoals::Future,
             random_goals: 0.25,
+            random_goals_from: RandomGoalsFrom::Real,
             bc_alpha: None,
             log_every: 1000,
             snapshot_every: 0,
@@ -157,6 +163,9 @@ struct Real {
     next_ag: Vec<f32>,
     desired: Vec<f32>,
     episode_end: Vec<u32>,
+    /// Each row's episode and step (the keys of a donor draw).
+    episode: Vec<u64>,
+    t: Vec<u32>,
     /// Each episode's rows.
     index: EpisodeIndex,
     rows: usize,
@@ -236,11 +245,12 @@ fn read_real(dir: &Path, manifest: &Manifest, spec: &EnvSpec) -> Result<Real, Po
         next_ag: vec![],
         desired: vec![],
         episode_end: vec![],
+        episode: vec![],
+        t: vec![],
         index: EpisodeIndex::new(),
         rows: 0,
     };
     let cols = ["episode", "t", "obs", "action", "next_obs", "next_achieved_goal", "desired_goal"];
-    let mut ids = Vec::new();
     for path in manifest.file_paths(dir) {
         let b = read_file(&path, Some(&cols))?;
         let ep = primitive::<UInt64Type>(&b, "episode", &path)?;
@@ -250,7 +260,8 @@ fn read_real(dir: &Path, manifest: &Manifest, spec: &EnvSpec) -> Result<Real, Po
         r.action.extend_from_slice(finite_f32_list(&b, "action", &path, Some(ad))?.1.values());
         r.next_ag.extend_from_slice(finite_f32_list(&b, "next_achieved_goal", &path, Some(gd))?.1.values());
         r.desired.extend_from_slice(finite_f32_list(&b, "desired_goal", &path, Some(gd))?.1.values());
-        ids.extend_from_slice(ep.values());
+        r.episode.extend_from_slice(ep.values());
+        r.t.extend_from_slice(t.values());
         r.index.extend(ep.values(), t.values(), &path)?;
         r.rows += b.num_rows();
     }
@@ -258,7 +269,7 @@ fn read_real(dir: &Path, manifest: &Manifest, spec: &EnvSpec) -> Result<Real, Po
     let mut ends = vec![0u32; r.rows];
     let mut end = r.rows;
     for row in (0..r.rows).rev() {
-        if row + 1 < r.rows && ids[row + 1] != ids[row] {
+        if row + 1 < r.rows && r.episode[row + 1] != r.episode[row] {
             end = row + 1;
         }
         ends[row] = end as u32;
@@ -350,12 +361,51 @@ fn read_controlled(dir: &Path, manifest: &Manifest, real: &Real, objects: &Objec
     Ok(controlled)
 }
 
+/// CAIAC's counterfactuals drawn fresh for every sample, as the reference draws them
+/// (docs/METHOD.md section 9, "Fresh counterfactuals"): per object entity, a donor drawn
+/// uniformly from the steps where that entity is uncontrolled at the step and the next one.
+struct Fresh {
+    /// `swappable[row * objects + e]`: entity `e` is uncontrolled at the row's step and at the
+    /// next step of its episode (at the episode's last step: at that step).
+    swappable: Vec<bool>,
+    /// Per object entity, the rows where it is swappable: its donor pool.
+    pools: Vec<Vec<u32>>,
+    /// The scene's collision test with every row's positions (`fetch_cubes`), as augment's.
+    resolver: Option<(Geometry, Positions)>,
+}
+
+impl Fresh {
+    fn new(spec: &EnvSpec, real: &Real, controlled: &[bool], n_obj: usize) -> Fresh {
+        let mut swappable = vec![false; real.rows * n_obj];
+        let mut pools = vec![Vec::new(); n_obj];
+        for row in 0..real.rows {
+            let next = if row + 1 < real.episode_end[row] as usize { row + 1 } else { row };
+            for (e, pool) in pools.iter_mut().enumerate() {
+                let free = !controlled[row * n_obj + e] && !controlled[next * n_obj + e];
+                swappable[row * n_obj + e] = free;
+                if free {
+                    pool.push(row as u32);
+                }
+            }
+        }
+        let resolver = Geometry::for_spec(spec).map(|g| {
+            let index = real.index.clone();
+            let positions = Positions::from_rows(index, &real.obs, &real.next_obs, &g, spec.obs_dim);
+            (g, positions)
+        });
+        Fresh { swappable, pools, resolver }
+    }
+}
+
 /// Everything a batch is drawn from.
 struct Sampler<'a> {
     spec: &'a EnvSpec,
     variant: Variant,
     real: Real,
+    /// The materialized counterfactual rows (`caiac-shards`).
     cf: Option<Counterfactuals>,
+    /// Donor pools for fresh counterfactuals (`caiac`, and the swap counts of `random-swap`).
+    fresh: Option<Fresh>,
     controlled: Vec<bool>,
     /// `controlled_later[row * objects + e]`: entity `e` is controlled at some step from `row`
     /// to its episode's end (the desired goal is the episode's, so it may need the entity).
@@ -365,6 +415,7 @@ struct Sampler<'a> {
     her_ratio: f64,
     cf_goals: CfGoals,
     random_goals: f64,
+    random_goals_from: RandomGoalsFrom,
 }
 
 /// `controlled_later` from `controlled` by a backward scan over each episode.
@@ -391,6 +442,17 @@ struct Rows {
     reward: Vec<f32>,
 }
 
+/// One counterfactual sample before its random goal and reward.
+struct CfSample {
+    obs: Vec<f32>,
+    next_obs: Vec<f32>,
+    /// The base row, whose action the sample keeps.
+    base: usize,
+    goal: Vec<f32>,
+    /// Object entities swapped.
+    swapped: usize,
+}
+
 impl Sampler<'_> {
     /// HER "future": a row of the same episode at offset `floor(U * (T - t))` (possibly 0).
     fn future(&self, row: usize, rng: &mut Rng) -> usize {
@@ -398,31 +460,141 @@ impl Sampler<'_> {
         row + ((rng.next_f64() * (end - row) as f64) as usize).min(end - row - 1)
     }
 
+    fn obs_of<'v>(&self, v: &'v [f32], row: usize) -> &'v [f32] {
+        &v[row * self.spec.obs_dim..(row + 1) * self.spec.obs_dim]
+    }
+
     /// A counterfactual sample's goal before its swapped parts are set, and the row whose
     /// `controlled` flags say which swaps it must undo: the future achieved goal of step `f`
     /// (flags of `f`), or with `mixed` and probability `1 - her_ratio` the base's desired goal
     /// (flags of "controlled from here to the episode's end").
-    fn cf_goal(&self, base: usize, rng: &mut Rng) -> (Vec<f32>, &[bool]) {
-        let (gd, n) = (self.spec.goal_dim(), self.objects.names.len());
+    fn cf_goal(&self, base: usize, rng: &mut Rng) -> (Vec<f32>, GoalStep) {
+        let gd = self.spec.goal_dim();
         let future = match self.cf_goals {
             CfGoals::Future => true,
             CfGoals::Mixed => rng.next_f64() < self.her_ratio,
         };
         if future {
             let f = self.future(base, rng);
-            (self.real.next_ag[f * gd..(f + 1) * gd].to_vec(), &self.controlled[f * n..(f + 1) * n])
+            (self.real.next_ag[f * gd..(f + 1) * gd].to_vec(), GoalStep::Future(f))
         } else {
-            (self.real.desired[base * gd..(base + 1) * gd].to_vec(), &self.controlled_later[base * n..(base + 1) * n])
+            (self.real.desired[base * gd..(base + 1) * gd].to_vec(), GoalStep::Desired)
         }
     }
 
-    /// A counterfactual sample's goal replaced, with probability `random_goals`, by the next
-    /// achieved goal of a uniformly drawn real row (no draw when the share is 0).
-    fn random_goal(&self, goal: &mut Vec<f32>, rng: &mut Rng) {
-        if self.random_goals > 0.0 && rng.next_f64() < self.random_goals {
-            let (gd, r) = (self.spec.goal_dim(), rng.below(self.real.rows as u64) as usize);
-            *goal = self.real.next_ag[r * gd..(r + 1) * gd].to_vec();
+    /// Whether entity `e` of base row `base` may stay swapped for a goal of `step`: controlled
+    /// at the future step (or, for the desired goal, anywhere until the episode's end) undoes
+    /// the swap.
+    fn controlled_at_goal(&self, base: usize, step: GoalStep, e: usize) -> bool {
+        let n = self.objects.names.len();
+        match step {
+            GoalStep::Future(f) => self.controlled[f * n + e],
+            GoalStep::Desired => self.controlled_later[base * n + e],
         }
+    }
+
+    /// Counterfactual Sampling, fresh (`caiac`): a base row uniformly over the dataset; every
+    /// object entity swappable at the base step and at the goal's step gets a donor drawn
+    /// uniformly from its pool, redrawn (augment's collision test, [`collisions::resolve`])
+    /// while it would interpenetrate another object or a finger; the goal's parts of the
+    /// swapped entities are the donor's next positions.
+    fn fresh_sample(&self, fresh: &Fresh, rng: &mut Rng) -> CfSample {
+        let real = &self.real;
+        let n = self.objects.names.len();
+        let base = rng.below(real.rows as u64) as usize;
+        let (mut goal, step) = self.cf_goal(base, rng);
+        let allowed = |e: usize| {
+            fresh.swappable[base * n + e]
+                && !fresh.pools[e].is_empty()
+                && match step {
+                    GoalStep::Future(f) => fresh.swappable[f * n + e],
+                    GoalStep::Desired => !self.controlled_later[base * n + e],
+                }
+        };
+        let tries = if fresh.resolver.is_some() { 1 + DEFAULT_REDRAWS } else { 1 };
+        let (mut draws, mut donors) = (Vec::new(), Vec::new());
+        for e in (0..n).filter(|&e| allowed(e)) {
+            for _ in 0..tries {
+                let pool = &fresh.pools[e];
+                let donor = pool[rng.below(pool.len() as u64) as usize] as usize;
+                draws.push(Draw { entity: e, donor_episode: real.episode[donor], donor_t: real.t[donor] });
+                donors.push(donor);
+            }
+        }
+        let chosen: Vec<usize> = match &fresh.resolver {
+            Some((geometry, positions)) => {
+                collisions::resolve(geometry, positions, real.episode[base], real.t[base], 1, &draws).chosen
+            }
+            None => (0..draws.len()).collect(),
+        };
+        let mut obs = self.obs_of(&real.obs, base).to_vec();
+        let mut next_obs = self.obs_of(&real.next_obs, base).to_vec();
+        for &c in &chosen {
+            let (e, donor) = (draws[c].entity, donors[c]);
+            let range = self.objects.obs[e].clone();
+            obs[range.clone()].copy_from_slice(&self.obs_of(&real.obs, donor)[range.clone()]);
+            next_obs[range.clone()].copy_from_slice(&self.obs_of(&real.next_obs, donor)[range]);
+            for &(gi, oi) in &self.objects.goal[e] {
+                goal[gi] = next_obs[oi];
+            }
+        }
+        CfSample { obs, next_obs, base, goal, swapped: chosen.len() }
+    }
+
+    /// Counterfactual Sampling from the shards (`caiac-shards`): the base row uniformly over
+    /// the dataset, then one of its counterfactual rows (copies); a base with none (no entity
+    /// uncontrollable at t and t+1) keeps its real slices, as the reference's buffer does.
+    fn shard_sample(&self, cf: &Counterfactuals, rng: &mut Rng) -> CfSample {
+        let real = &self.real;
+        let od = self.spec.obs_dim;
+        let base = rng.below(real.rows as u64) as usize;
+        let copies = cf.of(base);
+        let (mut goal, step) = self.cf_goal(base, rng);
+        let Some(&c) = copies.get(rng.below(copies.len().max(1) as u64) as usize) else {
+            let (obs, next_obs) = (self.obs_of(&real.obs, base).to_vec(), self.obs_of(&real.next_obs, base).to_vec());
+            return CfSample { obs, next_obs, base, goal, swapped: 0 };
+        };
+        let c = c as usize;
+        let (mut obs, mut next_obs) = (self.obs_of(&cf.obs, c).to_vec(), self.obs_of(&cf.next_obs, c).to_vec());
+        let mut swapped = 0;
+        for e in (0..self.objects.names.len()).filter(|e| cf.swapped[c] & (1 << e) != 0) {
+            if self.controlled_at_goal(base, step, e) {
+                // Controlled at the goal's step: not swapped for this sample.
+                let range = self.objects.obs[e].clone();
+                obs[range.clone()].copy_from_slice(&real.obs[base * od..][range.clone()]);
+                next_obs[range.clone()].copy_from_slice(&real.next_obs[base * od..][range]);
+            } else {
+                swapped += 1;
+                for &(gi, oi) in &self.objects.goal[e] {
+                    goal[gi] = next_obs[oi];
+                }
+            }
+        }
+        CfSample { obs, next_obs, base, goal, swapped }
+    }
+
+    /// The foil (`random-swap`): a base row drawn uniformly, as many object entities as a
+    /// fresh CAIAC sample swaps, drawn uniformly, each from a uniformly drawn donor row,
+    /// ignoring influence; the goal as for `caiac`, without the controlled check.
+    fn random_swap_sample(&self, fresh: &Fresh, rng: &mut Rng) -> CfSample {
+        let real = &self.real;
+        let od = self.spec.obs_dim;
+        let n_obj = self.objects.names.len();
+        let k = self.fresh_sample(fresh, rng).swapped;
+        let base = rng.below(real.rows as u64) as usize;
+        let (mut goal, _) = self.cf_goal(base, rng);
+        let (mut obs, mut next_obs) =
+            (self.obs_of(&real.obs, base).to_vec(), self.obs_of(&real.next_obs, base).to_vec());
+        for e in crate::rng::sample_indices(n_obj, k.min(n_obj), rng) {
+            let donor = rng.below(real.rows as u64) as usize;
+            let range = self.objects.obs[e].clone();
+            obs[range.clone()].copy_from_slice(&real.obs[donor * od..][range.clone()]);
+            next_obs[range.clone()].copy_from_slice(&real.next_obs[donor * od..][range]);
+            for &(gi, oi) in &self.objects.goal[e] {
+                goal[gi] = next_obs[oi];
+            }
+        }
+        CfSample { obs, next_obs, base, goal, swapped: k }
     }
 
     fn push(&self, out: &mut Rows, obs: &[f32], next_obs: &[f32], action: &[f32], goal: &[f32]) {
@@ -435,14 +607,13 @@ impl Sampler<'_> {
     }
 
     fn sample(&self, n: usize, rng: &mut Rng) -> Rows {
-        let (od, ad, gd) = (self.spec.obs_dim, self.spec.action_dim, self.spec.goal_dim());
+        let (ad, gd) = (self.spec.action_dim, self.spec.goal_dim());
         let real = &self.real;
-        let o = |v: &'_ [f32], r: usize| -> Vec<f32> { v[r * od..(r + 1) * od].to_vec() };
         let g = |v: &'_ [f32], r: usize| -> Vec<f32> { v[r * gd..(r + 1) * gd].to_vec() };
         let mut out = Rows::default();
-        let n_cf = match (&self.cf, self.variant) {
-            (Some(_), Variant::Caiac | Variant::RandomSwap) => (self.cf_ratio * n as f64).round() as usize,
-            _ => 0,
+        let n_cf = match self.variant {
+            Variant::None => 0,
+            _ => (self.cf_ratio * n as f64).round() as usize,
         };
         for _ in 0..n - n_cf {
             let r = rng.below(real.rows as u64) as usize;
@@ -454,66 +625,46 @@ impl Sampler<'_> {
             } else {
                 g(&real.desired, r)
             };
-            self.push(&mut out, &o(&real.obs, r), &o(&real.next_obs, r), &real.action[r * ad..(r + 1) * ad], &goal);
+            let action = &real.action[r * ad..(r + 1) * ad];
+            self.push(&mut out, self.obs_of(&real.obs, r), self.obs_of(&real.next_obs, r), action, &goal);
         }
-        let Some(cf) = &self.cf else { return out };
-        let n_obj = self.objects.names.len();
-        for _ in 0..n_cf {
-            match self.variant {
-                Variant::Caiac => {
-                    // Counterfactual Sampling: the base row uniformly over the dataset, then one
-                    // of its counterfactual rows (copies); a base with none (no entity
-                    // uncontrollable at t and t+1) keeps its real slices, as the reference's
-                    // buffer does.
-                    let base = rng.below(real.rows as u64) as usize;
-                    let copies = cf.of(base);
-                    let (mut goal, controlled) = self.cf_goal(base, rng);
-                    let Some(&c) = copies.get(rng.below(copies.len().max(1) as u64) as usize) else {
-                        let (obs, next) = (o(&real.obs, base), o(&real.next_obs, base));
-                        self.random_goal(&mut goal, rng);
-                        self.push(&mut out, &obs, &next, &real.action[base * ad..(base + 1) * ad], &goal);
-                        continue;
+        let samples: Vec<CfSample> = (0..n_cf)
+            .map(|_| match (self.variant, &self.fresh, &self.cf) {
+                (Variant::Caiac, Some(fresh), _) => self.fresh_sample(fresh, rng),
+                (Variant::CaiacShards, _, Some(cf)) => self.shard_sample(cf, rng),
+                (Variant::RandomSwap, Some(fresh), _) => self.random_swap_sample(fresh, rng),
+                _ => unreachable!("run() loads what variant {} samples from", self.variant),
+            })
+            .collect();
+        // Random goals (share `random_goals`): a real row's next achieved goal, or another
+        // counterfactual sample's of this batch.
+        let mut goals: Vec<Vec<f32>> = samples.iter().map(|c| c.goal.clone()).collect();
+        if self.random_goals > 0.0 {
+            for goal in goals.iter_mut() {
+                if rng.next_f64() < self.random_goals {
+                    *goal = match self.random_goals_from {
+                        RandomGoalsFrom::Real => g(&real.next_ag, rng.below(real.rows as u64) as usize),
+                        RandomGoalsFrom::Counterfactuals => {
+                            self.spec.achieved_goal(&samples[rng.below(samples.len() as u64) as usize].next_obs)
+                        }
                     };
-                    let c = c as usize;
-                    let (mut obs, mut next) = (o(&cf.obs, c), o(&cf.next_obs, c));
-                    for e in (0..n_obj).filter(|e| cf.swapped[c] & (1 << e) != 0) {
-                        if controlled[e] {
-                            // Controlled at the goal's step: not swapped for this sample.
-                            let range = self.objects.obs[e].clone();
-                            obs[range.clone()].copy_from_slice(&real.obs[base * od..][range.clone()]);
-                            next[range.clone()].copy_from_slice(&real.next_obs[base * od..][range]);
-                        } else {
-                            for &(gi, oi) in &self.objects.goal[e] {
-                                goal[gi] = next[oi];
-                            }
-                        }
-                    }
-                    self.random_goal(&mut goal, rng);
-                    self.push(&mut out, &obs, &next, &cf.action[c * ad..(c + 1) * ad], &goal);
                 }
-                Variant::RandomSwap => {
-                    let c = rng.below(cf.rows as u64) as usize;
-                    let k = cf.swapped[c].count_ones() as usize;
-                    let base = rng.below(real.rows as u64) as usize;
-                    let (mut goal, _) = self.cf_goal(base, rng);
-                    let (mut obs, mut next) = (o(&real.obs, base), o(&real.next_obs, base));
-                    for e in crate::rng::sample_indices(n_obj, k.min(n_obj), rng) {
-                        let donor = rng.below(real.rows as u64) as usize;
-                        let range = self.objects.obs[e].clone();
-                        obs[range.clone()].copy_from_slice(&real.obs[donor * od..][range.clone()]);
-                        next[range.clone()].copy_from_slice(&real.next_obs[donor * od..][range]);
-                        for &(gi, oi) in &self.objects.goal[e] {
-                            goal[gi] = next[oi];
-                        }
-                    }
-                    self.random_goal(&mut goal, rng);
-                    self.push(&mut out, &obs, &next, &real.action[base * ad..(base + 1) * ad], &goal);
-                }
-                Variant::None => unreachable!("no counterfactual rows without augmentation"),
             }
+        }
+        for (c, goal) in samples.iter().zip(&goals) {
+            self.push(&mut out, &c.obs, &c.next_obs, &real.action[c.base * ad..(c.base + 1) * ad], goal);
         }
         out
     }
+}
+
+/// Which step a counterfactual sample's goal comes from.
+#[derive(Debug, Clone, Copy)]
+enum GoalStep {
+    /// The achieved goal after this (future) row of the base episode.
+    Future(usize),
+    /// The base row's desired goal.
+    Desired,
 }
 
 /// What a training run did.
@@ -536,14 +687,115 @@ fn task_defaults(spec: &EnvSpec) -> (f64, Option<f64>) {
     }
 }
 
+/// What a batch is drawn from, with the hashes of the tables read and the normalizers.
+struct Loaded<'a> {
+    sampler: Sampler<'a>,
+    data: HashMap<String, String>,
+    obs_norm: Normalizer,
+    goal_norm: Normalizer,
+}
+
+/// Reads (and checks) the tables `cfg.variant` samples from: the transitions, and for the
+/// augmented variants the influence table (`caiac-shards`: also the counterfactuals).
+fn load<'a>(
+    spec: &'a EnvSpec,
+    cfg: &TrainPolicyConfig,
+    cf_ratio: f64,
+    random_goals: f64,
+) -> Result<Loaded<'a>, PolicyError> {
+    let tdir = cfg.dir.join("transitions");
+    let (cdir, idir) = (cfg.dir.join("counterfactuals"), cfg.dir.join("influence"));
+    let augmented = cfg.variant != Variant::None;
+    let shards = cfg.variant == Variant::CaiacShards;
+    if !tdir.is_dir() {
+        return Err(PolicyError::Config(format!(
+            "{}: no transitions table; pass the job directory with --dir",
+            tdir.display()
+        )));
+    }
+    let inputs: Vec<&Path> = [(true, &tdir), (augmented, &idir), (shards, &cdir)]
+        .into_iter()
+        .filter_map(|(read, d)| read.then_some(d.as_path()))
+        .collect();
+    let tman = verified(&tdir, "transitions", spec)?;
+    let real = read_real(&tdir, &tman, spec)?;
+    if real.rows == 0 {
+        return Err(PolicyError::Config(format!("{}: the transitions table is empty", tdir.display())));
+    }
+    let objects = Objects::of(spec);
+    let mut data = HashMap::from([("transitions".to_string(), tman.content_hash())]);
+    let n_obj = objects.names.len();
+    for d in inputs.iter().skip(1).filter(|d| !d.is_dir()) {
+        return Err(PolicyError::Config(format!(
+            "{}: missing; variant `{}` needs the score stage's influence table{} (or use --variant none)",
+            d.display(),
+            cfg.variant,
+            if shards { " and the augment stage's counterfactuals" } else { "" }
+        )));
+    }
+    let controlled = if augmented {
+        let iman = verified(&idir, "influence", spec)?;
+        iman.check_derived_from(&idir, "transitions", &tman.content_hash(), &tdir)?;
+        data.insert("influence".into(), iman.content_hash());
+        read_controlled(&idir, &iman, &real, &objects)?
+    } else {
+        vec![false; real.rows * n_obj]
+    };
+    let cf = if shards {
+        let cman = verified(&cdir, "counterfactuals", spec)?;
+        cman.check_derived_from(&cdir, "transitions", &tman.content_hash(), &tdir)?;
+        let cf = read_counterfactuals(&cdir, &cman, spec, &real, &objects)?;
+        if cf.rows == 0 {
+            return Err(PolicyError::Config(format!("{}: no counterfactual rows to train on", cdir.display())));
+        }
+        data.insert("counterfactuals".into(), cman.content_hash());
+        Some(cf)
+    } else {
+        None
+    };
+    let fresh = matches!(cfg.variant, Variant::Caiac | Variant::RandomSwap)
+        .then(|| Fresh::new(spec, &real, &controlled, n_obj));
+
+    // Normalizers from the data: observations, and goals (achieved and desired).
+    let obs_norm = Normalizer::fit(&real.obs, spec.obs_dim);
+    let mut goals = real.next_ag.clone();
+    goals.extend_from_slice(&real.desired);
+    let goal_norm = Normalizer::fit(&goals, spec.goal_dim());
+    drop(goals);
+
+    let later = controlled_later(&controlled, &real.episode_end, n_obj);
+    let sampler = Sampler {
+        spec,
+        variant: cfg.variant,
+        real,
+        cf,
+        fresh,
+        controlled,
+        controlled_later: later,
+        objects,
+        cf_ratio,
+        her_ratio: cfg.her_ratio,
+        cf_goals: cfg.cf_goals,
+        random_goals,
+        random_goals_from: cfg.random_goals_from,
+    };
+    Ok(Loaded { sampler, data, obs_norm, goal_norm })
+}
+
 /// Runs `caiac train-policy`.
 pub fn run(spec: &EnvSpec, cfg: &TrainPolicyConfig) -> Result<TrainPolicySummary, PolicyError> {
     let tdir = cfg.dir.join("transitions");
     let (cdir, idir) = (cfg.dir.join("counterfactuals"), cfg.dir.join("influence"));
+    // What each variant reads: every augmented one the influence table, `caiac-shards` also
+    // the materialized counterfactuals.
     let augmented = cfg.variant != Variant::None;
+    let shards = cfg.variant == Variant::CaiacShards;
     let mut inputs = vec![tdir.as_path()];
     if augmented {
-        inputs.extend([cdir.as_path(), idir.as_path()]);
+        inputs.push(idir.as_path());
+    }
+    if shards {
+        inputs.push(cdir.as_path());
     }
     check_output(&cfg.out, OutputKind::Policy, &inputs)?;
     let (cf_default, bc_default) = task_defaults(spec);
@@ -578,71 +830,12 @@ pub fn run(spec: &EnvSpec, cfg: &TrainPolicyConfig) -> Result<TrainPolicySummary
             spec.name
         )));
     }
-    if !tdir.is_dir() {
-        return Err(PolicyError::Config(format!(
-            "{}: no transitions table; pass the job directory with --dir",
-            tdir.display()
-        )));
-    }
     let started = std::time::Instant::now();
-    let tman = verified(&tdir, "transitions", spec)?;
-    let real = read_real(&tdir, &tman, spec)?;
-    if real.rows == 0 {
-        return Err(PolicyError::Config(format!("{}: the transitions table is empty", tdir.display())));
-    }
-    let objects = Objects::of(spec);
-    let mut data = HashMap::from([("transitions".to_string(), tman.content_hash())]);
-    let (cf, controlled) = if augmented {
-        for d in [&cdir, &idir] {
-            if !d.is_dir() {
-                return Err(PolicyError::Config(format!(
-                    "{}: missing; variant `{}` needs the augment stage's counterfactuals and the influence table (or use --variant none)",
-                    d.display(),
-                    cfg.variant
-                )));
-            }
-        }
-        let cman = verified(&cdir, "counterfactuals", spec)?;
-        cman.check_derived_from(&cdir, "transitions", &tman.content_hash(), &tdir)?;
-        let iman = verified(&idir, "influence", spec)?;
-        iman.check_derived_from(&idir, "transitions", &tman.content_hash(), &tdir)?;
-        let cf = read_counterfactuals(&cdir, &cman, spec, &real, &objects)?;
-        if cf.rows == 0 {
-            return Err(PolicyError::Config(format!("{}: no counterfactual rows to train on", cdir.display())));
-        }
-        data.insert("counterfactuals".into(), cman.content_hash());
-        data.insert("influence".into(), iman.content_hash());
-        let controlled = read_controlled(&idir, &iman, &real, &objects)?;
-        (Some(cf), controlled)
-    } else {
-        (None, vec![false; real.rows * objects.names.len()])
-    };
-
-    // Normalizers from the data: observations, and goals (achieved and desired).
-    let obs_norm = Normalizer::fit(&real.obs, spec.obs_dim);
-    let mut goals = real.next_ag.clone();
-    goals.extend_from_slice(&real.desired);
-    let goal_norm = Normalizer::fit(&goals, spec.goal_dim());
-    drop(goals);
-
+    let Loaded { sampler, data, obs_norm, goal_norm } = load(spec, cfg, cf_ratio, random_goals)?;
+    let (real_rows, cf_rows) = (sampler.real.rows, sampler.cf.as_ref().map_or(0, |c| c.rows));
     let settings = Td3Settings { bc_alpha, ..Default::default() };
     tch::manual_seed(cfg.seed as i64);
     let mut agent = Td3::new(settings.clone(), obs_norm.clone(), goal_norm.clone(), spec.action_dim, cfg.device)?;
-    let (real_rows, cf_rows) = (real.rows, cf.as_ref().map_or(0, |c| c.rows));
-    let later = controlled_later(&controlled, &real.episode_end, objects.names.len());
-    let sampler = Sampler {
-        spec,
-        variant: cfg.variant,
-        real,
-        cf,
-        controlled,
-        controlled_later: later,
-        objects,
-        cf_ratio,
-        her_ratio: cfg.her_ratio,
-        cf_goals: cfg.cf_goals,
-        random_goals,
-    };
     let mut rng = Rng::seed_from_u64(cfg.seed ^ 0x7d3_b0c5);
 
     let bar =
@@ -667,6 +860,7 @@ pub fn run(spec: &EnvSpec, cfg: &TrainPolicyConfig) -> Result<TrainPolicySummary
         her_ratio: cfg.her_ratio,
         cf_goals: cfg.cf_goals,
         random_goals: Some(random_goals),
+        random_goals_from: cfg.random_goals_from,
         td3: settings.clone(),
         obs_norm: obs_norm.clone(),
         goal_norm: goal_norm.clone(),
@@ -738,6 +932,32 @@ pub fn run(spec: &EnvSpec, cfg: &TrainPolicyConfig) -> Result<TrainPolicySummary
     })
 }
 
+/// How long drawing batches takes (`caiac bench policy --dir`).
+#[derive(Debug, Clone)]
+pub struct SamplingBench {
+    /// Reading and checking the tables, building the donor pools.
+    pub load_seconds: f64,
+    /// Drawing one batch of `cfg.batch_size` (mean over the timed batches).
+    pub seconds_per_batch: f64,
+}
+
+/// Draws `batches` batches as `run` would for `cfg` (its variant, shares and seed) and times
+/// them; trains nothing and writes nothing.
+pub fn time_sampling(spec: &EnvSpec, cfg: &TrainPolicyConfig, batches: usize) -> Result<SamplingBench, PolicyError> {
+    let (cf_default, _) = task_defaults(spec);
+    let started = std::time::Instant::now();
+    let loaded = load(spec, cfg, cfg.cf_ratio.unwrap_or(cf_default), cfg.random_goals)?;
+    let load_seconds = started.elapsed().as_secs_f64();
+    let mut rng = Rng::seed_from_u64(cfg.seed ^ 0x7d3_b0c5);
+    let clock = std::time::Instant::now();
+    let mut rewards = 0.0;
+    for _ in 0..batches.max(1) {
+        rewards += loaded.sampler.sample(cfg.batch_size, &mut rng).reward.iter().sum::<f32>();
+    }
+    std::hint::black_box(rewards);
+    Ok(SamplingBench { load_seconds, seconds_per_batch: clock.elapsed().as_secs_f64() / batches.max(1) as f64 })
+}
+
 /// Writes the actor's weights and `card` (with the weights' hash) into `dir`.
 fn write_policy(dir: &Path, agent: &Td3, mut card: PolicyCard) -> Result<(), PolicyError> {
     let weights = dir.join(WEIGHTS);
@@ -769,6 +989,8 @@ mod tests {
             next_ag,
             desired: vec![9.0; len * gd],
             episode_end: vec![len as u32; len],
+            episode: vec![0; len],
+            t: (0..len as u32).collect(),
             index: EpisodeIndex::from_rows(&vec![0; len], &(0..len as u32).collect::<Vec<_>>(), Path::new("test"))
                 .unwrap(),
             rows: len,
@@ -786,6 +1008,7 @@ mod tests {
             variant: Variant::None,
             real: r,
             cf: None,
+            fresh: None,
             controlled: vec![false; 20],
             controlled_later: vec![false; 20],
             objects: Objects::of(&s),
@@ -793,6 +1016,7 @@ mod tests {
             her_ratio: 1.0,
             cf_goals: CfGoals::Future,
             random_goals: 0.0,
+            random_goals_from: RandomGoalsFrom::Real,
         };
         let mut rng = Rng::seed_from_u64(1);
         let mut seen_self = false;
@@ -848,9 +1072,10 @@ mod tests {
         let controlled: Vec<bool> = (0..len).flat_map(|_| [true, false]).collect();
         let sampler = Sampler {
             spec: &s,
-            variant: Variant::Caiac,
+            variant: Variant::CaiacShards,
             real: r,
             cf: Some(cf),
+            fresh: None,
             controlled_later: controlled.clone(),
             controlled,
             objects: Objects::of(&s),
@@ -858,6 +1083,7 @@ mod tests {
             her_ratio: 0.5,
             cf_goals: CfGoals::Future,
             random_goals: 0.0,
+            random_goals_from: RandomGoalsFrom::Real,
         };
         let mut rng = Rng::seed_from_u64(3);
         for _ in 0..50 {
@@ -893,9 +1119,10 @@ mod tests {
         let cf = counterfactuals(&s, &r, &[1]);
         let sampler = Sampler {
             spec: &s,
-            variant: Variant::Caiac,
+            variant: Variant::CaiacShards,
             real: r,
             cf: Some(cf),
+            fresh: None,
             controlled: vec![false; 2 * len],
             controlled_later: vec![false; 2 * len],
             objects: Objects::of(&s),
@@ -903,6 +1130,7 @@ mod tests {
             her_ratio: 0.5,
             cf_goals: CfGoals::Future,
             random_goals: 0.0,
+            random_goals_from: RandomGoalsFrom::Real,
         };
         let mut rng = Rng::seed_from_u64(5);
         let n = 5000;
@@ -937,9 +1165,10 @@ mod tests {
         let later = controlled_later(&controlled, &r.episode_end, 2);
         let sampler = Sampler {
             spec: &s,
-            variant: Variant::Caiac,
+            variant: Variant::CaiacShards,
             real: r,
             cf: Some(cf),
+            fresh: None,
             controlled,
             controlled_later: later,
             objects: Objects::of(&s),
@@ -947,6 +1176,7 @@ mod tests {
             her_ratio: 0.0,
             cf_goals: CfGoals::Mixed,
             random_goals: 0.0,
+            random_goals_from: RandomGoalsFrom::Real,
         };
         let mut rng = Rng::seed_from_u64(4);
         for _ in 0..50 {
@@ -972,9 +1202,10 @@ mod tests {
         let achieved: Vec<Vec<f32>> = r.next_ag.chunks(gd).map(|g| g.to_vec()).collect();
         let sampler = Sampler {
             spec: &s,
-            variant: Variant::Caiac,
+            variant: Variant::CaiacShards,
             real: r,
             cf: Some(cf),
+            fresh: None,
             controlled: vec![false; 2 * len],
             controlled_later: vec![false; 2 * len],
             objects: Objects::of(&s),
@@ -982,12 +1213,95 @@ mod tests {
             her_ratio: 0.0,
             cf_goals: CfGoals::Future,
             random_goals: 1.0,
+            random_goals_from: RandomGoalsFrom::Real,
         };
         let mut rng = Rng::seed_from_u64(6);
         let rows = sampler.sample(200, &mut rng);
         for goal in rows.goal.chunks(gd) {
             // A future goal would carry the donor's (negative) parts; a random one is a real row's.
             assert!(achieved.iter().any(|a| a == goal), "goal {goal:?} is some real row's next achieved goal");
+        }
+    }
+
+    #[test]
+    fn fresh_counterfactuals_swap_an_entity_only_where_it_is_uncontrolled_at_both_steps() {
+        let s = spec();
+        let (len, od) = (5, s.obs_dim);
+        let r = real(&s, len);
+        // cube0 is controlled at row 2 only: swappable (uncontrolled at the step and the next)
+        // at rows 0, 3 and 4; cube1 everywhere.
+        let controlled: Vec<bool> = (0..len).flat_map(|t| [t == 2, false]).collect();
+        let fresh = Fresh::new(&s, &r, &controlled, 2);
+        assert_eq!(fresh.pools, vec![vec![0, 3, 4], vec![0, 1, 2, 3, 4]]);
+        let sampler = Sampler {
+            spec: &s,
+            variant: Variant::Caiac,
+            real: r,
+            cf: None,
+            fresh: Some(fresh),
+            controlled_later: controlled_later(&controlled, &[len as u32; 5], 2),
+            controlled,
+            objects: Objects::of(&s),
+            cf_ratio: 1.0,
+            her_ratio: 0.5,
+            cf_goals: CfGoals::Future,
+            random_goals: 0.0,
+            random_goals_from: RandomGoalsFrom::Real,
+        };
+        let mut rng = Rng::seed_from_u64(7);
+        let rows = sampler.sample(4000, &mut rng);
+        let (c0, c1) = (sampler.objects.obs[0].clone(), sampler.objects.obs[1].clone());
+        let mut donors1 = std::collections::BTreeSet::new();
+        for (i, o) in rows.obs.chunks(od).enumerate() {
+            // Values encode (row, dim): the base row from the agent's slice, each cube's source
+            // row from its own.
+            let base = o[0] as usize / od;
+            let (src0, src1) = (o[c0.start] as usize / od, o[c1.start] as usize / od);
+            if src0 != base {
+                assert!([0, 3, 4].contains(&base) && [0, 3, 4].contains(&src0), "cube0 swapped at {base} from {src0}");
+            }
+            donors1.insert(src1);
+            // s' carries the same donor as s, and the goal's parts of each cube are its s' parts
+            // where it was swapped.
+            let next = &rows.next_obs[i * od..(i + 1) * od];
+            assert_eq!(next[c1.start] - 1e5, o[c1.start], "s' of cube1 from the same donor row");
+            for &(gi, oi) in &sampler.objects.goal[1] {
+                if src1 != base {
+                    assert_eq!(rows.goal[i * s.goal_dim() + gi], next[oi]);
+                }
+            }
+        }
+        assert_eq!(donors1.len(), len, "cube1's donors are drawn over its whole pool: {donors1:?}");
+    }
+
+    #[test]
+    fn random_goals_from_counterfactuals_are_achieved_goals_of_the_batch_s_samples() {
+        let s = spec();
+        let len = 5;
+        let r = real(&s, len);
+        let controlled = vec![false; 2 * len];
+        let fresh = Fresh::new(&s, &r, &controlled, 2);
+        let sampler = Sampler {
+            spec: &s,
+            variant: Variant::Caiac,
+            real: r,
+            cf: None,
+            fresh: Some(fresh),
+            controlled_later: controlled.clone(),
+            controlled,
+            objects: Objects::of(&s),
+            cf_ratio: 1.0,
+            her_ratio: 0.5,
+            cf_goals: CfGoals::Future,
+            random_goals: 1.0,
+            random_goals_from: RandomGoalsFrom::Counterfactuals,
+        };
+        let mut rng = Rng::seed_from_u64(8);
+        let rows = sampler.sample(300, &mut rng);
+        let gd = s.goal_dim();
+        let achieved: Vec<Vec<f32>> = rows.next_obs.chunks(s.obs_dim).map(|n| s.achieved_goal(n)).collect();
+        for goal in rows.goal.chunks(gd) {
+            assert!(achieved.iter().any(|a| a == goal), "goal {goal:?} is a sample's next achieved goal");
         }
     }
 }

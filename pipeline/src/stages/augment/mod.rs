@@ -11,7 +11,6 @@
 //! Both are written atomically; a rerun recomputes both from the same inputs and seed and gives
 //! identical files.
 
-pub mod collisions;
 pub mod materialize;
 pub mod materialize_sql;
 pub mod plan;
@@ -23,6 +22,7 @@ use crate::data::cluster::SqlEngine;
 use crate::data::influence::{Theta, ThetaSource};
 use crate::data::table::{Manifest, TableError, TableOptions, TableWriter, io_err};
 use crate::data::table::{OutputKind, check_output};
+use crate::engines::collisions;
 use arrow::array::{ArrayRef, AsArray, DictionaryArray, RecordBatch, StringArray};
 use arrow::compute::cast;
 use arrow::datatypes::{DataType, Field, Int32Type, Schema, SchemaRef, UInt64Type};
@@ -141,7 +141,7 @@ impl Default for AugmentConfig {
             copies: 1,
             swap_prob: 1.0,
             seed: 0,
-            max_redraws: 3,
+            max_redraws: collisions::DEFAULT_REDRAWS,
             threshold: None,
             replay: true,
             max_replay_error: None,

@@ -2,7 +2,7 @@
 //!
 //! CAIAC swaps each uncontrollable object independently; the combination can put two cubes in
 //! the same place, a state no simulator produces. The swap plan therefore draws `1 + redraws`
-//! donors per (base window, copy, entity) (SQL, [`super::plan`]), and this pass keeps, per
+//! donors per (base window, copy, entity) (SQL, `stages::augment::plan`), and this pass keeps, per
 //! entity in spec order, the first draw whose object does not interpenetrate any other object
 //! of the counterfactual window as assembled so far (earlier entities with their chosen donors,
 //! later ones still the base's), at every step of the window and in its final next state. An
@@ -21,6 +21,9 @@
 //! Specs of other scenes have no geometry here: their draws are not checked and only draw 0
 //! is used.
 //!
+//! `train-policy` draws its counterfactual samples fresh per batch through the same
+//! [`resolve`], over positions it already holds in memory ([`Positions::from_rows`]).
+//!
 //! The pass runs in Rust over the plan stream rather than in SQL: the test needs the positions
 //! of every object of the assembled window at once, a many-way self-join over the transitions
 //! that built-in SQL can express only for a fixed number of objects, and the greedy choice is
@@ -32,6 +35,10 @@ use crate::data::table::{Manifest, TableError, read_file};
 use arrow::datatypes::{Float32Type, UInt32Type, UInt64Type};
 use caiac_schemas::EnvSpec;
 use std::path::Path;
+
+/// Donor redraws per swapped entity when a draw collides (augment's `--max-redraws` default,
+/// and train-policy's fresh counterfactuals).
+pub const DEFAULT_REDRAWS: u32 = 3;
 
 /// What a collision is for one spec: the objects' position dims and the minimum distance.
 #[derive(Debug, Clone)]
@@ -107,9 +114,7 @@ impl Positions {
     /// Reads the position dims of every row of the transitions table (checked files). Memory:
     /// `rows x (objects x 24 + 40)` bytes.
     pub fn load(dir: &Path, manifest: &Manifest, geometry: &Geometry, obs_dim: usize) -> Result<Positions, TableError> {
-        let n_obj = geometry.position.len();
-        let mut p =
-            Positions { index: EpisodeIndex::new(), n_obj, obs: vec![], next: vec![], grip: vec![], grip_next: vec![] };
+        let mut p = Positions::empty(geometry);
         for path in manifest.file_paths(dir) {
             let b = read_file(&path, Some(&["episode", "t", "obs", "next_obs"]))?;
             let ep = primitive::<UInt64Type>(&b, "episode", &path)?;
@@ -117,18 +122,36 @@ impl Positions {
             let obs = fixed_size_list::<Float32Type>(&b, "obs", &path, Some(obs_dim))?.1.values();
             let next = fixed_size_list::<Float32Type>(&b, "next_obs", &path, Some(obs_dim))?.1.values();
             p.index.extend(ep.values(), t.values(), &path)?;
-            for i in 0..b.num_rows() {
-                for pos in &geometry.position {
-                    p.obs.push(pos.map(|d| obs[i * obs_dim + d]));
-                    p.next.push(pos.map(|d| next[i * obs_dim + d]));
-                }
-                if let Some(f) = &geometry.fingers {
-                    p.grip.push(f.obs.map(|d| obs[i * obs_dim + d]));
-                    p.grip_next.push(f.obs.map(|d| next[i * obs_dim + d]));
-                }
-            }
+            p.push_rows(geometry, obs, next, obs_dim);
         }
         Ok(p)
+    }
+
+    /// The same from rows already in memory: `index` names the rows of `obs` and `next_obs`
+    /// (row-major, `obs_dim` values per row).
+    pub fn from_rows(index: EpisodeIndex, obs: &[f32], next: &[f32], geometry: &Geometry, obs_dim: usize) -> Positions {
+        let mut p = Positions::empty(geometry);
+        p.index = index;
+        p.push_rows(geometry, obs, next, obs_dim);
+        p
+    }
+
+    fn empty(geometry: &Geometry) -> Positions {
+        let n_obj = geometry.position.len();
+        Positions { index: EpisodeIndex::new(), n_obj, obs: vec![], next: vec![], grip: vec![], grip_next: vec![] }
+    }
+
+    fn push_rows(&mut self, geometry: &Geometry, obs: &[f32], next: &[f32], obs_dim: usize) {
+        for (o, n) in obs.chunks_exact(obs_dim).zip(next.chunks_exact(obs_dim)) {
+            for pos in &geometry.position {
+                self.obs.push(pos.map(|d| o[d]));
+                self.next.push(pos.map(|d| n[d]));
+            }
+            if let Some(f) = &geometry.fingers {
+                self.grip.push(f.obs.map(|d| o[d]));
+                self.grip_next.push(f.obs.map(|d| n[d]));
+            }
+        }
     }
 
     /// Object `obj`'s position in state `j` of the window starting at (episode, t) of length

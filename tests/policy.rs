@@ -14,7 +14,7 @@ fn job() -> &'static PathBuf {
         let root = process_tempdir("caiac-policy-");
         let dir = root.join("job");
         let mut text = tiny_job(&dir);
-        text += "\n[policy]\nvariants = [\"none\", \"caiac\", \"random-swap\"]\nseeds = [0]\nsteps = 40\nbatch_size = 64\nlog_every = 10\nsnapshot_every = 20\neval_init = [\"uniform\"]\nepisodes = 3\n";
+        text += "\n[policy]\nvariants = [\"none\", \"caiac\", \"caiac-shards\", \"random-swap\"]\nseeds = [0]\nsteps = 40\nbatch_size = 64\nlog_every = 10\nsnapshot_every = 20\neval_init = [\"uniform\"]\nepisodes = 3\n";
         let path = root.join("tiny-policy.toml");
         std::fs::write(&path, text).unwrap();
         assert_eq!(caiac(&["run", path.to_str().unwrap()]), 0, "the tiny job with policies runs");
@@ -29,17 +29,20 @@ fn s(p: &Path) -> &str {
 #[test]
 fn the_job_trains_evaluates_and_reports_every_variant() {
     let dir = job();
-    for name in ["none-s0", "caiac-s0", "random-swap-s0"] {
+    for name in ["none-s0", "caiac-s0", "caiac-shards-s0", "random-swap-s0"] {
         let card: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(dir.join("policies").join(name).join("card.json")).unwrap())
                 .unwrap();
         assert_eq!(card["steps"], 40);
         assert_eq!(card["curve"].as_array().unwrap().len(), 4, "{name}: a curve point every 10 steps");
         let hashes = card["data"].as_object().unwrap();
-        assert_eq!(hashes.contains_key("counterfactuals"), name != "none-s0", "{name}: {hashes:?}");
+        // Fresh counterfactuals (caiac, and random-swap's swap counts) read the influence
+        // table; only caiac-shards reads the materialized counterfactuals.
+        assert_eq!(hashes.contains_key("influence"), name != "none-s0", "{name}: {hashes:?}");
+        assert_eq!(hashes.contains_key("counterfactuals"), name == "caiac-shards-s0", "{name}: {hashes:?}");
     }
     let m = caiac_pipeline::data::table::Manifest::load(&dir.join("evaluation_uniform")).unwrap();
-    assert_eq!(m.rows, 18, "3 policies x (their snapshot at step 20 and the final policy) x 3 episodes");
+    assert_eq!(m.rows, 24, "4 policies x (their snapshot at step 20 and the final policy) x 3 episodes");
     let out = dir.parent().unwrap().join("per_variant.csv");
     assert_eq!(
         caiac(&[
@@ -53,15 +56,22 @@ fn the_job_trains_evaluates_and_reports_every_variant() {
         0
     );
     let csv = std::fs::read_to_string(&out).unwrap();
-    assert!(csv.contains("caiac,3,") && csv.contains("none,3,") && csv.contains("random-swap,3,"), "{csv}");
+    for v in ["caiac", "caiac-shards", "none", "random-swap"] {
+        assert!(csv.contains(&format!("\n{v},3,")), "{v}: {csv}");
+    }
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("report/summary.json")).unwrap()).unwrap();
     let rows = summary["downstream"].as_array().expect("a downstream section");
-    assert_eq!(rows.len(), 3);
+    assert_eq!(rows.len(), 4);
     let curve = summary["downstream_curve"].as_array().expect("success against steps (snapshots)");
     let points: Vec<(&str, u64)> =
         curve.iter().map(|c| (c["variant"].as_str().unwrap(), c["steps"].as_u64().unwrap())).collect();
-    assert_eq!(points.len(), 6, "{points:?}");
+    assert_eq!(points.len(), 8, "{points:?}");
+    for c in curve {
+        let (lo, mean, hi) =
+            (c["success_min"].as_f64().unwrap(), c["success"].as_f64().unwrap(), c["success_max"].as_f64().unwrap());
+        assert!(lo <= mean && mean <= hi, "the seeds' spread around the mean: {c}");
+    }
     assert!(points.contains(&("caiac", 20)) && points.contains(&("none", 40)), "{points:?}");
     assert!(dir.join("report/policy_success_uniform.svg").is_file());
     for r in rows {
@@ -151,6 +161,12 @@ fn bad_flags_and_missing_tables_are_refused_and_write_nothing() {
     let bare = scratch.join("bare");
     std::fs::create_dir_all(&bare).unwrap();
     std::os::unix::fs::symlink(dir.join("transitions"), bare.join("transitions")).unwrap();
+    // And one with the influence table but no counterfactuals.
+    let scored = scratch.join("scored");
+    std::fs::create_dir_all(&scored).unwrap();
+    for t in ["transitions", "influence"] {
+        std::os::unix::fs::symlink(dir.join(t), scored.join(t)).unwrap();
+    }
     let train_to = |to: &Path, extra: &[&str]| -> i32 {
         let mut a = vec!["train-policy", "--env", "push2", "--batch-size", "8", "--out", s(to)];
         a.extend_from_slice(extra);
@@ -164,7 +180,8 @@ fn bad_flags_and_missing_tables_are_refused_and_write_nothing() {
         ("cf-ratio 2", train(&["--dir", s(dir), "--cf-ratio", "2"])),
         ("steps 0", train(&["--dir", s(dir), "--steps", "0"])),
         ("bc-alpha -1", train(&["--dir", s(dir), "--bc-alpha=-1"])),
-        ("caiac without counterfactuals", train(&["--dir", s(&bare), "--variant", "caiac"])),
+        ("caiac without influence", train(&["--dir", s(&bare), "--variant", "caiac"])),
+        ("caiac-shards without counterfactuals", train(&["--dir", s(&scored), "--variant", "caiac-shards"])),
         ("no transitions", train(&["--dir", s(&scratch)])),
         (
             "wrong env",

@@ -1,31 +1,32 @@
 //! Offline goal-conditioned RL on a job directory's tables (docs/METHOD.md section 9):
 //! `caiac train-policy`.
 //!
-//! Reads `transitions` and, for the augmented variants, `counterfactuals` and `influence`
-//! through their manifests (every file checked against its hash), the way any trainer would,
-//! and trains TD3+BC (pick&lift) or TD3 (push) ([`crate::engines::td3`]). Each batch:
+//! Reads `transitions` and, for the augmented variants, `influence` (and for `caiac-shards`
+//! `counterfactuals`) through their manifests (every file checked against its hash), the way
+//! any trainer would, and trains TD3+BC (pick&lift) or TD3 (push) ([`crate::engines::td3`]).
+//! Each batch:
 //!
 //! - **Real rows** (share `1 - cf_ratio`): the row's goal is relabelled with HER "future" with
 //!   probability `her_ratio`: the next achieved goal of step `t + floor(U * (T - t))` of the same
 //!   episode; with probability `random_goals` (0.25) the next achieved goal of a uniformly drawn
-//!   row of the dataset. Other rows keep their desired goal. Counterfactual samples get such a
-//!   random goal with the same probability. (The reference relabels with random goals only
-//!   without augmentation; docs/METHOD.md section 9 gives the measurement behind ours.)
-//! - **Counterfactual rows** (share `cf_ratio`), `caiac`: a base row drawn uniformly from the
-//!   real rows, then one of its counterfactual rows (copies); a base row without any serves
-//!   unswapped, as in the reference's buffer (window length 1 gives kappa = 1). Its goal is the
-//!   base episode's future next achieved goal (the HER offset above) whose swapped entities'
-//!   parts are the counterfactual's own (the donor's); an entity the influence table marks
-//!   controlled at that future step is not swapped for this sample (its base slices are put
-//!   back in `s` and `s'`). That is the reference's `--cf-goals future`; with `mixed` the
-//!   sample is relabelled like a real row: the future goal with probability `her_ratio`, else
-//!   the base row's desired goal with the swapped entities' parts at their counterfactual
-//!   positions, and an entity controlled at any step from the base row to the episode's end is
-//!   not swapped (the desired goal is the episode's).
+//!   row of the dataset. Other rows keep their desired goal.
+//! - **Counterfactual samples** (share `cf_ratio`), `caiac`: drawn fresh, as the reference
+//!   does ([`Sampler::fresh_sample`]): a base row uniformly, a future step `f`, and per object
+//!   entity uncontrolled at the base step, the next one, `f` and the one after, a donor drawn
+//!   uniformly from that entity's uncontrolled steps, redrawn by augment's collision test
+//!   ([`crate::engines::collisions`]). The goal is the achieved goal after `f` with the swapped
+//!   entities' parts the donors' (`--cf-goals future`, the reference's; `mixed`: the desired
+//!   goal with probability `1 - her_ratio`, an entity controlled later not swapped).
+//! - `caiac-shards`: the same from the materialized `counterfactuals` table: a base row
+//!   uniformly, then one of its counterfactual rows (copies); a base row without any serves
+//!   unswapped; an entity controlled at the goal's step is put back.
 //! - `random-swap`: the foil `validate` uses, built on the fly: a base row drawn uniformly, as
-//!   many object entities as the drawn counterfactual row swapped, drawn uniformly, each from a
-//!   uniformly drawn donor row, ignoring influence; the goal as for `caiac`, without the
-//!   controlled check.
+//!   many object entities as a fresh CAIAC sample swaps, drawn uniformly, each from a
+//!   uniformly drawn donor row, ignoring influence.
+//! - Counterfactual samples get a random goal with probability `random_goals` too: a real
+//!   row's next achieved goal, or with `--random-goals-from counterfactuals` another sample's
+//!   of the batch. (The reference relabels with random goals only without augmentation;
+//!   docs/METHOD.md section 9 gives the measurements behind ours.)
 //!
 //! Rewards are recomputed from the (counterfactual) next achieved goal and the sample's goal
 //! with the env spec's sparse reward. The output is a policy directory (`policy.safetensors`
@@ -725,7 +726,7 @@ fn load<'a>(
     let objects = Objects::of(spec);
     let mut data = HashMap::from([("transitions".to_string(), tman.content_hash())]);
     let n_obj = objects.names.len();
-    for d in inputs.iter().skip(1).filter(|d| !d.is_dir()) {
+    if let Some(d) = inputs.iter().skip(1).find(|d| !d.is_dir()) {
         return Err(PolicyError::Config(format!(
             "{}: missing; variant `{}` needs the score stage's influence table{} (or use --variant none)",
             d.display(),

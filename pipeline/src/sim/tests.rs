@@ -262,3 +262,16 @@ fn pinched_cube_lifts_by_friction_alone() {
     }
     assert!(env.achieved_goal()[3 * target + 2] < (TABLE_Z + CUBE_HALF + 0.01) as f32, "dropped when released");
 }
+
+#[test]
+fn a_spec_written_for_another_scene_revision_is_refused_with_what_to_change() {
+    let text = include_str!("../../../schemas/envs/picklift4.toml");
+    let current = caiac_schemas::EnvSpec::from_toml(text, "picklift4.toml").unwrap();
+    assert!(task_for_spec(&current).is_ok());
+    for old in [text.replace("scene_version = 2\n", ""), text.replace("scene_version = 2", "scene_version = 1")] {
+        let spec = caiac_schemas::EnvSpec::from_toml(&old, "old.toml").unwrap();
+        assert_ne!(spec.content_hash(), current.content_hash(), "tables of the old physics carry another hash");
+        let msg = task_for_spec(&spec).unwrap_err().to_string();
+        assert!(msg.contains("scene_version") && msg.contains("collect the tables again"), "{msg}");
+    }
+}

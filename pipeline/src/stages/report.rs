@@ -506,7 +506,7 @@ fn training_curves(dir: &Path) -> Result<Vec<(String, Vec<(f64, f64)>)>, ReportE
 
 fn plot_curves(path: &Path, curves: &[(String, Vec<(f64, f64)>)]) -> Result<(), ReportError> {
     let max_y = curves.iter().flat_map(|(_, c)| c.iter().map(|p| p.1)).filter(|v| v.is_finite()).fold(1e-6, f64::max);
-    plot_lines(path, "critic loss during policy training", "critic loss", curves, max_y * 1.05)
+    plot_lines(path, "critic loss during policy training", "critic loss", curves, max_y * 1.05, &[])
 }
 
 /// A success rate at a step count: the mean over seeds and the range the seeds span.
@@ -524,55 +524,30 @@ struct SpreadPoint {
 fn plot_success(path: &Path, caption: &str, series: &[(String, Vec<SpreadPoint>)]) -> Result<(), ReportError> {
     let lines: Vec<(String, Vec<(f64, f64)>)> =
         series.iter().map(|(n, p)| (n.clone(), p.iter().map(|q| (q.x, q.mean)).collect())).collect();
-    let max_x = lines.iter().flat_map(|(_, c)| c.iter().map(|p| p.0)).fold(1.0, f64::max);
-    let root = SVGBackend::new(path, (640, 360)).into_drawing_area();
-    root.fill(&WHITE).map_err(other)?;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(caption, ("sans-serif", 18))
-        .margin(10)
-        .x_label_area_size(35)
-        .y_label_area_size(55)
-        .build_cartesian_2d(0f64..max_x * 1.03, 0f64..1.0)
-        .map_err(other)?;
-    chart.configure_mesh().x_desc("gradient step").y_desc("success").draw().map_err(other)?;
-    for (i, ((name, points), (_, spread))) in lines.iter().zip(series).enumerate() {
-        let color = COLORS[i % COLORS.len()];
-        let shift = max_x * 0.006 * (i as f64 - (series.len() as f64 - 1.0) / 2.0);
-        chart
-            .draw_series(LineSeries::new(points.iter().copied(), &color))
-            .map_err(other)?
-            .label(name.clone())
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], color));
-        chart
-            .draw_series(
-                spread
-                    .iter()
-                    .filter(|p| p.lo.is_finite() && p.hi.is_finite())
-                    .map(|p| PathElement::new(vec![(p.x + shift, p.lo), (p.x + shift, p.hi)], color.stroke_width(2))),
-            )
-            .map_err(other)?;
-    }
-    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(other)?;
-    root.present().map_err(other)
+    let bars: Vec<Vec<SpreadPoint>> = series.iter().map(|(_, p)| p.clone()).collect();
+    plot_lines(path, caption, "success", &lines, 1.0, &bars)
 }
 
-/// One line per series against the gradient step, from 0 to `max_y`.
+/// One line per series against the gradient step, from 0 to `max_y`; where `bars` holds a
+/// series' spread, a vertical bar per point from its `lo` to its `hi`.
 fn plot_lines(
     path: &Path,
     caption: &str,
     y_desc: &str,
     curves: &[(String, Vec<(f64, f64)>)],
     max_y: f64,
+    bars: &[Vec<SpreadPoint>],
 ) -> Result<(), ReportError> {
     let max_x = curves.iter().flat_map(|(_, c)| c.iter().map(|p| p.0)).fold(1.0, f64::max);
     let root = SVGBackend::new(path, (640, 360)).into_drawing_area();
     root.fill(&WHITE).map_err(other)?;
+    let x_end = if bars.is_empty() { max_x } else { max_x * 1.03 };
     let mut chart = ChartBuilder::on(&root)
         .caption(caption, ("sans-serif", 18))
         .margin(10)
         .x_label_area_size(35)
         .y_label_area_size(55)
-        .build_cartesian_2d(0f64..max_x, 0f64..max_y)
+        .build_cartesian_2d(0f64..x_end, 0f64..max_y)
         .map_err(other)?;
     chart.configure_mesh().x_desc("gradient step").y_desc(y_desc).draw().map_err(other)?;
     for (i, (name, points)) in curves.iter().enumerate() {
@@ -582,6 +557,16 @@ fn plot_lines(
             .map_err(other)?
             .label(name.clone())
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], color));
+        let Some(spread) = bars.get(i) else { continue };
+        let shift = max_x * 0.006 * (i as f64 - (curves.len() as f64 - 1.0) / 2.0);
+        chart
+            .draw_series(
+                spread
+                    .iter()
+                    .filter(|p| p.lo.is_finite() && p.hi.is_finite())
+                    .map(|p| PathElement::new(vec![(p.x + shift, p.lo), (p.x + shift, p.hi)], color.stroke_width(2))),
+            )
+            .map_err(other)?;
     }
     chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(other)?;
     root.present().map_err(other)

@@ -505,8 +505,8 @@ impl Sampler<'_> {
         let base = rng.below(real.rows as u64) as usize;
         let (mut goal, step) = self.cf_goal(base, rng);
         let allowed = |e: usize| {
+            // A swappable base entity is in its own pool, so the pool is not empty.
             fresh.swappable[base * n + e]
-                && !fresh.pools[e].is_empty()
                 && match step {
                     GoalStep::Future(f) => fresh.swappable[f * n + e],
                     GoalStep::Desired => !self.controlled_later[base * n + e],
@@ -629,7 +629,7 @@ impl Sampler<'_> {
             let action = &real.action[r * ad..(r + 1) * ad];
             self.push(&mut out, self.obs_of(&real.obs, r), self.obs_of(&real.next_obs, r), action, &goal);
         }
-        let samples: Vec<CfSample> = (0..n_cf)
+        let mut samples: Vec<CfSample> = (0..n_cf)
             .map(|_| match (self.variant, &self.fresh, &self.cf) {
                 (Variant::Caiac, Some(fresh), _) => self.fresh_sample(fresh, rng),
                 (Variant::CaiacShards, _, Some(cf)) => self.shard_sample(cf, rng),
@@ -639,11 +639,10 @@ impl Sampler<'_> {
             .collect();
         // Random goals (share `random_goals`): a real row's next achieved goal, or another
         // counterfactual sample's of this batch.
-        let mut goals: Vec<Vec<f32>> = samples.iter().map(|c| c.goal.clone()).collect();
         if self.random_goals > 0.0 {
-            for goal in goals.iter_mut() {
+            for i in 0..samples.len() {
                 if rng.next_f64() < self.random_goals {
-                    *goal = match self.random_goals_from {
+                    samples[i].goal = match self.random_goals_from {
                         RandomGoalsFrom::Real => g(&real.next_ag, rng.below(real.rows as u64) as usize),
                         RandomGoalsFrom::Counterfactuals => {
                             self.spec.achieved_goal(&samples[rng.below(samples.len() as u64) as usize].next_obs)
@@ -652,8 +651,8 @@ impl Sampler<'_> {
                 }
             }
         }
-        for (c, goal) in samples.iter().zip(&goals) {
-            self.push(&mut out, &c.obs, &c.next_obs, &real.action[c.base * ad..(c.base + 1) * ad], goal);
+        for c in &samples {
+            self.push(&mut out, &c.obs, &c.next_obs, &real.action[c.base * ad..(c.base + 1) * ad], &c.goal);
         }
         out
     }
@@ -688,6 +687,19 @@ fn task_defaults(spec: &EnvSpec) -> (f64, Option<f64>) {
     }
 }
 
+/// The tables `variant` reads, in the job directory `dir`: the transitions, for the augmented
+/// variants the influence table, for `caiac-shards` also the counterfactuals.
+fn tables_read(dir: &Path, variant: Variant) -> Vec<PathBuf> {
+    let mut tables = vec![dir.join("transitions")];
+    if variant != Variant::None {
+        tables.push(dir.join("influence"));
+    }
+    if variant == Variant::CaiacShards {
+        tables.push(dir.join("counterfactuals"));
+    }
+    tables
+}
+
 /// What a batch is drawn from, with the hashes of the tables read and the normalizers.
 struct Loaded<'a> {
     sampler: Sampler<'a>,
@@ -714,10 +726,7 @@ fn load<'a>(
             tdir.display()
         )));
     }
-    let inputs: Vec<&Path> = [(true, &tdir), (augmented, &idir), (shards, &cdir)]
-        .into_iter()
-        .filter_map(|(read, d)| read.then_some(d.as_path()))
-        .collect();
+    let inputs = tables_read(&cfg.dir, cfg.variant);
     let tman = verified(&tdir, "transitions", spec)?;
     let real = read_real(&tdir, &tman, spec)?;
     if real.rows == 0 {
@@ -785,20 +794,9 @@ fn load<'a>(
 
 /// Runs `caiac train-policy`.
 pub fn run(spec: &EnvSpec, cfg: &TrainPolicyConfig) -> Result<TrainPolicySummary, PolicyError> {
-    let tdir = cfg.dir.join("transitions");
-    let (cdir, idir) = (cfg.dir.join("counterfactuals"), cfg.dir.join("influence"));
-    // What each variant reads: every augmented one the influence table, `caiac-shards` also
-    // the materialized counterfactuals.
     let augmented = cfg.variant != Variant::None;
-    let shards = cfg.variant == Variant::CaiacShards;
-    let mut inputs = vec![tdir.as_path()];
-    if augmented {
-        inputs.push(idir.as_path());
-    }
-    if shards {
-        inputs.push(cdir.as_path());
-    }
-    check_output(&cfg.out, OutputKind::Policy, &inputs)?;
+    let inputs = tables_read(&cfg.dir, cfg.variant);
+    check_output(&cfg.out, OutputKind::Policy, &inputs.iter().map(PathBuf::as_path).collect::<Vec<_>>())?;
     let (cf_default, bc_default) = task_defaults(spec);
     let cf_ratio = cfg.cf_ratio.unwrap_or(cf_default);
     let bc_alpha = match cfg.bc_alpha {
@@ -998,27 +996,35 @@ mod tests {
         }
     }
 
+    /// A sampler over `real` with every share and flag at the tests' defaults (no
+    /// counterfactual source, nothing controlled, counterfactual share 1, HER 0.5, future
+    /// goals, no random goals); tests set what they exercise.
+    fn test_sampler(s: &EnvSpec, real: Real, variant: Variant) -> Sampler<'_> {
+        let flags = real.rows * s.objects().count();
+        Sampler {
+            spec: s,
+            variant,
+            real,
+            cf: None,
+            fresh: None,
+            controlled: vec![false; flags],
+            controlled_later: vec![false; flags],
+            objects: Objects::of(s),
+            cf_ratio: 1.0,
+            her_ratio: 0.5,
+            cf_goals: CfGoals::Future,
+            random_goals: 0.0,
+            random_goals_from: RandomGoalsFrom::Real,
+        }
+    }
+
     #[test]
     fn her_future_stays_inside_the_episode_and_can_be_the_step_itself() {
         let s = spec();
         let mut r = real(&s, 10);
         // Two episodes: rows 0..4 and 4..10.
         r.episode_end = (0..10).map(|i| if i < 4 { 4 } else { 10 }).collect();
-        let sampler = Sampler {
-            spec: &s,
-            variant: Variant::None,
-            real: r,
-            cf: None,
-            fresh: None,
-            controlled: vec![false; 20],
-            controlled_later: vec![false; 20],
-            objects: Objects::of(&s),
-            cf_ratio: 0.0,
-            her_ratio: 1.0,
-            cf_goals: CfGoals::Future,
-            random_goals: 0.0,
-            random_goals_from: RandomGoalsFrom::Real,
-        };
+        let sampler = Sampler { cf_ratio: 0.0, her_ratio: 1.0, ..test_sampler(&s, r, Variant::None) };
         let mut rng = Rng::seed_from_u64(1);
         let mut seen_self = false;
         for _ in 0..2000 {
@@ -1072,19 +1078,10 @@ mod tests {
         // cube0 is controlled at every step, cube1 never.
         let controlled: Vec<bool> = (0..len).flat_map(|_| [true, false]).collect();
         let sampler = Sampler {
-            spec: &s,
-            variant: Variant::CaiacShards,
-            real: r,
             cf: Some(cf),
-            fresh: None,
             controlled_later: controlled.clone(),
             controlled,
-            objects: Objects::of(&s),
-            cf_ratio: 1.0,
-            her_ratio: 0.5,
-            cf_goals: CfGoals::Future,
-            random_goals: 0.0,
-            random_goals_from: RandomGoalsFrom::Real,
+            ..test_sampler(&s, r, Variant::CaiacShards)
         };
         let mut rng = Rng::seed_from_u64(3);
         for _ in 0..50 {
@@ -1118,21 +1115,7 @@ mod tests {
         // Only base row 1 has a counterfactual: the other rows serve as themselves (unswapped),
         // so the counterfactual share does not lose the steps the plan could not swap.
         let cf = counterfactuals(&s, &r, &[1]);
-        let sampler = Sampler {
-            spec: &s,
-            variant: Variant::CaiacShards,
-            real: r,
-            cf: Some(cf),
-            fresh: None,
-            controlled: vec![false; 2 * len],
-            controlled_later: vec![false; 2 * len],
-            objects: Objects::of(&s),
-            cf_ratio: 1.0,
-            her_ratio: 0.5,
-            cf_goals: CfGoals::Future,
-            random_goals: 0.0,
-            random_goals_from: RandomGoalsFrom::Real,
-        };
+        let sampler = Sampler { cf: Some(cf), ..test_sampler(&s, r, Variant::CaiacShards) };
         let mut rng = Rng::seed_from_u64(5);
         let n = 5000;
         let rows = sampler.sample(n, &mut rng);
@@ -1165,19 +1148,12 @@ mod tests {
         let controlled: Vec<bool> = (0..len).flat_map(|t| [t >= 3, false]).collect();
         let later = controlled_later(&controlled, &r.episode_end, 2);
         let sampler = Sampler {
-            spec: &s,
-            variant: Variant::CaiacShards,
-            real: r,
             cf: Some(cf),
-            fresh: None,
             controlled,
             controlled_later: later,
-            objects: Objects::of(&s),
-            cf_ratio: 1.0,
             her_ratio: 0.0,
             cf_goals: CfGoals::Mixed,
-            random_goals: 0.0,
-            random_goals_from: RandomGoalsFrom::Real,
+            ..test_sampler(&s, r, Variant::CaiacShards)
         };
         let mut rng = Rng::seed_from_u64(4);
         for _ in 0..50 {
@@ -1201,21 +1177,8 @@ mod tests {
         let cf = counterfactuals(&s, &r, &(0..len).collect::<Vec<_>>());
         let gd = s.goal_dim();
         let achieved: Vec<Vec<f32>> = r.next_ag.chunks(gd).map(|g| g.to_vec()).collect();
-        let sampler = Sampler {
-            spec: &s,
-            variant: Variant::CaiacShards,
-            real: r,
-            cf: Some(cf),
-            fresh: None,
-            controlled: vec![false; 2 * len],
-            controlled_later: vec![false; 2 * len],
-            objects: Objects::of(&s),
-            cf_ratio: 1.0,
-            her_ratio: 0.0,
-            cf_goals: CfGoals::Future,
-            random_goals: 1.0,
-            random_goals_from: RandomGoalsFrom::Real,
-        };
+        let sampler =
+            Sampler { cf: Some(cf), her_ratio: 0.0, random_goals: 1.0, ..test_sampler(&s, r, Variant::CaiacShards) };
         let mut rng = Rng::seed_from_u64(6);
         let rows = sampler.sample(200, &mut rng);
         for goal in rows.goal.chunks(gd) {
@@ -1235,19 +1198,10 @@ mod tests {
         let fresh = Fresh::new(&s, &r, &controlled, 2);
         assert_eq!(fresh.pools, vec![vec![0, 3, 4], vec![0, 1, 2, 3, 4]]);
         let sampler = Sampler {
-            spec: &s,
-            variant: Variant::Caiac,
-            real: r,
-            cf: None,
             fresh: Some(fresh),
             controlled_later: controlled_later(&controlled, &[len as u32; 5], 2),
             controlled,
-            objects: Objects::of(&s),
-            cf_ratio: 1.0,
-            her_ratio: 0.5,
-            cf_goals: CfGoals::Future,
-            random_goals: 0.0,
-            random_goals_from: RandomGoalsFrom::Real,
+            ..test_sampler(&s, r, Variant::Caiac)
         };
         let mut rng = Rng::seed_from_u64(7);
         let rows = sampler.sample(4000, &mut rng);
@@ -1283,19 +1237,12 @@ mod tests {
         let controlled = vec![false; 2 * len];
         let fresh = Fresh::new(&s, &r, &controlled, 2);
         let sampler = Sampler {
-            spec: &s,
-            variant: Variant::Caiac,
-            real: r,
-            cf: None,
             fresh: Some(fresh),
             controlled_later: controlled.clone(),
             controlled,
-            objects: Objects::of(&s),
-            cf_ratio: 1.0,
-            her_ratio: 0.5,
-            cf_goals: CfGoals::Future,
             random_goals: 1.0,
             random_goals_from: RandomGoalsFrom::Counterfactuals,
+            ..test_sampler(&s, r, Variant::Caiac)
         };
         let mut rng = Rng::seed_from_u64(8);
         let rows = sampler.sample(300, &mut rng);

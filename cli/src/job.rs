@@ -482,15 +482,8 @@ pub fn run(job_path: &Path, force: &[String], device: tch::Device) -> Result<(Jo
             for &seed in &pj.seeds {
                 let cfg = pj.train_config(variant, seed, &dir, device);
                 let name = format!("policies/{}", policy_name(variant, seed));
-                let mut inputs = on_device(vec![json(&cfg)?, variant.to_string(), seed.to_string(), h("transitions")]);
-                // What each variant reads (train_policy::run): the influence table for every
-                // augmented one, the counterfactual shards for `caiac-shards` only.
-                if variant != Variant::None {
-                    inputs.push(h("influence"));
-                }
-                if variant == Variant::CaiacShards {
-                    inputs.push(h("counterfactuals"));
-                }
+                let mut inputs = on_device(vec![json(&cfg)?, variant.to_string(), seed.to_string()]);
+                inputs.extend(train_policy::tables_read(variant).into_iter().map(h));
                 stage(&format!("train-policy/{}", policy_name(variant, seed)), inputs, &[&name], &mut || {
                     let s = train_policy::run(&spec, &cfg)?;
                     eprintln!("[train-policy] {} {:.0} steps/s", s.out.display(), s.steps_per_second);

@@ -687,15 +687,16 @@ fn task_defaults(spec: &EnvSpec) -> (f64, Option<f64>) {
     }
 }
 
-/// The tables `variant` reads, in the job directory `dir`: the transitions, for the augmented
-/// variants the influence table, for `caiac-shards` also the counterfactuals.
-fn tables_read(dir: &Path, variant: Variant) -> Vec<PathBuf> {
-    let mut tables = vec![dir.join("transitions")];
+/// The tables of a job directory `variant` reads: the transitions, for the augmented variants
+/// the influence table, for `caiac-shards` also the counterfactuals (the job's fingerprints
+/// name the same).
+pub fn tables_read(variant: Variant) -> Vec<&'static str> {
+    let mut tables = vec!["transitions"];
     if variant != Variant::None {
-        tables.push(dir.join("influence"));
+        tables.push("influence");
     }
     if variant == Variant::CaiacShards {
-        tables.push(dir.join("counterfactuals"));
+        tables.push("counterfactuals");
     }
     tables
 }
@@ -726,7 +727,7 @@ fn load<'a>(
             tdir.display()
         )));
     }
-    let inputs = tables_read(&cfg.dir, cfg.variant);
+    let inputs = tables_read(cfg.variant).into_iter().map(|t| cfg.dir.join(t)).collect::<Vec<PathBuf>>();
     let tman = verified(&tdir, "transitions", spec)?;
     let real = read_real(&tdir, &tman, spec)?;
     if real.rows == 0 {
@@ -795,7 +796,7 @@ fn load<'a>(
 /// Runs `caiac train-policy`.
 pub fn run(spec: &EnvSpec, cfg: &TrainPolicyConfig) -> Result<TrainPolicySummary, PolicyError> {
     let augmented = cfg.variant != Variant::None;
-    let inputs = tables_read(&cfg.dir, cfg.variant);
+    let inputs = tables_read(cfg.variant).into_iter().map(|t| cfg.dir.join(t)).collect::<Vec<PathBuf>>();
     check_output(&cfg.out, OutputKind::Policy, &inputs.iter().map(PathBuf::as_path).collect::<Vec<_>>())?;
     let (cf_default, bc_default) = task_defaults(spec);
     let cf_ratio = cfg.cf_ratio.unwrap_or(cf_default);

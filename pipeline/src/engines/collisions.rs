@@ -154,23 +154,28 @@ impl Positions {
         }
     }
 
-    /// Object `obj`'s position in state `j` of the window starting at (episode, t) of length
-    /// `k`: `obs` of step `t + j` for `j < k`, `next_obs` of step `t + k - 1` for `j = k`.
-    fn at(&self, episode: u64, t: u32, k: u32, j: u32, obj: usize) -> Option<[f32; 3]> {
-        if j < k {
-            self.obs.get(self.index.row(episode, t + j)? * self.n_obj + obj).copied()
-        } else {
-            self.next.get(self.index.row(episode, t + k - 1)? * self.n_obj + obj).copied()
-        }
+    /// Where the window starting at (episode, t) lies: the row of step `t` and how many of
+    /// the episode's steps from `t` on the rows hold (one index lookup per window; the
+    /// positions of its states are then arithmetic).
+    fn window(&self, episode: u64, t: u32) -> Option<(usize, usize)> {
+        let span = self.index.span(episode)?;
+        let t = t as usize;
+        (t < span.len()).then(|| (span.start + t, span.len() - t))
+    }
+
+    /// Object `obj`'s position in state `j` of a window of length `k` (see [`Positions::window`]):
+    /// `obs` of step `t + j` for `j < k`, `next_obs` of step `t + k - 1` for `j = k`.
+    fn at(&self, window: Option<(usize, usize)>, k: u32, j: u32, obj: usize) -> Option<[f32; 3]> {
+        let (row, held) = window?;
+        let (step, states) = if j < k { (j as usize, &self.obs) } else { (k as usize - 1, &self.next) };
+        (step < held).then(|| states.get((row + step) * self.n_obj + obj).copied()).flatten()
     }
 
     /// The grip and fingers in state `j` of the window (as [`Positions::at`]).
-    fn grip_at(&self, episode: u64, t: u32, k: u32, j: u32) -> Option<[f32; 5]> {
-        if j < k {
-            self.grip.get(self.index.row(episode, t + j)?).copied()
-        } else {
-            self.grip_next.get(self.index.row(episode, t + k - 1)?).copied()
-        }
+    fn grip_at(&self, window: Option<(usize, usize)>, k: u32, j: u32) -> Option<[f32; 5]> {
+        let (row, held) = window?;
+        let (step, states) = if j < k { (j as usize, &self.grip) } else { (k as usize - 1, &self.grip_next) };
+        (step < held).then(|| states.get(row + step).copied()).flatten()
     }
 }
 
@@ -198,11 +203,11 @@ pub fn resolve(geometry: &Geometry, positions: &Positions, episode: u64, t: u32,
     let min2 = geometry.min_distance * geometry.min_distance;
     // Current source of each object: None = the base window, Some(i) = draws[i].
     let mut source: Vec<Option<usize>> = vec![None; n_obj];
+    let base = positions.window(episode, t);
+    let donors: Vec<Option<(usize, usize)>> =
+        draws.iter().map(|d| positions.window(d.donor_episode, d.donor_t)).collect();
     let pos = |source: Option<usize>, obj: usize, j: u32| -> Option<[f32; 3]> {
-        match source {
-            None => positions.at(episode, t, k, j, obj),
-            Some(i) => positions.at(draws[i].donor_episode, draws[i].donor_t, k, j, obj),
-        }
+        positions.at(source.map_or(base, |i| donors[i]), k, j, obj)
     };
     let mut out = Resolved::default();
     let mut i = 0;
@@ -212,7 +217,7 @@ pub fn resolve(geometry: &Geometry, positions: &Positions, episode: u64, t: u32,
         let free = |cand: usize, source: &[Option<usize>]| {
             (0..=k).all(|j| {
                 let Some(p) = pos(Some(cand), entity, j) else { return false };
-                let clear_of_fingers = match (&geometry.fingers, positions.grip_at(episode, t, k, j)) {
+                let clear_of_fingers = match (&geometry.fingers, positions.grip_at(base, k, j)) {
                     (Some(f), Some(grip)) => !f.touch(p, grip),
                     _ => true,
                 };

@@ -194,6 +194,20 @@ fn an_unreachable_scheduler_is_a_clear_error_and_writes_nothing() {
     assert_eq!(augment(job, &out, &["--cluster", &url]), 2);
     assert!(!out.join("swap_plan").exists() && !out.join("counterfactuals").exists());
     assert_eq!(caiac(&["sql", "--dir", job.to_str().unwrap(), "--cluster", "localhost:1", "SELECT 1"]), 2);
+    // A port where something else listens (here: a server that answers every connection with
+    // a line of text) is named as not a scheduler instead of a query that never finishes.
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let other = format!("df://{}", listener.local_addr().unwrap());
+    std::thread::spawn(move || {
+        for mut conn in listener.incoming().flatten() {
+            use std::io::Write;
+            let _ = conn.write_all(b"HTTP/1.1 400 Bad Request\r\n\r\n");
+        }
+    });
+    assert_eq!(caiac(&["sql", "--dir", job.to_str().unwrap(), "--cluster", &other, "SELECT 1"]), 2);
+    let engine = caiac_pipeline::data::cluster::SqlEngine::new(Some(other.clone()), 2);
+    let err = caiac_pipeline::data::sql::query_on(&engine, job, "SELECT 1").unwrap_err().to_string();
+    assert!(err.contains(&other) && err.contains("Ballista scheduler"), "{err}");
     // An executor pointed at no scheduler is the user's to fix: exit 2, before Ballista starts.
     let scheduler = format!("127.0.0.1:{}", free_port());
     assert_eq!(caiac(&["cluster", "executor", "--scheduler", &scheduler]), 2);

@@ -80,18 +80,46 @@ fn a_stale_derived_dim_is_named_and_its_episode_can_be_dropped() {
 }
 
 #[test]
-fn kitchen_goal_groups_are_read_in_the_declared_order_and_other_tasks_are_refused() {
+fn kitchen_goal_groups_are_read_in_the_declared_order_and_other_task_sets_get_their_spec() {
     let tmp = tempfile::tempdir().unwrap();
     let raw = minari_fixture("kitchen_v2");
     let out = tmp.path().join("transitions");
     assert_eq!(ingest("kitchen-minari", &raw, &out), 0);
     check("ingest", "kitchen-minari", &raw, &out);
-    let mixed = minari_fixture("kitchen_v2_mixed");
-    let msg = ingest_error("kitchen-minari", &mixed, &tmp.path().join("mixed"));
+    // mixed-v2's tasks and a two-task dataset ingest with the built-in spec: the table records
+    // the spec for the dataset's tasks, in FrankaKitchen-v1's task order, which --env accepts.
+    for (fixture, env) in [
+        ("kitchen_v2_mixed", "kitchen-minari[bottom burner,light switch,microwave,kettle]"),
+        ("kitchen_v2_two_tasks", "kitchen-minari[microwave,kettle]"),
+    ] {
+        let raw = minari_fixture(fixture);
+        let out = tmp.path().join(fixture);
+        assert_eq!(ingest("kitchen-minari", &raw, &out), 0, "{fixture}");
+        let m = Manifest::load(&out).unwrap();
+        let spec = caiac_schemas::EnvSpec::builtin(env).unwrap();
+        m.check_spec(&spec, &out).unwrap();
+        check("ingest", env, &raw, &out);
+        // Every --env takes the recorded name; the base spec's goal does not fit the table.
+        assert_eq!(caiac(&["spec", env]), 0);
+        assert!(m.check_spec(&caiac_schemas::EnvSpec::builtin("kitchen-minari").unwrap(), &out).is_err());
+        assert_eq!(ingest(env, &raw, &tmp.path().join(format!("{fixture}-named"))), 0);
+    }
+    // A spec without a task catalogue still names the tasks it declares.
+    let mut spec = caiac_schemas::EnvSpec::builtin("kitchen-minari").unwrap();
+    spec.source.as_mut().unwrap().tasks.clear();
+    let config = caiac_pipeline::stages::ingest::IngestConfig {
+        input: minari_fixture("kitchen_v2_mixed"),
+        out: tmp.path().join("refused"),
+        ..Default::default()
+    };
+    let msg = caiac_pipeline::stages::ingest::run(&spec, &config).unwrap_err().to_string();
     assert!(msg.contains("episode_0/observations/achieved_goal"), "{msg}");
     assert!(msg.contains("[bottom burner, kettle, light switch, microwave]"), "{msg}");
     assert!(msg.contains("declare [microwave, kettle, light switch, slide cabinet]"), "{msg}");
-    assert!(!tmp.path().join("mixed").exists());
+    assert!(!tmp.path().join("refused").exists());
+    // An unknown task is named.
+    let err = caiac_schemas::EnvSpec::builtin("kitchen-minari[microwave,oven]").unwrap_err().to_string();
+    assert!(err.contains("unknown task `oven`"), "{err}");
 }
 
 /// Copies a Minari dataset directory (its `data/` files).

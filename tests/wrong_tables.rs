@@ -7,6 +7,48 @@ use caiac_integration_tests::*;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
+use arrow::array::{Array, RecordBatch};
+use arrow::datatypes::DataType;
+use std::sync::Arc;
+
+/// Rewrites the table part `part` with `change` applied to each batch, as another tool would,
+/// and updates its manifest entry (hash; the checksum removed) so that only the content is wrong.
+fn rewrite(part: &Path, change: &dyn Fn(&RecordBatch) -> RecordBatch) {
+    let file = std::fs::File::open(part).unwrap();
+    let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).unwrap().build().unwrap();
+    let batches: Vec<RecordBatch> = reader.map(|b| change(&b.unwrap())).collect();
+    let mut out = Vec::new();
+    let mut w = parquet::arrow::ArrowWriter::try_new(&mut out, batches[0].schema(), None).unwrap();
+    for b in &batches {
+        w.write(b).unwrap();
+    }
+    w.close().unwrap();
+    std::fs::write(part, out).unwrap();
+    let sha = caiac_pipeline::data::table::sha256_file(part).unwrap();
+    let name = part.file_name().unwrap().to_string_lossy().into_owned();
+    edit_manifest(part, |m| {
+        for f in m["files"].as_array_mut().unwrap() {
+            if f["path"] == serde_json::json!(name) {
+                f["sha256"] = serde_json::json!(sha);
+            }
+        }
+        m.as_object_mut().unwrap().remove("checksum");
+    });
+}
+
+/// `b` with column `name` replaced by `array` (of `data_type` when given, else the old type).
+fn with_column(b: &RecordBatch, name: &str, array: Arc<dyn Array>, data_type: Option<DataType>) -> RecordBatch {
+    let i = b.schema().index_of(name).unwrap();
+    let mut fields: Vec<_> = b.schema().fields().iter().map(|f| f.as_ref().clone()).collect();
+    if let Some(t) = data_type {
+        fields[i] = fields[i].clone().with_data_type(t);
+    }
+    let mut columns = b.columns().to_vec();
+    columns[i] = array;
+    let schema = arrow::datatypes::Schema::new_with_metadata(fields, b.schema().metadata().clone());
+    RecordBatch::try_new(Arc::new(schema), columns).unwrap()
+}
+
 /// One tiny job, run once per test process: (scratch root, job directory).
 fn job() -> &'static (PathBuf, PathBuf) {
     static JOB: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
@@ -910,40 +952,10 @@ fn nonsense_settings_and_diverged_training_write_nothing() {
 /// and write nothing.
 #[test]
 fn rewritten_parts_with_bad_episodes_or_values_are_refused() {
-    use arrow::array::{Array, AsArray, FixedSizeListArray, Float32Array, RecordBatch, UInt32Array};
-    use arrow::datatypes::{DataType, UInt32Type};
-    use std::sync::Arc;
+    use arrow::array::{AsArray, FixedSizeListArray, Float32Array, UInt32Array};
+    use arrow::datatypes::UInt32Type;
     let (_, job_dir) = job();
     let scratch = process_tempdir("caiac-rewritten-");
-    let rewrite = |part: &Path, change: &dyn Fn(&RecordBatch) -> RecordBatch| {
-        let file = std::fs::File::open(part).unwrap();
-        let reader =
-            parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).unwrap().build().unwrap();
-        let batches: Vec<RecordBatch> = reader.map(|b| change(&b.unwrap())).collect();
-        let mut out = Vec::new();
-        let mut w = parquet::arrow::ArrowWriter::try_new(&mut out, batches[0].schema(), None).unwrap();
-        for b in &batches {
-            w.write(b).unwrap();
-        }
-        w.close().unwrap();
-        std::fs::write(part, out).unwrap();
-        let sha = caiac_pipeline::data::table::sha256_file(part).unwrap();
-        edit_manifest(part, |m| {
-            m["files"][0]["sha256"] = serde_json::json!(sha);
-            m.as_object_mut().unwrap().remove("checksum");
-        });
-    };
-    let with_column = |b: &RecordBatch, name: &str, array: Arc<dyn Array>, data_type: Option<DataType>| {
-        let i = b.schema().index_of(name).unwrap();
-        let mut fields: Vec<_> = b.schema().fields().iter().map(|f| f.as_ref().clone()).collect();
-        if let Some(t) = data_type {
-            fields[i] = fields[i].clone().with_data_type(t);
-        }
-        let mut columns = b.columns().to_vec();
-        columns[i] = array;
-        let schema = arrow::datatypes::Schema::new_with_metadata(fields, b.schema().metadata().clone());
-        RecordBatch::try_new(Arc::new(schema), columns).unwrap()
-    };
     let shift_t = |b: &RecordBatch, to: u32| {
         let mut t: Vec<u32> = b.column_by_name("t").unwrap().as_primitive::<UInt32Type>().values().to_vec();
         t[1] = to;
@@ -1030,4 +1042,140 @@ fn rewritten_parts_with_bad_episodes_or_values_are_refused() {
         }
     }
     assert!(wrong.is_empty(), "rewritten parts must be refused:\n{}", wrong.join("\n"));
+}
+
+/// The property test of damaged tables: random damages (a gap or a repeat in `t`, a row moved
+/// into another episode, a NaN or an infinity at a random place of a column the reader reads,
+/// a column of another type) at random rows of a random part of the transitions table, each
+/// given to a random stage that reads it (train-model, score, oracle, train-policy, export).
+/// The part is rewritten with its manifest entry updated, so only the content is wrong. None
+/// may exit 0 or panic (exit 2 names the input), and nothing may be written. The seed is
+/// printed on failure; `CAIAC_DAMAGE_SEED` replays or varies it.
+#[test]
+fn randomly_damaged_tables_are_refused_by_every_reader() {
+    use arrow::array::{AsArray, FixedSizeListArray, Float32Array, Float64Array, UInt32Array, UInt64Array};
+    use arrow::datatypes::{Float32Type, Float64Type, UInt32Type, UInt64Type};
+    use caiac_pipeline::rng::Rng;
+    let (_, job_dir) = job();
+    let scratch = process_tempdir("caiac-random-damage-");
+    let seed: u64 = std::env::var("CAIAC_DAMAGE_SEED").ok().and_then(|s| s.parse().ok()).unwrap_or(41);
+    let mut rng = Rng::seed_from_u64(seed);
+    let parts: Vec<PathBuf> = {
+        let m = caiac_pipeline::data::table::Manifest::load(&job_dir.join("transitions")).unwrap();
+        m.files.iter().map(|f| PathBuf::from(&f.path)).collect()
+    };
+    // (reader, the float columns it reads)
+    let readers: [(&str, &[&str]); 5] = [
+        ("train-model", &["obs", "action", "next_obs"]),
+        ("score", &["obs"]),
+        ("oracle", &["qpos", "qvel"]),
+        ("train-policy", &["obs", "action", "next_obs", "desired_goal", "next_achieved_goal"]),
+        ("export", &["obs", "action", "next_obs", "reward", "achieved_goal", "desired_goal"]),
+    ];
+    let damages = ["gap in t", "repeated t", "row moved to another episode", "not finite", "another type"];
+    let mut wrong = Vec::new();
+    for case in 0..10 {
+        let (reader, floats) = readers[rng.below(readers.len() as u64) as usize];
+        let damage = damages[rng.below(damages.len() as u64) as usize];
+        let part_name = &parts[rng.below(parts.len() as u64) as usize];
+        let column = floats[rng.below(floats.len() as u64) as usize];
+        let (pick_row, pick_value) = (rng.next_u64(), rng.next_u64());
+        let bad = [f64::NAN, f64::INFINITY, f64::NEG_INFINITY][(pick_value % 3) as usize];
+        let what = format!("case {case}: {damage} ({column}) in {} for {reader}", part_name.display());
+        let copy = scratch.join(format!("case-{case}"));
+        copy_dir(job_dir, &copy);
+        let change = |b: &RecordBatch| -> RecordBatch {
+            let row = (pick_row % b.num_rows() as u64) as usize;
+            let ts = || b.column_by_name("t").unwrap().as_primitive::<UInt32Type>().values().to_vec();
+            match damage {
+                "gap in t" | "repeated t" => {
+                    let mut t = ts();
+                    t[row] = match (damage, t[row]) {
+                        ("gap in t", v) => v + 1,
+                        (_, 0) => 1,
+                        (_, v) => v - 1,
+                    };
+                    with_column(b, "t", Arc::new(UInt32Array::from(t)), None)
+                }
+                "row moved to another episode" => {
+                    let mut e = b.column_by_name("episode").unwrap().as_primitive::<UInt64Type>().values().to_vec();
+                    let other = e.iter().copied().find(|&x| x != e[row]).unwrap_or(e[row] + 1_000_000);
+                    e[row] = other;
+                    with_column(b, "episode", Arc::new(UInt64Array::from(e)), None)
+                }
+                "not finite" => {
+                    let array = b.column_by_name(column).unwrap();
+                    // The float values: a fixed-size list's, or the plain column's (reward).
+                    let values = match array.data_type() {
+                        DataType::FixedSizeList(..) => array.as_fixed_size_list().values().clone(),
+                        _ => array.clone(),
+                    };
+                    let at = (pick_value as usize / 3) % values.len();
+                    let values: Arc<dyn Array> = match values.data_type() {
+                        DataType::Float32 => {
+                            let mut v = values.as_primitive::<Float32Type>().values().to_vec();
+                            v[at] = bad as f32;
+                            Arc::new(Float32Array::from(v))
+                        }
+                        _ => {
+                            let mut v = values.as_primitive::<Float64Type>().values().to_vec();
+                            v[at] = bad;
+                            Arc::new(Float64Array::from(v))
+                        }
+                    };
+                    let damaged: Arc<dyn Array> = match array.data_type() {
+                        DataType::FixedSizeList(f, w) => Arc::new(FixedSizeListArray::new(f.clone(), *w, values, None)),
+                        _ => values,
+                    };
+                    with_column(b, column, damaged, None)
+                }
+                _ => {
+                    // `t` as Int64, or a float column as strings.
+                    if pick_value % 2 == 0 {
+                        let t = arrow::compute::cast(b.column_by_name("t").unwrap(), &DataType::Int64).unwrap();
+                        with_column(b, "t", t, Some(DataType::Int64))
+                    } else {
+                        let text: Vec<String> = (0..b.num_rows()).map(|r| format!("row {r}")).collect();
+                        let array = Arc::new(arrow::array::StringArray::from(text));
+                        with_column(b, column, array, Some(DataType::Utf8))
+                    }
+                }
+            }
+        };
+        rewrite(&copy.join("transitions").join(part_name), &change);
+        let before = snapshot(&copy);
+        let out = scratch.join(format!("out-{case}"));
+        let t = copy.join("transitions");
+        let argv = match reader {
+            "train-model" => {
+                args(&[&"train-model", &"--env", &"push2", &"--data", &t, &"--out", &out, &"--steps", &"5"])
+            }
+            "score" => {
+                args(&[&"score", &"--env", &"push2", &"--model", &copy.join("model"), &"--data", &t, &"--out", &out])
+            }
+            "oracle" => args(&[&"oracle", &"--env", &"push2", &"--data", &t, &"--sample", &"1000000", &"--out", &out]),
+            "train-policy" => args(&[
+                &"train-policy",
+                &"--env",
+                &"push2",
+                &"--dir",
+                &copy,
+                &"--variant",
+                &"none",
+                &"--steps",
+                &"5",
+                &"--out",
+                &out,
+            ]),
+            _ => args(&[&"export", &"--dir", &copy, &"--include", &"real", &"--out", &out]),
+        };
+        let code = caiac(&argv.iter().map(String::as_str).collect::<Vec<_>>());
+        if code != 2 {
+            wrong.push(format!("{what}: `caiac {}` exited {code}", argv.join(" ")));
+        }
+        if out.exists() || snapshot(&copy) != before {
+            wrong.push(format!("{what}: something was written"));
+        }
+    }
+    assert!(wrong.is_empty(), "randomly damaged tables must be refused (seed {seed}):\n{}", wrong.join("\n"));
 }

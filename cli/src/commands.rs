@@ -123,9 +123,7 @@ pub(crate) fn execute(command: Command) -> Result<(), Failure> {
         Command::Sql { dir, out, query, cluster, cluster_partitions, cluster_timeout } => {
             let engine = SqlEngine::new(cluster, cluster_partitions).with_timeout(cluster_timeout);
             // The output is checked before the query runs: a refused --out costs nothing.
-            if let Some(path) = &out {
-                caiac_pipeline::data::output::check_query_output(path)?;
-            }
+            let _lock = out.as_deref().map(caiac_pipeline::data::output::check_query_output).transpose()?;
             let (schema, batches) = sql::query_with_schema(&engine, &dir, &query)?;
             match out {
                 None => {
@@ -186,13 +184,14 @@ pub(crate) fn execute(command: Command) -> Result<(), Failure> {
 fn ingest(spec: &EnvSpec, config: &ingest::IngestConfig) -> Result<(), Failure> {
     let (_, s) = ingest::run(spec, config)?;
     println!(
-        "ingested {} episodes, {} transitions ({} dropped) into {} ({} file{})",
+        "ingested {} episodes, {} transitions ({} dropped) into {} ({} file{}, env spec `{}`)",
         s.episodes,
         s.rows,
         s.dropped_episodes,
         s.out.display(),
         s.files,
-        if s.files == 1 { "" } else { "s" }
+        if s.files == 1 { "" } else { "s" },
+        s.env
     );
     Ok(())
 }

@@ -368,6 +368,7 @@ pub fn run(job_path: &Path, force: &[String], device: tch::Device) -> Result<(Jo
         }
         (None, None) => return Err(Failure::bad_input("the job has no source table ([collect] or [ingest])")),
     }
+    let spec = spec_of_table(spec, &p("transitions"))?;
     // The stages that restore simulator states run only when there are states to restore.
     let no_simulator = simulator_missing(&spec, &p("transitions"))?;
     // The policies train and roll out in the fetch_cubes scene only.
@@ -535,6 +536,19 @@ pub fn run(job_path: &Path, force: &[String], device: tch::Device) -> Result<(Jo
         left_out: Some(why),
     }));
     Ok((job, runs))
+}
+
+/// The spec the job's transitions were written for: the job's own, or the job's spec for the
+/// dataset's tasks when ingest chose them (a recorded name `NAME[task,...]`).
+fn spec_of_table(spec: EnvSpec, transitions: &Path) -> Result<EnvSpec, Failure> {
+    let recorded = Manifest::load(transitions)
+        .ok()
+        .and_then(|m| m.metadata.get(caiac_schemas::metadata::ENV_NAME).cloned())
+        .unwrap_or_default();
+    match spec.for_recorded_name(&recorded) {
+        Some(derived) => derived.map_err(|e| Failure::bad_input(format!("{}: {e}", transitions.display()))),
+        None => Ok(spec),
+    }
 }
 
 /// Why the simulator stages cannot run on this job's transitions, if they cannot: the spec

@@ -244,6 +244,11 @@ pub struct SourceLayout {
     /// When the dict goals are groups of per-task datasets: the tasks, in goal order.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub goal_groups: Vec<GoalGroup>,
+    /// Every task a dataset of this layout may carry, with the canonical dims its goal is
+    /// (FrankaKitchen-v1 fixes them per task). When given, a dataset whose tasks differ from
+    /// `goal_groups` is read with the spec [`EnvSpec::with_tasks`] derives for its tasks.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub tasks: Vec<TaskGoal>,
     /// When the raw observation holds the whole simulator state (FrankaKitchen-v1's does): the
     /// source ranges whose concatenation is `qpos`, and those that make `qvel`. Ingest then
     /// writes the simulator-state columns, so the stages that restore states run on the data.
@@ -255,6 +260,15 @@ pub struct SourceLayout {
 
 fn default_observation_key() -> String {
     "observation".into()
+}
+
+/// One task of a source layout's catalogue (`[[source.tasks]]`): its name, as the dataset's
+/// goal groups name it, and the canonical observation dims its goal is.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TaskGoal {
+    pub name: String,
+    pub achieved: Slice,
 }
 
 /// A source-layout observation whose derived dims disagree with their recomputation.
@@ -538,9 +552,100 @@ pub fn builtin_names() -> Vec<&'static str> {
 
 impl EnvSpec {
     /// A spec shipped in `schemas/envs/`, by name (`push2`, `picklift4`, `kitchen`).
+    /// `NAME[task,...]` is the built-in spec read for a dataset of those tasks
+    /// ([`EnvSpec::with_tasks`]).
     pub fn builtin(name: &str) -> Result<EnvSpec, SpecError> {
+        if let Some(spec) = EnvSpec::builtin_with_tasks(name) {
+            return spec;
+        }
         let (_, text) = BUILTIN.iter().find(|(n, _)| *n == name).ok_or_else(|| SpecError::Unknown(name.to_string()))?;
         EnvSpec::from_toml(text, &format!("schemas/envs/{name}.toml (built in)"))
+    }
+
+    /// The built-in spec `base` read for a dataset of other tasks: `base[task,task,...]` (see
+    /// [`EnvSpec::with_tasks`]); `None` when `name` has no such form.
+    fn builtin_with_tasks(name: &str) -> Option<Result<EnvSpec, SpecError>> {
+        let (base, _) = name.split_once('[')?;
+        name.ends_with(']').then(|| {
+            EnvSpec::builtin(base)?.for_recorded_name(name).unwrap_or_else(|| Err(SpecError::Unknown(name.into())))
+        })
+    }
+
+    /// This spec for the tasks a recorded spec name `NAME[task,...]` lists (a table's
+    /// `caiac.env.name` after ingest chose the tasks, see [`EnvSpec::with_tasks`]); `None` when
+    /// `recorded` is not this spec's name with tasks.
+    pub fn for_recorded_name(&self, recorded: &str) -> Option<Result<EnvSpec, SpecError>> {
+        let list = recorded.strip_prefix(self.name.as_str())?.strip_prefix('[')?.strip_suffix(']')?;
+        let tasks: Vec<&str> = list.split(',').map(str::trim).collect();
+        Some(self.with_tasks(&tasks).map_err(|message| SpecError::Invalid {
+            origin: format!("`{}` for the tasks [{}]", self.name, tasks.join(", ")),
+            key: "source.tasks".into(),
+            message,
+        }))
+    }
+
+    /// This spec for a dataset carrying `tasks` (any order, names from `source.tasks`): the goal
+    /// is the tasks' dims in the catalogue's order, and the name `NAME[task,...]` says which, so
+    /// [`EnvSpec::builtin`] rebuilds it from the name a table records. The spec itself when the
+    /// tasks are its own goal groups.
+    pub fn with_tasks(&self, tasks: &[&str]) -> Result<EnvSpec, String> {
+        let catalogue = self.source.as_ref().map(|s| s.tasks.as_slice()).unwrap_or_default();
+        if catalogue.is_empty() {
+            return Err(format!("env spec `{}` lists no source.tasks to choose goals from", self.name));
+        }
+        if let Some(unknown) = tasks.iter().find(|t| !catalogue.iter().any(|c| c.name == **t)) {
+            let known: Vec<&str> = catalogue.iter().map(|c| c.name.as_str()).collect();
+            return Err(format!("unknown task `{unknown}`; env spec `{}` knows [{}]", self.name, known.join(", ")));
+        }
+        let own = self.source.as_ref().map(|s| s.goal_groups.iter().map(|g| g.name.as_str()).collect::<Vec<_>>());
+        let mut sorted_own = own.unwrap_or_default();
+        sorted_own.sort_unstable();
+        let mut sorted: Vec<&str> = tasks.to_vec();
+        sorted.sort_unstable();
+        sorted.dedup();
+        if sorted == sorted_own {
+            return Ok(self.clone());
+        }
+        let chosen: Vec<&TaskGoal> = catalogue.iter().filter(|c| tasks.contains(&c.name.as_str())).collect();
+        let mut spec = self.clone();
+        let names: Vec<&str> = chosen.iter().map(|c| c.name.as_str()).collect();
+        spec.name = format!("{}[{}]", self.name, names.join(","));
+        spec.goal = Some(Goal { achieved: chosen.iter().map(|c| c.achieved).collect() });
+        let source = spec.source.as_mut().expect("a catalogue implies a source layout");
+        source.goal_groups = chosen.iter().map(|c| GoalGroup { name: c.name.clone(), dim: c.achieved.len() }).collect();
+        spec.validate(&spec.name.clone()).map_err(|e| e.to_string())?;
+        Ok(spec)
+    }
+
+    /// A task catalogue names each task once, within the observation, and the spec's own goal
+    /// groups are catalogue tasks whose dims make its goal, in order.
+    fn validate_tasks(&self, source: &SourceLayout) -> Result<(), (String, String)> {
+        if source.tasks.is_empty() {
+            return Ok(());
+        }
+        for (k, t) in source.tasks.iter().enumerate() {
+            let key = format!("source.tasks[{k}] ({})", t.name);
+            check_slice(&t.achieved, self.obs_dim, "obs_dim").map_err(|m| (key.clone(), m))?;
+            if t.name.is_empty() || t.name.contains([',', '[', ']']) {
+                return Err((key, "needs a name without `,`, `[` or `]`".into()));
+            }
+            if source.tasks[..k].iter().any(|o| o.name == t.name) {
+                return Err((key, "is listed twice".into()));
+            }
+        }
+        let achieved = self.goal.as_ref().map(|g| g.achieved.as_slice()).unwrap_or_default();
+        let from_tasks: Option<Vec<Slice>> = source
+            .goal_groups
+            .iter()
+            .map(|g| source.tasks.iter().find(|t| t.name == g.name).map(|t| t.achieved))
+            .collect();
+        if from_tasks.as_deref() != Some(achieved) {
+            return Err((
+                "source.tasks".into(),
+                "must hold every source.goal_groups task, with goal.achieved their dims in the groups' order".into(),
+            ));
+        }
+        Ok(())
     }
 
     /// Loads a spec from a path to a TOML file, or by built-in name when no such file exists
@@ -714,6 +819,7 @@ impl EnvSpec {
                 self.simulator.as_ref(),
                 origin,
             )?;
+            self.validate_tasks(source).map_err(|(key, message)| bad(key, message))?;
         }
         if !(self.influence.threshold.is_finite() && self.influence.threshold >= 0.0) {
             return Err(bad("influence.threshold".into(), "must be a non-negative number".into()));
@@ -1033,6 +1139,35 @@ mod tests {
         assert!(msg.contains("source.goal_groups"), "{msg}");
         let msg = err(kitchen.replace("qpos = [[0, 9], [18, 39]]", "qpos = [[0, 9], [18, 38]]"));
         assert!(msg.contains("key `source.qpos`: ranges hold 29 dims, expected simulator.nq = 30"), "{msg}");
+    }
+
+    #[test]
+    fn a_kitchen_dataset_of_other_tasks_gets_the_spec_for_its_tasks() {
+        let base = EnvSpec::builtin("kitchen-minari").unwrap();
+        // Its own tasks, in any order: the spec itself.
+        assert_eq!(base.with_tasks(&["slide cabinet", "kettle", "microwave", "light switch"]).unwrap(), base);
+        // Other tasks: goal dims in the catalogue's order, a name that says which, rebuilt by name.
+        let mixed = base.with_tasks(&["microwave", "kettle", "bottom burner", "light switch"]).unwrap();
+        assert_eq!(mixed.name, "kitchen-minari[bottom burner,light switch,microwave,kettle]");
+        let achieved: Vec<(usize, usize)> =
+            mixed.goal.as_ref().unwrap().achieved.iter().map(|s| (s.start, s.end)).collect();
+        assert_eq!(achieved, vec![(22, 24), (34, 36), (44, 45), (46, 53)]);
+        let groups: Vec<&str> = mixed.source.as_ref().unwrap().goal_groups.iter().map(|g| g.name.as_str()).collect();
+        assert_eq!(groups, ["bottom burner", "light switch", "microwave", "kettle"]);
+        assert_eq!(EnvSpec::builtin(&mixed.name).unwrap(), mixed);
+        assert_eq!(EnvSpec::load(&mixed.name).unwrap().content_hash(), mixed.content_hash());
+        assert_ne!(mixed.content_hash(), base.content_hash());
+        assert_eq!(base.for_recorded_name("kitchen-minari").map(|r| r.is_ok()), None);
+        assert_eq!(base.for_recorded_name("kitchen-minari[kettle]").unwrap().unwrap().goal_dim(), 7);
+        let unknown = EnvSpec::builtin("kitchen-minari[kettle,oven]").unwrap_err().to_string();
+        assert!(unknown.contains("unknown task `oven`") && unknown.contains("hinge cabinet"), "{unknown}");
+        let none = EnvSpec::builtin("push2").unwrap().with_tasks(&["kettle"]).unwrap_err();
+        assert!(none.contains("lists no source.tasks"), "{none}");
+        // The catalogue must agree with the spec's own goal.
+        let text = include_str!("../envs/kitchen-minari.toml");
+        let bad = text.replace("name = \"kettle\"\nachieved = [46, 53]", "name = \"kettle\"\nachieved = [46, 52]");
+        let msg = EnvSpec::from_toml(&bad, "t").unwrap_err().to_string();
+        assert!(msg.contains("source.tasks"), "{msg}");
     }
 
     #[test]

@@ -39,13 +39,26 @@ def kitchen_to_canonical(o):
 CANONICAL = {"fetch-push": fetch_to_canonical, "fetch-pick-and-place": fetch_to_canonical,
              "kitchen-minari": kitchen_to_canonical}
 TASKS = {"kitchen-minari": ["microwave", "kettle", "light switch", "slide cabinet"]}
+# FrankaKitchen-v1's tasks in the order of its OBS_ELEMENT_INDICES: a spec named
+# `kitchen-minari[task,...]` (another dataset's tasks) orders its goal this way.
+KITCHEN_TASKS = ["bottom burner", "top burner", "light switch", "slide cabinet", "hinge cabinet", "microwave",
+                 "kettle"]
+
+
+def split_env(env):
+    """`kitchen-minari[a,b]` -> ("kitchen-minari", [a, b] in FrankaKitchen-v1's order)."""
+    if "[" not in env:
+        return env, TASKS.get(env)
+    base, rest = env.split("[", 1)
+    tasks = rest.rstrip("]").split(",")
+    return base, [t for t in KITCHEN_TASKS if t in tasks]
 
 
 def goals(group, env):
     """A dict goal as one array: the declared tasks in order, or the plain dataset."""
     if isinstance(group, h5py.Dataset):
         return group[()]
-    return np.concatenate([group[k][()] for k in TASKS[env]], axis=-1)
+    return np.concatenate([group[k][()] for k in split_env(env)[1]], axis=-1)
 
 
 def table(path):
@@ -71,7 +84,7 @@ def check_ingest(env, raw, tdir):
     f = h5py.File(os.path.join(raw, "data", "main_data.hdf5"), "r")
     t = table(tdir)
     episodes = rows_by(t, "episode")
-    to_canon = CANONICAL[env]
+    to_canon = CANONICAL[split_env(env)[0]]
     for name in sorted(f.keys(), key=lambda n: int(n.split("_")[1])):
         ep = int(name.split("_")[1])
         g = f[name]
@@ -137,4 +150,8 @@ def check_export(env, out, job):
 
 if __name__ == "__main__":
     mode, env, a, b = sys.argv[1:5]
+    if mode == "ingest" and "[" in env:
+        manifest = json.load(open(os.path.join(b, "_manifest.json")))
+        if manifest["metadata"]["caiac.env.name"] != env:
+            sys.exit(f"FAIL the table records env spec {manifest['metadata']['caiac.env.name']}, expected {env}")
     {"ingest": check_ingest, "export": check_export}[mode](env, a, b)

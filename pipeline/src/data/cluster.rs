@@ -111,7 +111,8 @@ pub async fn remote_session(
     // The session connects lazily; a scheduler that is not there is named now, not halfway
     // through a stage.
     let address = host_port(url.trim_start_matches("df://")).map_err(DataFusionError::Configuration)?;
-    let probe = tokio::time::timeout(std::time::Duration::from_secs(10), tokio::net::TcpStream::connect(address));
+    let probe =
+        tokio::time::timeout(std::time::Duration::from_secs(10), tokio::net::TcpStream::connect(address.clone()));
     match probe.await {
         Ok(Ok(_)) => {}
         Ok(Err(e)) => {
@@ -122,6 +123,30 @@ pub async fn remote_session(
         Err(_) => {
             return Err(DataFusionError::Configuration(format!(
                 "the Ballista scheduler at {url} did not answer within 10 s; check the address and that `caiac cluster scheduler` runs there"
+            )));
+        }
+    }
+    // Something listens there; a port that is not a scheduler would otherwise only show as a
+    // query that never finishes. Ask for the status of a job that does not exist: a scheduler
+    // answers, anything else does not.
+    let (host, port) = address;
+    let status = async {
+        use ballista_core::serde::protobuf::GetJobStatusParams;
+        use ballista_core::serde::protobuf::scheduler_grpc_client::SchedulerGrpcClient;
+        let mut client =
+            SchedulerGrpcClient::connect(format!("http://{host}:{port}")).await.map_err(|e| e.to_string())?;
+        client.get_job_status(GetJobStatusParams { job_id: "caiac-probe".into() }).await.map_err(|e| e.to_string())
+    };
+    match tokio::time::timeout(std::time::Duration::from_secs(10), status).await {
+        Ok(Ok(_)) => {}
+        Ok(Err(e)) => {
+            return Err(DataFusionError::Configuration(format!(
+                "{url} accepts connections but does not answer as a Ballista scheduler ({e}); is it the port of `caiac cluster scheduler`?"
+            )));
+        }
+        Err(_) => {
+            return Err(DataFusionError::Configuration(format!(
+                "{url} accepts connections but gave no Ballista scheduler answer within 10 s; is it the port of `caiac cluster scheduler`?"
             )));
         }
     }

@@ -6,7 +6,7 @@ use super::table::TableError;
 use arrow::array::{
     Array, ArrowPrimitiveType, AsArray, DictionaryArray, FixedSizeListArray, PrimitiveArray, RecordBatch,
 };
-use arrow::datatypes::{Float32Type, Int32Type, UInt64Type};
+use arrow::datatypes::{DataType, Float32Type, Float64Type, Int32Type, Schema, UInt64Type};
 use std::path::Path;
 
 /// Column `name` of `batch` as array type `T`, or an error naming `table`, the column, the
@@ -74,20 +74,102 @@ pub fn finite_f32_list<'a>(
     let (list, values) = fixed_size_list::<Float32Type>(batch, name, table, width)?;
     if let Some(i) = values.values().iter().position(|v| !v.is_finite()) {
         let row = i / (list.value_length().max(1) as usize);
-        let episode = batch
-            .column_by_name("episode")
-            .and_then(|c| c.as_primitive_opt::<UInt64Type>())
-            .map(|e| format!(" (episode {})", e.value(row)))
-            .unwrap_or_default();
-        return Err(TableError::Invalid {
-            path: table.to_path_buf(),
-            message: format!(
-                "column `{name}` holds {} at row {row}{episode}; tables hold finite values only (fix or drop that episode at the source and ingest again)",
-                values.value(i)
-            ),
-        });
+        return Err(not_finite(batch, name, row, values.value(i) as f64, table));
     }
     Ok((list, values))
+}
+
+/// Every float column of `batch` (plain or a fixed-size list of floats) holds finite values
+/// only; the first NaN or infinity is refused like [`finite_f32_list`] refuses it.
+pub fn check_finite(batch: &RecordBatch, table: &Path) -> Result<(), TableError> {
+    fn first_bad<T: ArrowPrimitiveType>(values: &PrimitiveArray<T>) -> Option<(usize, f64)>
+    where
+        T::Native: Into<f64>,
+    {
+        values.values().iter().map(|&v| v.into()).enumerate().find(|(_, v): &(usize, f64)| !v.is_finite())
+    }
+    for (field, col) in batch.schema().fields().iter().zip(batch.columns()) {
+        let (values, width) = match col.as_fixed_size_list_opt() {
+            Some(list) => (list.values().as_ref(), list.value_length().max(1) as usize),
+            None => (col.as_ref(), 1),
+        };
+        let bad = if let Some(v) = values.as_primitive_opt::<Float32Type>() {
+            first_bad(v)
+        } else if let Some(v) = values.as_primitive_opt::<Float64Type>() {
+            first_bad(v)
+        } else {
+            None
+        };
+        if let Some((i, value)) = bad {
+            return Err(not_finite(batch, field.name(), i / width, value, table));
+        }
+    }
+    Ok(())
+}
+
+/// Checks that a table file's columns are exactly `expected`'s (names, types, nullability),
+/// naming the first difference in our words: a file rewritten by another tool with an extra
+/// column, a nullable column or a list whose item field has another name is refused here, not
+/// deep inside a stage with Arrow's message.
+pub fn check_fields(actual: &Schema, expected: &Schema, what: &str, table: &Path) -> Result<(), TableError> {
+    let invalid = |message: String| Err(TableError::Invalid { path: table.to_path_buf(), message });
+    for want in expected.fields() {
+        let Ok(have) = actual.field_with_name(want.name()) else {
+            return invalid(format!(
+                "has no column `{}` ({} expected by {what})",
+                want.name(),
+                describe(want.data_type())
+            ));
+        };
+        if have.data_type() != want.data_type() {
+            return invalid(format!(
+                "column `{}` is {}, but {what} has {}; was the file rewritten by another tool? Redo the table with caiac",
+                want.name(),
+                describe(have.data_type()),
+                describe(want.data_type())
+            ));
+        }
+        if have.is_nullable() && !want.is_nullable() {
+            return invalid(format!(
+                "column `{}` is declared nullable, but {what} declares it non-null; redo the table with caiac",
+                want.name()
+            ));
+        }
+    }
+    if let Some(extra) = actual.fields().iter().find(|f| expected.field_with_name(f.name()).is_err()) {
+        return invalid(format!(
+            "has a column `{}` that {what} does not have (columns expected: {})",
+            extra.name(),
+            expected.fields().iter().map(|f| f.name().as_str()).collect::<Vec<_>>().join(", ")
+        ));
+    }
+    Ok(())
+}
+
+/// A column type in words, with a list's item field (its name is part of the type).
+fn describe(t: &DataType) -> String {
+    match t {
+        DataType::FixedSizeList(item, n) => {
+            format!("a list of {n} {} (item field `{}`)", item.data_type(), item.name())
+        }
+        DataType::List(item) => format!("a list of {} (item field `{}`)", item.data_type(), item.name()),
+        other => other.to_string(),
+    }
+}
+
+/// The error for a value that is not finite at `row` of column `name`, with the row's episode.
+fn not_finite(batch: &RecordBatch, name: &str, row: usize, value: f64, table: &Path) -> TableError {
+    let episode = batch
+        .column_by_name("episode")
+        .and_then(|c| c.as_primitive_opt::<UInt64Type>())
+        .map(|e| format!(" (episode {})", e.value(row)))
+        .unwrap_or_default();
+    TableError::Invalid {
+        path: table.to_path_buf(),
+        message: format!(
+            "column `{name}` holds {value} at row {row}{episode}; tables hold finite values only (fix or drop that episode at the source and ingest again)"
+        ),
+    }
 }
 
 /// The names of a dictionary-encoded string column, one per row (e.g. `entity`).
@@ -130,7 +212,7 @@ fn short_type_name<T>() -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use arrow::array::{Float32Array, UInt64Array};
+    use arrow::array::{Float32Array, Float64Array, UInt64Array};
     use arrow::datatypes::{DataType, Field, Schema};
     use std::sync::Arc;
 
@@ -166,5 +248,33 @@ mod tests {
         assert!(finite_f32_list(&batch(vec![0.0, 1.0, 2.0, 3.0]), "obs", table, Some(2)).is_ok());
         let err = finite_f32_list(&batch(vec![0.0, 1.0, f32::NAN, 3.0]), "obs", table, Some(2)).unwrap_err();
         assert!(err.to_string().contains("column `obs` holds NaN at row 1 (episode 7)"), "{err}");
+        // check_finite looks at every float column, lists and plain ones alike.
+        assert!(check_finite(&batch(vec![0.0, 1.0, 2.0, 3.0]), table).is_ok());
+        let err = check_finite(&batch(vec![0.0, 1.0, 2.0, f32::INFINITY]), table).unwrap_err();
+        assert!(err.to_string().contains("column `obs` holds inf at row 1 (episode 7)"), "{err}");
+        let plain = Arc::new(Schema::new(vec![Field::new("reward", DataType::Float64, false)]));
+        let rewards = RecordBatch::try_new(plain, vec![Arc::new(Float64Array::from(vec![0.0, f64::NAN]))]).unwrap();
+        let err = check_finite(&rewards, table).unwrap_err();
+        assert!(err.to_string().contains("column `reward` holds NaN at row 1"), "{err}");
+    }
+
+    #[test]
+    fn a_file_of_another_layout_is_named_in_our_words() {
+        let table = Path::new("transitions/part-00000.parquet");
+        let list = |item: &str| DataType::FixedSizeList(Arc::new(Field::new(item, DataType::Float32, false)), 2);
+        let expected =
+            Schema::new(vec![Field::new("episode", DataType::UInt64, false), Field::new("obs", list("item"), false)]);
+        let check = |fields: Vec<Field>| check_fields(&Schema::new(fields), &expected, "the layout", table);
+        assert!(check(expected.fields().iter().map(|f| f.as_ref().clone()).collect()).is_ok());
+        let err =
+            check(vec![Field::new("episode", DataType::UInt64, false), Field::new("obs", list("element"), false)]);
+        assert!(err.unwrap_err().to_string().contains("column `obs` is a list of 2 Float32 (item field `element`)"));
+        let err = check(vec![Field::new("episode", DataType::UInt64, true), Field::new("obs", list("item"), false)]);
+        assert!(err.unwrap_err().to_string().contains("column `episode` is declared nullable"));
+        let err = check(vec![Field::new("episode", DataType::UInt64, false)]);
+        assert!(err.unwrap_err().to_string().contains("has no column `obs`"));
+        let mut extra: Vec<Field> = expected.fields().iter().map(|f| f.as_ref().clone()).collect();
+        extra.push(Field::new("note", DataType::Utf8, true));
+        assert!(check(extra).unwrap_err().to_string().contains("has a column `note`"));
     }
 }

@@ -82,6 +82,14 @@ impl EpisodeIndex {
         self.spans.get(&episode).map(|&(first, len)| first..first + len)
     }
 
+    /// Every episode with its number of steps, in table order.
+    pub fn lengths(&self) -> Vec<(u64, usize)> {
+        let mut spans: Vec<(usize, u64, usize)> =
+            self.spans.iter().map(|(&e, &(first, len))| (first, e, len)).collect();
+        spans.sort_unstable();
+        spans.into_iter().map(|(_, e, len)| (e, len)).collect()
+    }
+
     /// Rows indexed so far.
     pub fn rows(&self) -> usize {
         self.rows
@@ -110,6 +118,7 @@ mod tests {
         assert_eq!(index.row(7, 0), None);
         assert_eq!(index.span(9), Some(3..5));
         assert_eq!(index.span(2), Some(5..6));
+        assert_eq!(index.lengths(), vec![(4, 3), (9, 2), (2, 1)]);
     }
 
     #[test]

@@ -8,7 +8,8 @@
 //! - a report directory: its `summary.json`, which lists the report's files;
 //! - a Minari export: its `data/metadata.json`, which carries a `caiac` object;
 //! - a query result of `caiac sql --out`: a Parquet file whose footer records the query;
-//! - the hidden siblings `.NAME.tmp`, `.NAME.old` and `.NAME.partial`: our staging names.
+//! - the hidden siblings `.NAME.tmp`, `.NAME.old` and `.NAME.partial`: our staging names, and
+//!   `.NAME.lock`, the [`OutputLock`] a command holds while it writes `NAME`.
 //!
 //! A command replaces an existing output only when it is of the kind the command writes and
 //! holds nothing but what its listing names. Anything else (a user's directory, a file beside
@@ -69,7 +70,20 @@ fn refuse<T>(path: &Path, message: String) -> Result<T, TableError> {
 /// then replaces it whole); and it is neither equal to one of `inputs`, nor inside one, nor
 /// contains one, nor lies inside another table. Anything else is refused before the command does
 /// any work, naming the path, what was found and what to do.
-pub fn check_output(out: &Path, kind: OutputKind, inputs: &[&Path]) -> Result<(), TableError> {
+///
+/// Returns the output's [`OutputLock`]: hold it until the output is in place, so that a second
+/// command writing the same output waits instead of racing for its staging files.
+pub fn check_output(out: &Path, kind: OutputKind, inputs: &[&Path]) -> Result<OutputLock, TableError> {
+    // Checked before the lock file is made (a refused output leaves no trace), and again once
+    // the lock is held (a command that held it may have changed the output meanwhile).
+    check_may_write(out, kind, inputs)?;
+    let lock = OutputLock::acquire(out)?;
+    check_may_write(out, kind, inputs)?;
+    Ok(lock)
+}
+
+/// [`check_output`] without the lock.
+fn check_may_write(out: &Path, kind: OutputKind, inputs: &[&Path]) -> Result<(), TableError> {
     let resolved = resolve(out);
     for input in inputs {
         let input = resolve(input);
@@ -336,6 +350,93 @@ impl Drop for Staging {
     }
 }
 
+/// One writer per output: an advisory lock (`std::fs::File::lock`, flock on Linux) on the
+/// hidden sibling `.NAME.lock`, taken before an output is checked and held until it is in place.
+/// A second process writing the same output waits (saying so on stderr) and then finds what the
+/// first left. Within one process the lock is shared: a stage that checks its output twice does
+/// not wait for itself. The lock file is removed when the last holder releases it.
+#[derive(Debug, Clone)]
+#[must_use = "the output is locked only while the guard is held"]
+pub struct OutputLock {
+    _held: std::sync::Arc<LockFile>,
+}
+
+#[derive(Debug)]
+struct LockFile {
+    path: PathBuf,
+    _file: std::fs::File,
+}
+
+/// Directories created only to hold a lock file: removed again when a lock in them goes and
+/// they are empty (a refused command leaves no empty `--out` directory behind).
+static CREATED_FOR_LOCKS: std::sync::Mutex<Vec<PathBuf>> = std::sync::Mutex::new(Vec::new());
+
+impl Drop for LockFile {
+    fn drop(&mut self) {
+        // Removed while still locked; a waiter that then holds the removed file sees that the
+        // path no longer names it and locks the path afresh.
+        let _ = std::fs::remove_file(&self.path);
+        let mut created = CREATED_FOR_LOCKS.lock().unwrap_or_else(|e| e.into_inner());
+        // Deepest first; `remove_dir` removes only empty directories.
+        created.sort_by_key(|d| std::cmp::Reverse(d.components().count()));
+        created.retain(|dir| !(self.path.starts_with(dir) && std::fs::remove_dir(dir).is_ok()));
+    }
+}
+
+impl OutputLock {
+    /// Locks the output `out` (its parent directory is created when missing).
+    pub fn acquire(out: &Path) -> Result<OutputLock, TableError> {
+        use std::collections::HashMap;
+        use std::os::unix::fs::MetadataExt;
+        use std::sync::{Arc, Mutex, Weak};
+        static HELD: Mutex<Option<HashMap<PathBuf, Weak<LockFile>>>> = Mutex::new(None);
+        let path = sibling(&resolve(out), "lock");
+        let registry = || HELD.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(lock) = registry().get_or_insert_with(HashMap::new).get(&path).and_then(Weak::upgrade) {
+            return Ok(OutputLock { _held: lock });
+        }
+        if let Some(parent) = path.parent() {
+            let missing: Vec<PathBuf> = parent.ancestors().take_while(|d| !d.exists()).map(Path::to_path_buf).collect();
+            std::fs::create_dir_all(parent).map_err(io_err(parent))?;
+            CREATED_FOR_LOCKS.lock().unwrap_or_else(|e| e.into_inner()).extend(missing);
+        }
+        let mut said = false;
+        let file = loop {
+            let file = std::fs::OpenOptions::new()
+                .create(true)
+                .truncate(false)
+                .write(true)
+                .open(&path)
+                .map_err(io_err(&path))?;
+            match file.try_lock() {
+                Ok(()) => {}
+                Err(std::fs::TryLockError::WouldBlock) => {
+                    if !said {
+                        eprintln!(
+                            "another caiac command is writing {} (it holds {}); waiting for it to finish",
+                            out.display(),
+                            path.display()
+                        );
+                        said = true;
+                    }
+                    file.lock().map_err(io_err(&path))?;
+                }
+                Err(std::fs::TryLockError::Error(e)) => return Err(io_err(&path)(e)),
+            }
+            let ours = file.metadata().map_err(io_err(&path))?.ino();
+            if std::fs::metadata(&path).is_ok_and(|m| m.ino() == ours) {
+                break file;
+            }
+        };
+        let lock = Arc::new(LockFile { path: path.clone(), _file: file });
+        let mut held = registry();
+        let held = held.get_or_insert_with(HashMap::new);
+        held.retain(|_, l| l.strong_count() > 0);
+        held.insert(path, Arc::downgrade(&lock));
+        Ok(OutputLock { _held: lock })
+    }
+}
+
 /// An advisory lock on a file (`std::fs::File::lock`, flock on Linux), held until dropped: one
 /// writer at a time per job directory. The lock file is ours (named by the caller) and stays.
 #[derive(Debug)]
@@ -368,7 +469,17 @@ impl WriterLock {
 /// inside a table or another caiac output, and
 /// either new or an earlier `caiac sql` Parquet result (its footer carries [`SQL_RESULT_KEY`]).
 /// A CSV file cannot carry such a mark, so an existing one is never replaced.
-pub fn check_query_output(out: &Path) -> Result<(), TableError> {
+///
+/// Returns the file's [`OutputLock`], to hold until the result is written.
+pub fn check_query_output(out: &Path) -> Result<OutputLock, TableError> {
+    check_query_file(out)?;
+    let lock = OutputLock::acquire(out)?;
+    check_query_file(out)?;
+    Ok(lock)
+}
+
+/// [`check_query_output`] without the lock.
+fn check_query_file(out: &Path) -> Result<(), TableError> {
     let ext = out.extension().and_then(|e| e.to_str()).unwrap_or("");
     if !matches!(ext, "csv" | "parquet") {
         return refuse(out, format!("--out has the extension `{ext}`, expected .csv or .parquet"));
@@ -441,6 +552,41 @@ mod tests {
     use crate::data::table::{TableOptions, TableWriter};
     use arrow::datatypes::{DataType, Field, Schema};
     use std::sync::Arc;
+
+    #[test]
+    fn a_second_writer_of_an_output_waits_and_the_lock_file_goes() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("transitions");
+        let lock_path = sibling(&resolve(&out), "lock");
+        // Another process's lock: a separate open file description of the lock file.
+        let other = std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(&lock_path).unwrap();
+        other.lock().unwrap();
+        let (tx, rx) = std::sync::mpsc::channel();
+        let waiter = {
+            let out = out.clone();
+            std::thread::spawn(move || {
+                let lock = check_output(&out, OutputKind::Table("transitions"), &[]).unwrap();
+                tx.send(()).unwrap();
+                // Within the process the lock is shared: checking again does not wait.
+                let again = check_output(&out, OutputKind::Table("transitions"), &[]).unwrap();
+                drop((lock, again));
+            })
+        };
+        assert!(rx.recv_timeout(std::time::Duration::from_millis(300)).is_err(), "waits for the holder");
+        other.unlock().unwrap();
+        rx.recv_timeout(std::time::Duration::from_secs(10)).expect("goes on once the holder is done");
+        waiter.join().unwrap();
+        assert!(!lock_path.exists(), "the lock file is removed with the last guard");
+        // A lock under a missing directory creates it, and removes it again while it is empty.
+        let nested = dir.path().join("new/deeper/table");
+        drop(OutputLock::acquire(&nested).unwrap());
+        assert!(!dir.path().join("new").exists(), "the directories made for the lock are gone");
+        // A refused output leaves no lock file.
+        std::fs::create_dir_all(&out).unwrap();
+        std::fs::write(out.join("notes.txt"), "mine").unwrap();
+        assert!(check_output(&out, OutputKind::Table("transitions"), &[]).is_err());
+        assert!(!lock_path.exists());
+    }
 
     fn schema() -> arrow::datatypes::SchemaRef {
         Arc::new(Schema::new(vec![Field::new("episode", DataType::UInt64, false)]))
@@ -572,7 +718,7 @@ mod tests {
         // Our own Parquet result is replaced; an empty result keeps its schema or header.
         for name in ["r.parquet", "r.csv"] {
             let out = dir.path().join(name);
-            check_query_output(&out).unwrap();
+            let _lock = check_query_output(&out).unwrap();
             write_query_result(&out, "SELECT 1", schema(), &[]).unwrap();
             assert!(std::fs::metadata(&out).unwrap().len() > 0, "{name}");
             assert!(!sibling(&out, "tmp").exists());

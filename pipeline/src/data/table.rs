@@ -34,7 +34,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 pub(crate) use crate::data::output::sibling;
-pub use crate::data::output::{OutputKind, check_output, move_into_place};
+pub use crate::data::output::{OutputKind, OutputLock, check_output, move_into_place};
 
 /// The manifest's file name. Its leading underscore makes pyarrow, polars and Hugging Face
 /// `datasets` skip it when they read the table directory as a Parquet dataset.
@@ -355,13 +355,15 @@ pub struct TableWriter {
     open: Option<OpenFile>,
     files: Vec<ManifestFile>,
     stats: BTreeMap<String, serde_json::Value>,
+    /// Held from the output check until the table is in place (or the writer is dropped).
+    _lock: OutputLock,
 }
 
 impl TableWriter {
     /// Starts writing the table `table` at `dir`. Nothing appears at `dir` until
     /// [`TableWriter::finish`]; leftovers of an interrupted earlier write are removed.
     pub fn create(dir: &Path, table: &str, schema: SchemaRef, options: TableOptions) -> Result<Self, TableError> {
-        check_output(dir, OutputKind::Table(table), &[])?;
+        let lock = check_output(dir, OutputKind::Table(table), &[])?;
         if options.rows_per_file == 0 || options.rows_per_group == 0 {
             return Err(TableError::Invalid {
                 path: dir.to_path_buf(),
@@ -392,6 +394,7 @@ impl TableWriter {
             open: None,
             files: Vec::new(),
             stats: BTreeMap::new(),
+            _lock: lock,
         })
     }
 

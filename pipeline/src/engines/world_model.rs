@@ -533,7 +533,7 @@ pub fn train(
     device: Device,
     progress: bool,
 ) -> Result<Trained, ModelError> {
-    check_output(model_dir, OutputKind::Model, &[data_dir])?;
+    let _lock = check_output(model_dir, OutputKind::Model, &[data_dir])?;
     if cfg.steps == 0 || cfg.batch_size == 0 || cfg.hidden.is_empty() || cfg.hidden.contains(&0) || cfg.eval_every == 0
     {
         return Err(ModelError::Config(

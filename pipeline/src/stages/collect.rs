@@ -525,7 +525,7 @@ pub fn run_partition(
     if n == 0 || i >= n {
         return Err(CollectError::Config(format!("--partition {i}/{n}: expected i/n with 0 <= i < n")));
     }
-    check_output(&cfg.out, OutputKind::Table("transitions"), &[])?;
+    let _lock = check_output(&cfg.out, OutputKind::Table("transitions"), &[])?;
     let p = plan(spec, cfg)?;
     let started = Instant::now();
     let fingerprint = format!(

@@ -121,7 +121,7 @@ impl Policy for Greedy<'_> {
 /// Runs `caiac evaluate-policy`; returns the per-policy scores.
 pub fn run(spec: &EnvSpec, cfg: &EvaluatePolicyConfig) -> Result<Vec<PolicyScore>, EvaluateError> {
     let inputs: Vec<&Path> = cfg.policies.iter().map(PathBuf::as_path).collect();
-    check_output(&cfg.out, OutputKind::Table("evaluation"), &inputs)?;
+    let _lock = check_output(&cfg.out, OutputKind::Table("evaluation"), &inputs)?;
     if cfg.episodes == 0 {
         return Err(EvaluateError::Config("--episodes must be positive".into()));
     }

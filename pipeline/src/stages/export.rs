@@ -26,7 +26,8 @@
 //! The whole file is built in memory (8 bytes per value plus about 12 kB of HDF5 metadata per
 //! episode; `--max-windows` bounds the counterfactual episodes) and moved into place whole.
 
-use crate::data::columns::{column, fixed_size_list, primitive};
+use crate::data::columns::{check_finite, column, fixed_size_list, primitive};
+use crate::data::episode_index::EpisodeIndex;
 use crate::data::table::{Manifest, OutputKind, TableError, check_output, io_err, move_into_place, read_table};
 use arrow::array::{AsArray, BooleanArray, RecordBatch};
 use arrow::datatypes::{Float32Type, UInt32Type, UInt64Type};
@@ -170,7 +171,7 @@ pub fn run(spec: &EnvSpec, config: &ExportConfig) -> Result<ExportSummary, Expor
         return Err(input_error(&config.dir, format!("--dataset-id `{id}`: {why}")));
     }
     // Replaces only an earlier export (or an empty directory), never inside the job directory.
-    check_output(&config.out, OutputKind::MinariExport, &[&config.dir])?;
+    let _lock = check_output(&config.out, OutputKind::MinariExport, &[&config.dir])?;
 
     let mut tables: Vec<(&'static str, PathBuf)> = Vec::new();
     if config.include != Include::Counterfactuals {
@@ -197,13 +198,40 @@ pub fn run(spec: &EnvSpec, config: &ExportConfig) -> Result<ExportSummary, Expor
         cf.check_derived_from(cf_dir, "transitions", &real.content_hash(), real_dir)?;
     }
 
-    // Episodes: consecutive rows of one episode (real) or one window (counterfactual).
+    // Episodes: consecutive rows of one episode (real) or one window (counterfactual). The
+    // real rows' layout (each episode whole, in one file, t = 0, 1, ...) and every float being
+    // finite are checked first: a Minari episode is exactly one table episode.
     let mut episodes = Vec::new();
-    for (kind, dir, _, batches) in &loaded {
+    for (kind, dir, manifest, batches) in &loaded {
         let key = if *kind == "real" { cols::EPISODE } else { "window" };
         let first = episodes.len();
-        for batch in batches {
+        let mut index = EpisodeIndex::new();
+        let mut windows_seen = std::collections::HashSet::new();
+        for (batch, file) in batches.iter().zip(&manifest.files) {
+            let path = dir.join(&file.path);
+            check_finite(batch, &path)?;
             let ids = primitive::<UInt64Type>(batch, key, dir)?.values();
+            if *kind == "real" {
+                let ts = primitive::<UInt32Type>(batch, cols::T, &path)?.values();
+                if ts.first().is_some_and(|&t| t != 0) {
+                    return Err(TableError::Invalid {
+                        path,
+                        message: format!("episode {} starts at t = {} in this file; each episode lies whole in one file (redo the table)", ids[0], ts[0]),
+                    }
+                    .into());
+                }
+                index.extend(ids, ts, &path)?;
+            }
+            for (r, &id) in ids.iter().enumerate() {
+                let starts = r == 0 || ids[r - 1] != id;
+                if *kind != "real" && starts && !windows_seen.insert(id) {
+                    return Err(TableError::Invalid {
+                        path,
+                        message: format!("window {id} appears again at row {r} after other windows; a counterfactual table holds each window's rows together (redo augment)"),
+                    }
+                    .into());
+                }
+            }
             let mut start = 0;
             for r in 1..=ids.len() {
                 if r == ids.len() || ids[r] != ids[start] {

@@ -21,6 +21,7 @@
 //! section 6), so reports give the AUC against that too, for comparison with the paper.
 
 use crate::data::columns::{fixed_size_list, primitive};
+use crate::data::episode_index::EpisodeIndex;
 use crate::data::table::{Manifest, TableError, TableOptions, TableWriter, io_err, pq_err};
 use crate::data::table::{OutputKind, check_output};
 use crate::engines::cai::MAX_ACTIONS;
@@ -116,44 +117,62 @@ fn read_samples(cfg: &OracleConfig, spec: &EnvSpec) -> Result<(Manifest, Vec<Sam
     let mut samples = Vec::with_capacity(wanted.len());
     let mut next = 0usize; // index into `wanted`
     let mut file_start = 0usize;
+    // Every file's episode layout is checked (its `episode` and `t` columns); the state columns
+    // are read only from files holding a sampled row.
+    let mut index = EpisodeIndex::new();
     for f in &manifest.files {
         let file_end = file_start + f.rows as usize;
-        if next < wanted.len() && wanted[next] < file_end {
-            let path = cfg.data.join(&f.path);
-            let file = std::fs::File::open(&path).map_err(io_err(&path))?;
-            let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq_err(&path))?;
-            let schema = builder.schema().clone();
-            let mut roots = Vec::new();
-            for name in [tcols::EPISODE, tcols::T, tcols::QPOS, tcols::QVEL] {
-                roots.push(schema.index_of(name).map_err(|_| {
-                    OracleError::Config(format!(
-                        "{}: column `{name}` is missing; the oracle needs a table collected in the simulator (caiac collect), with qpos/qvel",
-                        path.display()
-                    ))
-                })?);
-            }
-            let mask = ProjectionMask::roots(builder.parquet_schema(), roots);
-            let reader = builder.with_projection(mask).build().map_err(pq_err(&path))?;
-            let mut row = file_start;
-            for batch in reader {
-                let batch = batch.map_err(|e| TableError::Invalid { path: path.clone(), message: e.to_string() })?;
-                let ep = primitive::<UInt64Type>(&batch, tcols::EPISODE, &path)?;
-                let t = primitive::<UInt32Type>(&batch, tcols::T, &path)?;
+        let sampled = next < wanted.len() && wanted[next] < file_end;
+        let path = cfg.data.join(&f.path);
+        let file = std::fs::File::open(&path).map_err(io_err(&path))?;
+        let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq_err(&path))?;
+        let schema = builder.schema().clone();
+        let columns: &[&str] =
+            if sampled { &[tcols::EPISODE, tcols::T, tcols::QPOS, tcols::QVEL] } else { &[tcols::EPISODE, tcols::T] };
+        let mut roots = Vec::new();
+        for &name in columns {
+            roots.push(schema.index_of(name).map_err(|_| {
+                OracleError::Config(format!(
+                    "{}: column `{name}` is missing; the oracle needs a table collected in the simulator (caiac collect), with qpos/qvel",
+                    path.display()
+                ))
+            })?);
+        }
+        let mask = ProjectionMask::roots(builder.parquet_schema(), roots);
+        let reader = builder.with_projection(mask).build().map_err(pq_err(&path))?;
+        let mut row = file_start;
+        for batch in reader {
+            let batch = batch.map_err(|e| TableError::Invalid { path: path.clone(), message: e.to_string() })?;
+            let ep = primitive::<UInt64Type>(&batch, tcols::EPISODE, &path)?;
+            let t = primitive::<UInt32Type>(&batch, tcols::T, &path)?;
+            index.extend(ep.values(), t.values(), &path)?;
+            let batch_end = row + batch.num_rows();
+            if sampled {
                 let (qpos, _) = fixed_size_list::<Float64Type>(&batch, tcols::QPOS, &path, None)?;
                 let (qvel, _) = fixed_size_list::<Float64Type>(&batch, tcols::QVEL, &path, None)?;
-                let batch_end = row + batch.num_rows();
                 while next < wanted.len() && wanted[next] < batch_end {
                     let i = wanted[next] - row;
-                    samples.push(Sample {
+                    let sample = Sample {
                         episode: ep.value(i),
                         t: t.value(i),
                         qpos: qpos.value(i).as_primitive::<Float64Type>().values().to_vec(),
                         qvel: qvel.value(i).as_primitive::<Float64Type>().values().to_vec(),
-                    });
+                    };
+                    if !sample.qpos.iter().chain(&sample.qvel).all(|v| v.is_finite()) {
+                        return Err(TableError::Invalid {
+                            path: path.clone(),
+                            message: format!(
+                                "episode {} t {}: qpos or qvel holds a value that is not finite; redo the table",
+                                sample.episode, sample.t
+                            ),
+                        }
+                        .into());
+                    }
+                    samples.push(sample);
                     next += 1;
                 }
-                row = batch_end;
             }
+            row = batch_end;
         }
         file_start = file_end;
     }
@@ -206,7 +225,7 @@ pub fn agent_distances(spec: &EnvSpec, obs: &[f32]) -> Vec<f32> {
 
 /// Runs the oracle and writes its table at `cfg.out`.
 pub fn run(spec: &EnvSpec, cfg: &OracleConfig) -> Result<Manifest, OracleError> {
-    check_output(&cfg.out, OutputKind::Table("oracle"), &[&cfg.data])?;
+    let _lock = check_output(&cfg.out, OutputKind::Table("oracle"), &[&cfg.data])?;
     if !(2..=MAX_ACTIONS).contains(&cfg.actions) {
         return Err(OracleError::Config(format!(
             "--actions {}: expected 2 to {MAX_ACTIONS} actions per state to measure a spread",

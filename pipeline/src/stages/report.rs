@@ -161,7 +161,7 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
         Manifest::load_verified(&table)?.check_spec(spec, &table)?;
     }
     let out = dir.join("report");
-    check_output(&out, OutputKind::Report, &[])?;
+    let _lock = check_output(&out, OutputKind::Report, &[])?;
     let staging = Staging::dir(&out)?;
     let tmp = staging.as_path().to_path_buf();
     let mut summary = json!({ "job": cfg.job_name, "env": spec.name });

@@ -277,7 +277,7 @@ fn read_sidecar(path: &Path) -> Option<ShardSidecar> {
 
 /// Runs scoring (all partitions, or one with `cfg.partition`).
 pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, ScoreSummary), ScoreError> {
-    check_output(&cfg.out, OutputKind::Table("influence"), &[&cfg.model_dir, &cfg.data])?;
+    let _lock = check_output(&cfg.out, OutputKind::Table("influence"), &[&cfg.model_dir, &cfg.data])?;
     if !(2..=MAX_ACTIONS).contains(&cfg.actions) || cfg.batch_states == 0 || cfg.batch_states > 1 << 20 {
         return Err(ScoreError::Config(format!(
             "--actions must be 2 to {MAX_ACTIONS} (now {}) and the batch size 1 to 1048576 states (now {})",

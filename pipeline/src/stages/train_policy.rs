@@ -797,7 +797,7 @@ fn load<'a>(
 pub fn run(spec: &EnvSpec, cfg: &TrainPolicyConfig) -> Result<TrainPolicySummary, PolicyError> {
     let augmented = cfg.variant != Variant::None;
     let inputs = tables_read(cfg.variant).into_iter().map(|t| cfg.dir.join(t)).collect::<Vec<PathBuf>>();
-    check_output(&cfg.out, OutputKind::Policy, &inputs.iter().map(PathBuf::as_path).collect::<Vec<_>>())?;
+    let _lock = check_output(&cfg.out, OutputKind::Policy, &inputs.iter().map(PathBuf::as_path).collect::<Vec<_>>())?;
     let (cf_default, bc_default) = task_defaults(spec);
     let cf_ratio = cfg.cf_ratio.unwrap_or(cf_default);
     let bc_alpha = match cfg.bc_alpha {

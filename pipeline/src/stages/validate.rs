@@ -14,7 +14,8 @@
 //! noise, `rollouts` times; fit a Gaussian to the final predicted dims (every entity's
 //! `predicted` slices) with covariance `S + ridge I`; score the window's recorded final state.
 
-use crate::data::columns::{column, fixed_size_list, primitive};
+use crate::data::columns::{check_finite, column, fixed_size_list, primitive};
+use crate::data::episode_index::EpisodeIndex;
 use crate::data::partition::{parse_partition, partition_range};
 use crate::data::table::{Manifest, TableError, TableOptions, TableWriter, io_err, read_file};
 use crate::data::table::{OutputKind, check_output, sibling};
@@ -242,6 +243,7 @@ fn fetch_rows(
         let b = read_file(&path, Some(&ROW_COLUMNS)).map_err(|e| {
             ValidateError::Config(format!("{e}; validation needs simulator state (a table from caiac collect)"))
         })?;
+        check_finite(&b, &path)?;
         let ep = primitive::<UInt64Type>(&b, tcols::EPISODE, &path)?;
         let t = primitive::<UInt32Type>(&b, tcols::T, &path)?;
         let rows = RowColumns::new(&b, &path, action_dim)?;
@@ -257,7 +259,7 @@ fn fetch_rows(
 
 /// Runs the validation and writes the validation table.
 pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, ValidateError> {
-    check_output(&cfg.out, OutputKind::Table("validation"), &[&cfg.data, &cfg.counterfactuals])?;
+    let _lock = check_output(&cfg.out, OutputKind::Table("validation"), &[&cfg.data, &cfg.counterfactuals])?;
     let started = std::time::Instant::now();
     cfg.check().map_err(ValidateError::Config)?;
     // The spec's scene, loaded and checked against the spec before anything is read.
@@ -290,6 +292,7 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
     for path in cf_manifest.file_paths(&cfg.counterfactuals) {
         let cols: Vec<&str> = ROW_COLUMNS.iter().copied().chain(["window", "step", "swapped_entities"]).collect();
         let b = read_file(&path, Some(&cols))?;
+        check_finite(&b, &path)?;
         let win = primitive::<UInt64Type>(&b, "window", &path)?;
         let step = primitive::<UInt32Type>(&b, "step", &path)?;
         let ep = primitive::<UInt64Type>(&b, tcols::EPISODE, &path)?;
@@ -315,20 +318,21 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
         }
     }
     // Episode lengths, for the random-swap donors.
-    let mut lengths: Vec<(u64, u32)> = Vec::new();
+    // (The index also checks the table's episode layout.)
+    let mut index = EpisodeIndex::new();
     for path in data.file_paths(&cfg.data) {
         let b = read_file(&path, Some(&[tcols::EPISODE, tcols::T]))?;
         let ep = primitive::<UInt64Type>(&b, tcols::EPISODE, &path)?;
         let t = primitive::<UInt32Type>(&b, tcols::T, &path)?;
-        for r in 0..b.num_rows() {
-            match lengths.last_mut() {
-                Some((e, n)) if *e == ep.value(r) => *n = (*n).max(t.value(r) + 1),
-                _ => lengths.push((ep.value(r), t.value(r) + 1)),
-            }
-        }
+        index.extend(ep.values(), t.values(), &path)?;
     }
-    let eligible: Vec<(u64, u32)> =
-        lengths.iter().filter(|(_, n)| *n >= k).flat_map(|&(e, n)| (0..=n - k).map(move |t| (e, t))).collect();
+    let eligible: Vec<(u64, u32)> = index
+        .lengths()
+        .into_iter()
+        .map(|(e, n)| (e, n as u32))
+        .filter(|&(_, n)| n >= k)
+        .flat_map(|(e, n)| (0..=n - k).map(move |t| (e, t)))
+        .collect();
 
     // Base windows and random donors: which transitions rows are needed.
     let mut ids: Vec<u64> = cf_rows.keys().copied().collect();

@@ -19,7 +19,7 @@
 //! (no encoding cost).
 
 use super::AugmentError;
-use crate::data::columns::primitive;
+use crate::data::columns::{check_finite, primitive};
 use crate::data::episode_index::EpisodeIndex;
 use crate::data::table::{Manifest, TableError, TableOptions, TableWriter, read_file};
 use arrow::array::{
@@ -550,6 +550,7 @@ fn gather_donors(run: &Run, index: &WindowIndex, stats: &mut MaterializeStats) -
                 let path = data.join(&manifest.files[d].path);
                 let clock = std::time::Instant::now();
                 let batch = read_file(&path, Some(&gather_cols))?;
+                check_finite(&batch, &path)?;
                 timing.read_seconds += clock.elapsed().as_secs_f64();
                 let index = RowIndex::new(&batch, &path)?;
                 for request_file in requests {
@@ -649,6 +650,7 @@ fn splice_counterfactuals(
             let path = run.data.join(&file.path);
             let clock = std::time::Instant::now();
             let base = read_file(&path, None)?;
+            check_finite(&base, &path)?;
             stats.read_seconds += clock.elapsed().as_secs_f64();
             let clock = std::time::Instant::now();
             let mut spilled: Vec<RecordBatch> = Vec::new();

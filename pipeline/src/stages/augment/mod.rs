@@ -351,9 +351,9 @@ pub fn swap_plan_schema(metadata: std::collections::HashMap<String, String>) -> 
 
 /// Runs the swap-plan query and materializes the counterfactuals.
 pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, AugmentError> {
-    for table in [SWAP_PLAN, COUNTERFACTUALS] {
-        check_output(&cfg.out.join(table), OutputKind::Table(table), &[&cfg.data, &cfg.influence])?;
-    }
+    let _locks = [SWAP_PLAN, COUNTERFACTUALS]
+        .map(|table| check_output(&cfg.out.join(table), OutputKind::Table(table), &[&cfg.data, &cfg.influence]));
+    let _locks = _locks.into_iter().collect::<Result<Vec<_>, _>>()?;
     cfg.validate()?;
     let data = Manifest::load_verified(&cfg.data)?;
     let influence = Manifest::load_verified(&cfg.influence)?;
@@ -401,6 +401,13 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
     meta.extend(theta.metadata());
     // The replay's setting is part of both tables' parameters (they are checked to match).
     let input_schema = crate::data::table::file_schema(&cfg.data.join(&data.files[0].path))?;
+    // Every file has the spec's transitions columns (the counterfactuals are built from them).
+    let layout =
+        caiac_schemas::TransitionsLayout::for_spec(spec, input_schema.field_with_name("qpos").is_ok()).schema();
+    let what = format!("the transitions layout of env spec `{}`", spec.name);
+    for path in data.file_paths(&cfg.data) {
+        crate::data::columns::check_fields(crate::data::table::file_schema(&path)?.as_ref(), &layout, &what, &path)?;
+    }
     let replay = replay_options(spec, cfg, &input_schema)?;
     if replay.is_some() && cfg.materialize == Materializer::Sql {
         return Err(AugmentError::Config(
@@ -616,9 +623,10 @@ impl Staging {
     /// and removes the staging directory.
     fn commit(mut self, tables: &[&str]) -> Result<(), AugmentError> {
         // Both tables are checked before either moves, so they change together or not at all.
-        for t in tables {
-            check_output(&self.out.join(t), OutputKind::Table(t), &[])?;
-        }
+        let _locks = tables
+            .iter()
+            .map(|t| check_output(&self.out.join(t), OutputKind::Table(t), &[]))
+            .collect::<Result<Vec<_>, _>>()?;
         for t in tables {
             crate::data::table::move_into_place(&self.dir.join(t), &self.out.join(t), OutputKind::Table(t))?;
         }

@@ -19,7 +19,7 @@ use super::{ColumnKeys, InputError, Locator, ReadResult, canonical_obs, check_fi
 use crate::data::episodes::Episode;
 use caiac_schemas::{EnvSpec, GoalGroup, TransitionsLayout};
 use hdf5_reader::group::Group;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 const KEYS: ColumnKeys = ColumnKeys {
     obs: "observations",
@@ -30,7 +30,8 @@ const KEYS: ColumnKeys = ColumnKeys {
     desired_goal: "observations/desired_goal",
 };
 
-pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError> {
+/// The dataset directory and its `data/main_data.hdf5` for a dataset directory or the file.
+fn dataset_paths(path: &Path) -> Result<(PathBuf, PathBuf), InputError> {
     let (dir, h5) = if path.is_dir() {
         (path.to_path_buf(), path.join("data").join("main_data.hdf5"))
     } else {
@@ -44,6 +45,42 @@ pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError
             message: "is missing: a Minari dataset directory holds data/main_data.hdf5".into(),
         });
     }
+    Ok((dir, h5))
+}
+
+/// The tasks of a dataset whose dict goals are per-task groups (FrankaKitchen-v1's), read from
+/// its first episode's `observations/desired_goal`; `None` when its goals are not such groups.
+/// Every episode is checked against them as it is read.
+pub(crate) fn goal_tasks(path: &Path) -> Result<Option<Vec<String>>, InputError> {
+    let (_, h5) = dataset_paths(path)?;
+    let loc = Locator { file: h5.clone() };
+    let file = hdf5util::open(&loc)?;
+    let root = file.root_group().map_err(|e| loc.file_err(format!("cannot read the root group: {e}")))?;
+    let (names, _) = hdf5util::members(&root, &loc, "/")?;
+    let Some(first) =
+        names.iter().filter_map(|n| Some((n.strip_prefix("episode_")?.parse::<u64>().ok()?, n))).min().map(|(_, n)| n)
+    else {
+        return Ok(None);
+    };
+    let key = format!("{first}/observations");
+    let group = root.group(first).map_err(|e| loc.err(first, format!("cannot open: {e}")))?;
+    let (groups, _) = hdf5util::members(&group, &loc, first)?;
+    if !groups.iter().any(|g| g == "observations") {
+        return Ok(None);
+    }
+    let obs = group.group("observations").map_err(|e| loc.err(&key, format!("cannot open: {e}")))?;
+    let (goal_groups, _) = hdf5util::members(&obs, &loc, &key)?;
+    if !goal_groups.iter().any(|g| g == "desired_goal") {
+        return Ok(None);
+    }
+    let key = format!("{key}/desired_goal");
+    let goals = obs.group("desired_goal").map_err(|e| loc.err(&key, format!("cannot open: {e}")))?;
+    let (_, tasks) = hdf5util::members(&goals, &loc, &key)?;
+    Ok(Some(tasks))
+}
+
+pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError> {
+    let (dir, h5) = dataset_paths(path)?;
     // metadata.json is optional; when present it must parse and agree with the file.
     let meta_path = [dir.join("data").join("metadata.json"), dir.join("metadata.json")]
         .into_iter()
@@ -370,7 +407,7 @@ fn goal_groups(
             full_key,
             id,
             format!(
-                "holds the tasks [{}], but the env spec's source.goal_groups declare [{}]; write a spec whose goal groups list this dataset's tasks (see schemas/envs/kitchen-minari.toml)",
+                "holds the tasks [{}], but the env spec's source.goal_groups declare [{}]; every episode carries the same tasks, and a spec without source.tasks must list them as its goal groups (see schemas/envs/kitchen-minari.toml)",
                 tasks.join(", "),
                 declared.join(", ")
             ),

@@ -280,6 +280,8 @@ pub struct IngestSummary {
     pub terminal_rows_dropped: usize,
     pub files: usize,
     pub out: PathBuf,
+    /// The env spec the table was written for (the given one, or the one for the dataset's tasks).
+    pub env: String,
 }
 
 /// How many transitions of `episodes` have an action outside the spec's bounds.
@@ -307,6 +309,37 @@ pub fn expand_inputs(input: &Path) -> Result<Vec<PathBuf>, InputError> {
     Ok(out)
 }
 
+/// The spec to read `input` with: `spec` itself, or, when `spec` has a task catalogue
+/// (`source.tasks`) and the Minari dataset carries other tasks than its goal groups, the spec
+/// for the dataset's tasks (`NAME[task,...]`, docs/METHOD.md section 1), said on stderr.
+pub fn spec_for_tasks(spec: &EnvSpec, input: &Path, format: Option<Format>) -> Result<EnvSpec, InputError> {
+    let catalogue = spec.source.as_ref().is_some_and(|s| !s.tasks.is_empty());
+    let minari = match format {
+        Some(f) => f == Format::Minari,
+        None => Format::detect(input).is_ok_and(|f| f == Format::Minari),
+    };
+    if !catalogue || !minari || !input.exists() {
+        return Ok(spec.clone());
+    }
+    let Some(tasks) = minari::goal_tasks(input)? else { return Ok(spec.clone()) };
+    let names: Vec<&str> = tasks.iter().map(String::as_str).collect();
+    let derived = spec.with_tasks(&names).map_err(|why| InputError {
+        file: input.to_path_buf(),
+        key: Some("observations/desired_goal".into()),
+        episode: None,
+        message: format!("holds the tasks [{}]: {why}", tasks.join(", ")),
+    })?;
+    if derived.name != spec.name {
+        eprintln!(
+            "[ingest] {} carries the tasks [{}]: its table is written for env spec `{}` (pass that name as --env to the later stages)",
+            input.display(),
+            tasks.join(", "),
+            derived.name
+        );
+    }
+    Ok(derived)
+}
+
 /// Reads one input file in its format (given, or detected from the path).
 fn read_one(input: &Path, format: Option<Format>, spec: &EnvSpec) -> Result<(Format, ReadResult), InputError> {
     let err = |message: String| InputError { file: input.to_path_buf(), key: None, episode: None, message };
@@ -327,10 +360,14 @@ fn read_one(input: &Path, format: Option<Format>, spec: &EnvSpec) -> Result<(For
 
 /// Runs ingest: reads `config.input` (every file a glob matches), validates it against `spec`,
 /// writes the transitions table at `config.out`.
+///
+/// A Minari dataset whose goals are per-task groups other than the spec's own is read with the
+/// spec for its tasks ([`spec_for_tasks`]); the summary's `env` names the spec the table records.
 pub fn run(spec: &EnvSpec, config: &IngestConfig) -> Result<(Manifest, IngestSummary), IngestError> {
     let inputs = expand_inputs(&config.input)?;
     let input_refs: Vec<&Path> = inputs.iter().map(PathBuf::as_path).collect();
-    check_output(&config.out, OutputKind::Table("transitions"), &input_refs)?;
+    let _lock = check_output(&config.out, OutputKind::Table("transitions"), &input_refs)?;
+    let spec = &spec_for_tasks(spec, &inputs[0], config.format)?;
     // One input keeps its episode ids; several are numbered on in path order, and the manifest
     // records which ids came from which file.
     let mut format = None;
@@ -459,6 +496,7 @@ pub fn run(spec: &EnvSpec, config: &IngestConfig) -> Result<(Manifest, IngestSum
         terminal_rows_dropped: read.terminal_rows_dropped,
         files: manifest.files.len(),
         out: config.out.clone(),
+        env: spec.name.clone(),
     };
     Ok((manifest, summary))
 }

@@ -122,6 +122,27 @@ fn kitchen_goal_groups_are_read_in_the_declared_order_and_other_task_sets_get_th
     assert!(err.contains("unknown task `oven`"), "{err}");
 }
 
+/// Round 3's case 10: groups `episode_1` and `episode_01` name one episode id; ingest refuses
+/// the dataset naming both groups instead of writing episode 1 twice.
+#[test]
+fn an_episode_id_named_twice_is_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let raw = tmp.path().join("twice");
+    copy_dataset(&minari_fixture("fetch_push"), &raw);
+    let script = tmp.path().join("copy_group.py");
+    std::fs::write(
+        &script,
+        "import sys, h5py\nwith h5py.File(sys.argv[1], 'a') as f:\n    f.copy('episode_1', 'episode_01')\n",
+    )
+    .unwrap();
+    run_python(&script, &[raw.join("data/main_data.hdf5").to_str().unwrap()]);
+    let out = tmp.path().join("transitions");
+    let msg = ingest_error("fetch-push", &raw, &out);
+    assert!(msg.contains("episode_01") && msg.contains("episode_1") && msg.contains("appear once"), "{msg}");
+    assert_eq!(ingest("fetch-push", &raw, &out), 2);
+    assert!(!out.exists());
+}
+
 /// Copies a Minari dataset directory (its `data/` files).
 fn copy_dataset(from: &Path, to: &Path) {
     std::fs::create_dir_all(to.join("data")).unwrap();

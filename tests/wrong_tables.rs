@@ -1179,3 +1179,110 @@ fn randomly_damaged_tables_are_refused_by_every_reader() {
     }
     assert!(wrong.is_empty(), "randomly damaged tables must be refused (seed {seed}):\n{}", wrong.join("\n"));
 }
+
+/// Round 3's cases 12, 13 and 16 as a user meets them: an export of counterfactuals derived
+/// from another dataset, dataset ids Minari would refuse, and flag values whose memory or time
+/// would explode. Each exits 2 before any work and writes nothing.
+#[test]
+fn exports_of_mixed_tables_bad_ids_and_unbounded_flags_are_refused() {
+    let (_, job_dir) = job();
+    let scratch = process_tempdir("caiac-round3-rest-");
+    let copy = scratch.join("job");
+    copy_dir(job_dir, &copy);
+    let t = |name: &str| copy.join(name);
+    let before = snapshot(&copy);
+    let out = scratch.join("out");
+    let mut cases: Vec<(&str, i32)> = vec![
+        ("export --dataset-id \"\"", run(&[&"export", &"--dir", &copy, &"--out", &out, &"--dataset-id", &""])),
+        (
+            "export --dataset-id with a path",
+            run(&[&"export", &"--dir", &copy, &"--out", &out, &"--dataset-id", &"not a valid id/../../x"]),
+        ),
+        (
+            "augment --max-redraws 4294967295",
+            run(&[
+                &"augment",
+                &"--env",
+                &"push2",
+                &"--data",
+                &t("transitions"),
+                &"--influence",
+                &t("influence"),
+                &"--out",
+                &out,
+                &"--max-redraws",
+                &"4294967295",
+            ]),
+        ),
+        (
+            "augment --memory-mib 0",
+            run(&[
+                &"augment",
+                &"--env",
+                &"push2",
+                &"--data",
+                &t("transitions"),
+                &"--influence",
+                &t("influence"),
+                &"--out",
+                &out,
+                &"--memory-mib",
+                &"0",
+            ]),
+        ),
+        (
+            "train-model --batch-size 1000000000000",
+            run(&[
+                &"train-model",
+                &"--env",
+                &"push2",
+                &"--data",
+                &t("transitions"),
+                &"--out",
+                &out,
+                &"--batch-size",
+                &"1000000000000",
+            ]),
+        ),
+        (
+            "score --actions 100000000000",
+            run(&[
+                &"score",
+                &"--env",
+                &"push2",
+                &"--model",
+                &t("model"),
+                &"--data",
+                &t("transitions"),
+                &"--out",
+                &out,
+                &"--actions",
+                &"100000000000",
+            ]),
+        ),
+        (
+            "oracle --actions 100000000000",
+            run(&[
+                &"oracle",
+                &"--env",
+                &"push2",
+                &"--data",
+                &t("transitions"),
+                &"--out",
+                &out,
+                &"--actions",
+                &"100000000000",
+            ]),
+        ),
+    ];
+    // Counterfactuals of another dataset beside these transitions (case 12).
+    let mixed = scratch.join("mixed");
+    copy_dir(job_dir, &mixed);
+    std::fs::remove_dir_all(mixed.join("transitions")).unwrap();
+    let other = mixed.join("transitions");
+    assert_eq!(run(&[&"collect", &"--env", &"push2", &"--episodes", &"20", &"--seed", &"9", &"--out", &other]), 0);
+    cases.push(("export of counterfactuals from another dataset", run(&[&"export", &"--dir", &mixed, &"--out", &out])));
+    assert_all_exit_2(&cases, "expected exit 2");
+    assert!(!out.exists(), "nothing written");
+    assert_eq!(snapshot(&copy), before, "the job is unchanged");
+}

@@ -993,43 +993,10 @@ fn rewritten_parts_with_bad_episodes_or_values_are_refused() {
         copy_dir(job_dir, &copy);
         rewrite(&copy.join("transitions/part-00000.parquet"), change.as_ref());
         let before = snapshot(&copy);
-        let (t, out) = (copy.join("transitions"), scratch.join(format!("out-{i}")));
-        let cases: Vec<(&str, Vec<String>)> = vec![
-            (
-                "train-model",
-                args(&[&"train-model", &"--env", &"push2", &"--data", &t, &"--out", &out.join("m"), &"--steps", &"5"]),
-            ),
-            (
-                "score",
-                args(&[
-                    &"score",
-                    &"--env",
-                    &"push2",
-                    &"--model",
-                    &copy.join("model"),
-                    &"--data",
-                    &t,
-                    &"--out",
-                    &out.join("i"),
-                ]),
-            ),
-            (
-                "train-policy",
-                args(&[
-                    &"train-policy",
-                    &"--env",
-                    &"push2",
-                    &"--dir",
-                    &copy,
-                    &"--variant",
-                    &"none",
-                    &"--steps",
-                    &"5",
-                    &"--out",
-                    &out.join("p"),
-                ]),
-            ),
-        ];
+        let out = scratch.join(format!("out-{i}"));
+        let cases: Vec<(&str, Vec<String>)> = [("train-model", "m"), ("score", "i"), ("train-policy", "p")]
+            .map(|(stage, o)| (stage, reader_argv(stage, &copy, &out.join(o))))
+            .into();
         for (stage, argv) in cases {
             let code = caiac(&argv.iter().map(String::as_str).collect::<Vec<_>>());
             if code != 2 {
@@ -1042,6 +1009,34 @@ fn rewritten_parts_with_bad_episodes_or_values_are_refused() {
         }
     }
     assert!(wrong.is_empty(), "rewritten parts must be refused:\n{}", wrong.join("\n"));
+}
+
+/// The command line of a stage that reads the job copy `copy`'s transitions, writing `out`
+/// (train-model, score, oracle over every row, train-policy, export of the real rows).
+fn reader_argv(reader: &str, copy: &Path, out: &Path) -> Vec<String> {
+    let t = copy.join("transitions");
+    match reader {
+        "train-model" => args(&[&"train-model", &"--env", &"push2", &"--data", &t, &"--out", &out, &"--steps", &"5"]),
+        "score" => {
+            args(&[&"score", &"--env", &"push2", &"--model", &copy.join("model"), &"--data", &t, &"--out", &out])
+        }
+        "oracle" => args(&[&"oracle", &"--env", &"push2", &"--data", &t, &"--sample", &"1000000", &"--out", &out]),
+        "train-policy" => args(&[
+            &"train-policy",
+            &"--env",
+            &"push2",
+            &"--dir",
+            &copy,
+            &"--variant",
+            &"none",
+            &"--steps",
+            &"5",
+            &"--out",
+            &out,
+        ]),
+        "export" => args(&[&"export", &"--dir", &copy, &"--include", &"real", &"--out", &out]),
+        other => unreachable!("{other}"),
+    }
 }
 
 /// The property test of damaged tables: random damages (a gap or a repeat in `t`, a row moved
@@ -1145,30 +1140,7 @@ fn randomly_damaged_tables_are_refused_by_every_reader() {
         rewrite(&copy.join("transitions").join(part_name), &change);
         let before = snapshot(&copy);
         let out = scratch.join(format!("out-{case}"));
-        let t = copy.join("transitions");
-        let argv = match reader {
-            "train-model" => {
-                args(&[&"train-model", &"--env", &"push2", &"--data", &t, &"--out", &out, &"--steps", &"5"])
-            }
-            "score" => {
-                args(&[&"score", &"--env", &"push2", &"--model", &copy.join("model"), &"--data", &t, &"--out", &out])
-            }
-            "oracle" => args(&[&"oracle", &"--env", &"push2", &"--data", &t, &"--sample", &"1000000", &"--out", &out]),
-            "train-policy" => args(&[
-                &"train-policy",
-                &"--env",
-                &"push2",
-                &"--dir",
-                &copy,
-                &"--variant",
-                &"none",
-                &"--steps",
-                &"5",
-                &"--out",
-                &out,
-            ]),
-            _ => args(&[&"export", &"--dir", &copy, &"--include", &"real", &"--out", &out]),
-        };
+        let argv = reader_argv(reader, &copy, &out);
         let code = caiac(&argv.iter().map(String::as_str).collect::<Vec<_>>());
         if code != 2 {
             wrong.push(format!("{what}: `caiac {}` exited {code}", argv.join(" ")));

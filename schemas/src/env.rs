@@ -589,30 +589,24 @@ impl EnvSpec {
     /// [`EnvSpec::builtin`] rebuilds it from the name a table records. The spec itself when the
     /// tasks are its own goal groups.
     pub fn with_tasks(&self, tasks: &[&str]) -> Result<EnvSpec, String> {
-        let catalogue = self.source.as_ref().map(|s| s.tasks.as_slice()).unwrap_or_default();
-        if catalogue.is_empty() {
+        let Some(source) = self.source.as_ref().filter(|s| !s.tasks.is_empty()) else {
             return Err(format!("env spec `{}` lists no source.tasks to choose goals from", self.name));
-        }
-        if let Some(unknown) = tasks.iter().find(|t| !catalogue.iter().any(|c| c.name == **t)) {
-            let known: Vec<&str> = catalogue.iter().map(|c| c.name.as_str()).collect();
+        };
+        if let Some(unknown) = tasks.iter().find(|t| !source.tasks.iter().any(|c| c.name == **t)) {
+            let known: Vec<&str> = source.tasks.iter().map(|c| c.name.as_str()).collect();
             return Err(format!("unknown task `{unknown}`; env spec `{}` knows [{}]", self.name, known.join(", ")));
         }
-        let own = self.source.as_ref().map(|s| s.goal_groups.iter().map(|g| g.name.as_str()).collect::<Vec<_>>());
-        let mut sorted_own = own.unwrap_or_default();
-        sorted_own.sort_unstable();
-        let mut sorted: Vec<&str> = tasks.to_vec();
-        sorted.sort_unstable();
-        sorted.dedup();
-        if sorted == sorted_own {
+        let wanted: std::collections::BTreeSet<&str> = tasks.iter().copied().collect();
+        if wanted == source.goal_groups.iter().map(|g| g.name.as_str()).collect() {
             return Ok(self.clone());
         }
-        let chosen: Vec<&TaskGoal> = catalogue.iter().filter(|c| tasks.contains(&c.name.as_str())).collect();
-        let mut spec = self.clone();
+        let chosen: Vec<&TaskGoal> = source.tasks.iter().filter(|c| wanted.contains(c.name.as_str())).collect();
         let names: Vec<&str> = chosen.iter().map(|c| c.name.as_str()).collect();
+        let mut spec = self.clone();
         spec.name = format!("{}[{}]", self.name, names.join(","));
         spec.goal = Some(Goal { achieved: chosen.iter().map(|c| c.achieved).collect() });
-        let source = spec.source.as_mut().expect("a catalogue implies a source layout");
-        source.goal_groups = chosen.iter().map(|c| GoalGroup { name: c.name.clone(), dim: c.achieved.len() }).collect();
+        let groups = chosen.iter().map(|c| GoalGroup { name: c.name.clone(), dim: c.achieved.len() }).collect();
+        spec.source.as_mut().expect("cloned from a spec with a source layout").goal_groups = groups;
         spec.validate(&spec.name.clone()).map_err(|e| e.to_string())?;
         Ok(spec)
     }

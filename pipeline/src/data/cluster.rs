@@ -109,46 +109,40 @@ pub async fn remote_session(
     use ballista::prelude::SessionContextExt;
     use datafusion::execution::SessionStateBuilder;
     // The session connects lazily; a scheduler that is not there is named now, not halfway
-    // through a stage.
-    let address = host_port(url.trim_start_matches("df://")).map_err(DataFusionError::Configuration)?;
-    let probe =
-        tokio::time::timeout(std::time::Duration::from_secs(10), tokio::net::TcpStream::connect(address.clone()));
-    match probe.await {
-        Ok(Ok(_)) => {}
-        Ok(Err(e)) => {
-            return Err(DataFusionError::Configuration(format!(
-                "cannot reach the Ballista scheduler at {url}: {e}; start one with `caiac cluster scheduler` and at least one `caiac cluster executor`"
-            )));
-        }
-        Err(_) => {
-            return Err(DataFusionError::Configuration(format!(
-                "the Ballista scheduler at {url} did not answer within 10 s; check the address and that `caiac cluster scheduler` runs there"
-            )));
-        }
+    // through a stage. A port where something else listens would only show as a query that
+    // never finishes, so the probe also asks for the status of a job that does not exist: a
+    // scheduler answers, anything else does not.
+    use ballista_core::serde::protobuf::GetJobStatusParams;
+    use ballista_core::serde::protobuf::scheduler_grpc_client::SchedulerGrpcClient;
+    enum Probe {
+        Unreachable(std::io::Error),
+        NotAScheduler(String),
     }
-    // Something listens there; a port that is not a scheduler would otherwise only show as a
-    // query that never finishes. Ask for the status of a job that does not exist: a scheduler
-    // answers, anything else does not.
-    let (host, port) = address;
-    let status = async {
-        use ballista_core::serde::protobuf::GetJobStatusParams;
-        use ballista_core::serde::protobuf::scheduler_grpc_client::SchedulerGrpcClient;
+    let (host, port) = host_port(url.trim_start_matches("df://")).map_err(DataFusionError::Configuration)?;
+    let probe = async {
+        tokio::net::TcpStream::connect((host.as_str(), port)).await.map_err(Probe::Unreachable)?;
+        let not_a_scheduler = |e: &dyn std::fmt::Display| Probe::NotAScheduler(e.to_string());
         let mut client =
-            SchedulerGrpcClient::connect(format!("http://{host}:{port}")).await.map_err(|e| e.to_string())?;
-        client.get_job_status(GetJobStatusParams { job_id: "caiac-probe".into() }).await.map_err(|e| e.to_string())
+            SchedulerGrpcClient::connect(format!("http://{host}:{port}")).await.map_err(|e| not_a_scheduler(&e))?;
+        client
+            .get_job_status(GetJobStatusParams { job_id: "caiac-probe".into() })
+            .await
+            .map_err(|e| not_a_scheduler(&e))
     };
-    match tokio::time::timeout(std::time::Duration::from_secs(10), status).await {
-        Ok(Ok(_)) => {}
-        Ok(Err(e)) => {
-            return Err(DataFusionError::Configuration(format!(
-                "{url} accepts connections but does not answer as a Ballista scheduler ({e}); is it the port of `caiac cluster scheduler`?"
-            )));
-        }
-        Err(_) => {
-            return Err(DataFusionError::Configuration(format!(
-                "{url} accepts connections but gave no Ballista scheduler answer within 10 s; is it the port of `caiac cluster scheduler`?"
-            )));
-        }
+    let failure = match tokio::time::timeout(std::time::Duration::from_secs(10), probe).await {
+        Ok(Ok(_)) => None,
+        Ok(Err(Probe::Unreachable(e))) => Some(format!(
+            "cannot reach the Ballista scheduler at {url}: {e}; start one with `caiac cluster scheduler` and at least one `caiac cluster executor`"
+        )),
+        Ok(Err(Probe::NotAScheduler(e))) => Some(format!(
+            "{url} accepts connections but does not answer as a Ballista scheduler ({e}); is it the port of `caiac cluster scheduler`?"
+        )),
+        Err(_) => Some(format!(
+            "the Ballista scheduler at {url} did not answer within 10 s; check the address and that `caiac cluster scheduler` runs there"
+        )),
+    };
+    if let Some(message) = failure {
+        return Err(DataFusionError::Configuration(message));
     }
     let state = SessionStateBuilder::new().with_default_features().with_config(config).build();
     SessionContext::remote_with_state(url, state).await.map_err(|e| {

@@ -386,13 +386,13 @@ impl Drop for LockFile {
 impl OutputLock {
     /// Locks the output `out` (its parent directory is created when missing).
     pub fn acquire(out: &Path) -> Result<OutputLock, TableError> {
-        use std::collections::HashMap;
+        use std::collections::BTreeMap;
         use std::os::unix::fs::MetadataExt;
         use std::sync::{Arc, Mutex, Weak};
-        static HELD: Mutex<Option<HashMap<PathBuf, Weak<LockFile>>>> = Mutex::new(None);
+        static HELD: Mutex<BTreeMap<PathBuf, Weak<LockFile>>> = Mutex::new(BTreeMap::new());
         let path = sibling(&resolve(out), "lock");
         let registry = || HELD.lock().unwrap_or_else(|e| e.into_inner());
-        if let Some(lock) = registry().get_or_insert_with(HashMap::new).get(&path).and_then(Weak::upgrade) {
+        if let Some(lock) = registry().get(&path).and_then(Weak::upgrade) {
             return Ok(OutputLock { _held: lock });
         }
         if let Some(parent) = path.parent() {
@@ -400,29 +400,9 @@ impl OutputLock {
             std::fs::create_dir_all(parent).map_err(io_err(parent))?;
             CREATED_FOR_LOCKS.lock().unwrap_or_else(|e| e.into_inner()).extend(missing);
         }
-        let mut said = false;
+        let (what, mut said) = (out.display().to_string(), false);
         let file = loop {
-            let file = std::fs::OpenOptions::new()
-                .create(true)
-                .truncate(false)
-                .write(true)
-                .open(&path)
-                .map_err(io_err(&path))?;
-            match file.try_lock() {
-                Ok(()) => {}
-                Err(std::fs::TryLockError::WouldBlock) => {
-                    if !said {
-                        eprintln!(
-                            "another caiac command is writing {} (it holds {}); waiting for it to finish",
-                            out.display(),
-                            path.display()
-                        );
-                        said = true;
-                    }
-                    file.lock().map_err(io_err(&path))?;
-                }
-                Err(std::fs::TryLockError::Error(e)) => return Err(io_err(&path)(e)),
-            }
+            let file = lock_file(&path, &what, &mut said)?;
             let ours = file.metadata().map_err(io_err(&path))?.ino();
             if std::fs::metadata(&path).is_ok_and(|m| m.ino() == ours) {
                 break file;
@@ -430,7 +410,6 @@ impl OutputLock {
         };
         let lock = Arc::new(LockFile { path: path.clone(), _file: file });
         let mut held = registry();
-        let held = held.get_or_insert_with(HashMap::new);
         held.retain(|_, l| l.strong_count() > 0);
         held.insert(path, Arc::downgrade(&lock));
         Ok(OutputLock { _held: lock })
@@ -448,21 +427,29 @@ impl WriterLock {
     /// Takes the lock at `path`, waiting for a holder to finish (saying so on stderr once, with
     /// `what`: the job or output the lock guards).
     pub fn acquire(path: &Path, what: &str) -> Result<WriterLock, TableError> {
-        let file =
-            std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(path).map_err(io_err(path))?;
-        match file.try_lock() {
-            Ok(()) => {}
-            Err(std::fs::TryLockError::WouldBlock) => {
+        Ok(WriterLock { _file: lock_file(path, what, &mut false)? })
+    }
+}
+
+/// Opens (creating) the lock file at `path` and locks it, waiting for a holder to finish; the
+/// wait is said on stderr once per `said`, naming `what` the lock guards.
+fn lock_file(path: &Path, what: &str, said: &mut bool) -> Result<std::fs::File, TableError> {
+    let file = std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(path).map_err(io_err(path))?;
+    match file.try_lock() {
+        Ok(()) => {}
+        Err(std::fs::TryLockError::WouldBlock) => {
+            if !*said {
                 eprintln!(
                     "another caiac command is writing {what} (it holds {}); waiting for it to finish, then going on with what it left",
                     path.display()
                 );
-                file.lock().map_err(io_err(path))?;
+                *said = true;
             }
-            Err(std::fs::TryLockError::Error(e)) => return Err(io_err(path)(e)),
+            file.lock().map_err(io_err(path))?;
         }
-        Ok(WriterLock { _file: file })
+        Err(std::fs::TryLockError::Error(e)) => return Err(io_err(path)(e)),
     }
+    Ok(file)
 }
 
 /// Checks that `caiac sql --out` may write the file `out`: a `.csv` or `.parquet` path, not

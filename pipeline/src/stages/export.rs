@@ -222,19 +222,17 @@ pub fn run(spec: &EnvSpec, config: &ExportConfig) -> Result<ExportSummary, Expor
                 }
                 index.extend(ids, ts, &path)?;
             }
-            for (r, &id) in ids.iter().enumerate() {
-                let starts = r == 0 || ids[r - 1] != id;
-                if *kind != "real" && starts && !windows_seen.insert(id) {
-                    return Err(TableError::Invalid {
-                        path,
-                        message: format!("window {id} appears again at row {r} after other windows; a counterfactual table holds each window's rows together (redo augment)"),
-                    }
-                    .into());
-                }
-            }
             let mut start = 0;
             for r in 1..=ids.len() {
                 if r == ids.len() || ids[r] != ids[start] {
+                    // (The real rows' repeats were refused by the index above.)
+                    if *kind != "real" && !windows_seen.insert(ids[start]) {
+                        return Err(TableError::Invalid {
+                            path,
+                            message: format!("window {} appears again at row {start} after other windows; a counterfactual table holds each window's rows together (redo augment)", ids[start]),
+                        }
+                        .into());
+                    }
                     episodes.push(EpisodeRows { batch, rows: start..r, kind });
                     start = r;
                 }

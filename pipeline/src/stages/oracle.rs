@@ -20,7 +20,7 @@
 //! layouts): the paper's own ground truth was "gripper within 7 cm of the object" (docs/METHOD.md
 //! section 6), so reports give the AUC against that too, for comparison with the paper.
 
-use crate::data::columns::{fixed_size_list, primitive};
+use crate::data::columns::{check_finite, fixed_size_list, primitive};
 use crate::data::episode_index::EpisodeIndex;
 use crate::data::table::{Manifest, TableError, TableOptions, TableWriter, io_err, pq_err};
 use crate::data::table::{OutputKind, check_output};
@@ -148,27 +148,17 @@ fn read_samples(cfg: &OracleConfig, spec: &EnvSpec) -> Result<(Manifest, Vec<Sam
             index.extend(ep.values(), t.values(), &path)?;
             let batch_end = row + batch.num_rows();
             if sampled {
+                check_finite(&batch, &path)?;
                 let (qpos, _) = fixed_size_list::<Float64Type>(&batch, tcols::QPOS, &path, None)?;
                 let (qvel, _) = fixed_size_list::<Float64Type>(&batch, tcols::QVEL, &path, None)?;
                 while next < wanted.len() && wanted[next] < batch_end {
                     let i = wanted[next] - row;
-                    let sample = Sample {
+                    samples.push(Sample {
                         episode: ep.value(i),
                         t: t.value(i),
                         qpos: qpos.value(i).as_primitive::<Float64Type>().values().to_vec(),
                         qvel: qvel.value(i).as_primitive::<Float64Type>().values().to_vec(),
-                    };
-                    if !sample.qpos.iter().chain(&sample.qvel).all(|v| v.is_finite()) {
-                        return Err(TableError::Invalid {
-                            path: path.clone(),
-                            message: format!(
-                                "episode {} t {}: qpos or qvel holds a value that is not finite; redo the table",
-                                sample.episode, sample.t
-                            ),
-                        }
-                        .into());
-                    }
-                    samples.push(sample);
+                    });
                     next += 1;
                 }
             }

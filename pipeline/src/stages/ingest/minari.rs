@@ -48,6 +48,28 @@ fn dataset_paths(path: &Path) -> Result<(PathBuf, PathBuf), InputError> {
     Ok((dir, h5))
 }
 
+/// The file's `episode_{id}` groups as (id, group name), by id: every such name parses, each
+/// id appears once (`episode_1` and `episode_01` name one id), and there is at least one.
+fn episode_groups(root: &Group, loc: &Locator) -> Result<Vec<(u64, String)>, InputError> {
+    let (mut names, _) = hdf5util::members(root, loc, "/")?;
+    names.retain(|n| n.starts_with("episode_"));
+    let mut ids: Vec<(u64, String)> = Vec::new();
+    for name in names {
+        let id =
+            name["episode_".len()..].parse::<u64>().map_err(|_| loc.err(&name, "is not named episode_{integer}"))?;
+        ids.push((id, name));
+    }
+    ids.sort();
+    if let Some(w) = ids.windows(2).find(|w| w[0].0 == w[1].0) {
+        return Err(loc
+            .err(&w[1].1, format!("names episode {} as `{}` does; each episode id must appear once", w[0].0, w[0].1)));
+    }
+    if ids.is_empty() {
+        return Err(loc.file_err("has no episode_{i} groups; is this a Minari main_data.hdf5?"));
+    }
+    Ok(ids)
+}
+
 /// The tasks of a dataset whose dict goals are per-task groups (FrankaKitchen-v1's), read from
 /// its first episode's `observations/desired_goal`; `None` when its goals are not such groups.
 /// Every episode is checked against them as it is read.
@@ -56,12 +78,8 @@ pub(crate) fn goal_tasks(path: &Path) -> Result<Option<Vec<String>>, InputError>
     let loc = Locator { file: h5.clone() };
     let file = hdf5util::open(&loc)?;
     let root = file.root_group().map_err(|e| loc.file_err(format!("cannot read the root group: {e}")))?;
-    let (names, _) = hdf5util::members(&root, &loc, "/")?;
-    let Some(first) =
-        names.iter().filter_map(|n| Some((n.strip_prefix("episode_")?.parse::<u64>().ok()?, n))).min().map(|(_, n)| n)
-    else {
-        return Ok(None);
-    };
+    let ids = episode_groups(&root, &loc)?;
+    let first = &ids[0].1;
     let key = format!("{first}/observations");
     let group = root.group(first).map_err(|e| loc.err(first, format!("cannot open: {e}")))?;
     let (groups, _) = hdf5util::members(&group, &loc, first)?;
@@ -106,23 +124,7 @@ pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError
     let loc = Locator { file: h5.clone() };
     let file = hdf5util::open(&loc)?;
     let root = file.root_group().map_err(|e| loc.file_err(format!("cannot read the root group: {e}")))?;
-    let (mut names, _) = hdf5util::members(&root, &loc, "/")?;
-    names.retain(|n| n.starts_with("episode_"));
-    let mut ids: Vec<(u64, String)> = Vec::new();
-    for name in names {
-        let id =
-            name["episode_".len()..].parse::<u64>().map_err(|_| loc.err(&name, "is not named episode_{integer}"))?;
-        ids.push((id, name));
-    }
-    ids.sort();
-    // `episode_1` and `episode_01` name the same episode id: refuse, naming both groups.
-    if let Some(w) = ids.windows(2).find(|w| w[0].0 == w[1].0) {
-        return Err(loc
-            .err(&w[1].1, format!("names episode {} as `{}` does; each episode id must appear once", w[0].0, w[0].1)));
-    }
-    if ids.is_empty() {
-        return Err(loc.file_err("has no episode_{i} groups; is this a Minari main_data.hdf5?"));
-    }
+    let ids = episode_groups(&root, &loc)?;
     if let Some(total) = metadata.as_ref().and_then(|m| m.get("total_episodes")).and_then(|v| v.as_u64())
         && total != ids.len() as u64
     {

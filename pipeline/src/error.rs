@@ -52,3 +52,36 @@ pub fn torch_message(e: &tch::TchError) -> String {
     let cut = ["\nException raised from", "\nframe #"].iter().filter_map(|m| text.find(m)).min().unwrap_or(text.len());
     text[..cut].trim_end().to_string()
 }
+
+/// Returns early with the error variant `$variant` holding the formatted message unless the
+/// condition holds: one line per check (as polars' `polars_ensure!`). The variant is converted
+/// with `Into`, so a stage's `Config(String)` variant serves a function returning that stage's
+/// error or any error it converts into.
+///
+/// `ensure!(rows > 0, PolicyError::Config, "{}: the transitions table is empty", dir.display())`
+#[macro_export]
+macro_rules! ensure {
+    ($cond:expr, $variant:path, $($fmt:tt)+) => {
+        if !$cond {
+            return Err($variant(format!($($fmt)+)).into());
+        }
+    };
+}
+
+/// Returns early with the error variant `$variant` holding the formatted message (as polars'
+/// `polars_bail!`).
+#[macro_export]
+macro_rules! bail {
+    ($variant:path, $($fmt:tt)+) => {
+        return Err($variant(format!($($fmt)+)).into())
+    };
+}
+
+/// A [`TableError::Invalid`](crate::data::table::TableError::Invalid) naming the file and what
+/// is wrong with it: `invalid!(path, "column `{name}` is not a list of strings")`.
+#[macro_export]
+macro_rules! invalid {
+    ($path:expr, $($fmt:tt)+) => {
+        $crate::data::table::TableError::Invalid { path: ::std::path::PathBuf::from($path), message: format!($($fmt)+) }
+    };
+}

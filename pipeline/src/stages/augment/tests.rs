@@ -1,5 +1,7 @@
 //! Property tests of the swap plan and the counterfactuals over random small datasets and
 //! influence tables, checked against an independent reference of docs/METHOD.md section 4.
+// A property test reads as one scenario; the length limit is for the program.
+#![allow(clippy::too_many_lines)]
 
 use super::*;
 use crate::data::episodes::{Episode, episodes_to_batch, random_episode};

@@ -76,6 +76,7 @@ fn killed_jobs_resume_to_the_uninterrupted_outputs() {
     let full = started.elapsed();
     let reference = outputs(&reference_dir);
     assert_clean(&reference_dir);
+    stage_outputs_move_only_with_their_versions(&reference_dir);
     // A rerun skips every stage and changes nothing.
     assert_eq!(caiac(&["run", reference_job.to_str().unwrap()]), 0);
     assert_eq!(outputs(&reference_dir), reference);
@@ -167,6 +168,81 @@ fn killed_jobs_resume_to_the_uninterrupted_outputs() {
     assert_eq!(outputs(&reference_dir), reference, "the bit-flipped counterfactual part was written again");
 }
 
+/// The recorded outputs of the tiny job's stages (tests/fixtures/stage_outputs.json), by
+/// platform: libtorch's and MuJoCo's floating point differ in the last bits between CPU kinds.
+const STAGE_OUTPUTS: &str = "tests/fixtures/stage_outputs.json";
+
+/// What decides the bits of the stages' floating-point results on this machine.
+fn platform() -> String {
+    let mut p = std::env::consts::ARCH.to_string();
+    #[cfg(target_arch = "x86_64")]
+    for (name, on) in [
+        ("avx2", std::arch::is_x86_feature_detected!("avx2")),
+        ("avx512f", std::arch::is_x86_feature_detected!("avx512f")),
+    ] {
+        if on {
+            p.push('+');
+            p.push_str(name);
+        }
+    }
+    p
+}
+
+/// A stage whose output on the tiny job changed must have raised its output version
+/// (`StageDef::version` in cli/src/job.rs), or `caiac run` after an upgrade keeps outputs the
+/// new code computes differently. `CAIAC_RECORD_STAGE_OUTPUTS=1` records this run's outputs
+/// and versions, refusing a stage whose output changed under the same version.
+fn stage_outputs_move_only_with_their_versions(dir: &Path) {
+    let path = root().join(STAGE_OUTPUTS);
+    let mut recorded: serde_json::Value = std::fs::read_to_string(&path)
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or(serde_json::json!({}));
+    let platform = platform();
+    let mut now = serde_json::Map::new();
+    for entry in std::fs::read_dir(dir.join(".stages")).unwrap().flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let Some(stage) = name.strip_suffix(".json") else { continue };
+        let state: caiac::job::StageState =
+            serde_json::from_str(&std::fs::read_to_string(entry.path()).unwrap()).unwrap();
+        now.insert(stage.to_string(), serde_json::json!({"version": state.version, "outputs": state.outputs}));
+    }
+    let record = std::env::var("CAIAC_RECORD_STAGE_OUTPUTS").is_ok_and(|v| v == "1");
+    let Some(before) = recorded.get(&platform).and_then(|v| v.as_object()).cloned() else {
+        if record {
+            recorded[&platform] = serde_json::Value::Object(now);
+            std::fs::write(&path, serde_json::to_string_pretty(&recorded).unwrap() + "\n").unwrap();
+        } else {
+            eprintln!(
+                "{STAGE_OUTPUTS} has no outputs for platform {platform}; record them with CAIAC_RECORD_STAGE_OUTPUTS=1"
+            );
+        }
+        return;
+    };
+    for (stage, got) in &now {
+        let Some(was) = before.get(stage) else { continue };
+        let same_version = was["version"] == got["version"];
+        assert!(
+            was["outputs"] == got["outputs"] || !same_version,
+            "stage {stage}: its output on the tiny job changed ({} -> {}) but its version ({}) did not: \
+             raise `version` of {stage} in cli/src/job.rs STAGES, then record with CAIAC_RECORD_STAGE_OUTPUTS=1",
+            was["outputs"],
+            got["outputs"],
+            got["version"]
+        );
+        assert!(
+            record || (was == got),
+            "stage {stage}: version {} -> {}; record its new outputs: CAIAC_RECORD_STAGE_OUTPUTS=1 scripts/test.sh -- jobs::killed",
+            was["version"],
+            got["version"]
+        );
+    }
+    if record {
+        recorded[&platform] = serde_json::Value::Object(now);
+        std::fs::write(&path, serde_json::to_string_pretty(&recorded).unwrap() + "\n").unwrap();
+    }
+}
+
 #[test]
 fn bad_job_files_name_the_key() {
     let tmp = tempfile::tempdir().unwrap();
@@ -178,6 +254,8 @@ fn bad_job_files_name_the_key() {
         (good.replace("env = \"push2\"", "env = \"nope\""), "env"),
         (good.replace("swap_prob = 1.0", "swap_prob = 2.0"), "augment"),
         (good.replace("[collect]\n", "[colect]\n"), "colect"),
+        (format!("{good}[policy]\nstesp = 3\n"), "stesp"),
+        (format!("{good}[policy]\nvariant = \"caiac\"\n"), "variant"),
     ];
     for (text, key) in cases {
         let path = write_job(tmp.path(), "bad.toml", &text);

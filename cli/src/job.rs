@@ -27,7 +27,7 @@ use caiac_pipeline::stages::ingest::{self, IngestConfig};
 use caiac_pipeline::stages::oracle::{self, OracleConfig};
 use caiac_pipeline::stages::report::{self, ReportConfig};
 use caiac_pipeline::stages::score::{self, ScoreConfig};
-use caiac_pipeline::stages::train_policy::{self, CfGoals, RandomGoalsFrom, TrainPolicyConfig, Variant};
+use caiac_pipeline::stages::train_policy::{self, TrainPolicyConfig, Variant};
 use caiac_pipeline::stages::validate::{self, ValidateConfig};
 use caiac_schemas::EnvSpec;
 use serde::{Deserialize, Serialize};
@@ -66,54 +66,32 @@ pub struct JobFile {
 
 /// The `[policy]` table: which policies to train and how to evaluate them. Each (variant,
 /// seed) is its own train-policy stage (`JOB/policies/VARIANT-sSEED`), each evaluation init its
-/// own evaluate-policy stage (`JOB/evaluation_INIT`, every policy on the same episodes).
+/// own evaluate-policy stage (`JOB/evaluation_INIT`, every policy on the same episodes). The
+/// training keys are `caiac train-policy`'s own config, flattened into the table.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PolicyJob {
     pub variants: Vec<Variant>,
     pub seeds: Vec<u64>,
-    pub steps: usize,
-    pub batch_size: usize,
-    /// Counterfactual share of the batch (default by task, METHOD 9).
-    pub cf_ratio: Option<f64>,
-    pub her_ratio: f64,
-    /// Goals of the counterfactual samples: `future` (the reference) or `mixed`.
-    pub cf_goals: CfGoals,
-    /// Share of samples with a random achieved goal, every variant (docs/METHOD.md section 9).
-    pub random_goals: f64,
-    /// Where the counterfactual samples' random goals come from: `real` or `counterfactuals`.
-    pub random_goals_from: RandomGoalsFrom,
-    /// TD3+BC alpha (default by task; 0 = plain TD3).
-    pub bc_alpha: Option<f64>,
-    pub log_every: usize,
-    /// Keep the actor every this many steps (`snapshots/` in each policy directory; 0 = none).
-    pub snapshot_every: usize,
     /// Initial-state distributions to evaluate on (the first is the headline).
     pub eval_init: Vec<InitMode>,
     pub episodes: usize,
     pub eval_seed: u64,
+    /// train-policy's keys (`steps`, `batch_size`, `cf_ratio`, ...): the flags of the same name.
+    #[serde(flatten)]
+    pub train: TrainPolicyConfig,
 }
 
 impl Default for PolicyJob {
     fn default() -> Self {
-        let t = TrainPolicyConfig::default();
         let e = EvaluatePolicyConfig::default();
         Self {
             variants: vec![Variant::None, Variant::Caiac, Variant::RandomSwap],
             seeds: vec![0, 1, 2],
-            steps: t.steps,
-            batch_size: t.batch_size,
-            cf_ratio: t.cf_ratio,
-            her_ratio: t.her_ratio,
-            cf_goals: t.cf_goals,
-            random_goals: t.random_goals,
-            random_goals_from: t.random_goals_from,
-            bc_alpha: t.bc_alpha,
-            log_every: t.log_every,
-            snapshot_every: t.snapshot_every,
             eval_init: vec![e.init],
             episodes: e.episodes,
             eval_seed: e.seed,
+            train: TrainPolicyConfig::default(),
         }
     }
 }
@@ -124,19 +102,10 @@ impl PolicyJob {
             dir: dir.to_path_buf(),
             out: dir.join("policies").join(policy_name(variant, seed)),
             variant,
-            steps: self.steps,
-            batch_size: self.batch_size,
-            cf_ratio: self.cf_ratio,
-            her_ratio: self.her_ratio,
-            cf_goals: self.cf_goals,
-            random_goals: self.random_goals,
-            random_goals_from: self.random_goals_from,
-            bc_alpha: self.bc_alpha,
-            log_every: self.log_every,
-            snapshot_every: self.snapshot_every,
             seed,
             device,
             progress: true,
+            ..self.train.clone()
         }
     }
 }
@@ -151,19 +120,72 @@ pub fn evaluation_name(init: InitMode) -> String {
     format!("evaluation_{}", format!("{init:?}").to_lowercase())
 }
 
-/// The stages in order (a job has `collect` or `ingest`, not both).
-pub const STAGES: [&str; 11] = [
-    "collect",
-    "ingest",
-    "train-model",
-    "oracle",
-    "calibrate",
-    "score",
-    "augment",
-    "validate",
-    "train-policy",
-    "evaluate-policy",
+/// A stage of the job graph, declared once: `--force`, the skip decision (the fingerprint)
+/// and the summary's stage list come from [`STAGES`].
+#[derive(Debug)]
+pub struct StageDef {
+    /// The name `--force` takes and `JOB/.stages/NAME.json` records.
+    pub name: &'static str,
+    /// Version of what the stage writes, part of its fingerprint. Raise it with any change that
+    /// alters the stage's output, so that `caiac run` after an upgrade redoes the stage (and the
+    /// stages reading it) instead of keeping outputs the new code would compute differently.
+    /// `jobs::killed_jobs_resume_to_the_uninterrupted_outputs` fails when the tiny job's
+    /// outputs change while no version moved (tests/fixtures/stage_outputs.json).
+    pub version: u32,
+    /// Job-directory outputs whose content hashes join the fingerprint (an instance, e.g. one
+    /// policy, adds its own).
+    pub reads: &'static [&'static str],
+    /// Job-directory outputs it writes (an instance adds its own).
+    pub writes: &'static [&'static str],
+    /// Runs libtorch on the job's device: a device other than the CPU joins the fingerprint,
+    /// since results differ in the last bits.
+    pub on_device: bool,
+}
+
+const fn stage_def(
+    name: &'static str,
+    version: u32,
+    reads: &'static [&'static str],
+    writes: &'static [&'static str],
+    on_device: bool,
+) -> StageDef {
+    StageDef { name, version, reads, writes, on_device }
+}
+
+const COLLECT: StageDef = stage_def("collect", 1, &[], &["transitions"], false);
+const INGEST: StageDef = stage_def("ingest", 1, &[], &["transitions"], false);
+const TRAIN_MODEL: StageDef = stage_def("train-model", 1, &["transitions"], &["model"], true);
+const ORACLE: StageDef = stage_def("oracle", 1, &["transitions"], &["oracle"], false);
+const CALIBRATE: StageDef = stage_def("calibrate", 1, &["model", "oracle", "transitions"], &["calibration.json"], true);
+const SCORE: StageDef = stage_def("score", 1, &["model", "transitions"], &["influence"], true);
+const AUGMENT: StageDef =
+    stage_def("augment", 1, &["transitions", "influence"], &["swap_plan", "counterfactuals"], false);
+const VALIDATE: StageDef = stage_def("validate", 1, &["transitions", "counterfactuals"], &["validation"], false);
+/// Reads the tables its variant needs, writes `policies/VARIANT-sSEED`.
+const TRAIN_POLICY: StageDef = stage_def("train-policy", 1, &[], &[], true);
+/// Reads the policies, writes `evaluation_INIT`.
+const EVALUATE_POLICY: StageDef = stage_def("evaluate-policy", 1, &[], &[], false);
+const REPORT: StageDef = stage_def(
     "report",
+    1,
+    &["transitions", "oracle", "influence", "counterfactuals", "validation", "calibration.json"],
+    &["report"],
+    false,
+);
+
+/// The stages in order (a job has `collect` or `ingest`, not both).
+pub const STAGES: [&StageDef; 11] = [
+    &COLLECT,
+    &INGEST,
+    &TRAIN_MODEL,
+    &ORACLE,
+    &CALIBRATE,
+    &SCORE,
+    &AUGMENT,
+    &VALIDATE,
+    &TRAIN_POLICY,
+    &EVALUATE_POLICY,
+    &REPORT,
 ];
 
 impl JobFile {
@@ -220,7 +242,7 @@ impl JobFile {
             if p.variants.is_empty() || p.seeds.is_empty() || p.eval_init.is_empty() {
                 return key("policy", "variants, seeds and eval_init each need at least one entry");
             }
-            if p.steps == 0 || p.batch_size == 0 || p.episodes == 0 || p.log_every == 0 {
+            if p.train.steps == 0 || p.train.batch_size == 0 || p.episodes == 0 || p.train.log_every == 0 {
                 return key("policy", "steps, batch_size, episodes and log_every must be positive");
             }
         }
@@ -230,10 +252,13 @@ impl JobFile {
 
 /// What `.stages/STAGE.json` records.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-struct StageState {
-    fingerprint: String,
-    outputs: BTreeMap<String, String>,
-    seconds: f64,
+pub struct StageState {
+    pub fingerprint: String,
+    /// The stage's output version when it ran ([`StageDef::version`]).
+    #[serde(default)]
+    pub version: u32,
+    pub outputs: BTreeMap<String, String>,
+    pub seconds: f64,
 }
 
 /// Content hash of a stage output: a table's manifest hash once its files are checked against
@@ -284,258 +309,347 @@ fn json<T: Serialize>(config: &T) -> Result<String, Failure> {
 }
 
 /// Runs `job_path`'s stages in order, each only when its fingerprint changed (or it is in
-/// `force`); returns the loaded job file and what each stage did. The tch stages (train-model, calibrate, score, train-policy) run on `device`; a
-/// device other than the CPU joins their fingerprints, since results differ in the last bits.
+/// `force`); returns the loaded job file and what each stage did. The tch stages (train-model,
+/// calibrate, score, train-policy) run on `device`.
 pub fn run(job_path: &Path, force: &[String], device: tch::Device) -> Result<(JobFile, Vec<StageRun>), Failure> {
     let (job, spec) = JobFile::load(job_path)?;
-    for f in force {
-        if !STAGES.contains(&f.as_str()) {
-            return Err(Failure::bad_input(format!("--force {f}: unknown stage; stages are {}", STAGES.join(", "))));
-        }
+    if let Some(f) = force.iter().find(|f| !STAGES.iter().any(|s| s.name == f.as_str())) {
+        let names: Vec<&str> = STAGES.iter().map(|s| s.name).collect();
+        return Err(Failure::bad_input(format!("--force {f}: unknown stage; stages are {}", names.join(", "))));
     }
-    let dir = job.dir.clone();
-    let stages_dir = dir.join(".stages");
+    let stages_dir = job.dir.join(".stages");
     std::fs::create_dir_all(&stages_dir).map_err(|e| Failure::bad_input(format!("{}: {e}", stages_dir.display())))?;
     // One writer per job directory: a second `caiac run` waits, then finds the stages done.
-    let _lock = WriterLock::acquire(&stages_dir.join("lock"), &format!("the job directory {}", dir.display()))?;
-    let p = |name: &str| dir.join(name);
-    // Each output is hashed (and its files verified) once per run, and again after the stage
-    // that writes it ran.
-    let hashes: std::cell::RefCell<BTreeMap<String, String>> = Default::default();
-    let h = |name: &str| -> String {
-        hashes.borrow_mut().entry(name.to_string()).or_insert_with(|| output_hash(&p(name)).unwrap_or_default()).clone()
-    };
-    let code_version = env!("CARGO_PKG_VERSION").to_string();
-    let env_hash = spec.content_hash();
-    // The inputs of a tch stage: the device too, unless the CPU (so CPU fingerprints carry no device).
-    let on_device = |mut inputs: Vec<String>| -> Vec<String> {
-        if device != tch::Device::Cpu {
-            inputs.push(format!("device={device:?}"));
+    let _lock = WriterLock::acquire(&stages_dir.join("lock"), &format!("the job directory {}", job.dir.display()))?;
+    let mut r = Runner::new(&job.dir, force, &spec, device);
+    source(&mut r, &job, &spec)?;
+    let spec = spec_of_table(spec, &r.path("transitions"))?;
+    // The stages that restore simulator states run only when there are states to restore.
+    let no_simulator = simulator_missing(&spec, &r.path("transitions"))?;
+    train_model(&mut r, &job, &spec)?;
+    match &no_simulator {
+        Some(why) => r.leave_out(&ORACLE, why),
+        None => oracle_stage(&mut r, &job, &spec)?,
+    }
+    let theta = threshold(&mut r, &job, &spec, &no_simulator)?;
+    score_stage(&mut r, &spec, &theta)?;
+    augment_stage(&mut r, &job, &spec)?;
+    match &no_simulator {
+        Some(why) => r.leave_out(&VALIDATE, why),
+        None => validate_stage(&mut r, &job, &spec)?,
+    }
+    let evaluations = match (&job.policy, policies_missing(&spec, &no_simulator)) {
+        (None, _) => Vec::new(),
+        (Some(_), Some(why)) => {
+            r.leave_out(&TRAIN_POLICY, &why);
+            r.leave_out(&EVALUATE_POLICY, &why);
+            Vec::new()
         }
-        inputs
+        (Some(pj), None) => policy_stages(&mut r, pj, &spec)?,
     };
-    let mut runs = Vec::new();
-    // Once a stage reruns, every later stage's inputs may have changed: their fingerprints
-    // include the input hashes, so they rerun exactly when an input's content changed.
-    let mut stage = |name: &str,
-                     inputs: Vec<String>,
-                     outputs: &[&str],
-                     body: &mut dyn FnMut() -> Result<(), Failure>|
-     -> Result<(), Failure> {
-        let mut parts = vec![name.to_string(), code_version.clone(), env_hash.clone()];
-        parts.extend(inputs);
-        let fingerprint = sha(&parts);
+    report_stage(&mut r, &job, &spec, &evaluations)?;
+    Ok((job, r.finish()))
+}
+
+/// Runs the job's stage instances: decides from each one's fingerprint and recorded outputs
+/// whether it is up to date, runs it when not, and records its state afterwards.
+struct Runner<'a> {
+    dir: PathBuf,
+    stages_dir: PathBuf,
+    force: &'a [String],
+    env_hash: String,
+    device: tch::Device,
+    /// Each output is hashed (and its files verified) once per run, and again after the stage
+    /// that writes it ran.
+    hashes: BTreeMap<String, String>,
+    runs: Vec<StageRun>,
+    /// Stages that are not part of this job, with the reason (for the summary and the report).
+    left_out: Vec<(String, String)>,
+}
+
+/// One run of a stage: its definition, the instance name (`train-policy/caiac-s0`; the
+/// definition's name for a single-instance stage), the config parts of its fingerprint, and
+/// the outputs it reads and writes beyond the definition's.
+struct StageCall<'s> {
+    def: &'static StageDef,
+    instance: String,
+    config: Vec<String>,
+    reads: Vec<String>,
+    writes: Vec<String>,
+    body: Box<dyn FnOnce() -> Result<(), Failure> + 's>,
+}
+
+impl<'s> StageCall<'s> {
+    fn new(def: &'static StageDef, config: Vec<String>, body: impl FnOnce() -> Result<(), Failure> + 's) -> Self {
+        Self {
+            def,
+            instance: def.name.to_string(),
+            config,
+            reads: Vec::new(),
+            writes: Vec::new(),
+            body: Box::new(body),
+        }
+    }
+}
+
+impl<'a> Runner<'a> {
+    fn new(dir: &Path, force: &'a [String], spec: &EnvSpec, device: tch::Device) -> Self {
+        Self {
+            dir: dir.to_path_buf(),
+            stages_dir: dir.join(".stages"),
+            force,
+            env_hash: spec.content_hash(),
+            device,
+            hashes: BTreeMap::new(),
+            runs: Vec::new(),
+            left_out: Vec::new(),
+        }
+    }
+
+    fn path(&self, name: &str) -> PathBuf {
+        self.dir.join(name)
+    }
+
+    /// The content hash of a job output (empty when it does not exist).
+    fn hash(&mut self, name: &str) -> String {
+        let path = self.path(name);
+        self.hashes.entry(name.to_string()).or_insert_with(|| output_hash(&path).unwrap_or_default()).clone()
+    }
+
+    /// The fingerprint: the stage, its output version, the spec, its config, the content of
+    /// what it reads and, for a tch stage, the device unless the CPU. Once a stage reruns,
+    /// every later stage whose input content changed reruns too.
+    fn fingerprint(&mut self, call: &StageCall) -> String {
+        let mut parts = vec![call.instance.clone(), format!("v{}", call.def.version), self.env_hash.clone()];
+        parts.extend(call.config.iter().cloned());
+        for read in call.def.reads.iter().map(|r| r.to_string()).chain(call.reads.iter().cloned()) {
+            parts.push(self.hash(&read));
+        }
+        if call.def.on_device && self.device != tch::Device::Cpu {
+            parts.push(format!("device={:?}", self.device));
+        }
+        sha(&parts)
+    }
+
+    /// Runs `call` unless it is up to date and not forced.
+    fn run(&mut self, call: StageCall) -> Result<(), Failure> {
+        let name = call.instance.clone();
+        let writes: Vec<String> =
+            call.def.writes.iter().map(|w| w.to_string()).chain(call.writes.iter().cloned()).collect();
+        let fingerprint = self.fingerprint(&call);
         // One state file per stage instance (`train-policy/caiac-s0` -> `train-policy_caiac-s0.json`).
-        let state_path = stages_dir.join(format!("{}.json", name.replace('/', "_")));
-        let forced = force.iter().any(|f| f == name || name.starts_with(&format!("{f}/")));
+        let state_path = self.stages_dir.join(format!("{}.json", name.replace('/', "_")));
+        let forced = self.force.iter().any(|f| *f == name || name.starts_with(&format!("{f}/")));
         let previous: Option<StageState> =
             std::fs::read_to_string(&state_path).ok().and_then(|t| serde_json::from_str(&t).ok());
-        let current = previous
-            .as_ref()
-            .is_some_and(|s| s.fingerprint == fingerprint && outputs.iter().all(|o| s.outputs.get(*o) == Some(&h(o))));
+        let current = previous.is_some_and(|s| {
+            s.fingerprint == fingerprint && writes.iter().all(|o| s.outputs.get(o) == Some(&self.hash(o)))
+        });
         if current && !forced {
             eprintln!("[{name}] up to date, skipped");
-            runs.push(StageRun { stage: name.to_string(), skipped: true, seconds: 0.0, left_out: None });
+            self.runs.push(StageRun { stage: name, skipped: true, seconds: 0.0, left_out: None });
             return Ok(());
         }
         eprintln!("[{name}] running");
         let started = std::time::Instant::now();
-        body().map_err(|f| Failure { code: f.code, message: format!("stage {name}: {}", f.message) })?;
+        (call.body)().map_err(|f| Failure { code: f.code, message: format!("stage {name}: {}", f.message) })?;
         let seconds = started.elapsed().as_secs_f64();
-        for o in outputs {
-            hashes.borrow_mut().remove(*o);
+        for o in &writes {
+            self.hashes.remove(o);
         }
-        let outputs = outputs.iter().map(|o| (o.to_string(), h(o))).collect();
-        let state = StageState { fingerprint, outputs, seconds };
+        let outputs = writes.iter().map(|o| (o.clone(), self.hash(o))).collect();
+        let state = StageState { fingerprint, version: call.def.version, outputs, seconds };
         write_atomic(&state_path, &json(&state)?)?;
-        runs.push(StageRun { stage: name.to_string(), skipped: false, seconds, left_out: None });
+        self.runs.push(StageRun { stage: name, skipped: false, seconds, left_out: None });
         Ok(())
-    };
+    }
 
+    fn leave_out(&mut self, def: &StageDef, why: &str) {
+        eprintln!("[{}] left out: {why}", def.name);
+        self.left_out.push((def.name.to_string(), why.to_string()));
+    }
+
+    /// What each stage did, the left-out ones last.
+    fn finish(self) -> Vec<StageRun> {
+        let mut runs = self.runs;
+        runs.extend(self.left_out.into_iter().map(|(stage, why)| StageRun {
+            stage,
+            skipped: false,
+            seconds: 0.0,
+            left_out: Some(why),
+        }));
+        runs
+    }
+}
+
+/// The source stage: `collect` simulates episodes, `ingest` reads the raw dataset (its
+/// fingerprint covers the input's contents, so a changed or added raw file reruns it).
+fn source(r: &mut Runner, job: &JobFile, spec: &EnvSpec) -> Result<(), Failure> {
+    let out = r.path("transitions");
     match (&job.collect, &job.ingest) {
         (Some(c), _) => {
-            let collect_cfg = CollectConfig { out: p("transitions"), progress: true, ..c.clone() };
-            stage("collect", vec![json(c)?], &["transitions"], &mut || {
-                Ok(collect::run(&spec, &collect_cfg).map(|_| ())?)
-            })?;
+            let cfg = CollectConfig { out, progress: true, ..c.clone() };
+            r.run(StageCall::new(&COLLECT, vec![json(c)?], || Ok(collect::run(spec, &cfg).map(|_| ())?)))
         }
         (None, Some(i)) => {
-            // The fingerprint covers the input's contents, so a changed or added raw file reruns it.
-            let ingest_cfg = IngestConfig { out: p("transitions"), ..i.clone() };
-            stage("ingest", vec![json(i)?, input_hash(&i.input)?], &["transitions"], &mut || {
-                Ok(ingest::run(&spec, &ingest_cfg).map(|_| ())?)
-            })?;
+            let cfg = IngestConfig { out, ..i.clone() };
+            let config = vec![json(i)?, input_hash(&i.input)?];
+            r.run(StageCall::new(&INGEST, config, || Ok(ingest::run(spec, &cfg).map(|_| ())?)))
         }
-        (None, None) => return Err(Failure::bad_input("the job has no source table ([collect] or [ingest])")),
+        (None, None) => Err(Failure::bad_input("the job has no source table ([collect] or [ingest])")),
     }
-    let spec = spec_of_table(spec, &p("transitions"))?;
-    // The stages that restore simulator states run only when there are states to restore.
-    let no_simulator = simulator_missing(&spec, &p("transitions"))?;
-    // The policies train and roll out in the fetch_cubes scene only.
-    let no_policies = no_simulator.clone().or_else(|| {
+}
+
+fn train_model(r: &mut Runner, job: &JobFile, spec: &EnvSpec) -> Result<(), Failure> {
+    let settings = job.train.settings(spec);
+    let (data, out, device) = (r.path("transitions"), r.path("model"), r.device);
+    r.run(StageCall::new(&TRAIN_MODEL, vec![json(&job.train)?], || {
+        Ok(world_model::train(spec, &data, &out, &settings, device, true).map(|_| ())?)
+    }))
+}
+
+fn oracle_stage(r: &mut Runner, job: &JobFile, spec: &EnvSpec) -> Result<(), Failure> {
+    let cfg = OracleConfig { data: r.path("transitions"), out: r.path("oracle"), ..job.oracle.clone() };
+    r.run(StageCall::new(&ORACLE, vec![json(&job.oracle)?], || Ok(oracle::run(spec, &cfg).map(|_| ())?)))
+}
+
+/// The score stage's config and its theta: calibrated against the oracle when the job asks for
+/// it (the calibrate stage, written to calibration.json), else the spec's or the given number;
+/// without a simulator there is no oracle, and the spec's theta stands in.
+struct ScoreJob {
+    cfg: ScoreConfig,
+    /// The fingerprint's form of the job's `[score]` table (as the job states it).
+    config: String,
+    theta: f64,
+}
+
+fn threshold(
+    r: &mut Runner,
+    job: &JobFile,
+    spec: &EnvSpec,
+    no_simulator: &Option<String>,
+) -> Result<ScoreJob, Failure> {
+    let s = if no_simulator.is_some() && job.score.threshold == Threshold::Oracle {
+        r.leave_out(&CALIBRATE, no_simulator.as_deref().unwrap_or_default());
+        ScoreConfig { threshold: Threshold::Spec, ..job.score.clone() }
+    } else {
+        job.score.clone()
+    };
+    let config = json(&s)?;
+    let calibrated = if s.threshold == Threshold::Oracle {
+        let (model, data, oracle, out, device) =
+            (r.path("model"), r.path("transitions"), r.path("oracle"), r.path("calibration.json"), r.device);
+        r.run(StageCall::new(&CALIBRATE, vec![config.clone()], || {
+            let c = calibrate::calibrate(spec, &model, &data, &oracle, s.actions, s.seed, s.precision, device)?;
+            write_atomic(&out, &json(&c)?)
+        }))?;
+        Some(read_calibration(&r.path("calibration.json"))?.threshold)
+    } else {
+        None
+    };
+    let cfg = ScoreConfig {
+        model_dir: r.path("model"),
+        data: r.path("transitions"),
+        out: r.path("influence"),
+        progress: true,
+        calibrated,
+        device: r.device,
+        ..s
+    };
+    let theta = cfg.theta(spec)?.value;
+    Ok(ScoreJob { cfg, config, theta })
+}
+
+fn score_stage(r: &mut Runner, spec: &EnvSpec, s: &ScoreJob) -> Result<(), Failure> {
+    let config = vec![s.config.clone(), s.theta.to_string()];
+    r.run(StageCall::new(&SCORE, config, || Ok(score::run(spec, &s.cfg).map(|_| ())?)))
+}
+
+fn augment_stage(r: &mut Runner, job: &JobFile, spec: &EnvSpec) -> Result<(), Failure> {
+    let cfg = AugmentConfig {
+        data: r.path("transitions"),
+        influence: r.path("influence"),
+        out: r.dir.clone(),
+        progress: true,
+        ..job.augment.clone()
+    };
+    r.run(StageCall::new(&AUGMENT, vec![json(&job.augment)?], || Ok(augment::run(spec, &cfg).map(|_| ())?)))
+}
+
+fn validate_stage(r: &mut Runner, job: &JobFile, spec: &EnvSpec) -> Result<(), Failure> {
+    let cfg = job.validate.clone().in_dir(&r.dir);
+    r.run(StageCall::new(&VALIDATE, vec![json(&job.validate)?], || Ok(validate::run(spec, &cfg).map(|_| ())?)))
+}
+
+/// Why the policy stages cannot run, if they cannot: no simulator state to evaluate in, or a
+/// scene other than fetch_cubes (the only one with goal-conditioned policies).
+fn policies_missing(spec: &EnvSpec, no_simulator: &Option<String>) -> Option<String> {
+    no_simulator.clone().or_else(|| {
         spec.simulator.as_ref().filter(|s| s.scene != "fetch_cubes").map(|s| {
             format!(
                 "the {} scene has no goal-conditioned policy training or evaluation yet (fetch_cubes only)",
                 s.scene
             )
         })
-    });
-    let mut left_out: Vec<(String, String)> = Vec::new();
-    let mut leave_out = |stage: &str, why: &Option<String>| {
-        let why = why.clone().unwrap_or_default();
-        eprintln!("[{stage}] left out: {why}");
-        left_out.push((stage.to_string(), why));
-    };
+    })
+}
 
-    let settings = job.train.settings(&spec);
-    stage("train-model", on_device(vec![json(&job.train)?, h("transitions")]), &["model"], &mut || {
-        Ok(world_model::train(&spec, &p("transitions"), &p("model"), &settings, device, true).map(|_| ())?)
-    })?;
-
-    let oracle_cfg = OracleConfig { data: p("transitions"), out: p("oracle"), ..job.oracle.clone() };
-    if no_simulator.is_some() {
-        leave_out("oracle", &no_simulator);
-    } else {
-        stage("oracle", vec![json(&job.oracle)?, h("transitions")], &["oracle"], &mut || {
-            Ok(oracle::run(&spec, &oracle_cfg).map(|_| ())?)
-        })?;
-    }
-
-    // theta: calibrated against the oracle when the job asks for it (written to
-    // calibration.json, the calibrate stage's output), else the spec's or the given number;
-    // without a simulator there is no oracle, and the spec's theta stands in.
-    let score_job = if no_simulator.is_some() && job.score.threshold == Threshold::Oracle {
-        leave_out("calibrate", &no_simulator);
-        ScoreConfig { threshold: Threshold::Spec, ..job.score.clone() }
-    } else {
-        job.score.clone()
-    };
-    let s = &score_job;
-    let calibrated = if s.threshold == Threshold::Oracle {
-        stage(
-            "calibrate",
-            on_device(vec![json(s)?, h("model"), h("oracle"), h("transitions")]),
-            &["calibration.json"],
-            &mut || {
-                let c = calibrate::calibrate(
-                    &spec,
-                    &p("model"),
-                    &p("transitions"),
-                    &p("oracle"),
-                    s.actions,
-                    s.seed,
-                    s.precision,
-                    device,
-                )?;
-                write_atomic(&p("calibration.json"), &json(&c)?)
-            },
-        )?;
-        Some(read_calibration(&p("calibration.json"))?.threshold)
-    } else {
-        None
-    };
-    let score_cfg = ScoreConfig {
-        model_dir: p("model"),
-        data: p("transitions"),
-        out: p("influence"),
-        progress: true,
-        calibrated,
-        device,
-        ..s.clone()
-    };
-    let theta = score_cfg.theta(&spec)?;
-    let score_inputs = on_device(vec![json(s)?, h("model"), h("transitions"), theta.value.to_string()]);
-    stage("score", score_inputs, &["influence"], &mut || Ok(score::run(&spec, &score_cfg).map(|_| ())?))?;
-
-    let augment_cfg = AugmentConfig {
-        data: p("transitions"),
-        influence: p("influence"),
-        out: dir.clone(),
-        progress: true,
-        ..job.augment.clone()
-    };
-    stage(
-        "augment",
-        vec![json(&job.augment)?, h("transitions"), h("influence")],
-        &["swap_plan", "counterfactuals"],
-        &mut || Ok(augment::run(&spec, &augment_cfg).map(|_| ())?),
-    )?;
-
-    let validate_cfg = job.validate.clone().in_dir(&dir);
-    if no_simulator.is_some() {
-        leave_out("validate", &no_simulator);
-    } else {
-        stage(
-            "validate",
-            vec![json(&job.validate)?, h("transitions"), h("counterfactuals")],
-            &["validation"],
-            &mut || Ok(validate::run(&spec, &validate_cfg).map(|_| ())?),
-        )?;
-    }
-
-    let mut evaluations = Vec::new();
-    if job.policy.is_some() && no_policies.is_some() {
-        leave_out("train-policy", &no_policies);
-        leave_out("evaluate-policy", &no_policies);
-    } else if let Some(pj) = &job.policy {
-        let mut policies = Vec::new();
-        for &variant in &pj.variants {
-            for &seed in &pj.seeds {
-                let cfg = pj.train_config(variant, seed, &dir, device);
-                let name = format!("policies/{}", policy_name(variant, seed));
-                let mut inputs = on_device(vec![json(&cfg)?, variant.to_string(), seed.to_string()]);
-                inputs.extend(train_policy::tables_read(variant).into_iter().map(h));
-                stage(&format!("train-policy/{}", policy_name(variant, seed)), inputs, &[&name], &mut || {
-                    let s = train_policy::run(&spec, &cfg)?;
+/// One train-policy stage per (variant, seed), then one evaluate-policy stage per init over
+/// every policy (and its snapshots); returns the evaluation tables' names.
+fn policy_stages(r: &mut Runner, pj: &PolicyJob, spec: &EnvSpec) -> Result<Vec<String>, Failure> {
+    let mut policies = Vec::new();
+    for &variant in &pj.variants {
+        for &seed in &pj.seeds {
+            let cfg = pj.train_config(variant, seed, &r.dir, r.device);
+            let name = format!("policies/{}", policy_name(variant, seed));
+            let mut call =
+                StageCall::new(&TRAIN_POLICY, vec![json(&cfg)?, variant.to_string(), seed.to_string()], || {
+                    let s = train_policy::run(spec, &cfg)?;
                     eprintln!("[train-policy] {} {:.0} steps/s", s.out.display(), s.steps_per_second);
                     Ok(())
-                })?;
-                // Snapshots are evaluated with the final policies (success against steps).
-                if pj.snapshot_every > 0 {
-                    for step in (pj.snapshot_every..pj.steps).step_by(pj.snapshot_every) {
-                        policies.push(format!("{name}/{}", train_policy::snapshot_path(step).display()));
-                    }
+                });
+            call.instance = format!("train-policy/{}", policy_name(variant, seed));
+            call.reads = train_policy::tables_read(variant).into_iter().map(String::from).collect();
+            call.writes = vec![name.clone()];
+            r.run(call)?;
+            // Snapshots are evaluated with the final policies (success against steps).
+            if pj.train.snapshot_every > 0 {
+                for step in (pj.train.snapshot_every..pj.train.steps).step_by(pj.train.snapshot_every) {
+                    policies.push(format!("{name}/{}", train_policy::snapshot_path(step).display()));
                 }
-                policies.push(name);
             }
-        }
-        for &init in &pj.eval_init {
-            let name = evaluation_name(init);
-            let cfg = EvaluatePolicyConfig {
-                policies: policies.iter().map(|n| p(n)).collect(),
-                out: p(&name),
-                init,
-                episodes: pj.episodes,
-                seed: pj.eval_seed,
-            };
-            let mut inputs = vec![json(&cfg)?, format!("{init:?}")];
-            inputs.extend(policies.iter().map(|n| h(n)));
-            stage(&format!("evaluate-policy/{}", format!("{init:?}").to_lowercase()), inputs, &[&name], &mut || {
-                Ok(evaluate_policy::run(&spec, &cfg).map(|_| ())?)
-            })?;
-            evaluations.push(name);
+            policies.push(name);
         }
     }
+    let mut evaluations = Vec::new();
+    for &init in &pj.eval_init {
+        let name = evaluation_name(init);
+        let cfg = EvaluatePolicyConfig {
+            policies: policies.iter().map(|n| r.path(n)).collect(),
+            out: r.path(&name),
+            init,
+            episodes: pj.episodes,
+            seed: pj.eval_seed,
+        };
+        let mut call = StageCall::new(&EVALUATE_POLICY, vec![json(&cfg)?, format!("{init:?}")], || {
+            Ok(evaluate_policy::run(spec, &cfg).map(|_| ())?)
+        });
+        call.instance = format!("evaluate-policy/{}", format!("{init:?}").to_lowercase());
+        call.reads = policies.clone();
+        call.writes = vec![name.clone()];
+        r.run(call)?;
+        evaluations.push(name);
+    }
+    Ok(evaluations)
+}
 
-    let mut inputs: Vec<String> =
-        ["transitions", "oracle", "influence", "counterfactuals", "validation", "calibration.json"]
-            .iter()
-            .map(|n| h(n))
-            .collect();
-    inputs.extend(evaluations.iter().map(|n| h(n)));
-    inputs.extend(left_out.iter().map(|(stage, why)| format!("{stage}: {why}")));
-    stage("report", inputs, &["report"], &mut || {
-        let cfg =
-            ReportConfig { job_name: job.name.clone(), left_out: left_out.clone(), ..ReportConfig::for_dir(&dir) };
-        Ok(report::run(&spec, &cfg).map(|_| ())?)
-    })?;
-    runs.extend(left_out.into_iter().map(|(stage, why)| StageRun {
-        stage,
-        skipped: false,
-        seconds: 0.0,
-        left_out: Some(why),
-    }));
-    Ok((job, runs))
+fn report_stage(r: &mut Runner, job: &JobFile, spec: &EnvSpec, evaluations: &[String]) -> Result<(), Failure> {
+    let cfg =
+        ReportConfig { job_name: job.name.clone(), left_out: r.left_out.clone(), ..ReportConfig::for_dir(&r.dir) };
+    let config = r.left_out.iter().map(|(stage, why)| format!("{stage}: {why}")).collect();
+    let mut call = StageCall::new(&REPORT, config, || Ok(report::run(spec, &cfg).map(|_| ())?));
+    call.reads = evaluations.to_vec();
+    r.run(call)
 }
 
 /// The spec the job's transitions were written for: the job's own, or the job's spec for the

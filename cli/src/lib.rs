@@ -397,6 +397,20 @@ mod tests {
         );
         let Command::Validate { config, .. } = parse(&["validate", "--env", "push2", "--dir", "j"]) else { panic!() };
         assert_eq!(config, empty.validate);
+        // `[policy]` holds train-policy's own keys: its flags' defaults, one key set takes the
+        // defaults for the others.
+        let Command::TrainPolicy { config, .. } =
+            parse(&["train-policy", "--env", "push2", "--dir", "j", "--out", "o"])
+        else {
+            panic!()
+        };
+        let policy = job("[policy]").policy.expect("a [policy] table");
+        assert_eq!(
+            TrainPolicyConfig { dir: PathBuf::new(), out: PathBuf::new(), progress: false, ..config },
+            policy.train
+        );
+        let steps = job("[policy]\nsteps = 7").policy.expect("a [policy] table").train;
+        assert_eq!(steps, TrainPolicyConfig { steps: 7, ..TrainPolicyConfig::default() });
         // A stage table that sets one key takes the defaults for the others.
         assert_eq!(job("[train]\nsteps = 7").train, TrainConfig { steps: 7, ..TrainConfig::default() });
     }

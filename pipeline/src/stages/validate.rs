@@ -23,17 +23,18 @@ use crate::data::validation::METHODS;
 use crate::engines::metrics::quantile;
 use crate::rng::Rng;
 use crate::rng::sample_indices;
-use crate::sim::{self, SimModel, SimState};
+use crate::sim::{self, SimModel, SimState, Simulator};
 use arrow::array::{
     Array, ArrayRef, AsArray, DictionaryArray, FixedSizeListArray, Float64Array, Int32Array, ListArray, RecordBatch,
     StringArray, UInt32Array, UInt64Array,
 };
 use arrow::datatypes::{DataType, Field, Float32Type, Float64Type, Int32Type, Schema, UInt32Type, UInt64Type};
 use caiac_schemas::EnvSpec;
+use caiac_schemas::env::Entity;
 use caiac_schemas::transitions as tcols;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use std::collections::{HashMap, HashSet};
+use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -257,39 +258,145 @@ fn fetch_rows(
     Ok(out)
 }
 
+/// A transition's key in the transitions table: its episode and its step `t`.
+type StepKey = (u64, u32);
+
+/// One row of a sampled counterfactual window: its step within the window, the base
+/// transition it was made from, the columns the simulation needs and the entities swapped in.
+#[derive(Debug, Clone)]
+struct CounterfactualRow {
+    step: u32,
+    episode: u64,
+    t: u32,
+    row: Row,
+    swapped: Vec<String>,
+}
+
+/// The checked inputs of a run: the spec's scene and both tables' manifests, with the
+/// counterfactuals' window length and count.
+struct Inputs {
+    scene: SimModel,
+    counterfactuals: Manifest,
+    data: Manifest,
+    /// The counterfactuals' window length K.
+    window: u32,
+    /// Counterfactual windows in the table: the windows are sampled from `0..windows`.
+    windows: usize,
+}
+
+/// What one sampled window is simulated from: its CAIAC base window, and the random swap's
+/// base window, object entities and one donor window per entity.
+struct WindowPlan {
+    window: u64,
+    base: StepKey,
+    foil_base: StepKey,
+    foil_entities: Vec<String>,
+    foil_donors: Vec<StepKey>,
+}
+
+/// This process's share of the sampled windows: partition `i` of `n`, the range of window
+/// plans it simulates, and the fingerprint its shard is staged with.
+struct Partition {
+    i: usize,
+    n: usize,
+    /// Window plans in all (each simulated for the 3 methods).
+    plans: usize,
+    range: std::ops::Range<usize>,
+    fingerprint: String,
+}
+
+/// Per simulated window, in window order: its log-likelihood and its exact-replay error.
+struct Scores {
+    loglik: Vec<f64>,
+    replay: Vec<f64>,
+}
+
+/// One simulated window's log-likelihood and exact-replay error (metres).
+struct WindowScore {
+    loglik: f64,
+    replay: f64,
+}
+
 /// Runs the validation and writes the validation table.
 pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, ValidateError> {
     let _lock = check_output(&cfg.out, OutputKind::Table("validation"), &[&cfg.data, &cfg.counterfactuals])?;
     let started = std::time::Instant::now();
-    cfg.check().map_err(ValidateError::Config)?;
-    // The spec's scene, loaded and checked against the spec before anything is read.
-    let scene = SimModel::for_spec(spec).map_err(|e| ValidateError::Config(e.to_string()))?;
-    let cf_manifest = Manifest::load_verified(&cfg.counterfactuals)?;
-    cf_manifest.check_table("counterfactuals", &cfg.counterfactuals)?;
-    let k: u32 = cf_manifest.metadata.get("caiac.augment.window").and_then(|v| v.parse().ok()).ok_or_else(|| {
-        ValidateError::Config(format!(
-            "{}: no `caiac.augment.window` metadata; expected a counterfactuals table from caiac augment",
-            cfg.counterfactuals.display()
-        ))
-    })?;
-    let n_windows = cf_manifest.stats.get("windows").and_then(|v| v.as_u64()).unwrap_or(0) as usize;
-    if n_windows == 0 {
-        return Err(ValidateError::Config(format!(
-            "{}: holds no counterfactual windows; nothing to validate (check the influence threshold)",
-            cfg.counterfactuals.display()
-        )));
-    }
-    let data = Manifest::load_verified(&cfg.data)?;
-    data.check_table("transitions", &cfg.data)?;
-    cf_manifest.check_derived_from(&cfg.counterfactuals, "transitions", &data.content_hash(), &cfg.data)?;
-    let objects: Vec<&caiac_schemas::env::Entity> = spec.objects().collect();
+    let inputs = load_inputs(spec, cfg)?;
+    let k = inputs.window;
+    let objects: Vec<&Entity> = spec.objects().collect();
     let dims: Vec<usize> = spec.entities.iter().flat_map(|e| e.predicted_indices()).collect();
     let mut rng = Rng::seed_from_u64(cfg.seed);
-    let chosen: HashSet<u64> = sample_indices(n_windows, cfg.sample, &mut rng).into_iter().map(|w| w as u64).collect();
+    let chosen: HashSet<u64> =
+        sample_indices(inputs.windows, cfg.sample, &mut rng).into_iter().map(|w| w as u64).collect();
+    let cf_rows = read_counterfactual_rows(spec, cfg, &inputs.counterfactuals, &chosen)?;
+    let eligible = eligible_windows(&cfg.data, &inputs.data, k)?;
+    let plans = plan_windows(&cf_rows, &eligible, &objects, cfg.seed);
+    let rows = fetch_rows(&cfg.data, &inputs.data, &wanted_steps(&plans, k), spec.action_dim)?;
+    let builder = WindowBuilder { rows: &rows, data: &cfg.data, dims: &dims, objects: &objects, spec, k };
+    let windows = builder.windows(&plans, &cf_rows)?;
+    let source = validation_source(&inputs.counterfactuals, cfg);
+    let part = partition(cfg, &source, &inputs.data, windows.len() / 3)?;
+    let mine = &windows[3 * part.range.start..3 * part.range.end];
+    let mut scores = simulate(&inputs.scene, spec, cfg, &dims, mine);
+    // Partitioned: stage this partition's results; assemble when every partition's are there.
+    let staging = sibling(&cfg.out, "partial");
+    if cfg.partition.is_some() {
+        stage_shard(&staging, &part, &scores)?;
+        let Some(all) = assemble_shards(&staging, &part) else {
+            return Ok(ValidateSummary {
+                window: k,
+                methods: Vec::new(),
+                seconds: started.elapsed().as_secs_f64(),
+                complete: false,
+            });
+        };
+        scores = all;
+    }
+    let methods = write_table(spec, cfg, &source, &windows, &scores)?;
+    if cfg.partition.is_some() {
+        // The staged shards are ours and now in the table.
+        std::fs::remove_dir_all(&staging).map_err(io_err(&staging))?;
+    }
+    Ok(ValidateSummary { window: k, methods, seconds: started.elapsed().as_secs_f64(), complete: true })
+}
 
-    // Counterfactual windows: their rows, in step order.
-    let mut cf_rows: HashMap<u64, Vec<(u32, u64, u32, Row, Vec<String>)>> = HashMap::new();
-    for path in cf_manifest.file_paths(&cfg.counterfactuals) {
+/// Checks the settings, loads the spec's scene (checked against the spec before anything is
+/// read) and both tables' manifests, and checks that the counterfactuals hold windows and were
+/// made from these transitions.
+fn load_inputs(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<Inputs, ValidateError> {
+    cfg.check().map_err(ValidateError::Config)?;
+    let scene = SimModel::for_spec(spec).map_err(|e| ValidateError::Config(e.to_string()))?;
+    let counterfactuals = Manifest::load_verified(&cfg.counterfactuals)?;
+    counterfactuals.check_table("counterfactuals", &cfg.counterfactuals)?;
+    let window: u32 =
+        counterfactuals.metadata.get("caiac.augment.window").and_then(|v| v.parse().ok()).ok_or_else(|| {
+            ValidateError::Config(format!(
+                "{}: no `caiac.augment.window` metadata; expected a counterfactuals table from caiac augment",
+                cfg.counterfactuals.display()
+            ))
+        })?;
+    let windows = counterfactuals.stats.get("windows").and_then(|v| v.as_u64()).unwrap_or(0) as usize;
+    crate::ensure!(
+        windows != 0,
+        ValidateError::Config,
+        "{}: holds no counterfactual windows; nothing to validate (check the influence threshold)",
+        cfg.counterfactuals.display()
+    );
+    let data = Manifest::load_verified(&cfg.data)?;
+    data.check_table("transitions", &cfg.data)?;
+    counterfactuals.check_derived_from(&cfg.counterfactuals, "transitions", &data.content_hash(), &cfg.data)?;
+    Ok(Inputs { scene, counterfactuals, data, window, windows })
+}
+
+/// The rows of the chosen counterfactual windows, per window in step order.
+fn read_counterfactual_rows(
+    spec: &EnvSpec,
+    cfg: &ValidateConfig,
+    manifest: &Manifest,
+    chosen: &HashSet<u64>,
+) -> Result<BTreeMap<u64, Vec<CounterfactualRow>>, ValidateError> {
+    let mut cf_rows: BTreeMap<u64, Vec<CounterfactualRow>> = BTreeMap::new();
+    for path in manifest.file_paths(&cfg.counterfactuals) {
         let cols: Vec<&str> = ROW_COLUMNS.iter().copied().chain(["window", "step", "swapped_entities"]).collect();
         let b = read_file(&path, Some(&cols))?;
         check_finite(&b, &path)?;
@@ -301,114 +408,172 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
         let rows = RowColumns::new(&b, &path, spec.action_dim)?;
         for r in 0..b.num_rows() {
             if chosen.contains(&win.value(r)) {
-                let names = swapped.value(r);
-                let names = names.as_string_opt::<i32>().ok_or_else(|| TableError::Invalid {
-                    path: path.clone(),
-                    message: "column `swapped_entities` does not hold names; expected a counterfactuals table".into(),
+                let list = swapped.value(r);
+                let names = list.as_string_opt::<i32>().ok_or_else(|| {
+                    crate::invalid!(
+                        &path,
+                        "column `swapped_entities` does not hold names; expected a counterfactuals table"
+                    )
                 })?;
-                let names = (0..names.len()).map(|i| names.value(i).to_string()).collect();
-                cf_rows.entry(win.value(r)).or_default().push((
-                    step.value(r),
-                    ep.value(r),
-                    t.value(r),
-                    rows.row(r),
-                    names,
-                ));
+                cf_rows.entry(win.value(r)).or_default().push(CounterfactualRow {
+                    step: step.value(r),
+                    episode: ep.value(r),
+                    t: t.value(r),
+                    row: rows.row(r),
+                    swapped: (0..names.len()).map(|i| names.value(i).to_string()).collect(),
+                });
             }
         }
     }
-    // Episode lengths, for the random-swap donors.
-    // (The index also checks the table's episode layout.)
+    for rows in cf_rows.values_mut() {
+        rows.sort_by_key(|r| r.step);
+    }
+    Ok(cf_rows)
+}
+
+/// Every window of K steps of the transitions table (its first step), for the random-swap
+/// bases and donors. (The episode index also checks the table's episode layout.)
+fn eligible_windows(dir: &Path, data: &Manifest, k: u32) -> Result<Vec<StepKey>, ValidateError> {
     let mut index = EpisodeIndex::new();
-    for path in data.file_paths(&cfg.data) {
+    for path in data.file_paths(dir) {
         let b = read_file(&path, Some(&[tcols::EPISODE, tcols::T]))?;
         let ep = primitive::<UInt64Type>(&b, tcols::EPISODE, &path)?;
         let t = primitive::<UInt32Type>(&b, tcols::T, &path)?;
         index.extend(ep.values(), t.values(), &path)?;
     }
-    let eligible: Vec<(u64, u32)> = index
+    Ok(index
         .lengths()
         .into_iter()
         .map(|(e, n)| (e, n as u32))
         .filter(|&(_, n)| n >= k)
         .flat_map(|(e, n)| (0..=n - k).map(move |t| (e, t)))
-        .collect();
+        .collect())
+}
 
-    // Base windows and random donors: which transitions rows are needed.
-    let mut ids: Vec<u64> = cf_rows.keys().copied().collect();
-    ids.sort();
-    let mut wanted = HashSet::new();
-    let mut plans = Vec::new(); // (window id, CAIAC base, foil base, foil entities, foil donors)
+/// Per sampled window, in window order: its CAIAC base, and the random swap's base, entities
+/// and donors drawn with the window's own seed.
+fn plan_windows(
+    cf_rows: &BTreeMap<u64, Vec<CounterfactualRow>>,
+    eligible: &[StepKey],
+    objects: &[&Entity],
+    seed: u64,
+) -> Vec<WindowPlan> {
     let object_names: Vec<String> = objects.iter().map(|o| o.name.clone()).collect();
-    for &w in &ids {
-        let rows = cf_rows.get_mut(&w).expect("id from the map");
-        rows.sort_by_key(|r| r.0);
-        let (base_e, base_t) = (rows[0].1, rows[0].2);
-        let n_swapped = rows[0].4.len();
-        let mut r = Rng::for_episode(cfg.seed ^ 0x7261_6e64, w);
-        let foil_base = eligible[r.below(eligible.len() as u64) as usize];
-        let mut names = object_names.clone();
-        r.shuffle(&mut names);
-        names.truncate(n_swapped);
-        let donors: Vec<(u64, u32)> = names.iter().map(|_| eligible[r.below(eligible.len() as u64) as usize]).collect();
+    let draw = |r: &mut Rng| eligible[r.below(eligible.len() as u64) as usize];
+    cf_rows
+        .iter()
+        .map(|(&w, rows)| {
+            let mut r = Rng::for_episode(seed ^ 0x7261_6e64, w);
+            let foil_base = draw(&mut r);
+            let mut names = object_names.clone();
+            r.shuffle(&mut names);
+            names.truncate(rows[0].swapped.len());
+            let foil_donors: Vec<StepKey> = names.iter().map(|_| draw(&mut r)).collect();
+            WindowPlan { window: w, base: (rows[0].episode, rows[0].t), foil_base, foil_entities: names, foil_donors }
+        })
+        .collect()
+}
+
+/// The transitions rows the plans' windows are built from: every step of each base and donor
+/// window.
+fn wanted_steps(plans: &[WindowPlan], k: u32) -> HashSet<StepKey> {
+    let mut wanted = HashSet::new();
+    for p in plans {
         for s in 0..k {
-            wanted.insert((base_e, base_t + s));
-            wanted.insert((foil_base.0, foil_base.1 + s));
-            for d in &donors {
+            wanted.insert((p.base.0, p.base.1 + s));
+            wanted.insert((p.foil_base.0, p.foil_base.1 + s));
+            for d in &p.foil_donors {
                 wanted.insert((d.0, d.1 + s));
             }
         }
-        plans.push((w, (base_e, base_t), foil_base, names, donors));
     }
-    let rows = fetch_rows(&cfg.data, &data, &wanted, spec.action_dim)?;
-    let get = |e: u64, t: u32| {
-        rows.get(&(e, t)).ok_or_else(|| {
+    wanted
+}
+
+/// Builds the windows to simulate from the fetched transitions rows.
+struct WindowBuilder<'a> {
+    rows: &'a HashMap<StepKey, Row>,
+    /// The transitions table's directory, named when a row is missing.
+    data: &'a Path,
+    /// The predicted dims of every entity: a window's target.
+    dims: &'a [usize],
+    objects: &'a [&'a Entity],
+    spec: &'a EnvSpec,
+    k: u32,
+}
+
+impl WindowBuilder<'_> {
+    /// Per plan, in order, its `caiac`, `real` and `random_swap` windows.
+    fn windows(
+        &self,
+        plans: &[WindowPlan],
+        cf_rows: &BTreeMap<u64, Vec<CounterfactualRow>>,
+    ) -> Result<Vec<SimWindow>, ValidateError> {
+        let mut windows = Vec::new();
+        for plan in plans {
+            windows.extend(self.caiac_and_real(plan, &cf_rows[&plan.window])?);
+            windows.push(self.random_swap(plan)?);
+        }
+        Ok(windows)
+    }
+
+    fn get(&self, e: u64, t: u32) -> Result<&Row, ValidateError> {
+        self.rows.get(&(e, t)).ok_or_else(|| {
             ValidateError::Config(format!(
                 "{}: episode {e} step {t} is missing; the counterfactuals were not made from this transitions table",
-                cfg.data.display()
+                self.data.display()
             ))
         })
-    };
-    let target_of = |next_obs: &[f32]| dims.iter().map(|&i| next_obs[i] as f64).collect::<Vec<f64>>();
-    let mut windows = Vec::new();
-    for (w, (be, bt), (fe, ft), names, donors) in &plans {
-        let cf = &cf_rows[w];
-        let base: Vec<&Row> = (0..k).map(|s| get(*be, bt + s)).collect::<Result<_, _>>()?;
+    }
+
+    fn target_of(&self, next_obs: &[f32]) -> Vec<f64> {
+        self.dims.iter().map(|&i| next_obs[i] as f64).collect()
+    }
+
+    /// The counterfactual window and its base window, unswapped; both apply the base's actions.
+    fn caiac_and_real(&self, plan: &WindowPlan, cf: &[CounterfactualRow]) -> Result<[SimWindow; 2], ValidateError> {
+        let (be, bt) = plan.base;
+        let base: Vec<&Row> = (0..self.k).map(|s| self.get(be, bt + s)).collect::<Result<_, _>>()?;
         let actions: Vec<Vec<f32>> = base.iter().map(|r| r.action.clone()).collect();
-        let first = &cf[0].3;
-        let last = &cf[cf.len() - 1].3;
-        windows.push(SimWindow {
+        let first = &cf[0].row;
+        let last = &cf[cf.len() - 1].row;
+        let caiac = SimWindow {
             method: 1,
-            window: *w,
-            episode: *be,
-            t: *bt,
+            window: plan.window,
+            episode: be,
+            t: bt,
             start: SimState { qpos: first.qpos.clone(), qvel: first.qvel.clone() },
             actions: actions.clone(),
-            next_obs: cf.iter().map(|r| r.3.next_obs.clone()).collect(),
-            target: target_of(&last.next_obs),
-        });
-        windows.push(SimWindow {
+            next_obs: cf.iter().map(|r| r.row.next_obs.clone()).collect(),
+            target: self.target_of(&last.next_obs),
+        };
+        let real = SimWindow {
             method: 0,
-            window: *w,
-            episode: *be,
-            t: *bt,
+            window: plan.window,
+            episode: be,
+            t: bt,
             start: SimState { qpos: base[0].qpos.clone(), qvel: base[0].qvel.clone() },
             actions: actions.clone(),
             next_obs: base.iter().map(|r| r.next_obs.clone()).collect(),
-            target: target_of(&base[k as usize - 1].next_obs),
-        });
-        // The random swap: base, entities and donors all ignoring influence.
-        let foil: Vec<&Row> = (0..k).map(|s| get(*fe, ft + s)).collect::<Result<_, _>>()?;
+            target: self.target_of(&base[self.k as usize - 1].next_obs),
+        };
+        Ok([caiac, real])
+    }
+
+    /// The random swap: base, entities and donors all ignoring influence.
+    fn random_swap(&self, plan: &WindowPlan) -> Result<SimWindow, ValidateError> {
+        let (fe, ft) = plan.foil_base;
+        let foil: Vec<&Row> = (0..self.k).map(|s| self.get(fe, ft + s)).collect::<Result<_, _>>()?;
         let (mut qpos, mut qvel) = (foil[0].qpos.clone(), foil[0].qvel.clone());
         let mut foil_next: Vec<Vec<f32>> = foil.iter().map(|r| r.next_obs.clone()).collect();
-        for (name, d) in names.iter().zip(donors) {
-            let ent = objects.iter().find(|o| &o.name == name).ok_or_else(|| {
+        for (name, d) in plan.foil_entities.iter().zip(&plan.foil_donors) {
+            let ent = self.objects.iter().find(|o| &o.name == name).ok_or_else(|| {
                 ValidateError::Config(format!(
                     "entity `{name}` of the counterfactuals is not an object of env spec `{}`",
-                    spec.name
+                    self.spec.name
                 ))
             })?;
-            let d0 = get(d.0, d.1)?;
+            let d0 = self.get(d.0, d.1)?;
             let (qp, qv, o) = (
                 ent.qpos.expect("validated by augment").range(),
                 ent.qvel.expect("validated by augment").range(),
@@ -417,123 +582,158 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
             qpos[qp.clone()].copy_from_slice(&d0.qpos[qp]);
             qvel[qv.clone()].copy_from_slice(&d0.qvel[qv]);
             for (s, next) in foil_next.iter_mut().enumerate() {
-                next[o.clone()].copy_from_slice(&get(d.0, d.1 + s as u32)?.next_obs[o.clone()]);
+                next[o.clone()].copy_from_slice(&self.get(d.0, d.1 + s as u32)?.next_obs[o.clone()]);
             }
         }
-        let final_obs = foil_next[k as usize - 1].clone();
+        let final_obs = foil_next[self.k as usize - 1].clone();
         let foil_actions = foil.iter().map(|r| r.action.clone()).collect();
-        windows.push(SimWindow {
+        Ok(SimWindow {
             method: 2,
-            window: *w,
-            episode: *fe,
-            t: *ft,
+            window: plan.window,
+            episode: fe,
+            t: ft,
             start: SimState { qpos, qvel },
             actions: foil_actions,
             next_obs: foil_next,
-            target: target_of(&final_obs),
-        });
+            target: self.target_of(&final_obs),
+        })
     }
+}
 
-    let source = format!(
+/// The validation table's `source` metadata: the counterfactuals and the settings.
+fn validation_source(counterfactuals: &Manifest, cfg: &ValidateConfig) -> String {
+    format!(
         "validate:counterfactuals={}:sample={}:rollouts={}:noise={}:seed={}",
-        &cf_manifest.content_hash()[..16],
+        &counterfactuals.content_hash()[..16],
         cfg.sample,
         cfg.rollouts,
         cfg.action_noise,
         cfg.seed
-    );
-    // Partitions share the sampled windows (all of them are planned by every partition, which
-    // is cheap) and simulate a contiguous range; the windows' noise is seeded per window, so
-    // results do not depend on the partitioning.
-    let (part_i, part_n) = cfg.partition.unwrap_or((0, 1));
-    if part_n == 0 || part_i >= part_n {
-        return Err(ValidateError::Config(format!("--partition {part_i}/{part_n}: expected i/n with 0 <= i < n")));
-    }
-    let fingerprint = format!("{source}:ridge={}:transitions={}", cfg.ridge, data.content_hash());
-    let plan_range = partition_range(windows.len() / 3, part_i, part_n);
-    let mine = &windows[3 * plan_range.start..3 * plan_range.end];
+    )
+}
 
-    // Simulate, in parallel over windows.
-    let bar = indicatif::ProgressBar::new(mine.len() as u64);
+/// This process's partition of `plans` window plans. Partitions share the sampled windows
+/// (all of them are planned by every partition, which is cheap) and simulate a contiguous
+/// range; the windows' noise is seeded per window, so results do not depend on the
+/// partitioning.
+fn partition(cfg: &ValidateConfig, source: &str, data: &Manifest, plans: usize) -> Result<Partition, ValidateError> {
+    let (i, n) = cfg.partition.unwrap_or((0, 1));
+    crate::ensure!(n != 0 && i < n, ValidateError::Config, "--partition {i}/{n}: expected i/n with 0 <= i < n");
+    let fingerprint = format!("{source}:ridge={}:transitions={}", cfg.ridge, data.content_hash());
+    Ok(Partition { i, n, plans, range: partition_range(plans, i, n), fingerprint })
+}
+
+/// Simulates the windows, in parallel over windows, with a progress bar.
+fn simulate(scene: &SimModel, spec: &EnvSpec, cfg: &ValidateConfig, dims: &[usize], windows: &[SimWindow]) -> Scores {
+    let bar = indicatif::ProgressBar::new(windows.len() as u64);
     bar.set_style(
         indicatif::ProgressStyle::with_template("validate {bar:30} {pos}/{len} windows  {per_sec}  eta {eta}")
             .expect("template"),
     );
     let entity_dims = sim::entity_dims(spec);
-    let results: Vec<(f64, f64)> = mine
+    let results: Vec<WindowScore> = windows
         .par_iter()
         .map_init(
             || scene.env(),
             |env, w| {
-                // Exact replay: no noise, the recorded next observation at every step.
-                let next: Vec<&[f32]> = w.next_obs.iter().map(|o| o.as_slice()).collect();
-                let replay = sim::replay_error(env.as_mut(), &w.start, &w.actions, &next, &entity_dims)
-                    .into_iter()
-                    .fold(0f32, f32::max);
-                let mut rng = Rng::for_episode(cfg.seed ^ 0x7661_6c69, (w.window << 2) | w.method as u64);
-                let finals: Vec<Vec<f64>> = (0..cfg.rollouts)
-                    .map(|_| {
-                        env.restore(&w.start);
-                        let mut obs = Vec::new();
-                        for a in &w.actions {
-                            let noisy: Vec<f32> =
-                                a.iter().map(|x| x + (cfg.action_noise * rng.normal()) as f32).collect();
-                            obs = env.step(&noisy);
-                        }
-                        dims.iter().map(|&i| obs[i] as f64).collect()
-                    })
-                    .collect();
+                let score = simulate_window(env.as_mut(), w, cfg, dims, &entity_dims);
                 bar.inc(1);
-                (gaussian_loglik(&finals, &w.target, cfg.ridge), replay as f64)
+                score
             },
         )
         .collect();
-    let mut logliks: Vec<f64> = results.iter().map(|r| r.0).collect();
-    let mut replays: Vec<f64> = results.iter().map(|r| r.1).collect();
+    let scores = Scores {
+        loglik: results.iter().map(|r| r.loglik).collect(),
+        replay: results.iter().map(|r| r.replay).collect(),
+    };
     bar.finish_and_clear();
+    scores
+}
 
-    // Partitioned: stage this partition's results; assemble when every partition's are there.
-    let staging = sibling(&cfg.out, "partial");
-    if cfg.partition.is_some() {
-        std::fs::create_dir_all(&staging).map_err(io_err(&staging))?;
-        let shard = PartitionShard {
-            fingerprint: fingerprint.clone(),
-            windows: (plan_range.start, plan_range.end),
-            loglik: logliks.iter().map(|v| v.to_bits()).collect(),
-            replay: replays.iter().map(|v| v.to_bits()).collect(),
-        };
-        let path = shard_path(&staging, part_i, part_n);
-        let tmp = path.with_extension("json.tmp");
-        std::fs::write(&tmp, serde_json::to_string(&shard).expect("serializes")).map_err(io_err(&tmp))?;
-        std::fs::rename(&tmp, &path).map_err(io_err(&path))?;
-        let (mut all_loglik, mut all_replay) = (Vec::new(), Vec::new());
-        for j in 0..part_n {
-            let expected = partition_range(windows.len() / 3, j, part_n);
-            let shard: Option<PartitionShard> = std::fs::read_to_string(shard_path(&staging, j, part_n))
-                .ok()
-                .and_then(|t| serde_json::from_str(&t).ok())
-                .filter(|s: &PartitionShard| {
-                    s.fingerprint == fingerprint
-                        && s.windows == (expected.start, expected.end)
-                        && s.loglik.len() == 3 * expected.len()
-                        && s.replay.len() == 3 * expected.len()
-                });
-            let Some(shard) = shard else {
-                return Ok(ValidateSummary {
-                    window: k,
-                    methods: Vec::new(),
-                    seconds: started.elapsed().as_secs_f64(),
-                    complete: false,
-                });
-            };
-            all_loglik.extend(shard.loglik.into_iter().map(f64::from_bits));
-            all_replay.extend(shard.replay.into_iter().map(f64::from_bits));
-        }
-        (logliks, replays) = (all_loglik, all_replay);
+/// One window's exact replay (no noise, the recorded next observation at every step) and the
+/// log-likelihood of its recorded final state under `rollouts` noisy rollouts.
+fn simulate_window(
+    env: &mut dyn Simulator,
+    w: &SimWindow,
+    cfg: &ValidateConfig,
+    dims: &[usize],
+    entity_dims: &[Vec<usize>],
+) -> WindowScore {
+    let next: Vec<&[f32]> = w.next_obs.iter().map(|o| o.as_slice()).collect();
+    let replay = sim::replay_error(env, &w.start, &w.actions, &next, entity_dims).into_iter().fold(0f32, f32::max);
+    let mut rng = Rng::for_episode(cfg.seed ^ 0x7661_6c69, (w.window << 2) | w.method as u64);
+    let finals: Vec<Vec<f64>> = (0..cfg.rollouts)
+        .map(|_| {
+            env.restore(&w.start);
+            let mut obs = Vec::new();
+            for a in &w.actions {
+                let noisy: Vec<f32> = a.iter().map(|x| x + (cfg.action_noise * rng.normal()) as f32).collect();
+                obs = env.step(&noisy);
+            }
+            dims.iter().map(|&i| obs[i] as f64).collect()
+        })
+        .collect();
+    WindowScore { loglik: gaussian_loglik(&finals, &w.target, cfg.ridge), replay: replay as f64 }
+}
+
+/// Stages this partition's results in `staging` (atomically: a temporary name, then renamed).
+fn stage_shard(staging: &Path, part: &Partition, scores: &Scores) -> Result<(), ValidateError> {
+    std::fs::create_dir_all(staging).map_err(io_err(staging))?;
+    let shard = PartitionShard {
+        fingerprint: part.fingerprint.clone(),
+        windows: (part.range.start, part.range.end),
+        loglik: scores.loglik.iter().map(|v| v.to_bits()).collect(),
+        replay: scores.replay.iter().map(|v| v.to_bits()).collect(),
+    };
+    let path = shard_path(staging, part.i, part.n);
+    let tmp = path.with_extension("json.tmp");
+    std::fs::write(&tmp, serde_json::to_string(&shard).expect("serializes")).map_err(io_err(&tmp))?;
+    std::fs::rename(&tmp, &path).map_err(io_err(&path))?;
+    Ok(())
+}
+
+/// Every partition's staged results, in window order, or `None` while one is missing (or of
+/// another run).
+fn assemble_shards(staging: &Path, part: &Partition) -> Option<Scores> {
+    let mut all = Scores { loglik: Vec::new(), replay: Vec::new() };
+    for j in 0..part.n {
+        let expected = partition_range(part.plans, j, part.n);
+        let shard = std::fs::read_to_string(shard_path(staging, j, part.n))
+            .ok()
+            .and_then(|t| serde_json::from_str(&t).ok())
+            .filter(|s: &PartitionShard| {
+                s.fingerprint == part.fingerprint
+                    && s.windows == (expected.start, expected.end)
+                    && s.loglik.len() == 3 * expected.len()
+                    && s.replay.len() == 3 * expected.len()
+            })?;
+        all.loglik.extend(shard.loglik.into_iter().map(f64::from_bits));
+        all.replay.extend(shard.replay.into_iter().map(f64::from_bits));
     }
+    Some(all)
+}
 
-    // The validation table.
-    let schema = Arc::new(
+/// Writes the validation table (one row per window) with each method's summary in its stats.
+fn write_table(
+    spec: &EnvSpec,
+    cfg: &ValidateConfig,
+    source: &str,
+    windows: &[SimWindow],
+    scores: &Scores,
+) -> Result<Vec<MethodSummary>, ValidateError> {
+    let schema = validation_schema(spec, source);
+    let batch = validation_batch(schema.clone(), windows, scores)?;
+    std::fs::create_dir_all(cfg.out.parent().unwrap_or(Path::new("."))).map_err(io_err(&cfg.out))?;
+    let mut writer = TableWriter::create(&cfg.out, "validation", schema, TableOptions::default())?;
+    writer.write_episodes(&batch)?;
+    let methods = method_summaries(windows, scores);
+    writer.set_stat("methods", serde_json::to_value(&methods).expect("serializes"));
+    writer.finish()?;
+    Ok(methods)
+}
+
+fn validation_schema(spec: &EnvSpec, source: &str) -> Arc<Schema> {
+    Arc::new(
         Schema::new(vec![
             Field::new("episode", DataType::UInt64, false),
             Field::new("t", DataType::UInt32, false),
@@ -542,8 +742,11 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
             Field::new("loglik", DataType::Float64, false),
             Field::new("replay_error", DataType::Float64, false),
         ])
-        .with_metadata(caiac_schemas::transitions::table_metadata("validation", spec, &source)),
-    );
+        .with_metadata(caiac_schemas::transitions::table_metadata("validation", spec, source)),
+    )
+}
+
+fn validation_batch(schema: Arc<Schema>, windows: &[SimWindow], scores: &Scores) -> Result<RecordBatch, ValidateError> {
     let cols: Vec<ArrayRef> = vec![
         Arc::new(UInt64Array::from_iter_values(windows.iter().map(|w| w.episode))),
         Arc::new(UInt32Array::from_iter_values(windows.iter().map(|w| w.t))),
@@ -555,21 +758,22 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
             .expect("keys index the methods"),
         ),
         Arc::new(UInt64Array::from_iter_values(windows.iter().map(|w| w.window))),
-        Arc::new(Float64Array::from(logliks.clone())),
-        Arc::new(Float64Array::from(replays.clone())),
+        Arc::new(Float64Array::from(scores.loglik.clone())),
+        Arc::new(Float64Array::from(scores.replay.clone())),
     ];
-    let batch = RecordBatch::try_new(schema.clone(), cols).map_err(|e| ValidateError::Internal(e.to_string()))?;
-    std::fs::create_dir_all(cfg.out.parent().unwrap_or(Path::new("."))).map_err(io_err(&cfg.out))?;
-    let mut writer = TableWriter::create(&cfg.out, "validation", schema, TableOptions::default())?;
-    writer.write_episodes(&batch)?;
+    RecordBatch::try_new(schema, cols).map_err(|e| ValidateError::Internal(e.to_string()))
+}
+
+/// Per method, the distribution of its windows' log-likelihoods and replay errors.
+fn method_summaries(windows: &[SimWindow], scores: &Scores) -> Vec<MethodSummary> {
     let per_method: Vec<Vec<f64>> = (0..3)
-        .map(|m| windows.iter().zip(&logliks).filter(|(w, _)| w.method == m).map(|(_, l)| *l).collect())
+        .map(|m| windows.iter().zip(&scores.loglik).filter(|(w, _)| w.method == m).map(|(_, l)| *l).collect())
         .collect();
     let per_method_replay: Vec<Vec<f64>> = (0..3)
-        .map(|m| windows.iter().zip(&replays).filter(|(w, _)| w.method == m).map(|(_, r)| *r).collect())
+        .map(|m| windows.iter().zip(&scores.replay).filter(|(w, _)| w.method == m).map(|(_, r)| *r).collect())
         .collect();
     let real_q05 = quantile(&per_method[0], 0.05);
-    let methods: Vec<MethodSummary> = METHODS
+    METHODS
         .iter()
         .zip(per_method.iter().zip(&per_method_replay))
         .map(|(name, (v, r))| MethodSummary {
@@ -585,14 +789,7 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
             replay_above_1mm: r.iter().filter(|&&x| x > 1e-3).count() as f64 / r.len().max(1) as f64,
             replay_above_1cm: r.iter().filter(|&&x| x > 1e-2).count() as f64 / r.len().max(1) as f64,
         })
-        .collect();
-    writer.set_stat("methods", serde_json::to_value(&methods).expect("serializes"));
-    writer.finish()?;
-    if cfg.partition.is_some() {
-        // The staged shards are ours and now in the table.
-        std::fs::remove_dir_all(&staging).map_err(io_err(&staging))?;
-    }
-    Ok(ValidateSummary { window: k, methods, seconds: started.elapsed().as_secs_f64(), complete: true })
+        .collect()
 }
 
 /// Log-density of `x` under the maximum-likelihood Gaussian of `samples` with `ridge` added to

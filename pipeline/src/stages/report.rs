@@ -147,59 +147,93 @@ pub fn split_point(values: &[f32]) -> f32 {
     best.1
 }
 
+/// The report as it is built: `summary.json`'s object, `index.md`'s text and the staging
+/// directory the plots are drawn into.
+struct Draft {
+    summary: Value,
+    md: String,
+    tmp: PathBuf,
+}
+
 /// Writes `report/` in the job directory (atomically: a temporary directory, then renamed).
 pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
     let dir = &cfg.job_dir;
-    if !dir.is_dir() {
-        return Err(ReportError::Config(format!(
-            "{}: not a directory; pass the job directory that holds the tables",
-            dir.display()
-        )));
-    }
-    // Every table of the job must be of this env spec, or the figures would be misread.
-    for (_, table) in crate::data::sql::job_tables(dir).map_err(|e| ReportError::Config(e.to_string()))? {
-        Manifest::load_verified(&table)?.check_spec(spec, &table)?;
-    }
+    check_job(spec, dir)?;
     let out = dir.join("report");
     let _lock = check_output(&out, OutputKind::Report, &[])?;
     let staging = Staging::dir(&out)?;
     let tmp = staging.as_path().to_path_buf();
-    let mut summary = json!({ "job": cfg.job_name, "env": spec.name });
-    let mut md = format!(
-        "# CAIAC report: {}\n\nEnv spec `{}`. Every figure is also in `summary.json`.\n\n",
-        cfg.job_name, spec.name
+    let mut draft = Draft::new(spec, cfg, tmp.clone());
+    draft.influence(spec, dir)?;
+    draft.augmentation(dir);
+    draft.feasibility(dir)?;
+    draft.support(spec, cfg)?;
+    draft.downstream(dir)?;
+    let summary = draft.write()?;
+    move_into_place(&tmp, &out, OutputKind::Report)?;
+    staging.keep();
+    Ok(summary)
+}
+
+/// Checks that `dir` is a job directory whose every table is of this env spec (or the figures
+/// would be misread).
+fn check_job(spec: &EnvSpec, dir: &Path) -> Result<(), ReportError> {
+    crate::ensure!(
+        dir.is_dir(),
+        ReportError::Config,
+        "{}: not a directory; pass the job directory that holds the tables",
+        dir.display()
     );
-    if !cfg.left_out.is_empty() {
-        summary["left_out"] =
-            json!(cfg.left_out.iter().map(|(stage, why)| json!({"stage": stage, "reason": why})).collect::<Vec<_>>());
-        md.push_str("Stages left out of this job, so their sections are missing:\n\n");
-        for (stage, why) in &cfg.left_out {
-            md.push_str(&format!("- `{stage}`: {why}\n"));
+    for (_, table) in crate::data::sql::job_tables(dir).map_err(|e| ReportError::Config(e.to_string()))? {
+        Manifest::load_verified(&table)?.check_spec(spec, &table)?;
+    }
+    Ok(())
+}
+
+impl Draft {
+    /// The report's title, and the stages the job left out.
+    fn new(spec: &EnvSpec, cfg: &ReportConfig, tmp: PathBuf) -> Self {
+        let mut summary = json!({ "job": cfg.job_name, "env": spec.name });
+        let mut md = format!(
+            "# CAIAC report: {}\n\nEnv spec `{}`. Every figure is also in `summary.json`.\n\n",
+            cfg.job_name, spec.name
+        );
+        if !cfg.left_out.is_empty() {
+            summary["left_out"] = json!(
+                cfg.left_out.iter().map(|(stage, why)| json!({"stage": stage, "reason": why})).collect::<Vec<_>>()
+            );
+            md.push_str("Stages left out of this job, so their sections are missing:\n\n");
+            for (stage, why) in &cfg.left_out {
+                md.push_str(&format!("- `{stage}`: {why}\n"));
+            }
+            md.push('\n');
         }
-        md.push('\n');
+        Draft { summary, md, tmp }
     }
 
-    // Influence detection.
-    // The theta the influence table was thresholded at, as its metadata records it.
-    let theta = match Manifest::load(&dir.join("influence")) {
-        Ok(m) => Some(Theta::from_metadata(&m.metadata, &dir.join("influence"))?),
-        Err(_) => None,
-    };
-    // calibration.json describes the applied theta only when the table says it came from there.
-    let calibration = match theta {
-        Some(t) if t.source == ThetaSource::Oracle => std::fs::read_to_string(dir.join("calibration.json"))
-            .ok()
-            .and_then(|t| serde_json::from_str::<Value>(&t).ok()),
-        _ => None,
-    };
-    if let Some(theta) = theta
-        && Manifest::exists(&dir.join("oracle"))
-    {
+    /// Influence detection: CAI against the simulator oracle, where both tables are there.
+    fn influence(&mut self, spec: &EnvSpec, dir: &Path) -> Result<(), ReportError> {
+        // The theta the influence table was thresholded at, as its metadata records it.
+        let theta = match Manifest::load(&dir.join("influence")) {
+            Ok(m) => Some(Theta::from_metadata(&m.metadata, &dir.join("influence"))?),
+            Err(_) => None,
+        };
+        // calibration.json describes the applied theta only when the table says it came from there.
+        let calibration = match theta {
+            Some(t) if t.source == ThetaSource::Oracle => std::fs::read_to_string(dir.join("calibration.json"))
+                .ok()
+                .and_then(|t| serde_json::from_str::<Value>(&t).ok()),
+            _ => None,
+        };
+        let Some(theta) = theta else { return Ok(()) };
+        if !Manifest::exists(&dir.join("oracle")) {
+            return Ok(());
+        }
         let theta_value = theta.value;
         let e = evaluate_influence(&dir.join("influence"), &dir.join("oracle"), &spec.agent().name)?;
         let curve = roc_curve(&e.scores, &e.labels);
-        summary["influence"] = json!({ "auc_objects": e.auc_objects, "auc_proximity": e.auc_proximity, "per_entity": e.per_entity, "pairs": e.pairs, "threshold": theta_value, "threshold_source": theta.source, "calibration": calibration });
-        md += &format!(
+        self.summary["influence"] = json!({ "auc_objects": e.auc_objects, "auc_proximity": e.auc_proximity, "per_entity": e.per_entity, "pairs": e.pairs, "threshold": theta_value, "threshold_source": theta.source, "calibration": calibration });
+        self.md += &format!(
             "## Influence detection\n\nROC AUC of CAI against the simulator oracle over {} object (state, entity) pairs: **{}**. Against the paper's ground truth (gripper within {} m of the object; the paper reports about 0.9): {}. Threshold theta = {:.4}.\n\n![ROC curve](roc.svg)\n\n",
             e.pairs,
             e.auc_objects.map_or("n/a".into(), |a| format!("{a:.3}")),
@@ -207,55 +241,57 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
             e.auc_proximity.map_or("n/a".into(), |a| format!("{a:.3}")),
             theta_value
         );
-        plot_roc(&tmp.join("roc.svg"), &curve)?;
+        plot_roc(&self.tmp.join("roc.svg"), &curve)?;
         let (episode, series) = episode_cai(&dir.join("influence"), spec)?;
-        plot_episode(&tmp.join("cai_episode.svg"), episode, &series, theta_value)?;
-        md += &format!(
+        plot_episode(&self.tmp.join("cai_episode.svg"), episode, &series, theta_value)?;
+        self.md += &format!(
             "CAI over episode {episode} per entity, with the threshold:\n\n![CAI over one episode](cai_episode.svg)\n\n"
         );
+        Ok(())
     }
 
-    // Augmentation.
-    if let Ok(m) = Manifest::load(&dir.join("counterfactuals")) {
+    /// Augmentation: the counterfactual rows, windows and swaps, and their exact replay.
+    fn augmentation(&mut self, dir: &Path) {
+        let Ok(m) = Manifest::load(&dir.join("counterfactuals")) else { return };
         let plan = Manifest::load(&dir.join("swap_plan")).ok();
-        summary["augment"] = json!({
+        self.summary["augment"] = json!({
             "theta": Theta::from_metadata(&m.metadata, &dir.join("counterfactuals")).ok(),
             "counterfactual_rows": m.rows,
             "windows": m.stats.get("windows"),
             "swaps": plan.as_ref().map(|p| p.rows),
             "entities": plan.as_ref().and_then(|p| p.stats.get("entities").cloned()),
         });
-        md += &format!(
+        self.md += &format!(
             "## Augmentation\n\n{} counterfactual rows in {} windows; {} swaps.\n\n",
             m.rows,
             m.stats.get("windows").cloned().unwrap_or(Value::Null),
             plan.map_or(0, |p| p.rows)
         );
-        if let Some(r) = m.stats.get("replay") {
-            summary["augment"]["replay"] = r.clone();
-            md += &format!(
-                "Exact replay of all {} windows (docs/METHOD.md section 5): {:.2}% end more than 1 mm and {:.2}% more than 1 cm from the simulator's result",
-                r["windows"],
-                100.0 * r["above_1mm"].as_f64().unwrap_or(f64::NAN),
-                100.0 * r["above_1cm"].as_f64().unwrap_or(f64::NAN)
-            );
-            match r["max_replay_error"].as_f64() {
-                // Stored as f32: print it as one.
-                Some(mx) => {
-                    md += &format!("; {} windows above {} m were dropped.\n\n", r["dropped_windows"], mx as f32)
-                }
-                None => md += ".\n\n",
+        let Some(r) = m.stats.get("replay") else { return };
+        self.summary["augment"]["replay"] = r.clone();
+        self.md += &format!(
+            "Exact replay of all {} windows (docs/METHOD.md section 5): {:.2}% end more than 1 mm and {:.2}% more than 1 cm from the simulator's result",
+            r["windows"],
+            100.0 * r["above_1mm"].as_f64().unwrap_or(f64::NAN),
+            100.0 * r["above_1cm"].as_f64().unwrap_or(f64::NAN)
+        );
+        match r["max_replay_error"].as_f64() {
+            // Stored as f32: print it as one.
+            Some(mx) => {
+                self.md += &format!("; {} windows above {} m were dropped.\n\n", r["dropped_windows"], mx as f32)
             }
+            None => self.md += ".\n\n",
         }
     }
 
-    // Feasibility.
-    if let Ok(m) = Manifest::load(&dir.join("validation")) {
+    /// Feasibility in the simulator: the validation's per-method summary and log-likelihoods.
+    fn feasibility(&mut self, dir: &Path) -> Result<(), ReportError> {
+        let Ok(m) = Manifest::load(&dir.join("validation")) else { return Ok(()) };
         let methods = m.stats.get("methods").cloned().unwrap_or(Value::Null);
-        summary["validation"] = json!({ "methods": methods });
-        md += "## Feasibility in the simulator\n\n| method | windows | median log-lik | 5% | 95% | above real 5% | replay > 1 mm | replay > 1 cm |\n|---|---|---|---|---|---|---|---|\n";
+        self.summary["validation"] = json!({ "methods": methods });
+        self.md += "## Feasibility in the simulator\n\n| method | windows | median log-lik | 5% | 95% | above real 5% | replay > 1 mm | replay > 1 cm |\n|---|---|---|---|---|---|---|---|\n";
         for mth in methods.as_array().into_iter().flatten() {
-            md += &format!(
+            self.md += &format!(
                 "| {} | {} | {:.1} | {:.1} | {:.1} | {:.2} | {:.3} | {:.3} |\n",
                 mth["method"].as_str().unwrap_or("?"),
                 mth["windows"],
@@ -268,13 +304,19 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
             );
         }
         let logliks = read_logliks(&dir.join("validation"))?;
-        plot_logliks(&tmp.join("loglik.svg"), &logliks)?;
-        md += "\nThe log-likelihood columns are the paper's protocol (noisy rollouts, final state); the replay columns restore each window's first state, apply its actions without noise and give the share of windows whose entities end more than 1 mm / 1 cm from the recorded states at some step.\n";
-        md += "\nShare of windows at least a given distance below the best log-likelihood (log axis; the tails are where the methods differ):\n\n![log-likelihood per method](loglik.svg)\n\n";
+        plot_logliks(&self.tmp.join("loglik.svg"), &logliks)?;
+        self.md += "\nThe log-likelihood columns are the paper's protocol (noisy rollouts, final state); the replay columns restore each window's first state, apply its actions without noise and give the share of windows whose entities end more than 1 mm / 1 cm from the recorded states at some step.\n";
+        self.md += "\nShare of windows at least a given distance below the best log-likelihood (log axis; the tails are where the methods differ):\n\n![log-likelihood per method](loglik.svg)\n\n";
+        Ok(())
     }
 
-    // Support.
-    if Manifest::exists(&dir.join("transitions")) {
+    /// Support: the share of joint object bins a sample of real rows covers, and a sample of
+    /// real plus counterfactual rows.
+    fn support(&mut self, spec: &EnvSpec, cfg: &ReportConfig) -> Result<(), ReportError> {
+        let dir = &cfg.job_dir;
+        if !Manifest::exists(&dir.join("transitions")) {
+            return Ok(());
+        }
         let mut rng = Rng::seed_from_u64(cfg.seed);
         let real = sample_x(&dir.join("transitions"), spec, cfg.support_sample, &mut rng)?;
         let n_obj = spec.objects().count();
@@ -292,7 +334,7 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
             }
             bars.push(("real + counterfactual".to_string(), support(&mixed, &boundaries)));
         }
-        summary["support"] = json!({ "sample": cfg.support_sample, "bins": 1u64 << n_obj, "dims": support_dims(spec), "boundaries": boundaries, "values": bars.iter().map(|(n, v)| json!({"data": n, "support": v})).collect::<Vec<_>>() });
+        self.summary["support"] = json!({ "sample": cfg.support_sample, "bins": 1u64 << n_obj, "dims": support_dims(spec), "boundaries": boundaries, "values": bars.iter().map(|(n, v)| json!({"data": n, "support": v})).collect::<Vec<_>>() });
         let binned = if spec.support.is_some() {
             let named: Vec<String> = spec
                 .objects()
@@ -304,24 +346,28 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
         } else {
             format!("each object's x position in 2 bins (split at x = {boundary:.3})")
         };
-        md += &format!(
+        self.md += &format!(
             "## Support\n\nEach object's state: {binned}; {} joint bins, samples of {} rows:\n\n",
             1u64 << n_obj,
             cfg.support_sample
         );
         for (n, v) in &bars {
-            md += &format!("- {n}: {v:.3}\n");
+            self.md += &format!("- {n}: {v:.3}\n");
         }
-        plot_bars(&tmp.join("support.svg"), &bars)?;
-        md += "\n![support](support.svg)\n";
+        plot_bars(&self.tmp.join("support.svg"), &bars)?;
+        self.md += "\n![support](support.svg)\n";
+        Ok(())
     }
 
-    // Downstream: policies trained on the tables and evaluated in the simulator.
-    let (downstream, success_curves) = downstream(dir)?;
-    if !downstream.is_empty() {
-        md += "## Downstream: policies trained on the data\n\nSuccess (reward 0 at any step) and final success (at the last step) per variant: the mean over seeds of each seed's rate, with a 95% bootstrap interval over seeds.\n\n| evaluation | variant | seeds | episodes per seed | success | 95% CI | final success | 95% CI |\n|---|---|---|---|---|---|---|---|\n";
+    /// Downstream: policies trained on the tables and evaluated in the simulator.
+    fn downstream(&mut self, dir: &Path) -> Result<(), ReportError> {
+        let (downstream, success_curves) = downstream(dir)?;
+        if downstream.is_empty() {
+            return Ok(());
+        }
+        self.md += "## Downstream: policies trained on the data\n\nSuccess (reward 0 at any step) and final success (at the last step) per variant: the mean over seeds of each seed's rate, with a 95% bootstrap interval over seeds.\n\n| evaluation | variant | seeds | episodes per seed | success | 95% CI | final success | 95% CI |\n|---|---|---|---|---|---|---|---|\n";
         for d in &downstream {
-            md += &format!(
+            self.md += &format!(
                 "| {} | {} | {} | {} | {:.2} | [{:.2}, {:.2}] | {:.2} | [{:.2}, {:.2}] |\n",
                 d["evaluation"].as_str().unwrap_or("?"),
                 d["variant"].as_str().unwrap_or("?"),
@@ -335,7 +381,21 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
                 d["final_success_ci"][1].as_f64().unwrap_or(f64::NAN),
             );
         }
-        summary["downstream"] = Value::Array(downstream);
+        self.summary["downstream"] = Value::Array(downstream);
+        self.success_plots(&success_curves)?;
+        if !success_curves.is_empty() {
+            self.summary["downstream_curve"] = Value::Array(success_curves);
+        }
+        let curves = training_curves(&dir.join("policies"))?;
+        if !curves.is_empty() {
+            plot_curves(&self.tmp.join("policy_training.svg"), &curves)?;
+            self.md += "\nCritic loss during training per variant (mean over seeds):\n\n![training curves](policy_training.svg)\n\n";
+        }
+        Ok(())
+    }
+
+    /// Per evaluation, success against training steps per variant (one plot each).
+    fn success_plots(&mut self, success_curves: &[Value]) -> Result<(), ReportError> {
         let mut evaluations: Vec<&str> = success_curves.iter().filter_map(|c| c["evaluation"].as_str()).collect();
         evaluations.dedup();
         for evaluation in evaluations {
@@ -351,35 +411,30 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
                 }
             }
             let file = format!("policy_success_{evaluation}.svg");
-            plot_success(&tmp.join(&file), &format!("success ({evaluation}) against training steps"), &series)?;
-            md += &format!(
+            plot_success(&self.tmp.join(&file), &format!("success ({evaluation}) against training steps"), &series)?;
+            self.md += &format!(
                 "\nSuccess ({evaluation}) against gradient steps per variant: the mean over seeds, the bars from the worst to the best seed (snapshots of each policy):\n\n![success against steps]({file})\n"
             );
         }
-        if !success_curves.is_empty() {
-            summary["downstream_curve"] = Value::Array(success_curves);
-        }
-        let curves = training_curves(&dir.join("policies"))?;
-        if !curves.is_empty() {
-            plot_curves(&tmp.join("policy_training.svg"), &curves)?;
-            md += "\nCritic loss during training per variant (mean over seeds):\n\n![training curves](policy_training.svg)\n\n";
-        }
+        Ok(())
     }
 
-    std::fs::write(tmp.join("index.md"), md).map_err(other)?;
-    // The summary lists the report's files: they are what a rerun may replace.
-    let mut files: Vec<String> = std::fs::read_dir(&tmp)
-        .map_err(other)?
-        .flatten()
-        .map(|e| e.file_name().to_string_lossy().into_owned())
-        .collect();
-    files.sort();
-    summary["files"] = json!(files);
-    std::fs::write(tmp.join(REPORT_SUMMARY), serde_json::to_string_pretty(&summary).expect("serializes") + "\n")
-        .map_err(other)?;
-    move_into_place(&tmp, &out, OutputKind::Report)?;
-    staging.keep();
-    Ok(summary)
+    /// Writes `index.md` and then `summary.json`, which lists the report's files: they are what
+    /// a rerun may replace. Returns the summary.
+    fn write(self) -> Result<Value, ReportError> {
+        let Draft { mut summary, md, tmp } = self;
+        std::fs::write(tmp.join("index.md"), md).map_err(other)?;
+        let mut files: Vec<String> = std::fs::read_dir(&tmp)
+            .map_err(other)?
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .collect();
+        files.sort();
+        summary["files"] = json!(files);
+        std::fs::write(tmp.join(REPORT_SUMMARY), serde_json::to_string_pretty(&summary).expect("serializes") + "\n")
+            .map_err(other)?;
+        Ok(summary)
+    }
 }
 
 /// Per evaluation table (`evaluation_*`) and variant: success and final success of the final

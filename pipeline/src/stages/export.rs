@@ -151,8 +151,58 @@ fn check_dataset_id(id: &str) -> Result<(), String> {
     Ok(())
 }
 
+/// One table of the export, read whole: which kind of episodes it gives (`real` or
+/// `counterfactual`), where it is, its manifest and its batches (one per file).
+struct LoadedTable {
+    kind: &'static str,
+    dir: PathBuf,
+    manifest: Manifest,
+    batches: Vec<RecordBatch>,
+}
+
+/// The HDF5 file, built in memory, and the episodes and steps it holds.
+struct Hdf5File {
+    bytes: Vec<u8>,
+    episodes: usize,
+    real: u64,
+    counterfactual: u64,
+    total_steps: u64,
+}
+
 /// Runs the export of `config.dir`'s tables into `config.out`.
 pub fn run(spec: &EnvSpec, config: &ExportConfig) -> Result<ExportSummary, ExportError> {
+    let source = check_flags(spec, config)?;
+    // Replaces only an earlier export (or an empty directory), never inside the job directory.
+    let _lock = check_output(&config.out, OutputKind::MinariExport, &[&config.dir])?;
+    let loaded = load_tables(spec, config)?;
+    let episodes = collect_episodes(&loaded, config)?;
+    let dataset_id = config.dataset_id.clone().unwrap_or_else(|| {
+        let job = std::fs::canonicalize(&config.dir)
+            .ok()
+            .and_then(|d| d.file_name().map(|n| n.to_string_lossy().into_owned()))
+            .unwrap_or_else(|| "job".into());
+        format!("caiac/{}-{job}-v0", spec.name)
+    });
+    let obs_width = source.map_or(spec.obs_dim, |s| s.obs_dim);
+    let file = build_file(spec, config, source, obs_width, &loaded, &episodes)?;
+    let metadata = minari_metadata(spec, config, source, obs_width, &dataset_id, &loaded, &file);
+    write_dataset(config, &file.bytes, &metadata)?;
+    Ok(ExportSummary {
+        dataset_id,
+        real_episodes: file.real,
+        counterfactual_episodes: file.counterfactual,
+        total_steps: file.total_steps,
+        bytes: file.bytes.len() as u64,
+        out: config.out.clone(),
+    })
+}
+
+/// Checks the flags before anything is read: the observation layout the spec can give (its
+/// source layout, or none for the canonical one) and the dataset id.
+fn check_flags<'a>(
+    spec: &'a EnvSpec,
+    config: &ExportConfig,
+) -> Result<Option<&'a caiac_schemas::SourceLayout>, ExportError> {
     let source = match config.layout {
         ObsLayout::Source => spec.source.as_ref(),
         ObsLayout::Canonical => None,
@@ -170,9 +220,13 @@ pub fn run(spec: &EnvSpec, config: &ExportConfig) -> Result<ExportSummary, Expor
     {
         return Err(input_error(&config.dir, format!("--dataset-id `{id}`: {why}")));
     }
-    // Replaces only an earlier export (or an empty directory), never inside the job directory.
-    let _lock = check_output(&config.out, OutputKind::MinariExport, &[&config.dir])?;
+    Ok(source)
+}
 
+/// Reads the included tables whole, each checked to be of its kind and of this env spec, and
+/// counterfactuals checked to be derived from these transitions (those of another dataset
+/// would be exported as if they were this one's).
+fn load_tables(spec: &EnvSpec, config: &ExportConfig) -> Result<Vec<LoadedTable>, ExportError> {
     let mut tables: Vec<(&'static str, PathBuf)> = Vec::new();
     if config.include != Include::Counterfactuals {
         tables.push(("real", config.dir.join("transitions")));
@@ -181,89 +235,105 @@ pub fn run(spec: &EnvSpec, config: &ExportConfig) -> Result<ExportSummary, Expor
         tables.push(("counterfactual", config.dir.join("counterfactuals")));
     }
     let mut loaded = Vec::new();
-    for (kind, dir) in &tables {
-        if !Manifest::exists(dir) {
+    for (kind, dir) in tables {
+        if !Manifest::exists(&dir) {
             return Err(input_error(
-                dir,
+                &dir,
                 "has no table manifest; run the job (or `caiac augment`) first, or choose --include".into(),
             ));
         }
-        let (manifest, batches) = read_table(dir)?;
-        manifest.check_table(if *kind == "real" { "transitions" } else { "counterfactuals" }, dir)?;
-        manifest.check_spec(spec, dir)?;
-        loaded.push((*kind, dir.clone(), manifest, batches));
+        let (manifest, batches) = read_table(&dir)?;
+        manifest.check_table(if kind == "real" { "transitions" } else { "counterfactuals" }, &dir)?;
+        manifest.check_spec(spec, &dir)?;
+        loaded.push(LoadedTable { kind, dir, manifest, batches });
     }
-    // Counterfactuals of another dataset would be exported as if they were this one's.
-    if let [(_, real_dir, real, _), (_, cf_dir, cf, _)] = loaded.as_slice() {
-        cf.check_derived_from(cf_dir, "transitions", &real.content_hash(), real_dir)?;
+    if let [real, cf] = loaded.as_slice() {
+        cf.manifest.check_derived_from(&cf.dir, "transitions", &real.manifest.content_hash(), &real.dir)?;
     }
+    Ok(loaded)
+}
 
-    // Episodes: consecutive rows of one episode (real) or one window (counterfactual). The
-    // real rows' layout (each episode whole, in one file, t = 0, 1, ...) and every float being
-    // finite are checked first: a Minari episode is exactly one table episode.
+/// Episodes: consecutive rows of one episode (real) or one window (counterfactual), the
+/// counterfactual windows thinned to `--max-windows`. The real rows' layout (each episode
+/// whole, in one file, t = 0, 1, ...) and every float being finite are checked first: a
+/// Minari episode is exactly one table episode.
+fn collect_episodes<'a>(loaded: &'a [LoadedTable], config: &ExportConfig) -> Result<Vec<EpisodeRows<'a>>, ExportError> {
     let mut episodes = Vec::new();
-    for (kind, dir, manifest, batches) in &loaded {
-        let key = if *kind == "real" { cols::EPISODE } else { "window" };
-        let first = episodes.len();
-        let mut index = EpisodeIndex::new();
-        let mut windows_seen = std::collections::HashSet::new();
-        for (batch, file) in batches.iter().zip(&manifest.files) {
-            let path = dir.join(&file.path);
-            check_finite(batch, &path)?;
-            let ids = primitive::<UInt64Type>(batch, key, dir)?.values();
-            if *kind == "real" {
-                let ts = primitive::<UInt32Type>(batch, cols::T, &path)?.values();
-                if ts.first().is_some_and(|&t| t != 0) {
-                    return Err(TableError::Invalid {
-                        path,
-                        message: format!("episode {} starts at t = {} in this file; each episode lies whole in one file (redo the table)", ids[0], ts[0]),
-                    }
-                    .into());
-                }
-                index.extend(ids, ts, &path)?;
-            }
-            let mut start = 0;
-            for r in 1..=ids.len() {
-                if r == ids.len() || ids[r] != ids[start] {
-                    // (The real rows' repeats were refused by the index above.)
-                    if *kind != "real" && !windows_seen.insert(ids[start]) {
-                        return Err(TableError::Invalid {
-                            path,
-                            message: format!("window {} appears again at row {start} after other windows; a counterfactual table holds each window's rows together (redo augment)", ids[start]),
-                        }
-                        .into());
-                    }
-                    episodes.push(EpisodeRows { batch, rows: start..r, kind });
-                    start = r;
-                }
-            }
-        }
-        let windows = episodes.len() - first;
-        if *kind == "counterfactual"
+    for table in loaded {
+        let mut rows = table_episodes(table)?;
+        let windows = rows.len();
+        if table.kind == "counterfactual"
             && let Some(max) = config.max_windows
             && max < windows
         {
-            let picked: Vec<EpisodeRows> = episodes
-                .drain(first..)
+            rows = rows
+                .into_iter()
                 .enumerate()
                 .filter(|(i, _)| i * max / windows != (i + 1) * max / windows)
                 .map(|(_, e)| e)
                 .collect();
-            episodes.extend(picked);
         }
+        episodes.extend(rows);
     }
     if episodes.is_empty() {
         return Err(input_error(&config.dir, "the tables hold no rows to export".into()));
     }
+    Ok(episodes)
+}
 
-    let dataset_id = config.dataset_id.clone().unwrap_or_else(|| {
-        let job = std::fs::canonicalize(&config.dir)
-            .ok()
-            .and_then(|d| d.file_name().map(|n| n.to_string_lossy().into_owned()))
-            .unwrap_or_else(|| "job".into());
-        format!("caiac/{}-{job}-v0", spec.name)
-    });
-    let obs_width = source.map_or(spec.obs_dim, |s| s.obs_dim);
+/// One table's episodes (real) or windows (counterfactual), in table order.
+fn table_episodes(table: &LoadedTable) -> Result<Vec<EpisodeRows<'_>>, ExportError> {
+    let LoadedTable { kind, dir, manifest, batches } = table;
+    let key = if *kind == "real" { cols::EPISODE } else { "window" };
+    let mut episodes = Vec::new();
+    let mut index = EpisodeIndex::new();
+    let mut windows_seen = std::collections::HashSet::new();
+    for (batch, file) in batches.iter().zip(&manifest.files) {
+        let path = dir.join(&file.path);
+        check_finite(batch, &path)?;
+        let ids = primitive::<UInt64Type>(batch, key, dir)?.values();
+        if *kind == "real" {
+            let ts = primitive::<UInt32Type>(batch, cols::T, &path)?.values();
+            if ts.first().is_some_and(|&t| t != 0) {
+                return Err(crate::invalid!(
+                    path,
+                    "episode {} starts at t = {} in this file; each episode lies whole in one file (redo the table)",
+                    ids[0],
+                    ts[0]
+                )
+                .into());
+            }
+            index.extend(ids, ts, &path)?;
+        }
+        let mut start = 0;
+        for r in 1..=ids.len() {
+            if r == ids.len() || ids[r] != ids[start] {
+                // (The real rows' repeats were refused by the index above.)
+                if *kind != "real" && !windows_seen.insert(ids[start]) {
+                    return Err(crate::invalid!(
+                        path,
+                        "window {} appears again at row {start} after other windows; a counterfactual table holds each window's rows together (redo augment)",
+                        ids[start]
+                    )
+                    .into());
+                }
+                episodes.push(EpisodeRows { batch, rows: start..r, kind });
+                start = r;
+            }
+        }
+    }
+    Ok(episodes)
+}
+
+/// Builds the HDF5 file in memory: one `episode_{i}` group per episode, in order.
+fn build_file(
+    spec: &EnvSpec,
+    config: &ExportConfig,
+    source: Option<&caiac_schemas::SourceLayout>,
+    obs_width: usize,
+    loaded: &[LoadedTable],
+    episodes: &[EpisodeRows],
+) -> Result<Hdf5File, ExportError> {
     let mut file = FileBuilder::new();
     let bools = EnumTypeBuilder::with_base(make_i8_type())
         .value("FALSE", 0)
@@ -272,7 +342,7 @@ pub fn run(spec: &EnvSpec, config: &ExportConfig) -> Result<ExportSummary, Expor
         .map_err(|e| ExportError::Write { path: config.out.clone(), message: e.to_string() })?;
     let (mut real, mut counterfactual, mut total_steps) = (0u64, 0u64, 0u64);
     for (id, ep) in episodes.iter().enumerate() {
-        let table = loaded.iter().find(|(k, ..)| *k == ep.kind).map(|(_, d, ..)| d.as_path()).unwrap_or(&config.dir);
+        let table = loaded.iter().find(|t| t.kind == ep.kind).map(|t| t.dir.as_path()).unwrap_or(&config.dir);
         let group = episode_group(&mut file, spec, source, obs_width, id as u64, ep, table, &bools)?;
         file.add_group(group.finish());
         total_steps += ep.rows.len() as u64;
@@ -283,16 +353,30 @@ pub fn run(spec: &EnvSpec, config: &ExportConfig) -> Result<ExportSummary, Expor
         }
     }
     let bytes = file.finish().map_err(|e| ExportError::Write { path: config.out.clone(), message: e.to_string() })?;
+    Ok(Hdf5File { bytes, episodes: episodes.len(), real, counterfactual, total_steps })
+}
 
-    let metadata = serde_json::json!({
+/// `metadata.json`: the dataset as Minari describes it, and a `caiac` object naming the job's
+/// tables and the spec.
+fn minari_metadata(
+    spec: &EnvSpec,
+    config: &ExportConfig,
+    source: Option<&caiac_schemas::SourceLayout>,
+    obs_width: usize,
+    dataset_id: &str,
+    loaded: &[LoadedTable],
+    file: &Hdf5File,
+) -> serde_json::Value {
+    let (real, counterfactual) = (file.real, file.counterfactual);
+    serde_json::json!({
         "dataset_id": dataset_id,
-        "total_episodes": episodes.len(),
-        "total_steps": total_steps,
+        "total_episodes": file.episodes,
+        "total_steps": file.total_steps,
         "data_format": "hdf5",
         "observation_space": observation_space(spec, obs_width),
         "action_space": box_space("float32", spec.action_dim, Some((&spec.action_low, &spec.action_high))),
         "minari_version": MINARI_VERSION,
-        "dataset_size": (bytes.len() as f64 / 1e6 * 100.0).round() / 100.0,
+        "dataset_size": (file.bytes.len() as f64 / 1e6 * 100.0).round() / 100.0,
         "algorithm_name": "caiac",
         "description": format!(
             "Exported by caiac from {} (env spec `{}`, {} layout): {real} real episodes, {counterfactual} counterfactual windows",
@@ -304,34 +388,30 @@ pub fn run(spec: &EnvSpec, config: &ExportConfig) -> Result<ExportSummary, Expor
             "env": spec.name,
             "spec_hash": spec.content_hash(),
             "layout": if source.is_some() { "source" } else { "canonical" },
-            "tables": loaded.iter().map(|(k, d, m, _)| serde_json::json!({
-                "kind": k, "path": d.display().to_string(), "content_hash": m.content_hash()
+            "tables": loaded.iter().map(|t| serde_json::json!({
+                "kind": t.kind, "path": t.dir.display().to_string(), "content_hash": t.manifest.content_hash()
             })).collect::<Vec<_>>(),
             "real_episodes": real,
             "counterfactual_episodes": counterfactual,
         },
-    });
+    })
+}
 
-    // Written beside the output and moved into place whole.
+/// Writes `data/main_data.hdf5` and `data/metadata.json` beside the output and moves them
+/// into place whole.
+fn write_dataset(config: &ExportConfig, bytes: &[u8], metadata: &serde_json::Value) -> Result<(), ExportError> {
     let staging = crate::data::output::Staging::dir(&config.out)?;
     let tmp = staging.as_path().to_path_buf();
     let data = tmp.join("data");
     std::fs::create_dir_all(&data).map_err(io_err(&data))?;
     let h5 = data.join("main_data.hdf5");
-    std::fs::write(&h5, &bytes).map_err(io_err(&h5))?;
+    std::fs::write(&h5, bytes).map_err(io_err(&h5))?;
     let meta = data.join("metadata.json");
-    let text = serde_json::to_string_pretty(&metadata).expect("metadata serializes");
+    let text = serde_json::to_string_pretty(metadata).expect("metadata serializes");
     std::fs::write(&meta, text).map_err(io_err(&meta))?;
     move_into_place(&tmp, &config.out, OutputKind::MinariExport)?;
     staging.keep();
-    Ok(ExportSummary {
-        dataset_id,
-        real_episodes: real,
-        counterfactual_episodes: counterfactual,
-        total_steps,
-        bytes: bytes.len() as u64,
-        out: config.out.clone(),
-    })
+    Ok(())
 }
 
 /// One `episode_{id}` group.

@@ -275,77 +275,88 @@ fn read_sidecar(path: &Path) -> Option<ShardSidecar> {
     serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()
 }
 
+/// A shard's fingerprint besides its input file: this run's model, settings and theta.
+struct Fingerprints<'a> {
+    model_hash: String,
+    cfg: &'a ScoreConfig,
+    theta: f64,
+    smoothing_width: usize,
+}
+
+impl Fingerprints<'_> {
+    /// The fingerprint of the shard scored from input file `f`.
+    fn of(&self, f: &ManifestFile) -> ShardFingerprint {
+        ShardFingerprint {
+            input_file: f.path.clone(),
+            input_sha256: f.sha256.clone(),
+            model_hash: self.model_hash.clone(),
+            actions: self.cfg.actions,
+            seed: self.cfg.seed,
+            precision: self.cfg.precision,
+            threshold: self.theta,
+            smoothing_width: self.smoothing_width,
+        }
+    }
+
+    /// The sidecar of `f`'s staged shard in `dir` when it is current: its sidecar holds this
+    /// run's fingerprint.
+    fn current(&self, dir: &Path, f: &ManifestFile) -> Option<ShardSidecar> {
+        read_sidecar(&sidecar_path(dir, &f.path)).filter(|s| s.fingerprint == self.of(f) && dir.join(&f.path).exists())
+    }
+
+    /// Whether a complete table is current: its manifest records this run's fingerprints of
+    /// `input`'s files (and its files are what the manifest says).
+    fn table_is_current(&self, m: &Manifest, input: &Manifest) -> bool {
+        let recorded: Vec<ShardFingerprint> =
+            m.stats.get(SHARDS).and_then(|v| serde_json::from_value(v.clone()).ok()).unwrap_or_default();
+        recorded.len() == input.files.len() && recorded.iter().zip(&input.files).all(|(r, f)| *r == self.of(f))
+    }
+}
+
+/// What scores one input file: the network, its card, the spec, the settings, the theta and
+/// the influence table's schema.
+struct Scorer<'a> {
+    net: &'a ScoringNet,
+    card: &'a ModelCard,
+    spec: &'a EnvSpec,
+    cfg: &'a ScoreConfig,
+    theta: Theta,
+    schema: &'a Arc<Schema>,
+}
+
+/// How many of a partition's shards were scored and skipped (current already), and the
+/// transitions scored.
+struct ShardCounts {
+    scored: usize,
+    skipped: usize,
+    transitions: u64,
+}
+
 /// Runs scoring (all partitions, or one with `cfg.partition`).
 pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, ScoreSummary), ScoreError> {
     let _lock = check_output(&cfg.out, OutputKind::Table("influence"), &[&cfg.model_dir, &cfg.data])?;
-    if !(2..=MAX_ACTIONS).contains(&cfg.actions) || cfg.batch_states == 0 || cfg.batch_states > 1 << 20 {
-        return Err(ScoreError::Config(format!(
-            "--actions must be 2 to {MAX_ACTIONS} (now {}) and the batch size 1 to 1048576 states (now {})",
-            cfg.actions, cfg.batch_states
-        )));
-    }
-    if cfg.precision == Precision::Bf16x3 && cfg.device != Device::Cpu {
-        return Err(ScoreError::Config(
-            "--precision bf16x3 runs on the CPU's bf16 GEMMs; on CUDA use f32 or bf16".into(),
-        ));
-    }
+    check_flags(cfg)?;
     let theta = cfg.theta(spec)?;
     let started = std::time::Instant::now();
     let (model, card) = model::load(&cfg.model_dir, cfg.device)?;
-    if card.env_hash != spec.content_hash() {
-        return Err(ScoreError::Config(format!(
-            "{}: the model was trained for env spec `{}` with a different content hash than `{}` has now; retrain it",
-            cfg.model_dir.display(),
-            card.env,
-            spec.name
-        )));
-    }
-    let input = Manifest::load_verified(&cfg.data)?;
-    input.check_table("transitions", &cfg.data)?;
-    input.check_spec(spec, &cfg.data)?;
-    let model_hash = card.hash();
-    let (part_i, part_n) = cfg.partition.unwrap_or((0, 1));
-    if part_n == 0 || part_i >= part_n {
-        return Err(ScoreError::Config(format!("--partition {part_i}/{part_n}: expected i/n with 0 <= i < n")));
-    }
-    // Hashes, not paths: identical jobs in different directories write identical tables.
-    let data_hash = input.content_hash();
-    let source = format!(
-        "score:data={}:model={}:actions={}:seed={}:precision={:?}:threshold={}",
-        &data_hash[..16],
-        &model_hash[..16],
-        cfg.actions,
-        cfg.seed,
-        cfg.precision,
-        theta.value
-    );
-    let schema = influence_schema(spec, &source, &model_hash, &theta, &data_hash);
-    let net = ScoringNet::new(&model, cfg.precision);
-    let fingerprint = |f: &ManifestFile| ShardFingerprint {
-        input_file: f.path.clone(),
-        input_sha256: f.sha256.clone(),
-        model_hash: model_hash.clone(),
-        actions: cfg.actions,
-        seed: cfg.seed,
-        precision: cfg.precision,
-        threshold: theta.value,
+    let input = load_input(spec, cfg, &card)?;
+    let fingerprints = Fingerprints {
+        model_hash: card.hash(),
+        cfg,
+        theta: theta.value,
         smoothing_width: spec.influence.smoothing_width,
     };
+    let (part_i, part_n) = cfg.partition.unwrap_or((0, 1));
+    crate::ensure!(
+        part_n != 0 && part_i < part_n,
+        ScoreError::Config,
+        "--partition {part_i}/{part_n}: expected i/n with 0 <= i < n"
+    );
+    let schema = table_schema(spec, cfg, &input, &fingerprints.model_hash, &theta);
+    let net = ScoringNet::new(&model, cfg.precision);
     let range = partition_range(input.files.len(), part_i, part_n);
-    // A staged shard is current when its sidecar holds this run's fingerprint.
-    let current = |dir: &Path, f: &ManifestFile| {
-        read_sidecar(&sidecar_path(dir, &f.path))
-            .filter(|s| s.fingerprint == fingerprint(f) && dir.join(&f.path).exists())
-    };
-    // A complete table is current when its manifest records this run's fingerprints (and its
-    // files are what the manifest says).
-    let table_is_current = |m: &Manifest| {
-        let recorded: Vec<ShardFingerprint> =
-            m.stats.get(SHARDS).and_then(|v| serde_json::from_value(v.clone()).ok()).unwrap_or_default();
-        recorded.len() == input.files.len() && recorded.iter().zip(&input.files).all(|(r, f)| *r == fingerprint(f))
-    };
     if let Ok(existing) = Manifest::load_verified(&cfg.out)
-        && table_is_current(&existing)
+        && fingerprints.table_is_current(&existing, &input)
     {
         let seconds = started.elapsed().as_secs_f64();
         let summary = ScoreSummary {
@@ -363,8 +374,87 @@ pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, Score
     // it whole. Reruns and other partitions resume from the staged shards.
     let staging = sibling(&cfg.out, "partial");
     std::fs::create_dir_all(&staging).map_err(io_err(&staging))?;
-    let bar = if cfg.progress {
-        indicatif::ProgressBar::new(input.files[range.clone()].iter().map(|f| f.rows).sum())
+    let scorer = Scorer { net: &net, card: &card, spec, cfg, theta, schema: &schema };
+    let counts = score_shards(&scorer, &fingerprints, &input.files[range], &staging)?;
+    // Write the manifest when every shard of the table is present and current.
+    let files = staged_files(&fingerprints, &staging, &input.files);
+    let complete = files.len() == input.files.len();
+    let manifest =
+        if complete { Some(write_manifest(cfg, &fingerprints, &input, &staging, &schema, files)?) } else { None };
+    let seconds = started.elapsed().as_secs_f64();
+    Ok((
+        manifest,
+        ScoreSummary {
+            shards_scored: counts.scored,
+            shards_skipped: counts.skipped,
+            transitions: counts.transitions,
+            seconds,
+            transitions_per_second: counts.transitions as f64 / seconds.max(1e-9),
+            complete,
+        },
+    ))
+}
+
+/// Checks the flags' domains before the model or the data are read.
+fn check_flags(cfg: &ScoreConfig) -> Result<(), ScoreError> {
+    crate::ensure!(
+        (2..=MAX_ACTIONS).contains(&cfg.actions) && cfg.batch_states != 0 && cfg.batch_states <= 1 << 20,
+        ScoreError::Config,
+        "--actions must be 2 to {MAX_ACTIONS} (now {}) and the batch size 1 to 1048576 states (now {})",
+        cfg.actions,
+        cfg.batch_states
+    );
+    crate::ensure!(
+        !(cfg.precision == Precision::Bf16x3 && cfg.device != Device::Cpu),
+        ScoreError::Config,
+        "--precision bf16x3 runs on the CPU's bf16 GEMMs; on CUDA use f32 or bf16"
+    );
+    Ok(())
+}
+
+/// Checks that the model was trained for this env spec, and loads the transitions table's
+/// manifest, checked to be a transitions table of this spec.
+fn load_input(spec: &EnvSpec, cfg: &ScoreConfig, card: &ModelCard) -> Result<Manifest, ScoreError> {
+    crate::ensure!(
+        card.env_hash == spec.content_hash(),
+        ScoreError::Config,
+        "{}: the model was trained for env spec `{}` with a different content hash than `{}` has now; retrain it",
+        cfg.model_dir.display(),
+        card.env,
+        spec.name
+    );
+    let input = Manifest::load_verified(&cfg.data)?;
+    input.check_table("transitions", &cfg.data)?;
+    input.check_spec(spec, &cfg.data)?;
+    Ok(input)
+}
+
+/// The influence table's schema, with its `source` metadata. Hashes, not paths: identical jobs
+/// in different directories write identical tables.
+fn table_schema(spec: &EnvSpec, cfg: &ScoreConfig, input: &Manifest, model_hash: &str, theta: &Theta) -> Arc<Schema> {
+    let data_hash = input.content_hash();
+    let source = format!(
+        "score:data={}:model={}:actions={}:seed={}:precision={:?}:threshold={}",
+        &data_hash[..16],
+        &model_hash[..16],
+        cfg.actions,
+        cfg.seed,
+        cfg.precision,
+        theta.value
+    );
+    influence_schema(spec, &source, model_hash, theta, &data_hash)
+}
+
+/// Scores the partition's input files into staged shards, each with its sidecar; a file whose
+/// staged shard is current is skipped.
+fn score_shards(
+    scorer: &Scorer,
+    fingerprints: &Fingerprints,
+    files: &[ManifestFile],
+    staging: &Path,
+) -> Result<ShardCounts, ScoreError> {
+    let bar = if scorer.cfg.progress {
+        indicatif::ProgressBar::new(files.iter().map(|f| f.rows).sum())
     } else {
         indicatif::ProgressBar::hidden()
     };
@@ -372,86 +462,84 @@ pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, Score
         indicatif::ProgressStyle::with_template("score {bar:30} {pos}/{len} transitions  {per_sec}  eta {eta}")
             .expect("template"),
     );
-    let (mut scored, mut skipped, mut transitions) = (0, 0, 0u64);
-    for f in &input.files[range] {
+    let mut counts = ShardCounts { scored: 0, skipped: 0, transitions: 0 };
+    for f in files {
         let shard = staging.join(&f.path);
-        let side = sidecar_path(&staging, &f.path);
-        let fp = fingerprint(f);
+        let side = sidecar_path(staging, &f.path);
+        let fp = fingerprints.of(f);
         if let Some(existing) = read_sidecar(&side)
             && existing.fingerprint == fp
             && shard.exists()
         {
-            skipped += 1;
+            counts.skipped += 1;
             bar.inc(f.rows);
             continue;
         }
-        let batches = score_file(&cfg.data.join(&f.path), &net, &card, spec, cfg, theta, &schema)?;
-        let file = write_shard(&shard, &schema, &batches)?;
+        let Scorer { net, card, spec, cfg, theta, schema } = *scorer;
+        let batches = score_file(&cfg.data.join(&f.path), net, card, spec, cfg, theta, schema)?;
+        let file = write_shard(&shard, schema, &batches)?;
         let sidecar = ShardSidecar { fingerprint: fp, file };
         let tmp = side.with_extension("json.tmp");
         std::fs::write(&tmp, serde_json::to_string_pretty(&sidecar).expect("serializes")).map_err(io_err(&tmp))?;
         std::fs::rename(&tmp, &side).map_err(io_err(&side))?;
-        scored += 1;
-        transitions += f.rows;
+        counts.scored += 1;
+        counts.transitions += f.rows;
         bar.inc(f.rows);
     }
     bar.finish_and_clear();
+    Ok(counts)
+}
 
-    // Write the manifest when every shard of the table is present and current.
-    let mut files = Vec::new();
-    for f in &input.files {
-        match current(&staging, f) {
-            Some(s) => files.push(s.file),
+/// The staged shards of the table's files, in order, up to the first that is missing or not
+/// current.
+fn staged_files(fingerprints: &Fingerprints, staging: &Path, files: &[ManifestFile]) -> Vec<ManifestFile> {
+    let mut staged = Vec::new();
+    for f in files {
+        match fingerprints.current(staging, f) {
+            Some(s) => staged.push(s.file),
             None => break,
         }
     }
-    let complete = files.len() == input.files.len();
-    let manifest = if complete {
-        let mut stats = BTreeMap::new();
-        stats.insert("model".to_string(), serde_json::json!(cfg.model_dir.display().to_string()));
-        stats.insert("model_hash".to_string(), serde_json::json!(model_hash));
-        stats.insert("actions".to_string(), serde_json::json!(cfg.actions));
-        stats.insert("precision".to_string(), serde_json::json!(cfg.precision));
-        let shards: Vec<ShardFingerprint> = input.files.iter().map(&fingerprint).collect();
-        stats.insert(
-            SHARDS.to_string(),
-            serde_json::to_value(&shards).map_err(|e| ScoreError::Internal(e.to_string()))?,
-        );
-        // The fingerprints now live in the manifest: the sidecars stay behind in staging.
-        for f in &input.files {
-            let side = sidecar_path(&staging, &f.path);
-            std::fs::remove_file(&side).map_err(io_err(&side))?;
-        }
-        let m = Manifest {
-            table: "influence".into(),
-            metadata: schema.metadata().iter().map(|(k, v)| (k.clone(), v.clone())).collect(),
-            rows: files.iter().map(|f| f.rows).sum(),
-            episodes: files.iter().map(|f| f.episodes).sum(),
-            files,
-            stats,
-            checksum: None,
-        }
-        .sealed();
-        let path = staging.join(MANIFEST);
-        let text = serde_json::to_string_pretty(&m).map_err(|e| ScoreError::Internal(e.to_string()))? + "\n";
-        std::fs::write(&path, text).map_err(io_err(&path))?;
-        move_into_place(&staging, &cfg.out, OutputKind::Table("influence"))?;
-        Some(m)
-    } else {
-        None
-    };
-    let seconds = started.elapsed().as_secs_f64();
-    Ok((
-        manifest,
-        ScoreSummary {
-            shards_scored: scored,
-            shards_skipped: skipped,
-            transitions,
-            seconds,
-            transitions_per_second: transitions as f64 / seconds.max(1e-9),
-            complete,
-        },
-    ))
+    staged
+}
+
+/// Writes the complete table's manifest, with the shards' fingerprints (so the sidecars are
+/// removed), and moves the table into place.
+fn write_manifest(
+    cfg: &ScoreConfig,
+    fingerprints: &Fingerprints,
+    input: &Manifest,
+    staging: &Path,
+    schema: &Arc<Schema>,
+    files: Vec<ManifestFile>,
+) -> Result<Manifest, ScoreError> {
+    let mut stats = BTreeMap::new();
+    stats.insert("model".to_string(), serde_json::json!(cfg.model_dir.display().to_string()));
+    stats.insert("model_hash".to_string(), serde_json::json!(fingerprints.model_hash));
+    stats.insert("actions".to_string(), serde_json::json!(cfg.actions));
+    stats.insert("precision".to_string(), serde_json::json!(cfg.precision));
+    let shards: Vec<ShardFingerprint> = input.files.iter().map(|f| fingerprints.of(f)).collect();
+    stats.insert(SHARDS.to_string(), serde_json::to_value(&shards).map_err(|e| ScoreError::Internal(e.to_string()))?);
+    // The fingerprints now live in the manifest: the sidecars stay behind in staging.
+    for f in &input.files {
+        let side = sidecar_path(staging, &f.path);
+        std::fs::remove_file(&side).map_err(io_err(&side))?;
+    }
+    let m = Manifest {
+        table: "influence".into(),
+        metadata: schema.metadata().iter().map(|(k, v)| (k.clone(), v.clone())).collect(),
+        rows: files.iter().map(|f| f.rows).sum(),
+        episodes: files.iter().map(|f| f.episodes).sum(),
+        files,
+        stats,
+        checksum: None,
+    }
+    .sealed();
+    let path = staging.join(MANIFEST);
+    let text = serde_json::to_string_pretty(&m).map_err(|e| ScoreError::Internal(e.to_string()))? + "\n";
+    std::fs::write(&path, text).map_err(io_err(&path))?;
+    move_into_place(staging, &cfg.out, OutputKind::Table("influence"))?;
+    Ok(m)
 }
 
 #[cfg(test)]

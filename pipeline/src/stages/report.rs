@@ -361,7 +361,7 @@ impl Draft {
 
     /// Downstream: policies trained on the tables and evaluated in the simulator.
     fn downstream(&mut self, dir: &Path) -> Result<(), ReportError> {
-        let (downstream, success_curves) = downstream(dir)?;
+        let Downstream { results: downstream, curves: success_curves } = downstream(dir)?;
         if downstream.is_empty() {
             return Ok(());
         }
@@ -437,11 +437,20 @@ impl Draft {
     }
 }
 
+/// The downstream figures of a job's evaluation tables.
+struct Downstream {
+    /// Per evaluation and variant, the final policies' success (`summary.json`'s `downstream`).
+    results: Vec<Value>,
+    /// Per evaluation, variant and step count, success against training steps, where the
+    /// tables hold snapshots (`downstream_curve`).
+    curves: Vec<Value>,
+}
+
 /// Per evaluation table (`evaluation_*`) and variant: success and final success of the final
 /// policies, the mean over seeds of each seed's rate with a 95% bootstrap interval over seeds;
 /// and, where the table also holds snapshots (fewer steps, same variant and seed), success against training steps
 /// per variant (the mean over seeds at each step count, the final policies included).
-fn downstream(dir: &Path) -> Result<(Vec<Value>, Vec<Value>), ReportError> {
+fn downstream(dir: &Path) -> Result<Downstream, ReportError> {
     use crate::data::columns::column;
     use arrow::array::{BooleanArray, StringArray};
     use std::collections::BTreeMap;
@@ -533,7 +542,7 @@ fn downstream(dir: &Path) -> Result<(Vec<Value>, Vec<Value>), ReportError> {
             }
         }
     }
-    Ok((out, curves))
+    Ok(Downstream { results: out, curves })
 }
 
 /// Mean critic loss over seeds per variant and logged step, from `policies/*/card.json`.

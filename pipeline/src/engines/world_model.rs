@@ -17,8 +17,8 @@
 
 use crate::data::columns::{finite_f32_list, primitive};
 use crate::data::episode_index::EpisodeIndex;
+use crate::data::table::{Manifest, TableError, read_table};
 use crate::data::table::{OutputKind, check_output};
-use crate::data::table::{TableError, read_table};
 use arrow::array::RecordBatch;
 use arrow::datatypes::{UInt32Type, UInt64Type};
 use caiac_schemas::EnvSpec;
@@ -525,6 +525,10 @@ pub struct Trained {
 }
 
 /// Trains the world model on a transitions table and writes `model_dir` atomically.
+///
+/// The steps of the module doc, in order: the rows split by episode, the input (and target)
+/// standardization from the training rows, a seeded orthogonal init, Adam on the Gaussian NLL
+/// keeping the best-validation checkpoint, then the model directory with its card.
 pub fn train(
     spec: &EnvSpec,
     data_dir: &Path,
@@ -534,35 +538,119 @@ pub fn train(
     progress: bool,
 ) -> Result<Trained, ModelError> {
     let _lock = check_output(model_dir, OutputKind::Model, &[data_dir])?;
-    if cfg.steps == 0 || cfg.batch_size == 0 || cfg.hidden.is_empty() || cfg.hidden.contains(&0) || cfg.eval_every == 0
-    {
-        return Err(ModelError::Config(
-            "--steps, --batch-size, --eval-every and every --hidden width must be positive".into(),
-        ));
-    }
-    if cfg.batch_size > MAX_BATCH {
-        return Err(ModelError::Config(format!("--batch-size {}: at most {MAX_BATCH}", cfg.batch_size)));
-    }
-    if !(cfg.lr.is_finite() && cfg.lr > 0.0) {
-        return Err(ModelError::Config(format!("--lr is {}, expected a positive number", cfg.lr)));
-    }
-    if !(0.0..1.0).contains(&cfg.val_fraction) || cfg.val_fraction == 0.0 {
-        return Err(ModelError::Config(format!(
-            "validation fraction is {}, expected a number in (0, 1)",
-            cfg.val_fraction
-        )));
-    }
+    check_settings(cfg)?;
     let started = std::time::Instant::now();
+    let (manifest, data) = read_training_data(spec, data_dir)?;
+    let (predicted, ranges) = output_layout(spec);
+    let split = split_by_episode(&data, spec.obs_dim + spec.action_dim, predicted.len(), cfg, data_dir)?;
+    let scale = Standardization::fit(&split, &predicted, cfg);
+    // `p(s'_D | s, a) = N(mu, diag v)`, orthogonal init from the seed.
+    tch::manual_seed(cfg.seed as i64);
+    let model = WorldModel::new(
+        spec.obs_dim,
+        spec.action_dim,
+        &predicted,
+        cfg.residual,
+        &cfg.hidden,
+        &scale.input_mean,
+        &scale.input_std,
+        device,
+    )
+    .with_output_scale(&scale.output_mean, &scale.output_std);
+    let best = fit(&model, &split, &ranges, cfg, device, progress)?;
+    let card = write_model(model_dir, &model, |weights| {
+        Ok(ModelCard {
+            env: spec.name.clone(),
+            env_hash: spec.content_hash(),
+            data_hash: manifest.content_hash(),
+            // The directory's name, not its path: the card is hashed into downstream tables,
+            // and identical jobs in different directories must write identical tables.
+            data: data_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+            train: cfg.clone(),
+            obs_dim: spec.obs_dim,
+            action_dim: spec.action_dim,
+            predicted,
+            entities: ranges.clone(),
+            input_mean: scale.input_mean,
+            input_std: scale.input_std,
+            output_mean: scale.output_mean,
+            output_std: scale.output_std,
+            train_rows: split.n_train,
+            val_rows: split.n_val,
+            best_step: best.step,
+            val_nll: best.val_nll,
+            val_nll_per_entity: ranges.iter().map(|r| r.0.clone()).zip(best.per_entity.iter().copied()).collect(),
+            seconds: started.elapsed().as_secs_f64(),
+            weights_sha256: crate::data::table::sha256_file(weights)?,
+        })
+    })?;
+    Ok(Trained { model, card })
+}
+
+/// Checks the training settings, with messages naming the flag.
+fn check_settings(cfg: &TrainSettings) -> Result<(), ModelError> {
+    crate::ensure!(
+        !(cfg.steps == 0
+            || cfg.batch_size == 0
+            || cfg.hidden.is_empty()
+            || cfg.hidden.contains(&0)
+            || cfg.eval_every == 0),
+        ModelError::Config,
+        "--steps, --batch-size, --eval-every and every --hidden width must be positive"
+    );
+    crate::ensure!(
+        cfg.batch_size <= MAX_BATCH,
+        ModelError::Config,
+        "--batch-size {}: at most {MAX_BATCH}",
+        cfg.batch_size
+    );
+    crate::ensure!(
+        cfg.lr.is_finite() && cfg.lr > 0.0,
+        ModelError::Config,
+        "--lr is {}, expected a positive number",
+        cfg.lr
+    );
+    crate::ensure!(
+        (0.0..1.0).contains(&cfg.val_fraction) && cfg.val_fraction != 0.0,
+        ModelError::Config,
+        "validation fraction is {}, expected a number in (0, 1)",
+        cfg.val_fraction
+    );
+    Ok(())
+}
+
+/// Reads and checks the transitions table at `data_dir` and turns it into model inputs and
+/// targets ([`training_data`]).
+fn read_training_data(spec: &EnvSpec, data_dir: &Path) -> Result<(Manifest, TrainingData), ModelError> {
     let (manifest, batches) = read_table(data_dir)?;
     manifest.check_table("transitions", data_dir)?;
     manifest.check_spec(spec, data_dir)?;
     let data = training_data(spec, &batches, data_dir)?;
-    drop(batches);
-    let (predicted, ranges) = output_layout(spec);
-    let in_dim = spec.obs_dim + spec.action_dim;
-    let out_dim = predicted.len();
+    Ok((manifest, data))
+}
 
-    // Split by episode.
+/// The rows split by episode ([`validation_episodes`]): training and held-out validation
+/// inputs `[s, a]` and targets, row-major.
+struct Split {
+    x_train: Vec<f32>,
+    y_train: Vec<f32>,
+    x_val: Vec<f32>,
+    y_val: Vec<f32>,
+    n_train: usize,
+    n_val: usize,
+    /// Widths of an input row (`obs_dim + action_dim`) and a target row (the predicted dims).
+    in_dim: usize,
+    out_dim: usize,
+}
+
+/// Splits the rows by episode; both sides must keep at least one row.
+fn split_by_episode(
+    data: &TrainingData,
+    in_dim: usize,
+    out_dim: usize,
+    cfg: &TrainSettings,
+    data_dir: &Path,
+) -> Result<Split, ModelError> {
     let held = validation_episodes(&data.episode, cfg.val_fraction, cfg.seed);
     let (mut xt, mut yt, mut xv, mut yv) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for r in 0..data.rows {
@@ -576,155 +664,209 @@ pub fn train(
         }
     }
     let (n_train, n_val) = (xt.len() / in_dim, xv.len() / in_dim);
-    if n_train == 0 || n_val == 0 {
-        return Err(ModelError::Config(format!(
-            "{}: {} training and {} validation rows after the split by episode; need both (more episodes or another --val-fraction)",
-            data_dir.display(),
-            n_train,
-            n_val
-        )));
+    crate::ensure!(
+        n_train != 0 && n_val != 0,
+        ModelError::Config,
+        "{}: {} training and {} validation rows after the split by episode; need both (more episodes or another --val-fraction)",
+        data_dir.display(),
+        n_train,
+        n_val
+    );
+    Ok(Split { x_train: xt, y_train: yt, x_val: xv, y_val: yv, n_train, n_val, in_dim, out_dim })
+}
+
+/// The standardization saved with the model: of the inputs `[s, a]`, and (with
+/// [`TrainSettings::standardize_targets`]) of what the mean head learns.
+struct Standardization {
+    input_mean: Vec<f32>,
+    input_std: Vec<f32>,
+    /// Empty (identity) without target standardization.
+    output_mean: Vec<f32>,
+    output_std: Vec<f32>,
+}
+
+impl Standardization {
+    /// Input statistics from the training rows: constant inputs (e.g. closed fingers in push)
+    /// are left unscaled. Target statistics of `y - x[predicted]` with `residual`, else `y`
+    /// ([`target_statistics`]).
+    fn fit(split: &Split, predicted: &[usize], cfg: &TrainSettings) -> Standardization {
+        let (xt, in_dim) = (&split.x_train, split.in_dim);
+        let (input_mean, input_std) = mean_std(split.n_train, in_dim, 1e-6, |r, i| xt[r * in_dim + i] as f64);
+        let (output_mean, output_std) = if cfg.standardize_targets {
+            target_statistics(xt, &split.y_train, in_dim, predicted, cfg.residual)
+        } else {
+            (vec![], vec![])
+        };
+        Standardization { input_mean, input_std, output_mean, output_std }
     }
-    // Input statistics from the training rows. Constant inputs (e.g. closed fingers in push)
-    // are left unscaled.
-    let (input_mean, input_std) = mean_std(n_train, in_dim, 1e-6, |r, i| xt[r * in_dim + i] as f64);
+}
 
-    // Target statistics of what the mean head learns (the change with `residual`).
-    let (output_mean, output_std) = if cfg.standardize_targets {
-        target_statistics(&xt, &yt, in_dim, &predicted, cfg.residual)
-    } else {
-        (vec![], vec![])
+/// The best validation so far: the NLL summed over entities, per entity, and its step.
+struct Best {
+    val_nll: f64,
+    per_entity: Vec<f64>,
+    step: usize,
+}
+
+/// The standardized training and validation rows on the device.
+struct Rows {
+    x_train: Tensor,
+    y_train: Tensor,
+    x_val: Tensor,
+    y_val: Tensor,
+    n_train: usize,
+    n_val: usize,
+}
+
+/// Adam (0.9, 0.999) on the Gaussian NLL, summed over dims and averaged over a uniformly drawn
+/// batch; the learning rate follows the cosine decay when asked. Every `eval_every` steps (and
+/// at the last) the validation NLL is computed and the best checkpoint kept; the model ends
+/// with the best checkpoint's weights.
+fn fit(
+    model: &WorldModel,
+    split: &Split,
+    ranges: &[(String, usize, usize)],
+    cfg: &TrainSettings,
+    device: Device,
+    progress: bool,
+) -> Result<Best, ModelError> {
+    let (in_dim, out_dim) = (split.in_dim, split.out_dim);
+    let rows = Rows {
+        x_train: model.standardize(&tensor2d(&split.x_train, in_dim, device)),
+        y_train: tensor2d(&split.y_train, out_dim, device),
+        x_val: model.standardize(&tensor2d(&split.x_val, in_dim, device)),
+        y_val: tensor2d(&split.y_val, out_dim, device),
+        n_train: split.n_train,
+        n_val: split.n_val,
     };
-
-    tch::manual_seed(cfg.seed as i64);
-    let model = WorldModel::new(
-        spec.obs_dim,
-        spec.action_dim,
-        &predicted,
-        cfg.residual,
-        &cfg.hidden,
-        &input_mean,
-        &input_std,
-        device,
-    )
-    .with_output_scale(&output_mean, &output_std);
-    let x_train = model.standardize(&tensor2d(&xt, in_dim, device));
-    let y_train = tensor2d(&yt, out_dim, device);
-    let x_val = model.standardize(&tensor2d(&xv, in_dim, device));
-    let y_val = tensor2d(&yv, out_dim, device);
     let mut opt = nn::Adam { beta1: 0.9, beta2: 0.999, wd: 0.0, eps: 1e-8, amsgrad: false }.build(&model.vs, cfg.lr)?;
-
     let bar = if progress { indicatif::ProgressBar::new(cfg.steps as u64) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(indicatif::ProgressStyle::with_template("train {bar:30} {pos}/{len} steps {msg}").expect("template"));
-    let val_loss = |m: &WorldModel| -> (f64, Vec<f64>) {
-        tch::no_grad(|| {
-            let mut total = vec![0f64; ranges.len()];
-            let chunk = 16384i64;
-            let mut start = 0i64;
-            while start < n_val as i64 {
-                let len = chunk.min(n_val as i64 - start);
-                let (mu, v) = m.forward_std(&x_val.narrow(0, start, len));
-                let y = y_val.narrow(0, start, len);
-                for (j, (_, a, b)) in ranges.iter().enumerate() {
-                    let w = (*b - *a) as i64;
-                    let nll = gaussian_nll_rows(
-                        &mu.narrow(1, *a as i64, w),
-                        &v.narrow(1, *a as i64, w),
-                        &y.narrow(1, *a as i64, w),
-                    );
-                    total[j] += nll.sum(Kind::Double).double_value(&[]);
-                }
-                start += len;
-            }
-            let per: Vec<f64> = total.iter().map(|t| t / n_val as f64).collect();
-            (per.iter().sum(), per)
-        })
-    };
-    let mut best = (f64::INFINITY, Vec::new(), 0usize);
-    let snapshot = |m: &WorldModel| -> Vec<(String, Tensor)> {
-        let mut vars: Vec<(String, Tensor)> =
-            m.vs.variables().into_iter().map(|(k, t)| (k, t.detach().copy())).collect();
-        vars.sort_by(|a, b| a.0.cmp(&b.0));
-        vars
-    };
+    let mut best = Best { val_nll: f64::INFINITY, per_entity: Vec::new(), step: 0 };
     let mut best_weights: Option<Vec<(String, Tensor)>> = None;
     let mut train_nll = 0.0;
     for step in 1..=cfg.steps {
         if cfg.cosine_lr {
-            let progress = (step - 1) as f64 / cfg.steps as f64;
-            opt.set_lr(cfg.lr * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos()));
+            opt.set_lr(cosine_lr(cfg, step));
         }
-        let idx = Tensor::randint(n_train as i64, [cfg.batch_size as i64], (Kind::Int64, device));
-        let (mu, v) = model.forward_std(&x_train.index_select(0, &idx));
-        let loss = gaussian_nll_rows(&mu, &v, &y_train.index_select(0, &idx)).mean(Kind::Float);
-        let loss_value = loss.double_value(&[]);
+        let loss_value = train_step(model, &mut opt, &rows, cfg, device);
         if !loss_value.is_finite() {
             return Err(diverged(step, loss_value, cfg));
         }
-        match cfg.grad_clip {
-            Some(c) => opt.backward_step_clip_norm(&loss, c),
-            None => opt.backward_step(&loss),
-        }
+        // The running train NLL shown on the progress bar.
         train_nll = 0.98 * train_nll + 0.02 * loss_value;
         if step % cfg.eval_every == 0 || step == cfg.steps {
-            let (val, per) = val_loss(&model);
+            let (val, per) = validation_nll(model, &rows, ranges);
             if !val.is_finite() {
                 return Err(diverged(step, val, cfg));
             }
-            if val < best.0 {
-                best = (val, per, step);
-                best_weights = Some(snapshot(&model));
+            if val < best.val_nll {
+                best = Best { val_nll: val, per_entity: per, step };
+                best_weights = Some(snapshot(model));
             }
-            bar.set_message(format!("train NLL {train_nll:.3}  val NLL {val:.3}  best {:.3} @ {}", best.0, best.2));
+            bar.set_message(format!(
+                "train NLL {train_nll:.3}  val NLL {val:.3}  best {:.3} @ {}",
+                best.val_nll, best.step
+            ));
         }
         bar.inc(1);
     }
     bar.finish_and_clear();
     // Keep the best-validation checkpoint.
     if let Some(saved) = &best_weights {
-        let vars = model.vs.variables();
-        tch::no_grad(|| {
-            for (name, t) in saved {
-                vars[name].shallow_clone().copy_(t);
-            }
-        });
+        restore(model, saved);
     }
+    Ok(best)
+}
 
-    // Write the model directory atomically.
+/// The cosine decay to 0: `lr * 1/2 (1 + cos(pi (step - 1) / steps))`.
+fn cosine_lr(cfg: &TrainSettings, step: usize) -> f64 {
+    let progress = (step - 1) as f64 / cfg.steps as f64;
+    cfg.lr * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos())
+}
+
+/// One gradient step on a batch of `batch_size` training rows drawn uniformly (with
+/// replacement): loss `mean_batch gaussian_nll_rows(mu, v, y)`, gradients clipped to
+/// `grad_clip` in norm when set. Returns the loss before the step.
+fn train_step(model: &WorldModel, opt: &mut nn::Optimizer, rows: &Rows, cfg: &TrainSettings, device: Device) -> f64 {
+    let idx = Tensor::randint(rows.n_train as i64, [cfg.batch_size as i64], (Kind::Int64, device));
+    let (mu, v) = model.forward_std(&rows.x_train.index_select(0, &idx));
+    let loss = gaussian_nll_rows(&mu, &v, &rows.y_train.index_select(0, &idx)).mean(Kind::Float);
+    let loss_value = loss.double_value(&[]);
+    if !loss_value.is_finite() {
+        return loss_value;
+    }
+    match cfg.grad_clip {
+        Some(c) => opt.backward_step_clip_norm(&loss, c),
+        None => opt.backward_step(&loss),
+    }
+    loss_value
+}
+
+/// The validation NLL per entity (its dims' Gaussian NLL summed, averaged over the validation
+/// rows) and their sum, in chunks of rows without gradients.
+fn validation_nll(model: &WorldModel, rows: &Rows, ranges: &[(String, usize, usize)]) -> (f64, Vec<f64>) {
+    let n_val = rows.n_val;
+    tch::no_grad(|| {
+        let mut total = vec![0f64; ranges.len()];
+        let chunk = 16384i64;
+        let mut start = 0i64;
+        while start < n_val as i64 {
+            let len = chunk.min(n_val as i64 - start);
+            let (mu, v) = model.forward_std(&rows.x_val.narrow(0, start, len));
+            let y = rows.y_val.narrow(0, start, len);
+            for (j, (_, a, b)) in ranges.iter().enumerate() {
+                let w = (*b - *a) as i64;
+                let nll = gaussian_nll_rows(
+                    &mu.narrow(1, *a as i64, w),
+                    &v.narrow(1, *a as i64, w),
+                    &y.narrow(1, *a as i64, w),
+                );
+                total[j] += nll.sum(Kind::Double).double_value(&[]);
+            }
+            start += len;
+        }
+        let per: Vec<f64> = total.iter().map(|t| t / n_val as f64).collect();
+        (per.iter().sum(), per)
+    })
+}
+
+/// A copy of the model's weights, sorted by name.
+fn snapshot(model: &WorldModel) -> Vec<(String, Tensor)> {
+    let mut vars: Vec<(String, Tensor)> =
+        model.vs.variables().into_iter().map(|(k, t)| (k, t.detach().copy())).collect();
+    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    vars
+}
+
+/// Copies a [`snapshot`] back into the model's weights.
+fn restore(model: &WorldModel, saved: &[(String, Tensor)]) {
+    let vars = model.vs.variables();
+    tch::no_grad(|| {
+        for (name, t) in saved {
+            vars[name].shallow_clone().copy_(t);
+        }
+    });
+}
+
+/// Writes the model directory atomically: the weights, then the card `card` builds from the
+/// saved weights file (it records their hash).
+fn write_model(
+    model_dir: &Path,
+    model: &WorldModel,
+    card: impl FnOnce(&Path) -> Result<ModelCard, ModelError>,
+) -> Result<ModelCard, ModelError> {
     let staging = crate::data::output::Staging::dir(model_dir)?;
     let tmp = staging.as_path().to_path_buf();
-    let io = |path: &Path, e: std::io::Error| ModelError::Io { path: path.to_path_buf(), message: e.to_string() };
     let weights = tmp.join(WEIGHTS);
     model.vs.save(&weights)?;
-    let card = ModelCard {
-        env: spec.name.clone(),
-        env_hash: spec.content_hash(),
-        data_hash: manifest.content_hash(),
-        // The directory's name, not its path: the card is hashed into downstream tables, and
-        // identical jobs in different directories must write identical tables.
-        data: data_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
-        train: cfg.clone(),
-        obs_dim: spec.obs_dim,
-        action_dim: spec.action_dim,
-        predicted,
-        entities: ranges.clone(),
-        input_mean,
-        input_std,
-        output_mean,
-        output_std,
-        train_rows: n_train,
-        val_rows: n_val,
-        best_step: best.2,
-        val_nll: best.0,
-        val_nll_per_entity: ranges.iter().map(|r| r.0.clone()).zip(best.1.iter().copied()).collect(),
-        seconds: started.elapsed().as_secs_f64(),
-        weights_sha256: crate::data::table::sha256_file(&weights)?,
-    };
+    let card = card(&weights)?;
     let card_path = tmp.join(CARD);
     std::fs::write(&card_path, serde_json::to_string_pretty(&card).expect("card serializes") + "\n")
-        .map_err(|e| io(&card_path, e))?;
+        .map_err(|e| ModelError::Io { path: card_path.clone(), message: e.to_string() })?;
     crate::data::output::move_into_place(&tmp, model_dir, OutputKind::Model)?;
     staging.keep();
-    Ok(Trained { model, card })
+    Ok(card)
 }
 
 /// The largest `--batch-size`: far above any useful batch, below what exhausts memory.

@@ -795,128 +795,50 @@ fn load<'a>(
 
 /// Runs `caiac train-policy`.
 pub fn run(spec: &EnvSpec, cfg: &TrainPolicyConfig) -> Result<TrainPolicySummary, PolicyError> {
-    let augmented = cfg.variant != Variant::None;
     let inputs = tables_read(cfg.variant).into_iter().map(|t| cfg.dir.join(t)).collect::<Vec<PathBuf>>();
     let _lock = check_output(&cfg.out, OutputKind::Policy, &inputs.iter().map(PathBuf::as_path).collect::<Vec<_>>())?;
-    let (cf_default, bc_default) = task_defaults(spec);
-    let cf_ratio = cfg.cf_ratio.unwrap_or(cf_default);
-    let bc_alpha = match cfg.bc_alpha {
-        Some(0.0) => None,
-        Some(a) => Some(a),
-        None => bc_default,
-    };
-    if cfg.steps == 0 || cfg.batch_size == 0 || cfg.log_every == 0 {
-        return Err(PolicyError::Config("--steps, --batch-size and --log-every must be positive".into()));
-    }
-    if !(0.0..=1.0).contains(&cf_ratio) || !(0.0..=1.0).contains(&cfg.her_ratio) {
-        return Err(PolicyError::Config(format!(
-            "--cf-ratio {cf_ratio} and --her-ratio {} must lie in [0, 1]",
-            cfg.her_ratio
-        )));
-    }
-    let random_goals = cfg.random_goals;
-    if !(0.0..=1.0).contains(&random_goals) || cfg.her_ratio + random_goals > 1.0 {
-        return Err(PolicyError::Config(format!(
-            "--random-goals {random_goals} must lie in [0, 1] and leave --her-ratio {} + it at most 1",
-            cfg.her_ratio
-        )));
-    }
-    if bc_alpha.is_some_and(|a| !(a.is_finite() && a > 0.0)) {
-        return Err(PolicyError::Config("--bc-alpha must be a positive number (0 = plain TD3)".into()));
-    }
-    if spec.goal.is_none() || spec.reward.is_none() {
-        return Err(PolicyError::Config(format!(
-            "env spec `{}` has no goal or reward: train-policy learns goal-conditioned policies",
-            spec.name
-        )));
-    }
+    let shares = Shares::resolve(spec, cfg)?;
     let started = std::time::Instant::now();
-    let Loaded { sampler, data, obs_norm, goal_norm } = load(spec, cfg, cf_ratio, random_goals)?;
-    let (real_rows, cf_rows) = (sampler.real.rows, sampler.cf.as_ref().map_or(0, |c| c.rows));
-    let settings = Td3Settings { bc_alpha, ..Default::default() };
+    let Loaded { sampler, data, obs_norm, goal_norm } = load(spec, cfg, shares.cf_ratio, shares.random_goals)?;
+    let settings = Td3Settings { bc_alpha: shares.bc_alpha, ..Default::default() };
     tch::manual_seed(cfg.seed as i64);
     let mut agent = Td3::new(settings.clone(), obs_norm.clone(), goal_norm.clone(), spec.action_dim, cfg.device)?;
     let mut rng = Rng::seed_from_u64(cfg.seed ^ 0x7d3_b0c5);
-
-    let bar =
-        if cfg.progress { indicatif::ProgressBar::new(cfg.steps as u64) } else { indicatif::ProgressBar::hidden() };
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("train-policy {bar:30} {pos}/{len} steps {per_sec} {msg}")
-            .expect("template"),
-    );
+    let card = CardTemplate {
+        card: PolicyCard {
+            env: spec.name.clone(),
+            env_hash: spec.content_hash(),
+            variant: cfg.variant,
+            seed: cfg.seed,
+            steps: 0,
+            batch_size: cfg.batch_size,
+            cf_ratio: if cfg.variant != Variant::None { shares.cf_ratio } else { 0.0 },
+            her_ratio: cfg.her_ratio,
+            cf_goals: cfg.cf_goals,
+            random_goals: Some(shares.random_goals),
+            random_goals_from: cfg.random_goals_from,
+            td3: settings,
+            obs_norm,
+            goal_norm,
+            data,
+            real_rows: sampler.real.rows,
+            counterfactual_rows: sampler.cf.as_ref().map_or(0, |c| c.rows),
+            curve: Vec::new(),
+            seconds: 0.0,
+            steps_per_second: 0.0,
+            weights_sha256: String::new(),
+        },
+        started,
+    };
     // The policy directory is written beside its final place (snapshots as training goes),
     // then moved there whole.
     let staging = Staging::dir(&cfg.out)?;
     let tmp = staging.as_path().to_path_buf();
-    let io = |path: &Path, e: std::io::Error| PolicyError::Io { path: path.to_path_buf(), message: e.to_string() };
-    let card_at = |steps: usize, curve: &[CurvePoint], loop_seconds: f64| PolicyCard {
-        env: spec.name.clone(),
-        env_hash: spec.content_hash(),
-        variant: cfg.variant,
-        seed: cfg.seed,
-        steps,
-        batch_size: cfg.batch_size,
-        cf_ratio: if augmented { cf_ratio } else { 0.0 },
-        her_ratio: cfg.her_ratio,
-        cf_goals: cfg.cf_goals,
-        random_goals: Some(random_goals),
-        random_goals_from: cfg.random_goals_from,
-        td3: settings.clone(),
-        obs_norm: obs_norm.clone(),
-        goal_norm: goal_norm.clone(),
-        data: data.clone(),
-        real_rows,
-        counterfactual_rows: cf_rows,
-        curve: curve.to_vec(),
-        seconds: started.elapsed().as_secs_f64(),
-        steps_per_second: steps as f64 / loop_seconds.max(1e-9),
-        weights_sha256: String::new(),
-    };
-    let (od, ad, gd) = (spec.obs_dim as i64, spec.action_dim as i64, spec.goal_dim() as i64);
-    let tensor = |v: &[f32], cols: i64| Tensor::from_slice(v).view([-1, cols]).to_device(cfg.device);
-    let mut curve = Vec::new();
-    let (mut critic_sum, mut actor_sum, mut since) = (0.0, 0.0, 0usize);
-    let loop_started = std::time::Instant::now();
-    for step in 1..=cfg.steps {
-        let rows = sampler.sample(cfg.batch_size, &mut rng);
-        let batch = Batch {
-            obs: tensor(&rows.obs, od),
-            goal: tensor(&rows.goal, gd),
-            action: tensor(&rows.action, ad),
-            next_obs: tensor(&rows.next_obs, od),
-            reward: tensor(&rows.reward, 1),
-        };
-        let losses = agent.update(&batch);
-        if !(losses.critic.is_finite() && losses.actor.is_finite()) {
-            return Err(PolicyError::Config(format!(
-                "training diverged at step {step} (critic loss {}, actor loss {}); nothing was written. Lower --bc-alpha or the learning rates",
-                losses.critic, losses.actor
-            )));
-        }
-        critic_sum += losses.critic;
-        actor_sum += losses.actor;
-        since += 1;
-        if step % cfg.log_every == 0 || step == cfg.steps {
-            let point =
-                CurvePoint { step, critic_loss: critic_sum / since as f64, actor_loss: actor_sum / since as f64 };
-            bar.set_message(format!("critic {:.4}  actor {:.3}", point.critic_loss, point.actor_loss));
-            curve.push(point);
-            (critic_sum, actor_sum, since) = (0.0, 0.0, 0);
-        }
-        if cfg.snapshot_every > 0 && step % cfg.snapshot_every == 0 && step < cfg.steps {
-            let dir = tmp.join(snapshot_path(step));
-            std::fs::create_dir_all(&dir).map_err(|e| io(&dir, e))?;
-            write_policy(&dir, &agent, card_at(step, &curve, loop_started.elapsed().as_secs_f64()))?;
-        }
-        bar.inc(1);
-    }
-    bar.finish_and_clear();
-    let loop_seconds = loop_started.elapsed().as_secs_f64();
-
-    let card = card_at(cfg.steps, &curve, loop_seconds);
+    let (curve, loop_seconds) = train_loop(spec, cfg, &sampler, &mut agent, &mut rng, &tmp, &card)?;
+    let card = card.at(cfg.steps, &curve, loop_seconds);
     write_policy(&tmp, &agent, card.clone())?;
     if let Some(parent) = cfg.out.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent).map_err(|e| io(parent, e))?;
+        std::fs::create_dir_all(parent).map_err(io_err(parent))?;
     }
     move_into_place(&tmp, &cfg.out, OutputKind::Policy)?;
     staging.keep();
@@ -930,6 +852,151 @@ pub fn run(spec: &EnvSpec, cfg: &TrainPolicyConfig) -> Result<TrainPolicySummary
         final_critic_loss: last.critic_loss,
         final_actor_loss: last.actor_loss,
     })
+}
+
+/// The batch shares and the BC weight a run trains with: the flags over the task's defaults
+/// ([`task_defaults`]).
+struct Shares {
+    cf_ratio: f64,
+    random_goals: f64,
+    /// `None`: plain TD3 (`--bc-alpha 0`, or the task's default).
+    bc_alpha: Option<f64>,
+}
+
+impl Shares {
+    /// Resolves the shares and checks them and the loop's flags, with messages naming the flag;
+    /// the env spec must define a goal and a reward.
+    fn resolve(spec: &EnvSpec, cfg: &TrainPolicyConfig) -> Result<Shares, PolicyError> {
+        let (cf_default, bc_default) = task_defaults(spec);
+        let cf_ratio = cfg.cf_ratio.unwrap_or(cf_default);
+        let bc_alpha = match cfg.bc_alpha {
+            Some(0.0) => None,
+            Some(a) => Some(a),
+            None => bc_default,
+        };
+        crate::ensure!(
+            cfg.steps != 0 && cfg.batch_size != 0 && cfg.log_every != 0,
+            PolicyError::Config,
+            "--steps, --batch-size and --log-every must be positive"
+        );
+        crate::ensure!(
+            (0.0..=1.0).contains(&cf_ratio) && (0.0..=1.0).contains(&cfg.her_ratio),
+            PolicyError::Config,
+            "--cf-ratio {cf_ratio} and --her-ratio {} must lie in [0, 1]",
+            cfg.her_ratio
+        );
+        let random_goals = cfg.random_goals;
+        crate::ensure!(
+            (0.0..=1.0).contains(&random_goals) && cfg.her_ratio + random_goals <= 1.0,
+            PolicyError::Config,
+            "--random-goals {random_goals} must lie in [0, 1] and leave --her-ratio {} + it at most 1",
+            cfg.her_ratio
+        );
+        crate::ensure!(
+            bc_alpha.is_none_or(|a| a.is_finite() && a > 0.0),
+            PolicyError::Config,
+            "--bc-alpha must be a positive number (0 = plain TD3)"
+        );
+        crate::ensure!(
+            spec.goal.is_some() && spec.reward.is_some(),
+            PolicyError::Config,
+            "env spec `{}` has no goal or reward: train-policy learns goal-conditioned policies",
+            spec.name
+        );
+        Ok(Shares { cf_ratio, random_goals, bc_alpha })
+    }
+}
+
+/// The policy card of a run, complete but for what training adds: the steps, the curve and
+/// the timings ([`CardTemplate::at`]; the weights' hash comes from [`write_policy`]).
+struct CardTemplate {
+    card: PolicyCard,
+    /// When the run started loading its tables (the card's `seconds` count from here).
+    started: std::time::Instant,
+}
+
+impl CardTemplate {
+    /// The card after `steps` steps with `curve`, the training loop having run `loop_seconds`.
+    fn at(&self, steps: usize, curve: &[CurvePoint], loop_seconds: f64) -> PolicyCard {
+        PolicyCard {
+            steps,
+            curve: curve.to_vec(),
+            seconds: self.started.elapsed().as_secs_f64(),
+            steps_per_second: steps as f64 / loop_seconds.max(1e-9),
+            ..self.card.clone()
+        }
+    }
+}
+
+/// The error of a failed filesystem call on `path`.
+fn io_err(path: &Path) -> impl Fn(std::io::Error) -> PolicyError + '_ {
+    move |e| PolicyError::Io { path: path.to_path_buf(), message: e.to_string() }
+}
+
+/// The TD3 loop: per step a batch drawn from `sampler`, one update of `agent`, the losses
+/// averaged into the curve every `log_every` steps (and at the last), and every
+/// `snapshot_every` steps (before the last) a snapshot policy under `tmp`. Returns the curve
+/// and the loop's seconds; a non-finite loss stops the run before anything is written.
+fn train_loop(
+    spec: &EnvSpec,
+    cfg: &TrainPolicyConfig,
+    sampler: &Sampler,
+    agent: &mut Td3,
+    rng: &mut Rng,
+    tmp: &Path,
+    card: &CardTemplate,
+) -> Result<(Vec<CurvePoint>, f64), PolicyError> {
+    let bar =
+        if cfg.progress { indicatif::ProgressBar::new(cfg.steps as u64) } else { indicatif::ProgressBar::hidden() };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("train-policy {bar:30} {pos}/{len} steps {per_sec} {msg}")
+            .expect("template"),
+    );
+    let mut curve = Vec::new();
+    let (mut critic_sum, mut actor_sum, mut since) = (0.0, 0.0, 0usize);
+    let loop_started = std::time::Instant::now();
+    for step in 1..=cfg.steps {
+        let batch = tensors(spec, &sampler.sample(cfg.batch_size, rng), cfg.device);
+        let losses = agent.update(&batch);
+        crate::ensure!(
+            losses.critic.is_finite() && losses.actor.is_finite(),
+            PolicyError::Config,
+            "training diverged at step {step} (critic loss {}, actor loss {}); nothing was written. Lower --bc-alpha or the learning rates",
+            losses.critic,
+            losses.actor
+        );
+        critic_sum += losses.critic;
+        actor_sum += losses.actor;
+        since += 1;
+        if step % cfg.log_every == 0 || step == cfg.steps {
+            let point =
+                CurvePoint { step, critic_loss: critic_sum / since as f64, actor_loss: actor_sum / since as f64 };
+            bar.set_message(format!("critic {:.4}  actor {:.3}", point.critic_loss, point.actor_loss));
+            curve.push(point);
+            (critic_sum, actor_sum, since) = (0.0, 0.0, 0);
+        }
+        if cfg.snapshot_every > 0 && step % cfg.snapshot_every == 0 && step < cfg.steps {
+            let dir = tmp.join(snapshot_path(step));
+            std::fs::create_dir_all(&dir).map_err(io_err(&dir))?;
+            write_policy(&dir, agent, card.at(step, &curve, loop_started.elapsed().as_secs_f64()))?;
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    Ok((curve, loop_started.elapsed().as_secs_f64()))
+}
+
+/// A batch of sampled rows as tensors on `device`, one row per sample.
+fn tensors(spec: &EnvSpec, rows: &Rows, device: Device) -> Batch {
+    let (od, ad, gd) = (spec.obs_dim as i64, spec.action_dim as i64, spec.goal_dim() as i64);
+    let tensor = |v: &[f32], cols: i64| Tensor::from_slice(v).view([-1, cols]).to_device(device);
+    Batch {
+        obs: tensor(&rows.obs, od),
+        goal: tensor(&rows.goal, gd),
+        action: tensor(&rows.action, ad),
+        next_obs: tensor(&rows.next_obs, od),
+        reward: tensor(&rows.reward, 1),
+    }
 }
 
 /// How long drawing batches takes (`caiac bench policy --dir`).

@@ -324,37 +324,49 @@ fn requests_batch(reqs: &[DonorRequest]) -> RecordBatch {
     .expect("request columns match the schema")
 }
 
-/// Builds the counterfactual table at `out` from the swap plan table at `plan_dir` (sorted by
-/// episode, t, copy, entity). `spill` is a scratch directory, removed afterwards.
+/// The counterfactual table a materialization builds, on either path ([`materialize`],
+/// [`super::materialize_sql::materialize_sql`]): the windows of the swap plan table at
+/// `plan_dir` (sorted by episode, t, copy, entity) over the transitions table at `data`,
+/// written as the table at `out`.
+pub struct MaterializeJob<'a> {
+    pub spec: &'a EnvSpec,
+    /// The transitions table directory.
+    pub data: &'a Path,
+    /// The swap plan table directory.
+    pub plan_dir: &'a Path,
+    /// The window length kappa.
+    pub window: u32,
+    /// The counterfactual table directory.
+    pub out: &'a Path,
+    /// The counterfactual table's schema ([`counterfactual_schema`]).
+    pub schema: SchemaRef,
+    pub options: TableOptions,
+}
+
+/// Builds the counterfactual table of `job` (`manifest`: the transitions table's). `spill` is a
+/// scratch directory, removed afterwards.
 ///
 /// The three phases of the module doc, in order: [`index_windows`], [`gather_donors`],
 /// [`splice_counterfactuals`]. Memory is bounded by the file sizes, not the dataset; at most
 /// [`BUCKET_LIMIT`] donor requests are buffered before they are spilled.
-#[allow(clippy::too_many_arguments)]
 pub fn materialize(
-    spec: &EnvSpec,
-    data: &Path,
+    job: &MaterializeJob,
     manifest: &Manifest,
-    plan_dir: &Path,
-    window: u32,
-    out: &Path,
     spill: &Path,
-    schema: SchemaRef,
-    options: TableOptions,
     replay: Option<&ReplayOptions>,
     progress: bool,
 ) -> Result<MaterializeStats, AugmentError> {
-    let has_sim = schema.field_with_name(tcols::QPOS).is_ok();
+    let has_sim = job.schema.field_with_name(tcols::QPOS).is_ok();
 
     let run = Run {
-        spec,
-        data,
+        spec: job.spec,
+        data: job.data,
         manifest,
-        plan_dir,
-        plan_manifest: Manifest::load(plan_dir)?,
-        k: window as usize,
-        columns: state_columns(spec, has_sim)?,
-        objects: spec.objects().map(|e| e.name.clone()).collect(),
+        plan_dir: job.plan_dir,
+        plan_manifest: Manifest::load(job.plan_dir)?,
+        k: job.window as usize,
+        columns: state_columns(job.spec, has_sim)?,
+        objects: job.spec.objects().map(|e| e.name.clone()).collect(),
         spill,
         replay,
         progress,
@@ -373,7 +385,7 @@ pub fn materialize(
     }
     let index = index_windows(&run, &mut stats)?;
     let spill_files = gather_donors(&run, &index, &mut stats)?;
-    splice_counterfactuals(&run, &index, &spill_files, out, schema, options, &mut stats)?;
+    splice_counterfactuals(&run, &index, &spill_files, job.out, job.schema.clone(), job.options, &mut stats)?;
     std::fs::remove_dir_all(spill).map_err(crate::data::table::io_err(spill))?;
     Ok(stats)
 }
@@ -499,115 +511,22 @@ type SpillFiles = Vec<Vec<(PathBuf, Vec<usize>)>>;
 /// only); the swapped entities' slices of every requested step are gathered and spilled,
 /// split by the base file whose counterfactuals need them.
 fn gather_donors(run: &Run, index: &WindowIndex, stats: &mut MaterializeStats) -> Result<SpillFiles, AugmentError> {
-    let (k, columns, data, manifest, spill) = (run.k, &run.columns, run.data, run.manifest, run.spill);
-    let (window_start, n_files) = (&index.window_start, manifest.files.len());
-    let first_path = data.join(&manifest.files[0].path);
-    let gather_cols: Vec<&str> =
-        [tcols::EPISODE, tcols::T].into_iter().chain(columns.iter().map(|(c, _)| *c)).collect();
-    // The spill rows: output row, entity, then per state column only the swapped entity's
-    // slice (padded to the widest object slice of that column), not the whole row.
-    let file_schema = crate::data::table::file_schema(&first_path)?;
-    let widths: Vec<usize> =
-        columns.iter().map(|(_, slices)| slices.iter().map(Slice::len).max().unwrap_or(0)).collect();
-    let spill_schema = {
-        let mut fields =
-            vec![Field::new("out_row", DataType::UInt64, false), Field::new("entity", DataType::UInt16, false)];
-        for ((name, _), w) in columns.iter().zip(&widths) {
-            let inner = match file_schema.field_with_name(name).map(|f| f.data_type().clone()) {
-                Ok(DataType::FixedSizeList(item, _)) => item.data_type().clone(),
-                _ => {
-                    return Err(AugmentError::Config(format!(
-                        "{}: column `{name}` is missing or not a vector",
-                        first_path.display()
-                    )));
-                }
-            };
-            fields.push(caiac_schemas::transitions::vector_field(name, inner, *w));
-        }
-        Arc::new(Schema::new(fields))
-    };
-    let base_of_window = |w: u64| index.base_of_window(w);
-    let pb = run.bar(n_files as u64, "augment: gather donors");
-    // One spill file per donor file, one IPC batch per (request chunk, base file) section:
-    // `(base file, batch index)` per section. (A file per section made base files x donor
-    // files x chunks files, and creating them dominated the spill time.)
-    type Sections = Option<(PathBuf, Vec<(usize, usize)>)>;
+    let layout = SpillLayout::of(run)?;
+    let pb = run.bar(run.manifest.files.len() as u64, "augment: gather donors");
     let gathered: Vec<(Sections, MaterializeStats)> = {
         use rayon::prelude::*;
         index
             .request_files
             .par_iter()
             .enumerate()
-            .map(|(d, requests)| -> Result<_, AugmentError> {
+            .map(|(d, requests)| {
                 pb.inc(1);
-                let mut timing = MaterializeStats::default();
-                if requests.is_empty() {
-                    return Ok((None, timing));
-                }
-                let mut sections = Vec::new();
-                let spill_path = spill.join(format!("donors-d{d:05}.arrow"));
-                let mut spill_writer = SpillWriter::create(&spill_path, &spill_schema)?;
-                let path = data.join(&manifest.files[d].path);
-                let clock = std::time::Instant::now();
-                let batch = read_file(&path, Some(&gather_cols))?;
-                check_finite(&batch, &path)?;
-                timing.read_seconds += clock.elapsed().as_secs_f64();
-                let index = RowIndex::new(&batch, &path)?;
-                for request_file in requests {
-                    let clock = std::time::Instant::now();
-                    let reqs = read_spill(request_file)?;
-                    timing.spill_seconds += clock.elapsed().as_secs_f64();
-                    let clock = std::time::Instant::now();
-                    let (wins, ents, deps, dts) = (
-                        reqs.column(0).as_primitive::<UInt64Type>().values(),
-                        reqs.column(1).as_primitive::<UInt16Type>().values(),
-                        reqs.column(2).as_primitive::<UInt64Type>().values(),
-                        reqs.column(3).as_primitive::<UInt32Type>().values(),
-                    );
-                    // One row per (swap, step), in output-row order.
-                    let n = reqs.num_rows() * k;
-                    let (mut out_rows, mut rows, mut row_ents) =
-                        (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
-                    for i in 0..reqs.num_rows() {
-                        for step in 0..k {
-                            out_rows.push(wins[i] * k as u64 + step as u64);
-                            rows.push(index.row(deps[i], dts[i] + step as u32)?);
-                            row_ents.push(ents[i]);
-                        }
-                    }
-                    // Arrow arrays share their buffers: the columns below and the slices read
-                    // from them are the same memory.
-                    let (out_rows, row_ents) = (UInt64Array::from(out_rows), UInt16Array::from(row_ents));
-                    let mut cols: Vec<ArrayRef> = vec![Arc::new(out_rows.clone()), Arc::new(row_ents.clone())];
-                    for (((name, slices), w), field) in
-                        columns.iter().zip(&widths).zip(spill_schema.fields().iter().skip(2))
-                    {
-                        let list = batch.column_by_name(name).expect("projected state column").as_fixed_size_list();
-                        cols.push(gather_slices(list, &rows, row_ents.values(), slices, *w, field));
-                    }
-                    let out_rows = out_rows.values();
-                    let gathered = RecordBatch::try_new(spill_schema.clone(), cols).map_err(arrow_err(&path))?;
-                    timing.take_seconds += clock.elapsed().as_secs_f64();
-                    let clock = std::time::Instant::now();
-                    let mut start = 0;
-                    while start < n {
-                        let b = base_of_window(out_rows[start] / k as u64);
-                        let end_row = window_start[b + 1] * k as u64;
-                        let end = start + out_rows[start..].partition_point(|&r| r < end_row);
-                        sections.push((b, spill_writer.write(&gathered.slice(start, end - start))?));
-                        start = end;
-                    }
-                    timing.spill_seconds += clock.elapsed().as_secs_f64();
-                }
-                let clock = std::time::Instant::now();
-                spill_writer.finish()?;
-                timing.spill_seconds += clock.elapsed().as_secs_f64();
-                Ok((Some((spill_path, sections)), timing))
+                gather_donor_file(run, index, &layout, d, requests)
             })
             .collect::<Result<_, _>>()?
     };
     pb.finish_and_clear();
-    let mut spill_files: SpillFiles = vec![Vec::new(); n_files];
+    let mut spill_files: SpillFiles = vec![Vec::new(); run.manifest.files.len()];
     for (sections, timing) in gathered {
         stats.add_seconds(&timing);
         if let Some((path, sections)) = sections {
@@ -620,6 +539,132 @@ fn gather_donors(run: &Run, index: &WindowIndex, stats: &mut MaterializeStats) -
         }
     }
     Ok(spill_files)
+}
+
+/// One donor file's spill file and its sections: one IPC batch per (request chunk, base file)
+/// section, `(base file, batch index)` per section (one file per donor file, not per section,
+/// keeps the number of files small). `None` for a donor file nobody asked for.
+type Sections = Option<(PathBuf, Vec<(usize, usize)>)>;
+
+/// The rows of the donor spill files: output row, entity, then per state column only the
+/// swapped entity's slice (padded to the widest object slice of that column), not the whole
+/// row.
+struct SpillLayout {
+    schema: SchemaRef,
+    /// Per state column, the widest object slice.
+    widths: Vec<usize>,
+    /// The columns a donor file is read with: episode, t and the state columns.
+    read_columns: Vec<&'static str>,
+}
+
+impl SpillLayout {
+    /// The layout for `run`'s state columns, with the item types of the first input file.
+    fn of(run: &Run) -> Result<SpillLayout, AugmentError> {
+        let columns = &run.columns;
+        let first_path = run.data.join(&run.manifest.files[0].path);
+        let read_columns = [tcols::EPISODE, tcols::T].into_iter().chain(columns.iter().map(|(c, _)| *c)).collect();
+        let file_schema = crate::data::table::file_schema(&first_path)?;
+        let widths: Vec<usize> =
+            columns.iter().map(|(_, slices)| slices.iter().map(Slice::len).max().unwrap_or(0)).collect();
+        let mut fields =
+            vec![Field::new("out_row", DataType::UInt64, false), Field::new("entity", DataType::UInt16, false)];
+        for ((name, _), w) in columns.iter().zip(&widths) {
+            let inner = match file_schema.field_with_name(name).map(|f| f.data_type().clone()) {
+                Ok(DataType::FixedSizeList(item, _)) => item.data_type().clone(),
+                _ => crate::bail!(
+                    AugmentError::Config,
+                    "{}: column `{name}` is missing or not a vector",
+                    first_path.display()
+                ),
+            };
+            fields.push(caiac_schemas::transitions::vector_field(name, inner, *w));
+        }
+        Ok(SpillLayout { schema: Arc::new(Schema::new(fields)), widths, read_columns })
+    }
+}
+
+/// Donor file `d`: read once, then per request file of it the requested slices gathered and
+/// spilled in sections by base file. Returns the sections and the worker's phase times.
+fn gather_donor_file(
+    run: &Run,
+    index: &WindowIndex,
+    layout: &SpillLayout,
+    d: usize,
+    requests: &[PathBuf],
+) -> Result<(Sections, MaterializeStats), AugmentError> {
+    let mut timing = MaterializeStats::default();
+    if requests.is_empty() {
+        return Ok((None, timing));
+    }
+    let mut sections = Vec::new();
+    let spill_path = run.spill.join(format!("donors-d{d:05}.arrow"));
+    let mut spill_writer = SpillWriter::create(&spill_path, &layout.schema)?;
+    let path = run.data.join(&run.manifest.files[d].path);
+    let clock = std::time::Instant::now();
+    let batch = read_file(&path, Some(&layout.read_columns))?;
+    check_finite(&batch, &path)?;
+    timing.read_seconds += clock.elapsed().as_secs_f64();
+    let rows = RowIndex::new(&batch, &path)?;
+    for request_file in requests {
+        let clock = std::time::Instant::now();
+        let reqs = read_spill(request_file)?;
+        timing.spill_seconds += clock.elapsed().as_secs_f64();
+        let clock = std::time::Instant::now();
+        let gathered = gather_requests(run, layout, &batch, &rows, &reqs)?;
+        timing.take_seconds += clock.elapsed().as_secs_f64();
+        let clock = std::time::Instant::now();
+        let out_rows = gathered.column(0).as_primitive::<UInt64Type>().values();
+        let mut start = 0;
+        while start < out_rows.len() {
+            let b = index.base_of_window(out_rows[start] / run.k as u64);
+            let end_row = index.window_start[b + 1] * run.k as u64;
+            let end = start + out_rows[start..].partition_point(|&r| r < end_row);
+            sections.push((b, spill_writer.write(&gathered.slice(start, end - start))?));
+            start = end;
+        }
+        timing.spill_seconds += clock.elapsed().as_secs_f64();
+    }
+    let clock = std::time::Instant::now();
+    spill_writer.finish()?;
+    timing.spill_seconds += clock.elapsed().as_secs_f64();
+    Ok((Some((spill_path, sections)), timing))
+}
+
+/// The spill rows of one request file `reqs` from the donor file `batch` (its rows indexed by
+/// `rows`): one row per (swap, step), in output-row order.
+fn gather_requests(
+    run: &Run,
+    layout: &SpillLayout,
+    batch: &RecordBatch,
+    rows: &RowIndex,
+    reqs: &RecordBatch,
+) -> Result<RecordBatch, AugmentError> {
+    let k = run.k;
+    let (wins, ents, deps, dts) = (
+        reqs.column(0).as_primitive::<UInt64Type>().values(),
+        reqs.column(1).as_primitive::<UInt16Type>().values(),
+        reqs.column(2).as_primitive::<UInt64Type>().values(),
+        reqs.column(3).as_primitive::<UInt32Type>().values(),
+    );
+    let n = reqs.num_rows() * k;
+    let (mut out_rows, mut donor_rows, mut row_ents) =
+        (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
+    for i in 0..reqs.num_rows() {
+        for step in 0..k {
+            out_rows.push(wins[i] * k as u64 + step as u64);
+            donor_rows.push(rows.row(deps[i], dts[i] + step as u32)?);
+            row_ents.push(ents[i]);
+        }
+    }
+    let (out_rows, row_ents) = (UInt64Array::from(out_rows), UInt16Array::from(row_ents));
+    let mut cols: Vec<ArrayRef> = vec![Arc::new(out_rows), Arc::new(row_ents.clone())];
+    for (((name, slices), w), field) in
+        run.columns.iter().zip(&layout.widths).zip(layout.schema.fields().iter().skip(2))
+    {
+        let list = batch.column_by_name(name).expect("projected state column").as_fixed_size_list();
+        cols.push(gather_slices(list, &donor_rows, row_ents.values(), slices, *w, field));
+    }
+    RecordBatch::try_new(layout.schema.clone(), cols).map_err(arrow_err(rows.path))
 }
 
 /// Phase 2, splice: per base file, in order, in chunks of windows; a writer thread encodes and
@@ -649,8 +694,8 @@ fn splice_counterfactuals(
             }
             let path = run.data.join(&file.path);
             let clock = std::time::Instant::now();
-            let base = read_file(&path, None)?;
-            check_finite(&base, &path)?;
+            let batch = read_file(&path, None)?;
+            check_finite(&batch, &path)?;
             stats.read_seconds += clock.elapsed().as_secs_f64();
             let clock = std::time::Instant::now();
             let mut spilled: Vec<RecordBatch> = Vec::new();
@@ -658,25 +703,17 @@ fn splice_counterfactuals(
                 spilled.extend(read_spill_batches(sp, batches)?);
             }
             stats.spill_seconds += clock.elapsed().as_secs_f64();
-            let rows_index = RowIndex::new(&base, &path)?;
+            let rows = RowIndex::new(&batch, &path)?;
+            let base = BaseFile { batch: &batch, rows: &rows, plan: &plan, spilled: &spilled };
             // Output batches of about two row groups, so that memory does not grow with
             // copies x file size.
             let per_chunk = ((2 * options.rows_per_group) / k).max(1);
             for (chunk_no, chunk) in windows.chunks(per_chunk).enumerate() {
                 let first_window = index.window_start[b] + (chunk_no * per_chunk) as u64;
-                let out_batch = splice_chunk(
-                    run,
-                    &base,
-                    &path,
-                    &rows_index,
-                    &plan,
-                    chunk,
-                    (first_window, &mut next_id),
-                    &spilled,
-                    &schema,
-                    stats,
-                )?;
-                let Some(out_batch) = out_batch else { continue };
+                let Some(out_batch) = splice_chunk(run, &base, chunk, first_window, &mut next_id, &schema, stats)?
+                else {
+                    continue;
+                };
                 if tx.send(out_batch).is_err() {
                     // The writer stopped on an error; write_behind reports it.
                     return Ok(());
@@ -703,97 +740,64 @@ fn splice_counterfactuals(
     Ok(())
 }
 
+/// One base file of the splice: its rows, their index, its plan rows and the donor slices
+/// spilled for its windows.
+struct BaseFile<'a> {
+    batch: &'a RecordBatch,
+    /// The rows of `batch` by (episode, t); it names the file in errors.
+    rows: &'a RowIndex<'a>,
+    plan: &'a [Swap],
+    spilled: &'a [RecordBatch],
+}
+
 /// One chunk of counterfactual windows of base file `base`: the base rows taken, each swapped
 /// entity's slices overwritten with the spilled donor slices, goals and rewards recomputed,
 /// the windows replayed (when asked) and those above the replay threshold dropped, and the
 /// provenance and replay columns appended. `first_window` numbers the chunk's windows in plan
 /// order (the spill's keys); `next_id` is the next output window id. `None` when every window
 /// was dropped.
-#[allow(clippy::too_many_arguments)]
 fn splice_chunk(
     run: &Run,
-    base: &RecordBatch,
-    path: &Path,
-    index: &RowIndex,
-    plan: &[Swap],
+    base: &BaseFile,
     chunk: &[Window],
-    (first_window, next_id): (u64, &mut u64),
-    spilled: &[RecordBatch],
+    first_window: u64,
+    next_id: &mut u64,
     schema: &SchemaRef,
     stats: &mut MaterializeStats,
 ) -> Result<Option<RecordBatch>, AugmentError> {
-    let (k, columns, objects, spec) = (run.k, &run.columns, &run.objects, run.spec);
+    let (k, path) = (run.k, base.rows.path);
     let has_goal = schema.field_with_name(tcols::ACHIEVED_GOAL).is_ok();
     let clock = std::time::Instant::now();
     let mut rows = Vec::with_capacity(chunk.len() * k);
     for win in chunk {
         for step in 0..k {
-            rows.push(index.row(win.episode, win.t + step as u32)?);
+            rows.push(base.rows.row(win.episode, win.t + step as u32)?);
         }
     }
     // The state columns are copied once, straight from the base rows, into buffers
     // whose entity slices the donors then overwrite; the other columns are taken.
     let mut state: Vec<StateColumn> =
-        columns.iter().map(|(name, slices)| StateColumn::gather(base, name, slices.clone(), &rows)).collect();
+        run.columns.iter().map(|(name, slices)| StateColumn::gather(base.batch, name, slices.clone(), &rows)).collect();
     stats.take_seconds += clock.elapsed().as_secs_f64();
     let row0 = first_window * k as u64;
-    let row_end = row0 + rows.len() as u64;
-    for all in spilled {
-        let clock = std::time::Instant::now();
-        // Spilled rows are in output-row order: this chunk's are one range.
-        let out = all.column(0).as_primitive::<UInt64Type>().values();
-        let (lo, hi) = (out.partition_point(|&r| r < row0), out.partition_point(|&r| r < row_end));
-        if lo == hi {
-            continue;
-        }
-        let donors = all.slice(lo, hi - lo);
-        let out_rows = donors.column(0).as_primitive::<UInt64Type>();
-        let ents = donors.column(1).as_primitive::<UInt16Type>();
-        for col in state.iter_mut() {
-            let src = donors.column_by_name(col.name).expect("spill files hold every state column");
-            col.splice_from(src, out_rows, ents, row0);
-        }
-        stats.splice_seconds += clock.elapsed().as_secs_f64();
-    }
+    splice_donors(&mut state, base.spilled, row0..row0 + rows.len() as u64, stats);
     let clock = std::time::Instant::now();
     let rows = UInt32Array::from(rows);
-    let mut taken: Vec<ArrayRef> = Vec::with_capacity(base.num_columns());
-    for (field, column) in base.schema().fields().iter().zip(base.columns()) {
+    let mut taken: Vec<ArrayRef> = Vec::with_capacity(base.batch.num_columns());
+    for (field, column) in base.batch.schema().fields().iter().zip(base.batch.columns()) {
         taken.push(match state.iter().position(|c| c.name == field.name()) {
             Some(i) => state.swap_remove(i).into_array(field),
             None => take(column, &rows, None).map_err(arrow_err(path))?,
         });
     }
-    let mut cf = RecordBatch::try_new(base.schema(), taken).map_err(arrow_err(path))?;
+    let mut cf = RecordBatch::try_new(base.batch.schema(), taken).map_err(arrow_err(path))?;
     stats.take_seconds += clock.elapsed().as_secs_f64();
     let clock = std::time::Instant::now();
     if has_goal {
-        cf = recompute_goals(spec, cf).map_err(arrow_err(path))?;
+        cf = recompute_goals(run.spec, cf).map_err(arrow_err(path))?;
     }
     stats.splice_seconds += clock.elapsed().as_secs_f64();
-    // Exact replay, and the windows kept.
-    let mut keep: Vec<usize> = (0..chunk.len()).collect();
-    let mut replay_columns = None;
-    if let (Some(opts), Some(rs)) = (run.replay, stats.replay.as_mut()) {
-        let clock = std::time::Instant::now();
-        let n_ent = opts.replayer.entities();
-        let errors = opts.replayer.errors(&cf, k, path)?;
-        let worst: Vec<f32> = errors.chunks(n_ent).map(|e| e.iter().copied().fold(0f32, f32::max)).collect();
-        rs.windows += chunk.len() as u64;
-        rs.above_1mm_count += worst.iter().filter(|&&x| x > 1e-3).count() as u64;
-        rs.above_1cm_count += worst.iter().filter(|&&x| x > 1e-2).count() as u64;
-        if let Some(m) = opts.max_error {
-            keep.retain(|&w| worst[w] <= m);
-            for (win, _) in chunk.iter().zip(&worst).filter(|&(_, &x)| x > m) {
-                rs.dropped_windows += 1;
-                for s in &plan[win.swaps.clone()] {
-                    rs.dropped_by_entity[s.entity as usize] += 1;
-                }
-            }
-        }
-        rs.seconds += clock.elapsed().as_secs_f64();
-        replay_columns = Some(super::replay::columns(&errors, n_ent, &keep, k));
-    }
+    let (keep, replay_columns) = replay_chunk(run, &cf, base, chunk, stats)?;
     if keep.is_empty() {
         return Ok(None);
     }
@@ -802,8 +806,90 @@ fn splice_chunk(
         let rows = UInt32Array::from_iter_values(keep.iter().flat_map(|&w| (w * k..(w + 1) * k).map(|r| r as u32)));
         cf = arrow::compute::take_record_batch(&cf, &rows).map_err(arrow_err(path))?;
     }
-    // Provenance columns.
-    let n = keep.len() * k;
+    let mut cols = cf.columns().to_vec();
+    cols.extend(provenance_columns(run, base.plan, chunk, &keep, next_id, stats));
+    cols.extend(replay_columns.into_iter().flatten());
+    let out_batch = RecordBatch::try_new(schema.clone(), cols).map_err(arrow_err(path))?;
+    stats.windows += keep.len() as u64;
+    stats.rows += (keep.len() * k) as u64;
+    stats.splice_seconds += clock.elapsed().as_secs_f64();
+    Ok(Some(out_batch))
+}
+
+/// Overwrites the swapped entities' slices of the chunk's state columns (output rows `rows`)
+/// with the spilled donor slices.
+fn splice_donors(
+    state: &mut [StateColumn],
+    spilled: &[RecordBatch],
+    rows: std::ops::Range<u64>,
+    stats: &mut MaterializeStats,
+) {
+    for all in spilled {
+        let clock = std::time::Instant::now();
+        // Spilled rows are in output-row order: this chunk's are one range.
+        let out = all.column(0).as_primitive::<UInt64Type>().values();
+        let (lo, hi) = (out.partition_point(|&r| r < rows.start), out.partition_point(|&r| r < rows.end));
+        if lo == hi {
+            continue;
+        }
+        let donors = all.slice(lo, hi - lo);
+        let out_rows = donors.column(0).as_primitive::<UInt64Type>();
+        let ents = donors.column(1).as_primitive::<UInt16Type>();
+        for col in state.iter_mut() {
+            let src = donors.column_by_name(col.name).expect("spill files hold every state column");
+            col.splice_from(src, out_rows, ents, rows.start);
+        }
+        stats.splice_seconds += clock.elapsed().as_secs_f64();
+    }
+}
+
+/// The exact replay of the chunk's counterfactual rows `cf`, when asked: the windows kept (all
+/// of them, or those within `--max-replay-error`) and the replay columns of the kept windows.
+/// Without a replay, every window and no columns.
+fn replay_chunk(
+    run: &Run,
+    cf: &RecordBatch,
+    base: &BaseFile,
+    chunk: &[Window],
+    stats: &mut MaterializeStats,
+) -> Result<(Vec<usize>, Option<[ArrayRef; 2]>), AugmentError> {
+    let mut keep: Vec<usize> = (0..chunk.len()).collect();
+    let (Some(opts), Some(rs)) = (run.replay, stats.replay.as_mut()) else {
+        return Ok((keep, None));
+    };
+    let clock = std::time::Instant::now();
+    let n_ent = opts.replayer.entities();
+    let errors = opts.replayer.errors(cf, run.k, base.rows.path)?;
+    let worst: Vec<f32> = errors.chunks(n_ent).map(|e| e.iter().copied().fold(0f32, f32::max)).collect();
+    rs.windows += chunk.len() as u64;
+    rs.above_1mm_count += worst.iter().filter(|&&x| x > 1e-3).count() as u64;
+    rs.above_1cm_count += worst.iter().filter(|&&x| x > 1e-2).count() as u64;
+    if let Some(m) = opts.max_error {
+        keep.retain(|&w| worst[w] <= m);
+        for (win, _) in chunk.iter().zip(&worst).filter(|&(_, &x)| x > m) {
+            rs.dropped_windows += 1;
+            for s in &base.plan[win.swaps.clone()] {
+                rs.dropped_by_entity[s.entity as usize] += 1;
+            }
+        }
+    }
+    rs.seconds += clock.elapsed().as_secs_f64();
+    let columns = super::replay::columns(&errors, n_ent, &keep, run.k);
+    Ok((keep, Some(columns)))
+}
+
+/// The provenance columns of the kept windows `keep` of `chunk`, per row: the output window
+/// id (from `next_id`, which moves past them), the step, the copy, and per swapped entity its
+/// name, donor episode and donor step.
+fn provenance_columns(
+    run: &Run,
+    plan: &[Swap],
+    chunk: &[Window],
+    keep: &[usize],
+    next_id: &mut u64,
+    stats: &mut MaterializeStats,
+) -> [ArrayRef; 6] {
+    let (k, n) = (run.k, keep.len() * run.k);
     let mut window_ids = UInt64Builder::with_capacity(n);
     let mut steps = UInt32Builder::with_capacity(n);
     let mut copies = UInt32Builder::with_capacity(n);
@@ -816,7 +902,7 @@ fn splice_chunk(
             steps.append_value(step as u32);
             copies.append_value(win.copy);
             for s in &plan[win.swaps.clone()] {
-                names.values().append_value(&objects[s.entity as usize]);
+                names.values().append_value(&run.objects[s.entity as usize]);
                 donor_eps.values().append_value(s.donor_episode);
                 donor_ts.values().append_value(s.donor_t + step as u32);
             }
@@ -827,19 +913,14 @@ fn splice_chunk(
         *next_id += 1;
         stats.swapped_entity_windows += win.swaps.len() as u64;
     }
-    let mut cols = cf.columns().to_vec();
-    cols.push(Arc::new(window_ids.finish()));
-    cols.push(Arc::new(steps.finish()));
-    cols.push(Arc::new(copies.finish()));
-    cols.push(Arc::new(names.finish()));
-    cols.push(Arc::new(donor_eps.finish()));
-    cols.push(Arc::new(donor_ts.finish()));
-    cols.extend(replay_columns.into_iter().flatten());
-    let out_batch = RecordBatch::try_new(schema.clone(), cols).map_err(arrow_err(path))?;
-    stats.windows += keep.len() as u64;
-    stats.rows += n as u64;
-    stats.splice_seconds += clock.elapsed().as_secs_f64();
-    Ok(Some(out_batch))
+    [
+        Arc::new(window_ids.finish()),
+        Arc::new(steps.finish()),
+        Arc::new(copies.finish()),
+        Arc::new(names.finish()),
+        Arc::new(donor_eps.finish()),
+        Arc::new(donor_ts.finish()),
+    ]
 }
 
 fn arrow_err(path: &Path) -> impl Fn(arrow::error::ArrowError) -> AugmentError + '_ {
@@ -985,7 +1066,8 @@ impl StateColumn {
     }
 }
 
-#[allow(clippy::too_many_arguments)]
+/// Copies row `i` of `src` (`width` wide, entity `ents[i]`'s slice at offset 0) into that
+/// entity's slice of row `out_rows[i] - row0` of `dst` (`dim` wide).
 fn splice<T: Copy>(
     dst: &mut [T],
     src: &[T],

@@ -22,14 +22,15 @@
 //! types as the batches arrive.
 
 use super::AugmentError;
+use super::materialize::MaterializeJob;
 use crate::data::cluster::SqlEngine;
-use crate::data::table::{TableOptions, TableWriter};
+use crate::data::table::TableWriter;
 use arrow::array::{Array, AsArray, RecordBatch};
 use arrow::datatypes::{DataType, Schema, SchemaRef, UInt32Type};
 use caiac_schemas::EnvSpec;
 use caiac_schemas::env::Slice;
 use caiac_schemas::transitions as tcols;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// Quotes an identifier (`window` and `copy` are SQL keywords).
 fn q(name: &str) -> String {
@@ -111,7 +112,7 @@ fn reward_of(spec: &EnvSpec, next_obs: &str) -> Option<String> {
 
 /// The counterfactual query over `transitions` (schema `input`) and `swap_plan`: the state
 /// columns `columns` (name, entity slices in spec object order) are spliced, windows are
-/// `window` steps long.
+/// `window` steps long. The common table expressions of the module doc, in order.
 pub fn counterfactuals_sql(
     spec: &EnvSpec,
     input: &Schema,
@@ -119,22 +120,28 @@ pub fn counterfactuals_sql(
     window: u32,
 ) -> Result<String, AugmentError> {
     let objects: Vec<String> = spec.objects().map(|e| e.name.clone()).collect();
-    let literal = |s: &str| format!("'{}'", s.replace('\'', "''"));
+    let mut sql = windows_sql(&objects, window);
+    let state_names: Vec<&str> = columns.iter().map(|(c, _)| *c).collect();
+    sql.push_str(&donors_sql(&objects, &state_names));
+    sql.push_str(&spliced_sql(input, columns, objects.len())?);
+    sql.push_str(&result_sql(spec, input));
+    Ok(sql)
+}
+
+/// A SQL string literal.
+fn literal(s: &str) -> String {
+    format!("'{}'", s.replace('\'', "''"))
+}
+
+/// Step 1 and 2: `steps`, `windows`, `window_steps`, `swap_steps` and `provenance`, with the
+/// swapped entities ordered by their index among the spec's `objects`.
+fn windows_sql(objects: &[String], window: u32) -> String {
     let entity_id = format!(
         "CASE p.entity {} END",
         objects.iter().enumerate().map(|(j, n)| format!("WHEN {} THEN {j}", literal(n))).collect::<Vec<_>>().join(" ")
     );
     let steps = (0..window).map(|s| format!("({s})")).collect::<Vec<_>>().join(", ");
-    let state_names: Vec<&str> = columns.iter().map(|(c, _)| *c).collect();
-    let width = |name: &str| -> Result<usize, AugmentError> {
-        match input.field_with_name(name).map(|f| f.data_type().clone()) {
-            Ok(DataType::FixedSizeList(_, n)) => Ok(n as usize),
-            _ => Err(AugmentError::Config(format!(
-                "the transitions table's `{name}` column is not a fixed-size list; the SQL materialization splices only fixed-size state columns"
-            ))),
-        }
-    };
-    let mut sql = format!(
+    format!(
         "WITH steps AS (SELECT arrow_cast(column1, 'UInt32') AS step FROM (VALUES {steps})),
 windows AS (
   SELECT episode, t, {copy}, arrow_cast(ROW_NUMBER() OVER (ORDER BY episode, t, {copy}) - 1, 'UInt64') AS {window}
@@ -158,8 +165,14 @@ provenance AS (
 )",
         copy = q("copy"),
         window = q("window"),
-    );
+    )
+}
+
+/// Step 3: `donor_j` per object entity `j`, the state columns `state_names` of the donor
+/// transition of every swap step of entity `j`.
+fn donors_sql(objects: &[String], state_names: &[&str]) -> String {
     let donor_cols = state_names.iter().map(|c| format!("d.{}", q(c))).collect::<Vec<_>>().join(", ");
+    let mut sql = String::new();
     for (j, name) in objects.iter().enumerate() {
         sql.push_str(&format!(
             ",
@@ -173,16 +186,38 @@ donor_{j} AS (
             name = literal(name),
         ));
     }
-    // Every transitions column, the state columns spliced.
+    sql
+}
+
+/// The width of the fixed-size state column `name` of the transitions schema `input`.
+fn column_width(input: &Schema, name: &str) -> Result<usize, AugmentError> {
+    match input.field_with_name(name).map(|f| f.data_type().clone()) {
+        Ok(DataType::FixedSizeList(_, n)) => Ok(n as usize),
+        _ => crate::bail!(
+            AugmentError::Config,
+            "the transitions table's `{name}` column is not a fixed-size list; the SQL materialization splices only fixed-size state columns"
+        ),
+    }
+}
+
+/// Step 4: `spliced`, every transitions column of every window step with the state columns
+/// `columns` spliced from the `n_objects` donor tables, and the provenance columns.
+fn spliced_sql(
+    input: &Schema,
+    columns: &[(&'static str, Vec<Slice>)],
+    n_objects: usize,
+) -> Result<String, AugmentError> {
     let mut select = Vec::new();
     for field in input.fields() {
         let name = field.name().as_str();
         match columns.iter().find(|(c, _)| *c == name) {
-            Some((c, slices)) => select.push(format!("{} AS {}", spliced_column(c, width(c)?, slices), q(c))),
+            Some((c, slices)) => {
+                select.push(format!("{} AS {}", spliced_column(c, column_width(input, c)?, slices), q(c)))
+            }
             None => select.push(format!("b.{}", q(name))),
         }
     }
-    sql.push_str(&format!(
+    Ok(format!(
         ",
 spliced AS (
   SELECT {cols},
@@ -196,15 +231,19 @@ spliced AS (
         cols = select.join(",\n    "),
         window = q("window"),
         copy = q("copy"),
-        joins = (0..objects.len())
+        joins = (0..n_objects)
             .map(|j| format!(
                 "  LEFT JOIN donor_{j} d{j} ON d{j}.episode = w.episode AND d{j}.t = w.t AND d{j}.{copy} = w.{copy} AND d{j}.step = w.step",
                 copy = q("copy")
             ))
             .collect::<Vec<_>>()
             .join("\n"),
-    ));
-    // Goals and the reward recomputed from the spliced observations.
+    ))
+}
+
+/// Step 5: the result, goals and the reward recomputed from the spliced observations, the
+/// provenance columns under the table's names, sorted by window and step.
+fn result_sql(spec: &EnvSpec, input: &Schema) -> String {
     let has_goal = input.field_with_name(tcols::ACHIEVED_GOAL).is_ok() && spec.goal.is_some();
     let mut out = Vec::new();
     for field in input.fields() {
@@ -227,8 +266,7 @@ spliced AS (
     ] {
         out.push(format!("{from} AS {}", q(to)));
     }
-    sql.push_str(&format!("\nSELECT {} FROM spliced ORDER BY cf_window, cf_step", out.join(",\n  ")));
-    Ok(sql)
+    format!("\nSELECT {} FROM spliced ORDER BY cf_window, cf_step", out.join(",\n  "))
 }
 
 /// What the SQL materialization wrote.
@@ -242,27 +280,21 @@ pub struct SqlMaterializeStats {
     pub write_seconds: f64,
 }
 
-/// Runs [`counterfactuals_sql`] on `engine` over the transitions table at `data` (schema
-/// `input`) and the swap plan at `plan_dir`, and writes its rows as the counterfactual table at `out` (`schema`:
-/// [`super::materialize::counterfactual_schema`] without replay columns).
-#[allow(clippy::too_many_arguments)]
+/// Runs [`counterfactuals_sql`] on `engine` over the transitions table of `job` (schema
+/// `input`) and its swap plan, and writes its rows as the job's counterfactual table (its
+/// schema: [`super::materialize::counterfactual_schema`] without replay columns).
 pub fn materialize_sql(
+    job: &MaterializeJob,
     engine: &SqlEngine,
-    spec: &EnvSpec,
-    data: &Path,
     input: &Schema,
-    plan_dir: &Path,
-    window: u32,
-    out: &Path,
-    schema: SchemaRef,
-    options: TableOptions,
     memory_limit: usize,
 ) -> Result<SqlMaterializeStats, AugmentError> {
     let has_sim = input.field_with_name(tcols::QPOS).is_ok();
-    let columns = super::materialize::state_columns(spec, has_sim)?;
-    let sql = counterfactuals_sql(spec, input, &columns, window)?;
+    let columns = super::materialize::state_columns(job.spec, has_sim)?;
+    let sql = counterfactuals_sql(job.spec, input, &columns, job.window)?;
     let (engine, data, plan_dir, out): (SqlEngine, PathBuf, PathBuf, PathBuf) =
-        (engine.clone(), data.to_path_buf(), plan_dir.to_path_buf(), out.to_path_buf());
+        (engine.clone(), job.data.to_path_buf(), job.plan_dir.to_path_buf(), job.out.to_path_buf());
+    let (schema, options) = (job.schema.clone(), job.options);
     crate::data::sql::block_on_engine(&engine.clone(), async move {
         use futures::StreamExt;
         let ctx = crate::data::sql::open_session(&engine, memory_limit).await?;

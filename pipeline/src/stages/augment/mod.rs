@@ -27,6 +27,7 @@ use arrow::array::{ArrayRef, AsArray, DictionaryArray, RecordBatch, StringArray}
 use arrow::compute::cast;
 use arrow::datatypes::{DataType, Field, Int32Type, Schema, SchemaRef, UInt64Type};
 use caiac_schemas::EnvSpec;
+use datafusion::prelude::SessionContext;
 use plan::PlanParams;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -287,7 +288,7 @@ impl crate::error::Blamed for AugmentError {
 }
 
 /// Per-entity counts of the plan.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Default, Serialize)]
 pub struct EntityCounts {
     pub entity: String,
     /// Windows where the entity is uncontrollable (its donor pool).
@@ -355,27 +356,7 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
         .map(|table| check_output(&cfg.out.join(table), OutputKind::Table(table), &[&cfg.data, &cfg.influence]));
     let _locks = _locks.into_iter().collect::<Result<Vec<_>, _>>()?;
     cfg.validate()?;
-    let data = Manifest::load_verified(&cfg.data)?;
-    let influence = Manifest::load_verified(&cfg.influence)?;
-    for (m, dir, table) in [(&data, &cfg.data, "transitions"), (&influence, &cfg.influence, "influence")] {
-        m.check_table(table, dir)?;
-        m.check_spec(spec, dir)?;
-    }
-    if data.rows == 0 {
-        return Err(AugmentError::Config(format!("{}: the transitions table holds no rows", cfg.data.display())));
-    }
-    influence.check_derived_from(&cfg.influence, "transitions", &data.content_hash(), &cfg.data)?;
-    if influence.rows != data.rows * spec.entities.len() as u64 {
-        return Err(AugmentError::Config(format!(
-            "{}: {} rows, expected {} ({} transitions x {} entities of {}); score this transitions table again",
-            cfg.influence.display(),
-            influence.rows,
-            data.rows * spec.entities.len() as u64,
-            data.rows,
-            spec.entities.len(),
-            cfg.data.display()
-        )));
-    }
+    let Inputs { data, influence } = Inputs::load(spec, cfg)?;
     let params = cfg.params(spec);
     // The theta the plan's `controlled` means: the one score recorded in the influence table,
     // or the re-threshold asked for with --threshold.
@@ -383,37 +364,15 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
         Some(value) => Theta { value, source: ThetaSource::User },
         None => Theta::from_metadata(&influence.metadata, &cfg.influence)?,
     };
-
-    // Metadata shared by both tables: the parameters and the inputs' content hashes.
-    let mut meta = caiac_schemas::transitions::table_metadata(
-        SWAP_PLAN, spec,
-        // The inputs' content hashes follow below; no paths, so identical jobs in different
-        // directories write identical tables.
-        "augment",
-    );
-    meta.insert("caiac.augment.window".into(), params.window.to_string());
-    meta.insert("caiac.augment.stride".into(), params.stride.to_string());
-    meta.insert("caiac.augment.copies".into(), params.copies.to_string());
-    meta.insert("caiac.augment.swap_prob".into(), params.swap_prob.to_string());
-    meta.insert("caiac.augment.seed".into(), params.seed.to_string());
-    meta.insert("caiac.augment.max_redraws".into(), params.redraws.to_string());
-    meta.insert("caiac.augment.threshold".into(), params.threshold.map_or("controlled".into(), |t| t.to_string()));
-    meta.extend(theta.metadata());
-    // The replay's setting is part of both tables' parameters (they are checked to match).
-    let input_schema = crate::data::table::file_schema(&cfg.data.join(&data.files[0].path))?;
-    // Every file has the spec's transitions columns (the counterfactuals are built from them).
-    let layout =
-        caiac_schemas::TransitionsLayout::for_spec(spec, input_schema.field_with_name("qpos").is_ok()).schema();
-    let what = format!("the transitions layout of env spec `{}`", spec.name);
-    for path in data.file_paths(&cfg.data) {
-        crate::data::columns::check_fields(crate::data::table::file_schema(&path)?.as_ref(), &layout, &what, &path)?;
-    }
+    let mut meta = plan_metadata(spec, &params, &theta);
+    let input_schema = check_layout(spec, cfg, &data)?;
     let replay = replay_options(spec, cfg, &input_schema)?;
-    if replay.is_some() && cfg.materialize == Materializer::Sql {
-        return Err(AugmentError::Config(
-            "--materialize sql does not replay windows in the simulator; pass --replay false with it, or use --materialize arrow".into(),
-        ));
-    }
+    crate::ensure!(
+        !(replay.is_some() && cfg.materialize == Materializer::Sql),
+        AugmentError::Config,
+        "--materialize sql does not replay windows in the simulator; pass --replay false with it, or use --materialize arrow"
+    );
+    // The replay's setting is part of both tables' parameters (they are checked to match).
     if let Some(r) = &replay {
         meta.insert("caiac.augment.max_replay_error".into(), r.max_error.map_or("none".into(), |m| m.to_string()));
     }
@@ -426,78 +385,153 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
     let staging = Staging::create(&cfg.out)?;
     let plan_dir = staging.dir.join(SWAP_PLAN);
     let started = std::time::Instant::now();
-    // The objects' positions, for the collision test of every draw.
-    let resolver = match collisions::Geometry::for_spec(spec) {
-        Some(g) if cfg.max_redraws > 0 => {
-            let positions = collisions::Positions::load(&cfg.data, &data, &g, spec.obs_dim)?;
-            Some((g, positions))
-        }
-        _ => None,
-    };
-    let (swaps, entities, base_windows, counts_seconds) =
-        query_plan(cfg, &params, &data, &plan_dir, &staging.dir.join("pool"), meta.clone(), resolver)?;
+    let resolver = collision_resolver(spec, cfg, &data)?;
+    let plan = query_plan(cfg, &params, &data, &plan_dir, &staging.dir.join("pool"), meta.clone(), resolver)?;
     let plan_seconds = started.elapsed().as_secs_f64();
-    if base_windows == 0 {
-        return Err(AugmentError::Config(format!(
-            "{}: no base window of length --window {} fits in an episode; pass a shorter window",
-            cfg.data.display(),
-            params.window
-        )));
-    }
+    crate::ensure!(
+        plan.base_windows != 0,
+        AugmentError::Config,
+        "{}: no base window of length --window {} fits in an episode; pass a shorter window",
+        cfg.data.display(),
+        params.window
+    );
 
     let started = std::time::Instant::now();
     meta.insert(caiac_schemas::metadata::TABLE.into(), COUNTERFACTUALS.into());
-    let schema =
-        materialize::counterfactual_schema(&input_schema, meta, replay.as_ref().map(|r| r.replayer.entities()));
-    let stats = match cfg.materialize {
-        Materializer::Arrow => materialize::materialize(
-            spec,
-            &cfg.data,
-            &data,
-            &plan_dir,
-            params.window,
-            &staging.dir.join(COUNTERFACTUALS),
-            &staging.dir.join("spill"),
-            schema,
-            cfg.table(),
-            replay.as_ref(),
-            cfg.progress,
-        )?,
+    let job = materialize::MaterializeJob {
+        spec,
+        data: &cfg.data,
+        plan_dir: &plan_dir,
+        window: params.window,
+        out: &staging.dir.join(COUNTERFACTUALS),
+        schema: materialize::counterfactual_schema(&input_schema, meta, replay.as_ref().map(|r| r.replayer.entities())),
+        options: cfg.table(),
+    };
+    let stats =
+        materialize_counterfactuals(cfg, &job, &data, &input_schema, &staging.dir.join("spill"), replay.as_ref())?;
+    staging.commit(&[SWAP_PLAN, COUNTERFACTUALS])?;
+    Ok(AugmentSummary {
+        theta,
+        base_windows: plan.base_windows,
+        entities: plan.entities,
+        swaps: plan.swaps,
+        counterfactual_windows: stats.windows,
+        counterfactual_rows: stats.rows,
+        plan_seconds,
+        counts_seconds: plan.counts_seconds,
+        materialize_seconds: started.elapsed().as_secs_f64(),
+        materialize: stats,
+    })
+}
+
+/// The two input tables' manifests, verified against their files.
+struct Inputs {
+    data: Manifest,
+    influence: Manifest,
+}
+
+impl Inputs {
+    /// Loads and checks the transitions and influence tables: each of its kind and of `spec`,
+    /// the transitions not empty, the influence scored from them, one row per transition and
+    /// entity.
+    fn load(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<Inputs, AugmentError> {
+        let data = Manifest::load_verified(&cfg.data)?;
+        let influence = Manifest::load_verified(&cfg.influence)?;
+        for (m, dir, table) in [(&data, &cfg.data, "transitions"), (&influence, &cfg.influence, "influence")] {
+            m.check_table(table, dir)?;
+            m.check_spec(spec, dir)?;
+        }
+        crate::ensure!(
+            data.rows != 0,
+            AugmentError::Config,
+            "{}: the transitions table holds no rows",
+            cfg.data.display()
+        );
+        influence.check_derived_from(&cfg.influence, "transitions", &data.content_hash(), &cfg.data)?;
+        crate::ensure!(
+            influence.rows == data.rows * spec.entities.len() as u64,
+            AugmentError::Config,
+            "{}: {} rows, expected {} ({} transitions x {} entities of {}); score this transitions table again",
+            cfg.influence.display(),
+            influence.rows,
+            data.rows * spec.entities.len() as u64,
+            data.rows,
+            spec.entities.len(),
+            cfg.data.display()
+        );
+        Ok(Inputs { data, influence })
+    }
+}
+
+/// Metadata shared by both tables: the plan's parameters and the theta (the inputs' content
+/// hashes are added by [`run`]; no paths, so identical jobs in different directories write
+/// identical tables).
+fn plan_metadata(spec: &EnvSpec, params: &PlanParams, theta: &Theta) -> std::collections::HashMap<String, String> {
+    let mut meta = caiac_schemas::transitions::table_metadata(SWAP_PLAN, spec, "augment");
+    meta.insert("caiac.augment.window".into(), params.window.to_string());
+    meta.insert("caiac.augment.stride".into(), params.stride.to_string());
+    meta.insert("caiac.augment.copies".into(), params.copies.to_string());
+    meta.insert("caiac.augment.swap_prob".into(), params.swap_prob.to_string());
+    meta.insert("caiac.augment.seed".into(), params.seed.to_string());
+    meta.insert("caiac.augment.max_redraws".into(), params.redraws.to_string());
+    meta.insert("caiac.augment.threshold".into(), params.threshold.map_or("controlled".into(), |t| t.to_string()));
+    meta.extend(theta.metadata());
+    meta
+}
+
+/// Checks that every file of the transitions table has the spec's transitions columns (the
+/// counterfactuals are built from them); returns the first file's schema.
+fn check_layout(spec: &EnvSpec, cfg: &AugmentConfig, data: &Manifest) -> Result<SchemaRef, AugmentError> {
+    let input_schema = crate::data::table::file_schema(&cfg.data.join(&data.files[0].path))?;
+    let layout =
+        caiac_schemas::TransitionsLayout::for_spec(spec, input_schema.field_with_name("qpos").is_ok()).schema();
+    let what = format!("the transitions layout of env spec `{}`", spec.name);
+    for path in data.file_paths(&cfg.data) {
+        crate::data::columns::check_fields(crate::data::table::file_schema(&path)?.as_ref(), &layout, &what, &path)?;
+    }
+    Ok(input_schema)
+}
+
+/// The objects' geometry and positions, for the collision test of every draw: `None` when the
+/// spec has no geometry or `--max-redraws` is 0.
+fn collision_resolver(
+    spec: &EnvSpec,
+    cfg: &AugmentConfig,
+    data: &Manifest,
+) -> Result<Option<(collisions::Geometry, collisions::Positions)>, AugmentError> {
+    Ok(match collisions::Geometry::for_spec(spec) {
+        Some(g) if cfg.max_redraws > 0 => {
+            let positions = collisions::Positions::load(&cfg.data, data, &g, spec.obs_dim)?;
+            Some((g, positions))
+        }
+        _ => None,
+    })
+}
+
+/// Materializes the counterfactuals of `job` on the path `--materialize` picks (`data`: the
+/// transitions table's manifest, `input`: its schema; `spill`: the Arrow path's scratch
+/// directory).
+fn materialize_counterfactuals(
+    cfg: &AugmentConfig,
+    job: &materialize::MaterializeJob,
+    data: &Manifest,
+    input: &Schema,
+    spill: &Path,
+    replay: Option<&materialize::ReplayOptions>,
+) -> Result<materialize::MaterializeStats, AugmentError> {
+    match cfg.materialize {
+        Materializer::Arrow => materialize::materialize(job, data, spill, replay, cfg.progress),
         Materializer::Sql => {
-            let s = materialize_sql::materialize_sql(
-                &cfg.engine(),
-                spec,
-                &cfg.data,
-                &input_schema,
-                &plan_dir,
-                params.window,
-                &staging.dir.join(COUNTERFACTUALS),
-                schema,
-                cfg.table(),
-                cfg.memory_limit(),
-            )?;
-            materialize::MaterializeStats {
+            let s = materialize_sql::materialize_sql(job, &cfg.engine(), input, cfg.memory_limit())?;
+            Ok(materialize::MaterializeStats {
                 windows: s.windows,
                 rows: s.rows,
                 swapped_entity_windows: s.swapped_entity_windows,
                 write_seconds: s.write_seconds,
                 ..Default::default()
-            }
+            })
         }
-    };
-    staging.commit(&[SWAP_PLAN, COUNTERFACTUALS])?;
-    Ok(AugmentSummary {
-        theta,
-        base_windows,
-        entities,
-        swaps,
-        counterfactual_windows: stats.windows,
-        counterfactual_rows: stats.rows,
-        plan_seconds,
-        counts_seconds,
-        materialize_seconds: started.elapsed().as_secs_f64(),
-        materialize: stats,
-    })
+    }
 }
 
 /// The replay to run: with `--replay` (the default) when the transitions carry simulator state
@@ -644,9 +678,19 @@ impl Drop for Staging {
     }
 }
 
+/// What the plan queries found.
+struct PlanOutcome {
+    /// Swap plan rows written.
+    swaps: u64,
+    entities: Vec<EntityCounts>,
+    base_windows: u64,
+    /// Seconds of the counting queries after the plan (see [`AugmentSummary::counts_seconds`]).
+    counts_seconds: f64,
+}
+
 /// Runs the plan queries in DataFusion and streams the plan rows into the swap plan table at
-/// `dir` (with the per-entity counts in its manifest stats); returns the number of swaps, the
-/// per-entity counts and the number of base windows.
+/// `dir` (with the per-entity counts in its manifest stats). A blocked plan writes its donor
+/// pool under `pool_dir` and removes it afterwards.
 fn query_plan(
     cfg: &AugmentConfig,
     params: &PlanParams,
@@ -655,24 +699,11 @@ fn query_plan(
     pool_dir: &Path,
     meta: std::collections::HashMap<String, String>,
     resolver: Option<(collisions::Geometry, collisions::Positions)>,
-) -> Result<(u64, Vec<EntityCounts>, u64, f64), AugmentError> {
+) -> Result<PlanOutcome, AugmentError> {
     let (data, influence, memory_limit, params, dir, options) =
         (cfg.data.clone(), cfg.influence.clone(), cfg.memory_limit(), params.clone(), dir.to_path_buf(), cfg.table());
     let engine = cfg.engine();
-    // Blocks of consecutive base files whose candidates stay under the block size.
-    // Each candidate has `1 + redraws` draws in the query.
-    let per_row = (params.copies as u64 * params.objects.len() as u64 * (1 + params.redraws as u64))
-        .div_ceil(params.stride as u64)
-        .max(1);
-    let block_size = cfg.plan_block_candidates.unwrap_or_else(|| plan_block_for(cfg.memory_limit())).max(1);
-    let mut blocks: Vec<(u64, u64, u64)> = Vec::new(); // (first episode, last episode, candidates)
-    for f in &manifest.files {
-        let n = f.rows * per_row;
-        match blocks.last_mut() {
-            Some(b) if b.2 + n <= block_size => (b.1, b.2) = (f.last_episode, b.2 + n),
-            _ => blocks.push((f.first_episode, f.last_episode, n)),
-        }
-    }
+    let blocks = plan_blocks(cfg, &params, manifest);
     let pool_dir = pool_dir.to_path_buf();
     crate::data::sql::block_on_engine(&engine.clone(), async move {
         let params = &params;
@@ -682,178 +713,245 @@ fn query_plan(
         // Streamed: each result batch goes to the table writer and is dropped, so DataFusion's
         // result batches are never all held at once (the writer keeps an episode that continues
         // across batches in one file).
-        use futures::StreamExt;
         let schema = swap_plan_schema(meta);
-        let mut writer = TableWriter::create(&dir, SWAP_PLAN, schema.clone(), options)?;
-        let names = Arc::new(StringArray::from(params.objects.clone()));
-        // One block: the whole plan in one query. Several: the pool is written once, then each
-        // block's query reads it; blocks ascend by episode, so the plan stays sorted.
-        let whole = blocks.len() <= 1;
-        // Blocked, the pool sizes are known from the pool's parts.
-        let mut pool_sizes: Option<Vec<(usize, u64)>> = None;
-        let queries: Vec<plan::Block> = if whole {
-            vec![plan::Block::default()]
-        } else {
-            if pool_dir.exists() {
-                std::fs::remove_dir_all(&pool_dir).map_err(io_err(&pool_dir))?;
-            }
-            std::fs::create_dir_all(&pool_dir).map_err(io_err(&pool_dir))?;
-            // The pool in parts, one per block, numbered on from the previous parts.
-            let mut offsets = vec![0u64; params.objects.len()];
-            let mut pool_files = Vec::with_capacity(blocks.len());
-            for (i, &(lo, hi, _)) in blocks.iter().enumerate() {
-                let file = pool_dir.join(format!("part-{i:05}.parquet"));
-                pool_files.push(file.clone());
-                let sql = plan::pool_part_sql(params, (lo, hi), &offsets);
-                // Written here from the result stream (not by the engine): on a cluster the
-                // executors would write it where they run.
-                crate::data::sql::write_result_file(ctx.sql(&sql).await?, &file).await?;
-                let ids = crate::data::table::read_file(&file, Some(&["entity_id"]))?;
-                let ids = cast(ids.column(0), &DataType::UInt64)?;
-                for &id in ids.as_primitive::<UInt64Type>().values() {
-                    offsets[id as usize] += 1;
-                }
-            }
-            crate::data::sql::register_files(&ctx, "donor_pool", &pool_files).await?;
-            let sizes: Vec<(usize, u64)> = offsets.iter().copied().enumerate().filter(|&(_, n)| n > 0).collect();
-            let queries = blocks
-                .iter()
-                .map(|&(lo, hi, _)| plan::Block {
-                    pool_table: Some("donor_pool".into()),
-                    pool_sizes: sizes.clone(),
-                    episodes: Some((lo, hi)),
-                })
-                .collect();
-            pool_sizes = Some(sizes);
-            queries
+        let mut out = PlanWriter {
+            writer: TableWriter::create(&dir, SWAP_PLAN, schema.clone(), options)?,
+            schema,
+            names: Arc::new(StringArray::from(params.objects.clone())),
         };
-        let mut swaps = 0u64;
-        let mut counts: Vec<EntityCounts> = params
-            .objects
-            .iter()
-            .map(|n| EntityCounts {
-                entity: n.clone(),
-                pool_size: 0,
-                candidates: 0,
-                without_donor: 0,
-                collisions_redrawn: 0,
-                collisions_left: 0,
-            })
-            .collect();
-        // Plan rows held until their window is complete (a window's draws can span batches).
-        let mut pending: Vec<PlanRow> = Vec::new();
-        for block in &queries {
-            let mut stream = ctx.sql(&plan::swap_plan_sql(params, block)).await?.execute_stream().await?;
-            loop {
-                let next = stream.next().await;
-                let last = next.is_none();
-                if let Some(b) = next {
-                    let b = b?;
-                    let keys = cast(b.column(6), &DataType::Int32)?;
-                    let pool = cast(b.column(7), &DataType::UInt64)?;
-                    let draw = cast(b.column(8), &DataType::UInt64)?;
-                    let (ids, pool, draw) = (
-                        keys.as_primitive::<Int32Type>(),
-                        pool.as_primitive::<UInt64Type>(),
-                        draw.as_primitive::<UInt64Type>(),
-                    );
-                    let has_donor = arrow::compute::is_not_null(b.column(4))?;
-                    let cols: Vec<ArrayRef> = (0..6)
-                        .map(|i| {
-                            cast(
-                                b.column(i),
-                                &[
-                                    DataType::UInt64,
-                                    DataType::UInt64,
-                                    DataType::UInt64,
-                                    DataType::Utf8,
-                                    DataType::UInt64,
-                                    DataType::UInt64,
-                                ][i],
-                            )
-                        })
-                        .collect::<Result<_, _>>()?;
-                    let (ep, t, copy) = (
-                        cols[0].as_primitive::<UInt64Type>(),
-                        cols[1].as_primitive::<UInt64Type>(),
-                        cols[2].as_primitive::<UInt64Type>(),
-                    );
-                    let (dep, dt) = (cols[4].as_primitive::<UInt64Type>(), cols[5].as_primitive::<UInt64Type>());
-                    for r in 0..b.num_rows() {
-                        // Count every candidate once (its first draw), then keep draws with a donor.
-                        if draw.value(r) == 0 {
-                            let c = &mut counts[ids.value(r) as usize];
-                            c.candidates += 1;
-                            c.without_donor += u64::from(!has_donor.value(r));
-                            c.pool_size = c.pool_size.max(pool.value(r));
-                        }
-                        if has_donor.value(r) {
-                            pending.push(PlanRow {
-                                episode: ep.value(r),
-                                t: t.value(r) as u32,
-                                copy: copy.value(r) as u32,
-                                entity: ids.value(r),
-                                draw: draw.value(r) as u32,
-                                donor_episode: dep.value(r),
-                                donor_t: dt.value(r) as u32,
-                            });
-                        }
-                    }
-                }
-                // Resolve every complete window (all but the last one, unless the block ended).
-                let complete = if last {
-                    pending.len()
-                } else {
-                    match pending.last() {
-                        Some(l) => pending.iter().rposition(|p| p.window() != l.window()).map_or(0, |i| i + 1),
-                        None => 0,
-                    }
-                };
-                if complete > 0 {
-                    let chosen = choose(&pending[..complete], params.window, resolver.as_ref(), &mut counts);
-                    pending.drain(..complete);
-                    if !chosen.is_empty() {
-                        swaps += chosen.len() as u64;
-                        writer.write_episodes(&plan_batch(&schema, &names, &chosen)?)?;
-                    }
-                }
-                if last {
-                    break;
-                }
-            }
-        }
-        if !whole {
+        let queries = plan_queries(&ctx, params, &blocks, &pool_dir).await?;
+        let mut counts: Vec<EntityCounts> =
+            params.objects.iter().map(|n| EntityCounts { entity: n.clone(), ..Default::default() }).collect();
+        let swaps = stream_plan(&ctx, params, &queries.blocks, resolver.as_ref(), &mut out, &mut counts).await?;
+        if queries.pool_sizes.is_some() {
             std::fs::remove_dir_all(&pool_dir).map_err(io_err(&pool_dir))?;
         }
         let counting = std::time::Instant::now();
-        let mut base_windows = 0;
-        for b in ctx.sql(&plan::base_count_sql(params)).await?.collect().await? {
-            let n = cast(b.column(0), &DataType::UInt64)?;
-            base_windows += n.as_primitive::<UInt64Type>().values().iter().sum::<u64>();
-        }
-        // An entity without candidates never reaches the plan stream: its pool size (possibly
-        // non-zero with a stride above 1) comes from the pool's parts when blocked, else from
-        // the full counts query.
-        if let Some(sizes) = &pool_sizes {
-            for &(id, n) in sizes {
-                counts[id].pool_size = n;
-            }
-        } else if counts.iter().any(|c| c.candidates == 0) {
-            for b in ctx.sql(&plan::counts_sql(params)).await?.collect().await? {
-                let names = cast(b.column(0), &DataType::Utf8)?;
-                let pool = cast(b.column(1), &DataType::UInt64)?;
-                for r in 0..b.num_rows() {
-                    let c = counts
-                        .iter_mut()
-                        .find(|c| c.entity == names.as_string::<i32>().value(r))
-                        .expect("entity from the plan");
-                    c.pool_size = pool.as_primitive::<UInt64Type>().value(r);
-                }
-            }
-        }
-        writer.set_stat("entities", serde_json::to_value(&counts).expect("serializes"));
-        writer.finish()?;
-        Ok((swaps, counts, base_windows, counting.elapsed().as_secs_f64()))
+        let base_windows = count_base_windows(&ctx, params).await?;
+        fill_pool_sizes(&ctx, params, queries.pool_sizes.as_deref(), &mut counts).await?;
+        out.writer.set_stat("entities", serde_json::to_value(&counts).expect("serializes"));
+        out.writer.finish()?;
+        Ok(PlanOutcome { swaps, entities: counts, base_windows, counts_seconds: counting.elapsed().as_secs_f64() })
     })
     .map_err(AugmentError::runtime)?
+}
+
+/// Consecutive base files planned by one query: their episodes and an upper bound of their
+/// candidate draws.
+struct EpisodeBlock {
+    first_episode: u64,
+    last_episode: u64,
+    candidates: u64,
+}
+
+/// The base files in blocks whose candidates stay under the block size
+/// (`plan_block_candidates`, else [`plan_block_for`] the memory limit). Each candidate has
+/// `1 + redraws` draws in the query.
+fn plan_blocks(cfg: &AugmentConfig, params: &PlanParams, manifest: &Manifest) -> Vec<EpisodeBlock> {
+    let per_row = (params.copies as u64 * params.objects.len() as u64 * (1 + params.redraws as u64))
+        .div_ceil(params.stride as u64)
+        .max(1);
+    let block_size = cfg.plan_block_candidates.unwrap_or_else(|| plan_block_for(cfg.memory_limit())).max(1);
+    let mut blocks: Vec<EpisodeBlock> = Vec::new();
+    for f in &manifest.files {
+        let n = f.rows * per_row;
+        match blocks.last_mut() {
+            Some(b) if b.candidates + n <= block_size => {
+                (b.last_episode, b.candidates) = (f.last_episode, b.candidates + n)
+            }
+            _ => blocks.push(EpisodeBlock {
+                first_episode: f.first_episode,
+                last_episode: f.last_episode,
+                candidates: n,
+            }),
+        }
+    }
+    blocks
+}
+
+/// The plan's queries, one per block.
+struct PlanQueries {
+    blocks: Vec<plan::Block>,
+    /// Blocked: the entities with a non-empty donor pool and their pool sizes, known from the
+    /// pool's parts. `None` for one query over the whole plan.
+    pool_sizes: Option<Vec<(usize, u64)>>,
+}
+
+/// One block: the whole plan in one query. Several: the donor pool is written once under
+/// `pool_dir`, in parts, one per block, numbered on from the previous parts, then each block's
+/// query reads it; blocks ascend by episode, so the plan stays sorted.
+async fn plan_queries(
+    ctx: &SessionContext,
+    params: &PlanParams,
+    blocks: &[EpisodeBlock],
+    pool_dir: &Path,
+) -> Result<PlanQueries, AugmentError> {
+    if blocks.len() <= 1 {
+        return Ok(PlanQueries { blocks: vec![plan::Block::default()], pool_sizes: None });
+    }
+    if pool_dir.exists() {
+        std::fs::remove_dir_all(pool_dir).map_err(io_err(pool_dir))?;
+    }
+    std::fs::create_dir_all(pool_dir).map_err(io_err(pool_dir))?;
+    let mut offsets = vec![0u64; params.objects.len()];
+    let mut pool_files = Vec::with_capacity(blocks.len());
+    for (i, block) in blocks.iter().enumerate() {
+        let file = pool_dir.join(format!("part-{i:05}.parquet"));
+        pool_files.push(file.clone());
+        let sql = plan::pool_part_sql(params, (block.first_episode, block.last_episode), &offsets);
+        // Written here from the result stream (not by the engine): on a cluster the
+        // executors would write it where they run.
+        crate::data::sql::write_result_file(ctx.sql(&sql).await?, &file).await?;
+        let ids = crate::data::table::read_file(&file, Some(&["entity_id"]))?;
+        let ids = cast(ids.column(0), &DataType::UInt64)?;
+        for &id in ids.as_primitive::<UInt64Type>().values() {
+            offsets[id as usize] += 1;
+        }
+    }
+    crate::data::sql::register_files(ctx, "donor_pool", &pool_files).await?;
+    let sizes: Vec<(usize, u64)> = offsets.iter().copied().enumerate().filter(|&(_, n)| n > 0).collect();
+    let queries = blocks
+        .iter()
+        .map(|block| plan::Block {
+            pool_table: Some("donor_pool".into()),
+            pool_sizes: sizes.clone(),
+            episodes: Some((block.first_episode, block.last_episode)),
+        })
+        .collect();
+    Ok(PlanQueries { blocks: queries, pool_sizes: Some(sizes) })
+}
+
+/// The swap plan table being written, with its schema and the object names its `entity`
+/// dictionary holds.
+struct PlanWriter {
+    writer: TableWriter,
+    schema: SchemaRef,
+    names: Arc<StringArray>,
+}
+
+/// Runs each block's query and streams its draws: every complete window's draws are resolved
+/// ([`choose`]) and the chosen rows written. Returns the number of swaps written.
+async fn stream_plan(
+    ctx: &SessionContext,
+    params: &PlanParams,
+    queries: &[plan::Block],
+    resolver: Option<&(collisions::Geometry, collisions::Positions)>,
+    out: &mut PlanWriter,
+    counts: &mut [EntityCounts],
+) -> Result<u64, AugmentError> {
+    use futures::StreamExt;
+    let mut swaps = 0u64;
+    // Plan rows held until their window is complete (a window's draws can span batches).
+    let mut pending: Vec<PlanRow> = Vec::new();
+    for block in queries {
+        let mut stream = ctx.sql(&plan::swap_plan_sql(params, block)).await?.execute_stream().await?;
+        loop {
+            let next = stream.next().await;
+            let last = next.is_none();
+            if let Some(b) = next {
+                read_draws(&b?, counts, &mut pending)?;
+            }
+            // Resolve every complete window (all but the last one, unless the block ended).
+            let complete = if last { pending.len() } else { complete_windows(&pending) };
+            if complete > 0 {
+                let chosen = choose(&pending[..complete], params.window, resolver, counts);
+                pending.drain(..complete);
+                if !chosen.is_empty() {
+                    swaps += chosen.len() as u64;
+                    out.writer.write_episodes(&plan_batch(&out.schema, &out.names, &chosen)?)?;
+                }
+            }
+            if last {
+                break;
+            }
+        }
+    }
+    Ok(swaps)
+}
+
+/// The number of leading rows of `pending` whose window is complete: all but the last window's.
+fn complete_windows(pending: &[PlanRow]) -> usize {
+    match pending.last() {
+        Some(l) => pending.iter().rposition(|p| p.window() != l.window()).map_or(0, |i| i + 1),
+        None => 0,
+    }
+}
+
+/// One result batch of the plan query: counts every candidate once (its first draw), then
+/// queues the draws with a donor in `pending`.
+fn read_draws(b: &RecordBatch, counts: &mut [EntityCounts], pending: &mut Vec<PlanRow>) -> Result<(), AugmentError> {
+    let keys = cast(b.column(6), &DataType::Int32)?;
+    let pool = cast(b.column(7), &DataType::UInt64)?;
+    let draw = cast(b.column(8), &DataType::UInt64)?;
+    let (ids, pool, draw) =
+        (keys.as_primitive::<Int32Type>(), pool.as_primitive::<UInt64Type>(), draw.as_primitive::<UInt64Type>());
+    let has_donor = arrow::compute::is_not_null(b.column(4))?;
+    let types =
+        [DataType::UInt64, DataType::UInt64, DataType::UInt64, DataType::Utf8, DataType::UInt64, DataType::UInt64];
+    let cols: Vec<ArrayRef> = (0..6).map(|i| cast(b.column(i), &types[i])).collect::<Result<_, _>>()?;
+    let (ep, t, copy) = (
+        cols[0].as_primitive::<UInt64Type>(),
+        cols[1].as_primitive::<UInt64Type>(),
+        cols[2].as_primitive::<UInt64Type>(),
+    );
+    let (dep, dt) = (cols[4].as_primitive::<UInt64Type>(), cols[5].as_primitive::<UInt64Type>());
+    for r in 0..b.num_rows() {
+        if draw.value(r) == 0 {
+            let c = &mut counts[ids.value(r) as usize];
+            c.candidates += 1;
+            c.without_donor += u64::from(!has_donor.value(r));
+            c.pool_size = c.pool_size.max(pool.value(r));
+        }
+        if has_donor.value(r) {
+            pending.push(PlanRow {
+                episode: ep.value(r),
+                t: t.value(r) as u32,
+                copy: copy.value(r) as u32,
+                entity: ids.value(r),
+                draw: draw.value(r) as u32,
+                donor_episode: dep.value(r),
+                donor_t: dt.value(r) as u32,
+            });
+        }
+    }
+    Ok(())
+}
+
+/// The number of base windows of the plan ([`plan::base_count_sql`]).
+async fn count_base_windows(ctx: &SessionContext, params: &PlanParams) -> Result<u64, AugmentError> {
+    let mut base_windows = 0;
+    for b in ctx.sql(&plan::base_count_sql(params)).await?.collect().await? {
+        let n = cast(b.column(0), &DataType::UInt64)?;
+        base_windows += n.as_primitive::<UInt64Type>().values().iter().sum::<u64>();
+    }
+    Ok(base_windows)
+}
+
+/// An entity without candidates never reaches the plan stream: its pool size (possibly
+/// non-zero with a stride above 1) comes from the pool's parts when blocked (`pool_sizes`),
+/// else from the full counts query ([`plan::counts_sql`]), run only when such an entity exists.
+async fn fill_pool_sizes(
+    ctx: &SessionContext,
+    params: &PlanParams,
+    pool_sizes: Option<&[(usize, u64)]>,
+    counts: &mut [EntityCounts],
+) -> Result<(), AugmentError> {
+    if let Some(sizes) = pool_sizes {
+        for &(id, n) in sizes {
+            counts[id].pool_size = n;
+        }
+    } else if counts.iter().any(|c| c.candidates == 0) {
+        for b in ctx.sql(&plan::counts_sql(params)).await?.collect().await? {
+            let names = cast(b.column(0), &DataType::Utf8)?;
+            let pool = cast(b.column(1), &DataType::UInt64)?;
+            for r in 0..b.num_rows() {
+                let c = counts
+                    .iter_mut()
+                    .find(|c| c.entity == names.as_string::<i32>().value(r))
+                    .expect("entity from the plan");
+                c.pool_size = pool.as_primitive::<UInt64Type>().value(r);
+            }
+        }
+    }
+    Ok(())
 }

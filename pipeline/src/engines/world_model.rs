@@ -541,10 +541,14 @@ pub fn train(
     check_settings(cfg)?;
     let started = std::time::Instant::now();
     let (manifest, data) = read_training_data(spec, data_dir)?;
+    // Outputs: the predicted dims `D` of every entity, in spec order.
     let (predicted, ranges) = output_layout(spec);
+    // Validation split by episode.
     let split = split_by_episode(&data, spec.obs_dim + spec.action_dim, predicted.len(), cfg, data_dir)?;
+    // `[s, a]` standardized with the training rows' mean and standard deviation (and the mean
+    // head's targets, with `standardize_targets`).
     let scale = Standardization::fit(&split, &predicted, cfg);
-    // `p(s'_D | s, a) = N(mu, diag v)`, orthogonal init from the seed.
+    // `p(s'_D | s, a) = N(mu(s, a), diag v(s, a))`, orthogonal init from the seed.
     tch::manual_seed(cfg.seed as i64);
     let model = WorldModel::new(
         spec.obs_dim,
@@ -557,6 +561,7 @@ pub fn train(
         device,
     )
     .with_output_scale(&scale.output_mean, &scale.output_std);
+    // Adam on `gaussian_nll_rows`, mean over the batch; the best-validation checkpoint is kept.
     let best = fit(&model, &split, &ranges, cfg, device, progress)?;
     let card = write_model(model_dir, &model, |weights| {
         Ok(ModelCard {
@@ -749,12 +754,14 @@ fn fit(
         if cfg.cosine_lr {
             opt.set_lr(cosine_lr(cfg, step));
         }
+        // `mean_batch sum_d 1/2 [(y - mu)^2 / v + ln v + ln 2pi]`, then one Adam step.
         let loss_value = train_step(model, &mut opt, &rows, cfg, device);
         if !loss_value.is_finite() {
             return Err(diverged(step, loss_value, cfg));
         }
         // The running train NLL shown on the progress bar.
         train_nll = 0.98 * train_nll + 0.02 * loss_value;
+        // Validation NLL per entity; a lower sum is the new checkpoint.
         if step % cfg.eval_every == 0 || step == cfg.steps {
             let (val, per) = validation_nll(model, &rows, ranges);
             if !val.is_finite() {

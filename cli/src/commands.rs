@@ -42,143 +42,177 @@ pub(crate) fn execute(command: Command) -> Result<(), Failure> {
         }
         Command::Score { env, config } => score(&load_spec(&env)?, &config),
         Command::Calibrate { env, model, data, oracle, actions, seed, precision } => {
-            let spec = load_spec(&env)?;
-            let c = calibrate::calibrate(&spec, &model, &data, &oracle, actions, seed, precision, tch::Device::Cpu)?;
-            println!(
-                "threshold {:.6} for {:?} scores (true positive rate {:.3}, false positive rate {:.3} over {} object pairs; AUC of the smoothed CAI {}); spec default {}",
-                c.threshold,
-                c.precision,
-                c.tpr,
-                c.fpr,
-                c.pairs,
-                c.auc.map_or("n/a".into(), |a| format!("{a:.4}")),
-                spec.influence.threshold
-            );
-            Ok(())
+            calibrate(&load_spec(&env)?, &model, &data, &oracle, actions, seed, precision)
         }
         Command::Augment { env, config } => augment(&load_spec(&env)?, &config),
         Command::Validate { env, dir, config } => validate(&load_spec(&env)?, config.in_dir(&dir)),
-        Command::TrainPolicy { env, config } => {
-            let s =
-                train_policy::run(&load_spec(&env)?, &train_policy::TrainPolicyConfig { progress: true, ..config })?;
-            println!(
-                "policy ({}) written to {}: {} steps in {:.1} s ({:.0} steps/s); final critic loss {:.4}, actor loss {:.3}",
-                s.variant,
-                s.out.display(),
-                s.steps,
-                s.seconds,
-                s.steps_per_second,
-                s.final_critic_loss,
-                s.final_actor_loss
-            );
-            Ok(())
-        }
-        Command::EvaluatePolicy { env, config } => {
-            let scores = evaluate_policy::run(&load_spec(&env)?, &config)?;
-            println!(
-                "evaluation ({} episodes each, init {:?}) written to {}:",
-                config.episodes,
-                config.init,
-                config.out.display()
-            );
-            for s in scores {
-                println!(
-                    "  {:<24} {:<12} seed {:<3} success {:.2}  final success {:.2}  mean return {:.1}",
-                    s.policy, s.variant, s.seed, s.success, s.final_success, s.mean_return
-                );
-            }
-            Ok(())
-        }
-        Command::Export { env, config } => {
-            let spec = match env {
-                Some(name) => spec_by_name(&name)?,
-                None => recorded_spec(&config.dir)?,
-            };
-            let s = export::run(&spec, &config)?;
-            println!(
-                "exported {} real and {} counterfactual episodes ({} steps, {:.1} MB) as Minari dataset `{}` into {}",
-                s.real_episodes,
-                s.counterfactual_episodes,
-                s.total_steps,
-                s.bytes as f64 / 1e6,
-                s.dataset_id,
-                s.out.display()
-            );
-            Ok(())
-        }
-        Command::Report { env, dir } => {
-            report::run(&load_spec(&env)?, &report::ReportConfig::for_dir(&dir))?;
-            println!("report written to {}", dir.join("report").display());
-            Ok(())
-        }
-        Command::Run { job, force, device } => {
-            let started = std::time::Instant::now();
-            let (loaded, runs) = job::run(&job, &force, device)?;
-            job::print_summary(&loaded, &runs, started.elapsed().as_secs_f64());
-            Ok(())
-        }
+        Command::TrainPolicy { env, config } => train_policy(&load_spec(&env)?, config),
+        Command::EvaluatePolicy { env, config } => evaluate_policy(&load_spec(&env)?, &config),
+        Command::Export { env, config } => export(env, &config),
+        Command::Report { env, dir } => report(&load_spec(&env)?, &dir),
+        Command::Run { job, force, device } => run_job(&job, &force, device),
         Command::EvaluateInfluence { env, influence, oracle } => {
             evaluate_influence(&load_spec(&env)?, &influence, &oracle)
         }
         Command::Sql { dir, out, query, cluster, cluster_partitions, cluster_timeout } => {
-            let engine = SqlEngine::new(cluster, cluster_partitions).with_timeout(cluster_timeout);
-            // The output is checked before the query runs: a refused --out costs nothing.
-            let _lock = out.as_deref().map(caiac_pipeline::data::output::check_query_output).transpose()?;
-            let (schema, batches) = sql::query_with_schema(&engine, &dir, &query)?;
-            match out {
-                None => {
-                    let table = arrow::util::pretty::pretty_format_batches(&batches)
-                        .map_err(|e| Failure::failed(e.to_string()))?;
-                    println!("{table}");
-                }
-                Some(path) => caiac_pipeline::data::output::write_query_result(&path, &query, schema, &batches)?,
-            }
-            Ok(())
+            sql_query(&dir, out, &query, SqlEngine::new(cluster, cluster_partitions).with_timeout(cluster_timeout))
         }
         Command::Cluster(c) => cluster(c),
         Command::Bench(b) => crate::bench::execute(b),
-        Command::Spec { spec } => {
-            let spec = spec_by_name(&spec)?;
-            println!("{}: obs {} action {} (hash {})", spec.name, spec.obs_dim, spec.action_dim, spec.content_hash());
-            for e in &spec.entities {
-                println!(
-                    "  {:<10} obs {:<9} predicted {:?}{}{}",
-                    e.name,
-                    e.obs.to_string(),
-                    e.predicted_indices(),
-                    e.qpos.map(|s| format!(" qpos {s}")).unwrap_or_default(),
-                    if e.agent { " (agent)" } else { "" }
-                );
-            }
-            if let Some(src) = &spec.source {
-                let parts: Vec<String> = src
-                    .obs
-                    .iter()
-                    .map(|p| match p {
-                        caiac_schemas::SourcePart::Copy(s) => s.to_string(),
-                        caiac_schemas::SourcePart::Sum { from, plus } => format!("{from}+{plus}"),
-                    })
-                    .collect();
-                println!("  source layout: {} dims, canonical = {}", src.obs_dim, parts.join(" "));
-                for d in &src.derived {
-                    println!("    derived {} {} = {} - {}", d.name, d.dims, d.equals, d.minus);
-                }
-                for s in &src.dropped {
-                    println!("    dropped {s}");
-                }
-                if !src.goal_groups.is_empty() {
-                    let g: Vec<String> = src.goal_groups.iter().map(|g| format!("{} ({})", g.name, g.dim)).collect();
-                    println!("    goal groups: {}", g.join(", "));
-                }
-            }
-            Ok(())
-        }
-        Command::Doctor => {
-            let r = caiac_pipeline::native::check().map_err(Failure::failed)?;
-            println!("{}", serde_json::to_string_pretty(&r).map_err(|e| Failure::failed(e.to_string()))?);
-            Ok(())
-        }
+        Command::Spec { spec } => print_spec(&spec_by_name(&spec)?),
+        Command::Doctor => doctor(),
     }
+}
+
+fn calibrate(
+    spec: &EnvSpec,
+    model: &Path,
+    data: &Path,
+    oracle: &Path,
+    actions: usize,
+    seed: u64,
+    precision: caiac_pipeline::engines::scoring::Precision,
+) -> Result<(), Failure> {
+    let c = calibrate::calibrate(spec, model, data, oracle, actions, seed, precision, tch::Device::Cpu)?;
+    println!(
+        "threshold {:.6} for {:?} scores (true positive rate {:.3}, false positive rate {:.3} over {} object pairs; AUC of the smoothed CAI {}); spec default {}",
+        c.threshold,
+        c.precision,
+        c.tpr,
+        c.fpr,
+        c.pairs,
+        c.auc.map_or("n/a".into(), |a| format!("{a:.4}")),
+        spec.influence.threshold
+    );
+    Ok(())
+}
+
+fn train_policy(spec: &EnvSpec, config: train_policy::TrainPolicyConfig) -> Result<(), Failure> {
+    let s = train_policy::run(spec, &train_policy::TrainPolicyConfig { progress: true, ..config })?;
+    println!(
+        "policy ({}) written to {}: {} steps in {:.1} s ({:.0} steps/s); final critic loss {:.4}, actor loss {:.3}",
+        s.variant,
+        s.out.display(),
+        s.steps,
+        s.seconds,
+        s.steps_per_second,
+        s.final_critic_loss,
+        s.final_actor_loss
+    );
+    Ok(())
+}
+
+fn evaluate_policy(spec: &EnvSpec, config: &evaluate_policy::EvaluatePolicyConfig) -> Result<(), Failure> {
+    let scores = evaluate_policy::run(spec, config)?;
+    println!(
+        "evaluation ({} episodes each, init {:?}) written to {}:",
+        config.episodes,
+        config.init,
+        config.out.display()
+    );
+    for s in scores {
+        println!(
+            "  {:<24} {:<12} seed {:<3} success {:.2}  final success {:.2}  mean return {:.1}",
+            s.policy, s.variant, s.seed, s.success, s.final_success, s.mean_return
+        );
+    }
+    Ok(())
+}
+
+/// Exports with the named env spec, or without a name with the built-in spec the job
+/// directory's tables record.
+fn export(env: Option<String>, config: &export::ExportConfig) -> Result<(), Failure> {
+    let spec = match env {
+        Some(name) => spec_by_name(&name)?,
+        None => recorded_spec(&config.dir)?,
+    };
+    let s = export::run(&spec, config)?;
+    println!(
+        "exported {} real and {} counterfactual episodes ({} steps, {:.1} MB) as Minari dataset `{}` into {}",
+        s.real_episodes,
+        s.counterfactual_episodes,
+        s.total_steps,
+        s.bytes as f64 / 1e6,
+        s.dataset_id,
+        s.out.display()
+    );
+    Ok(())
+}
+
+fn report(spec: &EnvSpec, dir: &Path) -> Result<(), Failure> {
+    report::run(spec, &report::ReportConfig::for_dir(dir))?;
+    println!("report written to {}", dir.join("report").display());
+    Ok(())
+}
+
+fn run_job(job: &Path, force: &[String], device: tch::Device) -> Result<(), Failure> {
+    let started = std::time::Instant::now();
+    let (loaded, runs) = job::run(job, force, device)?;
+    job::print_summary(&loaded, &runs, started.elapsed().as_secs_f64());
+    Ok(())
+}
+
+/// Runs the query and prints its result as a table, or writes it to `out`.
+fn sql_query(dir: &Path, out: Option<std::path::PathBuf>, query: &str, engine: SqlEngine) -> Result<(), Failure> {
+    // The output is checked before the query runs: a refused --out costs nothing.
+    let _lock = out.as_deref().map(caiac_pipeline::data::output::check_query_output).transpose()?;
+    let (schema, batches) = sql::query_with_schema(&engine, dir, query)?;
+    match out {
+        None => {
+            let table =
+                arrow::util::pretty::pretty_format_batches(&batches).map_err(|e| Failure::failed(e.to_string()))?;
+            println!("{table}");
+        }
+        Some(path) => caiac_pipeline::data::output::write_query_result(&path, query, schema, &batches)?,
+    }
+    Ok(())
+}
+
+/// Prints the spec's dimensions and entities, and its source layout where it has one.
+fn print_spec(spec: &EnvSpec) -> Result<(), Failure> {
+    println!("{}: obs {} action {} (hash {})", spec.name, spec.obs_dim, spec.action_dim, spec.content_hash());
+    for e in &spec.entities {
+        println!(
+            "  {:<10} obs {:<9} predicted {:?}{}{}",
+            e.name,
+            e.obs.to_string(),
+            e.predicted_indices(),
+            e.qpos.map(|s| format!(" qpos {s}")).unwrap_or_default(),
+            if e.agent { " (agent)" } else { "" }
+        );
+    }
+    if let Some(src) = &spec.source {
+        print_source_layout(src);
+    }
+    Ok(())
+}
+
+fn print_source_layout(src: &caiac_schemas::SourceLayout) {
+    let parts: Vec<String> = src
+        .obs
+        .iter()
+        .map(|p| match p {
+            caiac_schemas::SourcePart::Copy(s) => s.to_string(),
+            caiac_schemas::SourcePart::Sum { from, plus } => format!("{from}+{plus}"),
+        })
+        .collect();
+    println!("  source layout: {} dims, canonical = {}", src.obs_dim, parts.join(" "));
+    for d in &src.derived {
+        println!("    derived {} {} = {} - {}", d.name, d.dims, d.equals, d.minus);
+    }
+    for s in &src.dropped {
+        println!("    dropped {s}");
+    }
+    if !src.goal_groups.is_empty() {
+        let g: Vec<String> = src.goal_groups.iter().map(|g| format!("{} ({})", g.name, g.dim)).collect();
+        println!("    goal groups: {}", g.join(", "));
+    }
+}
+
+fn doctor() -> Result<(), Failure> {
+    let r = caiac_pipeline::native::check().map_err(Failure::failed)?;
+    println!("{}", serde_json::to_string_pretty(&r).map_err(|e| Failure::failed(e.to_string()))?);
+    Ok(())
 }
 
 fn ingest(spec: &EnvSpec, config: &ingest::IngestConfig) -> Result<(), Failure> {

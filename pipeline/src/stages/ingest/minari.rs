@@ -215,160 +215,256 @@ fn read_episode(
     loc: &Locator,
 ) -> Result<Result<Episode, InputError>, InputError> {
     let (sub_groups, datasets) = hdf5util::members(group, loc, name)?;
-    let key = |k: &str| format!("{name}/{k}");
-    let dataset = |k: &str| -> Result<F32Array, InputError> {
-        if !datasets.iter().any(|d| d == k) {
-            return Err(loc.episode_err(&key(k), id, format!("is missing; an episode group has observations, actions, rewards, terminations, truncations (found: {})", datasets.join(", "))));
-        }
-        let ds = group.dataset(k).map_err(|e| loc.err(&key(k), format!("cannot open: {e}")))?;
-        hdf5util::read_f32(&ds, loc, &key(k))
-    };
+    let episode = EpisodeGroup { group, name, id, loc, datasets };
+    let obs = read_observations(&episode, spec, &sub_groups)?;
+    let steps = read_steps(&episode, spec)?;
+    let t = steps.t;
+    // Lengths within the episode must agree: T+1 observations for T actions.
+    let mut lengths = vec![
+        ("observations", obs.rows, t + 1),
+        ("rewards", steps.rewards.values.len(), t),
+        ("terminations", steps.terminated.len(), t),
+        ("truncations", steps.truncated.len(), t),
+    ];
+    lengths.extend(check_goals(&episode, spec, layout, &obs, t)?);
+    if let Some(problem) = ragged(&episode, &lengths, t) {
+        return Ok(Err(problem));
+    }
+    Ok(assemble(&episode, spec, layout, obs, steps).and_then(|ep| check_finite(&ep, layout, loc, &KEYS).map(|_| ep)))
+}
 
-    // Observations: a plain dataset or a dict group.
+/// One `episode_{id}` group as it is read: its datasets, and the id and file its errors name.
+struct EpisodeGroup<'a> {
+    group: &'a Group,
+    /// The group's name, the prefix of every key an error names.
+    name: &'a str,
+    id: u64,
+    loc: &'a Locator,
+    /// The group's member datasets.
+    datasets: Vec<String>,
+}
+
+impl EpisodeGroup<'_> {
+    /// The full key of member `k`.
+    fn key(&self, k: &str) -> String {
+        format!("{}/{k}", self.name)
+    }
+
+    /// Member dataset `k`, read as f32; its absence is an error.
+    fn dataset(&self, k: &str) -> Result<F32Array, InputError> {
+        if !self.datasets.iter().any(|d| d == k) {
+            return Err(self.loc.episode_err(&self.key(k), self.id, format!("is missing; an episode group has observations, actions, rewards, terminations, truncations (found: {})", self.datasets.join(", "))));
+        }
+        let ds = self.group.dataset(k).map_err(|e| self.loc.err(&self.key(k), format!("cannot open: {e}")))?;
+        hdf5util::read_f32(&ds, self.loc, &self.key(k))
+    }
+}
+
+/// An episode's observations (T+1 rows in the source layout) and its stored goals.
+struct EpisodeObs {
+    obs: F32Array,
+    /// The key the observation vector was read from, as errors about its values name it.
+    path: String,
+    /// Rows of `obs`.
+    rows: usize,
+    achieved: Option<F32Array>,
+    desired: Option<F32Array>,
+}
+
+/// Reads the observations, a plain dataset or a dict group, and checks their width.
+fn read_observations(episode: &EpisodeGroup, spec: &EnvSpec, sub_groups: &[String]) -> Result<EpisodeObs, InputError> {
+    let (loc, id) = (episode.loc, episode.id);
     let src_dim = spec.source_obs_dim();
     let dict_obs = sub_groups.iter().any(|g| g == "observations");
-    let obs_path = match (&spec.source, dict_obs) {
-        (_, false) => key("observations"),
-        (Some(s), true) => key(&format!("observations/{}", s.observation_key)),
-        (None, true) => key("observations/observation"),
+    let path = match (&spec.source, dict_obs) {
+        (_, false) => episode.key("observations"),
+        (Some(s), true) => episode.key(&format!("observations/{}", s.observation_key)),
+        (None, true) => episode.key("observations/observation"),
     };
-    let (obs, ag, dg) = if dict_obs {
-        let og = group.group("observations").map_err(|e| loc.err(&key("observations"), format!("cannot open: {e}")))?;
-        let (_, od) = hdf5util::members(&og, loc, &key("observations"))?;
-        let sub = |k: &str| -> Result<Option<F32Array>, InputError> {
-            if !od.iter().any(|d| d == k) {
-                return Ok(None);
-            }
-            let full = key(&format!("observations/{k}"));
-            let ds = og.dataset(k).map_err(|e| loc.err(&full, format!("cannot open: {e}")))?;
-            Ok(Some(hdf5util::read_f32(&ds, loc, &full)?))
-        };
-        let obs_key = spec.source.as_ref().map_or("observation", |s| s.observation_key.as_str());
-        let obs = sub(obs_key)?.ok_or_else(|| {
-            loc.episode_err(
-                &key(&format!("observations/{obs_key}")),
-                id,
-                format!("is missing from the dict observations (found: {})", od.join(", ")),
-            )
-        })?;
-        let groups = spec.source.as_ref().map(|s| s.goal_groups.as_slice()).unwrap_or_default();
-        if !groups.is_empty() {
-            let ag = goal_groups(&og, groups, &key("observations/achieved_goal"), id, loc)?;
-            let dg = goal_groups(&og, groups, &key("observations/desired_goal"), id, loc)?;
-            (obs, ag, dg)
-        } else {
-            (obs, sub("achieved_goal")?, sub("desired_goal")?)
-        }
+    let StoredObs { obs, achieved, desired } = if dict_obs {
+        read_dict_observations(episode, spec)?
     } else {
-        (dataset("observations")?, None, None)
+        StoredObs { obs: episode.dataset("observations")?, achieved: None, desired: None }
     };
-    let (n_obs, d) = obs.rows_cols(loc, &key("observations"), Some(id))?;
+    let (rows, d) = obs.rows_cols(loc, &episode.key("observations"), Some(id))?;
     if d != src_dim {
         return Err(loc.episode_err(
-            &key("observations"),
+            &episode.key("observations"),
             id,
             format!("has shape {:?}, expected [T+1, {src_dim}] for env spec `{}`", obs.shape, spec.name),
         ));
     }
-    let actions = dataset("actions")?;
-    let (t, da) = actions.rows_cols(loc, &key("actions"), Some(id))?;
-    if da != spec.action_dim {
-        return Err(loc.episode_err(
-            &key("actions"),
+    Ok(EpisodeObs { obs, path, rows, achieved, desired })
+}
+
+/// The observation vector and goals an episode group stores; goals are `None` where it lacks
+/// them.
+struct StoredObs {
+    obs: F32Array,
+    achieved: Option<F32Array>,
+    desired: Option<F32Array>,
+}
+
+/// The observation vector, achieved goals and desired goals of a dict `observations` group.
+fn read_dict_observations(episode: &EpisodeGroup, spec: &EnvSpec) -> Result<StoredObs, InputError> {
+    let (loc, id) = (episode.loc, episode.id);
+    let key = |k: &str| episode.key(k);
+    let og =
+        episode.group.group("observations").map_err(|e| loc.err(&key("observations"), format!("cannot open: {e}")))?;
+    let (_, od) = hdf5util::members(&og, loc, &key("observations"))?;
+    let sub = |k: &str| -> Result<Option<F32Array>, InputError> {
+        if !od.iter().any(|d| d == k) {
+            return Ok(None);
+        }
+        let full = key(&format!("observations/{k}"));
+        let ds = og.dataset(k).map_err(|e| loc.err(&full, format!("cannot open: {e}")))?;
+        Ok(Some(hdf5util::read_f32(&ds, loc, &full)?))
+    };
+    let obs_key = spec.source.as_ref().map_or("observation", |s| s.observation_key.as_str());
+    let obs = sub(obs_key)?.ok_or_else(|| {
+        loc.episode_err(
+            &key(&format!("observations/{obs_key}")),
             id,
+            format!("is missing from the dict observations (found: {})", od.join(", ")),
+        )
+    })?;
+    let groups = spec.source.as_ref().map(|s| s.goal_groups.as_slice()).unwrap_or_default();
+    if !groups.is_empty() {
+        let ag = goal_groups(&og, groups, &key("observations/achieved_goal"), id, loc)?;
+        let dg = goal_groups(&og, groups, &key("observations/desired_goal"), id, loc)?;
+        Ok(StoredObs { obs, achieved: ag, desired: dg })
+    } else {
+        Ok(StoredObs { obs, achieved: sub("achieved_goal")?, desired: sub("desired_goal")? })
+    }
+}
+
+/// An episode's per-step arrays (T rows each, before their lengths are compared).
+struct EpisodeSteps {
+    /// T: rows of `actions`.
+    t: usize,
+    actions: F32Array,
+    rewards: F32Array,
+    terminated: Vec<bool>,
+    truncated: Vec<bool>,
+}
+
+/// Reads the actions (checking their width), rewards, terminations and truncations.
+fn read_steps(episode: &EpisodeGroup, spec: &EnvSpec) -> Result<EpisodeSteps, InputError> {
+    let actions = episode.dataset("actions")?;
+    let (t, da) = actions.rows_cols(episode.loc, &episode.key("actions"), Some(episode.id))?;
+    if da != spec.action_dim {
+        return Err(episode.loc.episode_err(
+            &episode.key("actions"),
+            episode.id,
             format!("has shape {:?}, expected [T, {}] for env spec `{}`", actions.shape, spec.action_dim, spec.name),
         ));
     }
-    let rewards = dataset("rewards")?;
-    let term = {
-        let a = dataset("terminations")?;
+    let rewards = episode.dataset("rewards")?;
+    let terminated = {
+        let a = episode.dataset("terminations")?;
         a.values.iter().map(|&v| v != 0.0).collect::<Vec<bool>>()
     };
-    let trunc = {
-        let a = dataset("truncations")?;
+    let truncated = {
+        let a = episode.dataset("truncations")?;
         a.values.iter().map(|&v| v != 0.0).collect::<Vec<bool>>()
     };
-    // Lengths within the episode must agree: T+1 observations for T actions.
-    let mut lengths = vec![
-        ("observations", n_obs, t + 1),
-        ("rewards", rewards.values.len(), t),
-        ("terminations", term.len(), t),
-        ("truncations", trunc.len(), t),
-    ];
-    let g = layout.goal_dim.unwrap_or(0);
-    if layout.goal_dim.is_some() {
-        let Some(dg) = &dg else {
-            return Err(loc.episode_err(
-                &key("observations/desired_goal"),
-                id,
-                format!(
-                    "is missing: env spec `{}` has goals, so observations must be a dict with desired_goal",
-                    spec.name
-                ),
-            ));
-        };
-        let (_, gd) = dg.rows_cols(loc, &key("observations/desired_goal"), Some(id))?;
+    Ok(EpisodeSteps { t, actions, rewards, terminated, truncated })
+}
+
+/// One array's rows against the rows it needs: (key within the group, rows, rows wanted).
+type RowCount = (&'static str, usize, usize);
+
+/// Goal envs: checks that the desired goals (and achieved goals, where stored) are present and
+/// of the spec's goal width, and returns their row counts for the length check.
+fn check_goals(
+    episode: &EpisodeGroup,
+    spec: &EnvSpec,
+    layout: &TransitionsLayout,
+    obs: &EpisodeObs,
+    t: usize,
+) -> Result<Vec<RowCount>, InputError> {
+    let (loc, id, key) = (episode.loc, episode.id, |k: &str| episode.key(k));
+    let mut lengths = Vec::new();
+    let Some(g) = layout.goal_dim else { return Ok(lengths) };
+    let Some(dg) = &obs.desired else {
+        return Err(loc.episode_err(
+            &key("observations/desired_goal"),
+            id,
+            format!("is missing: env spec `{}` has goals, so observations must be a dict with desired_goal", spec.name),
+        ));
+    };
+    let (_, gd) = dg.rows_cols(loc, &key("observations/desired_goal"), Some(id))?;
+    if gd != g {
+        return Err(loc.episode_err(
+            &key("observations/desired_goal"),
+            id,
+            format!("has shape {:?}, expected [T+1, {g}]", dg.shape),
+        ));
+    }
+    lengths.push(("observations/desired_goal", dg.shape[0], t + 1));
+    if let Some(ag) = &obs.achieved {
+        let (_, gd) = ag.rows_cols(loc, &key("observations/achieved_goal"), Some(id))?;
         if gd != g {
             return Err(loc.episode_err(
-                &key("observations/desired_goal"),
+                &key("observations/achieved_goal"),
                 id,
-                format!("has shape {:?}, expected [T+1, {g}]", dg.shape),
+                format!("has shape {:?}, expected [T+1, {g}]", ag.shape),
             ));
         }
-        lengths.push(("observations/desired_goal", dg.shape[0], t + 1));
-        if let Some(ag) = &ag {
-            let (_, gd) = ag.rows_cols(loc, &key("observations/achieved_goal"), Some(id))?;
-            if gd != g {
-                return Err(loc.episode_err(
-                    &key("observations/achieved_goal"),
-                    id,
-                    format!("has shape {:?}, expected [T+1, {g}]", ag.shape),
-                ));
-            }
-            lengths.push(("observations/achieved_goal", ag.shape[0], t + 1));
-        }
+        lengths.push(("observations/achieved_goal", ag.shape[0], t + 1));
     }
-    for (k, got, want) in lengths {
-        if got != want {
-            return Ok(Err(loc.episode_err(
-                &key(k),
-                id,
-                format!("has {got} rows, expected {want} (actions has T = {t} rows; observations need T+1); the episode is ragged"),
-            )));
-        }
-    }
+    Ok(lengths)
+}
 
-    let od = spec.obs_dim;
-    let obs_kept = match canonical_obs(&obs.values, spec, loc, &obs_path, Some(id)) {
-        Ok(o) => o,
-        Err(problem) => return Ok(Err(problem)),
-    };
+/// The first array whose rows differ from the rows it needs, as this episode's problem.
+fn ragged(episode: &EpisodeGroup, lengths: &[RowCount], t: usize) -> Option<InputError> {
+    lengths.iter().find(|(_, got, want)| got != want).map(|&(k, got, want)| {
+        episode.loc.episode_err(
+            &episode.key(k),
+            episode.id,
+            format!("has {got} rows, expected {want} (actions has T = {t} rows; observations need T+1); the episode is ragged"),
+        )
+    })
+}
+
+/// The episode from its checked arrays: observations mapped onto the canonical layout, the
+/// simulator state where the raw observation holds it, and the goals of goal envs (computed
+/// from the observations when the file stores no achieved goals).
+fn assemble(
+    episode: &EpisodeGroup,
+    spec: &EnvSpec,
+    layout: &TransitionsLayout,
+    obs: EpisodeObs,
+    steps: EpisodeSteps,
+) -> Result<Episode, InputError> {
+    let (od, t, g) = (spec.obs_dim, steps.t, layout.goal_dim.unwrap_or(0));
+    let obs_kept = canonical_obs(&obs.obs.values, spec, episode.loc, &obs.path, Some(episode.id))?;
     // The simulator state, when the raw observation holds it (FrankaKitchen-v1).
     let (mut qpos, mut qvel) = (Vec::new(), Vec::new());
     if let Some(source) = spec.source.as_ref().filter(|s| s.carries_state()) {
-        for row in obs.values.chunks_exact(source.obs_dim) {
+        for row in obs.obs.values.chunks_exact(source.obs_dim) {
             source.state_of(row, &mut qpos, &mut qvel);
         }
     }
     let (nq, nv) = (qpos.len() / (t + 1), qvel.len() / (t + 1));
     let mut ep = Episode {
-        episode: id,
+        episode: episode.id,
         qpos: qpos[..t * nq].to_vec(),
         qvel: qvel[..t * nv].to_vec(),
         next_qpos: qpos[nq..].to_vec(),
         next_qvel: qvel[nv..].to_vec(),
         obs: obs_kept[..t * od].to_vec(),
         next_obs: obs_kept[od..(t + 1) * od].to_vec(),
-        action: actions.values,
-        reward: rewards.values,
-        terminated: term,
-        truncated: trunc,
+        action: steps.actions.values,
+        reward: steps.rewards.values,
+        terminated: steps.terminated,
+        truncated: steps.truncated,
         ..Default::default()
     };
     if g > 0 {
-        let dg = dg.expect("checked above").values;
+        let dg = obs.desired.expect("checked above").values;
         ep.desired_goal = dg[..t * g].to_vec();
-        match ag {
+        match obs.achieved {
             Some(ag) => {
                 ep.achieved_goal = ag.values[..t * g].to_vec();
                 ep.next_achieved_goal = ag.values[g..(t + 1) * g].to_vec();
@@ -379,7 +475,7 @@ fn read_episode(
             }
         }
     }
-    Ok(check_finite(&ep, layout, loc, &KEYS).map(|_| ep))
+    Ok(ep)
 }
 
 /// A dict goal stored as one dataset per task (`observations/desired_goal/microwave`, ...): the

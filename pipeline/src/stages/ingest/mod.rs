@@ -21,6 +21,7 @@ pub mod npz;
 use crate::data::episodes::{Episode, episodes_to_batch};
 use crate::data::table::{Manifest, TableError, TableOptions, TableWriter};
 use crate::data::table::{OutputKind, check_output};
+use arrow::datatypes::SchemaRef;
 use caiac_schemas::{EnvSpec, TransitionsLayout};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -368,15 +369,56 @@ pub fn run(spec: &EnvSpec, config: &IngestConfig) -> Result<(Manifest, IngestSum
     let input_refs: Vec<&Path> = inputs.iter().map(PathBuf::as_path).collect();
     let _lock = check_output(&config.out, OutputKind::Table("transitions"), &input_refs)?;
     let spec = &spec_for_tasks(spec, &inputs[0], config.format)?;
-    // One input keeps its episode ids; several are numbered on in path order, and the manifest
-    // records which ids came from which file.
-    let mut format = None;
+    let Inputs { format, read, per_input } = read_inputs(&inputs, config.format, spec)?;
+    check_state_source(spec, format, config)?;
+    let layout = TransitionsLayout::for_spec(spec, spec.source_carries_state());
+    let schema = layout.schema_with_metadata(spec, &read.source);
+    // Decide on every episode before writing anything, so a fatal problem leaves no output.
+    let Triage { kept, dropped } = triage(read.episodes, config)?;
+    let out_of_bounds = actions_out_of_bounds(spec, &kept);
+    warn_about_kept_data(spec, config, &kept, out_of_bounds, read.terminal_rows_dropped);
+    let stats = TableStats {
+        format,
+        out_of_bounds,
+        terminal_rows_dropped: read.terminal_rows_dropped,
+        per_input: (inputs.len() > 1).then_some(per_input),
+        dropped,
+    };
+    let manifest = write_table(config, &layout, schema, &kept, stats)?;
+    let summary = IngestSummary {
+        format,
+        episodes: manifest.episodes,
+        rows: manifest.rows,
+        dropped_episodes: manifest.stats["dropped_episodes"].as_u64().unwrap_or(0),
+        actions_out_of_bounds: out_of_bounds,
+        terminal_rows_dropped: read.terminal_rows_dropped,
+        files: manifest.files.len(),
+        out: config.out.clone(),
+        env: spec.name.clone(),
+    };
+    Ok((manifest, summary))
+}
+
+/// Every input read into one set of episodes.
+struct Inputs {
+    /// The first input's format.
+    format: Format,
+    /// The episodes of all inputs, `source` naming each input's source.
+    read: ReadResult,
+    /// Per input: its path, format, first episode id and episode count (for the manifest).
+    per_input: Vec<serde_json::Value>,
+}
+
+/// Reads every input in path order. One input keeps its episode ids; several are numbered on
+/// in path order, and the manifest records which ids came from which file.
+fn read_inputs(inputs: &[PathBuf], format: Option<Format>, spec: &EnvSpec) -> Result<Inputs, InputError> {
+    let mut first_format = None;
     let mut read = ReadResult { source: String::new(), episodes: Vec::new(), terminal_rows_dropped: 0 };
     let mut sources = Vec::new();
     let mut per_input = Vec::new();
-    for input in &inputs {
-        let (f, one) = read_one(input, config.format, spec)?;
-        format.get_or_insert(f);
+    for input in inputs {
+        let (f, one) = read_one(input, format, spec)?;
+        first_format.get_or_insert(f);
         let first = read.episodes.len() as u64;
         let count = one.episodes.len();
         for (k, ep) in one.episodes.into_iter().enumerate() {
@@ -394,8 +436,14 @@ pub fn run(spec: &EnvSpec, config: &IngestConfig) -> Result<(Manifest, IngestSum
             "input": input.display().to_string(), "format": f, "first_episode": first, "episodes": count
         }));
     }
-    let format = format.expect("expand_inputs returns at least one input");
+    let format = first_format.expect("expand_inputs returns at least one input");
     read.source = sources.join(",");
+    Ok(Inputs { format, read, per_input })
+}
+
+/// A spec that reads the simulator state from the observations needs Minari's dict
+/// observations.
+fn check_state_source(spec: &EnvSpec, format: Format, config: &IngestConfig) -> Result<(), InputError> {
     if spec.source_carries_state() && format != Format::Minari {
         return Err(InputError {
             file: config.input.clone(),
@@ -405,16 +453,24 @@ pub fn run(spec: &EnvSpec, config: &IngestConfig) -> Result<(Manifest, IngestSum
                 "env spec `{}` reads the simulator state from Minari dict observations (source.qpos); this input is {format:?}",
                 spec.name
             ),
-        }
-        .into());
+        });
     }
-    let layout = TransitionsLayout::for_spec(spec, spec.source_carries_state());
-    let schema = layout.schema_with_metadata(spec, &read.source);
+    Ok(())
+}
 
-    // Decide on every episode before writing anything, so a fatal problem leaves no output.
+/// The episodes to write and the manifest entries of those dropped.
+struct Triage {
+    kept: Vec<Episode>,
+    /// Per dropped episode: its id and the reason.
+    dropped: Vec<serde_json::Value>,
+}
+
+/// Keeps the valid episodes and drops the empty ones; an invalid episode is dropped with
+/// `drop_invalid_episodes` and fatal without. No episode left to write is an error.
+fn triage(episodes: Vec<Result<Episode, InputError>>, config: &IngestConfig) -> Result<Triage, InputError> {
     let mut kept = Vec::new();
     let mut dropped = Vec::new();
-    for ep in read.episodes {
+    for ep in episodes {
         match ep {
             Ok(e) if e.is_empty() => {
                 dropped.push(serde_json::json!({"episode": e.episode, "reason": "no transitions"}))
@@ -423,7 +479,7 @@ pub fn run(spec: &EnvSpec, config: &IngestConfig) -> Result<(Manifest, IngestSum
             Err(problem) if config.drop_invalid_episodes => {
                 dropped.push(serde_json::json!({"episode": problem.episode, "reason": problem.to_string()}))
             }
-            Err(problem) => return Err(problem.into()),
+            Err(problem) => return Err(problem),
         }
     }
     if kept.is_empty() {
@@ -432,13 +488,21 @@ pub fn run(spec: &EnvSpec, config: &IngestConfig) -> Result<(Manifest, IngestSum
             key: None,
             episode: None,
             message: format!("no valid episode to write ({} dropped)", dropped.len()),
-        }
-        .into());
+        });
     }
+    Ok(Triage { kept, dropped })
+}
 
-    // Actions outside the spec's bounds are kept (the data is what it is) but counted and
-    // reported: the CAI estimator draws its K actions from the spec's box only.
-    let out_of_bounds = actions_out_of_bounds(spec, &kept);
+/// Warns on stderr about data that is kept but not as the file has it: actions outside the
+/// spec's bounds (kept, and counted: the CAI estimator draws its K actions from the spec's box
+/// only) and terminal steps dropped for want of a next state.
+fn warn_about_kept_data(
+    spec: &EnvSpec,
+    config: &IngestConfig,
+    kept: &[Episode],
+    out_of_bounds: usize,
+    terminal_rows_dropped: usize,
+) {
     if out_of_bounds > 0 {
         eprintln!(
             "warning: {}: {out_of_bounds} of {} actions lie outside env spec `{}`'s action bounds; they are kept (see the manifest's actions_out_of_bounds)",
@@ -447,28 +511,41 @@ pub fn run(spec: &EnvSpec, config: &IngestConfig) -> Result<(Manifest, IngestSum
             spec.name
         );
     }
-    if read.terminal_rows_dropped > 0 {
+    if terminal_rows_dropped > 0 {
         eprintln!(
             "warning: {}: {} episodes end at a terminal step whose next state the file does not hold (no `next_observations`); those steps are dropped and no row is `terminated` (see the manifest's terminal_rows_dropped; write `next_observations` to keep them)",
             config.input.display(),
-            read.terminal_rows_dropped
+            terminal_rows_dropped
         );
     }
+}
+
+/// What the manifest's `stats` record about the ingest beyond the table itself.
+struct TableStats {
+    format: Format,
+    /// Transitions whose action lies outside the spec's bounds.
+    out_of_bounds: usize,
+    terminal_rows_dropped: usize,
+    /// Per input its share of the episodes; `None` for a single input.
+    per_input: Option<Vec<serde_json::Value>>,
+    /// The dropped episodes' ids and reasons.
+    dropped: Vec<serde_json::Value>,
+}
+
+/// Writes the kept episodes as the transitions table at `config.out`, in row groups of whole
+/// episodes, with the stats in its manifest.
+fn write_table(
+    config: &IngestConfig,
+    layout: &TransitionsLayout,
+    schema: SchemaRef,
+    kept: &[Episode],
+    stats: TableStats,
+) -> Result<Manifest, IngestError> {
     let mut writer = TableWriter::create(&config.out, "transitions", schema.clone(), config.table())?;
-    writer.set_stat("actions_out_of_bounds", serde_json::json!(out_of_bounds));
-    writer.set_stat("terminal_rows_dropped", serde_json::json!(read.terminal_rows_dropped));
-    // Batches of whole episodes, each just reaching a row group's size.
-    let mut groups: Vec<&[Episode]> = Vec::new();
-    let (mut start, mut rows) = (0, 0);
-    for (i, e) in kept.iter().enumerate() {
-        rows += e.len();
-        if rows >= config.rows_per_group || i + 1 == kept.len() {
-            groups.push(&kept[start..=i]);
-            (start, rows) = (i + 1, 0);
-        }
-    }
-    for group in groups {
-        let batch = episodes_to_batch(&layout, &schema, group).map_err(|m| InputError {
+    writer.set_stat("actions_out_of_bounds", serde_json::json!(stats.out_of_bounds));
+    writer.set_stat("terminal_rows_dropped", serde_json::json!(stats.terminal_rows_dropped));
+    for group in row_groups(kept, config.rows_per_group) {
+        let batch = episodes_to_batch(layout, &schema, group).map_err(|m| InputError {
             file: config.input.clone(),
             key: None,
             episode: None,
@@ -476,29 +553,33 @@ pub fn run(spec: &EnvSpec, config: &IngestConfig) -> Result<(Manifest, IngestSum
         })?;
         writer.write_episodes(&batch)?;
     }
-    writer.set_stat("format", serde_json::json!(format));
+    writer.set_stat("format", serde_json::json!(stats.format));
     writer.set_stat("input", serde_json::json!(config.input.display().to_string()));
-    if inputs.len() > 1 {
+    if let Some(per_input) = stats.per_input {
         writer.set_stat("inputs", serde_json::Value::Array(per_input));
     }
+    let mut dropped = stats.dropped;
     writer.set_stat("dropped_episodes", serde_json::json!(dropped.len()));
     if !dropped.is_empty() {
         dropped.truncate(100);
-        writer.set_stat("dropped", serde_json::Value::Array(dropped.clone()));
+        writer.set_stat("dropped", serde_json::Value::Array(dropped));
     }
-    let manifest = writer.finish()?;
-    let summary = IngestSummary {
-        format,
-        episodes: manifest.episodes,
-        rows: manifest.rows,
-        dropped_episodes: manifest.stats["dropped_episodes"].as_u64().unwrap_or(0),
-        actions_out_of_bounds: out_of_bounds,
-        terminal_rows_dropped: read.terminal_rows_dropped,
-        files: manifest.files.len(),
-        out: config.out.clone(),
-        env: spec.name.clone(),
-    };
-    Ok((manifest, summary))
+    Ok(writer.finish()?)
+}
+
+/// Batches of whole episodes, each just reaching `rows_per_group` rows (the last one may hold
+/// fewer).
+fn row_groups(kept: &[Episode], rows_per_group: usize) -> Vec<&[Episode]> {
+    let mut groups: Vec<&[Episode]> = Vec::new();
+    let (mut start, mut rows) = (0, 0);
+    for (i, e) in kept.iter().enumerate() {
+        rows += e.len();
+        if rows >= rows_per_group || i + 1 == kept.len() {
+            groups.push(&kept[start..=i]);
+            (start, rows) = (i + 1, 0);
+        }
+    }
+    groups
 }
 
 #[cfg(test)]

@@ -364,7 +364,26 @@ impl SourceLayout {
         sim: Option<&Simulator>,
         origin: &str,
     ) -> Result<(), SpecError> {
-        let bad = |key: String, message: String| SpecError::Invalid { origin: origin.to_string(), key, message };
+        let bad = invalid_key(origin);
+        self.validate_roles(origin)?;
+        let kept: usize = self.obs.iter().map(|p| p.from().len()).sum();
+        if kept != canonical_dim {
+            return Err(bad(
+                "source.obs".into(),
+                format!("parts read {kept} dims, expected obs_dim = {canonical_dim}"),
+            ));
+        }
+        self.validate_write_back(origin)?;
+        if self.observation_key.is_empty() {
+            return Err(bad("source.observation_key".into(), "must not be empty".into()));
+        }
+        self.validate_state(sim, origin)?;
+        self.validate_goal_groups(goal_dim, origin)
+    }
+
+    /// Every source dim has exactly one role: read by an obs part, derived or dropped.
+    fn validate_roles(&self, origin: &str) -> Result<(), SpecError> {
+        let bad = invalid_key(origin);
         let n = self.obs_dim;
         if self.obs.is_empty() {
             return Err(bad("source.obs".into(), "must list at least one part".into()));
@@ -398,14 +417,14 @@ impl SourceLayout {
                 ),
             ));
         }
-        let kept: usize = self.obs.iter().map(|p| p.from().len()).sum();
-        if kept != canonical_dim {
-            return Err(bad(
-                "source.obs".into(),
-                format!("parts read {kept} dims, expected obs_dim = {canonical_dim}"),
-            ));
-        }
-        // Write-back reads `plus`, `equals` and `minus` from dims that a plain copy part restores.
+        Ok(())
+    }
+
+    /// Write-back reads `plus`, `equals` and `minus` from dims that a plain copy part restores:
+    /// each of those slices lies in copied dims and is as wide as the dims it rebuilds.
+    fn validate_write_back(&self, origin: &str) -> Result<(), SpecError> {
+        let bad = invalid_key(origin);
+        let n = self.obs_dim;
         let mut copied = vec![false; n];
         for part in &self.obs {
             if let SourcePart::Copy(s) = part {
@@ -449,45 +468,55 @@ impl SourceLayout {
                 ));
             }
         }
-        if self.observation_key.is_empty() {
-            return Err(bad("source.observation_key".into(), "must not be empty".into()));
-        }
+        Ok(())
+    }
+
+    /// `qpos` and `qvel` come together, lie in the source dims and hold the simulator's
+    /// `nq` and `nv` dims.
+    fn validate_state(&self, sim: Option<&Simulator>, origin: &str) -> Result<(), SpecError> {
+        let bad = invalid_key(origin);
         if self.qpos.is_empty() != self.qvel.is_empty() {
             return Err(bad(
                 "source.qpos".into(),
                 "source.qpos and source.qvel go together: give both or neither".into(),
             ));
         }
-        if !self.qpos.is_empty() {
-            let Some(sim) = sim else {
-                return Err(bad("source.qpos".into(), "needs a [simulator] table whose state it describes".into()));
-            };
-            for (field, slices, want, dim) in [("qpos", &self.qpos, sim.nq, "nq"), ("qvel", &self.qvel, sim.nv, "nv")] {
-                for (k, s) in slices.iter().enumerate() {
-                    check_slice(s, n, "source.obs_dim").map_err(|m| bad(format!("source.{field}[{k}]"), m))?;
-                }
-                let total: usize = slices.iter().map(Slice::len).sum();
-                if total != want {
-                    return Err(bad(
-                        format!("source.{field}"),
-                        format!("ranges hold {total} dims, expected simulator.{dim} = {want}"),
-                    ));
-                }
-            }
+        if self.qpos.is_empty() {
+            return Ok(());
         }
-        if !self.goal_groups.is_empty() {
-            let Some(g) = goal_dim else {
-                return Err(bad("source.goal_groups".into(), "needs a [goal] table".into()));
-            };
-            let total: usize = self.goal_groups.iter().map(|t| t.dim).sum();
-            if total != g || self.goal_groups.iter().any(|t| t.dim == 0 || t.name.is_empty()) {
+        let Some(sim) = sim else {
+            return Err(bad("source.qpos".into(), "needs a [simulator] table whose state it describes".into()));
+        };
+        for (field, slices, want, dim) in [("qpos", &self.qpos, sim.nq, "nq"), ("qvel", &self.qvel, sim.nv, "nv")] {
+            for (k, s) in slices.iter().enumerate() {
+                check_slice(s, self.obs_dim, "source.obs_dim").map_err(|m| bad(format!("source.{field}[{k}]"), m))?;
+            }
+            let total: usize = slices.iter().map(Slice::len).sum();
+            if total != want {
                 return Err(bad(
-                    "source.goal_groups".into(),
-                    format!(
-                        "named groups with dims summing to {total}, expected the goal dim {g} (each dim at least 1)"
-                    ),
+                    format!("source.{field}"),
+                    format!("ranges hold {total} dims, expected simulator.{dim} = {want}"),
                 ));
             }
+        }
+        Ok(())
+    }
+
+    /// Goal groups, where listed, are named and make up the spec's goal dims.
+    fn validate_goal_groups(&self, goal_dim: Option<usize>, origin: &str) -> Result<(), SpecError> {
+        let bad = invalid_key(origin);
+        if self.goal_groups.is_empty() {
+            return Ok(());
+        }
+        let Some(g) = goal_dim else {
+            return Err(bad("source.goal_groups".into(), "needs a [goal] table".into()));
+        };
+        let total: usize = self.goal_groups.iter().map(|t| t.dim).sum();
+        if total != g || self.goal_groups.iter().any(|t| t.dim == 0 || t.name.is_empty()) {
+            return Err(bad(
+                "source.goal_groups".into(),
+                format!("named groups with dims summing to {total}, expected the goal dim {g} (each dim at least 1)"),
+            ));
         }
         Ok(())
     }
@@ -670,7 +699,26 @@ impl EnvSpec {
 
     /// Checks every invariant the pipeline relies on. Called by all constructors.
     pub fn validate(&self, origin: &str) -> Result<(), SpecError> {
-        let bad = |key: String, message: String| SpecError::Invalid { origin: origin.to_string(), key, message };
+        let bad = invalid_key(origin);
+        self.validate_dims(origin)?;
+        self.validate_entities(origin)?;
+        self.validate_goal(origin)?;
+        if let Some(source) = &self.source {
+            source.validate(
+                self.obs_dim,
+                self.goal.as_ref().map(|_| self.goal_dim()),
+                self.simulator.as_ref(),
+                origin,
+            )?;
+            self.validate_tasks(source).map_err(|(key, message)| bad(key, message))?;
+        }
+        self.validate_defaults(origin)
+    }
+
+    /// The name is set, the dims are at least 1 and the action bounds are finite, one pair per
+    /// action dim, low below high.
+    fn validate_dims(&self, origin: &str) -> Result<(), SpecError> {
+        let bad = invalid_key(origin);
         if self.name.is_empty() {
             return Err(bad("name".into(), "must not be empty".into()));
         }
@@ -702,6 +750,14 @@ impl EnvSpec {
                 ));
             }
         }
+        Ok(())
+    }
+
+    /// At least one entity, exactly one of them the agent, each valid on its own
+    /// ([`EnvSpec::validate_entity`]), no two sharing dims, and support dims, where given, one
+    /// per object within its observation slice.
+    fn validate_entities(&self, origin: &str) -> Result<(), SpecError> {
+        let bad = invalid_key(origin);
         if self.entities.is_empty() {
             return Err(bad("entities".into(), "must list at least one entity".into()));
         }
@@ -729,42 +785,57 @@ impl EnvSpec {
                 format!("exactly one entity must have agent = true, found {} ({})", agents.len(), agents.join(", ")),
             ));
         }
-        for (i, e) in self.entities.iter().enumerate() {
-            let key = |field: &str| format!("entities[{i}] ({}).{field}", e.name);
-            if e.name.is_empty() {
-                return Err(bad(format!("entities[{i}].name"), "must not be empty".into()));
-            }
-            if let Some(j) = self.entities[..i].iter().position(|o| o.name == e.name) {
-                return Err(bad(key("name"), format!("duplicates entities[{j}].name")));
-            }
-            check_slice(&e.obs, self.obs_dim, "obs_dim").map_err(|m| bad(key("obs"), m))?;
-            if e.predicted.is_empty() {
-                return Err(bad(key("predicted"), "must list at least one slice".into()));
-            }
-            for (k, p) in e.predicted.iter().enumerate() {
-                check_slice(p, e.obs.len(), "the entity's obs length")
-                    .map_err(|m| bad(format!("{}[{k}]", key("predicted")), m))?;
-            }
-            for (field, slice, dim, dim_name) in [
-                ("qpos", &e.qpos, self.simulator.as_ref().map(|s| s.nq), "simulator.nq"),
-                ("qvel", &e.qvel, self.simulator.as_ref().map(|s| s.nv), "simulator.nv"),
-            ] {
-                match (slice, dim) {
-                    (Some(s), Some(n)) => check_slice(s, n, dim_name).map_err(|m| bad(key(field), m))?,
-                    (Some(_), None) => {
-                        return Err(bad(key(field), "is set but the spec has no [simulator] table".into()));
-                    }
-                    (None, Some(_)) => {
-                        return Err(bad(
-                            key(field),
-                            "is missing: with a [simulator] table every entity needs qpos and qvel slices".into(),
-                        ));
-                    }
-                    (None, None) => {}
+        for i in 0..self.entities.len() {
+            self.validate_entity(i, origin)?;
+        }
+        self.validate_disjoint_entities(origin)
+    }
+
+    /// Entity `i` has a name no earlier entity has, its slices lie within the observation (and
+    /// within the simulator state, which every entity has slices of exactly when the spec has
+    /// a `[simulator]` table), and it predicts at least one slice.
+    fn validate_entity(&self, i: usize, origin: &str) -> Result<(), SpecError> {
+        let bad = invalid_key(origin);
+        let e = &self.entities[i];
+        let key = |field: &str| format!("entities[{i}] ({}).{field}", e.name);
+        if e.name.is_empty() {
+            return Err(bad(format!("entities[{i}].name"), "must not be empty".into()));
+        }
+        if let Some(j) = self.entities[..i].iter().position(|o| o.name == e.name) {
+            return Err(bad(key("name"), format!("duplicates entities[{j}].name")));
+        }
+        check_slice(&e.obs, self.obs_dim, "obs_dim").map_err(|m| bad(key("obs"), m))?;
+        if e.predicted.is_empty() {
+            return Err(bad(key("predicted"), "must list at least one slice".into()));
+        }
+        for (k, p) in e.predicted.iter().enumerate() {
+            check_slice(p, e.obs.len(), "the entity's obs length")
+                .map_err(|m| bad(format!("{}[{k}]", key("predicted")), m))?;
+        }
+        for (field, slice, dim, dim_name) in [
+            ("qpos", &e.qpos, self.simulator.as_ref().map(|s| s.nq), "simulator.nq"),
+            ("qvel", &e.qvel, self.simulator.as_ref().map(|s| s.nv), "simulator.nv"),
+        ] {
+            match (slice, dim) {
+                (Some(s), Some(n)) => check_slice(s, n, dim_name).map_err(|m| bad(key(field), m))?,
+                (Some(_), None) => {
+                    return Err(bad(key(field), "is set but the spec has no [simulator] table".into()));
                 }
+                (None, Some(_)) => {
+                    return Err(bad(
+                        key(field),
+                        "is missing: with a [simulator] table every entity needs qpos and qvel slices".into(),
+                    ));
+                }
+                (None, None) => {}
             }
         }
-        // No two entities may share observation or simulator-state dims.
+        Ok(())
+    }
+
+    /// No two entities may share observation or simulator-state dims.
+    fn validate_disjoint_entities(&self, origin: &str) -> Result<(), SpecError> {
+        let bad = invalid_key(origin);
         for i in 0..self.entities.len() {
             for j in 0..i {
                 let (a, b) = (&self.entities[i], &self.entities[j]);
@@ -783,6 +854,13 @@ impl EnvSpec {
                 }
             }
         }
+        Ok(())
+    }
+
+    /// The goal's slices lie within the observation; a reward needs a goal, a positive
+    /// threshold and a part dim dividing the goal dim.
+    fn validate_goal(&self, origin: &str) -> Result<(), SpecError> {
+        let bad = invalid_key(origin);
         if let Some(goal) = &self.goal {
             if goal.achieved.is_empty() {
                 return Err(bad("goal.achieved".into(), "must list at least one slice".into()));
@@ -806,15 +884,13 @@ impl EnvSpec {
                 ));
             }
         }
-        if let Some(source) = &self.source {
-            source.validate(
-                self.obs_dim,
-                self.goal.as_ref().map(|_| self.goal_dim()),
-                self.simulator.as_ref(),
-                origin,
-            )?;
-            self.validate_tasks(source).map_err(|(key, message)| bad(key, message))?;
-        }
+        Ok(())
+    }
+
+    /// The influence and model defaults are usable: a non-negative threshold, a smoothing
+    /// width, positive layer widths, learning rate and batch size.
+    fn validate_defaults(&self, origin: &str) -> Result<(), SpecError> {
+        let bad = invalid_key(origin);
         if !(self.influence.threshold.is_finite() && self.influence.threshold >= 0.0) {
             return Err(bad("influence.threshold".into(), "must be a non-negative number".into()));
         }
@@ -908,6 +984,11 @@ impl EnvSpec {
         let canonical = serde_json::to_vec(self).expect("spec serializes");
         hex::encode(Sha256::digest(&canonical))
     }
+}
+
+/// The [`SpecError::Invalid`] of the spec `origin` names, for a key and what is wrong with it.
+fn invalid_key(origin: &str) -> impl Fn(String, String) -> SpecError + '_ {
+    move |key, message| SpecError::Invalid { origin: origin.to_string(), key, message }
 }
 
 fn check_slice(s: &Slice, dim: usize, dim_name: &str) -> Result<(), String> {

@@ -1,4 +1,4 @@
-//! The Franka-Kitchen simulator (pipeline/src/sim/kitchen.rs) against FrankaKitchen-v1 itself:
+//! The Franka-Kitchen simulator (pipeline/sim/src/kitchen.rs) against FrankaKitchen-v1 itself:
 //! tests/fixtures/kitchen_steps.json holds 40 steps of Gymnasium-Robotics' own Python
 //! environment (recorded by tests/fixtures/record_kitchen_steps.py, noise off), and our step
 //! must reproduce them from the same reset and actions.

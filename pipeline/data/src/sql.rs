@@ -5,7 +5,7 @@
 //! `swap_plan` and `counterfactuals`. Exactly the files the manifest lists are read, so
 //! temporary files, shard sidecars and stray files are never seen. `caiac sql` is read-only.
 
-use crate::data::cluster::SqlEngine;
+use crate::cluster::SqlEngine;
 use arrow::array::RecordBatch;
 use datafusion::prelude::SessionContext;
 use std::path::{Path, PathBuf};
@@ -17,7 +17,7 @@ pub enum SqlError {
     #[error("{0}")]
     DataFusion(#[from] datafusion::error::DataFusionError),
     #[error("{0}")]
-    Table(#[from] crate::data::table::TableError),
+    Table(#[from] crate::table::TableError),
 }
 
 impl crate::error::Blamed for SqlError {
@@ -42,7 +42,7 @@ pub fn job_tables(dir: &Path) -> Result<Vec<(String, PathBuf)>, SqlError> {
     for entry in entries.flatten() {
         let path = entry.path();
         let name = entry.file_name().to_string_lossy().into_owned();
-        if path.is_dir() && !name.starts_with('.') && crate::data::table::Manifest::exists(&path) {
+        if path.is_dir() && !name.starts_with('.') && crate::table::Manifest::exists(&path) {
             tables.push((name, path));
         }
     }
@@ -59,8 +59,8 @@ pub fn job_tables(dir: &Path) -> Result<Vec<(String, PathBuf)>, SqlError> {
 /// Registers the table directory `path` as `name`: exactly the Parquet files its manifest
 /// lists (a stray file in the directory is never read), in manifest order.
 pub async fn register(ctx: &SessionContext, name: &str, path: &Path) -> Result<(), datafusion::error::DataFusionError> {
-    let manifest = crate::data::table::Manifest::load(path)
-        .map_err(|e| datafusion::error::DataFusionError::External(Box::new(e)))?;
+    let manifest =
+        crate::table::Manifest::load(path).map_err(|e| datafusion::error::DataFusionError::External(Box::new(e)))?;
     register_files(ctx, name, &manifest.file_paths(path)).await
 }
 
@@ -112,7 +112,7 @@ pub async fn open_session(
     match &engine.url {
         None => bounded_session(memory_limit),
         Some(url) => {
-            crate::data::cluster::remote_session(url, session_config().with_target_partitions(engine.partitions)).await
+            crate::cluster::remote_session(url, session_config().with_target_partitions(engine.partitions)).await
         }
     }
 }
@@ -140,7 +140,7 @@ fn check_augment_pair(tables: &[(String, PathBuf)]) -> Result<(), SqlError> {
     let find = |name: &str| tables.iter().find(|(n, _)| n == name).map(|(_, p)| p);
     let (Some(plan), Some(cf)) = (find("swap_plan"), find("counterfactuals")) else { return Ok(()) };
     let augment_keys = |dir: &Path| -> Result<Vec<(String, String)>, SqlError> {
-        let m = crate::data::table::Manifest::load(dir)
+        let m = crate::table::Manifest::load(dir)
             .map_err(|e| SqlError::Dir { path: dir.to_path_buf(), message: e.to_string() })?;
         let run_keys =
             |k: &str| k.starts_with("caiac.augment.") || k.starts_with(caiac_schemas::metadata::DERIVED_FROM);
@@ -168,7 +168,7 @@ pub async fn session_on(engine: &SqlEngine, dir: &Path) -> Result<SessionContext
         None => SessionContext::new(),
         Some(url) => {
             let config = datafusion::prelude::SessionConfig::new().with_target_partitions(engine.partitions);
-            crate::data::cluster::remote_session(url, config).await?
+            crate::cluster::remote_session(url, config).await?
         }
     };
     let tables = job_tables(dir)?;
@@ -239,7 +239,7 @@ fn verify_scanned_tables(
         Ok(TreeNodeRecursion::Continue)
     })?;
     for (_, path) in tables.iter().filter(|(n, _)| scanned.contains(n)) {
-        crate::data::table::Manifest::load_verified(path)?;
+        crate::table::Manifest::load_verified(path)?;
     }
     Ok(())
 }

@@ -167,8 +167,8 @@ impl Theta {
     pub fn from_metadata(
         metadata: &std::collections::BTreeMap<String, String>,
         table: &std::path::Path,
-    ) -> Result<Theta, crate::data::table::TableError> {
-        let invalid = |message: String| crate::data::table::TableError::Invalid { path: table.to_path_buf(), message };
+    ) -> Result<Theta, crate::table::TableError> {
+        let invalid = |message: String| crate::table::TableError::Invalid { path: table.to_path_buf(), message };
         let value = metadata
             .get(THETA)
             .ok_or_else(|| {

@@ -17,7 +17,7 @@
 //! work, naming what was found. Outputs are written under a staging name and renamed into place
 //! whole; a [`Staging`] guard removes the staging copy when a command fails.
 
-use crate::data::table::{LEGACY_MANIFEST, MANIFEST, Manifest, TableError, io_err};
+use crate::table::{LEGACY_MANIFEST, MANIFEST, Manifest, TableError, io_err};
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
@@ -253,7 +253,7 @@ pub fn is_plain_name(name: &str) -> bool {
 
 /// The absolute, symlink-free form of `path`, also for a path that does not exist yet (its
 /// nearest existing ancestor resolved, the rest appended).
-pub(crate) fn resolve(path: &Path) -> PathBuf {
+pub fn resolve(path: &Path) -> PathBuf {
     let absolute = std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
     let mut existing = absolute.as_path();
     let mut rest = Vec::new();
@@ -272,7 +272,7 @@ pub(crate) fn resolve(path: &Path) -> PathBuf {
 }
 
 /// The hidden sibling `.NAME.SUFFIX` of `path`, for its temporaries.
-pub(crate) fn sibling(path: &Path, suffix: &str) -> PathBuf {
+pub fn sibling(path: &Path, suffix: &str) -> PathBuf {
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "table".into());
     path.with_file_name(format!(".{name}.{suffix}"))
 }
@@ -522,11 +522,11 @@ pub fn write_query_result(
             )]))
             .build();
         let mut w =
-            parquet::arrow::ArrowWriter::try_new(file, schema, Some(props)).map_err(crate::data::table::pq_err(tmp))?;
+            parquet::arrow::ArrowWriter::try_new(file, schema, Some(props)).map_err(crate::table::pq_err(tmp))?;
         for b in batches {
-            w.write(b).map_err(crate::data::table::pq_err(tmp))?;
+            w.write(b).map_err(crate::table::pq_err(tmp))?;
         }
-        w.close().map_err(crate::data::table::pq_err(tmp))?;
+        w.close().map_err(crate::table::pq_err(tmp))?;
     }
     std::fs::rename(tmp, out).map_err(io_err(out))?;
     staging.keep();
@@ -536,7 +536,7 @@ pub fn write_query_result(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::data::table::{TableOptions, TableWriter};
+    use crate::table::{TableOptions, TableWriter};
     use arrow::datatypes::{DataType, Field, Schema};
     use std::sync::Arc;
 

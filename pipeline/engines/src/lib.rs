@@ -1,8 +1,13 @@
-//! Numeric engines shared by the stages: the Gaussian world model and its training
+//! The engines layer (crate `caiac-engines`), numeric engines shared by the stages: the Gaussian world model and its training
 //! ([`world_model`]), the scoring forward pass and its precisions ([`scoring`], [`mlp_cpu`]),
 //! the CAI estimator ([`cai`]), the non-penetration test of swapped objects ([`collisions`]), the evaluation metrics ([`metrics`]) and goal-conditioned
 //! TD3 / TD3+BC ([`td3`]). Engines import only
 //! the data layer and `sim`, never a stage.
+
+// The layers below, under the names the pipeline's modules use.
+use caiac_data as data;
+use caiac_data::{ensure, error, rng};
+use caiac_sim as sim;
 
 pub mod cai;
 pub mod collisions;

@@ -48,7 +48,7 @@ pub fn replay_error<A: AsRef<[f32]>>(
 mod tests {
     use super::*;
     use crate::rng::Rng;
-    use crate::sim::{FetchEnv, InitMode, TaskSpec, load_model};
+    use crate::{FetchEnv, InitMode, TaskSpec, load_model};
 
     #[test]
     fn recorded_steps_replay_with_error_zero_and_a_moved_cube_does_not() {

@@ -12,7 +12,7 @@
 //!
 //! Writes are atomic: everything goes into a hidden sibling `.NAME.tmp` directory, the
 //! manifest is written last, and the directory is renamed into place under the output rule of
-//! [`crate::data::output`]. A crash leaves the previous table (or nothing) at the final path;
+//! [`crate::output`]. A crash leaves the previous table (or nothing) at the final path;
 //! the next writer removes the leftovers. [`Manifest::load`] checks what a manifest says of
 //! itself (plain file names inside the table, listed once, totals that add up);
 //! [`Manifest::load_verified`] also checks every file's SHA-256 and row count.
@@ -33,8 +33,8 @@ use std::io::{BufWriter, Read};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-pub(crate) use crate::data::output::sibling;
-pub use crate::data::output::{OutputKind, OutputLock, check_output, move_into_place};
+pub use crate::output::sibling;
+pub use crate::output::{OutputKind, OutputLock, check_output, move_into_place};
 
 /// The manifest's file name. Its leading underscore makes pyarrow, polars and Hugging Face
 /// `datasets` skip it when they read the table directory as a Parquet dataset.
@@ -70,11 +70,11 @@ impl crate::error::Blamed for TableError {
 }
 
 /// Maps an I/O error to a [`TableError`] naming `path`.
-pub(crate) fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TableError + '_ {
+pub fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TableError + '_ {
     move |source| TableError::Io { path: path.to_path_buf(), source }
 }
 /// Maps a Parquet error to a [`TableError`] naming `path`.
-pub(crate) fn pq_err(path: &Path) -> impl FnOnce(parquet::errors::ParquetError) -> TableError + '_ {
+pub fn pq_err(path: &Path) -> impl FnOnce(parquet::errors::ParquetError) -> TableError + '_ {
     move |source| TableError::Parquet { path: path.to_path_buf(), source }
 }
 
@@ -192,7 +192,7 @@ impl Manifest {
         let invalid = |message: String| Err(TableError::Invalid { path: path.to_path_buf(), message });
         let mut seen = std::collections::BTreeSet::new();
         for f in &self.files {
-            if !crate::data::output::is_plain_name(&f.path) || !f.path.ends_with(".parquet") {
+            if !crate::output::is_plain_name(&f.path) || !f.path.ends_with(".parquet") {
                 return invalid(format!(
                     "lists the file `{}`: a table's files are plain `.parquet` names inside its own directory; the manifest was edited or is not ours, redo the stage that wrote it",
                     f.path

@@ -77,11 +77,11 @@ macro_rules! bail {
     };
 }
 
-/// A [`TableError::Invalid`](crate::data::table::TableError::Invalid) naming the file and what
+/// A [`TableError::Invalid`](crate::table::TableError::Invalid) naming the file and what
 /// is wrong with it: `invalid!(path, "column `{name}` is not a list of strings")`.
 #[macro_export]
 macro_rules! invalid {
     ($path:expr, $($fmt:tt)+) => {
-        $crate::data::table::TableError::Invalid { path: ::std::path::PathBuf::from($path), message: format!($($fmt)+) }
+        $crate::table::TableError::Invalid { path: ::std::path::PathBuf::from($path), message: format!($($fmt)+) }
     };
 }

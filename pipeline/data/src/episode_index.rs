@@ -6,7 +6,7 @@
 //! gap or a repeated `t` is refused naming the file, the episode and the row. Lookups then are
 //! arithmetic: the row of `(episode, t)` is the episode's first row plus `t`.
 
-use crate::data::table::TableError;
+use crate::table::TableError;
 use std::collections::HashMap;
 use std::ops::Range;
 use std::path::Path;

@@ -1,11 +1,11 @@
-//! MuJoCo simulation: the Fetch-like `fetch_cubes` scene (scene generation, the
+//! The simulation layer (crate `caiac-sim`), MuJoCo: the Fetch-like `fetch_cubes` scene (scene generation, the
 //! goal-conditioned environment for `push` and `picklift`, scripted experts, a seeded episode
 //! runner), the Franka-Kitchen model stepped as FrankaKitchen-v1 (`kitchen`) with its scripted
 //! controllers (`kitchen_expert`), and the interface both give the stages (`simulator`).
 //!
 //! Typical use:
 //! ```no_run
-//! use caiac_pipeline::sim::{load_model, FetchEnv, TaskSpec, InitMode, PushExpert, run_episode};
+//! use caiac_sim::{load_model, FetchEnv, TaskSpec, InitMode, PushExpert, run_episode};
 //! let model = load_model(2).unwrap();
 //! let mut env = FetchEnv::new(&model, TaskSpec::push()).unwrap();
 //! let mut expert = PushExpert::default();
@@ -13,6 +13,9 @@
 //! println!("success: {}", summary.success);
 //! ```
 //! The model is `Send + Sync`; create one [`FetchEnv`] per thread over a shared model.
+
+// The seeded random numbers of the layer below.
+use caiac_data::rng;
 
 pub mod env;
 pub mod expert;

@@ -18,12 +18,12 @@
 //!   dimension, which keeps about 16 mantissa bits. The first layer, the heads, the residual
 //!   and the variance transform stay in f32 in every precision.
 //!
-//! Computes exactly the network of [`crate::engines::world_model::WorldModel`]: `h_1 = relu(W_s s' + b_1 +
+//! Computes exactly the network of [`crate::world_model::WorldModel`]: `h_1 = relu(W_s s' + b_1 +
 //! W_a a')` on standardized inputs, `h_{i+1} = relu(W_i h_i + b_i)`, `mu = s_D + W_mu h + b_mu`
 //! (residual) and `v = clamp(softplus(W_v h + b_v + c) + 1e-8, 1e-8, 200)`.
 
-use crate::engines::scoring::Precision;
-use crate::engines::world_model::{self as model, WorldModel};
+use crate::scoring::Precision;
+use crate::world_model::{self as model, WorldModel};
 use std::cell::RefCell;
 use std::os::raw::{c_char, c_int};
 

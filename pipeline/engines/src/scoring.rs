@@ -15,7 +15,7 @@ use tch::{Device, Kind, Tensor};
 /// Numeric precision of the model's hidden layers during scoring. The KL math is f32 in every
 /// precision.
 ///
-/// On the CPU the forward pass runs on MKL's GEMMs ([`crate::engines::mlp_cpu`]), where the first
+/// On the CPU the forward pass runs on MKL's GEMMs ([`crate::mlp_cpu`]), where the first
 /// layer, the heads and the variance transform stay f32 in every precision. On CUDA it runs
 /// through libtorch, where `Bf16` runs the hidden layers and heads in bfloat16; `Bf16x3` is
 /// CPU-only (refused on CUDA).

@@ -13,5 +13,8 @@ echo "[test] cargo fmt --check" >&2
 cargo fmt --all --check
 echo "[test] cargo clippy -- -D warnings (target dir $CARGO_TARGET_DIR)" >&2
 cargo clippy --workspace --all-targets --locked -- -D warnings
+# The demo test runs the README's demo job into the demo command's directory: after
+# scripts/demo.sh its stages are up to date and the test checks the demo's results.
+export CAIAC_DEMO_DIR="${CAIAC_DEMO_DIR:-$ROOT/out/push2-demo}"
 echo "[test] cargo test --workspace" >&2
 cargo test --workspace --locked "$@"

@@ -1,13 +1,19 @@
-//! The README's demo job (`jobs/push2-demo.toml`, 100k transitions) end to end, in its own
-//! test binary (about three minutes): CAIAC's counterfactuals are more feasible in the
-//! simulator than swaps that ignore influence.
+//! The README's demo job (`jobs/push2-demo.toml`, 100k transitions) end to end: CAIAC's
+//! counterfactuals are more feasible in the simulator than swaps that ignore influence.
+//!
+//! The job runs into a temporary directory, or into `CAIAC_DEMO_DIR` when set: the README's
+//! test command points it at the demo command's `out/push2-demo`, so a test run after the demo
+//! finds the demo's stages up to date (their fingerprints and output hashes checked) and tests
+//! the demo's own results instead of computing them again; on a fresh clone it runs the job
+//! there, as the demo command would.
 
 use caiac_integration_tests::*;
+use std::path::PathBuf;
 
 #[test]
 fn demo_counterfactuals_are_closer_to_real_windows_than_random_swaps() {
     let tmp = tempfile::Builder::new().prefix("caiac-demo-").tempdir().unwrap();
-    let dir = tmp.path().join("push2-demo");
+    let dir = std::env::var_os("CAIAC_DEMO_DIR").map_or_else(|| tmp.path().join("push2-demo"), PathBuf::from);
     let demo = std::fs::read_to_string(root().join("jobs/push2-demo.toml")).unwrap();
     let text: String = demo
         .lines()

@@ -77,6 +77,7 @@ fn killed_jobs_resume_to_the_uninterrupted_outputs() {
     let reference = outputs(&reference_dir);
     assert_clean(&reference_dir);
     stage_outputs_move_only_with_their_versions(&reference_dir);
+    check_counterfactuals_of_collected_data(&reference_dir);
     // A rerun skips every stage and changes nothing.
     assert_eq!(caiac(&["run", reference_job.to_str().unwrap()]), 0);
     assert_eq!(outputs(&reference_dir), reference);
@@ -293,15 +294,12 @@ fn obs_by_key(dir: &Path) -> std::collections::HashMap<(u64, u32), (Vec<f32>, Ve
 /// On collected push2 data, every counterfactual row keeps the base's agent and takes each
 /// swapped cube from its donor row; and, for picklift4 collected with the cubes in a line,
 /// the counterfactuals grow the support of the joint cube positions.
-#[test]
-fn counterfactuals_of_collected_data_and_support_growth() {
-    let _alone = alone();
+/// The tiny job's counterfactuals against the rows they come from: the agent is the base's,
+/// each swapped entity its donor's; no donor step is controlled; partitioned validation over
+/// the shared directory assembles the unpartitioned table byte for byte.
+fn check_counterfactuals_of_collected_data(dir: &Path) {
     use arrow::array::{Array, AsArray};
     use arrow::datatypes::{Float32Type, UInt32Type, UInt64Type};
-    let tmp = tempfile::Builder::new().prefix("caiac-jobs-cf-").tempdir().unwrap();
-    let dir = tmp.path().join("push2");
-    let job = write_job(tmp.path(), "push2.toml", &tiny_job(&dir));
-    assert_eq!(caiac(&["run", job.to_str().unwrap()]), 0);
     let spec = caiac_schemas::EnvSpec::builtin("push2").unwrap();
     let base = obs_by_key(&dir.join("transitions"));
     let (m, cfs) = caiac_pipeline::data::table::read_table(&dir.join("counterfactuals")).unwrap();
@@ -334,11 +332,9 @@ fn counterfactuals_of_collected_data_and_support_growth() {
         }
     }
     // The swap plan is queryable with the other tables.
-    let rows = caiac_pipeline::data::sql::query(&dir, "SELECT count(*) AS n FROM swap_plan p JOIN influence i ON i.episode = p.donor_episode AND i.t = p.donor_t AND i.entity = p.entity WHERE i.controlled").unwrap();
+    let rows = caiac_pipeline::data::sql::query(dir, "SELECT count(*) AS n FROM swap_plan p JOIN influence i ON i.episode = p.donor_episode AND i.t = p.donor_t AND i.entity = p.entity WHERE i.controlled").unwrap();
     let n = arrow::compute::cast(rows[0].column(0), &arrow::datatypes::DataType::Int64).unwrap();
     assert_eq!(n.as_primitive::<arrow::datatypes::Int64Type>().value(0), 0, "no donor step is controlled");
-
-    // picklift4 in a line: support grows.
     // Validation in two partitions, as two machines would run it over a shared directory: the
     // first to finish stages its windows and leaves the table alone, the second assembles the
     // table, byte for byte the one the unpartitioned job wrote, and removes the staging.
@@ -355,6 +351,13 @@ fn counterfactuals_of_collected_data_and_support_growth() {
     assert!(!dir.join(".validation.partial").exists(), "the last partition assembled the table");
     assert!(dir_files(&validation) == unpartitioned, "partitioned and unpartitioned tables are identical");
     assert_eq!(validate("2/2"), 2, "a partition index outside 0..n is refused");
+}
+
+#[test]
+fn counterfactuals_grow_the_support_of_line_data() {
+    let _alone = alone();
+    let tmp = tempfile::Builder::new().prefix("caiac-jobs-cf-").tempdir().unwrap();
+    // picklift4 collected in a line: the counterfactuals' support grows.
 
     let pl = std::fs::read_to_string(root().join("jobs/picklift4.toml")).unwrap();
     let pl_dir = tmp.path().join("picklift4");

@@ -179,28 +179,30 @@ pub async fn session_on(engine: &SqlEngine, dir: &Path) -> Result<SessionContext
     Ok(ctx)
 }
 
-/// Runs `future` to completion on a 2-thread runtime whose workers have 64 MiB stacks:
-/// planning the swap plan's nested queries recurses deeper than a default 2 MiB thread
-/// stack allows in unoptimized builds.
+/// The runtime the SQL work runs on: 2 worker threads with 64 MiB stacks (planning the swap
+/// plan's nested queries recurses deeper than a default 2 MiB thread stack allows in
+/// unoptimized builds), with IO and timers (a Ballista client talks gRPC to the scheduler).
+fn runtime() -> std::io::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread().worker_threads(2).thread_stack_size(64 << 20).enable_all().build()
+}
+
+/// Runs `future` to completion on the SQL runtime.
 pub fn block_on<F>(future: F) -> std::io::Result<F::Output>
 where
     F: std::future::Future + Send + 'static,
     F::Output: Send + 'static,
 {
-    // IO and timers: a Ballista client talks gRPC to the scheduler.
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .thread_stack_size(64 << 20)
-        .enable_all()
-        .build()?;
+    let runtime = runtime()?;
     let handle = runtime.spawn(future);
     runtime.block_on(handle).map_err(std::io::Error::other)
 }
 
 /// [`block_on`] for work on `engine`: on a cluster, the work fails with an error of kind
 /// `TimedOut` once it has run `engine.timeout_seconds`, instead of waiting on a job the
-/// scheduler may never finish (a lost executor). Dropping the work drops what it was writing;
-/// the job keeps its slots on the cluster until the scheduler ends it.
+/// scheduler may never finish (a lost executor). The abandoned work is aborted and its runtime
+/// shut down without waiting for it (a runtime's drop waits for every task, blocking ones
+/// included, which kept a timed-out run going for minutes); dropping the work drops what it
+/// was writing, and the job keeps its slots on the cluster until the scheduler ends it.
 pub fn block_on_engine<F, T, E>(engine: &SqlEngine, future: F) -> std::io::Result<Result<T, E>>
 where
     F: std::future::Future<Output = Result<T, E>> + Send + 'static,
@@ -209,17 +211,25 @@ where
 {
     let Some(url) = engine.url.clone() else { return block_on(future) };
     let seconds = engine.timeout_seconds;
-    let outcome = block_on(async move { tokio::time::timeout(std::time::Duration::from_secs(seconds), future).await })?;
-    outcome.map_err(|_| {
-        std::io::Error::new(
+    let runtime = runtime()?;
+    let work = runtime.spawn(future);
+    let abort = work.abort_handle();
+    let outcome = runtime.block_on(tokio::time::timeout(std::time::Duration::from_secs(seconds), work));
+    if outcome.is_err() {
+        abort.abort();
+    }
+    runtime.shutdown_background();
+    match outcome {
+        Ok(joined) => joined.map_err(std::io::Error::other),
+        Err(_) => Err(std::io::Error::new(
             std::io::ErrorKind::TimedOut,
             format!(
                 "the queries on the cluster at {url} did not finish within {seconds} s (--cluster-timeout); \
                  nothing was written. An executor may have been lost: check that `caiac cluster executor` \
                  processes run and reach the scheduler, or raise --cluster-timeout for a larger job"
             ),
-        )
-    })
+        )),
+    }
 }
 
 /// Checks every file of each table the plan scans (subqueries included) against its

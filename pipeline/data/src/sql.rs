@@ -214,7 +214,9 @@ where
     let runtime = runtime()?;
     let work = runtime.spawn(future);
     let abort = work.abort_handle();
-    let outcome = runtime.block_on(tokio::time::timeout(std::time::Duration::from_secs(seconds), work));
+    // (The timer is made inside the runtime: a tokio timer needs one.)
+    let outcome =
+        runtime.block_on(async move { tokio::time::timeout(std::time::Duration::from_secs(seconds), work).await });
     if outcome.is_err() {
         abort.abort();
     }

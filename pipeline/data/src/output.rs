@@ -31,6 +31,9 @@ pub const POLICY_WEIGHTS: &str = "policy.safetensors";
 pub const SNAPSHOTS: &str = "snapshots";
 /// A report's machine-readable figures; its `files` key lists the report's files.
 pub const REPORT_SUMMARY: &str = "summary.json";
+/// The file at a listed export's root naming every file the export wrote (`{"files": [...]}`),
+/// so a later export replaces exactly those.
+pub const EXPORT_LISTING: &str = "caiac-export.json";
 /// The Parquet key-value metadata key that marks a `caiac sql --out` result (its query).
 pub const SQL_RESULT_KEY: &str = "caiac.sql_query";
 
@@ -45,6 +48,9 @@ pub enum OutputKind<'a> {
     Policy,
     /// A Minari dataset written by `caiac export` (`data/metadata.json` with a `caiac` object).
     MinariExport,
+    /// An export that lists every file it wrote in [`EXPORT_LISTING`] at its root (`caiac
+    /// export --format lerobot` and `minari-arrow`, whose files are many).
+    ListedExport,
     /// A job's report directory (`summary.json`, `index.md` and the plots it lists).
     Report,
 }
@@ -55,7 +61,7 @@ impl OutputKind<'_> {
             OutputKind::Table(table) => format!("a `{table}` table"),
             OutputKind::Model => "a model directory".into(),
             OutputKind::Policy => "a policy directory".into(),
-            OutputKind::MinariExport => "a caiac export".into(),
+            OutputKind::MinariExport | OutputKind::ListedExport => "a caiac export".into(),
             OutputKind::Report => "a caiac report".into(),
         }
     }
@@ -190,6 +196,22 @@ fn listed_files(dir: &Path, kind: OutputKind) -> Option<BTreeSet<PathBuf>> {
             let metadata: serde_json::Value = serde_json::from_str(&text).ok()?;
             metadata.get("caiac")?;
             Some(["data/metadata.json", "data/main_data.hdf5"].iter().map(PathBuf::from).collect())
+        }
+        OutputKind::ListedExport => {
+            let text = std::fs::read_to_string(dir.join(EXPORT_LISTING)).ok()?;
+            let listing: serde_json::Value = serde_json::from_str(&text).ok()?;
+            let mut files = BTreeSet::from([PathBuf::from(EXPORT_LISTING)]);
+            for name in listing.get("files")?.as_array()? {
+                // A listed path stays inside the export: relative, no `..`, no hidden parts.
+                let path = PathBuf::from(name.as_str()?);
+                let inside = path.components().all(|c| match c {
+                    std::path::Component::Normal(part) => is_plain_name(&part.to_string_lossy()),
+                    _ => false,
+                });
+                inside.then_some(())?;
+                files.insert(path);
+            }
+            Some(files)
         }
         OutputKind::Report => {
             let text = std::fs::read_to_string(dir.join(REPORT_SUMMARY)).ok()?;

@@ -1,9 +1,11 @@
 //! Ingest: raw datasets into the canonical transitions table.
 //!
-//! Three input formats, one reader module each:
+//! Five input formats, one reader module each:
 //! - [`d4rl`]: a D4RL-style HDF5 file (`observations`, `actions`, `rewards`, `terminals`,
 //!   optional `timeouts` and `next_observations`), episodes split at terminals/timeouts;
 //! - [`minari`]: a Minari dataset directory (`data/main_data.hdf5` with `episode_{i}` groups);
+//! - [`minari_arrow`]: a Minari dataset in its Arrow or Parquet storage (`data/{episode}/`);
+//! - [`lerobot`]: a LeRobot dataset (v3.0, or v2.1 with one Parquet file per episode);
 //! - [`npz`]: a NumPy archive in the CAIAC Fetch layout (`o`, `ag`, `g`, `u`).
 //!
 //! Each reader turns the file into [`Episode`]s after checking structure (keys present, dims
@@ -15,7 +17,9 @@
 
 pub mod d4rl;
 mod hdf5util;
+pub mod lerobot;
 pub mod minari;
+pub mod minari_arrow;
 pub mod npz;
 
 use crate::data::episodes::{Episode, episodes_to_batch};
@@ -28,18 +32,28 @@ use std::path::{Path, PathBuf};
 
 /// The raw formats ingest reads.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
+#[serde(rename_all = "kebab-case")]
 pub enum Format {
     D4rl,
     Minari,
+    MinariArrow,
+    Lerobot,
     Npz,
 }
 
 impl Format {
-    /// Guesses the format from the path: a directory is Minari, `.npz` is NumPy, `.hdf5`/`.h5`
-    /// is D4RL (a Minari `main_data.hdf5` inside a `data/` directory is Minari).
+    /// Guesses the format from the path: `.npz` is NumPy, `.hdf5`/`.h5` is D4RL (a Minari
+    /// `main_data.hdf5` inside a `data/` directory is Minari); a directory is LeRobot when it
+    /// holds `meta/info.json`, Minari Arrow when its `data/metadata.json` says `data_format`
+    /// `arrow` or `parquet`, else Minari (HDF5).
     pub fn detect(path: &Path) -> Result<Format, String> {
         if path.is_dir() {
+            if path.join("meta").join("info.json").is_file() {
+                return Ok(Format::Lerobot);
+            }
+            if minari_arrow::is_arrow_storage(path) {
+                return Ok(Format::MinariArrow);
+            }
             return Ok(Format::Minari);
         }
         let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
@@ -48,7 +62,7 @@ impl Format {
             "hdf5" | "h5" if path.file_name().is_some_and(|n| n == "main_data.hdf5") => Ok(Format::Minari),
             "hdf5" | "h5" => Ok(Format::D4rl),
             _ => Err(format!(
-                "{}: cannot tell the format from the name; pass --format d4rl, minari or npz",
+                "{}: cannot tell the format from the name; pass --format d4rl, minari, minari-arrow, lerobot or npz",
                 path.display()
             )),
         }
@@ -61,8 +75,10 @@ impl std::str::FromStr for Format {
         match s {
             "d4rl" => Ok(Format::D4rl),
             "minari" => Ok(Format::Minari),
+            "minari-arrow" => Ok(Format::MinariArrow),
+            "lerobot" => Ok(Format::Lerobot),
             "npz" => Ok(Format::Npz),
-            _ => Err(format!("unknown format `{s}`: expected d4rl, minari or npz")),
+            _ => Err(format!("unknown format `{s}`: expected d4rl, minari, minari-arrow, lerobot or npz")),
         }
     }
 }
@@ -71,7 +87,8 @@ impl std::str::FromStr for Format {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, clap::Args)]
 #[serde(default, deny_unknown_fields)]
 pub struct IngestConfig {
-    /// Input: a D4RL .hdf5 file, a Minari dataset directory, or a .npz archive; or a glob
+    /// Input: a D4RL .hdf5 file, a Minari dataset directory (HDF5 or Arrow storage), a LeRobot
+    /// dataset directory, or a .npz archive; or a glob
     /// pattern (`data/*.hdf5`) matching several, ingested into one table in path order.
     #[arg(long)]
     pub input: PathBuf,
@@ -354,6 +371,8 @@ fn read_one(input: &Path, format: Option<Format>, spec: &EnvSpec) -> Result<(For
     let read = match format {
         Format::D4rl => d4rl::read(input, spec)?,
         Format::Minari => minari::read(input, spec)?,
+        Format::MinariArrow => minari_arrow::read(input, spec)?,
+        Format::Lerobot => lerobot::read(input, spec)?,
         Format::Npz => npz::read(input, spec)?,
     };
     Ok((format, read))
@@ -441,16 +460,17 @@ fn read_inputs(inputs: &[PathBuf], format: Option<Format>, spec: &EnvSpec) -> Re
     Ok(Inputs { format, read, per_input })
 }
 
-/// A spec that reads the simulator state from the observations needs Minari's dict
-/// observations.
+/// A spec that reads the simulator state from the observations needs the whole raw
+/// observation vector each step, as Minari's observations (HDF5 or Arrow) and a LeRobot
+/// dataset's observation features hold it.
 fn check_state_source(spec: &EnvSpec, format: Format, config: &IngestConfig) -> Result<(), InputError> {
-    if spec.source_carries_state() && format != Format::Minari {
+    if spec.source_carries_state() && !matches!(format, Format::Minari | Format::MinariArrow | Format::Lerobot) {
         return Err(InputError {
             file: config.input.clone(),
             key: None,
             episode: None,
             message: format!(
-                "env spec `{}` reads the simulator state from Minari dict observations (source.qpos); this input is {format:?}",
+                "env spec `{}` reads the simulator state from whole raw observations (source.qpos), as Minari and LeRobot datasets hold them; this input is {format:?}",
                 spec.name
             ),
         });

@@ -10,8 +10,9 @@
 #   - the Franka-Kitchen MJCF model and meshes from PyPI's gymnasium-robotics==1.4.1 wheel
 #     (gymnasium_robotics/envs/assets/kitchen_franka/ only)      -> .native/kitchen_franka
 #   - a Python virtual environment .native/venv with numpy, h5py, pyarrow, polars, minari[hdf5]
-#     (and pillow, which its HDF5 storage imports), used only
-#     to write test fixtures and as an independent reader in interop tests.
+#     (and pillow, which its HDF5 storage imports) and Hugging Face datasets (LeRobot reads its
+#     Parquet files with it; it brings pandas), used only to write test fixtures and as an
+#     independent reader in interop tests.
 # It is idempotent: each part is skipped when its stamp file records the expected version.
 # Run it directly, or let scripts/test.sh and scripts/demo.sh run it on first use.
 set -euo pipefail
@@ -24,7 +25,7 @@ TORCH_VERSION="2.13.0"
 GYMROBOTICS_VERSION="1.4.1"
 CUDART_SPEC="nvidia-cuda-runtime==13.0.96.*"
 CUPTI_SPEC="nvidia-cuda-cupti==13.0.85.*"
-PY_PACKAGES=("numpy>=2,<3" "h5py>=3.10,<4" "pyarrow>=18" "polars>=1.20" "minari[hdf5]==0.5.3" "pillow>=10")
+PY_PACKAGES=("numpy>=2,<3" "h5py>=3.10,<4" "pyarrow>=18" "polars>=1.20" "minari[hdf5]==0.5.3" "pillow>=10" "datasets>=4,<5")
 TORCH_MODE="${CAIAC_TORCH:-cpu}"
 
 say() { echo "[setup] $*" >&2; }

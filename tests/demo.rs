@@ -56,4 +56,12 @@ fn demo_counterfactuals_are_closer_to_real_windows_than_random_swaps() {
         above(&random)
     );
     assert!(s["augment"]["counterfactual_rows"].as_u64().unwrap() > 10_000);
+
+    // The demo's tables as LeRobot v3.0 load as LeRobotDataset loads them (Hugging Face
+    // datasets, pandas), frame for frame and with their statistics.
+    let lerobot = tmp.path().join("push2-demo-lerobot");
+    let (d, o) = (dir.to_str().unwrap(), lerobot.to_str().unwrap());
+    assert_eq!(caiac(&["export", "--format", "lerobot", "--dir", d, "--out", o, "--max-windows", "500"]), 0);
+    let out = run_python(&root().join("tests/interop/check_lerobot.py"), &["export", o, d]);
+    assert!(out.contains("ok export"), "{out}");
 }

@@ -248,6 +248,7 @@ fn a_layout_that_drops_dims_exports_only_canonically() {
             layout: caiac_pipeline::stages::export::ObsLayout::Source,
             dataset_id: None,
             max_windows: None,
+            fps: None,
         },
     )
     .unwrap_err()

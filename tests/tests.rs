@@ -11,6 +11,7 @@ mod ingest;
 mod interop;
 mod jobs;
 mod kitchen;
+mod lerobot;
 mod minari;
 mod policy;
 mod score;

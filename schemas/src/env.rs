@@ -22,6 +22,7 @@ const BUILTIN: &[(&str, &str)] = &[
     ("kitchen-minari", include_str!("../envs/kitchen-minari.toml")),
     ("fetch-push", include_str!("../envs/fetch-push.toml")),
     ("fetch-pick-and-place", include_str!("../envs/fetch-pick-and-place.toml")),
+    ("pusht-keypoints", include_str!("../envs/pusht-keypoints.toml")),
 ];
 
 /// A half-open index range `[start, end)`, written `[start, end]` in TOML.
@@ -552,6 +553,109 @@ pub struct EnvSpec {
     pub model: ModelDefaults,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub support: Option<Support>,
+    /// How a LeRobot dataset's frame columns hold this spec's raw observation, action and
+    /// goals; without it [`EnvSpec::lerobot_layout`] gives the default layout.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lerobot: Option<LerobotLayout>,
+}
+
+/// A LeRobot dataset's frame columns as this spec reads them (the spec's `[lerobot]` table,
+/// docs/METHOD.md section 1, "LeRobot layouts"): the features whose values, concatenated in
+/// order, are the raw observation vector (the spec's source layout, or its canonical one when
+/// it has none), the action feature and, for goal specs, the goal features.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LerobotLayout {
+    pub observation: Vec<LerobotFeature>,
+    #[serde(default = "default_action_feature")]
+    pub action: String,
+    /// Goal specs: the feature holding the desired goal (goal dims wide).
+    #[serde(default = "default_desired_goal_feature")]
+    pub desired_goal: String,
+    /// Goal specs: the feature holding the achieved goal, when the dataset stores it (else it
+    /// is computed from the observation with the goal layout).
+    #[serde(default = "default_achieved_goal_feature")]
+    pub achieved_goal: String,
+    /// Frames per second, as `meta/info.json` records it (used by the export; a dataset
+    /// records its own).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fps: Option<u32>,
+}
+
+/// One feature of a LeRobot observation: its column, its width (`shape = [dim]` in
+/// `meta/info.json`; a scalar feature has `dim = 1`) and, when only part of it is read, the
+/// dims taken (`take = [start, end]`, half-open, within the feature).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LerobotFeature {
+    pub feature: String,
+    pub dim: usize,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub take: Option<Slice>,
+}
+
+impl LerobotFeature {
+    /// The feature's dims that are read.
+    pub fn taken(&self) -> Slice {
+        self.take.unwrap_or(Slice { start: 0, end: self.dim })
+    }
+}
+
+fn default_action_feature() -> String {
+    "action".into()
+}
+fn default_desired_goal_feature() -> String {
+    "observation.desired_goal".into()
+}
+fn default_achieved_goal_feature() -> String {
+    "observation.achieved_goal".into()
+}
+
+impl LerobotLayout {
+    /// The layout of a spec without a `[lerobot]` table: the whole raw observation in
+    /// `observation.state`, the action in `action`, goals in `observation.desired_goal` and
+    /// `observation.achieved_goal`.
+    pub fn default_for(raw_obs_dim: usize) -> LerobotLayout {
+        LerobotLayout {
+            observation: vec![LerobotFeature { feature: "observation.state".into(), dim: raw_obs_dim, take: None }],
+            action: default_action_feature(),
+            desired_goal: default_desired_goal_feature(),
+            achieved_goal: default_achieved_goal_feature(),
+            fps: None,
+        }
+    }
+
+    /// The taken dims add up to the raw observation's width, each `take` lies within its
+    /// feature, and no feature name is empty.
+    fn validate(&self, raw_obs_dim: usize, origin: &str) -> Result<(), SpecError> {
+        let bad = invalid_key(origin);
+        if self.observation.is_empty() {
+            return Err(bad("lerobot.observation".into(), "must name at least one feature".into()));
+        }
+        for (i, f) in self.observation.iter().enumerate() {
+            let key = format!("lerobot.observation[{i}]");
+            if f.feature.is_empty() || f.dim == 0 {
+                return Err(bad(key, "needs a feature name and a dim of at least 1".into()));
+            }
+            if let Some(t) = &f.take {
+                check_slice(t, f.dim, "its dim").map_err(|m| bad(format!("{key}.take"), m))?;
+            }
+        }
+        let width: usize = self.observation.iter().map(|f| f.taken().len()).sum();
+        if width != raw_obs_dim {
+            return Err(bad(
+                "lerobot.observation".into(),
+                format!("takes {width} dims in all, but the raw observation has {raw_obs_dim} (source.obs_dim, or obs_dim without [source])"),
+            ));
+        }
+        if self.action.is_empty() {
+            return Err(bad("lerobot.action".into(), "must not be empty".into()));
+        }
+        if self.fps == Some(0) {
+            return Err(bad("lerobot.fps".into(), "must be at least 1".into()));
+        }
+        Ok(())
+    }
 }
 
 /// A spec that failed to load: which file, which key, what was expected.
@@ -711,6 +815,9 @@ impl EnvSpec {
                 origin,
             )?;
             self.validate_tasks(source).map_err(|(key, message)| bad(key, message))?;
+        }
+        if let Some(layout) = &self.lerobot {
+            layout.validate(self.source_obs_dim(), origin)?;
         }
         self.validate_defaults(origin)
     }
@@ -927,6 +1034,12 @@ impl EnvSpec {
     /// Width of a raw dataset's observation vector.
     pub fn source_obs_dim(&self) -> usize {
         self.source.as_ref().map_or(self.obs_dim, |s| s.obs_dim)
+    }
+
+    /// How a LeRobot dataset holds this spec's data: the `[lerobot]` table, or
+    /// [`LerobotLayout::default_for`] the raw observation.
+    pub fn lerobot_layout(&self) -> LerobotLayout {
+        self.lerobot.clone().unwrap_or_else(|| LerobotLayout::default_for(self.source_obs_dim()))
     }
 
     /// The agent entity (validation guarantees exactly one).

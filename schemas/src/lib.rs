@@ -12,5 +12,5 @@ pub mod env;
 pub mod metadata;
 pub mod transitions;
 
-pub use env::{Entity, EnvSpec, GoalGroup, SourceLayout, SourcePart, SpecError};
+pub use env::{Entity, EnvSpec, GoalGroup, LerobotFeature, LerobotLayout, SourceLayout, SourcePart, SpecError};
 pub use transitions::TransitionsLayout;

@@ -30,7 +30,7 @@ pub const MINARI_VERSION: &str = "0.5.3";
 pub(crate) fn write(export: &Export) -> Result<Written, ExportError> {
     let config = export.config;
     let mut file = FileBuilder::new();
-    let bools = EnumTypeBuilder::with_base(make_i8_type()).value("FALSE", 0).value("TRUE", 1).build().map_err(|e| write_err(config, e))?;
+    let bools = EnumTypeBuilder::with_base(make_i8_type()).value("FALSE", 0).value("TRUE", 1).build().map_err(|e| super::write_error(config, e))?;
     let mut written = Written::default();
     for i in 0..export.episodes.len() {
         let arrays = export.arrays(i)?;
@@ -38,7 +38,7 @@ pub(crate) fn write(export: &Export) -> Result<Written, ExportError> {
         file.add_group(group.finish());
         written.count(arrays.kind, arrays.steps);
     }
-    let bytes = file.finish().map_err(|e| write_err(config, e))?;
+    let bytes = file.finish().map_err(|e| super::write_error(config, e))?;
     written.bytes = bytes.len() as u64;
     let metadata = serde_json::json!({
         "dataset_id": export.dataset_id,
@@ -63,10 +63,6 @@ pub(crate) fn write(export: &Export) -> Result<Written, ExportError> {
     move_into_place(staging.as_path(), &config.out, OutputKind::MinariExport)?;
     staging.keep();
     Ok(written)
-}
-
-fn write_err(config: &super::ExportConfig, e: impl std::fmt::Display) -> ExportError {
-    ExportError::Write { path: config.out.clone(), message: e.to_string() }
 }
 
 /// One `episode_{id}` group.

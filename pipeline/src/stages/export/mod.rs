@@ -86,6 +86,11 @@ pub struct ExportConfig {
     /// episode costs about 12 kB of HDF5 metadata, on disk and in memory while the file is built).
     #[arg(long)]
     pub max_windows: Option<usize>,
+    /// LeRobot: frames per second recorded in `meta/info.json`; default the spec's
+    /// `[lerobot] fps`, else the simulator's step rate.
+    #[arg(long)]
+    #[serde(default)]
+    pub fps: Option<u32>,
 }
 
 /// Why an export failed.
@@ -104,6 +109,11 @@ crate::blame!(ExportError { user: [Input], wrapped: [Table] });
 
 fn input_error(path: &Path, message: String) -> ExportError {
     ExportError::Input(format!("{}: {message}", path.display()))
+}
+
+/// A failure to encode the output (HDF5, Parquet, Arrow) of the export to `config.out`.
+fn write_error(config: &ExportConfig, e: impl std::fmt::Display) -> ExportError {
+    ExportError::Write { path: config.out.clone(), message: e.to_string() }
 }
 
 /// What an export wrote.

@@ -48,7 +48,7 @@ impl Format {
     /// `arrow` or `parquet`, else Minari (HDF5).
     pub fn detect(path: &Path) -> Result<Format, String> {
         if path.is_dir() {
-            if path.join("meta").join("info.json").is_file() {
+            if lerobot::is_lerobot(path) {
                 return Ok(Format::Lerobot);
             }
             if minari_arrow::is_arrow_storage(path) {
@@ -203,7 +203,8 @@ pub(crate) struct ReadResult {
     pub source: String,
     pub episodes: Vec<Result<Episode, InputError>>,
     /// Terminal transitions the file holds no next state for (D4RL files without
-    /// `next_observations`): dropped, counted and warned about.
+    /// `next_observations`, LeRobot episodes whose last frame is done): dropped, counted and
+    /// warned about.
     pub terminal_rows_dropped: usize,
 }
 
@@ -533,7 +534,7 @@ fn warn_about_kept_data(
     }
     if terminal_rows_dropped > 0 {
         eprintln!(
-            "warning: {}: {} episodes end at a terminal step whose next state the file does not hold (no `next_observations`); those steps are dropped and no row is `terminated` (see the manifest's terminal_rows_dropped; write `next_observations` to keep them)",
+            "warning: {}: {} episodes end at a terminal step whose next state the input does not hold (a D4RL file without `next_observations`, a LeRobot episode whose last frame is done); those steps are dropped and no row is `terminated` (see the manifest's terminal_rows_dropped; D4RL: write `next_observations` to keep them)",
             config.input.display(),
             terminal_rows_dropped
         );

@@ -13,6 +13,10 @@
 //! are groups of per-task datasets (Franka-Kitchen), concatenated in the declared order. For
 //! goal envs without stored achieved goals, they are computed from the observations with the
 //! env spec's goal layout.
+//!
+//! The checks and the assembly of an episode from its arrays ([`EpisodeObs`], [`EpisodeSteps`],
+//! [`build_episode`]) are shared with the Arrow/Parquet storage's reader
+//! ([`super::minari_arrow`]), so both storages of one dataset give the same transitions.
 
 use super::hdf5util::{self, F32Array};
 use super::{ColumnKeys, InputError, Locator, ReadResult, canonical_obs, check_finite};
@@ -21,7 +25,8 @@ use caiac_schemas::{EnvSpec, GoalGroup, TransitionsLayout};
 use hdf5_reader::group::Group;
 use std::path::{Path, PathBuf};
 
-const KEYS: ColumnKeys = ColumnKeys {
+/// The column names errors about an episode's values use (both storages name them alike).
+pub(super) const KEYS: ColumnKeys = ColumnKeys {
     obs: "observations",
     action: "actions",
     next_obs: "observations",
@@ -72,8 +77,12 @@ fn episode_groups(root: &Group, loc: &Locator) -> Result<Vec<(u64, String)>, Inp
 
 /// The tasks of a dataset whose dict goals are per-task groups (FrankaKitchen-v1's), read from
 /// its first episode's `observations/desired_goal`; `None` when its goals are not such groups.
-/// Every episode is checked against them as it is read.
+/// Every episode is checked against them as it is read. A dataset in Minari's Arrow or Parquet
+/// storage is asked through [`super::minari_arrow::goal_tasks`].
 pub(crate) fn goal_tasks(path: &Path) -> Result<Option<Vec<String>>, InputError> {
+    if super::minari_arrow::is_arrow_storage(path) {
+        return super::minari_arrow::goal_tasks(path);
+    }
     let (_, h5) = dataset_paths(path)?;
     let loc = Locator { file: h5.clone() };
     let file = hdf5util::open(&loc)?;
@@ -104,40 +113,14 @@ pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError
         .into_iter()
         .find(|p| p.exists())
         .unwrap_or_else(|| dir.join("data").join("metadata.json"));
-    let metadata: Option<serde_json::Value> = if meta_path.exists() {
-        let text = std::fs::read_to_string(&meta_path).map_err(|e| InputError {
-            file: meta_path.clone(),
-            key: None,
-            episode: None,
-            message: e.to_string(),
-        })?;
-        Some(serde_json::from_str(&text).map_err(|e| InputError {
-            file: meta_path.clone(),
-            key: None,
-            episode: None,
-            message: format!("is not valid JSON: {e}"),
-        })?)
-    } else {
-        None
-    };
+    let metadata = if meta_path.exists() { Some(read_metadata(&meta_path)?) } else { None };
 
     let loc = Locator { file: h5.clone() };
     let file = hdf5util::open(&loc)?;
     let root = file.root_group().map_err(|e| loc.file_err(format!("cannot read the root group: {e}")))?;
     let ids = episode_groups(&root, &loc)?;
-    if let Some(total) = metadata.as_ref().and_then(|m| m.get("total_episodes")).and_then(|v| v.as_u64())
-        && total != ids.len() as u64
-    {
-        return Err(InputError {
-            file: meta_path.clone(),
-            key: Some("total_episodes".into()),
-            episode: None,
-            message: format!("says {total} but {} has {} episode groups", h5.display(), ids.len()),
-        });
-    }
-
     if let Some(m) = &metadata {
-        check_spaces(m, spec, &meta_path)?;
+        check_metadata(m, &meta_path, spec, ids.len(), &format!("{} has", h5.display()))?;
     }
     let layout = TransitionsLayout::for_spec(spec, spec.source_carries_state());
     let mut episodes = Vec::new();
@@ -145,20 +128,54 @@ pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError
         let group = root.group(name).map_err(|e| loc.err(name, format!("cannot open: {e}")))?;
         episodes.push(read_episode(&group, name, *id, spec, &layout, &loc)?);
     }
-    let dataset_id = metadata
-        .as_ref()
+    let dataset_id = dataset_id(metadata.as_ref(), &dir);
+    Ok(ReadResult { source: format!("ingest:minari:{dataset_id}"), episodes, terminal_rows_dropped: 0 })
+}
+
+/// Reads and parses a `metadata.json`.
+pub(crate) fn read_metadata(path: &Path) -> Result<serde_json::Value, InputError> {
+    let err = |message: String| InputError { file: path.to_path_buf(), key: None, episode: None, message };
+    let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
+    serde_json::from_str(&text).map_err(|e| err(format!("is not valid JSON: {e}")))
+}
+
+/// Checks a dataset's metadata against what was found and the spec: `total_episodes` must
+/// count the `episodes` found (`found` says where, e.g. "data/ has"), and the spaces must fit
+/// the spec ([`check_spaces`]).
+pub(crate) fn check_metadata(
+    metadata: &serde_json::Value,
+    path: &Path,
+    spec: &EnvSpec,
+    episodes: usize,
+    found: &str,
+) -> Result<(), InputError> {
+    if let Some(total) = metadata.get("total_episodes").and_then(|v| v.as_u64())
+        && total != episodes as u64
+    {
+        return Err(InputError {
+            file: path.to_path_buf(),
+            key: Some("total_episodes".into()),
+            episode: None,
+            message: format!("says {total} but {found} {episodes} episodes; is the dataset complete?"),
+        });
+    }
+    check_spaces(metadata, spec, path)
+}
+
+/// The metadata's `dataset_id`, or the dataset directory's name.
+pub(crate) fn dataset_id(metadata: Option<&serde_json::Value>, dir: &Path) -> String {
+    metadata
         .and_then(|m| m.get("dataset_id"))
         .and_then(|v| v.as_str())
         .map(str::to_string)
-        .unwrap_or_else(|| dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default());
-    Ok(ReadResult { source: format!("ingest:minari:{dataset_id}"), episodes, terminal_rows_dropped: 0 })
+        .unwrap_or_else(|| dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default())
 }
 
 /// Checks the spaces metadata.json declares against the spec the data is read with: a
 /// dataset whose metadata contradicts its data is refused instead of read on trust. Minari
 /// stores each space as a JSON string (or object) with `type`, `shape` and, for Dict spaces,
 /// `subspaces`; only Box spaces carry a flat shape to compare.
-fn check_spaces(metadata: &serde_json::Value, spec: &EnvSpec, path: &Path) -> Result<(), InputError> {
+pub(crate) fn check_spaces(metadata: &serde_json::Value, spec: &EnvSpec, path: &Path) -> Result<(), InputError> {
     let space = |key: &str| -> Option<serde_json::Value> {
         match metadata.get(key)? {
             serde_json::Value::String(s) => serde_json::from_str(s).ok(),
@@ -215,213 +232,202 @@ fn read_episode(
     loc: &Locator,
 ) -> Result<Result<Episode, InputError>, InputError> {
     let (sub_groups, datasets) = hdf5util::members(group, loc, name)?;
-    let episode = EpisodeGroup { group, name, id, loc, datasets };
+    let episode = EpisodeGroup { group, at: EpisodeAt { loc, id, prefix: format!("{name}/") }, datasets };
     let obs = read_observations(&episode, spec, &sub_groups)?;
-    let steps = read_steps(&episode, spec)?;
-    let t = steps.t;
-    // Lengths within the episode must agree: T+1 observations for T actions.
-    let mut lengths = vec![
-        ("observations", obs.rows, t + 1),
-        ("rewards", steps.rewards.values.len(), t),
-        ("terminations", steps.terminated.len(), t),
-        ("truncations", steps.truncated.len(), t),
-    ];
-    lengths.extend(check_goals(&episode, spec, layout, &obs, t)?);
-    if let Some(problem) = ragged(&episode, &lengths, t) {
-        return Ok(Err(problem));
+    let steps = read_steps(&episode)?;
+    build_episode(&episode.at, spec, layout, obs, steps)
+}
+
+/// Where an episode's arrays were read, as its errors name them: the file, the episode id,
+/// and the prefix of every key (`episode_3/` in the HDF5 storage; none in the Arrow storage,
+/// where each episode has its own file).
+pub(super) struct EpisodeAt<'a> {
+    pub loc: &'a Locator,
+    pub id: u64,
+    pub prefix: String,
+}
+
+impl EpisodeAt<'_> {
+    /// The full key of member `k`.
+    pub fn key(&self, k: &str) -> String {
+        format!("{}{k}", self.prefix)
     }
-    Ok(assemble(&episode, spec, layout, obs, steps).and_then(|ep| check_finite(&ep, layout, loc, &KEYS).map(|_| ep)))
+
+    /// An error about member `k` of this episode.
+    pub fn err(&self, k: &str, message: impl Into<String>) -> InputError {
+        self.loc.episode_err(&self.key(k), self.id, message)
+    }
 }
 
 /// One `episode_{id}` group as it is read: its datasets, and the id and file its errors name.
 struct EpisodeGroup<'a> {
     group: &'a Group,
-    /// The group's name, the prefix of every key an error names.
-    name: &'a str,
-    id: u64,
-    loc: &'a Locator,
+    at: EpisodeAt<'a>,
     /// The group's member datasets.
     datasets: Vec<String>,
 }
 
 impl EpisodeGroup<'_> {
-    /// The full key of member `k`.
-    fn key(&self, k: &str) -> String {
-        format!("{}/{k}", self.name)
-    }
-
     /// Member dataset `k`, read as f32; its absence is an error.
     fn dataset(&self, k: &str) -> Result<F32Array, InputError> {
+        let (loc, key) = (self.at.loc, self.at.key(k));
         if !self.datasets.iter().any(|d| d == k) {
-            return Err(self.loc.episode_err(&self.key(k), self.id, format!("is missing; an episode group has observations, actions, rewards, terminations, truncations (found: {})", self.datasets.join(", "))));
+            return Err(self.at.err(k, format!("is missing; an episode group has observations, actions, rewards, terminations, truncations (found: {})", self.datasets.join(", "))));
         }
-        let ds = self.group.dataset(k).map_err(|e| self.loc.err(&self.key(k), format!("cannot open: {e}")))?;
-        hdf5util::read_f32(&ds, self.loc, &self.key(k))
+        let ds = self.group.dataset(k).map_err(|e| loc.err(&key, format!("cannot open: {e}")))?;
+        hdf5util::read_f32(&ds, loc, &key)
     }
 }
 
-/// An episode's observations (T+1 rows in the source layout) and its stored goals.
-struct EpisodeObs {
-    obs: F32Array,
+/// An episode's observations (T+1 rows in the source layout) and its stored goals, as either
+/// storage reads them; their widths are checked by [`build_episode`].
+pub(super) struct EpisodeObs {
+    pub obs: F32Array,
     /// The key the observation vector was read from, as errors about its values name it.
-    path: String,
-    /// Rows of `obs`.
-    rows: usize,
-    achieved: Option<F32Array>,
-    desired: Option<F32Array>,
+    pub path: String,
+    /// `None` where the dataset stores no achieved goals (they are computed) or no goals.
+    pub achieved: Option<F32Array>,
+    pub desired: Option<F32Array>,
 }
 
-/// Reads the observations, a plain dataset or a dict group, and checks their width.
+/// Reads the observations, a plain dataset or a dict group.
 fn read_observations(episode: &EpisodeGroup, spec: &EnvSpec, sub_groups: &[String]) -> Result<EpisodeObs, InputError> {
-    let (loc, id) = (episode.loc, episode.id);
-    let src_dim = spec.source_obs_dim();
     let dict_obs = sub_groups.iter().any(|g| g == "observations");
-    let path = match (&spec.source, dict_obs) {
-        (_, false) => episode.key("observations"),
-        (Some(s), true) => episode.key(&format!("observations/{}", s.observation_key)),
-        (None, true) => episode.key("observations/observation"),
-    };
-    let StoredObs { obs, achieved, desired } = if dict_obs {
-        read_dict_observations(episode, spec)?
-    } else {
-        StoredObs { obs: episode.dataset("observations")?, achieved: None, desired: None }
-    };
-    let (rows, d) = obs.rows_cols(loc, &episode.key("observations"), Some(id))?;
-    if d != src_dim {
-        return Err(loc.episode_err(
-            &episode.key("observations"),
-            id,
-            format!("has shape {:?}, expected [T+1, {src_dim}] for env spec `{}`", obs.shape, spec.name),
-        ));
+    if !dict_obs {
+        let obs = episode.dataset("observations")?;
+        return Ok(EpisodeObs { obs, path: episode.at.key("observations"), achieved: None, desired: None });
     }
-    Ok(EpisodeObs { obs, path, rows, achieved, desired })
-}
-
-/// The observation vector and goals an episode group stores; goals are `None` where it lacks
-/// them.
-struct StoredObs {
-    obs: F32Array,
-    achieved: Option<F32Array>,
-    desired: Option<F32Array>,
+    read_dict_observations(episode, spec)
 }
 
 /// The observation vector, achieved goals and desired goals of a dict `observations` group.
-fn read_dict_observations(episode: &EpisodeGroup, spec: &EnvSpec) -> Result<StoredObs, InputError> {
-    let (loc, id) = (episode.loc, episode.id);
-    let key = |k: &str| episode.key(k);
-    let og =
-        episode.group.group("observations").map_err(|e| loc.err(&key("observations"), format!("cannot open: {e}")))?;
-    let (_, od) = hdf5util::members(&og, loc, &key("observations"))?;
+fn read_dict_observations(episode: &EpisodeGroup, spec: &EnvSpec) -> Result<EpisodeObs, InputError> {
+    let (loc, at) = (episode.at.loc, &episode.at);
+    let og = episode.group.group("observations").map_err(|e| loc.err(&at.key("observations"), format!("cannot open: {e}")))?;
+    let (_, od) = hdf5util::members(&og, loc, &at.key("observations"))?;
     let sub = |k: &str| -> Result<Option<F32Array>, InputError> {
         if !od.iter().any(|d| d == k) {
             return Ok(None);
         }
-        let full = key(&format!("observations/{k}"));
+        let full = at.key(&format!("observations/{k}"));
         let ds = og.dataset(k).map_err(|e| loc.err(&full, format!("cannot open: {e}")))?;
         Ok(Some(hdf5util::read_f32(&ds, loc, &full)?))
     };
-    let obs_key = spec.source.as_ref().map_or("observation", |s| s.observation_key.as_str());
+    let obs_key = observation_key(spec);
+    let path = at.key(&format!("observations/{obs_key}"));
     let obs = sub(obs_key)?.ok_or_else(|| {
-        loc.episode_err(
-            &key(&format!("observations/{obs_key}")),
-            id,
-            format!("is missing from the dict observations (found: {})", od.join(", ")),
-        )
+        at.err(&format!("observations/{obs_key}"), format!("is missing from the dict observations (found: {})", od.join(", ")))
     })?;
     let groups = spec.source.as_ref().map(|s| s.goal_groups.as_slice()).unwrap_or_default();
-    if !groups.is_empty() {
-        let ag = goal_groups(&og, groups, &key("observations/achieved_goal"), id, loc)?;
-        let dg = goal_groups(&og, groups, &key("observations/desired_goal"), id, loc)?;
-        Ok(StoredObs { obs, achieved: ag, desired: dg })
-    } else {
-        Ok(StoredObs { obs, achieved: sub("achieved_goal")?, desired: sub("desired_goal")? })
+    if groups.is_empty() {
+        return Ok(EpisodeObs { obs, path, achieved: sub("achieved_goal")?, desired: sub("desired_goal")? });
     }
+    let achieved = goal_groups(&og, groups, &at.key("observations/achieved_goal"), at.id, loc)?;
+    let desired = goal_groups(&og, groups, &at.key("observations/desired_goal"), at.id, loc)?;
+    Ok(EpisodeObs { obs, path, achieved, desired })
+}
+
+/// The key of the observation vector inside dict observations: the spec's
+/// `source.observation_key`, by default `observation`.
+pub(crate) fn observation_key(spec: &EnvSpec) -> &str {
+    spec.source.as_ref().map_or("observation", |s| s.observation_key.as_str())
 }
 
 /// An episode's per-step arrays (T rows each, before their lengths are compared).
-struct EpisodeSteps {
-    /// T: rows of `actions`.
-    t: usize,
-    actions: F32Array,
-    rewards: F32Array,
-    terminated: Vec<bool>,
-    truncated: Vec<bool>,
+pub(super) struct EpisodeSteps {
+    pub actions: F32Array,
+    pub rewards: F32Array,
+    pub terminated: Vec<bool>,
+    pub truncated: Vec<bool>,
 }
 
-/// Reads the actions (checking their width), rewards, terminations and truncations.
-fn read_steps(episode: &EpisodeGroup, spec: &EnvSpec) -> Result<EpisodeSteps, InputError> {
-    let actions = episode.dataset("actions")?;
-    let (t, da) = actions.rows_cols(episode.loc, &episode.key("actions"), Some(episode.id))?;
-    if da != spec.action_dim {
-        return Err(episode.loc.episode_err(
-            &episode.key("actions"),
-            episode.id,
-            format!("has shape {:?}, expected [T, {}] for env spec `{}`", actions.shape, spec.action_dim, spec.name),
+/// Reads the actions, rewards, terminations and truncations.
+fn read_steps(episode: &EpisodeGroup) -> Result<EpisodeSteps, InputError> {
+    let flags = |a: F32Array| a.values.iter().map(|&v| v != 0.0).collect::<Vec<bool>>();
+    Ok(EpisodeSteps {
+        actions: episode.dataset("actions")?,
+        rewards: episode.dataset("rewards")?,
+        terminated: flags(episode.dataset("terminations")?),
+        truncated: flags(episode.dataset("truncations")?),
+    })
+}
+
+/// The episode from the arrays either storage read: checks the observation and action widths
+/// against the spec (structural: `Err`), then that every array has the rows it needs (T+1
+/// observations and goals, T of the rest), builds the episode ([`assemble`]) and checks its
+/// values are finite (this episode's problems: `Ok(Err(..))`, so they can be dropped).
+pub(super) fn build_episode(
+    at: &EpisodeAt,
+    spec: &EnvSpec,
+    layout: &TransitionsLayout,
+    obs: EpisodeObs,
+    steps: EpisodeSteps,
+) -> Result<Result<Episode, InputError>, InputError> {
+    let src_dim = spec.source_obs_dim();
+    let (rows, d) = obs.obs.rows_cols(at.loc, &at.key("observations"), Some(at.id))?;
+    if d != src_dim {
+        return Err(at.err(
+            "observations",
+            format!("has shape {:?}, expected [T+1, {src_dim}] for env spec `{}`", obs.obs.shape, spec.name),
         ));
     }
-    let rewards = episode.dataset("rewards")?;
-    let terminated = {
-        let a = episode.dataset("terminations")?;
-        a.values.iter().map(|&v| v != 0.0).collect::<Vec<bool>>()
-    };
-    let truncated = {
-        let a = episode.dataset("truncations")?;
-        a.values.iter().map(|&v| v != 0.0).collect::<Vec<bool>>()
-    };
-    Ok(EpisodeSteps { t, actions, rewards, terminated, truncated })
+    let (t, da) = steps.actions.rows_cols(at.loc, &at.key("actions"), Some(at.id))?;
+    if da != spec.action_dim {
+        return Err(at.err(
+            "actions",
+            format!("has shape {:?}, expected [T, {}] for env spec `{}`", steps.actions.shape, spec.action_dim, spec.name),
+        ));
+    }
+    // Lengths within the episode must agree: T+1 observations for T actions.
+    let mut lengths = vec![
+        ("observations", rows, t + 1),
+        ("rewards", steps.rewards.values.len(), t),
+        ("terminations", steps.terminated.len(), t),
+        ("truncations", steps.truncated.len(), t),
+    ];
+    lengths.extend(check_goals(at, spec, layout, &obs, t)?);
+    if let Some(problem) = ragged(at, &lengths, t) {
+        return Ok(Err(problem));
+    }
+    Ok(assemble(at, spec, layout, obs, steps, t).and_then(|ep| check_finite(&ep, layout, at.loc, &KEYS).map(|_| ep)))
 }
 
-/// One array's rows against the rows it needs: (key within the group, rows, rows wanted).
+/// One array's rows against the rows it needs: (key within the episode, rows, rows wanted).
 type RowCount = (&'static str, usize, usize);
 
 /// Goal envs: checks that the desired goals (and achieved goals, where stored) are present and
 /// of the spec's goal width, and returns their row counts for the length check.
 fn check_goals(
-    episode: &EpisodeGroup,
+    at: &EpisodeAt,
     spec: &EnvSpec,
     layout: &TransitionsLayout,
     obs: &EpisodeObs,
     t: usize,
 ) -> Result<Vec<RowCount>, InputError> {
-    let (loc, id, key) = (episode.loc, episode.id, |k: &str| episode.key(k));
     let mut lengths = Vec::new();
     let Some(g) = layout.goal_dim else { return Ok(lengths) };
     let Some(dg) = &obs.desired else {
-        return Err(loc.episode_err(
-            &key("observations/desired_goal"),
-            id,
+        return Err(at.err(
+            "observations/desired_goal",
             format!("is missing: env spec `{}` has goals, so observations must be a dict with desired_goal", spec.name),
         ));
     };
-    let (_, gd) = dg.rows_cols(loc, &key("observations/desired_goal"), Some(id))?;
-    if gd != g {
-        return Err(loc.episode_err(
-            &key("observations/desired_goal"),
-            id,
-            format!("has shape {:?}, expected [T+1, {g}]", dg.shape),
-        ));
-    }
-    lengths.push(("observations/desired_goal", dg.shape[0], t + 1));
-    if let Some(ag) = &obs.achieved {
-        let (_, gd) = ag.rows_cols(loc, &key("observations/achieved_goal"), Some(id))?;
+    for (key, goal) in [("observations/desired_goal", Some(dg)), ("observations/achieved_goal", obs.achieved.as_ref())] {
+        let Some(goal) = goal else { continue };
+        let (n, gd) = goal.rows_cols(at.loc, &at.key(key), Some(at.id))?;
         if gd != g {
-            return Err(loc.episode_err(
-                &key("observations/achieved_goal"),
-                id,
-                format!("has shape {:?}, expected [T+1, {g}]", ag.shape),
-            ));
+            return Err(at.err(key, format!("has shape {:?}, expected [T+1, {g}]", goal.shape)));
         }
-        lengths.push(("observations/achieved_goal", ag.shape[0], t + 1));
+        lengths.push((key, n, t + 1));
     }
     Ok(lengths)
 }
 
 /// The first array whose rows differ from the rows it needs, as this episode's problem.
-fn ragged(episode: &EpisodeGroup, lengths: &[RowCount], t: usize) -> Option<InputError> {
+fn ragged(at: &EpisodeAt, lengths: &[RowCount], t: usize) -> Option<InputError> {
     lengths.iter().find(|(_, got, want)| got != want).map(|&(k, got, want)| {
-        episode.loc.episode_err(
-            &episode.key(k),
-            episode.id,
+        at.err(
+            k,
             format!("has {got} rows, expected {want} (actions has T = {t} rows; observations need T+1); the episode is ragged"),
         )
     })
@@ -429,16 +435,17 @@ fn ragged(episode: &EpisodeGroup, lengths: &[RowCount], t: usize) -> Option<Inpu
 
 /// The episode from its checked arrays: observations mapped onto the canonical layout, the
 /// simulator state where the raw observation holds it, and the goals of goal envs (computed
-/// from the observations when the file stores no achieved goals).
+/// from the observations when the dataset stores no achieved goals).
 fn assemble(
-    episode: &EpisodeGroup,
+    at: &EpisodeAt,
     spec: &EnvSpec,
     layout: &TransitionsLayout,
     obs: EpisodeObs,
     steps: EpisodeSteps,
+    t: usize,
 ) -> Result<Episode, InputError> {
-    let (od, t, g) = (spec.obs_dim, steps.t, layout.goal_dim.unwrap_or(0));
-    let obs_kept = canonical_obs(&obs.obs.values, spec, episode.loc, &obs.path, Some(episode.id))?;
+    let (od, g) = (spec.obs_dim, layout.goal_dim.unwrap_or(0));
+    let obs_kept = canonical_obs(&obs.obs.values, spec, at.loc, &obs.path, Some(at.id))?;
     // The simulator state, when the raw observation holds it (FrankaKitchen-v1).
     let (mut qpos, mut qvel) = (Vec::new(), Vec::new());
     if let Some(source) = spec.source.as_ref().filter(|s| s.carries_state()) {
@@ -448,7 +455,7 @@ fn assemble(
     }
     let (nq, nv) = (qpos.len() / (t + 1), qvel.len() / (t + 1));
     let mut ep = Episode {
-        episode: episode.id,
+        episode: at.id,
         qpos: qpos[..t * nq].to_vec(),
         qvel: qvel[..t * nv].to_vec(),
         next_qpos: qpos[nq..].to_vec(),
@@ -461,9 +468,10 @@ fn assemble(
         truncated: steps.truncated,
         ..Default::default()
     };
-    if g > 0 {
-        let dg = obs.desired.expect("checked above").values;
-        ep.desired_goal = dg[..t * g].to_vec();
+    if g > 0
+        && let Some(dg) = obs.desired
+    {
+        ep.desired_goal = dg.values[..t * g].to_vec();
         match obs.achieved {
             Some(ag) => {
                 ep.achieved_goal = ag.values[..t * g].to_vec();
@@ -480,7 +488,7 @@ fn assemble(
 
 /// A dict goal stored as one dataset per task (`observations/desired_goal/microwave`, ...): the
 /// declared tasks' rows concatenated in order, as one `[T+1, goal_dim]` array. `None` when the
-/// group is absent; a missing or extra task, or a task of the wrong width, is an error naming it.
+/// group is absent.
 fn goal_groups(
     parent: &Group,
     groups: &[GoalGroup],
@@ -495,8 +503,28 @@ fn goal_groups(
     }
     let group = parent.group(name).map_err(|e| loc.err(full_key, format!("cannot open: {e}")))?;
     let (_, tasks) = hdf5util::members(&group, loc, full_key)?;
+    let joined = join_goal_tasks(&tasks, groups, full_key, id, loc, |task, key| {
+        let ds = group.dataset(task).map_err(|e| loc.err(key, format!("cannot open: {e}")))?;
+        hdf5util::read_f32(&ds, loc, key)
+    })?;
+    Ok(Some(joined))
+}
+
+/// Per-task goal arrays (Franka-Kitchen's dict goals, in either storage) joined into one
+/// `[T+1, goal_dim]` array, the spec's `source.goal_groups` in their declared order: `tasks`
+/// are the task names the episode stores under `full_key`, `read(task, key)` reads one. A
+/// missing or extra task, a task of the wrong width or of other rows than the rest is an error
+/// naming it.
+pub(super) fn join_goal_tasks(
+    tasks: &[String],
+    groups: &[GoalGroup],
+    full_key: &str,
+    id: u64,
+    loc: &Locator,
+    mut read: impl FnMut(&str, &str) -> Result<F32Array, InputError>,
+) -> Result<F32Array, InputError> {
     let declared: Vec<&str> = groups.iter().map(|g| g.name.as_str()).collect();
-    let mut found = tasks.clone();
+    let mut found = tasks.to_vec();
     found.sort();
     let mut want: Vec<String> = declared.iter().map(|s| s.to_string()).collect();
     want.sort();
@@ -515,8 +543,7 @@ fn goal_groups(
     let mut rows = None;
     for g in groups {
         let k = format!("{full_key}/{}", g.name);
-        let ds = group.dataset(&g.name).map_err(|e| loc.err(&k, format!("cannot open: {e}")))?;
-        let mut a = hdf5util::read_f32(&ds, loc, &k)?;
+        let mut a = read(&g.name, &k)?;
         if a.shape.len() == 1 {
             a.shape.push(1);
         }
@@ -541,7 +568,7 @@ fn goal_groups(
             values.extend_from_slice(&a.values[r * g.dim..(r + 1) * g.dim]);
         }
     }
-    Ok(Some(F32Array { values, shape: vec![n, dim] }))
+    Ok(F32Array { values, shape: vec![n, dim] })
 }
 
 #[cfg(test)]

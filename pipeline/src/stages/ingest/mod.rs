@@ -333,8 +333,8 @@ pub fn expand_inputs(input: &Path) -> Result<Vec<PathBuf>, InputError> {
 pub fn spec_for_tasks(spec: &EnvSpec, input: &Path, format: Option<Format>) -> Result<EnvSpec, InputError> {
     let catalogue = spec.source.as_ref().is_some_and(|s| !s.tasks.is_empty());
     let minari = match format {
-        Some(f) => f == Format::Minari,
-        None => Format::detect(input).is_ok_and(|f| f == Format::Minari),
+        Some(f) => matches!(f, Format::Minari | Format::MinariArrow),
+        None => Format::detect(input).is_ok_and(|f| matches!(f, Format::Minari | Format::MinariArrow)),
     };
     if !catalogue || !minari || !input.exists() {
         return Ok(spec.clone());

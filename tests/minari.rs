@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 /// The Minari fixtures, generated once per test process.
-fn minari_fixture(name: &str) -> PathBuf {
+pub(crate) fn minari_fixture(name: &str) -> PathBuf {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     let dir = DIR.get_or_init(|| {
         let dir = process_tempdir("caiac-minari-fixtures-");

@@ -12,6 +12,7 @@ mod interop;
 mod jobs;
 mod kitchen;
 mod minari;
+mod minari_arrow;
 mod policy;
 mod score;
 mod sql;

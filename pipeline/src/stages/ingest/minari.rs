@@ -303,7 +303,10 @@ fn read_observations(episode: &EpisodeGroup, spec: &EnvSpec, sub_groups: &[Strin
 /// The observation vector, achieved goals and desired goals of a dict `observations` group.
 fn read_dict_observations(episode: &EpisodeGroup, spec: &EnvSpec) -> Result<EpisodeObs, InputError> {
     let (loc, at) = (episode.at.loc, &episode.at);
-    let og = episode.group.group("observations").map_err(|e| loc.err(&at.key("observations"), format!("cannot open: {e}")))?;
+    let og = episode
+        .group
+        .group("observations")
+        .map_err(|e| loc.err(&at.key("observations"), format!("cannot open: {e}")))?;
     let (_, od) = hdf5util::members(&og, loc, &at.key("observations"))?;
     let sub = |k: &str| -> Result<Option<F32Array>, InputError> {
         if !od.iter().any(|d| d == k) {
@@ -316,7 +319,10 @@ fn read_dict_observations(episode: &EpisodeGroup, spec: &EnvSpec) -> Result<Epis
     let obs_key = observation_key(spec);
     let path = at.key(&format!("observations/{obs_key}"));
     let obs = sub(obs_key)?.ok_or_else(|| {
-        at.err(&format!("observations/{obs_key}"), format!("is missing from the dict observations (found: {})", od.join(", ")))
+        at.err(
+            &format!("observations/{obs_key}"),
+            format!("is missing from the dict observations (found: {})", od.join(", ")),
+        )
     })?;
     let groups = spec.source.as_ref().map(|s| s.goal_groups.as_slice()).unwrap_or_default();
     if groups.is_empty() {
@@ -375,7 +381,10 @@ pub(super) fn build_episode(
     if da != spec.action_dim {
         return Err(at.err(
             "actions",
-            format!("has shape {:?}, expected [T, {}] for env spec `{}`", steps.actions.shape, spec.action_dim, spec.name),
+            format!(
+                "has shape {:?}, expected [T, {}] for env spec `{}`",
+                steps.actions.shape, spec.action_dim, spec.name
+            ),
         ));
     }
     // Lengths within the episode must agree: T+1 observations for T actions.
@@ -412,7 +421,8 @@ fn check_goals(
             format!("is missing: env spec `{}` has goals, so observations must be a dict with desired_goal", spec.name),
         ));
     };
-    for (key, goal) in [("observations/desired_goal", Some(dg)), ("observations/achieved_goal", obs.achieved.as_ref())] {
+    for (key, goal) in [("observations/desired_goal", Some(dg)), ("observations/achieved_goal", obs.achieved.as_ref())]
+    {
         let Some(goal) = goal else { continue };
         let (n, gd) = goal.rows_cols(at.loc, &at.key(key), Some(at.id))?;
         if gd != g {

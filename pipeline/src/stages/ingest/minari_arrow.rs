@@ -20,10 +20,10 @@
 use super::hdf5util::F32Array;
 use super::minari::{self, EpisodeAt, EpisodeObs, EpisodeSteps};
 use super::{InputError, Locator, ReadResult};
+use crate::data::episodes::Episode;
 use arrow::array::{Array, AsArray, RecordBatch, StructArray};
 use arrow::datatypes::SchemaRef;
 use arrow::record_batch::RecordBatchReader as _;
-use crate::data::episodes::Episode;
 use caiac_schemas::{EnvSpec, TransitionsLayout};
 use std::path::{Path, PathBuf};
 
@@ -81,7 +81,8 @@ fn open(path: &Path) -> Result<(Storage, PathBuf, serde_json::Value), InputError
             file: meta_path,
             key: None,
             episode: None,
-            message: "is missing: a Minari dataset in Arrow storage holds data/metadata.json and data/{episode}/".into(),
+            message: "is missing: a Minari dataset in Arrow storage holds data/metadata.json and data/{episode}/"
+                .into(),
         });
     }
     let metadata = minari::read_metadata(&meta_path)?;
@@ -113,13 +114,17 @@ fn episode_dirs(data: &Path) -> Result<Vec<(u64, PathBuf)>, InputError> {
             continue;
         }
         let id = name.parse::<u64>().map_err(|_| {
-            loc.err(&name, "is a directory not named by an episode id; the Arrow storage holds data/{integer}/ per episode")
+            loc.err(
+                &name,
+                "is a directory not named by an episode id; the Arrow storage holds data/{integer}/ per episode",
+            )
         })?;
         ids.push((id, name, entry.path()));
     }
     ids.sort();
     if let Some(w) = ids.windows(2).find(|w| w[0].0 == w[1].0) {
-        return Err(loc.err(&w[1].1, format!("names episode {} as `{}` does; each episode id must appear once", w[0].0, w[0].1)));
+        return Err(loc
+            .err(&w[1].1, format!("names episode {} as `{}` does; each episode id must appear once", w[0].0, w[0].1)));
     }
     if ids.is_empty() {
         return Err(loc.file_err("has no episode directories data/{id}/; is this a Minari dataset in Arrow storage?"));
@@ -145,7 +150,10 @@ fn data_file(dir: &Path, storage: Storage, id: u64) -> Result<PathBuf, InputErro
             file: dir.to_path_buf(),
             key: None,
             episode: Some(id),
-            message: format!("holds no part-0.{} file; each episode directory holds its data file", storage.extension()),
+            message: format!(
+                "holds no part-0.{} file; each episode directory holds its data file",
+                storage.extension()
+            ),
         }),
         n => Err(InputError {
             file: dir.to_path_buf(),
@@ -229,7 +237,11 @@ fn read_episode(
     let batch = read_batch(&file, storage)?;
     let rows = batch.num_rows();
     if rows == 0 {
-        return Ok(Err(loc.episode_err("observations", id, "has no rows; an episode holds T+1 rows (T steps and the padding row)")));
+        return Ok(Err(loc.episode_err(
+            "observations",
+            id,
+            "has no rows; an episode holds T+1 rows (T steps and the padding row)",
+        )));
     }
     let episode = EpisodeBatch { batch: &batch, at: &at };
     let obs = episode.observations(spec)?;
@@ -327,7 +339,13 @@ impl EpisodeBatch<'_> {
 
     /// A dict observation's goal `name`: a list, or a struct of per-task lists joined in the
     /// spec's declared order; `None` when absent.
-    fn goal(&self, dict: &StructArray, name: &str, spec: &EnvSpec, rows: usize) -> Result<Option<F32Array>, InputError> {
+    fn goal(
+        &self,
+        dict: &StructArray,
+        name: &str,
+        spec: &EnvSpec,
+        rows: usize,
+    ) -> Result<Option<F32Array>, InputError> {
         let key = format!("observations/{name}");
         let Some(goal) = dict.column_by_name(name) else { return Ok(None) };
         let groups = spec.source.as_ref().map(|s| s.goal_groups.as_slice()).unwrap_or_default();
@@ -385,7 +403,10 @@ fn to_f32(array: &dyn Array, rows: usize, at: &EpisodeAt, key: &str) -> Result<F
     let wrong_type = || {
         at.err(
             key,
-            format!("has type {}, expected a fixed-size list of numbers (fixed_size_list<float64>[n]) or numbers", array.data_type()),
+            format!(
+                "has type {}, expected a fixed-size list of numbers (fixed_size_list<float64>[n]) or numbers",
+                array.data_type()
+            ),
         )
     };
     if let Some(list) = array.as_fixed_size_list_opt() {

@@ -13,6 +13,7 @@ mod jobs;
 mod kitchen;
 mod lerobot;
 mod minari;
+mod minari_arrow;
 mod policy;
 mod score;
 mod sql;

@@ -24,10 +24,10 @@ fn lerobot_fixture(name: &str) -> PathBuf {
 /// push2 with its observation split as LeRobot datasets split theirs: the agent's dims in
 /// `observation.state`, the cubes' in `observation.environment_state`.
 fn split_push2_spec(dir: &Path) -> PathBuf {
-    let text = std::fs::read_to_string(root().join("schemas/envs/push2.toml")).unwrap().replace(
-        "name = \"push2\"",
-        "name = \"push2-lerobot\"",
-    ) + "\n[lerobot]\nobservation = [{ feature = \"observation.state\", dim = 10 }, { feature = \"observation.environment_state\", dim = 24 }]\nfps = 25\n";
+    let text = std::fs::read_to_string(root().join("schemas/envs/push2.toml"))
+        .unwrap()
+        .replace("name = \"push2\"", "name = \"push2-lerobot\"")
+        + "\n[lerobot]\nobservation = [{ feature = \"observation.state\", dim = 10 }, { feature = \"observation.environment_state\", dim = 24 }]\nfps = 25\n";
     let path = dir.join("push2-lerobot.toml");
     std::fs::write(&path, text).unwrap();
     path
@@ -125,7 +125,7 @@ fn a_job_over_a_lerobot_dataset_runs_to_its_report_and_exports_back() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("job");
     let text = format!(
-        "name = \"pusht\"\nenv = \"pusht-keypoints\"\ndir = \"{}\"\n\n[ingest]\ninput = \"{}\"\n\n[train]\nsteps = 200\nbatch_size = 64\neval_every = 100\n\n[score]\nactions = 8\nthreshold = 0.05\n\n[augment]\nwindow = 3\ncopies = 1\nswap_prob = 1.0\n",
+        "name = \"pusht\"\nenv = \"pusht-keypoints\"\ndir = \"{}\"\n\n[ingest]\ninput = \"{}\"\n\n[train]\nsteps = 200\nbatch_size = 64\neval_every = 100\n\n[score]\nactions = 8\nthreshold = 0.8\n\n[augment]\nwindow = 3\ncopies = 1\nswap_prob = 1.0\n",
         dir.display(),
         lerobot_fixture("pusht").display()
     );
@@ -134,10 +134,14 @@ fn a_job_over_a_lerobot_dataset_runs_to_its_report_and_exports_back() {
     assert_eq!(caiac(&["run", job.to_str().unwrap()]), 0);
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("report/summary.json")).unwrap()).unwrap();
-    assert!(summary.get("influence").is_some(), "{summary}");
+    // No simulator for PushT: the oracle and validate are left out, the rest runs. (The world
+    // model of 200 steps scores the block's CAI at 0.5-1.7; theta 0.8 leaves windows to swap.)
+    let left: Vec<&str> =
+        summary["left_out"].as_array().unwrap().iter().map(|v| v["stage"].as_str().unwrap()).collect();
+    assert_eq!(left, ["oracle", "validate"], "{summary}");
+    assert!(summary["augment"]["counterfactual_rows"].as_u64().unwrap() > 0, "{summary}");
     let real = Manifest::load(&dir.join("transitions")).unwrap();
     assert_eq!((real.episodes, real.rows), (8, 8 * 39));
-    assert!(Manifest::load(&dir.join("counterfactuals")).unwrap().rows > 0, "the job made counterfactuals");
 
     let out = tmp.path().join("pusht-caiac");
     let args = ["export", "--env", "pusht-keypoints", "--format", "lerobot", "--dir", dir.to_str().unwrap()];

@@ -128,11 +128,16 @@ fn export(env: Option<String>, config: &export::ExportConfig) -> Result<(), Fail
     };
     let s = export::run(&spec, config)?;
     println!(
-        "exported {} real and {} counterfactual episodes ({} steps, {:.1} MB) as Minari dataset `{}` into {}",
+        "exported {} real and {} counterfactual episodes ({} steps, {:.1} MB) as {} dataset `{}` into {}",
         s.real_episodes,
         s.counterfactual_episodes,
         s.total_steps,
         s.bytes as f64 / 1e6,
+        match config.format {
+            export::ExportFormat::Minari => "Minari (HDF5)",
+            export::ExportFormat::MinariArrow => "Minari (Arrow)",
+            export::ExportFormat::Lerobot => "LeRobot v3.0",
+        },
         s.dataset_id,
         s.out.display()
     );

@@ -165,8 +165,9 @@ pub enum Command {
         #[arg(long)]
         dir: PathBuf,
     },
-    /// Export a job directory's transitions and counterfactuals as a Minari dataset
-    /// (`minari.load_dataset` / `minari.MinariDataset` read it), in the dataset's source layout.
+    /// Export a job directory's transitions and counterfactuals as a Minari dataset (HDF5 or
+    /// Arrow storage; `minari.load_dataset` / `minari.MinariDataset` read it) or a LeRobot v3.0
+    /// dataset (`LeRobotDataset` reads it), in the dataset's source layout.
     Export {
         /// Env spec: built-in name or path; left out, the built-in spec the job directory's
         /// tables record.

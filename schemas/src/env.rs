@@ -645,7 +645,9 @@ impl LerobotLayout {
         if width != raw_obs_dim {
             return Err(bad(
                 "lerobot.observation".into(),
-                format!("takes {width} dims in all, but the raw observation has {raw_obs_dim} (source.obs_dim, or obs_dim without [source])"),
+                format!(
+                    "takes {width} dims in all, but the raw observation has {raw_obs_dim} (source.obs_dim, or obs_dim without [source])"
+                ),
             ));
         }
         if self.action.is_empty() {

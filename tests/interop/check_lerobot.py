@@ -156,7 +156,7 @@ def check_export(out, job):
     task = tasks.index[0]
     check(int(tasks.loc[task, "task_index"]) == 0, "the task's index")
 
-    obs_features = [k for k in info["features"] if k.startswith("observation.") and "goal" not in k]
+    obs_features = info["caiac"]["observation_features"]
     table = hf.with_format("numpy")
     frame_obs = np.concatenate([np.asarray(table[k], dtype=np.float64).reshape(len(hf), -1) for k in obs_features], axis=1)
     frame_action = np.asarray(table["action"], dtype=np.float64)

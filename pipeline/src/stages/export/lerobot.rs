@@ -60,7 +60,8 @@ struct FrameColumn {
 pub(crate) fn write(export: &Export) -> Result<Written, ExportError> {
     let features = observation_features(export)?;
     let fps = fps(export)?;
-    let task = if export.spec.description.is_empty() { export.spec.name.clone() } else { export.spec.description.clone() };
+    let task =
+        if export.spec.description.is_empty() { export.spec.name.clone() } else { export.spec.description.clone() };
     let mut out = ListedOutput::create(export.config)?;
     let mut written = Written::default();
     let mut data = DataFiles::default();
@@ -81,7 +82,7 @@ pub(crate) fn write(export: &Export) -> Result<Written, ExportError> {
     let stats: serde_json::Map<String, serde_json::Value> =
         global.iter().map(|c| (c.name.clone(), stats_json(&c.values, c.width))).collect();
     out.write_json("meta/stats.json", &serde_json::Value::Object(stats))?;
-    out.write_json("meta/info.json", &info_json(export, &global, fps, &written, data.frames))?;
+    out.write_json("meta/info.json", &info_json(export, &features, &global, fps, &written, data.frames))?;
     out.finish(export.config)?;
     Ok(written)
 }
@@ -251,7 +252,8 @@ impl DataFiles {
             .map_err(|e| super::write_error(export.config, e))?;
         if self.writer.is_none() {
             let rel = format!("data/chunk-{:03}/file-{:03}.parquet", self.at.0, self.at.1);
-            let w = ArrowWriter::try_new(Vec::new(), schema, Some(properties())).map_err(|e| super::write_error(export.config, e))?;
+            let w = ArrowWriter::try_new(Vec::new(), schema, Some(properties()))
+                .map_err(|e| super::write_error(export.config, e))?;
             self.writer = Some((rel, w));
         }
         let (_, w) = self.writer.as_mut().expect("opened above");
@@ -419,8 +421,9 @@ fn tasks_parquet(task: &str, export: &Export) -> Result<Vec<u8>, ExportError> {
         "creator": {"library": "caiac", "version": env!("CARGO_PKG_VERSION")},
         "pandas_version": "2.2.3"
     });
-    let schema = Schema::new(vec![Field::new("task_index", DataType::Int64, false), Field::new("task", DataType::Utf8, false)])
-        .with_metadata([("pandas".to_string(), pandas.to_string())].into());
+    let schema =
+        Schema::new(vec![Field::new("task_index", DataType::Int64, false), Field::new("task", DataType::Utf8, false)])
+            .with_metadata([("pandas".to_string(), pandas.to_string())].into());
     let batch = RecordBatch::try_new(
         Arc::new(schema),
         vec![Arc::new(Int64Array::from(vec![0])), Arc::new(StringArray::from(vec![task]))],
@@ -478,7 +481,14 @@ fn stats_json(values: &[f64], width: usize) -> serde_json::Value {
 }
 
 /// `meta/info.json`.
-fn info_json(export: &Export, columns: &[FrameColumn], fps: u32, written: &Written, frames: u64) -> serde_json::Value {
+fn info_json(
+    export: &Export,
+    layout: &LerobotLayout,
+    columns: &[FrameColumn],
+    fps: u32,
+    written: &Written,
+    frames: u64,
+) -> serde_json::Value {
     let features: serde_json::Map<String, serde_json::Value> = columns
         .iter()
         .map(|c| (c.name.clone(), serde_json::json!({ "dtype": c.dtype, "shape": [c.width], "names": null })))
@@ -501,6 +511,9 @@ fn info_json(export: &Export, columns: &[FrameColumn], fps: u32, written: &Writt
         "features": features,
         "caiac": {
             "repo_id": repo_id,
+            // The features whose concatenation is the observation, in order (JSON objects
+            // carry no order).
+            "observation_features": layout.observation.iter().map(|f| f.feature.as_str()).collect::<Vec<_>>(),
             "description": export.description(written),
             "transitions": written.total_steps,
             "tables": export.caiac_metadata(written),

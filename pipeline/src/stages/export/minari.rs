@@ -30,7 +30,11 @@ pub const MINARI_VERSION: &str = "0.5.3";
 pub(crate) fn write(export: &Export) -> Result<Written, ExportError> {
     let config = export.config;
     let mut file = FileBuilder::new();
-    let bools = EnumTypeBuilder::with_base(make_i8_type()).value("FALSE", 0).value("TRUE", 1).build().map_err(|e| super::write_error(config, e))?;
+    let bools = EnumTypeBuilder::with_base(make_i8_type())
+        .value("FALSE", 0)
+        .value("TRUE", 1)
+        .build()
+        .map_err(|e| super::write_error(config, e))?;
     let mut written = Written::default();
     for i in 0..export.episodes.len() {
         let arrays = export.arrays(i)?;
@@ -59,7 +63,8 @@ pub(crate) fn write(export: &Export) -> Result<Written, ExportError> {
     let h5 = data.join("main_data.hdf5");
     std::fs::write(&h5, &bytes).map_err(io_err(&h5))?;
     let meta = data.join("metadata.json");
-    std::fs::write(&meta, serde_json::to_string_pretty(&metadata).expect("metadata serializes")).map_err(io_err(&meta))?;
+    std::fs::write(&meta, serde_json::to_string_pretty(&metadata).expect("metadata serializes"))
+        .map_err(io_err(&meta))?;
     move_into_place(staging.as_path(), &config.out, OutputKind::MinariExport)?;
     staging.keep();
     Ok(written)
@@ -86,7 +91,10 @@ fn episode_group(
         group.set_attr("caiac_copy", AttrValue::I64(i64::from(w.copy)));
         group.set_attr("caiac_swapped_entities", AttrValue::VarLenString(w.swapped_entities.join(",")));
         if !w.donor_episode.is_empty() {
-            group.set_attr("caiac_donor_episode", AttrValue::I64Array(w.donor_episode.iter().map(|&v| v as i64).collect()));
+            group.set_attr(
+                "caiac_donor_episode",
+                AttrValue::I64Array(w.donor_episode.iter().map(|&v| v as i64).collect()),
+            );
             group.set_attr("caiac_donor_t", AttrValue::I64Array(w.donor_t.iter().map(|&v| i64::from(v)).collect()));
         }
     }

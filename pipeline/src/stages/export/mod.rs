@@ -224,7 +224,8 @@ impl Export<'_> {
     /// Episode `i`'s arrays, read from its table.
     pub fn arrays(&self, i: usize) -> Result<EpisodeArrays, ExportError> {
         let ep = &self.episodes[i];
-        let table = self.loaded.iter().find(|t| t.kind == ep.kind).map_or(self.config.dir.as_path(), |t| t.dir.as_path());
+        let table =
+            self.loaded.iter().find(|t| t.kind == ep.kind).map_or(self.config.dir.as_path(), |t| t.dir.as_path());
         EpisodeArrays::read(self.spec, self.source, ep, table)
     }
 
@@ -405,7 +406,6 @@ fn table_episodes(table: &LoadedTable) -> Result<Vec<EpisodeRows<'_>>, ExportErr
     }
     Ok(episodes)
 }
-
 
 /// One episode's arrays as every format writes them: T transitions, T+1 observations.
 pub(crate) struct EpisodeArrays {

@@ -82,11 +82,7 @@ pub(crate) fn read(path: &Path, spec: &EnvSpec) -> Result<ReadResult, InputError
     let info = read_info(&info_path)?;
     let layout = spec.lerobot_layout();
     let columns = check_features(&info, &layout, spec, &info_path)?;
-    let entries = if info.version.starts_with("v3") {
-        read_episodes_v3(path)?
-    } else {
-        read_episodes_v2(path)?
-    };
+    let entries = if info.version.starts_with("v3") { read_episodes_v3(path)? } else { read_episodes_v2(path)? };
     check_totals(&info, &entries, &info_path)?;
     let frames = read_frames(path, &info, &entries, &columns)?;
     let table_layout = TransitionsLayout::for_spec(spec, spec.source_carries_state());
@@ -241,7 +237,10 @@ fn check_features(info: &Info, layout: &LerobotLayout, spec: &EnvSpec, path: &Pa
     if reward.is_none() && spec.reward.is_none() {
         return Err(loc.err(
             "features.next.reward",
-            format!("is missing, and env spec `{}` defines no reward to compute; the dataset must record next.reward", spec.name),
+            format!(
+                "is missing, and env spec `{}` defines no reward to compute; the dataset must record next.reward",
+                spec.name
+            ),
         ));
     }
     let terminated = present("next.terminated").or_else(|| present("next.done"));
@@ -263,11 +262,21 @@ fn read_episodes_v3(dir: &Path) -> Result<Vec<EpisodeEntry>, InputError> {
     let mut files: Vec<PathBuf> = glob::glob(&pattern.to_string_lossy()).into_iter().flatten().flatten().collect();
     files.sort();
     if files.is_empty() {
-        return Err(json_err(&root, "holds no chunk-*/file-*.parquet; a LeRobot v3.0 dataset lists its episodes there".into()));
+        return Err(json_err(
+            &root,
+            "holds no chunk-*/file-*.parquet; a LeRobot v3.0 dataset lists its episodes there".into(),
+        ));
     }
     let mut entries = Vec::new();
     for file in files {
-        let want = ["episode_index", "length", "data/chunk_index", "data/file_index", "dataset_from_index", "dataset_to_index"];
+        let want = [
+            "episode_index",
+            "length",
+            "data/chunk_index",
+            "data/file_index",
+            "dataset_from_index",
+            "dataset_to_index",
+        ];
         for batch in read_parquet(&file, &want)? {
             let col = |name: &str| integers(&batch, name, &file);
             let (index, length) = (col("episode_index")?, col("length")?);
@@ -299,7 +308,12 @@ fn read_episodes_v2(dir: &Path) -> Result<Vec<EpisodeEntry>, InputError> {
                 json_err(&path, format!("line {}: `{k}` is missing or not a non-negative integer", line_no + 1))
             })
         };
-        entries.push(EpisodeEntry { index: field("episode_index")?, length: field("length")?, file: None, range: None });
+        entries.push(EpisodeEntry {
+            index: field("episode_index")?,
+            length: field("length")?,
+            file: None,
+            range: None,
+        });
     }
     Ok(entries)
 }
@@ -315,7 +329,9 @@ fn check_totals(info: &Info, entries: &[EpisodeEntry], path: &Path) -> Result<()
         return Err(loc.file_err("the episodes metadata lists no episode"));
     }
     if let Some(total) = info.total_episodes.filter(|&t| t != entries.len() as u64) {
-        return Err(loc.err("total_episodes", format!("says {total}, but the episodes metadata lists {}", entries.len())));
+        return Err(
+            loc.err("total_episodes", format!("says {total}, but the episodes metadata lists {}", entries.len()))
+        );
     }
     if let Some(e) = entries.iter().find(|e| e.range.is_some_and(|(from, to)| to < from || to - from != e.length)) {
         let (from, to) = e.range.unwrap_or_default();
@@ -370,13 +386,22 @@ fn read_frames(
         .map(|(c, d, _)| (c.as_str(), *d))
         .chain([(columns.action.as_str(), info.features[&columns.action].shape[0] as usize)])
         .chain(columns.reward.iter().map(|c| (c.as_str(), 1)))
-        .chain(columns.desired_goal.iter().chain(&columns.achieved_goal).map(|c| (c.as_str(), info.features[c].shape[0] as usize)))
+        .chain(
+            columns
+                .desired_goal
+                .iter()
+                .chain(&columns.achieved_goal)
+                .map(|c| (c.as_str(), info.features[c].shape[0] as usize)),
+        )
         .collect();
     let flag_columns: Vec<&str> = columns.terminated.iter().chain(&columns.truncated).map(String::as_str).collect();
     let mut out: BTreeMap<u64, Frames> = BTreeMap::new();
     for file in files {
         if !file.exists() {
-            return Err(json_err(&file, "is missing: the episodes metadata and data_path template of meta/info.json name it".into()));
+            return Err(json_err(
+                &file,
+                "is missing: the episodes metadata and data_path template of meta/info.json name it".into(),
+            ));
         }
         for batch in read_parquet(&file, &columns.names())? {
             let episode = integers(&batch, "episode_index", &file)?;
@@ -398,7 +423,11 @@ fn read_frames(
                 });
                 frames.frame_index.push(frame[r]);
                 for (&name, &width) in &widths {
-                    frames.values.get_mut(name).expect("made above").extend_from_slice(&values[name][r * width..(r + 1) * width]);
+                    frames
+                        .values
+                        .get_mut(name)
+                        .expect("made above")
+                        .extend_from_slice(&values[name][r * width..(r + 1) * width]);
                 }
                 for &name in &flag_columns {
                     frames.flags.get_mut(name).expect("made above").push(flags[name][r]);
@@ -435,7 +464,10 @@ fn build_episode(
         return Err(loc.episode_err(
             "frame_index",
             id,
-            format!("row {bad} of the episode has frame_index {}; expected frames 0, 1, ... in order", frames.frame_index[bad]),
+            format!(
+                "row {bad} of the episode has frame_index {}; expected frames 0, 1, ... in order",
+                frames.frame_index[bad]
+            ),
         ));
     }
     // The raw observation of each frame: the taken dims of each feature, in the layout's order.
@@ -487,7 +519,8 @@ fn build_episode(
         None => (0..t)
             .map(|i| {
                 let g = spec.goal_dim();
-                spec.reward(&ep.next_achieved_goal[i * g..(i + 1) * g], &ep.desired_goal[i * g..(i + 1) * g]).unwrap_or(0.0)
+                spec.reward(&ep.next_achieved_goal[i * g..(i + 1) * g], &ep.desired_goal[i * g..(i + 1) * g])
+                    .unwrap_or(0.0)
             })
             .collect(),
     };

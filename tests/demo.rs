@@ -1,5 +1,6 @@
 //! The README's demo job (`jobs/push2-demo.toml`, 100k transitions) end to end: CAIAC's
-//! counterfactuals are more feasible in the simulator than swaps that ignore influence.
+//! counterfactuals are more feasible in the simulator than swaps that ignore influence, and the
+//! demo's tables export as LeRobot v3.0 and Minari Arrow datasets that their readers load.
 //!
 //! The job runs into a temporary directory, or into `CAIAC_DEMO_DIR` when set: the README's
 //! test command points it at the demo command's `out/push2-demo`, so a test run after the demo
@@ -64,4 +65,10 @@ fn demo_counterfactuals_are_closer_to_real_windows_than_random_swaps() {
     assert_eq!(caiac(&["export", "--format", "lerobot", "--dir", d, "--out", o, "--max-windows", "500"]), 0);
     let out = run_python(&root().join("tests/interop/check_lerobot.py"), &["export", o, d]);
     assert!(out.contains("ok export"), "{out}");
+    // ... and in Minari's Arrow storage as `minari.MinariDataset` loads it.
+    let arrow = tmp.path().join("push2-demo-arrow");
+    let a = arrow.to_str().unwrap();
+    assert_eq!(caiac(&["export", "--format", "minari-arrow", "--dir", d, "--out", a, "--max-windows", "500"]), 0);
+    let out = run_python(&root().join("tests/interop/check_minari_arrow.py"), &["export", "push2", a, d]);
+    assert!(out.contains("ok export-arrow push2"), "{out}");
 }

@@ -1149,6 +1149,31 @@ mod tests {
         }
     }
 
+    /// A `[lerobot]` table must take exactly the raw observation's dims, each `take` inside its
+    /// feature; without one the whole raw observation is `observation.state`.
+    #[test]
+    fn lerobot_layouts_are_checked_against_the_raw_observation() {
+        let push2 = include_str!("../envs/push2.toml");
+        let with = |table: &str| EnvSpec::from_toml(&format!("{push2}\n[lerobot]\n{table}\n"), "test.toml");
+        let default = EnvSpec::from_toml(push2, "push2.toml").unwrap().lerobot_layout();
+        assert_eq!(default.observation.len(), 1);
+        assert_eq!((default.observation[0].feature.as_str(), default.observation[0].dim), ("observation.state", 34));
+        let split = r#"observation = [{ feature = "observation.state", dim = 10 }, { feature = "observation.environment_state", dim = 24 }]"#;
+        assert_eq!(with(split).unwrap().lerobot_layout().observation[1].dim, 24);
+        let short = r#"observation = [{ feature = "observation.state", dim = 10 }]"#;
+        let err = with(short).unwrap_err().to_string();
+        assert!(err.contains("lerobot.observation") && err.contains("takes 10 dims") && err.contains("34"), "{err}");
+        let take = r#"observation = [{ feature = "observation.state", dim = 40, take = [0, 41] }]"#;
+        assert!(with(take).unwrap_err().to_string().contains("lerobot.observation[0].take"));
+        let taken = r#"observation = [{ feature = "observation.state", dim = 40, take = [2, 36] }]"#;
+        assert_eq!(with(taken).unwrap().lerobot_layout().observation[0].taken(), Slice { start: 2, end: 36 });
+        assert!(with(&format!("{split}\nfps = 0")).unwrap_err().to_string().contains("lerobot.fps"));
+        // The built-in LeRobot spec reads lerobot/pusht_keypoints' two features.
+        let pusht = EnvSpec::builtin("pusht-keypoints").unwrap().lerobot_layout();
+        let names: Vec<&str> = pusht.observation.iter().map(|f| f.feature.as_str()).collect();
+        assert_eq!(names, ["observation.state", "observation.environment_state"]);
+    }
+
     #[test]
     fn content_hash_ignores_formatting_but_not_values() {
         let text = include_str!("../envs/push2.toml");

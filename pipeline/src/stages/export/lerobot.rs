@@ -4,7 +4,8 @@
 //!   totals, `splits`, the `data_path` template, `chunks_size`, file size limits, and a `caiac`
 //!   object naming the job's tables and the spec;
 //! - `data/chunk-{c:03}/file-{f:03}.parquet`: the frames, many episodes per file (a new file
-//!   after about `data_files_size_in_mb` = 100 MB), **one row group per episode**;
+//!   after about `data_files_size_in_mb` = 100 MB or 1,000 episodes), **one row group per
+//!   episode**;
 //! - `meta/episodes/chunk-000/file-000.parquet`: one row per episode: `episode_index`,
 //!   `tasks`, `length`, `data/chunk_index`, `data/file_index`, `dataset_from_index`,
 //!   `dataset_to_index`, `meta/episodes/chunk_index`, `meta/episodes/file_index`, the
@@ -44,6 +45,10 @@ pub const CODEBASE_VERSION: &str = "v3.0";
 /// defaults, `DEFAULT_CHUNK_SIZE` and `DEFAULT_DATA_FILE_SIZE_IN_MB`).
 const CHUNKS_SIZE: u64 = 1000;
 const DATA_FILE_MB: u64 = 100;
+/// Episodes (row groups) per data file at most: Parquet allows 32,767 row groups per file, and
+/// each costs footer metadata every reader parses, which for short counterfactual windows
+/// outweighs their data.
+const EPISODES_PER_FILE: usize = 1000;
 /// The quantiles LeRobot's statistics carry (`DEFAULT_QUANTILES`).
 const QUANTILES: [(f64, &str); 5] = [(0.01, "q01"), (0.10, "q10"), (0.50, "q50"), (0.90, "q90"), (0.99, "q99")];
 
@@ -234,14 +239,17 @@ struct DataFiles {
 
 impl DataFiles {
     /// Writes one episode as one row group, starting a new file when the open one has grown
-    /// past the size limit; returns the (chunk, file) it went to.
+    /// past the size limit or holds [`EPISODES_PER_FILE`] episodes; returns the (chunk, file)
+    /// it went to.
     fn write_episode(
         &mut self,
         out: &mut ListedOutput,
         export: &Export,
         columns: &[FrameColumn],
     ) -> Result<(u64, u64), ExportError> {
-        let full = self.writer.as_ref().is_some_and(|(_, w)| w.bytes_written() as u64 >= DATA_FILE_MB * 1_000_000);
+        let full = self.writer.as_ref().is_some_and(|(_, w)| {
+            w.bytes_written() as u64 >= DATA_FILE_MB * 1_000_000 || w.flushed_row_groups().len() >= EPISODES_PER_FILE
+        });
         if full {
             self.finish(out, export)?;
             let next = self.at.1 + 1;

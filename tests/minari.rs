@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 /// The Minari fixtures, generated once per test process.
-fn minari_fixture(name: &str) -> PathBuf {
+pub(crate) fn minari_fixture(name: &str) -> PathBuf {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     let dir = DIR.get_or_init(|| {
         let dir = process_tempdir("caiac-minari-fixtures-");
@@ -248,6 +248,7 @@ fn a_layout_that_drops_dims_exports_only_canonically() {
             layout: caiac_pipeline::stages::export::ObsLayout::Source,
             dataset_id: None,
             max_windows: None,
+            fps: None,
         },
     )
     .unwrap_err()

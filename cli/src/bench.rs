@@ -99,6 +99,17 @@ pub enum BenchCommand {
         #[arg(long)]
         dir: Option<PathBuf>,
     },
+    /// The entity transformer of the CoDA baselines (docs/METHOD.md section 12): gradient
+    /// steps/s at the reference's shape on random rows of the env's layout, and attention
+    /// masks scored per second.
+    Transformer {
+        #[arg(long, default_value = "picklift4")]
+        env: String,
+        #[arg(long, default_value_t = 500)]
+        batch_size: usize,
+        #[arg(long, default_value_t = 200)]
+        steps: usize,
+    },
 }
 
 fn temp_dir(prefix: &str) -> Result<tempfile::TempDir, Failure> {
@@ -142,6 +153,7 @@ pub(crate) fn execute(command: BenchCommand) -> Result<(), Failure> {
             no_replay,
         }),
         BenchCommand::Policy { env, batch_size, steps, dir } => policy(&env, batch_size, steps, dir),
+        BenchCommand::Transformer { env, batch_size, steps } => transformer(&env, batch_size, steps),
         BenchCommand::Score { env, states, actions, batch_states } => score(&env, states, actions, batch_states),
     }
 }
@@ -314,6 +326,39 @@ fn copy_ceiling_bench(dir: &std::path::Path, options: TableOptions) -> Result<()
     );
     // The copy is only a measurement: never left in a kept --dir.
     let _ = std::fs::remove_dir_all(dir.join("copy"));
+    Ok(())
+}
+
+/// Fits the reference-shaped transformer for `steps` steps on random rows of the env's layout
+/// and prints the gradient steps/s, then times the mask of 10,000 rows.
+fn transformer(env: &str, batch_size: usize, steps: usize) -> Result<(), Failure> {
+    use caiac_pipeline::engines::transformer::{FitSettings, TokenLayout, TransformerShape, fit};
+    let spec = spec_by_name(env)?;
+    let layout = TokenLayout::for_spec(&spec);
+    let (in_dim, out_dim) = (spec.obs_dim + spec.action_dim, layout.outputs.last().map_or(0, |o| o.2.end));
+    let rows = 10_000;
+    let mut rng = caiac_pipeline::rng::Rng::seed_from_u64(0);
+    let x: Vec<f32> = (0..rows * in_dim).map(|_| rng.uniform(-1.0, 1.0) as f32).collect();
+    let y: Vec<f32> = (0..rows * out_dim).map(|_| rng.uniform(-1.0, 1.0) as f32).collect();
+    let settings = FitSettings { steps, batch_size, lr: 1e-3, grad_clip: Some(5.0), seed: 0 };
+    let shape = TransformerShape::default();
+    let started = std::time::Instant::now();
+    let (model, _) = fit(layout, shape, &x, &y, &settings, tch::Device::Cpu).map_err(|e| Failure::failed(e.to_string()))?;
+    let fit_seconds = started.elapsed().as_secs_f64();
+    let xt = tch::Tensor::from_slice(&x).view([rows as i64, in_dim as i64]);
+    let started = std::time::Instant::now();
+    let _ = tch::no_grad(|| model.mask(&xt));
+    let mask_seconds = started.elapsed().as_secs_f64();
+    println!(
+        "bench transformer {env}: {} tokens, {} layers x width {}, batch {batch_size}, {} threads: {:.1} gradient steps/s ({steps} in {fit_seconds:.1} s); 150k steps would take {:.1} h; masks: {:.0} rows/s",
+        model.layout.inputs.len(),
+        shape.layers,
+        shape.width,
+        tch::get_num_threads(),
+        steps as f64 / fit_seconds,
+        150_000.0 * fit_seconds / steps as f64 / 3600.0,
+        rows as f64 / mask_seconds
+    );
     Ok(())
 }
 

@@ -343,7 +343,8 @@ fn transformer(env: &str, batch_size: usize, steps: usize) -> Result<(), Failure
     let settings = FitSettings { steps, batch_size, lr: 1e-3, grad_clip: Some(5.0), seed: 0 };
     let shape = TransformerShape::default();
     let started = std::time::Instant::now();
-    let (model, _) = fit(layout, shape, &x, &y, &settings, tch::Device::Cpu).map_err(|e| Failure::failed(e.to_string()))?;
+    let (model, _) =
+        fit(layout, shape, &x, &y, &settings, tch::Device::Cpu).map_err(|e| Failure::failed(e.to_string()))?;
     let fit_seconds = started.elapsed().as_secs_f64();
     let xt = tch::Tensor::from_slice(&x).view([rows as i64, in_dim as i64]);
     let started = std::time::Instant::now();

@@ -296,14 +296,16 @@ pub fn fit(
     let input = column_stats(x, in_dim);
     // The targets' statistics: of the change `s'_D - s_D`.
     let idx: Vec<usize> = layout.outputs.iter().flat_map(|(_, i, _)| i.iter().copied()).collect();
-    let change: Vec<f32> =
-        (0..rows).flat_map(|r| idx.iter().enumerate().map(move |(o, &i)| y[r * out_dim + o] - x[r * in_dim + i])).collect();
+    let change: Vec<f32> = (0..rows)
+        .flat_map(|r| idx.iter().enumerate().map(move |(o, &i)| y[r * out_dim + o] - x[r * in_dim + i]))
+        .collect();
     let target = column_stats(&change, out_dim);
     tch::manual_seed(settings.seed as i64);
     let model = EntityTransformer::new(layout, shape, (&input.0, &input.1), (&target.0, &target.1), device);
     let xt = Tensor::from_slice(x).view([rows as i64, in_dim as i64]).to_device(device);
     let yt = Tensor::from_slice(y).view([rows as i64, out_dim as i64]).to_device(device);
-    let mut opt = nn::Adam { beta1: 0.9, beta2: 0.999, wd: 0.0, eps: 1e-8, amsgrad: false }.build(&model.vs, settings.lr)?;
+    let mut opt =
+        nn::Adam { beta1: 0.9, beta2: 0.999, wd: 0.0, eps: 1e-8, amsgrad: false }.build(&model.vs, settings.lr)?;
     let mut rng = Rng::seed_from_u64(settings.seed ^ 0x7472_616e_7366_6f72);
     let mut losses = Vec::with_capacity(settings.steps);
     for step in 0..settings.steps {

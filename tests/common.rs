@@ -145,3 +145,14 @@ pub fn tiny_job(dir: &Path) -> String {
     }
     out
 }
+
+/// The message of the ingest stage's error on `raw` (called directly: the command prints it),
+/// read with the env spec `env` (a built-in name or a spec file).
+pub fn ingest_error(env: &str, raw: &Path, out: &Path) -> String {
+    let config = caiac_pipeline::stages::ingest::IngestConfig {
+        input: raw.to_path_buf(),
+        out: out.to_path_buf(),
+        ..Default::default()
+    };
+    caiac_pipeline::stages::ingest::run(&caiac_schemas::EnvSpec::load(env).unwrap(), &config).unwrap_err().to_string()
+}

@@ -92,29 +92,14 @@ fn bad_lerobot_datasets_are_refused_by_name_writing_nothing() {
     ];
     for (fixture, wanted) in cases {
         let out = tmp.path().join(fixture);
-        let config = caiac_pipeline::stages::ingest::IngestConfig {
-            input: lerobot_fixture(fixture),
-            out: out.clone(),
-            ..Default::default()
-        };
-        let env = caiac_schemas::EnvSpec::load(spec.to_str().unwrap()).unwrap();
-        let err = caiac_pipeline::stages::ingest::run(&env, &config).unwrap_err().to_string();
+        let err = ingest_error(spec.to_str().unwrap(), &lerobot_fixture(fixture), &out);
         for w in wanted {
             assert!(err.contains(w), "{fixture}: `{w}` not in: {err}");
         }
         assert!(!out.exists() && no_leftovers(&out), "{fixture}: nothing written");
     }
     // A spec whose features the dataset lacks is told what the dataset has.
-    let err = caiac_pipeline::stages::ingest::run(
-        &caiac_schemas::EnvSpec::builtin("pusht-keypoints").unwrap(),
-        &caiac_pipeline::stages::ingest::IngestConfig {
-            input: lerobot_fixture("push2_v3"),
-            out: tmp.path().join("wrong-spec"),
-            ..Default::default()
-        },
-    )
-    .unwrap_err()
-    .to_string();
+    let err = ingest_error("pusht-keypoints", &lerobot_fixture("push2_v3"), &tmp.path().join("wrong-spec"));
     assert!(err.contains("features.observation.state") && err.contains("expects [2]"), "{err}");
 }
 

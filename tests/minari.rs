@@ -35,18 +35,6 @@ fn ingest(env: &str, raw: &Path, out: &Path) -> i32 {
     caiac(&["ingest", "--env", env, "--input", raw.to_str().unwrap(), "--out", out.to_str().unwrap()])
 }
 
-/// The message of the ingest stage's error on `raw` (called directly: the command prints it).
-fn ingest_error(env: &str, raw: &Path, out: &Path) -> String {
-    let config = caiac_pipeline::stages::ingest::IngestConfig {
-        input: raw.to_path_buf(),
-        out: out.to_path_buf(),
-        ..Default::default()
-    };
-    caiac_pipeline::stages::ingest::run(&caiac_schemas::EnvSpec::builtin(env).unwrap(), &config)
-        .unwrap_err()
-        .to_string()
-}
-
 #[test]
 fn fetch_push_minari_ingests_into_the_canonical_entity_layout() {
     let tmp = tempfile::tempdir().unwrap();

@@ -18,18 +18,6 @@ fn ingest(env: &str, raw: &Path, out: &Path, extra: &[&str]) -> i32 {
     caiac(&args)
 }
 
-/// The message of the ingest stage's error on `raw` (called directly: the command prints it).
-fn ingest_error(env: &str, raw: &Path, out: &Path) -> String {
-    let config = caiac_pipeline::stages::ingest::IngestConfig {
-        input: raw.to_path_buf(),
-        out: out.to_path_buf(),
-        ..Default::default()
-    };
-    caiac_pipeline::stages::ingest::run(&caiac_schemas::EnvSpec::builtin(env).unwrap(), &config)
-        .unwrap_err()
-        .to_string()
-}
-
 /// A table's rows as one batch.
 fn rows(dir: &Path) -> RecordBatch {
     let (_, batches) = caiac_pipeline::data::table::read_table(dir).unwrap();

@@ -44,19 +44,7 @@ pub(crate) fn write(export: &Export) -> Result<Written, ExportError> {
     }
     let bytes = file.finish().map_err(|e| super::write_error(config, e))?;
     written.bytes = bytes.len() as u64;
-    let metadata = serde_json::json!({
-        "dataset_id": export.dataset_id,
-        "total_episodes": export.episodes.len(),
-        "total_steps": written.total_steps,
-        "data_format": "hdf5",
-        "observation_space": observation_space(export.spec, export.obs_width()),
-        "action_space": action_space(export.spec),
-        "minari_version": MINARI_VERSION,
-        "dataset_size": (bytes.len() as f64 / 1e6 * 100.0).round() / 100.0,
-        "algorithm_name": "caiac",
-        "description": export.description(&written),
-        "caiac": export.caiac_metadata(&written),
-    });
+    let metadata = dataset_metadata(export, &written, "hdf5");
     let staging = crate::data::output::Staging::dir(&config.out)?;
     let data = staging.as_path().join("data");
     std::fs::create_dir_all(&data).map_err(io_err(&data))?;
@@ -135,6 +123,24 @@ fn episode_group(
     }
     group.add_group(o.finish());
     group
+}
+
+/// `data/metadata.json` of a Minari export in `data_format` storage: the dataset as Minari
+/// describes it, and a `caiac` object naming the job's tables and the spec.
+pub(crate) fn dataset_metadata(export: &Export, written: &Written, data_format: &str) -> serde_json::Value {
+    serde_json::json!({
+        "dataset_id": export.dataset_id,
+        "total_episodes": export.episodes.len(),
+        "total_steps": written.total_steps,
+        "data_format": data_format,
+        "observation_space": observation_space(export.spec, export.obs_width()),
+        "action_space": action_space(export.spec),
+        "minari_version": MINARI_VERSION,
+        "dataset_size": (written.bytes as f64 / 1e6 * 100.0).round() / 100.0,
+        "algorithm_name": "caiac",
+        "description": export.description(written),
+        "caiac": export.caiac_metadata(written),
+    })
 }
 
 /// The action space: a float32 `Box` with the spec's bounds.

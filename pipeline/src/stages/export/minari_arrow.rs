@@ -19,7 +19,6 @@
 //! Files are written one episode at a time into the staging directory and moved into place
 //! whole ([`ListedOutput`]).
 
-use super::minari::{MINARI_VERSION, action_space, observation_space};
 use super::{EpisodeArrays, Export, ExportError, ListedOutput, Written};
 use arrow::array::{ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, RecordBatch, StructArray};
 use arrow::datatypes::{DataType, Field, Schema};
@@ -42,19 +41,7 @@ pub(crate) fn write(export: &Export) -> Result<Written, ExportError> {
         written.count(arrays.kind, arrays.steps);
     }
     written.bytes = out.bytes();
-    let metadata = serde_json::json!({
-        "dataset_id": export.dataset_id,
-        "total_episodes": export.episodes.len(),
-        "total_steps": written.total_steps,
-        "data_format": "arrow",
-        "observation_space": observation_space(export.spec, export.obs_width()),
-        "action_space": action_space(export.spec),
-        "minari_version": MINARI_VERSION,
-        "dataset_size": (written.bytes as f64 / 1e6 * 100.0).round() / 100.0,
-        "algorithm_name": "caiac",
-        "description": export.description(&written),
-        "caiac": export.caiac_metadata(&written),
-    });
+    let metadata = super::minari::dataset_metadata(export, &written, "arrow");
     out.write_json("data/metadata.json", &metadata)?;
     out.finish(export.config)?;
     Ok(written)

@@ -344,7 +344,7 @@ fn transformer(env: &str, batch_size: usize, steps: usize) -> Result<(), Failure
     let shape = TransformerShape::default();
     let started = std::time::Instant::now();
     let (model, _) =
-        fit(layout, shape, &x, &y, &settings, tch::Device::Cpu).map_err(|e| Failure::failed(e.to_string()))?;
+        fit(layout, shape, &x, &y, &settings, tch::Device::Cpu, false).map_err(|e| Failure::failed(e.to_string()))?;
     let fit_seconds = started.elapsed().as_secs_f64();
     let xt = tch::Tensor::from_slice(&x).view([rows as i64, in_dim as i64]);
     let started = std::time::Instant::now();

@@ -3,6 +3,8 @@
 use crate::{Command, EnvArg, Failure, job};
 use caiac_pipeline::data::cluster::{self as cluster_engine, SqlEngine};
 use caiac_pipeline::data::sql;
+use caiac_pipeline::engines::transformer::{self, TransformerSettings};
+use caiac_pipeline::engines::world_model::Arch;
 use caiac_pipeline::engines::{metrics, world_model};
 use caiac_pipeline::stages::{augment, calibrate, collect, ingest, oracle, report, score, validate};
 use caiac_pipeline::stages::{evaluate_policy, export, train_policy};
@@ -37,8 +39,11 @@ pub(crate) fn execute(command: Command) -> Result<(), Failure> {
         Command::Ingest { env, config } => ingest(&load_spec(&env)?, &config),
         Command::Collect { env, config } => collect(&load_spec(&env)?, &config),
         Command::Oracle { env, config } => oracle(&load_spec(&env)?, &config),
-        Command::TrainModel { env, data, out, device, config } => {
+        Command::TrainModel { env, data, out, device, arch: Arch::Gaussian, config, .. } => {
             train_model(&load_spec(&env)?, &data, &out, device, &config)
+        }
+        Command::TrainModel { env, data, out, device, arch: Arch::Transformer, config, shape } => {
+            train_transformer(&load_spec(&env)?, &data, &out, device, &TransformerSettings::resolve(&config, shape))
         }
         Command::Score { env, config } => score(&load_spec(&env)?, &config),
         Command::Calibrate { env, model, data, oracle, actions, seed, precision } => {
@@ -303,6 +308,29 @@ fn train_model(
         t.card.val_nll,
         t.card.best_step,
         per.join(", "),
+        out.display()
+    );
+    Ok(())
+}
+
+fn train_transformer(
+    spec: &EnvSpec,
+    data: &Path,
+    out: &Path,
+    device: tch::Device,
+    settings: &TransformerSettings,
+) -> Result<(), Failure> {
+    let card = transformer::train(spec, data, out, settings, device, true)?;
+    println!(
+        "trained the transformer ({} layers, {} heads, width {}) {} steps in {:.1} s on {} rows; final loss {:.4}, validation MSE {:.4} (standardized); model in {}",
+        card.shape.layers,
+        card.shape.heads,
+        card.shape.width,
+        card.fit.steps,
+        card.seconds,
+        card.train_rows,
+        card.final_loss,
+        card.val_mse,
         out.display()
     );
     Ok(())

@@ -11,7 +11,8 @@ mod commands;
 pub mod job;
 
 use caiac_pipeline::engines::scoring::Precision;
-use caiac_pipeline::engines::world_model::TrainConfig;
+use caiac_pipeline::engines::transformer::TransformerShape;
+use caiac_pipeline::engines::world_model::{Arch, TrainConfig};
 use caiac_pipeline::error::{Blame, Blamed};
 use caiac_pipeline::stages::{
     augment::AugmentConfig, collect::CollectConfig, ingest::IngestConfig, oracle::OracleConfig,
@@ -82,7 +83,8 @@ pub enum Command {
         #[command(flatten)]
         config: OracleConfig,
     },
-    /// Train the Gaussian world model on a transitions table.
+    /// Train the Gaussian world model (or, with --arch transformer, the entity transformer of
+    /// the CoDA baselines) on a transitions table.
     TrainModel {
         #[command(flatten)]
         env: EnvArg,
@@ -95,8 +97,14 @@ pub enum Command {
         /// cpu or cuda.
         #[arg(long, value_parser = caiac_pipeline::engines::world_model::parse_device, default_value = "cpu")]
         device: tch::Device,
+        /// gaussian (CAI) or transformer (the attention mask of CoDA and CoDA-action; it takes
+        /// --steps, --lr (default 1e-3), --batch-size (default 500), --seed, --val-fraction).
+        #[arg(long, value_enum, default_value_t = Arch::Gaussian)]
+        arch: Arch,
         #[command(flatten)]
         config: TrainConfig,
+        #[command(flatten)]
+        shape: TransformerShape,
     },
     /// Score causal action influence per transition and entity into the influence table.
     Score {

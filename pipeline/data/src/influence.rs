@@ -29,6 +29,45 @@ pub fn influence_schema(spec: &EnvSpec, source: &str, model_hash: &str, theta: &
     )
 }
 
+/// Metadata key of what an influence table's `cai` column scores: absent for causal action
+/// influence, `mask` for a transformer's attention mask (the CoDA baselines).
+pub const SCORER: &str = "caiac.influence.scorer";
+/// Metadata key of CoDA's binarization threshold of a mask-scored table's `component` column.
+pub const COMPONENT_THRESHOLD: &str = "caiac.influence.component_threshold";
+/// The column of a mask-scored table holding each entity's component: the bitmask of the
+/// input tokens (entities in spec order, then the action) weakly connected to it.
+pub const COMPONENT: &str = "component";
+
+/// The influence schema of a mask-scored table: `base` with the [`COMPONENT`] column and the
+/// scorer's metadata.
+pub fn mask_influence_schema(base: &Schema, component_threshold: f64) -> Arc<Schema> {
+    let mut meta = base.metadata().clone();
+    meta.insert(SCORER.into(), "mask".into());
+    meta.insert(COMPONENT_THRESHOLD.into(), component_threshold.to_string());
+    let mut fields: Vec<Field> = base.fields().iter().map(|f| f.as_ref().clone()).collect();
+    fields.push(Field::new(COMPONENT, DataType::UInt64, false));
+    Arc::new(Schema::new(fields).with_metadata(meta))
+}
+
+/// [`influence_batch`] with the [`COMPONENT`] column (laid out as `cai`).
+pub fn mask_influence_batch(
+    schema: &Arc<Schema>,
+    entities: &[String],
+    keys: &[(u64, u32)],
+    cai: Vec<f32>,
+    smoothed: Vec<f32>,
+    controlled: Vec<bool>,
+    component: Vec<u64>,
+) -> Result<RecordBatch, arrow::error::ArrowError> {
+    let base_fields: Vec<Field> =
+        schema.fields().iter().filter(|f| f.name() != COMPONENT).map(|f| f.as_ref().clone()).collect();
+    let base = Arc::new(Schema::new(base_fields).with_metadata(schema.metadata().clone()));
+    let b = influence_batch(&base, entities, keys, cai, smoothed, controlled)?;
+    let mut columns = b.columns().to_vec();
+    columns.push(Arc::new(UInt64Array::from(component)));
+    RecordBatch::try_new(schema.clone(), columns)
+}
+
 /// One influence batch for `keys.len()` states: row `s * entities + j` is state `keys[s]` and
 /// entity `j` (spec order); `cai`, `smoothed` and `controlled` are laid out the same way.
 pub fn influence_batch(
@@ -132,6 +171,8 @@ pub enum ThetaSource {
     Spec,
     Oracle,
     User,
+    /// The reference code's fixed value for an attention-mask baseline (CoDA-action).
+    Reference,
 }
 
 /// The theta an influence table was thresholded at, and where it came from. Recorded in the

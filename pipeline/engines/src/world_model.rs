@@ -266,12 +266,45 @@ impl ModelCard {
     /// without its wall-clock `seconds`, so that retraining with the same data and settings
     /// (bit-identical weights on CPU) gives the same hash.
     pub fn hash(&self) -> String {
-        let mut v = serde_json::to_value(self).expect("card serializes");
-        if let Some(m) = v.as_object_mut() {
-            m.remove("seconds");
-        }
-        hex::encode(Sha256::digest(serde_json::to_vec(&v).expect("card serializes")))
+        card_hash(self)
     }
+}
+
+/// SHA-256 of a model card's content without its wall-clock `seconds` (either architecture).
+pub fn card_hash<C: Serialize>(card: &C) -> String {
+    let mut v = serde_json::to_value(card).expect("card serializes");
+    if let Some(m) = v.as_object_mut() {
+        m.remove("seconds");
+    }
+    hex::encode(Sha256::digest(serde_json::to_vec(&v).expect("card serializes")))
+}
+
+/// The architecture a model directory's card names: `arch` in the card, absent (the Gaussian
+/// MLP) in cards written before the transformer existed and in every Gaussian card, so their
+/// hashes stay what they were.
+pub fn card_arch(model_dir: &Path) -> Result<String, ModelError> {
+    let card_path = model_dir.join(CARD);
+    let text = std::fs::read_to_string(&card_path).map_err(|e| ModelError::Io {
+        path: card_path.clone(),
+        message: format!("{e}; is this a model directory written by `caiac train-model`?"),
+    })?;
+    let v: serde_json::Value = serde_json::from_str(&text)
+        .map_err(|e| ModelError::Io { path: card_path.clone(), message: format!("not a model card: {e}") })?;
+    Ok(v.get("arch").and_then(|a| a.as_str()).unwrap_or(GAUSSIAN).to_string())
+}
+
+/// The `arch` of the Gaussian MLP's model directories.
+pub const GAUSSIAN: &str = "gaussian";
+
+/// Which world model `caiac train-model` trains.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Arch {
+    /// The Gaussian MLP whose likelihood gives CAI (docs/METHOD.md section 2).
+    #[default]
+    Gaussian,
+    /// The entity transformer whose attention gives the CoDA baselines' mask (section 12).
+    Transformer,
 }
 
 /// The network: hidden ReLU layers and the two heads.
@@ -444,7 +477,12 @@ pub fn training_data(spec: &EnvSpec, batches: &[RecordBatch], table: &Path) -> R
 
 /// Per column `d` of `rows` rows, the mean and standard deviation of `value(row, d)` (in f64);
 /// a column whose standard deviation is below `floor` gets scale 1 (left unscaled).
-fn mean_std(rows: usize, dims: usize, floor: f64, value: impl Fn(usize, usize) -> f64) -> (Vec<f32>, Vec<f32>) {
+pub(crate) fn mean_std(
+    rows: usize,
+    dims: usize,
+    floor: f64,
+    value: impl Fn(usize, usize) -> f64,
+) -> (Vec<f32>, Vec<f32>) {
     let (mut sum, mut sq) = (vec![0f64; dims], vec![0f64; dims]);
     for r in 0..rows {
         for d in 0..dims {
@@ -544,7 +582,13 @@ pub fn train(
     // Outputs: the predicted dims `D` of every entity, in spec order.
     let (predicted, ranges) = output_layout(spec);
     // Validation split by episode.
-    let split = split_by_episode(&data, spec.obs_dim + spec.action_dim, predicted.len(), cfg, data_dir)?;
+    let split = split_by_episode(
+        &data,
+        spec.obs_dim + spec.action_dim,
+        predicted.len(),
+        (cfg.val_fraction, cfg.seed),
+        data_dir,
+    )?;
     // `[s, a]` standardized with the training rows' mean and standard deviation (and the mean
     // head's targets, with `standardize_targets`).
     let scale = Standardization::fit(&split, &predicted, cfg);
@@ -563,7 +607,7 @@ pub fn train(
     .with_output_scale(&scale.output_mean, &scale.output_std);
     // Adam on `gaussian_nll_rows`, mean over the batch; the best-validation checkpoint is kept.
     let best = fit(&model, &split, &ranges, cfg, device, progress)?;
-    let card = write_model(model_dir, &model, |weights| {
+    let card = write_model_dir(model_dir, &model.vs, |weights| {
         Ok(ModelCard {
             env: spec.name.clone(),
             env_hash: spec.content_hash(),
@@ -626,7 +670,7 @@ fn check_settings(cfg: &TrainSettings) -> Result<(), ModelError> {
 
 /// Reads and checks the transitions table at `data_dir` and turns it into model inputs and
 /// targets ([`training_data`]).
-fn read_training_data(spec: &EnvSpec, data_dir: &Path) -> Result<(Manifest, TrainingData), ModelError> {
+pub(crate) fn read_training_data(spec: &EnvSpec, data_dir: &Path) -> Result<(Manifest, TrainingData), ModelError> {
     let (manifest, batches) = read_table(data_dir)?;
     manifest.check_table("transitions", data_dir)?;
     manifest.check_spec(spec, data_dir)?;
@@ -636,27 +680,27 @@ fn read_training_data(spec: &EnvSpec, data_dir: &Path) -> Result<(Manifest, Trai
 
 /// The rows split by episode ([`validation_episodes`]): training and held-out validation
 /// inputs `[s, a]` and targets, row-major.
-struct Split {
-    x_train: Vec<f32>,
-    y_train: Vec<f32>,
-    x_val: Vec<f32>,
-    y_val: Vec<f32>,
-    n_train: usize,
-    n_val: usize,
+pub(crate) struct Split {
+    pub(crate) x_train: Vec<f32>,
+    pub(crate) y_train: Vec<f32>,
+    pub(crate) x_val: Vec<f32>,
+    pub(crate) y_val: Vec<f32>,
+    pub(crate) n_train: usize,
+    pub(crate) n_val: usize,
     /// Widths of an input row (`obs_dim + action_dim`) and a target row (the predicted dims).
-    in_dim: usize,
-    out_dim: usize,
+    pub(crate) in_dim: usize,
+    pub(crate) out_dim: usize,
 }
 
 /// Splits the rows by episode; both sides must keep at least one row.
-fn split_by_episode(
+pub(crate) fn split_by_episode(
     data: &TrainingData,
     in_dim: usize,
     out_dim: usize,
-    cfg: &TrainSettings,
+    (val_fraction, seed): (f64, u64),
     data_dir: &Path,
 ) -> Result<Split, ModelError> {
-    let held = validation_episodes(&data.episode, cfg.val_fraction, cfg.seed);
+    let held = validation_episodes(&data.episode, val_fraction, seed);
     let (mut xt, mut yt, mut xv, mut yv) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for r in 0..data.rows {
         let (x, y) = (&data.x[r * in_dim..(r + 1) * in_dim], &data.y[r * out_dim..(r + 1) * out_dim]);
@@ -857,16 +901,17 @@ fn restore(model: &WorldModel, saved: &[(String, Tensor)]) {
 }
 
 /// Writes the model directory atomically: the weights, then the card `card` builds from the
-/// saved weights file (it records their hash).
-fn write_model(
+/// saved weights file (it records their hash). Both architectures' directories (the Gaussian
+/// MLP's and the entity transformer's) are written by this one function.
+pub(crate) fn write_model_dir<C: Serialize>(
     model_dir: &Path,
-    model: &WorldModel,
-    card: impl FnOnce(&Path) -> Result<ModelCard, ModelError>,
-) -> Result<ModelCard, ModelError> {
+    vs: &nn::VarStore,
+    card: impl FnOnce(&Path) -> Result<C, ModelError>,
+) -> Result<C, ModelError> {
     let staging = crate::data::output::Staging::dir(model_dir)?;
     let tmp = staging.as_path().to_path_buf();
     let weights = tmp.join(WEIGHTS);
-    model.vs.save(&weights)?;
+    vs.save(&weights)?;
     let card = card(&weights)?;
     let card_path = tmp.join(CARD);
     std::fs::write(&card_path, serde_json::to_string_pretty(&card).expect("card serializes") + "\n")
@@ -904,6 +949,13 @@ pub fn parse_device(s: &str) -> Result<Device, String> {
 
 /// Loads a model directory written by [`train`].
 pub fn load(model_dir: &Path, device: Device) -> Result<(WorldModel, ModelCard), ModelError> {
+    let arch = card_arch(model_dir)?;
+    crate::ensure!(
+        arch == GAUSSIAN,
+        ModelError::Config,
+        "{}: a `{arch}` model, which gives no likelihood and so no CAI; score it with `--scorer mask`, or train a Gaussian model (`caiac train-model` without `--arch`)",
+        model_dir.display()
+    );
     let card_path = model_dir.join(CARD);
     let text = std::fs::read_to_string(&card_path).map_err(|e| ModelError::Io {
         path: card_path.clone(),

@@ -20,15 +20,23 @@
 //! reruns resume. Whichever run finds every shard present and matching writes the manifest
 //! (with the fingerprints, so the finished table needs no sidecars) and moves the table into
 //! place, replacing the previous one whole.
+//!
+//! `--scorer mask` scores with an entity transformer's attention instead (docs/METHOD.md
+//! section 12, the CoDA baselines): the row's `cai` is the mask entry `M[action, j]` of the
+//! transition's own action, smoothed and thresholded as above (CoDA-action), and a `component`
+//! column holds the entity's weakly connected component of the mask binarized at the CoDA
+//! threshold (CoDA's plan reads it). The table records `caiac.influence.scorer = mask`.
 
 use crate::data::columns::{finite_f32_list, primitive};
 use crate::data::episode_index::EpisodeIndex;
 use crate::data::influence::{Theta, Threshold, influence_batch, influence_schema};
+use crate::data::influence::{mask_influence_batch, mask_influence_schema};
 use crate::data::partition::{parse_partition, partition_range};
 use crate::data::table::{MANIFEST, Manifest, ManifestFile, TableError, io_err, pq_err, sha256_file};
 use crate::data::table::{OutputKind, check_output, move_into_place, sibling};
 use crate::engines::cai::{self, MAX_ACTIONS};
 use crate::engines::scoring::{Precision, ScoringNet, score_many};
+use crate::engines::transformer::{self, EntityTransformer, MaskThresholds, TransformerCard};
 use crate::engines::world_model::{self as model, ModelCard, ModelError};
 use arrow::array::{AsArray, RecordBatch};
 use arrow::datatypes::{Schema, UInt32Type, UInt64Type};
@@ -91,6 +99,34 @@ pub struct ScoreConfig {
     #[arg(skip)]
     #[serde(skip)]
     pub calibrated: Option<f64>,
+    /// `cai` (the Gaussian model's causal action influence) or `mask` (a transformer's
+    /// attention mask: the CoDA and CoDA-action baselines; `--threshold spec` then takes the
+    /// reference's CoDA-action threshold for the task).
+    #[arg(long, value_enum, default_value_t = Scorer::Cai)]
+    #[serde(skip_serializing_if = "Scorer::is_cai")]
+    pub scorer: Scorer,
+    /// With `--scorer mask`: CoDA's binarization of the mask for the `component` column
+    /// (default: the reference's for the task: pick&lift 0.15, push 0.2, kitchen 0.3).
+    #[arg(long)]
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub component_threshold: Option<f64>,
+}
+
+/// What an influence table's `cai` column scores.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Scorer {
+    /// Causal action influence of the Gaussian world model (docs/METHOD.md section 3).
+    #[default]
+    Cai,
+    /// The attention mask of the entity transformer (docs/METHOD.md section 12).
+    Mask,
+}
+
+impl Scorer {
+    fn is_cai(&self) -> bool {
+        *self == Scorer::Cai
+    }
 }
 
 impl Default for ScoreConfig {
@@ -108,14 +144,33 @@ impl Default for ScoreConfig {
             progress: false,
             threshold: Threshold::Spec,
             calibrated: None,
+            scorer: Scorer::Cai,
+            component_threshold: None,
         }
     }
 }
 
 impl ScoreConfig {
-    /// The theta this run applies.
+    /// The theta this run applies. For the mask scorer, `spec` means the reference's
+    /// CoDA-action threshold (the env spec's theta is a CAI value), and `oracle` is refused:
+    /// calibration scores with the Gaussian model.
     pub fn theta(&self, spec: &EnvSpec) -> Result<Theta, ScoreError> {
-        Theta::resolve(self.threshold, spec, self.calibrated).map_err(ScoreError::Config)
+        match (self.scorer, self.threshold) {
+            (Scorer::Mask, Threshold::Spec) => Ok(Theta {
+                value: MaskThresholds::reference(spec).coda_action,
+                source: crate::data::influence::ThetaSource::Reference,
+            }),
+            (Scorer::Mask, Threshold::Oracle) => Err(ScoreError::Config(
+                "--scorer mask with --threshold oracle: calibration scores with the Gaussian model; pass `spec` (the reference's threshold) or a number".into(),
+            )),
+            _ => Theta::resolve(self.threshold, spec, self.calibrated).map_err(ScoreError::Config),
+        }
+    }
+
+    /// CoDA's binarization threshold (mask scorer only).
+    pub fn component_threshold(&self, spec: &EnvSpec) -> Option<f64> {
+        (self.scorer == Scorer::Mask)
+            .then(|| self.component_threshold.unwrap_or_else(|| MaskThresholds::reference(spec).coda))
     }
 }
 
@@ -145,6 +200,9 @@ pub struct ShardFingerprint {
     pub precision: Precision,
     pub threshold: f64,
     pub smoothing_width: usize,
+    /// CoDA's binarization threshold, for mask-scored shards.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub component_threshold: Option<f64>,
 }
 
 /// A shard's sidecar: its fingerprint and what it holds.
@@ -167,19 +225,16 @@ pub struct ScoreSummary {
 }
 
 /// Scores one input file into influence batches (one batch per group of whole episodes).
-#[allow(clippy::too_many_arguments)]
-fn score_file(
-    path: &Path,
-    net: &ScoringNet,
-    card: &ModelCard,
-    spec: &EnvSpec,
-    cfg: &ScoreConfig,
-    theta: Theta,
-    schema: &Arc<Schema>,
-) -> Result<Vec<RecordBatch>, ScoreError> {
+fn score_file(path: &Path, scorer: &FileScorer) -> Result<Vec<RecordBatch>, ScoreError> {
+    let FileScorer { net, spec, cfg, theta, schema } = *scorer;
     let file = std::fs::File::open(path).map_err(io_err(path))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq_err(path))?;
-    let roots: Vec<usize> = ["episode", "t", "obs"]
+    // The mask is read at the transition's own action; CAI averages over sampled actions.
+    let columns: &[&str] = match net {
+        Net::Cai(..) => &["episode", "t", "obs"],
+        Net::Mask(..) => &["episode", "t", "obs", "action"],
+    };
+    let roots: Vec<usize> = columns
         .iter()
         .map(|c| {
             builder.schema().index_of(c).map_err(|_| {
@@ -189,7 +244,8 @@ fn score_file(
         .collect::<Result<_, _>>()?;
     let mask = parquet::arrow::ProjectionMask::roots(builder.parquet_schema(), roots);
     let reader = builder.with_projection(mask).build().map_err(pq_err(path))?;
-    let (mut keys, mut obs): (Vec<(u64, u32)>, Vec<f32>) = (Vec::new(), Vec::new());
+    let (mut keys, mut obs, mut obs_action): (Vec<(u64, u32)>, Vec<f32>, Vec<f32>) =
+        (Vec::new(), Vec::new(), Vec::new());
     // Checks the episode layout (unique episodes, t = 0, 1, ...) as the rows are read.
     let mut index = EpisodeIndex::new();
     for batch in reader {
@@ -202,11 +258,30 @@ fn score_file(
         for r in 0..batch.num_rows() {
             keys.push((ep.value(r), t.value(r)));
         }
-        obs.extend_from_slice(o.values());
+        match net {
+            Net::Cai(..) => obs.extend_from_slice(o.values()),
+            Net::Mask(..) => {
+                let (_, a) = finite_f32_list(&batch, "action", path, Some(spec.action_dim))?;
+                let (od, ad) = (spec.obs_dim, spec.action_dim);
+                for r in 0..batch.num_rows() {
+                    obs_action.extend_from_slice(&o.values()[r * od..(r + 1) * od]);
+                    obs_action.extend_from_slice(&a.values()[r * ad..(r + 1) * ad]);
+                }
+            }
+        }
     }
-    // CAI per state, in batches.
-    let n_ent = card.entities.len();
-    let scores = score_many(net, card, spec, &obs, &keys, cfg.actions, cfg.seed, cfg.batch_states, cfg.device);
+    // Per state and entity: CAI (in batches), or the mask's action entry and components.
+    let (names, scores, components) = match net {
+        Net::Cai(net, card) => {
+            let scores = score_many(net, card, spec, &obs, &keys, cfg.actions, cfg.seed, cfg.batch_states, cfg.device);
+            (card.entities.iter().map(|e| e.0.clone()).collect::<Vec<_>>(), scores, None)
+        }
+        Net::Mask(model, card, coda) => {
+            let rows = transformer::mask_rows(model, &obs_action, cfg.batch_states, *coda, cfg.device);
+            (card.output_names(), rows.action_entry, Some(rows.component))
+        }
+    };
+    let n_ent = names.len();
     // Smoothing and threshold per episode and entity.
     let w = spec.influence.smoothing_width;
     let theta = theta.value as f32;
@@ -225,10 +300,12 @@ fn score_file(
         }
         start = end;
     }
-    let names: Vec<String> = card.entities.iter().map(|e| e.0.clone()).collect();
     let controlled = smoothed.iter().map(|&s| s > theta).collect();
-    let batch = influence_batch(schema, &names, &keys, scores, smoothed, controlled)
-        .map_err(|e| ScoreError::Internal(e.to_string()))?;
+    let batch = match components {
+        None => influence_batch(schema, &names, &keys, scores, smoothed, controlled),
+        Some(c) => mask_influence_batch(schema, &names, &keys, scores, smoothed, controlled, c),
+    }
+    .map_err(|e| ScoreError::Internal(e.to_string()))?;
     Ok(vec![batch])
 }
 
@@ -281,6 +358,7 @@ struct Fingerprints<'a> {
     cfg: &'a ScoreConfig,
     theta: f64,
     smoothing_width: usize,
+    component_threshold: Option<f64>,
 }
 
 impl Fingerprints<'_> {
@@ -295,6 +373,7 @@ impl Fingerprints<'_> {
             precision: self.cfg.precision,
             threshold: self.theta,
             smoothing_width: self.smoothing_width,
+            component_threshold: self.component_threshold,
         }
     }
 
@@ -313,11 +392,10 @@ impl Fingerprints<'_> {
     }
 }
 
-/// What scores one input file: the network, its card, the spec, the settings, the theta and
-/// the influence table's schema.
-struct Scorer<'a> {
-    net: &'a ScoringNet,
-    card: &'a ModelCard,
+/// What scores one input file: the network (with its card), the spec, the settings, the theta
+/// and the influence table's schema.
+struct FileScorer<'a> {
+    net: &'a Net<'a>,
     spec: &'a EnvSpec,
     cfg: &'a ScoreConfig,
     theta: Theta,
@@ -338,13 +416,14 @@ pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, Score
     check_flags(cfg)?;
     let theta = cfg.theta(spec)?;
     let started = std::time::Instant::now();
-    let (model, card) = model::load(&cfg.model_dir, cfg.device)?;
-    let input = load_input(spec, cfg, &card)?;
+    let loaded = Loaded::load(cfg)?;
+    let input = load_input(spec, cfg, loaded.env_hash(), loaded.env())?;
     let fingerprints = Fingerprints {
-        model_hash: card.hash(),
+        model_hash: loaded.hash(),
         cfg,
         theta: theta.value,
         smoothing_width: spec.influence.smoothing_width,
+        component_threshold: cfg.component_threshold(spec),
     };
     let (part_i, part_n) = cfg.partition.unwrap_or((0, 1));
     crate::ensure!(
@@ -352,8 +431,13 @@ pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, Score
         ScoreError::Config,
         "--partition {part_i}/{part_n}: expected i/n with 0 <= i < n"
     );
-    let schema = table_schema(spec, cfg, &input, &fingerprints.model_hash, &theta);
-    let net = ScoringNet::new(&model, cfg.precision);
+    let schema = table_schema(spec, cfg, &input, &fingerprints, &theta);
+    let net = match &loaded {
+        Loaded::Cai(model, card) => Net::Cai(ScoringNet::new(model, cfg.precision), card),
+        Loaded::Mask(model, card) => {
+            Net::Mask(model, card, fingerprints.component_threshold.expect("mask scorer has a component threshold"))
+        }
+    };
     let range = partition_range(input.files.len(), part_i, part_n);
     if let Ok(existing) = Manifest::load_verified(&cfg.out)
         && fingerprints.table_is_current(&existing, &input)
@@ -374,7 +458,7 @@ pub fn run(spec: &EnvSpec, cfg: &ScoreConfig) -> Result<(Option<Manifest>, Score
     // it whole. Reruns and other partitions resume from the staged shards.
     let staging = sibling(&cfg.out, "partial");
     std::fs::create_dir_all(&staging).map_err(io_err(&staging))?;
-    let scorer = Scorer { net: &net, card: &card, spec, cfg, theta, schema: &schema };
+    let scorer = FileScorer { net: &net, spec, cfg, theta, schema: &schema };
     let counts = score_shards(&scorer, &fingerprints, &input.files[range], &staging)?;
     // Write the manifest when every shard of the table is present and current.
     let files = staged_files(&fingerprints, &staging, &input.files);
@@ -414,13 +498,13 @@ fn check_flags(cfg: &ScoreConfig) -> Result<(), ScoreError> {
 
 /// Checks that the model was trained for this env spec, and loads the transitions table's
 /// manifest, checked to be a transitions table of this spec.
-fn load_input(spec: &EnvSpec, cfg: &ScoreConfig, card: &ModelCard) -> Result<Manifest, ScoreError> {
+fn load_input(spec: &EnvSpec, cfg: &ScoreConfig, env_hash: &str, env: &str) -> Result<Manifest, ScoreError> {
     crate::ensure!(
-        card.env_hash == spec.content_hash(),
+        env_hash == spec.content_hash(),
         ScoreError::Config,
         "{}: the model was trained for env spec `{}` with a different content hash than `{}` has now; retrain it",
         cfg.model_dir.display(),
-        card.env,
+        env,
         spec.name
     );
     let input = Manifest::load_verified(&cfg.data)?;
@@ -431,24 +515,87 @@ fn load_input(spec: &EnvSpec, cfg: &ScoreConfig, card: &ModelCard) -> Result<Man
 
 /// The influence table's schema, with its `source` metadata. Hashes, not paths: identical jobs
 /// in different directories write identical tables.
-fn table_schema(spec: &EnvSpec, cfg: &ScoreConfig, input: &Manifest, model_hash: &str, theta: &Theta) -> Arc<Schema> {
+fn table_schema(spec: &EnvSpec, cfg: &ScoreConfig, input: &Manifest, fp: &Fingerprints, theta: &Theta) -> Arc<Schema> {
     let data_hash = input.content_hash();
-    let source = format!(
-        "score:data={}:model={}:actions={}:seed={}:precision={:?}:threshold={}",
-        &data_hash[..16],
-        &model_hash[..16],
-        cfg.actions,
-        cfg.seed,
-        cfg.precision,
-        theta.value
-    );
-    influence_schema(spec, &source, model_hash, theta, &data_hash)
+    let model_hash = &fp.model_hash;
+    match fp.component_threshold {
+        None => {
+            let source = format!(
+                "score:data={}:model={}:actions={}:seed={}:precision={:?}:threshold={}",
+                &data_hash[..16],
+                &model_hash[..16],
+                cfg.actions,
+                cfg.seed,
+                cfg.precision,
+                theta.value
+            );
+            influence_schema(spec, &source, model_hash, theta, &data_hash)
+        }
+        Some(components) => {
+            let source = format!(
+                "score:scorer=mask:data={}:model={}:threshold={}:component_threshold={components}",
+                &data_hash[..16],
+                &model_hash[..16],
+                theta.value
+            );
+            mask_influence_schema(&influence_schema(spec, &source, model_hash, theta, &data_hash), components)
+        }
+    }
+}
+
+/// The model a run scores with, as loaded from its directory.
+enum Loaded {
+    Cai(model::WorldModel, ModelCard),
+    Mask(EntityTransformer, TransformerCard),
+}
+
+impl Loaded {
+    fn load(cfg: &ScoreConfig) -> Result<Loaded, ScoreError> {
+        Ok(match cfg.scorer {
+            Scorer::Cai => {
+                let (m, c) = model::load(&cfg.model_dir, cfg.device)?;
+                Loaded::Cai(m, c)
+            }
+            Scorer::Mask => {
+                let (m, c) = transformer::load(&cfg.model_dir, cfg.device)?;
+                Loaded::Mask(m, c)
+            }
+        })
+    }
+
+    fn hash(&self) -> String {
+        match self {
+            Loaded::Cai(_, c) => c.hash(),
+            Loaded::Mask(_, c) => c.hash(),
+        }
+    }
+
+    fn env_hash(&self) -> &str {
+        match self {
+            Loaded::Cai(_, c) => &c.env_hash,
+            Loaded::Mask(_, c) => &c.env_hash,
+        }
+    }
+
+    fn env(&self) -> &str {
+        match self {
+            Loaded::Cai(_, c) => &c.env,
+            Loaded::Mask(_, c) => &c.env,
+        }
+    }
+}
+
+/// The network a file is scored with: the Gaussian model's scoring net and card, or the
+/// transformer, its card and CoDA's binarization threshold.
+enum Net<'a> {
+    Cai(ScoringNet, &'a ModelCard),
+    Mask(&'a EntityTransformer, &'a TransformerCard, f64),
 }
 
 /// Scores the partition's input files into staged shards, each with its sidecar; a file whose
 /// staged shard is current is skipped.
 fn score_shards(
-    scorer: &Scorer,
+    scorer: &FileScorer,
     fingerprints: &Fingerprints,
     files: &[ManifestFile],
     staging: &Path,
@@ -475,9 +622,8 @@ fn score_shards(
             bar.inc(f.rows);
             continue;
         }
-        let Scorer { net, card, spec, cfg, theta, schema } = *scorer;
-        let batches = score_file(&cfg.data.join(&f.path), net, card, spec, cfg, theta, schema)?;
-        let file = write_shard(&shard, schema, &batches)?;
+        let batches = score_file(&scorer.cfg.data.join(&f.path), scorer)?;
+        let file = write_shard(&shard, scorer.schema, &batches)?;
         let sidecar = ShardSidecar { fingerprint: fp, file };
         let tmp = side.with_extension("json.tmp");
         std::fs::write(&tmp, serde_json::to_string_pretty(&sidecar).expect("serializes")).map_err(io_err(&tmp))?;
@@ -518,6 +664,9 @@ fn write_manifest(
     stats.insert("model_hash".to_string(), serde_json::json!(fingerprints.model_hash));
     stats.insert("actions".to_string(), serde_json::json!(cfg.actions));
     stats.insert("precision".to_string(), serde_json::json!(cfg.precision));
+    if cfg.scorer == Scorer::Mask {
+        stats.insert("scorer".to_string(), serde_json::json!(cfg.scorer));
+    }
     let shards: Vec<ShardFingerprint> = input.files.iter().map(|f| fingerprints.of(f)).collect();
     stats.insert(SHARDS.to_string(), serde_json::to_value(&shards).map_err(|e| ScoreError::Internal(e.to_string()))?);
     // The fingerprints now live in the manifest: the sidecars stay behind in staging.

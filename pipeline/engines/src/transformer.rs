@@ -384,9 +384,9 @@ impl TransformerCard {
         wm::card_hash(self)
     }
 
-    /// Per output (spec order): the name of its entity.
-    pub fn output_names(&self) -> Vec<String> {
-        self.layout.outputs.iter().map(|(token, _, _)| self.layout.inputs[*token].0.clone()).collect()
+    /// The entities (spec order): the input tokens before the action.
+    pub fn entity_names(&self) -> Vec<String> {
+        self.layout.inputs[..self.layout.action_token()].iter().map(|(n, _)| n.clone()).collect()
     }
 }
 
@@ -587,14 +587,15 @@ impl MaskThresholds {
     }
 }
 
-/// Per row of `[s, a]` inputs, what the mask gives the influence table: per output entity
-/// `M[action, j]` (CoDA-action's score) and the bitmask of the input tokens in its weakly
-/// connected component of the graph `i -> j` where `M[i, j] > coda` (CoDA's components; bit
-/// `i` is input token `i`, the action the last).
+/// Per row of `[s, a]` inputs, what the mask gives the influence table, per entity (spec
+/// order, the input tokens before the action): `M[action, j]` (CoDA-action's score; 0 for an
+/// entity without predicted dims, which is no output) and the bitmask of the input tokens in
+/// its weakly connected component of the graph `i -> j` where `M[i, j] > coda` (CoDA's
+/// components; bit `i` is input token `i`, the action the last).
 pub struct MaskRows {
-    /// `rows x outputs`, row-major.
+    /// `rows x entities`, row-major.
     pub action_entry: Vec<f32>,
-    /// `rows x outputs`, row-major.
+    /// `rows x entities`, row-major.
     pub component: Vec<u64>,
 }
 
@@ -605,8 +606,10 @@ pub fn mask_rows(model: &EntityTransformer, x: &[f32], batch: usize, coda: f64, 
     let (n_in, n_out) = (model.layout.inputs.len(), model.layout.outputs.len());
     let action = model.layout.action_token();
     let out_tokens: Vec<usize> = model.layout.outputs.iter().map(|(t, _, _)| *t).collect();
+    // Per entity token, its output's index (None without predicted dims).
+    let output_of: Vec<Option<usize>> = (0..action).map(|t| out_tokens.iter().position(|&o| o == t)).collect();
     let mut out =
-        MaskRows { action_entry: Vec::with_capacity(rows * n_out), component: Vec::with_capacity(rows * n_out) };
+        MaskRows { action_entry: Vec::with_capacity(rows * action), component: Vec::with_capacity(rows * action) };
     for start in (0..rows).step_by(batch.max(1)) {
         let end = (start + batch.max(1)).min(rows);
         let xt = Tensor::from_slice(&x[start * in_dim..end * in_dim]).view([(end - start) as i64, in_dim as i64]);
@@ -614,9 +617,9 @@ pub fn mask_rows(model: &EntityTransformer, x: &[f32], batch: usize, coda: f64, 
         let m: Vec<f32> = Vec::try_from(&m.flatten(0, -1)).expect("f32 mask");
         for r in 0..end - start {
             let sample = &m[r * n_in * n_out..(r + 1) * n_in * n_out];
-            out.action_entry.extend((0..n_out).map(|o| sample[action * n_out + o]));
+            out.action_entry.extend(output_of.iter().map(|o| o.map_or(0.0, |o| sample[action * n_out + o])));
             let labels = components(sample, n_in, &out_tokens, coda as f32);
-            out.component.extend(out_tokens.iter().map(|&t| labels[t]));
+            out.component.extend_from_slice(&labels[..action]);
         }
     }
     out

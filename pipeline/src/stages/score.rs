@@ -278,7 +278,7 @@ fn score_file(path: &Path, scorer: &FileScorer) -> Result<Vec<RecordBatch>, Scor
         }
         Net::Mask(model, card, coda) => {
             let rows = transformer::mask_rows(model, &obs_action, cfg.batch_states, *coda, cfg.device);
-            (card.output_names(), rows.action_entry, Some(rows.component))
+            (card.entity_names(), rows.action_entry, Some(rows.component))
         }
     };
     let n_ent = names.len();

@@ -11,6 +11,7 @@
 //! Both are written atomically; a rerun recomputes both from the same inputs and seed and gives
 //! identical files.
 
+pub mod coda;
 pub mod materialize;
 pub mod materialize_sql;
 pub mod plan;
@@ -50,6 +51,12 @@ pub struct AugmentConfig {
     #[arg(long)]
     #[serde(skip)]
     pub out: PathBuf,
+    /// `caiac` (per-entity swaps of uncontrollable windows), `coda-action` (the same plan on a
+    /// mask-scored influence table) or `coda` (swaps of the mask's action-free components;
+    /// docs/METHOD.md section 12). The two baselines need `caiac score --scorer mask`.
+    #[arg(long, value_enum, default_value_t = Method::Caiac)]
+    #[serde(skip_serializing_if = "Method::is_caiac")]
+    pub method: Method,
     /// Window length kappa (docs/METHOD.md section 4: 1 for Fetch tasks, 10 for kitchen skills).
     #[arg(long, default_value_t = AugmentConfig::default().window)]
     pub window: u32,
@@ -120,6 +127,40 @@ pub struct AugmentConfig {
     pub progress: bool,
 }
 
+/// Which counterfactuals a plan makes: CAIAC's, or one of the paper's attention-mask
+/// baselines.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    #[default]
+    Caiac,
+    Coda,
+    CodaAction,
+}
+
+impl Method {
+    fn is_caiac(&self) -> bool {
+        *self == Method::Caiac
+    }
+
+    /// The name tables and reports use.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Method::Caiac => "caiac",
+            Method::Coda => "coda",
+            Method::CodaAction => "coda-action",
+        }
+    }
+
+    /// The influence scorer the method's plan reads (`None`: CAI, no scorer recorded).
+    fn scorer(&self) -> Option<&'static str> {
+        match self {
+            Method::Caiac => None,
+            Method::Coda | Method::CodaAction => Some("mask"),
+        }
+    }
+}
+
 /// The two materialization paths (docs/METHOD.md section 11).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -137,6 +178,7 @@ impl Default for AugmentConfig {
             data: PathBuf::new(),
             influence: PathBuf::new(),
             out: PathBuf::new(),
+            method: Method::Caiac,
             window: 1,
             stride: None,
             copies: 1,
@@ -228,7 +270,13 @@ impl AugmentConfig {
             seed: self.seed,
             threshold: self.threshold,
             objects: spec.objects().map(|e| e.name.clone()).collect(),
-            redraws: if collisions::Geometry::for_spec(spec).is_some() { self.max_redraws } else { 0 },
+            // CoDA's reference has no collision test: its draws are never redrawn.
+            redraws: if collisions::Geometry::for_spec(spec).is_some() && self.method != Method::Coda {
+                self.max_redraws
+            } else {
+                0
+            },
+            components: (self.method == Method::Coda).then(|| coda::ComponentBits::for_spec(spec)),
         }
     }
 }
@@ -323,6 +371,8 @@ pub struct AugmentSummary {
 }
 
 pub const SWAP_PLAN: &str = "swap_plan";
+/// Metadata key of the method of a baseline's swap plan and counterfactuals (absent: CAIAC).
+pub const METHOD: &str = "caiac.augment.method";
 
 /// Candidates one plan query may sort per GiB of `memory_limit`: with 1 GiB, a single query over
 /// twice this many candidates failed to merge its final sort, and blocks of this size were also
@@ -364,7 +414,7 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
         Some(value) => Theta { value, source: ThetaSource::User },
         None => Theta::from_metadata(&influence.metadata, &cfg.influence)?,
     };
-    let mut meta = plan_metadata(spec, &params, &theta);
+    let mut meta = plan_metadata(spec, &params, &theta, cfg.method);
     let input_schema = check_layout(spec, cfg, &data)?;
     let replay = replay_options(spec, cfg, &input_schema)?;
     crate::ensure!(
@@ -448,6 +498,17 @@ impl Inputs {
             cfg.data.display()
         );
         influence.check_derived_from(&cfg.influence, "transitions", &data.content_hash(), &cfg.data)?;
+        let scorer = influence.metadata.get(crate::data::influence::SCORER).map(String::as_str);
+        crate::ensure!(
+            scorer == cfg.method.scorer(),
+            AugmentError::Config,
+            "{}: scored by {}, but --method {} reads {}; score with {} or pick the method that fits (caiac on CAI, coda or coda-action on a mask)",
+            cfg.influence.display(),
+            scorer.map_or("CAI".to_string(), |s| format!("the {s} scorer")),
+            cfg.method.name(),
+            cfg.method.scorer().map_or("CAI".to_string(), |s| format!("a {s}-scored table")),
+            cfg.method.scorer().map_or("`caiac score`".to_string(), |s| format!("`caiac score --scorer {s}`"))
+        );
         crate::ensure!(
             influence.rows == data.rows * spec.entities.len() as u64,
             AugmentError::Config,
@@ -466,8 +527,17 @@ impl Inputs {
 /// Metadata shared by both tables: the plan's parameters and the theta (the inputs' content
 /// hashes are added by [`run`]; no paths, so identical jobs in different directories write
 /// identical tables).
-fn plan_metadata(spec: &EnvSpec, params: &PlanParams, theta: &Theta) -> std::collections::HashMap<String, String> {
+fn plan_metadata(
+    spec: &EnvSpec,
+    params: &PlanParams,
+    theta: &Theta,
+    method: Method,
+) -> std::collections::HashMap<String, String> {
     let mut meta = caiac_schemas::transitions::table_metadata(SWAP_PLAN, spec, "augment");
+    // CAIAC's tables carry no method key (as before the baselines existed).
+    if method != Method::Caiac {
+        meta.insert(METHOD.into(), method.name().into());
+    }
     meta.insert("caiac.augment.window".into(), params.window.to_string());
     meta.insert("caiac.augment.stride".into(), params.stride.to_string());
     meta.insert("caiac.augment.copies".into(), params.copies.to_string());
@@ -751,12 +821,17 @@ fn plan_blocks(cfg: &AugmentConfig, params: &PlanParams, manifest: &Manifest) ->
     let per_row = (params.copies as u64 * params.objects.len() as u64 * (1 + params.redraws as u64))
         .div_ceil(params.stride as u64)
         .max(1);
-    let block_size = cfg.plan_block_candidates.unwrap_or_else(|| plan_block_for(cfg.memory_limit())).max(1);
+    // CoDA's component plan runs as one query (its pool is per set, not per entity, and is
+    // not written in parts).
+    let block_size = match params.components {
+        Some(_) => u64::MAX,
+        None => cfg.plan_block_candidates.unwrap_or_else(|| plan_block_for(cfg.memory_limit())).max(1),
+    };
     let mut blocks: Vec<EpisodeBlock> = Vec::new();
     for f in &manifest.files {
         let n = f.rows * per_row;
         match blocks.last_mut() {
-            Some(b) if b.candidates + n <= block_size => {
+            Some(b) if b.candidates.saturating_add(n) <= block_size => {
                 (b.last_episode, b.candidates) = (f.last_episode, b.candidates + n)
             }
             _ => blocks.push(EpisodeBlock {
@@ -940,7 +1015,7 @@ async fn fill_pool_sizes(
         for &(id, n) in sizes {
             counts[id].pool_size = n;
         }
-    } else if counts.iter().any(|c| c.candidates == 0) {
+    } else if params.components.is_none() && counts.iter().any(|c| c.candidates == 0) {
         for b in ctx.sql(&plan::counts_sql(params)).await?.collect().await? {
             let names = cast(b.column(0), &DataType::Utf8)?;
             let pool = cast(b.column(1), &DataType::UInt64)?;

@@ -94,6 +94,9 @@ pub struct PlanParams {
     pub objects: Vec<String>,
     /// Extra donor draws per candidate, tried in order when a draw collides.
     pub redraws: u32,
+    /// CoDA's component swap instead of CAIAC's per-entity swap ([`super::coda`]): the
+    /// bits of the mask's tokens.
+    pub components: Option<super::coda::ComponentBits>,
 }
 
 /// Resolution of the keep probability: `P` is compared as `h mod 10^6 < round(P 10^6)`.
@@ -158,7 +161,7 @@ windowed AS (
 
 /// Step 5, the base windows (`episode`, `t`) of table `transitions`: every R steps, fully
 /// inside the episode, of the episodes `lo..=hi` when given.
-fn base_windows_sql(p: &PlanParams, episodes: Option<(u64, u64)>) -> String {
+pub(super) fn base_windows_sql(p: &PlanParams, episodes: Option<(u64, u64)>) -> String {
     format!(
         "SELECT episode, t FROM (
     SELECT episode, t, MAX(t) OVER (PARTITION BY episode) AS last_t FROM transitions{in_range}
@@ -279,6 +282,9 @@ SELECT episode, t, entity_id, slot FROM pool",
 /// NULL donor (a LEFT JOIN), so the caller counts candidates, candidates without a donor and
 /// pool sizes (`pool_size`) while streaming, without a second pass over the CTEs.
 pub fn swap_plan_sql(p: &PlanParams, block: &Block) -> String {
+    if let Some(bits) = &p.components {
+        return super::coda::swap_plan_sql(p, bits);
+    }
     format!(
         "{}
 SELECT d.episode, d.t, d.copy, e.entity, u.episode AS donor_episode, u.t AS donor_t, d.entity_id, d.pool_size, d.draw

@@ -152,6 +152,7 @@ fn config(data: &Data, c: &Case, seed: u64, out: &str) -> AugmentConfig {
         data: data.root.join("transitions"),
         influence: data.root.join("influence"),
         out: data.root.join(out),
+        method: Method::Caiac,
         window: c.window,
         stride: Some(c.stride),
         copies: c.copies,
@@ -558,4 +559,145 @@ fn bad_parameters_name_the_flag() {
     cfg.influence = d.root.join("transitions");
     let msg = run(&spec, &cfg).unwrap_err().to_string();
     assert!(msg.contains("expected") && msg.contains("transitions"), "{msg}");
+}
+
+/// Rewrites `d`'s influence table as a mask-scored one with random components: per step a
+/// partition of the tokens (agent, cube0, cube1, action), kept from the previous step with
+/// probability `keep`. Returns the components by (episode, t): per token, its bitmask.
+fn write_components(spec: &EnvSpec, d: &Data, keep: f64, seed: u64) -> HashMap<(u64, u32), Vec<u64>> {
+    let mut rng = crate::rng::Rng::seed_from_u64(seed);
+    let dir = d.root.join("influence");
+    let data_hash = Manifest::load(&d.root.join("transitions")).unwrap().content_hash();
+    std::fs::remove_dir_all(&dir).unwrap();
+    let theta = Theta { value: 0.2, source: ThetaSource::Reference };
+    let base = crate::data::influence::influence_schema(spec, "test", "model", &theta, &data_hash);
+    let schema = crate::data::influence::mask_influence_schema(&base, 0.15);
+    let names: Vec<String> = spec.entities.iter().map(|e| e.name.clone()).collect();
+    let tokens = spec.entities.len() + 1;
+    let mut w =
+        TableWriter::create(&dir, "influence", schema.clone(), TableOptions { rows_per_file: 60, rows_per_group: 30 })
+            .unwrap();
+    let mut all = HashMap::new();
+    let mut episodes: Vec<_> = d.lengths.iter().map(|(e, l)| (*e, *l)).collect();
+    episodes.sort();
+    for (episode, len) in episodes {
+        let mut labels: Vec<u64> = vec![];
+        let (mut keys, mut comps) = (vec![], vec![]);
+        for t in 0..len {
+            if labels.is_empty() || rng.next_f64() >= keep {
+                labels = (0..tokens).map(|_| rng.below(3)).collect();
+            }
+            let mask: Vec<u64> = (0..tokens)
+                .map(|i| (0..tokens).filter(|&k| labels[k] == labels[i]).fold(0, |m, k| m | (1 << k)))
+                .collect();
+            keys.push((episode, t));
+            comps.extend_from_slice(&mask[..tokens - 1]);
+            all.insert((episode, t), mask);
+        }
+        let n = keys.len() * names.len();
+        let batch = crate::data::influence::mask_influence_batch(
+            &schema,
+            &names,
+            &keys,
+            vec![0.0; n],
+            vec![0.0; n],
+            vec![false; n],
+            comps,
+        )
+        .unwrap();
+        w.write_episodes(&batch).unwrap();
+    }
+    w.finish().unwrap();
+    all
+}
+
+/// Reference of CoDA's availability (docs/METHOD.md section 12): set `s` is a component free of
+/// the action and the agent at every step `t..=t+K` of the episode.
+fn component_window(
+    comps: &HashMap<(u64, u32), Vec<u64>>,
+    lengths: &HashMap<u64, u32>,
+    (episode, t): (u64, u32),
+    s: u64,
+    k: u32,
+) -> bool {
+    let excluded = 0b1001; // agent (token 0) and action (token 3)
+    s & excluded == 0 && t + k < lengths[&episode] && (t..=t + k).all(|tau| comps[&(episode, tau)].contains(&s))
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 8, ..ProptestConfig::default() })]
+    #[test]
+    fn coda_swaps_whole_action_free_components_from_one_donor(c in case(), keep in prop_oneof![Just(0.5), Just(0.9)]) {
+        let spec = EnvSpec::builtin("push2").unwrap();
+        let d = write_case(&spec, &c);
+        let comps = write_components(&spec, &d, keep, c.data_seed ^ 5);
+        let cfg = AugmentConfig { method: Method::Coda, ..config(&d, &c, c.seed, "coda") };
+        let summary = run(&spec, &cfg).unwrap();
+        let plan = table_rows(&cfg.out.join(SWAP_PLAN));
+        let plan_manifest = Manifest::load(&cfg.out.join(SWAP_PLAN)).unwrap();
+        prop_assert_eq!(plan_manifest.metadata.get(METHOD).map(String::as_str), Some("coda"));
+        let objects: Vec<String> = spec.objects().map(|e| e.name.clone()).collect();
+        // Group the plan by (base window, copy): the swapped entities' bits and their donors.
+        let mut swapped: HashMap<(u64, u32, u32), (u64, HashSet<(u64, u32)>)> = HashMap::new();
+        let ep = plan.column(0).as_primitive::<UInt64Type>();
+        let t = plan.column(1).as_primitive::<UInt32Type>();
+        let copy = plan.column(2).as_primitive::<UInt32Type>();
+        let ent = plan.column(3).as_dictionary::<Int32Type>();
+        let names = ent.values().as_string::<i32>();
+        let (dep, dt) = (plan.column(4).as_primitive::<UInt64Type>(), plan.column(5).as_primitive::<UInt32Type>());
+        for r in 0..plan.num_rows() {
+            let name = names.value(ent.keys().value(r) as usize);
+            let token = 1 + objects.iter().position(|o| o == name).unwrap();
+            let e = swapped.entry((ep.value(r), t.value(r), copy.value(r))).or_default();
+            e.0 |= 1 << token;
+            e.1.insert((dep.value(r), dt.value(r)));
+        }
+        // Per set: the donor windows where it is available.
+        let pool = |s: u64| -> Vec<(u64, u32)> {
+            let mut v: Vec<(u64, u32)> = d
+                .lengths
+                .iter()
+                .flat_map(|(&e, &l)| (0..l).map(move |t| (e, t)))
+                .filter(|&w| component_window(&comps, &d.lengths, w, s, c.window))
+                .collect();
+            v.sort();
+            v
+        };
+        for ((e, tt, _), (bits, donors)) in &swapped {
+            prop_assert_eq!(tt % c.stride, 0);
+            prop_assert!(tt + c.window <= d.lengths[e]);
+            // The swapped entities are whole sets, each available over base and donor window.
+            let sets: HashSet<u64> = comps[&(*e, *tt)].iter().copied().filter(|s| s & bits == *s && *s & bits != 0).collect();
+            prop_assert_eq!(sets.iter().fold(0, |m, s| m | s), *bits, "only whole components are swapped");
+            prop_assert_eq!(donors.len(), sets.len(), "one donor per set");
+            for s in &sets {
+                prop_assert!(component_window(&comps, &d.lengths, (*e, *tt), *s, c.window));
+            }
+            for dn in donors {
+                prop_assert!(dn != &(*e, *tt), "the donor is another window");
+                prop_assert!(sets.iter().any(|&s| component_window(&comps, &d.lengths, *dn, s, c.window)));
+            }
+        }
+        // With P = 1, every available set with another available window is swapped.
+        if c.swap_prob >= 1.0 {
+            for (&e, &len) in &d.lengths {
+                for tt in (0..len).step_by(c.stride as usize).filter(|&tt| tt + c.window <= len) {
+                    let mut want = 0u64;
+                    for &s in comps[&(e, tt)].iter().collect::<HashSet<_>>() {
+                        if component_window(&comps, &d.lengths, (e, tt), s, c.window) && pool(s).len() > 1 {
+                            want |= s;
+                        }
+                    }
+                    for cp in 0..c.copies {
+                        let got = swapped.get(&(e, tt, cp)).map_or(0, |x| x.0);
+                        prop_assert_eq!(got, want, "episode {} t {} copy {}", e, tt, cp);
+                    }
+                }
+            }
+        }
+        prop_assert_eq!(summary.counterfactual_windows, swapped.len() as u64);
+        // A CAI table is refused for CoDA and a mask table for CAIAC, by name.
+        let err = run(&spec, &AugmentConfig { method: Method::Caiac, ..config(&d, &c, c.seed, "x") }).unwrap_err();
+        prop_assert!(err.to_string().contains("--method caiac"), "{}", err);
+    }
 }

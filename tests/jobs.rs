@@ -257,6 +257,10 @@ fn bad_job_files_name_the_key() {
         (good.replace("[collect]\n", "[colect]\n"), "colect"),
         (format!("{good}[policy]\nstesp = 3\n"), "stesp"),
         (format!("{good}[policy]\nvariant = \"caiac\"\n"), "variant"),
+        (format!("{good}[baselines]\nmethods = [\"caiac\"]\n"), "baselines.methods"),
+        (format!("{good}[baselines]\nmethods = [\"coda-actoin\"]\n"), "coda-actoin"),
+        (format!("{good}[baselines]\nsteps = 0\n"), "baselines.steps"),
+        (format!("{good}[policy]\nvariants = [\"coda\"]\n"), "policy.variants"),
     ];
     for (text, key) in cases {
         let path = write_job(tmp.path(), "bad.toml", &text);
@@ -459,4 +463,45 @@ fn every_shipped_job_file_loads() {
         names.contains(&"kitchen-demo.toml".to_string()) && names.contains(&"kitchen.toml".to_string()),
         "{names:?}"
     );
+}
+
+/// A job with `[baselines]`: the transformer, its mask scores and, per method, a swap plan,
+/// counterfactuals and a validation of their own, named for the method, and the report's
+/// Baselines section with every method side by side; a rerun skips every stage.
+#[test]
+fn baselines_job_builds_every_method_side_by_side() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("job");
+    let text = format!("{}\n[baselines]\nsteps = 60\nlayers = 2\nwidth = 32\nfeed_forward = 32\n", tiny_job(&dir));
+    let job = write_job(tmp.path(), "baselines.toml", &text);
+    assert_eq!(caiac(&["run", job.to_str().unwrap()]), 0);
+    let mask = caiac_pipeline::data::table::Manifest::load(&dir.join("influence_mask")).unwrap();
+    assert_eq!(mask.metadata.get("caiac.influence.scorer").map(String::as_str), Some("mask"));
+    for method in ["coda-action", "coda"] {
+        for table in ["swap_plan", "counterfactuals"] {
+            let m = caiac_pipeline::data::table::Manifest::load(&dir.join(method).join(table)).unwrap();
+            assert_eq!(m.metadata.get("caiac.augment.method").map(String::as_str), Some(method), "{method}/{table}");
+        }
+        let v = caiac_pipeline::data::table::Manifest::load(&dir.join(method).join("validation")).unwrap();
+        assert_eq!(v.stats["methods"][1]["method"], method, "the validation names the method");
+    }
+    // CAIAC's own tables record no method: they are the tables a job without baselines writes.
+    let caiac_cf = caiac_pipeline::data::table::Manifest::load(&dir.join("counterfactuals")).unwrap();
+    assert!(!caiac_cf.metadata.contains_key("caiac.augment.method"));
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("report/summary.json")).unwrap()).unwrap();
+    let methods: Vec<&str> =
+        summary["baselines"].as_array().unwrap().iter().map(|m| m["method"].as_str().unwrap()).collect();
+    assert_eq!(methods, ["caiac", "coda-action", "coda"]);
+    for m in summary["baselines"].as_array().unwrap() {
+        let auc = m["influence_auc"].as_f64().expect("an AUC per method");
+        assert!((0.0..=1.0).contains(&auc), "{m}");
+    }
+    let share = summary["baselines_agent_outside_action_component"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&share));
+    let index = std::fs::read_to_string(dir.join("report/index.md")).unwrap();
+    assert!(index.contains("## Baselines") && index.contains("| coda |"), "{index}");
+    let before = outputs(&dir);
+    assert_eq!(caiac(&["run", job.to_str().unwrap()]), 0);
+    assert_eq!(outputs(&dir), before, "a rerun changes nothing");
 }

@@ -412,11 +412,25 @@ fn validate(spec: &EnvSpec, config: validate::ValidateConfig) -> Result<(), Fail
 fn evaluate_influence(spec: &EnvSpec, influence: &Path, oracle: &Path) -> Result<(), Failure> {
     let e = metrics::evaluate_influence(influence, oracle, &spec.agent().name)?;
     let fmt = |a: Option<f64>| a.map(|x| format!("{x:.4}")).unwrap_or_else(|| "n/a (one class)".into());
+    let manifest = caiac_pipeline::data::table::Manifest::load(influence)?;
+    let mask = manifest.metadata.get(caiac_pipeline::data::influence::SCORER).is_some_and(|s| s == "mask");
+    let score = if mask { "the attention mask's M[action, j] (CoDA-action)" } else { "CAI" };
     println!(
-        "ROC AUC of CAI vs the simulator oracle over {} object (state, entity) pairs: {}",
+        "ROC AUC of {score} vs the simulator oracle over {} object (state, entity) pairs: {}",
         e.pairs,
         fmt(e.auc_objects)
     );
+    if mask {
+        let bits = caiac_pipeline::data::influence::ComponentBits::for_spec(spec);
+        let action = bits.excluded & (1u64 << spec.entities.len());
+        let c = metrics::evaluate_influence_score(
+            influence,
+            oracle,
+            &spec.agent().name,
+            metrics::InfluenceScore::ActionComponent(action),
+        )?;
+        println!("ROC AUC of CoDA's judgment (the object shares the action's component): {}", fmt(c.auc_objects));
+    }
     println!(
         "ROC AUC vs the paper's ground truth (gripper within {} m of the object): {}",
         metrics::PROXIMITY,

@@ -17,9 +17,10 @@ use crate::Failure;
 use caiac_pipeline::data::influence::Threshold;
 use caiac_pipeline::data::output::WriterLock;
 use caiac_pipeline::data::table::{Manifest, sha256_file};
+use caiac_pipeline::engines::transformer::{self, TransformerSettings, TransformerShape};
 use caiac_pipeline::engines::world_model::{self, TrainConfig};
 use caiac_pipeline::sim::InitMode;
-use caiac_pipeline::stages::augment::{self, AugmentConfig};
+use caiac_pipeline::stages::augment::{self, AugmentConfig, Method};
 use caiac_pipeline::stages::calibrate::{self, Calibration};
 use caiac_pipeline::stages::collect::{self, CollectConfig};
 use caiac_pipeline::stages::evaluate_policy::{self, EvaluatePolicyConfig};
@@ -60,8 +61,76 @@ pub struct JobFile {
     pub augment: AugmentConfig,
     #[serde(default)]
     pub validate: ValidateConfig,
+    /// The paper's attention-mask baselines beside CAIAC (docs/METHOD.md section 12); left
+    /// out, the job builds CAIAC's counterfactuals only.
+    pub baselines: Option<BaselinesJob>,
     /// Downstream policies (train-policy, evaluate-policy); left out, the job stops at validate.
     pub policy: Option<PolicyJob>,
+}
+
+/// The `[baselines]` table: a transformer world model (`JOB/model_transformer`), its mask
+/// scores (`JOB/influence_mask`), and per method its swap plan, counterfactuals and validation
+/// in `JOB/METHOD/`, with CAIAC's augment and validate settings. The policy variants `coda`
+/// and `coda-action` read `influence_mask`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BaselinesJob {
+    /// `coda-action` and/or `coda`.
+    pub methods: Vec<Method>,
+    /// The transformer's gradient steps (the reference: 150k).
+    pub steps: usize,
+    /// Learning rate and batch size (default: the reference's 1e-3 and 500).
+    pub lr: Option<f64>,
+    pub batch_size: Option<usize>,
+    pub seed: u64,
+    /// The transformer's shape (default: the reference's 5 layers, 1 head, width 128,
+    /// feed-forward 128).
+    pub layers: usize,
+    pub heads: usize,
+    pub width: usize,
+    pub feed_forward: usize,
+    /// CoDA-action's threshold on the smoothed mask score: `spec` (the reference's for the
+    /// task) or a number.
+    pub threshold: Threshold,
+    /// CoDA's binarization of the mask (default: the reference's for the task).
+    pub component_threshold: Option<f64>,
+}
+
+impl Default for BaselinesJob {
+    fn default() -> Self {
+        Self {
+            methods: vec![Method::CodaAction, Method::Coda],
+            steps: 150_000,
+            lr: None,
+            batch_size: None,
+            seed: 0,
+            layers: TransformerShape::default().layers,
+            heads: TransformerShape::default().heads,
+            width: TransformerShape::default().width,
+            feed_forward: TransformerShape::default().feed_forward,
+            threshold: Threshold::Spec,
+            component_threshold: None,
+        }
+    }
+}
+
+impl BaselinesJob {
+    fn settings(&self) -> TransformerSettings {
+        let cfg = TrainConfig {
+            steps: self.steps,
+            lr: self.lr,
+            batch_size: self.batch_size,
+            seed: self.seed,
+            ..TrainConfig::default()
+        };
+        let shape = TransformerShape {
+            layers: self.layers,
+            heads: self.heads,
+            width: self.width,
+            feed_forward: self.feed_forward,
+        };
+        TransformerSettings::resolve(&cfg, shape)
+    }
 }
 
 /// The `[policy]` table: which policies to train and how to evaluate them. Each (variant,
@@ -161,6 +230,17 @@ const SCORE: StageDef = stage_def("score", 1, &["model", "transitions"], &["infl
 const AUGMENT: StageDef =
     stage_def("augment", 1, &["transitions", "influence"], &["swap_plan", "counterfactuals"], false);
 const VALIDATE: StageDef = stage_def("validate", 1, &["transitions", "counterfactuals"], &["validation"], false);
+const TRAIN_TRANSFORMER: StageDef = stage_def("train-transformer", 1, &["transitions"], &[MODEL_TRANSFORMER], true);
+const SCORE_MASK: StageDef =
+    stage_def("score-mask", 1, &[MODEL_TRANSFORMER, "transitions"], &[train_policy::INFLUENCE_MASK], true);
+/// One instance per method (`augment-baseline/coda`), writing `METHOD/swap_plan` and
+/// `METHOD/counterfactuals`.
+const AUGMENT_BASELINE: StageDef =
+    stage_def("augment-baseline", 1, &["transitions", train_policy::INFLUENCE_MASK], &[], false);
+/// One instance per method, writing `METHOD/validation`.
+const VALIDATE_BASELINE: StageDef = stage_def("validate-baseline", 1, &["transitions"], &[], false);
+/// The transformer's model directory in a job.
+const MODEL_TRANSFORMER: &str = "model_transformer";
 /// Reads the tables its variant needs, writes `policies/VARIANT-sSEED`.
 const TRAIN_POLICY: StageDef = stage_def("train-policy", 1, &[], &[], true);
 /// Reads the policies, writes `evaluation_INIT`.
@@ -174,7 +254,7 @@ const REPORT: StageDef = stage_def(
 );
 
 /// The stages in order (a job has `collect` or `ingest`, not both).
-pub const STAGES: [&StageDef; 11] = [
+pub const STAGES: [&StageDef; 15] = [
     &COLLECT,
     &INGEST,
     &TRAIN_MODEL,
@@ -183,6 +263,10 @@ pub const STAGES: [&StageDef; 11] = [
     &SCORE,
     &AUGMENT,
     &VALIDATE,
+    &TRAIN_TRANSFORMER,
+    &SCORE_MASK,
+    &AUGMENT_BASELINE,
+    &VALIDATE_BASELINE,
     &TRAIN_POLICY,
     &EVALUATE_POLICY,
     &REPORT,
@@ -238,12 +322,34 @@ impl JobFile {
         if let Err(e) = job.validate.check() {
             return key("validate", &format!("{e} (the flag's job-file key is the same name with `_`)"));
         }
+        if let Some(b) = &job.baselines {
+            if b.methods.is_empty() || b.methods.contains(&Method::Caiac) {
+                return key(
+                    "baselines.methods",
+                    "lists the baselines beside CAIAC: \"coda-action\", \"coda\" (at least one)",
+                );
+            }
+            if b.steps == 0 {
+                return key("baselines.steps", "must be positive");
+            }
+            if b.layers == 0 || b.width == 0 || b.feed_forward == 0 || b.heads == 0 || !b.width.is_multiple_of(b.heads)
+            {
+                return key("baselines", "layers, width and feed_forward must be positive and heads must divide width");
+            }
+        }
         if let Some(p) = &job.policy {
             if p.variants.is_empty() || p.seeds.is_empty() || p.eval_init.is_empty() {
                 return key("policy", "variants, seeds and eval_init each need at least one entry");
             }
             if p.train.steps == 0 || p.train.batch_size == 0 || p.episodes == 0 || p.train.log_every == 0 {
                 return key("policy", "steps, batch_size, episodes and log_every must be positive");
+            }
+            let mask_variant = p.variants.iter().find(|v| matches!(v, Variant::Coda | Variant::CodaAction));
+            if let (Some(v), None) = (mask_variant, &job.baselines) {
+                return key(
+                    "policy.variants",
+                    &format!("`{v}` reads the mask scores of the baselines' stages: add a [baselines] table"),
+                );
             }
         }
         Ok((job, spec))
@@ -337,6 +443,9 @@ pub fn run(job_path: &Path, force: &[String], device: tch::Device) -> Result<(Jo
     match &no_simulator {
         Some(why) => r.leave_out(&VALIDATE, why),
         None => validate_stage(&mut r, &job, &spec)?,
+    }
+    if let Some(b) = &job.baselines {
+        baseline_stages(&mut r, &job, b, &spec, &no_simulator)?;
     }
     let evaluations = match (&job.policy, policies_missing(&spec, &no_simulator)) {
         (None, _) => Vec::new(),
@@ -581,6 +690,71 @@ fn validate_stage(r: &mut Runner, job: &JobFile, spec: &EnvSpec) -> Result<(), F
     r.run(StageCall::new(&VALIDATE, vec![json(&job.validate)?], || Ok(validate::run(spec, &cfg).map(|_| ())?)))
 }
 
+/// The baselines' stages: the transformer, its mask scores, and per method the augment (and,
+/// with a simulator, the validate) into `JOB/METHOD/`.
+fn baseline_stages(
+    r: &mut Runner,
+    job: &JobFile,
+    b: &BaselinesJob,
+    spec: &EnvSpec,
+    no_simulator: &Option<String>,
+) -> Result<(), Failure> {
+    let settings = b.settings();
+    let (data, model, device) = (r.path("transitions"), r.path(MODEL_TRANSFORMER), r.device);
+    r.run(StageCall::new(&TRAIN_TRANSFORMER, vec![json(&settings)?], || {
+        Ok(transformer::train(spec, &data, &model, &settings, device, true).map(|_| ())?)
+    }))?;
+    let score = ScoreConfig {
+        model_dir: r.path(MODEL_TRANSFORMER),
+        data: r.path("transitions"),
+        out: r.path(train_policy::INFLUENCE_MASK),
+        progress: true,
+        device: r.device,
+        scorer: score::Scorer::Mask,
+        threshold: b.threshold,
+        component_threshold: b.component_threshold,
+        ..job.score.clone()
+    };
+    let theta = score.theta(spec)?.value;
+    let config = vec![json(&score)?, theta.to_string(), format!("{:?}", score.component_threshold(spec))];
+    r.run(StageCall::new(&SCORE_MASK, config, || Ok(score::run(spec, &score).map(|_| ())?)))?;
+    for &method in &b.methods {
+        let name = method.name();
+        let cfg = AugmentConfig {
+            data: r.path("transitions"),
+            influence: r.path(train_policy::INFLUENCE_MASK),
+            out: r.path(name),
+            method,
+            progress: true,
+            ..job.augment.clone()
+        };
+        std::fs::create_dir_all(&cfg.out).map_err(|e| Failure::failed(format!("{}: {e}", cfg.out.display())))?;
+        let mut call =
+            StageCall::new(&AUGMENT_BASELINE, vec![json(&cfg)?], || Ok(augment::run(spec, &cfg).map(|_| ())?));
+        call.instance = format!("augment-baseline/{name}");
+        call.writes = vec![format!("{name}/swap_plan"), format!("{name}/counterfactuals")];
+        r.run(call)?;
+        if let Some(why) = no_simulator {
+            r.leave_out(&VALIDATE_BASELINE, why);
+            continue;
+        }
+        let vcfg = ValidateConfig {
+            data: r.path("transitions"),
+            counterfactuals: r.path(&format!("{name}/counterfactuals")),
+            out: r.path(&format!("{name}/validation")),
+            ..job.validate.clone()
+        };
+        let mut call = StageCall::new(&VALIDATE_BASELINE, vec![json(&job.validate)?], || {
+            Ok(validate::run(spec, &vcfg).map(|_| ())?)
+        });
+        call.instance = format!("validate-baseline/{name}");
+        call.reads = vec![format!("{name}/counterfactuals")];
+        call.writes = vec![format!("{name}/validation")];
+        r.run(call)?;
+    }
+    Ok(())
+}
+
 /// Why the policy stages cannot run, if they cannot: no simulator state to evaluate in, or a
 /// scene other than fetch_cubes (the only one with goal-conditioned policies).
 fn policies_missing(spec: &EnvSpec, no_simulator: &Option<String>) -> Option<String> {
@@ -649,6 +823,12 @@ fn report_stage(r: &mut Runner, job: &JobFile, spec: &EnvSpec, evaluations: &[St
     let config = r.left_out.iter().map(|(stage, why)| format!("{stage}: {why}")).collect();
     let mut call = StageCall::new(&REPORT, config, || Ok(report::run(spec, &cfg).map(|_| ())?));
     call.reads = evaluations.to_vec();
+    if let Some(b) = &job.baselines {
+        call.reads.push(train_policy::INFLUENCE_MASK.to_string());
+        for m in &b.methods {
+            call.reads.extend(["counterfactuals", "validation"].map(|t| format!("{}/{t}", m.name())));
+        }
+    }
     r.run(call)
 }
 

@@ -49,6 +49,26 @@ pub fn mask_influence_schema(base: &Schema, component_threshold: f64) -> Arc<Sch
     Arc::new(Schema::new(fields).with_metadata(meta))
 }
 
+/// The bits of a mask-scored table's tokens, as CoDA's plan and sampler read its [`COMPONENT`]
+/// column.
+#[derive(Debug, Clone)]
+pub struct ComponentBits {
+    /// Per object entity (the order of `PlanParams::objects`): its token's bit.
+    pub objects: Vec<u64>,
+    /// The bits of the tokens a swapped set may not contain: the action and the agent.
+    pub excluded: u64,
+}
+
+impl ComponentBits {
+    /// The bits of a spec's mask tokens: entities in spec order, then the action.
+    pub fn for_spec(spec: &EnvSpec) -> ComponentBits {
+        let bit = |i: usize| 1u64 << i;
+        let objects = spec.entities.iter().enumerate().filter(|(_, e)| !e.agent).map(|(i, _)| bit(i)).collect();
+        let agent = spec.entities.iter().enumerate().filter(|(_, e)| e.agent).fold(0, |m, (i, _)| m | bit(i));
+        ComponentBits { objects, excluded: agent | bit(spec.entities.len()) }
+    }
+}
+
 /// [`influence_batch`] with the [`COMPONENT`] column (laid out as `cai`).
 pub fn mask_influence_batch(
     schema: &Arc<Schema>,

@@ -108,6 +108,26 @@ pub const PROXIMITY: f32 = 0.07;
 /// AUC of the raw CAI against `influenced`, for object entities (the agent is always
 /// influenced, so it has one class only).
 pub fn evaluate_influence(influence: &Path, oracle: &Path, agent: &str) -> Result<InfluenceEvaluation, TableError> {
+    evaluate_influence_score(influence, oracle, agent, InfluenceScore::Cai)
+}
+
+/// Which column of an influence table [`evaluate_influence_score`] ranks.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum InfluenceScore {
+    /// `cai`: CAI, or a mask-scored table's `M[action, j]` (CoDA-action's score).
+    Cai,
+    /// CoDA's judgment, from a mask-scored table's `component`: 1 when the entity's component
+    /// holds the action token (this bit), else 0.
+    ActionComponent(u64),
+}
+
+/// [`evaluate_influence`] of the chosen score.
+pub fn evaluate_influence_score(
+    influence: &Path,
+    oracle: &Path,
+    agent: &str,
+    which: InfluenceScore,
+) -> Result<InfluenceEvaluation, TableError> {
     let (oracle_manifest, ob) = read_table(oracle)?;
     oracle_manifest.check_table("oracle", oracle)?;
     let mut label: HashMap<(u64, u32, String), (bool, Option<bool>)> = HashMap::new();
@@ -134,14 +154,20 @@ pub fn evaluate_influence(influence: &Path, oracle: &Path, agent: &str) -> Resul
     for b in &ib {
         let ep = primitive::<UInt64Type>(b, "episode", influence)?;
         let t = primitive::<UInt32Type>(b, "t", influence)?;
-        let cai = primitive::<Float32Type>(b, "cai", influence)?;
+        let score: Vec<f32> = match which {
+            InfluenceScore::Cai => primitive::<Float32Type>(b, "cai", influence)?.values().to_vec(),
+            InfluenceScore::ActionComponent(bit) => {
+                let c = primitive::<arrow::datatypes::UInt64Type>(b, "component", influence)?;
+                c.values().iter().map(|&m| if m & bit != 0 { 1.0 } else { 0.0 }).collect()
+            }
+        };
         for (r, name) in dictionary_names(b, "entity", influence)?.into_iter().enumerate() {
             if let Some(&(l, close)) = label.get(&(ep.value(r), t.value(r), name.clone())) {
                 let e = per.entry(name.clone()).or_default();
-                e.0.push(cai.value(r));
+                e.0.push(score[r]);
                 e.1.push(l);
                 if name != agent {
-                    scores.push(cai.value(r));
+                    scores.push(score[r]);
                     labels.push(l);
                     near.push(close);
                 }

@@ -373,6 +373,12 @@ pub enum Variant {
     CaiacShards,
     /// Real transitions and swaps that ignore influence (the foil).
     RandomSwap,
+    /// Real transitions and CoDA-action's counterfactuals: CAIAC's fresh sampling on a
+    /// transformer's attention-mask scores (the `influence_mask` table).
+    CodaAction,
+    /// Real transitions and CoDA's counterfactuals: whole action-free components of the
+    /// attention mask swapped from a random sample where they are components too, fresh.
+    Coda,
 }
 
 impl std::fmt::Display for Variant {
@@ -382,6 +388,8 @@ impl std::fmt::Display for Variant {
             Variant::Caiac => "caiac",
             Variant::CaiacShards => "caiac-shards",
             Variant::RandomSwap => "random-swap",
+            Variant::CodaAction => "coda-action",
+            Variant::Coda => "coda",
         })
     }
 }

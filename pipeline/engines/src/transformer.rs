@@ -548,7 +548,7 @@ pub fn load(model_dir: &Path, device: Device) -> Result<(EntityTransformer, Tran
             .iter()
             .any(|(t, idx, _)| *t >= card.layout.inputs.len() || idx.iter().any(|&i| i >= in_dim))
         || card.shape.heads == 0
-        || card.shape.width % card.shape.heads != 0;
+        || !card.shape.width.is_multiple_of(card.shape.heads);
     if bad {
         return Err(ModelError::Io {
             path: card_path,

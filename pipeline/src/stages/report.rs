@@ -12,6 +12,10 @@
 //!   a cube nudged by a millimetre does not change bin. A spec with a `[support]` table (the
 //!   kitchen) names one dim per object instead (a joint position), each split at the midpoint
 //!   of its own range in the real sample: closed or open, in place or moved.
+//! - Baselines (docs/METHOD.md section 12), where the job built them: per method (CAIAC,
+//!   CoDA-action, CoDA) the ROC AUC of its influence judgment against the oracle, the
+//!   counterfactual rows, the share of validated windows above the real windows' 5th
+//!   log-likelihood percentile, and the shares with an exact replay error above 1 cm.
 //! - Downstream: per evaluation table and variant, success and final success (mean over seeds
 //!   of each seed's rate, 95% bootstrap interval over seeds) and the policies' training curves.
 //!
@@ -21,7 +25,7 @@
 use crate::data::influence::{Theta, ThetaSource};
 use crate::data::output::{OutputKind, REPORT_SUMMARY, Staging, check_output, move_into_place};
 use crate::data::table::{Manifest, TableError, read_file};
-use crate::engines::metrics::{evaluate_influence, roc_curve};
+use crate::engines::metrics::{InfluenceScore, evaluate_influence, evaluate_influence_score, roc_curve};
 use crate::rng::Rng;
 use crate::rng::sample_indices;
 use arrow::array::AsArray;
@@ -168,6 +172,7 @@ pub fn run(spec: &EnvSpec, cfg: &ReportConfig) -> Result<Value, ReportError> {
     draft.augmentation(dir);
     draft.feasibility(dir)?;
     draft.support(spec, cfg)?;
+    draft.baselines(spec, dir)?;
     draft.downstream(dir)?;
     let summary = draft.write()?;
     move_into_place(&tmp, &out, OutputKind::Report)?;
@@ -308,6 +313,81 @@ impl Draft {
         self.md += "\nThe log-likelihood columns are the paper's protocol (noisy rollouts, final state); the replay columns restore each window's first state, apply its actions without noise and give the share of windows whose entities end more than 1 mm / 1 cm from the recorded states at some step.\n";
         self.md += "\nShare of windows at least a given distance below the best log-likelihood (log axis; the tails are where the methods differ):\n\n![log-likelihood per method](loglik.svg)\n\n";
         Ok(())
+    }
+
+    /// The methods side by side: CAIAC from the job's own tables, each baseline from
+    /// `JOB/METHOD/` and the mask-scored `influence_mask`.
+    fn baselines(&mut self, spec: &EnvSpec, dir: &Path) -> Result<(), ReportError> {
+        let mask = dir.join("influence_mask");
+        let present: Vec<&str> = ["coda-action", "coda"].into_iter().filter(|m| dir.join(m).is_dir()).collect();
+        if present.is_empty() || !Manifest::exists(&mask) {
+            return Ok(());
+        }
+        let oracle = dir.join("oracle");
+        let agent = spec.agent().name.clone();
+        let auc = |influence: &Path, which: InfluenceScore| -> Result<Option<f64>, ReportError> {
+            if !Manifest::exists(&oracle) || !Manifest::exists(influence) {
+                return Ok(None);
+            }
+            Ok(evaluate_influence_score(influence, &oracle, &agent, which)?.auc_objects)
+        };
+        let action_bit = crate::data::influence::ComponentBits::for_spec(spec).excluded & (1u64 << spec.entities.len());
+        let mut rows = vec![("caiac", auc(&dir.join("influence"), InfluenceScore::Cai)?, dir.to_path_buf())];
+        for m in present {
+            let which = if m == "coda" { InfluenceScore::ActionComponent(action_bit) } else { InfluenceScore::Cai };
+            rows.push((m, auc(&mask, which)?, dir.join(m)));
+        }
+        self.md += "## Baselines\n\nEach method's influence judgment against the simulator oracle (ROC AUC over object states: CAI for CAIAC, the mask entry action -> object for CoDA-action, whether the object shares the action's component for CoDA, a single threshold), its counterfactuals, and their feasibility (validate's sample: share above the real windows' 5th log-likelihood percentile, share whose exact replay ends more than 1 cm away; the last column replays every window).\n\n| method | influence AUC | counterfactual rows | above real 5% | replay > 1 cm (sample) | replay > 1 cm (all) |\n|---|---|---|---|---|---|\n";
+        let mut out = Vec::new();
+        let fmt = |v: Option<f64>, d: usize| v.map_or("n/a".to_string(), |x| format!("{x:.d$}"));
+        for (name, auc, mdir) in rows {
+            let cf = Manifest::load(&mdir.join("counterfactuals")).ok();
+            let validation = Manifest::load(&mdir.join("validation")).ok();
+            let v = validation.as_ref().and_then(|m| m.stats.get("methods")).and_then(|x| x.get(1)).cloned();
+            let above = v.as_ref().and_then(|x| x["above_real_q05"].as_f64());
+            let sample_1cm = v.as_ref().and_then(|x| x["replay_above_1cm"].as_f64());
+            let all_1cm = cf.as_ref().and_then(|m| m.stats.get("replay")).and_then(|r| r["above_1cm"].as_f64());
+            let cf_rows = cf.as_ref().map(|m| m.rows);
+            self.md += &format!(
+                "| {name} | {} | {} | {} | {} | {} |\n",
+                fmt(auc, 3),
+                cf_rows.map_or("n/a".to_string(), |r| r.to_string()),
+                fmt(above, 2),
+                fmt(sample_1cm, 3),
+                fmt(all_1cm, 3)
+            );
+            out.push(json!({"method": name, "influence_auc": auc, "counterfactual_rows": cf_rows, "above_real_q05": above, "replay_above_1cm_sample": sample_1cm, "replay_above_1cm_all": all_1cm}));
+        }
+        let agent_apart = Self::agent_outside_action_component(&mask, &agent, action_bit)?;
+        if let Some(share) = agent_apart {
+            self.md += &format!(
+                "\nThe agent is outside the action's component of the mask in {:.1}% of the steps; CoDA's components holding the agent are not swapped (docs/METHOD.md section 12), so this bounds the swaps left out.\n",
+                100.0 * share
+            );
+        }
+        self.md += "\n";
+        self.summary["baselines"] = json!(out);
+        self.summary["baselines_agent_outside_action_component"] = json!(agent_apart);
+        Ok(())
+    }
+
+    /// The share of a mask-scored table's agent rows whose component lacks the action token
+    /// (`None` for a table without agent rows).
+    fn agent_outside_action_component(mask: &Path, agent: &str, action_bit: u64) -> Result<Option<f64>, ReportError> {
+        let m = Manifest::load(mask)?;
+        let (mut apart, mut total) = (0u64, 0u64);
+        for path in m.file_paths(mask) {
+            let b = read_file(&path, Some(&["entity", crate::data::influence::COMPONENT]))?;
+            let names = crate::data::columns::dictionary_names(&b, "entity", &path)?;
+            let comp = crate::data::columns::primitive::<UInt64Type>(&b, crate::data::influence::COMPONENT, &path)?;
+            for (i, name) in names.iter().enumerate() {
+                if name == agent {
+                    total += 1;
+                    apart += u64::from(comp.value(i) & action_bit == 0);
+                }
+            }
+        }
+        Ok((total > 0).then(|| apart as f64 / total as f64))
     }
 
     /// Support: the share of joint object bins a sample of real rows covers, and a sample of
@@ -676,6 +756,11 @@ fn read_logliks(dir: &Path) -> Result<Vec<(String, Vec<f64>)>, ReportError> {
     let m = Manifest::load(dir)?;
     let mut out: Vec<(String, Vec<f64>)> =
         crate::data::validation::METHODS.iter().map(|n| (n.to_string(), Vec::new())).collect();
+    // A baseline's validation names its own method in CAIAC's place.
+    let counterfactuals = m.stats.get("methods").and_then(|v| v.get(1)).and_then(|v| v["method"].as_str());
+    if let Some(name) = counterfactuals {
+        out[1].0 = name.to_string();
+    }
     for path in m.file_paths(dir) {
         let b = read_file(&path, Some(&["method", "loglik"]))?;
         let mth = b.column(0).as_dictionary::<Int32Type>();

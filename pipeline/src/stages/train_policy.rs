@@ -23,6 +23,12 @@
 //! - `random-swap`: the foil `validate` uses, built on the fly: a base row drawn uniformly, as
 //!   many object entities as a fresh CAIAC sample swaps, drawn uniformly, each from a
 //!   uniformly drawn donor row, ignoring influence.
+//! - `coda-action`: `caiac`'s fresh sampling on the attention-mask scores of the
+//!   `influence_mask` table (`caiac score --scorer mask`; docs/METHOD.md section 12).
+//! - `coda`: CoDA's fresh sampling ([`Sampler::coda_sample`]): a base row uniformly, a future
+//!   step `f`, and for every component of the mask shared by the base step and `f` that holds
+//!   neither the action nor the agent, a donor row drawn uniformly from the dataset; when the
+//!   set is a component there too, its entities are copied from the donor, else it stays.
 //! - Counterfactual samples get a random goal with probability `random_goals` too: a real
 //!   row's next achieved goal, or with `--random-goals-from counterfactuals` another sample's
 //!   of the batch. (The reference relabels with random goals only without augmentation;
@@ -230,6 +236,65 @@ impl Objects {
     }
 }
 
+/// The mask's components of every row (`coda`), from a mask-scored influence table.
+struct Components {
+    /// `masks[row * entities + j]`: the bitmask of the tokens (entities in spec order, then
+    /// the action) in entity `j`'s component at the row's step.
+    masks: Vec<u64>,
+    entities: usize,
+    /// The agent's and the action's bits: a set holding either is never swapped.
+    excluded: u64,
+    /// Per token: its object index (`None` for the agent and the action).
+    object_of: Vec<Option<usize>>,
+}
+
+impl Components {
+    /// The row's swappable sets: its distinct components free of the agent and the action.
+    fn sets(&self, row: usize) -> Vec<u64> {
+        let mut sets: Vec<u64> = self.masks[row * self.entities..(row + 1) * self.entities]
+            .iter()
+            .copied()
+            .filter(|m| m & self.excluded == 0)
+            .collect();
+        sets.sort_unstable();
+        sets.dedup();
+        sets
+    }
+
+    /// Whether `set` is a component at `row`: the component of its first member is the set.
+    fn is_component(&self, row: usize, set: u64) -> bool {
+        let first = set.trailing_zeros() as usize;
+        first < self.entities && self.masks[row * self.entities + first] == set
+    }
+}
+
+/// `Components` from a mask-scored influence table's `component` column.
+fn read_components(dir: &Path, manifest: &Manifest, real: &Real, spec: &EnvSpec) -> Result<Components, PolicyError> {
+    let names: Vec<&str> = spec.entities.iter().map(|e| e.name.as_str()).collect();
+    let n = names.len();
+    let mut masks = vec![0u64; real.rows * n];
+    for path in manifest.file_paths(dir) {
+        let b = read_file(&path, Some(&["episode", "t", "entity", crate::data::influence::COMPONENT]))?;
+        let ep = primitive::<UInt64Type>(&b, "episode", &path)?;
+        let t = primitive::<UInt32Type>(&b, "t", &path)?;
+        let entity = dictionary_names(&b, "entity", &path)?;
+        let comp = primitive::<UInt64Type>(&b, crate::data::influence::COMPONENT, &path)?;
+        for (i, name) in entity.iter().enumerate() {
+            if let (Some(row), Some(j)) =
+                (real.index.row(ep.value(i), t.value(i)), names.iter().position(|x| x == name))
+            {
+                masks[row * n + j] = comp.value(i);
+            }
+        }
+    }
+    let bits = crate::data::influence::ComponentBits::for_spec(spec);
+    let mut object_of = vec![None; n + 1];
+    for (k, e) in spec.entities.iter().enumerate() {
+        object_of[k] = spec.objects().position(|o| o.name == e.name);
+    }
+    Ok(Components { masks, entities: n, excluded: bits.excluded, object_of })
+}
+
 fn verified(dir: &Path, table: &str, spec: &EnvSpec) -> Result<Manifest, PolicyError> {
     let manifest = Manifest::load_verified(dir)?;
     manifest.check_table(table, dir)?;
@@ -405,8 +470,11 @@ struct Sampler<'a> {
     real: Real,
     /// The materialized counterfactual rows (`caiac-shards`).
     cf: Option<Counterfactuals>,
-    /// Donor pools for fresh counterfactuals (`caiac`, and the swap counts of `random-swap`).
+    /// Donor pools for fresh counterfactuals (`caiac`, `coda-action`, and the swap counts of
+    /// `random-swap`).
     fresh: Option<Fresh>,
+    /// The mask's components (`coda`).
+    components: Option<Components>,
     controlled: Vec<bool>,
     /// `controlled_later[row * objects + e]`: entity `e` is controlled at some step from `row`
     /// to its episode's end (the desired goal is the episode's, so it may need the entity).
@@ -542,6 +610,42 @@ impl Sampler<'_> {
         CfSample { obs, next_obs, base, goal, swapped: chosen.len() }
     }
 
+    /// CoDA's sampling, fresh (`coda`; the reference's `compute_counterfactuals_coda`): a base
+    /// row uniformly, its goal step `f`; for every swappable set shared by the base step and
+    /// `f`, one donor row drawn uniformly from the dataset, whose entities of the set are copied
+    /// when the set is a component of the donor's step too. The goal's parts of the swapped
+    /// entities are the donor's next positions, as for `caiac`. (With `--cf-goals mixed` and
+    /// the desired goal, the base step's sets are used.)
+    fn coda_sample(&self, comps: &Components, rng: &mut Rng) -> CfSample {
+        let real = &self.real;
+        let base = rng.below(real.rows as u64) as usize;
+        let (mut goal, step) = self.cf_goal(base, rng);
+        let mut sets = comps.sets(base);
+        if let GoalStep::Future(f) = step {
+            let at_f = comps.sets(f);
+            sets.retain(|s| at_f.contains(s));
+        }
+        let mut obs = self.obs_of(&real.obs, base).to_vec();
+        let mut next_obs = self.obs_of(&real.next_obs, base).to_vec();
+        let mut swapped = 0;
+        for set in sets {
+            let donor = rng.below(real.rows as u64) as usize;
+            if !comps.is_component(donor, set) {
+                continue;
+            }
+            for e in (0..comps.object_of.len()).filter(|k| set & (1 << k) != 0).filter_map(|k| comps.object_of[k]) {
+                let range = self.objects.obs[e].clone();
+                obs[range.clone()].copy_from_slice(&self.obs_of(&real.obs, donor)[range.clone()]);
+                next_obs[range.clone()].copy_from_slice(&self.obs_of(&real.next_obs, donor)[range]);
+                for &(gi, oi) in &self.objects.goal[e] {
+                    goal[gi] = next_obs[oi];
+                }
+                swapped += 1;
+            }
+        }
+        CfSample { obs, next_obs, base, goal, swapped }
+    }
+
     /// Counterfactual Sampling from the shards (`caiac-shards`): the base row uniformly over
     /// the dataset, then one of its counterfactual rows (copies); a base with none (no entity
     /// uncontrollable at t and t+1) keeps its real slices, as the reference's buffer does.
@@ -631,7 +735,10 @@ impl Sampler<'_> {
         }
         let mut samples: Vec<CfSample> = (0..n_cf)
             .map(|_| match (self.variant, &self.fresh, &self.cf) {
-                (Variant::Caiac, Some(fresh), _) => self.fresh_sample(fresh, rng),
+                (Variant::Caiac | Variant::CodaAction, Some(fresh), _) => self.fresh_sample(fresh, rng),
+                (Variant::Coda, _, _) if self.components.is_some() => {
+                    self.coda_sample(self.components.as_ref().expect("loaded"), rng)
+                }
                 (Variant::CaiacShards, _, Some(cf)) => self.shard_sample(cf, rng),
                 (Variant::RandomSwap, Some(fresh), _) => self.random_swap_sample(fresh, rng),
                 _ => unreachable!("run() loads what variant {} samples from", self.variant),
@@ -679,6 +786,9 @@ pub struct TrainPolicySummary {
     pub final_actor_loss: f64,
 }
 
+/// The job directory's mask-scored influence table, which `coda` and `coda-action` read.
+pub const INFLUENCE_MASK: &str = "influence_mask";
+
 /// The task's defaults: (cf_ratio, bc_alpha), METHOD 9.
 fn task_defaults(spec: &EnvSpec) -> (f64, Option<f64>) {
     match spec.simulator.as_ref().map(|s| s.task.as_str()) {
@@ -692,8 +802,10 @@ fn task_defaults(spec: &EnvSpec) -> (f64, Option<f64>) {
 /// name the same).
 pub fn tables_read(variant: Variant) -> Vec<&'static str> {
     let mut tables = vec!["transitions"];
-    if variant != Variant::None {
-        tables.push("influence");
+    match variant {
+        Variant::None => {}
+        Variant::Coda | Variant::CodaAction => tables.push(INFLUENCE_MASK),
+        _ => tables.push("influence"),
     }
     if variant == Variant::CaiacShards {
         tables.push("counterfactuals");
@@ -718,7 +830,8 @@ fn load<'a>(
     random_goals: f64,
 ) -> Result<Loaded<'a>, PolicyError> {
     let tdir = cfg.dir.join("transitions");
-    let (cdir, idir) = (cfg.dir.join("counterfactuals"), cfg.dir.join("influence"));
+    let mask = matches!(cfg.variant, Variant::Coda | Variant::CodaAction);
+    let (cdir, idir) = (cfg.dir.join("counterfactuals"), cfg.dir.join(if mask { INFLUENCE_MASK } else { "influence" }));
     let augmented = cfg.variant != Variant::None;
     let shards = cfg.variant == Variant::CaiacShards;
     if !tdir.is_dir() {
@@ -744,10 +857,24 @@ fn load<'a>(
             if shards { " and the augment stage's counterfactuals" } else { "" }
         )));
     }
+    let mut components = None;
     let controlled = if augmented {
         let iman = verified(&idir, "influence", spec)?;
         iman.check_derived_from(&idir, "transitions", &tman.content_hash(), &tdir)?;
-        data.insert("influence".into(), iman.content_hash());
+        let scorer = iman.metadata.get(crate::data::influence::SCORER).map(String::as_str);
+        crate::ensure!(
+            (scorer == Some("mask")) == mask,
+            PolicyError::Config,
+            "{}: scored by {}, but variant `{}` needs {}",
+            idir.display(),
+            scorer.unwrap_or("CAI"),
+            cfg.variant,
+            if mask { "a mask-scored table (`caiac score --scorer mask`)" } else { "CAI scores (`caiac score`)" }
+        );
+        data.insert(if mask { INFLUENCE_MASK } else { "influence" }.into(), iman.content_hash());
+        if cfg.variant == Variant::Coda {
+            components = Some(read_components(&idir, &iman, &real, spec)?);
+        }
         read_controlled(&idir, &iman, &real, &objects)?
     } else {
         vec![false; real.rows * n_obj]
@@ -764,7 +891,7 @@ fn load<'a>(
     } else {
         None
     };
-    let fresh = matches!(cfg.variant, Variant::Caiac | Variant::RandomSwap)
+    let fresh = matches!(cfg.variant, Variant::Caiac | Variant::CodaAction | Variant::RandomSwap)
         .then(|| Fresh::new(spec, &real, &controlled, n_obj));
 
     // Normalizers from the data: observations, and goals (achieved and desired).
@@ -781,6 +908,7 @@ fn load<'a>(
         real,
         cf,
         fresh,
+        components,
         controlled,
         controlled_later: later,
         objects,
@@ -1075,6 +1203,7 @@ mod tests {
             real,
             cf: None,
             fresh: None,
+            components: None,
             controlled: vec![false; flags],
             controlled_later: vec![false; flags],
             objects: Objects::of(s),
@@ -1253,6 +1382,49 @@ mod tests {
             // A future goal would carry the donor's (negative) parts; a random one is a real row's.
             assert!(achieved.iter().any(|a| a == goal), "goal {goal:?} is some real row's next achieved goal");
         }
+    }
+
+    #[test]
+    fn coda_swaps_whole_action_free_components_shared_with_the_future_step_from_one_donor() {
+        let s = spec();
+        let (len, od) = (10, s.obs_dim);
+        let r = real(&s, len);
+        // Tokens: agent bit 0, cube0 bit 1, cube1 bit 2, the action bit 3. Rows 0..5: cube0
+        // alone, cube1 with the agent and the action; rows 5..10: the two cubes together, the
+        // agent with the action.
+        let masks: Vec<u64> = (0..len)
+            .flat_map(|row| if row < 5 { [0b1101, 0b0010, 0b1101] } else { [0b1001, 0b0110, 0b0110] })
+            .collect();
+        let comps = Components { masks, entities: 3, excluded: 0b1001, object_of: vec![None, Some(0), Some(1), None] };
+        assert_eq!(comps.sets(0), vec![0b0010]);
+        assert_eq!(comps.sets(7), vec![0b0110]);
+        let sampler = Sampler { components: Some(comps), ..test_sampler(&s, r, Variant::Coda) };
+        let mut rng = Rng::seed_from_u64(3);
+        let rows = sampler.sample(4000, &mut rng);
+        let (c0, c1) = (sampler.objects.obs[0].clone(), sampler.objects.obs[1].clone());
+        let (mut swapped_alone, mut swapped_together) = (0, 0);
+        for (i, o) in rows.obs.chunks(od).enumerate() {
+            let base = o[0] as usize / od;
+            let (src0, src1) = (o[c0.start] as usize / od, o[c1.start] as usize / od);
+            let next = &rows.next_obs[i * od..(i + 1) * od];
+            assert_eq!(next[c0.start] - 1e5, o[c0.start], "s' of cube0 from the same donor row");
+            if base < 5 {
+                // cube1 shares the action's component: never swapped; cube0 only from a step
+                // where it is a component alone.
+                assert_eq!(src1, base, "cube1 is in the action's component at {base}");
+                if src0 != base {
+                    assert!(src0 < 5, "cube0 swapped at {base} from {src0}, where it is not a component alone");
+                    swapped_alone += 1;
+                }
+            } else {
+                assert_eq!(src0 == base, src1 == base, "a component moves whole at {base}");
+                if src0 != base {
+                    assert!(src0 >= 5 && src0 == src1, "both cubes from one donor with the set: {src0}, {src1}");
+                    swapped_together += 1;
+                }
+            }
+        }
+        assert!(swapped_alone > 100 && swapped_together > 100, "{swapped_alone} {swapped_together}");
     }
 
     #[test]

@@ -19,7 +19,6 @@ use crate::data::episode_index::EpisodeIndex;
 use crate::data::partition::{parse_partition, partition_range};
 use crate::data::table::{Manifest, TableError, TableOptions, TableWriter, io_err, read_file};
 use crate::data::table::{OutputKind, check_output, sibling};
-use crate::data::validation::METHODS;
 use crate::engines::metrics::quantile;
 use crate::rng::Rng;
 use crate::rng::sample_indices;
@@ -352,7 +351,10 @@ pub fn run(spec: &EnvSpec, cfg: &ValidateConfig) -> Result<ValidateSummary, Vali
         };
         scores = all;
     }
-    let methods = write_table(spec, cfg, &source, &windows, &scores)?;
+    let names = crate::data::validation::methods_for(
+        inputs.counterfactuals.metadata.get("caiac.augment.method").map(String::as_str),
+    );
+    let methods = write_table(spec, cfg, &source, &windows, &scores, &names)?;
     if cfg.partition.is_some() {
         // The staged shards are ours and now in the table.
         std::fs::remove_dir_all(&staging).map_err(io_err(&staging))?;
@@ -720,13 +722,14 @@ fn write_table(
     source: &str,
     windows: &[SimWindow],
     scores: &Scores,
+    names: &[String; 3],
 ) -> Result<Vec<MethodSummary>, ValidateError> {
     let schema = validation_schema(spec, source);
-    let batch = validation_batch(schema.clone(), windows, scores)?;
+    let batch = validation_batch(schema.clone(), windows, scores, names)?;
     std::fs::create_dir_all(cfg.out.parent().unwrap_or(Path::new("."))).map_err(io_err(&cfg.out))?;
     let mut writer = TableWriter::create(&cfg.out, "validation", schema, TableOptions::default())?;
     writer.write_episodes(&batch)?;
-    let methods = method_summaries(windows, scores);
+    let methods = method_summaries(windows, scores, names);
     writer.set_stat("methods", serde_json::to_value(&methods).expect("serializes"));
     writer.finish()?;
     Ok(methods)
@@ -746,14 +749,19 @@ fn validation_schema(spec: &EnvSpec, source: &str) -> Arc<Schema> {
     )
 }
 
-fn validation_batch(schema: Arc<Schema>, windows: &[SimWindow], scores: &Scores) -> Result<RecordBatch, ValidateError> {
+fn validation_batch(
+    schema: Arc<Schema>,
+    windows: &[SimWindow],
+    scores: &Scores,
+    names: &[String; 3],
+) -> Result<RecordBatch, ValidateError> {
     let cols: Vec<ArrayRef> = vec![
         Arc::new(UInt64Array::from_iter_values(windows.iter().map(|w| w.episode))),
         Arc::new(UInt32Array::from_iter_values(windows.iter().map(|w| w.t))),
         Arc::new(
             DictionaryArray::<Int32Type>::try_new(
                 Int32Array::from_iter_values(windows.iter().map(|w| w.method as i32)),
-                Arc::new(StringArray::from(METHODS.to_vec())),
+                Arc::new(StringArray::from(names.to_vec())),
             )
             .expect("keys index the methods"),
         ),
@@ -765,7 +773,7 @@ fn validation_batch(schema: Arc<Schema>, windows: &[SimWindow], scores: &Scores)
 }
 
 /// Per method, the distribution of its windows' log-likelihoods and replay errors.
-fn method_summaries(windows: &[SimWindow], scores: &Scores) -> Vec<MethodSummary> {
+fn method_summaries(windows: &[SimWindow], scores: &Scores, names: &[String; 3]) -> Vec<MethodSummary> {
     let per_method: Vec<Vec<f64>> = (0..3)
         .map(|m| windows.iter().zip(&scores.loglik).filter(|(w, _)| w.method == m).map(|(_, l)| *l).collect())
         .collect();
@@ -773,7 +781,7 @@ fn method_summaries(windows: &[SimWindow], scores: &Scores) -> Vec<MethodSummary
         .map(|m| windows.iter().zip(&scores.replay).filter(|(w, _)| w.method == m).map(|(_, r)| *r).collect())
         .collect();
     let real_q05 = quantile(&per_method[0], 0.05);
-    METHODS
+    names
         .iter()
         .zip(per_method.iter().zip(&per_method_replay))
         .map(|(name, (v, r))| MethodSummary {

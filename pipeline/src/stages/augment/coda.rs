@@ -30,25 +30,7 @@
 //! No collision redraws: CoDA's reference has no such test.
 
 use super::plan::{PlanParams, base_windows_sql, sql_mix};
-
-/// What the component plan needs beyond [`PlanParams`]: the bits of the mask's tokens.
-#[derive(Debug, Clone)]
-pub struct ComponentBits {
-    /// Per object entity (the order of `PlanParams::objects`): its token's bit.
-    pub objects: Vec<u64>,
-    /// The bits of the tokens a swapped set may not contain: the action and the agent.
-    pub excluded: u64,
-}
-
-impl ComponentBits {
-    /// The bits of a spec's mask tokens: entities in spec order, then the action.
-    pub fn for_spec(spec: &caiac_schemas::EnvSpec) -> ComponentBits {
-        let bit = |i: usize| 1u64 << i;
-        let objects = spec.entities.iter().enumerate().filter(|(_, e)| !e.agent).map(|(i, _)| bit(i)).collect();
-        let agent = spec.entities.iter().enumerate().filter(|(_, e)| e.agent).fold(0, |m, (i, _)| m | bit(i));
-        ComponentBits { objects, excluded: agent | bit(spec.entities.len()) }
-    }
-}
+pub use crate::data::influence::ComponentBits;
 
 /// The component swap plan query: the columns and order of [`super::plan::swap_plan_sql`]
 /// (`episode, t, copy, entity, donor_episode, donor_t, entity_id, pool_size, draw`), one draw

@@ -361,7 +361,7 @@ impl Draft {
         let agent_apart = Self::agent_outside_action_component(&mask, &agent, action_bit)?;
         if let Some(share) = agent_apart {
             self.md += &format!(
-                "\nThe agent is outside the action's component of the mask in {:.1}% of the steps; CoDA's components holding the agent are not swapped (docs/METHOD.md section 12), so this bounds the swaps left out.\n",
+                "\nThe agent is outside the action's component of the mask in {:.1}% of the steps; CoDA's shards do not swap components holding the agent (train-policy's fresh CoDA sampling does, as the reference; docs/METHOD.md section 12), so this bounds the swaps the shards leave out.\n",
                 100.0 * share
             );
         }

@@ -26,9 +26,10 @@
 //! - `coda-action`: `caiac`'s fresh sampling on the attention-mask scores of the
 //!   `influence_mask` table (`caiac score --scorer mask`; docs/METHOD.md section 12).
 //! - `coda`: CoDA's fresh sampling ([`Sampler::coda_sample`]): a base row uniformly, a future
-//!   step `f`, and for every component of the mask shared by the base step and `f` that holds
-//!   neither the action nor the agent, a donor row drawn uniformly from the dataset; when the
-//!   set is a component there too, its entities are copied from the donor, else it stays.
+//!   step `f`, and for every component of the mask shared by the base step and `f` that does
+//!   not hold the action (it may hold the agent, as in the reference), a donor row drawn
+//!   uniformly from the dataset; when the set is a component there too, its entities are
+//!   copied from the donor, else it stays.
 //! - Counterfactual samples get a random goal with probability `random_goals` too: a real
 //!   row's next achieved goal, or with `--random-goals-from counterfactuals` another sample's
 //!   of the batch. (The reference relabels with random goals only without augmentation;
@@ -242,19 +243,22 @@ struct Components {
     /// the action) in entity `j`'s component at the row's step.
     masks: Vec<u64>,
     entities: usize,
-    /// The agent's and the action's bits: a set holding either is never swapped.
-    excluded: u64,
-    /// Per token: its object index (`None` for the agent and the action).
+    /// The action token's bit: a set holding it is never swapped.
+    action: u64,
+    /// Per entity token: its observation slice, and its object index (`None` for the agent,
+    /// which has no goal part).
+    obs: Vec<std::ops::Range<usize>>,
     object_of: Vec<Option<usize>>,
 }
 
 impl Components {
-    /// The row's swappable sets: its distinct components free of the agent and the action.
+    /// The row's swappable sets: its distinct components free of the action (the agent may be
+    /// in one, as in the reference).
     fn sets(&self, row: usize) -> Vec<u64> {
         let mut sets: Vec<u64> = self.masks[row * self.entities..(row + 1) * self.entities]
             .iter()
             .copied()
-            .filter(|m| m & self.excluded == 0)
+            .filter(|m| m & self.action == 0)
             .collect();
         sets.sort_unstable();
         sets.dedup();
@@ -287,12 +291,13 @@ fn read_components(dir: &Path, manifest: &Manifest, real: &Real, spec: &EnvSpec)
             }
         }
     }
-    let bits = crate::data::influence::ComponentBits::for_spec(spec);
-    let mut object_of = vec![None; n + 1];
-    for (k, e) in spec.entities.iter().enumerate() {
-        object_of[k] = spec.objects().position(|o| o.name == e.name);
-    }
-    Ok(Components { masks, entities: n, excluded: bits.excluded, object_of })
+    Ok(Components {
+        masks,
+        entities: n,
+        action: 1u64 << n,
+        obs: spec.entities.iter().map(|e| e.obs.range()).collect(),
+        object_of: spec.entities.iter().map(|e| spec.objects().position(|o| o.name == e.name)).collect(),
+    })
 }
 
 fn verified(dir: &Path, table: &str, spec: &EnvSpec) -> Result<Manifest, PolicyError> {
@@ -611,9 +616,9 @@ impl Sampler<'_> {
     }
 
     /// CoDA's sampling, fresh (`coda`; the reference's `compute_counterfactuals_coda`): a base
-    /// row uniformly, its goal step `f`; for every swappable set shared by the base step and
-    /// `f`, one donor row drawn uniformly from the dataset, whose entities of the set are copied
-    /// when the set is a component of the donor's step too. The goal's parts of the swapped
+    /// row uniformly, its goal step `f`; for every action-free component shared by the base
+    /// step and `f` (the agent's included), one donor row drawn uniformly from the dataset,
+    /// whose entities of the set are copied when the set is a component of the donor's step too. The goal's parts of the swapped
     /// entities are the donor's next positions, as for `caiac`. (With `--cf-goals mixed` and
     /// the desired goal, the base step's sets are used.)
     fn coda_sample(&self, comps: &Components, rng: &mut Rng) -> CfSample {
@@ -633,14 +638,16 @@ impl Sampler<'_> {
             if !comps.is_component(donor, set) {
                 continue;
             }
-            for e in (0..comps.object_of.len()).filter(|k| set & (1 << k) != 0).filter_map(|k| comps.object_of[k]) {
-                let range = self.objects.obs[e].clone();
+            for k in (0..comps.entities).filter(|k| set & (1 << k) != 0) {
+                let range = comps.obs[k].clone();
                 obs[range.clone()].copy_from_slice(&self.obs_of(&real.obs, donor)[range.clone()]);
                 next_obs[range.clone()].copy_from_slice(&self.obs_of(&real.next_obs, donor)[range]);
-                for &(gi, oi) in &self.objects.goal[e] {
-                    goal[gi] = next_obs[oi];
+                if let Some(e) = comps.object_of[k] {
+                    for &(gi, oi) in &self.objects.goal[e] {
+                        goal[gi] = next_obs[oi];
+                    }
+                    swapped += 1;
                 }
-                swapped += 1;
             }
         }
         CfSample { obs, next_obs, base, goal, swapped }
@@ -1388,38 +1395,44 @@ mod tests {
     fn coda_swaps_whole_action_free_components_shared_with_the_future_step_from_one_donor() {
         let s = spec();
         let (len, od) = (10, s.obs_dim);
-        let r = real(&s, len);
+        let mut r = real(&s, len);
+        // The action encodes the base row (a sample keeps its base's action).
+        r.action = (0..len).flat_map(|row| vec![row as f32; s.action_dim]).collect();
         // Tokens: agent bit 0, cube0 bit 1, cube1 bit 2, the action bit 3. Rows 0..5: cube0
-        // alone, cube1 with the agent and the action; rows 5..10: the two cubes together, the
-        // agent with the action.
+        // alone, cube1 with the agent and the action; rows 5..10: the agent and the two cubes
+        // together, the action alone.
         let masks: Vec<u64> = (0..len)
-            .flat_map(|row| if row < 5 { [0b1101, 0b0010, 0b1101] } else { [0b1001, 0b0110, 0b0110] })
+            .flat_map(|row| if row < 5 { [0b1101, 0b0010, 0b1101] } else { [0b0111, 0b0111, 0b0111] })
             .collect();
-        let comps = Components { masks, entities: 3, excluded: 0b1001, object_of: vec![None, Some(0), Some(1), None] };
+        let obs = s.entities.iter().map(|e| e.obs.range()).collect();
+        let comps = Components { masks, entities: 3, action: 0b1000, obs, object_of: vec![None, Some(0), Some(1)] };
         assert_eq!(comps.sets(0), vec![0b0010]);
-        assert_eq!(comps.sets(7), vec![0b0110]);
+        assert_eq!(comps.sets(7), vec![0b0111]);
         let sampler = Sampler { components: Some(comps), ..test_sampler(&s, r, Variant::Coda) };
         let mut rng = Rng::seed_from_u64(3);
         let rows = sampler.sample(4000, &mut rng);
         let (c0, c1) = (sampler.objects.obs[0].clone(), sampler.objects.obs[1].clone());
         let (mut swapped_alone, mut swapped_together) = (0, 0);
         for (i, o) in rows.obs.chunks(od).enumerate() {
-            let base = o[0] as usize / od;
-            let (src0, src1) = (o[c0.start] as usize / od, o[c1.start] as usize / od);
+            let base = rows.action[i * s.action_dim] as usize;
+            let (src_agent, src0, src1) = (o[0] as usize / od, o[c0.start] as usize / od, o[c1.start] as usize / od);
             let next = &rows.next_obs[i * od..(i + 1) * od];
             assert_eq!(next[c0.start] - 1e5, o[c0.start], "s' of cube0 from the same donor row");
             if base < 5 {
-                // cube1 shares the action's component: never swapped; cube0 only from a step
-                // where it is a component alone.
-                assert_eq!(src1, base, "cube1 is in the action's component at {base}");
+                // The agent and cube1 share the action's component: never swapped; cube0 only
+                // from a step where it is a component alone.
+                assert_eq!((src_agent, src1), (base, base), "agent and cube1 are in the action's component at {base}");
                 if src0 != base {
                     assert!(src0 < 5, "cube0 swapped at {base} from {src0}, where it is not a component alone");
                     swapped_alone += 1;
                 }
             } else {
-                assert_eq!(src0 == base, src1 == base, "a component moves whole at {base}");
+                assert!(
+                    src_agent == src0 && src0 == src1,
+                    "a component moves whole at {base}: {src_agent} {src0} {src1}"
+                );
                 if src0 != base {
-                    assert!(src0 >= 5 && src0 == src1, "both cubes from one donor with the set: {src0}, {src1}");
+                    assert!(src0 >= 5, "from a donor where the set is a component: {src0}");
                     swapped_together += 1;
                 }
             }

@@ -738,6 +738,14 @@ fn baseline_stages(
             r.leave_out(&VALIDATE_BASELINE, why);
             continue;
         }
+        // A mask that leaves no swappable set (CoDA where the agent joins every action-free
+        // component) gives an empty table: nothing to validate, and the report says so.
+        let cf = Manifest::load(&r.path(&format!("{name}/counterfactuals")))
+            .map_err(|e| Failure::failed(format!("{name}/counterfactuals: {e}")))?;
+        if cf.rows == 0 {
+            r.leave_out(&VALIDATE_BASELINE, &format!("{name}: its counterfactuals hold no windows"));
+            continue;
+        }
         let vcfg = ValidateConfig {
             data: r.path("transitions"),
             counterfactuals: r.path(&format!("{name}/counterfactuals")),

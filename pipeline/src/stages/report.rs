@@ -346,7 +346,11 @@ impl Draft {
             let v = validation.as_ref().and_then(|m| m.stats.get("methods")).and_then(|x| x.get(1)).cloned();
             let above = v.as_ref().and_then(|x| x["above_real_q05"].as_f64());
             let sample_1cm = v.as_ref().and_then(|x| x["replay_above_1cm"].as_f64());
-            let all_1cm = cf.as_ref().and_then(|m| m.stats.get("replay")).and_then(|r| r["above_1cm"].as_f64());
+            let all_1cm = cf
+                .as_ref()
+                .filter(|m| m.rows > 0)
+                .and_then(|m| m.stats.get("replay"))
+                .and_then(|r| r["above_1cm"].as_f64());
             let cf_rows = cf.as_ref().map(|m| m.rows);
             self.md += &format!(
                 "| {name} | {} | {} | {} | {} | {} |\n",

@@ -421,8 +421,7 @@ fn evaluate_influence(spec: &EnvSpec, influence: &Path, oracle: &Path) -> Result
         fmt(e.auc_objects)
     );
     if mask {
-        let bits = caiac_pipeline::data::influence::ComponentBits::for_spec(spec);
-        let action = bits.excluded & (1u64 << spec.entities.len());
+        let action = caiac_pipeline::data::influence::ComponentBits::for_spec(spec).action;
         let c = metrics::evaluate_influence_score(
             influence,
             oracle,

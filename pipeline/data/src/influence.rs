@@ -57,6 +57,8 @@ pub struct ComponentBits {
     pub objects: Vec<u64>,
     /// The bits of the tokens a swapped set may not contain: the action and the agent.
     pub excluded: u64,
+    /// The action token's bit.
+    pub action: u64,
 }
 
 impl ComponentBits {
@@ -65,7 +67,8 @@ impl ComponentBits {
         let bit = |i: usize| 1u64 << i;
         let objects = spec.entities.iter().enumerate().filter(|(_, e)| !e.agent).map(|(i, _)| bit(i)).collect();
         let agent = spec.entities.iter().enumerate().filter(|(_, e)| e.agent).fold(0, |m, (i, _)| m | bit(i));
-        ComponentBits { objects, excluded: agent | bit(spec.entities.len()) }
+        let action = bit(spec.entities.len());
+        ComponentBits { objects, excluded: agent | action, action }
     }
 }
 

@@ -331,7 +331,7 @@ impl Draft {
             }
             Ok(evaluate_influence_score(influence, &oracle, &agent, which)?.auc_objects)
         };
-        let action_bit = crate::data::influence::ComponentBits::for_spec(spec).excluded & (1u64 << spec.entities.len());
+        let action_bit = crate::data::influence::ComponentBits::for_spec(spec).action;
         let mut rows = vec![("caiac", auc(&dir.join("influence"), InfluenceScore::Cai)?, dir.to_path_buf())];
         for m in present {
             let which = if m == "coda" { InfluenceScore::ActionComponent(action_bit) } else { InfluenceScore::Cai };

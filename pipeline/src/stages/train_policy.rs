@@ -294,7 +294,7 @@ fn read_components(dir: &Path, manifest: &Manifest, real: &Real, spec: &EnvSpec)
     Ok(Components {
         masks,
         entities: n,
-        action: 1u64 << n,
+        action: crate::data::influence::ComponentBits::for_spec(spec).action,
         obs: spec.entities.iter().map(|e| e.obs.range()).collect(),
         object_of: spec.entities.iter().map(|e| spec.objects().position(|o| o.name == e.name)).collect(),
     })

@@ -637,8 +637,8 @@ proptest! {
         let plan_manifest = Manifest::load(&cfg.out.join(SWAP_PLAN)).unwrap();
         prop_assert_eq!(plan_manifest.metadata.get(METHOD).map(String::as_str), Some("coda"));
         let objects: Vec<String> = spec.objects().map(|e| e.name.clone()).collect();
-        // Group the plan by (base window, copy): the swapped entities' bits and their donors.
-        let mut swapped: HashMap<(u64, u32, u32), (u64, HashSet<(u64, u32)>)> = HashMap::new();
+        // Group the plan by (base window, copy): the swapped entities' bits and each token's donor.
+        let mut swapped: HashMap<(u64, u32, u32), (u64, HashMap<usize, (u64, u32)>)> = HashMap::new();
         let ep = plan.column(0).as_primitive::<UInt64Type>();
         let t = plan.column(1).as_primitive::<UInt32Type>();
         let copy = plan.column(2).as_primitive::<UInt32Type>();
@@ -650,7 +650,7 @@ proptest! {
             let token = 1 + objects.iter().position(|o| o == name).unwrap();
             let e = swapped.entry((ep.value(r), t.value(r), copy.value(r))).or_default();
             e.0 |= 1 << token;
-            e.1.insert((dep.value(r), dt.value(r)));
+            prop_assert!(e.1.insert(token, (dep.value(r), dt.value(r))).is_none(), "one plan row per entity");
         }
         // Per set: the donor windows where it is available.
         let pool = |s: u64| -> Vec<(u64, u32)> {
@@ -669,13 +669,16 @@ proptest! {
             // The swapped entities are whole sets, each available over base and donor window.
             let sets: HashSet<u64> = comps[&(*e, *tt)].iter().copied().filter(|s| s & bits == *s && *s & bits != 0).collect();
             prop_assert_eq!(sets.iter().fold(0, |m, s| m | s), *bits, "only whole components are swapped");
-            prop_assert_eq!(donors.len(), sets.len(), "one donor per set");
-            for s in &sets {
-                prop_assert!(component_window(&comps, &d.lengths, (*e, *tt), *s, c.window));
-            }
-            for dn in donors {
-                prop_assert!(dn != &(*e, *tt), "the donor is another window");
-                prop_assert!(sets.iter().any(|&s| component_window(&comps, &d.lengths, *dn, s, c.window)));
+            for &s in &sets {
+                prop_assert!(component_window(&comps, &d.lengths, (*e, *tt), s, c.window));
+                // All members of a set come from one donor window (two sets may draw the same
+                // window: each set's draw is its own), where the set is available too.
+                let members: HashSet<(u64, u32)> =
+                    donors.iter().filter(|(token, _)| s & (1 << **token) != 0).map(|(_, dn)| *dn).collect();
+                prop_assert_eq!(members.len(), 1, "one donor per set {:#b}", s);
+                let dn = members.into_iter().next().unwrap();
+                prop_assert!(dn != (*e, *tt), "the donor is another window");
+                prop_assert!(component_window(&comps, &d.lengths, dn, s, c.window));
             }
         }
         // With P = 1, every available set with another available window is swapped.

@@ -15,10 +15,12 @@
 //! - [`error`]: whose fault an error is (the exit code); [`rng`]: the seeded random numbers
 //!   every layer draws from (both in `caiac-data`).
 //!
-//! [`bench`] measures throughput; [`native`] checks that libtorch and libmujoco load.
+//! [`bench`] measures throughput; [`native`] checks that libtorch and libmujoco load;
+//! [`kitchen`] holds what the kitchen stages share about a kitchen spec.
 //! `docs/METHOD.md` says what the code computes, formula by formula.
 
 pub mod bench;
+pub mod kitchen;
 pub mod native;
 pub mod stages;
 

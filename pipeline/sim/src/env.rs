@@ -181,6 +181,18 @@ pub enum InitMode {
     /// cube in its own lane at its own x drawn from [`LINE_X_OPTIONS`]. Every cube's position
     /// has the same distribution as in `Line`; only their combination is new.
     Independent,
+    /// Kitchen: the environment's reset state (FrankaKitchen-v1's default kitchen).
+    Reset,
+    /// Kitchen: the reference's out-of-distribution starts, each non-target goal task's
+    /// element at its goal state with probability 0.5.
+    Ood,
+}
+
+impl InitMode {
+    /// Whether this init is the kitchen's (`reset`, `ood`) rather than the cube scene's.
+    pub fn is_kitchen(self) -> bool {
+        matches!(self, InitMode::Reset | InitMode::Ood)
+    }
 }
 
 /// Full restorable simulator state (see the module docs for what it determines).
@@ -508,6 +520,8 @@ pub fn sample_cube_xy(rng: &mut Rng, n: usize, init: InitMode) -> Vec<[f64; 2]> 
         InitMode::Independent => {
             (0..n).map(|i| [LINE_X_OPTIONS[rng.below(LINE_X_OPTIONS.len() as u64) as usize], lane_y(i, n)]).collect()
         }
+        // The kitchen's inits; the cube stages refuse them before any reset.
+        InitMode::Reset | InitMode::Ood => sample_separated(rng, n, MIN_CUBE_SEPARATION, &[]),
     }
 }
 

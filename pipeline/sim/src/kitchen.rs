@@ -238,6 +238,20 @@ impl<'m> KitchenEnv<'m> {
         self.last_robot_qpos.copy_from_slice(&obs[..r]);
     }
 
+    /// Sets object joints to `values`, by their indices `idx` in the 59-dim observation (object
+    /// positions only, `[18, 39)`), keeping velocities; the next step continues from there.
+    /// The kitchen's chosen initial states (a task's element at its goal) are made so.
+    pub fn set_object_joints(&mut self, idx: &[usize], values: &[f64]) {
+        let r = ROBOT_JOINTS;
+        let qpos = self.data.qpos_mut();
+        for (&i, &v) in idx.iter().zip(values) {
+            assert!((2 * r..2 * r + NQ - r).contains(&i), "observation index {i} is not an object position");
+            qpos[i - r] = v;
+        }
+        self.data.qacc_warmstart_mut().fill(0.0);
+        self.data.forward();
+    }
+
     /// The model this environment steps.
     pub fn model(&self) -> &'m KitchenModel {
         self.model
@@ -354,9 +368,25 @@ pub fn run_episode(
     env: &mut KitchenEnv<'_>,
     tasks: &[(String, Vec<usize>)],
     steps: usize,
+    policy: impl FnMut(&KitchenEnv<'_>) -> [f32; KITCHEN_ACTION_DIM],
+) -> Vec<KitchenStep> {
+    run_episode_from(env, &[], tasks, steps, policy)
+}
+
+/// [`run_episode`] from the reset state with the tasks of `start` (name, observation indices)
+/// at their goal states ([`KitchenEnv::set_object_joints`]).
+pub fn run_episode_from(
+    env: &mut KitchenEnv<'_>,
+    start: &[(String, Vec<usize>)],
+    tasks: &[(String, Vec<usize>)],
+    steps: usize,
     mut policy: impl FnMut(&KitchenEnv<'_>) -> [f32; KITCHEN_ACTION_DIM],
 ) -> Vec<KitchenStep> {
-    let mut obs = env.reset();
+    env.reset();
+    for (name, idx) in start {
+        env.set_object_joints(idx, task_goal(name).unwrap_or(&[]));
+    }
+    let mut obs = env.observation();
     let mut remaining: Vec<&(String, Vec<usize>)> = tasks.iter().collect();
     let mut out = Vec::with_capacity(steps);
     for _ in 0..steps {

@@ -21,7 +21,11 @@
 //! expert episode runs the scripted controllers of `sim::kitchen_expert` over the spec's goal
 //! tasks that have a script, in an order shuffled per episode, with Gaussian action noise of
 //! `expert_noise`; the others are uniform random actions (the paper adds random-action data
-//! to the expert data for the world model).
+//! to the expert data for the world model). With `demos` (`--demo`), expert episodes are
+//! single-task demonstrations instead, taken in turn: one scripted task from the reset state
+//! with chosen elements already at their goal states (`microwave with slide cabinet`), ending
+//! when the task is complete (the kitchen downstream's motivating experiment, docs/METHOD.md
+//! section 13). The table's source and stats record the demonstrations.
 
 use crate::data::episodes::{Episode, episodes_to_batch};
 use crate::data::partition::{parse_partition, partition_range};
@@ -61,6 +65,12 @@ pub struct CollectConfig {
     /// Initial cube placement; default: the task's (push: uniform, pick&lift: line).
     #[arg(long, value_enum)]
     pub init: Option<InitMode>,
+    /// Kitchen: single-task demonstrations instead of the all-tasks script, `TASK` or
+    /// `TASK with OTHER+OTHER` (those tasks' elements start at their goal states, e.g.
+    /// `microwave with slide cabinet`: the microwave opened with the cabinet already open).
+    /// Expert episodes take them in turn; each ends when its task is complete.
+    #[arg(long = "demo")]
+    pub demos: Vec<String>,
     /// Start a new Parquet file after this many rows (files end on episode boundaries).
     #[arg(long, default_value_t = CollectConfig::default().rows_per_file)]
     pub rows_per_file: usize,
@@ -91,6 +101,7 @@ impl Default for CollectConfig {
             expert_noise: 0.1,
             seed: 0,
             init: None,
+            demos: Vec::new(),
             rows_per_file: table.rows_per_file,
             rows_per_group: table.rows_per_group,
             out: PathBuf::new(),
@@ -184,33 +195,43 @@ fn collect_episode(env: &mut FetchEnv<'_>, spec: &EnvSpec, cfg: &CollectConfig, 
 /// Source-observation indices of each goal task of a kitchen spec (its goal groups, in order),
 /// for checking completion on the simulator's 59-dim observation.
 fn kitchen_tasks(spec: &EnvSpec) -> Result<Vec<(String, Vec<usize>)>, CollectError> {
-    let (Some(source), Some(goal)) = (&spec.source, &spec.goal) else {
-        return Ok(Vec::new());
+    let tasks = crate::kitchen::goal_tasks(spec).map_err(CollectError::Config)?;
+    Ok(tasks.into_iter().map(|t| (t.name, t.source)).collect())
+}
+
+/// A single-task kitchen demonstration ([`CollectConfig::demos`]): the scripted task and the
+/// tasks (name, observation indices) whose elements start at their goal states.
+#[derive(Debug, Clone)]
+struct Demo {
+    task: KitchenTask,
+    /// The task as the spec's goal task (name, observation indices).
+    goal: (String, Vec<usize>),
+    start: Vec<(String, Vec<usize>)>,
+}
+
+/// Parses `TASK` or `TASK with OTHER+OTHER` against the spec's goal tasks.
+fn parse_demo(text: &str, tasks: &[(String, Vec<usize>)]) -> Result<Demo, CollectError> {
+    let (task, start) = match text.split_once(" with ") {
+        Some((t, s)) => (t.trim(), s.split('+').map(str::trim).collect::<Vec<_>>()),
+        None => (text.trim(), Vec::new()),
     };
-    // Canonical index -> source index, through the copy parts.
-    let mut to_source = Vec::new();
-    for part in &source.obs {
-        match part {
-            caiac_schemas::SourcePart::Copy(s) => to_source.extend(s.range().map(Some)),
-            caiac_schemas::SourcePart::Sum { from, .. } => to_source.extend(from.range().map(|_| None)),
-        }
-    }
-    let dims: Vec<usize> = goal.achieved.iter().flat_map(|s| s.range()).collect();
-    let mut at = 0;
-    let mut tasks = Vec::new();
-    for g in &source.goal_groups {
-        if kitchen::task_goal(&g.name).is_none() {
-            return Err(CollectError::Config(format!(
-                "env spec `{}`: goal group `{}` is not a FrankaKitchen-v1 task (bottom burner, top burner, light switch, slide cabinet, hinge cabinet, microwave, kettle)",
-                spec.name, g.name
-            )));
-        }
-        let idx: Option<Vec<usize>> = dims[at..at + g.dim].iter().map(|&c| to_source[c]).collect();
-        let idx = idx.ok_or_else(|| CollectError::Config(format!("goal group `{}` reads summed dims", g.name)))?;
-        tasks.push((g.name.clone(), idx));
-        at += g.dim;
-    }
-    Ok(tasks)
+    let names = || tasks.iter().map(|(n, _)| format!("`{n}`")).collect::<Vec<_>>().join(", ");
+    let find = |name: &str| {
+        tasks.iter().find(|(n, _)| n == name).cloned().ok_or_else(|| {
+            CollectError::Config(format!(
+                "--demo `{text}`: `{name}` is not a goal task of the env spec (expected one of {}; form: `TASK` or `TASK with OTHER+OTHER`)",
+                names()
+            ))
+        })
+    };
+    let goal = find(task)?;
+    let script = KitchenTask::from_name(task).ok_or_else(|| {
+        CollectError::Config(format!(
+            "--demo `{text}`: `{task}` has no scripted controller (microwave, kettle, light switch, slide cabinet)"
+        ))
+    })?;
+    let start = start.into_iter().map(find).collect::<Result<Vec<_>, _>>()?;
+    Ok(Demo { task: script, goal, start })
 }
 
 /// The spec's goal tasks that have a scripted controller, in the spec's order.
@@ -223,13 +244,27 @@ fn collect_kitchen_episode(
     env: &mut KitchenEnv<'_>,
     spec: &EnvSpec,
     tasks: &[(String, Vec<usize>)],
+    demos: &[Demo],
     cfg: &CollectConfig,
     steps: usize,
     i: u64,
 ) -> Collected {
     let mut rng = Rng::for_episode(cfg.seed, i);
     let expert = is_expert_episode(i, cfg.expert_fraction);
-    let rows = if expert {
+    let rows = if expert && !demos.is_empty() {
+        // The j-th expert episode runs demonstration j (in turn) and ends with its task.
+        let j = (i as f64 * cfg.expert_fraction).floor() as usize % demos.len();
+        let demo = &demos[j];
+        let mut controller = KitchenExpert::new(env, &[demo.task]).expect("checked in run");
+        let noise = cfg.expert_noise;
+        kitchen::run_episode_from(env, &demo.start, std::slice::from_ref(&demo.goal), steps, |env| {
+            let mut action = controller.act(env);
+            for a in action.iter_mut() {
+                *a = (*a as f64 + noise * rng.normal()).clamp(-1.0, 1.0) as f32;
+            }
+            action
+        })
+    } else if expert {
         let mut order = scripted_tasks(tasks);
         rng.shuffle(&mut order);
         env.reset();
@@ -286,6 +321,7 @@ struct Plan<'s> {
     spec: &'s EnvSpec,
     scene: SimModel,
     tasks: Vec<(String, Vec<usize>)>,
+    demos: Vec<Demo>,
     init: InitMode,
     max_steps: usize,
     layout: TransitionsLayout,
@@ -337,10 +373,25 @@ fn plan<'s>(spec: &'s EnvSpec, cfg: &CollectConfig) -> Result<Plan<'s>, CollectE
     }
     // The spec's scene, loaded and checked against the spec once (not inside a worker).
     let scene = SimModel::for_spec(spec).map_err(|e| CollectError::Config(e.to_string()))?;
-    let (task, tasks) = match &scene {
-        SimModel::Fetch { task, .. } => (Some(*task), Vec::new()),
+    let (task, tasks, demos) = match &scene {
+        SimModel::Fetch { task, .. } => {
+            if !cfg.demos.is_empty() {
+                return Err(CollectError::Config(format!(
+                    "--demo is for the kitchen; env spec `{}` runs the {} scene",
+                    spec.name,
+                    spec.simulator.as_ref().map_or("", |s| s.scene.as_str())
+                )));
+            }
+            if let Some(init) = cfg.init.filter(|i| i.is_kitchen()) {
+                return Err(CollectError::Config(format!(
+                    "--init {init:?} is a kitchen init; the cube scene takes uniform, line or independent"
+                )));
+            }
+            (Some(*task), Vec::new(), Vec::new())
+        }
         SimModel::Kitchen { model, .. } => {
             let tasks = kitchen_tasks(spec)?;
+            let demos = cfg.demos.iter().map(|d| parse_demo(d, &tasks)).collect::<Result<Vec<_>, _>>()?;
             let scripted = scripted_tasks(&tasks);
             if cfg.expert_fraction > 0.0 {
                 if scripted.is_empty() {
@@ -351,7 +402,7 @@ fn plan<'s>(spec: &'s EnvSpec, cfg: &CollectConfig) -> Result<Plan<'s>, CollectE
                 }
                 KitchenExpert::new(&KitchenEnv::new(model), &scripted).map_err(|e| CollectError::Sim(e.to_string()))?;
             }
-            (None, tasks)
+            (None, tasks, demos)
         }
     };
     let init = cfg.init.unwrap_or(match task.map(|t| t.kind) {
@@ -366,8 +417,13 @@ fn plan<'s>(spec: &'s EnvSpec, cfg: &CollectConfig) -> Result<Plan<'s>, CollectE
 
     let layout = TransitionsLayout::for_spec(spec, true);
     let source = format!(
-        "collect:{}:seed={}:episodes={}:expert_fraction={}:expert_noise={}:init={init:?}",
-        spec.name, cfg.seed, cfg.episodes, cfg.expert_fraction, cfg.expert_noise
+        "collect:{}:seed={}:episodes={}:expert_fraction={}:expert_noise={}:init={init:?}{}",
+        spec.name,
+        cfg.seed,
+        cfg.episodes,
+        cfg.expert_fraction,
+        cfg.expert_noise,
+        if cfg.demos.is_empty() { String::new() } else { format!(":demos={}", cfg.demos.join(";")) }
     );
     let schema = layout.schema_with_metadata(spec, &source);
     // Episodes are simulated in parallel chunks of a fixed size and written in batches of
@@ -375,7 +431,7 @@ fn plan<'s>(spec: &'s EnvSpec, cfg: &CollectConfig) -> Result<Plan<'s>, CollectE
     // count, so neither do the files.
     let per_group = cfg.rows_per_group.div_ceil(max_steps.max(1)).max(1);
     let per_chunk = (per_group as u64).max(256);
-    Ok(Plan { spec, scene, tasks, init, max_steps, layout, schema, per_group, per_chunk })
+    Ok(Plan { spec, scene, tasks, demos, init, max_steps, layout, schema, per_group, per_chunk })
 }
 
 /// The batches of the whole table, as episode ranges: chunks of `per_chunk` episodes from
@@ -429,7 +485,9 @@ fn simulate(
                 |worker, i| {
                     let c = match worker {
                         Worker::Fetch(env) => collect_episode(env, p.spec, cfg, p.init, i),
-                        Worker::Kitchen(env) => collect_kitchen_episode(env, p.spec, &p.tasks, cfg, p.max_steps, i),
+                        Worker::Kitchen(env) => {
+                            collect_kitchen_episode(env, p.spec, &p.tasks, &p.demos, cfg, p.max_steps, i)
+                        }
                     };
                     bar.inc(1);
                     c
@@ -463,6 +521,14 @@ fn set_stats(writer: &mut TableWriter, p: &Plan<'_>, c: &Counts) {
     writer.set_stat("expert_successes", serde_json::json!(c.expert_successes));
     writer.set_stat("random_successes", serde_json::json!(c.random_successes));
     writer.set_stat("init", serde_json::json!(format!("{:?}", p.init)));
+    if !p.demos.is_empty() {
+        let demos: Vec<_> = p
+            .demos
+            .iter()
+            .map(|d| serde_json::json!({ "task": d.goal.0, "start_at_goal": d.start.iter().map(|s| &s.0).collect::<Vec<_>>() }))
+            .collect();
+        writer.set_stat("demos", serde_json::json!(demos));
+    }
     if !p.tasks.is_empty() {
         let per_task: serde_json::Map<String, serde_json::Value> = p
             .tasks

@@ -30,7 +30,8 @@ pub struct EvaluatePolicyConfig {
     #[arg(long)]
     #[serde(skip)]
     pub out: PathBuf,
-    /// How initial cube positions are drawn (pick&lift's OOD test: independent).
+    /// How initial states are drawn: cube positions (pick&lift's OOD test: independent), or
+    /// the kitchen's `reset` state or `ood` starts (other tasks done with probability 0.5).
     #[arg(long, value_enum, default_value_t = EvaluatePolicyConfig::default().init)]
     pub init: InitMode,
     /// Episodes per policy (METHOD 9: 50).
@@ -118,8 +119,20 @@ impl Policy for Greedy<'_> {
     }
 }
 
-/// Runs `caiac evaluate-policy`; returns the per-policy scores.
+pub mod kitchen;
+
+/// Runs `caiac evaluate-policy`; returns the per-policy scores. Kitchen specs roll out skill
+/// models ([`kitchen`]).
 pub fn run(spec: &EnvSpec, cfg: &EvaluatePolicyConfig) -> Result<Vec<PolicyScore>, EvaluateError> {
+    if spec.simulator.as_ref().is_some_and(|s| s.scene == "franka_kitchen") {
+        return kitchen::run(spec, cfg);
+    }
+    if cfg.init.is_kitchen() {
+        return Err(EvaluateError::Config(format!(
+            "--init {:?} is a kitchen init; the cube scene takes uniform, line or independent",
+            cfg.init
+        )));
+    }
     let inputs: Vec<&Path> = cfg.policies.iter().map(PathBuf::as_path).collect();
     let _lock = check_output(&cfg.out, OutputKind::Table("evaluation"), &inputs)?;
     if cfg.episodes == 0 {

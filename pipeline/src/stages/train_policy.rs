@@ -114,6 +114,15 @@ pub struct TrainPolicyConfig {
     /// success against training steps). 0 = none.
     #[arg(long, default_value_t = TrainPolicyConfig::default().snapshot_every)]
     pub snapshot_every: usize,
+    /// Kitchen skill model: actions per latent, `K` (METHOD 13: 10).
+    #[arg(long, default_value_t = TrainPolicyConfig::default().skill_length)]
+    pub skill_length: usize,
+    /// Kitchen: probability an uncontrolled object is swapped in a counterfactual sample.
+    #[arg(long, default_value_t = TrainPolicyConfig::default().swap_prob)]
+    pub swap_prob: f64,
+    /// Kitchen: `p` of the goal's geometric offset past the window.
+    #[arg(long, default_value_t = TrainPolicyConfig::default().goal_p)]
+    pub goal_p: f64,
     #[arg(long, default_value_t = 0)]
     #[serde(skip)]
     pub seed: u64,
@@ -142,6 +151,9 @@ impl Default for TrainPolicyConfig {
             bc_alpha: None,
             log_every: 1000,
             snapshot_every: 0,
+            skill_length: 10,
+            swap_prob: 0.8,
+            goal_p: 0.05,
             seed: 0,
             device: Device::Cpu,
             progress: false,
@@ -793,6 +805,13 @@ pub struct TrainPolicySummary {
     pub final_actor_loss: f64,
 }
 
+pub mod skill;
+
+/// Whether `spec` is a kitchen spec (its policies are skill models, [`skill`]).
+pub fn is_kitchen(spec: &EnvSpec) -> bool {
+    spec.simulator.as_ref().is_some_and(|s| s.scene == "franka_kitchen")
+}
+
 /// The job directory's mask-scored influence table, which `coda` and `coda-action` read.
 pub const INFLUENCE_MASK: &str = "influence_mask";
 
@@ -928,8 +947,11 @@ fn load<'a>(
     Ok(Loaded { sampler, data, obs_norm, goal_norm })
 }
 
-/// Runs `caiac train-policy`.
+/// Runs `caiac train-policy`: TD3 on a Fetch-like spec, the skill model on a kitchen spec.
 pub fn run(spec: &EnvSpec, cfg: &TrainPolicyConfig) -> Result<TrainPolicySummary, PolicyError> {
+    if is_kitchen(spec) {
+        return skill::run(spec, cfg);
+    }
     let inputs = tables_read(cfg.variant).into_iter().map(|t| cfg.dir.join(t)).collect::<Vec<PathBuf>>();
     let _lock = check_output(&cfg.out, OutputKind::Policy, &inputs.iter().map(PathBuf::as_path).collect::<Vec<_>>())?;
     let shares = Shares::resolve(spec, cfg)?;

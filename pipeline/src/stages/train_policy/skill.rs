@@ -1,0 +1,586 @@
+//! `caiac train-policy` on a kitchen spec: the goal-conditioned skill model
+//! ([`crate::engines::skill`]) trained on the demonstrations of a job directory's tables
+//! (docs/METHOD.md section 13), read top to bottom: the data, the sample, the counterfactual
+//! sample, the batch, the loop.
+//!
+//! - **Demonstrations**: the episodes that complete a goal task (some reward above 0); the
+//!   random-action episodes kept for the world model are not imitated.
+//! - **A sample**: a demonstration uniformly, a start `s` uniformly with `s + K` inside it; the
+//!   window's `K` states and actions; the goal is the objects' positions after step
+//!   `s + K - 1 + (G - 1)`, `G ~ Geometric(goal_p)`, capped at the demonstration's end.
+//! - **`caiac`, fresh per sample** (share `cf_ratio`): an object is controlled in the window
+//!   when the influence table flags it (smoothed CAI above theta) at any of its steps; each
+//!   uncontrolled object is swapped with probability `swap_prob`: its positions over the
+//!   window become those of a donor window of another demonstration, `K` steps where its
+//!   smoothed CAI stays below `DONOR_THETA_SHARE x theta` (the reference's 0.15 against 0.2),
+//!   and its goal part becomes the donor's state after the window.
+//! - **`random-swap`**: as many objects as the `caiac` draw swaps, drawn uniformly, each from a
+//!   uniformly drawn demonstration window, ignoring influence.
+//! - **`caiac-shards`**: a materialized counterfactual window of the `counterfactuals` table
+//!   (augment's windows must be `K` long) whose base is a demonstration window; the goal is the
+//!   base's, with the swapped objects' parts their last counterfactual state.
+
+use super::{PolicyError, TrainPolicyConfig, TrainPolicySummary, read_real, verified};
+use crate::data::columns::{column, dictionary_names, fixed_size_list, primitive};
+use crate::data::output::Staging;
+use crate::data::table::{Manifest, OutputKind, check_output, move_into_place, read_file};
+use crate::engines::skill::{self, SkillBatch, SkillCard, SkillCurvePoint, SkillModel, SkillSettings};
+use crate::engines::td3::{Normalizer, Variant};
+use crate::kitchen::SkillLayout;
+use crate::rng::Rng;
+use arrow::array::{Array, AsArray, BooleanArray, Float32Array, ListArray};
+use arrow::datatypes::{Float32Type, UInt32Type, UInt64Type};
+use caiac_schemas::EnvSpec;
+use std::collections::HashMap;
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+use tch::{Device, Tensor};
+
+/// A donor window's objects stay below this share of theta (the reference: 0.15 / 0.2).
+pub const DONOR_THETA_SHARE: f64 = 0.75;
+/// Donor redraws when the draw lands in the base's own demonstration.
+const REDRAWS: usize = 10;
+
+/// The kitchen tables as the sampler reads them: per row the state, action and the goal
+/// part of the next observation; the demonstrations' row ranges; per (row, object) flags.
+struct Data {
+    layout: SkillLayout,
+    state: Vec<f32>,
+    action: Vec<f32>,
+    next_goal: Vec<f32>,
+    demos: Vec<Range<usize>>,
+    /// The demonstration of each row (`usize::MAX` outside any).
+    demo_of: Vec<usize>,
+    /// `controlled[row * objects + o]`: smoothed CAI above theta.
+    controlled: Vec<bool>,
+    /// Per object, the first rows of its donor windows (`K` calm rows inside one demonstration).
+    donors: Vec<Vec<u32>>,
+    /// Materialized counterfactual windows (`caiac-shards`).
+    shards: Option<Shards>,
+    k: usize,
+    sd: usize,
+    gd: usize,
+    ad: usize,
+    od: usize,
+}
+
+/// Counterfactual windows: `K` rows each, their base window's first row and swapped objects.
+struct Shards {
+    state: Vec<f32>,
+    action: Vec<f32>,
+    next_goal: Vec<f32>,
+    base_row: Vec<u32>,
+    swapped: Vec<u32>,
+}
+
+/// The influence table's per (row, object) smoothed CAI and flag, and theta.
+fn read_influence(
+    dir: &Path,
+    manifest: &Manifest,
+    real: &super::Real,
+    names: &[String],
+) -> Result<(Vec<f32>, Vec<bool>, f64), PolicyError> {
+    let n = names.len();
+    let (mut cai, mut flag) = (vec![0f32; real.rows * n], vec![false; real.rows * n]);
+    for path in manifest.file_paths(dir) {
+        let b = read_file(&path, Some(&["episode", "t", "entity", "cai_smoothed", "controlled"]))?;
+        let ep = primitive::<UInt64Type>(&b, "episode", &path)?;
+        let t = primitive::<UInt32Type>(&b, "t", &path)?;
+        let entity = dictionary_names(&b, "entity", &path)?;
+        let smoothed = column::<Float32Array>(&b, "cai_smoothed", &path)?;
+        let controlled = column::<BooleanArray>(&b, "controlled", &path)?;
+        for (i, name) in entity.iter().enumerate() {
+            let (Some(row), Some(o)) = (real.index.row(ep.value(i), t.value(i)), names.iter().position(|x| x == name))
+            else {
+                continue;
+            };
+            cai[row * n + o] = smoothed.value(i);
+            flag[row * n + o] = controlled.value(i);
+        }
+    }
+    let theta = crate::data::influence::Theta::from_metadata(&manifest.metadata, dir)?.value;
+    Ok((cai, flag, theta))
+}
+
+/// The counterfactual windows of `augment` whose base window lies in a demonstration.
+fn read_shards(dir: &Path, manifest: &Manifest, real: &super::Real, d: &Data) -> Result<Shards, PolicyError> {
+    let spec_cols = ["window", "step", "episode", "t", "obs", "action", "next_obs", "swapped_entities"];
+    let mut rows: Vec<(u64, u32, u32, Vec<f32>, Vec<f32>, Vec<f32>, u32)> = Vec::new();
+    for path in manifest.file_paths(dir) {
+        let b = read_file(&path, Some(&spec_cols))?;
+        let window = primitive::<UInt64Type>(&b, "window", &path)?;
+        let step = primitive::<UInt32Type>(&b, "step", &path)?;
+        let ep = primitive::<UInt64Type>(&b, "episode", &path)?;
+        let t = primitive::<UInt32Type>(&b, "t", &path)?;
+        let (obs_w, aw) = (d.od, d.ad);
+        let (_, obs) = fixed_size_list::<Float32Type>(&b, "obs", &path, Some(obs_w))?;
+        let (_, next) = fixed_size_list::<Float32Type>(&b, "next_obs", &path, Some(obs_w))?;
+        let (_, action) = fixed_size_list::<Float32Type>(&b, "action", &path, Some(aw))?;
+        let swapped = column::<ListArray>(&b, "swapped_entities", &path)?;
+        for i in 0..b.num_rows() {
+            let Some(base) = real.index.row(ep.value(i), t.value(i)) else {
+                return Err(PolicyError::Config(format!(
+                    "{}: names step {} of base episode {}, which the transitions table does not hold",
+                    path.display(),
+                    t.value(i),
+                    ep.value(i)
+                )));
+            };
+            let o = &obs.values()[i * obs_w..(i + 1) * obs_w];
+            let nx = &next.values()[i * obs_w..(i + 1) * obs_w];
+            let names = swapped.value(i);
+            let names = names.as_string::<i32>();
+            let mut bits = 0u32;
+            for k in 0..names.len() {
+                if let Some(e) = d.layout.object_names.iter().position(|n| n == names.value(k)) {
+                    bits |= 1 << e;
+                }
+            }
+            rows.push((
+                window.value(i),
+                step.value(i),
+                base as u32,
+                d.layout.state(o),
+                action.values()[i * aw..(i + 1) * aw].to_vec(),
+                d.layout.goal(nx),
+                bits,
+            ));
+        }
+    }
+    rows.sort_by_key(|r| (r.0, r.1));
+    let mut s = Shards { state: vec![], action: vec![], next_goal: vec![], base_row: vec![], swapped: vec![] };
+    for w in rows.chunk_by(|a, b| a.0 == b.0) {
+        // A window is usable when it is K consecutive steps inside one demonstration.
+        let base = w[0].2 as usize;
+        let consecutive = w.iter().enumerate().all(|(j, r)| r.1 as usize == j && r.2 as usize == base + j);
+        if w.len() != d.k
+            || !consecutive
+            || d.demo_of[base] == usize::MAX
+            || d.demo_of[base] != d.demo_of[base + d.k - 1]
+        {
+            continue;
+        }
+        s.base_row.push(base as u32);
+        s.swapped.push(w.iter().fold(0, |m, r| m | r.6));
+        for r in w {
+            s.state.extend_from_slice(&r.3);
+            s.action.extend_from_slice(&r.4);
+            s.next_goal.extend_from_slice(&r.5);
+        }
+    }
+    Ok(s)
+}
+
+/// Reads the tables `cfg.variant` samples from and indexes the demonstrations and donors.
+fn load(
+    spec: &EnvSpec,
+    cfg: &TrainPolicyConfig,
+    data_hashes: &mut HashMap<String, String>,
+) -> Result<Data, PolicyError> {
+    let tdir = cfg.dir.join("transitions");
+    crate::ensure!(
+        tdir.is_dir(),
+        PolicyError::Config,
+        "{}: no transitions table; pass the job directory with --dir",
+        tdir.display()
+    );
+    let tman = verified(&tdir, "transitions", spec)?;
+    let real = read_real(&tdir, &tman, spec)?;
+    data_hashes.insert("transitions".into(), tman.content_hash());
+    let layout = SkillLayout::of(spec);
+    let (k, ad) = (cfg.skill_length, spec.action_dim);
+    let od = spec.obs_dim;
+    // Demonstrations: episodes with a completed task, at least K steps long.
+    let rewards = read_rewards(&tdir, &tman)?;
+    let mut demos = Vec::new();
+    let mut demo_of = vec![usize::MAX; real.rows];
+    let mut start = 0;
+    while start < real.rows {
+        let rows = start..real.episode_end[start] as usize;
+        start = rows.end;
+        if rows.len() >= k && rows.clone().any(|r| rewards[r] > 0.0) {
+            for r in rows.clone() {
+                demo_of[r] = demos.len();
+            }
+            demos.push(rows);
+        }
+    }
+    crate::ensure!(
+        !demos.is_empty(),
+        PolicyError::Config,
+        "{}: no demonstration (an episode of at least {k} steps that completes a goal task) to learn skills from",
+        tdir.display()
+    );
+    let state: Vec<f32> = real.obs.chunks(od).flat_map(|o| layout.state(o)).collect();
+    let next_goal: Vec<f32> = real.next_obs.chunks(od).flat_map(|o| layout.goal(o)).collect();
+    let n = layout.object_names.len();
+    let (controlled, donors) = if cfg.variant == Variant::None {
+        (vec![false; real.rows * n], vec![Vec::new(); n])
+    } else {
+        let idir = cfg.dir.join("influence");
+        crate::ensure!(
+            idir.is_dir(),
+            PolicyError::Config,
+            "{}: missing; variant `{}` needs the score stage's influence table (or use --variant none)",
+            idir.display(),
+            cfg.variant
+        );
+        let iman = verified(&idir, "influence", spec)?;
+        iman.check_derived_from(&idir, "transitions", &tman.content_hash(), &tdir)?;
+        data_hashes.insert("influence".into(), iman.content_hash());
+        let (cai, flag, theta) = read_influence(&idir, &iman, &real, &layout.object_names)?;
+        let calm_below = (DONOR_THETA_SHARE * theta) as f32;
+        let donors = (0..n)
+            .map(|o| {
+                demos
+                    .iter()
+                    .flat_map(|rows| rows.start..rows.end + 1 - k)
+                    .filter(|&r| (r..r + k).all(|row| cai[row * n + o] < calm_below))
+                    .map(|r| r as u32)
+                    .collect()
+            })
+            .collect();
+        (flag, donors)
+    };
+    let mut d = Data {
+        layout,
+        state,
+        action: real.action.clone(),
+        next_goal,
+        demos,
+        demo_of,
+        controlled,
+        donors,
+        shards: None,
+        k,
+        sd: 0,
+        gd: 0,
+        ad,
+        od,
+    };
+    d.sd = d.layout.state_dims.len();
+    d.gd = d.layout.goal_dims.len();
+    if cfg.variant == Variant::CaiacShards {
+        let cdir = cfg.dir.join("counterfactuals");
+        crate::ensure!(
+            cdir.is_dir(),
+            PolicyError::Config,
+            "{}: missing; variant `caiac-shards` needs the augment stage's counterfactuals",
+            cdir.display()
+        );
+        let cman = verified(&cdir, "counterfactuals", spec)?;
+        cman.check_derived_from(&cdir, "transitions", &tman.content_hash(), &tdir)?;
+        data_hashes.insert("counterfactuals".into(), cman.content_hash());
+        let shards = read_shards(&cdir, &cman, &real, &d)?;
+        crate::ensure!(
+            !shards.base_row.is_empty(),
+            PolicyError::Config,
+            "{}: no counterfactual window of {k} steps inside a demonstration (augment's --window must equal --skill-length)",
+            cdir.display()
+        );
+        d.shards = Some(shards);
+    }
+    Ok(d)
+}
+
+/// Each row's reward, in the transitions table's order.
+fn read_rewards(dir: &Path, manifest: &Manifest) -> Result<Vec<f32>, PolicyError> {
+    let mut out = Vec::new();
+    for path in manifest.file_paths(dir) {
+        let b = read_file(&path, Some(&["reward"]))?;
+        out.extend_from_slice(column::<Float32Array>(&b, "reward", &path)?.values());
+    }
+    Ok(out)
+}
+
+/// A draw of `Geometric(p)` on {1, 2, ...}: the number of trials up to the first success.
+fn geometric(p: f64, rng: &mut Rng) -> usize {
+    if p >= 1.0 {
+        return 1;
+    }
+    let u = 1.0 - rng.next_f64(); // in (0, 1]
+    (u.ln() / (1.0 - p).ln()).floor() as usize + 1
+}
+
+/// One sample: the window's `K` states and actions and the goal, flat.
+struct Sample {
+    state: Vec<f32>,
+    action: Vec<f32>,
+    goal: Vec<f32>,
+}
+
+impl Data {
+    /// The goal row of a window starting at `r0`: `r0 + K - 1 + (G - 1)`, capped at the
+    /// demonstration's last row.
+    fn goal_row(&self, r0: usize, goal_p: f64, rng: &mut Rng) -> usize {
+        let end = self.demos[self.demo_of[r0]].end;
+        (r0 + self.k - 1 + (geometric(goal_p, rng) - 1)).min(end - 1)
+    }
+
+    /// A real sample: a demonstration, a start, and the goal (module docs).
+    fn real_sample(&self, goal_p: f64, rng: &mut Rng) -> (usize, Sample) {
+        let demo = &self.demos[rng.below(self.demos.len() as u64) as usize];
+        let r0 = demo.start + rng.below((demo.len() + 1 - self.k) as u64) as usize;
+        let g = self.goal_row(r0, goal_p, rng);
+        let (sd, ad, gd, k) = (self.sd, self.ad, self.gd, self.k);
+        let sample = Sample {
+            state: self.state[r0 * sd..(r0 + k) * sd].to_vec(),
+            action: self.action[r0 * ad..(r0 + k) * ad].to_vec(),
+            goal: self.next_goal[g * gd..(g + 1) * gd].to_vec(),
+        };
+        (r0, sample)
+    }
+
+    /// Object `o`'s positions over the window at `donor` replace the sample's, and its goal
+    /// part becomes the donor's state after its window.
+    fn swap_in(&self, s: &mut Sample, o: usize, donor: usize) {
+        let (sd, gd, k) = (self.sd, self.gd, self.k);
+        for j in 0..k {
+            for &i in &self.layout.object_state[o] {
+                s.state[j * sd + i] = self.state[(donor + j) * sd + i];
+            }
+        }
+        let last = donor + k - 1;
+        for &i in &self.layout.object_goal[o] {
+            s.goal[i] = self.next_goal[last * gd + i];
+        }
+    }
+
+    /// A donor window for object `o` outside the base's demonstration, if one is drawn.
+    fn donor(&self, o: usize, r0: usize, rng: &mut Rng) -> Option<usize> {
+        let pool = &self.donors[o];
+        if pool.is_empty() {
+            return None;
+        }
+        (0..REDRAWS)
+            .map(|_| pool[rng.below(pool.len() as u64) as usize] as usize)
+            .find(|&r| self.demo_of[r] != self.demo_of[r0])
+    }
+
+    /// CAIAC's counterfactual sample, drawn fresh; with `random`, the random-swap foil that
+    /// swaps as many objects, drawn uniformly, from uniformly drawn windows.
+    fn counterfactual_sample(&self, swap_prob: f64, goal_p: f64, random: bool, rng: &mut Rng) -> Sample {
+        let (r0, mut s) = self.real_sample(goal_p, rng);
+        let n = self.layout.object_names.len();
+        let mut chosen = Vec::new();
+        for o in 0..n {
+            let controlled = (r0..r0 + self.k).any(|row| self.controlled[row * n + o]);
+            if !controlled && rng.next_f64() < swap_prob {
+                if let Some(donor) = self.donor(o, r0, rng) {
+                    chosen.push((o, donor));
+                }
+            }
+        }
+        if random {
+            let mut objects: Vec<usize> = (0..n).collect();
+            rng.shuffle(&mut objects);
+            for &o in &objects[..chosen.len()] {
+                let demo = &self.demos[rng.below(self.demos.len() as u64) as usize];
+                let donor = demo.start + rng.below((demo.len() + 1 - self.k) as u64) as usize;
+                self.swap_in(&mut s, o, donor);
+            }
+        } else {
+            for (o, donor) in chosen {
+                self.swap_in(&mut s, o, donor);
+            }
+        }
+        s
+    }
+
+    /// A materialized counterfactual window (`caiac-shards`) with its base's goal, the
+    /// swapped objects' goal parts their last counterfactual state.
+    fn shard_sample(&self, goal_p: f64, rng: &mut Rng) -> Sample {
+        let sh = self.shards.as_ref().expect("loaded for caiac-shards");
+        let w = rng.below(sh.base_row.len() as u64) as usize;
+        let (sd, ad, gd, k) = (self.sd, self.ad, self.gd, self.k);
+        let base = sh.base_row[w] as usize;
+        let g = self.goal_row(base, goal_p, rng);
+        let mut goal = self.next_goal[g * gd..(g + 1) * gd].to_vec();
+        for o in 0..self.layout.object_names.len() {
+            if sh.swapped[w] & (1 << o) != 0 {
+                for &i in &self.layout.object_goal[o] {
+                    goal[i] = sh.next_goal[(w * k + k - 1) * gd + i];
+                }
+            }
+        }
+        Sample {
+            state: sh.state[w * k * sd..(w + 1) * k * sd].to_vec(),
+            action: sh.action[w * k * ad..(w + 1) * k * ad].to_vec(),
+            goal,
+        }
+    }
+
+    /// A batch: `cf` counterfactual samples of the variant, the rest real.
+    fn batch(&self, cfg: &TrainPolicyConfig, cf_ratio: f64, device: Device, rng: &mut Rng) -> SkillBatch {
+        let b = cfg.batch_size;
+        let n_cf = if cfg.variant == Variant::None { 0 } else { (cf_ratio * b as f64).round() as usize };
+        let (mut state, mut action, mut goal) = (Vec::new(), Vec::new(), Vec::new());
+        for i in 0..b {
+            let s = if i < n_cf {
+                match cfg.variant {
+                    Variant::CaiacShards => self.shard_sample(cfg.goal_p, rng),
+                    Variant::RandomSwap => self.counterfactual_sample(cfg.swap_prob, cfg.goal_p, true, rng),
+                    _ => self.counterfactual_sample(cfg.swap_prob, cfg.goal_p, false, rng),
+                }
+            } else {
+                self.real_sample(cfg.goal_p, rng).1
+            };
+            state.extend(s.state);
+            action.extend(s.action);
+            goal.extend(s.goal);
+        }
+        let (b, k) = (b as i64, self.k as i64);
+        SkillBatch {
+            states: Tensor::from_slice(&state).view([b, k, self.sd as i64]).to_device(device),
+            actions: Tensor::from_slice(&action).view([b, k, self.ad as i64]).to_device(device),
+            goals: Tensor::from_slice(&goal).view([b, self.gd as i64]).to_device(device),
+        }
+    }
+}
+
+/// The variants the skill trainer has (CoDA's need the transformer's mask, Fetch only so far).
+fn check_variant(variant: Variant) -> Result<(), PolicyError> {
+    crate::ensure!(
+        matches!(variant, Variant::None | Variant::Caiac | Variant::CaiacShards | Variant::RandomSwap),
+        PolicyError::Config,
+        "variant `{variant}` is not trained on kitchen specs (none, caiac, caiac-shards, random-swap)"
+    );
+    Ok(())
+}
+
+/// Runs `caiac train-policy` on a kitchen spec.
+pub(super) fn run(spec: &EnvSpec, cfg: &TrainPolicyConfig) -> Result<TrainPolicySummary, PolicyError> {
+    check_variant(cfg.variant)?;
+    crate::ensure!(cfg.skill_length >= 1, PolicyError::Config, "--skill-length must be at least 1");
+    crate::ensure!(
+        cfg.goal_p > 0.0 && cfg.goal_p <= 1.0,
+        PolicyError::Config,
+        "--goal-p is {}, expected a probability in (0, 1]",
+        cfg.goal_p
+    );
+    crate::ensure!(
+        (0.0..=1.0).contains(&cfg.swap_prob),
+        PolicyError::Config,
+        "--swap-prob is {}, expected [0, 1]",
+        cfg.swap_prob
+    );
+    let inputs = super::tables_read(cfg.variant).into_iter().map(|t| cfg.dir.join(t)).collect::<Vec<PathBuf>>();
+    let _lock = check_output(&cfg.out, OutputKind::Policy, &inputs.iter().map(PathBuf::as_path).collect::<Vec<_>>())?;
+    let started = std::time::Instant::now();
+    let mut hashes = HashMap::new();
+    let data = load(spec, cfg, &mut hashes)?;
+    let cf_ratio = cfg.cf_ratio.unwrap_or(DEFAULT_CF_RATIO);
+    crate::ensure!((0.0..=1.0).contains(&cf_ratio), PolicyError::Config, "--cf-ratio is {cf_ratio}, expected [0, 1]");
+    // Normalizers over the demonstrations' states and goals.
+    let demo_rows: Vec<usize> = data.demos.iter().flat_map(Clone::clone).collect();
+    let pick =
+        |v: &[f32], w: usize| demo_rows.iter().flat_map(|&r| v[r * w..(r + 1) * w].to_vec()).collect::<Vec<f32>>();
+    let state_norm = Normalizer::fit(&pick(&data.state, data.sd), data.sd);
+    let goal_norm = Normalizer::fit(&pick(&data.next_goal, data.gd), data.gd);
+    tch::manual_seed(cfg.seed as i64);
+    let settings = SkillSettings { skill_length: cfg.skill_length, ..Default::default() };
+    let mut model =
+        SkillModel::new(settings.clone(), state_norm.clone(), goal_norm.clone(), data.ad, cfg.device, true)?;
+    let mut rng = Rng::seed_from_u64(cfg.seed ^ 0x5c1_11ed);
+    let mut card = SkillCard {
+        model: skill::MODEL.into(),
+        env: spec.name.clone(),
+        env_hash: spec.content_hash(),
+        variant: cfg.variant,
+        seed: cfg.seed,
+        steps: cfg.steps,
+        batch_size: cfg.batch_size,
+        cf_ratio: if cfg.variant == Variant::None { 0.0 } else { cf_ratio },
+        swap_prob: cfg.swap_prob,
+        goal_p: cfg.goal_p,
+        skill: settings,
+        state_dims: data.layout.state_dims.clone(),
+        goal_dims: data.layout.goal_dims.clone(),
+        state_norm,
+        goal_norm,
+        data: hashes,
+        demonstrations: data.demos.len(),
+        windows: data.demos.iter().map(|d| d.len() + 1 - data.k).sum(),
+        curve: Vec::new(),
+        seconds: 0.0,
+        steps_per_second: 0.0,
+        weights_sha256: String::new(),
+    };
+    let staging = Staging::dir(&cfg.out)?;
+    let tmp = staging.as_path().to_path_buf();
+    let bar =
+        if cfg.progress { indicatif::ProgressBar::new(cfg.steps as u64) } else { indicatif::ProgressBar::hidden() };
+    let loop_start = std::time::Instant::now();
+    let (mut mse, mut kl, mut logged) = (0.0, 0.0, 0usize);
+    for step in 1..=cfg.steps {
+        let batch = data.batch(cfg, cf_ratio, cfg.device, &mut rng);
+        let l = model.train_step(&batch);
+        (mse, kl, logged) = (mse + l.mse, kl + l.kl, logged + 1);
+        if step % cfg.log_every.max(1) == 0 || step == cfg.steps {
+            card.curve.push(SkillCurvePoint { step, mse: mse / logged as f64, kl: kl / logged as f64 });
+            (mse, kl, logged) = (0.0, 0.0, 0);
+        }
+        if cfg.snapshot_every > 0 && step % cfg.snapshot_every == 0 && step < cfg.steps {
+            let dir = tmp.join(crate::engines::td3::snapshot_path(step));
+            std::fs::create_dir_all(&dir).map_err(super::io_err(&dir))?;
+            let seconds = loop_start.elapsed().as_secs_f64();
+            let snap = SkillCard { steps: step, seconds, steps_per_second: step as f64 / seconds, ..card.clone() };
+            write_skill(&dir, &model, snap)?;
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let loop_seconds = loop_start.elapsed().as_secs_f64();
+    card.seconds = started.elapsed().as_secs_f64();
+    card.steps_per_second = cfg.steps as f64 / loop_seconds.max(1e-9);
+    let last = card.curve.last().cloned();
+    let summary_card = card.clone();
+    write_skill(&tmp, &model, card)?;
+    if let Some(parent) = cfg.out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).map_err(super::io_err(parent))?;
+    }
+    move_into_place(&tmp, &cfg.out, OutputKind::Policy)?;
+    staging.keep();
+    Ok(TrainPolicySummary {
+        out: cfg.out.clone(),
+        variant: cfg.variant,
+        steps: cfg.steps,
+        seconds: summary_card.seconds,
+        steps_per_second: summary_card.steps_per_second,
+        final_critic_loss: last.as_ref().map_or(0.0, |p| p.mse),
+        final_actor_loss: last.map_or(0.0, |p| p.kl),
+    })
+}
+
+/// The kitchen's share of counterfactual samples per batch (the reference: 1:1).
+pub const DEFAULT_CF_RATIO: f64 = 0.5;
+
+fn write_skill(dir: &Path, model: &SkillModel, mut card: SkillCard) -> Result<(), PolicyError> {
+    let weights = dir.join(crate::engines::td3::WEIGHTS);
+    model.vs.save(&weights)?;
+    card.weights_sha256 = crate::data::table::sha256_file(&weights)?;
+    let path = dir.join(crate::engines::td3::CARD);
+    std::fs::write(&path, serde_json::to_string_pretty(&card).expect("card serializes") + "\n")
+        .map_err(super::io_err(&path))
+}
+
+/// Samples per second of the kitchen batch sampler and gradient steps per second of the skill
+/// model at `cfg.batch_size` (`caiac bench policy --env kitchen-minari`), on the job
+/// directory's tables.
+pub fn time_steps(spec: &EnvSpec, cfg: &TrainPolicyConfig, steps: usize) -> Result<(f64, f64), PolicyError> {
+    check_variant(cfg.variant)?;
+    let data = load(spec, cfg, &mut HashMap::new())?;
+    let cf_ratio = cfg.cf_ratio.unwrap_or(DEFAULT_CF_RATIO);
+    let mut rng = Rng::seed_from_u64(cfg.seed);
+    let t = std::time::Instant::now();
+    let batches: Vec<SkillBatch> = (0..steps).map(|_| data.batch(cfg, cf_ratio, cfg.device, &mut rng)).collect();
+    let sampling = steps as f64 / t.elapsed().as_secs_f64();
+    let norm = |w: usize| Normalizer { mean: vec![0.0; w], std: vec![1.0; w] };
+    let settings = SkillSettings { skill_length: cfg.skill_length, ..Default::default() };
+    let mut model = SkillModel::new(settings, norm(data.sd), norm(data.gd), data.ad, cfg.device, true)?;
+    let t = std::time::Instant::now();
+    for b in &batches {
+        model.train_step(b);
+    }
+    Ok((sampling, steps as f64 / t.elapsed().as_secs_f64()))
+}

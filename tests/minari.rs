@@ -206,6 +206,57 @@ fn kitchen_job_from_minari_and_export_round_trip() {
     job_then_export("kitchen-minari", "kitchen_v2", 2.0, &[]);
 }
 
+/// The kitchen skill model on an ingested Minari D4RL/kitchen layout: a job with policies
+/// trains a few steps without and with CAIAC's fresh counterfactuals, evaluates each goal task
+/// from the out-of-distribution starts and reports per task.
+#[test]
+fn kitchen_skill_model_trains_and_evaluates_on_an_ingested_minari_dataset() {
+    let _alone = alone();
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("job");
+    let text = format!(
+        "name = \"kitchen-skills\"\nenv = \"kitchen-minari\"\ndir = \"{}\"\n\n[ingest]\ninput = \"{}\"\n\n[train]\nsteps = 100\nbatch_size = 64\neval_every = 50\n\n[oracle]\nsample = 20\n\n[score]\nactions = 8\nthreshold = 2.0\n\n[augment]\nwindow = 5\ncopies = 1\nswap_prob = 1.0\n\n[validate]\nsample = 4\nrollouts = 2\n\n[policy]\nvariants = [\"none\", \"caiac\", \"caiac-shards\"]\nseeds = [0]\neval_init = [\"ood\"]\nepisodes = 1\nsteps = 20\nbatch_size = 16\nskill_length = 5\nlog_every = 10\n",
+        dir.display(),
+        minari_fixture("kitchen_v2_demos").display()
+    );
+    let job = tmp.path().join("job.toml");
+    std::fs::write(&job, text).unwrap();
+    assert_eq!(caiac(&["run", job.to_str().unwrap()]), 0);
+    let card: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("policies/caiac-s0/card.json")).unwrap()).unwrap();
+    assert_eq!(card["model"], "skill");
+    assert_eq!(card["demonstrations"], 6, "every ingested episode completes a task: {card}");
+    assert_eq!(card["curve"].as_array().map(Vec::len), Some(2));
+    let eval = Manifest::load(&dir.join("evaluation_ood")).unwrap();
+    assert_eq!(eval.rows, 3 * 4, "3 policies x 4 goal tasks x 1 episode");
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("report/summary.json")).unwrap()).unwrap();
+    let rows = summary["downstream"].as_array().unwrap();
+    for task in ["microwave", "kettle", "light switch", "slide cabinet"] {
+        for variant in ["none", "caiac", "caiac-shards"] {
+            assert!(
+                rows.iter().any(|r| r["evaluation"] == format!("ood: {task}") && r["variant"] == variant),
+                "{task} {variant}: {rows:?}"
+            );
+        }
+    }
+    // A TD3-only variant is refused by name, before anything is written.
+    let out = dir.join("policies/coda-s0");
+    let code = caiac(&[
+        "train-policy",
+        "--env",
+        "kitchen-minari",
+        "--dir",
+        dir.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--variant",
+        "coda",
+    ]);
+    assert_eq!(code, 2);
+    assert!(!out.exists());
+}
+
 #[test]
 fn a_layout_that_drops_dims_exports_only_canonically() {
     let _alone = alone();

@@ -764,12 +764,12 @@ fn baseline_stages(
 }
 
 /// Why the policy stages cannot run, if they cannot: no simulator state to evaluate in, or a
-/// scene other than fetch_cubes (the only one with goal-conditioned policies).
+/// scene without goal-conditioned policies (fetch_cubes: TD3; franka_kitchen: skill models).
 fn policies_missing(spec: &EnvSpec, no_simulator: &Option<String>) -> Option<String> {
     no_simulator.clone().or_else(|| {
-        spec.simulator.as_ref().filter(|s| s.scene != "fetch_cubes").map(|s| {
+        spec.simulator.as_ref().filter(|s| s.scene != "fetch_cubes" && s.scene != "franka_kitchen").map(|s| {
             format!(
-                "the {} scene has no goal-conditioned policy training or evaluation yet (fetch_cubes only)",
+                "the {} scene has no goal-conditioned policy training or evaluation yet (fetch_cubes and franka_kitchen only)",
                 s.scene
             )
         })

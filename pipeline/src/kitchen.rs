@@ -5,6 +5,11 @@
 use crate::sim::kitchen;
 use caiac_schemas::EnvSpec;
 
+/// The stat of a kitchen transitions table that lists its demonstrations (episode ids):
+/// `collect` writes the scripted episodes that completed what they were scripted to do; the
+/// skill trainer imitates those only.
+pub const DEMONSTRATIONS: &str = "demonstrations";
+
 /// One goal task of a kitchen spec: its FrankaKitchen-v1 name, its element's indices in the
 /// simulator's 59-dim observation (for the completion test) and in the canonical observation.
 #[derive(Debug, Clone, PartialEq)]

@@ -160,6 +160,8 @@ struct Collected {
     success: bool,
     /// Kitchen only: per goal task of the spec, whether the episode completed it.
     tasks_completed: Vec<bool>,
+    /// Kitchen only: an expert episode that did what it was scripted to ([`Counts`]).
+    demonstration: bool,
 }
 
 fn collect_episode(env: &mut FetchEnv<'_>, spec: &EnvSpec, cfg: &CollectConfig, init: InitMode, i: u64) -> Collected {
@@ -189,7 +191,7 @@ fn collect_episode(env: &mut FetchEnv<'_>, spec: &EnvSpec, cfg: &CollectConfig, 
     for _ in 0..steps {
         ep.desired_goal.extend_from_slice(&summary.desired_goal);
     }
-    Collected { episode: ep, expert, success: summary.success, tasks_completed: Vec::new() }
+    Collected { episode: ep, expert, success: summary.success, tasks_completed: Vec::new(), demonstration: false }
 }
 
 /// Source-observation indices of each goal task of a kitchen spec (its goal groups, in order),
@@ -255,6 +257,9 @@ fn collect_kitchen_episode(
         // The j-th expert episode runs demonstration j (in turn) and ends with its task.
         let j = (i as f64 * cfg.expert_fraction).floor() as usize % demos.len();
         let demo = &demos[j];
+        // The controller reads the arm's state when made: make it in the reset state, not in
+        // the previous episode's last one.
+        env.reset();
         let mut controller = KitchenExpert::new(env, &[demo.task]).expect("checked in run");
         let noise = cfg.expert_noise;
         kitchen::run_episode_from(env, &demo.start, std::slice::from_ref(&demo.goal), steps, |env| {
@@ -306,7 +311,8 @@ fn collect_kitchen_episode(
         ep.next_qvel.extend(r.next_state.qvel);
     }
     let success = ep.terminated.last().copied().unwrap_or(false);
-    Collected { episode: ep, expert, success, tasks_completed: completed }
+    let demonstration = expert && if demos.is_empty() { completed.iter().any(|&c| c) } else { success };
+    Collected { episode: ep, expert, success, tasks_completed: completed, demonstration }
 }
 
 /// A worker's environment: one per rayon thread, over the shared model of the spec's scene.
@@ -340,6 +346,10 @@ struct Counts {
     random_successes: u64,
     /// Kitchen: per goal task, episodes that completed it (random, expert).
     tasks_completed: Vec<[u64; 2]>,
+    /// Kitchen: the demonstrations, expert episodes that completed what they were scripted to
+    /// do (a single-task demonstration: its task; the all-tasks script: any task).
+    #[serde(default)]
+    demonstrations: Vec<u64>,
 }
 
 impl Counts {
@@ -348,6 +358,7 @@ impl Counts {
         self.expert_episodes += other.expert_episodes;
         self.expert_successes += other.expert_successes;
         self.random_successes += other.random_successes;
+        self.demonstrations.extend_from_slice(&other.demonstrations);
         for (a, b) in self.tasks_completed.iter_mut().zip(&other.tasks_completed) {
             a[0] += b[0];
             a[1] += b[1];
@@ -500,6 +511,9 @@ fn simulate(
             counts.expert_episodes += c.expert as u64;
             counts.expert_successes += (c.expert && c.success) as u64;
             counts.random_successes += (!c.expert && c.success) as u64;
+            if c.demonstration {
+                counts.demonstrations.push(c.episode.episode);
+            }
             for (k, &done) in c.tasks_completed.iter().enumerate() {
                 counts.tasks_completed[k][c.expert as usize] += done as u64;
             }
@@ -521,6 +535,11 @@ fn set_stats(writer: &mut TableWriter, p: &Plan<'_>, c: &Counts) {
     writer.set_stat("expert_successes", serde_json::json!(c.expert_successes));
     writer.set_stat("random_successes", serde_json::json!(c.random_successes));
     writer.set_stat("init", serde_json::json!(format!("{:?}", p.init)));
+    if matches!(p.scene, SimModel::Kitchen { .. }) {
+        let mut ids = c.demonstrations.clone();
+        ids.sort_unstable();
+        writer.set_stat(crate::kitchen::DEMONSTRATIONS, serde_json::json!(ids));
+    }
     if !p.demos.is_empty() {
         let demos: Vec<_> = p
             .demos

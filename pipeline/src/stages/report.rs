@@ -473,7 +473,7 @@ impl Draft {
         let curves = training_curves(&dir.join("policies"))?;
         if !curves.is_empty() {
             plot_curves(&self.tmp.join("policy_training.svg"), &curves)?;
-            self.md += "\nCritic loss during training per variant (mean over seeds):\n\n![training curves](policy_training.svg)\n\n";
+            self.md += "\nCritic loss during training per variant (kitchen skill models: the action MSE; mean over seeds):\n\n![training curves](policy_training.svg)\n\n";
         }
         Ok(())
     }
@@ -494,7 +494,8 @@ impl Draft {
                     _ => series.push((variant, vec![point])),
                 }
             }
-            let file = format!("policy_success_{evaluation}.svg");
+            let slug: String = evaluation.chars().map(|c| if c.is_ascii_alphanumeric() { c } else { '_' }).collect();
+            let file = format!("policy_success_{slug}.svg");
             plot_success(&self.tmp.join(&file), &format!("success ({evaluation}) against training steps"), &series)?;
             self.md += &format!(
                 "\nSuccess ({evaluation}) against gradient steps per variant: the mean over seeds, the bars from the worst to the best seed (snapshots of each policy):\n\n![success against steps]({file})\n"
@@ -549,10 +550,12 @@ fn downstream(dir: &Path) -> Result<Downstream, ReportError> {
     for (name, path) in tables {
         let evaluation = name.trim_start_matches("evaluation_");
         let (_, batches) = crate::data::table::read_table(&path)?;
-        // (variant, seed) -> steps -> (episodes, successes, final successes)
+        // (task, variant, seed) -> steps -> (episodes, successes, final successes); kitchen
+        // tables are reported per task (`INIT: TASK`), others under the init alone.
         type Counts = (usize, usize, usize);
-        let mut by: BTreeMap<(String, u64), BTreeMap<u64, Counts>> = BTreeMap::new();
+        let mut by: BTreeMap<(String, String, u64), BTreeMap<u64, Counts>> = BTreeMap::new();
         for b in &batches {
+            let task = b.column_by_name("task").map(|_| column::<StringArray>(b, "task", &path)).transpose()?;
             let variant = column::<StringArray>(b, "variant", &path)?;
             let seed = crate::data::columns::primitive::<UInt64Type>(b, "seed", &path)?;
             // Tables written before the column: every row a final policy.
@@ -563,7 +566,8 @@ fn downstream(dir: &Path) -> Result<Downstream, ReportError> {
             let success = column::<BooleanArray>(b, "success", &path)?;
             let fin = column::<BooleanArray>(b, "final_success", &path)?;
             for i in 0..b.num_rows() {
-                let key = (variant.value(i).to_string(), seed.value(i));
+                let label = task.map_or_else(|| evaluation.to_string(), |t| format!("{evaluation}: {}", t.value(i)));
+                let key = (label, variant.value(i).to_string(), seed.value(i));
                 let e = by.entry(key).or_default().entry(steps.map_or(0, |s| s.value(i))).or_default();
                 e.0 += 1;
                 e.1 += success.value(i) as usize;
@@ -572,11 +576,12 @@ fn downstream(dir: &Path) -> Result<Downstream, ReportError> {
         }
         // The final policy of each (variant, seed) is the one trained longest; its snapshots
         // come before it.
-        let mut finals: BTreeMap<String, BTreeMap<u64, Counts>> = BTreeMap::new();
-        // variant -> steps -> per-seed success rates
-        let mut curve: BTreeMap<String, BTreeMap<u64, Vec<f64>>> = BTreeMap::new();
+        let mut finals: BTreeMap<(String, String), BTreeMap<u64, Counts>> = BTreeMap::new();
+        // (task, variant) -> steps -> per-seed success rates
+        let mut curve: BTreeMap<(String, String), BTreeMap<u64, Vec<f64>>> = BTreeMap::new();
         let mut has_snapshots = false;
-        for ((variant, seed), per_steps) in &by {
+        for ((label, variant, seed), per_steps) in &by {
+            let variant = &(label.clone(), variant.clone());
             has_snapshots |= per_steps.len() > 1;
             for (&steps, &c) in per_steps {
                 curve
@@ -590,7 +595,7 @@ fn downstream(dir: &Path) -> Result<Downstream, ReportError> {
                 finals.entry(variant.clone()).or_default().insert(*seed, c);
             }
         }
-        for (variant, seeds) in finals {
+        for ((label, variant), seeds) in finals {
             let rates =
                 |k: usize| -> Vec<f64> { seeds.values().map(|c| [c.1, c.2][k] as f64 / c.0.max(1) as f64).collect() };
             let (s, f) = (rates(0), rates(1));
@@ -599,7 +604,7 @@ fn downstream(dir: &Path) -> Result<Downstream, ReportError> {
                 |v: &[f64]| crate::engines::metrics::bootstrap_mean_ci(v, 10_000, 0).unwrap_or((f64::NAN, f64::NAN));
             let (sci, fci) = (ci(&s), ci(&f));
             out.push(json!({
-                "evaluation": evaluation,
+                "evaluation": label,
                 "variant": variant,
                 "seeds": seeds.len(),
                 "episodes_per_seed": seeds.values().map(|c| c.0).max().unwrap_or(0),
@@ -611,10 +616,10 @@ fn downstream(dir: &Path) -> Result<Downstream, ReportError> {
             }));
         }
         if has_snapshots {
-            for (variant, points) in curve {
+            for ((label, variant), points) in curve {
                 for (steps, rates) in points {
                     curves.push(json!({
-                        "evaluation": evaluation,
+                        "evaluation": label,
                         "variant": variant,
                         "steps": steps,
                         "seeds": rates.len(),
@@ -629,7 +634,8 @@ fn downstream(dir: &Path) -> Result<Downstream, ReportError> {
     Ok(Downstream { results: out, curves })
 }
 
-/// Mean critic loss over seeds per variant and logged step, from `policies/*/card.json`.
+/// Mean critic loss (a kitchen skill model: action MSE) over seeds per variant and logged
+/// step, from `policies/*/card.json`.
 fn training_curves(dir: &Path) -> Result<Vec<(String, Vec<(f64, f64)>)>, ReportError> {
     use std::collections::BTreeMap;
     let Ok(entries) = std::fs::read_dir(dir) else { return Ok(vec![]) };
@@ -638,11 +644,18 @@ fn training_curves(dir: &Path) -> Result<Vec<(String, Vec<(f64, f64)>)>, ReportE
         if e.file_name().to_string_lossy().starts_with('.') {
             continue;
         }
-        let card = crate::engines::td3::load_card(&e.path())?;
-        let v = by.entry(card.variant.to_string()).or_default();
-        for p in &card.curve {
-            let s = v.entry(p.step).or_default();
-            s.0 += p.critic_loss;
+        // A kitchen skill model's card: its action MSE takes the critic loss's place.
+        let (variant, points): (String, Vec<(usize, f64)>) = match crate::engines::skill::load_card(&e.path()) {
+            Ok(card) => (card.variant.to_string(), card.curve.iter().map(|p| (p.step, p.mse)).collect()),
+            Err(_) => {
+                let card = crate::engines::td3::load_card(&e.path())?;
+                (card.variant.to_string(), card.curve.iter().map(|p| (p.step, p.critic_loss)).collect())
+            }
+        };
+        let v = by.entry(variant).or_default();
+        for (step, loss) in points {
+            let s = v.entry(step).or_default();
+            s.0 += loss;
             s.1 += 1;
         }
     }

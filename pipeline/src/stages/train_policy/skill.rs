@@ -3,8 +3,10 @@
 //! (docs/METHOD.md section 13), read top to bottom: the data, the sample, the counterfactual
 //! sample, the batch, the loop.
 //!
-//! - **Demonstrations**: the episodes that complete a goal task (some reward above 0); the
-//!   random-action episodes kept for the world model are not imitated.
+//! - **Demonstrations**: the episodes the transitions table lists as such (`collect`: the
+//!   scripted episodes that completed their task), else (an ingested dataset) the episodes
+//!   that complete a goal task; random-action episodes kept for the world model are not
+//!   imitated.
 //! - **A sample**: a demonstration uniformly, a start `s` uniformly with `s + K` inside it; the
 //!   window's `K` states and actions; the goal is the objects' positions after step
 //!   `s + K - 1 + (G - 1)`, `G ~ Geometric(goal_p)`, capped at the demonstration's end.
@@ -26,7 +28,7 @@ use crate::data::output::Staging;
 use crate::data::table::{Manifest, OutputKind, check_output, move_into_place, read_file};
 use crate::engines::skill::{self, SkillBatch, SkillCard, SkillCurvePoint, SkillModel, SkillSettings};
 use crate::engines::td3::{Normalizer, Variant};
-use crate::kitchen::SkillLayout;
+use crate::kitchen::{DEMONSTRATIONS, SkillLayout};
 use crate::rng::Rng;
 use arrow::array::{Array, AsArray, BooleanArray, Float32Array, ListArray};
 use arrow::datatypes::{Float32Type, UInt32Type, UInt64Type};
@@ -38,8 +40,6 @@ use tch::{Device, Tensor};
 
 /// A donor window's objects stay below this share of theta (the reference: 0.15 / 0.2).
 pub const DONOR_THETA_SHARE: f64 = 0.75;
-/// Donor redraws when the draw lands in the base's own demonstration.
-const REDRAWS: usize = 10;
 
 /// The kitchen tables as the sampler reads them: per row the state, action and the goal
 /// part of the next observation; the demonstrations' row ranges; per (row, object) flags.
@@ -190,15 +190,25 @@ fn load(
     let layout = SkillLayout::of(spec);
     let (k, ad) = (cfg.skill_length, spec.action_dim);
     let od = spec.obs_dim;
-    // Demonstrations: episodes with a completed task, at least K steps long.
+    // Demonstrations: the table's list (collect's), else the episodes that complete a task;
+    // at least K steps long.
     let rewards = read_rewards(&tdir, &tman)?;
+    let listed: Option<std::collections::HashSet<u64>> = tman
+        .stats
+        .get(DEMONSTRATIONS)
+        .and_then(|v| serde_json::from_value::<Vec<u64>>(v.clone()).ok())
+        .map(|v| v.into_iter().collect());
     let mut demos = Vec::new();
     let mut demo_of = vec![usize::MAX; real.rows];
     let mut start = 0;
     while start < real.rows {
         let rows = start..real.episode_end[start] as usize;
         start = rows.end;
-        if rows.len() >= k && rows.clone().any(|r| rewards[r] > 0.0) {
+        let demo = match &listed {
+            Some(ids) => ids.contains(&real.episode[rows.start]),
+            None => rows.clone().any(|r| rewards[r] > 0.0),
+        };
+        if rows.len() >= k && demo {
             for r in rows.clone() {
                 demo_of[r] = demos.len();
             }
@@ -229,17 +239,7 @@ fn load(
         iman.check_derived_from(&idir, "transitions", &tman.content_hash(), &tdir)?;
         data_hashes.insert("influence".into(), iman.content_hash());
         let (cai, flag, theta) = read_influence(&idir, &iman, &real, &layout.object_names)?;
-        let calm_below = (DONOR_THETA_SHARE * theta) as f32;
-        let donors = (0..n)
-            .map(|o| {
-                demos
-                    .iter()
-                    .flat_map(|rows| rows.start..rows.end + 1 - k)
-                    .filter(|&r| (r..r + k).all(|row| cai[row * n + o] < calm_below))
-                    .map(|r| r as u32)
-                    .collect()
-            })
-            .collect();
+        let donors = donor_windows(&demos, &cai, n, k, (DONOR_THETA_SHARE * theta) as f32);
         (flag, donors)
     };
     let mut d = Data {
@@ -281,6 +281,21 @@ fn load(
         d.shards = Some(shards);
     }
     Ok(d)
+}
+
+/// Per object, the first rows of the `k`-step windows inside a demonstration where its
+/// smoothed CAI (`cai[row * objects + o]`) stays below `calm_below`.
+fn donor_windows(demos: &[Range<usize>], cai: &[f32], objects: usize, k: usize, calm_below: f32) -> Vec<Vec<u32>> {
+    (0..objects)
+        .map(|o| {
+            demos
+                .iter()
+                .flat_map(|rows| rows.start..rows.end + 1 - k)
+                .filter(|&r| (r..r + k).all(|row| cai[row * objects + o] < calm_below))
+                .map(|r| r as u32)
+                .collect()
+        })
+        .collect()
 }
 
 /// Each row's reward, in the transitions table's order.
@@ -346,15 +361,20 @@ impl Data {
         }
     }
 
-    /// A donor window for object `o` outside the base's demonstration, if one is drawn.
+    /// A donor window for object `o`, uniform over its windows in the other demonstrations
+    /// (none when it has none there). The pool is in row order, so the base's demonstration's
+    /// windows are one block of it, skipped.
     fn donor(&self, o: usize, r0: usize, rng: &mut Rng) -> Option<usize> {
         let pool = &self.donors[o];
-        if pool.is_empty() {
+        let own = &self.demos[self.demo_of[r0]];
+        let lo = pool.partition_point(|&r| (r as usize) < own.start);
+        let hi = pool.partition_point(|&r| (r as usize) < own.end);
+        let others = pool.len() - (hi - lo);
+        if others == 0 {
             return None;
         }
-        (0..REDRAWS)
-            .map(|_| pool[rng.below(pool.len() as u64) as usize] as usize)
-            .find(|&r| self.demo_of[r] != self.demo_of[r0])
+        let i = rng.below(others as u64) as usize;
+        Some(pool[if i < lo { i } else { i + hi - lo }] as usize)
     }
 
     /// CAIAC's counterfactual sample, drawn fresh; with `random`, the random-swap foil that
@@ -583,4 +603,142 @@ pub fn time_steps(spec: &EnvSpec, cfg: &TrainPolicyConfig, steps: usize) -> Resu
         model.train_step(b);
     }
     Ok((sampling, steps as f64 / t.elapsed().as_secs_f64()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Three demonstrations of 12 rows, K = 4, in kitchen-minari's layout; every state value
+    /// encodes its row (`1000 row + dim`) and every goal value too (`1000 row + 500 + dim`).
+    /// br_burner (object 0) is controlled in rows 0..6; the light (object 4) is never calm, so
+    /// it has no donor.
+    fn data() -> Data {
+        let spec = EnvSpec::builtin("kitchen-minari").unwrap();
+        let layout = SkillLayout::of(&spec);
+        let (sd, gd, ad, k, rows) = (layout.state_dims.len(), layout.goal_dims.len(), 9, 4, 36);
+        let n = layout.object_names.len();
+        let demos: Vec<Range<usize>> = vec![0..12, 12..24, 24..36];
+        let mut demo_of = vec![0; rows];
+        for (d, r) in demos.iter().enumerate() {
+            for row in r.clone() {
+                demo_of[row] = d;
+            }
+        }
+        let light = layout.object_names.iter().position(|x| x == "light").unwrap();
+        let controlled: Vec<bool> = (0..rows * n).map(|i| i % n == 0 && i / n < 6).collect();
+        let cai: Vec<f32> =
+            (0..rows * n).map(|i| if i % n == light || (i % n == 0 && i / n < 6) { 1.0 } else { 0.0 }).collect();
+        let donors = donor_windows(&demos, &cai, n, k, 0.5);
+        Data {
+            state: (0..rows * sd).map(|i| ((i / sd) * 1000 + i % sd) as f32).collect(),
+            action: (0..rows * ad).map(|i| (i / ad) as f32).collect(),
+            next_goal: (0..rows * gd).map(|i| ((i / gd) * 1000 + 500 + i % gd) as f32).collect(),
+            layout,
+            demos,
+            demo_of,
+            controlled,
+            donors,
+            shards: None,
+            k,
+            sd,
+            gd,
+            ad,
+            od: 59,
+        }
+    }
+
+    /// The row a state value came from.
+    fn row_of(v: f32) -> usize {
+        (v / 1000.0).floor() as usize
+    }
+
+    #[test]
+    fn donors_are_calm_windows_inside_one_demonstration() {
+        let d = data();
+        let light = d.layout.object_names.iter().position(|x| x == "light").unwrap();
+        assert!(d.donors[light].is_empty());
+        // br_burner: calm from row 6 on; windows may not cross demonstrations.
+        let want: Vec<u32> = (6..=8).chain(12..=20).chain(24..=32).collect();
+        assert_eq!(d.donors[0], want);
+    }
+
+    #[test]
+    fn caiac_swaps_every_uncontrolled_object_from_another_demonstration_with_its_goal_part() {
+        let d = data();
+        let n = d.layout.object_names.len();
+        let light = d.layout.object_names.iter().position(|x| x == "light").unwrap();
+        let mut rng = Rng::seed_from_u64(4);
+        let (mut swapped_burner, mut kept_burner) = (0, 0);
+        for _ in 0..300 {
+            let s = d.counterfactual_sample(1.0, 0.3, false, &mut rng);
+            let base = s.action[0] as usize;
+            // The agent's positions and the actions are the base window's.
+            for j in 0..d.k {
+                assert_eq!(row_of(s.state[j * d.sd]), base + j);
+                assert_eq!(s.action[j * d.ad] as usize, base + j);
+            }
+            for o in 0..n {
+                let dims = &d.layout.object_state[o];
+                let src = row_of(s.state[dims[0]]);
+                let goal_src = row_of(s.goal[d.layout.object_goal[o][0]]);
+                // Whole windows: consecutive rows of one source, every dim of the object.
+                for j in 0..d.k {
+                    for &i in dims {
+                        assert_eq!(row_of(s.state[j * d.sd + i]), src + j);
+                    }
+                }
+                let controlled = (base..base + d.k).any(|r| d.controlled[r * n + o]);
+                if o == light || controlled {
+                    assert_eq!(src, base, "object {o} stays");
+                    kept_burner += (o == 0) as usize;
+                } else {
+                    assert_ne!(d.demo_of[src], d.demo_of[base], "object {o}: a donor of another demonstration: base {base} src {src} goal {goal_src}");
+                    assert!(d.donors[o].contains(&(src as u32)));
+                    assert_eq!(goal_src, src + d.k - 1, "object {o}: the goal part is the donor's last next state");
+                    swapped_burner += (o == 0) as usize;
+                }
+            }
+        }
+        assert!(swapped_burner > 50 && kept_burner > 10, "{swapped_burner} {kept_burner}");
+    }
+
+    #[test]
+    fn random_swap_swaps_as_many_objects_ignoring_influence() {
+        let d = data();
+        let n = d.layout.object_names.len();
+        let light = d.layout.object_names.iter().position(|x| x == "light").unwrap();
+        let count = |s: &Sample| {
+            let base = s.action[0] as usize;
+            (0..n).filter(|&o| row_of(s.state[d.layout.object_state[o][0]]) != base).count()
+        };
+        let (mut caiac, mut random, mut light_swapped) = (0, 0, 0);
+        for seed in 0..200 {
+            // The same draws up to the choice of objects: the same number of swaps (a random
+            // donor may land in the base window itself, rarely).
+            caiac += count(&d.counterfactual_sample(1.0, 0.3, false, &mut Rng::seed_from_u64(seed)));
+            let s = d.counterfactual_sample(1.0, 0.3, true, &mut Rng::seed_from_u64(seed));
+            random += count(&s);
+            light_swapped += (row_of(s.state[d.layout.object_state[light][0]]) != s.action[0] as usize) as usize;
+        }
+        assert!((random as f64) > 0.9 * caiac as f64 && random <= caiac, "{random} {caiac}");
+        assert!(light_swapped > 20, "the foil swaps the never-calm light too: {light_swapped}");
+    }
+
+    #[test]
+    fn goals_lie_past_the_window_inside_the_demonstration() {
+        let d = data();
+        let mut rng = Rng::seed_from_u64(1);
+        let mut at_window_end = 0;
+        for _ in 0..500 {
+            let (r0, s) = d.real_sample(0.3, &mut rng);
+            let g = row_of(s.goal[0]);
+            assert!(g >= r0 + d.k - 1 && g < d.demos[d.demo_of[r0]].end && d.demo_of[g] == d.demo_of[r0]);
+            at_window_end += (g == r0 + d.k - 1) as usize;
+        }
+        // P(G = 1) = 0.3 (more where the cap binds).
+        assert!(at_window_end > 120, "{at_window_end}");
+        let mean = (0..20_000).map(|_| geometric(0.05, &mut rng) as f64).sum::<f64>() / 20_000.0;
+        assert!((mean - 20.0).abs() < 1.0, "Geometric(0.05) has mean 20: {mean}");
+    }
 }

@@ -19,6 +19,7 @@ fn config(episodes: u64, fraction: f64, seed: u64, out: &Path) -> CollectConfig 
         expert_noise: 0.1,
         seed,
         init: None,
+        demos: Vec::new(),
         out: out.to_path_buf(),
         rows_per_file: 1000,
         rows_per_group: 300,

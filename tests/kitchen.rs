@@ -142,6 +142,8 @@ fn a_kitchen_job_collects_scores_against_the_oracle_and_replays_in_the_kitchen_m
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("kitchen");
     let demo = std::fs::read_to_string(root().join("jobs/kitchen-demo.toml")).unwrap();
+    // Without its policies (tests/minari.rs trains and evaluates skill models on a small job).
+    let demo = demo.split("\n[policy]").next().unwrap();
     let text = demo
         .replace("dir = \"out/kitchen-demo\"", &format!("dir = \"{}\"", dir.display()))
         .replace("episodes = 200", "episodes = 12")

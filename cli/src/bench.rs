@@ -86,7 +86,7 @@ pub enum BenchCommand {
         batch_states: usize,
     },
     /// Policy training throughput: TD3(+BC) gradient steps/s on random batches of the env's
-    /// shapes, and the time per part of a step.
+    /// shapes, and the time per part of a step; on a kitchen spec, the skill model's.
     Policy {
         #[arg(long, default_value = "picklift4")]
         env: String,
@@ -367,6 +367,9 @@ fn transformer(env: &str, batch_size: usize, steps: usize) -> Result<(), Failure
 /// with a job directory, also the time to draw batches per variant.
 fn policy(env: &str, batch_size: usize, steps: usize, dir: Option<PathBuf>) -> Result<(), Failure> {
     let spec = spec_by_name(env)?;
+    if caiac_pipeline::stages::train_policy::is_kitchen(&spec) {
+        return skill_policy(&spec, batch_size, steps, dir);
+    }
     let b = bench::policy_throughput(&spec, batch_size, steps).map_err(|e| Failure::failed(e.to_string()))?;
     println!(
         "bench policy {env}: batch {batch_size}, {} threads: {:.0} gradient steps/s ({steps} steps in {:.1} s); 120k steps would take {:.1} min",
@@ -386,6 +389,37 @@ fn policy(env: &str, batch_size: usize, steps: usize, dir: Option<PathBuf>) -> R
     );
     let Some(dir) = dir else { return Ok(()) };
     policy_sampling(&spec, &dir, batch_size, 1.0 / b.steps_per_second)
+}
+
+/// The kitchen's skill model: gradient steps/s at `batch_size` on random batches of the spec's
+/// widths (skill length 10); with a job directory, also batches drawn from its tables per
+/// variant, each drawn and then trained on.
+fn skill_policy(
+    spec: &caiac_schemas::EnvSpec,
+    batch_size: usize,
+    steps: usize,
+    dir: Option<PathBuf>,
+) -> Result<(), Failure> {
+    use caiac_pipeline::stages::train_policy::{TrainPolicyConfig, Variant, skill};
+    let k = TrainPolicyConfig::default().skill_length;
+    let (rate, seconds) =
+        bench::skill_throughput(spec, batch_size, k, steps).map_err(|e| Failure::failed(e.to_string()))?;
+    println!(
+        "bench policy {}: skill model, batch {batch_size}, skill length {k}, {} threads: {rate:.1} gradient steps/s ({steps} steps in {seconds:.1} s); the reference's 40k steps would take {:.1} min",
+        spec.name,
+        tch::get_num_threads(),
+        40_000.0 / rate / 60.0
+    );
+    let Some(dir) = dir else { return Ok(()) };
+    for variant in [Variant::None, Variant::Caiac, Variant::CaiacShards, Variant::RandomSwap] {
+        let cfg = TrainPolicyConfig { dir: dir.clone(), variant, batch_size, ..TrainPolicyConfig::default() };
+        let (sampling, training) = skill::time_steps(spec, &cfg, steps.min(200))?;
+        println!(
+            "  {variant} from {}: {sampling:.0} batches/s drawn, {training:.1} gradient steps/s on them",
+            dir.display()
+        );
+    }
+    Ok(())
 }
 
 /// Prints the time to draw a batch from the job directory's tables per variant, against an

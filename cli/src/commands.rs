@@ -95,13 +95,15 @@ fn calibrate(
 fn train_policy(spec: &EnvSpec, config: train_policy::TrainPolicyConfig) -> Result<(), Failure> {
     let s = train_policy::run(spec, &train_policy::TrainPolicyConfig { progress: true, ..config })?;
     println!(
-        "policy ({}) written to {}: {} steps in {:.1} s ({:.0} steps/s); final critic loss {:.4}, actor loss {:.3}",
+        "policy ({}) written to {}: {} steps in {:.1} s ({:.0} steps/s); final {} {:.4}, {} {:.3}",
         s.variant,
         s.out.display(),
         s.steps,
         s.seconds,
         s.steps_per_second,
+        if train_policy::is_kitchen(spec) { "action MSE" } else { "critic loss" },
         s.final_critic_loss,
+        if train_policy::is_kitchen(spec) { "KL to the prior" } else { "actor loss" },
         s.final_actor_loss
     );
     Ok(())

@@ -146,6 +146,8 @@ pub struct PolicyJob {
     pub eval_init: Vec<InitMode>,
     pub episodes: usize,
     pub eval_seed: u64,
+    /// Kitchen: the goal tasks to evaluate (default: every goal task of the spec).
+    pub eval_tasks: Vec<String>,
     /// train-policy's keys (`steps`, `batch_size`, `cf_ratio`, ...): the flags of the same name.
     #[serde(flatten)]
     pub train: TrainPolicyConfig,
@@ -160,6 +162,7 @@ impl Default for PolicyJob {
             eval_init: vec![e.init],
             episodes: e.episodes,
             eval_seed: e.seed,
+            eval_tasks: e.tasks,
             train: TrainPolicyConfig::default(),
         }
     }
@@ -812,6 +815,7 @@ fn policy_stages(r: &mut Runner, pj: &PolicyJob, spec: &EnvSpec) -> Result<Vec<S
             init,
             episodes: pj.episodes,
             seed: pj.eval_seed,
+            tasks: pj.eval_tasks.clone(),
         };
         let mut call = StageCall::new(&EVALUATE_POLICY, vec![json(&cfg)?, format!("{init:?}")], || {
             Ok(evaluate_policy::run(spec, &cfg).map(|_| ())?)

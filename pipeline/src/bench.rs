@@ -291,6 +291,41 @@ pub struct PolicyBench {
 
 /// TD3+BC updates at `batch` on random batches of `spec`'s shapes (the reference networks);
 /// the first 50 updates warm up and are not timed.
+/// Gradient steps per second of the kitchen's skill model (`engines::skill`, the reference's
+/// shape) at `batch` on random batches of a kitchen spec's state and goal widths, skill length
+/// `skill_length`, after 20 warm-up updates; and the seconds `steps` took.
+pub fn skill_throughput(
+    spec: &caiac_schemas::EnvSpec,
+    batch: usize,
+    skill_length: usize,
+    steps: usize,
+) -> Result<(f64, f64), tch::TchError> {
+    use crate::engines::skill::{SkillBatch, SkillModel, SkillSettings};
+    use crate::engines::td3::Normalizer;
+    let layout = crate::kitchen::SkillLayout::of(spec);
+    let (sd, gd, ad) = (layout.state_dims.len(), layout.goal_dims.len(), spec.action_dim);
+    let norm = |d: usize| Normalizer { mean: vec![0.0; d], std: vec![1.0; d] };
+    tch::manual_seed(0);
+    let settings = SkillSettings { skill_length, ..Default::default() };
+    let mut model = SkillModel::new(settings, norm(sd), norm(gd), ad, tch::Device::Cpu, true)?;
+    let (b, k) = (batch as i64, skill_length as i64);
+    let opts = (Kind::Float, tch::Device::Cpu);
+    let batch = || SkillBatch {
+        states: Tensor::randn([b, k, sd as i64], opts),
+        actions: Tensor::rand([b, k, ad as i64], opts) * 2.0 - 1.0,
+        goals: Tensor::randn([b, gd as i64], opts),
+    };
+    for _ in 0..20 {
+        model.train_step(&batch());
+    }
+    let started = std::time::Instant::now();
+    for _ in 0..steps {
+        model.train_step(&batch());
+    }
+    let seconds = started.elapsed().as_secs_f64();
+    Ok((steps as f64 / seconds, seconds))
+}
+
 pub fn policy_throughput(
     spec: &caiac_schemas::EnvSpec,
     batch: usize,

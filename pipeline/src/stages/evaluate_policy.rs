@@ -40,11 +40,22 @@ pub struct EvaluatePolicyConfig {
     /// Seed of the evaluation episodes' initial states (kept apart from collection seeds).
     #[arg(long, default_value_t = EvaluatePolicyConfig::default().seed)]
     pub seed: u64,
+    /// Kitchen: evaluate these goal tasks only (default: every goal task of the spec).
+    #[arg(long = "task")]
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub tasks: Vec<String>,
 }
 
 impl Default for EvaluatePolicyConfig {
     fn default() -> Self {
-        Self { policies: vec![], out: PathBuf::new(), init: InitMode::Independent, episodes: 50, seed: 1_000_003 }
+        Self {
+            policies: vec![],
+            out: PathBuf::new(),
+            init: InitMode::Independent,
+            episodes: 50,
+            seed: 1_000_003,
+            tasks: Vec::new(),
+        }
     }
 }
 
@@ -126,6 +137,9 @@ pub mod kitchen;
 pub fn run(spec: &EnvSpec, cfg: &EvaluatePolicyConfig) -> Result<Vec<PolicyScore>, EvaluateError> {
     if spec.simulator.as_ref().is_some_and(|s| s.scene == "franka_kitchen") {
         return kitchen::run(spec, cfg);
+    }
+    if !cfg.tasks.is_empty() {
+        return Err(EvaluateError::Config("--task is for kitchen specs (one goal task per episode)".into()));
     }
     if cfg.init.is_kitchen() {
         return Err(EvaluateError::Config(format!(

@@ -1,5 +1,6 @@
 //! Offline goal-conditioned RL on a job directory's tables (docs/METHOD.md section 9):
-//! `caiac train-policy`.
+//! `caiac train-policy`. On kitchen specs it trains the goal-conditioned skill model instead
+//! ([`skill`], section 13).
 //!
 //! Reads `transitions` and, for the augmented variants, `influence` (and for `caiac-shards`
 //! `counterfactuals`) through their manifests (every file checked against its hash), the way
@@ -801,7 +802,9 @@ pub struct TrainPolicySummary {
     pub steps: usize,
     pub seconds: f64,
     pub steps_per_second: f64,
+    /// TD3's critic loss at the end (a kitchen skill model: its action MSE).
     pub final_critic_loss: f64,
+    /// TD3's actor loss at the end (a kitchen skill model: its KL to the prior).
     pub final_actor_loss: f64,
 }
 

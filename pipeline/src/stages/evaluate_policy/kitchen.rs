@@ -1,6 +1,7 @@
 //! `caiac evaluate-policy` on a kitchen spec: skill models rolled out in the Franka-Kitchen
 //! model, one goal task per episode (docs/METHOD.md section 13, "Evaluation").
 //!
+//! `--task` restricts the tasks evaluated (each keeps its index `j` among the evaluated ones).
 //! Episode `i` of task `j` starts from the reset state (`--init reset`) or, with `--init ood`,
 //! with each other goal task's element at its goal state with probability 0.5, drawn from
 //! `(seed, j * episodes + i)`: every policy meets the same starts. The goal is the start's
@@ -91,7 +92,18 @@ pub(super) fn run(spec: &EnvSpec, cfg: &EvaluatePolicyConfig) -> Result<Vec<Poli
         "--init {:?} is the cube scene's; kitchen specs evaluate from `reset` or `ood`",
         cfg.init
     );
-    let tasks = goal_tasks(spec).map_err(EvaluateError::Config)?;
+    let mut tasks = goal_tasks(spec).map_err(EvaluateError::Config)?;
+    if let Some(unknown) = cfg.tasks.iter().find(|t| !tasks.iter().any(|g| &g.name == *t)) {
+        return Err(EvaluateError::Config(format!(
+            "--task `{unknown}` is not a goal task of env spec `{}` (expected one of {})",
+            spec.name,
+            tasks.iter().map(|t| format!("`{}`", t.name)).collect::<Vec<_>>().join(", ")
+        )));
+    }
+    let all = tasks.clone();
+    if !cfg.tasks.is_empty() {
+        tasks.retain(|t| cfg.tasks.contains(&t.name));
+    }
     crate::ensure!(!tasks.is_empty(), EvaluateError::Config, "env spec `{}` has no goal tasks to evaluate", spec.name);
     let layout = SkillLayout::of(spec);
     // Load and check every policy before any rollout.
@@ -121,7 +133,7 @@ pub(super) fn run(spec: &EnvSpec, cfg: &EvaluatePolicyConfig) -> Result<Vec<Poli
         for (j, task) in tasks.iter().enumerate() {
             for i in 0..cfg.episodes {
                 let r = (j * cfg.episodes + i) as u64;
-                let o = rollout(&mut env, spec, &layout, &tasks, task, model, cfg.init, (cfg.seed, r));
+                let o = rollout(&mut env, spec, &layout, &all, task, model, cfg.init, (cfg.seed, r));
                 success.push(o.success);
                 steps.push(o.steps);
                 task_names.push(task.name.clone());
@@ -153,12 +165,9 @@ pub(super) fn run(spec: &EnvSpec, cfg: &EvaluatePolicyConfig) -> Result<Vec<Poli
             final_success: rate,
             mean_return: rate,
         });
-        for task in &tasks {
-            let of: Vec<bool> = (0..n)
-                .filter(|&r| r / cfg.episodes == tasks.iter().position(|t| t == task).unwrap_or(0))
-                .map(|r| success[r])
-                .collect();
-            eprintln!("[evaluate-policy] {name} {}: {}/{}", task.name, of.iter().filter(|&&b| b).count(), of.len());
+        for (task, of) in tasks.iter().zip(success.chunks(cfg.episodes)) {
+            let done = of.iter().filter(|&&b| b).count();
+            eprintln!("[evaluate-policy] {name} {}: {done}/{}", task.name, of.len());
         }
     }
     writer.set_stat("scores", serde_json::to_value(&scores).expect("scores serialize"));

@@ -190,31 +190,7 @@ fn load(
     let layout = SkillLayout::of(spec);
     let (k, ad) = (cfg.skill_length, spec.action_dim);
     let od = spec.obs_dim;
-    // Demonstrations: the table's list (collect's), else the episodes that complete a task;
-    // at least K steps long.
-    let rewards = read_rewards(&tdir, &tman)?;
-    let listed: Option<std::collections::HashSet<u64>> = tman
-        .stats
-        .get(DEMONSTRATIONS)
-        .and_then(|v| serde_json::from_value::<Vec<u64>>(v.clone()).ok())
-        .map(|v| v.into_iter().collect());
-    let mut demos = Vec::new();
-    let mut demo_of = vec![usize::MAX; real.rows];
-    let mut start = 0;
-    while start < real.rows {
-        let rows = start..real.episode_end[start] as usize;
-        start = rows.end;
-        let demo = match &listed {
-            Some(ids) => ids.contains(&real.episode[rows.start]),
-            None => rows.clone().any(|r| rewards[r] > 0.0),
-        };
-        if rows.len() >= k && demo {
-            for r in rows.clone() {
-                demo_of[r] = demos.len();
-            }
-            demos.push(rows);
-        }
-    }
+    let (demos, demo_of) = demonstrations(&tdir, &tman, &real, k)?;
     crate::ensure!(
         !demos.is_empty(),
         PolicyError::Config,
@@ -296,6 +272,43 @@ fn donor_windows(demos: &[Range<usize>], cai: &[f32], objects: usize, k: usize, 
                 .collect()
         })
         .collect()
+}
+
+/// The demonstrations' row ranges (at least `k` rows each) and each row's demonstration
+/// (`usize::MAX` outside any): the table's `demonstrations` list (collect's), else the
+/// episodes that complete a task.
+fn demonstrations(
+    tdir: &Path,
+    tman: &Manifest,
+    real: &super::Real,
+    k: usize,
+) -> Result<(Vec<Range<usize>>, Vec<usize>), PolicyError> {
+    // Demonstrations: the table's list (collect's), else the episodes that complete a task;
+    // at least K steps long.
+    let rewards = read_rewards(tdir, tman)?;
+    let listed: Option<std::collections::HashSet<u64>> = tman
+        .stats
+        .get(DEMONSTRATIONS)
+        .and_then(|v| serde_json::from_value::<Vec<u64>>(v.clone()).ok())
+        .map(|v| v.into_iter().collect());
+    let mut demos = Vec::new();
+    let mut demo_of = vec![usize::MAX; real.rows];
+    let mut start = 0;
+    while start < real.rows {
+        let rows = start..real.episode_end[start] as usize;
+        start = rows.end;
+        let demo = match &listed {
+            Some(ids) => ids.contains(&real.episode[rows.start]),
+            None => rows.clone().any(|r| rewards[r] > 0.0),
+        };
+        if rows.len() >= k && demo {
+            for r in rows.clone() {
+                demo_of[r] = demos.len();
+            }
+            demos.push(rows);
+        }
+    }
+    Ok((demos, demo_of))
 }
 
 /// Each row's reward, in the transitions table's order.
@@ -385,10 +398,11 @@ impl Data {
         let mut chosen = Vec::new();
         for o in 0..n {
             let controlled = (r0..r0 + self.k).any(|row| self.controlled[row * n + o]);
-            if !controlled && rng.next_f64() < swap_prob {
-                if let Some(donor) = self.donor(o, r0, rng) {
-                    chosen.push((o, donor));
-                }
+            if !controlled
+                && rng.next_f64() < swap_prob
+                && let Some(donor) = self.donor(o, r0, rng)
+            {
+                chosen.push((o, donor));
             }
         }
         if random {
@@ -693,7 +707,10 @@ mod tests {
                     assert_eq!(src, base, "object {o} stays");
                     kept_burner += (o == 0) as usize;
                 } else {
-                    assert_ne!(d.demo_of[src], d.demo_of[base], "object {o}: a donor of another demonstration: base {base} src {src} goal {goal_src}");
+                    assert_ne!(
+                        d.demo_of[src], d.demo_of[base],
+                        "object {o}: a donor of another demonstration: base {base} src {src} goal {goal_src}"
+                    );
                     assert!(d.donors[o].contains(&(src as u32)));
                     assert_eq!(goal_src, src + d.k - 1, "object {o}: the goal part is the donor's last next state");
                     swapped_burner += (o == 0) as usize;

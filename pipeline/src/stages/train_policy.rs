@@ -115,14 +115,19 @@ pub struct TrainPolicyConfig {
     /// success against training steps). 0 = none.
     #[arg(long, default_value_t = TrainPolicyConfig::default().snapshot_every)]
     pub snapshot_every: usize,
-    /// Kitchen skill model: actions per latent, `K` (METHOD 13: 10).
+    /// Kitchen skill model: actions per latent, `K` (METHOD 13: 10). The kitchen keys are
+    /// recorded (in a job's fingerprint too) only when they differ from the defaults, so adding
+    /// them left the Fetch jobs' fingerprints as they were.
     #[arg(long, default_value_t = TrainPolicyConfig::default().skill_length)]
+    #[serde(skip_serializing_if = "is_default_skill_length")]
     pub skill_length: usize,
     /// Kitchen: probability an uncontrolled object is swapped in a counterfactual sample.
     #[arg(long, default_value_t = TrainPolicyConfig::default().swap_prob)]
+    #[serde(skip_serializing_if = "is_default_swap_prob")]
     pub swap_prob: f64,
     /// Kitchen: `p` of the goal's geometric offset past the window.
     #[arg(long, default_value_t = TrainPolicyConfig::default().goal_p)]
+    #[serde(skip_serializing_if = "is_default_goal_p")]
     pub goal_p: f64,
     #[arg(long, default_value_t = 0)]
     #[serde(skip)]
@@ -160,6 +165,18 @@ impl Default for TrainPolicyConfig {
             progress: false,
         }
     }
+}
+
+fn is_default_skill_length(v: &usize) -> bool {
+    *v == TrainPolicyConfig::default().skill_length
+}
+
+fn is_default_swap_prob(v: &f64) -> bool {
+    *v == TrainPolicyConfig::default().swap_prob
+}
+
+fn is_default_goal_p(v: &f64) -> bool {
+    *v == TrainPolicyConfig::default().goal_p
 }
 
 #[derive(Debug, thiserror::Error)]

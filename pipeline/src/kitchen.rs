@@ -5,6 +5,11 @@
 use crate::sim::kitchen;
 use caiac_schemas::EnvSpec;
 
+/// Whether `spec` is a kitchen spec (the `franka_kitchen` scene): its policies are skill models.
+pub fn is_kitchen(spec: &EnvSpec) -> bool {
+    spec.simulator.as_ref().is_some_and(|s| s.scene == "franka_kitchen")
+}
+
 /// The stat of a kitchen transitions table that lists its demonstrations (episode ids):
 /// `collect` writes the scripted episodes that completed what they were scripted to do; the
 /// skill trainer imitates those only.

@@ -135,7 +135,7 @@ pub mod kitchen;
 /// Runs `caiac evaluate-policy`; returns the per-policy scores. Kitchen specs roll out skill
 /// models ([`kitchen`]).
 pub fn run(spec: &EnvSpec, cfg: &EvaluatePolicyConfig) -> Result<Vec<PolicyScore>, EvaluateError> {
-    if spec.simulator.as_ref().is_some_and(|s| s.scene == "franka_kitchen") {
+    if crate::kitchen::is_kitchen(spec) {
         return kitchen::run(spec, cfg);
     }
     if !cfg.tasks.is_empty() {

@@ -828,9 +828,7 @@ pub struct TrainPolicySummary {
 pub mod skill;
 
 /// Whether `spec` is a kitchen spec (its policies are skill models, [`skill`]).
-pub fn is_kitchen(spec: &EnvSpec) -> bool {
-    spec.simulator.as_ref().is_some_and(|s| s.scene == "franka_kitchen")
-}
+pub use crate::kitchen::is_kitchen;
 
 /// The job directory's mask-scored influence table, which `coda` and `coda-action` read.
 pub const INFLUENCE_MASK: &str = "influence_mask";

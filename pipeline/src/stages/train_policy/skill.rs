@@ -218,6 +218,7 @@ fn load(
         let donors = donor_windows(&demos, &cai, n, k, (DONOR_THETA_SHARE * theta) as f32);
         (flag, donors)
     };
+    let (sd, gd) = (layout.state_dims.len(), layout.goal_dims.len());
     let mut d = Data {
         layout,
         state,
@@ -229,13 +230,11 @@ fn load(
         donors,
         shards: None,
         k,
-        sd: 0,
-        gd: 0,
+        sd,
+        gd,
         ad,
         od,
     };
-    d.sd = d.layout.state_dims.len();
-    d.gd = d.layout.goal_dims.len();
     if cfg.variant == Variant::CaiacShards {
         let cdir = cfg.dir.join("counterfactuals");
         crate::ensure!(
@@ -285,12 +284,13 @@ fn demonstrations(
 ) -> Result<(Vec<Range<usize>>, Vec<usize>), PolicyError> {
     // Demonstrations: the table's list (collect's), else the episodes that complete a task;
     // at least K steps long.
-    let rewards = read_rewards(tdir, tman)?;
     let listed: Option<std::collections::HashSet<u64>> = tman
         .stats
         .get(DEMONSTRATIONS)
         .and_then(|v| serde_json::from_value::<Vec<u64>>(v.clone()).ok())
         .map(|v| v.into_iter().collect());
+    // The rewards are read only when the table lists no demonstrations.
+    let rewards = if listed.is_none() { read_rewards(tdir, tman)? } else { Vec::new() };
     let mut demos = Vec::new();
     let mut demo_of = vec![usize::MAX; real.rows];
     let mut start = 0;

@@ -207,7 +207,8 @@ fn kitchen_job_from_minari_and_export_round_trip() {
 }
 
 /// The kitchen skill model on an ingested Minari D4RL/kitchen layout: a job with policies
-/// trains a few steps without and with CAIAC's fresh counterfactuals, evaluates each goal task
+/// and the baselines trains a few steps without augmentation, with CAIAC's fresh and
+/// materialized counterfactuals and with CoDA-action's and CoDA's, evaluates each goal task
 /// from the out-of-distribution starts and reports per task.
 #[test]
 fn kitchen_skill_model_trains_and_evaluates_on_an_ingested_minari_dataset() {
@@ -215,7 +216,7 @@ fn kitchen_skill_model_trains_and_evaluates_on_an_ingested_minari_dataset() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("job");
     let text = format!(
-        "name = \"kitchen-skills\"\nenv = \"kitchen-minari\"\ndir = \"{}\"\n\n[ingest]\ninput = \"{}\"\n\n[train]\nsteps = 100\nbatch_size = 64\neval_every = 50\n\n[oracle]\nsample = 20\n\n[score]\nactions = 8\nthreshold = 2.0\n\n[augment]\nwindow = 5\ncopies = 1\nswap_prob = 1.0\n\n[validate]\nsample = 4\nrollouts = 2\n\n[policy]\nvariants = [\"none\", \"caiac\", \"caiac-shards\"]\nseeds = [0]\neval_init = [\"ood\"]\nepisodes = 1\nsteps = 20\nbatch_size = 16\nskill_length = 5\nlog_every = 10\n",
+        "name = \"kitchen-skills\"\nenv = \"kitchen-minari\"\ndir = \"{}\"\n\n[ingest]\ninput = \"{}\"\n\n[train]\nsteps = 100\nbatch_size = 64\neval_every = 50\n\n[oracle]\nsample = 20\n\n[score]\nactions = 8\nthreshold = 2.0\n\n[augment]\nwindow = 5\ncopies = 1\nswap_prob = 1.0\n\n[validate]\nsample = 4\nrollouts = 2\n\n[baselines]\nmethods = [\"coda-action\", \"coda\"]\nsteps = 20\nbatch_size = 64\nlayers = 2\n\n[policy]\nvariants = [\"none\", \"caiac\", \"caiac-shards\", \"coda-action\", \"coda\"]\nseeds = [0]\neval_init = [\"ood\"]\nepisodes = 1\nsteps = 20\nbatch_size = 16\nskill_length = 5\nlog_every = 10\n",
         dir.display(),
         minari_fixture("kitchen_v2_demos").display()
     );
@@ -228,26 +229,41 @@ fn kitchen_skill_model_trains_and_evaluates_on_an_ingested_minari_dataset() {
     assert_eq!(card["demonstrations"], 6, "every ingested episode completes a task: {card}");
     assert_eq!(card["curve"].as_array().map(Vec::len), Some(2));
     let eval = Manifest::load(&dir.join("evaluation_ood")).unwrap();
-    assert_eq!(eval.rows, 3 * 4, "3 policies x 4 goal tasks x 1 episode");
+    assert_eq!(eval.rows, 5 * 4, "5 policies x 4 goal tasks x 1 episode");
+    // The baselines read the mask-scored table.
+    for variant in ["coda-action", "coda"] {
+        let path = dir.join(format!("policies/{variant}-s0/card.json"));
+        let card: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+        assert!(card["data"]["influence_mask"].is_string() && card["data"].get("influence").is_none(), "{card}");
+    }
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("report/summary.json")).unwrap()).unwrap();
     let rows = summary["downstream"].as_array().unwrap();
     for task in ["microwave", "kettle", "light switch", "slide cabinet"] {
-        for variant in ["none", "caiac", "caiac-shards"] {
+        for variant in ["none", "caiac", "caiac-shards", "coda-action", "coda"] {
             assert!(
                 rows.iter().any(|r| r["evaluation"] == format!("ood: {task}") && r["variant"] == variant),
                 "{task} {variant}: {rows:?}"
             );
         }
     }
-    // A TD3-only variant is refused by name, before anything is written.
-    let out = dir.join("policies/coda-s0");
+    // A baseline pointed at CAI scores in the mask table's place is refused, writing nothing.
+    let wrong = tmp.path().join("wrong");
+    std::fs::create_dir(&wrong).unwrap();
+    for (from, to) in [("transitions", "transitions"), ("influence", "influence_mask")] {
+        let (src, dst) = (dir.join(from), wrong.join(to));
+        std::fs::create_dir(&dst).unwrap();
+        for e in std::fs::read_dir(&src).unwrap().flatten() {
+            std::fs::copy(e.path(), dst.join(e.file_name())).unwrap();
+        }
+    }
+    let out = wrong.join("policies/coda-s0");
     let code = caiac(&[
         "train-policy",
         "--env",
         "kitchen-minari",
         "--dir",
-        dir.to_str().unwrap(),
+        wrong.to_str().unwrap(),
         "--out",
         out.to_str().unwrap(),
         "--variant",

@@ -65,6 +65,8 @@ pub struct SkillLayout {
     /// Canonical observation indices of the state, and of the goal.
     pub state_dims: Vec<usize>,
     pub goal_dims: Vec<usize>,
+    /// The agent's positions in the state vector (its first dims).
+    pub agent_state: Vec<usize>,
     /// Per object entity (spec order): its positions in the state vector, and in the goal.
     pub object_state: Vec<Vec<usize>>,
     pub object_goal: Vec<Vec<usize>>,
@@ -78,6 +80,7 @@ impl SkillLayout {
             (e.obs.start..e.obs.start + width).collect::<Vec<usize>>()
         };
         let mut state_dims: Vec<usize> = spec.entities.iter().filter(|e| e.agent).flat_map(positions).collect();
+        let agent_state = (0..state_dims.len()).collect();
         let (mut goal_dims, mut object_state, mut object_goal, mut object_names) = (vec![], vec![], vec![], vec![]);
         for e in spec.objects() {
             let p = positions(e);
@@ -87,7 +90,7 @@ impl SkillLayout {
             state_dims.extend_from_slice(&p);
             goal_dims.extend_from_slice(&p);
         }
-        SkillLayout { state_dims, goal_dims, object_state, object_goal, object_names }
+        SkillLayout { state_dims, goal_dims, agent_state, object_state, object_goal, object_names }
     }
 
     /// The state of a canonical observation.

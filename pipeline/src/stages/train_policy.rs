@@ -330,6 +330,29 @@ fn read_components(dir: &Path, manifest: &Manifest, real: &Real, spec: &EnvSpec)
     })
 }
 
+/// The influence table `variant` samples from: `influence_mask` for the baselines, else
+/// `influence`.
+fn influence_table(variant: Variant) -> &'static str {
+    if matches!(variant, Variant::Coda | Variant::CodaAction) { INFLUENCE_MASK } else { "influence" }
+}
+
+/// The influence table at `idir` was scored the way `variant` needs: by the attention mask
+/// for `coda` and `coda-action`, by CAI for the rest.
+fn check_scorer(iman: &Manifest, idir: &Path, variant: Variant) -> Result<(), PolicyError> {
+    let mask = influence_table(variant) == INFLUENCE_MASK;
+    let scorer = iman.metadata.get(crate::data::influence::SCORER).map(String::as_str);
+    crate::ensure!(
+        (scorer == Some("mask")) == mask,
+        PolicyError::Config,
+        "{}: scored by {}, but variant `{}` needs {}",
+        idir.display(),
+        scorer.unwrap_or("CAI"),
+        variant,
+        if mask { "a mask-scored table (`caiac score --scorer mask`)" } else { "CAI scores (`caiac score`)" }
+    );
+    Ok(())
+}
+
 fn verified(dir: &Path, table: &str, spec: &EnvSpec) -> Result<Manifest, PolicyError> {
     let manifest = Manifest::load_verified(dir)?;
     manifest.check_table(table, dir)?;
@@ -874,8 +897,7 @@ fn load<'a>(
     random_goals: f64,
 ) -> Result<Loaded<'a>, PolicyError> {
     let tdir = cfg.dir.join("transitions");
-    let mask = matches!(cfg.variant, Variant::Coda | Variant::CodaAction);
-    let (cdir, idir) = (cfg.dir.join("counterfactuals"), cfg.dir.join(if mask { INFLUENCE_MASK } else { "influence" }));
+    let (cdir, idir) = (cfg.dir.join("counterfactuals"), cfg.dir.join(influence_table(cfg.variant)));
     let augmented = cfg.variant != Variant::None;
     let shards = cfg.variant == Variant::CaiacShards;
     if !tdir.is_dir() {
@@ -905,17 +927,8 @@ fn load<'a>(
     let controlled = if augmented {
         let iman = verified(&idir, "influence", spec)?;
         iman.check_derived_from(&idir, "transitions", &tman.content_hash(), &tdir)?;
-        let scorer = iman.metadata.get(crate::data::influence::SCORER).map(String::as_str);
-        crate::ensure!(
-            (scorer == Some("mask")) == mask,
-            PolicyError::Config,
-            "{}: scored by {}, but variant `{}` needs {}",
-            idir.display(),
-            scorer.unwrap_or("CAI"),
-            cfg.variant,
-            if mask { "a mask-scored table (`caiac score --scorer mask`)" } else { "CAI scores (`caiac score`)" }
-        );
-        data.insert(if mask { INFLUENCE_MASK } else { "influence" }.into(), iman.content_hash());
+        check_scorer(&iman, &idir, cfg.variant)?;
+        data.insert(influence_table(cfg.variant).into(), iman.content_hash());
         if cfg.variant == Variant::Coda {
             components = Some(read_components(&idir, &iman, &real, spec)?);
         }

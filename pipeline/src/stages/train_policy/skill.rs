@@ -18,11 +18,22 @@
 //!   and its goal part becomes the donor's state after the window.
 //! - **`random-swap`**: as many objects as the `caiac` draw swaps, drawn uniformly, each from a
 //!   uniformly drawn demonstration window, ignoring influence.
+//! - **`coda-action`**: `caiac`'s sampling on the attention-mask scores (`influence_mask`,
+//!   `caiac score --scorer mask`; docs/METHOD.md section 12): flags and donor windows from the
+//!   smoothed mask entry action -> object and its threshold.
+//! - **`coda`** (the reference's kitchen `compute_counterfactual_coda`): the window's sets are
+//!   the components of the binarized mask free of the action and common to all its `K` steps
+//!   (the agent may be in one); for each set, a donor window drawn uniformly from the
+//!   demonstrations; when the set is a component at every step of the donor window too, its
+//!   entities' states over the window are copied, the objects' goal parts too, as for `caiac`.
 //! - **`caiac-shards`**: a materialized counterfactual window of the `counterfactuals` table
 //!   (augment's windows must be `K` long) whose base is a demonstration window; the goal is the
 //!   base's, with the swapped objects' parts their last counterfactual state.
 
-use super::{PolicyError, TrainPolicyConfig, TrainPolicySummary, read_real, verified};
+use super::{
+    Components, PolicyError, TrainPolicyConfig, TrainPolicySummary, check_scorer, influence_table, read_components,
+    read_real, verified,
+};
 use crate::data::columns::{column, dictionary_names, fixed_size_list, primitive};
 use crate::data::output::Staging;
 use crate::data::table::{Manifest, OutputKind, check_output, move_into_place, read_file};
@@ -57,6 +68,8 @@ struct Data {
     donors: Vec<Vec<u32>>,
     /// Materialized counterfactual windows (`caiac-shards`).
     shards: Option<Shards>,
+    /// The mask's components per row (`coda`).
+    components: Option<Components>,
     k: usize,
     sd: usize,
     gd: usize,
@@ -200,20 +213,31 @@ fn load(
     let state: Vec<f32> = real.obs.chunks(od).flat_map(|o| layout.state(o)).collect();
     let next_goal: Vec<f32> = real.next_obs.chunks(od).flat_map(|o| layout.goal(o)).collect();
     let n = layout.object_names.len();
+    let mut components = None;
     let (controlled, donors) = if cfg.variant == Variant::None {
         (vec![false; real.rows * n], vec![Vec::new(); n])
     } else {
-        let idir = cfg.dir.join("influence");
+        let table = influence_table(cfg.variant);
+        let idir = cfg.dir.join(table);
         crate::ensure!(
             idir.is_dir(),
             PolicyError::Config,
-            "{}: missing; variant `{}` needs the score stage's influence table (or use --variant none)",
+            "{}: missing; variant `{}` needs the {} (or use --variant none)",
             idir.display(),
-            cfg.variant
+            cfg.variant,
+            if table == "influence" {
+                "score stage's influence table"
+            } else {
+                "mask-scored table of the [baselines] stages (`caiac score --scorer mask`)"
+            }
         );
         let iman = verified(&idir, "influence", spec)?;
         iman.check_derived_from(&idir, "transitions", &tman.content_hash(), &tdir)?;
-        data_hashes.insert("influence".into(), iman.content_hash());
+        check_scorer(&iman, &idir, cfg.variant)?;
+        data_hashes.insert(table.into(), iman.content_hash());
+        if cfg.variant == Variant::Coda {
+            components = Some(read_components(&idir, &iman, &real, spec)?);
+        }
         let (cai, flag, theta) = read_influence(&idir, &iman, &real, &layout.object_names)?;
         let donors = donor_windows(&demos, &cai, n, k, (DONOR_THETA_SHARE * theta) as f32);
         (flag, donors)
@@ -229,6 +253,7 @@ fn load(
         controlled,
         donors,
         shards: None,
+        components,
         k,
         sd,
         gd,
@@ -409,13 +434,48 @@ impl Data {
             let mut objects: Vec<usize> = (0..n).collect();
             rng.shuffle(&mut objects);
             for &o in &objects[..chosen.len()] {
-                let demo = &self.demos[rng.below(self.demos.len() as u64) as usize];
-                let donor = demo.start + rng.below((demo.len() + 1 - self.k) as u64) as usize;
+                let donor = self.uniform_window(rng);
                 self.swap_in(&mut s, o, donor);
             }
         } else {
             for (o, donor) in chosen {
                 self.swap_in(&mut s, o, donor);
+            }
+        }
+        s
+    }
+
+    /// The first row of a window drawn uniformly: a demonstration, then a start in it.
+    fn uniform_window(&self, rng: &mut Rng) -> usize {
+        let demo = &self.demos[rng.below(self.demos.len() as u64) as usize];
+        demo.start + rng.below((demo.len() + 1 - self.k) as u64) as usize
+    }
+
+    /// CoDA's counterfactual sample, drawn fresh (module docs): the window's action-free
+    /// components common to all its steps, each swapped whole from a uniform donor window
+    /// where it is a component at every step too.
+    fn coda_sample(&self, goal_p: f64, rng: &mut Rng) -> Sample {
+        let comps = self.components.as_ref().expect("loaded for coda");
+        let (r0, mut s) = self.real_sample(goal_p, rng);
+        let k = self.k;
+        let common = |r: usize, set: u64| (r..r + k).all(|row| comps.is_component(row, set));
+        for set in comps.sets(r0).into_iter().filter(|&set| common(r0, set)) {
+            let donor = self.uniform_window(rng);
+            if !common(donor, set) {
+                continue;
+            }
+            for e in (0..comps.entities).filter(|e| set & (1 << e) != 0) {
+                match comps.object_of[e] {
+                    Some(o) => self.swap_in(&mut s, o, donor),
+                    None => {
+                        // The agent: its positions over the window (it has no goal part).
+                        for j in 0..k {
+                            for &i in &self.layout.agent_state {
+                                s.state[j * self.sd + i] = self.state[(donor + j) * self.sd + i];
+                            }
+                        }
+                    }
+                }
             }
         }
         s
@@ -454,6 +514,7 @@ impl Data {
                 match cfg.variant {
                     Variant::CaiacShards => self.shard_sample(cfg.goal_p, rng),
                     Variant::RandomSwap => self.counterfactual_sample(cfg.swap_prob, cfg.goal_p, true, rng),
+                    Variant::Coda => self.coda_sample(cfg.goal_p, rng),
                     _ => self.counterfactual_sample(cfg.swap_prob, cfg.goal_p, false, rng),
                 }
             } else {
@@ -472,19 +533,8 @@ impl Data {
     }
 }
 
-/// The variants the skill trainer has (CoDA's need the transformer's mask, Fetch only so far).
-fn check_variant(variant: Variant) -> Result<(), PolicyError> {
-    crate::ensure!(
-        matches!(variant, Variant::None | Variant::Caiac | Variant::CaiacShards | Variant::RandomSwap),
-        PolicyError::Config,
-        "variant `{variant}` is not trained on kitchen specs (none, caiac, caiac-shards, random-swap)"
-    );
-    Ok(())
-}
-
 /// Runs `caiac train-policy` on a kitchen spec.
 pub(super) fn run(spec: &EnvSpec, cfg: &TrainPolicyConfig) -> Result<TrainPolicySummary, PolicyError> {
-    check_variant(cfg.variant)?;
     crate::ensure!(cfg.skill_length >= 1, PolicyError::Config, "--skill-length must be at least 1");
     crate::ensure!(
         cfg.goal_p > 0.0 && cfg.goal_p <= 1.0,
@@ -602,7 +652,6 @@ fn write_skill(dir: &Path, model: &SkillModel, mut card: SkillCard) -> Result<()
 /// model at `cfg.batch_size` (`caiac bench policy --env kitchen-minari`), on the job
 /// directory's tables.
 pub fn time_steps(spec: &EnvSpec, cfg: &TrainPolicyConfig, steps: usize) -> Result<(f64, f64), PolicyError> {
-    check_variant(cfg.variant)?;
     let data = load(spec, cfg, &mut HashMap::new())?;
     let cf_ratio = cfg.cf_ratio.unwrap_or(DEFAULT_CF_RATIO);
     let mut rng = Rng::seed_from_u64(cfg.seed);
@@ -654,12 +703,89 @@ mod tests {
             controlled,
             donors,
             shards: None,
+            components: None,
             k,
             sd,
             gd,
             ad,
             od: 59,
         }
+    }
+
+    /// `data()` with a mask's components (entity `j` is spec entity `j`: the agent, then
+    /// object `j - 1`): the light is joined to the action everywhere, the agent too except in
+    /// demonstration 1, where it is a set of its own; the two rear burners (objects 0 and 1)
+    /// form one set in rows 0..24 and are singletons after; every other object is a singleton.
+    fn coda_data() -> Data {
+        let spec = EnvSpec::builtin("kitchen-minari").unwrap();
+        let mut d = data();
+        let entities = spec.entities.len();
+        let action = crate::data::influence::ComponentBits::for_spec(&spec).action;
+        let light = 1 + d.layout.object_names.iter().position(|x| x == "light").unwrap();
+        let mut masks = Vec::new();
+        for row in 0..36 {
+            let agent_free = (12..24).contains(&row);
+            let with_action = if agent_free { 1 << light | action } else { 1 | 1 << light | action };
+            for j in 0..entities {
+                masks.push(match j {
+                    0 if agent_free => 1,
+                    j if j == light || j == 0 => with_action,
+                    1 | 2 if row < 24 => 0b110,
+                    j => 1 << j,
+                });
+            }
+        }
+        d.components = Some(Components {
+            masks,
+            entities,
+            action,
+            obs: spec.entities.iter().map(|e| e.obs.range()).collect(),
+            object_of: spec.entities.iter().map(|e| spec.objects().position(|o| o.name == e.name)).collect(),
+        });
+        d
+    }
+
+    #[test]
+    fn coda_swaps_whole_action_free_components_common_to_both_windows() {
+        let d = coda_data();
+        let n = d.layout.object_names.len();
+        let light = d.layout.object_names.iter().position(|x| x == "light").unwrap();
+        let mut rng = Rng::seed_from_u64(9);
+        let (mut pairs, mut singles, mut agents) = (0, 0, 0);
+        for _ in 0..400 {
+            let s = d.coda_sample(0.3, &mut rng);
+            let base = s.action[0] as usize;
+            let src = |o: usize| row_of(s.state[d.layout.object_state[o][0]]);
+            for j in 0..d.k {
+                assert_eq!(s.action[j * d.ad] as usize, base + j, "actions stay the base window's");
+            }
+            assert_eq!(src(light), base, "the light is joined to the action: never swapped");
+            for o in (0..n).filter(|&o| src(o) != base) {
+                assert_eq!(row_of(s.goal[d.layout.object_goal[o][0]]), src(o) + d.k - 1, "object {o}'s goal part");
+                for j in 0..d.k {
+                    for &i in &d.layout.object_state[o] {
+                        assert_eq!(row_of(s.state[j * d.sd + i]), src(o) + j, "object {o}: a whole window");
+                    }
+                }
+            }
+            // The burners' pair: one set, one donor, both windows inside rows 0..24.
+            if base + d.k <= 24 && src(0) != base {
+                assert_eq!(src(0), src(1), "a set's members come from one donor");
+                assert!(src(0) + d.k <= 24, "the pair is a component over the donor window too");
+                pairs += 1;
+            }
+            if base >= 24 && src(0) != base {
+                assert!(src(0) >= 24, "a singleton burner only where it is one: {}", src(0));
+                singles += 1;
+            }
+            let agent = row_of(s.state[d.layout.agent_state[0]]);
+            if agent != base {
+                assert!((12..24).contains(&base) && (12..24).contains(&agent), "agent set {base} <- {agent}");
+                assert!(d.layout.agent_state.iter().all(|&i| row_of(s.state[i]) == agent));
+                agents += 1;
+            }
+        }
+        assert!(pairs > 20 && singles > 10 && agents > 10, "{pairs} {singles} {agents}");
     }
 
     /// The row a state value came from.

@@ -137,6 +137,7 @@ fn in_process_cluster() -> String {
             caiac_pipeline::data::cluster::run_scheduler(&caiac_pipeline::data::cluster::SchedulerOptions {
                 bind_host: "127.0.0.1".into(),
                 port,
+                external_host: None,
                 task_max_failures: 4,
                 executor_timeout_seconds: 180,
             })
@@ -293,4 +294,214 @@ fn separate_processes_give_the_same_tables_and_a_lost_executor_never_a_partial_t
     assert_eq!(code, 2, "a run past its --cluster-timeout fails as the user's to act on");
     assert!(started.elapsed() < Duration::from_secs(60), "the deadline ends the run: {:?}", started.elapsed());
     assert!(!out.join("swap_plan").exists() && !out.join("counterfactuals").exists(), "nothing written");
+}
+
+/// Hosts of their own on this machine: network namespaces, each with its own address on one
+/// bridge and its own loopback; the root namespace (where the client runs) holds the bridge's
+/// address. Files stay shared, as a job directory on a shared file system is. Removed on drop.
+struct Hosts {
+    namespaces: Vec<String>,
+    bridge: String,
+    subnet: String,
+}
+
+impl Hosts {
+    /// `n` hosts, or why this machine cannot make them (network namespaces need root, or
+    /// CAP_NET_ADMIN, and iproute2's `ip`).
+    fn new(n: usize) -> Result<Hosts, String> {
+        let id = std::process::id() % 100_000;
+        let subnet = format!("10.213.{}", id % 250);
+        let hosts = Hosts { namespaces: Vec::new(), bridge: format!("cb{id}"), subnet };
+        let ip = |args: &[&str]| -> Result<(), String> {
+            let out = Command::new("ip").args(args).output().map_err(|e| format!("ip: {e}"))?;
+            if out.status.success() {
+                Ok(())
+            } else {
+                Err(format!("ip {}: {}", args.join(" "), String::from_utf8_lossy(&out.stderr).trim()))
+            }
+        };
+        let mut hosts = hosts;
+        ip(&["link", "add", &hosts.bridge, "type", "bridge"])?;
+        ip(&["link", "set", &hosts.bridge, "up"])?;
+        ip(&["addr", "add", &format!("{}.1/24", hosts.subnet), "dev", &hosts.bridge])?;
+        for i in 0..n {
+            let (ns, veth) = (format!("caiac-{id}-host{i}"), format!("cv{id}h{i}"));
+            ip(&["netns", "add", &ns])?;
+            hosts.namespaces.push(ns.clone());
+            ip(&["-n", &ns, "link", "set", "lo", "up"])?;
+            ip(&["link", "add", &veth, "type", "veth", "peer", "name", "eth0", "netns", &ns])?;
+            ip(&["link", "set", &veth, "master", &hosts.bridge])?;
+            ip(&["link", "set", &veth, "up"])?;
+            ip(&["-n", &ns, "addr", "add", &format!("{}/24", hosts.addr(i)), "dev", "eth0"])?;
+            ip(&["-n", &ns, "link", "set", "eth0", "up"])?;
+        }
+        Ok(hosts)
+    }
+
+    /// Host `i`'s address.
+    fn addr(&self, i: usize) -> String {
+        format!("{}.{}", self.subnet, i + 2)
+    }
+
+    /// `caiac args` on host `i` (`ip netns exec` execs the test binary: killing the child
+    /// kills the process on that host).
+    fn spawn_caiac(&self, i: usize, args: &[&str]) -> Child {
+        Command::new("ip")
+            .args(["netns", "exec", &self.namespaces[i]])
+            .arg(std::env::current_exe().unwrap())
+            .args(["--exact", "cluster::child_runs_caiac_when_asked", "--nocapture", "--test-threads", "1"])
+            .env("CAIAC_TEST_ARGS", args.join("\t"))
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap()
+    }
+}
+
+impl Drop for Hosts {
+    fn drop(&mut self) {
+        for ns in &self.namespaces {
+            let _ = Command::new("ip").args(["netns", "del", ns]).status();
+        }
+        let _ = Command::new("ip").args(["link", "del", &self.bridge]).status();
+    }
+}
+
+/// Waits until something accepts connections on `host:port`.
+fn wait_for(host: &str, port: u16) {
+    let started = Instant::now();
+    while std::net::TcpStream::connect((host, port)).is_err() {
+        assert!(started.elapsed() < Duration::from_secs(60), "nothing listens on {host}:{port} after 60 s");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+/// A table's data files by name with their bytes, and its manifest's content hash (the
+/// manifest itself names the run's own paths and settings).
+fn table_bytes(dir: &Path) -> (Vec<(PathBuf, Vec<u8>)>, String) {
+    let manifest = caiac_pipeline::data::table::Manifest::load(dir).unwrap();
+    let data = files(dir).into_iter().filter(|(p, _)| p.extension().is_some_and(|e| e == "parquet")).collect();
+    (data, manifest.content_hash())
+}
+
+/// Every file under `dir`, relative, with its bytes.
+fn files(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.push((p.strip_prefix(dir).unwrap().to_path_buf(), std::fs::read(&p).unwrap()));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+/// Whether a directory tree holds any file.
+fn holds_a_file(dir: &Path) -> bool {
+    std::fs::read_dir(dir)
+        .map(|rd| rd.flatten().any(|e| if e.path().is_dir() { holds_a_file(&e.path()) } else { true }))
+        .unwrap_or(false)
+}
+
+#[test]
+fn separate_hosts_give_the_in_process_files_byte_for_byte_and_survive_a_killed_executor() {
+    let hosts = match Hosts::new(3) {
+        Ok(h) => h,
+        Err(why) => {
+            // Not a pass: said on stderr, so that a run without root shows what it skipped.
+            eprintln!("SKIPPED: this machine cannot make network namespaces ({why}); run the tests as root");
+            return;
+        }
+    };
+    let job = shared_job();
+    let (scheduler_host, port) = (hosts.addr(0), 50080);
+    let port_s = port.to_string();
+    let mut procs = Killed(vec![hosts.spawn_caiac(
+        0,
+        &[
+            "cluster",
+            "scheduler",
+            "--bind",
+            "0.0.0.0",
+            "--external-host",
+            &scheduler_host,
+            "--port",
+            &port_s,
+            "--executor-timeout",
+            "6",
+        ],
+    )]);
+    wait_for(&scheduler_host, port);
+    let scheduler = format!("{scheduler_host}:{port}");
+    let work = process_tempdir("caiac-hosts-work-");
+    for i in 1..3 {
+        let (addr, work_dir) = (hosts.addr(i), work.join(format!("host{i}")));
+        std::fs::create_dir_all(&work_dir).unwrap();
+        let w = work_dir.to_string_lossy().into_owned();
+        procs.0.push(hosts.spawn_caiac(
+            i,
+            &[
+                "cluster",
+                "executor",
+                "--scheduler",
+                &scheduler,
+                "--bind",
+                &addr,
+                "--port",
+                "50051",
+                "--grpc-port",
+                "50052",
+                "--vcores",
+                "1",
+                "--work-dir",
+                &w,
+                "--heartbeat",
+                "2",
+            ],
+        ));
+    }
+    for i in 1..3 {
+        wait_for(&hosts.addr(i), 50051);
+    }
+    // The client here, the scheduler and both executors on hosts of their own: the plan and
+    // the SQL materialization give the in-process tables' files, byte for byte.
+    let url = format!("df://{scheduler}");
+    let out = job.join("hosts");
+    assert_eq!(augment(job, &out, &["--cluster", &url, "--materialize", "sql"]), 0);
+    for table in ["swap_plan", "counterfactuals"] {
+        let (local, remote) = (table_bytes(&job.join(table)), table_bytes(&out.join(table)));
+        assert!(!local.0.is_empty(), "{table}: no data file");
+        assert!(local == remote, "{table}: the files differ from in-process");
+    }
+    for i in 1..3 {
+        assert!(holds_a_file(&work.join(format!("host{i}"))), "host {i}'s executor wrote no shuffle file");
+    }
+
+    // An executor's host loses its process mid-stage: the run succeeds on the other host with
+    // the same files, or fails with a message writing nothing.
+    let out = job.join("hosts-killed");
+    let (job2, out2, url2) = (job.to_path_buf(), out.clone(), url.clone());
+    let running = std::thread::spawn(move || {
+        augment(&job2, &out2, &["--cluster", &url2, "--materialize", "sql", "--cluster-timeout", "120"])
+    });
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(!running.is_finished(), "the run is under way when the executor is killed");
+    let mut victim = procs.0.remove(2);
+    victim.kill().unwrap();
+    victim.wait().unwrap();
+    let code = running.join().unwrap();
+    eprintln!("augment across hosts with an executor killed after 300 ms: exit code {code}");
+    if code == 0 {
+        for table in ["swap_plan", "counterfactuals"] {
+            assert!(table_bytes(&job.join(table)) == table_bytes(&out.join(table)), "{table} after the kill");
+        }
+    } else {
+        assert!(!out.join("swap_plan").exists() && !out.join("counterfactuals").exists(), "no partial table");
+    }
 }

@@ -255,6 +255,10 @@ pub enum ClusterCommand {
         bind: String,
         #[arg(long, default_value_t = caiac_pipeline::data::cluster::DEFAULT_SCHEDULER_PORT)]
         port: u16,
+        /// The host name executors on other machines reach this scheduler by; they report
+        /// their tasks' status there (default: --bind, or localhost when that is 0.0.0.0).
+        #[arg(long)]
+        external_host: Option<String>,
         /// Attempts per task before its query fails (a lost executor's tasks are retried).
         #[arg(long, default_value_t = 4)]
         task_max_failures: usize,

@@ -13,5 +13,10 @@ fn main() {
             libc::signal(libc::SIGPIPE, libc::SIG_DFL);
         }
     }
+    // `RUST_LOG=info` (or a filter such as `ballista=debug`) prints the engines' logs (Ballista's
+    // jobs, stages and tasks) to stderr; unset, nothing is logged.
+    if let Ok(filter) = tracing_subscriber::EnvFilter::try_from_default_env() {
+        tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    }
     std::process::exit(caiac::run(std::env::args_os()));
 }

@@ -168,6 +168,9 @@ pub struct SchedulerOptions {
     /// Address to bind (0.0.0.0 to accept executors and clients from other machines).
     pub bind_host: String,
     pub port: u16,
+    /// The host name executors on other machines reach this scheduler by: they report task
+    /// status there (default: `bind_host`, or `localhost` when that is 0.0.0.0).
+    pub external_host: Option<String>,
     /// Attempts per task before its job fails (a lost executor's tasks are retried on another).
     pub task_max_failures: usize,
     /// Seconds without a heartbeat after which an executor counts as lost.
@@ -185,6 +188,10 @@ pub fn run_scheduler(opts: &SchedulerOptions) -> Result<(), String> {
     let config = SchedulerConfig {
         bind_host: opts.bind_host.clone(),
         bind_port: opts.port,
+        external_host: opts
+            .external_host
+            .clone()
+            .unwrap_or_else(|| if opts.bind_host == "0.0.0.0" { "localhost".into() } else { opts.bind_host.clone() }),
         task_max_failures: opts.task_max_failures,
         executor_timeout_seconds: opts.executor_timeout_seconds,
         no_executors_grace_period_seconds: opts.executor_timeout_seconds,

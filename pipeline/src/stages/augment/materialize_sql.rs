@@ -134,7 +134,9 @@ fn literal(s: &str) -> String {
 }
 
 /// Step 1 and 2: `steps`, `windows`, `window_steps`, `swap_steps` and `provenance`, with the
-/// swapped entities ordered by their index among the spec's `objects`.
+/// swapped entities ordered by their index among the spec's `objects`. The small `steps` is the
+/// left side of each cross join: a cross join collects its left side and keeps its right
+/// side's partitions (as in the swap plan's draws, `plan::draws_sql`).
 fn windows_sql(objects: &[String], window: u32) -> String {
     let entity_id = format!(
         "CASE p.entity {} END",
@@ -148,12 +150,12 @@ windows AS (
   FROM (SELECT DISTINCT episode, t, {copy} FROM swap_plan)
 ),
 window_steps AS (
-  SELECT w.episode, w.t, w.{copy}, w.{window}, s.step, w.t + s.step AS row_t FROM windows w CROSS JOIN steps s
+  SELECT w.episode, w.t, w.{copy}, w.{window}, s.step, w.t + s.step AS row_t FROM steps s CROSS JOIN windows w
 ),
 swap_steps AS (
   SELECT p.episode, p.t, p.{copy}, arrow_cast(p.entity, 'Utf8') AS entity, p.donor_episode, s.step,
     p.donor_t + s.step AS donor_row_t
-  FROM swap_plan p CROSS JOIN steps s
+  FROM steps s CROSS JOIN swap_plan p
 ),
 provenance AS (
   SELECT p.episode, p.t, p.{copy}, p.step,

@@ -374,10 +374,12 @@ pub const SWAP_PLAN: &str = "swap_plan";
 /// Metadata key of the method of a baseline's swap plan and counterfactuals (absent: CAIAC).
 pub const METHOD: &str = "caiac.augment.method";
 
-/// Candidates one plan query may sort per GiB of `memory_limit`: with 1 GiB, a single query over
-/// twice this many candidates failed to merge its final sort, and blocks of this size were also
-/// faster and smaller than one query (`caiac bench augment`; docs/BENCHMARKS.md).
-pub const PLAN_BLOCK_PER_GIB: u64 = 1_000_000;
+/// Candidates one plan query may sort per GiB of `memory_limit`. Each of the query's partitions
+/// holds a hash table of its share of the block's draws and merges its share of the final sort
+/// under the one limit; with 1 GiB, blocks of twice this many candidates failed that merge on
+/// 2M push2 transitions at times, and blocks of this size were no slower (`caiac bench
+/// augment`; docs/BENCHMARKS.md).
+pub const PLAN_BLOCK_PER_GIB: u64 = 500_000;
 
 /// The block size for a memory limit: [`PLAN_BLOCK_PER_GIB`] per GiB, at least 100k.
 pub fn plan_block_for(memory_limit: usize) -> u64 {

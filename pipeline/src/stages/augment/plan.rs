@@ -194,8 +194,12 @@ pub fn draws_sql(p: &PlanParams, block: &Block) -> String {
     } else {
         format!("keep_h % {} < {}", KEEP_SCALE as i64, (p.swap_prob * KEEP_SCALE).round() as i64)
     };
+    // The few redraw numbers on the cross join's left: a cross join collects its left side into
+    // one build and keeps its right side's partitions, so the candidates stream through it in
+    // as many partitions as they have (with the candidates on the left, Ballista ran the whole
+    // block's hashing in one task: docs/BENCHMARKS.md, "Beyond one machine").
     let draw_hash = sql_mix(
-        "SELECT c.episode, c.t, c.copy, c.entity_id, c.own_slot, c.pool_size, r.draw FROM candidates c CROSS JOIN redraws r",
+        "SELECT c.episode, c.t, c.copy, c.entity_id, c.own_slot, c.pool_size, r.draw FROM redraws r CROSS JOIN candidates c",
         "draw_h",
         p.seed,
         2,

@@ -7,6 +7,7 @@
 #   scripts/cluster-hosts.sh start N [BINARY]   scheduler on 10.213.240.2, N executors of one
 #                                               slot on .3, .4, ...; prints the --cluster URL
 #   scripts/cluster-hosts.sh stop               stops the processes, removes the hosts
+#   scripts/cluster-hosts.sh stages             task-seconds per job and stage (RUST_LOG=info)
 #
 # State (pids, logs, work directories) lives in ${CAIAC_HOSTS_DIR:-/tmp/caiac-hosts}; stop
 # removes only what start wrote there.
@@ -87,8 +88,26 @@ start() {
     echo "df://$NET.2:50080"
 }
 
+# Task-seconds per Ballista job and stage from the executors' logs (start with RUST_LOG=info):
+# each executor logs `Finished task : [TID JOB/STAGE.ATTEMPT/PARTITION.ATTEMPT] in TIME`.
+stages() {
+    sed 's/\x1b\[[0-9;]*m//g' "$STATE"/executor*.log | awk '
+        match($0, /Finished task : \[TID [^]]*\] in [0-9.]+(s|ms|µs|ns)/) {
+            split(substr($0, RSTART, RLENGTH), f, /[][ ]+/)
+            split(f[5], id, "/"); split(id[2], st, "."); t = f[7]
+            if (t ~ /ms$/) v = t / 1e3; else if (t ~ /µs$/) v = t / 1e6; else if (t ~ /ns$/) v = t / 1e9; else v = t + 0
+            key = id[1] " stage " st[1]; sum[key] += v; n[key]++; job[id[1]] += v; all += v
+        }
+        END {
+            for (k in sum) printf "%s: %.2f task-seconds over %d tasks\n", k, sum[k], n[k]
+            for (j in job) printf "job %s: %.2f task-seconds\n", j, job[j]
+            printf "all jobs: %.2f task-seconds\n", all
+        }' | sort
+}
+
 case "${1:-}" in
     start) start "${2:?start N [BINARY]}" "${3:-}" ;;
     stop) stop ;;
-    *) echo "usage: $0 start N [BINARY] | stop   (from $ROOT)" >&2; exit 2 ;;
+    stages) stages ;;
+    *) echo "usage: $0 start N [BINARY] | stop | stages   (from $ROOT)" >&2; exit 2 ;;
 esac

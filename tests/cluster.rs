@@ -31,13 +31,9 @@ fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
 
-/// Waits until something accepts connections on `port`.
+/// Waits until something accepts connections on `port` of this host.
 fn wait_for_port(port: u16) {
-    let started = Instant::now();
-    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-        assert!(started.elapsed() < Duration::from_secs(60), "nothing listens on port {port} after 60 s");
-        std::thread::sleep(Duration::from_millis(100));
-    }
+    wait_for("127.0.0.1", port);
 }
 
 /// A small collected push2 job directory: transitions, a briefly trained model's influence,
@@ -214,6 +210,28 @@ fn an_unreachable_scheduler_is_a_clear_error_and_writes_nothing() {
     assert_eq!(caiac(&["cluster", "executor", "--scheduler", &scheduler]), 2);
 }
 
+/// `augment` with the SQL plan and materialization from `job` into `out` on the cluster at
+/// `url`, `victim` (an executor) killed 300 ms in. Returns the exit code; a failed run must
+/// have written no table.
+fn augment_killing(job: &Path, out: &Path, url: &str, mut victim: Child) -> i32 {
+    let (job2, out2, url2) = (job.to_path_buf(), out.to_path_buf(), url.to_string());
+    // A deadline: a Ballista job whose executor is lost at the wrong moment can wait on the
+    // scheduler forever (apache/datafusion-ballista#2226); the run must end either way.
+    let running = std::thread::spawn(move || {
+        augment(&job2, &out2, &["--cluster", &url2, "--materialize", "sql", "--cluster-timeout", "120"])
+    });
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(!running.is_finished(), "the run is under way when the executor is killed");
+    victim.kill().unwrap();
+    victim.wait().unwrap();
+    let code = running.join().unwrap();
+    eprintln!("augment with an executor killed after 300 ms: exit code {code}");
+    if code != 0 {
+        assert!(!out.join("swap_plan").exists() && !out.join("counterfactuals").exists(), "no partial table");
+    }
+    code
+}
+
 struct Killed(Vec<Child>);
 impl Drop for Killed {
     fn drop(&mut self) {
@@ -263,23 +281,8 @@ fn separate_processes_give_the_same_tables_and_a_lost_executor_never_a_partial_t
     // One executor killed while a run is under way: the run either fails with a message or
     // succeeds on the other executor; the tables are complete and right, or absent.
     let out = job.join("killed");
-    let (job2, out2, url2) = (job.to_path_buf(), out.clone(), url.clone());
-    // A deadline: a Ballista job whose executor is lost at the wrong moment can wait on the
-    // scheduler forever (apache/datafusion-ballista#2226); the run must end either way.
-    let running = std::thread::spawn(move || {
-        augment(&job2, &out2, &["--cluster", &url2, "--materialize", "sql", "--cluster-timeout", "120"])
-    });
-    std::thread::sleep(Duration::from_millis(300));
-    assert!(!running.is_finished(), "the run is under way when the executor is killed");
-    let mut victim = procs.0.remove(1);
-    victim.kill().unwrap();
-    victim.wait().unwrap();
-    let code = running.join().unwrap();
-    eprintln!("augment with an executor killed after 300 ms: exit code {code}");
-    if code == 0 {
+    if augment_killing(job, &out, &url, procs.0.remove(1)) == 0 {
         assert_same_tables(job, &out);
-    } else {
-        assert!(!out.join("swap_plan").exists() && !out.join("counterfactuals").exists(), "no partial table");
     }
 
     // Every executor gone: the job waits on the scheduler for one to register, and the run
@@ -311,7 +314,7 @@ impl Hosts {
     fn new(n: usize) -> Result<Hosts, String> {
         let id = std::process::id() % 100_000;
         let subnet = format!("10.213.{}", id % 250);
-        let hosts = Hosts { namespaces: Vec::new(), bridge: format!("cb{id}"), subnet };
+        let mut hosts = Hosts { namespaces: Vec::new(), bridge: format!("cb{id}"), subnet };
         let ip = |args: &[&str]| -> Result<(), String> {
             let out = Command::new("ip").args(args).output().map_err(|e| format!("ip: {e}"))?;
             if out.status.success() {
@@ -320,7 +323,6 @@ impl Hosts {
                 Err(format!("ip {}: {}", args.join(" "), String::from_utf8_lossy(&out.stderr).trim()))
             }
         };
-        let mut hosts = hosts;
         ip(&["link", "add", &hosts.bridge, "type", "bridge"])?;
         ip(&["link", "set", &hosts.bridge, "up"])?;
         ip(&["addr", "add", &format!("{}.1/24", hosts.subnet), "dev", &hosts.bridge])?;
@@ -486,22 +488,9 @@ fn separate_hosts_give_the_in_process_files_byte_for_byte_and_survive_a_killed_e
     // An executor's host loses its process mid-stage: the run succeeds on the other host with
     // the same files, or fails with a message writing nothing.
     let out = job.join("hosts-killed");
-    let (job2, out2, url2) = (job.to_path_buf(), out.clone(), url.clone());
-    let running = std::thread::spawn(move || {
-        augment(&job2, &out2, &["--cluster", &url2, "--materialize", "sql", "--cluster-timeout", "120"])
-    });
-    std::thread::sleep(Duration::from_millis(300));
-    assert!(!running.is_finished(), "the run is under way when the executor is killed");
-    let mut victim = procs.0.remove(2);
-    victim.kill().unwrap();
-    victim.wait().unwrap();
-    let code = running.join().unwrap();
-    eprintln!("augment across hosts with an executor killed after 300 ms: exit code {code}");
-    if code == 0 {
+    if augment_killing(job, &out, &url, procs.0.remove(2)) == 0 {
         for table in ["swap_plan", "counterfactuals"] {
             assert!(table_bytes(&job.join(table)) == table_bytes(&out.join(table)), "{table} after the kill");
         }
-    } else {
-        assert!(!out.join("swap_plan").exists() && !out.join("counterfactuals").exists(), "no partial table");
     }
 }

@@ -282,6 +282,18 @@ struct Components {
 }
 
 impl Components {
+    /// The components `masks` (`masks[row * entities + j]`, entities in `spec` order) with the
+    /// spec's action bit and per-entity slices.
+    fn of_masks(spec: &EnvSpec, masks: Vec<u64>) -> Self {
+        Components {
+            masks,
+            entities: spec.entities.len(),
+            action: crate::data::influence::ComponentBits::for_spec(spec).action,
+            obs: spec.entities.iter().map(|e| e.obs.range()).collect(),
+            object_of: spec.entities.iter().map(|e| spec.objects().position(|o| o.name == e.name)).collect(),
+        }
+    }
+
     /// The row's swappable sets: its distinct components free of the action (the agent may be
     /// in one, as in the reference).
     fn sets(&self, row: usize) -> Vec<u64> {
@@ -321,13 +333,7 @@ fn read_components(dir: &Path, manifest: &Manifest, real: &Real, spec: &EnvSpec)
             }
         }
     }
-    Ok(Components {
-        masks,
-        entities: n,
-        action: crate::data::influence::ComponentBits::for_spec(spec).action,
-        obs: spec.entities.iter().map(|e| e.obs.range()).collect(),
-        object_of: spec.entities.iter().map(|e| spec.objects().position(|o| o.name == e.name)).collect(),
-    })
+    Ok(Components::of_masks(spec, masks))
 }
 
 /// The influence table `variant` samples from: `influence_mask` for the baselines, else

@@ -376,9 +376,9 @@ pub const METHOD: &str = "caiac.augment.method";
 
 /// Candidates one plan query may sort per GiB of `memory_limit`. Each of the query's partitions
 /// holds a hash table of its share of the block's draws and merges its share of the final sort
-/// under the one limit; with 1 GiB, blocks of twice this many candidates failed that merge on
-/// 2M push2 transitions at times, and blocks of this size were no slower (`caiac bench
-/// augment`; docs/BENCHMARKS.md).
+/// under the one limit; blocks of twice this many candidates per GiB failed that merge at
+/// times, and blocks of this size were no slower (`caiac bench augment`; docs/BENCHMARKS.md,
+/// "Beyond one machine").
 pub const PLAN_BLOCK_PER_GIB: u64 = 500_000;
 
 /// The block size for a memory limit: [`PLAN_BLOCK_PER_GIB`] per GiB, at least 100k.

@@ -236,11 +236,14 @@ fn load(
         check_scorer(&iman, &idir, cfg.variant)?;
         data_hashes.insert(table.into(), iman.content_hash());
         if cfg.variant == Variant::Coda {
+            // CoDA swaps by the components alone: no flags, no donor pools.
             components = Some(read_components(&idir, &iman, &real, spec)?);
+            (vec![false; real.rows * n], vec![Vec::new(); n])
+        } else {
+            let (cai, flag, theta) = read_influence(&idir, &iman, &real, &layout.object_names)?;
+            let donors = donor_windows(&demos, &cai, n, k, (DONOR_THETA_SHARE * theta) as f32);
+            (flag, donors)
         }
-        let (cai, flag, theta) = read_influence(&idir, &iman, &real, &layout.object_names)?;
-        let donors = donor_windows(&demos, &cai, n, k, (DONOR_THETA_SHARE * theta) as f32);
-        (flag, donors)
     };
     let (sd, gd) = (layout.state_dims.len(), layout.goal_dims.len());
     let mut d = Data {
@@ -387,15 +390,20 @@ impl Data {
     /// Object `o`'s positions over the window at `donor` replace the sample's, and its goal
     /// part becomes the donor's state after its window.
     fn swap_in(&self, s: &mut Sample, o: usize, donor: usize) {
-        let (sd, gd, k) = (self.sd, self.gd, self.k);
-        for j in 0..k {
-            for &i in &self.layout.object_state[o] {
+        self.copy_window(s, &self.layout.object_state[o], donor);
+        let last = donor + self.k - 1;
+        for &i in &self.layout.object_goal[o] {
+            s.goal[i] = self.next_goal[last * self.gd + i];
+        }
+    }
+
+    /// The state dims `dims` over the window become the window's at `donor`.
+    fn copy_window(&self, s: &mut Sample, dims: &[usize], donor: usize) {
+        let sd = self.sd;
+        for j in 0..self.k {
+            for &i in dims {
                 s.state[j * sd + i] = self.state[(donor + j) * sd + i];
             }
-        }
-        let last = donor + k - 1;
-        for &i in &self.layout.object_goal[o] {
-            s.goal[i] = self.next_goal[last * gd + i];
         }
     }
 
@@ -467,14 +475,8 @@ impl Data {
             for e in (0..comps.entities).filter(|e| set & (1 << e) != 0) {
                 match comps.object_of[e] {
                     Some(o) => self.swap_in(&mut s, o, donor),
-                    None => {
-                        // The agent: its positions over the window (it has no goal part).
-                        for j in 0..k {
-                            for &i in &self.layout.agent_state {
-                                s.state[j * self.sd + i] = self.state[(donor + j) * self.sd + i];
-                            }
-                        }
-                    }
+                    // The agent: its positions over the window (it has no goal part).
+                    None => self.copy_window(&mut s, &self.layout.agent_state, donor),
                 }
             }
         }
@@ -735,13 +737,7 @@ mod tests {
                 });
             }
         }
-        d.components = Some(Components {
-            masks,
-            entities,
-            action,
-            obs: spec.entities.iter().map(|e| e.obs.range()).collect(),
-            object_of: spec.entities.iter().map(|e| spec.objects().position(|o| o.name == e.name)).collect(),
-        });
+        d.components = Some(Components::of_masks(&spec, masks));
         d
     }
 

@@ -33,7 +33,10 @@ stop() {
         done < "$STATE/hosts"
         rm -f "$STATE/hosts"
     fi
-    ip link del "$BRIDGE" 2>/dev/null || true
+    if [[ -f "$STATE/bridge" ]]; then
+        ip link del "$(cat "$STATE/bridge")" 2>/dev/null || true
+        rm -f "$STATE/bridge"
+    fi
     if [[ -f "$STATE/work-dirs" ]]; then
         while read -r d; do rm -rf -- "$d"; done < "$STATE/work-dirs"
         rm -f "$STATE/work-dirs"
@@ -56,6 +59,7 @@ start() {
     mkdir -p "$STATE"
     stop
     ip link add "$BRIDGE" type bridge
+    echo "$BRIDGE" > "$STATE/bridge"
     ip link set "$BRIDGE" up
     ip addr add "$NET.1/24" dev "$BRIDGE"
     for i in $(seq 0 "$n"); do

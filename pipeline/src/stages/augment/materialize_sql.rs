@@ -8,12 +8,16 @@
 //!    windows and swaps expanded to their steps, with the row each step reads (`t + step`,
 //!    `donor_t + step`) as a column. Joins are on columns only: DataFusion 55 dropped a join
 //!    condition `d.t = p.donor_t + s.step` over a cross join's columns (every donor step matched).
-//! 2. `provenance`: per window and step, the swapped entities (spec order), their donor
-//!    episodes and donor steps (`array_agg ... ORDER BY`).
-//! 3. `donor_j`, one per object entity: the donor transition of every swap of entity `j`.
-//! 4. `spliced`: every window step's base transition, each state column rebuilt as
-//!    `array_concat` of `array_slice`s: entity `j`'s slice from `donor_j` where `j` is swapped
-//!    (`COALESCE` over the left join), the rest from the base.
+//! 2. `donor_slices`: every swap step joined once with its donor transition, each state
+//!    column cut to the swapped entity's slice there, so that only slices travel on (on a
+//!    cluster, every join is a shuffle of both sides).
+//! 3. `provenance`: per window and step, the swapped entities (spec order), their donor
+//!    episodes and donor steps (`array_agg ... ORDER BY`), and per object `j` and state column
+//!    its donor slice (`array_agg ... FILTER (WHERE entity_id = j)`, NULL when not swapped).
+//! 4. `requests`: the window steps with their provenance (narrow rows); `spliced`: each
+//!    request's base transition, each state column rebuilt as `array_concat` of
+//!    `array_slice`s: entity `j`'s slice from its donor where `j` is swapped (`COALESCE`), the
+//!    rest from the base.
 //! 5. the result: goals recomputed from the spliced observations (the goal slices) and the
 //!    sparse reward from the next achieved goal and the desired goal, in f64 as
 //!    `EnvSpec::reward` computes it; sorted by window and step.
@@ -46,8 +50,8 @@ fn concat(pieces: Vec<String>) -> String {
     }
 }
 
-/// The spliced state column `col` (width `width`): entity `j`'s slice from `donor_j` when it is
-/// swapped, every other dim from the base row `b`.
+/// The spliced state column `col` (width `width`) of the base row `b`: entity `j`'s slice from
+/// its donor (`r.{col}_{j}`, NULL when `j` is not swapped), every other dim from the base.
 fn spliced_column(col: &str, width: usize, slices: &[Slice]) -> String {
     let mut cuts: Vec<usize> = vec![0, width];
     for s in slices {
@@ -68,14 +72,21 @@ fn spliced_column(col: &str, width: usize, slices: &[Slice]) -> String {
     let pieces = segments
         .into_iter()
         .map(|(a, b, owner)| {
-            let src = match owner {
-                Some(j) => format!("COALESCE(d{j}.{c}, b.{c})", c = q(col)),
-                None => format!("b.{}", q(col)),
-            };
-            format!("array_slice({src}, {}, {b})", a + 1)
+            let base = format!("array_slice(b.{}, {}, {b})", q(col), a + 1);
+            match owner {
+                // The donor slice is the entity's whole slice; a segment is all of it (slices
+                // of different entities do not overlap).
+                Some(j) => format!("COALESCE(r.{}, {base})", q(&donor_column(col, j))),
+                None => base,
+            }
         })
         .collect();
     concat(pieces)
+}
+
+/// The column of the requests holding entity `j`'s donor slice of state column `col`.
+fn donor_column(col: &str, j: usize) -> String {
+    format!("donor_{col}_{j}")
 }
 
 /// The achieved goal of the (spliced) observation column `obs`: its goal slices, concatenated.
@@ -121,9 +132,8 @@ pub fn counterfactuals_sql(
 ) -> Result<String, AugmentError> {
     let objects: Vec<String> = spec.objects().map(|e| e.name.clone()).collect();
     let mut sql = windows_sql(&objects, window);
-    let state_names: Vec<&str> = columns.iter().map(|(c, _)| *c).collect();
-    sql.push_str(&donors_sql(&objects, &state_names));
-    sql.push_str(&spliced_sql(input, columns, objects.len())?);
+    sql.push_str(&donors_sql(columns, objects.len()));
+    sql.push_str(&spliced_sql(input, columns)?);
     sql.push_str(&result_sql(spec, input));
     Ok(sql)
 }
@@ -133,62 +143,91 @@ fn literal(s: &str) -> String {
     format!("'{}'", s.replace('\'', "''"))
 }
 
-/// Step 1 and 2: `steps`, `windows`, `window_steps`, `swap_steps` and `provenance`, with the
-/// swapped entities ordered by their index among the spec's `objects`. The small `steps` is the
-/// left side of each cross join: a cross join collects its left side and keeps its right
-/// side's partitions (as in the swap plan's draws, `plan::draws_sql`).
+/// Step 1: `steps`; `windows`, the plan's windows (episode, t, copy) numbered in plan order,
+/// with per object `j` its donor episode and step (`donor_episode_j`, `donor_t_j`, NULL when
+/// `j` is not swapped: the plan has one row per swap, pivoted with `MAX(CASE ...)`, which
+/// DataFusion aggregates on typed arrays); `window_steps`, every window step with the rows it
+/// reads (`row_t`, `donor_row_t_j`) and its provenance lists. The small `steps` is the left
+/// side of the cross join: a cross join collects its left side and keeps its right side's
+/// partitions (as in the swap plan's draws, `plan::draws_sql`).
 fn windows_sql(objects: &[String], window: u32) -> String {
-    let entity_id = format!(
-        "CASE p.entity {} END",
-        objects.iter().enumerate().map(|(j, n)| format!("WHEN {} THEN {j}", literal(n))).collect::<Vec<_>>().join(" ")
-    );
     let steps = (0..window).map(|s| format!("({s})")).collect::<Vec<_>>().join(", ");
+    let mut pivot = Vec::new();
+    let mut carried = Vec::new();
+    let mut per_step = Vec::new();
+    for (j, name) in objects.iter().enumerate() {
+        let is_j = format!("arrow_cast(entity, 'Utf8') = {}", literal(name));
+        pivot.push(format!("MAX(CASE WHEN {is_j} THEN donor_episode END) AS donor_episode_{j}"));
+        pivot.push(format!("MAX(CASE WHEN {is_j} THEN donor_t END) AS donor_t_{j}"));
+        carried.push(format!("w.donor_episode_{j}, w.donor_t_{j} + s.step AS donor_row_t_{j}"));
+        per_step.push(j);
+    }
+    // A provenance list in spec order: per object an empty or one-element list, concatenated.
+    let list = |value: &dyn Fn(usize) -> String| {
+        concat(
+            per_step
+                .iter()
+                .map(|&j| {
+                    format!(
+                        "array_slice(make_array({}), 1, CASE WHEN w.donor_episode_{j} IS NULL THEN 0 ELSE 1 END)",
+                        value(j)
+                    )
+                })
+                .collect(),
+        )
+    };
+    let entities = list(&|j| format!("arrow_cast({}, 'Utf8')", literal(&objects[j])));
+    let donor_episodes = list(&|j| format!("w.donor_episode_{j}"));
+    let donor_ts = list(&|j| format!("w.donor_t_{j} + s.step"));
     format!(
         "WITH steps AS (SELECT arrow_cast(column1, 'UInt32') AS step FROM (VALUES {steps})),
 windows AS (
-  SELECT episode, t, {copy}, arrow_cast(ROW_NUMBER() OVER (ORDER BY episode, t, {copy}) - 1, 'UInt64') AS {window}
-  FROM (SELECT DISTINCT episode, t, {copy} FROM swap_plan)
+  SELECT *, arrow_cast(ROW_NUMBER() OVER (ORDER BY episode, t, {copy}) - 1, 'UInt64') AS {window}
+  FROM (SELECT episode, t, {copy}, {pivot} FROM swap_plan GROUP BY episode, t, {copy})
 ),
 window_steps AS (
-  SELECT w.episode, w.t, w.{copy}, w.{window}, s.step, w.t + s.step AS row_t FROM steps s CROSS JOIN windows w
-),
-swap_steps AS (
-  SELECT p.episode, p.t, p.{copy}, arrow_cast(p.entity, 'Utf8') AS entity, p.donor_episode, s.step,
-    p.donor_t + s.step AS donor_row_t
-  FROM steps s CROSS JOIN swap_plan p
-),
-provenance AS (
-  SELECT p.episode, p.t, p.{copy}, p.step,
-    array_agg(p.entity ORDER BY {entity_id}) AS swapped_entities,
-    array_agg(p.donor_episode ORDER BY {entity_id}) AS donor_episodes,
-    array_agg(p.donor_row_t ORDER BY {entity_id}) AS donor_ts
-  FROM swap_steps p
-  GROUP BY p.episode, p.t, p.{copy}, p.step
+  SELECT w.episode, w.t, w.{copy}, w.{window}, s.step, w.t + s.step AS row_t, {carried},
+    {entities} AS swapped_entities,
+    {donor_episodes} AS donor_episodes,
+    {donor_ts} AS donor_ts
+  FROM steps s CROSS JOIN windows w
 )",
         copy = q("copy"),
         window = q("window"),
+        pivot = pivot.join(", "),
+        carried = carried.join(", "),
     )
 }
 
-/// Step 3: `donor_j` per object entity `j`, the state columns `state_names` of the donor
-/// transition of every swap step of entity `j`.
-fn donors_sql(objects: &[String], state_names: &[&str]) -> String {
-    let donor_cols = state_names.iter().map(|c| format!("d.{}", q(c))).collect::<Vec<_>>().join(", ");
-    let mut sql = String::new();
-    for (j, name) in objects.iter().enumerate() {
-        sql.push_str(&format!(
-            ",
-donor_{j} AS (
-  SELECT p.episode, p.t, p.{copy}, p.step, {donor_cols}
-  FROM swap_steps p
-  JOIN transitions d ON d.episode = p.donor_episode AND d.t = p.donor_row_t
-  WHERE p.entity = {name}
-)",
-            copy = q("copy"),
-            name = literal(name),
+/// Steps 2 and 3: `requests`, every window step with, per object `j` and state column, the
+/// donor's slice of `j` (`donor_{col}_{j}`, NULL when `j` is not swapped): one left join per
+/// object with `transitions` cut to that object's slices before the join, so that only
+/// slices travel (on a cluster each join is a shuffle of both sides).
+fn donors_sql(columns: &[(&'static str, Vec<Slice>)], n_objects: usize) -> String {
+    let mut select = vec!["w.*".to_string()];
+    let mut joins = Vec::new();
+    for j in 0..n_objects {
+        let mut cut = vec!["episode".to_string(), "t".to_string()];
+        for (c, slices) in columns {
+            let s = slices[j];
+            cut.push(format!("array_slice({}, {}, {}) AS {}", q(c), s.start + 1, s.end, q(&donor_column(c, j))));
+            select.push(format!("d{j}.{}", q(&donor_column(c, j))));
+        }
+        joins.push(format!(
+            "  LEFT JOIN (SELECT {cut} FROM transitions) d{j} ON d{j}.episode = w.donor_episode_{j} AND d{j}.t = w.donor_row_t_{j}",
+            cut = cut.join(", ")
         ));
     }
-    sql
+    format!(
+        ",
+requests AS (
+  SELECT {select}
+  FROM window_steps w
+{joins}
+)",
+        select = select.join(", "),
+        joins = joins.join("\n"),
+    )
 }
 
 /// The width of the fixed-size state column `name` of the transitions schema `input`.
@@ -202,13 +241,9 @@ fn column_width(input: &Schema, name: &str) -> Result<usize, AugmentError> {
     }
 }
 
-/// Step 4: `spliced`, every transitions column of every window step with the state columns
-/// `columns` spliced from the `n_objects` donor tables, and the provenance columns.
-fn spliced_sql(
-    input: &Schema,
-    columns: &[(&'static str, Vec<Slice>)],
-    n_objects: usize,
-) -> Result<String, AugmentError> {
+/// Step 4: `spliced`, the base row of each request with every transitions column, the state
+/// columns `columns` spliced.
+fn spliced_sql(input: &Schema, columns: &[(&'static str, Vec<Slice>)]) -> Result<String, AugmentError> {
     let mut select = Vec::new();
     for field in input.fields() {
         let name = field.name().as_str();
@@ -223,23 +258,14 @@ fn spliced_sql(
         ",
 spliced AS (
   SELECT {cols},
-    w.{window} AS cf_window, w.step AS cf_step, w.{copy} AS cf_copy,
-    pv.swapped_entities AS cf_entities, pv.donor_episodes AS cf_donor_episodes, pv.donor_ts AS cf_donor_ts
-  FROM window_steps w
-  JOIN transitions b ON b.episode = w.episode AND b.t = w.row_t
-  JOIN provenance pv ON pv.episode = w.episode AND pv.t = w.t AND pv.{copy} = w.{copy} AND pv.step = w.step
-{joins}
+    r.{window} AS cf_window, r.step AS cf_step, r.{copy} AS cf_copy,
+    r.swapped_entities AS cf_entities, r.donor_episodes AS cf_donor_episodes, r.donor_ts AS cf_donor_ts
+  FROM requests r
+  JOIN transitions b ON b.episode = r.episode AND b.t = r.row_t
 )",
         cols = select.join(",\n    "),
         window = q("window"),
         copy = q("copy"),
-        joins = (0..n_objects)
-            .map(|j| format!(
-                "  LEFT JOIN donor_{j} d{j} ON d{j}.episode = w.episode AND d{j}.t = w.t AND d{j}.{copy} = w.{copy} AND d{j}.step = w.step",
-                copy = q("copy")
-            ))
-            .collect::<Vec<_>>()
-            .join("\n"),
     ))
 }
 

@@ -808,7 +808,7 @@ fn query_plan(
     .map_err(AugmentError::runtime)?
 }
 
-/// Consecutive base files planned by one query: their episodes and an upper bound of their
+/// Consecutive base episodes planned by one query: their range and an upper bound of their
 /// candidate draws.
 struct EpisodeBlock {
     first_episode: u64,
@@ -816,9 +816,12 @@ struct EpisodeBlock {
     candidates: u64,
 }
 
-/// The base files in blocks whose candidates stay under the block size
+/// The base episodes in blocks whose candidates stay under the block size
 /// (`plan_block_candidates`, else [`plan_block_for`] the memory limit). Each candidate has
-/// `1 + redraws` draws in the query.
+/// `1 + redraws` draws in the query. Consecutive small files share a block; a file with more
+/// candidates than a block is split into ranges of its episodes, its candidates counted as
+/// spread evenly over them (a block's hash tables and sorts grow with its draws, and a
+/// 1M-row file was one block too large for the 1 GiB default: docs/BENCHMARKS.md).
 fn plan_blocks(cfg: &AugmentConfig, params: &PlanParams, manifest: &Manifest) -> Vec<EpisodeBlock> {
     let per_row = (params.copies as u64 * params.objects.len() as u64 * (1 + params.redraws as u64))
         .div_ceil(params.stride as u64)
@@ -831,19 +834,34 @@ fn plan_blocks(cfg: &AugmentConfig, params: &PlanParams, manifest: &Manifest) ->
     };
     let mut blocks: Vec<EpisodeBlock> = Vec::new();
     for f in &manifest.files {
-        let n = f.rows * per_row;
-        match blocks.last_mut() {
-            Some(b) if b.candidates.saturating_add(n) <= block_size => {
-                (b.last_episode, b.candidates) = (f.last_episode, b.candidates + n)
+        for part in split_file(f.first_episode, f.last_episode, f.rows.saturating_mul(per_row), block_size) {
+            match blocks.last_mut() {
+                Some(b) if b.candidates.saturating_add(part.candidates) <= block_size => {
+                    (b.last_episode, b.candidates) = (part.last_episode, b.candidates + part.candidates)
+                }
+                _ => blocks.push(part),
             }
-            _ => blocks.push(EpisodeBlock {
-                first_episode: f.first_episode,
-                last_episode: f.last_episode,
-                candidates: n,
-            }),
         }
     }
     blocks
+}
+
+/// The episodes `first..=last` of one file with `candidates` candidates, in as few ranges of
+/// consecutive episodes as keep each under `block_size` when the file's candidates are spread
+/// evenly over its episodes (one episode per range at most).
+fn split_file(first: u64, last: u64, candidates: u64, block_size: u64) -> Vec<EpisodeBlock> {
+    let episodes = last.saturating_sub(first) + 1;
+    let parts = candidates.div_ceil(block_size.max(1)).clamp(1, episodes);
+    (0..parts)
+        .map(|i| {
+            let (lo, hi) = (episodes * i / parts, episodes * (i + 1) / parts);
+            EpisodeBlock {
+                first_episode: first + lo,
+                last_episode: first + hi - 1,
+                candidates: (candidates as u128 * (hi - lo) as u128 / episodes as u128) as u64,
+            }
+        })
+        .collect()
 }
 
 /// The plan's queries, one per block.

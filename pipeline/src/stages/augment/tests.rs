@@ -704,3 +704,23 @@ proptest! {
         prop_assert!(err.to_string().contains("--method caiac"), "{}", err);
     }
 }
+
+/// A file with more candidates than a block is split into consecutive episode ranges that
+/// cover it exactly, each under the block size when candidates are even over episodes; a
+/// file within the block size, or of one episode, stays whole.
+#[test]
+fn plan_blocks_split_a_large_file_by_episodes() {
+    let parts = split_file(100, 199, 1_000, 300);
+    assert_eq!(parts.len(), 4);
+    assert_eq!(parts[0].first_episode, 100);
+    assert_eq!(parts.last().unwrap().last_episode, 199);
+    for w in parts.windows(2) {
+        assert_eq!(w[1].first_episode, w[0].last_episode + 1);
+    }
+    assert!(parts.iter().all(|p| p.candidates <= 300), "{:?}", parts.iter().map(|p| p.candidates).collect::<Vec<_>>());
+    assert_eq!(parts.iter().map(|p| p.candidates).sum::<u64>(), 1_000);
+    let whole = split_file(5, 9, 200, 300);
+    assert_eq!((whole.len(), whole[0].first_episode, whole[0].last_episode, whole[0].candidates), (1, 5, 9, 200));
+    let one_episode = split_file(7, 7, 1_000, 300);
+    assert_eq!((one_episode.len(), one_episode[0].first_episode, one_episode[0].last_episode), (1, 7, 7));
+}

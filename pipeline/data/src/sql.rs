@@ -186,6 +186,13 @@ fn runtime() -> std::io::Result<tokio::runtime::Runtime> {
     tokio::runtime::Builder::new_multi_thread().worker_threads(2).thread_stack_size(64 << 20).enable_all().build()
 }
 
+/// Runs blocking `work` (a send to a full channel, a thread join) from a task on the SQL
+/// runtime without holding up the runtime's other tasks: the worker hands them on first
+/// (tokio's `block_in_place`; the runtime is multi-threaded).
+pub fn blocking<T>(work: impl FnOnce() -> T) -> T {
+    tokio::task::block_in_place(work)
+}
+
 /// Runs `future` to completion on the SQL runtime.
 pub fn block_on<F>(future: F) -> std::io::Result<F::Output>
 where

@@ -28,7 +28,7 @@
 use super::AugmentError;
 use super::materialize::MaterializeJob;
 use crate::data::cluster::SqlEngine;
-use crate::data::table::TableWriter;
+use crate::data::table::{TableError, TableWriter};
 use arrow::array::{Array, AsArray, RecordBatch};
 use arrow::datatypes::{DataType, Schema, SchemaRef, UInt32Type};
 use caiac_schemas::EnvSpec;
@@ -329,7 +329,21 @@ pub fn materialize_sql(
         crate::data::sql::register(&ctx, "transitions", &data).await?;
         crate::data::sql::register(&ctx, "swap_plan", &plan_dir).await?;
         let mut stream = ctx.sql(&sql).await?.execute_stream().await?;
-        let mut writer = TableWriter::create(&out, super::COUNTERFACTUALS, schema.clone(), options)?;
+        let writer = TableWriter::create(&out, super::COUNTERFACTUALS, schema.clone(), options)?;
+        // A writer thread encodes each batch while the next is fetched and cast (on a cluster
+        // the result arrives after the job, so the two are this stage's last serial part).
+        // Dropping this future (a timeout) drops the sender: the thread then ends and its
+        // unfinished writer removes what it wrote.
+        let (tx, rx) = std::sync::mpsc::sync_channel::<RecordBatch>(1);
+        let writing = std::thread::spawn(move || -> Result<(TableWriter, f64), TableError> {
+            let (mut writer, mut seconds) = (writer, 0.0);
+            for batch in rx {
+                let clock = std::time::Instant::now();
+                writer.write_episodes(&batch)?;
+                seconds += clock.elapsed().as_secs_f64();
+            }
+            Ok((writer, seconds))
+        });
         let mut stats = SqlMaterializeStats::default();
         while let Some(batch) = stream.next().await {
             let batch = conform(&batch?, &schema)?;
@@ -340,10 +354,15 @@ pub fn materialize_sql(
                 stats.swapped_entity_windows += entities.value_length(r) as u64;
             }
             stats.rows += batch.num_rows() as u64;
-            let clock = std::time::Instant::now();
-            writer.write_episodes(&batch)?;
-            stats.write_seconds += clock.elapsed().as_secs_f64();
+            if crate::data::sql::blocking(|| tx.send(batch)).is_err() {
+                // The writer stopped on an error: joining it reports that error.
+                break;
+            }
         }
+        drop(tx);
+        let (mut writer, seconds) =
+            crate::data::sql::blocking(|| writing.join()).expect("the writer thread does not panic")?;
+        stats.write_seconds = seconds;
         writer.set_stat("windows", stats.windows.into());
         writer.set_stat("swapped_entity_windows", stats.swapped_entity_windows.into());
         let clock = std::time::Instant::now();

@@ -371,6 +371,10 @@ pub fn materialize_sql(
         Ok::<_, AugmentError>(stats)
     })
     .map_err(AugmentError::runtime)?
+    .map_err(|e| match e {
+        AugmentError::Sql(e) => AugmentError::MaterializeSql(e),
+        e => e,
+    })
 }
 
 /// The query's batch with each column cast to the table's type (variable lists back to the

@@ -281,11 +281,22 @@ impl AugmentConfig {
     }
 }
 
-/// What to do when the plan's SQL ran out of its memory pool.
+/// What to do when the swap plan's SQL ran out of its memory pool.
 fn memory_hint(e: &datafusion::error::DataFusionError) -> &'static str {
     match e.find_root() {
         datafusion::error::DataFusionError::ResourcesExhausted(_) => {
-            "\nThe plan's SQL ran out of its memory limit: raise it (`[augment] memory_mib` in the job file, `--memory-mib` for `caiac augment`)."
+            "\nThe swap plan's SQL ran out of its memory limit: raise it (`[augment] memory_mib` in the job file, `--memory-mib` for `caiac augment`)."
+        }
+        _ => "",
+    }
+}
+
+/// What to do when the SQL materialization ran out of its memory pool: its hash joins hold
+/// their build sides and cannot spill.
+fn materialize_memory_hint(e: &datafusion::error::DataFusionError) -> &'static str {
+    match e.find_root() {
+        datafusion::error::DataFusionError::ResourcesExhausted(_) => {
+            "\nThe SQL materialization ran out of its memory limit (its hash joins cannot spill): raise it (`[augment] memory_mib`, `--memory-mib`), run it on a cluster (`--cluster`), or use the Arrow path (`--materialize arrow`), which needs far less."
         }
         _ => "",
     }
@@ -301,6 +312,9 @@ pub enum AugmentError {
     Sql(#[from] datafusion::error::DataFusionError),
     #[error("swap plan result: {0}")]
     Arrow(#[from] arrow::error::ArrowError),
+    /// A query of the SQL materialization failed (the plan's are [`AugmentError::Sql`]).
+    #[error("SQL materialization query: {0}{hint}", hint = materialize_memory_hint(.0))]
+    MaterializeSql(datafusion::error::DataFusionError),
     /// The cluster did not finish the stage's queries in time (`--cluster-timeout`).
     #[error("{0}")]
     ClusterTimeout(String),
@@ -327,10 +341,18 @@ impl crate::error::Blamed for AugmentError {
             AugmentError::Config(_) | AugmentError::ClusterTimeout(_) => Blame::User,
             AugmentError::Table(e) => e.blame(),
             // The memory limit is the user's to raise (the message says how).
-            AugmentError::Sql(datafusion::error::DataFusionError::ResourcesExhausted(_)) => Blame::User,
+            AugmentError::Sql(e) | AugmentError::MaterializeSql(e)
+                if matches!(e.find_root(), datafusion::error::DataFusionError::ResourcesExhausted(_)) =>
+            {
+                Blame::User
+            }
             // An unreachable --cluster scheduler (the message says what to start).
-            AugmentError::Sql(datafusion::error::DataFusionError::Configuration(_)) => Blame::User,
-            AugmentError::Sql(_) | AugmentError::Arrow(_) | AugmentError::Internal(_) => Blame::Internal,
+            AugmentError::Sql(datafusion::error::DataFusionError::Configuration(_))
+            | AugmentError::MaterializeSql(datafusion::error::DataFusionError::Configuration(_)) => Blame::User,
+            AugmentError::Sql(_)
+            | AugmentError::MaterializeSql(_)
+            | AugmentError::Arrow(_)
+            | AugmentError::Internal(_) => Blame::Internal,
         }
     }
 }

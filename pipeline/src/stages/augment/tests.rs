@@ -724,3 +724,43 @@ fn plan_blocks_split_a_large_file_by_episodes() {
     let one_episode = split_file(7, 7, 1_000, 300);
     assert_eq!((one_episode.len(), one_episode[0].first_episode, one_episode[0].last_episode), (1, 7, 7));
 }
+
+/// The SQL materialization out of memory says so under its own name, with what to do (its
+/// hash joins cannot spill: raise the limit or take the Arrow path), and writes nothing.
+#[test]
+fn sql_materialization_out_of_memory_names_itself_and_writes_nothing() {
+    let spec = EnvSpec::builtin("push2").unwrap();
+    let c = Case {
+        lengths: vec![12, 9, 15],
+        controlled_prob: 0.2,
+        data_seed: 3,
+        window: 1,
+        stride: 1,
+        copies: 1,
+        swap_prob: 1.0,
+        seed: 0,
+    };
+    let d = write_case(&spec, &c);
+    let cfg = config(&d, &c, 0, "job");
+    let summary = run(&spec, &cfg).unwrap();
+    assert!(summary.swaps > 0, "the case swaps something");
+    let input =
+        crate::data::table::file_schema(&cfg.data.join(&Manifest::load(&cfg.data).unwrap().files[0].path)).unwrap();
+    let out = d.root.join("sql");
+    let job = materialize::MaterializeJob {
+        spec: &spec,
+        data: &cfg.data,
+        plan_dir: &cfg.out.join(SWAP_PLAN),
+        window: c.window,
+        out: &out,
+        schema: materialize::counterfactual_schema(&input, HashMap::new(), None),
+        options: cfg.table(),
+    };
+    let e = materialize_sql::materialize_sql(&job, &cfg.engine(), &input, 1).unwrap_err();
+    assert!(matches!(e, AugmentError::MaterializeSql(_)), "{e:?}");
+    let text = e.to_string();
+    assert!(text.starts_with("SQL materialization query:"), "{text}");
+    assert!(text.contains("--memory-mib") && text.contains("--materialize arrow"), "{text}");
+    assert!(!out.join(COUNTERFACTUALS).exists(), "nothing written");
+    assert!(out.read_dir().map_or(true, |mut d| d.next().is_none()), "no staging left in {}", out.display());
+}

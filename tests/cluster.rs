@@ -136,6 +136,7 @@ fn in_process_cluster() -> String {
                 external_host: None,
                 task_max_failures: 4,
                 executor_timeout_seconds: 180,
+                shuffle_cleanup_seconds: 300,
             })
         });
         wait_for_port(port);
@@ -247,13 +248,27 @@ fn separate_processes_give_the_same_tables_and_a_lost_executor_never_a_partial_t
     let job = shared_job();
     let port = free_port();
     let port_s = port.to_string();
-    let mut procs = Killed(vec![spawn_caiac(&["cluster", "scheduler", "--port", &port_s, "--executor-timeout", "6"])]);
+    // Shuffle files are deleted 2 s after each job (the client fetches this small result in
+    // well under that).
+    let mut procs = Killed(vec![spawn_caiac(&[
+        "cluster",
+        "scheduler",
+        "--port",
+        &port_s,
+        "--executor-timeout",
+        "6",
+        "--shuffle-cleanup-after",
+        "2",
+    ])]);
     wait_for_port(port);
     let scheduler = format!("127.0.0.1:{port}");
     let mut flights = Vec::new();
-    for _ in 0..2 {
+    let mut work_dirs = Vec::new();
+    for i in 0..2 {
         let (flight, grpc) = (free_port(), free_port());
         let (f, g) = (flight.to_string(), grpc.to_string());
+        let work_dir = job.join(format!("work-{i}"));
+        std::fs::create_dir_all(&work_dir).unwrap();
         procs.0.push(spawn_caiac(&[
             "cluster",
             "executor",
@@ -267,8 +282,11 @@ fn separate_processes_give_the_same_tables_and_a_lost_executor_never_a_partial_t
             "1",
             "--heartbeat",
             "2",
+            "--work-dir",
+            &work_dir.to_string_lossy(),
         ]));
         flights.push(flight);
+        work_dirs.push(work_dir);
     }
     for &f in &flights {
         wait_for_port(f);
@@ -277,6 +295,12 @@ fn separate_processes_give_the_same_tables_and_a_lost_executor_never_a_partial_t
     let out = job.join("two-executors");
     assert_eq!(augment(job, &out, &["--cluster", &url, "--materialize", "sql"]), 0);
     assert_same_tables(job, &out);
+    // --shuffle-cleanup-after: the executors' shuffle files are gone soon after the jobs.
+    let started = Instant::now();
+    while work_dirs.iter().any(|d| holds_a_file(d)) {
+        assert!(started.elapsed() < Duration::from_secs(30), "shuffle files left 30 s after the jobs: {work_dirs:?}");
+        std::thread::sleep(Duration::from_millis(200));
+    }
 
     // One executor killed while a run is under way: the run either fails with a message or
     // succeeds on the other executor; the tables are complete and right, or absent.

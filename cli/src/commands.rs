@@ -445,13 +445,21 @@ fn evaluate_influence(spec: &EnvSpec, influence: &Path, oracle: &Path) -> Result
 
 fn cluster(command: crate::ClusterCommand) -> Result<(), Failure> {
     match command {
-        crate::ClusterCommand::Scheduler { bind, port, external_host, task_max_failures, executor_timeout } => {
+        crate::ClusterCommand::Scheduler {
+            bind,
+            port,
+            external_host,
+            task_max_failures,
+            executor_timeout,
+            shuffle_cleanup_after,
+        } => {
             cluster_engine::run_scheduler(&cluster_engine::SchedulerOptions {
                 bind_host: bind,
                 port,
                 external_host,
                 task_max_failures,
                 executor_timeout_seconds: executor_timeout,
+                shuffle_cleanup_seconds: shuffle_cleanup_after,
             })
         }
         crate::ClusterCommand::Executor {

@@ -266,6 +266,12 @@ pub enum ClusterCommand {
         /// retried elsewhere.
         #[arg(long, default_value_t = 180)]
         executor_timeout: u64,
+        /// Seconds after a query ends before the executors delete its shuffle files. They
+        /// hold the result until the client has fetched it (a 2M-row SQL materialization took
+        /// about 7 s), and several GB per million rows until then: lower it when runs follow
+        /// each other on small disks.
+        #[arg(long, default_value_t = 300)]
+        shuffle_cleanup_after: u64,
     },
     /// Run an executor (until stopped) that joins the scheduler at HOST:PORT.
     Executor {

@@ -175,6 +175,10 @@ pub struct SchedulerOptions {
     pub task_max_failures: usize,
     /// Seconds without a heartbeat after which an executor counts as lost.
     pub executor_timeout_seconds: u64,
+    /// Seconds after a job ends before its executors delete its shuffle files (the last
+    /// stage's files hold the result the client fetches after the job, so this must exceed
+    /// the fetch).
+    pub shuffle_cleanup_seconds: u64,
 }
 
 /// Runs a Ballista scheduler until the process is stopped.
@@ -196,6 +200,7 @@ pub fn run_scheduler(opts: &SchedulerOptions) -> Result<(), String> {
         executor_timeout_seconds: opts.executor_timeout_seconds,
         no_executors_grace_period_seconds: opts.executor_timeout_seconds,
         expire_dead_executor_interval_seconds: opts.executor_timeout_seconds.clamp(1, 15),
+        finished_job_data_clean_up_interval_seconds: opts.shuffle_cleanup_seconds,
         ..Default::default()
     };
     runtime()?.block_on(async move {

@@ -131,6 +131,12 @@ pub fn counterfactuals_sql(
     window: u32,
 ) -> Result<String, AugmentError> {
     let objects: Vec<String> = spec.objects().map(|e| e.name.clone()).collect();
+    if objects.is_empty() {
+        crate::bail!(
+            AugmentError::Internal,
+            "counterfactuals_sql needs an object entity (augment refuses a spec without one)"
+        );
+    }
     let mut sql = windows_sql(&objects, window);
     sql.push_str(&donors_sql(columns, objects.len()));
     sql.push_str(&spliced_sql(input, columns)?);
@@ -154,20 +160,17 @@ fn windows_sql(objects: &[String], window: u32) -> String {
     let steps = (0..window).map(|s| format!("({s})")).collect::<Vec<_>>().join(", ");
     let mut pivot = Vec::new();
     let mut carried = Vec::new();
-    let mut per_step = Vec::new();
     for (j, name) in objects.iter().enumerate() {
         let is_j = format!("arrow_cast(entity, 'Utf8') = {}", literal(name));
         pivot.push(format!("MAX(CASE WHEN {is_j} THEN donor_episode END) AS donor_episode_{j}"));
         pivot.push(format!("MAX(CASE WHEN {is_j} THEN donor_t END) AS donor_t_{j}"));
         carried.push(format!("w.donor_episode_{j}, w.donor_t_{j} + s.step AS donor_row_t_{j}"));
-        per_step.push(j);
     }
     // A provenance list in spec order: per object an empty or one-element list, concatenated.
     let list = |value: &dyn Fn(usize) -> String| {
         concat(
-            per_step
-                .iter()
-                .map(|&j| {
+            (0..objects.len())
+                .map(|j| {
                     format!(
                         "array_slice(make_array({}), 1, CASE WHEN w.donor_episode_{j} IS NULL THEN 0 ELSE 1 END)",
                         value(j)

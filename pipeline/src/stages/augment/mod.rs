@@ -430,6 +430,12 @@ pub fn run(spec: &EnvSpec, cfg: &AugmentConfig) -> Result<AugmentSummary, Augmen
         .map(|table| check_output(&cfg.out.join(table), OutputKind::Table(table), &[&cfg.data, &cfg.influence]));
     let _locks = _locks.into_iter().collect::<Result<Vec<_>, _>>()?;
     cfg.validate()?;
+    crate::ensure!(
+        spec.objects().next().is_some(),
+        AugmentError::Config,
+        "env spec `{}` has no object entity (every entity but the agent is one): augment swaps objects between windows, so there is nothing to augment",
+        spec.name
+    );
     let Inputs { data, influence } = Inputs::load(spec, cfg)?;
     let params = cfg.params(spec);
     // The theta the plan's `controlled` means: the one score recorded in the influence table,

@@ -764,3 +764,60 @@ fn sql_materialization_out_of_memory_names_itself_and_writes_nothing() {
     assert!(!out.join(COUNTERFACTUALS).exists(), "nothing written");
     assert!(out.read_dir().map_or(true, |mut d| d.next().is_none()), "no staging left in {}", out.display());
 }
+
+/// A spec with no object entity has nothing to swap: augment says so and writes nothing (its
+/// plan's SQL had failed on an empty `VALUES` list).
+#[test]
+fn a_spec_without_objects_is_refused_by_name_writing_nothing() {
+    let text = r#"
+name = "agent-only"
+obs_dim = 10
+action_dim = 4
+action_low = [-1.0, -1.0, -1.0, -1.0]
+action_high = [1.0, 1.0, 1.0, 1.0]
+episode_length = 100
+
+[simulator]
+scene = "fetch_cubes"
+scene_version = 2
+task = "push"
+nq = 5
+nv = 5
+
+[[entities]]
+name = "agent"
+agent = true
+obs = [0, 10]
+predicted = [[0, 5]]
+qpos = [0, 5]
+qvel = [0, 5]
+
+[influence]
+threshold = 0.05
+smoothing_width = 3
+
+[model]
+hidden = [16]
+lr = 1e-4
+batch_size = 50
+"#;
+    let spec = EnvSpec::from_toml(text, "test").unwrap();
+    let c = Case {
+        lengths: vec![8, 6],
+        controlled_prob: 0.0,
+        data_seed: 5,
+        window: 1,
+        stride: 1,
+        copies: 1,
+        swap_prob: 1.0,
+        seed: 0,
+    };
+    let d = write_case(&spec, &c);
+    for materialize in [Materializer::Arrow, Materializer::Sql] {
+        let cfg = AugmentConfig { materialize, ..config(&d, &c, 0, "out") };
+        let e = run(&spec, &cfg).unwrap_err();
+        assert!(matches!(e, AugmentError::Config(_)), "{e:?}");
+        assert!(e.to_string().contains("`agent-only` has no object entity"), "{e}");
+        assert!(!cfg.out.exists(), "nothing written");
+    }
+}

@@ -554,21 +554,29 @@ impl TableWriter {
     ) -> Result<(TableWriter, f64), E> {
         std::thread::scope(|scope| {
             let (tx, rx) = std::sync::mpsc::sync_channel::<RecordBatch>(1);
-            let writing = scope.spawn(move || -> Result<(TableWriter, f64), TableError> {
-                let (mut writer, mut seconds) = (self, 0.0);
-                for batch in rx {
-                    let clock = std::time::Instant::now();
-                    writer.write_episodes(&batch)?;
-                    seconds += clock.elapsed().as_secs_f64();
-                }
-                Ok((writer, seconds))
-            });
+            let writing = scope.spawn(move || self.write_received(rx));
             let produced = produce(&tx);
             drop(tx);
             let written = writing.join().expect("the writer thread does not panic")?;
             produced?;
             Ok(written)
         })
+    }
+
+    /// Writes every batch `rx` receives ([`TableWriter::write_episodes`]) until all its senders
+    /// are dropped, for a writer thread; returns the writer, still to be finished, and the
+    /// seconds spent writing. On an error it returns at once: the senders' next send fails.
+    pub fn write_received(
+        mut self,
+        rx: std::sync::mpsc::Receiver<RecordBatch>,
+    ) -> Result<(TableWriter, f64), TableError> {
+        let mut seconds = 0.0;
+        for batch in rx {
+            let clock = std::time::Instant::now();
+            self.write_episodes(&batch)?;
+            seconds += clock.elapsed().as_secs_f64();
+        }
+        Ok((self, seconds))
     }
 
     /// Drops everything written so far; the final path is left untouched.

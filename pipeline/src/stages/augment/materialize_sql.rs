@@ -4,21 +4,19 @@
 //! The query reads `transitions` and `swap_plan` and gives the rows of [`super::materialize`]
 //! (the Arrow path) without the exact replay:
 //! 1. `steps`: `0 .. kappa`; `windows`: the plan's windows (episode, t, copy), numbered in plan
-//!    order (`ROW_NUMBER`), which are the output window ids; `window_steps` and `swap_steps`:
-//!    windows and swaps expanded to their steps, with the row each step reads (`t + step`,
-//!    `donor_t + step`) as a column. Joins are on columns only: DataFusion 55 dropped a join
-//!    condition `d.t = p.donor_t + s.step` over a cross join's columns (every donor step matched).
-//! 2. `donor_slices`: every swap step joined once with its donor transition, each state
-//!    column cut to the swapped entity's slice there, so that only slices travel on (on a
-//!    cluster, every join is a shuffle of both sides).
-//! 3. `provenance`: per window and step, the swapped entities (spec order), their donor
-//!    episodes and donor steps (`array_agg ... ORDER BY`), and per object `j` and state column
-//!    its donor slice (`array_agg ... FILTER (WHERE entity_id = j)`, NULL when not swapped).
-//! 4. `requests`: the window steps with their provenance (narrow rows); `spliced`: each
-//!    request's base transition, each state column rebuilt as `array_concat` of
+//!    order (`ROW_NUMBER`), which are the output window ids, with per object `j` its donor
+//!    episode and step (the plan's one row per swap pivoted with `MAX(CASE ...)`, NULL where `j`
+//!    is not swapped); `window_steps`: every window expanded to its steps, with the rows each
+//!    step reads (`t + step`, `donor_t_j + step`) as columns and the provenance lists (per
+//!    object an empty or one-element list, concatenated in spec order). Joins are on columns
+//!    only: DataFusion 55 dropped a join condition `d.t = p.donor_t + s.step` over a cross
+//!    join's columns (every donor step matched).
+//! 2. `requests`: per object `j` one left join with `transitions` cut to `j`'s slices before the
+//!    join, so that only slices travel on (on a cluster, every join is a shuffle of both sides).
+//! 3. `spliced`: each request's base transition, each state column rebuilt as `array_concat` of
 //!    `array_slice`s: entity `j`'s slice from its donor where `j` is swapped (`COALESCE`), the
 //!    rest from the base.
-//! 5. the result: goals recomputed from the spliced observations (the goal slices) and the
+//! 4. the result: goals recomputed from the spliced observations (the goal slices) and the
 //!    sparse reward from the next achieved goal and the desired goal, in f64 as
 //!    `EnvSpec::reward` computes it; sorted by window and step.
 //!
@@ -28,7 +26,7 @@
 use super::AugmentError;
 use super::materialize::MaterializeJob;
 use crate::data::cluster::SqlEngine;
-use crate::data::table::{TableError, TableWriter};
+use crate::data::table::TableWriter;
 use arrow::array::{Array, AsArray, RecordBatch};
 use arrow::datatypes::{DataType, Schema, SchemaRef, UInt32Type};
 use caiac_schemas::EnvSpec;
@@ -202,7 +200,7 @@ window_steps AS (
     )
 }
 
-/// Steps 2 and 3: `requests`, every window step with, per object `j` and state column, the
+/// Step 2: `requests`, every window step with, per object `j` and state column, the
 /// donor's slice of `j` (`donor_{col}_{j}`, NULL when `j` is not swapped): one left join per
 /// object with `transitions` cut to that object's slices before the join, so that only
 /// slices travel (on a cluster each join is a shuffle of both sides).
@@ -244,7 +242,7 @@ fn column_width(input: &Schema, name: &str) -> Result<usize, AugmentError> {
     }
 }
 
-/// Step 4: `spliced`, the base row of each request with every transitions column, the state
+/// Step 3: `spliced`, the base row of each request with every transitions column, the state
 /// columns `columns` spliced.
 fn spliced_sql(input: &Schema, columns: &[(&'static str, Vec<Slice>)]) -> Result<String, AugmentError> {
     let mut select = Vec::new();
@@ -272,7 +270,7 @@ spliced AS (
     ))
 }
 
-/// Step 5: the result, goals and the reward recomputed from the spliced observations, the
+/// Step 4: the result, goals and the reward recomputed from the spliced observations, the
 /// provenance columns under the table's names, sorted by window and step.
 fn result_sql(spec: &EnvSpec, input: &Schema) -> String {
     let has_goal = input.field_with_name(tcols::ACHIEVED_GOAL).is_ok() && spec.goal.is_some();
@@ -338,15 +336,7 @@ pub fn materialize_sql(
         // Dropping this future (a timeout) drops the sender: the thread then ends and its
         // unfinished writer removes what it wrote.
         let (tx, rx) = std::sync::mpsc::sync_channel::<RecordBatch>(1);
-        let writing = std::thread::spawn(move || -> Result<(TableWriter, f64), TableError> {
-            let (mut writer, mut seconds) = (writer, 0.0);
-            for batch in rx {
-                let clock = std::time::Instant::now();
-                writer.write_episodes(&batch)?;
-                seconds += clock.elapsed().as_secs_f64();
-            }
-            Ok((writer, seconds))
-        });
+        let writing = std::thread::spawn(move || writer.write_received(rx));
         let mut stats = SqlMaterializeStats::default();
         while let Some(batch) = stream.next().await {
             let batch = conform(&batch?, &schema)?;

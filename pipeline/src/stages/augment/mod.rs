@@ -281,26 +281,18 @@ impl AugmentConfig {
     }
 }
 
-/// What to do when the swap plan's SQL ran out of its memory pool.
-fn memory_hint(e: &datafusion::error::DataFusionError) -> &'static str {
+/// `what` to do when a query ran out of its memory pool, else nothing.
+fn memory_hint(e: &datafusion::error::DataFusionError, what: &'static str) -> &'static str {
     match e.find_root() {
-        datafusion::error::DataFusionError::ResourcesExhausted(_) => {
-            "\nThe swap plan's SQL ran out of its memory limit: raise it (`[augment] memory_mib` in the job file, `--memory-mib` for `caiac augment`)."
-        }
+        datafusion::error::DataFusionError::ResourcesExhausted(_) => what,
         _ => "",
     }
 }
 
-/// What to do when the SQL materialization ran out of its memory pool: its hash joins hold
-/// their build sides and cannot spill.
-fn materialize_memory_hint(e: &datafusion::error::DataFusionError) -> &'static str {
-    match e.find_root() {
-        datafusion::error::DataFusionError::ResourcesExhausted(_) => {
-            "\nThe SQL materialization ran out of its memory limit (its hash joins cannot spill): raise it (`[augment] memory_mib`, `--memory-mib`), run it on a cluster (`--cluster`), or use the Arrow path (`--materialize arrow`), which needs far less."
-        }
-        _ => "",
-    }
-}
+const PLAN_MEMORY_HINT: &str = "\nThe swap plan's SQL ran out of its memory limit: raise it (`[augment] memory_mib` in the job file, `--memory-mib` for `caiac augment`).";
+
+/// Its hash joins hold their build sides and cannot spill.
+const MATERIALIZE_MEMORY_HINT: &str = "\nThe SQL materialization ran out of its memory limit (its hash joins cannot spill): raise it (`[augment] memory_mib`, `--memory-mib`), run it on a cluster (`--cluster`), or use the Arrow path (`--materialize arrow`), which needs far less.";
 
 #[derive(Debug, thiserror::Error)]
 pub enum AugmentError {
@@ -308,12 +300,12 @@ pub enum AugmentError {
     Config(String),
     #[error("{0}")]
     Table(#[from] TableError),
-    #[error("swap plan query: {0}{hint}", hint = memory_hint(.0))]
+    #[error("swap plan query: {0}{hint}", hint = memory_hint(.0, PLAN_MEMORY_HINT))]
     Sql(#[from] datafusion::error::DataFusionError),
     #[error("swap plan result: {0}")]
     Arrow(#[from] arrow::error::ArrowError),
     /// A query of the SQL materialization failed (the plan's are [`AugmentError::Sql`]).
-    #[error("SQL materialization query: {0}{hint}", hint = materialize_memory_hint(.0))]
+    #[error("SQL materialization query: {0}{hint}", hint = memory_hint(.0, MATERIALIZE_MEMORY_HINT))]
     MaterializeSql(datafusion::error::DataFusionError),
     /// The cluster did not finish the stage's queries in time (`--cluster-timeout`).
     #[error("{0}")]

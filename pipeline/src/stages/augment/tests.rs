@@ -25,6 +25,13 @@ struct Case {
     seed: u64,
 }
 
+impl Case {
+    /// A fixed case of one-step windows, one copy, every uncontrollable entity swapped, seed 0.
+    fn one_step(lengths: Vec<usize>, controlled_prob: f64, data_seed: u64) -> Case {
+        Case { lengths, controlled_prob, data_seed, window: 1, stride: 1, copies: 1, swap_prob: 1.0, seed: 0 }
+    }
+}
+
 fn case() -> impl Strategy<Value = Case> {
     (
         prop::collection::vec(2usize..14, 2..7),
@@ -454,16 +461,7 @@ proptest! {
 fn a_lone_qualifying_window_has_no_donor_and_is_counted() {
     // One episode; cube0 uncontrollable only at steps 0-1, cube1 never.
     let spec = EnvSpec::builtin("push2").unwrap();
-    let c = Case {
-        lengths: vec![6],
-        controlled_prob: 1.0,
-        data_seed: 1,
-        window: 1,
-        stride: 1,
-        copies: 1,
-        swap_prob: 1.0,
-        seed: 0,
-    };
+    let c = Case::one_step(vec![6], 1.0, 1);
     let d = write_case(&spec, &c);
     // Rewrite the influence table: everything controlled except cube0 at t = 0, 1.
     let ischema = crate::data::influence::influence_schema(
@@ -530,16 +528,7 @@ fn sql_hash_matches_its_rust_mirror() {
 #[test]
 fn bad_parameters_name_the_flag() {
     let spec = EnvSpec::builtin("push2").unwrap();
-    let c = Case {
-        lengths: vec![4],
-        controlled_prob: 0.5,
-        data_seed: 1,
-        window: 1,
-        stride: 1,
-        copies: 1,
-        swap_prob: 1.0,
-        seed: 0,
-    };
+    let c = Case::one_step(vec![4], 0.5, 1);
     let d = write_case(&spec, &c);
     for (edit, flag) in [
         (Box::new(|c: &mut AugmentConfig| c.window = 0) as Box<dyn Fn(&mut AugmentConfig)>, "--window"),
@@ -730,16 +719,7 @@ fn plan_blocks_split_a_large_file_by_episodes() {
 #[test]
 fn sql_materialization_out_of_memory_names_itself_and_writes_nothing() {
     let spec = EnvSpec::builtin("push2").unwrap();
-    let c = Case {
-        lengths: vec![12, 9, 15],
-        controlled_prob: 0.2,
-        data_seed: 3,
-        window: 1,
-        stride: 1,
-        copies: 1,
-        swap_prob: 1.0,
-        seed: 0,
-    };
+    let c = Case::one_step(vec![12, 9, 15], 0.2, 3);
     let d = write_case(&spec, &c);
     let cfg = config(&d, &c, 0, "job");
     let summary = run(&spec, &cfg).unwrap();
@@ -802,16 +782,7 @@ lr = 1e-4
 batch_size = 50
 "#;
     let spec = EnvSpec::from_toml(text, "test").unwrap();
-    let c = Case {
-        lengths: vec![8, 6],
-        controlled_prob: 0.0,
-        data_seed: 5,
-        window: 1,
-        stride: 1,
-        copies: 1,
-        swap_prob: 1.0,
-        seed: 0,
-    };
+    let c = Case::one_step(vec![8, 6], 0.0, 5);
     let d = write_case(&spec, &c);
     for materialize in [Materializer::Arrow, Materializer::Sql] {
         let cfg = AugmentConfig { materialize, ..config(&d, &c, 0, "out") };

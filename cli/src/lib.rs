@@ -267,9 +267,9 @@ pub enum ClusterCommand {
         #[arg(long, default_value_t = 180)]
         executor_timeout: u64,
         /// Seconds after a query ends before the executors delete its shuffle files. They
-        /// hold the result until the client has fetched it (a 2M-row SQL materialization took
-        /// about 7 s), and several GB per million rows until then: lower it when runs follow
-        /// each other on small disks.
+        /// hold the result until the client has fetched it, and several GB per million rows
+        /// until then: lower it when runs follow each other on small disks, keeping it above
+        /// the client's fetch.
         #[arg(long, default_value_t = 300)]
         shuffle_cleanup_after: u64,
     },

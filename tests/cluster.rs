@@ -42,7 +42,9 @@ fn collected_job(dir: &Path) {
     let p = |name: &str| dir.join(name).to_string_lossy().into_owned();
     let env = ["--env", "push2"];
     let ok = |args: &[&str]| assert_eq!(caiac(args), 0, "caiac {args:?}");
-    ok(&[&["collect"][..], &env, &["--episodes", "12", "--seed", "5", "--out", &p("transitions")]].concat());
+    // Four files of three episodes: the materialization's cluster tasks split by file.
+    let collect = ["--episodes", "12", "--seed", "5", "--rows-per-file", "300", "--out"];
+    ok(&[&["collect"][..], &env, &collect, &[&p("transitions")]].concat());
     ok(&[&["train-model"][..], &env, &["--data", &p("transitions"), "--out", &p("model"), "--steps", "200"]].concat());
     ok(&[
         &["score"][..],
@@ -130,29 +132,35 @@ fn in_process_cluster() -> String {
     URL.get_or_init(|| {
         let port = free_port();
         std::thread::spawn(move || {
-            caiac_pipeline::data::cluster::run_scheduler(&caiac_pipeline::data::cluster::SchedulerOptions {
-                bind_host: "127.0.0.1".into(),
-                port,
-                external_host: None,
-                task_max_failures: 4,
-                executor_timeout_seconds: 180,
-                shuffle_cleanup_seconds: 300,
-            })
+            caiac_pipeline::data::cluster::run_scheduler(
+                &caiac_pipeline::data::cluster::SchedulerOptions {
+                    bind_host: "127.0.0.1".into(),
+                    port,
+                    external_host: None,
+                    task_max_failures: 4,
+                    executor_timeout_seconds: 180,
+                    shuffle_cleanup_seconds: 300,
+                },
+                &caiac_pipeline::stages::cluster_extensions(),
+            )
         });
         wait_for_port(port);
         let (flight, grpc) = (free_port(), free_port());
         std::thread::spawn(move || {
-            caiac_pipeline::data::cluster::run_executor(&caiac_pipeline::data::cluster::ExecutorOptions {
-                scheduler_host: "127.0.0.1".into(),
-                scheduler_port: port,
-                bind_host: "127.0.0.1".into(),
-                external_host: None,
-                port: flight,
-                grpc_port: grpc,
-                vcores: 2,
-                work_dir: None,
-                heartbeat_seconds: 60,
-            })
+            caiac_pipeline::data::cluster::run_executor(
+                &caiac_pipeline::data::cluster::ExecutorOptions {
+                    scheduler_host: "127.0.0.1".into(),
+                    scheduler_port: port,
+                    bind_host: "127.0.0.1".into(),
+                    external_host: None,
+                    port: flight,
+                    grpc_port: grpc,
+                    vcores: 2,
+                    work_dir: None,
+                    heartbeat_seconds: 60,
+                },
+                &caiac_pipeline::stages::cluster_extensions(),
+            )
         });
         wait_for_port(flight);
         format!("df://127.0.0.1:{port}")
@@ -170,10 +178,13 @@ fn the_cluster_gives_the_in_process_plan_counterfactuals_and_queries() {
     let out = job.join("cluster");
     assert_eq!(augment(job, &out, &["--cluster", &url, "--materialize", "sql"]), 0);
     assert_same_tables(job, &out);
-    // The plan on the cluster, the Arrow materialization here.
+    // The plan and the Arrow materialization's gather and splice tasks on the cluster: the
+    // in-process files, byte for byte.
     let out = job.join("cluster-arrow");
     assert_eq!(augment(job, &out, &["--cluster", &url]), 0);
-    assert_same_tables(job, &out);
+    for table in ["swap_plan", "counterfactuals"] {
+        assert!(table_bytes(&job.join(table)) == table_bytes(&out.join(table)), "{table}: the files differ");
+    }
     // `caiac sql` on the cluster prints what it prints in-process.
     let engine = caiac_pipeline::data::cluster::SqlEngine::new(Some(url.clone()), 2);
     for q in README_QUERIES {
@@ -211,15 +222,15 @@ fn an_unreachable_scheduler_is_a_clear_error_and_writes_nothing() {
     assert_eq!(caiac(&["cluster", "executor", "--scheduler", &scheduler]), 2);
 }
 
-/// `augment` with the SQL plan and materialization from `job` into `out` on the cluster at
-/// `url`, `victim` (an executor) killed 300 ms in. Returns the exit code; a failed run must
-/// have written no table.
-fn augment_killing(job: &Path, out: &Path, url: &str, mut victim: Child) -> i32 {
+/// `augment` with the SQL plan and the `materialize` materialization from `job` into `out` on
+/// the cluster at `url`, `victim` (an executor) killed 300 ms in. Returns the exit code; a
+/// failed run must have written no table.
+fn augment_killing(job: &Path, out: &Path, url: &str, materialize: &'static str, mut victim: Child) -> i32 {
     let (job2, out2, url2) = (job.to_path_buf(), out.to_path_buf(), url.to_string());
     // A deadline: a Ballista job whose executor is lost at the wrong moment can wait on the
     // scheduler forever (apache/datafusion-ballista#2226); the run must end either way.
     let running = std::thread::spawn(move || {
-        augment(&job2, &out2, &["--cluster", &url2, "--materialize", "sql", "--cluster-timeout", "120"])
+        augment(&job2, &out2, &["--cluster", &url2, "--materialize", materialize, "--cluster-timeout", "120"])
     });
     std::thread::sleep(Duration::from_millis(300));
     assert!(!running.is_finished(), "the run is under way when the executor is killed");
@@ -305,7 +316,7 @@ fn separate_processes_give_the_same_tables_and_a_lost_executor_never_a_partial_t
     // One executor killed while a run is under way: the run either fails with a message or
     // succeeds on the other executor; the tables are complete and right, or absent.
     let out = job.join("killed");
-    if augment_killing(job, &out, &url, procs.0.remove(1)) == 0 {
+    if augment_killing(job, &out, &url, "sql", procs.0.remove(1)) == 0 {
         assert_same_tables(job, &out);
     }
 
@@ -508,11 +519,16 @@ fn separate_hosts_give_the_in_process_files_byte_for_byte_and_survive_a_killed_e
     for i in 1..3 {
         assert!(holds_a_file(&work.join(format!("host{i}"))), "host {i}'s executor wrote no shuffle file");
     }
+    // The Arrow materialization's tasks on the two hosts write the table's files themselves
+    // (into its staging directory, on the shared filesystem): the in-process files again.
+    let out = job.join("hosts-arrow");
+    assert_eq!(augment(job, &out, &["--cluster", &url, "--materialize", "arrow"]), 0);
+    assert!(table_bytes(&job.join("counterfactuals")) == table_bytes(&out.join("counterfactuals")), "arrow tasks");
 
     // An executor's host loses its process mid-stage: the run succeeds on the other host with
     // the same files, or fails with a message writing nothing.
     let out = job.join("hosts-killed");
-    if augment_killing(job, &out, &url, procs.0.remove(2)) == 0 {
+    if augment_killing(job, &out, &url, "arrow", procs.0.remove(2)) == 0 {
         for table in ["swap_plan", "counterfactuals"] {
             assert!(table_bytes(&job.join(table)) == table_bytes(&out.join(table)), "{table} after the kill");
         }

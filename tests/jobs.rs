@@ -157,7 +157,7 @@ fn killed_jobs_resume_to_the_uninterrupted_outputs() {
 
     // A deleted or changed part is noticed: the run redoes the stage that wrote it (and what
     // depends on it) instead of reporting everything up to date, and ends with the same outputs.
-    let part = reference_dir.join("counterfactuals/part-00000.parquet");
+    let part = reference_dir.join("counterfactuals/part-00000-00000.parquet");
     std::fs::remove_file(&part).unwrap();
     assert_eq!(caiac(&["run", reference_job.to_str().unwrap()]), 0);
     assert_eq!(outputs(&reference_dir), reference, "the deleted counterfactual part was written again");

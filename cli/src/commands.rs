@@ -460,7 +460,7 @@ fn cluster(command: crate::ClusterCommand) -> Result<(), Failure> {
                 task_max_failures,
                 executor_timeout_seconds: executor_timeout,
                 shuffle_cleanup_seconds: shuffle_cleanup_after,
-            })
+            }, &caiac_pipeline::stages::cluster_extensions())
         }
         crate::ClusterCommand::Executor {
             scheduler,
@@ -490,7 +490,7 @@ fn cluster(command: crate::ClusterCommand) -> Result<(), Failure> {
                 vcores,
                 work_dir: work_dir.map(|d| d.to_string_lossy().into_owned()),
                 heartbeat_seconds: heartbeat,
-            })
+            }, &caiac_pipeline::stages::cluster_extensions())
         }
     }
     .map_err(Failure::failed)

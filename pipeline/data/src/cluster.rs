@@ -9,10 +9,174 @@
 //! [`run_scheduler`] and [`run_executor`] start Ballista's scheduler and executor inside our
 //! binary, so executors carry the function registry the client plans with: a stock executor's
 //! registry lacks the nested array functions (`array_slice`, `array_concat`) that the SQL
-//! materialization uses.
+//! materialization uses, and the [`PlanExtension`]s of our stages: plan nodes of our own (the
+//! Arrow materialization's tasks) that a stock scheduler or executor could not decode.
 
+use datafusion::catalog::TableProvider;
 use datafusion::error::DataFusionError;
+use datafusion::physical_plan::ExecutionPlan;
 use datafusion::prelude::SessionContext;
+use std::sync::Arc;
+
+/// Plan nodes of a stage's own that travel to a cluster: its table providers (in the logical
+/// plan a client sends the scheduler) and its execution plans (in the tasks the scheduler
+/// sends executors). Each method answers `None` for a node that is not its own, which then
+/// goes to Ballista's codecs; its own are encoded as bytes it recognizes again. The client,
+/// the scheduler and every executor must carry the same extensions (`caiac cluster` does).
+pub trait PlanExtension: std::fmt::Debug + Send + Sync {
+    fn encode_table(&self, table: &dyn TableProvider) -> Option<Result<Vec<u8>, DataFusionError>>;
+    fn decode_table(&self, buf: &[u8]) -> Option<Result<Arc<dyn TableProvider>, DataFusionError>>;
+    fn encode_plan(&self, plan: &dyn ExecutionPlan) -> Option<Result<Vec<u8>, DataFusionError>>;
+    fn decode_plan(
+        &self,
+        buf: &[u8],
+        inputs: &[Arc<dyn ExecutionPlan>],
+    ) -> Option<Result<Arc<dyn ExecutionPlan>, DataFusionError>>;
+}
+
+/// The extensions every cluster process carries, in order (the first that knows a node
+/// encodes or decodes it).
+pub type PlanExtensions = Vec<Arc<dyn PlanExtension>>;
+
+#[cfg(feature = "cluster")]
+mod codecs {
+    use super::{PlanExtensions, TableProvider};
+    use ballista_core::serde::{BallistaLogicalExtensionCodec, BallistaPhysicalExtensionCodec};
+    use datafusion::arrow::datatypes::SchemaRef;
+    use datafusion::common::TableReference;
+    use datafusion::error::Result;
+    use datafusion::execution::TaskContext;
+    use datafusion::logical_expr::{Extension, LogicalPlan};
+    use datafusion::physical_plan::ExecutionPlan;
+    use datafusion_proto::logical_plan::LogicalExtensionCodec;
+    use datafusion_proto::physical_plan::{PhysicalExtensionCodec, PhysicalProtoConverterExtension};
+    use std::sync::Arc;
+
+    /// Ballista's logical codec, with our extensions' table providers.
+    #[derive(Debug)]
+    pub(super) struct LogicalCodec {
+        pub(super) extensions: PlanExtensions,
+        pub(super) ballista: BallistaLogicalExtensionCodec,
+    }
+
+    impl LogicalExtensionCodec for LogicalCodec {
+        fn try_decode(&self, buf: &[u8], inputs: &[LogicalPlan], ctx: &TaskContext) -> Result<Extension> {
+            self.ballista.try_decode(buf, inputs, ctx)
+        }
+        fn try_encode(&self, node: &Extension, buf: &mut Vec<u8>) -> Result<()> {
+            self.ballista.try_encode(node, buf)
+        }
+        fn try_decode_table_provider(
+            &self,
+            buf: &[u8],
+            table_ref: &TableReference,
+            schema: SchemaRef,
+            ctx: &TaskContext,
+        ) -> Result<Arc<dyn TableProvider>> {
+            match self.extensions.iter().find_map(|e| e.decode_table(buf)) {
+                Some(table) => table,
+                None => self.ballista.try_decode_table_provider(buf, table_ref, schema, ctx),
+            }
+        }
+        fn try_encode_table_provider(
+            &self,
+            table_ref: &TableReference,
+            node: Arc<dyn TableProvider>,
+            buf: &mut Vec<u8>,
+        ) -> Result<()> {
+            match self.extensions.iter().find_map(|e| e.encode_table(node.as_ref())) {
+                Some(bytes) => {
+                    buf.extend(bytes?);
+                    Ok(())
+                }
+                None => self.ballista.try_encode_table_provider(table_ref, node, buf),
+            }
+        }
+        fn try_decode_file_format(
+            &self,
+            buf: &[u8],
+            ctx: &TaskContext,
+        ) -> Result<Arc<dyn datafusion::datasource::file_format::FileFormatFactory>> {
+            self.ballista.try_decode_file_format(buf, ctx)
+        }
+        fn try_encode_file_format(
+            &self,
+            buf: &mut Vec<u8>,
+            node: Arc<dyn datafusion::datasource::file_format::FileFormatFactory>,
+        ) -> Result<()> {
+            self.ballista.try_encode_file_format(buf, node)
+        }
+    }
+
+    /// Ballista's physical codec, with our extensions' execution plans.
+    #[derive(Debug)]
+    pub(super) struct PhysicalCodec {
+        pub(super) extensions: PlanExtensions,
+        pub(super) ballista: BallistaPhysicalExtensionCodec,
+    }
+
+    impl PhysicalExtensionCodec for PhysicalCodec {
+        fn try_decode(
+            &self,
+            buf: &[u8],
+            inputs: &[Arc<dyn ExecutionPlan>],
+            ctx: &TaskContext,
+            converter: &dyn PhysicalProtoConverterExtension,
+        ) -> Result<Arc<dyn ExecutionPlan>> {
+            match self.extensions.iter().find_map(|e| e.decode_plan(buf, inputs)) {
+                Some(plan) => plan,
+                None => self.ballista.try_decode(buf, inputs, ctx, converter),
+            }
+        }
+        fn try_encode(
+            &self,
+            node: Arc<dyn ExecutionPlan>,
+            buf: &mut Vec<u8>,
+            converter: &dyn PhysicalProtoConverterExtension,
+        ) -> Result<()> {
+            match self.extensions.iter().find_map(|e| e.encode_plan(node.as_ref())) {
+                Some(bytes) => {
+                    buf.extend(bytes?);
+                    Ok(())
+                }
+                None => self.ballista.try_encode(node, buf, converter),
+            }
+        }
+    }
+
+    impl LogicalCodec {
+        pub(super) fn new(extensions: &PlanExtensions) -> Arc<Self> {
+            Arc::new(LogicalCodec { extensions: extensions.clone(), ballista: Default::default() })
+        }
+    }
+
+    impl PhysicalCodec {
+        pub(super) fn new(extensions: &PlanExtensions) -> Arc<Self> {
+            Arc::new(PhysicalCodec { extensions: extensions.clone(), ballista: Default::default() })
+        }
+    }
+}
+
+/// `config` with the codecs that carry `extensions` to the cluster (a client session's
+/// options, before [`remote_session`]).
+#[cfg(feature = "cluster")]
+pub fn with_extensions(
+    config: datafusion::prelude::SessionConfig,
+    extensions: &PlanExtensions,
+) -> datafusion::prelude::SessionConfig {
+    use ballista::prelude::SessionConfigExt;
+    config
+        .with_ballista_logical_extension_codec(codecs::LogicalCodec::new(extensions))
+        .with_ballista_physical_extension_codec(codecs::PhysicalCodec::new(extensions))
+}
+
+#[cfg(not(feature = "cluster"))]
+pub fn with_extensions(
+    config: datafusion::prelude::SessionConfig,
+    _extensions: &PlanExtensions,
+) -> datafusion::prelude::SessionConfig {
+    config
+}
 
 /// Ballista's default scheduler port.
 pub const DEFAULT_SCHEDULER_PORT: u16 = 50050;
@@ -183,7 +347,7 @@ pub struct SchedulerOptions {
 
 /// Runs a Ballista scheduler until the process is stopped.
 #[cfg(feature = "cluster")]
-pub fn run_scheduler(opts: &SchedulerOptions) -> Result<(), String> {
+pub fn run_scheduler(opts: &SchedulerOptions, extensions: &PlanExtensions) -> Result<(), String> {
     use ballista_scheduler::cluster::BallistaCluster;
     use ballista_scheduler::config::SchedulerConfig;
     let addr: std::net::SocketAddr = format!("{}:{}", opts.bind_host, opts.port)
@@ -201,6 +365,8 @@ pub fn run_scheduler(opts: &SchedulerOptions) -> Result<(), String> {
         no_executors_grace_period_seconds: opts.executor_timeout_seconds,
         expire_dead_executor_interval_seconds: opts.executor_timeout_seconds.clamp(1, 15),
         finished_job_data_clean_up_interval_seconds: opts.shuffle_cleanup_seconds,
+        override_logical_codec: Some(codecs::LogicalCodec::new(extensions)),
+        override_physical_codec: Some(codecs::PhysicalCodec::new(extensions)),
         ..Default::default()
     };
     runtime()?.block_on(async move {
@@ -234,7 +400,7 @@ pub struct ExecutorOptions {
 /// Runs a Ballista executor until the process is stopped, with the function registry of our
 /// client sessions (DataFusion's default functions, nested array functions included).
 #[cfg(feature = "cluster")]
-pub fn run_executor(opts: &ExecutorOptions) -> Result<(), String> {
+pub fn run_executor(opts: &ExecutorOptions, extensions: &PlanExtensions) -> Result<(), String> {
     use ballista_core::registry::BallistaFunctionRegistry;
     use ballista_executor::executor_process::{ExecutorProcessConfig, start_executor_process};
     use datafusion::execution::SessionStateBuilder;
@@ -250,6 +416,8 @@ pub fn run_executor(opts: &ExecutorOptions) -> Result<(), String> {
         work_dir: opts.work_dir.clone(),
         executor_heartbeat_interval_seconds: opts.heartbeat_seconds,
         override_function_registry: Some(std::sync::Arc::new(registry)),
+        override_logical_codec: Some(codecs::LogicalCodec::new(extensions)),
+        override_physical_codec: Some(codecs::PhysicalCodec::new(extensions)),
         ..Default::default()
     };
     eprintln!(
@@ -262,12 +430,12 @@ pub fn run_executor(opts: &ExecutorOptions) -> Result<(), String> {
 }
 
 #[cfg(not(feature = "cluster"))]
-pub fn run_scheduler(_: &SchedulerOptions) -> Result<(), String> {
+pub fn run_scheduler(_: &SchedulerOptions, _: &PlanExtensions) -> Result<(), String> {
     Err("this caiac was built without the `cluster` feature; build it with default features".into())
 }
 
 #[cfg(not(feature = "cluster"))]
-pub fn run_executor(_: &ExecutorOptions) -> Result<(), String> {
+pub fn run_executor(_: &ExecutorOptions, _: &PlanExtensions) -> Result<(), String> {
     Err("this caiac was built without the `cluster` feature; build it with default features".into())
 }
 

@@ -98,9 +98,17 @@ pub fn session_config() -> datafusion::prelude::SessionConfig {
 /// before they spill to the OS temporary directory: memory stays bounded whatever the
 /// table size.
 pub fn bounded_session(memory_limit: usize) -> Result<SessionContext, datafusion::error::DataFusionError> {
+    bounded_session_with(memory_limit, session_config())
+}
+
+/// [`bounded_session`] with the options `config`.
+pub fn bounded_session_with(
+    memory_limit: usize,
+    config: datafusion::prelude::SessionConfig,
+) -> Result<SessionContext, datafusion::error::DataFusionError> {
     use datafusion::execution::runtime_env::RuntimeEnvBuilder;
     let runtime = RuntimeEnvBuilder::new().with_memory_limit(memory_limit, 1.0).build_arc()?;
-    Ok(SessionContext::new_with_config_rt(session_config(), runtime))
+    Ok(SessionContext::new_with_config_rt(config, runtime))
 }
 
 /// A session on `engine`: in this process with `memory_limit` ([`bounded_session`]), or on

@@ -2,7 +2,9 @@
 //!
 //! A table is a directory of Parquet files plus a manifest, `_manifest.json` ([`MANIFEST`]):
 //! - files are named `part-00000.parquet`, `part-00001.parquet`, ... in write order, so the
-//!   same input gives the same names;
+//!   same input gives the same names; a table written in segments (the counterfactuals, one
+//!   segment per base file, which cluster tasks write side by side) names each segment's files
+//!   `part-SSSSS-00000.parquet`, ... ([`TableWriter::start_segment`], [`TableWriter::segment`]);
 //! - an episode never spans files, and row groups end on episode boundaries (several episodes
 //!   per group), so a reader can split work by file or row group without cutting an episode;
 //! - compression is zstd; the table's `caiac.*` schema metadata is also written as Parquet
@@ -331,6 +333,9 @@ impl Default for TableOptions {
 
 struct OpenFile {
     name: String,
+    /// Where the file is written until it is closed: `name` itself, or for a segment writer a
+    /// hidden name of its own ([`TableWriter::segment`]), renamed to `name` when complete.
+    writing: PathBuf,
     writer: SerializedFileWriter<BufWriter<File>>,
     /// Column writers for each new row group, with the file's properties.
     factory: ArrowRowGroupWriterFactory,
@@ -344,6 +349,19 @@ struct OpenFile {
     last_episode: Option<u64>,
 }
 
+/// What a writer thread receives ([`TableWriter::write_received`]): a batch, or the start of a
+/// segment.
+pub enum Piece {
+    Batch(RecordBatch),
+    Segment(String),
+}
+
+impl From<RecordBatch> for Piece {
+    fn from(batch: RecordBatch) -> Piece {
+        Piece::Batch(batch)
+    }
+}
+
 /// Writes one table directory atomically. Feed it batches of whole episodes, in episode order.
 pub struct TableWriter {
     table: String,
@@ -355,8 +373,16 @@ pub struct TableWriter {
     open: Option<OpenFile>,
     files: Vec<ManifestFile>,
     stats: BTreeMap<String, serde_json::Value>,
+    /// File names are `{prefix}-{n:05}.parquet`, `n` counting from the segment's first file
+    /// (`files[segment_start]`); `part` and 0 for a table written in one piece.
+    prefix: String,
+    segment_start: usize,
+    /// A table's writer owns `tmp_dir`; a segment writer ([`TableWriter::segment`]) writes
+    /// files into another writer's and, dropped unfinished, removes only its own.
+    owns_dir: bool,
+    finished: bool,
     /// Held from the output check until the table is in place (or the writer is dropped).
-    _lock: OutputLock,
+    _lock: Option<OutputLock>,
 }
 
 impl TableWriter {
@@ -394,8 +420,94 @@ impl TableWriter {
             open: None,
             files: Vec::new(),
             stats: BTreeMap::new(),
-            _lock: lock,
+            prefix: "part".into(),
+            segment_start: 0,
+            owns_dir: true,
+            finished: false,
+            _lock: Some(lock),
         })
+    }
+
+    /// A writer of one segment of a table whose writer staged at `staging`
+    /// ([`TableWriter::staging_dir`]), for a task that writes its part of the table beside
+    /// others (a cluster task, on a shared filesystem): its files are `{prefix}-00000.parquet`,
+    /// ..., each written under a hidden name of this writer's and renamed when complete, so a
+    /// retried task never leaves half a file under a listed name. [`TableWriter::finish_segment`]
+    /// returns their manifest entries for the table's writer ([`TableWriter::add_files`]).
+    /// `staging` must exist: a table's writer that gave up has removed it, and a late task
+    /// then fails instead of writing into a new directory.
+    pub fn segment(staging: &Path, schema: SchemaRef, options: TableOptions, prefix: &str) -> Result<Self, TableError> {
+        if !staging.is_dir() {
+            return Err(TableError::Invalid {
+                path: staging.to_path_buf(),
+                message: "the table's staging directory is gone (its writer stopped); nothing was written".into(),
+            });
+        }
+        let props = writer_properties(&schema);
+        Ok(TableWriter {
+            table: String::new(),
+            final_dir: staging.to_path_buf(),
+            tmp_dir: staging.to_path_buf(),
+            schema,
+            props,
+            options: TableOptions { rows_per_group: options.rows_per_group.min(options.rows_per_file), ..options },
+            open: None,
+            files: Vec::new(),
+            stats: BTreeMap::new(),
+            prefix: prefix.to_string(),
+            segment_start: 0,
+            owns_dir: false,
+            finished: false,
+            _lock: None,
+        })
+    }
+
+    /// Ends the open file; the files that follow are named `{prefix}-00000.parquet`, ...
+    pub fn start_segment(&mut self, prefix: &str) -> Result<(), TableError> {
+        self.close_file()?;
+        self.prefix = prefix.to_string();
+        self.segment_start = self.files.len();
+        Ok(())
+    }
+
+    /// Closes a segment writer's last file and returns the manifest entries of its files.
+    pub fn finish_segment(mut self) -> Result<Vec<ManifestFile>, TableError> {
+        self.close_file()?;
+        self.finished = true;
+        Ok(std::mem::take(&mut self.files))
+    }
+
+    /// The directory this table is staged in until [`TableWriter::finish`].
+    pub fn staging_dir(&self) -> &Path {
+        &self.tmp_dir
+    }
+
+    /// Lists files that segment writers wrote into this table's staging directory, after the
+    /// files written so far; each must be a plain name present there. Anything else in the
+    /// staging directory (the hidden files of a task that was lost mid-file) is removed: the
+    /// table is exactly what its manifest lists.
+    pub fn add_files(&mut self, files: Vec<ManifestFile>) -> Result<(), TableError> {
+        self.close_file()?;
+        for f in &files {
+            let path = self.tmp_dir.join(&f.path);
+            if !crate::output::is_plain_name(&f.path) || !path.is_file() {
+                return Err(TableError::Invalid {
+                    path,
+                    message: "a task reported this file as written, but the staging directory does not hold it".into(),
+                });
+            }
+        }
+        self.files.extend(files);
+        let listed: std::collections::HashSet<&str> = self.files.iter().map(|f| f.path.as_str()).collect();
+        let entries = std::fs::read_dir(&self.tmp_dir).map_err(io_err(&self.tmp_dir))?;
+        for entry in entries {
+            let entry = entry.map_err(io_err(&self.tmp_dir))?;
+            let name = entry.file_name();
+            if !listed.contains(name.to_string_lossy().as_ref()) {
+                std::fs::remove_file(entry.path()).map_err(io_err(&entry.path()))?;
+            }
+        }
+        Ok(())
     }
 
     pub fn schema(&self) -> &SchemaRef {
@@ -458,12 +570,12 @@ impl TableWriter {
             self.close_file()?;
         }
         if self.open.is_none() {
-            let name = format!("part-{:05}.parquet", self.files.len());
+            let name = format!("{}-{:05}.parquet", self.prefix, self.files.len() - self.segment_start);
             self.open = Some(self.open_file(name, episodes.value(0))?);
         }
         let rows_per_group = self.options.rows_per_group;
         let open = self.open.as_mut().expect("file is open");
-        let path = self.tmp_dir.join(&open.name);
+        let path = open.writing.clone();
         for e in episodes.values().iter() {
             if open.last_episode != Some(*e) {
                 open.episodes += 1;
@@ -481,7 +593,16 @@ impl TableWriter {
     /// Creates file `name` in the temporary directory, with the table's schema and properties
     /// (the Arrow schema is embedded in the footer as [`ArrowWriter`] does).
     fn open_file(&self, name: String, first_episode: u64) -> Result<OpenFile, TableError> {
-        let path = self.tmp_dir.join(&name);
+        let path = if self.owns_dir {
+            self.tmp_dir.join(&name)
+        } else {
+            // Unique to this writer: a retry of the same task on another executor may write the
+            // same file at the same time.
+            static WRITERS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+            let n = WRITERS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            let host = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap_or_default();
+            self.tmp_dir.join(format!(".{name}.{}-{}-{n}.writing", host.trim(), std::process::id()))
+        };
         let file = File::create(&path).map_err(io_err(&path))?;
         let (writer, factory) =
             ArrowWriter::try_new(BufWriter::new(file), self.schema.clone(), Some(self.props.clone()))
@@ -489,6 +610,7 @@ impl TableWriter {
                 .map_err(pq_err(&path))?;
         Ok(OpenFile {
             name,
+            writing: path,
             writer,
             factory,
             group: None,
@@ -502,10 +624,14 @@ impl TableWriter {
 
     fn close_file(&mut self) -> Result<(), TableError> {
         let Some(mut open) = self.open.take() else { return Ok(()) };
-        let path = self.tmp_dir.join(&open.name);
+        let path = open.writing.clone();
         close_row_group(&mut open).map_err(pq_err(&path))?;
         let meta = open.writer.close().map_err(pq_err(&path))?;
         let sha256 = sha256_file(&path)?;
+        let final_path = self.tmp_dir.join(&open.name);
+        if path != final_path {
+            std::fs::rename(&path, &final_path).map_err(io_err(&final_path))?;
+        }
         self.files.push(ManifestFile {
             path: open.name,
             rows: open.rows,
@@ -521,6 +647,12 @@ impl TableWriter {
     /// Closes the last file, writes the manifest and moves the table into place, replacing a
     /// previous table at the same path.
     pub fn finish(mut self) -> Result<Manifest, TableError> {
+        if !self.owns_dir {
+            return Err(TableError::Invalid {
+                path: self.tmp_dir.clone(),
+                message: "internal error: a segment writer is finished with finish_segment".into(),
+            });
+        }
         if self.open.is_none() && self.files.is_empty() {
             // An empty table still gets one file: it carries the schema for readers (SQL).
             self.open = Some(self.open_file("part-00000.parquet".to_string(), 0)?);
@@ -544,16 +676,17 @@ impl TableWriter {
     }
 
     /// Runs `produce` on the calling thread while a writer thread feeds the batches it sends
-    /// to [`TableWriter::write_episodes`], so encoding one batch overlaps producing the next
-    /// (at most one batch waits in between). A send fails once the writer has stopped on an
-    /// error; `produce` should then return, and that error is reported before any of
-    /// `produce`'s own. Returns the writer, still to be finished, and the seconds spent writing.
-    pub fn write_behind<E: From<TableError>>(
+    /// to [`TableWriter::write_episodes`] (and starts the segments it sends, [`Piece`]), so
+    /// encoding one batch overlaps producing the next (at most one batch waits in between). A
+    /// send fails once the writer has stopped on an error; `produce` should then return, and
+    /// that error is reported before any of `produce`'s own. Returns the writer, still to be
+    /// finished, and the seconds spent writing.
+    pub fn write_behind<T: Into<Piece> + Send, E: From<TableError>>(
         self,
-        produce: impl FnOnce(&std::sync::mpsc::SyncSender<RecordBatch>) -> Result<(), E>,
+        produce: impl FnOnce(&std::sync::mpsc::SyncSender<T>) -> Result<(), E>,
     ) -> Result<(TableWriter, f64), E> {
         std::thread::scope(|scope| {
-            let (tx, rx) = std::sync::mpsc::sync_channel::<RecordBatch>(1);
+            let (tx, rx) = std::sync::mpsc::sync_channel::<T>(1);
             let writing = scope.spawn(move || self.write_received(rx));
             let produced = produce(&tx);
             drop(tx);
@@ -563,17 +696,21 @@ impl TableWriter {
         })
     }
 
-    /// Writes every batch `rx` receives ([`TableWriter::write_episodes`]) until all its senders
-    /// are dropped, for a writer thread; returns the writer, still to be finished, and the
-    /// seconds spent writing. On an error it returns at once: the senders' next send fails.
-    pub fn write_received(
+    /// Writes every batch `rx` receives ([`TableWriter::write_episodes`]), and starts every
+    /// segment it receives ([`TableWriter::start_segment`]), until all its senders are
+    /// dropped, for a writer thread; returns the writer, still to be finished, and the seconds
+    /// spent writing. On an error it returns at once: the senders' next send fails.
+    pub fn write_received<T: Into<Piece>>(
         mut self,
-        rx: std::sync::mpsc::Receiver<RecordBatch>,
+        rx: std::sync::mpsc::Receiver<T>,
     ) -> Result<(TableWriter, f64), TableError> {
         let mut seconds = 0.0;
-        for batch in rx {
+        for piece in rx {
             let clock = std::time::Instant::now();
-            self.write_episodes(&batch)?;
+            match piece.into() {
+                Piece::Batch(batch) => self.write_episodes(&batch)?,
+                Piece::Segment(prefix) => self.start_segment(&prefix)?,
+            }
             seconds += clock.elapsed().as_secs_f64();
         }
         Ok((self, seconds))
@@ -581,13 +718,27 @@ impl TableWriter {
 
     /// Drops everything written so far; the final path is left untouched.
     pub fn abort(mut self) {
-        self.open = None;
-        let _ = std::fs::remove_dir_all(&self.tmp_dir);
+        if self.owns_dir {
+            self.open = None;
+            let _ = std::fs::remove_dir_all(&self.tmp_dir);
+        }
     }
 }
 
 impl Drop for TableWriter {
     fn drop(&mut self) {
+        if !self.owns_dir {
+            // A segment writer dropped unfinished removes its own files only.
+            if let Some(open) = self.open.take() {
+                let _ = std::fs::remove_file(&open.writing);
+            }
+            if !self.finished {
+                for f in &self.files {
+                    let _ = std::fs::remove_file(self.tmp_dir.join(&f.path));
+                }
+            }
+            return;
+        }
         // A writer dropped without `finish` (an error unwound past it) leaves no partial table.
         if self.tmp_dir.exists() {
             self.open = None;

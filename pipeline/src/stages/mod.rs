@@ -13,3 +13,10 @@ pub mod report;
 pub mod score;
 pub mod train_policy;
 pub mod validate;
+
+/// The plan nodes of the stages' own that a cluster's scheduler and executors must decode
+/// (the Arrow materialization's tasks); `caiac cluster scheduler|executor` and every client
+/// session carry them.
+pub fn cluster_extensions() -> crate::data::cluster::PlanExtensions {
+    vec![std::sync::Arc::new(augment::materialize_tasks::Extension)]
+}

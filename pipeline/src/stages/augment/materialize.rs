@@ -21,7 +21,7 @@
 use super::AugmentError;
 use crate::data::columns::{check_finite, primitive};
 use crate::data::episode_index::EpisodeIndex;
-use crate::data::table::{Manifest, TableError, TableOptions, TableWriter, read_file};
+use crate::data::table::{Manifest, Piece, TableError, TableOptions, TableWriter, read_file};
 use arrow::array::{
     Array, ArrayRef, AsArray, FixedSizeListArray, Float32Array, Float64Array, ListBuilder, RecordBatch, StringBuilder,
     UInt16Array, UInt32Array, UInt32Builder, UInt64Array, UInt64Builder,
@@ -356,21 +356,7 @@ pub fn materialize(
     replay: Option<&ReplayOptions>,
     progress: bool,
 ) -> Result<MaterializeStats, AugmentError> {
-    let has_sim = job.schema.field_with_name(tcols::QPOS).is_ok();
-
-    let run = Run {
-        spec: job.spec,
-        data: job.data,
-        manifest,
-        plan_dir: job.plan_dir,
-        plan_manifest: Manifest::load(job.plan_dir)?,
-        k: job.window as usize,
-        columns: state_columns(job.spec, has_sim)?,
-        objects: job.spec.objects().map(|e| e.name.clone()).collect(),
-        spill,
-        replay,
-        progress,
-    };
+    let run = Run::new(job, manifest, spill, replay, progress)?;
     if spill.exists() {
         std::fs::remove_dir_all(spill).map_err(crate::data::table::io_err(spill))?;
     }
@@ -383,11 +369,19 @@ pub fn materialize(
             ..Default::default()
         });
     }
-    let index = index_windows(&run, &mut stats)?;
+    let index = index_windows(&run, 0..manifest.files.len(), &mut stats)?;
     let spill_files = gather_donors(&run, &index, &mut stats)?;
     splice_counterfactuals(&run, &index, &spill_files, job.out, job.schema.clone(), job.options, &mut stats)?;
     std::fs::remove_dir_all(spill).map_err(crate::data::table::io_err(spill))?;
     Ok(stats)
+}
+
+/// The name of base file `b`'s segment of the counterfactual table: its files are
+/// `part-BBBBB-00000.parquet`, ... The table's files are cut where a base file's windows end,
+/// so that a cluster task that splices some base files writes exactly the files this process
+/// would ([`super::materialize_tasks`]).
+pub(super) fn segment_name(b: usize) -> String {
+    format!("part-{b:05}")
 }
 
 /// What every phase of [`materialize`] reads.
@@ -407,7 +401,30 @@ struct Run<'a> {
     progress: bool,
 }
 
-impl Run<'_> {
+impl<'a> Run<'a> {
+    fn new(
+        job: &'a MaterializeJob,
+        manifest: &'a Manifest,
+        spill: &'a Path,
+        replay: Option<&'a ReplayOptions>,
+        progress: bool,
+    ) -> Result<Run<'a>, AugmentError> {
+        let has_sim = job.schema.field_with_name(tcols::QPOS).is_ok();
+        Ok(Run {
+            spec: job.spec,
+            data: job.data,
+            manifest,
+            plan_dir: job.plan_dir,
+            plan_manifest: Manifest::load(job.plan_dir)?,
+            k: job.window as usize,
+            columns: state_columns(job.spec, has_sim)?,
+            objects: job.spec.objects().map(|e| e.name.clone()).collect(),
+            spill,
+            replay,
+            progress,
+        })
+    }
+
     /// The base file that holds `episode`, or an error when the plan names an episode the
     /// transitions table does not hold.
     fn locate(&self, episode: u64) -> Result<usize, AugmentError> {
@@ -449,9 +466,14 @@ impl WindowIndex {
 }
 
 /// Phase 0, index: number the windows in plan order (window ids are the output rows / k),
-/// note each base file's window range, and bucket the swaps by donor file, spilling the
-/// buckets whenever [`BUCKET_LIMIT`] requests are buffered.
-fn index_windows(run: &Run, stats: &mut MaterializeStats) -> Result<WindowIndex, AugmentError> {
+/// note each base file's window range, and bucket the swaps by donor file (those of the donor
+/// files `donors` only: a cluster task gathers some donor files), spilling the buckets whenever
+/// [`BUCKET_LIMIT`] requests are buffered.
+fn index_windows(
+    run: &Run,
+    donors: std::ops::Range<usize>,
+    stats: &mut MaterializeStats,
+) -> Result<WindowIndex, AugmentError> {
     let clock = std::time::Instant::now();
     let n_files = run.manifest.files.len();
     let mut window_start = vec![0u64; n_files + 1];
@@ -480,13 +502,17 @@ fn index_windows(run: &Run, stats: &mut MaterializeStats) -> Result<WindowIndex,
         }
         for w in windows_of(&rows) {
             for s in &rows[w.swaps.clone()] {
-                buckets[run.locate(s.donor_episode)?].push(DonorRequest {
+                let d = run.locate(s.donor_episode)?;
+                if !donors.contains(&d) {
+                    continue;
+                }
+                buffered += 1;
+                buckets[d].push(DonorRequest {
                     window: next_window,
                     entity: s.entity,
                     donor_episode: s.donor_episode,
                     donor_t: s.donor_t,
                 });
-                buffered += 1;
             }
             next_window += 1;
         }
@@ -592,13 +618,34 @@ fn gather_donor_file(
     d: usize,
     requests: &[PathBuf],
 ) -> Result<(Sections, MaterializeStats), AugmentError> {
-    let mut timing = MaterializeStats::default();
     if requests.is_empty() {
-        return Ok((None, timing));
+        return Ok((None, MaterializeStats::default()));
     }
     let mut sections = Vec::new();
     let spill_path = run.spill.join(format!("donors-d{d:05}.arrow"));
     let mut spill_writer = SpillWriter::create(&spill_path, &layout.schema)?;
+    let mut timing = gather_sections(run, index, layout, d, requests, &mut |b, section| {
+        sections.push((b, spill_writer.write(&section)?));
+        Ok(())
+    })?;
+    let clock = std::time::Instant::now();
+    spill_writer.finish()?;
+    timing.spill_seconds += clock.elapsed().as_secs_f64();
+    Ok((Some((spill_path, sections)), timing))
+}
+
+/// Donor file `d` read once (state columns only), and per request file of it the requested
+/// slices gathered and handed to `sink` in sections, one per base file `b` whose windows need
+/// them (rows in output-row order). Returns the phase times.
+fn gather_sections(
+    run: &Run,
+    index: &WindowIndex,
+    layout: &SpillLayout,
+    d: usize,
+    requests: &[PathBuf],
+    sink: &mut dyn FnMut(usize, RecordBatch) -> Result<(), AugmentError>,
+) -> Result<MaterializeStats, AugmentError> {
+    let mut timing = MaterializeStats::default();
     let path = run.data.join(&run.manifest.files[d].path);
     let clock = std::time::Instant::now();
     let batch = read_file(&path, Some(&layout.read_columns))?;
@@ -619,15 +666,12 @@ fn gather_donor_file(
             let b = index.base_of_window(out_rows[start] / run.k as u64);
             let end_row = index.window_start[b + 1] * run.k as u64;
             let end = start + out_rows[start..].partition_point(|&r| r < end_row);
-            sections.push((b, spill_writer.write(&gathered.slice(start, end - start))?));
+            sink(b, gathered.slice(start, end - start))?;
             start = end;
         }
         timing.spill_seconds += clock.elapsed().as_secs_f64();
     }
-    let clock = std::time::Instant::now();
-    spill_writer.finish()?;
-    timing.spill_seconds += clock.elapsed().as_secs_f64();
-    Ok((Some((spill_path, sections)), timing))
+    Ok(timing)
 }
 
 /// The spill rows of one request file `reqs` from the donor file `batch` (its rows indexed by
@@ -668,7 +712,8 @@ fn gather_requests(
 }
 
 /// Phase 2, splice: per base file, in order, in chunks of windows; a writer thread encodes and
-/// writes the previous chunk while the next is spliced.
+/// writes the previous chunk while the next is spliced. Each base file's windows are a
+/// segment of the table ([`segment_name`]).
 fn splice_counterfactuals(
     run: &Run,
     index: &WindowIndex,
@@ -678,50 +723,35 @@ fn splice_counterfactuals(
     options: TableOptions,
     stats: &mut MaterializeStats,
 ) -> Result<(), AugmentError> {
-    let (k, n_files) = (run.k, run.manifest.files.len());
+    let n_files = run.manifest.files.len();
     let writer = TableWriter::create(out, "counterfactuals", schema.clone(), options)?;
     let pb = run.bar(n_files as u64, "augment: counterfactuals");
     let mut cursor = run.plan_cursor();
     // Output window ids count the windows written (dense also when the replay drops some).
     let mut next_id = 0u64;
-    let (mut writer, write_seconds) = writer.write_behind(|tx| -> Result<(), AugmentError> {
+    let (w, write_seconds) = writer.write_behind(|tx| -> Result<(), AugmentError> {
         for (b, file) in run.manifest.files.iter().enumerate() {
             pb.inc(1);
             let plan = cursor.take_through(file.last_episode)?;
-            let windows = windows_of(&plan);
-            if windows.is_empty() {
+            if plan.is_empty() {
                 continue;
             }
-            let path = run.data.join(&file.path);
-            let clock = std::time::Instant::now();
-            let batch = read_file(&path, None)?;
-            check_finite(&batch, &path)?;
-            stats.read_seconds += clock.elapsed().as_secs_f64();
             let clock = std::time::Instant::now();
             let mut spilled: Vec<RecordBatch> = Vec::new();
             for (sp, batches) in &spill_files[b] {
                 spilled.extend(read_spill_batches(sp, batches)?);
             }
             stats.spill_seconds += clock.elapsed().as_secs_f64();
-            let rows = RowIndex::new(&batch, &path)?;
-            let base = BaseFile { batch: &batch, rows: &rows, plan: &plan, spilled: &spilled };
-            // Output batches of about two row groups, so that memory does not grow with
-            // copies x file size.
-            let per_chunk = ((2 * options.rows_per_group) / k).max(1);
-            for (chunk_no, chunk) in windows.chunks(per_chunk).enumerate() {
-                let first_window = index.window_start[b] + (chunk_no * per_chunk) as u64;
-                let Some(out_batch) = splice_chunk(run, &base, chunk, first_window, &mut next_id, &schema, stats)?
-                else {
-                    continue;
-                };
-                if tx.send(out_batch).is_err() {
-                    // The writer stopped on an error; write_behind reports it.
-                    return Ok(());
-                }
+            if tx.send(Piece::Segment(segment_name(b))).is_err() {
+                return Ok(());
             }
+            let base = SpliceBase { b, plan: &plan, spilled: &spilled, first_window: index.window_start[b] };
+            splice_base_file(run, &base, options, &schema, &mut next_id, tx, stats)?;
         }
         Ok(())
     })?;
+    let mut writer = w;
+    stats.write_seconds = write_seconds;
     pb.finish_and_clear();
     let clock = std::time::Instant::now();
     writer.set_stat("windows", stats.windows.into());
@@ -736,8 +766,198 @@ fn splice_counterfactuals(
         writer.set_stat("replay", v);
     }
     writer.finish()?;
-    stats.write_seconds = write_seconds + clock.elapsed().as_secs_f64();
+    stats.write_seconds += clock.elapsed().as_secs_f64();
     Ok(())
+}
+
+/// One base file's part of the splice: its index `b`, its plan rows, the donor slices for its
+/// windows (batches in output-row order) and its first window id.
+struct SpliceBase<'a> {
+    b: usize,
+    plan: &'a [Swap],
+    spilled: &'a [RecordBatch],
+    first_window: u64,
+}
+
+/// Splices the windows of one base file, in chunks of about two row groups (so that memory
+/// does not grow with copies x file size), and sends the chunks to `tx`. `next_id` is the next
+/// output window id.
+fn splice_base_file(
+    run: &Run,
+    base: &SpliceBase,
+    options: TableOptions,
+    schema: &SchemaRef,
+    next_id: &mut u64,
+    tx: &std::sync::mpsc::SyncSender<Piece>,
+    stats: &mut MaterializeStats,
+) -> Result<(), AugmentError> {
+    let k = run.k;
+    let windows = windows_of(base.plan);
+    let path = run.data.join(&run.manifest.files[base.b].path);
+    let clock = std::time::Instant::now();
+    let batch = read_file(&path, None)?;
+    check_finite(&batch, &path)?;
+    stats.read_seconds += clock.elapsed().as_secs_f64();
+    let rows = RowIndex::new(&batch, &path)?;
+    let file = BaseFile { batch: &batch, rows: &rows, plan: base.plan, spilled: base.spilled };
+    let per_chunk = ((2 * options.rows_per_group) / k).max(1);
+    for (chunk_no, chunk) in windows.chunks(per_chunk).enumerate() {
+        let first_window = base.first_window + (chunk_no * per_chunk) as u64;
+        let Some(out_batch) = splice_chunk(run, &file, chunk, first_window, next_id, schema, stats)? else {
+            continue;
+        };
+        if tx.send(Piece::Batch(out_batch)).is_err() {
+            // The writer stopped on an error; write_behind reports it.
+            return Ok(());
+        }
+    }
+    Ok(())
+}
+
+/// The materialization split into tasks that run apart (cluster tasks,
+/// [`super::materialize_tasks`]): a *gather task* reads some donor files and hands over the
+/// donor slices each base file's windows need ([`gather_task`]); a *splice task* takes the
+/// slices of some base files and writes those base files' segments of the table into its
+/// staging directory ([`splice_task`]). Both read the whole swap plan (its window numbering),
+/// neither replays. Together they write the files [`materialize`] writes.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub(super) struct TaskJob {
+    pub spec: EnvSpec,
+    pub data: PathBuf,
+    pub plan_dir: PathBuf,
+    pub window: u32,
+    /// The counterfactual table's schema and its staging directory
+    /// ([`TableWriter::staging_dir`]), on a filesystem every task sees.
+    pub schema: Schema,
+    pub staging: PathBuf,
+    pub rows_per_file: usize,
+    pub rows_per_group: usize,
+}
+
+impl TaskJob {
+    fn options(&self) -> TableOptions {
+        TableOptions { rows_per_file: self.rows_per_file, rows_per_group: self.rows_per_group }
+    }
+
+    /// The schema of the slices a gather task hands over: output row, entity, then per state
+    /// column the swapped entity's slice ([`SpillLayout`]).
+    pub(super) fn slice_schema(&self) -> Result<SchemaRef, AugmentError> {
+        let manifest = Manifest::load(&self.data)?;
+        self.with_run(&manifest, Path::new(""), |run| Ok(SpillLayout::of(run)?.schema))
+    }
+
+    fn with_run<R>(
+        &self,
+        manifest: &Manifest,
+        scratch: &Path,
+        f: impl FnOnce(&Run) -> Result<R, AugmentError>,
+    ) -> Result<R, AugmentError> {
+        let job = MaterializeJob {
+            spec: &self.spec,
+            data: &self.data,
+            plan_dir: &self.plan_dir,
+            window: self.window,
+            out: &self.staging,
+            schema: Arc::new(self.schema.clone()),
+            options: self.options(),
+        };
+        f(&Run::new(&job, manifest, scratch, None, false)?)
+    }
+}
+
+/// A gather task: donor files `donors` read once each, their slices handed to `sink` with
+/// the base file they are for, in sections in output-row order. `scratch` is this task's own
+/// directory for the bucketed requests, removed afterwards.
+pub(super) fn gather_task(
+    job: &TaskJob,
+    donors: std::ops::Range<usize>,
+    scratch: &Path,
+    sink: &mut dyn FnMut(usize, RecordBatch) -> Result<(), AugmentError>,
+) -> Result<MaterializeStats, AugmentError> {
+    let manifest = Manifest::load(&job.data)?;
+    std::fs::create_dir_all(scratch).map_err(crate::data::table::io_err(scratch))?;
+    let result = job.with_run(&manifest, scratch, |run| {
+        let mut stats = MaterializeStats::default();
+        let index = index_windows(run, donors.clone(), &mut stats)?;
+        let layout = SpillLayout::of(run)?;
+        for d in donors {
+            stats.add_seconds(&gather_sections(run, &index, &layout, d, &index.request_files[d], sink)?);
+        }
+        Ok(stats)
+    });
+    std::fs::remove_dir_all(scratch).map_err(crate::data::table::io_err(scratch))?;
+    result
+}
+
+/// A splice task: the segments of base files `bases` spliced from `slices` (what the gather
+/// tasks handed over for them, in any order; [`TaskJob::slice_schema`]) and written into the
+/// job's staging directory. Returns the files written, for the table's manifest, and the
+/// counts.
+pub(super) fn splice_task(
+    job: &TaskJob,
+    bases: std::ops::Range<usize>,
+    slices: &[RecordBatch],
+) -> Result<(Vec<crate::data::table::ManifestFile>, MaterializeStats), AugmentError> {
+    let manifest = Manifest::load(&job.data)?;
+    let schema: SchemaRef = Arc::new(job.schema.clone());
+    job.with_run(&manifest, Path::new(""), |run| {
+        let mut stats = MaterializeStats::default();
+        let index = index_windows(run, 0..0, &mut stats)?;
+        let k = run.k as u64;
+        let sorted = slices_by_output_row(run, slices)?;
+        let out_rows = sorted.as_ref().map(|b| b.column(0).as_primitive::<UInt64Type>().values().to_vec());
+        let mut cursor = run.plan_cursor();
+        let mut files = Vec::new();
+        let mut matched = 0;
+        for (b, file) in manifest.files.iter().enumerate() {
+            let plan = cursor.take_through(file.last_episode)?;
+            if !bases.contains(&b) || plan.is_empty() {
+                continue;
+            }
+            let (lo, hi) = (index.window_start[b] * k, index.window_start[b + 1] * k);
+            let spilled: Vec<RecordBatch> = match (&sorted, &out_rows) {
+                (Some(all), Some(rows)) => {
+                    let (i, j) = (rows.partition_point(|&r| r < lo), rows.partition_point(|&r| r < hi));
+                    vec![all.slice(i, j - i)]
+                }
+                _ => Vec::new(),
+            };
+            // One slice per swap and step: anything else means the shuffle sent this task
+            // another task's slices or lost some.
+            let received: usize = spilled.iter().map(RecordBatch::num_rows).sum();
+            if received != plan.len() * run.k {
+                return Err(AugmentError::Config(format!(
+                    "internal error: the splice task of {} received {received} donor slices for its windows, expected {}; rerun augment",
+                    file.path,
+                    plan.len() * run.k
+                )));
+            }
+            matched += received;
+            let writer = TableWriter::segment(&job.staging, schema.clone(), job.options(), &segment_name(b))?;
+            let base = SpliceBase { b, plan: &plan, spilled: &spilled, first_window: index.window_start[b] };
+            let mut next_id = index.window_start[b];
+            let (writer, write_seconds) = writer
+                .write_behind(|tx| splice_base_file(run, &base, job.options(), &schema, &mut next_id, tx, &mut stats))?;
+            stats.write_seconds += write_seconds;
+            files.extend(writer.finish_segment()?);
+        }
+        let total = sorted.as_ref().map_or(0, RecordBatch::num_rows);
+        crate::ensure!(
+            matched == total,
+            AugmentError::Config,
+            "internal error: a splice task received {} donor slices for base files it does not splice; rerun augment",
+            total - matched
+        );
+        Ok((files, stats))
+    })
+}
+
+/// The slices of a splice task as one batch sorted by output row (`None` for none).
+fn slices_by_output_row(run: &Run, slices: &[RecordBatch]) -> Result<Option<RecordBatch>, AugmentError> {
+    let Some(first) = slices.first() else { return Ok(None) };
+    let all = arrow::compute::concat_batches(&first.schema(), slices).map_err(arrow_err(run.plan_dir))?;
+    let order = arrow::compute::sort_to_indices(all.column(0), None, None).map_err(arrow_err(run.plan_dir))?;
+    Ok(Some(arrow::compute::take_record_batch(&all, &order).map_err(arrow_err(run.plan_dir))?))
 }
 
 /// One base file of the splice: its rows, their index, its plan rows and the donor slices

@@ -26,9 +26,9 @@
 use super::AugmentError;
 use super::materialize::MaterializeJob;
 use crate::data::cluster::SqlEngine;
-use crate::data::table::TableWriter;
+use crate::data::table::{Manifest, Piece, TableWriter};
 use arrow::array::{Array, AsArray, RecordBatch};
-use arrow::datatypes::{DataType, Schema, SchemaRef, UInt32Type};
+use arrow::datatypes::{DataType, Schema, SchemaRef, UInt32Type, UInt64Type};
 use caiac_schemas::EnvSpec;
 use caiac_schemas::env::Slice;
 use caiac_schemas::transitions as tcols;
@@ -331,11 +331,13 @@ pub fn materialize_sql(
         crate::data::sql::register(&ctx, "swap_plan", &plan_dir).await?;
         let mut stream = ctx.sql(&sql).await?.execute_stream().await?;
         let writer = TableWriter::create(&out, super::COUNTERFACTUALS, schema.clone(), options)?;
+        // The table's files are cut where a base file's windows end, as on the Arrow path.
+        let mut segments = Segments { files: Manifest::load(&data)?.files, current: None };
         // A writer thread encodes each batch while the next is fetched and cast (on a cluster
         // the result arrives after the job, so the two are this stage's last serial part).
         // Dropping this future (a timeout) drops the sender: the thread then ends and its
         // unfinished writer removes what it wrote.
-        let (tx, rx) = std::sync::mpsc::sync_channel::<RecordBatch>(1);
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Piece>(2);
         let writing = std::thread::spawn(move || writer.write_received(rx));
         let mut stats = SqlMaterializeStats::default();
         while let Some(batch) = stream.next().await {
@@ -347,7 +349,7 @@ pub fn materialize_sql(
                 stats.swapped_entity_windows += entities.value_length(r) as u64;
             }
             stats.rows += batch.num_rows() as u64;
-            if crate::data::sql::blocking(|| tx.send(batch)).is_err() {
+            if crate::data::sql::blocking(|| segments.send(&batch, &tx)).is_err() {
                 // The writer stopped on an error: joining it reports that error.
                 break;
             }
@@ -368,6 +370,34 @@ pub fn materialize_sql(
         AugmentError::Sql(e) => AugmentError::MaterializeSql(e),
         e => e,
     })
+}
+
+/// The base files of the transitions table, and the one whose windows are being written.
+struct Segments {
+    files: Vec<crate::data::table::ManifestFile>,
+    current: Option<usize>,
+}
+
+impl Segments {
+    /// Sends `batch` (rows in window order, so in episode order) to the writer thread in
+    /// pieces by base file, each new base file's segment started first.
+    fn send(&mut self, batch: &RecordBatch, tx: &std::sync::mpsc::SyncSender<Piece>) -> Result<(), ()> {
+        let episodes = batch.column_by_name(tcols::EPISODE).expect("episode column").as_primitive::<UInt64Type>();
+        let mut start = 0;
+        while start < batch.num_rows() {
+            let e = episodes.value(start);
+            let b = self.files.partition_point(|f| f.last_episode < e);
+            let last = self.files.get(b).map_or(u64::MAX, |f| f.last_episode);
+            let end = start + episodes.values()[start..].partition_point(|&x| x <= last);
+            if self.current != Some(b) {
+                self.current = Some(b);
+                tx.send(Piece::Segment(super::materialize::segment_name(b))).map_err(|_| ())?;
+            }
+            tx.send(Piece::Batch(batch.slice(start, end - start))).map_err(|_| ())?;
+            start = end;
+        }
+        Ok(())
+    }
 }
 
 /// The query's batch with each column cast to the table's type (variable lists back to the

@@ -14,6 +14,7 @@
 pub mod coda;
 pub mod materialize;
 pub mod materialize_sql;
+pub mod materialize_tasks;
 pub mod plan;
 pub mod replay;
 #[cfg(test)]
@@ -102,13 +103,16 @@ pub struct AugmentConfig {
     #[arg(skip)]
     #[serde(skip)]
     pub plan_block_candidates: Option<u64>,
-    /// How counterfactual rows are built: `arrow` (typed buffers in this process, with the
-    /// exact replay) or `sql` (one query over `transitions` and `swap_plan`, which runs on
-    /// `--cluster` too; no replay, so it needs `--replay false`).
+    /// How counterfactual rows are built: `arrow` (typed buffers, with the exact replay; with
+    /// `--cluster` and `--replay false` as gather and splice tasks on the executors, which
+    /// write the table's files into its staging directory) or `sql` (one query over
+    /// `transitions` and `swap_plan`, which runs on `--cluster` too; no replay, so it needs
+    /// `--replay false`).
     #[arg(long, value_enum, default_value_t = AugmentConfig::default().materialize)]
     pub materialize: Materializer,
-    /// Run the swap plan's queries (and `--materialize sql`) on the Ballista scheduler at
-    /// df://HOST:PORT; every executor must read the job's paths (a shared filesystem).
+    /// Run the swap plan's queries and the materialization (without the replay, which stays in
+    /// this process) on the Ballista scheduler at df://HOST:PORT; every executor must read the
+    /// job's paths and write its output directory (a shared filesystem).
     #[arg(long, value_parser = crate::data::cluster::parse_cluster_url)]
     #[serde(skip_serializing_if = "Option::is_none")]
     pub cluster: Option<String>,
@@ -307,6 +311,10 @@ pub enum AugmentError {
     /// A query of the SQL materialization failed (the plan's are [`AugmentError::Sql`]).
     #[error("SQL materialization query: {0}{hint}", hint = memory_hint(.0, MATERIALIZE_MEMORY_HINT))]
     MaterializeSql(datafusion::error::DataFusionError),
+    /// The Arrow materialization's cluster tasks failed ([`materialize_tasks`]); a task's own
+    /// error comes back as itself where it ran in this process.
+    #[error("materialization tasks: {0}")]
+    MaterializeTasks(datafusion::error::DataFusionError),
     /// The cluster did not finish the stage's queries in time (`--cluster-timeout`).
     #[error("{0}")]
     ClusterTimeout(String),
@@ -340,9 +348,11 @@ impl crate::error::Blamed for AugmentError {
             }
             // An unreachable --cluster scheduler (the message says what to start).
             AugmentError::Sql(datafusion::error::DataFusionError::Configuration(_))
-            | AugmentError::MaterializeSql(datafusion::error::DataFusionError::Configuration(_)) => Blame::User,
+            | AugmentError::MaterializeSql(datafusion::error::DataFusionError::Configuration(_))
+            | AugmentError::MaterializeTasks(datafusion::error::DataFusionError::Configuration(_)) => Blame::User,
             AugmentError::Sql(_)
             | AugmentError::MaterializeSql(_)
+            | AugmentError::MaterializeTasks(_)
             | AugmentError::Arrow(_)
             | AugmentError::Internal(_) => Blame::Internal,
         }
@@ -611,7 +621,13 @@ fn materialize_counterfactuals(
     spill: &Path,
     replay: Option<&materialize::ReplayOptions>,
 ) -> Result<materialize::MaterializeStats, AugmentError> {
+    let engine = cfg.engine();
     match cfg.materialize {
+        // On a cluster the Arrow path runs as gather and splice tasks on the executors; the
+        // exact replay runs in this process only (the simulator is here).
+        Materializer::Arrow if engine.url.is_some() && replay.is_none() => {
+            materialize_tasks::materialize_tasks(job, &engine, data.files.len(), cfg.memory_limit())
+        }
         Materializer::Arrow => materialize::materialize(job, data, spill, replay, cfg.progress),
         Materializer::Sql => {
             let s = materialize_sql::materialize_sql(job, &cfg.engine(), input, cfg.memory_limit())?;

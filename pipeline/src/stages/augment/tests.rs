@@ -406,6 +406,7 @@ fn check(spec: &EnvSpec, d: &Data, c: &Case) -> Result<(), TestCaseError> {
     if c.data_seed.is_multiple_of(2) {
         check_sql_materialization(spec, d, c, &cfg.out, &summary)?;
     }
+    check_task_materialization(spec, d, c, &cfg)?;
     prop_assert_eq!(
         serde_json::to_value(&summary.entities).unwrap(),
         serde_json::to_value(&blocked_summary.entities).unwrap()
@@ -444,6 +445,51 @@ fn check_sql_materialization(
             prop_assert_eq!(arrow_rows.column(i), sql_rows.column(i), "column {}", f.name());
         }
     }
+    Ok(())
+}
+
+/// Every file of the table at `dir` (names and bytes, manifest included).
+fn table_files(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut files: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap())
+        .map(|e| (e.file_name().to_string_lossy().into_owned(), std::fs::read(e.path()).unwrap()))
+        .collect();
+    files.sort();
+    files
+}
+
+/// The Arrow materialization as gather and splice tasks (run by DataFusion in this process,
+/// over 1 to 3 tasks) writes the files of the in-process Arrow path byte for byte.
+fn check_task_materialization(spec: &EnvSpec, d: &Data, c: &Case, cfg: &AugmentConfig) -> Result<(), TestCaseError> {
+    let manifest = Manifest::load(&cfg.data).unwrap();
+    let arrow_table = cfg.out.join(COUNTERFACTUALS);
+    let arrow_manifest = Manifest::load(&arrow_table).unwrap();
+    // The table's schema, metadata included, as the Arrow path wrote it.
+    let schema = crate::data::table::file_schema(&arrow_table.join(&arrow_manifest.files[0].path)).unwrap();
+    let out = d.root.join(format!("tasks-{}", c.seed));
+    let job = materialize::MaterializeJob {
+        spec,
+        data: &cfg.data,
+        plan_dir: &cfg.out.join(SWAP_PLAN),
+        window: c.window,
+        out: &out,
+        schema,
+        options: cfg.table(),
+    };
+    let engine = crate::data::cluster::SqlEngine::new(None, 1 + (c.seed % 3) as usize);
+    let stats = materialize_tasks::materialize_tasks(&job, &engine, manifest.files.len(), 64 << 20).unwrap();
+    prop_assert_eq!(stats.rows, arrow_manifest.rows);
+    prop_assert_eq!(
+        table_files(&out),
+        table_files(&arrow_table),
+        "the task materialization's files are the Arrow path's"
+    );
+    prop_assert!(
+        out.parent().unwrap().read_dir().unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().starts_with('.')),
+        "no staging left beside {}",
+        out.display()
+    );
     Ok(())
 }
 

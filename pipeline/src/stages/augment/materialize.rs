@@ -11,7 +11,12 @@
 //! 2. **Splice**: each base file is read once; its counterfactual windows' rows are taken from
 //!    it, each swapped entity's slices of the state columns are overwritten with the spilled
 //!    donor slices, goals and rewards are recomputed, and a writer thread encodes the shard
-//!    while the next base file is spliced.
+//!    while the next base file is spliced. Each base file's windows are a segment of the
+//!    table (its own files, [`segment_name`]).
+//!
+//! On a cluster the same passes run as tasks ([`TaskJob`], [`gather_task`], [`splice_task`];
+//! [`super::materialize_tasks`]): gather tasks hand the donor slices over instead of spilling
+//! them, splice tasks write their base files' segments into the table's staging directory.
 //!
 //! What is held in memory at once does not grow with the dataset: one plan file, one input
 //! file per worker with its spilled donor slices, and up to three output chunks of about two

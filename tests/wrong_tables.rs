@@ -771,7 +771,9 @@ fn damaged_parts_are_refused_by_every_stage_that_reads_them() {
                     parts.iter().max().unwrap().clone()
                 }
             };
-            let part = copy.join(table).join("part-00000.parquet");
+            // The table's first part (counterfactual parts are named by base file segment).
+            let first = caiac_pipeline::data::table::Manifest::load(&copy.join(table)).unwrap().files[0].path.clone();
+            let part = copy.join(table).join(first);
             if how == "foreign" && foreign == part {
                 continue; // a one-part table has no other part to swap in
             }

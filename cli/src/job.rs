@@ -231,8 +231,8 @@ const ORACLE: StageDef = stage_def("oracle", 1, &["transitions"], &["oracle"], f
 const CALIBRATE: StageDef = stage_def("calibrate", 1, &["model", "oracle", "transitions"], &["calibration.json"], true);
 const SCORE: StageDef = stage_def("score", 1, &["model", "transitions"], &["influence"], true);
 const AUGMENT: StageDef =
-    stage_def("augment", 1, &["transitions", "influence"], &["swap_plan", "counterfactuals"], false);
-const VALIDATE: StageDef = stage_def("validate", 1, &["transitions", "counterfactuals"], &["validation"], false);
+    stage_def("augment", 2, &["transitions", "influence"], &["swap_plan", "counterfactuals"], false);
+const VALIDATE: StageDef = stage_def("validate", 2, &["transitions", "counterfactuals"], &["validation"], false);
 const TRAIN_TRANSFORMER: StageDef = stage_def("train-transformer", 1, &["transitions"], &[MODEL_TRANSFORMER], true);
 const SCORE_MASK: StageDef =
     stage_def("score-mask", 1, &[MODEL_TRANSFORMER, "transitions"], &[train_policy::INFLUENCE_MASK], true);

@@ -132,7 +132,7 @@ impl<'a> RowIndex<'a> {
 }
 
 /// The file of the table that holds `episode` (files hold increasing episode ranges).
-fn file_of(manifest: &Manifest, episode: u64) -> Option<usize> {
+pub(super) fn file_of(manifest: &Manifest, episode: u64) -> Option<usize> {
     let i = manifest.files.partition_point(|f| f.last_episode < episode);
     (i < manifest.files.len() && manifest.files[i].first_episode <= episode).then_some(i)
 }

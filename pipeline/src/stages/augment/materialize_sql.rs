@@ -332,7 +332,7 @@ pub fn materialize_sql(
         let mut stream = ctx.sql(&sql).await?.execute_stream().await?;
         let writer = TableWriter::create(&out, super::COUNTERFACTUALS, schema.clone(), options)?;
         // The table's files are cut where a base file's windows end, as on the Arrow path.
-        let mut segments = Segments { files: Manifest::load(&data)?.files, current: None };
+        let mut segments = Segments { transitions: Manifest::load(&data)?, current: None };
         // A writer thread encodes each batch while the next is fetched and cast (on a cluster
         // the result arrives after the job, so the two are this stage's last serial part).
         // Dropping this future (a timeout) drops the sender: the thread then ends and its
@@ -374,7 +374,7 @@ pub fn materialize_sql(
 
 /// The base files of the transitions table, and the one whose windows are being written.
 struct Segments {
-    files: Vec<crate::data::table::ManifestFile>,
+    transitions: Manifest,
     current: Option<usize>,
 }
 
@@ -386,8 +386,10 @@ impl Segments {
         let mut start = 0;
         while start < batch.num_rows() {
             let e = episodes.value(start);
-            let b = self.files.partition_point(|f| f.last_episode < e);
-            let last = self.files.get(b).map_or(u64::MAX, |f| f.last_episode);
+            // Every counterfactual's episode is a base episode, so one of the files holds it.
+            let files = &self.transitions.files;
+            let b = super::materialize::file_of(&self.transitions, e).unwrap_or(files.len());
+            let last = files.get(b).map_or(u64::MAX, |f| f.last_episode);
             let end = start + episodes.values()[start..].partition_point(|&x| x <= last);
             if self.current != Some(b) {
                 self.current = Some(b);

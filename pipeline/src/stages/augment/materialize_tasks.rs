@@ -227,6 +227,14 @@ fn properties(schema: SchemaRef, partitions: usize) -> Arc<PlanProperties> {
     ))
 }
 
+/// The one child of a node with one input (`replace_children`).
+fn only_input(children: &mut Vec<Arc<dyn ExecutionPlan>>, node: &str) -> DfResult<Arc<dyn ExecutionPlan>> {
+    match (children.pop(), children.is_empty()) {
+        (Some(input), true) => Ok(input),
+        _ => Err(DataFusionError::Internal(format!("{node} has one input"))),
+    }
+}
+
 fn task_error(e: AugmentError) -> DataFusionError {
     DataFusionError::External(Box::new(e))
 }
@@ -301,7 +309,7 @@ impl ExecutionPlan for GatherExec {
         mut children: Vec<Arc<dyn ExecutionPlan>>,
         _: ReplaceChildrenOptions,
     ) -> DfResult<Arc<dyn ExecutionPlan>> {
-        let input = children.pop().ok_or_else(|| DataFusionError::Internal("GatherExec has one input".into()))?;
+        let input = only_input(&mut children, "GatherExec")?;
         Ok(Arc::new(GatherExec::new(self.tasks.clone(), self.routes.clone(), input)))
     }
     fn with_new_children(self: Arc<Self>, children: Vec<Arc<dyn ExecutionPlan>>) -> DfResult<Arc<dyn ExecutionPlan>> {
@@ -403,7 +411,7 @@ impl ExecutionPlan for SpliceExec {
         mut children: Vec<Arc<dyn ExecutionPlan>>,
         _: ReplaceChildrenOptions,
     ) -> DfResult<Arc<dyn ExecutionPlan>> {
-        let input = children.pop().ok_or_else(|| DataFusionError::Internal("SpliceExec has one input".into()))?;
+        let input = only_input(&mut children, "SpliceExec")?;
         Ok(Arc::new(SpliceExec::new(self.tasks.clone(), input)))
     }
     fn with_new_children(self: Arc<Self>, children: Vec<Arc<dyn ExecutionPlan>>) -> DfResult<Arc<dyn ExecutionPlan>> {
